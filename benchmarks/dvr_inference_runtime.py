@@ -17,8 +17,13 @@ we report
   edge ``relu(W_o h_i + W_d h_j + b)``, a second 256-unit layer, a tanh mean as the share
   of the origin's idle vehicles and ``shares_to_flows`` (no LP), with random weights.
 
-The MPC oracle is not timed here: on these graphs its time-expanded LP has millions of
-columns per step.
+* oracle per step: the MPC oracle's planning LP (``planning_lp`` of
+  ``problems/vehicle_routing/policies.py``: passenger, rebalancing and carry-over flows on a
+  time-expanded network over ``--oracle-horizon`` steps, default 6 as in
+  ``REFERENCE_FACTS.md``) built from synthetic requests, prices and trip times and solved
+  with HiGHS, as the oracle does. It is told the realised requests, so it bounds what any
+  policy can earn; it is not a deployable policy. With 90,000 edges and 6 steps the LP has
+  about 1.1 million columns.
 
 Stations ``n`` give ``n (n - 1)`` edges (no self-loops: staying is free).
 
@@ -31,12 +36,14 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 
 from ohio_opt.problems.vehicle_routing import N_FEATURES, RebalancingLP, apportion
 from ohio_opt.problems.vehicle_routing.agents import shares_to_flows
-from ohio_opt.solvers import Status
+from ohio_opt.problems.vehicle_routing.policies import planning_lp
+from ohio_opt.solvers import Status, solve_lp_auto
 
 PAPER_SECONDS = {16_000: 0.09, 40_000: 5.61, 90_000: 14.90}
 """OHIO's per-step inference time in the paper's runtime table."""
@@ -62,7 +69,28 @@ def e2e_forward(x: np.ndarray, adj: np.ndarray, weights: list[np.ndarray],
     return shares_to_flows((mean + 1.0) / 2.0, idle, origins)
 
 
-def run(n: int, steps: int, rng: np.random.Generator) -> dict[str, float]:
+def oracle_step(n: int, horizon: int, rng: np.random.Generator) -> float:
+    """Seconds to build and solve one oracle planning LP on a synthetic complete graph."""
+    origins, destinations = np.nonzero(~np.eye(n, dtype=bool))
+    E = origins.size
+    trip = rng.integers(1, 6, (horizon, E))
+    price = rng.uniform(5.0, 30.0, (horizon, E))
+    requests = rng.poisson(0.05, (horizon, E)).astype(float)
+    reb = rng.integers(1, 12, E).astype(float)
+    idle = rng.integers(0, 40, n)
+    incoming = rng.integers(0, 5, (horizon - 1, n))
+    t0 = time.perf_counter()
+    cost, A, b, ub = planning_lp(idle, incoming, trip, price, requests, reb, 0.5,
+                                 origins, destinations)
+    res = solve_lp_auto(cost, A_eq=A, b_eq=b, lb=0.0, ub=ub, network=False)
+    seconds = time.perf_counter() - t0
+    if res.status is not Status.OPTIMAL:
+        raise RuntimeError(f"oracle LP {res.status.value} on n={n}")
+    return seconds
+
+
+def run(n: int, steps: int, rng: np.random.Generator,
+        oracle_horizon: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     lp = RebalancingLP(n)
     build = time.perf_counter() - t0
@@ -96,27 +124,34 @@ def run(n: int, steps: int, rng: np.random.Generator) -> dict[str, float]:
         if status is not Status.OPTIMAL:
             raise RuntimeError(f"rebalancing LP {status.value} on n={n}")
         backends.add(lp.last_backend)
+    oracle = statistics.median(oracle_step(n, oracle_horizon, rng)
+                               for _ in range(max(1, steps // 2)))
     return {"edges": n * (n - 1), "build": build, "lp": statistics.median(lp_times),
             "gcn": statistics.median(gcn_times), "e2e": statistics.median(e2e_times),
-            "backend": ",".join(sorted(backends))}
+            "oracle": oracle, "backend": ",".join(sorted(backends))}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--oracle-horizon", type=int, default=6,
+                        help="steps of the oracle's planning LP (default 6)")
     args = parser.parse_args(argv)
+    if args.steps < 1 or args.oracle_horizon < 1:
+        parser.error("--steps and --oracle-horizon must be positive")
     sizes = [(20, None), (40, None)] if args.quick else [(127, 16_000), (201, 40_000),
                                                         (300, 90_000)]
     rng = np.random.default_rng(0)
     print("| edges | stations | build s | LP s/step | GCN s/step | OHIO s/step | paper OHIO "
-          "s/step | E2E s/step | solver |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          f"s/step | E2E s/step | oracle s/step (H={args.oracle_horizon}) | solver |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for n, paper_key in sizes:
-        r = run(n, args.steps, rng)
+        r = run(n, args.steps, rng, args.oracle_horizon)
         paper = f"{PAPER_SECONDS[paper_key]:.2f}" if paper_key else "-"
         print(f"| {r['edges']:,} | {n} | {r['build']:.2f} | {r['lp']:.4f} | {r['gcn']:.4f} | "
-              f"{r['lp'] + r['gcn']:.4f} | {paper} | {r['e2e']:.4f} | {r['backend']} |")
+              f"{r['lp'] + r['gcn']:.4f} | {paper} | {r['e2e']:.4f} | {r['oracle']:.3f} | "
+              f"{r['backend']} |")
     return 0
 
 

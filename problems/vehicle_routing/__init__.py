@@ -31,7 +31,17 @@ from .controller import (
     rebalancing_policy,
 )
 from .env import N_FEATURES, VehicleRoutingEnv, match_requests
-from .policies import DISP, DTV, INF, INF_SETTINGS, POLICIES, PROP, Oracle, make_policy
+from .policies import (
+    DISP,
+    DTV,
+    INF,
+    INF_SETTINGS,
+    POLICIES,
+    PROP,
+    Oracle,
+    make_policy,
+    planning_lp,
+)
 from .scenario import CITIES, CitySettings, Scenario, load_scenario
 
 __all__ = [
@@ -52,6 +62,7 @@ __all__ = [
     "INF",
     "DTV",
     "Oracle",
+    "planning_lp",
     "make_policy",
     "POLICIES",
     "INF_SETTINGS",

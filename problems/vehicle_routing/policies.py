@@ -47,7 +47,8 @@ from ohio_opt.solvers import NetworkFlow, Status, solve_lp_auto
 from .controller import RebalancingLP, apportion
 from .env import VehicleRoutingEnv, match_requests
 
-__all__ = ["PROP", "DISP", "INF", "DTV", "Oracle", "make_policy", "POLICIES", "INF_SETTINGS"]
+__all__ = ["PROP", "DISP", "INF", "DTV", "Oracle", "planning_lp", "make_policy", "POLICIES",
+           "INF_SETTINGS"]
 
 log = logging.getLogger(__name__)
 
@@ -241,47 +242,13 @@ class Oracle(_Policy):
         H = max(1, left if self.horizon is None else min(self.horizon, left))
         oi, dj = env.origins, env.destinations
         E = oi.size
-        # Columns per step k: passenger pairs (all i != j), rebalancing edges, stay.
-        per_step = 2 * E + n
-        ncol = H * per_step
-        cost = np.zeros(ncol)
-        ub = np.zeros(ncol)
-        rows, cols, vals = [], [], []
-        for k in range(H):
-            base = k * per_step
-            s = t + k
-            trip = sc.trip_steps[s][oi, dj]
-            price = sc.prices[s][oi, dj]
-            req = env.demand[s][oi, dj].astype(float)
-            pax_c = base + np.arange(E)
-            reb_c = base + E + np.arange(E)
-            stay_c = base + 2 * E + np.arange(n)
-            cost[pax_c] = -(price - trip * env.beta)
-            ub[pax_c] = req
-            cost[reb_c] = env.beta * env.edge_reb_steps
-            ub[reb_c] = np.inf
-            ub[stay_c] = np.inf
-            # Leaving node (k, i): +1; arriving at (k + tau + 1, j) inside the horizon: -1.
-            for c, origin, dest, dur in (
-                (pax_c, oi, dj, trip),
-                (reb_c, oi, dj, env.edge_reb_steps.astype(np.int64)),
-                (stay_c, np.arange(n), np.arange(n), np.zeros(n, dtype=np.int64)),
-            ):
-                rows.append(k * n + origin)
-                cols.append(c)
-                vals.append(np.ones(c.size))
-                arrive = k + dur + 1
-                inside = arrive < H
-                rows.append(arrive[inside] * n + dest[inside])
-                cols.append(c[inside])
-                vals.append(-np.ones(int(inside.sum())))
-        A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                          shape=(H * n, ncol))
-        b = np.zeros((H, n))
-        b[0] = env.idle
-        for k in range(1, H):
-            b[k] = env.incoming[t + k]
-        res = solve_lp_auto(cost, A_eq=A, b_eq=b.reshape(-1), lb=0.0, ub=ub, network=False)
+        steps = slice(t, t + H)
+        cost, A, b, ub = planning_lp(
+            env.idle, env.incoming[t + 1 : t + H], sc.trip_steps[steps][:, oi, dj],
+            sc.prices[steps][:, oi, dj], env.demand[steps][:, oi, dj],
+            env.edge_reb_steps, env.beta, oi, dj,
+        )
+        res = solve_lp_auto(cost, A_eq=A, b_eq=b, lb=0.0, ub=ub, network=False)
         if res.status is not Status.OPTIMAL:
             log.warning("oracle: planning LP %s at step %d; falling back to matching only",
                         res.status.value, t)
@@ -290,6 +257,74 @@ class Oracle(_Policy):
         pax = np.zeros((n, n))
         pax[oi, dj] = x[:E]
         return pax, x[E : 2 * E]
+
+
+def planning_lp(idle: np.ndarray, incoming: np.ndarray, trip_steps: np.ndarray,
+                prices: np.ndarray, requests: np.ndarray, reb_steps: np.ndarray, beta: float,
+                origins: np.ndarray, destinations: np.ndarray
+                ) -> tuple[np.ndarray, sp.csr_matrix, np.ndarray, np.ndarray]:
+    """The oracle's time-expanded LP ``min c x  s.t.  A x = b, 0 <= x <= ub`` over ``H`` steps.
+
+    Parameters
+    ----------
+    idle : (n,)
+        Idle vehicles at the first step.
+    incoming : (H - 1, n)
+        Vehicles joining each station at steps 1 .. H-1 (already under way).
+    trip_steps, prices, requests : (H, E)
+        Per step and edge ``origins[e] -> destinations[e]``: trip duration in steps, price
+        and realised requests.
+    reb_steps : (E,)
+        Rebalancing duration in steps per edge.
+    beta : float
+        Cost per vehicle-step of driving.
+
+    Columns per step ``k``: passenger flows (``E``, ``<= requests``), rebalancing flows
+    (``E``) and idle carry-over (``n``); one flow-conservation row per (step, station).
+    A vehicle leaving at ``k`` arrives at ``k + duration + 1``; arrivals past the horizon
+    leave the network. The matrix has one ``+1`` and at most one ``-1`` per column (a
+    network matrix, so simplex vertices are integral).
+    """
+    H, E = trip_steps.shape
+    n = idle.size
+    if incoming.shape != (H - 1, n) or prices.shape != (H, E) or requests.shape != (H, E):
+        raise InputError(
+            f"planning_lp needs incoming ({H - 1}, {n}) and prices, requests ({H}, {E}); "
+            f"got {incoming.shape}, {prices.shape}, {requests.shape}."
+        )
+    per_step = 2 * E + n
+    ncol = H * per_step
+    cost = np.zeros(ncol)
+    ub = np.full(ncol, np.inf)
+    reb_dur = np.asarray(reb_steps).astype(np.int64)
+    stations = np.arange(n)
+    rows, cols, vals = [], [], []
+    for k in range(H):
+        base = k * per_step
+        pax_c = base + np.arange(E)
+        reb_c = base + E + np.arange(E)
+        stay_c = base + 2 * E + stations
+        cost[pax_c] = -(prices[k] - trip_steps[k] * beta)
+        ub[pax_c] = requests[k]
+        cost[reb_c] = beta * reb_steps
+        # Leaving node (k, i): +1; arriving at (k + tau + 1, j) inside the horizon: -1.
+        for c, origin, dest, dur in (
+            (pax_c, origins, destinations, np.asarray(trip_steps[k]).astype(np.int64)),
+            (reb_c, origins, destinations, reb_dur),
+            (stay_c, stations, stations, np.zeros(n, dtype=np.int64)),
+        ):
+            rows.append(k * n + origin)
+            cols.append(c)
+            vals.append(np.ones(c.size))
+            arrive = k + dur + 1
+            inside = arrive < H
+            rows.append(arrive[inside] * n + dest[inside])
+            cols.append(c[inside])
+            vals.append(-np.ones(int(inside.sum())))
+    A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(H * n, ncol))
+    b = np.concatenate([np.asarray(idle, dtype=float), np.asarray(incoming, float).ravel()])
+    return cost, A, b, ub
 
 
 POLICIES = ("INF", "DTV", "PROP", "DISP")

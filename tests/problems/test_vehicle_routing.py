@@ -335,6 +335,27 @@ def test_example_and_benchmark_quick_forms_run():
                             "--quick", "--steps", "2"],
                            capture_output=True, text=True, timeout=120, check=True).stdout
     assert "| 380 | 20 |" in bench and "ortools" in bench
+    assert "oracle s/step (H=6)" in bench
+
+
+def test_planning_lp_is_a_network_matrix_and_checks_shapes():
+    from ohio_opt.problems.vehicle_routing import planning_lp
+
+    rng = np.random.default_rng(3)
+    n, H = 5, 4
+    oi, dj = np.nonzero(~np.eye(n, dtype=bool))
+    E = oi.size
+    trip = rng.integers(1, 3, (H, E))
+    cost, A, b, ub = planning_lp(rng.integers(0, 9, n), rng.integers(0, 3, (H - 1, n)), trip,
+                                 rng.uniform(5, 9, (H, E)), rng.poisson(1.0, (H, E)),
+                                 rng.integers(1, 3, E).astype(float), 0.5, oi, dj)
+    assert A.shape == (H * n, H * (2 * E + n)) and b.shape == (H * n,)
+    dense = A.toarray()
+    assert np.all((dense == 1).sum(axis=0) == 1) and np.all((dense == -1).sum(axis=0) <= 1)
+    # Passenger columns are capped by the requests, the others are free.
+    assert np.isfinite(ub).sum() == H * E
+    with pytest.raises(InputError, match="planning_lp needs incoming"):
+        planning_lp(np.zeros(n), np.zeros((H, n)), trip, trip, trip, np.ones(E), 0.5, oi, dj)
 
 
 def test_goal_controller_drives_a_hierarchical_agent_and_replays_relabelled_goals():
