@@ -28,8 +28,8 @@ describes the agents):
    trained online from scratch (``train_sac``: ``--sac-episodes`` episodes, uniform random
    actions for the first ``--sac-warmup`` env steps, then one update per step) on each
    city, not on a dataset, so the four rows of a city share its SAC cells; its
-   observations are standardised with a ``FeatureScaler`` fitted on the observations of
-   the city's four behaviour datasets pooled. OHIO SAC acts through ``GoalEnv`` (goal
+   per-feature observation statistics are fitted on the observations of the city's four
+   behaviour datasets pooled. OHIO SAC acts through ``GoalEnv`` (goal
    shares ``2 s - 1`` -> the LP), E2E SAC through ``EdgeEnv`` (edge shares ``2 p - 1`` ->
    ``floor(share * idle)``, as deployed). OHIO: GCN + Dirichlet over stations
    (tanh-Gaussian on ``2 s - 1`` for CQL and SAC), deployed as an
@@ -50,13 +50,15 @@ With ``--transfer`` it runs a small version of the paper's fine-tuning figure in
 
 4. an OHIO CQL agent trained offline on the NYC dataset of ``--transfer-policy`` is
    copied into an OHIO SAC agent on Shenzhen (the GCN and per-node MLPs share weights
-   over stations, so only the graph changes: ``SAC.initialize_from``), evaluated there
-   zero-shot, fine-tuned online for ``--transfer-episodes`` episodes with
-   ``SAC.train_online(..., offline_dataset=...)`` (the Shenzhen dataset of the same
-   policy; the critics learn alone for the first fifth of the episodes, the offline share
-   of each batch falls from 0.5 to 0 over the run), and evaluated again. It prints the
-   normalised score of each training episode and the evaluations beside the Shenzhen
-   behaviour policy's, and plots them (``--out``, default ``examples/output``).
+   over stations, and the observation statistics are per feature, so only the graph
+   changes: ``SAC.initialize_from``), evaluated there zero-shot, fine-tuned online for
+   ``--transfer-episodes`` episodes with ``SAC.train_online(..., offline_dataset=...)``
+   (the Shenzhen dataset of the same policy; the critics learn alone for the first fifth
+   of the episodes, the offline share of each batch falls from 0.5 to 0 over the run),
+   with the deterministic policy evaluated every ``--transfer-eval-every`` episodes and
+   at the end. It prints those evaluations and the normalised score of each (stochastic)
+   training episode beside the Shenzhen behaviour policy's, and plots them (``--out``,
+   default ``examples/output``).
 
     python examples/vehicle_routing.py --quick          # CI: 2 episodes each
     python examples/vehicle_routing.py [--episodes 10] [--dataset-episodes 50] [--out DIR]
@@ -94,7 +96,6 @@ from ohio_opt.problems.vehicle_routing.agents import (
     KINDS,
     SAC_WARMUP_STEPS,
     AgentSettings,
-    FeatureScaler,
     GoalEnv,
     agent_returns,
     e2e_dataset,
@@ -159,7 +160,7 @@ def table4(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> 
 
 
 def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_episodes: int,
-             eval_episodes: int, out: Path) -> None:
+             eval_episodes: int, eval_every: int, out: Path) -> None:
     """NYC-trained OHIO CQL -> Shenzhen SAC fine-tuning (see the module docstring, 4)."""
     import matplotlib
 
@@ -174,27 +175,35 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
     behaviour = np.array([s.profit for s in evaluate_policy(target, policy, eval_episodes,
                                                              EVAL_SEED)])
     high_s = relabel_dataset(collect(source, policy, data_episodes, DATA_SEED))
-    data_s, scaler = ohio_dataset(high_s, sc_s.n_regions, "CQL")
     cql = make_learner("OHIO", "CQL", sc_s, 0, settings)
-    cql.fit(data_s, settings.steps_for("CQL"), progress=False)
-    # The Shenzhen dataset, scaled as the NYC policy saw its training data.
+    cql.fit(ohio_dataset(high_s, sc_s.n_regions, "CQL"), settings.steps_for("CQL"),
+            progress=False)
+    # The Shenzhen dataset; the copied per-feature statistics standardise it as the NYC
+    # policy saw its training data.
     high_t = relabel_dataset(collect(target, policy, data_episodes, DATA_SEED))
-    data_t, _ = ohio_dataset(high_t, sc_t.n_regions, "CQL")
-    raw = node_features(high_t["observations"], sc_t.n_regions)
-    raw_next = node_features(high_t["next_observations"], sc_t.n_regions)
-    data_t["observations"], data_t["next_observations"] = scaler(raw), scaler(raw_next)
+    data_t = ohio_dataset(high_t, sc_t.n_regions, "CQL")
     schedule = FineTuneSchedule(critic_only_episodes=max(1, online_episodes // 5),
                                 offline_ratio_start=0.5, offline_ratio_end=0.0,
                                 offline_decay_episodes=online_episodes)
     sac = make_sac(sc_t, 0, schedule, settings)
-    sac.initialize_from(cql)  # the GCN's weights; Shenzhen's graph stays
-    before = agent_returns("OHIO", sac, scaler, target, eval_episodes, EVAL_SEED)
-    train = np.asarray(sac.train_online(GoalEnv(target, scaler), online_episodes,
+    sac.initialize_from(cql)  # weights and feature statistics; Shenzhen's graph stays
+    before = agent_returns("OHIO", sac, target, eval_episodes, EVAL_SEED)
+    # The deterministic policy on the evaluation episodes, every eval_every episodes.
+    checks: dict[int, float] = {0: float(before.mean())}
+
+    def check(episode: int, _: float) -> None:
+        if (episode + 1) % eval_every == 0 and episode + 1 < online_episodes:
+            checks[episode + 1] = float(agent_returns("OHIO", sac, target, eval_episodes,
+                                                      EVAL_SEED).mean())
+
+    train = np.asarray(sac.train_online(GoalEnv(target), online_episodes,
                                         offline_dataset=data_t, seed=DATA_SEED + 1,
-                                        progress=False))
-    after = agent_returns("OHIO", sac, scaler, target, eval_episodes, EVAL_SEED)
+                                        progress=False, callback=check))
+    after = agent_returns("OHIO", sac, target, eval_episodes, EVAL_SEED)
+    checks[online_episodes] = float(after.mean())
     score = 100 * train / oracle
     b = 100 * behaviour.mean() / oracle
+    evals = {k: 100 * v / oracle for k, v in sorted(checks.items())}
     print(f"\n## Transfer: OHIO CQL on {source} {policy} ({data_episodes} episodes, "
           f"{settings.steps_for('CQL')} updates, width {settings.hidden}) -> SAC fine-tuning "
           f"on {target}, {online_episodes} episodes (actor frozen for "
@@ -207,12 +216,19 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
           f"{100 * before.std() / oracle:.1f} |")
     print(f"| after fine-tuning | {100 * after.mean() / oracle:.1f} ± "
           f"{100 * after.std() / oracle:.1f} |")
-    print("\ntraining episodes (stochastic policy), normalised: "
+    print(f"\ndeterministic policy after k episodes ({eval_episodes} evaluation episodes "
+          "each), normalised: " + ", ".join(f"{k}: {v:.1f}" for k, v in evals.items()))
+    above = sum(v > b for v in evals.values())
+    print(f"evaluations above the behaviour policy: {above} of {len(evals)}")
+    print("training episodes (stochastic policy), normalised: "
           + ", ".join(f"{v:.0f}" for v in score))
-    print(f"episodes above the behaviour policy: {int((score > b).sum())} of {score.size}")
+    print(f"training episodes above the behaviour policy: {int((score > b).sum())} of "
+          f"{score.size}")
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(np.arange(1, score.size + 1), score, label="OHIO SAC fine-tuning (train episodes)")
+    ax.plot(np.arange(1, score.size + 1), score, lw=0.8, alpha=0.6,
+            label="training episodes (stochastic)")
+    ax.plot(list(evals), list(evals.values()), "o-", label="deterministic policy")
     ax.axhline(b, color="k", ls="--", label=f"{policy} behaviour")
     ax.axvline(schedule.critic_only_episodes + 0.5, color="grey", ls=":", label="actor starts")
     ax.set_xlabel("online episode on Shenzhen")
@@ -267,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="behaviour policy of the transfer's datasets")
     parser.add_argument("--transfer-episodes", type=int, default=30,
                         help="online SAC episodes on Shenzhen")
+    parser.add_argument("--transfer-eval-every", type=int, default=10,
+                        help="evaluate the deterministic policy every this many episodes")
     args = parser.parse_args(argv)
     episodes = 2 if args.quick else args.episodes
     data_episodes = 2 if args.quick else args.dataset_episodes
@@ -306,10 +324,11 @@ def main(argv: list[str] | None = None) -> int:
     t_agents = t_sac = 0.0
 
     if args.transfer:
-        if args.transfer_episodes < 1:
-            parser.error("--transfer-episodes must be positive")
+        if args.transfer_episodes < 1 or args.transfer_eval_every < 1:
+            parser.error("--transfer-episodes and --transfer-eval-every must be positive")
         transfer(settings, args.transfer_policy, args.transfer_episodes, data_episodes,
-                 episodes, args.out or Path(__file__).parent / "output")
+                 episodes, args.transfer_eval_every,
+                 args.out or Path(__file__).parent / "output")
         return 0
 
     for city in args.cities:
@@ -379,13 +398,13 @@ def main(argv: list[str] | None = None) -> int:
             sac_cells: dict[str, np.ndarray] = {}
             if "SAC" in algos:
                 t0 = time.perf_counter()
-                scaler = FeatureScaler.fit(np.concatenate(
-                    [node_features(trajs[p].observations, sc.n_regions) for p in POLICIES]))
+                features = np.concatenate(
+                    [node_features(trajs[p].observations, sc.n_regions) for p in POLICIES])
                 for kind in kinds:
                     sac_cells[f"{kind} SAC"] = np.asarray([
-                        agent_returns(kind, train_sac(kind, sc, scaler, sac_episodes, seed,
+                        agent_returns(kind, train_sac(kind, sc, features, sac_episodes, seed,
                                                       settings, sac_warmup)[0],
-                                      scaler, city, episodes, EVAL_SEED).mean()
+                                      city, episodes, EVAL_SEED).mean()
                         for seed in range(n_seeds)])
                 t_sac += time.perf_counter() - t0
                 print(f"[SAC {city}: {time.perf_counter() - t0:.0f} s] " + ", ".join(
@@ -396,14 +415,14 @@ def main(argv: list[str] | None = None) -> int:
                 agents: dict[str, np.ndarray] = dict(sac_cells)
                 for kind in kinds:
                     for algo in offline_algos:
-                        data, scaler = (ohio_dataset(highs[name], sc.n_regions, algo)
-                                        if kind == "OHIO" else e2e_dataset(trajs[name], sc))
+                        data = (ohio_dataset(highs[name], sc.n_regions, algo)
+                                if kind == "OHIO" else e2e_dataset(trajs[name], sc))
                         means = []
                         for seed in range(n_seeds):
                             learner = make_learner(kind, algo, sc, seed, settings)
                             learner.fit(data, settings.steps_for(algo), progress=False)
-                            means.append(agent_returns(kind, learner, scaler, city,
-                                                       episodes, EVAL_SEED).mean())
+                            means.append(agent_returns(kind, learner, city, episodes,
+                                                       EVAL_SEED).mean())
                         agents[f"{kind} {algo}"] = np.asarray(means)
                 table_rows.append((f"{city} {name}", behaviour[name], float(oracle.mean()),
                                    agents))

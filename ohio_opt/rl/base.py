@@ -31,6 +31,7 @@ from ohio_opt.errors import InputError
 from ohio_opt.rl.networks import Graph, NetworkConfig, make_critic
 from ohio_opt.rl.policies import Actor
 from ohio_opt.rl.utils import (
+    OBSERVATION_STATISTICS,
     MetricsWriter,
     ObservationNormalizer,
     TransitionBuffer,
@@ -59,6 +60,9 @@ class CommonConfig:
     seed: int = 0
     # Standardise observations with dataset statistics (kept in the checkpoint).
     normalize_observations: bool = True
+    # "entry": a mean and std per observation entry; "feature": per feature (last axis),
+    # pooled over the nodes of graph observations, so that they move to another graph.
+    observation_statistics: Literal["entry", "feature"] = "entry"
     # Global gradient-norm clip per parameter group; None disables clipping.
     grad_clip_norm: float | None = None
     # Architecture shared by the actor and every critic.
@@ -84,6 +88,11 @@ class CommonConfig:
             )
         if self.log_interval < 1:
             raise InputError(f"log_interval must be at least 1; got {self.log_interval}")
+        if self.observation_statistics not in OBSERVATION_STATISTICS:
+            raise InputError(
+                f"observation_statistics must be one of {OBSERVATION_STATISTICS}; got "
+                f"{self.observation_statistics!r}"
+            )
         if isinstance(self.network, Mapping):
             network = dict(self.network)
             network["hidden_dims"] = tuple(network.get("hidden_dims", (256, 256)))
@@ -171,7 +180,8 @@ class OfflineAlgorithm(abc.ABC):
         self.device = torch.device(config.device)
         self.generator = seed_everything(config.seed)
         self.normalizer = ObservationNormalizer(
-            self.observation_shape, config.normalize_observations
+            self.observation_shape, config.normalize_observations,
+            config.observation_statistics,
         ).to(self.device)
         self.total_updates = 0
         self._fit_progress = 0

@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -245,7 +246,9 @@ class SAC(OfflineAlgorithm):
         critics, twin critics of the same shape. The graph itself (adjacency, edge lists,
         edge features: :data:`GRAPH_BUFFERS`) stays this algorithm's: graph encoders share
         their weights over nodes, so a policy trained on one network can be fine-tuned on
-        another with the same feature widths.
+        another with the same feature widths. Observation statistics move with it when
+        both use ``observation_statistics="feature"`` (one pair per feature, whatever the
+        number of nodes); per-entry statistics move only between equal shapes.
         """
         pairs = [("actor", other.actor)] + [
             (name, getattr(other, name)) for name in ("critic", "critic_target")
@@ -271,14 +274,15 @@ class SAC(OfflineAlgorithm):
                     f"{result.unexpected_keys[:3]}); build both with the same network "
                     "config and head."
                 )
-        if self.normalizer.mean.shape == other.normalizer.mean.shape:
-            self.normalizer.load_state_dict(other.normalizer.state_dict())
-        elif other.normalizer.enabled:
+        mine, theirs = self.normalizer, other.normalizer
+        if mine.statistics == theirs.statistics and mine.mean.shape == theirs.mean.shape:
+            mine.load_state_dict(theirs.state_dict())
+        elif theirs.enabled:
             raise InputError(
-                f"cannot copy per-entry observation statistics of shape "
-                f"{tuple(other.normalizer.mean.shape)} to {tuple(self.normalizer.mean.shape)}; "
-                "for another graph build both with normalize_observations=False and "
-                "standardise the features per column yourself"
+                f"cannot copy {theirs.statistics}-wise observation statistics of shape "
+                f"{tuple(theirs.mean.shape)} to {mine.statistics}-wise ones of shape "
+                f"{tuple(mine.mean.shape)}; for policies that move between graphs build "
+                "both with observation_statistics='feature'"
             )
         self.total_updates = max(self.total_updates, 1)  # keep fitted statistics on fit()
 
@@ -289,6 +293,7 @@ class SAC(OfflineAlgorithm):
         offline_dataset: Any = None,
         seed: int | None = None,
         progress: bool = True,
+        callback: Callable[[int, float], object] | None = None,
     ) -> list[float]:
         """Train in a gymnasium environment for ``episodes`` episodes.
 
@@ -304,6 +309,10 @@ class SAC(OfflineAlgorithm):
             transitions and the actor waits ``critic_only_episodes`` episodes.
         seed
             Seed of the first ``env.reset`` (later resets continue its stream).
+        callback
+            Called as ``callback(episode, episode_return)`` after every episode (0-based),
+            e.g. to evaluate the deterministic policy during training; its result is
+            ignored.
 
         Returns
         -------
@@ -345,6 +354,8 @@ class SAC(OfflineAlgorithm):
                         self._online_update(replay, offline, ratio)
             returns.append(total)
             bar.set_postfix(ret=f"{total:.3g}")
+            if callback is not None:
+                callback(episode, total)
         self._update_actor = True
         return returns
 

@@ -49,6 +49,9 @@ TRANSITION_FIELDS = (
 
 #: A feature whose standard deviation is below this times max(|mean|, 1) is constant.
 MIN_OBSERVATION_STD = 1e-6
+#: ``ObservationNormalizer`` statistics: per observation entry, or per last-axis feature
+#: pooled over the other axes (the nodes of a graph observation).
+OBSERVATION_STATISTICS = ("entry", "feature")
 
 
 def as_shape(shape_or_space: Any, name: str) -> tuple[int, ...]:
@@ -104,6 +107,13 @@ class ObservationNormalizer(nn.Module):
     The statistics are buffers, so they travel with ``state_dict`` (checkpoints) and the
     policy sees the same inputs at ``act`` time as during training.
 
+    ``statistics="entry"`` keeps one mean and standard deviation per observation entry.
+    ``statistics="feature"`` pools them over every axis but the last, i.e. one pair per
+    feature of ``(..., nodes, features)`` node observations: graph encoders share their
+    weights over nodes, and pooled statistics neither depend on the number of nodes (a
+    policy moves to another graph with them) nor blow up an entry that one node never
+    varies.
+
     A feature that is constant in the data (standard deviation at most
     ``MIN_OBSERVATION_STD`` times its magnitude) is divided by ``max(|mean|, 1)`` instead:
     it still maps to 0 on the data, and a value the data never showed (a store capacity
@@ -113,17 +123,36 @@ class ObservationNormalizer(nn.Module):
     mean: torch.Tensor
     std: torch.Tensor
 
-    def __init__(self, shape: tuple[int, ...], enabled: bool = True) -> None:
+    def __init__(self, shape: tuple[int, ...], enabled: bool = True,
+                 statistics: str = "entry") -> None:
         super().__init__()
+        if statistics not in OBSERVATION_STATISTICS:
+            raise InputError(
+                f"observation statistics must be one of {OBSERVATION_STATISTICS}; got "
+                f"{statistics!r}"
+            )
+        if statistics == "feature" and len(shape) < 1:
+            raise InputError("statistics='feature' needs observations with a feature axis")
         self.enabled = enabled
-        self.register_buffer("mean", torch.zeros(shape))
-        self.register_buffer("std", torch.ones(shape))
+        self.statistics = statistics
+        self.observation_shape = tuple(shape)
+        stats_shape = self.observation_shape[-1:] if statistics == "feature" else shape
+        self.register_buffer("mean", torch.zeros(stats_shape))
+        self.register_buffer("std", torch.ones(stats_shape))
 
     def fit(self, observations: np.ndarray) -> None:
-        """Fit mean and standard deviation over the first (batch) axis."""
+        """Fit mean and standard deviation over the batch axis (and the node axes when
+        ``statistics="feature"``)."""
         if not self.enabled:
             return
         obs = torch.as_tensor(np.asarray(observations, dtype=np.float64))
+        if tuple(obs.shape[1:]) != self.observation_shape:
+            raise DatasetError(
+                f"observations have shape {tuple(obs.shape[1:])} per row; the normaliser "
+                f"was built for {self.observation_shape}"
+            )
+        if self.statistics == "feature":
+            obs = obs.reshape(-1, self.observation_shape[-1])
         mean, std = obs.mean(0), obs.std(0)
         magnitude = mean.abs().clamp_min(1.0)
         constant = std <= MIN_OBSERVATION_STD * magnitude

@@ -34,17 +34,19 @@ sum above one has them divided by the sum (outflow <= idle vehicles); flows are
 
 Observations: the env's features (scaled by 0.01, the research code's input) are
 standardised per feature *column* with the mean and standard deviation pooled over the
-dataset's stations and steps (:class:`FeatureScaler`), and the learners' own per-entry
-standardisation (``normalize_observations``) is off. Per entry, some features are
-constant in a dataset (standard deviation 0, e.g. a station where INF never leaves idle
-vehicles), and a deployed policy that visits other states then sees inputs of order
-``1e4``: measured on NYC INF (20 episodes, GCN width 256, 3 evaluation episodes), BC with
-per-entry standardisation stayed at 66-71 % of the behaviour policy's profit from 100 to
-2,000 updates (validation error of the shares flat at 0.060 while the training error
-fell to 0.009), and without it rose from 41 % to 84 % (validation error 0.053). Pooled
-columns keep the inputs of order one (the demand-value columns reach 28 after the 0.01
-scale, the vehicle columns 1.9) and train faster: width 64, 1,000 updates, 78 % (raw
-features: 500 updates, 80 %; 5,000 updates, 82 %).
+dataset's stations and steps: every learner is built with
+``observation_statistics="feature"``, so the statistics live in its normaliser (and its
+checkpoint) and do not depend on the number of stations (an NYC policy keeps them on
+Shenzhen). Per entry, some features are constant in a dataset (standard deviation 0,
+e.g. a station where INF never leaves idle vehicles). Measured on NYC INF (20 episodes,
+GCN width 256, 3 evaluation episodes) while per-entry statistics still divided such an
+entry by a floored standard deviation (deployed inputs of order ``1e4``): BC stayed at
+66-71 % of the behaviour policy's profit from 100 to 2,000 updates (validation error of
+the shares flat at 0.060 while the training error fell to 0.009), and without
+standardisation rose from 41 % to 84 % (validation error 0.053). Pooled columns keep the
+inputs of order one (the demand-value columns reach 28 after the 0.01 scale, the vehicle
+columns 1.9) and train faster: width 64, 1,000 updates, 78 % (raw features: 500 updates,
+80 %; 5,000 updates, 82 %).
 
 **SAC online.** Both families are also trained online from scratch with ``ohio_opt.rl``'s
 SAC (:func:`make_sac`, :func:`train_sac`): OHIO through :class:`GoalEnv` (the goal shares
@@ -86,7 +88,6 @@ from .scenario import Scenario
 
 __all__ = [
     "ALGOS",
-    "FeatureScaler",
     "KINDS",
     "AgentSettings",
     "E2EPolicy",
@@ -153,34 +154,6 @@ class AgentSettings:
         return self.steps if own is None else own
 
 
-# --------------------------------------------------------------------------- features
-
-
-@dataclass(frozen=True)
-class FeatureScaler:
-    """Per-column standardisation of ``(..., n, 13)`` node features.
-
-    ``mean`` and ``std`` are ``(13,)``, pooled over a dataset's rows and stations.
-    """
-
-    mean: np.ndarray
-    std: np.ndarray
-
-    @classmethod
-    def fit(cls, observations: Any) -> FeatureScaler:
-        """Statistics of ``(N, n, 13)`` features (a column's std is floored at 1e-3)."""
-        x = np.asarray(observations, dtype=float)
-        if x.ndim != 3 or x.shape[-1] != N_FEATURES or x.shape[0] == 0:
-            raise InputError(
-                f"fit the scaler on (N, n, {N_FEATURES}) node features, got {x.shape}; see "
-                "node_features."
-            )
-        return cls(x.mean(axis=(0, 1)), np.maximum(x.std(axis=(0, 1)), 1e-3))
-
-    def __call__(self, observations: Any) -> np.ndarray:
-        return (np.asarray(observations, dtype=float) - self.mean) / self.std
-
-
 # --------------------------------------------------------------------------- actions
 
 
@@ -208,24 +181,21 @@ def shares_to_flows(shares: Any, idle: Any, origins: Any) -> np.ndarray:
 
 
 def _transitions(obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, traj: Any
-                 ) -> tuple[dict[str, np.ndarray], FeatureScaler]:
-    scaler = FeatureScaler.fit(obs)
+                 ) -> dict[str, np.ndarray]:
     return {
-        "observations": scaler(obs),
-        "next_observations": scaler(next_obs),
+        "observations": obs,
+        "next_observations": next_obs,
         "actions": actions,
         "rewards": np.asarray(traj["rewards"], dtype=float),
         "terminals": np.asarray(traj["terminals"], dtype=bool),
         "timeouts": np.asarray(traj["timeouts"], dtype=bool),
-    }, scaler
+    }
 
 
-def ohio_dataset(high: oo.HighLevelDataset, n: int, algo: str = "BC"
-                 ) -> tuple[dict[str, np.ndarray], FeatureScaler]:
-    """OHIO transitions and their :class:`FeatureScaler`.
+def ohio_dataset(high: oo.HighLevelDataset, n: int, algo: str = "BC") -> dict[str, np.ndarray]:
+    """OHIO transitions: the ``(N, n, 13)`` node features and the goal shares.
 
-    Observations are the scaled ``(N, n, 13)`` features, actions the goal shares
-    (``2 s - 1`` for CQL).
+    The goal shares are ``s`` (``2 s - 1`` for CQL, whose actions live in ``[-1, 1]``).
     """
     shares = goal_fractions(high)
     actions = 2.0 * shares - 1.0 if algo == "CQL" else shares
@@ -233,11 +203,11 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, algo: str = "BC"
                         node_features(high["next_observations"], n), actions, high)
 
 
-def e2e_dataset(traj: oo.Trajectories, scenario: Scenario
-                ) -> tuple[dict[str, np.ndarray], FeatureScaler]:
-    """E2E transitions and their :class:`FeatureScaler`.
+def e2e_dataset(traj: oo.Trajectories, scenario: Scenario) -> dict[str, np.ndarray]:
+    """E2E transitions: the ``(N, n, 13)`` node features and the per-edge shares.
 
-    Actions are the per-edge shares of the origin's idle fleet, mapped to ``2 p - 1``.
+    Actions are the shares of the origin's idle fleet sent along each edge, mapped to
+    ``2 p - 1``.
     """
     n = scenario.n_regions
     origins, _ = scenario.edges
@@ -277,7 +247,7 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     graph = Graph(scenario.adjacency)
     common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
-                                  normalize_observations=False)
+                                  observation_statistics="feature")
     td: dict[str, Any] = dict(discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4,
                               critic_learning_rate=3e-4, **common)
     if algo == "BC":
@@ -333,14 +303,14 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     n = scenario.n_regions
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     cfg = SACConfig(discount=0.97, reward_scale=0.01, batch_size=s.batch_size, seed=seed,
-                    network=_network(s), normalize_observations=False,
+                    network=_network(s), observation_statistics="feature",
                     schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps)
     edges = None if kind == "OHIO" else scenario.edges
     return SAC(cfg, (n, N_FEATURES), act_shape, graph=Graph(scenario.adjacency),
                action_edges=edges)
 
 
-def train_sac(kind: str, scenario: Scenario, scaler: FeatureScaler, episodes: int, seed: int,
+def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, seed: int,
               settings: AgentSettings | None = None,
               warmup_steps: int = SAC_WARMUP_STEPS) -> tuple[SAC, np.ndarray]:
     """Train a ``kind`` SAC agent online from scratch on ``scenario``'s city.
@@ -349,8 +319,9 @@ def train_sac(kind: str, scenario: Scenario, scaler: FeatureScaler, episodes: in
     ----------
     kind : {"OHIO", "E2E"}
     scenario : Scenario
-    scaler : FeatureScaler
-        Standardises the observations the agent sees (keep it for :func:`agent_returns`).
+    observations : array_like, (N, n, 13)
+        Node features (``node_features`` of some episodes of the city) on which the
+        agent's observation statistics are fitted before it starts.
     episodes : int
         Online episodes (each ``env.episode_steps`` steps).
     seed : int
@@ -375,7 +346,8 @@ def train_sac(kind: str, scenario: Scenario, scaler: FeatureScaler, episodes: in
     s = settings or AgentSettings()
     s = replace(s, batch_size=min(s.batch_size, warmup_steps))
     sac = make_sac(scenario, seed, settings=s, kind=kind, warmup_steps=warmup_steps)
-    env = GoalEnv(scenario, scaler) if kind == "OHIO" else EdgeEnv(scenario, scaler)
+    sac.normalizer.fit(observations)
+    env = GoalEnv(scenario) if kind == "OHIO" else EdgeEnv(scenario)
     returns = sac.train_online(env, episodes, seed=seed * SEED_STRIDE + 1, progress=False)
     return sac, np.asarray(returns, dtype=float)
 
@@ -383,55 +355,46 @@ def train_sac(kind: str, scenario: Scenario, scaler: FeatureScaler, episodes: in
 class OHIOPolicy:
     """Goal shares ``(n,)`` from a trained OHIO learner (undoes CQL's / SAC's ``2 s - 1``)."""
 
-    def __init__(self, learner: Any, scaler: FeatureScaler) -> None:
+    def __init__(self, learner: Any) -> None:
         self.learner = learner
-        self.scaler = scaler
         self._signed = isinstance(learner, CQL | SAC)
 
     def act(self, observation: Any) -> np.ndarray:
-        a = np.asarray(self.learner.act(self.scaler(observation), deterministic=True),
-                       dtype=float)
+        a = np.asarray(self.learner.act(observation, deterministic=True), dtype=float)
         return np.clip((a + 1.0) / 2.0, 0.0, None) if self._signed else a
 
 
 class E2EPolicy:
     """Rebalancing flows ``(E,)`` from a trained E2E learner (see :func:`shares_to_flows`)."""
 
-    def __init__(self, learner: Any, scaler: FeatureScaler, origins: Any) -> None:
+    def __init__(self, learner: Any, origins: Any) -> None:
         self.learner = learner
-        self.scaler = scaler
         self.origins = np.asarray(origins, dtype=np.int64)
 
     def act(self, observation: Any) -> np.ndarray:
-        a = np.asarray(self.learner.act(self.scaler(observation), deterministic=True),
-                       dtype=float)
+        a = np.asarray(self.learner.act(observation, deterministic=True), dtype=float)
         return shares_to_flows((a + 1.0) / 2.0, controller_state(observation), self.origins)
 
 
-def make_agent(kind: str, learner: Any, scaler: FeatureScaler, env: VehicleRoutingEnv) -> Any:
-    """The deployable agent: ``HierarchicalAgent`` over the LP (OHIO) or ``EndToEndAgent``.
-
-    ``scaler`` is the one returned with the learner's training data.
-    """
+def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> Any:
+    """The deployable agent: ``HierarchicalAgent`` over the LP (OHIO) or ``EndToEndAgent``."""
     if kind == "OHIO":
-        return HierarchicalAgent(OHIOPolicy(learner, scaler),
+        return HierarchicalAgent(OHIOPolicy(learner),
                                  GoalController(env.n, env.edge_reb_steps), 1,
                                  state_fn=controller_state)
     if kind == "E2E":
-        return EndToEndAgent(E2EPolicy(learner, scaler, env.origins))
+        return EndToEndAgent(E2EPolicy(learner, env.origins))
     raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
 
 
-def agent_returns(kind: str, learner: Any, scaler: FeatureScaler, city: str, episodes: int,
-                  seed: int) -> np.ndarray:
+def agent_returns(kind: str, learner: Any, city: str, episodes: int, seed: int) -> np.ndarray:
     """Profits of the deployed agent on the episodes ``seed * SEED_STRIDE + i``.
 
     These are the episodes of ``evaluate_policy(city, ..., episodes, seed)``, so agents
     and behaviour policies meet the same requests.
     """
     env = VehicleRoutingEnv(city)
-    result = evaluate(make_agent(kind, learner, scaler, env), lambda: env, episodes,
-                      seed * SEED_STRIDE)
+    result = evaluate(make_agent(kind, learner, env), lambda: env, episodes, seed * SEED_STRIDE)
     return np.asarray(result.returns, dtype=float)
 
 
@@ -441,23 +404,21 @@ def agent_returns(kind: str, learner: Any, scaler: FeatureScaler, city: str, epi
 class GoalEnv:
     """The simulator seen by a high-level OHIO policy (gymnasium API), for SAC online.
 
-    Observations are the env's ``(n, 13)`` features through ``scaler``; the action is
-    ``a`` in ``[-1, 1]^n``, read as goal shares ``s = (a + 1) / 2`` (CQL's and SAC's
-    tanh-Gaussian convention, see :func:`ohio_dataset`) and applied through
+    Observations are the env's ``(n, 13)`` features (the learner standardises them); the
+    action is ``a`` in ``[-1, 1]^n``, read as goal shares ``s = (a + 1) / 2`` (CQL's and
+    SAC's tanh-Gaussian convention, see :func:`ohio_dataset`) and applied through
     :class:`~.controller.GoalController`. Rewards, time limit and seeding are the
     simulator's.
 
     Parameters
     ----------
     city : str or Scenario
-    scaler : FeatureScaler
     """
 
-    def __init__(self, city: str | Scenario, scaler: FeatureScaler) -> None:
+    def __init__(self, city: str | Scenario) -> None:
         import gymnasium as gym
 
         self.env = VehicleRoutingEnv(city)
-        self.scaler = scaler
         self.controller = GoalController(self.env.n, self.env.edge_reb_steps)
         n = self.env.n
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n, N_FEATURES), np.float64)
@@ -468,7 +429,7 @@ class GoalEnv:
               ) -> tuple[np.ndarray, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed)
         self._obs = obs
-        return self.scaler(obs), info
+        return obs, info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._obs is None:
@@ -477,27 +438,26 @@ class GoalEnv:
         flows = self.controller.evaluate(controller_state(self._obs)[None], shares[None])[0]
         obs, reward, terminated, truncated, info = self.env.step(flows)
         self._obs = obs
-        return self.scaler(obs), reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
 
 class EdgeEnv(GoalEnv):
     """The simulator seen by an E2E policy (gymnasium API), for SAC online.
 
-    Observations are the env's ``(n, 13)`` features through ``scaler``; the action is
-    ``a`` in ``[-1, 1]^E`` (one per edge of ``scenario.edges``), read as the shares
-    ``p = (a + 1) / 2`` of the origin's idle vehicles and applied as the flows
-    :func:`shares_to_flows` gives (as :class:`E2EPolicy` deploys them).
+    Observations are the env's ``(n, 13)`` features; the action is ``a`` in ``[-1, 1]^E``
+    (one per edge of ``scenario.edges``), read as the shares ``p = (a + 1) / 2`` of the
+    origin's idle vehicles and applied as the flows :func:`shares_to_flows` gives (as
+    :class:`E2EPolicy` deploys them).
 
     Parameters
     ----------
     city : str or Scenario
-    scaler : FeatureScaler
     """
 
-    def __init__(self, city: str | Scenario, scaler: FeatureScaler) -> None:
+    def __init__(self, city: str | Scenario) -> None:
         import gymnasium as gym
 
-        super().__init__(city, scaler)
+        super().__init__(city)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.n_edges,), np.float32)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -507,4 +467,4 @@ class EdgeEnv(GoalEnv):
         flows = shares_to_flows(shares, controller_state(self._obs), self.env.origins)
         obs, reward, terminated, truncated, info = self.env.step(flows)
         self._obs = obs
-        return self.scaler(obs), reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, info

@@ -455,22 +455,26 @@ def test_edge_shares_round_trip_the_behaviour_flows():
     np.testing.assert_array_equal(flows, [1, 1, 0, 0, 3, 3])
 
 
-def test_feature_scaler_standardises_columns_and_refuses_flat_input():
-    from ohio_opt.problems.vehicle_routing.agents import FeatureScaler
+def test_learners_standardise_feature_columns_pooled_over_stations(one_thread):
+    import torch
 
-    traj = collect("nyc_brooklyn", "PROP", 1, seed=0)
-    x = traj.observations.reshape(20, 14, N_FEATURES)
+    from ohio_opt.problems.vehicle_routing.agents import AgentSettings, make_learner, ohio_dataset
+
+    sc = load_scenario("nyc_brooklyn")
+    high = relabel_dataset(collect("nyc_brooklyn", "PROP", 1, seed=0))
+    data = ohio_dataset(high, sc.n_regions)
+    x = data["observations"]
     x[:, 3, 0] = 0.0  # a station that is never idle: a constant entry
-    scaler = FeatureScaler.fit(x)
-    z = scaler(x)
-    np.testing.assert_allclose(z.mean(axis=(0, 1)), 0.0, atol=1e-9)
-    np.testing.assert_allclose(z.std(axis=(0, 1)), 1.0, rtol=1e-9)
+    bc = make_learner("OHIO", "BC", sc, 0, AgentSettings(hidden=8))
+    bc.fit(data, 1, progress=False)
+    assert bc.normalizer.mean.shape == (N_FEATURES,)
+    z = bc.normalizer(torch.as_tensor(x, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(z.mean(axis=(0, 1)), 0.0, atol=1e-5)
+    np.testing.assert_allclose(z.std(axis=(0, 1), ddof=1), 1.0, rtol=1e-4)
     # A state unseen in the data stays of order one (per-entry statistics would give 1e4).
     y = x.copy()
     y[:, 3, 0] = 0.05
-    assert np.abs(scaler(y)).max() < 10
-    with pytest.raises(InputError, match="node features"):
-        FeatureScaler.fit(traj.observations)
+    assert np.abs(bc.normalizer(torch.as_tensor(y, dtype=torch.float32)).numpy()).max() < 10
 
 
 @pytest.mark.parametrize("algo", ["BC", "IQL", "CQL"])
@@ -491,20 +495,21 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     env = VehicleRoutingEnv("nyc_brooklyn")
     obs, _ = env.reset(seed=0)
     e2e = make_learner("E2E", algo, sc, 0, settings)
-    data, scaler = e2e_dataset(traj, sc)
+    data = e2e_dataset(traj, sc)
+    assert data["observations"].shape == (20, 14, N_FEATURES)
     assert data["actions"].shape == (20, 182)
     assert data["actions"].min() >= -1 and data["actions"].max() <= 1
     e2e.fit(data, settings.steps_for(algo), progress=False)
-    flows = E2EPolicy(e2e, scaler, env.origins).act(obs)
+    flows = E2EPolicy(e2e, env.origins).act(obs)
     out = np.bincount(env.origins, weights=flows, minlength=env.n)
     assert flows.shape == (182,) and np.array_equal(flows, np.floor(flows))
     assert np.all(out <= env.idle) and flows.min() >= 0
     ohio = make_learner("OHIO", algo, sc, 0, settings)
-    data, scaler = ohio_dataset(high, sc.n_regions, algo)
+    data = ohio_dataset(high, sc.n_regions, algo)
     lo = -1.0 if algo == "CQL" else 0.0
     assert data["actions"].min() >= lo and data["actions"].max() <= 1
     ohio.fit(data, settings.steps_for(algo), progress=False)
-    shares = OHIOPolicy(ohio, scaler).act(obs)
+    shares = OHIOPolicy(ohio).act(obs)
     assert shares.shape == (14,) and shares.min() >= 0 and shares.sum() > 0
 
 
@@ -516,7 +521,7 @@ def test_gcn_residual_lets_bc_fit_a_time_only_goal(one_thread):
 
     sc = load_scenario("nyc_brooklyn")
     high = relabel_dataset(collect("nyc_brooklyn", "PROP", 2, seed=4))
-    data, scaler = ohio_dataset(high, sc.n_regions)
+    data = ohio_dataset(high, sc.n_regions)
     errors = {}
     for width in (N_FEATURES, None):
         bc = make_learner("OHIO", "BC", sc, 0, AgentSettings(steps=400, hidden=32,
@@ -547,7 +552,6 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
         EdgeEnv,
-        FeatureScaler,
         agent_returns,
         make_sac,
         shares_to_flows,
@@ -556,47 +560,50 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
 
     sc = load_scenario("nyc_brooklyn")
     traj = collect("nyc_brooklyn", "PROP", 1, seed=5)
-    scaler = FeatureScaler.fit(node_features(traj.observations, sc.n_regions))
+    features = node_features(traj.observations, sc.n_regions)
     # The E2E env applies edge shares as capped flows, as E2EPolicy deploys them.
-    env = EdgeEnv(sc, scaler)
+    env = EdgeEnv(sc)
     assert env.action_space.shape == (182,)
     with pytest.raises(InputError, match="call reset"):
         env.step(np.zeros(182))
     raw = VehicleRoutingEnv("nyc_brooklyn")
     obs, _ = raw.reset(seed=0)
     z, _ = env.reset(seed=0)
-    np.testing.assert_array_equal(z, scaler(obs))
+    np.testing.assert_array_equal(z, obs)
     action = np.random.default_rng(0).uniform(-1, 1, 182)
     flows = shares_to_flows((action + 1) / 2, controller_state(obs), raw.origins)
     assert np.all(np.bincount(raw.origins, weights=flows, minlength=raw.n) <= raw.idle)
     obs, reward, *_ = raw.step(flows)
     z, r, *_ = env.step(action)
-    np.testing.assert_array_equal(z, scaler(obs))
+    np.testing.assert_array_equal(z, obs)
     assert r == reward
     settings = AgentSettings(hidden=8)
     for kind, width in (("OHIO", 14), ("E2E", 182)):
         # 2 episodes, 20 warm-up steps: the second episode learns (batch 20).
-        sac, returns = train_sac(kind, sc, scaler, 2, 0, settings, warmup_steps=20)
+        sac, returns = train_sac(kind, sc, features, 2, 0, settings, warmup_steps=20)
         assert sac.action_shape == (width,) and sac.config.batch_size == 20
+        np.testing.assert_allclose(sac.normalizer.mean.numpy(),
+                                   features.reshape(-1, N_FEATURES).mean(0), rtol=1e-5)
         assert returns.shape == (2,) and np.all(np.isfinite(returns))
         assert sac.total_updates == 21  # one per step from the 20th of 40
-        profits = agent_returns(kind, sac, scaler, "nyc_brooklyn", 1, 0)
+        profits = agent_returns(kind, sac, "nyc_brooklyn", 1, 0)
         assert profits.shape == (1,) and np.isfinite(profits[0])
     with pytest.raises(InputError, match="warmup_steps"):
         make_sac(sc, 0, warmup_steps=0)
     with pytest.raises(InputError, match="agent kind"):
         make_sac(sc, 0, kind="FLAT")
     with pytest.raises(InputError, match="episodes"):
-        train_sac("OHIO", sc, scaler, 0, 0)
+        train_sac("OHIO", sc, features, 0, 0)
     with pytest.raises(InputError, match="warmup_steps"):
-        train_sac("OHIO", sc, scaler, 1, 0, warmup_steps=0)
+        train_sac("OHIO", sc, features, 1, 0, warmup_steps=0)
 
 
 def test_example_transfer_quick_form_fine_tunes_on_the_other_city(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
                           "--quick", "--transfer", "--transfer-episodes", "2",
-                          "--out", str(tmp_path)],
+                          "--transfer-eval-every", "1", "--out", str(tmp_path)],
                          capture_output=True, text=True, timeout=120, check=True).stdout
     assert "| after fine-tuning |" in out
+    assert "normalised: 0: " in out and "evaluations above the behaviour policy: " in out
     assert "episodes above the behaviour policy:" in out and "of 2" in out
     assert (tmp_path / "dvr_transfer.png").is_file()

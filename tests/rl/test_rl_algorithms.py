@@ -238,8 +238,10 @@ BASES = {
 ONLINE_FIELDS = {"updates_per_step": "finetune", "warmup_steps": "scratch",
                  "replay_capacity": "scratch", "schedule": "finetune"}
 #: Fields left out here: ``device`` has no second value on a CPU-only test machine;
-#: ``compile`` changes speed, not values (test_compiled_losses_match_eager covers it).
-UNTESTABLE = {"device", "compile"}
+#: ``compile`` changes speed, not values (test_compiled_losses_match_eager covers it);
+#: ``observation_statistics`` acts only on observations with a node axis (the probe here is
+#: flat; test_learner_with_feature_statistics_sees_pooled_inputs covers it).
+UNTESTABLE = {"device", "compile", "observation_statistics"}
 
 
 def _alternative(name: str, field: dataclasses.Field, base_value):
@@ -367,3 +369,46 @@ def test_normalizer_keeps_constant_features_of_order_one():
     assert torch.all(out.abs() <= 1.0)
     assert torch.allclose(norm(torch.as_tensor(obs, dtype=torch.float32))[:, 1:],
                           torch.zeros(500, 2))
+
+
+def test_normalizer_pools_node_features_and_checks_shapes():
+    from ohio_opt.rl.utils import ObservationNormalizer
+
+    rng = np.random.default_rng(1)
+    # Node 0 never varies in feature 0: pooled statistics keep it of order one.
+    obs = rng.normal([1.0, -2.0], [0.5, 3.0], (400, 4, 2))
+    obs[:, 0, 0] = 7.0
+    norm = ObservationNormalizer((4, 2), statistics="feature")
+    norm.fit(obs)
+    pooled = obs.reshape(-1, 2)
+    assert norm.mean.shape == (2,)
+    torch.testing.assert_close(norm.mean.double(), torch.as_tensor(pooled.mean(0)))
+    torch.testing.assert_close(norm.std.double(), torch.as_tensor(pooled.std(0, ddof=1)),
+                               rtol=1e-6, atol=1e-6)
+    out = norm(torch.as_tensor(obs, dtype=torch.float32))
+    assert out.shape == obs.shape and out.abs().max() < 10
+    # The same statistics apply to a graph with more nodes.
+    assert norm(torch.zeros(3, 9, 2)).shape == (3, 9, 2)
+    with pytest.raises(DatasetError, match="built for"):
+        norm.fit(obs[:, :3])
+    with pytest.raises(InputError, match="observation statistics"):
+        ObservationNormalizer((4, 2), statistics="node")
+    with pytest.raises(InputError, match="observation_statistics"):
+        BCConfig(observation_statistics="pooled")
+
+
+def test_learner_with_feature_statistics_sees_pooled_inputs(tmp_path):
+    data = make_dataset(n=64, obs_shape=(4, 3))
+    data.observations[:, 0, 0] = 5.0  # one node never varies in feature 0
+    acts = {}
+    for stats in ("entry", "feature"):
+        algo = BC(BCConfig(network=SMALL, batch_size=16, observation_statistics=stats),
+                  (4, 3), ACT)
+        algo.fit(data, 3, progress=False)
+        assert algo.normalizer.mean.shape == ((4, 3) if stats == "entry" else (3,))
+        acts[stats] = algo.act(data.observations[:5])
+        # The statistics travel in the checkpoint.
+        algo.save(tmp_path / f"{stats}.pt")
+        clone = BC.from_checkpoint(tmp_path / f"{stats}.pt")
+        np.testing.assert_allclose(clone.act(data.observations[:5]), acts[stats])
+    assert not np.allclose(acts["entry"], acts["feature"])

@@ -218,3 +218,17 @@ def test_sac_fine_tuning_updates_critics_only_at_first():
     # train_online counts episodes from 0 again: still critic-only for 2 episodes, then both.
     assert not all(torch.equal(a, b) for a, b in zip(actor_before, sac.actor.parameters(),
                                                        strict=True))
+
+
+def test_sac_train_online_calls_back_after_every_episode():
+    sac = SAC(SACConfig(network=NetworkConfig(hidden_dims=(8, 8)), batch_size=8,
+                        warmup_steps=5), (2,), (2,))
+    seen: list[tuple[int, float, int]] = []
+    returns = sac.train_online(
+        PointMassEnv(horizon=6), 3, seed=0, progress=False,
+        callback=lambda episode, ret: seen.append((episode, ret, sac.total_updates)),
+    )
+    assert [e for e, _, _ in seen] == [0, 1, 2]
+    assert [r for _, r, _ in seen] == returns
+    # Called after the episode's updates: the update count grows between calls.
+    assert seen[0][2] < seen[1][2] < seen[2][2]

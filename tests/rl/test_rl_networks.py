@@ -273,11 +273,22 @@ def test_sac_initialises_from_cql_trained_on_another_graph(kind):
     torch.testing.assert_close(sac.critic.state_dict()["trunk.out.weight"],
                                cql.critic.state_dict()["trunk.out.weight"])
     assert sac.act(np.zeros((2, n, FEATURES), dtype=np.float32)).shape == (2, n)
-    # Per-entry statistics cannot move between graphs of different sizes.
+    # Per-entry statistics cannot move between graphs of different sizes ...
     fitted = CQL(CQLConfig(network=net, batch_size=8), (N_NODES, FEATURES), (N_NODES,),
                  graph=_ring(N_NODES))
-    with pytest.raises(InputError, match="observation statistics"):
+    with pytest.raises(InputError, match="observation_statistics='feature'"):
         sac.initialize_from(fitted)
+    # ... per-feature statistics do.
+    pooled = CQL(CQLConfig(network=net, batch_size=8, observation_statistics="feature"),
+                 (N_NODES, FEATURES), (N_NODES,), graph=_ring(N_NODES))
+    pooled.fit(make_dataset(n=32, obs_shape=(N_NODES, FEATURES), act_shape=(N_NODES,)), 1,
+               progress=False)
+    target = SAC(SACConfig(network=net, batch_size=8, observation_statistics="feature"),
+                 (n, FEATURES), (n,), graph=_ring(n))
+    target.initialize_from(pooled)
+    assert target.normalizer.mean.shape == (FEATURES,)
+    torch.testing.assert_close(target.normalizer.mean, pooled.normalizer.mean)
+    torch.testing.assert_close(target.normalizer.std, pooled.normalizer.std)
     wider = SAC(SACConfig(network=NetworkConfig(encoder=kind, hidden_dims=(16, 16),
                                                 graph_hidden_dim=6),
                           normalize_observations=False), (n, FEATURES), (n,), graph=_ring(n))
