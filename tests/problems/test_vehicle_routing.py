@@ -513,6 +513,30 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     assert shares.shape == (14,) and shares.min() >= 0 and shares.sum() > 0
 
 
+def test_a_saved_agent_redeploys_with_its_feature_statistics(tmp_path, one_thread):
+    """The checkpoint carries everything a deployed agent needs but the graph."""
+    from ohio_opt.problems.vehicle_routing.agents import (
+        AgentSettings,
+        OHIOPolicy,
+        make_learner,
+        ohio_dataset,
+    )
+    from ohio_opt.rl import IQL, Graph
+
+    sc = load_scenario("shenzhen_downtown_west")
+    high = relabel_dataset(collect("shenzhen_downtown_west", "DISP", 1, seed=6))
+    iql = make_learner("OHIO", "IQL", sc, 0, AgentSettings(hidden=8))
+    iql.fit(ohio_dataset(high, sc.n_regions), 5, progress=False)
+    iql.save(tmp_path / "iql.pt")
+    clone = IQL.from_checkpoint(tmp_path / "iql.pt", graph=Graph(sc.adjacency))
+    env = VehicleRoutingEnv("shenzhen_downtown_west")
+    obs, _ = env.reset(seed=1)
+    np.testing.assert_array_equal(OHIOPolicy(clone).act(obs), OHIOPolicy(iql).act(obs))
+    assert clone.config.observation_statistics == "feature"
+    np.testing.assert_array_equal(clone.normalizer.std.numpy(), iql.normalizer.std.numpy())
+    assert not np.allclose(iql.normalizer.std.numpy(), 1.0)
+
+
 def test_gcn_residual_lets_bc_fit_a_time_only_goal(one_thread):
     """PROP's goal depends only on the step; without the GCN's residual (embedding width
     != 13) BC's share error stays about 20x higher (measured: 0.029 against 0.0012 after
