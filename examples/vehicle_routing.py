@@ -53,8 +53,9 @@ With ``--transfer`` it runs a small version of the paper's fine-tuning figure in
    over stations, and the observation statistics are per feature, so only the graph
    changes: ``SAC.initialize_from``), evaluated there zero-shot, fine-tuned online for
    ``--transfer-episodes`` episodes with ``SAC.train_online(..., offline_dataset=...)``
-   (the Shenzhen dataset of the same policy; the critics learn alone for the first fifth
-   of the episodes, the offline share of each batch falls from 0.5 to 0 over the run),
+   (the Shenzhen dataset of the same policy; the critics learn alone for the first
+   ``--transfer-critic-episodes`` episodes, by default a fifth of them, and the offline
+   share of each batch falls from 0.5 to 0 over the run),
    with the deterministic policy evaluated every ``--transfer-eval-every`` episodes and
    at the end. It prints those evaluations and the normalised score of each (stochastic)
    training episode beside the Shenzhen behaviour policy's, and plots them (``--out``,
@@ -160,7 +161,8 @@ def table4(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> 
 
 
 def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_episodes: int,
-             eval_episodes: int, eval_every: int, out: Path) -> None:
+             eval_episodes: int, eval_every: int, critic_episodes: int | None,
+             out: Path) -> None:
     """NYC-trained OHIO CQL -> Shenzhen SAC fine-tuning (see the module docstring, 4)."""
     import matplotlib
 
@@ -182,7 +184,8 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
     # policy saw its training data.
     high_t = relabel_dataset(collect(target, policy, data_episodes, DATA_SEED))
     data_t = ohio_dataset(high_t, sc_t.n_regions, "CQL")
-    schedule = FineTuneSchedule(critic_only_episodes=max(1, online_episodes // 5),
+    critic_only = max(1, online_episodes // 5) if critic_episodes is None else critic_episodes
+    schedule = FineTuneSchedule(critic_only_episodes=critic_only,
                                 offline_ratio_start=0.5, offline_ratio_end=0.0,
                                 offline_decay_episodes=online_episodes)
     sac = make_sac(sc_t, 0, schedule, settings)
@@ -225,7 +228,7 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
     print(f"training episodes above the behaviour policy: {int((score > b).sum())} of "
           f"{score.size}")
     out.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = plt.subplots(figsize=(8, 3.5))
     ax.plot(np.arange(1, score.size + 1), score, lw=0.8, alpha=0.6,
             label="training episodes (stochastic)")
     ax.plot(list(evals), list(evals.values()), "o-", label="deterministic policy")
@@ -233,7 +236,7 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
     ax.axvline(schedule.critic_only_episodes + 0.5, color="grey", ls=":", label="actor starts")
     ax.set_xlabel("online episode on Shenzhen")
     ax.set_ylabel("normalised score")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     path = out / "dvr_transfer.png"
     fig.savefig(path, dpi=120)
@@ -283,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="behaviour policy of the transfer's datasets")
     parser.add_argument("--transfer-episodes", type=int, default=30,
                         help="online SAC episodes on Shenzhen")
+    parser.add_argument("--transfer-critic-episodes", type=int, default=None,
+                        help="episodes in which only the critics learn (default: a fifth "
+                             "of --transfer-episodes)")
     parser.add_argument("--transfer-eval-every", type=int, default=10,
                         help="evaluate the deterministic policy every this many episodes")
     args = parser.parse_args(argv)
@@ -326,8 +332,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.transfer:
         if args.transfer_episodes < 1 or args.transfer_eval_every < 1:
             parser.error("--transfer-episodes and --transfer-eval-every must be positive")
+        if args.transfer_critic_episodes is not None and args.transfer_critic_episodes < 0:
+            parser.error("--transfer-critic-episodes must be non-negative")
         transfer(settings, args.transfer_policy, args.transfer_episodes, data_episodes,
-                 episodes, args.transfer_eval_every,
+                 episodes, args.transfer_eval_every, args.transfer_critic_episodes,
                  args.out or Path(__file__).parent / "output")
         return 0
 
