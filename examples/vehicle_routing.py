@@ -41,10 +41,10 @@ describes the agents):
    0.9, batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10
    sampled actions, no Lagrange; BC mean squared error on the Dirichlet mean (OHIO) or
    the tanh mean (E2E), learning rate 1e-3; SAC discount 0.97, reward scale 0.01, fixed
-   temperature 0.3, learning rates 3e-4. The paper trains for 200k updates on
-   50-episode datasets; the defaults here are far smaller (``--steps``), so the numbers
-   are a reduced-scale reproduction. Every agent is evaluated with ``oo.evaluate`` on the
-   episodes of the behaviour policies.
+   temperature 0.3 (``--sac-temperature``), learning rates 3e-4. The paper trains for
+   200k updates on 50-episode datasets; the defaults here are far smaller (``--steps``),
+   so the numbers are a reduced-scale reproduction. Every agent is evaluated with
+   ``oo.evaluate`` on the episodes of the behaviour policies.
 
 With ``--transfer`` it runs a small version of the paper's fine-tuning figure instead:
 
@@ -274,6 +274,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sac-episodes", type=int, default=None,
                         help=f"online episodes of each SAC agent (default {SAC_EPISODES}; "
                              f"--quick {QUICK_SAC_EPISODES})")
+    parser.add_argument("--sac-temperature", type=float, default=0.3,
+                        help="SAC's fixed entropy temperature (default 0.3, the paper's)")
     parser.add_argument("--sac-warmup", type=int, default=None,
                         help="env steps of random actions before SAC learns (default "
                              f"{SAC_WARMUP_STEPS}; --quick {QUICK_SAC_WARMUP})")
@@ -305,8 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         QUICK_SAC_EPISODES if args.quick else SAC_EPISODES)
     sac_warmup = args.sac_warmup if args.sac_warmup is not None else (
         QUICK_SAC_WARMUP if args.quick else SAC_WARMUP_STEPS)
-    if sac_episodes < 1 or sac_warmup < 1:
-        parser.error("--sac-episodes and --sac-warmup must be positive")
+    if sac_episodes < 1 or sac_warmup < 1 or args.sac_temperature <= 0:
+        parser.error("--sac-episodes, --sac-warmup and --sac-temperature must be positive")
     steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else STEPS)
     n_seeds = args.seeds if args.seeds is not None else (QUICK_SEEDS if args.quick else SEEDS)
     hidden = args.hidden if args.hidden is not None else (
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         if value is not None and value < 1:
             parser.error(f"{flag} must be positive")
     settings = AgentSettings(steps=steps, hidden=hidden, iql_steps=iql_steps,
-                             cql_steps=cql_steps)
+                             cql_steps=cql_steps, sac_temperature=args.sac_temperature)
     if args.agents or args.transfer:
         import torch
 

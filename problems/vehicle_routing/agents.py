@@ -136,6 +136,8 @@ class AgentSettings:
     bc_learning_rate: float = 1e-3
     # Transitions per update.
     batch_size: int = 100
+    # SAC's fixed entropy temperature (the paper's default 0.3).
+    sac_temperature: float = 0.3
 
     def __post_init__(self) -> None:
         counts = (self.steps, self.iql_steps, self.cql_steps, self.hidden, self.batch_size,
@@ -145,8 +147,9 @@ class AgentSettings:
                 "steps, iql_steps, cql_steps, hidden, graph_width and batch_size must be "
                 "positive integers."
             )
-        if self.bc_learning_rate <= 0:
-            raise InputError(f"bc_learning_rate must be positive, got {self.bc_learning_rate}.")
+        if self.bc_learning_rate <= 0 or self.sac_temperature <= 0:
+            raise InputError("bc_learning_rate and sac_temperature must be positive, got "
+                             f"{self.bc_learning_rate} and {self.sac_temperature}.")
 
     def steps_for(self, algo: str) -> int:
         """Updates for ``algo`` (``"BC"``, ``"IQL"``, ``"CQL"``)."""
@@ -275,8 +278,9 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
              warmup_steps: int = SAC_WARMUP_STEPS) -> SAC:
     """A SAC learner (tanh-Gaussian on ``[-1, 1]``) for ``kind``'s actions.
 
-    Discount 0.97, reward scale 0.01, fixed temperature 0.3 (the paper's SAC default), one
-    update per env step; the learning rates are ``SACConfig``'s (3e-4).
+    Discount 0.97, reward scale 0.01, fixed temperature ``settings.sac_temperature``
+    (default 0.3, the paper's), one update per env step; the learning rates are
+    ``SACConfig``'s (3e-4).
 
     Parameters
     ----------
@@ -303,7 +307,8 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     n = scenario.n_regions
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     cfg = SACConfig(discount=0.97, reward_scale=0.01, batch_size=s.batch_size, seed=seed,
-                    network=_network(s), observation_statistics="feature",
+                    temperature=s.sac_temperature, network=_network(s),
+                    observation_statistics="feature",
                     schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps)
     edges = None if kind == "OHIO" else scenario.edges
     return SAC(cfg, (n, N_FEATURES), act_shape, graph=Graph(scenario.adjacency),

@@ -557,12 +557,17 @@ def test_gcn_residual_lets_bc_fit_a_time_only_goal(one_thread):
 
 
 def test_agent_settings_and_learners_refuse_bad_input():
-    from ohio_opt.problems.vehicle_routing.agents import AgentSettings, make_learner
+    from ohio_opt.problems.vehicle_routing.agents import AgentSettings, make_learner, make_sac
 
     s = AgentSettings(steps=10, cql_steps=3)
     assert (s.steps_for("BC"), s.steps_for("IQL"), s.steps_for("CQL")) == (10, 10, 3)
     with pytest.raises(InputError, match="positive"):
         AgentSettings(steps=0)
+    with pytest.raises(InputError, match="sac_temperature must be positive"):
+        AgentSettings(sac_temperature=0.0)
+    cool = make_sac(load_scenario("nyc_brooklyn"), 0,
+                    settings=AgentSettings(hidden=8, sac_temperature=0.05))
+    assert cool.config.temperature == 0.05
     sc = load_scenario("nyc_brooklyn")
     with pytest.raises(InputError, match="agent kind"):
         make_learner("FLAT", "BC", sc, 0)
