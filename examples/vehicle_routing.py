@@ -55,11 +55,10 @@ With ``--transfer`` it runs a small version of the paper's fine-tuning figure in
    ``--transfer-episodes`` episodes with ``SAC.train_online(..., offline_dataset=...)``
    (the Shenzhen dataset of the same policy; the critics learn alone for the first
    ``--transfer-critic-episodes`` episodes, by default a fifth of them, and the offline
-   share of each batch falls from 0.5 to 0 over the run),
-   with the deterministic policy evaluated every ``--transfer-eval-every`` episodes and
-   at the end. It prints those evaluations and the normalised score of each (stochastic)
-   training episode beside the Shenzhen behaviour policy's, and plots them (``--out``,
-   default ``examples/output``).
+   share of each batch falls from 0.5 to 0 over the run), with the deterministic policy
+   evaluated every ``--transfer-eval-every`` episodes and at the end. It prints those
+   evaluations and the normalised score of each (stochastic) training episode beside the
+   Shenzhen behaviour policy's, and plots them (``--out``, default ``examples/output``).
 
     python examples/vehicle_routing.py --quick          # CI: 2 episodes each
     python examples/vehicle_routing.py [--episodes 10] [--dataset-episodes 50] [--out DIR]
