@@ -19,7 +19,8 @@ stations (BC regresses the Dirichlet mean by squared error, IQL weights its
 log-likelihood); CQL's policy is a tanh-Gaussian on ``[-1, 1]`` (its uniform proposal
 lives there), so for CQL the shares are mapped to ``2 s - 1``. Deployed through
 ``oo.HierarchicalAgent`` (horizon 1) over :class:`~.controller.GoalController`: shares
-times the idle fleet, largest-remainder rounding to integer counts, rebalancing LP.
+times the idle fleet, largest-remainder rounding to integer counts, rebalancing LP; for
+CQL and SAC the agent's goal bounds ``[0, 1]`` map ``2 s - 1`` back to shares.
 
 **E2E.** The action is one entry per edge ``i -> j``: the share of station ``i``'s idle
 vehicles sent along it, ``p_ij = f_ij / q_i`` (0 where ``q_i = 0``), mapped to
@@ -91,7 +92,6 @@ __all__ = [
     "KINDS",
     "AgentSettings",
     "E2EPolicy",
-    "OHIOPolicy",
     "ohio_dataset",
     "e2e_dataset",
     "edge_shares",
@@ -357,18 +357,6 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     return sac, np.asarray(returns, dtype=float)
 
 
-class OHIOPolicy:
-    """Goal shares ``(n,)`` from a trained OHIO learner (undoes CQL's / SAC's ``2 s - 1``)."""
-
-    def __init__(self, learner: Any) -> None:
-        self.learner = learner
-        self._signed = isinstance(learner, CQL | SAC)
-
-    def act(self, observation: Any) -> np.ndarray:
-        a = np.asarray(self.learner.act(observation, deterministic=True), dtype=float)
-        return np.clip((a + 1.0) / 2.0, 0.0, None) if self._signed else a
-
-
 class E2EPolicy:
     """Rebalancing flows ``(E,)`` from a trained E2E learner (see :func:`shares_to_flows`)."""
 
@@ -382,11 +370,18 @@ class E2EPolicy:
 
 
 def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> Any:
-    """The deployable agent: ``HierarchicalAgent`` over the LP (OHIO) or ``EndToEndAgent``."""
+    """The deployable agent: ``HierarchicalAgent`` over the LP (OHIO) or ``EndToEndAgent``.
+
+    OHIO goals are the learner's deterministic goal shares; CQL and SAC act in
+    ``[-1, 1]`` (``2 s - 1``, their tanh-Gaussian heads), which the agent's goal bounds
+    ``[0, 1]`` map back to shares.
+    """
     if kind == "OHIO":
-        return HierarchicalAgent(OHIOPolicy(learner),
-                                 GoalController(env.n, env.edge_reb_steps), 1,
-                                 state_fn=controller_state)
+        signed = isinstance(learner, CQL | SAC)
+        return HierarchicalAgent(learner, GoalController(env.n, env.edge_reb_steps), 1,
+                                 state_fn=controller_state,
+                                 goal_low=np.zeros(env.n) if signed else None,
+                                 goal_high=np.ones(env.n) if signed else None)
     if kind == "E2E":
         return EndToEndAgent(E2EPolicy(learner, env.origins))
     raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")

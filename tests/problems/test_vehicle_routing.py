@@ -482,8 +482,8 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
         E2EPolicy,
-        OHIOPolicy,
         e2e_dataset,
+        make_agent,
         make_learner,
         ohio_dataset,
     )
@@ -509,15 +509,18 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     lo = -1.0 if algo == "CQL" else 0.0
     assert data["actions"].min() >= lo and data["actions"].max() <= 1
     ohio.fit(data, settings.steps_for(algo), progress=False)
-    shares = OHIOPolicy(ohio).act(obs)
+    shares = make_agent("OHIO", ohio, env).high_level_goal(obs)
     assert shares.shape == (14,) and shares.min() >= 0 and shares.sum() > 0
+    if algo == "CQL":  # tanh-Gaussian goals 2 s - 1 come back as shares
+        raw = ohio.act(obs, deterministic=True)
+        np.testing.assert_allclose(shares, (raw + 1.0) / 2.0, rtol=1e-6)
 
 
 def test_a_saved_agent_redeploys_with_its_feature_statistics(tmp_path, one_thread):
     """The checkpoint carries everything a deployed agent needs but the graph."""
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
-        OHIOPolicy,
+        make_agent,
         make_learner,
         ohio_dataset,
     )
@@ -531,7 +534,8 @@ def test_a_saved_agent_redeploys_with_its_feature_statistics(tmp_path, one_threa
     clone = IQL.from_checkpoint(tmp_path / "iql.pt", graph=Graph(sc.adjacency))
     env = VehicleRoutingEnv("shenzhen_downtown_west")
     obs, _ = env.reset(seed=1)
-    np.testing.assert_array_equal(OHIOPolicy(clone).act(obs), OHIOPolicy(iql).act(obs))
+    np.testing.assert_array_equal(make_agent("OHIO", clone, env).high_level_goal(obs),
+                                  make_agent("OHIO", iql, env).high_level_goal(obs))
     assert clone.config.observation_statistics == "feature"
     np.testing.assert_array_equal(clone.normalizer.std.numpy(), iql.normalizer.std.numpy())
     assert not np.allclose(iql.normalizer.std.numpy(), 1.0)
