@@ -16,7 +16,6 @@ import hashlib
 import json
 import os
 import platform
-import tempfile
 import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
+from ._files import atomic_write
 from .errors import DatasetError
 
 __all__ = ["Trajectories", "HighLevelDataset"]
@@ -85,6 +85,27 @@ def _as_numeric(x: Any, name: str, n: int | None) -> np.ndarray:
     if arr.dtype.kind in "iu" and name in ("observations", "actions", "next_observations"):
         arr = arr.astype(float)
     return arr
+
+
+def npz_path(path: str | os.PathLike[str]) -> Path:
+    """The file ``save`` writes for ``path``: ``.npz`` appended unless already there.
+
+    Refuses a path that names an existing directory (``save("data")`` with a folder
+    ``data/``), which would otherwise silently write ``data.npz`` beside it.
+    """
+    given = Path(path)
+    if given.is_dir():
+        raise DatasetError(
+            f"{str(given)!r} is a directory; pass a file path inside it, for instance "
+            f"{str(given / 'dataset.npz')!r}."
+        )
+    out = given if given.suffix == ".npz" else given.with_name(given.name + ".npz")
+    if out.is_dir():
+        raise DatasetError(
+            f"{str(out)!r} is a directory, so the dataset cannot be written there; choose "
+            f"another file name."
+        )
+    return out
 
 
 def _jsonable(meta: Any, where: str = "metadata") -> Any:
@@ -158,6 +179,11 @@ class _Dataset:
             if not name.isidentifier() or name.startswith("_"):
                 raise DatasetError(f"extra field name {name!r} must be a plain identifier.")
             data[name] = _as_numeric(value, name, n)
+        if metadata is not None and not isinstance(metadata, Mapping):
+            raise DatasetError(
+                f"metadata must be a mapping (a dict of JSON-serialisable values, for "
+                f"instance {{'policy': 'lqr'}}), got {type(metadata).__name__}."
+            )
         self._data = data
         self.metadata: dict[str, Any] = _jsonable(dict(metadata or {}))
 
@@ -222,36 +248,27 @@ class _Dataset:
 
     # ----------------------------------------------------------------- files
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write the dataset to an ``.npz`` file atomically; returns the path written."""
-        path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_suffix(path.suffix + ".npz") if path.suffix else path.with_suffix(
-                ".npz"
-            )
+        """Write the dataset to an ``.npz`` file atomically; returns the path written.
+
+        ``.npz`` is appended to a path without that suffix. The file is created with the
+        process umask (mode ``0644`` under umask ``022``); an interrupted write (an
+        exception, Ctrl-C, SIGTERM) leaves no temporary file and keeps any previous file.
+        """
+        path = npz_path(path)
         meta = dict(self.metadata)
         meta.setdefault("versions", _versions())
         meta_json = json.dumps(meta, sort_keys=True)
         arrays = {f"field__{k}": v for k, v in self._data.items()}
         checksum = _checksum(self.KIND, self._data, meta_json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(
-                    fh,
-                    __kind__=np.array(self.KIND),
-                    __format__=np.array(_FORMAT_VERSION),
-                    __meta__=np.array(meta_json),
-                    __checksum__=np.array(checksum),
-                    **arrays,  # type: ignore[arg-type]
-                )
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_write(path) as fh:
+            np.savez(
+                fh,
+                __kind__=np.array(self.KIND),
+                __format__=np.array(_FORMAT_VERSION),
+                __meta__=np.array(meta_json),
+                __checksum__=np.array(checksum),
+                **arrays,  # type: ignore[arg-type]
+            )
         return path
 
     @classmethod

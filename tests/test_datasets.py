@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
 import zipfile
 
 import numpy as np
@@ -114,3 +120,67 @@ def test_to_minari_export(tmp_path, monkeypatch):
     assert bool(ep.truncations[-1])
     info = json.loads(json.dumps(dict(ds.spec.__dict__), default=str))
     assert info["dataset_id"] == "ohio/test/linear-v0"
+
+
+def test_save_refuses_a_directory_and_non_mapping_metadata(tmp_path):
+    (tmp_path / "data").mkdir()
+    with pytest.raises(DatasetError, match="is a directory; pass a file path inside it"):
+        make().save(tmp_path / "data")
+    assert not (tmp_path / "data.npz").exists()
+    (tmp_path / "x.npz").mkdir()
+    with pytest.raises(DatasetError, match="is a directory"):
+        make().save(tmp_path / "x")
+    with pytest.raises(DatasetError, match="metadata must be a mapping"):
+        make(metadata="text")
+    with pytest.raises(DatasetError, match="metadata must be a mapping"):
+        make(metadata=[("a", 1)])
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_saved_files_follow_the_umask(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        path = make().save(tmp_path / "t.npz")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+
+
+_SAVE_BIG = """
+import sys, numpy as np, ohio_opt as oo
+n = 2_000_000
+t = oo.Trajectories(observations=np.ones((n, 4)), actions=np.ones((n, 2)),
+                    rewards=np.ones(n), terminals=np.zeros(n, bool),
+                    timeouts=np.zeros(n, bool), next_observations=np.ones((n, 4)))
+print("ready", flush=True)
+while True:
+    t.save(sys.argv[1])
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_mid_save_leaves_no_temp_file(tmp_path, sig):
+    """Killing a process while it writes a large dataset keeps the old file, no temp file."""
+    target = tmp_path / "big.npz"
+    make().save(target)
+    before = target.read_bytes()
+    proc = subprocess.Popen([sys.executable, "-c", _SAVE_BIG, str(target)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        deadline = time.monotonic() + 60
+        while not list(tmp_path.glob(".big.npz.*.tmp")):  # wait until a write is under way
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.005)
+        proc.send_signal(sig)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode != 0
+    assert not list(tmp_path.glob(".*.tmp"))
+    # The target is the old complete file, or a complete new one the loop finished.
+    if target.read_bytes() != before:
+        assert len(oo.Trajectories.load(target)) == 2_000_000
+    else:
+        assert len(oo.Trajectories.load(target)) == 12

@@ -11,7 +11,6 @@ import csv
 import logging
 import os
 import random
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ohio_opt._files import atomic_write
 from ohio_opt.errors import DatasetError, InputError
 
 __all__ = [
@@ -282,21 +282,11 @@ class TransitionBuffer:
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
     """Write ``obj`` with ``torch.save`` to a temporary file, then ``os.replace`` it.
 
-    A crash mid-write leaves the previous checkpoint intact instead of a truncated file.
+    A crash or interrupt mid-write leaves the previous checkpoint intact instead of a
+    truncated file, and no temporary file behind.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(obj, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_write(path) as fh:
+        torch.save(obj, fh)
 
 
 class MetricsWriter:
