@@ -23,12 +23,9 @@ from pathlib import Path
 
 import torch
 
+from ohio_opt.problems.paper import TABLE1, cell_text
 from ohio_opt.problems.reacher.experiment import COLUMNS, ROWS, TableConfig, run_table
 from ohio_opt.problems.reacher.learned_model import LearnedModelConfig
-
-# The paper's Table 1 (normalised scores) is not among this repository's stored
-# references; cells without a reference value print as "n/a".
-PAPER_TABLE1: dict[tuple[str, str], str] = {}
 
 
 def render(result, cfg: TableConfig) -> str:
@@ -45,7 +42,7 @@ def render(result, cfg: TableConfig) -> str:
         cells = []
         for column in COLUMNS:
             mean, std = result.normalised(row, column)
-            paper = PAPER_TABLE1.get((row, column), "n/a")
+            paper = cell_text(TABLE1, row, column)
             cells.append(f"{mean:.1f} ± {std:.1f} ({paper})")
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
     lines.append("")

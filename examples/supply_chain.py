@@ -9,7 +9,7 @@ goals with the appendix's closed form); and, with ``--agents``, Table 5: rows 1W
 1W3S-MPC, 1W10S-Heur, 1W10S-MPC and the transfer row (trained on 1W10S-MPC, tested on
 1W10S-CAP); columns the behaviour policy, E2E SAC/BC/IQL/CQL and OHIO SAC/BC/IQL/CQL;
 mean ± std over seeds of the normalised score with the paper's number beside each
-("n/a": the paper's Table 5 is not among the stored references), a second table of
+(``ohio_opt.problems.paper.TABLE5``; "–" where the paper has none), a second table of
 constraint violations per column, training seconds per column and the paper's claims
 checked on the numbers. Writes the tables and a plot of returns per method (and SAC's
 online training returns) under ``--out``.
@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from ohio_opt.problems import supply_chain as sc
+from ohio_opt.problems.paper import TABLE5, cell_text
 
 CONFIGS = ("1W3S", "1W10S", "1W10S-CAP")
 DATASET_CONFIGS = ("1W3S", "1W10S")
@@ -127,9 +128,6 @@ ROWS: tuple[tuple[str, str, str, str], ...] = (
     ("1W10S-MPC -> CAP", "1W10S-MPC", "1W10S-CAP", "mpc"),
 )
 ALGOS = ("SAC", "BC", "IQL", "CQL")
-# The paper's Table 5 (normalised scores) is not among this repository's stored
-# references; cells without a reference value print as "n/a".
-PAPER_TABLE5: dict[tuple[str, str], str] = {}
 
 
 def columns(algos: list[str]) -> list[str]:
@@ -258,7 +256,7 @@ def table5(args: argparse.Namespace, data: dict[str, Any], policies: dict[str, A
                 violations[label, column] += int(res.violations.sum())
 
     def cell(label: str, column: str) -> str:
-        paper = PAPER_TABLE5.get((label, column), "n/a")
+        paper = cell_text(TABLE5, label, column)
         v = scores[label, column]
         if column == "behaviour":
             return f"{v[0]:.1f} ({paper})"

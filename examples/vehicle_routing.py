@@ -23,8 +23,8 @@ describes the agents):
    SAC / BC / IQL / CQL and OHIO SAC / BC / IQL / CQL. Each cell is the normalised score
    ``100 * profit / oracle`` as mean +- std over ``--seeds`` training seeds of each
    agent's mean profit over the evaluation episodes (the behaviour policy: over its
-   episodes), with the paper's value in parentheses. The paper's Table 4 is not among this
-   repository's references, so that value prints as "n/a" (``PAPER_TABLE4``). SAC is
+   episodes), with the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``; the paper
+   normalises by a 6-step receding-horizon oracle, see that module). SAC is
    trained online from scratch (``train_sac``: ``--sac-episodes`` episodes, uniform random
    actions for the first ``--sac-warmup`` env steps, then one update per step) on each
    city, not on a dataset, so the four rows of a city share its SAC cells; its
@@ -79,6 +79,7 @@ from pathlib import Path
 import numpy as np
 
 import ohio_opt as oo
+from ohio_opt.problems.paper import TABLE4, cell_text
 from ohio_opt.problems.vehicle_routing import (
     CITIES,
     INF,
@@ -123,10 +124,6 @@ SAC_EPISODES, QUICK_SAC_EPISODES = 30, 2
 QUICK_SAC_WARMUP = 20
 # Paper's GNN: one GCN layer with a residual, MLP 256 per node (a narrower one in --quick).
 HIDDEN, QUICK_HIDDEN = 256, 16
-# The paper's Table 4 (normalised scores) is not among this repository's stored
-# references; cells without a reference value print as "n/a". Keys: (dataset row, column),
-# e.g. ("nyc_brooklyn INF", "OHIO IQL").
-PAPER_TABLE4: dict[tuple[str, str], str] = {}
 
 
 def _row(name: str, profits: np.ndarray, oracle_mean: float) -> str:
@@ -149,10 +146,9 @@ def table4(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> 
     lines = ["| dataset | behaviour | " + " | ".join(columns) + " |",
              "|---|" + "---:|" * (len(columns) + 1)]
     for name, behaviour, oracle_mean, agents in rows:
-        cells = [_score_cell(behaviour, oracle_mean, PAPER_TABLE4.get((name, "behaviour"),
-                                                                      "n/a"))]
+        cells = [_score_cell(behaviour, oracle_mean, cell_text(TABLE4, name, "behaviour"))]
         for col in columns:
-            paper = PAPER_TABLE4.get((name, col), "n/a")
+            paper = cell_text(TABLE4, name, col)
             cells.append(_score_cell(agents[col], oracle_mean, paper) if col in agents
                          else f"not run ({paper})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")

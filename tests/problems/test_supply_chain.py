@@ -18,6 +18,7 @@ from gymnasium.utils.env_checker import check_env
 import ohio_opt as oo
 from ohio_opt.errors import InputError
 from ohio_opt.problems import supply_chain as sc
+from ohio_opt.problems.paper import TABLE5, cell_text
 from ohio_opt.problems.supply_chain.env import AVAILABLE, N_BASE_FEATURES
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -535,7 +536,7 @@ def test_example_prints_table5(tmp_path):
     for row in rows:
         for column in columns:
             assert math.isfinite(float(scores[row][column].split()[0]))
-            assert scores[row][column].endswith("(n/a)")  # no invented paper numbers
+            assert scores[row][column].endswith(f"({cell_text(TABLE5, row, column)})")
     _, violations = _table(out.stdout, "Constraint violations")
     assert list(violations) == rows
     for row in rows:

@@ -14,6 +14,7 @@ import pytest
 
 import ohio_opt as oo
 from ohio_opt.errors import InputError
+from ohio_opt.problems.paper import TABLE4
 from ohio_opt.problems.vehicle_routing import (
     CITIES,
     DISP,
@@ -406,6 +407,9 @@ def _table4(out: str) -> list[list[str]]:
     return [row.strip("| ").split(" | ") for row in table[2:]]
 
 
+TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "OHIO") for a in ("SAC", "BC", "IQL", "CQL")]
+
+
 def test_example_agents_quick_form_prints_table4():
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
                           "--quick", "--agents", "--cities", "nyc_brooklyn", "--seeds", "1"],
@@ -414,10 +418,11 @@ def test_example_agents_quick_form_prints_table4():
     assert [r[0] for r in rows] == [f"nyc_brooklyn {p}" for p in ("INF", "DTV", "PROP", "DISP")]
     for row in rows:
         assert len(row) == 10
-        # Every cell is a score now (SAC included); the paper's values are not available.
-        for cell in row[1:]:
-            assert cell.endswith(" (n/a)"), row
-            mean, std = (float(x) for x in cell[: -len(" (n/a)")].split(" ± "))
+        # Every cell is a score (SAC included) with the paper's figure in parentheses.
+        for column, cell in zip(["behaviour", *TABLE4_COLUMNS], row[1:], strict=True):
+            ours, paper = cell[:-1].split(" (")
+            assert paper == str(TABLE4[row[0], column]), (row[0], column)
+            mean, std = (float(x) for x in ours.split(" ± "))
             assert np.isfinite(mean) and std >= 0, row
     # SAC is trained per city: the same cells in the city's four rows.
     assert len({(r[2], r[6]) for r in rows}) == 1
