@@ -20,10 +20,23 @@ Closed form (tight constraints). For feasible ``u`` the gap equals
 ``sum_j d_j x*_j + sum_r lam_r s_r(u)`` with slacks ``s(u) >= 0`` and reduced costs ``d``,
 so making every constraint that ``u`` controls tight (``s_r = 0``) can only lower it. When
 ``B_c u = A_c x* - b0_c`` (the controlled rows) is solvable, ``u`` is its least-squares
-solution and one LP over the duals gives the minimal gap. That LP is the dual of the
-forward LP with right-hand side ``A x* + s(u)``, so HiGHS solves the forward LP instead
-(hot-started across the batch, only the right-hand side and costs change) and its row
-duals are the certificate; ``gap = c^T x* - OPT``.
+solution, for the whole batch at once, and the minimal gap is that of the best dual
+certificate. Most observations get it in closed form too: complementary slackness fixes
+the support of the certificate (multipliers only on the tight rows ``T``, zero reduced
+costs on the columns ``P`` where ``x* > 0``), so ``A_TP^T lam_T = -c_P`` determines it;
+observations sharing ``(T, P)`` are solved together with one pseudo-inverse, and where
+``lam >= 0`` and the reduced costs are ``>= 0`` the gap is ``x*^T rc + lam^T s = 0`` (up to
+rounding). The rest (degenerate or non-optimal observations) get the LP over the duals,
+which is the dual of the forward LP with right-hand side ``A x* + s(u)``: HiGHS solves
+that forward LP for up to ``block_size`` observations at once, stacked block-diagonally
+into one model, and its row duals are the certificate; ``gap = c^T x* - OPT``.
+
+Residual. ``residual = primal_violation + gap / (1 + |c^T x*|)``: how far ``x*`` is from
+being a solution the forward LP can return for ``u`` (0 exactly when it is). An
+observation that breaks a row ``u`` does not control is infeasible for every ``u`` and
+keeps the violation in its residual. ``residual = inf`` means the forward LP is unbounded
+below under the observation's cost (no ``u`` makes any point optimal; status
+``UNBOUNDED``).
 
 General formulation. Otherwise (``u`` shared between rows, bounds on ``u``) the problem is
 bilinear in ``(u, lam)``; it is solved by alternating two LPs (duals for fixed ``u``; ``u``
@@ -61,6 +74,14 @@ class InverseLPSettings:
     """Iterations of the alternating-LP general formulation."""
     consistency_tol: float = 1e-8
     """Residual of the tight system ``B_c u = A_c x* - b0_c`` below which it is solvable."""
+    certificate_tol: float = 1e-9
+    """Tolerance (relative to ``1 + |c|``) of the closed-form dual certificate: sign of the
+    multipliers and reduced costs, and residual of ``A_TP^T lam_T = -c_P``."""
+    closed_form_certificate: bool = True
+    """Look for closed-form dual certificates first; ``False`` sends every tight
+    observation to the HiGHS LPs (the reference path)."""
+    block_size: int = 256
+    """Observations stacked into one HiGHS model where the certificate needs an LP."""
 
 
 @dataclass
@@ -70,7 +91,11 @@ class InverseLPResult:
     u: np.ndarray
     """``(N, k)`` recovered parameters (goals)."""
     residual: np.ndarray
-    """``(N,)`` absolute duality gap; 0 when ``x*`` is optimal for ``u``."""
+    """``(N,)`` ``primal_violation + duality_gap / (1 + |c^T x*|)``: 0 when ``x*`` is
+    optimal for ``u``; ``inf`` where the forward LP is unbounded under the observation's
+    cost; NaN only for observations with non-finite data (``INVALID_INPUT``)."""
+    duality_gap: np.ndarray
+    """``(N,)`` absolute duality gap ``c^T x* - OPT(u)`` (``inf`` where unbounded)."""
     primal_violation: np.ndarray
     """``(N,)`` largest violation of the constraints (and ``x >= 0``) by ``x*`` at ``u``."""
     duals_ub: np.ndarray
@@ -83,6 +108,9 @@ class InverseLPResult:
     """Per-observation outcome of the dual LP (``OPTIMAL`` when it solved)."""
     method: np.ndarray
     """``(N,)`` strings: ``"tight"`` or ``"alternating_lp"``."""
+    certificate: np.ndarray
+    """``(N,)`` strings: how the dual certificate was found, ``"closed_form"`` (grouped
+    complementary-slackness solve) or ``"lp"`` (HiGHS)."""
     converged: np.ndarray
     """``(N,)`` bool: solved, feasible within tolerance and gap within tolerance."""
 
@@ -192,7 +220,12 @@ class InverseLP:
         b0 = np.concatenate([b0u, b0e], axis=1)
         bad = ~(np.isfinite(X).all(1) & np.isfinite(Cb).all(1) & np.isfinite(b0).all(1))
         X[bad] = 0.0
-        AX = (self._A_all @ X.T).T  # (N, m)
+        Cb = np.where(bad[:, None], 0.0, Cb)
+        b0 = np.where(bad[:, None], 0.0, b0)
+        # Negative entries break x >= 0 for every u: they count in the violation, and the
+        # gap is that of the nearest point of the orthant.
+        Xg = np.maximum(X, 0.0)
+        AX = (self._A_all @ Xg.T).T  # (N, m)
         # Closed form: make every controlled row tight.
         target = AX[:, self._ctrl] - b0[:, self._ctrl]
         U = target @ self._B_c_pinv.T
@@ -204,16 +237,38 @@ class InverseLP:
         if self.u_upper is not None:
             tight_ok &= np.all(U <= self.u_upper + tol[:, None], axis=1)
         method = np.where(tight_ok, "tight", "alternating_lp").astype(object)
-        gap, lam, rc, status = self._dual_gap(X, Cb, b0, AX, U)
+        gap = np.full(N, np.nan)
+        lam = np.zeros((N, self.m_ub + self.m_eq))
+        rc = np.zeros((N, self.n))
+        status: list[Status] = [Status.NOT_SOLVED] * N
+        certified = np.zeros(N, dtype=bool)
+        if self.settings.closed_form_certificate:
+            certified = self._certify(Xg, Cb, b0, AX, U, tight_ok & ~bad, gap, lam, rc)
+        for i in np.flatnonzero(certified):
+            status[i] = Status.OPTIMAL
+        rest = np.flatnonzero(tight_ok & ~bad & ~certified)
+        if rest.size:
+            g_, l_, r_, st_ = self._dual_gap(Xg[rest], Cb[rest], b0[rest], AX[rest], U[rest])
+            gap[rest], lam[rest], rc[rest] = g_, l_, r_
+            for j, i in enumerate(rest):
+                status[i] = st_[j]
         for i in np.flatnonzero(~tight_ok & ~bad):
-            U[i], gap[i], lam[i], rc[i], status[i] = self._alternate(X[i], Cb[i], b0[i], AX[i])
-        viol = self._violation(X, b0, AX, U)
-        scale = 1 + np.abs(np.einsum("ij,ij->i", Cb, X))
+            U[i], gap[i], lam[i], rc[i], status[i] = self._alternate(
+                Xg[i], Cb[i], b0[i], AX[i])
+        certificate = np.where(certified, "closed_form", "lp").astype(object)
+        viol = self._violation(X, b0, (self._A_all @ X.T).T, U)
+        scale = 1 + np.abs(np.einsum("ij,ij->i", Cb, Xg))
+        unbounded = np.array([s in (Status.UNBOUNDED, Status.INFEASIBLE_OR_UNBOUNDED)
+                              for s in status], dtype=bool)
+        gap[unbounded] = np.inf
         for i in np.flatnonzero(bad):
             status[i] = Status.INVALID_INPUT
         U[bad] = np.nan
         gap[bad] = np.nan
-        ok = np.array([s is Status.OPTIMAL for s in status])
+        ok = np.array([s is Status.OPTIMAL for s in status], dtype=bool)
+        # A gap that could not be computed (a failed LP) is unknown: never "reproducible".
+        gap[~ok & ~bad & ~unbounded] = np.inf
+        residual = viol + gap / scale
         converged = ok & (viol <= self.settings.feasibility_tol) & (
             gap <= self.settings.gap_tol * scale)
         n_fail = int((~converged).sum())
@@ -221,15 +276,75 @@ class InverseLP:
             logger.info("inverse LP: %d of %d observations not recovered", n_fail, N)
         return InverseLPResult(
             u=U,
-            residual=gap,
+            residual=residual,
+            duality_gap=gap,
             primal_violation=viol,
             duals_ub=lam[:, : self.m_ub],
             duals_eq=lam[:, self.m_ub :],
             reduced_costs=rc,
             status=status,
             method=method,
+            certificate=certificate,
             converged=converged,
         )
+
+    def _certify(
+        self, X: np.ndarray, Cb: np.ndarray, b0: np.ndarray, AX: np.ndarray, U: np.ndarray,
+        rows: np.ndarray, gap: np.ndarray, lam: np.ndarray, rc: np.ndarray,
+    ) -> np.ndarray:
+        """Closed-form dual certificates, grouped by complementary-slackness pattern.
+
+        For each observation in ``rows`` the certificate must put multipliers only on the
+        rows tight at ``x*`` (every equality, the inequalities with zero slack) and have
+        zero reduced cost where ``x* > 0``; observations with the same pattern share the
+        pseudo-inverse of ``A_TP^T``. Fills ``gap``, ``lam``, ``rc`` where a certificate is
+        found (``lam >= 0`` on inequalities, ``rc >= 0``, the system solved) and returns
+        that mask.
+        """
+        N = X.shape[0]
+        done = np.zeros(N, dtype=bool)
+        idx = np.flatnonzero(rows)
+        if idx.size == 0:
+            return done
+        m = self.m_ub + self.m_eq
+        rhs = b0[idx] + (self._B_all @ U[idx].T).T
+        slack = rhs - AX[idx]
+        stol = 1e-9 * (1 + np.abs(rhs))
+        tight = np.abs(slack) <= stol
+        tight[:, self.m_ub :] = True
+        xs = X[idx]
+        pos = xs > 1e-9 * (1 + np.abs(xs).max(axis=1, keepdims=True))
+        keys = np.packbits(np.concatenate([tight, pos], axis=1), axis=1)
+        _, group, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        group = group.reshape(-1)
+        A = self._A_all.toarray()
+        is_ub = np.arange(m) < self.m_ub
+        ctol = self.settings.certificate_tol
+        order = np.argsort(group, kind="stable")
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        for g in range(counts.size):
+            members = order[starts[g] : starts[g + 1]]
+            T = np.flatnonzero(tight[members[0]])
+            P = np.flatnonzero(pos[members[0]])
+            c = Cb[idx[members]]
+            lam_g = np.zeros((members.size, m))
+            if T.size:
+                M = A[np.ix_(T, P)].T  # (|P|, |T|):  M lam_T = -c_P
+                lam_T = -c[:, P] @ np.linalg.pinv(M).T
+                lam_g[:, T] = lam_T
+            rc_g = c + lam_g @ A
+            scale = 1 + np.abs(c).max(axis=1)
+            okg = np.abs(rc_g[:, P]).max(axis=1, initial=0.0) <= ctol * scale
+            okg &= rc_g.min(axis=1, initial=0.0) >= -ctol * scale
+            okg &= np.where(is_ub, lam_g, 0.0).min(axis=1, initial=0.0) >= -ctol * scale
+            sel = idx[members[okg]]
+            lam[sel] = np.where(is_ub, np.maximum(lam_g[okg], 0.0), lam_g[okg])
+            rc[sel] = np.maximum(rc_g[okg], 0.0)
+            gap[sel] = np.maximum(
+                np.einsum("ij,ij->i", xs[members[okg]], rc[sel])
+                + np.einsum("ij,ij->i", lam[sel], np.maximum(slack[members[okg]], 0.0)), 0.0)
+            done[sel] = True
+        return done
 
     def _violation(self, X: np.ndarray, b0: np.ndarray, AX: np.ndarray, U: np.ndarray
                    ) -> np.ndarray:
@@ -243,25 +358,60 @@ class InverseLP:
     def _dual_gap(
         self, X: np.ndarray, Cb: np.ndarray, b0: np.ndarray, AX: np.ndarray, U: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Status]]:
-        """Minimal duality gap for fixed ``u`` (one LP per observation, hot-started).
+        """Minimal duality gap for fixed ``u`` by LPs.
 
         ``gap = c^T x* - min{c^T x : A_ub x <= A_ub x* + s(u), A_eq x = A_eq x*, x >= 0}``
-        by strong duality; the multipliers of that LP are the optimal ``(lam, mu)``.
+        by strong duality; the multipliers of that LP are the optimal ``(lam, mu)``. Up to
+        ``block_size`` observations are stacked block-diagonally into one HiGHS model; a
+        block that is not optimal as a whole (one unbounded member makes it so) is
+        re-solved one observation at a time, hot-started, to tell its members apart.
         """
         rhs = b0 + (self._B_all @ U.T).T
         slack = np.clip(rhs - AX, 0, None)
         tight_rhs = AX + slack
-        batch = self._primal.solve_many(
-            c=Cb,
-            b_ub=tight_rhs[:, : self.m_ub] if self.m_ub else None,
-            b_eq=AX[:, self.m_ub :] if self.m_eq else None,
-            basis=False,
-        )
-        lam = np.concatenate([-batch.duals_ub, -batch.duals_eq], axis=1)
-        lam = np.nan_to_num(lam, nan=0.0)
-        gap = np.einsum("ij,ij->i", Cb, X) - batch.objective
+        N = X.shape[0]
+        m = self.m_ub + self.m_eq
+        lam = np.zeros((N, m))
+        obj = np.full(N, np.nan)
+        status: list[Status] = [Status.NOT_SOLVED] * N
+        K = max(int(self.settings.block_size), 1)
+        for lo in range(0, N, K):
+            sl = slice(lo, min(lo + K, N))
+            k = sl.stop - sl.start
+            solved = False
+            if k > 1:
+                blk = LinearProgram(
+                    c=Cb[sl].reshape(-1),
+                    A_ub=sp.kron(sp.eye(k), self.A_ub, format="csr") if self.m_ub else None,
+                    b_ub=tight_rhs[sl, : self.m_ub].reshape(-1) if self.m_ub else None,
+                    A_eq=sp.kron(sp.eye(k), self.A_eq, format="csr") if self.m_eq else None,
+                    b_eq=AX[sl, self.m_ub :].reshape(-1) if self.m_eq else None,
+                    lb=0.0,
+                )
+                r = blk.solve()
+                if r.status is Status.OPTIMAL and r.duals_ub is not None:
+                    x = r.x.reshape(k, self.n)
+                    obj[sl] = np.einsum("ij,ij->i", Cb[sl], x)
+                    du = r.duals_ub.reshape(k, self.m_ub)
+                    de = (r.duals_eq if r.duals_eq is not None else np.zeros(0)).reshape(
+                        k, self.m_eq)
+                    lam[sl] = -np.concatenate([du, de], axis=1)
+                    status[sl] = [Status.OPTIMAL] * k
+                    solved = True
+            if not solved:
+                batch = self._primal.solve_many(
+                    c=Cb[sl],
+                    b_ub=tight_rhs[sl, : self.m_ub] if self.m_ub else None,
+                    b_eq=AX[sl, self.m_ub :] if self.m_eq else None,
+                    basis=False,
+                )
+                lam[sl] = np.nan_to_num(np.concatenate(
+                    [-batch.duals_ub, -batch.duals_eq], axis=1), nan=0.0)
+                obj[sl] = batch.objective
+                status[sl] = list(batch.status)
+        gap = np.einsum("ij,ij->i", Cb, X) - obj
         rc = Cb + (self._A_all.T @ lam.T).T
-        return np.maximum(gap, 0.0), lam, rc, list(batch.status)
+        return np.maximum(gap, 0.0), lam, rc, status
 
     def _alternate(
         self, x: np.ndarray, c: np.ndarray, b0: np.ndarray, ax: np.ndarray

@@ -7,7 +7,13 @@ import pytest
 import scipy.sparse as sp
 from solver_checks import min_cost_flow_lp, rebalancing_lp
 
-from ohio_opt.solvers import InverseLP, LinearProgram, SolverInputError, Status
+from ohio_opt.solvers import (
+    InverseLP,
+    InverseLPSettings,
+    LinearProgram,
+    SolverInputError,
+    Status,
+)
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -130,4 +136,69 @@ def test_inverse_lp_goal_bounds_use_the_general_formulation() -> None:
     too_high = InverseLP(A, B, u_lower=3.0).solve([2.0], c=[-1.0])
     assert too_high.status[0] is Status.OPTIMAL and not too_high.converged[0]
     assert too_high.u[0, 0] == pytest.approx(3.0)
-    assert too_high.residual[0] == pytest.approx(1.0)  # gap: x could reach 3
+    assert too_high.duality_gap[0] == pytest.approx(1.0)  # gap: x could reach 3
+    assert too_high.residual[0] == pytest.approx(1.0 / 3.0)  # relative to 1 + |c^T x*|
+
+
+def _random_flow_batch(seed: int, N: int = 40):
+    rng = np.random.default_rng(seed)
+    nodes = 8
+    t, h, cost, cap, inc = min_cost_flow_lp(rng, nodes, 16)
+    E = t.size
+    A = sp.vstack([inc, sp.eye(E)]).tocsr()
+    B = sp.vstack([sp.eye(nodes), sp.csr_matrix((E, nodes))]).tocsr()
+    b0 = np.concatenate([np.zeros(nodes), cap])
+    U = rng.integers(-6, 7, (N, nodes)).astype(float)
+    U[:, -1] = 10.0
+    costs = cost + rng.uniform(0, 3, (N, E))
+    fwd = LinearProgram(cost, A_ub=A, b_ub=b0)
+    sol = fwd.solve_many(c=costs, b_ub=b0 + U @ B.T)
+    ok = sol.ok
+    return A, B, b0, sol.x[ok], costs[ok]
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_closed_form_certificates_match_the_lp_path(seed: int) -> None:
+    A, B, b0, X, costs = _random_flow_batch(seed)
+    # Perturb some observations off optimality: those need the LP path and must agree too.
+    X = X.copy()
+    X[::5] += 0.5
+    fast = InverseLP(A, B).solve(X, c=costs, b0_ub=b0)
+    ref = InverseLP(A, B, settings=InverseLPSettings(closed_form_certificate=False,
+                                                     block_size=7)).solve(
+        X, c=costs, b0_ub=b0)
+    # Integral flows are often degenerate (more tight rows than flows): those need LPs.
+    assert (fast.certificate == "closed_form").any()
+    assert (ref.certificate == "lp").all()
+    np.testing.assert_allclose(fast.u, ref.u, atol=1e-9)
+    np.testing.assert_allclose(fast.residual, ref.residual, rtol=1e-6, atol=1e-8)
+    np.testing.assert_array_equal(fast.converged, ref.converged)
+    assert not fast.converged[::5].all() and fast.converged.mean() >= 0.5
+    # The closed-form certificates are valid dual solutions.
+    cf = fast.certificate == "closed_form"
+    assert np.all(fast.duals_ub[cf] >= 0) and np.all(fast.reduced_costs[cf] >= 0)
+    np.testing.assert_allclose(
+        fast.reduced_costs[cf], costs[cf] + fast.duals_ub[cf] @ A.toarray(), atol=1e-9)
+
+
+def test_observations_no_goal_reproduces_have_a_positive_residual() -> None:
+    """min x s.t. -x <= -u (x >= u), x <= 10: an observed x = 12 is infeasible for all u."""
+    A, B = np.array([[-1.0], [1.0]]), np.array([[-1.0], [0.0]])
+    res = InverseLP(A, B).solve([[12.0], [4.0], [-1.0]], c=[1.0], b0_ub=[0.0, 10.0])
+    assert not res.converged[0] and res.residual[0] == pytest.approx(2.0)
+    assert res.converged[1] and res.residual[1] == pytest.approx(0.0, abs=1e-12)
+    # A negative entry breaks x >= 0 for every u: it counts in the residual.
+    assert not res.converged[2] and res.residual[2] == pytest.approx(1.0)
+    assert np.isfinite(res.residual).all()
+
+
+def test_unbounded_forward_lp_gives_an_infinite_residual() -> None:
+    """min c x s.t. x1 - x2 <= u: with c = (1, -1) x2 grows without bound."""
+    A, B = np.array([[1.0, -1.0]]), np.array([[1.0]])
+    costs = np.array([[1.0, 1.0], [1.0, -1.0], [2.0, 1.0]])
+    for block in (1, 8):
+        res = InverseLP(A, B, settings=InverseLPSettings(block_size=block)).solve(
+            [[0.0, 0.0]] * 3, c=costs)
+        assert res.status[1] is Status.UNBOUNDED
+        assert res.residual[1] == np.inf and not res.converged[1]
+        assert res.converged[[0, 2]].all() and np.isfinite(res.residual[[0, 2]]).all()
