@@ -28,16 +28,11 @@ input raises a :class:`SolverError` (a ``ValueError``) whose message says what t
 """
 
 from .batch_qp import BatchIPMResult, solve_dense_qp_batch
+from .complete_graph import CompleteGraphReduction
 from .inverse_lp import InverseLP, InverseLPResult, InverseLPSettings
 from .lp import Basis, LinearProgram, LPBatchResult, LPResult, LPSettings
-from .network_flow import (
-    CompleteGraphReduction,
-    FlowResult,
-    LPNetwork,
-    NetworkFlow,
-    detect_network,
-    solve_lp_auto,
-)
+from .network_flow import FlowResult, NetworkFlow
+from .network_lp import LPNetwork, detect_network, solve_lp_auto
 from .nlp import NLPBatchResult, NLPResult, NLPSettings, NonlinearProgram
 from .qp import QPBatchResult, QPResult, QPSettings, QuadraticProgram
 from .sensitivity import (

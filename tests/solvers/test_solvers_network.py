@@ -16,10 +16,11 @@ from ohio_opt.solvers import (
     NotApplicableError,
     SolverInputError,
     Status,
+    complete_graph,
     detect_network,
+    network_lp,
     solve_lp_auto,
 )
-from ohio_opt.solvers import network_flow as nf
 
 
 def _balanced_supply(rng: np.random.Generator, nodes: int) -> np.ndarray:
@@ -317,13 +318,13 @@ def test_cost_check_is_cached_and_invalidated_when_costs_change() -> None:
     assert net is not None and net.reduction is not None
     red = net.reduction
     calls = []
-    original = nf._triangle
+    original = complete_graph._triangle
 
     def counting(C: np.ndarray) -> bool:
         calls.append(1)
         return original(C)
 
-    nf._triangle = counting
+    complete_graph._triangle = counting
     try:
         for _ in range(3):
             solve_lp_auto(c, A_ub=A, b_ub=b, network=net)
@@ -345,13 +346,13 @@ def test_cost_check_is_cached_and_invalidated_when_costs_change() -> None:
         solve_lp_auto(c.copy(), A_ub=A, b_ub=b, network=net)
         assert len(calls) == 3
     finally:
-        nf._triangle = original
+        complete_graph._triangle = original
 
 
 def test_complete_graph_recognition() -> None:
     rng = np.random.default_rng(5)
     I, J, A, _, _ = _complete_graph(6, rng, shuffle=True)
-    red = nf._detect_complete_graph(A)
+    red = network_lp._detect_complete_graph(A)
     assert red is not None and red.num_nodes == 6
     # The recovered arcs are the columns' (tail, head) up to a renumbering of the nodes.
     relabel = np.full(6, -1)
@@ -365,7 +366,7 @@ def test_complete_graph_recognition() -> None:
     net = detect_network(A_ub=A_missing)
     assert net is not None and net.reduction is None
     A_neg = sp.vstack([A2[:6], -A2[6:]]).tocsr()
-    assert nf._detect_complete_graph(A_neg) is None
+    assert network_lp._detect_complete_graph(A_neg) is None
     net_eq = detect_network(A_ub=A2, A_eq=A2[:1])
     assert net_eq is None or net_eq.reduction is None
     # Column bounds other than 0 <= f leave the reduction aside.
@@ -387,15 +388,15 @@ def test_auto_detection_is_cached_by_matrix_contents() -> None:
     c = _metric_costs(I, J, n, rng)
     q = rng.integers(1, 10, n).astype(float)
     b = np.concatenate([q - _goals(q, "surplus", rng), q])
-    nf._DETECT_CACHE.clear()
+    network_lp._DETECT_CACHE.clear()
     r1 = solve_lp_auto(c, A_ub=A, b_ub=b)
-    net = nf._DETECT_CACHE[0][1]
+    net = network_lp._DETECT_CACHE[0][1]
     assert net is not None and net.reduction is not None
     assert net.reduction.last_route == "transport" and r1.backend == "ortools"
     r2 = solve_lp_auto(c, A_ub=A.copy(), b_ub=b)  # equal contents: the same structure
-    assert nf._DETECT_CACHE[0][1] is net and len(nf._DETECT_CACHE) == 1
+    assert network_lp._DETECT_CACHE[0][1] is net and len(network_lp._DETECT_CACHE) == 1
     assert r2.objective == r1.objective
     A_edit = A.copy()
     A_edit.data[0] = 2.0  # no longer the rebalancing LP
     solve_lp_auto(c, A_ub=A_edit, b_ub=b)
-    assert nf._DETECT_CACHE[0][1] is not net and len(nf._DETECT_CACHE) == 2
+    assert network_lp._DETECT_CACHE[0][1] is not net and len(network_lp._DETECT_CACHE) == 2
