@@ -11,6 +11,7 @@ from .datasets import HighLevelDataset, Trajectories
 from .errors import (
     DatasetError,
     DeclarationError,
+    IdentifiabilityWarning,
     InputError,
     InverseError,
     MethodNotApplicableError,
@@ -39,5 +40,6 @@ __all__ = [
     "MethodNotApplicableError",
     "InputError",
     "DatasetError",
+    "IdentifiabilityWarning",
     "__version__",
 ]

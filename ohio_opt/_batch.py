@@ -18,18 +18,67 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["ParamLayout", "BatchedFunction", "as_batch", "evaluate_batched", "merge_params"]
+__all__ = [
+    "ParamLayout",
+    "BatchedFunction",
+    "as_batch",
+    "as_real_array",
+    "evaluate_batched",
+    "merge_params",
+]
 
 # Below this many columns a serial map is faster than spawning threads.
 _THREAD_MIN_COLUMNS = 4096
 
 
+def _what(x: Any, arr: np.ndarray | None) -> str:
+    if arr is None:
+        return type(x).__name__
+    kind = {"U": "strings", "S": "bytes", "O": "Python objects", "c": "complex numbers",
+            "M": "datetimes", "m": "timedeltas", "V": "raw records"}.get(arr.dtype.kind)
+    return f"{type(x).__name__} of dtype {arr.dtype}" + (f" ({kind})" if kind else "")
+
+
+def as_real_array(
+    x: Any, name: str, *, error: type[Exception] = InputError, expected: str = "array"
+) -> np.ndarray:
+    """``x`` as a float ndarray, refusing what is not real numbers.
+
+    Strings, objects and complex values are refused with ``error`` (the imaginary part is
+    never dropped silently); booleans and integers are converted. ``expected`` names what
+    was wanted in the message ("array", "matrix", ...).
+    """
+    try:
+        raw = np.asarray(x)
+    except (TypeError, ValueError) as err:  # ragged nested lists
+        raise error(
+            f"{name} must be a real numeric {expected} (floats), got {type(x).__name__} that "
+            f"is not a regular array ({str(err).rstrip('.')}); give every row the same length."
+        ) from err
+    if raw.dtype.kind == "c":
+        raise error(
+            f"{name} must be real, got {_what(x, raw)}; pass the real part explicitly "
+            f"(np.real) if the imaginary part is meant to be zero."
+        )
+    if raw.dtype.kind not in "biuf":
+        if raw.dtype.kind == "O":
+            try:
+                conv = raw.astype(float)
+            except (TypeError, ValueError):
+                conv = None
+            if conv is not None:
+                return conv
+        hint = ("parse text into numbers before passing it" if raw.dtype.kind in "US"
+                else "convert it to numbers first")
+        raise error(
+            f"{name} must be a real numeric {expected} (floats), got {_what(x, raw)}; {hint}."
+        )
+    return raw.astype(float, copy=False)
+
+
 def as_batch(x: Any, name: str, width: int, n: int | None = None) -> np.ndarray:
     """Validate a user batch ``(N, width)`` (a 1-D array counts as one column if width 1)."""
-    try:
-        arr = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise InputError(f"{name} must be a numeric array, got {type(x).__name__}.") from err
+    arr = as_real_array(x, name, expected=f"array of shape (N, {width})")
     if arr.ndim == 1 and width == 1:
         arr = arr[:, None]
     if arr.ndim != 2:
@@ -132,10 +181,7 @@ def _symbol_name(s: Any) -> str:
 
 def _param_block(x: Any, name: str, shape: tuple[int, int], n: int) -> np.ndarray:
     r, c = shape
-    try:
-        arr = np.asarray(x, dtype=float)
-    except (TypeError, ValueError) as err:
-        raise InputError(f"param {name!r} must be numeric.") from err
+    arr = as_real_array(x, f"param {name!r}", expected=f"array of shape ({n}, {r * c})")
     if arr.ndim == 1 and r * c == 1:
         arr = arr[:, None]
     if arr.ndim == 2 and arr.shape == (n, r * c):

@@ -15,6 +15,7 @@ __all__ = [
     "MethodNotApplicableError",
     "InputError",
     "DatasetError",
+    "IdentifiabilityWarning",
 ]
 
 
@@ -40,3 +41,12 @@ class InputError(OhioError, ValueError):
 
 class DatasetError(OhioError, ValueError):
     """A dataset is inconsistent, or a dataset file is corrupt or of the wrong kind."""
+
+
+class IdentifiabilityWarning(UserWarning):
+    """The data do not determine every component of the recovered goals.
+
+    Emitted once per ``solve`` when the Jacobian of the target with respect to the goal has
+    rank below the goal's width for some transitions (``InverseResult.rank``): the goals
+    reproduce the observations, but other goals would reproduce them equally well.
+    """

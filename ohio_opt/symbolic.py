@@ -14,6 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._batch import as_real_array
 from .errors import DeclarationError
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "ImplicitPolicy",
     "Constraint",
     "Symbolic",
+    "check_finite_constants",
 ]
 
 # CasADi SX or MX; typed loosely because casadi's stubs reject unions its API accepts.
@@ -117,6 +119,33 @@ def _check_declared(
                 )
 
 
+def _symbol_elements(x: Symbolic) -> list[tuple[int, str]]:
+    """``(key, name)`` of every scalar symbol (SX) or symbol node (MX) of a pure input."""
+    if isinstance(x, ca.SX):
+        return [(int(e.element_hash()), str(e)) for e in ca.vertsplit(ca.vec(x))]
+    return [(hash(p), str(p.name())) for p in x.primitives()]
+
+
+def _check_distinct_inputs(owner: str, symbols: Sequence[tuple[str, Symbolic]]) -> None:
+    """Refuse declared inputs (state, goal, action, params) that share a symbol.
+
+    Each input must be its own symbol: a goal that is the state symbol, or a parameter
+    reused as the action, makes the inverse ill-posed (and CasADi fails later, obscurely).
+    """
+    seen: dict[int, str] = {}
+    for role, sym in symbols:
+        for key, name in _symbol_elements(sym):
+            if key in seen:
+                first = seen[key]
+                where = (f"{role} contains the symbol {name!r} twice" if first == role
+                         else f"{first} and {role} share the symbol {name!r}")
+                raise DeclarationError(
+                    f"{owner}: {where}; state, goal, action and params must be distinct, "
+                    f"disjoint symbols: declare each with its own casadi.SX.sym(name, n)."
+                )
+            seen[key] = role
+
+
 def _check_kind(owner: str, symbols: Sequence[tuple[str, Symbolic]]) -> Any:
     kinds = {type(s) for _, s in symbols}
     if len(kinds) > 1:
@@ -125,6 +154,76 @@ def _check_kind(owner: str, symbols: Sequence[tuple[str, Symbolic]]) -> Any:
             f"{owner} mixes SX and MX symbols ({names}); declare all of them with one kind."
         )
     return kinds.pop()
+
+
+def _nonfinite_constants(
+    inputs: Sequence[Symbolic], outputs: Sequence[Symbolic], *, allow_inf: bool
+) -> list[float]:
+    """Non-finite numeric constants the expressions ``outputs`` use.
+
+    NaN constants are always reported. Infinite ones are reported unless ``allow_inf``,
+    or unless they only feed ``fmin``/``fmax`` (a clip without a bound).
+    """
+    f = ca.Function("constants", list(inputs), list(outputs))
+    found: list[float] = []
+    sx = f.is_a("SXFunction")
+    inf_work: dict[int, float] = {}
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op == ca.OP_CONST:
+            if sx:
+                values = np.array([f.instruction_constant(k)], dtype=float)
+            else:
+                values = np.asarray(f.instruction_MX(k).to_DM().full(), dtype=float).ravel()
+            nan = values[np.isnan(values)]
+            inf = values[np.isinf(values)]
+            found.extend(nan.tolist())
+            for w in f.instruction_output(k):
+                if inf.size and not allow_inf:
+                    inf_work[w] = float(inf[0])
+                else:
+                    inf_work.pop(w, None)
+            continue
+        reads = [] if op == ca.OP_INPUT else list(f.instruction_input(k))
+        if op not in (ca.OP_FMIN, ca.OP_FMAX):
+            for w in reads:
+                if w in inf_work:
+                    found.append(inf_work.pop(w))
+        if op != ca.OP_OUTPUT:
+            for w in f.instruction_output(k):
+                inf_work.pop(w, None)
+    return found
+
+
+def check_finite_constants(declaration: Any, label: str) -> None:
+    """Refuse a declaration whose expressions contain NaN (or misplaced infinite) constants.
+
+    A NaN gain or an infinite coefficient makes every recovered goal NaN (or the linear
+    algebra fail); ``derive_inverse`` calls this on each policy and dynamics, ``label``
+    naming it in the message ("policy", "policy[2]", "dynamics").
+    """
+    if isinstance(declaration, Dynamics):
+        inputs = [declaration.state, declaration.action, *declaration.params]
+        outputs, what, allow_inf = [declaration.next_state], "next_state", False
+    elif isinstance(declaration, ExplicitPolicy):
+        inputs = [declaration.state, declaration.goal, *declaration.params]
+        outputs, what, allow_inf = [declaration.action], "action", False
+    elif isinstance(declaration, ImplicitPolicy):
+        inputs = [declaration.state, declaration.goal, declaration.action,
+                  *declaration.auxiliaries, *declaration.params]
+        outputs = [declaration.objective, declaration.constraint_expr]
+        what, allow_inf = "objective or constraints", True
+    else:
+        return
+    bad = _nonfinite_constants(inputs, outputs, allow_inf=allow_inf)
+    if bad:
+        kinds = sorted({"nan" if np.isnan(v) else ("inf" if v > 0 else "-inf") for v in bad})
+        raise DeclarationError(
+            f"the {label} ({type(declaration).__name__}) has {len(bad)} non-finite "
+            f"constant(s) ({', '.join(kinds)}) in its {what}: a gain, matrix or offset it "
+            f"was built from is not finite. Check the numbers it was declared with (for "
+            f"instance np.isfinite(K).all()) and declare it again."
+        )
 
 
 # --------------------------------------------------------------------------- dynamics
@@ -160,6 +259,11 @@ class Dynamics:
         _check_kind(
             "Dynamics",
             [("state", state), ("action", action), ("next_state", next_state)]
+            + [(f"params[{i}]", p) for i, p in enumerate(pars)],
+        )
+        _check_distinct_inputs(
+            "Dynamics",
+            [("state", state), ("action", action)]
             + [(f"params[{i}]", p) for i, p in enumerate(pars)],
         )
         if next_state.shape[0] != state.shape[0]:
@@ -212,8 +316,10 @@ class Dynamics:
         kind : {"SX", "MX"}
             The symbol kind to declare the state and action with.
         """
-        A_ = np.atleast_2d(np.asarray(A, dtype=float))
-        B_ = np.asarray(B, dtype=float)
+        A_ = np.atleast_2d(as_real_array(A, "Dynamics.linear A", error=DeclarationError,
+                                         expected="(ns, ns) matrix"))
+        B_ = as_real_array(B, "Dynamics.linear B", error=DeclarationError,
+                           expected="(ns, na) matrix")
         if B_.ndim == 1:
             B_ = B_[:, None]
         if A_.ndim != 2 or A_.shape[0] != A_.shape[1]:
@@ -223,13 +329,17 @@ class Dynamics:
                 f"B must have {A_.shape[0]} rows like A, got shape {B_.shape}."
             )
         if not (np.all(np.isfinite(A_)) and np.all(np.isfinite(B_))):
-            raise DeclarationError("A and B must be finite.")
+            raise DeclarationError(
+                "A and B must be finite; they contain NaN or inf. Check how they were "
+                "computed (np.isfinite(A).all(), np.isfinite(B).all())."
+            )
         sym = _symbol_kind(kind)
         s = sym.sym("s", A_.shape[0])
         a = sym.sym("a", B_.shape[1])
         nxt = ca.mtimes(ca.DM(A_), s) + ca.mtimes(ca.DM(B_), a)
         if c is not None:
-            c_ = np.asarray(c, dtype=float).reshape(-1)
+            c_ = as_real_array(c, "Dynamics.linear c", error=DeclarationError,
+                               expected="vector").reshape(-1)
             if c_.shape != (A_.shape[0],) or not np.all(np.isfinite(c_)):
                 raise DeclarationError(
                     f"c must be a finite vector of length {A_.shape[0]}, got shape {c_.shape}."
@@ -269,10 +379,17 @@ class Dynamics:
             raise DeclarationError(
                 f"integrator must be one of {_INTEGRATORS}, got {integrator!r}."
             )
-        if not (isinstance(dt, int | float) and np.isfinite(dt) and dt > 0):
-            raise DeclarationError(f"dt must be a positive finite number, got {dt!r}.")
-        if not (isinstance(substeps, int) and substeps >= 1):
+        real = isinstance(dt, int | float | np.integer | np.floating) and not isinstance(
+            dt, bool | np.bool_)
+        if not (real and np.isfinite(dt) and dt > 0):
+            raise DeclarationError(
+                f"dt must be a positive finite real number (the step length), got {dt!r}"
+                + ("" if real else f" of type {type(dt).__name__}") + "."
+            )
+        if not (isinstance(substeps, int | np.integer) and not isinstance(substeps, bool)
+                and substeps >= 1):
             raise DeclarationError(f"substeps must be a positive integer, got {substeps!r}.")
+        substeps = int(substeps)
         if rhs.shape[0] != state.shape[0]:
             raise DeclarationError(
                 f"rhs has {rhs.shape[0]} elements but state has {state.shape[0]}."
@@ -334,6 +451,11 @@ class ExplicitPolicy:
         _check_kind(
             "ExplicitPolicy",
             [("state", state), ("goal", goal), ("action", action)]
+            + [(f"params[{i}]", p) for i, p in enumerate(pars)],
+        )
+        _check_distinct_inputs(
+            "ExplicitPolicy",
+            [("state", state), ("goal", goal)]
             + [(f"params[{i}]", p) for i, p in enumerate(pars)],
         )
         _check_declared([("action", action)], [state, goal, *pars], "ExplicitPolicy")

@@ -87,7 +87,7 @@ def test_missing_and_misnamed_params():
         ({"method": "newton"}, InverseError, "unknown method 'newton'"),
         ({"method": "dual_lp"}, MethodNotApplicableError, "optimisation-based"),
         ({"ridge": -1.0}, InputError, "ridge must be"),
-        ({"tolerence": 1e-3}, TypeError, "unknown option"),
+        ({"tolerence": 1e-3}, InputError, "did you mean .tolerance."),
         ({"covariance": np.ones((3, 3))}, InputError, "covariance must be a finite"),
         ({"covariance": -np.eye(2)}, InputError, "positive definite"),
     ],

@@ -16,14 +16,15 @@ implicit QP / NLP              ``"kkt"`` (Gauss-Newton on KKT sensitivities)
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from .._batch import as_batch
-from ..errors import InputError, InverseError, MethodNotApplicableError
-from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
+from .._batch import as_batch, as_real_array
+from ..errors import IdentifiabilityWarning, InputError, InverseError, MethodNotApplicableError
+from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from .analytic import Analytic, RegularisedAnalytic
 from .base import Batch, InverseMethod, InverseResult
 from .numerical import CEM, Adam, GaussNewton
@@ -131,12 +132,7 @@ class Inverse:
 
     def _states(self, states: Any) -> np.ndarray:
         fm = self._fmap
-        try:
-            arr = np.asarray(states, dtype=float)
-        except (TypeError, ValueError) as err:
-            raise InputError(
-                f"states must be a numeric array, got {type(states).__name__}."
-            ) from err
+        arr = as_real_array(states, "states", expected=f"array of shape (N, {fm.n_state})")
         if fm.case == "action" and fm.horizon > 1 and arr.ndim == 3:
             if arr.shape[1:] != (fm.horizon, fm.n_state):
                 raise InputError(
@@ -209,10 +205,7 @@ class Inverse:
                     f"(N, {fm.n_action})" + (f" or (N, {fm.horizon}, {fm.n_action})."
                                               if fm.horizon > 1 else ".")
                 )
-            try:
-                a = np.asarray(actions, dtype=float)
-            except (TypeError, ValueError) as err:
-                raise InputError("actions must be a numeric array.") from err
+            a = as_real_array(actions, "actions", expected=f"array of shape (N, {fm.n_action})")
             if a.ndim == 3:
                 if a.shape[1:] != (fm.horizon, fm.n_action):
                     raise InputError(
@@ -223,7 +216,42 @@ class Inverse:
             y = as_batch(a, "actions", fm.n_target, n)
         u0 = None if init is None else as_batch(init, "init", fm.n_goal, n)
         p = fm.layout.to_columns(params, n)
-        return self._impl.solve(Batch(z=z, y=y.T, p=p, init=u0))
+        result = self._impl.solve(Batch(z=z, y=y.T, p=p, init=u0))
+        _warn_if_unidentifiable(result, fm.n_goal)
+        return result
+
+
+# How each method fills the goal directions the data do not determine.
+_FREE_DIRECTIONS = {
+    "analytic": "the least-norm goal is returned in the free directions",
+    "regularised_analytic": "the free directions keep the starting goal (init)",
+    "dual_lp": "the least-norm goal is returned in the free directions",
+}
+
+
+def _warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
+    """One ``IdentifiabilityWarning`` when some transitions' goal Jacobian is rank deficient."""
+    rank = np.asarray(result.rank)
+    low = (rank >= 0) & (rank < n_goal)
+    count = int(low.sum())
+    if not count:
+        return
+    worst = int(rank[low].min())
+    free = _FREE_DIRECTIONS.get(
+        result.method, "the free directions keep the starting goal (init)"
+    )
+    saturated = " (rank 0: the controller saturates, or ignores the goal, there)"
+    warnings.warn(
+        f"the data do not determine the goal of {count} of {len(result)} transitions: the "
+        f"Jacobian of the target with respect to the goal has rank {worst} < {n_goal} "
+        f"(n_goal) there, so other goals reproduce the observations equally well and "
+        f"{free}{saturated if worst == 0 else ''}. Use fewer goal dimensions (a goal of "
+        "width <= the rank, for instance only the components the controller acts on), or "
+        "put a prior on the goal (ridge= for the analytic method, bounds or init= for the "
+        "iterative ones); see InverseResult.rank.",
+        IdentifiabilityWarning,
+        stacklevel=3,
+    )
 
 
 def _check_horizon(horizon: Any) -> int:
@@ -234,6 +262,19 @@ def _check_horizon(horizon: Any) -> int:
             f"horizon must be at least 1 (low-level steps per high-level step), got {horizon}."
         )
     return int(horizon)
+
+
+def _check_constants(policy: Any, dynamics: Any) -> None:
+    """Refuse NaN/inf constants in the declarations, naming the one that holds them."""
+    for label, decl in (("policy", policy), ("dynamics", dynamics)):
+        if isinstance(decl, Sequence) and not isinstance(decl, str):
+            seen: set[int] = set()
+            for i, d in enumerate(decl):
+                if id(d) not in seen:
+                    seen.add(id(d))
+                    check_finite_constants(d, f"{label}[{i}]")
+        elif decl is not None:
+            check_finite_constants(decl, label)
 
 
 def derive_inverse(
@@ -271,6 +312,7 @@ def derive_inverse(
     horizon = _check_horizon(horizon)
     if not isinstance(method, str) or method not in METHODS:
         raise InverseError(f"unknown method {method!r}; choose one of {list(METHODS)}.")
+    _check_constants(policy, dynamics)
     first = policy[0] if isinstance(policy, Sequence) and policy else policy
     if isinstance(first, ImplicitPolicy):
         from .implicit import derive_implicit

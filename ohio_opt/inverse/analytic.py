@@ -22,7 +22,17 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from .base import Batch, InverseMethod, InverseResult, initial_goals, tolerance_of, whitener
+from .base import (
+    Batch,
+    InverseMethod,
+    InverseResult,
+    check_positive_int,
+    check_real,
+    initial_goals,
+    jacobian_rank,
+    tolerance_of,
+    whitener,
+)
 
 __all__ = ["Analytic", "RegularisedAnalytic", "AnalyticSettings", "RegularisedAnalyticSettings"]
 
@@ -42,10 +52,8 @@ class AnalyticSettings:
     """A goal counts as converged when its residual is below ``tolerance * (1 + |y|)``."""
 
     def validate(self) -> None:
-        if not (np.isfinite(self.ridge) and self.ridge >= 0):
-            raise InputError(f"ridge must be a finite number >= 0, got {self.ridge!r}.")
-        if not (np.isfinite(self.tolerance) and self.tolerance > 0):
-            raise InputError(f"tolerance must be positive, got {self.tolerance!r}.")
+        check_real(self.ridge, "ridge", minimum=0.0, strict=False)
+        check_real(self.tolerance, "tolerance", minimum=0.0)
 
 
 def _affine_parts(fmap: Any, batch: Batch) -> tuple[np.ndarray, np.ndarray]:
@@ -54,6 +62,11 @@ def _affine_parts(fmap: Any, batch: Batch) -> tuple[np.ndarray, np.ndarray]:
     n, ny, nu = batch.n, fmap.n_target, fmap.n_goal
     M = M_cols.reshape(ny, n, nu).transpose(1, 0, 2)
     return M, c_cols.T
+
+
+def _weighted_rank(M: np.ndarray, Lt: np.ndarray | None) -> np.ndarray:
+    """Rank of each ``(ny, nu)`` matrix of ``M``, whitened by ``Lt`` as the fit is."""
+    return jacobian_rank(M if Lt is None else np.einsum("ij,njk->nik", Lt, M))
 
 
 def _predict(fmap: Any, batch: Batch, goals: np.ndarray) -> np.ndarray:
@@ -87,8 +100,11 @@ class Analytic(InverseMethod):
         self.Lt = whitener(settings.covariance, fmap.n_target)
         const = fmap.constant_affine
         self._operator: np.ndarray | None = None
+        self._rank: int | None = None
         if const is not None:
             self._operator = self._solve_operator(const[0][None])[0]
+            # The same map for every transition: its rank is computed once.
+            self._rank = int(_weighted_rank(const[0][None], self.Lt)[0])
 
     def _solve_operator(self, M: np.ndarray) -> np.ndarray:
         """``(N, nu, ny)`` linear operators mapping ``y - c`` to the goal."""
@@ -113,11 +129,13 @@ class Analytic(InverseMethod):
             offset = batch.z.T @ Phi.T + c0
             goals = (y - offset) @ self._operator.T
             pred = goals @ M.T + offset
+            rank = np.full(n, self._rank, dtype=int)
         else:
             Mb, c = _affine_parts(self.fmap, batch)
             op = self._solve_operator(Mb)
             goals = np.einsum("nij,nj->ni", op, y - c)
             pred = np.einsum("nij,nj->ni", Mb, goals) + c
+            rank = _weighted_rank(Mb, self.Lt)
         residual = np.linalg.norm(pred - y, axis=1)
         ok = np.isfinite(goals).all(axis=1)
         converged = ok & (residual <= tolerance_of(batch, self.settings.tolerance))
@@ -128,6 +146,7 @@ class Analytic(InverseMethod):
             iterations=np.zeros(n, dtype=int),
             method=self.name,
             fallback_used=np.zeros(n, dtype=bool),
+            rank=rank,
         )
 
 
@@ -158,15 +177,12 @@ class RegularisedAnalyticSettings:
 
 
 def _validate_adam_like(s: Any) -> None:
-    if not (np.isfinite(s.learning_rate) and s.learning_rate > 0):
-        raise InputError(f"learning_rate must be positive, got {s.learning_rate!r}.")
+    check_real(s.learning_rate, "learning_rate", minimum=0.0)
     for name in ("max_iterations", "check_every", "patience"):
-        v = getattr(s, name)
-        if not (isinstance(v, int | np.integer) and v >= 1):
-            raise InputError(f"{name} must be a positive integer, got {v!r}.")
-    if not (np.isfinite(s.tolerance) and s.tolerance > 0):
-        raise InputError(f"tolerance must be positive, got {s.tolerance!r}.")
-    if s.init not in ("auto", "zeros", "target"):
+        check_positive_int(getattr(s, name), name)
+    check_real(s.loss_change_tol, "loss_change_tol", minimum=0.0, strict=False)
+    check_real(s.tolerance, "tolerance", minimum=0.0)
+    if not isinstance(s.init, str) or s.init not in ("auto", "zeros", "target"):
         raise InputError(
             f"init must be 'auto', 'zeros' or 'target' (pass arrays to solve(init=...)), "
             f"got {s.init!r}."
@@ -239,8 +255,10 @@ class RegularisedAnalytic(InverseMethod):
         if const is not None:
             M = np.broadcast_to(const[0], (batch.n, *const[0].shape))
             c = batch.z.T @ const[1].T + const[2]
+            rank = np.full(batch.n, _weighted_rank(const[0][None], self.Lt)[0], dtype=int)
         else:
             M, c = _affine_parts(fmap, batch)
+            rank = _weighted_rank(M, self.Lt)
         y = batch.y.T
         W = None if self.Lt is None else self.Lt.T @ self.Lt
         ny = fmap.n_target
@@ -265,4 +283,5 @@ class RegularisedAnalytic(InverseMethod):
             iterations=iters,
             method=self.name,
             fallback_used=np.zeros(batch.n, dtype=bool),
+            rank=rank,
         )

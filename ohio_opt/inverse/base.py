@@ -8,18 +8,35 @@ validated batches. ``derive_inverse`` picks a method and wraps it in ``Inverse``
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 
+from .._batch import as_real_array
 from ..errors import InputError
 
-__all__ = ["InverseResult", "InverseMethod", "Batch", "goal_box", "initial_goals", "whitener"]
+__all__ = [
+    "InverseResult",
+    "InverseMethod",
+    "Batch",
+    "RANK_RTOL",
+    "goal_box",
+    "initial_goals",
+    "jacobian_rank",
+    "tight_constraint_rank",
+    "whitener",
+]
 
 
-@dataclass(frozen=True)
+# Singular values of the goal Jacobian at or below this fraction of its largest one count
+# as zero when the numerical rank is taken (``InverseResult.rank``).
+RANK_RTOL = 1e-10
+
+
+@dataclass(frozen=True, repr=False)
 class InverseResult:
     """Recovered goals of a batch of transitions.
 
@@ -40,6 +57,15 @@ class InverseResult:
         improved are counted in ``fallback_used``.
     fallback_used : (N,) bool ndarray
         True where a fallback method (CEM) supplied the goal.
+    rank : (N,) int ndarray
+        Numerical rank of the Jacobian of the target with respect to the goal at the
+        recovered goal: the number of its singular values above ``RANK_RTOL`` (1e-10)
+        times the largest one (0 where the Jacobian vanishes). Below ``n_goal`` the data
+        do not determine every goal component (an ``IdentifiabilityWarning`` says so): for
+        the analytic methods the goal is the least-norm one in the free directions, for
+        the iterative ones it keeps its starting value there. For ``dual_lp`` it is the
+        rank of the goal's effect on the constraints tight at the observed action. -1
+        means "not computed" (the default when a result is built without it).
     """
 
     goals: np.ndarray
@@ -48,6 +74,15 @@ class InverseResult:
     iterations: np.ndarray
     method: str
     fallback_used: np.ndarray
+    rank: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = int(np.shape(self.goals)[0])
+        if self.rank is None:
+            object.__setattr__(self, "rank", np.full(n, -1, dtype=int))
+        else:
+            r = np.asarray(self.rank, dtype=int)
+            object.__setattr__(self, "rank", np.broadcast_to(r, (n,)).copy())
 
     def __len__(self) -> int:
         return int(self.goals.shape[0])
@@ -56,6 +91,85 @@ class InverseResult:
     def success_rate(self) -> float:
         """Share of transitions whose goal reproduces the observation."""
         return float(np.mean(self.converged)) if len(self) else 1.0
+
+    @property
+    def n_rank_deficient(self) -> int:
+        """Transitions whose goal the data do not fully determine (``0 <= rank < n_goal``)."""
+        nu = int(np.shape(self.goals)[1]) if np.ndim(self.goals) == 2 else 0
+        r = np.asarray(self.rank)
+        return int(np.sum((r >= 0) & (r < nu)))
+
+    def __repr__(self) -> str:
+        n = len(self)
+        res = np.asarray(self.residual, dtype=float)
+        finite = res[np.isfinite(res)]
+        if n == 0:
+            stats = "residual: none"
+        elif finite.size:
+            stats = (f"residual max {float(res.max()):.3g}, median "
+                     f"{float(np.median(res)):.3g}")
+        else:
+            stats = "residual: all non-finite"
+        r = np.asarray(self.rank)
+        rank = ("rank not computed" if n and np.all(r < 0)
+                else f"rank-deficient {self.n_rank_deficient}")
+        return (
+            f"InverseResult(N={n}, method={self.method!r}, converged "
+            f"{int(np.sum(self.converged))}/{n}, {stats}, {rank})"
+        )
+
+
+def jacobian_rank(J: np.ndarray) -> np.ndarray:
+    """Numerical rank of each ``(ny, nu)`` Jacobian in ``J`` of shape ``(N, ny, nu)``.
+
+    Counts the singular values above ``RANK_RTOL`` times the largest of the same
+    matrix (non-finite Jacobians give -1, "not computed").
+    """
+    J = np.asarray(J, dtype=float)
+    n = J.shape[0]
+    out = np.full(n, -1, dtype=int)
+    if n == 0:
+        return out
+    if min(J.shape[1], J.shape[2]) == 0:
+        out[:] = 0
+        return out
+    ok = np.isfinite(J).all(axis=(1, 2))
+    if ok.any():
+        sv = np.linalg.svd(J[ok], compute_uv=False)
+        top = sv[:, :1]
+        out[ok] = np.sum(sv > RANK_RTOL * top, axis=1) * (top[:, 0] > 0)
+    return out
+
+
+# Largest number of matrix entries one batched SVD of ``tight_constraint_rank`` holds.
+_RANK_CHUNK_ENTRIES = 4_000_000
+
+
+def tight_constraint_rank(B: Any, tight: np.ndarray) -> np.ndarray:
+    """Rank of ``B`` restricted to each transition's tight rows.
+
+    ``B`` is the ``(m, nu)`` matrix through which the goal enters the constraints'
+    right-hand side (dense or scipy sparse), ``tight`` an ``(N, m)`` bool array of the
+    constraints tight at each observed action (equalities always are). Transitions
+    sharing a tight pattern share one SVD; rows of ``B`` that are zero are dropped first.
+    Returns ``(N,)`` ints, with the same tolerance as ``jacobian_rank``.
+    """
+    Bd = B.toarray() if hasattr(B, "toarray") else np.asarray(B, dtype=float)
+    tight = np.asarray(tight, dtype=bool)
+    n, nu = tight.shape[0], Bd.shape[1]
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    controlled = np.flatnonzero(np.any(Bd != 0, axis=1))
+    if controlled.size == 0 or nu == 0:
+        return np.zeros(n, dtype=int)
+    Bc = Bd[controlled]
+    patterns, inverse = np.unique(tight[:, controlled], axis=0, return_inverse=True)
+    ranks = np.empty(patterns.shape[0], dtype=int)
+    per = max(1, _RANK_CHUNK_ENTRIES // max(1, Bc.size))
+    for start in range(0, patterns.shape[0], per):
+        mask = patterns[start:start + per]
+        ranks[start:start + per] = jacobian_rank(mask[:, :, None] * Bc[None])
+    return ranks[np.asarray(inverse).reshape(-1)]
 
 
 @dataclass(frozen=True)
@@ -112,13 +226,8 @@ class InverseMethod(ABC):
 
     @classmethod
     def make_settings(cls, options: dict[str, Any]) -> Any:
-        fields = {f.name for f in dataclasses.fields(cls.Settings)}
-        unknown = sorted(set(options) - fields)
-        if unknown:
-            raise TypeError(
-                f"method {cls.name!r} got unknown option(s) {unknown}; it accepts "
-                f"{sorted(fields)}."
-            )
+        """The method's settings from keyword options, refusing unknown names early."""
+        check_option_names(options, cls.Settings, f"method {cls.name!r}")
         settings = cls.Settings(**options)
         validate = getattr(settings, "validate", None)
         if validate is not None:
@@ -126,11 +235,67 @@ class InverseMethod(ABC):
         return settings
 
 
+def check_option_names(options: Any, settings_class: type, owner: str) -> None:
+    """Refuse option names that are not fields of ``settings_class``, suggesting the closest.
+
+    Raises ``InputError`` listing the valid names (and a close match found with difflib).
+    """
+    fields = [f.name for f in dataclasses.fields(settings_class)]
+    unknown = [k for k in options if k not in fields]
+    if not unknown:
+        return
+    hints = []
+    for k in unknown:
+        close = difflib.get_close_matches(str(k), fields, n=1, cutoff=0.6)
+        if close:
+            hints.append(f"{k!r} (did you mean {close[0]!r}?)")
+        else:
+            hints.append(repr(k))
+    raise InputError(
+        f"{owner} got unknown option(s) {', '.join(hints)}; the valid options are "
+        f"{', '.join(sorted(fields))}."
+    )
+
+
+def _is_real_scalar(v: Any) -> bool:
+    return isinstance(v, int | float | np.integer | np.floating) and not isinstance(
+        v, bool | np.bool_
+    )
+
+
+def check_real(value: Any, name: str, *, minimum: float | None = None,
+               strict: bool = True) -> float:
+    """A finite real scalar setting (numpy scalars accepted, bools refused).
+
+    With ``minimum``, the value must be above it (``strict``) or at least it.
+    """
+    ok = _is_real_scalar(value) and bool(np.isfinite(value))
+    if ok and minimum is not None:
+        ok = value > minimum if strict else value >= minimum
+    if not ok:
+        bound = "" if minimum is None else (
+            f" {'>' if strict else '>='} {minimum:g}")
+        raise InputError(
+            f"{name} must be a finite real number{bound}, got {value!r}"
+            + (f" of type {type(value).__name__}" if not _is_real_scalar(value) else "")
+            + "."
+        )
+    return float(value)
+
+
+def check_positive_int(value: Any, name: str, minimum: int = 1) -> int:
+    """An integer setting of at least ``minimum`` (numpy integers accepted, bools refused)."""
+    if not (isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+            and value >= minimum):
+        raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}.")
+    return int(value)
+
+
 def whitener(covariance: Any, n: int) -> np.ndarray | None:
     """``L^T`` with ``L L^T = covariance^{-1}``, so ``|L^T r|^2`` is the weighted cost."""
     if covariance is None:
         return None
-    cov = np.asarray(covariance, dtype=float)
+    cov = as_real_array(covariance, "covariance", expected="matrix")
     if cov.ndim == 1:
         cov = np.diag(cov)
     if cov.shape != (n, n) or not np.all(np.isfinite(cov)):
@@ -149,17 +314,24 @@ def whitener(covariance: Any, n: int) -> np.ndarray | None:
 
 def goal_box(lower: Any, upper: Any, nu: int) -> tuple[np.ndarray, np.ndarray]:
     """Validated goal bounds, broadcast to ``(nu,)``."""
-    lo = np.full(nu, -np.inf) if lower is None else np.broadcast_to(
-        np.asarray(lower, dtype=float), (nu,)
-    ).copy()
-    hi = np.full(nu, np.inf) if upper is None else np.broadcast_to(
-        np.asarray(upper, dtype=float), (nu,)
-    ).copy()
+    lo = np.full(nu, -np.inf) if lower is None else _bound(lower, "lower", nu)
+    hi = np.full(nu, np.inf) if upper is None else _bound(upper, "upper", nu)
     if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
         raise InputError(
             f"goal bounds need lower <= upper and no NaN, got lower={lo}, upper={hi}."
         )
     return lo, hi
+
+
+def _bound(value: Any, name: str, nu: int) -> np.ndarray:
+    arr = as_real_array(value, f"goal bound {name}", expected=f"scalar or length-{nu} vector")
+    try:
+        return np.broadcast_to(arr, (nu,)).copy()
+    except ValueError as err:
+        raise InputError(
+            f"goal bound {name} must be a scalar or have the goal's width {nu}, got shape "
+            f"{arr.shape}."
+        ) from err
 
 
 def initial_goals(init: Any, batch: Batch, fmap: Any, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -20,14 +20,18 @@ from typing import Any
 
 import numpy as np
 
+from .._batch import as_real_array
 from ..errors import InputError
 from .analytic import _validate_adam_like, batched_adam
 from .base import (
     Batch,
     InverseMethod,
     InverseResult,
+    check_positive_int,
+    check_real,
     goal_box,
     initial_goals,
+    jacobian_rank,
     tolerance_of,
     whitener,
 )
@@ -94,12 +98,22 @@ def _applies_numerically(fmap: Any) -> str | None:
     return None
 
 
+class _NumericalMethod(InverseMethod):
+    """Shared construction: goal bounds and covariance are checked at ``derive_inverse``."""
+
+    def __init__(self, fmap: Any, settings: Any) -> None:
+        super().__init__(fmap, settings)
+        n_goal, n_target = getattr(fmap, "n_goal", None), getattr(fmap, "n_target", None)
+        if isinstance(n_goal, int):
+            goal_box(settings.lower, settings.upper, n_goal)
+        if isinstance(n_target, int):
+            whitener(settings.covariance, n_target)
+
+
 def _check_common(s: Any) -> None:
-    if not (isinstance(s.max_iterations, int | np.integer) and s.max_iterations >= 1):
-        raise InputError(f"max_iterations must be a positive integer, got {s.max_iterations!r}.")
-    if not (np.isfinite(s.tolerance) and s.tolerance > 0):
-        raise InputError(f"tolerance must be positive, got {s.tolerance!r}.")
-    if isinstance(s.init, str) and s.init not in ("auto", "zeros", "target"):
+    check_positive_int(s.max_iterations, "max_iterations")
+    check_real(s.tolerance, "tolerance", minimum=0.0)
+    if not isinstance(s.init, str) or s.init not in ("auto", "zeros", "target"):
         raise InputError(
             f"init must be 'auto', 'zeros' or 'target' (pass arrays to solve(init=...)), "
             f"got {s.init!r}."
@@ -138,12 +152,18 @@ class CEMSettings:
 
     def validate(self) -> None:
         _check_common(self)
-        if not (isinstance(self.samples, int) and self.samples >= 2):
-            raise InputError(f"samples must be an integer >= 2, got {self.samples!r}.")
-        if not (0 < self.elite_fraction <= 1):
+        check_positive_int(self.samples, "samples", minimum=2)
+        if check_real(self.elite_fraction, "elite_fraction", minimum=0.0) > 1:
             raise InputError(f"elite_fraction must be in (0, 1], got {self.elite_fraction!r}.")
-        if not (isinstance(self.patience, int) and self.patience >= 1):
-            raise InputError(f"patience must be a positive integer, got {self.patience!r}.")
+        check_positive_int(self.patience, "patience")
+        check_real(self.min_std, "min_std", minimum=0.0)
+        if self.init_std is not None:
+            std = as_real_array(self.init_std, "init_std", expected="scalar or vector")
+            if std.ndim > 1 or not np.all(np.isfinite(std)) or np.any(std <= 0):
+                raise InputError(
+                    f"init_std must be a positive finite scalar or vector, got {self.init_std!r}."
+                )
+        check_positive_int(self.seed, "seed", minimum=0)
 
 
 def run_cem(
@@ -218,7 +238,7 @@ def run_cem(
     return best_u, best_cost, iters
 
 
-class CEM(InverseMethod):
+class CEM(_NumericalMethod):
     """Cross-entropy method, batched; also the fallback of Gauss-Newton."""
 
     name = "cem"
@@ -243,6 +263,7 @@ class CEM(InverseMethod):
             iterations=iters,
             method=self.name,
             fallback_used=np.zeros(batch.n, dtype=bool),
+            rank=rank_at(ev, goals),
         )
 
 
@@ -275,12 +296,17 @@ class GaussNewtonSettings:
 
     def validate(self) -> None:
         _check_common(self)
-        if not (np.isfinite(self.damping) and self.damping > 0):
-            raise InputError(f"damping must be positive, got {self.damping!r}.")
+        check_real(self.damping, "damping", minimum=0.0)
+        check_real(self.step_tolerance, "step_tolerance", minimum=0.0, strict=False)
         if self.fallback not in ("cem", None):
             raise InputError(f"fallback must be 'cem' or None, got {self.fallback!r}.")
         if self.cem is not None and not isinstance(self.cem, CEMSettings):
-            raise InputError("cem must be a CEMSettings instance or None.")
+            raise InputError(
+                f"cem must be a CEMSettings instance or None, got {type(self.cem).__name__}; "
+                f"pass cem=ohio_opt.inverse.numerical.CEMSettings(...)."
+            )
+        if self.cem is not None:
+            self.cem.validate()
 
 
 def levenberg_marquardt(
@@ -290,8 +316,12 @@ def levenberg_marquardt(
     lo: np.ndarray,
     hi: np.ndarray,
     tol: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Batched, box-projected Levenberg-Marquardt from ``u0``; returns goals, iterations."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched, box-projected Levenberg-Marquardt from ``u0``.
+
+    Returns the goals, the iterations and the (whitened) Jacobians ``(N, ny, nu)`` at the
+    returned goals.
+    """
     u = u0.copy()
     n, nu = u.shape
     r, J = ev.residual_and_jacobian(u)
@@ -335,10 +365,18 @@ def levenberg_marquardt(
         # A zero gradient means a stationary point (or a saturated controller): stop.
         done |= np.linalg.norm(g, axis=1) <= 1e-14 * (1 + cost[active])
         active = active[~done]
-    return u, iters
+    return u, iters, J
 
 
-class GaussNewton(InverseMethod):
+def rank_at(ev: _Evaluator, goals: np.ndarray) -> np.ndarray:
+    """``InverseResult.rank``: the goal Jacobian's numerical rank at ``goals``, batched."""
+    if goals.shape[0] == 0:
+        return np.zeros(0, dtype=int)
+    _, J = ev.residual_and_jacobian(goals)
+    return jacobian_rank(J)
+
+
+class GaussNewton(_NumericalMethod):
     """Batched, box-projected Levenberg-Marquardt with a CEM fallback.
 
     Transitions left unconverged (typically stuck where a clipped controller saturates and
@@ -361,7 +399,7 @@ class GaussNewton(InverseMethod):
         ev = _Evaluator(fmap, batch, Lt)
         tol = tolerance_of(batch, s.tolerance)
         u0 = initial_goals(s.init, batch, fmap, lo, hi)
-        u, iters = levenberg_marquardt(ev, u0, s, lo, hi, tol)
+        u, iters, J = levenberg_marquardt(ev, u0, s, lo, hi, tol)
         residual = ev.raw_residual_norm(u)
         fallback_used = np.zeros(batch.n, dtype=bool)
         failed = np.flatnonzero(~(residual <= tol))
@@ -369,11 +407,12 @@ class GaussNewton(InverseMethod):
             cem_s = s.cem or CEMSettings(lower=s.lower, upper=s.upper, tolerance=s.tolerance)
             sub_ev = _Evaluator(fmap, batch.take(failed), Lt)
             u_cem, _, it_cem = run_cem(sub_ev, u[failed], cem_s, lo, hi, tol[failed])
-            u_pol, it_pol = levenberg_marquardt(sub_ev, u_cem, s, lo, hi, tol[failed])
+            u_pol, it_pol, J_pol = levenberg_marquardt(sub_ev, u_cem, s, lo, hi, tol[failed])
             res_pol = sub_ev.raw_residual_norm(u_pol)
             better = res_pol < residual[failed]
             idx = failed[better]
             u[idx] = u_pol[better]
+            J[idx] = J_pol[better]
             residual[idx] = res_pol[better]
             iters[failed] += it_cem + it_pol
             fallback_used[idx] = True
@@ -384,6 +423,8 @@ class GaussNewton(InverseMethod):
             iterations=iters,
             method=self.name,
             fallback_used=fallback_used,
+            # The Jacobian Levenberg-Marquardt last evaluated is the one at the goals.
+            rank=jacobian_rank(J),
         )
 
 
@@ -416,7 +457,7 @@ class AdamSettings:
         _validate_adam_like(self)
 
 
-class Adam(InverseMethod):
+class Adam(_NumericalMethod):
     """Batched Adam on the mean squared target error, each transition stopping early."""
 
     name = "adam"
@@ -449,4 +490,5 @@ class Adam(InverseMethod):
             iterations=iters,
             method=self.name,
             fallback_used=np.zeros(batch.n, dtype=bool),
+            rank=rank_at(ev, goals),
         )
