@@ -8,8 +8,10 @@ CasADi's column-major order.
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Any
 
@@ -218,24 +220,73 @@ def merge_params(groups: Sequence[Sequence[Any]]) -> list[Any]:
     return out
 
 
+_THREAD_LIMIT: ContextVar[int | None] = ContextVar("ohio_opt_threads", default=None)
+
+
+def default_threads() -> int:
+    """Threads for batched evaluation when a ``BatchedFunction`` is given none.
+
+    In order: the innermost ``thread_limit(n)`` block, the ``OMP_NUM_THREADS``
+    environment variable (its first entry, read at each evaluation), all cores.
+    """
+    limit = _THREAD_LIMIT.get()
+    if limit is not None:
+        return limit
+    env = os.environ.get("OMP_NUM_THREADS", "").split(",")[0].strip()
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
+    return max(1, os.cpu_count() or 1)
+
+
+def check_threads(threads: Any) -> int | None:
+    """``threads`` as a positive int (None passes through), or an InputError."""
+    if threads is None:
+        return None
+    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
+        raise InputError(
+            f"threads must be a positive integer (or None for OMP_NUM_THREADS / all cores), "
+            f"got {threads!r}."
+        )
+    return int(threads)
+
+
+@contextlib.contextmanager
+def thread_limit(threads: int | None) -> Iterator[None]:
+    """Within the block, batched functions built without ``threads`` use ``threads``."""
+    token = _THREAD_LIMIT.set(check_threads(threads))
+    try:
+        yield
+    finally:
+        _THREAD_LIMIT.reset(token)
+
+
 class BatchedFunction:
-    """A ``casadi.Function`` evaluated over many columns at once, maps cached by size."""
+    """A ``casadi.Function`` evaluated over many columns at once, maps cached by size.
+
+    ``threads`` fixes the thread count; None uses ``default_threads()`` at each call
+    (``OMP_NUM_THREADS`` or all cores).
+    """
 
     def __init__(self, f: ca.Function, threads: int | None = None) -> None:
         self.f = f
-        self.threads = threads if threads is not None else max(1, os.cpu_count() or 1)
-        self._maps: dict[int, ca.Function] = {}
+        self._threads = check_threads(threads)
+        self._maps: dict[tuple[int, int], ca.Function] = {}
+
+    @property
+    def threads(self) -> int:
+        return self._threads if self._threads is not None else default_threads()
 
     def _map(self, n: int) -> ca.Function:
-        m = self._maps.get(n)
+        threads = self.threads if n >= _THREAD_MIN_COLUMNS else 1
+        m = self._maps.get((n, threads))
         if m is None:
-            if n >= _THREAD_MIN_COLUMNS and self.threads > 1:
-                m = self.f.map(n, "thread", self.threads)
+            if threads > 1:
+                m = self.f.map(n, "thread", threads)
             else:
                 m = self.f.map(n, "serial")
             if len(self._maps) > 16:
                 self._maps.clear()
-            self._maps[n] = m
+            self._maps[(n, threads)] = m
         return m
 
     def __call__(self, *columns: np.ndarray) -> list[np.ndarray]:

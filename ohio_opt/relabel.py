@@ -10,12 +10,21 @@ residual exceeds ``max_residual`` are dropped and counted in the metadata.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import logging
+import os
+import time
+import zipfile
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ._batch import check_threads, thread_limit
+from ._files import atomic_write
 from .datasets import HighLevelDataset, Trajectories, scale
 from .errors import DatasetError, InputError
 from .inverse import Inverse, InverseResult
@@ -24,8 +33,15 @@ __all__ = ["relabel", "window_starts"]
 
 log = logging.getLogger(__name__)
 
-# Inverse solves run in chunks so progress can be shown and memory stays bounded.
-DEFAULT_CHUNK = 50_000
+# Inverse solves run in chunks so progress can be shown, an interrupted run can resume
+# and memory stays bounded. Without a chunk_size the first chunk is small and the next
+# ones are sized from the measured rate so each takes about _TARGET_CHUNK_S.
+_FIRST_CHUNK = 64
+_MAX_CHUNK = 65_536
+_TARGET_CHUNK_S = 0.5
+# The bar appears once a run has taken this long (short runs stay quiet).
+_PROGRESS_DELAY_S = 2.0
+_CHECKPOINT_FORMAT = 1
 
 
 def window_starts(episode_ends: np.ndarray, horizon: int, stride: int) -> tuple[np.ndarray, int]:
@@ -51,29 +67,158 @@ def window_starts(episode_ends: np.ndarray, horizon: int, stride: int) -> tuple[
     return starts, uncovered
 
 
+def _next_chunk_size(seconds_per_window: float, previous: int) -> int:
+    """Windows for the next chunk: about ``_TARGET_CHUNK_S`` of work at the measured rate.
+
+    A power of two (so batched maps are reused), at most 8 times the previous chunk (one
+    fast measurement does not jump to a huge chunk), between 16 and ``_MAX_CHUNK``.
+    """
+    if not np.isfinite(seconds_per_window) or seconds_per_window <= 0:
+        want = float(previous * 8)
+    else:
+        want = _TARGET_CHUNK_S / seconds_per_window
+    want = min(want, previous * 8.0, float(_MAX_CHUNK))
+    return int(max(16, 1 << max(0, int(np.floor(np.log2(max(want, 1.0)))))))
+
+
+def _concat(parts: list[InverseResult]) -> InverseResult:
+    kw: dict[str, Any] = {}
+    for f in dataclasses.fields(InverseResult):
+        first = getattr(parts[0], f.name)
+        if isinstance(first, np.ndarray):
+            kw[f.name] = np.concatenate([getattr(p, f.name) for p in parts])
+        else:
+            kw[f.name] = first
+    return InverseResult(**kw)
+
+
+def _hash_inputs(kwargs: Mapping[str, Any]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(kwargs):
+        value = kwargs[name]
+        items = sorted(value.items()) if isinstance(value, Mapping) else [("", value)]
+        for sub, x in items:
+            a = np.ascontiguousarray(np.asarray(x))
+            h.update(f"{name}/{sub}|{a.dtype.str}|{a.shape}".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class _Checkpoint:
+    """Completed chunks of one relabelling run, on disk, keyed to its inputs.
+
+    ``DIR/manifest.json`` holds the key and the completed chunks' row ranges; each chunk's
+    arrays are ``DIR/chunk-LO-HI.npz``. Every file is written atomically and the manifest
+    last, so an interrupted run leaves a consistent checkpoint.
+    """
+
+    def __init__(self, directory: str | os.PathLike[str], key: dict[str, Any]) -> None:
+        self.dir = Path(directory)
+        self.key = key
+        self.chunks: list[tuple[int, int]] = []
+        self.method = ""
+        manifest = self.dir / "manifest.json"
+        if self.dir.exists() and not self.dir.is_dir():
+            raise DatasetError(
+                f"checkpoint {str(self.dir)!r} is a file, not a directory; pass a directory."
+            )
+        if not manifest.exists():
+            return
+        try:
+            stored = json.loads(manifest.read_text())
+            old_key, chunks = stored["key"], stored["chunks"]
+            self.method = str(stored.get("method", ""))
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise DatasetError(
+                f"checkpoint {str(manifest)!r} is unreadable ({err}); delete the directory "
+                f"{str(self.dir)!r} to start over."
+            ) from err
+        if old_key != key:
+            differs = sorted(k for k in set(old_key) | set(key) if old_key.get(k) != key.get(k))
+            raise DatasetError(
+                f"checkpoint {str(self.dir)!r} belongs to a different run (it differs in "
+                f"{', '.join(differs)}); its chunks cannot be mixed into this one. Delete the "
+                f"directory to start over, or pass another checkpoint directory."
+            )
+        self.chunks = [(int(lo), int(hi)) for lo, hi in chunks]
+
+    @property
+    def done(self) -> int:
+        return self.chunks[-1][1] if self.chunks else 0
+
+    def _file(self, lo: int, hi: int) -> Path:
+        return self.dir / f"chunk-{lo:012d}-{hi:012d}.npz"
+
+    def load(self) -> list[InverseResult]:
+        parts = []
+        for lo, hi in self.chunks:
+            path = self._file(lo, hi)
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    arrays = {k: z[k] for k in z.files}
+                part = InverseResult(method=self.method, **arrays)
+            except (OSError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as err:
+                raise DatasetError(
+                    f"checkpoint chunk {str(path)!r} is missing or corrupt ({err}); delete "
+                    f"the directory {str(self.dir)!r} to start over."
+                ) from err
+            if len(part) != hi - lo:
+                raise DatasetError(
+                    f"checkpoint chunk {str(path)!r} holds {len(part)} windows, not "
+                    f"{hi - lo}; delete the directory {str(self.dir)!r} to start over."
+                )
+            parts.append(part)
+        return parts
+
+    def add(self, lo: int, hi: int, part: InverseResult) -> None:
+        arrays = {
+            f.name: getattr(part, f.name)
+            for f in dataclasses.fields(InverseResult)
+            if isinstance(getattr(part, f.name), np.ndarray)
+        }
+        with atomic_write(self._file(lo, hi)) as fh:
+            np.savez(fh, **arrays)  # type: ignore[arg-type]
+        self.chunks.append((lo, hi))
+        self.method = part.method
+        manifest = {"key": self.key, "method": self.method, "chunks": self.chunks}
+        with atomic_write(self.dir / "manifest.json") as fh:
+            fh.write(json.dumps(manifest, sort_keys=True, indent=1).encode())
+
+
 def _solve_chunked(
-    inverse: Inverse, kwargs: dict[str, Any], m: int, chunk: int, progress: bool
+    inverse: Inverse,
+    kwargs: dict[str, Any],
+    m: int,
+    chunk_size: int | None,
+    progress: bool,
+    checkpoint: _Checkpoint | None,
 ) -> InverseResult:
-    if m <= chunk:
-        return inverse.solve(**kwargs)
     from tqdm.auto import tqdm
 
-    parts: list[InverseResult] = []
-    bar = tqdm(total=m, desc=f"relabel ({inverse.method})", unit="tr", disable=not progress)
-    for lo in range(0, m, chunk):
-        hi = min(m, lo + chunk)
-        sub = {k: _rows(v, lo, hi) for k, v in kwargs.items()}
-        parts.append(inverse.solve(**sub))
-        bar.update(hi - lo)
-    bar.close()
-    return InverseResult(
-        goals=np.concatenate([p.goals for p in parts]),
-        residual=np.concatenate([p.residual for p in parts]),
-        converged=np.concatenate([p.converged for p in parts]),
-        iterations=np.concatenate([p.iterations for p in parts]),
-        method=parts[0].method,
-        fallback_used=np.concatenate([p.fallback_used for p in parts]),
-    )
+    parts: list[InverseResult] = checkpoint.load() if checkpoint is not None else []
+    lo = checkpoint.done if checkpoint is not None else 0
+    if checkpoint is not None and lo:
+        log.info("relabel: resuming from %s at window %d of %d", checkpoint.dir, lo, m)
+    size = chunk_size or _FIRST_CHUNK
+    bar = tqdm(total=m, initial=lo, desc=f"relabel ({inverse.method})", unit="win",
+               delay=_PROGRESS_DELAY_S, mininterval=0.5, disable=not progress)
+    try:
+        while lo < m:
+            hi = min(m, lo + size)
+            sub = {k: _rows(v, lo, hi) for k, v in kwargs.items()}
+            t0 = time.perf_counter()
+            part = inverse.solve(**sub)
+            elapsed = time.perf_counter() - t0
+            parts.append(part)
+            if checkpoint is not None:
+                checkpoint.add(lo, hi, part)
+            bar.update(hi - lo)
+            if chunk_size is None:
+                size = _next_chunk_size(elapsed / (hi - lo), size)
+            lo = hi
+    finally:
+        bar.close()
+    return parts[0] if len(parts) == 1 else _concat(parts)
 
 
 def _rows(v: Any, lo: int, hi: int) -> Any:
@@ -85,7 +230,7 @@ def _rows(v: Any, lo: int, hi: int) -> Any:
 
 
 def _controller_states(
-    x: np.ndarray, state_fn: Callable[[np.ndarray], Any] | None, lead: int
+    x: np.ndarray, state_fn: Callable[[np.ndarray], Any] | None, lead: int, n_state: int
 ) -> np.ndarray:
     """Controller states of observations with ``lead`` leading batch axes.
 
@@ -97,6 +242,13 @@ def _controller_states(
     flat = x.reshape(k, *x.shape[lead:])
     if state_fn is None:
         out = flat.reshape(k, -1)
+        if out.shape[1] != n_state:
+            raise InputError(
+                f"observations of shape {tuple(x.shape[lead:])} flatten to width "
+                f"{out.shape[1]} but the controller's state has width {n_state}; pass "
+                f"state_fn=(observations (K, *observation_shape)) -> (K, {n_state}) to "
+                f"extract the controller's state."
+            )
     else:
         out = np.asarray(state_fn(flat), dtype=float)
         if out.ndim != 2 or out.shape[0] != k:
@@ -104,7 +256,59 @@ def _controller_states(
                 f"state_fn must map (K, *observation_shape) observations to (K, n_state) "
                 f"controller states; for K={k} it returned shape {out.shape}."
             )
+        if out.shape[1] != n_state:
+            raise InputError(
+                f"state_fn returned states of width {out.shape[1]} but the controller's state "
+                f"has width {n_state}; it must return shape (K, {n_state})."
+            )
     return out.reshape(*lead_shape, out.shape[1])
+
+
+def _goal_bounds(goal_bounds: Any, n_goal: int) -> tuple[np.ndarray, np.ndarray]:
+    if not (isinstance(goal_bounds, tuple | list) and len(goal_bounds) == 2):
+        raise InputError(
+            f"goal_bounds must be a pair (low, high) of scalars or arrays of length {n_goal}, "
+            f"got {type(goal_bounds).__name__}"
+            + (f" of length {len(goal_bounds)}." if isinstance(goal_bounds, tuple | list)
+               else ".")
+        )
+    out = []
+    for name, b in zip(("low", "high"), goal_bounds, strict=True):
+        try:
+            arr = np.asarray(b, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise InputError(f"goal_bounds {name} must be numeric, got {b!r}.") from err
+        if arr.ndim == 0:
+            arr = np.full(n_goal, float(arr))
+        if arr.shape != (n_goal,):
+            raise InputError(
+                f"goal_bounds {name} has shape {arr.shape} but the goal has {n_goal} "
+                f"component(s); pass a scalar or an array of length {n_goal}."
+            )
+        out.append(arr.copy())
+    lo, hi = out
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
+        raise InputError(f"goal_bounds need finite low <= high, got {lo} and {hi}.")
+    return lo, hi
+
+
+def _default_params(trajectories: Trajectories, inverse: Inverse, starts: np.ndarray) -> Any:
+    names = inverse.param_names
+    if not names:
+        return None
+    if "params" in trajectories:
+        return trajectories["params"][starts]
+    if all(nm in trajectories for nm in names):
+        return {nm: trajectories[nm][starts] for nm in names}
+    missing = [nm for nm in names if nm not in trajectories]
+    raise DatasetError(
+        f"the inverse needs the params {list(names)} per window, but the trajectories have "
+        f"no field 'params' and no field(s) {missing}. Add them to the data, either as one "
+        f"field params=array (one row per transition, the params in the order "
+        f"{list(names)}, matrices flattened column-major) or one field per param by name, "
+        f"e.g. Trajectories(..., {names[0]}=array); or pass "
+        f"params_fn=(trajectories, starts) -> params for the windows starting at rows starts."
+    )
 
 
 def relabel(
@@ -119,8 +323,10 @@ def relabel(
     state_fn: Callable[[np.ndarray], Any] | None = None,
     action_fn: Callable[[np.ndarray, np.ndarray], Any] | None = None,
     params_fn: Callable[[Trajectories, np.ndarray], Any] | None = None,
-    progress: bool | None = None,
-    chunk_size: int = DEFAULT_CHUNK,
+    progress: bool = True,
+    chunk_size: int | None = None,
+    checkpoint: str | os.PathLike[str] | None = None,
+    threads: int | None = None,
 ) -> HighLevelDataset:
     """Turn low-level trajectories into a high-level dataset of recovered goals.
 
@@ -148,11 +354,26 @@ def relabel(
         vector (for instance adding the LP's slack variables); identity by default.
     params_fn : callable ``(trajectories, starts) -> params``, optional
         The inverse's params for windows starting at rows ``starts``; by default the
-        field ``params`` at those rows, if the data has one.
-    progress : bool, optional
-        Show a progress bar; by default only for inputs larger than ``chunk_size``.
-    chunk_size : int
-        Windows per inverse solve.
+        field ``params`` at those rows, or else one field per param named as in
+        ``inverse.param_names``.
+    progress : bool
+        Show a progress bar (tqdm, on stderr) once the run has taken about 2 s; it
+        updates after every chunk.
+    chunk_size : int, optional
+        Windows per inverse solve. By default the first chunk has 64 windows and each
+        next one is sized from the measured rate to take about half a second (a power
+        of two, at most 65,536), so the bar updates at least about once a second for
+        every method. A fixed ``chunk_size`` fixes the chunk boundaries.
+    checkpoint : path, optional
+        A directory where every completed chunk is saved. A later call with the same
+        directory and the same inputs (the windows' states, targets/actions and params,
+        the inverse's method and settings, horizon, stride and ``chunk_size``) resumes
+        after the last completed chunk and returns the same dataset as an
+        uninterrupted run; a checkpoint of different inputs is refused (DatasetError).
+        The directory is kept afterwards; delete it when done.
+    threads : int, optional
+        Threads for the batched evaluation of the controller's maps; by default
+        ``OMP_NUM_THREADS`` if set, else all cores.
 
     Returns
     -------
@@ -177,8 +398,17 @@ def relabel(
         raise InputError(f"stride must be a positive integer, got {stride!r}.")
     if max_residual is not None and not (np.isfinite(max_residual) and max_residual >= 0):
         raise InputError(f"max_residual must be a finite number >= 0, got {max_residual!r}.")
-    if not (isinstance(chunk_size, int) and chunk_size >= 1):
-        raise InputError(f"chunk_size must be a positive integer, got {chunk_size!r}.")
+    if chunk_size is not None and (
+        isinstance(chunk_size, bool) or not isinstance(chunk_size, int | np.integer)
+        or chunk_size < 1
+    ):
+        raise InputError(
+            f"chunk_size must be a positive integer (or None to size chunks from the measured "
+            f"rate), got {chunk_size!r}."
+        )
+    threads = check_threads(threads)
+    if goal_bounds is not None:
+        bounds = _goal_bounds(goal_bounds, inverse.n_goal)
     if reward_fn is None and trajectories.rewards is None:
         raise DatasetError(
             "the trajectories have no rewards; pass reward_fn(observations, actions) to "
@@ -206,10 +436,11 @@ def relabel(
 
     solve_kwargs: dict[str, Any] = {}
     if inverse.case == "state":
-        solve_kwargs["states"] = _controller_states(obs[starts], state_fn, 1)
-        solve_kwargs["targets"] = _controller_states(nxt[last], state_fn, 1)
+        ns = inverse.n_state
+        solve_kwargs["states"] = _controller_states(obs[starts], state_fn, 1, ns)
+        solve_kwargs["targets"] = _controller_states(nxt[last], state_fn, 1, ns)
     else:
-        states = _controller_states(obs[steps], state_fn, 2)
+        states = _controller_states(obs[steps], state_fn, 2, inverse.n_state)
         solve_kwargs["states"] = states[:, 0] if T == 1 else states
         if action_fn is None:
             a = act[steps].reshape(m, T, -1)
@@ -226,11 +457,27 @@ def relabel(
         solve_kwargs["actions"] = a[:, 0] if T == 1 else a
     if params_fn is not None:
         solve_kwargs["params"] = params_fn(trajectories, starts)
-    elif inverse.param_names and "params" in trajectories:
-        solve_kwargs["params"] = trajectories["params"][starts]
+    else:
+        solve_kwargs["params"] = _default_params(trajectories, inverse, starts)
 
-    show = bool(progress) if progress is not None else m > chunk_size
-    result = _solve_chunked(inverse, solve_kwargs, m, chunk_size, show)
+    store = None
+    if checkpoint is not None:
+        from . import __version__
+
+        key = {
+            "format": _CHECKPOINT_FORMAT,
+            "ohio_opt": __version__,
+            "inputs": _hash_inputs({k: v for k, v in solve_kwargs.items() if v is not None}),
+            "inverse": json.loads(json.dumps(inverse.describe(), default=repr)),
+            "horizon": int(T),
+            "stride": int(stride),
+            "windows": int(m),
+            "chunk_size": "auto" if chunk_size is None else int(chunk_size),
+        }
+        store = _Checkpoint(checkpoint, key)
+    chunk = None if chunk_size is None else int(chunk_size)
+    with thread_limit(threads):
+        result = _solve_chunked(inverse, solve_kwargs, m, chunk, bool(progress), store)
 
     if reward_fn is not None:
         flat_obs = obs[steps].reshape(m * T, *obs.shape[1:])
@@ -254,10 +501,7 @@ def relabel(
         keep &= ~over
     goals = result.goals[keep]
     if goal_bounds is not None:
-        lo = np.broadcast_to(np.asarray(goal_bounds[0], dtype=float), (inverse.n_goal,)).copy()
-        hi = np.broadcast_to(np.asarray(goal_bounds[1], dtype=float), (inverse.n_goal,)).copy()
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
-            raise InputError(f"goal_bounds need finite low <= high, got {lo} and {hi}.")
+        lo, hi = bounds
     elif goals.shape[0]:
         lo, hi = goals.min(axis=0), goals.max(axis=0)
     else:

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib
+import time
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -185,3 +188,138 @@ def test_action_fn_lifts_logged_actions_to_the_controllers_decision(rng):
     np.testing.assert_allclose(high["goals"], G, atol=1e-12)
     with pytest.raises(InputError, match="action_fn must map"):
         oo.relabel(traj, inv, action_fn=lambda o, a: a[:2])
+
+
+def _lqr_data(episodes=30, steps=10):
+    setting = SETTINGS[2]
+    data = collect(setting, episodes=episodes, steps=steps)
+    pols, dyn = controller(setting)
+    return data, oo.derive_inverse(pols[0], dyn)
+
+
+def test_relabel_names_expected_widths_and_lengths(rng):
+    data, inv = _lqr_data(episodes=2, steps=4)
+    n_goal, n_state = inv.n_goal, inv.n_state
+    with pytest.raises(InputError, match=f"goal_bounds low has shape \\(7,\\) but the goal has "
+                                         f"{n_goal}"):
+        oo.relabel(data, inv, goal_bounds=(np.zeros(7), np.ones(n_goal)))
+    with pytest.raises(InputError, match="goal_bounds must be a pair"):
+        oo.relabel(data, inv, goal_bounds=(0.0, 1.0, 2.0))
+    with pytest.raises(InputError, match=f"state_fn returned states of width 1 but the "
+                                         f"controller's state has width {n_state}"):
+        oo.relabel(data, inv, state_fn=lambda o: o[:, :1])
+    wide = oo.Trajectories(**{k: data[k] for k in ("actions", "rewards", "terminals",
+                                                    "timeouts")},
+                           observations=np.hstack([data.observations, data.observations]),
+                           next_observations=np.hstack([data.next_observations] * 2))
+    with pytest.raises(InputError, match=f"flatten to width {2 * n_state} .* pass state_fn"):
+        oo.relabel(wide, inv)
+
+
+def test_params_message_and_params_by_field_name(rng):
+    s, u, k = ca.SX.sym("s", 1), ca.SX.sym("u", 1), ca.SX.sym("k", 1)
+    pol = oo.ExplicitPolicy(state=s, goal=u, action=k * (s - u), params=k)
+    inv = oo.derive_inverse(pol)
+    n = 8
+    S, K, G = rng.standard_normal((n, 1)), rng.uniform(1, 2, (n, 1)), rng.standard_normal((n, 1))
+    base = dict(observations=S, actions=K * (S - G), rewards=np.zeros(n),
+                terminals=np.zeros(n, bool), timeouts=np.zeros(n, bool), next_observations=S)
+    with pytest.raises(DatasetError, match="no field 'params' and no field\\(s\\) \\['k'\\].*"
+                                           "params_fn"):
+        oo.relabel(oo.Trajectories(**base), inv)
+    high = oo.relabel(oo.Trajectories(**base, k=K), inv)  # one field per param, by name
+    np.testing.assert_allclose(high["goals"], G, atol=1e-12)
+
+
+def test_chunk_sizes_follow_the_measured_rate():
+    from ohio_opt.relabel import _MAX_CHUNK, _next_chunk_size
+
+    assert _next_chunk_size(1e-3, 64) == 256  # 0.5 s / 1 ms = 500 -> power of two below
+    assert _next_chunk_size(1e-2, 64) == 32
+    assert _next_chunk_size(1.0, 64) == 16  # never below 16
+    assert _next_chunk_size(1e-9, 64) == 512  # at most 8x the previous chunk
+    assert _next_chunk_size(1e-9, 2**15) == _MAX_CHUNK
+    assert _next_chunk_size(0.0, 64) == 512
+
+
+def test_progress_bar_updates_per_chunk_for_a_slow_inverse(monkeypatch, capsys):
+    rl = importlib.import_module("ohio_opt.relabel")  # the package's ``relabel`` is the function
+    data, inv = _lqr_data()
+    solve = inv.solve
+    sizes = []
+
+    def slow(**kw):
+        sizes.append(len(kw["states"]))
+        time.sleep(2e-4 * len(kw["states"]))  # 0.2 ms per window
+        return solve(**kw)
+
+    monkeypatch.setattr(inv, "solve", slow)
+    monkeypatch.setattr(rl, "_PROGRESS_DELAY_S", 0.0)
+    high = oo.relabel(data, inv, chunk_size=50)
+    err = capsys.readouterr().err
+    assert sizes == [50] * 6 and len(high) == 300
+    assert "relabel (analytic)" in err and "300/300" in err
+    # Without chunk_size: the first chunk is small, the next ones are sized from the rate.
+    sizes.clear()
+    oo.relabel(data, inv, progress=False)
+    assert sizes[0] == 64 and sum(sizes) == 300 and len(sizes) >= 2
+    assert capsys.readouterr().err == ""
+
+
+def test_threads_come_from_the_argument_or_omp_num_threads(monkeypatch):
+    from ohio_opt._batch import BatchedFunction, default_threads
+
+    f = ca.Function("f", [ca.SX.sym("x")], [ca.SX.sym("x") * 0])
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert BatchedFunction(f).threads == 3 and BatchedFunction(f, 2).threads == 2
+    monkeypatch.setenv("OMP_NUM_THREADS", "")
+    assert default_threads() >= 1
+    data, inv = _lqr_data(episodes=2, steps=4)
+    seen = []
+    solve = inv.solve
+    monkeypatch.setattr(inv, "solve", lambda **kw: (seen.append(default_threads()),
+                                                    solve(**kw))[1])
+    monkeypatch.setenv("OMP_NUM_THREADS", "5")
+    oo.relabel(data, inv, progress=False)
+    oo.relabel(data, inv, progress=False, threads=2)
+    assert seen == [5, 2]
+    with pytest.raises(InputError, match="threads must be a positive integer"):
+        oo.relabel(data, inv, threads=0)
+
+
+def test_checkpoint_resumes_an_interrupted_run(monkeypatch, tmp_path):
+    data, inv = _lqr_data()
+    whole = oo.relabel(data, inv, chunk_size=40, progress=False)
+    solve = inv.solve
+    calls = []
+    stop_at = [4]
+
+    def interrupted(**kw):
+        calls.append(len(kw["states"]))
+        if len(calls) == stop_at[0]:
+            raise KeyboardInterrupt
+        return solve(**kw)
+
+    monkeypatch.setattr(inv, "solve", interrupted)
+    ckpt = tmp_path / "ckpt"
+    with pytest.raises(KeyboardInterrupt):
+        oo.relabel(data, inv, chunk_size=40, progress=False, checkpoint=ckpt)
+    assert len(list(ckpt.glob("chunk-*.npz"))) == 3 and not list(ckpt.glob(".*.tmp"))
+    calls.clear()
+    stop_at[0] = 0
+    resumed = oo.relabel(data, inv, chunk_size=40, progress=False, checkpoint=ckpt)
+    assert calls == [40, 40, 40, 40, 20]  # windows 120..300 only
+    for name in whole.fields:
+        np.testing.assert_array_equal(resumed[name], whole[name])
+    assert resumed.metadata == whole.metadata
+    # A checkpoint of other inputs is refused, never mixed in.
+    with pytest.raises(DatasetError, match="different run .*chunk_size"):
+        oo.relabel(data, inv, chunk_size=30, progress=False, checkpoint=ckpt)
+    other = oo.Trajectories(**{k: data[k] for k in data.fields if k != "observations"},
+                            observations=data.observations + 1.0)
+    with pytest.raises(DatasetError, match="different run .*inputs"):
+        oo.relabel(other, inv, chunk_size=40, progress=False, checkpoint=ckpt)
+    pols, dyn = controller(SETTINGS[2])
+    inv_ridge = oo.derive_inverse(pols[0], dyn, ridge=1e-3)
+    with pytest.raises(DatasetError, match="different run .*inverse"):
+        oo.relabel(data, inv_ridge, chunk_size=40, progress=False, checkpoint=ckpt)
