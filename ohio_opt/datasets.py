@@ -253,6 +253,7 @@ class _Dataset:
         ``.npz`` is appended to a path without that suffix. The file is created with the
         process umask (mode ``0644`` under umask ``022``); an interrupted write (an
         exception, Ctrl-C, SIGTERM) leaves no temporary file and keeps any previous file.
+        Equal datasets (arrays and metadata) give byte-identical files.
         """
         path = npz_path(path)
         meta = dict(self.metadata)
@@ -260,15 +261,20 @@ class _Dataset:
         meta_json = json.dumps(meta, sort_keys=True)
         arrays = {f"field__{k}": v for k, v in self._data.items()}
         checksum = _checksum(self.KIND, self._data, meta_json)
-        with atomic_write(path) as fh:
-            np.savez(
-                fh,
-                __kind__=np.array(self.KIND),
-                __format__=np.array(_FORMAT_VERSION),
-                __meta__=np.array(meta_json),
-                __checksum__=np.array(checksum),
-                **arrays,  # type: ignore[arg-type]
-            )
+        entries = {
+            "__kind__": np.array(self.KIND),
+            "__format__": np.array(_FORMAT_VERSION),
+            "__meta__": np.array(meta_json),
+            "__checksum__": np.array(checksum),
+            **arrays,
+        }
+        with atomic_write(path) as fh, zipfile.ZipFile(fh, "w", allowZip64=True) as zf:
+            # np.savez's layout with a fixed timestamp: equal datasets give equal bytes.
+            for name, arr in entries.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.external_attr = 0o644 << 16
+                with zf.open(info, "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
         return path
 
     @classmethod

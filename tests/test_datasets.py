@@ -184,3 +184,12 @@ def test_signal_mid_save_leaves_no_temp_file(tmp_path, sig):
         assert len(oo.Trajectories.load(target)) == 2_000_000
     else:
         assert len(oo.Trajectories.load(target)) == 12
+
+
+def test_equal_datasets_give_identical_bytes(tmp_path):
+    a = make(metadata={"policy": "lqr"}).save(tmp_path / "a.npz")
+    time.sleep(2.1)  # zip timestamps have 2 s resolution
+    b = make(metadata={"policy": "lqr"}).save(tmp_path / "b.npz")
+    assert a.read_bytes() == b.read_bytes()
+    with np.load(a) as z:  # still an ordinary .npz
+        assert "field__observations" in z.files
