@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -224,3 +226,118 @@ def test_one_dynamics_per_step_with_distinct_params(rng):
     np.testing.assert_allclose(inv.forward(S, res.goals, params=mats), x, atol=1e-9)
     with pytest.raises(oo.InverseError, match="2 dynamics were given for horizon=3"):
         oo.derive_inverse(pol, dyns[:2], horizon=T)
+
+
+# ----------------------------------------------------------------- identifiability (rank)
+
+
+def _quickstart_parts():
+    """The README's Quickstart: 2-D state, one input, 2-D goal."""
+    A, B = np.array([[1.0, 0.5], [0.0, 1.0]]), np.array([[0.125], [0.5]])
+    dyn = oo.Dynamics.linear(A, B)
+    u = ca.SX.sym("u", 2)
+    pol = oo.ExplicitPolicy(state=dyn.state, goal=u, action=ca.DM([[-1.2, -1.5]]) @ (dyn.state - u))
+    return pol, dyn
+
+
+def _quickstart(horizon):
+    return oo.derive_inverse(*_quickstart_parts(), horizon=horizon)
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_quickstart_goal_is_not_identified_and_says_so(horizon, rng):
+    """The goal enters only through K u (one number): rank 1 < 2 at every horizon."""
+    inv = _quickstart(horizon)
+    S0, U = rng.standard_normal((200, 2)), rng.standard_normal((200, 2))
+    ST = inv.forward(S0, U)
+    with pytest.warns(oo.IdentifiabilityWarning, match=r"200 of 200 transitions.*rank 1 < 2.*"
+                      r"least-norm.*fewer goal dimensions.*prior on the goal") as record:
+        res = inv.solve(S0, ST)
+    assert len([w for w in record if issubclass(w.category, oo.IdentifiabilityWarning)]) == 1
+    assert res.rank.dtype.kind == "i" and res.rank.shape == (200,)
+    assert (res.rank == 1).all()
+    # The data are reproduced, yet the goals are not the true ones: the warning is earned.
+    np.testing.assert_allclose(inv.forward(S0, res.goals), ST, atol=1e-12)
+    assert np.abs(res.goals - U).max() > 0.1
+    assert "rank-deficient 200" in repr(res)
+
+
+def test_full_rank_goal_does_not_warn(rng):
+    """Two inputs for a 2-D goal: the map is invertible, rank 2, no warning."""
+    A = np.array([[1.0, 0.1], [0.0, 1.0]])
+    dyn = oo.Dynamics.linear(A, np.eye(2))
+    u = ca.SX.sym("u", 2)
+    pol = oo.ExplicitPolicy(state=dyn.state, goal=u, action=ca.DM([[-1.0, 0.2], [0.0, -0.8]])
+                            @ (dyn.state - u))
+    inv = oo.derive_inverse(pol, dyn, horizon=2)
+    S0, U = rng.standard_normal((50, 2)), rng.standard_normal((50, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", oo.IdentifiabilityWarning)
+        res = inv.solve(S0, inv.forward(S0, U))
+    assert (res.rank == 2).all()
+    np.testing.assert_allclose(res.goals, U, atol=1e-10)
+    for method in ("regularised_analytic", "gauss_newton"):
+        other = oo.derive_inverse(pol, dyn, horizon=2, method=method)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", oo.IdentifiabilityWarning)
+            assert (other.solve(S0, inv.forward(S0, U)).rank == 2).all()
+
+
+def test_time_varying_gains_identify_the_goal(rng):
+    """One input but a different gain per step: over three steps the goal is determined."""
+    A, B = np.array([[1.0, 0.5], [0.0, 1.0]]), np.array([[0.125], [0.5]])
+    dyn = oo.Dynamics.linear(A, B)
+    gains = riccati_gains(A, B, np.eye(2), 0.1 * np.eye(1), 3)
+    pols = goal_conditioned_lqr(gains, state=dyn.state)
+    inv = oo.derive_inverse(pols, dyn, horizon=3)
+    S0, U = rng.standard_normal((30, 2)), rng.standard_normal((30, 2))
+    M = inv.forward(np.zeros((2, 2)), np.eye(2)) - inv.forward(np.zeros((2, 2)), np.zeros((2, 2)))
+    assert np.linalg.svd(M, compute_uv=False)[1] > 1e-3  # two well-separated directions
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", oo.IdentifiabilityWarning)
+        res = inv.solve(S0, inv.forward(S0, U))
+    assert (res.rank == 2).all()
+    np.testing.assert_allclose(res.goals, U, atol=1e-8)
+
+
+def test_rank_per_transition_on_the_batched_path(rng):
+    """With params the map changes per transition: a zero input matrix gives rank 0 there."""
+    s, u, a = ca.SX.sym("s", 2), ca.SX.sym("u", 2), ca.SX.sym("a", 2)
+    Bm = ca.SX.sym("B", 2, 2)
+    dyn = oo.Dynamics(state=s, action=a, next_state=s + ca.mtimes(Bm, a), params=[Bm])
+    pol = oo.ExplicitPolicy(state=s, goal=u, action=u - s)
+    N = 6
+    Bs = np.tile(np.eye(2), (N, 1, 1))
+    Bs[2] = np.array([[1.0, 1.0], [1.0, 1.0]])  # rank 1
+    Bs[4] = 0.0  # rank 0
+    for method in ("analytic", "regularised_analytic"):
+        inv = oo.derive_inverse(pol, dyn, method=method)
+        S0 = rng.standard_normal((N, 2))
+        with pytest.warns(oo.IdentifiabilityWarning, match="2 of 6 transitions.*rank 0"):
+            res = inv.solve(S0, S0 + 0.1, params={"B": Bs})
+        np.testing.assert_array_equal(res.rank, [2, 2, 1, 2, 0, 2])
+
+
+def test_ridge_is_a_prior_but_the_rank_is_still_reported(rng):
+    inv = _quickstart(1)
+    ridge = oo.derive_inverse(*_quickstart_parts(), ridge=1e-3)
+    S0 = rng.standard_normal((10, 2))
+    ST = inv.forward(S0, rng.standard_normal((10, 2)))
+    with pytest.warns(oo.IdentifiabilityWarning):
+        res = ridge.solve(S0, ST)
+    assert (res.rank == 1).all()
+
+
+def test_result_repr_is_a_short_summary(rng):
+    inv = _quickstart(1)
+    S0 = rng.standard_normal((5000, 2))
+    with pytest.warns(oo.IdentifiabilityWarning):
+        res = inv.solve(S0, inv.forward(S0, rng.standard_normal((5000, 2))))
+    text = repr(res)
+    assert len(text) < 200 and "\n" not in text
+    assert text.startswith("InverseResult(N=5000, method='analytic', converged 5000/5000")
+    assert "residual max" in text and "median" in text and "rank-deficient 5000" in text
+    plain = oo.InverseResult(goals=np.zeros((3, 2)), residual=np.zeros(3),
+                             converged=np.ones(3, bool), iterations=np.zeros(3, int),
+                             method="analytic", fallback_used=np.zeros(3, bool))
+    assert (plain.rank == -1).all() and "rank not computed" in repr(plain)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -137,3 +139,71 @@ def test_numerical_methods_agree_on_linear_maps(method, rng):
         assert np.mean(np.all(np.abs(res.goals - U) < 1e-3, axis=1)) >= 0.8
     else:
         np.testing.assert_allclose(res.goals, U, atol=1e-7)
+
+
+# ----------------------------------------------------------------- identifiability (rank)
+
+
+def cart_pole(dt=0.02):
+    """Cart-pole (x, x', theta, theta') under a clipped state-feedback tracking a 4-D goal."""
+    s, u, a = ca.SX.sym("s", 4), ca.SX.sym("u", 4), ca.SX.sym("a", 1)
+    mc, mp, length, g = 1.0, 0.1, 0.5, 9.81
+    th, thd = s[2], s[3]
+    tmp = (a[0] + mp * length * thd**2 * ca.sin(th)) / (mc + mp)
+    thdd = (g * ca.sin(th) - ca.cos(th) * tmp) / (
+        length * (4.0 / 3.0 - mp * ca.cos(th) ** 2 / (mc + mp)))
+    xdd = tmp - mp * length * thdd * ca.cos(th) / (mc + mp)
+    dyn = oo.Dynamics.from_ode(s, a, ca.vertcat(s[1], xdd, thd, thdd), dt=np.float32(dt))
+    K = ca.DM([[1.0, 1.5, 18.0, 3.0]])
+    pol = oo.ExplicitPolicy(state=s, goal=u, action=ca.fmin(ca.fmax(K @ (s - u), -10), 10))
+    return pol, dyn
+
+
+@pytest.mark.parametrize("method", ["gauss_newton", "adam", "cem"])
+def test_cart_pole_one_input_four_dim_goal_is_rank_one(method, rng):
+    """One force, a 4-D goal: at most one goal direction is seen, whatever the method."""
+    pol, dyn = cart_pole()
+    inv = oo.derive_inverse(pol, dyn, horizon=2, method=method)
+    n = 12
+    S = 0.05 * rng.standard_normal((n, 4))
+    U = 0.05 * rng.standard_normal((n, 4))
+    target = inv.forward(S, U)
+    with pytest.warns(oo.IdentifiabilityWarning, match=rf"{n} of {n} transitions.*rank 1 < 4"
+                      r".*keep the starting goal") as record:
+        res = inv.solve(S, target)
+    assert sum(issubclass(w.category, oo.IdentifiabilityWarning) for w in record) == 1
+    assert res.rank.shape == (n,) and (res.rank == 1).all()
+    if method == "gauss_newton":
+        assert res.converged.all()
+        # Reproduced to rounding, yet far from the true goals in the unseen directions.
+        np.testing.assert_allclose(inv.forward(S, res.goals), target, atol=1e-9)
+        assert np.abs(res.goals - U).max() > 1e-2
+
+
+def test_identified_nonlinear_goal_does_not_warn(rng):
+    """A scalar goal (the angle) of the saturated pendulum: rank 1 == n_goal, no warning."""
+    s, u, a = ca.SX.sym("s", 2), ca.SX.sym("u", 1), ca.SX.sym("a", 1)
+    omega_next = s[1] + 0.05 * (-9.81 * ca.sin(s[0]) + a[0])
+    dyn = oo.Dynamics(state=s, action=a, next_state=ca.vertcat(s[0] + 0.05 * omega_next,
+                                                               omega_next))
+    pol = oo.ExplicitPolicy(state=s, goal=u, action=ca.fmin(ca.fmax(
+        -6.0 * (s[0] - u[0]) - 2.0 * s[1], -2.0), 2.0))
+    S = 0.1 * rng.standard_normal((30, 2))
+    U = 0.1 * rng.standard_normal((30, 1))
+    for method in ("gauss_newton", "adam", "cem"):
+        inv = oo.derive_inverse(pol, dyn, method=method)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", oo.IdentifiabilityWarning)
+            res = inv.solve(S, inv.forward(S, U))
+        assert (res.rank == 1).all(), method
+
+
+def test_saturated_transitions_have_rank_zero():
+    """Deep in saturation the action ignores the goal: rank 0, reported per transition."""
+    pol, dyn = saturated_pendulum(limit=0.5)
+    inv = oo.derive_inverse(pol, dyn, fallback=None, init="zeros", max_iterations=1)
+    S = np.array([[0.0, 0.0], [3.0, 3.0]])  # the second is saturated at u = 0
+    target = inv.forward(S, np.zeros((2, 2)))
+    with pytest.warns(oo.IdentifiabilityWarning, match="rank 0.*saturates"):
+        res = inv.solve(S, target)
+    np.testing.assert_array_equal(res.rank, [1, 0])
