@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from ohio_opt.evaluate import normalised_score
 from ohio_opt.problems import supply_chain as sc
 from ohio_opt.problems.paper import TABLE5, cell_text
 
@@ -85,8 +86,8 @@ def behaviour_rows(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]
         policies[name]["results"] = {"heuristic": res[0], "mpc": res[1]}
         lines.append(
             f"| {name} | {fmt(res[0].mean, res[0].std)} | {fmt(res[1].mean, res[1].std)} | "
-            f"{fmt(res[2].mean, res[2].std)} | {sc.normalised_score(res[0].returns, ref):.1f} | "
-            f"{sc.normalised_score(res[1].returns, ref):.1f} | "
+            f"{fmt(res[2].mean, res[2].std)} | {normalised_score(res[0].returns, ref):.1f} | "
+            f"{normalised_score(res[1].returns, ref):.1f} | "
             f"{'/'.join(str(int(r.violations.sum())) for r in res)} | "
             f"{'/'.join(f'{r.seconds:.1f}' for r in res)} |"
         )
@@ -226,7 +227,7 @@ def table5(args: argparse.Namespace, data: dict[str, Any], policies: dict[str, A
         demand = sc.sample_demands(c, args.eval, EVAL_SEED)
         ref = policies[test]["oracle_returns"]
         beh = policies[test]["results"][behaviour]  # same demand paths
-        scores[label, "behaviour"] = [sc.normalised_score(beh.returns, ref)]
+        scores[label, "behaviour"] = [normalised_score(beh.returns, ref)]
         returns[label, "behaviour"] = [beh.mean]
         violations[label, "behaviour"] = int(beh.violations.sum())
         train_config = data[name][0].metadata["config"]
@@ -251,7 +252,7 @@ def table5(args: argparse.Namespace, data: dict[str, Any], policies: dict[str, A
                     print(f"trained {column} on {name if algo != 'SAC' else train_config} "
                           f"(seed {seed}) in {dt:.0f} s", file=sys.stderr, flush=True)
                 res = sc.evaluate(c, trained[key](test), demand=demand)
-                scores[label, column].append(sc.normalised_score(res.returns, ref))
+                scores[label, column].append(normalised_score(res.returns, ref))
                 returns[label, column].append(res.mean)
                 violations[label, column] += int(res.violations.sum())
 

@@ -79,6 +79,7 @@ from pathlib import Path
 import numpy as np
 
 import ohio_opt as oo
+from ohio_opt.evaluate import normalised_score
 from ohio_opt.problems.paper import TABLE4, cell_text
 from ohio_opt.problems.vehicle_routing import (
     CITIES,
@@ -128,11 +129,11 @@ HIDDEN, QUICK_HIDDEN = 256, 16
 
 def _row(name: str, profits: np.ndarray, oracle_mean: float) -> str:
     return (f"| {name} | {profits.mean():,.0f} ± {profits.std():,.0f} | "
-            f"{100 * profits.mean() / oracle_mean:.1f} |")
+            f"{normalised_score(profits, oracle_mean):.1f} |")
 
 
 def _score_cell(values: np.ndarray, oracle_mean: float, paper: str) -> str:
-    score = 100 * np.asarray(values, dtype=float) / oracle_mean
+    score = np.array([normalised_score(v, oracle_mean) for v in np.atleast_1d(values)])
     return f"{score.mean():.1f} ± {score.std():.1f} ({paper})"
 
 

@@ -2,7 +2,8 @@
 
 :func:`evaluate` runs an agent for a number of seeded episodes and reports the mean and
 standard deviation of the undiscounted return, the normalised score
-``100 · score / reference`` when a reference (oracle) return is given, and the number of
+``100 · score / reference`` when a reference (oracle) return is given
+(:func:`normalised_score`, the one score function of the package), and the number of
 constraint violations where the environment reports them in ``info`` (by default under
 ``"constraint_violations"``; a bool counts as one). :class:`LearningCurve` collects
 evaluations over training and saves them as a PNG (matplotlib, Agg backend) and CSV.
@@ -23,7 +24,7 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 
-__all__ = ["EvaluationResult", "evaluate", "LearningCurve", "VIOLATIONS_KEY"]
+__all__ = ["EvaluationResult", "evaluate", "normalised_score", "LearningCurve", "VIOLATIONS_KEY"]
 
 logger = logging.getLogger(__name__)
 
@@ -31,6 +32,40 @@ logger = logging.getLogger(__name__)
 VIOLATIONS_KEY = "constraint_violations"
 #: Safety cap on episode length when an environment never ends by itself.
 DEFAULT_MAX_STEPS = 100_000
+
+
+def normalised_score(returns: Any, reference: Any, *, random: Any = None) -> float:
+    """``100 · (mean(returns) - mean(random)) / (mean(reference) - mean(random))``.
+
+    With ``random=None`` (the paper's network domains and robotics tables) this is
+    ``100 · mean(returns) / mean(reference)``, the reference being an oracle's or an
+    expert's returns; with ``random`` the returns of a random policy it is D4RL's score.
+    Each argument is a return or an array of returns; the means are taken over episodes.
+    A reference whose mean equals ``random``'s (0 without it) is refused. Where returns
+    are costs (negative), ``100 · mean / reference`` is still 100 at the reference but
+    grows as the returns get worse: pass ``random=`` for a score that grows with the
+    return.
+    """
+    def mean_of(x: Any, name: str) -> float:
+        try:
+            arr = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"{name} must be a number or an array of returns, got "
+                             f"{type(x).__name__}.") from None
+        if arr.size == 0 or not np.all(np.isfinite(arr)):
+            raise InputError(f"{name} must be a non-empty array of finite returns.")
+        return float(arr.mean())
+
+    base = 0.0 if random is None else mean_of(random, "random")
+    span = mean_of(reference, "reference") - base
+    if span == 0:
+        raise InputError(
+            "the reference's mean return must differ from "
+            + ("the random policy's" if random is not None else "0")
+            + " (the score divides by the difference); pass the oracle's or expert's "
+            "returns as reference."
+        )
+    return 100.0 * (mean_of(returns, "returns") - base) / span
 
 
 @dataclass
@@ -64,14 +99,16 @@ class EvaluationResult:
         return float(np.std(self.returns))
 
     @property
-    def normalized_score(self) -> float | None:
-        """``100 · mean / reference`` (None without a reference)."""
+    def normalised_score(self) -> float | None:
+        """:func:`normalised_score` of the returns against the reference (None without)."""
         if self.reference is None:
             return None
-        return 100.0 * self.mean / self.reference
+        return normalised_score(self.returns, self.reference)
 
     @property
-    def normalized_std(self) -> float | None:
+    def normalised_std(self) -> float | None:
+        """The episodes' standard deviation on the normalised scale (None without a
+        reference)."""
         if self.reference is None:
             return None
         return 100.0 * self.std / abs(self.reference)
@@ -84,7 +121,7 @@ class EvaluationResult:
         """One line: ``mean ± std`` and, where known, the score and violations."""
         text = f"return {self.mean:.3f} ± {self.std:.3f} over {len(self.returns)} episodes"
         if self.reference is not None:
-            text += f", score {self.normalized_score:.1f} ± {self.normalized_std:.1f}"
+            text += f", score {self.normalised_score:.1f} ± {self.normalised_std:.1f}"
         if self.violations is not None:
             text += f", {self.total_violations} constraint violations"
         return text
@@ -135,7 +172,7 @@ def evaluate(
     seed
         Episode ``i`` starts from ``env.reset(seed=seed + i)``.
     reference
-        Reference return (oracle) for the normalised score ``100 · mean / reference``.
+        Reference return (oracle), nonzero, for the normalised score ``100 · mean / reference``.
     violations_key
         ``info`` key holding a step's constraint violations (count or bool).
     max_steps
@@ -149,8 +186,8 @@ def evaluate(
     """
     if episodes < 1:
         raise InputError(f"episodes must be at least 1; got {episodes}")
-    if reference is not None and reference == 0:
-        raise InputError("reference must be nonzero (the score divides by it)")
+    if reference is not None:
+        normalised_score(reference, reference)  # refuses a reference the score cannot use
     env = env_factory()
     step = _step_fn(agent)
     returns = np.zeros(episodes)
@@ -213,8 +250,8 @@ class LearningCurve:
     def _values(self) -> tuple[np.ndarray, np.ndarray, str]:
         normalised = all(r.reference is not None for r in self.results)
         if normalised:
-            mean = np.array([r.normalized_score for r in self.results], dtype=float)
-            std = np.array([r.normalized_std for r in self.results], dtype=float)
+            mean = np.array([r.normalised_score for r in self.results], dtype=float)
+            std = np.array([r.normalised_std for r in self.results], dtype=float)
             return mean, std, "normalised score"
         mean = np.array([r.mean for r in self.results])
         std = np.array([r.std for r in self.results])
@@ -252,7 +289,7 @@ class LearningCurve:
         out.parent.mkdir(parents=True, exist_ok=True)
         with open(out, "w", newline="") as fh:
             writer = csv.writer(fh)
-            writer.writerow(["step", "mean", "std", "normalized_score", "violations"])
+            writer.writerow(["step", "mean", "std", "normalised_score", "violations"])
             for s, r in zip(self.steps, self.results, strict=True):
-                writer.writerow([s, r.mean, r.std, r.normalized_score, r.total_violations])
+                writer.writerow([s, r.mean, r.std, r.normalised_score, r.total_violations])
         return out

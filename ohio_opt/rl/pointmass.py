@@ -23,7 +23,6 @@ __all__ = [
     "expert_action",
     "optimal_return",
     "collect",
-    "normalized_score",
 ]
 
 #: Distance covered by a full-length action.
@@ -118,7 +117,3 @@ def collect(
     }
 
 
-def normalized_score(returns: np.ndarray, optimal: np.ndarray, random: np.ndarray) -> float:
-    """``100 · (R - R_random) / (R_optimal - R_random)`` averaged over episodes (D4RL style)."""
-    returns, optimal, random = (np.asarray(v, dtype=np.float64) for v in (returns, optimal, random))
-    return float(100.0 * (returns.mean() - random.mean()) / (optimal.mean() - random.mean()))

@@ -31,6 +31,7 @@ import numpy as np
 
 from ohio_opt import HighLevelDataset
 from ohio_opt.errors import InputError
+from ohio_opt.evaluate import normalised_score
 from ohio_opt.models.reacher_lqr import ReacherLQR
 
 from .collect import collect, episode_returns, episode_seeds, rollout
@@ -212,7 +213,7 @@ class TableResult:
     def normalised(self, row: str, column: str) -> tuple[float, float]:
         """Mean and standard deviation over seeds of ``100 × mean return / expert return``."""
         expert = float(np.mean(self.expert_returns["HR" if row == "HR" else "E2E"]))
-        per_seed = [100.0 * float(np.mean(r)) / expert for r in self.scores[(row, column)]]
+        per_seed = [normalised_score(r, expert) for r in self.scores[(row, column)]]
         return float(np.mean(per_seed)), float(np.std(per_seed))
 
 

@@ -50,7 +50,6 @@ from .collect import (
     behaviour_policy,
     collect,
     evaluate,
-    normalised_score,
     relabel_dataset,
 )
 from .config import CONFIGS, SupplyChainConfig, get_config
@@ -97,7 +96,6 @@ __all__ = [
     "get_config",
     "graph_arrays",
     "grid_search_order_up_to",
-    "normalised_score",
     "relabel_dataset",
     "sample_demand",
     "sample_demands",

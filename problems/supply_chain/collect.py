@@ -34,7 +34,6 @@ __all__ = [
     "behaviour_policy",
     "collect",
     "evaluate",
-    "normalised_score",
     "relabel_dataset",
 ]
 
@@ -124,14 +123,6 @@ def evaluate(config: SupplyChainConfig | str, policy: Policy, episodes: int = 10
     out = _rollout(c, policy, d, record=False)
     return EvaluationResult(getattr(policy, "name", type(policy).__name__), out["returns"],
                             out["violations"], out["excess"], time.perf_counter() - t0)
-
-
-def normalised_score(returns: Any, reference: Any) -> float:
-    """``100 x mean(returns) / mean(reference)`` (the paper's score against MPC-Oracle)."""
-    ref = float(np.mean(reference))
-    if ref <= 0:
-        raise InputError(f"the reference's mean return must be positive, got {ref}.")
-    return 100.0 * float(np.mean(returns)) / ref
 
 
 def collect(config: SupplyChainConfig | str, policy: Policy, episodes: int = 100,

@@ -19,7 +19,6 @@ from .collect import (
     goal_fractions,
     idle_from_observations,
     node_features,
-    normalised_score,
     relabel_dataset,
     run_episode,
 )
@@ -75,5 +74,4 @@ __all__ = [
     "node_features",
     "idle_from_observations",
     "relabel_dataset",
-    "normalised_score",
 ]

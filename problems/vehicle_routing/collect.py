@@ -14,7 +14,6 @@ Datasets are ``oo.Trajectories`` with one row per decision step:
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,7 +34,6 @@ __all__ = [
     "node_features",
     "idle_from_observations",
     "relabel_dataset",
-    "normalised_score",
     "goal_fractions",
     "controller_state",
     "SEED_STRIDE",
@@ -197,8 +195,3 @@ def relabel_dataset(traj: oo.Trajectories, inverse: oo.Inverse | None = None, **
     fleet = float(np.max(traj["idle"].sum(axis=1))) if len(traj) else 1.0
     kwargs.setdefault("goal_bounds", (np.zeros(n), np.full(n, max(fleet, 1.0))))
     return oo.relabel(traj, inv, state_fn=lambda x: idle_from_observations(x, n), **kwargs)
-
-
-def normalised_score(profits: Sequence[float], oracle_profits: Sequence[float]) -> float:
-    """The paper's ``100 * score / oracle`` on mean profits."""
-    return float(100.0 * np.mean(profits) / np.mean(oracle_profits))

@@ -17,6 +17,7 @@ from gymnasium.utils.env_checker import check_env
 
 import ohio_opt as oo
 from ohio_opt.errors import InputError
+from ohio_opt.evaluate import normalised_score
 from ohio_opt.problems import supply_chain as sc
 from ohio_opt.problems.paper import TABLE5, cell_text
 from ohio_opt.problems.supply_chain.env import AVAILABLE, N_BASE_FEATURES
@@ -263,7 +264,7 @@ def test_behaviour_policies_rank_as_expected_without_violations():
     assert oracle.mean >= mpc.mean > heu.mean
     for r in (heu, mpc, oracle):
         assert r.violations.sum() == 0 and r.capacity_violation.sum() == 0
-    assert 80 < sc.normalised_score(heu.returns, oracle.returns) < 100
+    assert 80 < normalised_score(heu.returns, oracle.returns) < 100
 
 
 def test_mpc_milp_and_its_relaxation_agree_with_perfect_foresight():

@@ -12,7 +12,7 @@ import pytest
 
 from ohio_opt.agent import EndToEndAgent, HierarchicalAgent, scale, unscale
 from ohio_opt.errors import InputError
-from ohio_opt.evaluate import LearningCurve, evaluate
+from ohio_opt.evaluate import LearningCurve, evaluate, normalised_score
 from ohio_opt.rl import BC, BCConfig, NetworkConfig
 from ohio_opt.rl import pointmass as pm
 
@@ -85,7 +85,7 @@ def test_hierarchical_agent_with_an_explicit_policy_reaches_the_optimum():
         optimum.append(env.reset(seed=10 + i)[1]["optimal_return"])
     reference = float(np.mean(optimum))
     scored = evaluate(agent, pm.PointMassEnv, episodes, seed=10, reference=reference)
-    assert scored.normalized_score == pytest.approx(100.0, abs=1e-3)
+    assert scored.normalised_score == pytest.approx(100.0, abs=1e-3)
     np.testing.assert_array_equal(result.returns, scored.returns)  # seeded: identical
     assert result.violations is None and result.reference is None
 
@@ -140,3 +140,25 @@ def test_agent_and_evaluate_do_not_import_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_normalised_score_against_an_oracle_and_d4rl_style():
+    assert normalised_score([40.0, 60.0], [100.0, 100.0]) == pytest.approx(50.0)
+    assert normalised_score(np.array([-5.0]), 10.0) == pytest.approx(-50.0)
+    assert normalised_score([-4.0], -4.0) == pytest.approx(100.0)  # costs: 100 at the reference
+    # D4RL: 0 at the random policy's mean, 100 at the reference's.
+    assert normalised_score([-10.0], [-2.0], random=[-10.0]) == pytest.approx(0.0)
+    assert normalised_score([-6.0], [-2.0], random=[-10.0, -10.0]) == pytest.approx(50.0)
+
+
+@pytest.mark.parametrize(("kwargs", "fragment"), [
+    ({"returns": [1.0], "reference": 0.0}, "must differ from 0"),
+    ({"returns": [1.0], "reference": [1.0, -1.0]}, "must differ from 0"),
+    ({"returns": [1.0], "reference": [2.0], "random": [2.0]}, "random policy's"),
+    ({"returns": [], "reference": 1.0}, "non-empty array of finite returns"),
+    ({"returns": [np.nan], "reference": 1.0}, "non-empty array of finite returns"),
+    ({"returns": "abc", "reference": 1.0}, "must be a number or an array of returns"),
+])
+def test_normalised_score_refuses_what_has_no_direction(kwargs, fragment):
+    with pytest.raises(InputError, match=fragment):
+        normalised_score(**kwargs)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ohio_opt.evaluate import normalised_score
 from ohio_opt.rl import BC, IQL, BCConfig, IQLConfig, NetworkConfig
 from ohio_opt.rl import pointmass as pm
 
@@ -33,7 +34,7 @@ def _random_returns() -> np.ndarray:
 
 def score(algo) -> float:
     ev = pm.collect(lambda x: algo.act(x), EVAL_EPISODES, seed=EVAL_SEED)
-    return pm.normalized_score(ev["returns"], ev["optimal_returns"], _random_returns())
+    return normalised_score(ev["returns"], ev["optimal_returns"], random=_random_returns())
 
 
 def expert_data(episodes: int = 100) -> dict:
