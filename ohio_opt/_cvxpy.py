@@ -1,14 +1,22 @@
 """Translation of a cvxpy problem into an ``ImplicitPolicy`` (CasADi SX symbols).
 
-The expression tree is walked atom by atom; the atoms LPs and QPs are written with are
-supported (sums, products with constants and parameters, indexing, stacking, quadratic
-forms and sums of squares, absolute values and norms). cvxpy's 1-D vectors become CasADi
-column vectors; matrix shapes are kept, with numpy's ``@`` rules for 1-D operands.
+The expression tree is walked atom by atom. Every cvxpy expression of shape ``()``,
+``(n,)`` or ``(m, n)`` becomes a CasADi matrix of shape ``(1, 1)``, ``(n, 1)`` or
+``(m, n)``; elementwise operations broadcast like numpy (as cvxpy does), ``@`` follows
+numpy's rules for 1-D operands, and the atoms that only select, stack or reorder elements
+(indexing, stacking, reshaping, transposing, promoting, diagonals) are evaluated by cvxpy
+itself on element positions, so their semantics are cvxpy's own. Matrix-valued leaves are
+flattened in column-major (Fortran) order, cvxpy's default.
+
+The decision variables split into the *action* (what ``action=`` names: whole variables or
+index expressions of them, such as the first move ``U[:, 0]`` of a plan) and the
+*auxiliaries* (every other element of every variable of the problem), see
+:class:`ohio_opt.ImplicitPolicy`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import casadi as ca
@@ -16,104 +24,218 @@ import numpy as np
 
 from .errors import DeclarationError
 
-__all__ = ["policy_from_cvxpy"]
+__all__ = ["policy_from_cvxpy", "SUPPORTED_ATOMS"]
+
+SUPPORTED_ATOMS = (
+    "Variable", "Parameter", "Constant", "AddExpression (+, -)", "NegExpression",
+    "multiply (*, elementwise and scalar)", "MulExpression (@)", "DivExpression (/)",
+    "index", "special_index", "Sum (with axis)", "Promote", "broadcast_to", "reshape",
+    "transpose", "Hstack", "Vstack", "Concatenate", "diag_vec", "diag_mat", "upper_tri",
+    "Trace", "quad_over_lin (sum_squares)", "QuadForm", "abs", "Power (power, square, "
+    "sqrt)", "norm1", "norm_inf", "Pnorm (norm, pnorm)",
+)
+"""The cvxpy atoms (class names) ``from_cvxpy`` translates."""
+
+_SUPPORTED_TEXT = ", ".join(SUPPORTED_ATOMS)
 
 
 def _shape2(shape: tuple[int, ...]) -> tuple[int, int]:
     if len(shape) == 0:
         return (1, 1)
     if len(shape) == 1:
-        return (shape[0], 1)
+        return (int(shape[0]), 1)
     if len(shape) == 2:
-        return (shape[0], shape[1])
-    raise DeclarationError(f"cvxpy expressions of {len(shape)} dimensions are not supported.")
+        return (int(shape[0]), int(shape[1]))
+    raise DeclarationError(
+        f"cvxpy expressions of {len(shape)} dimensions are not supported by from_cvxpy; "
+        f"use expressions of at most 2 dimensions."
+    )
+
+
+def _size(shape: tuple[int, ...]) -> int:
+    return int(np.prod(shape)) if shape else 1
 
 
 def _as_shape(x: Any, shape: tuple[int, ...]) -> Any:
+    """Reshape (column-major) or repeat a scalar to the CasADi shape of a cvxpy shape."""
     r, c = _shape2(shape)
     if x.shape == (r, c):
         return x
-    if x.numel() == 1 and r * c > 1:
+    if x.numel() == 1 and r * c != 1:
         return ca.repmat(x, r, c)
+    if x.numel() != r * c:  # pragma: no cover - guarded by the atoms' own shape rules
+        raise DeclarationError(f"internal: cannot shape {x.shape} as {shape}.")
     return ca.reshape(x, r, c)
 
 
+def _positions(shape: tuple[int, ...], offset: int = 0) -> np.ndarray:
+    """Column-major positions ``offset + k`` of the elements of an array of ``shape``."""
+    return (np.arange(_size(shape), dtype=float) + offset).reshape(shape, order="F")
+
+
+def _gather(flat: Any, picked: Any, shape: tuple[int, ...]) -> Any:
+    """Elements ``flat[picked]`` (column-major) shaped as the cvxpy ``shape``."""
+    idx = np.rint(np.asarray(picked, dtype=float)).astype(int).reshape(-1, order="F")
+    if idx.size != _size(shape):  # pragma: no cover - cvxpy's numeric keeps the size
+        raise DeclarationError(f"internal: {idx.size} positions for shape {shape}.")
+    out = flat[idx.tolist()] if idx.size else type(flat)(0, 1)
+    return _as_shape(out, shape)
+
+
+def _broadcast(x: Any, shape: tuple[int, ...], target: tuple[int, ...]) -> Any:
+    """Broadcast a translated operand of cvxpy ``shape`` to ``target`` like numpy."""
+    if tuple(shape) == tuple(target):
+        return x
+    if _size(shape) == 1:
+        return _as_shape(x, target)
+    picked = np.broadcast_to(_positions(shape), target)
+    return _gather(ca.vec(x), picked, target)
+
+
+def _axis(e: Any) -> int | None:
+    axis = getattr(e, "axis", None)
+    ndim = len(e.args[0].shape)
+    if axis is None:
+        return None
+    if isinstance(axis, tuple | list):
+        axes = sorted({int(a) % max(ndim, 1) for a in axis})
+        if len(axes) == ndim:
+            return None
+        if len(axes) != 1:  # pragma: no cover - at most 2 dimensions
+            raise DeclarationError(f"cvxpy {type(e).__name__} over axes {axis} is not supported.")
+        axis = axes[0]
+    axis = int(axis) % max(ndim, 1)
+    return None if ndim <= 1 else axis
+
+
+def _reduce(x: Any, e: Any, fn: Callable[[Any], Any]) -> Any:
+    """Apply a vector -> scalar ``fn`` over all elements or along ``e.axis``."""
+    axis = _axis(e)
+    if axis is None:
+        out = fn(ca.vec(x))
+    elif axis == 0:  # one value per column
+        out = ca.horzcat(*[fn(x[:, j]) for j in range(x.shape[1])])
+    else:  # one value per row
+        out = ca.vertcat(*[fn(x[i, :].T) for i in range(x.shape[0])])
+    return _as_shape(out, e.shape)
+
+
+def _exponent(e: Any) -> float:
+    p = e.p
+    value = getattr(p, "value", p)
+    return float(value)
+
+
 class _Translator:
+    """Walk a cvxpy expression tree into CasADi, given the CasADi form of every leaf."""
+
     def __init__(self, leaves: dict[int, Any]) -> None:
         self.leaves = leaves
 
     def __call__(self, e: Any) -> Any:
         import cvxpy as cp
+        import scipy.sparse as sp
         from cvxpy.atoms.affine.add_expr import AddExpression
         from cvxpy.atoms.affine.binary_operators import DivExpression, MulExpression, multiply
+        from cvxpy.atoms.affine.concatenate import Concatenate
+        from cvxpy.atoms.affine.diag import diag_mat, diag_vec
         from cvxpy.atoms.affine.hstack import Hstack
-        from cvxpy.atoms.affine.index import index
+        from cvxpy.atoms.affine.index import index, special_index
         from cvxpy.atoms.affine.promote import Promote
         from cvxpy.atoms.affine.reshape import reshape
         from cvxpy.atoms.affine.sum import Sum
+        from cvxpy.atoms.affine.trace import Trace as trace
         from cvxpy.atoms.affine.transpose import transpose
         from cvxpy.atoms.affine.unary_operators import NegExpression
+        from cvxpy.atoms.affine.upper_tri import upper_tri
         from cvxpy.atoms.affine.vstack import Vstack
         from cvxpy.atoms.elementwise.abs import abs as cp_abs
         from cvxpy.atoms.elementwise.power import Power
         from cvxpy.atoms.norm1 import norm1
+        from cvxpy.atoms.norm_inf import norm_inf
         from cvxpy.atoms.pnorm import Pnorm
         from cvxpy.atoms.quad_form import QuadForm
         from cvxpy.atoms.quad_over_lin import quad_over_lin
 
+        try:
+            from cvxpy.atoms.affine.broadcast_to import broadcast_to
+        except ImportError:  # pragma: no cover - older cvxpy
+            broadcast_to = Promote
+
+        _shape2(e.shape)
         if isinstance(e, cp.Variable | cp.Parameter):
             try:
                 return self.leaves[e.id]
             except KeyError:  # pragma: no cover - every leaf is registered up front
                 raise DeclarationError(f"cvxpy leaf {e.name()} was not declared.") from None
         if isinstance(e, cp.Constant):
-            return _as_shape(ca.DM(np.asarray(e.value, dtype=float).reshape(
-                _shape2(e.shape), order="F")), e.shape)
+            value = e.value
+            if sp.issparse(value):
+                value = value.toarray()
+            return ca.DM(np.asarray(value, dtype=float).reshape(_shape2(e.shape), order="F"))
+        if getattr(e, "is_complex", lambda: False)():
+            raise DeclarationError(
+                f"complex cvxpy expressions ({type(e).__name__}) are not supported by "
+                f"from_cvxpy; use real variables and parameters."
+            )
+        supported_nonaffine = (quad_over_lin, QuadForm, cp_abs, Power, norm1, norm_inf, Pnorm)
+        selection = (index, special_index, reshape, transpose, Promote, broadcast_to, Hstack,
+                     Vstack, Concatenate, diag_vec, diag_mat, upper_tri)
+        known = (AddExpression, NegExpression, MulExpression, DivExpression, Sum, trace,
+                 *selection, *supported_nonaffine)
+        if not isinstance(e, known):
+            raise DeclarationError(
+                f"the cvxpy atom {type(e).__name__} is not supported by from_cvxpy; the "
+                f"supported atoms are: {_SUPPORTED_TEXT}. Rewrite the problem with them, or "
+                f"write the controller with CasADi expressions and ImplicitPolicy directly."
+            )
         args = [self(a) for a in e.args]
+        shapes = [tuple(a.shape) for a in e.args]
         out: Any
+        if isinstance(e, selection):
+            # Pure selections: cvxpy evaluates the atom on 1-based element positions
+            # (0 marks an inserted zero, as off the diagonal of diag_vec).
+            offsets = np.cumsum([0] + [_size(s) for s in shapes])
+            values = [_positions(s, 1 + int(o)) for s, o in zip(shapes, offsets, strict=False)]
+            picked = e.numeric(values)
+            if sp.issparse(picked):
+                picked = picked.toarray()
+            flat = ca.vertcat(ca.DM(1, 1), *[ca.vec(a) for a in args])  # [0] is a zero
+            return _gather(flat, np.asarray(picked), e.shape)
         if isinstance(e, AddExpression):
-            out = args[0]
-            for a in args[1:]:
-                out = out + a
+            out = _broadcast(args[0], shapes[0], e.shape)
+            for a, s in zip(args[1:], shapes[1:], strict=True):
+                out = out + _broadcast(a, s, e.shape)
         elif isinstance(e, NegExpression):
             out = -args[0]
-        elif isinstance(e, MulExpression):
-            lhs, rhs = args
-            if len(e.args[0].shape) == 1:
-                lhs = ca.reshape(lhs, 1, lhs.numel())
-            if len(e.args[1].shape) == 1:
-                rhs = ca.reshape(rhs, rhs.numel(), 1)
-            out = ca.mtimes(lhs, rhs) if lhs.numel() > 1 and rhs.numel() > 1 else lhs * rhs
-        elif isinstance(e, multiply):
-            out = args[0] * args[1]
+        elif isinstance(e, multiply):  # before MulExpression: multiply subclasses it
+            out = _broadcast(args[0], shapes[0], e.shape) * _broadcast(args[1], shapes[1],
+                                                                       e.shape)
         elif isinstance(e, DivExpression):
-            out = args[0] / args[1]
-        elif isinstance(e, index):
-            n = int(np.prod(e.args[0].shape)) if e.args[0].shape else 1
-            pos = np.arange(n).reshape(_shape2(e.args[0].shape), order="F")
-            if len(e.args[0].shape) == 1:
-                pos = pos[:, 0]
-            picked = np.asarray(pos[e.key]).reshape(-1, order="F")
-            out = ca.vec(args[0])[picked.tolist()]
-        elif isinstance(e, Sum):
-            if e.axis is not None:
-                raise DeclarationError("cvxpy sum with an axis is not supported; sum all.")
-            out = ca.sum1(ca.sum2(args[0]))
-        elif isinstance(e, Promote):
-            out = args[0]
-        elif isinstance(e, reshape):
-            out = args[0]
-        elif isinstance(e, transpose):
-            out = args[0].T if len(e.args[0].shape) == 2 else args[0]
-        elif isinstance(e, Hstack):
-            if all(len(a.shape) <= 1 for a in e.args):
-                out = ca.vertcat(*[ca.vec(a) for a in args])
+            out = _broadcast(args[0], shapes[0], e.shape) / _broadcast(args[1], shapes[1],
+                                                                       e.shape)
+        elif isinstance(e, MulExpression):  # matrix product, numpy's rules for 1-D operands
+            lhs, rhs = args
+            if len(shapes[0]) == 0 or len(shapes[1]) == 0:
+                out = lhs * rhs
             else:
-                out = ca.horzcat(*args)
-        elif isinstance(e, Vstack):
-            out = ca.vertcat(*[a.T if len(x.shape) == 1 else a for a, x in zip(args, e.args,
-                                                                                 strict=True)])
+                if len(shapes[0]) == 1:
+                    lhs = ca.reshape(lhs, 1, lhs.numel())
+                out = ca.mtimes(lhs, rhs)
+        elif isinstance(e, Sum):
+            axis = _axis(e)
+            x = args[0]
+            out = ca.sum1(ca.vec(x)) if axis is None else (ca.sum1(x) if axis == 0
+                                                            else ca.sum2(x))
+        elif isinstance(e, trace):
+            x = args[0]
+            out = ca.sum1(ca.diag(x))
         elif isinstance(e, quad_over_lin):
+            if getattr(e, "axis", None) is not None:
+                raise DeclarationError(
+                    "cvxpy quad_over_lin with an axis is not supported by from_cvxpy; sum "
+                    "sum_squares over slices instead."
+                )
             out = ca.sumsqr(args[0]) / args[1]
         elif isinstance(e, QuadForm):
             x, P = args
@@ -121,76 +243,190 @@ class _Translator:
         elif isinstance(e, cp_abs):
             out = ca.fabs(args[0])
         elif isinstance(e, norm1):
-            out = ca.sum1(ca.vec(ca.fabs(args[0])))
-        elif isinstance(e, Pnorm) and float(e.p) == 2:
-            out = ca.norm_2(ca.vec(args[0]))
-        elif isinstance(e, Power) and float(e.p.value) == 2:
-            out = args[0] ** 2
-        else:
-            raise DeclarationError(
-                f"the cvxpy atom {type(e).__name__} is not supported by from_cvxpy; write the "
-                f"controller with CasADi expressions and ImplicitPolicy directly."
-            )
+            out = _reduce(args[0], e, lambda v: ca.sum1(ca.fabs(v)))
+        elif isinstance(e, norm_inf):
+            out = _reduce(args[0], e, lambda v: ca.mmax(ca.fabs(v)))
+        elif isinstance(e, Pnorm):
+            p = _exponent(e)
+            if p == 2:
+                out = _reduce(args[0], e, ca.norm_2)
+            elif p == 1:
+                out = _reduce(args[0], e, lambda v: ca.sum1(ca.fabs(v)))
+            else:
+                out = _reduce(args[0], e, lambda v: ca.sum1(ca.fabs(v) ** p) ** (1.0 / p))
+        else:  # Power
+            p = _exponent(e)
+            out = args[0] if p == 1 else args[0] ** p
         return _as_shape(out, e.shape)
 
 
-def _stack(leaves: Sequence[Any], name: str, kind: str) -> tuple[Any, dict[int, Any]]:
+def _leaf_list(leaves: Any, name: str) -> list[Any]:
     import cvxpy as cp
 
-    want = cp.Parameter if kind == "parameter" else cp.Variable
-    if isinstance(leaves, cp.Parameter | cp.Variable):
-        leaves = [leaves]
-    leaves = list(leaves)
-    if not leaves or not all(isinstance(x, want) for x in leaves):
-        raise DeclarationError(
-            f"{name} must be a cvxpy {want.__name__} or a list of them, got "
-            f"{[type(x).__name__ for x in leaves]}."
-        )
-    sizes = [int(np.prod(x.shape)) if x.shape else 1 for x in leaves]
+    if isinstance(leaves, cp.Parameter):
+        return [leaves]
+    if isinstance(leaves, Sequence) and not isinstance(leaves, str):
+        out = list(leaves)
+        if out and all(isinstance(x, cp.Parameter) for x in out):
+            return out
+        got = [type(x).__name__ for x in out]
+    else:
+        got = [type(leaves).__name__]
+    raise DeclarationError(f"{name} must be a cvxpy Parameter or a list of them, got {got}.")
+
+
+def _stack(leaves: Any, name: str) -> tuple[Any, dict[int, Any]]:
+    """One SX vector for a list of parameters (each flattened column-major)."""
+    items = _leaf_list(leaves, name)
+    sizes = [_size(x.shape) for x in items]
+    for x in items:
+        _shape2(x.shape)
     sym = ca.SX.sym(name, sum(sizes))
     mapping: dict[int, Any] = {}
     start = 0
-    for x, n in zip(leaves, sizes, strict=True):
+    for x, n in zip(items, sizes, strict=True):
         mapping[x.id] = _as_shape(sym[start : start + n], x.shape)
         start += n
     return sym, mapping
 
 
+def _action_items(action: Any) -> list[tuple[Any, np.ndarray]]:
+    """``(variable, column-major element positions)`` for each part of ``action=``."""
+    import cvxpy as cp
+    from cvxpy.atoms.affine.index import index, special_index
+
+    items = [action] if not (isinstance(action, Sequence) and not isinstance(action, str)) \
+        else list(action)
+    if not items:
+        raise DeclarationError("action= is empty; name the variable(s) the controller applies.")
+    out = []
+    for it in items:
+        if isinstance(it, cp.Variable):
+            out.append((it, np.arange(_size(it.shape))))
+            continue
+        if isinstance(it, index | special_index) and isinstance(it.args[0], cp.Variable):
+            var = it.args[0]
+            picked = np.asarray(it.numeric([_positions(var.shape)]), dtype=float)
+            out.append((var, np.rint(picked).astype(int).reshape(-1, order="F")))
+            continue
+        raise DeclarationError(
+            f"action= must be cvxpy Variables or index expressions of one (such as U[:, 0], "
+            f"the first move of a plan), or a list of them; got {type(it).__name__} "
+            f"{str(it)[:60]!r}."
+        )
+    return out
+
+
+def _variable_bounds(v: Any, x: Any) -> list[Any]:
+    """Constraints implied by a variable's attributes; refuse the ones we cannot keep."""
+    attrs = dict(getattr(v, "attributes", {}))
+    rows = []
+    if attrs.pop("nonneg", False) or attrs.pop("pos", False):
+        rows.append(ca.vec(x) >= 0)
+    if attrs.pop("nonpos", False) or attrs.pop("neg", False):
+        rows.append(ca.vec(x) <= 0)
+    bounds = attrs.pop("bounds", None)
+    if bounds is not None:
+        for k, b in enumerate(bounds):
+            if b is None:
+                continue
+            val = np.broadcast_to(np.asarray(getattr(b, "value", b), dtype=float), v.shape)
+            finite = np.isfinite(val).reshape(-1, order="F")
+            if not finite.any():
+                continue
+            flat = ca.vec(x)[np.flatnonzero(finite).tolist()]
+            bnd = ca.DM(val.reshape(-1, order="F")[finite])
+            rows.append(flat >= bnd if k == 0 else flat <= bnd)
+    refused = [k for k, val in attrs.items() if val]
+    if refused:
+        raise DeclarationError(
+            f"the cvxpy variable {v.name()!r} has the attribute(s) {refused}, which from_cvxpy "
+            f"cannot keep (it translates continuous LPs, QPs and NLPs); declare the variable "
+            f"without them (nonneg, nonpos and bounds are kept as constraints)."
+        )
+    return rows
+
+
+def _is_abs_bound(lhs: Any) -> bool:
+    from cvxpy.atoms.elementwise.abs import abs as cp_abs
+    from cvxpy.atoms.norm_inf import norm_inf
+
+    return isinstance(lhs, cp_abs) or (isinstance(lhs, norm_inf) and lhs.axis is None)
+
+
 def policy_from_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> Any:
-    """Build an ``ImplicitPolicy`` from a cvxpy ``Problem``; other parameters become params."""
+    """Build an ``ImplicitPolicy`` from a cvxpy ``Problem``; see ``ImplicitPolicy.from_cvxpy``."""
     import cvxpy as cp
 
     from .symbolic import ImplicitPolicy
 
     if not isinstance(problem, cp.Problem):
         raise DeclarationError(f"from_cvxpy needs a cvxpy.Problem, got {type(problem).__name__}.")
-    s_sym, leaves = _stack(state, "state", "parameter")
-    u_sym, goal_leaves = _stack(goal, "goal", "parameter")
-    a_sym, act_leaves = _stack(action, "action", "variable")
+    s_sym, leaves = _stack(state, "state")
+    u_sym, goal_leaves = _stack(goal, "goal")
+    overlap = set(leaves) & set(goal_leaves)
+    if overlap:
+        raise DeclarationError("a cvxpy Parameter is part of both state= and goal=; give it once.")
     leaves.update(goal_leaves)
-    leaves.update(act_leaves)
-    declared_vars = set(act_leaves)
-    for v in problem.variables():
-        if v.id not in declared_vars:
+    variables = {v.id: v for v in problem.variables()}
+    # Split every variable's elements into the applied action and the auxiliaries.
+    owner: dict[int, list[Any]] = {vid: [None] * _size(v.shape) for vid, v in variables.items()}
+    items = _action_items(action)
+    n_act = sum(len(pos) for _, pos in items)
+    a_sym = ca.SX.sym("action", n_act)
+    k = 0
+    for var, pos in items:
+        if var.id not in variables:
             raise DeclarationError(
-                f"the cvxpy variable {v.name()!r} is not part of action=; every variable of "
-                f"the problem must be part of the action."
+                f"the action variable {var.name()!r} does not appear in the problem; name a "
+                f"decision variable of the problem."
             )
+        for j in pos:
+            if owner[var.id][j] is not None:
+                raise DeclarationError(
+                    f"element {int(j)} of the cvxpy variable {var.name()!r} is named twice in "
+                    f"action=; name each element once."
+                )
+            owner[var.id][j] = a_sym[k]
+            k += 1
+    auxiliaries = []
+    for vid, v in variables.items():
+        rest = [j for j, o in enumerate(owner[vid]) if o is None]
+        if rest:
+            aux = ca.SX.sym(v.name(), len(rest))
+            auxiliaries.append(aux)
+            for i, j in enumerate(rest):
+                owner[vid][j] = aux[i]
+        leaves[vid] = _as_shape(ca.vertcat(*owner[vid]), v.shape)
     params = []
     for p in problem.parameters():
         if p.id not in leaves:
             sym = ca.SX.sym(p.name(), *_shape2(p.shape))
-            leaves[p.id] = _as_shape(sym, p.shape)
+            leaves[p.id] = sym
             params.append(sym)
     tr = _Translator(leaves)
     sign = 1.0 if isinstance(problem.objective, cp.Minimize) else -1.0
     objective = sign * tr(problem.objective.args[0])
     constraints = []
+    for v in variables.values():
+        constraints.extend(_variable_bounds(v, leaves[v.id]))
+
+    def difference(lhs: Any, rhs: Any) -> Any:
+        target = tuple(np.broadcast_shapes(lhs.shape, rhs.shape))
+        return ca.vec(_broadcast(tr(lhs), lhs.shape, target)
+                      - _broadcast(tr(rhs), rhs.shape, target))
+
     for c in problem.constraints:
-        if isinstance(c, cp.constraints.Inequality):
-            constraints.append(ca.vec(tr(c.args[0]) - tr(c.args[1])) <= 0)
+        if isinstance(c, cp.constraints.Inequality) and _is_abs_bound(c.args[0]):
+            # |e| <= b (elementwise or as a max-norm) is the pair of rows e <= b, -e <= b:
+            # kept linear, so an LP or QP stays one.
+            inner = c.args[0].args[0]
+            constraints.append(difference(inner, c.args[1]) <= 0)
+            constraints.append(difference(-inner, c.args[1]) <= 0)
+        elif isinstance(c, cp.constraints.Inequality):
+            constraints.append(difference(c.args[0], c.args[1]) <= 0)
         elif isinstance(c, cp.constraints.Equality):
-            constraints.append(ca.vec(tr(c.args[0]) - tr(c.args[1])) == 0)
+            constraints.append(difference(c.args[0], c.args[1]) == 0)
         elif isinstance(c, cp.constraints.NonPos):
             constraints.append(ca.vec(tr(c.args[0])) <= 0)
         elif isinstance(c, cp.constraints.NonNeg):
@@ -199,7 +435,8 @@ def policy_from_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> Any:
             constraints.append(ca.vec(tr(c.args[0])) == 0)
         else:
             raise DeclarationError(
-                f"cvxpy constraint {type(c).__name__} is not supported; use <=, >= or ==."
+                f"cvxpy constraint {type(c).__name__} is not supported by from_cvxpy; use "
+                f"<=, >= or ==."
             )
     return ImplicitPolicy(
         state=s_sym,
@@ -208,4 +445,5 @@ def policy_from_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> Any:
         objective=objective,
         constraints=constraints,
         params=params or None,
+        auxiliaries=auxiliaries or None,
     )

@@ -563,14 +563,24 @@ def _parse_constraint(c: Any, index: int) -> Constraint:
 class ImplicitPolicy:
     """A low-level controller that solves an optimisation problem.
 
-    ``a = argmin_a objective(s, u, a, p)  s.t.  constraints(s, u, a, p)``.
+    ``(a, x) = argmin_{a, x} objective(s, u, a, x, p)  s.t.  constraints(s, u, a, x, p)``,
+    and the controller applies ``a``.
+
+    The decision vector is ``(action, *auxiliaries)``: the *action* ``a`` is what the
+    controller applies (and what a dataset logs); the *auxiliaries* ``x`` are the other
+    decision variables, solved for and discarded, such as an MPC's predicted states and
+    the rest of its plan. ``n_action`` is the width of the applied action only. The
+    forward map returns the action; the inverse compares the observed action only, and
+    the auxiliaries are whatever makes it optimal.
 
     Parameters
     ----------
     state, goal : casadi symbols
         Column vectors of the state ``s`` and goal ``u``.
     action : casadi symbol
-        The decision variable ``a`` (pure symbol).
+        The applied decision variable ``a`` (pure symbol, column vector). With SX, a
+        slice of a symbol is a pure symbol too, so ``action=V[:2]`` and
+        ``auxiliaries=[V[2:]]`` split one decision vector ``V``.
     objective : casadi expression
         Scalar cost.
     constraints : list of CasADi comparisons
@@ -578,6 +588,9 @@ class ImplicitPolicy:
         them; vector comparisons give one row per element.
     params : symbol or list of symbols, optional
         Quantities known per transition (edge costs, capacities).
+    auxiliaries : symbol or list of symbols, optional
+        The decision variables that are not applied (pure-symbol column vectors, disjoint
+        from every other symbol); each must appear in the problem.
     """
 
     state: Symbolic
@@ -586,6 +599,7 @@ class ImplicitPolicy:
     objective: Symbolic
     constraints: tuple[Constraint, ...] = ()
     params: tuple[Symbolic, ...] = ()
+    auxiliaries: tuple[Symbolic, ...] = ()
 
     def __init__(
         self,
@@ -595,11 +609,15 @@ class ImplicitPolicy:
         objective: Symbolic,
         constraints: Sequence[Any] = (),
         params: Any = None,
+        auxiliaries: Any = None,
     ) -> None:
         state = _as_vector_symbol(state, "ImplicitPolicy state")
         goal = _as_vector_symbol(goal, "ImplicitPolicy goal")
         action = _as_vector_symbol(action, "ImplicitPolicy action")
         pars = _as_params(params, "ImplicitPolicy params")
+        auxs = _as_params(auxiliaries, "ImplicitPolicy auxiliaries")
+        for i, x in enumerate(auxs):
+            _as_vector_symbol(x, f"ImplicitPolicy auxiliaries[{i}]")
         if not isinstance(objective, ca.SX | ca.MX) or objective.numel() != 1:
             raise DeclarationError(
                 f"ImplicitPolicy objective must be a scalar CasADi expression, got "
@@ -615,9 +633,16 @@ class ImplicitPolicy:
             "ImplicitPolicy",
             [("state", state), ("goal", goal), ("action", action), ("objective", objective)]
             + [(f"params[{i}]", p) for i, p in enumerate(pars)]
+            + [(f"auxiliaries[{i}]", x) for i, x in enumerate(auxs)]
             + [(f"constraints[{i}]", c.expr) for i, c in enumerate(parsed)],
         )
-        declared = [state, goal, action, *pars]
+        _check_distinct_inputs(
+            "ImplicitPolicy",
+            [("state", state), ("goal", goal), ("action", action)]
+            + [(f"params[{i}]", p) for i, p in enumerate(pars)]
+            + [(f"auxiliaries[{i}]", x) for i, x in enumerate(auxs)]
+        )
+        declared = [state, goal, action, *auxs, *pars]
         _check_declared([("objective", objective)], declared, "ImplicitPolicy")
         _check_declared(
             [(f"constraints[{i}]", c.expr) for i, c in enumerate(parsed)],
@@ -633,14 +658,21 @@ class ImplicitPolicy:
         if not ca.depends_on(g_all, action):
             raise DeclarationError(
                 "ImplicitPolicy: the problem does not involve the action symbol; the action "
-                "must be the decision variable of the objective and constraints."
+                "must be a decision variable of the objective and constraints."
             )
+        for i, x in enumerate(auxs):
+            if not ca.depends_on(g_all, x):
+                raise DeclarationError(
+                    f"ImplicitPolicy: auxiliaries[{i}] ({x.shape[0]} elements) does not appear "
+                    f"in the objective or the constraints; drop it."
+                )
         object.__setattr__(self, "state", state)
         object.__setattr__(self, "goal", goal)
         object.__setattr__(self, "action", action)
         object.__setattr__(self, "objective", objective)
         object.__setattr__(self, "constraints", parsed)
         object.__setattr__(self, "params", pars)
+        object.__setattr__(self, "auxiliaries", auxs)
 
     @classmethod
     def from_cvxpy(cls, problem: Any, *, state: Any, goal: Any, action: Any) -> ImplicitPolicy:
@@ -649,12 +681,18 @@ class ImplicitPolicy:
         Parameters
         ----------
         problem : cvxpy.Problem
-            The controller's LP/QP; its objective and constraints are translated atom by
-            atom into CasADi expressions.
+            The controller's LP/QP/NLP; its objective and constraints are translated atom
+            by atom into CasADi expressions (``ohio_opt._cvxpy.SUPPORTED_ATOMS`` lists the
+            atoms; any other is refused with a DeclarationError naming it). The variable
+            attributes ``nonneg``, ``nonpos`` and ``bounds`` become constraints.
         state, goal : cvxpy.Parameter or list of them
-            The parameters holding the state and the goal (stacked in the order given).
-        action : cvxpy.Variable or list of them
-            The decision variables; every variable of the problem must be listed.
+            The parameters holding the state and the goal, stacked in the order given
+            (matrix parameters flattened column-major).
+        action : cvxpy.Variable, index expression of one, or list of them
+            The applied action: whole variables, or elements of one, such as the first
+            move ``U[:, 0]`` of a plan ``U``, stacked in the order given. Every other
+            element of every variable of the problem becomes an auxiliary (one auxiliary
+            symbol per variable, named after it).
 
         Other parameters of the problem become ``params`` under their cvxpy names.
         """
@@ -672,7 +710,20 @@ class ImplicitPolicy:
 
     @property
     def n_action(self) -> int:
+        """Width of the applied action (not counting the auxiliaries)."""
         return int(self.action.shape[0])
+
+    @property
+    def decision(self) -> Symbolic:
+        """The full decision vector ``(action, *auxiliaries)``."""
+        if not self.auxiliaries:
+            return self.action
+        return ca.vertcat(self.action, *self.auxiliaries)
+
+    @property
+    def n_decision(self) -> int:
+        """Width of the full decision vector; ``n_action`` plus the auxiliaries'."""
+        return int(self.decision.shape[0])
 
     @property
     def constraint_expr(self) -> Symbolic:
@@ -692,13 +743,15 @@ class ImplicitPolicy:
 
     @property
     def problem_class(self) -> str:
-        """``"lp"``, ``"qp"`` or ``"nlp"`` in the action (the decision variable)."""
+        """``"lp"``, ``"qp"`` or ``"nlp"`` in the full decision vector."""
         g = self.constraint_expr
-        linear_constraints = g.numel() == 0 or bool(ca.is_linear(g, self.action))
+        x = self.decision
+        linear_constraints = g.numel() == 0 or bool(ca.is_linear(g, x))
         if not linear_constraints:
             return "nlp"
-        if bool(ca.is_linear(self.objective, self.action)):
+        if bool(ca.is_linear(self.objective, x)):
             return "lp"
-        if bool(ca.is_quadratic(self.objective, self.action)):
+        if bool(ca.is_quadratic(self.objective, x)):
             return "qp"
         return "nlp"
+

@@ -72,13 +72,48 @@ def test_qp_from_cvxpy_is_kkt_and_matches_cvxpy():
 
 def test_from_cvxpy_refuses_what_it_cannot_translate():
     x = cp.Variable(2)
-    y = cp.Variable(1)
     p, g = cp.Parameter(2), cp.Parameter(2)
     prob = cp.Problem(cp.Minimize(cp.log_sum_exp(x - g)), [x >= p])
-    with pytest.raises(DeclarationError, match="atom log_sum_exp is not supported"):
+    with pytest.raises(DeclarationError, match="atom log_sum_exp is not supported.*QuadForm"):
         oo.ImplicitPolicy.from_cvxpy(prob, state=p, goal=g, action=x)
-    prob2 = cp.Problem(cp.Minimize(cp.sum(x) + y), [x >= g, y >= p[0]])
-    with pytest.raises(DeclarationError, match="not part of action"):
-        oo.ImplicitPolicy.from_cvxpy(prob2, state=p, goal=g, action=x)
     with pytest.raises(DeclarationError, match="cvxpy.Problem"):
         oo.ImplicitPolicy.from_cvxpy("min x", state=p, goal=g, action=x)
+    ok = cp.Problem(cp.Minimize(cp.sum_squares(x - g)), [x >= p])
+    with pytest.raises(DeclarationError, match="index expressions of one"):
+        oo.ImplicitPolicy.from_cvxpy(ok, state=p, goal=g, action=2 * x)
+    with pytest.raises(DeclarationError, match="named twice"):
+        oo.ImplicitPolicy.from_cvxpy(ok, state=p, goal=g, action=[x[0], x])
+    with pytest.raises(DeclarationError, match="does not appear in the problem"):
+        oo.ImplicitPolicy.from_cvxpy(ok, state=p, goal=g, action=cp.Variable(2))
+    with pytest.raises(DeclarationError, match="both state= and goal="):
+        oo.ImplicitPolicy.from_cvxpy(ok, state=[p, g], goal=g, action=x)
+    z = cp.Variable(2, integer=True)
+    mixed = cp.Problem(cp.Minimize(cp.sum_squares(x - g) + cp.sum(z)), [x >= p, z >= 0])
+    with pytest.raises(DeclarationError, match="attribute.*integer"):
+        oo.ImplicitPolicy.from_cvxpy(mixed, state=p, goal=g, action=x)
+    psd = cp.Problem(cp.Minimize(cp.sum_squares(x - g)), [cp.SOC(p[0], x)])
+    with pytest.raises(DeclarationError, match="constraint SOC is not supported"):
+        oo.ImplicitPolicy.from_cvxpy(psd, state=p, goal=g, action=x)
+
+
+def test_variables_not_in_action_become_auxiliaries_and_attributes_constraints():
+    x = cp.Variable(2, name="x", nonneg=True)
+    y = cp.Variable(1, name="y", bounds=[-1.0, 2.0])
+    p, g = cp.Parameter(2, name="p"), cp.Parameter(2, name="g")
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(x - g) + cp.sum_squares(y - p[0])),
+                      [x[0] + y >= p[1]])
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=p, goal=g, action=x)
+    assert pol.n_action == 2 and pol.n_decision == 3
+    assert pol.auxiliaries[0].name() == "y"
+    inv = oo.derive_inverse(pol)
+    S = np.array([[-0.5, 0.0], [3.0, 4.0]])
+    G = np.array([[-1.0, 0.5], [0.4, -0.3]])
+    ref = []
+    for i in range(2):
+        p.value, g.value = S[i], G[i]
+        prob.solve(solver=cp.CLARABEL)
+        ref.append(x.value)
+    # nonneg clips x_0 at 0 in the first row; in the second y stops at its bound 2, so
+    # x_0 must make up the rest of x_0 + y >= 4: both attributes are kept as constraints.
+    assert abs(ref[0][0]) < 1e-6 and ref[1][0] > 1.5
+    np.testing.assert_allclose(inv.forward(S, G), np.array(ref), atol=1e-6)

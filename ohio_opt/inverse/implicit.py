@@ -71,7 +71,8 @@ def _flat_params(policy: ImplicitPolicy) -> tuple[list[Any], list[Any]]:
 def solver_function(policy: ImplicitPolicy) -> ca.Function:
     """``(s, u, *params) -> a``: the controller's optimisation problem as a CasADi function.
 
-    QPs use ``qrqp``, NLPs ``sqpmethod``, both through CasADi, so that the function can
+    The problem is solved over the full decision vector ``(action, *auxiliaries)`` (an
+    MPC's plan and predicted states) and only the applied action is returned. QPs use ``qrqp``, NLPs ``sqpmethod``, both through CasADi, so that the function can
     be differentiated (parametric sensitivities). LPs are not built here: their inverse
     and forward solves work on the LP's matrices through ``ohio_opt.solvers``.
     """
@@ -85,7 +86,7 @@ def solver_function(policy: ImplicitPolicy) -> ca.Function:
         f = ca.substitute([f], subst_from, subst_to)[0]
         g = ca.substitute([g], subst_from, subst_to)[0]
     p = ca.vertcat(policy.state, policy.goal, *flats)
-    problem = {"x": policy.action, "p": p, "f": f, "g": g}
+    problem = {"x": policy.decision, "p": p, "f": f, "g": g}
     cls = policy.problem_class
     if cls == "lp":
         raise MethodNotApplicableError(
@@ -101,12 +102,13 @@ def solver_function(policy: ImplicitPolicy) -> ca.Function:
     u_mx = ca.MX.sym("u", policy.n_goal)
     p_mx = [ca.MX.sym(f"param{i}", *q.shape) for i, q in enumerate(originals)]
     sol = solver(
-        x0=ca.DM.zeros(policy.n_action),
+        x0=ca.DM.zeros(policy.n_decision),
         p=ca.vertcat(s_mx, u_mx, *[ca.vec(q) for q in p_mx]),
         lbg=ca.DM(lbg),
         ubg=ca.DM(ubg),
     )
-    return ca.Function("implicit_policy", [s_mx, u_mx, *p_mx], [sol["x"]])
+    action = sol["x"][: policy.n_action]
+    return ca.Function("implicit_policy", [s_mx, u_mx, *p_mx], [action])
 
 
 # --------------------------------------------------------------------------- dual LP
