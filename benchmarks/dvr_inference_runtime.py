@@ -19,8 +19,8 @@ we report
 
 * oracle per step: the MPC oracle's planning LP (``planning_lp`` of
   ``problems/vehicle_routing/policies.py``: passenger, rebalancing and carry-over flows on a
-  time-expanded network over ``--oracle-horizon`` steps, default 6 as in
-  ``REFERENCE_FACTS.md``) built from synthetic requests, prices and trip times and solved
+  time-expanded network over ``--oracle-horizon`` steps, default 6, the research
+  code's receding-horizon oracle) built from synthetic requests, prices and trip times and solved
   with HiGHS, as the oracle does. It is told the realised requests, so it bounds what any
   policy can earn; it is not a deployable policy. With 90,000 edges and 6 steps the LP has
   about 1.1 million columns.

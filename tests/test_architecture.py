@@ -1,4 +1,4 @@
-"""The arrows of ARCHITECTURE.md: who may import whom, and a torch-free core."""
+"""The layers' arrows (README, "Layout"): who may import whom, and a torch-free core."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ pushed below a reference and fine-tuning starts calibrated.
 
 One batched critic pass evaluates the data action and all ``3 N`` sampled actions for
 both critics; one actor pass samples the policy actions for ``s`` and ``s'`` together. Defaults:
-α = 1 (the issue), 10 samples, actor 1e-4 and critic 3e-4 (CQL paper); the OHIO paper
+α = 1, 10 samples, actor 1e-4 and critic 3e-4 (CQL paper); the OHIO paper
 uses α = 0.3 without Lagrange on vehicle routing.
 """
 

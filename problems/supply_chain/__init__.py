@@ -32,7 +32,7 @@ Choices where the paper is silent or differs from its research code:
 - Observations are node features (stock, stock after this step's sales, demand, backlog,
   capacity, storage cost, warehouse flag, production capacity, steps left, 10 steps of
   expected demand) and edge features (travel time, transport cost). Nothing is in transit
-  when acting (delays of 1), so the issue's "incoming flows for the coming steps" would
+  when acting (delays of 1), so "incoming flows for the coming steps" as node features would
   be identically zero and are left out.
 - The store goal is the desired inflow (the code's semantics), which is what makes the
   appendix's closed-form inverse "store goal = incoming flow".

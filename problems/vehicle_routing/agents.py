@@ -3,15 +3,9 @@
 Both read the ``(n, 13)`` node features through the same backbone, one GCN layer with a
 residual over the scenario's ``topology_graph`` followed by a per-node MLP
 (``NetworkConfig(encoder="gcn")``), and both are trained offline with ``ohio_opt.rl``'s
-BC, IQL or CQL. The GCN layer keeps the 13 input features (``graph_width``), as the
-research code's ``GCNConv(13, 13)`` plus input does; ``ohio_opt.rl``'s GCN adds its
-residual only when the widths match, and with a 256-wide graph layer a station's own
-features reach the MLP only through the normalised adjacency's self-loop, mixed with its
-neighbours'. The per-node MLP has no station identity, so that blurring was the main
-limit on imitation: BC could not fit PROP's goal, a function of the step alone (share
-error 0.005 against 1e-4 with the residual; NYC, 20 episodes, 3,000 updates, width 128),
-and reached 56 % of PROP's profit; with the residual, width 64 and 2,000 updates it
-reaches 99 % (INF 99 %, DTV 92 %, DISP 192 %; Shenzhen 94 / 96 / 100 / 122 %).
+BC, IQL or CQL. The GCN layer keeps the 13 input features (``graph_width``) and adds
+its input back (a residual), as the research code's ``GCNConv(13, 13)`` plus input does,
+so that a station's own features reach the per-node MLP unmixed with its neighbours'.
 
 **OHIO.** The high-level action is the relabelled goal as shares of the idle fleet
 (:func:`~.collect.goal_fractions`, one per station). BC and IQL use a Dirichlet head over
@@ -38,16 +32,9 @@ standardised per feature *column* with the mean and standard deviation pooled ov
 dataset's stations and steps: every learner is built with
 ``observation_statistics="feature"``, so the statistics live in its normaliser (and its
 checkpoint) and do not depend on the number of stations (an NYC policy keeps them on
-Shenzhen). Per entry, some features are constant in a dataset (standard deviation 0,
-e.g. a station where INF never leaves idle vehicles). Measured on NYC INF (20 episodes,
-GCN width 256, 3 evaluation episodes) while per-entry statistics still divided such an
-entry by a floored standard deviation (deployed inputs of order ``1e4``): BC stayed at
-66-71 % of the behaviour policy's profit from 100 to 2,000 updates (validation error of
-the shares flat at 0.060 while the training error fell to 0.009), and without
-standardisation rose from 41 % to 84 % (validation error 0.053). Pooled columns keep the
-inputs of order one (the demand-value columns reach 28 after the 0.01 scale, the vehicle
-columns 1.9) and train faster: width 64, 1,000 updates, 78 % (raw features: 500 updates,
-80 %; 5,000 updates, 82 %).
+Shenzhen). Pooled columns keep the inputs of order one where per-entry statistics would divide a
+feature that is constant at one station (e.g. idle vehicles under INF) by a floored
+standard deviation.
 
 **SAC online.** Both families are also trained online from scratch with ``ohio_opt.rl``'s
 SAC (:func:`make_sac`, :func:`train_sac`): OHIO through :class:`GoalEnv` (the goal shares
@@ -118,7 +105,7 @@ KINDS = ("E2E", "OHIO")
 class AgentSettings:
     """Training settings shared by the agents of one table.
 
-    Defaults follow ``REFERENCE_FACTS.md`` (IQL: discount 0.97, temperature 3, expectile
+    Defaults follow the research code (IQL: discount 0.97, temperature 3, expectile
     0.9, batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL: alpha 0.3, 10
     sampled actions, no Lagrange) except the update count (the paper: 200k).
     """

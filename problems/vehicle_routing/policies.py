@@ -28,7 +28,7 @@ distribution when the policy sets one.
   ``sum x (price - trip_steps * beta) - beta * sum r * reb_steps``; the first step's
   passenger flows replace the matching, its rebalancing flows are applied, and it
   re-plans (receding horizon). By default (``horizon=None``) it plans over the remaining
-  steps of the episode; ``horizon=6`` is the six-step variant of ``REFERENCE_FACTS.md``,
+  steps of the episode; ``horizon=6`` is the research code's six-step oracle,
   which is myopic in this simulator (trips and moves longer than the horizon earn nothing
   after it; INF beats it in NYC). The network matrix is totally unimodular, so HiGHS'
   simplex vertices are integral.

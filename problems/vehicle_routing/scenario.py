@@ -15,7 +15,7 @@ A scenario JSON (``nlat``, ``nlon``, ``demand``, ``totalAcc``, ``rebTime``,
 - ``topology_graph`` serves only as the GNN's edge list; vehicles move on the complete
   graph.
 
-City settings follow the published research code (``REFERENCE_FACTS.md``): demand ratio 9
+City settings follow the published research code: demand ratio 9
 at hour 19 for NYC Brooklyn (14 stations), 2.5 at hour 8 for Shenzhen downtown west (17
 stations), ``beta = 0.5 * step_minutes`` per step of travel, 20 steps per episode. The
 research code collects data with 3-minute steps in both cities and tests NYC with

@@ -17,7 +17,7 @@ from ohio_opt.rl import pointmass as pm
 
 NET = NetworkConfig(hidden_dims=(64, 64))
 EVAL_EPISODES, EVAL_SEED = 100, 3
-#: BC on expert data must reach this share of the optimum (the issue: 90%).
+#: BC on expert data must reach this share of the optimum (90%).
 BC_EXPERT_MIN_SCORE = 90.0
 #: IQL on mixed data must beat BC on the same data by this many points.
 IQL_OVER_BC_MARGIN = 25.0
