@@ -138,3 +138,40 @@ def test_implicit_policy_refuses_bad_constraints(kind):
         oo.ImplicitPolicy(state=q, goal=qh, action=f, objective=ca.sum1(f), constraints=[f >= q])
     with pytest.raises(DeclarationError, match="scalar"):
         oo.ImplicitPolicy(state=q, goal=qh, action=f, objective=f, constraints=[f >= qh])
+
+
+@pytest.mark.parametrize("kind", [ca.SX, ca.MX])
+def test_shared_symbols_are_refused_for_both_kinds(kind):
+    s, u, a = kind.sym("s", 2), kind.sym("u", 2), kind.sym("a", 1)
+    with pytest.raises(DeclarationError, match="state and goal share the symbol"):
+        oo.ExplicitPolicy(state=s, goal=s, action=ca.sum1(s))
+    with pytest.raises(DeclarationError, match=r"state and params\[0\] share"):
+        oo.Dynamics(state=s, action=a, next_state=s + a, params=[s])
+    with pytest.raises(DeclarationError, match="twice"):
+        oo.ExplicitPolicy(state=s, goal=ca.vertcat(u, u), action=ca.sum1(u))
+
+
+@pytest.mark.parametrize("kind", [ca.SX, ca.MX])
+def test_finite_constant_check_finds_nan_and_misplaced_inf(kind):
+    from ohio_opt.symbolic import check_finite_constants
+
+    s, u = kind.sym("s", 2), kind.sym("u", 2)
+    good = ca.DM([[-1.0, -1.2]]) @ (s - u)
+    # An unbounded clip is a legitimate use of inf; a NaN anywhere is not.
+    check_finite_constants(oo.ExplicitPolicy(state=s, goal=u, action=ca.fmin(good, np.inf)),
+                           "policy")
+    for bad, what in [(ca.DM([[np.nan, 1.0]]) @ (s - u), "nan"),
+                      (good + ca.DM([np.inf]), "inf"),
+                      (ca.fmin(good, np.nan), "nan")]:
+        with pytest.raises(DeclarationError, match=rf"policy \(ExplicitPolicy\).*\({what}\)"):
+            check_finite_constants(oo.ExplicitPolicy(state=s, goal=u, action=bad), "policy")
+
+
+def test_from_ode_accepts_numpy_scalars_and_matches_float():
+    s, a = ca.SX.sym("s", 2), ca.SX.sym("a", 1)
+    rhs = ca.vertcat(s[1], -s[0] + a[0])
+    ref = oo.Dynamics.from_ode(s, a, rhs, dt=0.05)
+    x, act = np.array([[0.3, -0.1]]), np.array([[0.2]])
+    for dt in (np.float32(0.05), np.float64(0.05)):
+        got = oo.Dynamics.from_ode(s, a, rhs, dt=dt).step(x, act)
+        np.testing.assert_allclose(got, ref.step(x, act), rtol=1e-6)
