@@ -389,8 +389,13 @@ def test_e2e_beta_heads_stay_within_the_node_capacities():
     assert mode.shape == (60, 11) and np.all(mode > 0) and np.all(mode < high)
     sample = agent.act(traj.observations, deterministic=False)
     assert np.all(sample >= 0) and np.all(sample <= high)
-    # Per-node capacities: the production entry reaches above any store's bound.
-    assert sample[:, 0].max() > 15 or mode[:, 0].max() > 15
+    # Per-node capacities: the production entry (capacity 60) reaches above any store's
+    # bound (15) under the same head; 600 seeded draws of a barely trained Beta.
+    import torch
+
+    torch.manual_seed(0)
+    draws = np.stack([agent.act(traj.observations, deterministic=False) for _ in range(10)])
+    assert draws[..., 0].max() > 15 and draws[..., 1:].max() <= 15
 
 
 def test_constant_features_get_a_finite_scale_for_transfer():
@@ -543,7 +548,9 @@ def test_example_prints_table5(tmp_path):
     for row in rows:
         # Through the LP no constraint can break; the end-to-end agents' counts are shown.
         assert all(int(violations[row][c]) == 0 for c in columns if c.startswith("OHIO"))
-        assert all(int(violations[row][c]) >= 0 for c in columns if c.startswith("E2E"))
+        # Acting on the simulator directly, the end-to-end agents do break them (the quick
+        # agents by 90-170 counts per cell).
+        assert sum(int(violations[row][c]) for c in columns if c.startswith("E2E")) > 0
     assert "- OHIO constraint violations: 0" in out.stdout
     assert (tmp_path / "supply_chain_tables.md").exists()
     assert (tmp_path / "supply_chain_returns.png").stat().st_size > 0
