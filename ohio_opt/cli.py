@@ -2,61 +2,151 @@
 
     ohio info DATA.npz
     ohio relabel LOW.npz --controller my_pkg.my_mod:make_controller --out HIGH.npz \
-        [--horizon T] [--method auto] [--max-residual R] [--stride K]
+        [--horizon T] [--method auto] [--max-residual R] [--stride K] [--chunk-size C] \
+        [--threads N] [--resume] [--checkpoint DIR] [--quiet]
 
-``--controller`` names a function taking no arguments that returns ``(policy, dynamics)``
-(``dynamics`` may be None for the observed-action case); ``policy`` may be a sequence of
-policies, one per low-level step.
+``--controller`` names a function taking no arguments that returns the controller as
+``(policy, dynamics)``, ``(policy, dynamics, horizon)`` or a mapping with keys
+``policy``, ``dynamics`` (optional) and ``horizon`` (optional); ``dynamics`` may be None
+for the observed-action case and ``policy`` may be a sequence of policies, one per
+low-level step. The horizon (low-level steps per goal) is ``--horizon``, else what the
+module states: the returned horizon, a module attribute ``HORIZON``, or the length of a
+sequence of policies. With one policy and no stated horizon the command refuses to guess.
+
+``ohio relabel`` saves every completed chunk in a checkpoint directory (``--checkpoint``,
+default ``OUT.partial/`` next to the output); after an interruption, the same command
+with ``--resume`` continues from the last completed chunk and writes the same file an
+uninterrupted run would have. The checkpoint is removed once the output is written.
+
+Exit codes: 0 success; 1 an unexpected error (with a traceback); 2 a bad argument, input
+file or controller (one line on stderr); 130 interrupted by Ctrl-C (SIGINT); 143 ended by
+SIGTERM.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
+import os
+import signal
 import sys
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import __version__
-from .datasets import HighLevelDataset, Trajectories
-from .errors import OhioError
+from .datasets import HighLevelDataset, Trajectories, npz_path
+from .errors import InputError, OhioError
 from .inverse import METHODS, derive_inverse
 from .relabel import relabel
 
 __all__ = ["main"]
 
+EXIT_ERROR = 2
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
+
+
+class _Terminated(BaseException):
+    """SIGTERM arrived while the command ran."""
+
 
 def _load_any(path: Path) -> Trajectories | HighLevelDataset:
-    try:
+    kind = ""
+    with contextlib.suppress(Exception):  # Trajectories.load reports what is wrong.
         with np.load(path, allow_pickle=False) as z:
             kind = str(z["__kind__"]) if "__kind__" in z.files else ""
-    except (OSError, ValueError):
-        kind = ""  # Trajectories.load reports what is wrong with the file.
     cls = HighLevelDataset if kind == HighLevelDataset.KIND else Trajectories
     return cls.load(path)
 
 
-def _controller(spec: str) -> tuple[Any, Any]:
+def _controller(spec: str) -> tuple[Any, Any, int | None]:
+    """``(policy, dynamics, stated horizon or None)`` from ``module:function``."""
     if ":" not in spec:
-        raise SystemExit(f"--controller must look like 'module:function', got {spec!r}.")
+        raise InputError(f"--controller must look like 'module:function', got {spec!r}.")
     mod_name, func_name = spec.split(":", 1)
     sys.path.insert(0, str(Path.cwd()))
     try:
         module = importlib.import_module(mod_name)
     except ImportError as err:
-        raise SystemExit(f"cannot import module {mod_name!r}: {err}") from err
+        raise InputError(f"cannot import module {mod_name!r}: {err}") from err
     func = getattr(module, func_name, None)
     if not callable(func):
-        raise SystemExit(f"{mod_name!r} has no function {func_name!r}.")
+        raise InputError(f"{mod_name!r} has no function {func_name!r}.")
     out = func()
-    if not (isinstance(out, tuple) and len(out) == 2):
-        raise SystemExit(f"{spec} must return (policy, dynamics), got {type(out).__name__}.")
-    return out
+    horizon = getattr(module, "HORIZON", None)
+    if isinstance(out, Mapping) and "policy" in out:
+        policy, dynamics = out["policy"], out.get("dynamics")
+        horizon = out.get("horizon", horizon)
+    elif isinstance(out, tuple) and len(out) in (2, 3):
+        policy, dynamics = out[0], out[1]
+        if len(out) == 3:
+            horizon = out[2]
+    else:
+        raise InputError(
+            f"{spec} must return (policy, dynamics), (policy, dynamics, horizon) or a dict "
+            f"with 'policy', 'dynamics' and 'horizon', got {type(out).__name__}."
+        )
+    if horizon is not None and (
+        isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1
+    ):
+        raise InputError(f"{spec} states horizon {horizon!r}; it must be a positive integer.")
+    return policy, dynamics, None if horizon is None else int(horizon)
+
+
+def _horizon(args: argparse.Namespace, policy: Any, stated: int | None) -> int:
+    from_policies = len(policy) if isinstance(policy, Sequence) else None
+    known = [h for h in (stated, from_policies) if h is not None]
+    if args.horizon is not None:
+        for h in known:
+            if h != args.horizon:
+                raise InputError(
+                    f"--horizon {args.horizon} but the controller states horizon {h}; drop "
+                    f"--horizon or make them agree."
+                )
+        return int(args.horizon)
+    if known:
+        return known[0]
+    raise InputError(
+        "the controller is one policy and states no horizon, so the low-level steps per goal "
+        "are unknown; pass --horizon T (the horizon the data were collected with), or state "
+        "it in the controller module (HORIZON = T, or return (policy, dynamics, T))."
+    )
+
+
+def _check_writable(out: Path) -> None:
+    """Refuse an output path that cannot be written, before any work is done.
+
+    Creates the missing parent directories (``save`` would) and a probe file beside
+    ``out``, removed at once.
+    """
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise InputError(
+            f"cannot write {str(out)!r}: {err.strerror or err} in {str(out.parent)!r}; choose "
+            f"another --out (or --checkpoint)."
+        ) from err
+
+
+def _clear_checkpoint(directory: Path) -> None:
+    """Remove a checkpoint directory's own files (and the directory once empty)."""
+    if not directory.is_dir():
+        return
+    for f in [*directory.glob("chunk-*.npz"), directory / "manifest.json"]:
+        with contextlib.suppress(FileNotFoundError):
+            f.unlink()
+    with contextlib.suppress(OSError):
+        directory.rmdir()
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -71,52 +161,127 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_relabel(args: argparse.Namespace) -> int:
+    out = npz_path(args.out)
+    _check_writable(out)
+    ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".partial")
+    _check_writable(ckpt)
     traj = Trajectories.load(args.path)
-    policy, dynamics = _controller(args.controller)
-    horizon = args.horizon
-    if horizon is None:
-        horizon = len(policy) if isinstance(policy, Sequence) else 1
+    policy, dynamics, stated = _controller(args.controller)
+    horizon = _horizon(args, policy, stated)
     inverse = derive_inverse(policy, dynamics, horizon=horizon, method=args.method)
+    if (ckpt / "manifest.json").exists() and not args.resume:
+        print(f"ohio: starting over; removing the checkpoint in {ckpt} (pass --resume to "
+              f"continue it instead)", file=sys.stderr)
+        _clear_checkpoint(ckpt)
+    elif args.resume and not (ckpt / "manifest.json").exists():
+        print(f"ohio: no checkpoint in {ckpt}; starting from the beginning", file=sys.stderr)
+    args._checkpoint_dir = ckpt
     high = relabel(traj, inverse, max_residual=args.max_residual, stride=args.stride,
-                   progress=not args.quiet)
+                   progress=not args.quiet, chunk_size=args.chunk_size, threads=args.threads,
+                   checkpoint=ckpt)
     high.metadata["controller"] = args.controller
-    out = high.save(args.out)
+    written = high.save(out)
+    _clear_checkpoint(ckpt)
     m = high.metadata
     print(
         f"{m['windows']} windows -> {m['kept']} high-level transitions "
         f"(method {inverse.method}, dropped: residual {m['dropped_residual']}, "
         f"non-finite {m['dropped_nonfinite']}); converged {m['converged_rate']:.1%}; "
-        f"wrote {out}"
+        f"wrote {written}"
     )
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="ohio", description="ohio-opt datasets on disk")
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return value
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ohio", description="ohio-opt datasets on disk",
+        epilog="exit codes: 0 success, 2 bad argument/input (one line on stderr), "
+               "130 Ctrl-C, 143 SIGTERM",
+    )
     parser.add_argument("--version", action="version", version=f"ohio-opt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p_info = sub.add_parser("info", help="show a dataset file's fields and metadata")
     p_info.add_argument("path")
     p_info.set_defaults(func=_cmd_info)
-    p_rel = sub.add_parser("relabel", help="relabel low-level trajectories into goals")
+    p_rel = sub.add_parser(
+        "relabel", help="relabel low-level trajectories into goals",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Relabel low-level trajectories into a high-level dataset of recovered goals.\n\n"
+            "The controller function returns (policy, dynamics), (policy, dynamics, horizon)\n"
+            "or a dict with 'policy', 'dynamics', 'horizon'. The horizon is --horizon, else\n"
+            "the one the controller states (returned, a module attribute HORIZON, or the\n"
+            "number of policies in a sequence); one policy with no stated horizon is\n"
+            "refused rather than guessed.\n\n"
+            "Completed chunks are checkpointed (--checkpoint, default OUT.partial/); after\n"
+            "an interruption rerun the same command with --resume."
+        ),
+    )
     p_rel.add_argument("path", help="Trajectories file (.npz)")
     p_rel.add_argument("--controller", required=True,
-                       help="module:function returning (policy, dynamics)")
+                       help="module:function returning the controller (see above)")
     p_rel.add_argument("--out", required=True, help="output HighLevelDataset file")
-    p_rel.add_argument("--horizon", type=int, default=None,
-                       help="low-level steps per goal (default: number of policies, or 1)")
+    p_rel.add_argument("--horizon", type=_positive_int, default=None,
+                       help="low-level steps per goal; required unless the controller "
+                            "states it")
     p_rel.add_argument("--method", default="auto", choices=METHODS)
     p_rel.add_argument("--max-residual", type=float, default=None)
-    p_rel.add_argument("--stride", type=int, default=None)
+    p_rel.add_argument("--stride", type=_positive_int, default=None)
+    p_rel.add_argument("--chunk-size", type=_positive_int, default=None,
+                       help="windows per inverse solve (default: sized from the measured "
+                            "rate, about half a second each)")
+    p_rel.add_argument("--threads", type=_positive_int, default=None,
+                       help="threads for batched evaluation (default: OMP_NUM_THREADS, "
+                            "else all cores)")
+    p_rel.add_argument("--checkpoint", default=None,
+                       help="checkpoint directory (default: OUT.partial next to --out)")
+    p_rel.add_argument("--resume", action="store_true",
+                       help="continue an interrupted run from its checkpoint")
     p_rel.add_argument("--quiet", action="store_true", help="no progress bar")
     p_rel.set_defaults(func=_cmd_relabel)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise _Terminated
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    previous = signal.getsignal(signal.SIGTERM)
+    in_main = True
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        in_main = False
     try:
         return int(args.func(args))
     except OhioError as err:
         print(f"ohio: error: {err}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
+    except (KeyboardInterrupt, _Terminated) as err:
+        what = "interrupted" if isinstance(err, KeyboardInterrupt) else "terminated"
+        ckpt = getattr(args, "_checkpoint_dir", None)
+        if ckpt is not None and (ckpt / "manifest.json").exists():
+            print(f"ohio: {what}; completed chunks are saved in {ckpt}: rerun the same "
+                  f"command with --resume to continue", file=sys.stderr)
+        else:
+            print(f"ohio: {what}", file=sys.stderr)
+        return EXIT_SIGINT if isinstance(err, KeyboardInterrupt) else EXIT_SIGTERM
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":  # pragma: no cover
