@@ -207,3 +207,45 @@ def test_saturated_transitions_have_rank_zero():
     with pytest.warns(oo.IdentifiabilityWarning, match="rank 0.*saturates"):
         res = inv.solve(S, target)
     np.testing.assert_array_equal(res.rank, [1, 0])
+
+
+def _lp_policies():
+    s, u, a = ca.SX.sym("s", 1), ca.SX.sym("u", 2), ca.SX.sym("a", 2)
+    # Each goal component bounds its own action: both are seen.
+    full = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=-ca.sum1(a) + 0 * s[0],
+                             constraints=[a <= u, a >= 0])
+    # Only the sum of the goal's components bounds the actions.
+    low = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=-a[0] - 2 * a[1] + 0 * s[0],
+                            constraints=[a[0] + a[1] <= u[0] + u[1], a >= 0, a[0] <= 5])
+    return full, low
+
+
+def test_dual_lp_rank_of_the_tight_constraints(rng):
+    full, low = _lp_policies()
+    S = rng.standard_normal((8, 1))
+    U = rng.uniform(0.5, 2.0, (8, 2))
+    inv = oo.derive_inverse(full)
+    assert inv.method == "dual_lp"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", oo.IdentifiabilityWarning)
+        res = inv.solve(S, actions=inv.forward(S, U))
+    assert (res.rank == 2).all()
+    inv = oo.derive_inverse(low)
+    with pytest.warns(oo.IdentifiabilityWarning, match="8 of 8.*tight at the observed action"
+                      ".*rank 1 < 2"):
+        res = inv.solve(S, actions=inv.forward(S, U))
+    assert res.converged.all() and (res.rank == 1).all()
+
+
+def test_kkt_rank_comes_from_the_sensitivities(rng):
+    """A QP tracking u0 + u1 with one action: rank 1 through the KKT sensitivities."""
+    s, u, a = ca.SX.sym("s", 1), ca.SX.sym("u", 2), ca.SX.sym("a", 1)
+    pol = oo.ImplicitPolicy(state=s, goal=u, action=a,
+                            objective=(a[0] - u[0] - u[1] - s[0]) ** 2,
+                            constraints=[a <= 10, a >= -10])
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "kkt"
+    S, U = rng.standard_normal((6, 1)), 0.5 * rng.standard_normal((6, 2))
+    with pytest.warns(oo.IdentifiabilityWarning, match="6 of 6.*rank 1 < 2"):
+        res = inv.solve(S, actions=inv.forward(S, U))
+    assert res.converged.all() and (res.rank == 1).all()

@@ -229,6 +229,13 @@ _FREE_DIRECTIONS = {
 }
 
 
+# What ``InverseResult.rank`` measures, per method.
+_RANK_OF = {
+    "dual_lp": "the goal's effect on the constraints tight at the observed action",
+    "default": "the Jacobian of the target with respect to the goal",
+}
+
+
 def _warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
     """One ``IdentifiabilityWarning`` when some transitions' goal Jacobian is rank deficient."""
     rank = np.asarray(result.rank)
@@ -242,8 +249,8 @@ def _warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
     )
     saturated = " (rank 0: the controller saturates, or ignores the goal, there)"
     warnings.warn(
-        f"the data do not determine the goal of {count} of {len(result)} transitions: the "
-        f"Jacobian of the target with respect to the goal has rank {worst} < {n_goal} "
+        f"the data do not determine the goal of {count} of {len(result)} transitions: "
+        f"{_RANK_OF.get(result.method, _RANK_OF['default'])} has rank {worst} < {n_goal} "
         f"(n_goal) there, so other goals reproduce the observations equally well and "
         f"{free}{saturated if worst == 0 else ''}. Use fewer goal dimensions (a goal of "
         "width <= the rank, for instance only the components the controller acts on), or "

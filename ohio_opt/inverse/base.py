@@ -26,6 +26,7 @@ __all__ = [
     "goal_box",
     "initial_goals",
     "jacobian_rank",
+    "lp_tight_rank",
     "tight_constraint_rank",
     "whitener",
 ]
@@ -289,6 +290,40 @@ def check_positive_int(value: Any, name: str, minimum: int = 1) -> int:
             and value >= minimum):
         raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}.")
     return int(value)
+
+
+def lp_tight_rank(
+    A_ub: Any,
+    B_ub: Any,
+    B_eq: Any,
+    X: np.ndarray,
+    b0_ub: np.ndarray,
+    goals: np.ndarray,
+    tol: float,
+) -> np.ndarray:
+    """``InverseResult.rank`` of an inverse LP: the goal's effect on the tight constraints.
+
+    The forward LP is ``A_ub x <= b0_ub + B_ub u`` and ``A_eq x = b0_eq + B_eq u`` (``B_eq``
+    None or with no rows when there are no equalities; matrices dense or scipy sparse).
+    At an observed ``x`` (rows of ``X``) and recovered ``u`` (rows of ``goals``),
+    inequality rows with slack at most ``tol * (1 + |A_ub x|)`` are tight, equalities
+    always are. The observed ``x`` stays optimal for every goal that keeps those rows
+    tight (and the others slack), so the directions in the null space of ``B`` restricted
+    to them are not determined by the data. Rows with non-finite goals get -1 ("not
+    computed").
+    """
+    n = X.shape[0]
+    ax_ub = np.asarray(A_ub @ X.T).T.reshape(n, -1)
+    slack = b0_ub + np.asarray(B_ub @ np.nan_to_num(goals).T).T.reshape(n, -1) - ax_ub
+    tight = slack <= tol * (1.0 + np.abs(ax_ub))
+    B = B_ub
+    if B_eq is not None and B_eq.shape[0]:
+        import scipy.sparse as sp
+
+        B = sp.vstack([sp.csr_matrix(B_ub), sp.csr_matrix(B_eq)], format="csr")
+        tight = np.hstack([tight, np.ones((n, B_eq.shape[0]), dtype=bool)])
+    rank = tight_constraint_rank(B, tight)
+    return np.where(np.isfinite(goals).all(axis=1), rank, -1)
 
 
 def whitener(covariance: Any, n: int) -> np.ndarray | None:
