@@ -20,7 +20,8 @@ import numpy as np
 
 from .sensitivity import _single_thread_blas
 
-__all__ = ["BatchIPMResult", "solve_dense_qp_batch"]
+__all__ = ["BatchIPMResult", "solve_dense_qp_batch", "ActiveSetQPResult", "solve_qp_batch",
+           "active_set_jacobian"]
 
 STEP_FRACTION = 0.99
 """Fraction of the distance to the boundary of the positive orthant taken per step."""
@@ -180,3 +181,274 @@ def _ipm(P: np.ndarray, q: np.ndarray, A: np.ndarray, b: np.ndarray, G: np.ndarr
             failed |= bad
             x[bad], y[bad], z[bad], s[bad] = 0.0, 0.0, 1.0, 1.0
     return BatchIPMResult(x=x, y=y, z=z, converged=converged, iterations=iters)
+
+
+@dataclass
+class ActiveSetQPResult:
+    """Output of :func:`solve_qp_batch`; leading dimension ``N``.
+
+    Keeps what :func:`active_set_jacobian` needs to differentiate the solutions: the
+    final active sets and, per distinct KKT matrix, its inverse.
+    """
+
+    x: np.ndarray
+    """``(N, n)`` primal solutions (NaN where not converged)."""
+    z: np.ndarray
+    """``(N, m)`` signed multipliers of ``l <= C x <= u`` (``> 0`` at the upper bound,
+    ``< 0`` at the lower one): ``P x + q + C^T z = 0``."""
+    active: np.ndarray
+    """``(N, m)`` int8: ``1`` upper bound active, ``-1`` lower, ``0`` inactive."""
+    converged: np.ndarray
+    """``(N,)`` bool: feasible, multipliers of the right sign, KKT system solved."""
+    iterations: np.ndarray
+    """``(N,)`` active-set iterations (plus interior-point ones where it was needed)."""
+    used_ipm: np.ndarray
+    """``(N,)`` bool: the active-set iteration did not settle and the interior-point
+    method of :func:`solve_dense_qp_batch` supplied the active set."""
+    kkt_inverse: np.ndarray
+    """``(G, n + m, n + m)`` inverses of the distinct KKT matrices."""
+    group: np.ndarray
+    """``(N,)`` index into ``kkt_inverse`` (``-1`` where not converged)."""
+
+
+def _kkt_stack(P: np.ndarray, C: np.ndarray, act: np.ndarray) -> np.ndarray:
+    """``[[P, C^T D], [D C, I - D]]`` per row of ``act`` (``D = diag(act != 0)``)."""
+    N = act.shape[0]
+    n, m = P.shape[-1], C.shape[-2]
+    D = (act != 0).astype(float)
+    K = np.zeros((N, n + m, n + m))
+    K[:, :n, :n] = P
+    DC = C * D[:, :, None]
+    K[:, n:, :n] = DC
+    K[:, :n, n:] = np.swapaxes(DC, 1, 2)
+    idx = np.arange(n, n + m)
+    K[:, idx, idx] = 1.0 - D
+    return K
+
+
+def group_rows(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distinct rows of a boolean ``(N, k)`` array: ``(first index of each, group of each
+    row)``, fast (the rows are packed into bytes and compared as one value each)."""
+    N = mask.shape[0]
+    packed = np.ascontiguousarray(np.packbits(mask, axis=1))
+    if packed.shape[1] == 0:
+        return np.zeros(min(N, 1), dtype=int), np.zeros(N, dtype=int)
+    keys = packed.view(np.dtype((np.void, packed.shape[1]))).reshape(N)
+    _, first, group = np.unique(keys, return_index=True, return_inverse=True)
+    return first, group.reshape(-1)
+
+
+def _invert(K: np.ndarray) -> np.ndarray:
+    """Inverses of a stack; the pseudo-inverse where a matrix is singular (LICQ fails)."""
+    try:
+        inv = np.linalg.inv(K)
+        ok = np.isfinite(inv).reshape(K.shape[0], -1).all(axis=1)
+        eye = np.eye(K.shape[-1])
+        ok &= np.abs(K @ inv - eye).reshape(K.shape[0], -1).max(axis=1) <= 1e-8
+    except np.linalg.LinAlgError:
+        inv = np.empty_like(K)
+        ok = np.zeros(K.shape[0], dtype=bool)
+    if not ok.all():
+        inv[~ok] = np.linalg.pinv(K[~ok], rcond=1e-12)
+    return inv
+
+
+def solve_qp_batch(
+    P: np.ndarray,
+    q: np.ndarray,
+    C: np.ndarray,
+    l: np.ndarray,
+    u: np.ndarray,
+    *,
+    active: np.ndarray | None = None,
+    tol: float = 1e-9,
+    max_iter: int = 20,
+) -> ActiveSetQPResult:
+    """Solve ``N`` small QPs ``min 1/2 x^T P x + q^T x  s.t.  l <= C x <= u`` at once.
+
+    A primal-dual active-set iteration (Hintermueller, Ito and Kunisch): solve the
+    equality-constrained KKT system of the current active set, then activate the violated
+    bounds and release the bounds whose multiplier has the wrong sign, until nothing
+    changes. Rows with ``l == u`` are equalities, always active. When ``P`` and ``C`` are
+    shared (2-D) the KKT matrix depends only on the active set, so instances with the same
+    active set share one inverse: a batch costs one small inversion per distinct active
+    set plus matrix products, which is what makes repeated solves in an outer loop (a
+    Gauss-Newton inverse) cheap. Instances where the iteration does not settle within
+    ``max_iter`` go to :func:`solve_dense_qp_batch` (interior point), whose active set is
+    then polished the same way; what still fails is reported in ``converged``.
+
+    Parameters
+    ----------
+    P : (n, n) or (N, n, n), positive semi-definite
+    q : (N, n)
+    C : (m, n) or (N, m, n)
+    l, u : (N, m) or (m,); ``-inf`` / ``inf`` for absent bounds
+    active : (N, m) int, optional
+        Starting active set (``1`` upper, ``-1`` lower, ``0`` inactive), e.g. the previous
+        solve's in an outer iteration; by default the equalities only.
+    tol : float
+        Feasibility and multiplier-sign tolerance, relative to ``1 +`` the data's size.
+    max_iter : int
+        Active-set iterations before the interior-point fallback.
+
+    Returns
+    -------
+    ActiveSetQPResult
+    """
+    with _single_thread_blas(), np.errstate(invalid="ignore", over="ignore"):
+        return _active_set(P, q, C, l, u, active, tol, max_iter)
+
+
+def _solve_active(
+    P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,
+    act: np.ndarray, shared: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """KKT solve for fixed active sets: ``x, z`` plus group indices and inverses."""
+    N, n = q.shape
+    m = act.shape[1]
+    bound = np.where(act > 0, u, np.where(act < 0, l, 0.0))
+    rhs = np.concatenate([-q, bound], axis=1)
+    if shared:
+        first, group = group_rows(np.concatenate([act > 0, act < 0], axis=1))
+        keys = act[first]
+        Kinv = _invert(_kkt_stack(P, C, keys))
+        sol = np.empty((N, n + m))
+        order = np.argsort(group, kind="stable")
+        counts = np.bincount(group, minlength=keys.shape[0])
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        for g in range(keys.shape[0]):
+            rows = order[starts[g] : starts[g + 1]]
+            sol[rows] = rhs[rows] @ Kinv[g].T
+    else:
+        group = np.arange(N)
+        Kinv = _invert(_kkt_stack(P, C, act))
+        sol = np.einsum("kij,kj->ki", Kinv, rhs)
+    return sol[:, :n], sol[:, n:], group, Kinv
+
+
+def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,
+                active: np.ndarray | None, tol: float, max_iter: int) -> ActiveSetQPResult:
+    q = np.asarray(q, dtype=float)
+    N, n = q.shape
+    shared = P.ndim == 2 and C.ndim == 2
+    m = C.shape[-2]
+    l = np.broadcast_to(np.asarray(l, dtype=float), (N, m))
+    u = np.broadcast_to(np.asarray(u, dtype=float), (N, m))
+    eq = l == u
+    if active is None:
+        act = np.zeros((N, m), dtype=np.int8)
+    else:
+        act = np.asarray(active, dtype=np.int8).copy()
+        act[(act > 0) & ~np.isfinite(u)] = 0
+        act[(act < 0) & ~np.isfinite(l)] = 0
+    act[eq] = 1
+    Cn = np.abs(C).max() if C.size else 0.0
+    ftol = tol * (1 + np.maximum(np.where(np.isfinite(l), np.abs(l), 0).max(1, initial=0.0),
+                                 np.where(np.isfinite(u), np.abs(u), 0).max(1, initial=0.0)))
+    dtol = tol * (1 + np.abs(q).max(axis=1, initial=0.0) + Cn)
+    Pfull = np.broadcast_to(P, (N, n, n)) if P.ndim == 2 else P
+    Cfull = np.broadcast_to(C, (N, m, n)) if C.ndim == 2 else C
+    todo = np.arange(N)
+    x = np.full((N, n), np.nan)
+    z = np.zeros((N, m))
+    done = np.zeros(N, dtype=bool)
+    iters = np.zeros(N, dtype=int)
+    group = np.full(N, -1, dtype=int)
+    inverses: list[np.ndarray] = []
+    offset = 0
+    for _ in range(max_iter):
+        if todo.size == 0:
+            break
+        Ps = P if shared else Pfull[todo]
+        Cs = C if shared else Cfull[todo]
+        xt, zt, grp, Kinv = _solve_active(Ps, q[todo], Cs, l[todo], u[todo], act[todo],
+                                          shared)
+        iters[todo] += 1
+        Cx = (xt @ C.T) if C.ndim == 2 else np.einsum("kmn,kn->km", Cs, xt)
+        a = act[todo]
+        zt = zt * (a != 0)
+        above = Cx > u[todo] + ftol[todo, None]
+        below = Cx < l[todo] - ftol[todo, None]
+        wrong = ((a > 0) & ~eq[todo] & (zt < -dtol[todo, None])) | (
+            (a < 0) & (zt > dtol[todo, None]))
+        finite = np.isfinite(xt).all(axis=1)
+        ok = finite & ~(above.any(1) | below.any(1) | wrong.any(1))
+        x[todo[ok]], z[todo[ok]] = xt[ok], zt[ok]
+        done[todo[ok]] = True
+        group[todo[ok]] = grp[ok] + offset
+        inverses.append(Kinv)
+        offset += Kinv.shape[0]
+        new = a.copy()
+        new[wrong] = 0
+        new[above] = 1
+        new[below] = -1
+        act[todo] = new
+        todo = todo[~ok & finite]
+    used_ipm = np.zeros(N, dtype=bool)
+    rest = np.flatnonzero(~done)
+    if rest.size:
+        used_ipm[rest] = True
+        Pr, Cr = Pfull[rest], Cfull[rest]
+        lr, ur, eqr = l[rest], u[rest], eq[rest]
+        # Interior point form: A x = b (equalities), G x <= h (finite one-sided bounds).
+        rows_eq = np.flatnonzero(eqr.all(axis=0))
+        hi = np.isfinite(ur) & ~eqr
+        lo = np.isfinite(lr) & ~eqr
+        ipm = solve_dense_qp_batch(
+            Pr, q[rest], Cr[:, rows_eq], lr[:, rows_eq],
+            np.concatenate([Cr * hi[:, :, None], -Cr * lo[:, :, None]], axis=1),
+            np.concatenate([np.where(hi, ur, 0.0), np.where(lo, -lr, 0.0)], axis=1),
+            tol=tol,
+        )
+        zi = ipm.z[:, :m] - ipm.z[:, m:]
+        a = np.zeros((rest.size, m), dtype=np.int8)
+        a[(zi > 1e-7) & hi] = 1
+        a[(zi < -1e-7) & lo] = -1
+        a[eqr] = 1
+        act[rest] = a
+        sub = _active_set(Pr if not shared else P, q[rest], Cr if not shared else C, lr, ur,
+                          a, tol, 2) if max_iter > 2 else None
+        if sub is not None:
+            x[rest], z[rest] = sub.x, sub.z
+            act[rest] = sub.active
+            done[rest] = sub.converged & ~sub.used_ipm
+            iters[rest] += sub.iterations + ipm.iterations
+            group[rest] = np.where(sub.group >= 0, sub.group + offset, -1)
+            inverses.append(sub.kkt_inverse)
+    group[~done] = -1
+    Kinv = np.concatenate(inverses) if inverses else np.zeros((0, n + m, n + m))
+    x[~done] = np.nan
+    return ActiveSetQPResult(x=x, z=z, active=act, converged=done, iterations=iters,
+                             used_ipm=used_ipm, kkt_inverse=Kinv, group=group)
+
+
+def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np.ndarray
+                        ) -> np.ndarray:
+    """``dx/dtheta`` of solutions from :func:`solve_qp_batch` (implicit function theorem).
+
+    With the KKT residual ``F = [P x + q + C^T z; D (C x - bound)]`` of the final active
+    sets, ``d(x, z)/dtheta = -K^{-1} dF/dtheta``. The caller gives the partial derivatives
+    at fixed ``(x, z)``: ``L_theta (N, n, k)`` of the Lagrangian's gradient
+    ``P x + q + C^T z`` and ``g_theta (N, m, k)`` of ``C x - bound``; rows of inactive
+    constraints are ignored. Where an active constraint holds the solution the derivative
+    is that of the active branch. Non-converged instances give NaN.
+
+    Returns
+    -------
+    (N, n, k) ndarray
+    """
+    N, n, k = L_theta.shape
+    D = (res.active != 0)[:, :, None]
+    rhs = np.concatenate([L_theta, g_theta * D], axis=1)
+    out = np.full((N, n, k), np.nan)
+    G = res.kkt_inverse.shape[0]
+    with _single_thread_blas():
+        if G > 64:  # per-instance matrices: one stacked product
+            rows = np.flatnonzero(res.group >= 0)
+            out[rows] = -(res.kkt_inverse[res.group[rows]][:, :n] @ rhs[rows])
+            return out
+        for g in range(G):
+            rows = np.flatnonzero(res.group == g)
+            if rows.size:
+                out[rows] = -(res.kkt_inverse[g][:n] @ rhs[rows])
+    return out

@@ -54,6 +54,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ._validation import as_batch, as_matrix, batch_size_of
+from .batch_qp import group_rows
 from .lp import LinearProgram
 from .status import SolverInputError, Status
 
@@ -314,9 +315,8 @@ class InverseLP:
         tight[:, self.m_ub :] = True
         xs = X[idx]
         pos = xs > 1e-9 * (1 + np.abs(xs).max(axis=1, keepdims=True))
-        keys = np.packbits(np.concatenate([tight, pos], axis=1), axis=1)
-        _, group, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        group = group.reshape(-1)
+        _, group = group_rows(np.concatenate([tight, pos], axis=1))
+        counts = np.bincount(group)
         A = self._A_all.toarray()
         is_ub = np.arange(m) < self.m_ub
         ctol = self.settings.certificate_tol

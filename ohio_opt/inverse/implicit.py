@@ -23,6 +23,7 @@ CasADi 3.8 its solution sensitivities come back as zeros.)
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,11 +35,18 @@ import scipy.sparse as sp
 from .._batch import BatchedFunction, ParamLayout
 from ..errors import InputError, MethodNotApplicableError
 from ..symbolic import Dynamics, ImplicitPolicy
-from .base import Batch, InverseMethod, InverseResult
+from .base import Batch, InverseMethod, InverseResult, lp_tight_rank
 from .numerical import GaussNewton, GaussNewtonSettings
-from .problem import ForwardMap, _as_policy_list, _check_compatible, _index_of, compose
+from .problem import (
+    ForwardMap,
+    _as_dynamics_list,
+    _as_policy_list,
+    _check_compatible,
+    _index_of,
+    compose,
+)
 
-__all__ = ["derive_implicit", "DualLP", "DualLPSettings", "KKT", "solver_function"]
+__all__ = ["derive_implicit", "DualLP", "DualLPSettings", "KKT", "KKTSettings", "solver_function"]
 
 # Solver settings for the forward solves inside the map (quiet, tight).
 _QRQP_OPTIONS: dict[str, Any] = {"print_iter": False, "print_header": False, "print_info": False,
@@ -129,12 +137,19 @@ class DualLPSettings:
     """Upper bounds on the goal."""
     max_alternations: int = 20
     """Iterations of the general (alternating-LP) formulation."""
+    closed_form_certificate: bool = True
+    """Certify optimality in closed form, grouped by complementary-slackness pattern,
+    before any LP; ``False`` solves one HiGHS LP per transition (the reference path)."""
+    block_size: int = 256
+    """Transitions stacked into one block-diagonal HiGHS model where an LP is needed."""
 
     def validate(self) -> None:
         for name in ("feasibility_tol", "gap_tol"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise InputError(f"{name} must be positive, got {v!r}.")
+        if not (isinstance(self.block_size, int) and self.block_size >= 1):
+            raise InputError(f"block_size must be a positive integer, got {self.block_size!r}.")
 
 
 @dataclass(frozen=True)
@@ -157,8 +172,11 @@ def _to_csr(m: Any) -> sp.csr_matrix:
 
 
 def _lp_data(policy: ImplicitPolicy) -> _LPData:
-    """Read the LP's matrices off the declaration; refuse what the inverse LP cannot take."""
-    a, u = policy.action, policy.goal
+    """Read the LP's matrices off the declaration; refuse what the inverse LP cannot take.
+
+    The columns are the full decision vector ``(action, *auxiliaries)``.
+    """
+    a, u = policy.decision, policy.goal
     g = policy.constraint_expr
     lo, hi = policy.constraint_bounds
     c = ca.gradient(policy.objective, a)
@@ -179,7 +197,7 @@ def _lp_data(policy: ImplicitPolicy) -> _LPData:
                 f"write those terms into the right-hand side or use method='kkt'."
             )
     e = ca.substitute(
-        ca.substitute(g, a, ca.DM.zeros(policy.n_action)), u, ca.DM.zeros(policy.n_goal)
+        ca.substitute(g, a, ca.DM.zeros(policy.n_decision)), u, ca.DM.zeros(policy.n_goal)
     )
     G_, H_ = (_to_csr(m) for m in ca.Function("lp_const", [], [G, H]).call([]))
     is_eq = lo == hi
@@ -196,14 +214,61 @@ def _lp_data(policy: ImplicitPolicy) -> _LPData:
     bound_row = (
         single & (value < 0) & (np.diff(H_.indptr) == 0) & ~is_eq & e_fixed & (e_val == 0)
     )
-    nonneg = np.zeros(policy.n_action, dtype=bool)
+    nonneg = np.zeros(policy.n_decision, dtype=bool)
     nonneg[first[bound_row]] = True
     fn = ca.Function("lp_vectors", [policy.state, *policy.params], [c, e])
     return _LPData(G_, H_, is_eq, nonneg, ~bound_row, BatchedFunction(fn))
 
 
+def _check_bounded(policy: ImplicitPolicy, d: _LPData) -> None:
+    """Refuse an LP whose constant cost is unbounded below for every goal.
+
+    The goal moves only the right-hand side, so the recession cone ``{G d <= 0, d_j >= 0
+    where declared}`` is the same for every goal: if the cost decreases along it, no goal
+    has an optimal action. A cost that depends on the state or params is checked per
+    transition instead (``residual = inf``).
+    """
+    from ohio_opt.solvers import LinearProgram, Status
+
+    c = ca.gradient(policy.objective, policy.decision)
+    known = ca.vertcat(policy.state, *[ca.vec(q) for q in policy.params])
+    if known.numel() and ca.depends_on(c, known):
+        return
+    c_val = np.asarray(ca.Function("c", [], [c]).call([])[0].full(), dtype=float).reshape(-1)
+    G, eq = d.G[d.keep_rows], d.is_eq[d.keep_rows]
+    cone = LinearProgram(
+        c=c_val,
+        A_ub=G[~eq] if (~eq).any() else None,
+        b_ub=np.zeros(int((~eq).sum())) if (~eq).any() else None,
+        A_eq=G[eq] if eq.any() else None,
+        b_eq=np.zeros(int(eq.sum())) if eq.any() else None,
+        lb=np.where(d.nonneg, 0.0, -1.0),
+        ub=1.0,
+    )
+    r = cone.solve()
+    if r.status is Status.OPTIMAL and r.objective < -1e-9 * (1 + np.abs(c_val).max()):
+        raise MethodNotApplicableError(
+            "method='dual_lp': the LP is unbounded below for every goal (the cost decreases "
+            f"along the direction {np.round(r.x, 6).tolist()} of the action, which no "
+            "constraint limits), so no observed action can be optimal; bound the action "
+            "(add the missing constraints) or change the cost."
+        )
+
+
 class DualLP(InverseMethod):
-    """Inverse LP: goals that make the observed actions optimal (observed-action case)."""
+    """Inverse LP: goals that make the observed actions optimal (observed-action case).
+
+    ``residual`` is ``violation + gap / (1 + |c^T a|)``: the largest violation of the
+    LP's constraints by the observed action under the recovered goal plus the relative
+    duality gap, so it is 0 exactly when the action is optimal for the goal and grows
+    with how far it is from being reproducible (an action that breaks a constraint the
+    goal does not move keeps its violation for every goal). ``inf`` means that the LP is
+    unbounded below under the transition's cost, so no goal makes any action optimal. An
+    LP whose constant cost is unbounded for every goal is refused when the inverse is
+    derived. The closed forms (tight goal, grouped dual certificates) are vectorised over
+    the batch; degenerate or non-optimal transitions are certified by block-diagonal
+    HiGHS LPs.
+    """
 
     name = "dual_lp"
     Settings = DualLPSettings
@@ -221,6 +286,7 @@ class DualLP(InverseMethod):
         for p in policies:
             if id(p) not in cache:
                 cache[id(p)] = _lp_data(p)
+                _check_bounded(p, cache[id(p)])
             datas.append(cache[id(p)])
         self._steps = datas
         self._params = [list(p.params) for p in policies]
@@ -251,6 +317,8 @@ class DualLP(InverseMethod):
                 feasibility_tol=settings.feasibility_tol,
                 gap_tol=settings.gap_tol,
                 max_alternations=settings.max_alternations,
+                closed_form_certificate=settings.closed_form_certificate,
+                block_size=settings.block_size,
             ),
         )
 
@@ -308,40 +376,314 @@ class DualLP(InverseMethod):
             b_ub.append(-e[:, ~eq])
             b_eq.append(-e[:, eq])
         X = np.hstack(xs)
+        b0_ub = np.hstack(b_ub)
         res = self._inverse.solve(
             X,
             c=np.hstack(cs),
-            b0_ub=np.hstack(b_ub),
+            b0_ub=b0_ub,
             b0_eq=np.hstack(b_eq) if self._A_eq.shape[0] else None,
         )
-        # Negative observed actions declared non-negative are infeasible: flag them.
-        feasible = np.all(np.hstack([np.where(d.nonneg, batch.y[t * na:(t + 1) * na].T, 0)
-                                     for t, d in enumerate(self._steps)]) >= -1e-9, axis=1)
-        residual = np.where(feasible, res.residual, np.inf)
+        # Negative observed actions declared non-negative break x >= 0 for every goal:
+        # InverseLP counts them in the violation, so the residual measures them.
         return InverseResult(
             goals=res.u,
-            residual=residual,
-            converged=res.converged & feasible,
+            residual=res.residual,
+            converged=res.converged,
             iterations=np.zeros(batch.n, dtype=int),
             method=self.name,
             fallback_used=np.zeros(batch.n, dtype=bool),
+            rank=lp_tight_rank(self._A_ub, self._B_ub, self._B_eq, X, b0_ub, res.u,
+                               self.settings.feasibility_tol),
         )
 
 
 # --------------------------------------------------------------------------- KKT
 
 
+@dataclass(frozen=True)
+class KKTSettings(GaussNewtonSettings):
+    """Settings of the KKT inverse: Gauss-Newton's, plus the forward solver."""
+
+    qp_solver: str = "batched"
+    """'batched': QP controllers are solved for the whole batch at once by
+    ``ohio_opt.solvers.solve_qp_batch`` (active set, one KKT inverse per distinct active
+    set) with vectorised sensitivities; 'casadi': one CasADi ``qrqp`` call per transition
+    (the reference path). NLP controllers always use CasADi."""
+    feasibility_tol: float = 1e-7
+    """Largest violation of the controller's constraints by an observed action (at the
+    recovered goal) still counted as feasible."""
+
+    def validate(self) -> None:
+        super().validate()
+        if self.qp_solver not in ("batched", "casadi"):
+            raise InputError(f"qp_solver must be 'batched' or 'casadi', got {self.qp_solver!r}.")
+        if not (np.isfinite(self.feasibility_tol) and self.feasibility_tol > 0):
+            raise InputError(f"feasibility_tol must be positive, got {self.feasibility_tol!r}.")
+
+
+class _Affine:
+    """``expr(w, p)`` evaluated batched: numpy ``M w + c`` when it is affine in ``w`` with
+    constant coefficients and free of params, else a batched CasADi function."""
+
+    def __init__(self, exprs: list[Any], w: Any, params: list[Any], name: str) -> None:
+        out = ca.vertcat(*[ca.vec(e) for e in exprs])
+        self.sizes = [int(e.numel()) for e in exprs]
+        pv = ca.vertcat(*[ca.vec(q) for q in params]) if params else None
+        M = ca.jacobian(out, w)
+        const = bool(ca.is_linear(out, w)) and not ca.depends_on(M, w) and (
+            pv is None or not ca.depends_on(out, pv))
+        self.const = const
+        if const:
+            c0 = ca.substitute(out, w, ca.DM.zeros(w.numel()))
+            M_, c_ = ca.Function(name, [], [M, c0]).call([])
+            self.M = np.asarray(M_.full(), dtype=float)
+            self.c = np.asarray(c_.full(), dtype=float).reshape(-1)
+        else:
+            f = ca.Function(name, [w, *params], [out])
+            if isinstance(w, ca.MX):
+                try:
+                    f = f.expand()
+                except RuntimeError:
+                    pass
+            self.fn = BatchedFunction(f)
+
+    def __call__(self, W: np.ndarray, P: list[np.ndarray]) -> list[np.ndarray]:
+        """``W`` is ``(N, nw)``; returns one ``(N, size)`` block per expression."""
+        if self.const:
+            full = W @ self.M.T + self.c
+        else:
+            (full,) = self.fn(W.T, *P)
+            full = full.T
+        return np.split(full, np.cumsum(self.sizes)[:-1], axis=1)
+
+
+def _pure(exprs: list[Any], groups: list[Any], name: str) -> tuple[Any, list[Any]]:
+    """One pure symbol standing for the stacked ``groups`` (MX needs one to differentiate
+    with respect to), and ``exprs`` rewritten in it."""
+    kind = type(groups[0])
+    sizes = [int(g.numel()) for g in groups]
+    w = kind.sym(name, sum(sizes))
+    parts, start = [], 0
+    for g, k in zip(groups, sizes, strict=True):
+        parts.append(ca.reshape(w[start : start + k], g.shape))
+        start += k
+    return w, list(ca.substitute(list(exprs), list(groups), parts))
+
+
+class _QPStep:
+    """One step's QP ``min 1/2 x^T P x + q^T x, lbg <= C x + e <= ubg`` over the decision
+    vector ``x = (a, aux)``, with the data and sensitivities as batched functions of
+    ``w = (s, u)`` (and the step's params)."""
+
+    def __init__(self, policy: ImplicitPolicy) -> None:
+        decision = [policy.action, *getattr(policy, "auxiliaries", ())]
+        self.na = policy.n_action
+        params = list(policy.params)
+        f, g = policy.objective, policy.constraint_expr
+        x, (f, g) = _pure([f, g], decision, "x")
+        w, (f, g) = _pure([f, g], [policy.state, policy.goal], "w")
+        self.n = int(x.numel())
+        self.nw = int(w.numel())
+        lbg, ubg = policy.constraint_bounds
+        self.lbg, self.ubg = np.asarray(lbg, float), np.asarray(ubg, float)
+        self.m = int(g.numel())
+        x0 = ca.DM.zeros(self.n)
+        grad = ca.gradient(f, x)
+        Pm = ca.hessian(f, x)[0]
+        Cm = ca.jacobian(g, x) if self.m else ca.DM.zeros(0, self.n)
+        q = ca.substitute(grad, x, x0)
+        e = ca.substitute(g, x, x0) if self.m else ca.DM.zeros(0, 1)
+        inputs = ca.vertcat(w, *[ca.vec(q_) for q_ in params])
+        if ca.depends_on(ca.vertcat(ca.vec(Pm), ca.vec(Cm)), inputs):
+            raise MethodNotApplicableError(
+                "qp_solver='batched' needs the QP's Hessian and constraint matrix to be "
+                "constant; use qp_solver='casadi' for this controller."
+            )
+        P_, C_ = ca.Function("qp_mats", [], [ca.densify(Pm), ca.densify(Cm)]).call([])
+        self.P = np.asarray(P_.full(), dtype=float).reshape(self.n, self.n)
+        self.C = np.asarray(C_.full(), dtype=float).reshape(self.m, self.n)
+        self.q_e = _Affine([q, e], w, params, "qp_vectors")
+        # At fixed (x, z) the KKT residual's derivative in w: d grad_x L/dw, d g/dw.
+        self.Lw_gw = _Affine([ca.jacobian(q, w), ca.jacobian(e, w)], w, params, "qp_dw")
+        self.params = params
+
+    def solve(self, W: np.ndarray, P: list[np.ndarray], jacobian: bool
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Decision vectors ``(N, n)`` and, if asked, ``dx/dw`` ``(N, n, nw)``."""
+        from ohio_opt.solvers.batch_qp import active_set_jacobian, solve_qp_batch
+
+        N = W.shape[0]
+        q, e = self.q_e(W, P)
+        res = solve_qp_batch(self.P, q, self.C, self.lbg - e, self.ubg - e)
+        if not jacobian:
+            return res.x, None
+        Lw, gw = self.Lw_gw(W, P)
+        Lw = Lw.reshape(N, self.nw, self.n).transpose(0, 2, 1)
+        gw = gw.reshape(N, self.nw, self.m).transpose(0, 2, 1)
+        return res.x, active_set_jacobian(res, Lw, gw)
+
+
+class _BatchedQPMap:
+    """The forward map of QP controllers evaluated with batched QP solves.
+
+    Stands in for the CasADi ``ForwardMap`` (same ``value`` / ``value_and_jacobian``
+    layouts, every other attribute delegated), so that Gauss-Newton runs unchanged on it.
+    Observed-action case: ``y`` stacks each step's action at its observed state. State
+    case: the actions drive the dynamics, and the Jacobian chains through them.
+    """
+
+    def __init__(self, fmap: ForwardMap, pols: list[ImplicitPolicy],
+                 dyns: list[Dynamics] | None) -> None:
+        self._fmap = fmap
+        cache: dict[int, _QPStep] = {}
+        self._steps = []
+        for p in pols:
+            if id(p) not in cache:
+                cache[id(p)] = _QPStep(p)
+            self._steps.append(cache[id(p)])
+        self._pol_params = [list(p.params) for p in pols]
+        self._dyns = None
+        if dyns is not None:
+            dcache: dict[int, Any] = {}
+            self._dyns = []
+            self._dyn_params = [list(d.params) for d in dyns]
+            for d in dyns:
+                if id(d) not in dcache:
+                    sa, (nxt,) = _pure([d.next_state], [d.state, d.action], "sa")
+                    dcache[id(d)] = _Affine([nxt, ca.jacobian(nxt, sa)], sa, list(d.params),
+                                            "dyn")
+                self._dyns.append(dcache[id(d)])
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fmap, name)
+
+    def _p(self, own: list[Any], p: tuple[np.ndarray, ...]) -> list[np.ndarray]:
+        syms = self._fmap.layout.symbols
+        return [p[_index_of(q, syms)] for q in own]
+
+    def _run(self, z: np.ndarray, uT: np.ndarray, p: tuple[np.ndarray, ...], jac: bool
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+        fm = self._fmap
+        U = uT.T
+        N, nu = U.shape
+        ns, na = fm.n_state, fm.n_action
+        if self._dyns is None:
+            ys, Js = [], []
+            for t, st in enumerate(self._steps):
+                S = z[t * ns : (t + 1) * ns].T
+                x, dx = st.solve(np.hstack([S, U]), self._p(self._pol_params[t], p), jac)
+                ys.append(x[:, :na])
+                if jac and dx is not None:
+                    Js.append(dx[:, :na, ns:])
+            return np.hstack(ys), (np.concatenate(Js, axis=1) if jac else None)
+        S = z.T
+        dS = np.zeros((N, ns, nu))
+        for t, (st, dyn) in enumerate(zip(self._steps, self._dyns, strict=True)):
+            x, dx = st.solve(np.hstack([S, U]), self._p(self._pol_params[t], p), jac)
+            A = x[:, :na]
+            nxt, Jd = dyn(np.hstack([S, A]), self._p(self._dyn_params[t], p))
+            if jac and dx is not None:
+                Jd = Jd.reshape(N, ns + na, ns).transpose(0, 2, 1)
+                da_ds, da_du = dx[:, :na, :ns], dx[:, :na, ns:]
+                dA = da_ds @ dS + da_du
+                dS = Jd[:, :, :ns] @ dS + Jd[:, :, ns:] @ dA
+            S = nxt
+        return S, (dS if jac else None)
+
+    def value(self, z: np.ndarray, uT: np.ndarray, *p: np.ndarray) -> list[np.ndarray]:
+        y, _ = self._run(z, uT, p, False)
+        return [y.T]
+
+    def value_and_jacobian(self, z: np.ndarray, uT: np.ndarray, *p: np.ndarray
+                           ) -> list[np.ndarray]:
+        y, J = self._run(z, uT, p, True)
+        assert J is not None
+        N, ny, nu = J.shape
+        return [y.T, J.transpose(1, 0, 2).reshape(ny, N * nu)]
+
+
 class KKT(GaussNewton):
-    """Gauss-Newton through the KKT sensitivities of a QP/NLP controller."""
+    """Gauss-Newton through the KKT sensitivities of a QP/NLP controller.
+
+    QP controllers (constant Hessian and constraint matrix in the decision variables)
+    are solved for the whole batch at once by default (``qp_solver='batched'``):
+    ``ohio_opt.solvers.solve_qp_batch`` runs an active-set iteration on every transition
+    together, sharing one KKT inverse between the transitions with the same active set,
+    and the sensitivities reuse those inverses (``active_set_jacobian``), so one
+    Gauss-Newton iteration costs a few matrix products per distinct active set.
+    ``qp_solver='casadi'``, and every NLP, calls CasADi (``qrqp`` / ``sqpmethod``) per
+    transition. In the observed-action case an observed action that violates the
+    controller's constraints at the recovered goal is never reproducible: its violation
+    is added to the residual and it is not converged. Transitions whose forward solve
+    fails (an infeasible QP) get ``residual = inf``.
+    """
 
     name = "kkt"
-    Settings = GaussNewtonSettings
+    Settings = KKTSettings
 
     @classmethod
     def applies_to(cls, fmap: Any) -> str | None:
         if not getattr(fmap, "implicit", False):
             return "method='kkt' inverts optimisation-based controllers (ImplicitPolicy)"
         return None
+
+    def __init__(self, fmap: ForwardMap, settings: KKTSettings,
+                 pols: list[ImplicitPolicy] | None = None,
+                 dyns: list[Dynamics] | None = None) -> None:
+        super().__init__(fmap, settings)
+        self._casadi_map = fmap
+        self._pols = pols or []
+        all_qp = bool(pols) and all(p.problem_class == "qp" for p in pols)
+        if settings.qp_solver == "batched" and all_qp:
+            try:
+                self.fmap = _BatchedQPMap(fmap, self._pols, dyns)
+            except MethodNotApplicableError:
+                pass  # matrices that move with the state or goal: CasADi per transition
+        self._violation: list[Any] = []
+        cache: dict[int, Any] = {}
+        for p in self._pols:
+            if id(p) not in cache and p.auxiliaries:
+                cache[id(p)] = None  # rows in unobserved auxiliaries: not checked
+            elif id(p) not in cache:
+                g = p.constraint_expr
+                cache[id(p)] = BatchedFunction(ca.Function(
+                    "constraint_rows", [p.state, p.goal, p.action, *p.params], [g]))
+            self._violation.append(cache[id(p)])
+
+    def forward(self, z: np.ndarray, u: np.ndarray, p: list[np.ndarray]) -> np.ndarray:
+        """What the controllers produce under goals ``u`` ``(N, n_target)``."""
+        (y,) = self.fmap.value(z, u.T, *p)
+        return np.asarray(y).T
+
+    def _observed_violation(self, batch: Batch, goals: np.ndarray) -> np.ndarray:
+        """Largest violation of each step's constraints by the observed actions."""
+        fm = self._casadi_map
+        ns, na = fm.n_state, fm.n_action
+        viol = np.zeros(batch.n)
+        bad = ~np.isfinite(goals).all(axis=1)
+        U = np.where(bad[:, None], 0.0, goals).T
+        for t, (pol, fn) in enumerate(zip(self._pols, self._violation, strict=True)):
+            if getattr(pol, "auxiliaries", ()):
+                continue  # the auxiliaries are not observed: the residual decides
+            lo, hi = pol.constraint_bounds
+            if lo.size == 0:
+                continue
+            p_t = [batch.p[_index_of(q, fm.layout.symbols)] for q in pol.params]
+            (g,) = fn(batch.z[t * ns : (t + 1) * ns], U, batch.y[t * na : (t + 1) * na], *p_t)
+            v = np.maximum(lo[:, None] - g, g - hi[:, None])
+            viol = np.maximum(viol, np.nan_to_num(v, nan=np.inf).max(axis=0, initial=0.0))
+        return viol
+
+    def solve(self, batch: Batch) -> InverseResult:
+        res = super().solve(batch)
+        residual = np.where(np.isfinite(res.residual), res.residual, np.inf)
+        converged = res.converged & np.isfinite(residual)
+        if self.fmap.case == "action" and self._pols:
+            viol = self._observed_violation(batch, res.goals)
+            infeasible = viol > self.settings.feasibility_tol
+            residual = np.where(infeasible, residual + viol, residual)
+            converged = converged & ~infeasible
+        return dataclasses.replace(res, residual=residual, converged=converged)
 
 
 # --------------------------------------------------------------------------- dispatch
@@ -391,6 +733,10 @@ def derive_implicit(
             z=None, u=None, p=(), y=None, implicit=True,
         )
         settings = DualLP.make_settings(options)
+        if any(p.auxiliaries for p in pols):
+            from .auxiliary_lp import AuxiliaryDualLP
+
+            return Inverse(fmap, AuxiliaryDualLP(fmap, settings, pols))
         return Inverse(fmap, DualLP(fmap, settings, pols))
     if cls == "lp":
         raise MethodNotApplicableError(
@@ -399,4 +745,4 @@ def derive_implicit(
         )
     fmap = compose(pols, dynamics, horizon, policy_function=solver_function)
     settings = KKT.make_settings(options)
-    return Inverse(fmap, KKT(fmap, settings))
+    return Inverse(fmap, KKT(fmap, settings, pols, _as_dynamics_list(dynamics, horizon)))
