@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import time
+import warnings
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -23,11 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from ._batch import check_threads, thread_limit
+from ._batch import as_real_array, check_threads, thread_limit
 from ._files import atomic_write
 from .datasets import HighLevelDataset, Trajectories, scale
-from .errors import DatasetError, InputError
-from .inverse import Inverse, InverseResult
+from .errors import DatasetError, IdentifiabilityWarning, InputError
+from .inverse import Inverse, InverseResult, warn_if_unidentifiable
 
 __all__ = ["relabel", "window_starts"]
 
@@ -250,7 +251,7 @@ def _controller_states(
                 f"extract the controller's state."
             )
     else:
-        out = np.asarray(state_fn(flat), dtype=float)
+        out = as_real_array(state_fn(flat), "state_fn's output", expected="(K, n_state) array")
         if out.ndim != 2 or out.shape[0] != k:
             raise InputError(
                 f"state_fn must map (K, *observation_shape) observations to (K, n_state) "
@@ -274,10 +275,7 @@ def _goal_bounds(goal_bounds: Any, n_goal: int) -> tuple[np.ndarray, np.ndarray]
         )
     out = []
     for name, b in zip(("low", "high"), goal_bounds, strict=True):
-        try:
-            arr = np.asarray(b, dtype=float)
-        except (TypeError, ValueError) as err:
-            raise InputError(f"goal_bounds {name} must be numeric, got {b!r}.") from err
+        arr = as_real_array(b, f"goal_bounds {name}", expected=f"scalar or length-{n_goal} array")
         if arr.ndim == 0:
             arr = np.full(n_goal, float(arr))
         if arr.shape != (n_goal,):
@@ -447,7 +445,8 @@ def relabel(
         else:
             flat_o = obs[steps].reshape(m * T, *obs.shape[1:])
             flat_a = act[steps].reshape(m * T, *act.shape[1:])
-            lifted = np.asarray(action_fn(flat_o, flat_a), dtype=float)
+            lifted = as_real_array(action_fn(flat_o, flat_a), "action_fn's output",
+                                   expected="(K, n_action) array")
             if lifted.ndim != 2 or lifted.shape[0] != m * T:
                 raise InputError(
                     f"action_fn must map K observations and actions to (K, n_action) "
@@ -476,13 +475,17 @@ def relabel(
         }
         store = _Checkpoint(checkpoint, key)
     chunk = None if chunk_size is None else int(chunk_size)
-    with thread_limit(threads):
+    with thread_limit(threads), warnings.catch_warnings():
+        # One IdentifiabilityWarning for the whole dataset, not one per chunk.
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
         result = _solve_chunked(inverse, solve_kwargs, m, chunk, bool(progress), store)
+    warn_if_unidentifiable(result, inverse.n_goal)
 
     if reward_fn is not None:
         flat_obs = obs[steps].reshape(m * T, *obs.shape[1:])
         flat_act = act[steps].reshape(m * T, *act.shape[1:])
-        r = np.asarray(reward_fn(flat_obs, flat_act), dtype=float).reshape(-1)
+        r = as_real_array(reward_fn(flat_obs, flat_act), "reward_fn's output",
+                          expected="(K,) array").reshape(-1)
         if r.shape != (m * T,):
             raise InputError(
                 f"reward_fn must return one reward per (observation, action) row: expected "

@@ -341,3 +341,19 @@ def test_result_repr_is_a_short_summary(rng):
                              converged=np.ones(3, bool), iterations=np.zeros(3, int),
                              method="analytic", fallback_used=np.zeros(3, bool))
     assert (plain.rank == -1).all() and "rank not computed" in repr(plain)
+
+
+def test_relabel_warns_once_for_all_its_chunks(rng):
+    inv = _quickstart(1)
+    n = 200
+    S = rng.standard_normal((n, 2))
+    ST = inv.forward(S, rng.standard_normal((n, 2)))
+    traj = oo.Trajectories(observations=S, actions=np.zeros((n, 1)), rewards=np.zeros(n),
+                           terminals=np.arange(n) % 10 == 9, timeouts=np.zeros(n, bool),
+                           next_observations=ST)
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        high = oo.relabel(traj, inv, chunk_size=16, progress=False)
+    ours = [w for w in record if issubclass(w.category, oo.IdentifiabilityWarning)]
+    assert len(ours) == 1 and f"{len(high)} of {len(high)} transitions" in str(ours[0].message)
+    assert ours[0].filename == __file__

@@ -217,7 +217,7 @@ class Inverse:
         u0 = None if init is None else as_batch(init, "init", fm.n_goal, n)
         p = fm.layout.to_columns(params, n)
         result = self._impl.solve(Batch(z=z, y=y.T, p=p, init=u0))
-        _warn_if_unidentifiable(result, fm.n_goal)
+        warn_if_unidentifiable(result, fm.n_goal)
         return result
 
 
@@ -236,8 +236,12 @@ _RANK_OF = {
 }
 
 
-def _warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
-    """One ``IdentifiabilityWarning`` when some transitions' goal Jacobian is rank deficient."""
+def warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
+    """One ``IdentifiabilityWarning`` when some transitions' goal Jacobian is rank deficient.
+
+    Called by ``Inverse.solve`` (and once by ``relabel`` for all its chunks); the warning
+    points at the caller's caller.
+    """
     rank = np.asarray(result.rank)
     low = (rank >= 0) & (rank < n_goal)
     count = int(low.sum())
