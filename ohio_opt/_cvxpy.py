@@ -137,6 +137,7 @@ class _Translator:
         import scipy.sparse as sp
         from cvxpy.atoms.affine.add_expr import AddExpression
         from cvxpy.atoms.affine.binary_operators import DivExpression, MulExpression, multiply
+        from cvxpy.atoms.affine.broadcast_to import broadcast_to
         from cvxpy.atoms.affine.concatenate import Concatenate
         from cvxpy.atoms.affine.diag import diag_mat, diag_vec
         from cvxpy.atoms.affine.hstack import Hstack
@@ -156,11 +157,6 @@ class _Translator:
         from cvxpy.atoms.pnorm import Pnorm
         from cvxpy.atoms.quad_form import QuadForm
         from cvxpy.atoms.quad_over_lin import quad_over_lin
-
-        try:
-            from cvxpy.atoms.affine.broadcast_to import broadcast_to
-        except ImportError:  # pragma: no cover - older cvxpy
-            broadcast_to = Promote
 
         _shape2(e.shape)
         if isinstance(e, cp.Variable | cp.Parameter):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import cvxpy as cp
 import numpy as np
 import pytest
@@ -117,3 +118,87 @@ def test_variables_not_in_action_become_auxiliaries_and_attributes_constraints()
     # x_0 must make up the rest of x_0 + y >= 4: both attributes are kept as constraints.
     assert abs(ref[0][0]) < 1e-6 and ref[1][0] > 1.5
     np.testing.assert_allclose(inv.forward(S, G), np.array(ref), atol=1e-6)
+
+
+def inventory_lp():
+    """Order ``a`` now and ``o`` next step; shortfalls ``t >= u - i`` below the target u."""
+    s, u = cp.Parameter(1, name="s"), cp.Parameter(1, name="u")
+    a = cp.Variable(1, name="a", nonneg=True)
+    o = cp.Variable(1, name="o", nonneg=True)
+    i = cp.Variable(2, name="i")
+    t = cp.Variable(2, name="t", nonneg=True)
+    prob = cp.Problem(cp.Minimize(a + 0.5 * o + 3 * cp.sum(t) + 0.1 * cp.sum(i)),
+                      [i[0] == s + a - 1, i[1] == i[0] + o - 1, t >= u - i, a <= 4, o <= 1])
+    return prob, s, u, a
+
+
+def test_lp_with_auxiliaries_recovers_the_goal_from_the_applied_order_only():
+    prob, s, u, a = inventory_lp()
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=u, action=a)
+    assert (pol.n_action, pol.n_decision, pol.problem_class) == (1, 6, "lp")
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "dual_lp"
+    rng = np.random.default_rng(0)
+    N = 20
+    S, U = rng.uniform(0, 2, (N, 1)), rng.uniform(0, 4, (N, 1))
+    ref = []
+    for k in range(N):
+        s.value, u.value = S[k], U[k]
+        prob.solve(solver=cp.HIGHS)
+        ref.append(a.value)
+    ref = np.array(ref)
+    np.testing.assert_allclose(inv.forward(S, U), ref, atol=1e-9)
+    res = inv.solve(S, actions=ref)
+    assert res.converged.all() and np.all(res.residual <= 1e-6)
+    np.testing.assert_allclose(inv.forward(S, res.goals), ref, atol=1e-8)
+    # Where the order is strictly inside its bounds the target is identified.
+    inside = (ref[:, 0] > 1e-6) & (ref[:, 0] < 4 - 1e-6)
+    assert inside.sum() >= 5
+    np.testing.assert_allclose(res.goals[inside], U[inside], atol=1e-7)
+    # An order above the LP's limit is optimal for no target.
+    bad = inv.solve(S[:2], actions=np.array([[5.0], [-1.0]]))
+    assert not bad.converged.any() and np.all(bad.residual > 0.5)
+
+
+def casadi_mpc(split):
+    """A 3-step scalar MPC in CasADi: applied move u0, plan rest and predicted states."""
+    s, r = ca.SX.sym("s", 1), ca.SX.sym("r", 1)
+    U, Xp = ca.SX.sym("U", 3), ca.SX.sym("X", 3)
+    cost = ca.sumsqr(Xp - r) + 0.1 * ca.sumsqr(U)
+    prev = ca.vertcat(s, Xp[:2])
+    cons = [Xp == 0.9 * prev + 0.5 * U, U <= 1, U >= -1]
+    if split:
+        return oo.ImplicitPolicy(state=s, goal=r, action=U[0], objective=cost,
+                                 constraints=cons, auxiliaries=[U[1:], Xp])
+    return oo.ImplicitPolicy(state=s, goal=r, action=ca.vertcat(U, Xp), objective=cost,
+                             constraints=cons)
+
+
+def test_casadi_policy_with_auxiliaries_applies_and_inverts_the_first_move():
+    pol, full = casadi_mpc(True), casadi_mpc(False)
+    assert (pol.n_action, pol.n_decision, full.n_action) == (1, 6, 6)
+    inv, inv_full = oo.derive_inverse(pol), oo.derive_inverse(full)
+    S = np.linspace(-1, 1, 7)[:, None]
+    R = S + np.linspace(-0.3, 0.3, 7)[:, None]
+    a = inv.forward(S, R)
+    assert a.shape == (7, 1)
+    np.testing.assert_allclose(a, inv_full.forward(S, R)[:, :1], atol=1e-9)
+    res = inv.solve(S, actions=a, init=np.zeros((7, 1)))
+    assert res.converged.all()
+    np.testing.assert_allclose(res.goals, R, atol=1e-6)
+
+
+def test_auxiliaries_are_validated():
+    s, r, a, x = (ca.SX.sym(n, 1) for n in ("s", "r", "a", "x"))
+    with pytest.raises(DeclarationError, match="share the symbol"):
+        oo.ImplicitPolicy(state=s, goal=r, action=a, objective=(a - r) ** 2, auxiliaries=[a])
+    with pytest.raises(DeclarationError, match="auxiliaries\\[0\\].*does not appear"):
+        oo.ImplicitPolicy(state=s, goal=r, action=a, objective=(a - r) ** 2 + s,
+                          auxiliaries=[x])
+    with pytest.raises(DeclarationError, match="auxiliaries"):
+        oo.ImplicitPolicy(state=s, goal=r, action=a, objective=(a - r) ** 2,
+                          auxiliaries=[x + 1])
+    # The class counts the auxiliaries: quadratic only in x is still a QP.
+    qp = oo.ImplicitPolicy(state=s, goal=r, action=a, objective=a + x ** 2,
+                           constraints=[a + x >= r], auxiliaries=x)
+    assert qp.problem_class == "qp" and qp.n_decision == 2

@@ -80,8 +80,9 @@ def solver_function(policy: ImplicitPolicy) -> ca.Function:
     """``(s, u, *params) -> a``: the controller's optimisation problem as a CasADi function.
 
     The problem is solved over the full decision vector ``(action, *auxiliaries)`` (an
-    MPC's plan and predicted states) and only the applied action is returned. QPs use ``qrqp``, NLPs ``sqpmethod``, both through CasADi, so that the function can
-    be differentiated (parametric sensitivities). LPs are not built here: their inverse
+    MPC's plan and predicted states) and only the applied action is returned. QPs use
+    ``qrqp``, NLPs ``sqpmethod``, both through CasADi, so that the function can be
+    differentiated (parametric sensitivities). LPs are not built here: their inverse
     and forward solves work on the LP's matrices through ``ohio_opt.solvers``.
     """
     flats, originals = _flat_params(policy)

@@ -1,0 +1,220 @@
+"""Inverse LP for LP controllers with auxiliary decision variables (an LP MPC).
+
+The LP decides ``x = (a, z)``: the applied action ``a``, which the data hold, and the
+auxiliaries ``z`` (predicted states, the rest of the plan, epigraph variables), which
+they do not. A goal ``u`` explains an observed ``a`` when some ``z`` makes ``(a, z)``
+optimal for the LP under ``u``. With ``z`` known this is the inverse LP of
+``ohio_opt.solvers.InverseLP`` on the full primal; with ``z`` unknown the duality gap
+
+    gap(z, u, lam) = c^T (a, z) + b(u)^T lam      (lam dual feasible, (a, z) feasible at u)
+
+is bilinear in ``(z, u)`` and ``lam``, and is minimised by alternating two batched steps:
+
+1. for fixed ``z``, ``InverseLP`` on the full primal ``(a, z)`` gives ``u`` and the duals
+   ``lam`` of the smallest gap (and the certificate);
+2. for fixed ``lam``, the gap is linear in ``(z, u)``: one LP over ``(z, u)`` per
+   transition (batched through ``LinearProgram.solve_many``) keeps ``(a, z)`` feasible at
+   ``u`` and lowers the gap; it is bounded below by 0 (weak duality).
+
+It starts from ``z = 0`` and stops per transition once converged, when the gap no longer
+decreases, or after ``max_alternations`` rounds. The result is a certificate, not a
+guess: ``converged`` means that ``(a, z)`` is feasible and optimal (gap within tolerance)
+at the recovered goal, so the observed action is the action part of an optimal solution.
+The alternation can stop at a partial optimum with a positive gap; such transitions are
+flagged, never reported as recovered.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import InverseError
+from .base import Batch, InverseMethod, InverseResult
+from .problem import ForwardMap, _index_of
+
+__all__ = ["AuxiliaryDualLP"]
+
+
+class AuxiliaryDualLP(InverseMethod):
+    """``dual_lp`` for LPs whose decision vector has auxiliaries (see the module doc)."""
+
+    name = "dual_lp"
+
+    @classmethod
+    def applies_to(cls, fmap: Any) -> str | None:
+        return None
+
+    def __init__(self, fmap: ForwardMap, settings: Any, policies: list[Any]) -> None:
+        super().__init__(fmap, settings)
+        from ohio_opt.solvers import InverseLP, InverseLPSettings, LinearProgram
+
+        from .implicit import DualLP, _check_bounded, _lp_data
+
+        cache: dict[int, Any] = {}
+        for p in policies:
+            if id(p) not in cache:
+                cache[id(p)] = _lp_data(p)
+                _check_bounded(p, cache[id(p)])
+        self._steps = [cache[id(p)] for p in policies]
+        self._params = [list(p.params) for p in policies]
+        self._na = [p.n_action for p in policies]
+        self._nx = [p.n_decision for p in policies]
+        # The full primal's forward LPs: a DualLP over the decision vector, whose solutions
+        # are cut to the action.
+        n_dec = self._nx[0]
+        if any(n != n_dec for n in self._nx):
+            raise InverseError(
+                "every step's LP must have the same decision width (action and auxiliaries)."
+            )
+        full = ForwardMap(
+            case="action", horizon=fmap.horizon, n_state=fmap.n_state, n_goal=fmap.n_goal,
+            n_action=n_dec, n_input=fmap.n_input, n_target=n_dec * fmap.horizon,
+            layout=fmap.layout, z=None, u=None, p=(), y=None, implicit=True,
+        )
+        self._full = DualLP(full, settings, policies)
+        # Split-space layout (x = x+ - x- for free columns), step after step.
+        obs_cols, aux_cols, blocks_ub, blocks_eq, bu, be = [], [], [], [], [], []
+        offset = 0
+        for d, na in zip(self._steps, self._na, strict=True):
+            free = np.flatnonzero(~d.nonneg)
+            n_split = d.G.shape[1] + free.size
+            observed = np.concatenate([np.arange(d.G.shape[1]) < na, free < na])
+            obs_cols.append(offset + np.flatnonzero(observed))
+            aux_cols.append(offset + np.flatnonzero(~observed))
+            offset += n_split
+            G, H = d.G[d.keep_rows], d.H[d.keep_rows]
+            eq = d.is_eq[d.keep_rows]
+            Gx = sp.hstack([G, -G[:, free]], format="csr")
+            blocks_ub.append(Gx[~eq])
+            blocks_eq.append(Gx[eq])
+            bu.append(-H[~eq])
+            be.append(-H[eq])
+        self._obs = np.concatenate(obs_cols)
+        self._aux = np.concatenate(aux_cols)
+        self._n_split = offset
+        A_ub = sp.block_diag(blocks_ub, format="csr")
+        A_eq = sp.block_diag(blocks_eq, format="csr")
+        B_ub = sp.vstack(bu, format="csr")
+        B_eq = sp.vstack(be, format="csr")
+        self._A_ub, self._A_eq, self._B_ub, self._B_eq = A_ub, A_eq, B_ub, B_eq
+        has_eq = A_eq.shape[0] > 0
+        self._inverse = InverseLP(
+            A_ub=A_ub, B_ub=B_ub, A_eq=A_eq if has_eq else None, B_eq=B_eq if has_eq else None,
+            u_lower=settings.lower, u_upper=settings.upper,
+            settings=InverseLPSettings(feasibility_tol=settings.feasibility_tol,
+                                       gap_tol=settings.gap_tol,
+                                       max_alternations=settings.max_alternations),
+        )
+        k = fmap.n_goal
+        lower = np.full(k, -np.inf) if settings.lower is None else np.broadcast_to(
+            np.asarray(settings.lower, float), (k,))
+        upper = np.full(k, np.inf) if settings.upper is None else np.broadcast_to(
+            np.asarray(settings.upper, float), (k,))
+        # Step 2's LP over (z, u): A_z z - B u <= b0 - A_a a  (and the equalities).
+        self._zu_lp = LinearProgram(
+            c=np.zeros(self._aux.size + k),
+            A_ub=sp.hstack([A_ub[:, self._aux], -B_ub], format="csr") if A_ub.shape[0]
+            else None,
+            b_ub=np.zeros(A_ub.shape[0]) if A_ub.shape[0] else None,
+            A_eq=sp.hstack([A_eq[:, self._aux], -B_eq], format="csr") if has_eq else None,
+            b_eq=np.zeros(A_eq.shape[0]) if has_eq else None,
+            lb=np.concatenate([np.zeros(self._aux.size), lower]),
+            ub=np.concatenate([np.full(self._aux.size, np.inf), upper]),
+        )
+
+    def forward(self, z: np.ndarray, u: np.ndarray, p: list[np.ndarray]) -> np.ndarray:
+        """The applied actions ``(N, horizon * na)`` of the LPs' solutions under goals ``u``.
+
+        The LP is solved over the full decision vector; infeasible or unbounded instances
+        give NaN rows.
+        """
+        x = self._full.forward(z, u, p)
+        n_dec = self._nx[0]
+        cols = np.concatenate([t * n_dec + np.arange(na) for t, na in enumerate(self._na)])
+        return x[:, cols]
+
+    def _split_data(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                   np.ndarray]:
+        """Observed split-space values, costs and right-hand sides ``b0`` of the batch."""
+        fm = self.fmap
+        ns = fm.n_state
+        obs, cs, b_ub, b_eq = [], [], [], []
+        start = 0
+        for t, d in enumerate(self._steps):
+            na = self._na[t]
+            z_t = batch.z[t * ns : (t + 1) * ns]
+            p_t = [batch.p[_index_of(q, fm.layout.symbols)] for q in self._params[t]]
+            c, e = d.c_and_e(z_t, *p_t)
+            c, e = c.T, e.T
+            a = batch.y[start : start + na].T
+            start += na
+            free = ~d.nonneg
+            a_pos = np.where(d.nonneg[:na], a, np.maximum(a, 0))
+            a_neg = np.maximum(-a[:, free[:na]], 0)
+            obs.append(np.hstack([a_pos, a_neg]))
+            cs.append(np.hstack([c, -c[:, free]]))
+            e = e[:, d.keep_rows]
+            eq = d.is_eq[d.keep_rows]
+            b_ub.append(-e[:, ~eq])
+            b_eq.append(-e[:, eq])
+        return np.hstack(obs), np.hstack(cs), np.hstack(b_ub), np.hstack(b_eq)
+
+    def solve(self, batch: Batch) -> InverseResult:
+        from ohio_opt.solvers import Status
+
+        s = self.settings
+        A_obs, C, b0_ub, b0_eq = self._split_data(batch)
+        N = batch.n
+        has_eq = self._A_eq.shape[0] > 0
+        Z = np.zeros((N, self._aux.size))
+        X = np.zeros((N, self._n_split))
+        X[:, self._obs] = A_obs
+        goals = np.full((N, self.fmap.n_goal), np.nan)
+        residual = np.full(N, np.inf)
+        converged = np.zeros(N, dtype=bool)
+        rounds = np.zeros(N, dtype=int)
+        active = np.arange(N)
+        rhs_ub = b0_ub - (self._A_ub[:, self._obs] @ A_obs.T).T
+        rhs_eq = b0_eq - (self._A_eq[:, self._obs] @ A_obs.T).T
+        for _ in range(max(1, s.max_alternations)):
+            # Step 1: goals and duals for the current auxiliaries (the certificate).
+            X[active[:, None], self._aux[None, :]] = Z[active]
+            res = self._inverse.solve(X[active], c=C[active], b0_ub=b0_ub[active],
+                                      b0_eq=b0_eq[active] if has_eq else None)
+            rounds[active] += 1
+            better = res.residual < residual[active]
+            idx = active[better]
+            goals[idx] = res.u[better]
+            residual[idx] = res.residual[better]
+            converged[idx] = res.converged[better]
+            # Stop where converged or no longer improving.
+            keep = better & ~res.converged
+            if not keep.any():
+                break
+            active, lam_ub, lam_eq = active[keep], res.duals_ub[keep], res.duals_eq[keep]
+            # Step 2: for those duals, the gap is linear in (z, u): solve one LP each.
+            cost_u = (self._B_ub.T @ lam_ub.T).T + (
+                (self._B_eq.T @ lam_eq.T).T if has_eq else 0.0)
+            cost = np.hstack([C[active][:, self._aux], cost_u])
+            zu = self._zu_lp.solve_many(
+                c=cost,
+                b_ub=rhs_ub[active] if self._A_ub.shape[0] else None,
+                b_eq=rhs_eq[active] if has_eq else None,
+                basis=False,
+            )
+            ok = np.array([st is Status.OPTIMAL for st in zu.status], dtype=bool)
+            if not ok.any():
+                break
+            active = active[ok]
+            Z[active] = np.maximum(zu.x[ok, : self._aux.size], 0.0)
+        return InverseResult(
+            goals=goals,
+            residual=residual,
+            converged=converged,
+            iterations=rounds,
+            method=self.name,
+            fallback_used=np.zeros(N, dtype=bool),
+        )
