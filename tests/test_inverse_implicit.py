@@ -193,3 +193,140 @@ def test_method_choice_for_implicit_policies():
                                      constraints=[a >= 0, a <= s])
     with pytest.raises(MethodNotApplicableError, match="cost depends on the goal"):
         oo.derive_inverse(goal_in_cost)
+
+
+# --------------------------------------------------------------- unreproducible observations
+
+
+def _box_lp():
+    """min a  s.t.  a >= g, a <= 10: an observed a > 10 is infeasible for every goal."""
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u"), ca.SX.sym("a")
+    return oo.ImplicitPolicy(state=s, goal=u, action=a, objective=a,
+                             constraints=[a >= u, a <= 10])
+
+
+def _one_step_data(actions):
+    n = len(actions)
+    return oo.Trajectories(
+        observations=np.zeros((n, 1)), actions=np.asarray(actions, float).reshape(n, 1),
+        rewards=np.zeros(n), terminals=np.zeros(n, bool), timeouts=np.ones(n, bool),
+        next_observations=np.zeros((n, 1)))
+
+
+def test_dual_lp_residual_measures_actions_no_goal_reproduces():
+    inv = oo.derive_inverse(_box_lp())
+    res = inv.solve(np.zeros((3, 1)), actions=np.array([[12.0], [5.0], [10.5]]))
+    assert res.converged.tolist() == [False, True, False]
+    np.testing.assert_allclose(res.residual, [2.0, 0.0, 0.5], atol=1e-12)
+    high = oo.relabel(_one_step_data([12.0, 5.0, 10.5]), inv, max_residual=1e-6)
+    assert len(high) == 1 and high.metadata["dropped_residual"] == 2
+    np.testing.assert_allclose(high["goals"] if "goals" in high else high["actions"], [[5.0]])
+
+
+def test_dual_lp_unbounded_lp_is_refused_or_flagged():
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u"), ca.SX.sym("a")
+    unbounded = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=-a,
+                                  constraints=[a >= u])
+    with pytest.raises(MethodNotApplicableError, match="unbounded below for every goal"):
+        oo.derive_inverse(unbounded)
+    # A cost from the data: unbounded for some transitions only -> residual inf, flagged.
+    c = ca.SX.sym("c")
+    per_cost = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=c * a, params=c,
+                                 constraints=[a >= u])
+    res = oo.derive_inverse(per_cost).solve(np.zeros((2, 1)), actions=[[3.0], [3.0]],
+                                            params=np.array([[1.0], [-1.0]]))
+    assert res.converged.tolist() == [True, False]
+    assert res.residual[1] == np.inf and not np.isnan(res.residual).any()
+
+
+def test_kkt_flags_observed_actions_that_violate_the_constraints():
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u"), ca.SX.sym("a")
+    qp = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=(a - s) ** 2,
+                           constraints=[a >= u, a <= 10])
+    inv = oo.derive_inverse(qp, fallback=None)
+    res = inv.solve(np.zeros((2, 1)), actions=np.array([[12.0], [5.0]]),
+                    init=np.array([[11.0], [4.0]]))
+    assert res.converged.tolist() == [False, True]
+    assert res.residual[0] >= 2.0 - 1e-9 and res.residual[1] <= 1e-9
+    inv = oo.derive_inverse(qp)
+    high = oo.relabel(_one_step_data([12.0, 5.0]), inv, max_residual=1e-6)
+    assert len(high) == 1 and high.metadata["dropped_residual"] == 1
+
+
+# --------------------------------------------------------------- batched against per-transition
+
+
+def test_dual_lp_closed_form_certificates_match_the_per_lp_path():
+    rng = np.random.default_rng(3)
+    edges = [(i, j) for i in range(4) for j in range(4) if i != j]
+    pol = rebalancing_lp(4, edges)
+    fast, ref = (oo.derive_inverse(pol, closed_form_certificate=flag) for flag in (True, False))
+    N = 60
+    q = rng.uniform(0, 10, (N, 4))
+    c = rng.uniform(1, 5, (N, len(edges)))
+    goals = q + rng.uniform(-1, 1, (N, 4))
+    goals += (q.sum(1, keepdims=True) - goals.sum(1, keepdims=True)) / 4
+    flows = fast.forward(q, goals, params=c)
+    ok = np.isfinite(flows).all(1)
+    q, c, flows = q[ok], c[ok], flows[ok]
+    # A pointless cycle 0 -> 1 -> 0 on some: feasible but not optimal for any goal.
+    flows[::4, edges.index((0, 1))] += 0.5
+    flows[::4, edges.index((1, 0))] += 0.5
+    a, b = fast.solve(q, actions=flows, params=c), ref.solve(q, actions=flows, params=c)
+    np.testing.assert_allclose(a.goals, b.goals, atol=1e-10)
+    np.testing.assert_allclose(a.residual, b.residual, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(a.converged, b.converged)
+    assert a.converged.mean() > 0.5 and not a.converged[::4].all()
+
+
+def mpc_cvxpy(horizon=4, dt=0.2):
+    cp = pytest.importorskip("cvxpy")
+    A = np.array([[1.0, dt], [0.0, 1.0]])
+    B = np.array([[0.5 * dt * dt], [dt]])
+    x0, g = cp.Parameter(2, name="x0"), cp.Parameter(2, name="goal")
+    X, U = cp.Variable((2, horizon + 1), name="X"), cp.Variable((1, horizon), name="U")
+    cost, cons = 0, [X[:, 0] == x0]
+    for k in range(horizon):
+        cost = cost + cp.sum_squares(X[:, k + 1] - g) + 0.1 * cp.sum_squares(U[:, k])
+        cons += [X[:, k + 1] == A @ X[:, k] + B @ U[:, k], U[:, k] <= 1, U[:, k] >= -1]
+    return cp.Problem(cp.Minimize(cost), cons), x0, g, X, U
+
+
+@pytest.mark.parametrize("applied_only", [False, True])
+def test_kkt_batched_qp_matches_casadi_on_a_cvxpy_mpc(applied_only, rng):
+    prob, x0, g, X, U = mpc_cvxpy()
+    action = U[:, 0] if applied_only else [X, U]
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=x0, goal=g, action=action)
+    fast = oo.derive_inverse(pol)
+    ref = oo.derive_inverse(pol, qp_solver="casadi")
+    S = rng.uniform(-1, 1, (40, 2))
+    G = S + rng.uniform(-0.8, 0.8, (40, 2))
+    a_fast, a_ref = fast.forward(S, G), ref.forward(S, G)
+    np.testing.assert_allclose(a_fast, a_ref, atol=1e-7)
+    if not applied_only:
+        assert (np.abs(a_fast[:, -4:]).max(1) >= 1 - 1e-9).any()  # some saturate
+        r_fast = fast.solve(S, actions=a_fast)
+        r_ref = ref.solve(S, actions=a_fast)
+        np.testing.assert_array_equal(r_fast.converged, r_ref.converged)
+        ok = r_fast.converged
+        assert ok.mean() > 0.8
+        np.testing.assert_allclose(r_fast.goals[ok], r_ref.goals[ok], atol=1e-6)
+        np.testing.assert_allclose(r_fast.residual[ok], r_ref.residual[ok], atol=1e-8)
+
+
+def test_kkt_batched_state_case_jacobian_matches_finite_differences(rng):
+    qp, dyn = qp_controller(ca.SX)
+    inv = oo.derive_inverse(qp, dyn, horizon=3)
+    assert inv._impl.fmap is not inv._impl._casadi_map  # the batched path is in use
+    S = rng.uniform(-0.5, 0.5, (6, 2))
+    U = S + rng.uniform(-0.8, 0.8, (6, 2))
+    y, J = inv._impl.fmap.value_and_jacobian(S.T, U.T)
+    J = J.reshape(2, 6, 2).transpose(1, 0, 2)
+    ref = oo.derive_inverse(qp, dyn, horizon=3, qp_solver="casadi")
+    np.testing.assert_allclose(y.T, ref.forward(S, U), atol=1e-9)
+    h = 1e-6
+    for k in range(2):
+        dU = np.zeros_like(U)
+        dU[:, k] = h
+        fd = (inv.forward(S, U + dU) - inv.forward(S, U - dU)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], fd, atol=1e-6)
