@@ -361,13 +361,17 @@ def relabel(
         Windows per inverse solve. By default the first chunk has 64 windows and each
         next one is sized from the measured rate to take about half a second (a power
         of two, at most 65,536), so the bar updates at least about once a second for
-        every method. A fixed ``chunk_size`` fixes the chunk boundaries.
+        every method. A fixed ``chunk_size`` fixes the chunk boundaries, and with them
+        the results bit for bit: windows a method does not converge on can get goals
+        that depend on the other windows of their chunk (the CEM fallback samples per
+        chunk), so rate-sized chunks may change those goals from run to run.
     checkpoint : path, optional
         A directory where every completed chunk is saved. A later call with the same
         directory and the same inputs (the windows' states, targets/actions and params,
         the inverse's method and settings, horizon, stride and ``chunk_size``) resumes
-        after the last completed chunk and returns the same dataset as an
-        uninterrupted run; a checkpoint of different inputs is refused (DatasetError).
+        after the last completed chunk and, with a fixed ``chunk_size``, returns the same
+        dataset as an uninterrupted run; a checkpoint of different inputs is refused
+        (DatasetError).
         The directory is kept afterwards; delete it when done.
     threads : int, optional
         Threads for the batched evaluation of the controller's maps; by default
