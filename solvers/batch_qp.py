@@ -417,6 +417,12 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
             inverses.append(sub.kkt_inverse)
     group[~done] = -1
     Kinv = np.concatenate(inverses) if inverses else np.zeros((0, n + m, n + m))
+    if shared and done.any():
+        # One inverse per distinct final active set (iterations produced duplicates).
+        rows = np.flatnonzero(done)
+        first, grp = group_rows(np.concatenate([act[rows] > 0, act[rows] < 0], axis=1))
+        Kinv = Kinv[group[rows[first]]]
+        group[rows] = grp
     x[~done] = np.nan
     return ActiveSetQPResult(x=x, z=z, active=act, converged=done, iterations=iters,
                              used_ipm=used_ipm, kkt_inverse=Kinv, group=group)

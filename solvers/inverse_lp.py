@@ -315,35 +315,29 @@ class InverseLP:
         tight[:, self.m_ub :] = True
         xs = X[idx]
         pos = xs > 1e-9 * (1 + np.abs(xs).max(axis=1, keepdims=True))
-        _, group = group_rows(np.concatenate([tight, pos], axis=1))
-        counts = np.bincount(group)
+        first, group = group_rows(np.concatenate([tight, pos], axis=1))
         A = self._A_all.toarray()
         is_ub = np.arange(m) < self.m_ub
         ctol = self.settings.certificate_tol
-        order = np.argsort(group, kind="stable")
-        starts = np.concatenate([[0], np.cumsum(counts)])
-        for g in range(counts.size):
-            members = order[starts[g] : starts[g + 1]]
-            T = np.flatnonzero(tight[members[0]])
-            P = np.flatnonzero(pos[members[0]])
-            c = Cb[idx[members]]
-            lam_g = np.zeros((members.size, m))
-            if T.size:
-                M = A[np.ix_(T, P)].T  # (|P|, |T|):  M lam_T = -c_P
-                lam_T = -c[:, P] @ np.linalg.pinv(M).T
-                lam_g[:, T] = lam_T
-            rc_g = c + lam_g @ A
-            scale = 1 + np.abs(c).max(axis=1)
-            okg = np.abs(rc_g[:, P]).max(axis=1, initial=0.0) <= ctol * scale
-            okg &= rc_g.min(axis=1, initial=0.0) >= -ctol * scale
-            okg &= np.where(is_ub, lam_g, 0.0).min(axis=1, initial=0.0) >= -ctol * scale
-            sel = idx[members[okg]]
-            lam[sel] = np.where(is_ub, np.maximum(lam_g[okg], 0.0), lam_g[okg])
-            rc[sel] = np.maximum(rc_g[okg], 0.0)
-            gap[sel] = np.maximum(
-                np.einsum("ij,ij->i", xs[members[okg]], rc[sel])
-                + np.einsum("ij,ij->i", lam[sel], np.maximum(slack[members[okg]], 0.0)), 0.0)
-            done[sel] = True
+        # One pseudo-inverse per pattern, stacked: rows P and columns T of A^T, zero
+        # elsewhere, so the masked system is M lam = -c_P with lam = 0 off T.
+        Tg, Pg = tight[first], pos[first]
+        Mg = A.T[None] * Pg[:, :, None] * Tg[:, None, :]
+        pinv = np.linalg.pinv(Mg)  # (G, m, n)
+        c = Cb[idx]
+        lam_g = -np.einsum("imn,in->im", pinv[group], c * Pg[group])
+        rc_g = c + lam_g @ A
+        scale = 1 + np.abs(c).max(axis=1)
+        okg = np.abs(np.where(pos, rc_g, 0.0)).max(axis=1, initial=0.0) <= ctol * scale
+        okg &= rc_g.min(axis=1, initial=0.0) >= -ctol * scale
+        okg &= np.where(is_ub, lam_g, 0.0).min(axis=1, initial=0.0) >= -ctol * scale
+        sel = idx[okg]
+        lam[sel] = np.where(is_ub, np.maximum(lam_g[okg], 0.0), lam_g[okg])
+        rc[sel] = np.maximum(rc_g[okg], 0.0)
+        gap[sel] = np.maximum(
+            np.einsum("ij,ij->i", xs[okg], rc[sel])
+            + np.einsum("ij,ij->i", lam[sel], np.maximum(slack[okg], 0.0)), 0.0)
+        done[sel] = True
         return done
 
     def _violation(self, X: np.ndarray, b0: np.ndarray, AX: np.ndarray, U: np.ndarray

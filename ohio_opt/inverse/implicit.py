@@ -634,7 +634,7 @@ class KKT(GaussNewton):
         super().__init__(fmap, settings)
         self._casadi_map = fmap
         self._pols = pols or []
-        all_qp = bool(pols) and all(p.problem_class == "qp" for p in pols)
+        all_qp = bool(self._pols) and all(p.problem_class == "qp" for p in self._pols)
         if settings.qp_solver == "batched" and all_qp:
             try:
                 self.fmap = _BatchedQPMap(fmap, self._pols, dyns)
