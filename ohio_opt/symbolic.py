@@ -743,9 +743,16 @@ class ImplicitPolicy:
 
     @property
     def problem_class(self) -> str:
-        """``"lp"``, ``"qp"`` or ``"nlp"`` in the full decision vector."""
+        """``"lp"``, ``"qp"`` or ``"nlp"`` in the full decision vector.
+
+        Nonsmooth operations of the decision variables (``fabs``, ``fmax``, ``fmin``,
+        ``sign``, ...) make the problem an NLP: CasADi reports them as having zero second
+        derivative, which would otherwise pass ``|a|`` off as linear or quadratic.
+        """
         g = self.constraint_expr
         x = self.decision
+        if _nonsmooth_in(ca.vertcat(self.objective, g), x):
+            return "nlp"
         linear_constraints = g.numel() == 0 or bool(ca.is_linear(g, x))
         if not linear_constraints:
             return "nlp"
@@ -755,3 +762,29 @@ class ImplicitPolicy:
             return "qp"
         return "nlp"
 
+
+_NONSMOOTH_OPS = frozenset(
+    getattr(ca, name) for name in (
+        "OP_FABS", "OP_FMAX", "OP_FMIN", "OP_SIGN", "OP_FLOOR", "OP_CEIL", "OP_FMOD",
+        "OP_REMAINDER", "OP_COPYSIGN", "OP_IF_ELSE_ZERO", "OP_MMAX", "OP_MMIN", "OP_NORM1",
+        "OP_NORMINF", "OP_LT", "OP_LE", "OP_EQ", "OP_NE", "OP_NOT", "OP_AND", "OP_OR",
+    ) if hasattr(ca, name)
+)
+
+
+def _nonsmooth_in(expr: Symbolic, x: Symbolic) -> bool:
+    """Whether ``expr`` applies a nonsmooth operation to something depending on ``x``."""
+    if not ca.depends_on(expr, x):
+        return False
+    stack = list(ca.vertsplit(ca.vec(expr))) if isinstance(expr, ca.SX) else [expr]
+    seen: set[int] = set()
+    while stack:
+        node = stack.pop()
+        key = _symbol_key(node)
+        if key in seen or node.is_symbolic() or node.is_constant():
+            continue
+        seen.add(key)
+        if node.op() in _NONSMOOTH_OPS and ca.depends_on(node, x):
+            return True
+        stack.extend(node.dep(i) for i in range(node.n_dep()))
+    return False

@@ -201,6 +201,7 @@ def _cvxpy_actions(prob, assign, action_expr, n):
     return np.array(out)
 
 
+@pytest.mark.filterwarnings("ignore:You are solving a parameterized problem that is not DPP")
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_qp_with_elementwise_weights_matches_cvxpy(seed):
     rng = np.random.default_rng(seed)

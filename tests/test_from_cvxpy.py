@@ -202,3 +202,13 @@ def test_auxiliaries_are_validated():
     qp = oo.ImplicitPolicy(state=s, goal=r, action=a, objective=a + x ** 2,
                            constraints=[a + x >= r], auxiliaries=x)
     assert qp.problem_class == "qp" and qp.n_decision == 2
+
+
+def test_nonsmooth_objectives_are_not_passed_off_as_qps():
+    """CasADi reports |a| with zero curvature; the class must still say NLP, not QP/LP."""
+    s, r = cp.Parameter(1, name="s"), cp.Parameter(1, name="r")
+    a = cp.Variable(2, name="a")
+    l1 = cp.Problem(cp.Minimize(cp.norm1(a - r) + cp.sum_squares(a)), [a <= s + 1])
+    assert oo.ImplicitPolicy.from_cvxpy(l1, state=s, goal=r, action=a).problem_class == "nlp"
+    box = cp.Problem(cp.Minimize(cp.sum_squares(a - r)), [cp.abs(a) <= s + 1])
+    assert oo.ImplicitPolicy.from_cvxpy(box, state=s, goal=r, action=a).problem_class == "qp"
