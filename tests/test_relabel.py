@@ -264,6 +264,10 @@ def test_progress_bar_updates_per_chunk_for_a_slow_inverse(monkeypatch, capsys):
     oo.relabel(data, inv, progress=False)
     assert sizes[0] == 64 and sum(sizes) == 300 and len(sizes) >= 2
     assert capsys.readouterr().err == ""
+    # With the default delay a short run stays quiet.
+    monkeypatch.undo()
+    oo.relabel(data, inv)
+    assert "relabel (" not in capsys.readouterr().err
 
 
 def test_threads_come_from_the_argument_or_omp_num_threads(monkeypatch):
