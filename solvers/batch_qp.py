@@ -453,8 +453,11 @@ def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np
             rows = np.flatnonzero(res.group >= 0)
             out[rows] = -(res.kkt_inverse[res.group[rows]][:, :n] @ rhs[rows])
             return out
+        order = np.argsort(res.group, kind="stable")
+        counts = np.bincount(res.group[res.group >= 0], minlength=G)
+        starts = np.concatenate([[0], np.cumsum(counts)]) + int((res.group < 0).sum())
         for g in range(G):
-            rows = np.flatnonzero(res.group == g)
+            rows = order[starts[g] : starts[g + 1]]
             if rows.size:
                 out[rows] = -(res.kkt_inverse[g][:n] @ rhs[rows])
     return out
