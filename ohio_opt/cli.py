@@ -15,8 +15,9 @@ sequence of policies. With one policy and no stated horizon the command refuses 
 
 ``ohio relabel`` saves every completed chunk in a checkpoint directory (``--checkpoint``,
 default ``OUT.partial/`` next to the output); after an interruption, the same command
-with ``--resume`` continues from the last completed chunk; with a fixed ``--chunk-size``
-it writes the same file, byte for byte, that an uninterrupted run would have. The
+with ``--resume`` continues from the last completed chunk and writes the same file, byte
+for byte, that an uninterrupted run would have (for ``dual_lp`` and ``kkt``, which solve
+windows in groups, give a fixed ``--chunk-size`` to be sure of every bit). The
 checkpoint is removed once the output is written.
 
 Exit codes: 0 success; 1 an unexpected error (with a traceback); 2 a bad argument, input
@@ -241,7 +242,7 @@ def _parser() -> argparse.ArgumentParser:
     p_rel.add_argument("--chunk-size", type=_positive_int, default=None,
                        help="windows per inverse solve (default: sized from the measured "
                             "rate, about half a second each); fix it for bit-reproducible "
-                            "output")
+                            "dual_lp and kkt output")
     p_rel.add_argument("--threads", type=_positive_int, default=None,
                        help="threads for batched evaluation (default: OMP_NUM_THREADS, "
                             "else all cores)")

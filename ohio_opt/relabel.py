@@ -361,10 +361,12 @@ def relabel(
         Windows per inverse solve. By default the first chunk has 64 windows and each
         next one is sized from the measured rate to take about half a second (a power
         of two, at most 65,536), so the bar updates at least about once a second for
-        every method. A fixed ``chunk_size`` fixes the chunk boundaries, and with them
-        the results bit for bit: windows a method does not converge on can get goals
-        that depend on the other windows of their chunk (the CEM fallback samples per
-        chunk), so rate-sized chunks may change those goals from run to run.
+        every method. The explicit-policy methods give every window the same goal in any
+        chunking (each window is solved on its own; CEM's samples are keyed to the
+        window's data). The implicit ones (``dual_lp``, ``kkt``) solve groups of windows
+        together and may differ in the last bits between chunkings; a fixed
+        ``chunk_size`` fixes the chunk boundaries, and with them every method's results
+        bit for bit.
     checkpoint : path, optional
         A directory where every completed chunk is saved. A later call with the same
         directory and the same inputs (the windows' states, targets/actions and params,

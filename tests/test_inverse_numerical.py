@@ -128,7 +128,8 @@ def test_numerical_methods_agree_on_linear_maps(method, rng):
     pol = oo.ExplicitPolicy(state=s, goal=u, action=ca.DM([[-1.0, -0.5], [0.2, -1.0]]) @ (s - u))
     opts = {"lower": -3, "upper": 3} if method == "cem" else {}
     inv = oo.derive_inverse(pol, dyn, horizon=1, method=method, **opts)
-    S, U = rng.uniform(-1, 1, (10, 2)), rng.uniform(-1, 1, (10, 2))
+    n = 100 if method == "cem" else 10
+    S, U = rng.uniform(-1, 1, (n, 2)), rng.uniform(-1, 1, (n, 2))
     target = inv.forward(S, U)
     res = inv.solve(S, target)
     if method == "adam":
@@ -249,3 +250,26 @@ def test_kkt_rank_comes_from_the_sensitivities(rng):
     with pytest.warns(oo.IdentifiabilityWarning, match="6 of 6.*rank 1 < 2"):
         res = inv.solve(S, actions=inv.forward(S, U))
     assert res.converged.all() and (res.rank == 1).all()
+
+
+@pytest.mark.parametrize("method", ["cem", "gauss_newton"])
+def test_sampled_goals_do_not_depend_on_the_batch_they_are_solved_in(method):
+    """CEM's noise is keyed to each transition's data: solving in chunks gives the same bits
+    (relabelling in any chunking, and resumed runs, match an uninterrupted run)."""
+    pol, dyn = saturated_pendulum(limit=1.0)
+    inv = oo.derive_inverse(pol, dyn, horizon=3, method=method, lower=-3, upper=3)
+    rng = np.random.default_rng(4)
+    S = np.column_stack([rng.uniform(-1, 1, 40), rng.uniform(-2, 2, 40)])
+    # Noisy data from saturating goals: windows no goal reproduces exactly.
+    target = inv.forward(S, rng.uniform(-3, 3, (40, 2))) + 0.05 * rng.standard_normal((40, 2))
+    whole = inv.solve(S, target)
+    if method == "gauss_newton":
+        assert whole.fallback_used.any()  # the saturated windows go through CEM
+    parts = [inv.solve(S[i:j], target[i:j]) for i, j in ((0, 7), (7, 8), (8, 40))]
+    np.testing.assert_array_equal(np.vstack([p.goals for p in parts]), whole.goals)
+    reversed_order = inv.solve(S[::-1], target[::-1])
+    np.testing.assert_array_equal(reversed_order.goals[::-1], whole.goals)
+    # A different seed draws different samples.
+    if method == "cem":
+        other = oo.derive_inverse(pol, dyn, horizon=3, method="cem", lower=-3, upper=3, seed=1)
+        assert not np.array_equal(other.solve(S, target).goals, whole.goals)

@@ -27,6 +27,7 @@ from .base import (
     Batch,
     InverseMethod,
     InverseResult,
+    MethodSettings,
     check_positive_int,
     check_real,
     goal_box,
@@ -121,7 +122,7 @@ def _check_common(s: Any) -> None:
 
 
 @dataclass(frozen=True)
-class CEMSettings:
+class CEMSettings(MethodSettings):
     """Settings of the cross-entropy method."""
 
     samples: int = 50
@@ -148,7 +149,8 @@ class CEMSettings:
     tolerance: float = 1e-6
     """Residual tolerance for ``converged`` (and early exit), relative to ``1 + |y|``."""
     seed: int = 0
-    """Seed of the sampler, so that relabelling is reproducible."""
+    """Seed of the sampler. Each transition's samples depend only on the seed and its own
+    data, so relabelling is reproducible in any chunking."""
 
     def validate(self) -> None:
         _check_common(self)
@@ -166,6 +168,50 @@ class CEMSettings:
         check_positive_int(self.seed, "seed", minimum=0)
 
 
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _splitmix64(x: np.ndarray) -> np.ndarray:
+    """SplitMix64's finaliser, elementwise on ``uint64`` (wrapping arithmetic)."""
+    with np.errstate(over="ignore"):
+        x = x + _GOLDEN
+        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return x ^ (x >> np.uint64(31))
+
+
+def _row_keys(batch: Batch, seed: int) -> np.ndarray:
+    """One ``uint64`` key per transition from the seed and the transition's own data.
+
+    CEM's noise is drawn from these keys, so a transition's samples do not depend on
+    which other transitions share its batch: relabelling gives the same goals in any
+    chunking (and a resumed run the same bits as an uninterrupted one).
+    """
+    n = batch.n
+    keys = _splitmix64(np.full(n, seed, dtype=np.uint64))
+    columns = [batch.z.T, batch.y.T, *(b.reshape(b.shape[0], n, -1).transpose(1, 0, 2)
+                                       .reshape(n, -1) for b in batch.p)]
+    for block in columns:
+        bits = np.ascontiguousarray(block, dtype=np.float64).view(np.uint64)
+        for j in range(bits.shape[1]):
+            keys = _splitmix64(keys ^ bits[:, j])
+    return keys
+
+
+def _keyed_normals(keys: np.ndarray, iteration: int, k: int, nu: int) -> np.ndarray:
+    """``(len(keys), k, nu)`` standard normals, a pure function of each key and the
+    iteration (counter-based: SplitMix64 streams and the Box-Muller transform)."""
+    with np.errstate(over="ignore"):
+        counter = (np.uint64(iteration) * np.uint64(2 * k * nu)
+                   + np.arange(2 * k * nu, dtype=np.uint64))
+        bits = _splitmix64(_splitmix64(keys)[:, None] ^ (counter * _GOLDEN))
+    # 53 random bits -> (0, 1]; two uniforms per normal.
+    uni = ((bits >> np.uint64(11)).astype(np.float64) + 1.0) / 2.0**53
+    u1, u2 = uni[:, 0::2], uni[:, 1::2]
+    normal = np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+    return normal.reshape(len(keys), k, nu)
+
+
 def run_cem(
     ev: _Evaluator,
     mean0: np.ndarray,
@@ -175,7 +221,7 @@ def run_cem(
     tol: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Batched CEM from ``mean0``; returns best goals, their costs and iterations."""
-    rng = np.random.default_rng(s.seed)
+    keys = _row_keys(ev.batch, s.seed)
     n, nu = mean0.shape
     k = s.samples
     n_elite = max(1, int(round(s.elite_fraction * k)))
@@ -202,7 +248,7 @@ def run_cem(
         if active.size == 0:
             break
         m = active.size
-        eps = rng.standard_normal((m, k, nu))
+        eps = _keyed_normals(keys[active], it, k, nu)
         cand = mean[active, None, :] + np.einsum("mij,mkj->mki", chol[active], eps)
         cand = np.clip(cand, lo, hi)
         # Keep the incumbent among the candidates so the best never gets worse.
@@ -268,7 +314,7 @@ class CEM(_NumericalMethod):
 
 
 @dataclass(frozen=True)
-class GaussNewtonSettings:
+class GaussNewtonSettings(MethodSettings):
     """Settings of the batched Levenberg-Marquardt inverse."""
 
     max_iterations: int = 100
@@ -429,7 +475,7 @@ class GaussNewton(_NumericalMethod):
 
 
 @dataclass(frozen=True)
-class AdamSettings:
+class AdamSettings(MethodSettings):
     """Settings of the batched Adam inverse (the paper's per-transition recipe)."""
 
     learning_rate: float = 0.01
