@@ -238,7 +238,10 @@ def test_dual_lp_flags_actions_the_lp_would_never_take(controllers):
                   [0.0, 8.0, 8.0, 0.0]])   # ships 16 from a stock of 10: infeasible
     res = ctrl.recover_goals(S, A)
     assert not res.converged.any()
-    assert res.residual[0] > 1.0
+    # Residual = constraint violation + duality gap relative to 1 + |c^T a|: the first
+    # action is feasible but far from optimal, the second ships 6 units it does not have.
+    assert res.residual[0] > 0.1
+    assert res.residual[1] >= 6.0 - 1e-9
 
 
 # ------------------------------------------------------------------------ policies
