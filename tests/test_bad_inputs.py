@@ -24,7 +24,9 @@ from ohio_opt.errors import (
     MethodNotApplicableError,
     OhioError,
 )
-from ohio_opt.inverse.numerical import CEMSettings
+from ohio_opt.inverse.analytic import AnalyticSettings
+from ohio_opt.inverse.implicit import DualLPSettings, KKTSettings
+from ohio_opt.inverse.numerical import AdamSettings, CEMSettings, GaussNewtonSettings
 
 # ----------------------------------------------------------------- builders
 
@@ -377,6 +379,34 @@ CASES = [
      DatasetError, "must be an ohio_opt.Trajectories"),
     ("relabel with a non-inverse", lambda: oo.relabel(trajectories(), "inverse"), InputError,
      "must come from ohio_opt.derive_inverse"),
+    # Settings built by hand are refused like options passed through derive_inverse.
+    ("hand-built settings with a typo", lambda: GaussNewtonSettings(max_iterz=3), InputError,
+     r"unknown option\(s\) 'max_iterz' \(did you mean 'max_iterations'\?\).*valid options"),
+    ("hand-built KKT settings with a typo", lambda: KKTSettings(qp_solvr="casadi"),
+     InputError, r"did you mean 'qp_solver'"),
+    ("hand-built CEM settings with a typo", lambda: CEMSettings(sample=10), InputError,
+     r"did you mean 'samples'"),
+    ("hand-built settings with too many values", lambda: AnalyticSettings(None, 0.0, 1e-6, 1),
+     InputError, "takes at most 3 settings"),
+    ("hand-built settings given twice", lambda: AdamSettings(0.1, learning_rate=0.2),
+     InputError, "'learning_rate' both by position and by name"),
+    ("hand-built dual_lp settings with a string tolerance", lambda: DualLPSettings(gap_tol="x"),
+     InputError, "gap_tol must be a finite real number > 0, got 'x' of type str"),
+    ("dual_lp string feasibility_tol", lambda: DualLPSettings(feasibility_tol="1e-7"),
+     InputError, "feasibility_tol must be a finite real number"),
+    ("dual_lp zero max_alternations", lambda: DualLPSettings(max_alternations=0), InputError,
+     "max_alternations must be an integer >= 1"),
+    ("dual_lp non-bool closed_form_certificate",
+     lambda: DualLPSettings(closed_form_certificate="yes"), InputError,
+     "closed_form_certificate must be True or False"),
+    ("dual_lp NaN goal bound", lambda: DualLPSettings(lower=[0.0, np.nan]), InputError,
+     "goal bound lower must be a scalar or vector without NaN"),
+    ("kkt string feasibility_tol", lambda: KKTSettings(feasibility_tol="x"), InputError,
+     "feasibility_tol must be a finite real number"),
+    ("kkt qp_solver as an array", lambda: KKTSettings(qp_solver=np.array([1, 2])), InputError,
+     "qp_solver must be 'batched' or 'casadi'"),
+    ("gauss_newton fallback as an array", lambda: GaussNewtonSettings(fallback=np.ones(2)),
+     InputError, "fallback must be 'cem' or None"),
 ]
 
 

@@ -26,6 +26,7 @@ from .base import (
     Batch,
     InverseMethod,
     InverseResult,
+    MethodSettings,
     check_positive_int,
     check_real,
     initial_goals,
@@ -41,7 +42,7 @@ PINV_RCOND = 1e-12
 
 
 @dataclass(frozen=True)
-class AnalyticSettings:
+class AnalyticSettings(MethodSettings):
     """Settings of the analytic (Moore-Penrose) inverse."""
 
     covariance: Any = None
@@ -151,7 +152,7 @@ class Analytic(InverseMethod):
 
 
 @dataclass(frozen=True)
-class RegularisedAnalyticSettings:
+class RegularisedAnalyticSettings(MethodSettings):
     """Settings of the paper's early-stopped "regularised analytic" inverse."""
 
     learning_rate: float = 0.01

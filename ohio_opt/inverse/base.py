@@ -22,6 +22,7 @@ __all__ = [
     "InverseResult",
     "InverseMethod",
     "Batch",
+    "MethodSettings",
     "RANK_RTOL",
     "goal_box",
     "initial_goals",
@@ -229,11 +230,45 @@ class InverseMethod(ABC):
     def make_settings(cls, options: dict[str, Any]) -> Any:
         """The method's settings from keyword options, refusing unknown names early."""
         check_option_names(options, cls.Settings, f"method {cls.name!r}")
-        settings = cls.Settings(**options)
-        validate = getattr(settings, "validate", None)
-        if validate is not None:
-            validate()
+        settings = cls.Settings(**options)  # a MethodSettings validates its values
+        if not isinstance(settings, MethodSettings):
+            validate = getattr(settings, "validate", None)
+            if validate is not None:
+                validate()
         return settings
+
+
+class MethodSettings:
+    """Base of every inverse method's settings class (each a frozen dataclass).
+
+    Construction refuses what the dataclass would report as a bare ``TypeError``:
+    unknown field names (an ``InputError`` listing the valid ones, with the closest
+    match), more positional values than fields, and a field given twice. Then the
+    values are checked by ``validate`` (subclasses override it), so a settings object
+    built by hand is refused as early as one built by ``derive_inverse(..., option=)``.
+    """
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        names = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+        if len(args) > len(names):
+            raise InputError(
+                f"{cls.__name__} takes at most {len(names)} settings, got {len(args)} "
+                f"positional values; pass them by name ({', '.join(names)})."
+            )
+        twice = [k for k in names[: len(args)] if k in kwargs]
+        if twice:
+            raise InputError(
+                f"{cls.__name__} got {', '.join(map(repr, twice))} both by position and "
+                f"by name; give each setting once."
+            )
+        check_option_names(kwargs, cls, cls.__name__)
+        return super().__new__(cls)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Refuse bad values with an ``InputError`` (nothing to check here)."""
 
 
 def check_option_names(options: Any, settings_class: type, owner: str) -> None:

@@ -32,10 +32,18 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .._batch import BatchedFunction, ParamLayout
+from .._batch import BatchedFunction, ParamLayout, as_real_array
 from ..errors import InputError, MethodNotApplicableError
 from ..symbolic import Dynamics, ImplicitPolicy
-from .base import Batch, InverseMethod, InverseResult, lp_tight_rank
+from .base import (
+    Batch,
+    InverseMethod,
+    InverseResult,
+    MethodSettings,
+    check_positive_int,
+    check_real,
+    lp_tight_rank,
+)
 from .numerical import GaussNewton, GaussNewtonSettings
 from .problem import (
     ForwardMap,
@@ -124,7 +132,7 @@ def solver_function(policy: ImplicitPolicy) -> ca.Function:
 
 
 @dataclass(frozen=True)
-class DualLPSettings:
+class DualLPSettings(MethodSettings):
     """Settings of the inverse-LP method."""
 
     feasibility_tol: float = 1e-7
@@ -145,12 +153,25 @@ class DualLPSettings:
     """Transitions stacked into one block-diagonal HiGHS model where an LP is needed."""
 
     def validate(self) -> None:
-        for name in ("feasibility_tol", "gap_tol"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise InputError(f"{name} must be positive, got {v!r}.")
-        if not (isinstance(self.block_size, int) and self.block_size >= 1):
-            raise InputError(f"block_size must be a positive integer, got {self.block_size!r}.")
+        check_real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
+        check_real(self.gap_tol, "gap_tol", minimum=0.0)
+        check_positive_int(self.max_alternations, "max_alternations")
+        check_positive_int(self.block_size, "block_size")
+        if not isinstance(self.closed_form_certificate, bool | np.bool_):
+            raise InputError(
+                f"closed_form_certificate must be True or False, got "
+                f"{self.closed_form_certificate!r}."
+            )
+        for name in ("lower", "upper"):
+            value = getattr(self, name)
+            if value is not None:
+                bound = as_real_array(value, f"goal bound {name}",
+                                      expected="scalar or vector")
+                if bound.ndim > 1 or np.any(np.isnan(bound)):
+                    raise InputError(
+                        f"goal bound {name} must be a scalar or vector without NaN, got "
+                        f"{value!r}."
+                    )
 
 
 @dataclass(frozen=True)
@@ -416,10 +437,9 @@ class KKTSettings(GaussNewtonSettings):
 
     def validate(self) -> None:
         super().validate()
-        if self.qp_solver not in ("batched", "casadi"):
+        if not (isinstance(self.qp_solver, str) and self.qp_solver in ("batched", "casadi")):
             raise InputError(f"qp_solver must be 'batched' or 'casadi', got {self.qp_solver!r}.")
-        if not (np.isfinite(self.feasibility_tol) and self.feasibility_tol > 0):
-            raise InputError(f"feasibility_tol must be positive, got {self.feasibility_tol!r}.")
+        check_real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
 
 
 class _Affine:

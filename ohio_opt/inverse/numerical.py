@@ -344,7 +344,8 @@ class GaussNewtonSettings(MethodSettings):
         _check_common(self)
         check_real(self.damping, "damping", minimum=0.0)
         check_real(self.step_tolerance, "step_tolerance", minimum=0.0, strict=False)
-        if self.fallback not in ("cem", None):
+        if not (self.fallback is None or (isinstance(self.fallback, str)
+                                          and self.fallback == "cem")):
             raise InputError(f"fallback must be 'cem' or None, got {self.fallback!r}.")
         if self.cem is not None and not isinstance(self.cem, CEMSettings):
             raise InputError(
