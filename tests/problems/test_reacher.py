@@ -342,3 +342,48 @@ def test_example_prints_table_one(tmp_path):
         assert f"| {row} |" in out.stdout
     assert "Observed State" in out.stdout and "End-to-End" in out.stdout
     assert (tmp_path / "reacher_table1.md").exists()
+
+
+# ------------------------------------------------------------ SAC experts
+
+
+def _curve_and_actions(folder):
+    from ohio_opt.problems.reacher.train_experts import load_expert, read_curve
+
+    sac = load_expert(folder / "expert.pt")
+    obs = np.random.default_rng(0).standard_normal((4, 8)).astype(np.float32)
+    return [r["return"] for r in read_curve(folder)], sac.act(obs), sac.total_updates
+
+
+def test_training_cli_resumes_where_it_stopped(tmp_path):
+    from ohio_opt.problems.reacher.train_experts import main
+
+    args = ["--kind", "hierarchical", "--steps", "2000", "--hidden", "8", "--warmup", "150",
+            "--eval-episodes", "0", "--checkpoint-episodes", "1"]
+    main([*args, "--dir", str(tmp_path / "once")])
+    # Interrupted after its first episode (checkpointed there), then the same command again.
+    main([*args, "--dir", str(tmp_path / "twice"), "--max-minutes", "0"])
+    stopped = tmp_path / "twice" / "hierarchical"
+    assert (stopped / "latest").read_text() == "checkpoint-000001"
+    assert not (stopped / "expert.pt").exists()
+    main([*args, "--dir", str(tmp_path / "twice")])
+    once, twice = (_curve_and_actions(tmp_path / d / "hierarchical") for d in ("once", "twice"))
+    assert once[2] == twice[2] == 400 - 150 + 1
+    assert once[0] == twice[0] and len(once[0]) == 2
+    np.testing.assert_array_equal(once[1], twice[1])
+    assert sorted(p.name for p in stopped.glob("checkpoint-*")) == ["checkpoint-000002"]
+
+
+def test_training_cli_refuses_a_changed_configuration(tmp_path):
+    from ohio_opt.problems.reacher.train_experts import main
+
+    args = ["--kind", "hierarchical", "--warmup", "150", "--eval-episodes", "1", "--dir",
+            str(tmp_path)]
+    main([*args, "--steps", "2000", "--hidden", "8", "--max-minutes", "0"])
+    curve = (tmp_path / "hierarchical" / "curve.csv").read_text().splitlines()
+    # One high-level step per 5 control steps: 200 per episode, updates after the warm-up.
+    assert len(curve) == 2 and curve[1].startswith("1,1000,51,")
+    with pytest.raises(InputError, match="resume it with those settings"):
+        main([*args, "--steps", "2000", "--hidden", "16"])
+    with pytest.raises(InputError, match="was started with --steps 2000"):
+        main([*args, "--steps", "1000", "--hidden", "8"])
