@@ -162,17 +162,16 @@ def train_offline(family: str, algo: str, name: str, seed: int, args: argparse.N
     else:
         cls, cfg = CQL, CQLConfig(**td, num_sampled_actions=args.cql_samples)
         steps = args.cql_steps
-    scaled = algo == "CQL"  # CQL is always tanh-Gaussian on [-1, 1]
-    train = sca.e2e_dataset(traj, scaled=scaled) if e2e else hl
     agent = cls(cfg, traj.observations.shape[1:], (traj.actions.shape[1],),
                 graph=sca.rl_graph(config), capacity=capacity)
+    # E2E targets in the agent's action support (Beta: raw units; CQL's tanh: [-1, 1]).
+    train = sca.e2e_dataset(traj, agent) if e2e else hl
     agent.fit(train, steps, progress=False)
 
     def policy(test: str) -> Any:
         if e2e:
-            return sca.e2e_policy(agent, high, scaled=scaled, name=f"e2e_{algo}")
-        return sc.GoalPolicy(sc.LPController(test),
-                             lambda obs: hl.unscale_goals(agent.act(obs)), f"ohio_{algo}")
+            return sca.e2e_agent(agent, config)  # the training bounds
+        return sca.ohio_agent(agent, test, hl.goal_low, hl.goal_high)
 
     return agent, policy
 
@@ -180,7 +179,6 @@ def train_offline(family: str, algo: str, name: str, seed: int, args: argparse.N
 def train_online(family: str, config: str, seed: int, args: argparse.Namespace
                  ) -> tuple[Any, Any, list[float]]:
     """SAC from scratch online on ``config`` (E2E: environment actions; OHIO: LP goals)."""
-    from ohio_opt.agent import unscale
     from ohio_opt.problems.supply_chain import agents as sca
     from ohio_opt.rl.networks import NetworkConfig
 
@@ -192,11 +190,8 @@ def train_online(family: str, config: str, seed: int, args: argparse.Namespace
 
     def policy(test: str) -> Any:
         if family == "E2E":
-            return sca.e2e_policy(agent, high, scaled=True, name="e2e_SAC")
-        return sc.GoalPolicy(
-            sc.LPController(test),
-            lambda obs: unscale(np.clip(agent.act(obs), -1, 1), np.zeros_like(high), high),
-            "ohio_SAC")
+            return sca.e2e_agent(agent, config)  # the training bounds
+        return sca.ohio_agent(agent, test, np.zeros_like(high), high)
 
     return agent, policy, returns
 

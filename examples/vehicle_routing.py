@@ -29,8 +29,8 @@ describes the agents):
    actions for the first ``--sac-warmup`` env steps, then one update per step) on each
    city, not on a dataset, so the four rows of a city share its SAC cells; its
    per-feature observation statistics are fitted on the observations of the city's four
-   behaviour datasets pooled. OHIO SAC acts through ``GoalEnv`` (goal
-   shares ``2 s - 1`` -> the LP), E2E SAC through ``EdgeEnv`` (edge shares ``2 p - 1`` ->
+   behaviour datasets pooled. OHIO SAC acts through ``make_env`` (goal
+   shares ``2 s - 1`` -> the LP), E2E SAC through ``make_env`` (edge shares ``2 p - 1`` ->
    ``floor(share * idle)``, as deployed). OHIO: GCN + Dirichlet over stations
    (tanh-Gaussian on ``2 s - 1`` for CQL and SAC), deployed as an
    ``oo.HierarchicalAgent`` (horizon 1) over ``GoalController`` (shares -> integer
@@ -98,9 +98,9 @@ from ohio_opt.problems.vehicle_routing.agents import (
     KINDS,
     SAC_WARMUP_STEPS,
     AgentSettings,
-    GoalEnv,
     agent_returns,
     e2e_dataset,
+    make_env,
     make_learner,
     make_sac,
     ohio_dataset,
@@ -174,12 +174,12 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
                                                              EVAL_SEED)])
     high_s = relabel_dataset(collect(source, policy, data_episodes, DATA_SEED))
     cql = make_learner("OHIO", "CQL", sc_s, 0, settings)
-    cql.fit(ohio_dataset(high_s, sc_s.n_regions, "CQL"), settings.steps_for("CQL"),
+    cql.fit(ohio_dataset(high_s, sc_s.n_regions, cql), settings.steps_for("CQL"),
             progress=False)
     # The Shenzhen dataset; the copied per-feature statistics standardise it as the NYC
     # policy saw its training data.
     high_t = relabel_dataset(collect(target, policy, data_episodes, DATA_SEED))
-    data_t = ohio_dataset(high_t, sc_t.n_regions, "CQL")
+    data_t = ohio_dataset(high_t, sc_t.n_regions, cql)
     critic_only = max(1, online_episodes // 5) if critic_episodes is None else critic_episodes
     schedule = FineTuneSchedule(critic_only_episodes=critic_only,
                                 offline_ratio_start=0.5, offline_ratio_end=0.0,
@@ -195,7 +195,7 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
             checks[episode + 1] = float(agent_returns("OHIO", sac, target, eval_episodes,
                                                       EVAL_SEED).mean())
 
-    train = np.asarray(sac.train_online(GoalEnv(target), online_episodes,
+    train = np.asarray(sac.train_online(make_env("OHIO", target, sac), online_episodes,
                                         offline_dataset=data_t, seed=DATA_SEED + 1,
                                         progress=False, callback=check))
     after = agent_returns("OHIO", sac, target, eval_episodes, EVAL_SEED)
@@ -421,11 +421,12 @@ def main(argv: list[str] | None = None) -> int:
                 agents: dict[str, np.ndarray] = dict(sac_cells)
                 for kind in kinds:
                     for algo in offline_algos:
-                        data = (ohio_dataset(highs[name], sc.n_regions, algo)
-                                if kind == "OHIO" else e2e_dataset(trajs[name], sc))
                         means = []
                         for seed in range(n_seeds):
                             learner = make_learner(kind, algo, sc, seed, settings)
+                            # Targets in the learner's action_support (2 s - 1 for tanh).
+                            data = (ohio_dataset(highs[name], sc.n_regions, learner)
+                                    if kind == "OHIO" else e2e_dataset(trajs[name], sc, learner))
                             learner.fit(data, settings.steps_for(algo), progress=False)
                             means.append(agent_returns(kind, learner, city, episodes,
                                                        EVAL_SEED).mean())

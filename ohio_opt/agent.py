@@ -4,30 +4,110 @@
 in between, applies the low-level controller to the current state and that goal, as in
 OHIO. :class:`EndToEndAgent` maps observations straight to environment actions (the
 paper's end-to-end baselines, with the same encoders). Neither imports torch: a trained
-algorithm from :mod:`ohio_opt.rl` is used through its ``act`` method.
+algorithm from :mod:`ohio_opt.rl` is used through its ``act`` method, and the set its
+actions live in through its ``action_support`` (an :class:`ActionSupport`), which maps
+them to and from a goal's or an action's natural bounds.
 """
 
 from __future__ import annotations
 
 import inspect
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 
+from ohio_opt.datasets import scale, unscale
 from ohio_opt.errors import InputError
 
-__all__ = ["HierarchicalAgent", "EndToEndAgent", "unscale", "scale"]
+__all__ = ["ActionSupport", "HierarchicalAgent", "EndToEndAgent", "unscale", "scale",
+           "support_of"]
+
+SupportKind = Literal["interval", "simplex", "box", "real"]
 
 
-def unscale(scaled: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Map values in [-1, 1] to [low, high] (the inverse of :func:`scale`)."""
-    return low + (np.asarray(scaled, dtype=np.float64) + 1.0) * 0.5 * (high - low)
+@dataclass(frozen=True)
+class ActionSupport:
+    """The set an action head's outputs live in, and the map to natural bounds.
+
+    Kinds:
+
+    - ``"interval"``: ``[-1, 1]`` per entry (tanh-Gaussian, deterministic tanh, and the
+      Gaussian whose mean is squashed by tanh, whose targets are scaled to ``[-1, 1]``).
+      Values in natural bounds ``[low, high]`` are :func:`scale`-d into it and outputs
+      are clipped to ``[-1, 1]`` and :func:`unscale`-d back.
+    - ``"simplex"``: rows on the probability simplex over the last axis (Dirichlet);
+      outputs are shares, already in natural units.
+    - ``"box"``: ``[0, high]`` per entry (a Beta scaled by its capacity); outputs are
+      natural units.
+    - ``"real"``: unbounded (a Gaussian without squashing); outputs are natural units.
+
+    ``high`` is the box's upper bound (``None`` for the other kinds).
+    """
+
+    kind: SupportKind
+    high: Any = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("interval", "simplex", "box", "real"):
+            raise InputError(
+                f"unknown support {self.kind!r}; choose 'interval', 'simplex', 'box' or 'real'"
+            )
+        if self.kind == "box" and self.high is None:
+            raise InputError("a 'box' support needs its upper bound high")
+
+    @property
+    def scaled(self) -> bool:
+        """Whether natural values are mapped into ``[-1, 1]`` (the ``"interval"`` kind)."""
+        return self.kind == "interval"
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(low, high)`` of the support itself (``±inf`` where it has none)."""
+        if self.kind == "interval":
+            return np.array(-1.0), np.array(1.0)
+        if self.kind == "simplex":
+            return np.array(0.0), np.array(1.0)
+        if self.kind == "box":
+            return np.array(0.0), np.asarray(self.high, dtype=np.float64)
+        return np.array(-np.inf), np.array(np.inf)
+
+    def encode(self, values: Any, low: Any = None, high: Any = None) -> np.ndarray:
+        """Natural values (in ``[low, high]``) as training targets in this support."""
+        values = np.asarray(values, dtype=np.float64)
+        if not self.scaled:
+            return values
+        if low is None or high is None:
+            raise InputError("an 'interval' support encodes values given their bounds: pass "
+                             "low and high")
+        return scale(values, low, high)
+
+    def decode(self, actions: Any, low: Any = None, high: Any = None) -> np.ndarray:
+        """Outputs of the head as natural values (in ``[low, high]`` for ``"interval"``)."""
+        if not self.scaled:
+            return np.asarray(actions, dtype=np.float64)
+        if low is None or high is None:
+            raise InputError("an 'interval' support decodes outputs given their bounds: pass "
+                             "low and high")
+        return unscale(np.clip(actions, -1.0, 1.0), low, high)
 
 
-def scale(values: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Map values in [low, high] to [-1, 1]."""
-    return 2.0 * (np.asarray(values, dtype=np.float64) - low) / (high - low) - 1.0
+#: The support of a policy without ``action_support``: ``[-1, 1]`` when bounds are given.
+INTERVAL = ActionSupport("interval")
+
+
+def support_of(policy: Any, default: ActionSupport | None = INTERVAL) -> ActionSupport | None:
+    """``policy.action_support`` when it declares one, else ``default``."""
+    support = getattr(policy, "action_support", None)
+    if support is None:
+        return default
+    if not isinstance(support, ActionSupport):
+        raise InputError(
+            f"{type(policy).__name__}.action_support must be an ohio_opt.agent.ActionSupport, "
+            f"got {type(support).__name__}"
+        )
+    return support
 
 
 def _bounds(low: Any, high: Any, what: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -69,21 +149,31 @@ class HierarchicalAgent:
         callable ``observation -> goal``.
     low_level_policy
         An object with a batched ``evaluate(states, goals, params=None) -> actions``
-        (``ExplicitPolicy``; an implicit controller that offers ``evaluate`` solves through
-        ``ohio_opt.solvers``), or a callable ``(state, goal) -> action``.
+        (:class:`~ohio_opt.ExplicitPolicy`, or a domain's controller that solves its own
+        optimisation problem for a batch of states and goals), or a callable
+        ``(state, goal) -> action`` (``(state, goal, params)`` with ``params_fn``).
+        An :class:`~ohio_opt.ImplicitPolicy` declaration is not itself a low-level policy:
+        wrap the solver of its problem in one of these forms.
     horizon
         Low-level steps per goal (``T``).
     state_fn
         Maps an environment observation to the controller's state (default: identity).
     goal_low, goal_high
-        When given, goals from the high-level policy are in [-1, 1] and are mapped to
-        ``[goal_low, goal_high]`` before reaching the controller.
+        The goal's natural bounds. When given, the high-level policy's outputs are decoded
+        by its :class:`ActionSupport` (``high_level_policy.action_support``; ``[-1, 1]``
+        for a policy without one): outputs in ``[-1, 1]`` are clipped and mapped to
+        ``[goal_low, goal_high]``, shares (Dirichlet) and capacity-scaled values (Beta)
+        are goals as they are.
     params_fn
         ``(observation, info) -> params`` for controllers with per-step parameters.
     action_low, action_high
         When given, actions are clipped to these bounds.
     deterministic
         Ask the high-level policy for its deterministic goal.
+    batched
+        Observations carry a leading batch axis (episodes run side by side, as in a
+        vectorised environment): goals and actions are computed for the whole batch, and
+        a batched ``evaluate`` gets the batch as it is.
     """
 
     def __init__(
@@ -99,6 +189,7 @@ class HierarchicalAgent:
         action_low: Any = None,
         action_high: Any = None,
         deterministic: bool = True,
+        batched: bool = False,
     ) -> None:
         if not isinstance(horizon, int | np.integer) or horizon < 1:
             raise InputError(f"horizon must be a positive int; got {horizon!r}")
@@ -106,16 +197,22 @@ class HierarchicalAgent:
         self._high = _policy_fn(high_level_policy, deterministic)
         self.low_level_policy = low_level_policy
         if hasattr(low_level_policy, "evaluate"):
-            self._batched = True
+            self._evaluates = True
         elif callable(low_level_policy):
-            self._batched = False
+            self._evaluates = False
         else:
             raise InputError(
                 f"low_level_policy {type(low_level_policy).__name__} has no evaluate() and "
-                "is not callable; pass an ExplicitPolicy or a function (state, goal) -> action"
+                "is not callable; pass an object with a batched evaluate(states, goals) "
+                "(e.g. an ExplicitPolicy) or a function (state, goal) -> action"
             )
+        if batched and not self._evaluates:
+            raise InputError("batched=True needs a low_level_policy with a batched "
+                             "evaluate(states, goals)")
+        self.batched = bool(batched)
         self.state_fn = state_fn
         self.goal_bounds = _bounds(goal_low, goal_high, "goal")
+        self.goal_support = support_of(high_level_policy)
         self.action_bounds = _bounds(action_low, action_high, "action")
         self.params_fn = params_fn
         self.goal: np.ndarray | None = None
@@ -127,10 +224,10 @@ class HierarchicalAgent:
         self.steps = 0
 
     def high_level_goal(self, observation: np.ndarray) -> np.ndarray:
-        """The controller goal for ``observation`` (unscaled when bounds are set)."""
+        """The controller goal for ``observation`` (decoded to the goal's bounds when set)."""
         goal = self._high(np.asarray(observation, dtype=np.float32))
-        if self.goal_bounds is not None:
-            goal = unscale(np.clip(goal, -1.0, 1.0), *self.goal_bounds)
+        if self.goal_bounds is not None and self.goal_support is not None:
+            goal = self.goal_support.decode(goal, *self.goal_bounds)
         return np.asarray(goal, dtype=np.float64)
 
     def low_level_action(
@@ -140,7 +237,12 @@ class HierarchicalAgent:
         obs = np.asarray(observation, dtype=np.float64)
         state = np.asarray(self.state_fn(obs) if self.state_fn else obs, dtype=np.float64)
         params = self.params_fn(obs, info or {}) if self.params_fn else None
-        if self._batched:
+        if self.batched:
+            if params is None:
+                action = np.asarray(self.low_level_policy.evaluate(state, goal))
+            else:
+                action = np.asarray(self.low_level_policy.evaluate(state, goal, params))
+        elif self._evaluates:
             if params is None:
                 out = self.low_level_policy.evaluate(state[None], goal[None])
             else:
@@ -178,7 +280,10 @@ class EndToEndAgent:
     policy
         A trained algorithm (``act``) or a callable ``observation -> action``.
     action_low, action_high
-        When given, policy outputs are in [-1, 1] and are mapped to these bounds.
+        The action's natural bounds. When given, the policy's outputs are decoded by its
+        :class:`ActionSupport` (``policy.action_support``; ``[-1, 1]`` for a policy
+        without one): outputs in ``[-1, 1]`` are clipped and mapped to these bounds,
+        outputs of a Beta or Dirichlet head are actions as they are.
     deterministic
         Ask the policy for its deterministic action.
     """
@@ -193,15 +298,16 @@ class EndToEndAgent:
     ) -> None:
         self._policy = _policy_fn(policy, deterministic)
         self.action_bounds = _bounds(action_low, action_high, "action")
+        self.policy_support = support_of(policy)
 
     def reset(self) -> None:
         """Nothing to reset; present so every agent can be reset."""
 
     def step(self, observation: np.ndarray, info: dict | None = None) -> np.ndarray:
-        """The action for ``observation``."""
+        """The action for ``observation`` (or a batch of them)."""
         action = self._policy(np.asarray(observation, dtype=np.float32))
-        if self.action_bounds is not None:
-            action = unscale(np.clip(action, -1.0, 1.0), *self.action_bounds)
+        if self.action_bounds is not None and self.policy_support is not None:
+            action = self.policy_support.decode(action, *self.action_bounds)
         return np.asarray(action)
 
     def act(self, observation: np.ndarray) -> np.ndarray:

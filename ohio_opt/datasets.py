@@ -444,9 +444,17 @@ def _half_width(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.where(hi > lo, (hi - lo) / 2.0, 1.0)
 
 
-def scale(goals: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def scale(goals: Any, lo: Any, hi: Any) -> np.ndarray:
+    """Map values in ``[lo, hi]`` to ``[-1, 1]`` (the package's one implementation).
+
+    A dimension with ``hi == lo`` keeps unit half-width (it is shifted, not divided by
+    zero), so :func:`unscale` inverts it exactly.
+    """
+    goals, lo, hi = (np.asarray(x, dtype=np.float64) for x in (goals, lo, hi))
     return (goals - (lo + hi) / 2.0) / _half_width(lo, hi)
 
 
-def unscale(actions: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def unscale(actions: Any, lo: Any, hi: Any) -> np.ndarray:
+    """Map values in ``[-1, 1]`` to ``[lo, hi]`` (the inverse of :func:`scale`)."""
+    actions, lo, hi = (np.asarray(x, dtype=np.float64) for x in (actions, lo, hi))
     return actions * _half_width(lo, hi) + (lo + hi) / 2.0

@@ -5,7 +5,11 @@ standard deviation of the undiscounted return, the normalised score
 ``100 · score / reference`` when a reference (oracle) return is given
 (:func:`normalised_score`, the one score function of the package), and the number of
 constraint violations where the environment reports them in ``info`` (by default under
-``"constraint_violations"``; a bool counts as one). :class:`LearningCurve` collects
+``"constraint_violations"``; a bool counts as one). Environments that run several
+episodes side by side (a ``num_envs`` attribute, observations and rewards with a leading
+axis of that size, all episodes of one reset ending together) are run a batch at a time.
+Policies that need more than the observation read ``info`` (``step(observation, info)``)
+or hold the environment they act in. :class:`LearningCurve` collects
 evaluations over training and saves them as a PNG (matplotlib, Agg backend) and CSV.
 Torch is not imported here.
 """
@@ -13,8 +17,10 @@ Torch is not imported here.
 from __future__ import annotations
 
 import csv
+import inspect
 import logging
 import os
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,6 +88,14 @@ class EvaluationResult:
         Constraint violations per episode, or None when the environment never reported any.
     reference
         The reference return used for the normalised score (None if not given).
+    infos
+        With ``keep_infos``: the last ``info`` of every episode.
+    episode_infos
+        With ``record_infos``: every episode's infos, the reset's first, then one per step.
+    name
+        What was evaluated (the agent's ``name`` where it has one).
+    seconds
+        Wall time of the episodes.
     """
 
     returns: np.ndarray
@@ -89,6 +103,25 @@ class EvaluationResult:
     violations: np.ndarray | None = None
     reference: float | None = None
     infos: list[dict[str, Any]] = field(default_factory=list, repr=False)
+    episode_infos: list[list[dict[str, Any]]] = field(default_factory=list, repr=False)
+    name: str = ""
+    seconds: float = 0.0
+
+    def info_totals(self, key: str, *, skip_reset: bool = True) -> np.ndarray:
+        """``info[key]`` summed over each episode's recorded infos (``record_infos``),
+        the reset's left out unless ``skip_reset=False``; one row per episode."""
+        if not self.episode_infos:
+            raise InputError("info_totals needs the infos of every step; evaluate with "
+                             "record_infos=True")
+        first = 1 if skip_reset else 0
+        totals = []
+        for infos in self.episode_infos:
+            total: Any = 0.0
+            for info in infos[first:]:
+                if key in info:
+                    total = total + np.asarray(info[key])
+            totals.append(total)
+        return np.asarray(totals)
 
     @property
     def mean(self) -> float:
@@ -147,6 +180,25 @@ def _step_fn(agent: Any) -> Callable[[np.ndarray, dict], np.ndarray]:
     )
 
 
+def _reset_fn(agent: Any) -> Callable[[int], None]:
+    reset = getattr(agent, "reset", None)
+    if reset is None:
+        return lambda seed: None
+    try:
+        takes_seed = "seed" in inspect.signature(reset).parameters
+    except (TypeError, ValueError):
+        takes_seed = False
+    if takes_seed:
+        return lambda seed: reset(seed=seed)
+    return lambda seed: reset()
+
+
+def _split_info(info: dict[str, Any], size: int, index: int) -> dict[str, Any]:
+    """Episode ``index``'s entries of a batched ``info`` (arrays with a leading axis)."""
+    return {k: (v[index] if np.ndim(v) and np.shape(v)[0] == size else v)
+            for k, v in info.items()}
+
+
 def evaluate(
     agent: Any,
     env_factory: Callable[[], Any],
@@ -157,6 +209,9 @@ def evaluate(
     violations_key: str = VIOLATIONS_KEY,
     max_steps: int = DEFAULT_MAX_STEPS,
     keep_infos: bool = False,
+    record_infos: bool = False,
+    reset_options: dict[str, Any] | None = None,
+    name: str | None = None,
 ) -> EvaluationResult:
     """Run ``agent`` for ``episodes`` episodes in environments made by ``env_factory``.
 
@@ -164,21 +219,33 @@ def evaluate(
     ----------
     agent
         Anything with ``step(observation, info)``, ``act(observation)`` or a callable.
-        ``reset()`` is called at the start of each episode when present.
+        ``reset()`` is called at the start of each episode when present
+        (``reset(seed=...)`` with the episode's seed where it takes one).
     env_factory
-        Returns a gymnasium environment; called once.
+        Returns a gymnasium environment; called once. An environment with ``num_envs``
+        runs that many episodes side by side: ``reset(seed=seed + k)`` starts episodes
+        ``k .. k + num_envs - 1`` (the environment derives one stream per episode), and
+        the agent gets the batched observations.
     episodes
-        Number of episodes.
+        Number of episodes (a multiple of ``num_envs`` for a batched environment).
     seed
         Episode ``i`` starts from ``env.reset(seed=seed + i)``.
     reference
         Reference return (oracle), nonzero, for the normalised score ``100 · mean / reference``.
     violations_key
-        ``info`` key holding a step's constraint violations (count or bool).
+        ``info`` key holding a step's constraint violations (count or bool; per episode
+        in a batched environment).
     max_steps
         Episodes are cut after this many steps.
     keep_infos
         Keep the last ``info`` of every episode in the result.
+    record_infos
+        Keep every ``info`` of every episode, the reset's first
+        (:attr:`EvaluationResult.episode_infos`, :meth:`EvaluationResult.info_totals`).
+    reset_options
+        Passed as ``env.reset(options=...)`` (e.g. given exogenous paths).
+    name
+        The result's name (default: the agent's ``name`` attribute, else its type).
 
     Returns
     -------
@@ -190,28 +257,58 @@ def evaluate(
         normalised_score(reference, reference)  # refuses a reference the score cannot use
     env = env_factory()
     step = _step_fn(agent)
+    reset_agent = _reset_fn(agent)
+    width = getattr(env, "num_envs", None)
+    batch = 1 if width is None else int(width)
+    if batch < 1 or episodes % batch:
+        raise InputError(f"episodes ({episodes}) must be a multiple of the environment's "
+                         f"num_envs ({width})")
     returns = np.zeros(episodes)
     lengths = np.zeros(episodes, dtype=int)
     violations = np.zeros(episodes)
     reported = False
     infos: list[dict[str, Any]] = []
+    recorded: list[list[dict[str, Any]]] = []
+    t0 = time.perf_counter()
     try:
-        for episode in range(episodes):
-            if hasattr(agent, "reset"):
-                agent.reset()
-            obs, info = env.reset(seed=seed + episode)
-            done, total, t = False, 0.0, 0
-            while not done and t < max_steps:
+        for first in range(0, episodes, batch):
+            rows = slice(first, first + batch)
+            reset_agent(seed + first)
+            obs, info = env.reset(seed=seed + first, options=reset_options)
+            steps: list[dict[str, Any]] = [info] if record_infos else []
+            done = np.zeros(batch, dtype=bool)
+            total = np.zeros(batch) if width is not None else 0.0
+            count = np.zeros(batch)
+            t = 0
+            while not done.all() and t < max_steps:
                 obs, reward, terminated, truncated, info = env.step(step(obs, info))
-                total += float(reward)
+                if width is None:
+                    total += float(reward)
+                else:
+                    total += np.asarray(reward, dtype=np.float64)
                 t += 1
-                done = bool(terminated or truncated)
+                lengths[rows] += ~done
+                done = done | np.asarray(terminated | truncated, dtype=bool).reshape(batch)
                 if violations_key in info:
                     reported = True
-                    violations[episode] += _count(info[violations_key])
-            returns[episode], lengths[episode] = total, t
-            if keep_infos:
-                infos.append(dict(info))
+                    if width is None:
+                        count += _count(info[violations_key])
+                    else:
+                        count += np.asarray(info[violations_key], dtype=np.float64)
+                if record_infos:
+                    steps.append(info)
+            returns[rows], violations[rows] = total, count
+            if width is None:
+                if keep_infos:
+                    infos.append(dict(info))
+                if record_infos:
+                    recorded.append(steps)
+            else:
+                for k in range(batch):
+                    if keep_infos:
+                        infos.append(_split_info(info, batch, k))
+                    if record_infos:
+                        recorded.append([_split_info(i, batch, k) for i in steps])
     finally:
         close = getattr(env, "close", None)
         if close is not None:
@@ -222,6 +319,9 @@ def evaluate(
         violations=violations.astype(int) if reported else None,
         reference=reference,
         infos=infos,
+        episode_infos=recorded,
+        name=name if name is not None else str(getattr(agent, "name", type(agent).__name__)),
+        seconds=time.perf_counter() - t0,
     )
     logger.info("evaluate: %s", result.summary())
     return result

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ohio_opt.agent import ActionSupport
 from ohio_opt.errors import InputError
 from ohio_opt.rl.networks import Graph, NetworkConfig, make_critic
 from ohio_opt.rl.policies import Actor
@@ -261,6 +262,14 @@ class OfflineAlgorithm(abc.ABC):
         self._clip_groups = [self._critic_params, self._actor_params]
         self._target_params = list(critic_target.parameters())
         self._source_params = self._critic_params
+
+    @property
+    def action_support(self) -> ActionSupport:
+        """The set the actor's actions live in (its head's ``support``): ``[-1, 1]`` for
+        tanh-Gaussian, deterministic and Gaussian heads, the simplex for a Dirichlet,
+        ``[0, capacity]`` for a Beta. Datasets encode targets with it and agents decode
+        actions with it."""
+        return self.actor.head.support
 
     @property
     def optimizer(self) -> torch.optim.Optimizer:

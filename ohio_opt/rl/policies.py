@@ -10,6 +10,10 @@ A head turns raw network outputs of shape ``(B, *action_shape, n_params)`` into 
 - ``dirichlet``: a distribution over the last action axis (goals that split a quantity over
   nodes: vehicles, inventory); concentrations by softplus.
 - ``beta``: a Beta per action entry scaled to ``[0, capacity]`` (production quantities).
+
+Each head declares that set as its ``support`` (an :class:`ohio_opt.agent.ActionSupport`):
+agents and datasets read it there to map goals and actions between their natural bounds
+and the head's outputs.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ohio_opt.agent import ActionSupport
 from ohio_opt.errors import InputError
 from ohio_opt.rl.networks import (
     _ACTIVATIONS,
@@ -71,6 +76,11 @@ class ActionHead(nn.Module):
         super().__init__()
         self.action_shape = action_shape
         self.event_dims = len(action_shape)
+
+    @property
+    def support(self) -> ActionSupport:
+        """The set the head's actions live in (``[-1, 1]`` unless a head says otherwise)."""
+        return ActionSupport("interval")
 
     def mode(self, raw: torch.Tensor) -> torch.Tensor:
         """The deterministic action."""
@@ -127,6 +137,11 @@ class GaussianHead(ActionHead):
         self.tanh_mean = tanh_mean
         self.log_std = nn.Parameter(torch.zeros(action_shape))
 
+    @property
+    def support(self) -> ActionSupport:
+        """``[-1, 1]`` targets with the tanh mean; unbounded without it."""
+        return ActionSupport("interval" if self.tanh_mean else "real")
+
     def mode(self, raw: torch.Tensor) -> torch.Tensor:
         mean = raw[..., 0]
         return torch.tanh(mean) if self.tanh_mean else mean
@@ -167,6 +182,11 @@ class DirichletHead(ActionHead):
 
     n_params = 1
 
+    @property
+    def support(self) -> ActionSupport:
+        """The simplex over the last action axis."""
+        return ActionSupport("simplex")
+
     def _dist(self, raw: torch.Tensor) -> torch.distributions.Dirichlet:
         conc = F.softplus(raw[..., 0]) + MIN_CONCENTRATION
         return torch.distributions.Dirichlet(conc, validate_args=False)
@@ -197,6 +217,11 @@ class BetaHead(ActionHead):
         if not torch.all(cap > 0):
             raise InputError(f"Beta head capacity must be positive; got {capacity}")
         self.register_buffer("capacity", cap.clone())
+
+    @property
+    def support(self) -> ActionSupport:
+        """``[0, capacity]`` per entry."""
+        return ActionSupport("box", self.capacity.detach().cpu().numpy().astype(np.float64))
 
     def _dist(self, raw: torch.Tensor) -> torch.distributions.Beta:
         alpha = F.softplus(raw[..., 0]) + 1.0

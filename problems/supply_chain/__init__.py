@@ -3,7 +3,7 @@ network domain; configurations 1W3S, 1W10S and the transfer setting 1W10S-CAP).
 
 Modules: ``config`` (settings), ``env`` (vectorised simulator, gymnasium environment,
 networkx graph), ``controller`` (the low-level LP declared as an ``ImplicitPolicy``, its
-``dual_lp`` inverse, the goal-conditioned environment), ``policies`` (order-up-to
+``dual_lp`` inverse and batched ``evaluate`` for ``ohio_opt`` agents), ``policies`` (order-up-to
 heuristic with grid search, MPC and MPC-Oracle MILPs in HiGHS), ``collect`` (rollouts,
 evaluation, datasets, relabelling) and ``agents`` (the end-to-end baseline's datasets,
 bounds and deployment, SAC's environments and online training; it imports torch, so it
@@ -56,15 +56,15 @@ from .config import CONFIGS, SupplyChainConfig, get_config
 from .controller import (
     CAPACITY_WEIGHT,
     ControllerResult,
-    GoalConditionedEnv,
-    GoalPolicy,
     LPController,
 )
 from .env import (
     FEATURES,
+    SupplyChainBatchEnv,
     SupplyChainEnv,
     SupplyChainSimulator,
     build_graph,
+    controller_state,
     expected_demand,
     graph_arrays,
     sample_demand,
@@ -79,18 +79,18 @@ __all__ = [
     "FEATURES",
     "ControllerResult",
     "EvaluationResult",
-    "GoalConditionedEnv",
-    "GoalPolicy",
     "GridSearchResult",
     "LPController",
     "MPCPolicy",
     "OrderUpToPolicy",
     "SupplyChainConfig",
+    "SupplyChainBatchEnv",
     "SupplyChainEnv",
     "SupplyChainSimulator",
     "behaviour_policy",
     "build_graph",
     "collect",
+    "controller_state",
     "evaluate",
     "expected_demand",
     "get_config",

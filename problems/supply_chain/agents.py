@@ -15,35 +15,44 @@ and counts each event in ``info["violations"]``. OHIO agents act through the LP 
 
 Heads: BC and IQL use Beta heads scaled per node by ``action_high`` (raw units); CQL's
 uniform proposal lives on ``[-1, 1]^d``, so ``ohio_opt.rl.CQL`` always uses a tanh-Gaussian
-and its E2E actions are the same bounds scaled to ``[-1, 1]`` (the support is the same,
-``[0, action_high]``). SAC uses a tanh-Gaussian on ``[-1, 1]`` mapped affinely to
-``[0, action_high]`` by :class:`SACEnv` (E2E: environment actions; OHIO: LP goals, whose
-natural bounds are the same numbers).
+and its E2E actions are the same bounds scaled to ``[-1, 1]``. Which applies is read from
+the learner's ``action_support``: :func:`e2e_dataset` encodes targets with it and the
+deployed agents (:func:`e2e_agent`, :func:`ohio_agent`: ``ohio_opt``'s ``EndToEndAgent``
+and ``HierarchicalAgent`` over the LP) decode with it. SAC trains online through
+``ohio_opt.envs`` (``SupportActionEnv`` over the environment, or over
+``GoalConditionedEnv`` with the LP for OHIO, whose goals' natural bounds are the same
+numbers).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 import ohio_opt as oo
-from ohio_opt.agent import scale, unscale
+from ohio_opt.agent import ActionSupport, EndToEndAgent, HierarchicalAgent, support_of
+from ohio_opt.envs import GoalConditionedEnv, SupportActionEnv
 from ohio_opt.errors import InputError
 
 from .config import SupplyChainConfig, get_config
-from .controller import GoalConditionedEnv, LPController
-from .env import SupplyChainEnv, SupplyChainSimulator, episode_rngs, graph_arrays
+from .controller import LPController
+from .env import (
+    SupplyChainEnv,
+    SupplyChainSimulator,
+    controller_state,
+    episode_rngs,
+    graph_arrays,
+)
 
 __all__ = [
-    "ActionPolicy",
-    "SACEnv",
     "action_high",
+    "e2e_agent",
     "e2e_dataset",
-    "e2e_policy",
     "make_sac",
+    "ohio_agent",
+    "online_env",
     "random_observations",
     "rl_graph",
     "train_sac",
@@ -70,14 +79,18 @@ def rl_graph(config: SupplyChainConfig | str) -> Any:
     return Graph(np.maximum(adj, adj.T), ef + ef.transpose(1, 0, 2))
 
 
-def e2e_dataset(trajectories: oo.Trajectories, scaled: bool,
+def e2e_dataset(trajectories: oo.Trajectories, support: Any,
                 high: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The raw transitions of ``collect()`` as an E2E training set.
 
     Actions are the realised ``(production, shipments)`` clipped to ``[0, high]`` (default
-    ``action_high`` of the dataset's config), in raw units, or scaled to ``[-1, 1]`` when
-    ``scaled`` (for tanh-Gaussian policies: CQL, SAC).
+    ``action_high`` of the dataset's config) and encoded in the learner's action support
+    (``support``: the learner or its ``action_support``): raw units for a Beta head,
+    scaled to ``[-1, 1]`` for a tanh head (CQL, SAC).
     """
+    sup = support if isinstance(support, ActionSupport) else support_of(support, None)
+    if sup is None:
+        raise InputError("pass the learner (or its action_support) the dataset is built for.")
     if high is None:
         if "config" not in trajectories.metadata:
             raise InputError("pass high=, or trajectories from collect() (their metadata names "
@@ -89,9 +102,7 @@ def e2e_dataset(trajectories: oo.Trajectories, scaled: bool,
         raise InputError(f"actions must have shape (N, {high.shape[0]}) (production, shipments), "
                          f"got {acts.shape}.")
     low = np.zeros_like(high)
-    acts = np.clip(acts, low, high)
-    if scaled:
-        acts = scale(acts, low, high)
+    acts = sup.encode(np.clip(acts, low, high), low, high)
     return {
         "observations": trajectories.observations,
         "actions": acts,
@@ -102,65 +113,45 @@ def e2e_dataset(trajectories: oo.Trajectories, scaled: bool,
     }
 
 
-class ActionPolicy:
-    """A policy on the batched simulator from ``act_fn: (B, nodes, features) -> (B, 1 + N)``
-    environment actions (no projection: the simulator clips, rations and counts)."""
-
-    def __init__(self, act_fn: Callable[[np.ndarray], np.ndarray], name: str = "e2e") -> None:
-        self.act_fn = act_fn
-        self.name = name
-
-    def act(self, sim: SupplyChainSimulator) -> np.ndarray:
-        return np.asarray(self.act_fn(sim.observation()), dtype=float)
-
-    def describe(self) -> dict[str, Any]:
-        return {"policy": self.name, "low_level": "none"}
+def e2e_agent(learner: Any, config: SupplyChainConfig | str) -> EndToEndAgent:
+    """A trained learner deployed end to end (deterministic actions; no projection: the
+    simulator clips, rations and counts). Its outputs are decoded by its
+    ``action_support`` to ``[0, action_high(config)]``, ``config`` being the configuration
+    it was trained on (its bounds stay when it is tested on another)."""
+    high = action_high(config)
+    return EndToEndAgent(learner, action_low=np.zeros_like(high), action_high=high)
 
 
-def e2e_policy(agent: Any, high: np.ndarray, scaled: bool, name: str = "e2e") -> ActionPolicy:
-    """Deploy a trained ``ohio_opt.rl`` agent end to end (deterministic actions).
+def ohio_agent(learner: Any, config: SupplyChainConfig | str, goal_low: Any, goal_high: Any
+               ) -> HierarchicalAgent:
+    """A trained high-level learner deployed through ``config``'s LP, one goal per step,
+    batched over episodes (for ``collect.evaluate``).
 
-    ``scaled``: the agent outputs ``[-1, 1]`` (tanh-Gaussian), mapped to ``[0, high]``;
-    otherwise its outputs are raw units (Beta heads).
+    ``goal_low, goal_high`` are the bounds the learner's goals were scaled with (a
+    relabelled dataset's, or the training configuration's LP's); the test LP clips the
+    decoded goals to its own bounds.
     """
-    high = np.asarray(high, dtype=float)
-    low = np.zeros_like(high)
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        out = np.asarray(agent.act(obs), dtype=float)
-        return unscale(np.clip(out, -1.0, 1.0), low, high) if scaled else out
-
-    return ActionPolicy(act, name)
+    return HierarchicalAgent(learner, LPController(config), 1, state_fn=controller_state,
+                             goal_low=goal_low, goal_high=goal_high, batched=True)
 
 
-class SACEnv(gym.Wrapper):
+def online_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool
+               ) -> gym.Env:
     """A supply-chain environment for ``SAC.train_online``: observations are the node
-    features ``(nodes, features)`` (the edge features are constant and live in the graph)
-    and actions in ``[-1, 1]`` are mapped affinely to ``[0, high]``.
-
-    Wraps ``SupplyChainEnv`` (E2E: environment actions) or ``GoalConditionedEnv`` (OHIO:
-    goals of the LP).
-    """
-
-    def __init__(self, env: gym.Env, high: np.ndarray) -> None:
-        super().__init__(env)
-        self.high = np.asarray(high, dtype=float)
-        self.low = np.zeros_like(self.high)
-        if self.high.shape != env.action_space.shape:
-            raise InputError(f"high must have the action shape {env.action_space.shape}, got "
-                             f"{self.high.shape}.")
-        nodes = env.observation_space["nodes"]  # type: ignore[index]
-        self.observation_space = nodes
-        self.action_space = gym.spaces.Box(-1.0, 1.0, self.high.shape, np.float64)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        obs, info = self.env.reset(seed=seed, options=options)
-        return obs["nodes"], info
-
-    def step(self, action: Any):
-        a = unscale(np.clip(np.asarray(action, dtype=float), -1.0, 1.0), self.low, self.high)
-        obs, reward, terminated, truncated, info = self.env.step(a)
-        return obs["nodes"], reward, terminated, truncated, info
+    features ``(nodes, features)`` (the edge features are constant and live in the
+    graph), actions are the learner's (in its ``action_support``), decoded to
+    ``[0, action_high]``: the environment's action (E2E) or the LP's goal (OHIO, through
+    ``ohio_opt.envs.GoalConditionedEnv``)."""
+    c = get_config(config)
+    base = SupplyChainEnv(c)
+    nodes = base.observation_space["nodes"]  # type: ignore[index]
+    env: gym.Env = gym.wrappers.TransformObservation(base, lambda obs: obs["nodes"], nodes)
+    high = action_high(c)
+    if hierarchical:
+        ctrl = LPController(c)
+        env = GoalConditionedEnv(env, ctrl, ctrl.goal_low, ctrl.goal_high,
+                                 state_fn=controller_state)
+    return SupportActionEnv(env, learner, np.zeros_like(high), high)
 
 
 def random_observations(config: SupplyChainConfig | str, episodes: int, seed: int,
@@ -205,20 +196,18 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
               ) -> tuple[Any, list[float]]:
     """Train SAC from scratch online for ``episodes`` episodes.
 
-    ``hierarchical``: the action is the LP's goal (OHIO SAC, through
-    ``GoalConditionedEnv``); otherwise the environment action (E2E SAC). The observation
+    ``hierarchical``: the action is the LP's goal (OHIO SAC); otherwise the environment
+    action (E2E SAC); see :func:`online_env`. The observation
     normaliser is fitted on random-action rollouts first (no dataset is used). Returns the
     agent and the return of every training episode.
     """
     if not (isinstance(episodes, int) and episodes >= 1):
         raise InputError(f"episodes must be a positive integer, got {episodes!r}.")
     c = get_config(config)
-    base = SupplyChainEnv(c)
     ctrl = LPController(c) if hierarchical else None
-    env: gym.Env = GoalConditionedEnv(base, ctrl) if ctrl is not None else base
-    env = SACEnv(env, action_high(c))
     agent = make_sac(c, network, seed, warmup_steps=warmup_steps,
                      replay_capacity=episodes * c.episode_length, **options)
+    env = online_env(c, agent, hierarchical)
     # train_online never refits the normaliser, so these statistics stay.
     agent.normalizer.fit(random_observations(c, 4, seed + 10_000, ctrl))
     returns = agent.train_online(env, episodes, seed=seed, progress=False)

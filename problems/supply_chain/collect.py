@@ -15,22 +15,31 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 import ohio_opt as oo
 from ohio_opt.errors import InputError
+from ohio_opt.evaluate import EvaluationResult
+from ohio_opt.evaluate import evaluate as evaluate_agent
 
 from .config import SupplyChainConfig, get_config
 from .controller import LPController
-from .env import AVAILABLE, FEATURES, SupplyChainSimulator, graph_arrays, sample_demands
+from .env import (
+    AVAILABLE,
+    FEATURES,
+    SupplyChainBatchEnv,
+    SupplyChainSimulator,
+    graph_arrays,
+    sample_demands,
+)
 from .policies import MPCPolicy, Policy, grid_search_order_up_to
 
 __all__ = [
     "BEHAVIOUR_POLICIES",
     "EvaluationResult",
+    "SimulatorPolicyAgent",
     "behaviour_policy",
     "collect",
     "evaluate",
@@ -56,27 +65,17 @@ def behaviour_policy(config: SupplyChainConfig | str, name: str, *, grid_episode
     raise InputError(f"unknown behaviour policy {name!r}; choose one of {BEHAVIOUR_POLICIES}.")
 
 
-@dataclass(frozen=True)
-class EvaluationResult:
-    """Returns and constraint violations of a policy over ``episodes`` episodes."""
+class SimulatorPolicyAgent:
+    """A behaviour policy (``act(sim)``) as an agent of ``ohio_opt.evaluate``: it acts on
+    the simulator of the :class:`~.env.SupplyChainBatchEnv` the evaluator steps (the
+    policies read its stocks, demand paths and forecasts)."""
 
-    name: str
-    returns: np.ndarray
-    """(episodes,) undiscounted return per episode."""
-    violations: np.ndarray
-    """(episodes,) constraint violations per episode (capacity exceeded or stock overdrawn)."""
-    capacity_violation: np.ndarray
-    """(episodes,) units discarded above capacities."""
-    seconds: float
-    """Wall time of the rollouts."""
+    def __init__(self, policy: Policy, env: SupplyChainBatchEnv) -> None:
+        self.policy, self.env = policy, env
+        self.name = str(getattr(policy, "name", type(policy).__name__))
 
-    @property
-    def mean(self) -> float:
-        return float(self.returns.mean())
-
-    @property
-    def std(self) -> float:
-        return float(self.returns.std())
+    def step(self, observations: Any, info: dict[str, Any] | None = None) -> np.ndarray:
+        return self.policy.act(self.env.sim)
 
 
 def _rollout(c: SupplyChainConfig, policy: Policy, demand: np.ndarray, record: bool
@@ -113,16 +112,25 @@ def _rollout(c: SupplyChainConfig, policy: Policy, demand: np.ndarray, record: b
     return out
 
 
-def evaluate(config: SupplyChainConfig | str, policy: Policy, episodes: int = 10,
+def evaluate(config: SupplyChainConfig | str, policy: Any, episodes: int = 10,
              seed: int = 1, demand: Any = None) -> EvaluationResult:
     """Returns and violations of ``policy`` on ``episodes`` demand paths drawn from ``seed``
-    (or on given ``demand`` paths, ``(episodes, T, stores)``)."""
+    (or on given ``demand`` paths, ``(episodes, T, stores)``), all episodes side by side.
+
+    ``policy`` is a behaviour policy (``act(sim)``) or an agent of ``ohio_opt.agent``
+    built with ``batched=True`` (its ``step`` gets the ``(episodes, nodes, features)``
+    observations). Run by ``ohio_opt.evaluate`` on a :class:`~.env.SupplyChainBatchEnv`;
+    the result's ``violations`` count the nodes over capacity and orders beyond the
+    warehouse stock per episode, ``info_totals("capacity_violation")`` the units
+    discarded.
+    """
     c = get_config(config)
     d = sample_demands(c, episodes, seed) if demand is None else np.asarray(demand, float)
-    t0 = time.perf_counter()
-    out = _rollout(c, policy, d, record=False)
-    return EvaluationResult(getattr(policy, "name", type(policy).__name__), out["returns"],
-                            out["violations"], out["excess"], time.perf_counter() - t0)
+    env = SupplyChainBatchEnv(c, d.shape[0])
+    agent = policy if hasattr(policy, "step") else SimulatorPolicyAgent(policy, env)
+    return evaluate_agent(agent, lambda: env, d.shape[0], seed, violations_key="violations",
+                          record_infos=True, reset_options={"demand": d},
+                          name=str(getattr(policy, "name", type(policy).__name__)))
 
 
 def collect(config: SupplyChainConfig | str, policy: Policy, episodes: int = 100,

@@ -35,11 +35,9 @@ is the closed form, and the duality gap certifies it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
-import gymnasium as gym
 import numpy as np
 
 import ohio_opt as oo
@@ -47,10 +45,8 @@ from ohio_opt.errors import InputError
 from ohio_opt.solvers import LinearProgram, Status
 
 from .config import SupplyChainConfig, get_config
-from .env import SupplyChainEnv, SupplyChainSimulator
 
-__all__ = ["CAPACITY_WEIGHT", "LPController", "ControllerResult", "GoalPolicy",
-           "GoalConditionedEnv"]
+__all__ = ["CAPACITY_WEIGHT", "LPController", "ControllerResult"]
 
 CAPACITY_WEIGHT = 3.0
 """Weight of store-capacity excess over the L1 deviations; any value > 2 is exact."""
@@ -210,6 +206,16 @@ class LPController:
             )
         return res.actions
 
+    def evaluate(self, states: Any, goals: Any, params: Any = None) -> np.ndarray:
+        """The low-level policy of ``ohio_opt.HierarchicalAgent`` and
+        ``ohio_opt.envs.GoalConditionedEnv``: goals ``(N, 1 + stores)`` are clipped to the
+        natural bounds ``[goal_low, goal_high]`` and solved by :meth:`act`."""
+        if params is not None:
+            raise InputError("the supply-chain LP has no per-step parameters; pass params=None.")
+        goals = np.clip(np.atleast_2d(np.asarray(goals, dtype=float)), self.goal_low,
+                        self.goal_high)
+        return self.act(states, goals)
+
     def solve_lexicographic(self, states: Any, goals: Any) -> ControllerResult:
         """The two-solve reference: least excess first, then least deviation at that excess."""
         S, U = self._check(states, goals)
@@ -256,59 +262,3 @@ class LPController:
         """Goals making observed ``(production, shipments)`` optimal, via ``dual_lp``."""
         S = np.atleast_2d(np.asarray(states, dtype=float))
         return self.inverse.solve(S, actions=self.lift(S, actions))
-
-
-class GoalPolicy:
-    """A high-level policy deployed through the LP: ``act(sim)`` asks ``goal_fn`` for goals
-    from the graph observations ``(B, nodes, features)`` and returns the LP's
-    ``(production, shipments)``, so it can be rolled out like a behaviour policy.
-
-    Parameters
-    ----------
-    controller : LPController
-    goal_fn : callable ``(B, nodes, features) -> (B, 1 + stores)``
-        Goals in the controller's units (unscale policy outputs first).
-    name : str
-    """
-
-    def __init__(self, controller: LPController,
-                 goal_fn: Callable[[np.ndarray], np.ndarray], name: str = "ohio") -> None:
-        self.controller = controller
-        self.goal_fn = goal_fn
-        self.name = name
-
-    def act(self, sim: SupplyChainSimulator) -> np.ndarray:
-        goals = np.asarray(self.goal_fn(sim.observation()), dtype=float)
-        goals = np.clip(goals, self.controller.goal_low, self.controller.goal_high)
-        return self.controller.act(sim.available, goals)
-
-    def describe(self) -> dict[str, Any]:
-        return {"policy": self.name, "low_level": "lp", "weight": self.controller.weight}
-
-
-class GoalConditionedEnv(gym.Wrapper):
-    """``SupplyChainEnv`` whose action is the goal; the LP turns it into the low-level
-    action every step (``info["low_level_action"]``)."""
-
-    def __init__(self, env: SupplyChainEnv, controller: LPController | None = None) -> None:
-        super().__init__(env)
-        base = env.unwrapped
-        if not isinstance(base, SupplyChainEnv):
-            raise InputError(
-                f"GoalConditionedEnv wraps a SupplyChainEnv, got {type(base).__name__}."
-            )
-        self._base = base
-        self.controller = controller or LPController(base.config)
-        if self.controller.config.n_stores != base.config.n_stores:
-            raise InputError("the controller and the environment have different store counts.")
-        self.action_space = gym.spaces.Box(self.controller.goal_low, self.controller.goal_high,
-                                           dtype=np.float64)
-
-    def step(self, action: Any):
-        goal = np.clip(np.asarray(action, dtype=float).reshape(1, -1),
-                       self.controller.goal_low, self.controller.goal_high)
-        low = self.controller.act(self._base.sim.available, goal)[0]
-        obs, reward, terminated, truncated, info = self.env.step(low)
-        info = dict(info)
-        info["low_level_action"] = low
-        return obs, reward, terminated, truncated, info

@@ -37,6 +37,8 @@ __all__ = [
     "N_BASE_FEATURES",
     "SupplyChainSimulator",
     "SupplyChainEnv",
+    "SupplyChainBatchEnv",
+    "controller_state",
     "build_graph",
     "graph_arrays",
     "sample_demand",
@@ -321,6 +323,44 @@ class SupplyChainSimulator:
         self.backlog = backlog
         self.t += 1
         return self.observation(), reward, self.done, info
+
+
+def controller_state(observations: Any) -> np.ndarray:
+    """The LP's state from node features ``(..., nodes, features)``: each node's stock
+    after this step's sales (the ``"available"`` column), ``(..., nodes)``."""
+    return np.asarray(observations, dtype=float)[..., AVAILABLE]
+
+
+class SupplyChainBatchEnv:
+    """``num_envs`` episodes of one configuration stepped side by side, with the batched
+    reset/step of ``ohio_opt.evaluate``.
+
+    Observations are the simulator's node features ``(num_envs, nodes, features)``,
+    actions ``(num_envs, 1 + stores)``, rewards ``(num_envs,)``; every episode ends by
+    timeout after ``episode_length`` steps (``truncated``). ``reset(seed=s)`` draws one
+    demand path per episode from ``s`` (``sample_demands``); ``reset(options={"demand":
+    paths})`` uses given paths (common random numbers across policies). ``info`` is the
+    simulator's (per-episode arrays, ``violations`` among them). Behaviour policies act
+    on ``self.sim``.
+    """
+
+    def __init__(self, config: SupplyChainConfig | str, num_envs: int) -> None:
+        self.config = get_config(config)
+        self.sim = SupplyChainSimulator(self.config, num_envs)
+        self.num_envs = self.sim.batch_size
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        demand = (options or {}).get("demand")
+        if demand is not None:
+            return self.sim.reset(demand=demand), {}
+        return self.sim.reset(seed=seed), {}
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                          dict[str, np.ndarray]]:
+        obs, reward, done, info = self.sim.step(actions)
+        return (obs, reward, np.zeros(self.num_envs, dtype=bool),
+                np.full(self.num_envs, done), info)
 
 
 class SupplyChainEnv(gym.Env):

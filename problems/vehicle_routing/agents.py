@@ -11,10 +11,11 @@ so that a station's own features reach the per-node MLP unmixed with its neighbo
 (:func:`~.collect.goal_fractions`, one per station). BC and IQL use a Dirichlet head over
 stations (BC regresses the Dirichlet mean by squared error, IQL weights its
 log-likelihood); CQL's policy is a tanh-Gaussian on ``[-1, 1]`` (its uniform proposal
-lives there), so for CQL the shares are mapped to ``2 s - 1``. Deployed through
-``oo.HierarchicalAgent`` (horizon 1) over :class:`~.controller.GoalController`: shares
-times the idle fleet, largest-remainder rounding to integer counts, rebalancing LP; for
-CQL and SAC the agent's goal bounds ``[0, 1]`` map ``2 s - 1`` back to shares.
+lives there), so for CQL the shares are mapped to ``2 s - 1``: each learner's
+``action_support`` (simplex for the Dirichlet, ``[-1, 1]`` for tanh heads) encodes the
+targets and decodes its goals. Deployed through ``oo.HierarchicalAgent`` (horizon 1) over
+:class:`~.controller.GoalController`: shares times the idle fleet, largest-remainder
+rounding to integer counts, rebalancing LP.
 
 **E2E.** The action is one entry per edge ``i -> j``: the share of station ``i``'s idle
 vehicles sent along it, ``p_ij = f_ij / q_i`` (0 where ``q_i = 0``), mapped to
@@ -22,10 +23,10 @@ vehicles sent along it, ``p_ij = f_ij / q_i`` (0 where ``q_i = 0``), mapped to
 edge's output comes from its two endpoint embeddings, ``W_o h_i + W_d h_j + b`` (the first
 layer split by endpoint, so the per-node products are computed once per node), then the
 second MLP layer and the head, with a Gaussian head (tanh mean,
-state-independent scale) for BC / IQL and a tanh-Gaussian for CQL. Deployed directly
-(:class:`E2EPolicy`): ``p = (a + 1) / 2`` clipped to ``[0, 1]``; a station whose shares
-sum above one has them divided by the sum (outflow <= idle vehicles); flows are
-``floor(p_ij q_i)``.
+state-independent scale) for BC / IQL and a tanh-Gaussian for CQL. Deployed through the
+same ``oo.HierarchicalAgent`` with :class:`EdgeFlows` in place of the LP: ``p = (a + 1) /
+2`` clipped to ``[0, 1]``; a station whose shares sum above one has them divided by the
+sum (outflow <= idle vehicles); flows are ``floor(p_ij q_i)``.
 
 Observations: the env's features (scaled by 0.01, the research code's input) are
 standardised per feature *column* with the mean and standard deviation pooled over the
@@ -37,10 +38,11 @@ feature that is constant at one station (e.g. idle vehicles under INF) by a floo
 standard deviation.
 
 **SAC online.** Both families are also trained online from scratch with ``ohio_opt.rl``'s
-SAC (:func:`make_sac`, :func:`train_sac`): OHIO through :class:`GoalEnv` (the goal shares
-as ``2 s - 1``, applied by the rebalancing LP), E2E through :class:`EdgeEnv` (the edge
-shares as ``2 p - 1``, applied by :func:`shares_to_flows` as :class:`E2EPolicy` does) with
-the edge-wise actor. Uniform random actions for ``warmup_steps`` env steps, then one
+SAC (:func:`make_sac`, :func:`train_sac`) in :func:`make_env`'s environment: the core's
+``ohio_opt.envs.GoalConditionedEnv`` over the simulator with the agent's low-level map
+(OHIO: the goal shares through the rebalancing LP; E2E: the edge shares through
+:class:`EdgeFlows`), under ``ohio_opt.envs.SupportActionEnv`` (``2 s - 1`` / ``2 p - 1``),
+the path of the deployed agents. Uniform random actions for ``warmup_steps`` env steps, then one
 update per step; no dataset is needed, so SAC is trained per city.
 """
 
@@ -52,7 +54,8 @@ from typing import Any
 import numpy as np
 
 import ohio_opt as oo
-from ohio_opt.agent import EndToEndAgent, HierarchicalAgent
+from ohio_opt.agent import ActionSupport, HierarchicalAgent, support_of
+from ohio_opt.envs import GoalConditionedEnv, SupportActionEnv
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import evaluate
 from ohio_opt.rl import (
@@ -78,7 +81,7 @@ __all__ = [
     "ALGOS",
     "KINDS",
     "AgentSettings",
-    "E2EPolicy",
+    "EdgeFlows",
     "ohio_dataset",
     "e2e_dataset",
     "edge_shares",
@@ -86,8 +89,7 @@ __all__ = [
     "make_learner",
     "make_agent",
     "agent_returns",
-    "GoalEnv",
-    "EdgeEnv",
+    "make_env",
     "make_sac",
     "train_sac",
     "SAC_WARMUP_STEPS",
@@ -182,28 +184,41 @@ def _transitions(obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, tra
     }
 
 
-def ohio_dataset(high: oo.HighLevelDataset, n: int, algo: str = "BC") -> dict[str, np.ndarray]:
+def _support(support: Any) -> ActionSupport:
+    out = support if isinstance(support, ActionSupport) else support_of(support, None)
+    if out is None:
+        raise InputError("pass the learner (or its action_support) the dataset is built for.")
+    return out
+
+
+def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None
+                 ) -> dict[str, np.ndarray]:
     """OHIO transitions: the ``(N, n, 13)`` node features and the goal shares.
 
-    The goal shares are ``s`` (``2 s - 1`` for CQL, whose actions live in ``[-1, 1]``).
+    The goal shares ``s`` are encoded in the learner's ``action_support`` (``support``:
+    the learner or its support; default the simplex): as they are for a Dirichlet,
+    ``2 s - 1`` for a tanh head.
     """
-    shares = goal_fractions(high)
-    actions = 2.0 * shares - 1.0 if algo == "CQL" else shares
+    sup = ActionSupport("simplex") if support is None else _support(support)
+    actions = sup.encode(goal_fractions(high), 0.0, 1.0)
     return _transitions(node_features(high["observations"], n),
                         node_features(high["next_observations"], n), actions, high)
 
 
-def e2e_dataset(traj: oo.Trajectories, scenario: Scenario) -> dict[str, np.ndarray]:
+def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None
+                ) -> dict[str, np.ndarray]:
     """E2E transitions: the ``(N, n, 13)`` node features and the per-edge shares.
 
-    Actions are the shares of the origin's idle fleet sent along each edge, mapped to
-    ``2 p - 1``.
+    Actions are the shares of the origin's idle fleet sent along each edge, encoded in
+    the learner's ``action_support`` (``support``; default ``[-1, 1]``: ``2 p - 1``).
     """
     n = scenario.n_regions
     origins, _ = scenario.edges
     shares = edge_shares(traj["idle"], traj.actions, origins)
+    sup = ActionSupport("interval") if support is None else _support(support)
     return _transitions(node_features(traj.observations, n),
-                        node_features(traj.next_observations, n), 2.0 * shares - 1.0, traj)
+                        node_features(traj.next_observations, n),
+                        sup.encode(shares, 0.0, 1.0), traj)
 
 
 # --------------------------------------------------------------------------- learners
@@ -281,8 +296,8 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     settings : AgentSettings, optional
         Widths and batch size.
     kind : {"OHIO", "E2E"}
-        ``"OHIO"``: goal shares ``2 s - 1``, ``(n,)`` (:class:`GoalEnv`); ``"E2E"``: edge
-        shares ``2 p - 1``, ``(E,)``, with the edge-wise actor (:class:`EdgeEnv`).
+        ``"OHIO"``: goal shares ``2 s - 1``, ``(n,)``; ``"E2E"``: edge shares ``2 p - 1``,
+        ``(E,)``, with the edge-wise actor (see :func:`make_env`).
     warmup_steps : int
         Env steps of uniform random actions before learning, when trained from scratch.
     """
@@ -339,39 +354,53 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     s = replace(s, batch_size=min(s.batch_size, warmup_steps))
     sac = make_sac(scenario, seed, settings=s, kind=kind, warmup_steps=warmup_steps)
     sac.normalizer.fit(observations)
-    env = GoalEnv(scenario) if kind == "OHIO" else EdgeEnv(scenario)
+    env = make_env(kind, scenario, sac)
     returns = sac.train_online(env, episodes, seed=seed * SEED_STRIDE + 1, progress=False)
     return sac, np.asarray(returns, dtype=float)
 
 
-class E2EPolicy:
-    """Rebalancing flows ``(E,)`` from a trained E2E learner (see :func:`shares_to_flows`)."""
+class EdgeFlows:
+    """The E2E low-level map: edge shares ``(E,)`` of the origins' idle vehicles to integer
+    flows (:func:`shares_to_flows`), called as ``(idle, shares)`` like a controller."""
 
-    def __init__(self, learner: Any, origins: Any) -> None:
-        self.learner = learner
+    def __init__(self, origins: Any) -> None:
         self.origins = np.asarray(origins, dtype=np.int64)
 
-    def act(self, observation: Any) -> np.ndarray:
-        a = np.asarray(self.learner.act(observation, deterministic=True), dtype=float)
-        return shares_to_flows((a + 1.0) / 2.0, controller_state(observation), self.origins)
+    def __call__(self, state: Any, shares: Any) -> np.ndarray:
+        return shares_to_flows(shares, state, self.origins)
 
 
-def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> Any:
-    """The deployable agent: ``HierarchicalAgent`` over the LP (OHIO) or ``EndToEndAgent``.
-
-    OHIO goals are the learner's deterministic goal shares; CQL and SAC act in
-    ``[-1, 1]`` (``2 s - 1``, their tanh-Gaussian heads), which the agent's goal bounds
-    ``[0, 1]`` map back to shares.
-    """
+def _low_level(kind: str, env: VehicleRoutingEnv) -> tuple[Any, int]:
+    """The low-level policy of ``kind`` and the width of its goal."""
     if kind == "OHIO":
-        signed = isinstance(learner, CQL | SAC)
-        return HierarchicalAgent(learner, GoalController(env.n, env.edge_reb_steps), 1,
-                                 state_fn=controller_state,
-                                 goal_low=np.zeros(env.n) if signed else None,
-                                 goal_high=np.ones(env.n) if signed else None)
+        return GoalController(env.n, env.edge_reb_steps), env.n
     if kind == "E2E":
-        return EndToEndAgent(E2EPolicy(learner, env.origins))
+        return EdgeFlows(env.origins), env.n_edges
     raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
+
+
+def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> HierarchicalAgent:
+    """The deployable agent: ``HierarchicalAgent`` (horizon 1) over the LP (OHIO) or over
+    :class:`EdgeFlows` (E2E).
+
+    The learner's deterministic outputs are decoded by its ``action_support`` to shares
+    in ``[0, 1]`` (goal shares per station, or edge shares), which the low-level map
+    turns into flows from the idle vehicles in the observation.
+    """
+    low_level, width = _low_level(kind, env)
+    return HierarchicalAgent(learner, low_level, 1, state_fn=controller_state,
+                             goal_low=np.zeros(width), goal_high=np.ones(width))
+
+
+def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
+    """The simulator as ``learner`` acts in it online: its outputs (in its
+    ``action_support``) decoded to shares and applied by ``kind``'s low-level map, the
+    path of :func:`make_agent`."""
+    env = VehicleRoutingEnv(city)
+    low_level, width = _low_level(kind, env)
+    goal_env = GoalConditionedEnv(env, low_level, np.zeros(width), np.ones(width),
+                                  state_fn=controller_state)
+    return SupportActionEnv(goal_env, learner)
 
 
 def agent_returns(kind: str, learner: Any, city: str, episodes: int, seed: int) -> np.ndarray:
@@ -383,75 +412,3 @@ def agent_returns(kind: str, learner: Any, city: str, episodes: int, seed: int) 
     env = VehicleRoutingEnv(city)
     result = evaluate(make_agent(kind, learner, env), lambda: env, episodes, seed * SEED_STRIDE)
     return np.asarray(result.returns, dtype=float)
-
-
-# --------------------------------------------------------------------------- transfer
-
-
-class GoalEnv:
-    """The simulator seen by a high-level OHIO policy (gymnasium API), for SAC online.
-
-    Observations are the env's ``(n, 13)`` features (the learner standardises them); the
-    action is ``a`` in ``[-1, 1]^n``, read as goal shares ``s = (a + 1) / 2`` (CQL's and
-    SAC's tanh-Gaussian convention, see :func:`ohio_dataset`) and applied through
-    :class:`~.controller.GoalController`. Rewards, time limit and seeding are the
-    simulator's.
-
-    Parameters
-    ----------
-    city : str or Scenario
-    """
-
-    def __init__(self, city: str | Scenario) -> None:
-        import gymnasium as gym
-
-        self.env = VehicleRoutingEnv(city)
-        self.controller = GoalController(self.env.n, self.env.edge_reb_steps)
-        n = self.env.n
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n, N_FEATURES), np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (n,), np.float32)
-        self._obs: np.ndarray | None = None
-
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
-        obs, info = self.env.reset(seed=seed)
-        self._obs = obs
-        return obs, info
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._obs is None:
-            raise InputError("no episode is running; call reset() first.")
-        shares = np.clip((np.asarray(action, dtype=float).reshape(-1) + 1.0) / 2.0, 0.0, None)
-        flows = self.controller.evaluate(controller_state(self._obs)[None], shares[None])[0]
-        obs, reward, terminated, truncated, info = self.env.step(flows)
-        self._obs = obs
-        return obs, reward, terminated, truncated, info
-
-
-class EdgeEnv(GoalEnv):
-    """The simulator seen by an E2E policy (gymnasium API), for SAC online.
-
-    Observations are the env's ``(n, 13)`` features; the action is ``a`` in ``[-1, 1]^E``
-    (one per edge of ``scenario.edges``), read as the shares ``p = (a + 1) / 2`` of the
-    origin's idle vehicles and applied as the flows :func:`shares_to_flows` gives (as
-    :class:`E2EPolicy` deploys them).
-
-    Parameters
-    ----------
-    city : str or Scenario
-    """
-
-    def __init__(self, city: str | Scenario) -> None:
-        import gymnasium as gym
-
-        super().__init__(city)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (self.env.n_edges,), np.float32)
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._obs is None:
-            raise InputError("no episode is running; call reset() first.")
-        shares = (np.asarray(action, dtype=float).reshape(-1) + 1.0) / 2.0
-        flows = shares_to_flows(shares, controller_state(self._obs), self.env.origins)
-        obs, reward, terminated, truncated, info = self.env.step(flows)
-        self._obs = obs
-        return obs, reward, terminated, truncated, info

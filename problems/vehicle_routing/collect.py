@@ -21,6 +21,7 @@ import numpy as np
 
 import ohio_opt as oo
 from ohio_opt.errors import InputError
+from ohio_opt.evaluate import EvaluationResult, evaluate
 
 from .controller import RebalancingLP
 from .env import FEATURE_SCALE, N_FEATURES, VehicleRoutingEnv
@@ -28,6 +29,8 @@ from .policies import Oracle, make_policy
 
 __all__ = [
     "EpisodeStats",
+    "EnvPolicyAgent",
+    "episode_stats",
     "run_episode",
     "evaluate_policy",
     "collect",
@@ -98,11 +101,51 @@ def run_episode(env: VehicleRoutingEnv, policy: Any, seed: int,
     return stats, {k: np.asarray(v) for k, v in rec.items()} if record else {}
 
 
+class EnvPolicyAgent:
+    """A behaviour policy (``act(env)``, ``reset(seed)``) as an agent of
+    ``ohio_opt.evaluate``: it acts on the simulator it was given, which is the one the
+    evaluator steps (behaviour policies read its idle fleet, forecasts and times)."""
+
+    def __init__(self, policy: Any, env: VehicleRoutingEnv) -> None:
+        self.policy, self.env = policy, env
+        self.name = str(getattr(policy, "name", type(policy).__name__))
+
+    def reset(self, seed: int | None = None) -> None:
+        self.policy.reset(seed)
+
+    def step(self, observation: Any, info: dict[str, Any] | None = None) -> np.ndarray:
+        return self.policy.act(self.env)
+
+
+def episode_stats(result: EvaluationResult) -> list[EpisodeStats]:
+    """Per-episode statistics from an evaluation with ``record_infos=True``.
+
+    Requests and services are counted at every decision (the reset's matching and each
+    step's but the last, whose matching falls after the episode), rebalancing costs at
+    every step.
+    """
+    out = []
+    for profit, infos in zip(result.returns, result.episode_infos, strict=True):
+        decisions = infos[:-1]
+        out.append(EpisodeStats(
+            float(profit),
+            int(sum(i["served"] for i in decisions)),
+            int(sum(i["requests"] for i in decisions)),
+            float(sum(i["rebalancing_cost"] for i in infos[1:])),
+            int(infos[0]["fleet"]),
+            int(infos[-1]["fleet"]),
+        ))
+    return out
+
+
 def evaluate_policy(city: str, policy: str | Any, episodes: int, seed: int = 0,
                     **settings: Any) -> list[EpisodeStats]:
-    """Statistics of ``episodes`` episodes of a named policy (or a policy object)."""
+    """Statistics of ``episodes`` episodes of a named policy (or a policy object), run
+    by ``ohio_opt.evaluate`` on the episodes ``seed * SEED_STRIDE + i``."""
     env, pol = _env_and_policy(city, policy, seed, **settings)
-    return [run_episode(env, pol, seed * SEED_STRIDE + i)[0] for i in range(episodes)]
+    result = evaluate(EnvPolicyAgent(pol, env), lambda: env, episodes, seed * SEED_STRIDE,
+                      record_infos=True, max_steps=env.episode_steps)
+    return episode_stats(result)
 
 
 def collect(city: str, policy: str, episodes: int, seed: int = 0, **settings: Any

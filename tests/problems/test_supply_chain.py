@@ -9,13 +9,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import networkx as nx
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import ohio_opt as oo
+from ohio_opt.agent import ActionSupport, HierarchicalAgent
+from ohio_opt.envs import SupportActionEnv
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import normalised_score
 from ohio_opt.problems import supply_chain as sc
@@ -266,7 +267,7 @@ def test_behaviour_policies_rank_as_expected_without_violations():
     oracle = sc.evaluate(c, sc.MPCPolicy(c, forecast="oracle"), demand=demand)
     assert oracle.mean >= mpc.mean > heu.mean
     for r in (heu, mpc, oracle):
-        assert r.violations.sum() == 0 and r.capacity_violation.sum() == 0
+        assert r.violations.sum() == 0 and r.info_totals("capacity_violation").sum() == 0
     assert 80 < normalised_score(heu.returns, oracle.returns) < 100
 
 
@@ -341,31 +342,50 @@ def test_replaying_the_recovered_goals_through_the_lp_reproduces_the_behaviour(d
     def goal_fn(obs):
         return goals[:, sim_t["t"]]
 
-    policy = sc.GoalPolicy(ctrl, goal_fn)
+    policy = HierarchicalAgent(goal_fn, ctrl, 1, state_fn=sc.controller_state,
+                                  batched=True)
     demand = sc.sample_demands(ctrl.config, 4, 11)
     sim = sc.SupplyChainSimulator(ctrl.config, 4)
-    sim.reset(demand=demand)
+    obs = sim.reset(demand=demand)
     total = np.zeros(4)
     while not sim.done:
         sim_t["t"] = sim.t
-        _, r, _, info = sim.step(policy.act(sim))
+        obs, r, _, info = sim.step(policy.step(obs))
         total += r
         assert info["violations"].sum() == 0
     np.testing.assert_allclose(total, traj.rewards.reshape(4, 30).sum(axis=1), atol=1e-6)
+    # The same agent through the core evaluator over the batched environment.
+    sim_t["t"] = 0
+
+    class Clocked(HierarchicalAgent):
+        def step(self, observation, info=None):
+            sim_t["t"] = self.steps
+            return super().step(observation, info)
+
+    clocked = Clocked(goal_fn, ctrl, 1, state_fn=sc.controller_state, batched=True)
+    res = sc.evaluate(ctrl.config, clocked, demand=demand)
+    np.testing.assert_allclose(res.returns, total, atol=1e-9)
+    assert res.violations.sum() == 0 and np.all(res.lengths == 30)
 
 
 @pytest.mark.filterwarnings("ignore:.*(Box|symmetric|unwrapped).*:UserWarning")
 def test_goal_conditioned_env_runs_the_lp(controllers):
-    env = sc.GoalConditionedEnv(sc.SupplyChainEnv("1W3S"), controllers["1W3S"])
+    from ohio_opt.envs import GoalConditionedEnv
+
+    ctrl = controllers["1W3S"]
+    env = GoalConditionedEnv(sc.SupplyChainEnv("1W3S"), ctrl, ctrl.goal_low, ctrl.goal_high,
+                             state_fn=lambda obs: sc.controller_state(obs["nodes"]))
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=1)
     stock = obs["nodes"][:, AVAILABLE]
-    _, _, _, _, info = env.step(np.array([25.0, 15.0, 15.0, 15.0]))
+    # Goals beyond the natural bounds are clipped by the LP's evaluate.
+    _, _, _, _, info = env.step(np.array([250.0, 15.0, 15.0, 15.0]))
     low = info["low_level_action"]
+    assert low[0] <= ctrl.config.production_capacity
     assert low[1:].sum() <= stock[0] + 1e-9
     assert np.all(stock[1:] + low[1:] <= 15 + 1e-9) and info["violations"] == 0
-    with pytest.raises(InputError, match="wraps a SupplyChainEnv"):
-        sc.GoalConditionedEnv(gym.Env())
+    with pytest.raises(InputError, match="no per-step parameters"):
+        ctrl.evaluate(stock[None], ctrl.goal_high[None], params=np.ones(1))
 
 
 # ------------------------------------------------------------------------ learning agents
@@ -383,10 +403,12 @@ def test_e2e_beta_heads_stay_within_the_node_capacities():
     high = sca.action_high(name)
     assert high[0] == 60 and np.all(high[1:] == 15)
     traj = _tiny_transitions(name)
-    data = sca.e2e_dataset(traj, scaled=False)
     net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
     agent = IQL(IQLConfig(network=net, head="beta", batch_size=16), traj.observations.shape[1:],
                 (11,), graph=sca.rl_graph(name), capacity=high)
+    assert agent.action_support.kind == "box"
+    data = sca.e2e_dataset(traj, agent)
+    np.testing.assert_allclose(data["actions"], np.clip(traj.actions, 0, high))
     agent.fit(data, 5, progress=False)
     mode = agent.act(traj.observations)
     assert mode.shape == (60, 11) and np.all(mode > 0) and np.all(mode < high)
@@ -410,7 +432,7 @@ def test_constant_features_get_a_finite_scale_for_transfer():
     net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
     agent = BC(BCConfig(network=net, batch_size=16), traj.observations.shape[1:], (11,),
                graph=sca.rl_graph("1W10S"))
-    agent.fit(sca.e2e_dataset(traj, scaled=True), 2, progress=False)
+    agent.fit(sca.e2e_dataset(traj, agent), 2, progress=False)
     obs = traj.observations[:1].copy()
     capacity = sc.FEATURES.index("capacity")
     assert float(agent.normalizer(torch_tensor(obs))[:, 1:, capacity].abs().max()) < 1e-6
@@ -429,15 +451,17 @@ def test_e2e_dataset_clips_and_scales_the_realised_actions():
     from ohio_opt.problems.supply_chain import agents as sca
 
     traj = _tiny_transitions("1W3S")
-    raw = sca.e2e_dataset(traj, scaled=False)
-    scaled = sca.e2e_dataset(traj, scaled=True)
+    raw = sca.e2e_dataset(traj, ActionSupport("box", sca.action_high("1W3S")))
+    scaled = sca.e2e_dataset(traj, ActionSupport("interval"))
     high = sca.action_high("1W3S")
     np.testing.assert_allclose(raw["actions"], np.clip(traj.actions, 0, high))
     np.testing.assert_allclose((scaled["actions"] + 1) / 2 * high, raw["actions"])
     assert scaled["actions"].min() >= -1 and scaled["actions"].max() <= 1
     assert raw["observations"] is traj.observations
     with pytest.raises(InputError, match="actions must have shape"):
-        sca.e2e_dataset(traj, scaled=False, high=np.ones(3))
+        sca.e2e_dataset(traj, ActionSupport("simplex"), high=np.ones(3))
+    with pytest.raises(InputError, match="action_support"):
+        sca.e2e_dataset(traj, object())
 
 
 class _ConstantAgent:
@@ -455,19 +479,20 @@ def test_e2e_deployment_counts_the_violations_the_lp_prevents(controllers):
     high = sca.action_high(name)
     demand = sc.sample_demands(sc.get_config(name), 3, 9)
     # Full production and full shipments every step: stores overflow, the warehouse runs dry.
-    greedy = sca.e2e_policy(_ConstantAgent(1.0, 4), high, scaled=True)
+    greedy = sca.e2e_agent(_ConstantAgent(1.0, 4), name)
     sim = sc.SupplyChainSimulator(name, 2)
-    sim.reset(seed=0)
-    assert np.allclose(greedy.act(sim), high)
+    assert np.allclose(greedy.step(sim.reset(seed=0)), high)
     res = sc.evaluate(name, greedy, demand=demand)
-    assert res.violations.min() > 0 and res.capacity_violation.min() > 0
-    # The same wishes as LP goals break nothing.
-    through_lp = sc.GoalPolicy(controllers[name], lambda obs: np.tile(high, (len(obs), 1)))
+    capacity = res.info_totals("capacity_violation")
+    assert res.violations.min() > 0 and capacity.min() > 0 and capacity.shape == (3,)
+    # The same wishes as LP goals (in [-1, 1], decoded to the bounds) break nothing.
+    through_lp = sca.ohio_agent(_ConstantAgent(1.0, 4), name, np.zeros(4), high)
     res_lp = sc.evaluate(name, through_lp, demand=demand)
     assert res_lp.violations.sum() == 0 and res_lp.mean > res.mean
-    # Doing nothing breaks nothing either (raw units, no scaling).
-    idle = sc.evaluate(name, sca.e2e_policy(_ConstantAgent(0.0, 4), high, scaled=False),
-                       demand=demand)
+    # Doing nothing breaks nothing either (a Beta head's raw units, no scaling).
+    boxed = _ConstantAgent(0.0, 4)
+    boxed.action_support = ActionSupport("box", high)
+    idle = sc.evaluate(name, sca.e2e_agent(boxed, name), demand=demand)
     assert idle.violations.sum() == 0
 
 
@@ -475,10 +500,10 @@ def test_e2e_deployment_counts_the_violations_the_lp_prevents(controllers):
 def test_sac_envs_map_unit_actions_to_the_bounds(controllers):
     from ohio_opt.problems.supply_chain import agents as sca
 
-    high = sca.action_high("1W3S")
-    e2e = sca.SACEnv(sc.SupplyChainEnv("1W3S"), high)
-    ohio = sca.SACEnv(sc.GoalConditionedEnv(sc.SupplyChainEnv("1W3S"), controllers["1W3S"]),
-                      high)
+    interval = _ConstantAgent(0.0, 4)
+    interval.action_support = ActionSupport("interval")
+    e2e = sca.online_env("1W3S", interval, hierarchical=False)
+    ohio = sca.online_env("1W3S", interval, hierarchical=True)
     for env in (e2e, ohio):
         check_env(env, skip_render_check=True)
         obs, _ = env.reset(seed=2)
@@ -490,7 +515,8 @@ def test_sac_envs_map_unit_actions_to_the_bounds(controllers):
     _, _, _, _, info = ohio.step(np.ones(4))
     assert info["violations"] == 0 and math.isclose(info["low_level_action"][0], 25.0)
     with pytest.raises(InputError, match="action shape"):
-        sca.SACEnv(sc.SupplyChainEnv("1W3S"), np.ones(3))
+        SupportActionEnv(sc.SupplyChainEnv("1W3S"), ActionSupport("interval"), np.zeros(3),
+                         np.ones(3))
 
 
 def test_online_sac_trains_for_both_families():

@@ -486,7 +486,6 @@ def test_learners_standardise_feature_columns_pooled_over_stations(one_thread):
 def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
-        E2EPolicy,
         e2e_dataset,
         make_agent,
         make_learner,
@@ -500,19 +499,23 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     env = VehicleRoutingEnv("nyc_brooklyn")
     obs, _ = env.reset(seed=0)
     e2e = make_learner("E2E", algo, sc, 0, settings)
-    data = e2e_dataset(traj, sc)
+    assert e2e.action_support.kind == "interval"  # Gaussian (tanh mean) or tanh-Gaussian
+    data = e2e_dataset(traj, sc, e2e)
     assert data["observations"].shape == (20, 14, N_FEATURES)
     assert data["actions"].shape == (20, 182)
     assert data["actions"].min() >= -1 and data["actions"].max() <= 1
     e2e.fit(data, settings.steps_for(algo), progress=False)
-    flows = E2EPolicy(e2e, env.origins).act(obs)
+    flows = make_agent("E2E", e2e, env).step(obs)
     out = np.bincount(env.origins, weights=flows, minlength=env.n)
     assert flows.shape == (182,) and np.array_equal(flows, np.floor(flows))
     assert np.all(out <= env.idle) and flows.min() >= 0
     ohio = make_learner("OHIO", algo, sc, 0, settings)
-    data = ohio_dataset(high, sc.n_regions, algo)
-    lo = -1.0 if algo == "CQL" else 0.0
-    assert data["actions"].min() >= lo and data["actions"].max() <= 1
+    # The support decides the targets: shares for a Dirichlet, 2 s - 1 for CQL's tanh.
+    assert ohio.action_support.kind == ("interval" if algo == "CQL" else "simplex")
+    data = ohio_dataset(high, sc.n_regions, ohio)
+    shares = goal_fractions(high)
+    np.testing.assert_array_equal(
+        data["actions"], 2.0 * shares - 1.0 if algo == "CQL" else shares)
     ohio.fit(data, settings.steps_for(algo), progress=False)
     shares = make_agent("OHIO", ohio, env).high_level_goal(obs)
     assert shares.shape == (14,) and shares.min() >= 0 and shares.sum() > 0
@@ -589,8 +592,8 @@ def test_agent_settings_and_learners_refuse_bad_input():
 def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
-        EdgeEnv,
         agent_returns,
+        make_env,
         make_sac,
         shares_to_flows,
         train_sac,
@@ -599,9 +602,10 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     sc = load_scenario("nyc_brooklyn")
     traj = collect("nyc_brooklyn", "PROP", 1, seed=5)
     features = node_features(traj.observations, sc.n_regions)
-    # The E2E env applies edge shares as capped flows, as E2EPolicy deploys them.
-    env = EdgeEnv(sc)
+    # The E2E env applies edge shares as capped flows, as the deployed E2E agent does.
+    env = make_env("E2E", sc, make_sac(sc, 0, settings=AgentSettings(hidden=8), kind="E2E"))
     assert env.action_space.shape == (182,)
+    assert env.action_space.low.min() == -1 and env.action_space.high.max() == 1
     with pytest.raises(InputError, match="call reset"):
         env.step(np.zeros(182))
     raw = VehicleRoutingEnv("nyc_brooklyn")
