@@ -1,0 +1,322 @@
+"""robosuite's operational-space pose controller (``OSC_POSE``) as a CasADi ``ExplicitPolicy``.
+
+The Franka Panda with its parallel gripper is built from robosuite's own model classes
+(``Panda`` with ``PandaGripper``, their MJCF written to a temporary file), parsed by
+pinocchio and turned into CasADi by :class:`~ohio_opt.models.rigid_body.RigidBodyModel`:
+9 degrees of freedom (7 arm joints, 2 finger slides), armature included, matching MuJoCo's
+mass matrix, bias torques and end-effector Jacobian to rounding. The end-effector frame is
+the body ``gripper0_eef``, where robosuite's reference site ``grip_site`` sits (pinocchio
+misplaces MJCF sites inside bodies without joints, so the body frame is used).
+
+The law, as robosuite 1.5.2 computes it with ``input_type="delta"``,
+``input_ref_frame="base"`` and ``uncouple_pos_ori=True`` (the Panda's default config):
+
+* the command ``u`` (6,) is clipped to ``[-1, 1]`` and scaled to ``±0.05 m`` and
+  ``±0.5 rad``; at the control step's first substep the goal is set relative to the pose
+  achieved there: ``p_g = p + 0.05 u[:3]``, ``R_g = Exp(0.5 u[3:]) R``;
+* at every substep ``k`` (state ``q_k``, ``v_k``), with ``J`` the arm's 6 × 7 Jacobian
+  (linear rows first, world axes), ``M`` the arm's 7 × 7 mass matrix and ``h`` its bias
+  torques (MuJoCo's ``qfrc_bias``)::
+
+      e_p = p_g − p,   e_o = ½ Σ_i r_i × r_g,i          (r_i: columns of R)
+      F = kp[:3] e_p − kd[:3] J_p v,   T = kp[3:] e_o − kd[3:] J_o v,   kd = 2 √kp ζ
+      Λ_p = (J_p M⁻¹ J_pᵀ)⁻¹,   Λ_o = (J_o M⁻¹ J_oᵀ)⁻¹,   Λ = (J M⁻¹ Jᵀ)⁻¹
+      z = k_n (q₀ − q) − 2 √k_n v                         (k_n = 10, q₀: the episode's
+                                                            joints after reset)
+      τ = J_pᵀ Λ_p F + J_oᵀ Λ_o T + h + M z − Jᵀ Λ J z     (the last two: Nᵀ M z)
+
+  and ``τ`` is clipped to the actuators' range (±80 Nm on joints 1–5, ±12 Nm on 6–7).
+
+Goals and poses are in the robot's base frame; robosuite's base orientation is the identity
+in Lift and Door and the gains are equal within the position and within the orientation
+block, so world and base axes give the same torques.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ohio_opt import ExplicitPolicy
+from ohio_opt.errors import DeclarationError, InputError
+
+from .rigid_body import RigidBodyModel
+
+__all__ = [
+    "ARM_DOF",
+    "ROBOT_DOF",
+    "EEF_FRAME",
+    "TORQUE_LIMITS",
+    "OUTPUT_MAX",
+    "NULLSPACE_KP",
+    "OSCGains",
+    "panda_xml_path",
+    "panda_rigid_body",
+    "osc_pose_policy",
+    "osc_torques",
+    "policy_params",
+]
+
+#: Arm joints the OSC drives (robosuite's ``joint1`` … ``joint7``).
+ARM_DOF = 7
+#: Robot dofs in the symbolic model: the arm and the gripper's two finger slides.
+ROBOT_DOF = 9
+#: The pinocchio frame of robosuite's ``grip_site`` (the site sits at the body origin).
+EEF_FRAME = "gripper0_eef"
+#: The Panda's actuator ranges (``ctrlrange`` of ``torq_j1`` … ``torq_j7``), Nm.
+TORQUE_LIMITS = (80.0, 80.0, 80.0, 80.0, 80.0, 12.0, 12.0)
+#: robosuite's scaling of a unit command: metres for position, radians for orientation.
+OUTPUT_MAX = (0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
+#: Gain of the nullspace pull toward the episode's initial joints (``nullspace_torques``).
+NULLSPACE_KP = 10.0
+
+
+@dataclass(frozen=True)
+class OSCGains:
+    """Stiffness and damping ratio per task-space axis ``(x, y, z, rx, ry, rz)``."""
+
+    kp: tuple[float, ...] = (150.0,) * 6
+    damping_ratio: tuple[float, ...] = (1.0,) * 6
+
+    @classmethod
+    def make(cls, kp: Any = 150.0, damping_ratio: Any = 1.0) -> OSCGains:
+        """Gains from scalars or 6-sequences, as robosuite's controller config takes them."""
+        return cls(_six("kp", kp, positive=True), _six("damping_ratio", damping_ratio))
+
+    @property
+    def kd(self) -> np.ndarray:
+        """Velocity gains ``2 √kp ζ``."""
+        return 2.0 * np.sqrt(np.array(self.kp)) * np.array(self.damping_ratio)
+
+    def as_config(self) -> dict[str, list[float]]:
+        """The ``kp`` and ``damping_ratio`` entries of robosuite's controller config."""
+        return {"kp": list(self.kp), "damping_ratio": list(self.damping_ratio)}
+
+
+def _six(name: str, value: Any, positive: bool = False) -> tuple[float, ...]:
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.full(0, np.nan)
+    if arr.ndim == 0:
+        arr = np.full(6, float(arr))
+    if arr.shape != (6,) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise DeclarationError(
+            f"{name} must be a number or 6 finite non-negative numbers (x, y, z, rx, ry, rz), "
+            f"got {value!r}."
+        )
+    if positive and np.any(arr <= 0):
+        raise DeclarationError(f"{name} must be positive, got {value!r}.")
+    return tuple(float(x) for x in arr)
+
+
+@functools.cache
+def panda_xml_path() -> Path:
+    """MJCF of robosuite's Panda with its gripper (robot only, base at the origin).
+
+    Written once per process into a temporary directory from robosuite's model classes,
+    so the inertias, armature and frames are exactly those of the installed robosuite.
+    """
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    try:
+        from robosuite.models.grippers import PandaGripper
+        from robosuite.models.robots import Panda
+    except ImportError as exc:  # pragma: no cover - robosuite is a project dependency
+        raise DeclarationError(
+            "robosuite is not installed; `make test` installs it (robosuite==1.5.2 "
+            "--no-deps, see the README's install notes)."
+        ) from exc
+    robot = Panda()
+    robot.add_gripper(PandaGripper())
+    folder = Path(tempfile.mkdtemp(prefix="ohio_panda_"))
+    path = folder / "panda_gripper.xml"
+    path.write_text(robot.get_xml())
+    return path
+
+
+@functools.cache
+def panda_rigid_body() -> RigidBodyModel:
+    """The Panda and gripper as a :class:`RigidBodyModel` (9 dofs, MJCF armature)."""
+    body = RigidBodyModel.from_mjcf(panda_xml_path())
+    if body.nv != ROBOT_DOF or EEF_FRAME not in body.frame_names:
+        raise DeclarationError(
+            f"robosuite's Panda gave {body.nv} dofs and frames {body.frame_names[:5]}...; "
+            f"expected {ROBOT_DOF} dofs and the frame {EEF_FRAME!r} (robosuite 1.5.2)."
+        )
+    return body
+
+
+def _skew(w: Any) -> Any:
+    return ca.vertcat(
+        ca.horzcat(0, -w[2], w[1]), ca.horzcat(w[2], 0, -w[0]), ca.horzcat(-w[1], w[0], 0)
+    )
+
+
+def _exp_so3(w: Any) -> Any:
+    """Rodrigues' formula, smooth at zero (Taylor branch below θ² = 1e-8)."""
+    s = ca.dot(w, w)
+    theta = ca.sqrt(ca.fmax(s, 1e-8))
+    a = ca.if_else(s < 1e-8, 1 - s / 6, ca.sin(theta) / theta)
+    b = ca.if_else(s < 1e-8, 0.5 - s / 24, (1 - ca.cos(theta)) / (theta * theta))
+    k = _skew(w)
+    return ca.SX.eye(3) + a * k + b * (k @ k)
+
+
+def _clip(x: Any, bound: Sequence[float]) -> Any:
+    lim = ca.DM(list(bound))
+    return ca.fmin(ca.fmax(x, -lim), lim)
+
+
+def osc_torques(
+    gains: OSCGains,
+    substeps: int,
+    *,
+    nullspace_kp: float = NULLSPACE_KP,
+) -> ca.Function:
+    """The OSC over one control step as a ``casadi.Function``.
+
+    ``osc(joint_states (substeps*18,), command (6,), initial_joints (7,)) ->
+    torques (substeps*7,)``, where ``joint_states`` stacks ``(q (9), v (9))`` of the robot at
+    every substep (the state the controller reads there) and ``torques`` the clipped arm
+    torques it applies.
+    """
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise DeclarationError(f"substeps must be an integer >= 1, got {substeps!r}.")
+    body = panda_rigid_body()
+    fk = body.forward_kinematics(EEF_FRAME)
+    jac = body.frame_jacobian(EEF_FRAME, "local_world_aligned")
+    mass = body.mass_matrix()
+    bias = body.nonlinear_effects()
+    n = ROBOT_DOF
+    x = ca.SX.sym("joint_states", 2 * n * substeps)
+    u = ca.SX.sym("command", 6)
+    q0 = ca.SX.sym("initial_joints", ARM_DOF)
+    kp = ca.DM(list(gains.kp))
+    kd = ca.DM(gains.kd.tolist())
+    kn, kvn = float(nullspace_kp), 2.0 * math.sqrt(float(nullspace_kp))
+
+    scaled = ca.DM(list(OUTPUT_MAX)) * _clip(u, (1.0,) * 6)
+    p_start, r_start = fk(x[0:n])
+    p_goal = p_start + scaled[0:3]
+    r_goal = _exp_so3(scaled[3:6]) @ r_start
+    torques = []
+    for k in range(substeps):
+        q = x[2 * n * k : 2 * n * k + n]
+        v = x[2 * n * k + n : 2 * n * (k + 1)]
+        qa, va = q[0:ARM_DOF], v[0:ARM_DOF]
+        p, r = fk(q)
+        j = jac(q)[:, 0:ARM_DOF]
+        m = mass(q)[0:ARM_DOF, 0:ARM_DOF]
+        h = bias(q, v)[0:ARM_DOF]
+        e_p = p_goal - p
+        e_o = 0.5 * sum(ca.cross(r[:, i], r_goal[:, i]) for i in range(3))
+        twist = j @ va
+        force = kp[0:3] * e_p - kd[0:3] * twist[0:3]
+        moment = kp[3:6] * e_o - kd[3:6] * twist[3:6]
+        m_inv_jt = ca.solve(m, j.T)
+        lam_inv = j @ m_inv_jt
+        wrench = ca.vertcat(
+            ca.solve(lam_inv[0:3, 0:3], force), ca.solve(lam_inv[3:6, 3:6], moment)
+        )
+        z = kn * (q0 - qa) - kvn * va
+        mz = m @ z
+        null = mz - j.T @ ca.solve(lam_inv, j @ z)
+        tau = j.T @ wrench + h + null
+        torques.append(_clip(tau, TORQUE_LIMITS))
+    return ca.Function(
+        "osc_pose",
+        [x, u, q0],
+        [ca.vertcat(*torques)],
+        ["joint_states", "command", "initial_joints"],
+        ["torques"],
+    )
+
+
+def osc_pose_policy(
+    kp: Any = 150.0,
+    damping_ratio: Any = 1.0,
+    substeps: int = 5,
+    *,
+    nullspace_kp: float = NULLSPACE_KP,
+) -> ExplicitPolicy:
+    """``OSC_POSE`` over one control step as an ``ExplicitPolicy`` (torque matching).
+
+    Parameters
+    ----------
+    kp, damping_ratio
+        Scalars or 6-sequences, as in robosuite's controller config; the modified
+        settings are ``kp=[150, 150, 150, 50, 50, 50]`` or ``damping_ratio=[3, 3, 3, 1, 1, 1]``.
+    substeps
+        Physics substeps per control step (``control_timestep / timestep``; 5 at
+        ``control_freq=100`` with the 0.002 s timestep, 25 at robosuite's default 20 Hz).
+    nullspace_kp
+        Gain of the nullspace term (robosuite: 10).
+
+    Returns
+    -------
+    ohio_opt.ExplicitPolicy
+        state ``joint_state`` (18,): ``(q, v)`` of the 9 robot dofs at the control step's
+        first substep; goal ``command`` (6,): the pose command in robosuite's action units
+        (``[-1, 1]``, scaled to ±0.05 m, ±0.5 rad); action: the arm torques at every
+        substep, ``(substeps*7,)`` in substep order; params ``substep_joint_states``
+        (``(substeps-1)*18``, the ``(q, v)`` at substeps 1 …, absent for one substep) and
+        ``initial_joints`` (7, the episode's arm joints after reset). Derive the inverse
+        without dynamics: ``derive_inverse(policy)`` recovers the command from the logged
+        torques.
+    """
+    gains = OSCGains.make(kp, damping_ratio)
+    law = osc_torques(gains, substeps, nullspace_kp=nullspace_kp)
+    state = ca.SX.sym("joint_state", 2 * ROBOT_DOF)
+    goal = ca.SX.sym("command", 6)
+    q0 = ca.SX.sym("initial_joints", ARM_DOF)
+    params: list[Any] = []
+    if substeps > 1:
+        later = ca.SX.sym("substep_joint_states", 2 * ROBOT_DOF * (substeps - 1))
+        params.append(later)
+        joints = ca.vertcat(state, later)
+    else:
+        joints = state
+    params.append(q0)
+    return ExplicitPolicy(state=state, goal=goal, action=law(joints, goal, q0), params=params)
+
+
+def policy_params(
+    substep_states: Any, initial_joints: Any
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Split logged joint states into the policy's ``state`` and ``params``.
+
+    Parameters
+    ----------
+    substep_states : (N, substeps, 18)
+        ``(q, v)`` of the robot at every substep of each control step.
+    initial_joints : (N, 7)
+        The episode's arm joints after reset, per row.
+
+    Returns
+    -------
+    (states (N, 18), params dict) for ``Inverse.solve`` / ``ExplicitPolicy.evaluate``.
+    """
+    x = np.asarray(substep_states, dtype=float)
+    q0 = np.asarray(initial_joints, dtype=float)
+    if x.ndim != 3 or x.shape[2] != 2 * ROBOT_DOF:
+        raise InputError(
+            f"substep_states must have shape (N, substeps, {2 * ROBOT_DOF}), got {x.shape}."
+        )
+    if q0.shape != (x.shape[0], ARM_DOF):
+        raise InputError(
+            f"initial_joints must have shape ({x.shape[0]}, {ARM_DOF}), got {q0.shape}."
+        )
+    params = {"initial_joints": q0}
+    if x.shape[1] > 1:
+        params["substep_joint_states"] = x[:, 1:, :].reshape(x.shape[0], -1)
+    return x[:, 0, :], params
+

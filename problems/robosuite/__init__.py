@@ -1,0 +1,1 @@
+"""robosuite's Lift and Door under the operational-space controller (OSC_POSE)."""

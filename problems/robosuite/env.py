@@ -1,0 +1,239 @@
+"""robosuite's Lift and Door with the Panda under ``OSC_POSE``, as gymnasium environments.
+
+Headless (no renderer, no offscreen renderer, no camera observations, ``MUJOCO_GL`` set to
+``disable`` before robosuite is imported) and with nothing downloaded at run time.
+
+Settings (stated once, used everywhere in this package):
+
+* ``control_freq=100`` with robosuite's 0.002 s physics step: 5 substeps per ``step``, the
+  paper's T = 5 between the high-level command and the low-level torques;
+* horizon 500 control steps; shaped rewards (``reward_shaping=True``);
+* ``lite_physics=True`` (robosuite 1.5's default: ``mj_step1`` before the controller,
+  ``mj_step2`` after, so the controller reads the kinematics of the state it acts on);
+* the OSC's ``kp`` and ``damping_ratio`` are arguments (robosuite's controller config), so
+  the same task runs under the original and the modified controllers.
+
+Every ``step`` records what the controller's inverse needs: ``(q, v)`` of the 9 robot dofs
+read by the controller at each substep and the 7 arm torques it applied there (``ctrl``,
+already clipped to the actuator range); ``reset`` reports the episode's initial arm joints
+(the nullspace target). After ``reset`` the arm controller re-reads the simulator state
+(robosuite leaves the first step with the mass matrix of the configuration before the
+gripper's reset, so its first torques would not follow from the logged state).
+
+Observation (flat ``float64``): ``q`` (9), ``v`` (9), end-effector position (3) and
+quaternion ``(x, y, z, w)`` (4), then robosuite's ``object-state`` (Lift: cube position,
+quaternion, gripper-to-cube vector; Door: door and handle positions, hinge angle, the
+eef-to-door and eef-to-handle vectors, handle angle).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ohio_opt.errors import InputError
+from ohio_opt.models.osc import ARM_DOF, ROBOT_DOF, OSCGains
+
+__all__ = [
+    "TASKS",
+    "CONTROL_FREQ",
+    "SUBSTEPS",
+    "HORIZON",
+    "CONTROLLER_SETTINGS",
+    "STATE_SLICE",
+    "EEF_POS_SLICE",
+    "EEF_QUAT_SLICE",
+    "OBJECT_START",
+    "RobosuiteEnv",
+    "controller_state",
+]
+
+TASKS = ("Lift", "Door")
+#: Control steps per second; with the 0.002 s physics step, :data:`SUBSTEPS` per step.
+CONTROL_FREQ = 100
+SUBSTEPS = 5
+HORIZON = 500
+#: The three controller settings of the paper's Table 2 (name -> kp, damping_ratio).
+CONTROLLER_SETTINGS: dict[str, OSCGains] = {
+    "original": OSCGains.make(150.0, 1.0),
+    "modified stiffness": OSCGains.make([150, 150, 150, 50, 50, 50], 1.0),
+    "modified damping": OSCGains.make(150.0, [3, 3, 3, 1, 1, 1]),
+}
+#: Observation columns of the controller's state ``(q, v)`` at the step's first substep.
+STATE_SLICE = slice(0, 2 * ROBOT_DOF)
+EEF_POS_SLICE = slice(18, 21)
+EEF_QUAT_SLICE = slice(21, 25)
+OBJECT_START = 25
+
+
+def controller_state(observations: Any) -> np.ndarray:
+    """The OSC policy's state ``(q, v)`` (18,) from observations ``(N, d)``."""
+    return np.asarray(observations, dtype=float)[..., STATE_SLICE]
+
+
+def _robosuite() -> Any:
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    import robosuite
+
+    return robosuite
+
+
+class RobosuiteEnv(gym.Env):  # type: ignore[misc]
+    """One robosuite task under the OSC with given gains, gymnasium API.
+
+    Parameters
+    ----------
+    task : {"Lift", "Door"}
+    gains : OSCGains, optional
+        The OSC's stiffness and damping ratio (default the original ``kp=150``, ``ζ=1``);
+        see :data:`CONTROLLER_SETTINGS`.
+    horizon : int
+        Control steps per episode (``truncated`` after that many).
+    control_freq : int
+        Control steps per second (100: 5 substeps).
+    seed : int, optional
+        Seed of robosuite's initialisation noise and object placement.
+
+    ``step`` returns ``info`` with ``success`` (robosuite's ``_check_success``),
+    ``substep_states`` ``(substeps, 18)`` and ``torques`` ``(substeps, 7)``; ``reset``
+    returns ``info`` with ``initial_joints`` (7,).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        task: str = "Lift",
+        gains: OSCGains | None = None,
+        *,
+        horizon: int = HORIZON,
+        control_freq: int = CONTROL_FREQ,
+        seed: int | None = None,
+    ) -> None:
+        if task not in TASKS:
+            raise InputError(f"task must be one of {TASKS}, got {task!r}.")
+        if not isinstance(horizon, int) or horizon < 1:
+            raise InputError(f"horizon must be a positive integer, got {horizon!r}.")
+        suite = _robosuite()
+        from robosuite.controllers import load_composite_controller_config
+
+        self.task = task
+        self.gains = gains or CONTROLLER_SETTINGS["original"]
+        config = load_composite_controller_config(robot="Panda")
+        config["body_parts"]["right"].update(self.gains.as_config())
+        self._env = suite.make(
+            task,
+            robots="Panda",
+            controller_configs=config,
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            control_freq=control_freq,
+            horizon=horizon,
+            reward_shaping=True,
+            ignore_done=True,
+            lite_physics=True,
+            hard_reset=False,
+            seed=seed,
+        )
+        model = self._env.sim.model
+        ratio = self._env.control_timestep / self._env.model_timestep
+        self.substeps = round(ratio)
+        if abs(ratio - self.substeps) > 1e-9:
+            raise InputError(
+                f"control_freq={control_freq} does not give a whole number of physics steps "
+                f"({ratio:.3f})."
+            )
+        self.horizon = horizon
+        self._robot = self._env.robots[0]
+        self._arm = self._robot.part_controllers["right"]
+        if list(self._arm.qvel_index) != list(range(ARM_DOF)) or model.nu < ARM_DOF:
+            raise InputError("unexpected robosuite layout: the Panda's arm is not dofs 0-6.")
+        if not np.allclose(self._arm.origin_ori if self._arm.origin_ori is not None
+                           else np.eye(3), np.eye(3)):
+            raise InputError("the OSC's base frame is rotated; the symbolic OSC assumes not.")
+        self._records: list[tuple[np.ndarray, np.ndarray]] = []
+        self._t = 0
+        obs, _ = self.reset()
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, obs.shape, np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float64)
+
+    # -- gymnasium API ------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            # robosuite shares one Generator between placement sampler and robots.
+            self._env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        raw = self._env.reset()
+        self._record_controls()
+        self._arm.update(force=True)
+        self._t = 0
+        return self._observe(raw), {"initial_joints": np.array(self._arm.initial_joint)}
+
+    def step(
+        self, action: Any
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = np.asarray(action, dtype=float)
+        if a.shape != (7,):
+            raise InputError(f"action must have shape (7,) (6 pose, 1 gripper), got {a.shape}.")
+        self._records.clear()
+        raw, reward, _, _ = self._env.step(a)
+        self._t += 1
+        states = np.stack([r[0] for r in self._records])
+        torques = np.stack([r[1] for r in self._records])
+        info = {
+            "success": bool(self._env._check_success()),
+            "substep_states": states,
+            "torques": torques,
+        }
+        return self._observe(raw), float(reward), False, self._t >= self.horizon, info
+
+    def close(self) -> None:
+        self._env.close()
+
+    # -- helpers ------------------------------------------------------------------------
+
+    @property
+    def robosuite_env(self) -> Any:
+        """The wrapped robosuite environment."""
+        return self._env
+
+    @property
+    def initial_joints(self) -> np.ndarray:
+        """The episode's arm joints after reset (the OSC's nullspace target)."""
+        return np.array(self._arm.initial_joint)
+
+    def _record_controls(self) -> None:
+        """Wrap the robot's ``control`` so every substep logs its state and torques."""
+        self._robot = self._env.robots[0]
+        self._arm = self._robot.part_controllers["right"]
+        if getattr(self._robot.control, "_ohio_recorder", False):
+            return
+        original = self._robot.control
+        sim = self._env.sim
+
+        def control(action: Any, policy_step: bool = False) -> None:
+            data = sim.data
+            state = np.concatenate([data.qpos[:ROBOT_DOF], data.qvel[:ROBOT_DOF]])
+            original(action, policy_step)
+            self._records.append((state, np.array(data.ctrl[:ARM_DOF])))
+
+        control._ohio_recorder = True  # type: ignore[attr-defined]
+        self._robot.control = control
+
+    def _observe(self, raw: dict[str, np.ndarray]) -> np.ndarray:
+        data = self._env.sim.data
+        return np.concatenate(
+            [
+                data.qpos[:ROBOT_DOF],
+                data.qvel[:ROBOT_DOF],
+                raw["robot0_eef_pos"],
+                raw["robot0_eef_quat"],
+                raw["object-state"],
+            ]
+        ).astype(np.float64)

@@ -1,0 +1,132 @@
+"""The CasADi OSC_POSE against robosuite's own torques on recorded states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import ohio_opt as oo
+from ohio_opt.errors import DeclarationError, InputError
+from ohio_opt.models.osc import (
+    ARM_DOF,
+    ROBOT_DOF,
+    TORQUE_LIMITS,
+    OSCGains,
+    osc_pose_policy,
+    policy_params,
+)
+from ohio_opt.problems.robosuite.env import CONTROLLER_SETTINGS, SUBSTEPS, RobosuiteEnv
+
+TOLERANCE = 1e-9
+STEPS = 12
+
+
+def _float64_quat2mat(quaternion):
+    return Rotation.from_quat(np.asarray(quaternion, dtype=float)).as_matrix()
+
+
+def _record(env: RobosuiteEnv, commands: np.ndarray, seed: int):
+    _, info = env.reset(seed=seed)
+    states, torques = [], []
+    for u in commands:
+        _, _, _, _, step = env.step(np.append(u, 0.0))
+        states.append(step["substep_states"])
+        torques.append(step["torques"].reshape(-1))
+    q0 = np.tile(info["initial_joints"], (len(commands), 1))
+    return np.array(states), np.array(torques), q0
+
+
+def _commands(seed: int, rotation: bool = True) -> np.ndarray:
+    # Beyond ±1 on purpose: robosuite clips the command, and large ones clip torques.
+    u = np.random.default_rng(seed).uniform(-1.3, 1.3, (STEPS, 6))
+    if not rotation:
+        u[:, 3:] = 0.0
+    return u
+
+
+@pytest.fixture(scope="module")
+def envs():
+    made = {name: RobosuiteEnv("Lift", gains, seed=0) for name, gains in
+            CONTROLLER_SETTINGS.items()}
+    yield made
+    for env in made.values():
+        env.close()
+
+
+@pytest.mark.parametrize("setting", list(CONTROLLER_SETTINGS))
+def test_osc_reproduces_robosuite_torques(envs, setting, monkeypatch):
+    # robosuite rounds the rotation command's quaternion through float32 (quat2mat); with
+    # that rounding removed the law must agree to rounding, clipped torques included.
+    import robosuite.utils.transform_utils as transform
+
+    monkeypatch.setattr(transform, "quat2mat", _float64_quat2mat)
+    gains = CONTROLLER_SETTINGS[setting]
+    commands = _commands(1)
+    states, torques, q0 = _record(envs[setting], commands, seed=5)
+    policy = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=SUBSTEPS)
+    x, params = policy_params(states, q0)
+    predicted = policy.evaluate(x, commands, params=params)
+    assert predicted.shape == (STEPS, SUBSTEPS * ARM_DOF)
+    assert np.abs(predicted - torques).max() < TOLERANCE
+    limits = np.tile(TORQUE_LIMITS, SUBSTEPS)
+    assert np.any(np.isclose(np.abs(torques), limits)), "no clipped torque was exercised"
+    assert np.any(np.abs(torques) < limits - 1.0), "every torque clipped"
+
+
+def test_osc_other_gains_do_not_reproduce(envs, monkeypatch):
+    import robosuite.utils.transform_utils as transform
+
+    monkeypatch.setattr(transform, "quat2mat", _float64_quat2mat)
+    commands = _commands(2) * 0.5
+    states, torques, q0 = _record(envs["modified damping"], commands, seed=6)
+    original = osc_pose_policy(substeps=SUBSTEPS)
+    x, params = policy_params(states, q0)
+    assert np.abs(original.evaluate(x, commands, params=params) - torques).max() > 1e-3
+
+
+def test_unpatched_robosuite_matches_up_to_float32_rotation(envs):
+    env = envs["original"]
+    policy = osc_pose_policy(substeps=SUBSTEPS)
+    # Position commands: the rotation is exactly the identity, no rounding anywhere.
+    commands = _commands(3, rotation=False)
+    states, torques, q0 = _record(env, commands, seed=7)
+    x, params = policy_params(states, q0)
+    assert np.abs(policy.evaluate(x, commands, params=params) - torques).max() < TOLERANCE
+    # Rotation commands: robosuite's float32 quaternion costs about 1e-5 Nm.
+    commands = _commands(4)
+    states, torques, q0 = _record(env, commands, seed=8)
+    x, params = policy_params(states, q0)
+    assert np.abs(policy.evaluate(x, commands, params=params) - torques).max() < 1e-3
+
+
+def test_policy_layout():
+    policy = osc_pose_policy(substeps=3)
+    assert (policy.n_state, policy.n_goal, policy.n_action) == (2 * ROBOT_DOF, 6, 3 * ARM_DOF)
+    names = oo.derive_inverse(policy).param_names
+    assert names == ("substep_joint_states", "initial_joints")
+    single = osc_pose_policy(substeps=1)
+    assert oo.derive_inverse(single).param_names == ("initial_joints",)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"kp": -1.0}, {"kp": [150, 150]}, {"damping_ratio": float("nan")}, {"kp": "stiff"},
+     {"substeps": 0}],
+)
+def test_bad_gains_refused(kwargs):
+    with pytest.raises(DeclarationError):
+        osc_pose_policy(**kwargs)
+
+
+def test_policy_params_shapes():
+    with pytest.raises(InputError, match="substeps"):
+        policy_params(np.zeros((4, 18)), np.zeros((4, 7)))
+    with pytest.raises(InputError, match="initial_joints"):
+        policy_params(np.zeros((4, 5, 18)), np.zeros((3, 7)))
+
+
+def test_gains_config():
+    gains = OSCGains.make([150, 150, 150, 50, 50, 50], 1.0)
+    assert gains.as_config() == {"kp": [150.0] * 3 + [50.0] * 3, "damping_ratio": [1.0] * 6}
+    assert np.allclose(gains.kd, 2 * np.sqrt(gains.kp))
