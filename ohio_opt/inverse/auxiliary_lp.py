@@ -32,7 +32,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InverseError
-from .base import Batch, InverseMethod, InverseResult
+from .base import Batch, InverseMethod, InverseResult, lp_auxiliary_rank
 from .problem import ForwardMap, _index_of
 
 __all__ = ["AuxiliaryDualLP"]
@@ -77,12 +77,14 @@ class AuxiliaryDualLP(InverseMethod):
         self._full = DualLP(full, settings, policies)
         # Split-space layout (x = x+ - x- for free columns), step after step.
         obs_cols, aux_cols, blocks_ub, blocks_eq, bu, be = [], [], [], [], [], []
+        free_cols = []  # split columns of free variables (no bound at 0)
         offset = 0
         for d, na in zip(self._steps, self._na, strict=True):
             free = np.flatnonzero(~d.nonneg)
             n_split = d.G.shape[1] + free.size
             observed = np.concatenate([np.arange(d.G.shape[1]) < na, free < na])
             obs_cols.append(offset + np.flatnonzero(observed))
+            free_cols.append(np.concatenate([~d.nonneg, np.ones(free.size, dtype=bool)]))
             aux_cols.append(offset + np.flatnonzero(~observed))
             offset += n_split
             G, H = d.G[d.keep_rows], d.H[d.keep_rows]
@@ -94,6 +96,7 @@ class AuxiliaryDualLP(InverseMethod):
             be.append(-H[eq])
         self._obs = np.concatenate(obs_cols)
         self._aux = np.concatenate(aux_cols)
+        self._aux_free = np.concatenate(free_cols)[self._aux]
         self._n_split = offset
         A_ub = sp.block_diag(blocks_ub, format="csr")
         A_eq = sp.block_diag(blocks_eq, format="csr")
@@ -172,6 +175,7 @@ class AuxiliaryDualLP(InverseMethod):
         Z = np.zeros((N, self._aux.size))
         X = np.zeros((N, self._n_split))
         X[:, self._obs] = A_obs
+        best = X.copy()  # the primal of each transition's best goal so far
         goals = np.full((N, self.fmap.n_goal), np.nan)
         residual = np.full(N, np.inf)
         converged = np.zeros(N, dtype=bool)
@@ -188,6 +192,7 @@ class AuxiliaryDualLP(InverseMethod):
             better = res.residual < residual[active]
             idx = active[better]
             goals[idx] = res.u[better]
+            best[idx] = X[idx]
             residual[idx] = res.residual[better]
             converged[idx] = res.converged[better]
             # Stop where converged or no longer improving.
@@ -217,4 +222,26 @@ class AuxiliaryDualLP(InverseMethod):
             iterations=rounds,
             method=self.name,
             fallback_used=np.zeros(N, dtype=bool),
+            rank=self._rank(best, goals, b0_ub),
         )
+
+    def _rank(self, X: np.ndarray, goals: np.ndarray, b0_ub: np.ndarray) -> np.ndarray:
+        """Identifiable rank of the goal with the auxiliaries unobserved (-1: no goal).
+
+        Rows tight at ``(a, z)`` and the recovered goal (slack within ``feasibility_tol *
+        (1 + |A x|)``, equalities always) and the auxiliaries free to move (free ones, and
+        nonnegative ones above that tolerance) define the local problem; see
+        ``lp_auxiliary_rank``.
+        """
+        n = X.shape[0]
+        tol = self.settings.feasibility_tol
+        ax = np.asarray(self._A_ub @ X.T).T.reshape(n, -1)
+        u = np.nan_to_num(goals)
+        slack = b0_ub + np.asarray(self._B_ub @ u.T).T.reshape(n, -1) - ax
+        tight = np.hstack([slack <= tol * (1.0 + np.abs(ax)),
+                           np.ones((n, self._A_eq.shape[0]), dtype=bool)])
+        movable = self._aux_free[None, :] | (X[:, self._aux] > tol)
+        A_aux = sp.vstack([self._A_ub[:, self._aux], self._A_eq[:, self._aux]], format="csr")
+        B = sp.vstack([self._B_ub, self._B_eq], format="csr")
+        rank = lp_auxiliary_rank(B, A_aux, tight, movable)
+        return np.where(np.isfinite(goals).all(axis=1), rank, -1)

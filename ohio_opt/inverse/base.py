@@ -27,6 +27,7 @@ __all__ = [
     "goal_box",
     "initial_goals",
     "jacobian_rank",
+    "lp_auxiliary_rank",
     "lp_tight_rank",
     "tight_constraint_rank",
     "whitener",
@@ -359,6 +360,44 @@ def lp_tight_rank(
         tight = np.hstack([tight, np.ones((n, B_eq.shape[0]), dtype=bool)])
     rank = tight_constraint_rank(B, tight)
     return np.where(np.isfinite(goals).all(axis=1), rank, -1)
+
+
+def lp_auxiliary_rank(B: Any, A_aux: Any, tight: np.ndarray, movable: np.ndarray) -> np.ndarray:
+    """``InverseResult.rank`` of an inverse LP whose auxiliaries ``z`` are not observed.
+
+    The constraints are ``A_obs a + A_aux z <= b0 + B u`` (with equalities among the rows),
+    ``tight`` ``(N, m)`` marks the rows tight at each solution (equalities always are)
+    and ``movable`` ``(N, n_aux)`` the auxiliaries that may move both ways there (free
+    ones, and nonnegative ones away from their bound). A goal step ``du`` is invisible in
+    the data when an auxiliary step ``dz`` absorbs it on the tight rows, ``A_aux,T dz =
+    B_T du``, so the identifiable rank is ``rank([B_T, A_aux,T]) - rank(A_aux,T)`` over the
+    tight rows and movable columns. Transitions sharing a pattern share one pair of SVDs.
+    Returns ``(N,)`` ints (the tolerance of ``jacobian_rank``).
+    """
+    Bd = B.toarray() if hasattr(B, "toarray") else np.asarray(B, dtype=float)
+    Ad = A_aux.toarray() if hasattr(A_aux, "toarray") else np.asarray(A_aux, dtype=float)
+    tight = np.asarray(tight, dtype=bool)
+    movable = np.asarray(movable, dtype=bool)
+    n, nu, nz = tight.shape[0], Bd.shape[1], Ad.shape[1]
+    if n == 0:
+        return np.zeros(0, dtype=int)
+    rows = np.flatnonzero(np.any(Bd != 0, axis=1) | np.any(Ad != 0, axis=1))
+    if rows.size == 0 or nu == 0:
+        return np.zeros(n, dtype=int)
+    M = np.hstack([Bd[rows], Ad[rows]])
+    keys = np.hstack([tight[:, rows], movable])
+    patterns, inverse = np.unique(keys, axis=0, return_inverse=True)
+    ranks = np.empty(patterns.shape[0], dtype=int)
+    per = max(1, _RANK_CHUNK_ENTRIES // max(1, M.size))
+    for start in range(0, patterns.shape[0], per):
+        pat = patterns[start:start + per]
+        row_mask = pat[:, : rows.size, None]
+        col_mask = np.hstack([np.ones((pat.shape[0], nu), dtype=bool), pat[:, rows.size:]])
+        masked = row_mask * M[None] * col_mask[:, None, :]
+        full = jacobian_rank(masked)
+        aux = jacobian_rank(masked[:, :, nu:]) if nz else np.zeros(pat.shape[0], dtype=int)
+        ranks[start:start + per] = full - aux
+    return ranks[np.asarray(inverse).reshape(-1)]
 
 
 def whitener(covariance: Any, n: int) -> np.ndarray | None:
