@@ -12,6 +12,17 @@ The decision variables split into the *action* (what ``action=`` names: whole va
 index expressions of them, such as the first move ``U[:, 0]`` of a plan) and the
 *auxiliaries* (every other element of every variable of the problem), see
 :class:`ohio_opt.ImplicitPolicy`.
+
+The piecewise-linear atoms (``abs``, ``norm1``, ``norm_inf``, ``pnorm``, ``maximum``,
+``max``, ``minimum``, ``min`` and so ``pos``/``neg``) of the decision variables are not
+passed to CasADi as ``fabs``/``fmax`` (nonsmooth, which a Newton-type solver gets wrong):
+each is replaced by the standard epigraph reformulation, an extra auxiliary ``t`` with
+linear rows (``t >= e`` and ``t >= -e`` for ``|e|``; ``t >= e_i`` for a maximum; ``t <=
+e_i`` for a minimum) standing for the atom's value. The rewrite is exact where the
+objective (or the constraint's left side) grows with a convex atom, or shrinks with a
+concave one, as cvxpy's DCP rules require (``problem.is_dcp()``); an atom anywhere else
+(maximised, subtracted, in an equality, inside a non-monotone function) is refused with a
+DeclarationError naming it. So an L1-tracking LP stays an LP and a QP with an L1 term a QP.
 """
 
 from __future__ import annotations
@@ -32,7 +43,8 @@ SUPPORTED_ATOMS = (
     "index", "special_index", "Sum (with axis)", "Promote", "broadcast_to", "reshape",
     "transpose", "Hstack", "Vstack", "Concatenate", "diag_vec", "diag_mat", "upper_tri",
     "Trace", "quad_over_lin (sum_squares)", "QuadForm", "abs", "Power (power, square, "
-    "sqrt)", "norm1", "norm_inf", "Pnorm (norm, pnorm)",
+    "sqrt)", "norm1", "norm_inf", "Pnorm (norm, pnorm; of decisions p = 1, 2, inf)",
+    "maximum (pos)", "minimum (neg)", "max", "min",
 )
 """The cvxpy atoms (class names) ``from_cvxpy`` translates."""
 
@@ -120,6 +132,19 @@ def _reduce(x: Any, e: Any, fn: Callable[[Any], Any]) -> Any:
     return _as_shape(out, e.shape)
 
 
+def _owners(e: Any) -> np.ndarray:
+    """For each element of ``e.args[0]`` (column-major), the output element it reduces into."""
+    shape = tuple(e.args[0].shape)
+    axis = _axis(e)
+    n = _size(shape)
+    if axis is None:
+        return np.zeros(n, dtype=int)
+    r, c = _shape2(shape)
+    grid = np.broadcast_to(np.arange(c)[None, :] if axis == 0 else np.arange(r)[:, None],
+                           (r, c))
+    return grid.reshape(-1, order="F").astype(int)
+
+
 def _exponent(e: Any) -> float:
     p = e.p
     value = getattr(p, "value", p)
@@ -127,12 +152,26 @@ def _exponent(e: Any) -> float:
 
 
 class _Translator:
-    """Walk a cvxpy expression tree into CasADi, given the CasADi form of every leaf."""
+    """Walk a cvxpy expression tree into CasADi, given the CasADi form of every leaf.
 
-    def __init__(self, leaves: dict[int, Any]) -> None:
+    With ``epigraph=False`` every atom becomes the CasADi expression of its value
+    (``fabs``, ``fmax``, ...). With ``epigraph=True`` the piecewise-linear atoms of the
+    decision variables become new auxiliaries (``self.auxiliaries``) with linear rows
+    (``self.rows``), see the module doc; ``direction`` then says how the expression being
+    translated moves the minimised objective or the ``<= 0`` constraint it sits in (+1
+    nondecreasing, -1 nonincreasing, 0 neither or unknown).
+    """
+
+    def __init__(self, leaves: dict[int, Any], *, epigraph: bool = False,
+                 problem: Any = None) -> None:
         self.leaves = leaves
+        self.epigraph = epigraph
+        self.problem = problem
+        self.auxiliaries: list[Any] = []
+        self.rows: list[Any] = []
+        self._done: dict[int, Any] = {}
 
-    def __call__(self, e: Any) -> Any:
+    def __call__(self, e: Any, direction: int = 0) -> Any:
         import cvxpy as cp
         import scipy.sparse as sp
         from cvxpy.atoms.affine.add_expr import AddExpression
@@ -151,7 +190,11 @@ class _Translator:
         from cvxpy.atoms.affine.upper_tri import upper_tri
         from cvxpy.atoms.affine.vstack import Vstack
         from cvxpy.atoms.elementwise.abs import abs as cp_abs
+        from cvxpy.atoms.elementwise.maximum import maximum
+        from cvxpy.atoms.elementwise.minimum import minimum
         from cvxpy.atoms.elementwise.power import Power
+        from cvxpy.atoms.max import max as cp_max
+        from cvxpy.atoms.min import min as cp_min
         from cvxpy.atoms.norm1 import norm1
         from cvxpy.atoms.norm_inf import norm_inf
         from cvxpy.atoms.pnorm import Pnorm
@@ -174,7 +217,8 @@ class _Translator:
                 f"complex cvxpy expressions ({type(e).__name__}) are not supported by "
                 f"from_cvxpy; use real variables and parameters."
             )
-        supported_nonaffine = (quad_over_lin, QuadForm, cp_abs, Power, norm1, norm_inf, Pnorm)
+        piecewise = (cp_abs, norm1, norm_inf, Pnorm, maximum, minimum, cp_max, cp_min)
+        supported_nonaffine = (quad_over_lin, QuadForm, Power, *piecewise)
         selection = (index, special_index, reshape, transpose, Promote, broadcast_to, Hstack,
                      Vstack, Concatenate, diag_vec, diag_mat, upper_tri)
         known = (AddExpression, NegExpression, MulExpression, DivExpression, Sum, trace,
@@ -185,9 +229,15 @@ class _Translator:
                 f"supported atoms are: {_SUPPORTED_TEXT}. Rewrite the problem with them, or "
                 f"write the controller with CasADi expressions and ImplicitPolicy directly."
             )
-        args = [self(a) for a in e.args]
+        if self.epigraph:
+            args = [self(a, _child_direction(e, i, direction)) for i, a in enumerate(e.args)]
+        else:
+            args = [self(a) for a in e.args]
         shapes = [tuple(a.shape) for a in e.args]
         out: Any
+        if (self.epigraph and isinstance(e, piecewise) and e.variables()
+                and not (isinstance(e, Pnorm) and _exponent(e) == 2)):
+            return self._epigraph(e, args, shapes, direction)
         if isinstance(e, selection):
             # Pure selections: cvxpy evaluates the atom on 1-based element positions
             # (0 marks an inserted zero, as off the diagonal of diag_vec).
@@ -238,6 +288,15 @@ class _Translator:
             out = ca.mtimes([ca.vec(x).T, P, ca.vec(x)])
         elif isinstance(e, cp_abs):
             out = ca.fabs(args[0])
+        elif isinstance(e, maximum | minimum):
+            fn = ca.fmax if isinstance(e, maximum) else ca.fmin
+            out = _broadcast(args[0], shapes[0], e.shape)
+            for a, sh in zip(args[1:], shapes[1:], strict=True):
+                out = fn(out, _broadcast(a, sh, e.shape))
+        elif isinstance(e, cp_max):
+            out = _reduce(args[0], e, ca.mmax)
+        elif isinstance(e, cp_min):
+            out = _reduce(args[0], e, ca.mmin)
         elif isinstance(e, norm1):
             out = _reduce(args[0], e, lambda v: ca.sum1(ca.fabs(v)))
         elif isinstance(e, norm_inf):
@@ -254,6 +313,92 @@ class _Translator:
             p = _exponent(e)
             out = args[0] if p == 1 else args[0] ** p
         return _as_shape(out, e.shape)
+
+    def _epigraph(self, e: Any, args: list[Any], shapes: list[tuple[int, ...]],
+                  direction: int) -> Any:
+        """The auxiliary standing for a piecewise-linear atom, and its linear rows."""
+        from cvxpy.atoms.elementwise.abs import abs as cp_abs
+        from cvxpy.atoms.elementwise.maximum import maximum
+        from cvxpy.atoms.elementwise.minimum import minimum
+        from cvxpy.atoms.max import max as cp_max
+        from cvxpy.atoms.min import min as cp_min
+        from cvxpy.atoms.norm_inf import norm_inf
+        from cvxpy.atoms.pnorm import Pnorm
+
+        name = type(e).__name__
+        concave = isinstance(e, minimum | cp_min)
+        p = _exponent(e) if isinstance(e, Pnorm) else None
+        if p is not None and p not in (1, np.inf):
+            raise DeclarationError(
+                f"cvxpy pnorm with p = {p:g} of decision variables is not supported by "
+                f"from_cvxpy: only p = 1 and p = inf (rewritten into linear rows) and p = 2 "
+                f"are; use one of those."
+            )
+        if direction != (-1 if concave else 1):
+            dcp = "" if self.problem is None else (
+                f" (problem.is_dcp() is {bool(self.problem.is_dcp())})")
+            kind, grows = ("concave", "shrinks") if concave else ("convex", "grows")
+            raise DeclarationError(
+                f"the cvxpy atom {name} ({str(e)[:60]!r}) appears where the problem is not "
+                f"convex in it{dcp}: it is {kind}, and from_cvxpy rewrites it exactly into "
+                f"linear rows (an epigraph auxiliary) only where the minimised objective, or "
+                f"the left side of a <= constraint, {grows} with it, as cvxpy's DCP rules "
+                f"require. Here it is maximised, subtracted, equated, scaled by a weight of "
+                f"unknown sign (declare such a cvxpy Parameter with nonneg=True) or inside a "
+                f"non-monotone function; rewrite the problem in DCP form."
+            )
+        if e.id in self._done:
+            return self._done[e.id]
+
+        def new(n: int) -> Any:
+            t = ca.SX.sym(f"{name}_epigraph", n)
+            self.auxiliaries.append(t)
+            return t
+
+        if isinstance(e, maximum | minimum):
+            t = new(_size(e.shape))
+            for a, sh in zip(args, shapes, strict=True):
+                gap = ca.vec(_broadcast(a, sh, e.shape)) - t
+                self.rows.append(gap >= 0 if concave else gap <= 0)
+            out = t
+        elif isinstance(e, cp_max | cp_min):
+            t = new(_size(e.shape))
+            gap = ca.vec(args[0]) - ca.vec(t[_owners(e).tolist()])
+            self.rows.append(gap >= 0 if concave else gap <= 0)
+            out = t
+        elif isinstance(e, norm_inf) or p == np.inf:
+            t = new(_size(e.shape))
+            x, tt = ca.vec(args[0]), ca.vec(t[_owners(e).tolist()])
+            self.rows += [x - tt <= 0, -x - tt <= 0]
+            out = t
+        else:  # abs, norm1, pnorm: an elementwise bound t >= |x| first
+            x = ca.vec(args[0])
+            t = new(x.numel())
+            self.rows += [x - t <= 0, -x - t <= 0]
+            if isinstance(e, cp_abs):
+                out = t
+            else:
+                owners = _owners(e)
+                terms = t if p in (None, 1) else t ** p
+                sums = [ca.sum1(terms[np.flatnonzero(owners == k).tolist()])
+                        for k in range(_size(e.shape))]
+                out = ca.vertcat(*sums)
+                if p not in (None, 1):
+                    out = out ** (1.0 / p)
+        out = _as_shape(out, e.shape)
+        self._done[e.id] = out
+        return out
+
+
+def _child_direction(e: Any, i: int, direction: int) -> int:
+    """How argument ``i`` of ``e`` moves the root, given how ``e`` does (see _Translator)."""
+    if direction == 0:
+        return 0
+    if e.is_incr(i):
+        return direction
+    if e.is_decr(i):
+        return -direction
+    return 0
 
 
 def _leaf_list(leaves: Any, name: str) -> list[Any]:
@@ -400,40 +545,45 @@ def policy_from_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> Any:
             sym = ca.SX.sym(p.name(), *_shape2(p.shape))
             leaves[p.id] = sym
             params.append(sym)
-    tr = _Translator(leaves)
-    sign = 1.0 if isinstance(problem.objective, cp.Minimize) else -1.0
-    objective = sign * tr(problem.objective.args[0])
+    # Piecewise-linear atoms become epigraph auxiliaries; ``direction`` is how each side
+    # moves the minimised objective or the ``<= 0`` constraint (see _Translator).
+    tr = _Translator(leaves, epigraph=True, problem=problem)
+    minimize = isinstance(problem.objective, cp.Minimize)
+    expr = problem.objective.args[0]
+    objective = tr(expr, 1) if minimize else -tr(expr, -1)
     constraints = []
     for v in variables.values():
         constraints.extend(_variable_bounds(v, leaves[v.id]))
 
-    def difference(lhs: Any, rhs: Any) -> Any:
+    def difference(lhs: Any, rhs: Any, sign: int) -> Any:
         target = tuple(np.broadcast_shapes(lhs.shape, rhs.shape))
-        return ca.vec(_broadcast(tr(lhs), lhs.shape, target)
-                      - _broadcast(tr(rhs), rhs.shape, target))
+        return ca.vec(_broadcast(tr(lhs, sign), lhs.shape, target)
+                      - _broadcast(tr(rhs, -sign), rhs.shape, target))
 
     for c in problem.constraints:
         if isinstance(c, cp.constraints.Inequality) and _is_abs_bound(c.args[0]):
             # |e| <= b (elementwise or as a max-norm) is the pair of rows e <= b, -e <= b:
             # kept linear, so an LP or QP stays one.
             inner = c.args[0].args[0]
-            constraints.append(difference(inner, c.args[1]) <= 0)
-            constraints.append(difference(-inner, c.args[1]) <= 0)
+            constraints.append(difference(inner, c.args[1], 0) <= 0)
+            constraints.append(difference(-inner, c.args[1], 0) <= 0)
         elif isinstance(c, cp.constraints.Inequality):
-            constraints.append(difference(c.args[0], c.args[1]) <= 0)
+            constraints.append(difference(c.args[0], c.args[1], 1) <= 0)
         elif isinstance(c, cp.constraints.Equality):
-            constraints.append(difference(c.args[0], c.args[1]) == 0)
+            constraints.append(difference(c.args[0], c.args[1], 0) == 0)
         elif isinstance(c, cp.constraints.NonPos):
-            constraints.append(ca.vec(tr(c.args[0])) <= 0)
+            constraints.append(ca.vec(tr(c.args[0], 1)) <= 0)
         elif isinstance(c, cp.constraints.NonNeg):
-            constraints.append(ca.vec(tr(c.args[0])) >= 0)
+            constraints.append(ca.vec(tr(c.args[0], -1)) >= 0)
         elif isinstance(c, cp.constraints.Zero):
-            constraints.append(ca.vec(tr(c.args[0])) == 0)
+            constraints.append(ca.vec(tr(c.args[0], 0)) == 0)
         else:
             raise DeclarationError(
                 f"cvxpy constraint {type(c).__name__} is not supported by from_cvxpy; use "
                 f"<=, >= or ==."
             )
+    constraints.extend(tr.rows)
+    auxiliaries.extend(tr.auxiliaries)
     return ImplicitPolicy(
         state=s_sym,
         goal=u_sym,

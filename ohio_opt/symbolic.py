@@ -745,14 +745,29 @@ class ImplicitPolicy:
     def problem_class(self) -> str:
         """``"lp"``, ``"qp"`` or ``"nlp"`` in the full decision vector.
 
-        Nonsmooth operations of the decision variables (``fabs``, ``fmax``, ``fmin``,
-        ``sign``, ...) make the problem an NLP: CasADi reports them as having zero second
-        derivative, which would otherwise pass ``|a|`` off as linear or quadratic.
+        Raises ``DeclarationError`` where a nonsmooth operation (``fabs``, ``fmax``,
+        ``fmin``, ``norm_1``, ``sign``, comparisons, ...) is applied to the decision
+        variables: CasADi reports such terms with zero curvature (so ``|a|`` would pass for
+        linear) and its Newton-type NLP solver returns wrong answers at their kinks, so no
+        class is right for them. Rewrite them with auxiliaries (the epigraph
+        reformulation: for ``|e|`` in the objective an auxiliary ``t`` with ``t >= e``,
+        ``t >= -e``, and ``t`` in its place; ``|e| <= b`` as ``e <= b``, ``-e <= b``), or
+        write the controller in cvxpy and use ``from_cvxpy``, which does so.
         """
         g = self.constraint_expr
         x = self.decision
-        if _nonsmooth_in(ca.vertcat(self.objective, g), x):
-            return "nlp"
+        for where, expr in (("the objective", self.objective), ("a constraint", g)):
+            op = _nonsmooth_in(expr, x)
+            if op is not None:
+                raise DeclarationError(
+                    f"ImplicitPolicy: {where} applies the nonsmooth operation {op} to the "
+                    f"decision variables, which CasADi's solvers cannot solve reliably (they "
+                    f"see zero curvature and wrong derivatives at the kinks). Rewrite it with "
+                    f"auxiliaries: for |e| in the objective add an auxiliary t with "
+                    f"constraints t >= e and t >= -e and use t instead (max(e1, e2): t >= e1, "
+                    f"t >= e2); write |e| <= b as e <= b and -e <= b. Or write the controller "
+                    f"in cvxpy and use ImplicitPolicy.from_cvxpy, which does this rewrite."
+                )
         linear_constraints = g.numel() == 0 or bool(ca.is_linear(g, x))
         if not linear_constraints:
             return "nlp"
@@ -763,19 +778,19 @@ class ImplicitPolicy:
         return "nlp"
 
 
-_NONSMOOTH_OPS = frozenset(
-    getattr(ca, name) for name in (
+_NONSMOOTH_OPS = {
+    getattr(ca, name): name[3:].lower() for name in (
         "OP_FABS", "OP_FMAX", "OP_FMIN", "OP_SIGN", "OP_FLOOR", "OP_CEIL", "OP_FMOD",
         "OP_REMAINDER", "OP_COPYSIGN", "OP_IF_ELSE_ZERO", "OP_MMAX", "OP_MMIN", "OP_NORM1",
         "OP_NORMINF", "OP_LT", "OP_LE", "OP_EQ", "OP_NE", "OP_NOT", "OP_AND", "OP_OR",
     ) if hasattr(ca, name)
-)
+}
 
 
-def _nonsmooth_in(expr: Symbolic, x: Symbolic) -> bool:
-    """Whether ``expr`` applies a nonsmooth operation to something depending on ``x``."""
-    if not ca.depends_on(expr, x):
-        return False
+def _nonsmooth_in(expr: Symbolic, x: Symbolic) -> str | None:
+    """The first nonsmooth operation ``expr`` applies to something depending on ``x``."""
+    if expr.numel() == 0 or not ca.depends_on(expr, x):
+        return None
     stack = list(ca.vertsplit(ca.vec(expr))) if isinstance(expr, ca.SX) else [expr]
     seen: set[int] = set()
     while stack:
@@ -785,6 +800,6 @@ def _nonsmooth_in(expr: Symbolic, x: Symbolic) -> bool:
             continue
         seen.add(key)
         if node.op() in _NONSMOOTH_OPS and ca.depends_on(node, x):
-            return True
+            return _NONSMOOTH_OPS[node.op()]
         stack.extend(node.dep(i) for i in range(node.n_dep()))
-    return False
+    return None

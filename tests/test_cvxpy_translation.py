@@ -125,6 +125,17 @@ CASES = {
     "power1": lambda: cp.power(x, 1),
     "sqrt": lambda: cp.sqrt(x + 2),
     "power_half_matrix": lambda: cp.power(X + 2, 0.5),
+    # piecewise-linear atoms (their values; in problems they become epigraph rows)
+    "maximum": lambda: cp.maximum(x, p),
+    "maximum_three_broadcast": lambda: cp.maximum(X, x, 0.25),
+    "pos": lambda: cp.pos(x - p),
+    "neg_atom": lambda: cp.neg(X),
+    "minimum": lambda: cp.minimum(X, P),
+    "max": lambda: cp.max(x),
+    "max_matrix": lambda: cp.max(X),
+    "max_axis0": lambda: cp.max(X, axis=0),
+    "min_axis1": lambda: cp.min(X, axis=1),
+    "min_axis1_keepdims": lambda: cp.min(X, axis=1, keepdims=True),
     # a sample of compositions
     "mpc_step": lambda: cp.sum_squares(M[:, :2] @ X[:, 0] + Bmat[:2, 0] * x[0] - P[:, 1])
     + 0.1 * cp.sum_squares(x),
@@ -176,7 +187,7 @@ def test_elementwise_products_are_not_dot_products():
 
 @pytest.mark.parametrize("make, match", [
     (lambda: cp.log_sum_exp(x), "atom log_sum_exp is not supported"),
-    (lambda: cp.maximum(x, 0), "atom maximum is not supported"),
+    (lambda: cp.entr(x), "atom entr is not supported"),
     (lambda: cp.exp(x), "atom exp is not supported"),
     (lambda: cp.cumsum(x), "atom cumsum is not supported"),
     (lambda: cp.huber(x), "atom huber is not supported"),
@@ -292,3 +303,179 @@ def test_five_step_mpc_applies_its_first_move_like_cvxpy(matrix_plan):
     res = inv.solve(S[free], actions=ref[free], init=np.zeros((int(free.sum()), 1)))
     assert res.converged.all()
     np.testing.assert_allclose(res.goals, R[free], atol=1e-4)
+
+
+# ------------------------------------------------------------- piecewise atoms as epigraphs
+
+# Convex piecewise terms of v = a - s (a in R^4), each a scalar.
+w_nonneg = cp.Parameter(4, name="w", nonneg=True)
+PIECEWISE = {
+    "norm1": lambda v: cp.norm1(v),
+    "norm_inf": lambda v: cp.norm_inf(v),
+    "sum_abs": lambda v: cp.sum(cp.abs(v)),
+    "pnorm1": lambda v: cp.pnorm(v, 1),
+    "norm_inf_via_norm": lambda v: cp.norm(v, "inf"),
+    "pos": lambda v: cp.sum(cp.pos(v)),
+    "neg": lambda v: cp.sum(cp.neg(v)),
+    "max": lambda v: cp.max(v),
+    "minus_min": lambda v: -cp.min(v),
+    "maximum_of_three": lambda v: cp.sum(cp.maximum(v, -2 * v[::-1], 0.2)),
+    "minus_minimum": lambda v: -cp.sum(cp.minimum(v, 0.1)),
+    "weighted_abs": lambda v: w_nonneg @ cp.abs(v),
+    "norm1_of_abs": lambda v: cp.norm1(cp.abs(v) + 1),
+    "norm1_axis0": lambda v: cp.sum(cp.norm1(cp.reshape(v, (2, 2), order="F"), axis=0)),
+    "norm_inf_axis1": lambda v: cp.sum(cp.norm_inf(cp.reshape(v, (2, 2), order="F"),
+                                                   axis=1)),
+    "max_axis0_keepdims": lambda v: cp.sum(cp.max(cp.reshape(v, (2, 2), order="F"), axis=0,
+                                                  keepdims=True)),
+    "repeated_atom": lambda v: (lambda r: cp.sum(r) + 2 * r[0])(cp.abs(v)),
+}
+
+
+def _piecewise_problem(term, quadratic):
+    s, g = cp.Parameter(4, name="s"), cp.Parameter(4, name="g")
+    a = cp.Variable(4, name="a")
+    tracking = 0.5 * cp.sum_squares(a - g) if quadratic else cp.norm1(a - g)
+    prob = cp.Problem(cp.Minimize(tracking + 0.7 * term(a - s)),
+                      [cp.abs(a) <= 1.5, cp.sum(a) <= 2])
+    return prob, s, g, a
+
+
+def _piecewise_data(seed, n):
+    rng = np.random.default_rng(seed)
+    return (rng.uniform(-1, 1, (n, 4)), rng.uniform(-2, 2, (n, 4)),
+            rng.uniform(0.2, 2, (n, 4)))
+
+
+def _cvxpy_solutions(prob, s, g, a, S, G, W):
+    ref = []
+    for k in range(len(S)):
+        s.value, g.value, w_nonneg.value = S[k], G[k], W[k]
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        ref.append(a.value.copy())
+    return np.array(ref)
+
+
+def _ipopt_actions(pol, S, G, W):
+    """The translated problem solved by Ipopt: checks the translation, not our solvers."""
+    lo, hi = pol.constraint_bounds
+    p = ca.vertcat(pol.state, pol.goal, *[ca.vec(q) for q in pol.params])
+    nlp = {"x": pol.decision, "p": p, "f": pol.objective, "g": pol.constraint_expr}
+    solver = ca.nlpsol("check", "ipopt", nlp, {"print_time": False, "ipopt.print_level": 0,
+                                               "ipopt.sb": "yes", "ipopt.tol": 1e-12})
+    out = []
+    for k in range(len(S)):
+        values = np.r_[S[k], G[k], W[k]] if pol.params else np.r_[S[k], G[k]]
+        sol = solver(x0=0, p=values, lbg=lo, ubg=hi)
+        assert solver.stats()["success"]
+        out.append(np.asarray(sol["x"][: pol.n_action]).ravel())
+    return np.array(out)
+
+
+@pytest.mark.filterwarnings("ignore:You are solving a parameterized problem that is not DPP")
+@pytest.mark.parametrize("case", sorted(PIECEWISE))
+def test_piecewise_atoms_in_a_qp_translate_exactly(case):
+    """QP + piecewise term: a QP over (a, epigraph auxiliaries) with cvxpy's solution."""
+    prob, s, g, a = _piecewise_problem(PIECEWISE[case], quadratic=True)
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    assert pol.problem_class == "qp" and pol.n_decision > 4
+    S, G, W = _piecewise_data(len(case), 8)
+    ref = _cvxpy_solutions(prob, s, g, a, S, G, W)
+    np.testing.assert_allclose(_ipopt_actions(pol, S, G, W), ref, atol=1e-6)
+
+
+# The kkt forward map (its QP solvers) on the elementwise-bound epigraphs; the max-type ones
+# are checked above and, as LPs, below.
+QP_FORWARD = ("norm1", "sum_abs", "pnorm1", "pos", "neg", "norm_inf", "max", "weighted_abs",
+              "norm1_of_abs", "norm1_axis0", "repeated_atom", "minus_minimum")
+
+
+@pytest.mark.filterwarnings("ignore:You are solving a parameterized problem that is not DPP")
+@pytest.mark.parametrize("case", QP_FORWARD)
+def test_piecewise_atoms_in_a_qp_solve_like_cvxpy(case):
+    prob, s, g, a = _piecewise_problem(PIECEWISE[case], quadratic=True)
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "kkt"
+    S, G, W = _piecewise_data(len(case), 8)
+    ref = _cvxpy_solutions(prob, s, g, a, S, G, W)
+    params = {"w": W} if "w" in inv.param_names else None
+    np.testing.assert_allclose(inv.forward(S, G, params=params), ref, atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:You are solving a parameterized problem that is not DPP")
+@pytest.mark.parametrize("case", sorted(PIECEWISE))
+def test_piecewise_atoms_in_an_lp_reach_cvxpy_optimum(case):
+    """L1 tracking + piecewise term: an LP (dual_lp); our action attains cvxpy's optimum
+    (LP solutions need not be unique, so the optimal values are compared)."""
+    prob, s, g, a = _piecewise_problem(PIECEWISE[case], quadratic=False)
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    assert pol.problem_class == "lp"
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "dual_lp"
+    S, G, W = _piecewise_data(len(case) + 1, 8)
+    params = {"w": W} if "w" in inv.param_names else None
+    ours = inv.forward(S, G, params=params)
+    for k in range(len(S)):
+        s.value, g.value, w_nonneg.value = S[k], G[k], W[k]
+        best = prob.solve(solver=cp.HIGHS)
+        a.value = ours[k]
+        assert all(c.violation().max() <= 1e-8 for c in prob.constraints)
+        assert prob.objective.value == pytest.approx(best, abs=1e-7)
+
+
+@pytest.mark.parametrize("sense", ["min", "max"])
+def test_piecewise_constraints_and_maximised_concave_objectives(sense):
+    """norm1 <= b and max <= b (convex on the left), min >= b (concave on the right), and
+    Maximize of a concave objective, all rewritten exactly."""
+    s, g = cp.Parameter(3, name="s"), cp.Parameter(3, name="g")
+    a = cp.Variable(3, name="a")
+    cons = [cp.norm1(a - s) <= 1.0, cp.max(a) <= 0.8, cp.min(a) >= -0.9 + s[0]]
+    obj = (cp.Minimize(cp.sum_squares(a - g) + cp.norm_inf(a)) if sense == "min"
+           else cp.Maximize(-cp.sum_squares(a - g) - cp.norm_inf(a)))
+    prob = cp.Problem(obj, cons)
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    assert pol.problem_class == "qp"
+    rng = np.random.default_rng(5)
+    S, G = rng.uniform(-0.3, 0.3, (8, 3)), rng.uniform(-2, 2, (8, 3))
+    ref = []
+    for k in range(len(S)):
+        s.value, g.value = S[k], G[k]
+        prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        ref.append(a.value.copy())
+    np.testing.assert_allclose(_ipopt_actions(pol, S, G, None), np.array(ref), atol=1e-6)
+    # Its LP twin (L1 tracking) goes to dual_lp and attains cvxpy's optimum.
+    lp = cp.Problem(cp.Minimize(cp.norm1(a - g) + cp.norm_inf(a)), cons)
+    inv = oo.derive_inverse(oo.ImplicitPolicy.from_cvxpy(lp, state=s, goal=g, action=a))
+    assert inv.method == "dual_lp"
+    ours = inv.forward(S, G)
+    for k in range(len(S)):
+        s.value, g.value = S[k], G[k]
+        best = lp.solve(solver=cp.HIGHS)
+        a.value = ours[k]
+        assert all(c.violation().max() <= 1e-8 for c in cons)
+        assert lp.objective.value == pytest.approx(best, abs=1e-7)
+
+
+def test_piecewise_atoms_of_parameters_only_stay_values():
+    """|s| multiplying the action is data, not a decision: no auxiliary is added."""
+    s, g = cp.Parameter(2, name="s"), cp.Parameter(2, name="g")
+    a = cp.Variable(2, name="a")
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(a - g) + cp.abs(s) @ a + cp.max(s) * a[0]))
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    assert pol.n_decision == 2 and pol.problem_class == "qp"
+    S, G = np.array([[-1.0, 0.5]]), np.array([[0.3, 0.2]])
+    # a = g - (|s| + max(s) e0) / 2
+    expected = G - (np.abs(S) + np.array([[0.5, 0.0]])) / 2
+    np.testing.assert_allclose(oo.derive_inverse(pol).forward(S, G), expected, atol=1e-9)
+
+
+@pytest.mark.parametrize("p", [3, 1.5, 0.5])
+def test_pnorms_of_decisions_other_than_1_2_inf_are_refused(p):
+    s, g = cp.Parameter(2, name="s"), cp.Parameter(2, name="g")
+    a = cp.Variable(2, name="a", nonneg=True)
+    prob = (cp.Problem(cp.Minimize(cp.sum_squares(a - g) + cp.pnorm(a - s, p))) if p > 1
+            else cp.Problem(cp.Maximize(cp.pnorm(a, p)), [a <= g + s]))
+    with pytest.raises(DeclarationError, match=f"pnorm with p = {p:g} of decision variables "
+                                               f"is not supported.*p = 1 and p = inf"):
+        oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import casadi as ca
 import cvxpy as cp
 import numpy as np
@@ -204,11 +206,191 @@ def test_auxiliaries_are_validated():
     assert qp.problem_class == "qp" and qp.n_decision == 2
 
 
-def test_nonsmooth_objectives_are_not_passed_off_as_qps():
-    """CasADi reports |a| with zero curvature; the class must still say NLP, not QP/LP."""
+def test_piecewise_objectives_become_epigraph_lps_and_qps():
+    """|e| in the objective is rewritten with auxiliaries: the class is exact, not NLP."""
     s, r = cp.Parameter(1, name="s"), cp.Parameter(1, name="r")
     a = cp.Variable(2, name="a")
     l1 = cp.Problem(cp.Minimize(cp.norm1(a - r) + cp.sum_squares(a)), [a <= s + 1])
-    assert oo.ImplicitPolicy.from_cvxpy(l1, state=s, goal=r, action=a).problem_class == "nlp"
+    pol = oo.ImplicitPolicy.from_cvxpy(l1, state=s, goal=r, action=a)
+    assert pol.problem_class == "qp" and pol.n_decision == 4  # two epigraph auxiliaries
+    assert oo.derive_inverse(pol).method == "kkt"
+    lp = cp.Problem(cp.Minimize(cp.norm1(a - r) + cp.norm_inf(a)), [a <= s + 1])
+    pol = oo.ImplicitPolicy.from_cvxpy(lp, state=s, goal=r, action=a)
+    assert pol.problem_class == "lp" and pol.n_decision == 5
+    assert oo.derive_inverse(pol).method == "dual_lp"
     box = cp.Problem(cp.Minimize(cp.sum_squares(a - r)), [cp.abs(a) <= s + 1])
-    assert oo.ImplicitPolicy.from_cvxpy(box, state=s, goal=r, action=a).problem_class == "qp"
+    pol = oo.ImplicitPolicy.from_cvxpy(box, state=s, goal=r, action=a)
+    assert pol.problem_class == "qp" and pol.n_decision == 2  # |a| <= b needs none
+
+
+def l1_tracking_mpc():
+    """A 3-step scalar LP MPC: L1 tracking of a goal trajectory, L1 effort, |U| <= 1."""
+    s, g = cp.Parameter(1, name="s"), cp.Parameter(3, name="g")
+    U, X = cp.Variable(3, name="U"), cp.Variable(3, name="X")
+    cons = [X[0] == 0.9 * s + 0.5 * U[0], X[1:] == 0.9 * X[:-1] + 0.5 * U[1:],
+            cp.abs(U) <= 1]
+    prob = cp.Problem(cp.Minimize(cp.norm1(X - g) + 0.1 * cp.norm1(U)), cons)
+    return prob, s, g, U, X
+
+
+def test_l1_tracking_lp_mpc_solves_like_cvxpy_and_recovers_goals():
+    """The reported bug: norm1 in the objective went to sqpmethod and gave wrong moves."""
+    prob, s, g, U, X = l1_tracking_mpc()
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=U[0])
+    assert pol.problem_class == "lp" and (pol.n_action, pol.n_decision) == (1, 3 + 3 + 6)
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "dual_lp"
+    rng = np.random.default_rng(0)
+    N = 16
+    S, G = rng.uniform(-2, 2, (N, 1)), rng.uniform(-1.5, 1.5, (N, 3))
+    ours = inv.forward(S, G)
+    for k in range(N):  # our first move is optimal: cvxpy's optimum with it imposed
+        s.value, g.value = S[k], G[k]
+        best = prob.solve(solver=cp.HIGHS)
+        fixed = cp.Problem(prob.objective, prob.constraints + [U[0] == ours[k, 0]])
+        assert fixed.solve(solver=cp.HIGHS) == pytest.approx(best, abs=1e-7)
+    res = inv.solve(S, actions=ours)
+    assert res.converged.all() and np.all(res.residual <= 1e-6)
+    np.testing.assert_allclose(inv.forward(S, res.goals), ours, atol=1e-8)
+    assert np.all(res.rank >= 0)
+
+
+@pytest.mark.filterwarnings("ignore::ohio_opt.IdentifiabilityWarning")  # sum(a) <= 1.5 tight
+def test_qp_with_l1_term_matches_cvxpy_and_inverts():
+    s, g = cp.Parameter(2, name="s"), cp.Parameter(2, name="g")
+    a = cp.Variable(2, name="a")
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(a - g) + 0.5 * cp.norm1(a - s)),
+                      [cp.sum(a) <= 1.5])
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    inv = oo.derive_inverse(pol)
+    assert pol.problem_class == "qp" and inv.method == "kkt"
+    rng = np.random.default_rng(1)
+    N = 12
+    S, G = rng.uniform(-1, 1, (N, 2)), rng.uniform(-1, 1, (N, 2))
+    ref = []
+    for k in range(N):
+        s.value, g.value = S[k], G[k]
+        prob.solve(solver=cp.CLARABEL)
+        ref.append(a.value.copy())
+    ref = np.array(ref)
+    np.testing.assert_allclose(inv.forward(S, G), ref, atol=1e-6)
+    res = inv.solve(S, actions=ref, init=np.zeros((N, 2)))
+    np.testing.assert_allclose(inv.forward(S, res.goals), ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("build, atom", [
+    (lambda a, s, g: cp.Problem(cp.Minimize(-cp.norm1(a - g)), [cp.abs(a) <= 1]), "norm1"),
+    (lambda a, s, g: cp.Problem(cp.Maximize(cp.abs(a[0] - g[0])), [cp.abs(a) <= 1]), "abs"),
+    (lambda a, s, g: cp.Problem(cp.Minimize(cp.sum_squares(a - g)),
+                                [cp.abs(a[0] - s[0]) == 0.5]), "abs"),
+    (lambda a, s, g: cp.Problem(cp.Minimize(cp.sum_squares(cp.abs(a - g) - 1))), "abs"),
+    (lambda a, s, g: cp.Problem(cp.Minimize(cp.sum_squares(a - g)), [cp.norm1(a) >= s[0]]),
+     "norm1"),
+    (lambda a, s, g: cp.Problem(cp.Minimize(cp.sum_squares(a - g)), [cp.min(a) <= s[0]]),
+     "min"),
+    (lambda a, s, g: cp.Problem(cp.Minimize(cp.sum_squares(a - g) + cp.max(-cp.abs(a)))),
+     "abs"),
+])
+def test_piecewise_atoms_in_nonconvex_positions_are_refused(build, atom):
+    s, g = cp.Parameter(2, name="s"), cp.Parameter(2, name="g")
+    a = cp.Variable(2, name="a")
+    prob = build(a, s, g)
+    assert not prob.is_dcp()
+    with pytest.raises(DeclarationError, match=f"atom {atom} .*not convex in it"):
+        oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+
+
+@pytest.mark.filterwarnings("ignore:You are solving a parameterized problem that is not DPP")
+def test_piecewise_weights_need_a_known_sign():
+    s, g = cp.Parameter(2, name="s"), cp.Parameter(2, name="g")
+    a = cp.Variable(2, name="a")
+    w = cp.Parameter(2, name="w")
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(a - g) + w @ cp.abs(a - s)))
+    with pytest.raises(DeclarationError, match="nonneg=True"):
+        oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    w = cp.Parameter(2, name="w", nonneg=True)
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(a - g) + w @ cp.abs(a - s)),
+                      [cp.min(a) >= -1, cp.max(a) <= 1])  # concave >= and convex <=: fine
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    assert pol.problem_class == "qp"
+    inv = oo.derive_inverse(pol)
+    S, G, W = np.array([[0.2, -0.4]]), np.array([[1.5, -0.1]]), np.array([[0.3, 2.5]])
+    s.value, g.value, w.value = S[0], G[0], W[0]
+    prob.solve(solver=cp.CLARABEL)
+    np.testing.assert_allclose(inv.forward(S, G, params={"w": W}), [a.value], atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", [ca.SX, ca.MX])
+def test_casadi_nonsmooth_decision_terms_are_refused_not_solved_wrongly(kind):
+    s, r, a = kind.sym("s", 1), kind.sym("r", 2), kind.sym("a", 2)
+    l1 = oo.ImplicitPolicy(state=s, goal=r, action=a,
+                           objective=ca.sum1(ca.fabs(a - r)) + ca.sumsqr(a),
+                           constraints=[a <= s + 1])
+    with pytest.raises(DeclarationError, match="objective applies the nonsmooth operation "
+                                               "fabs.*t >= e and t >= -e.*from_cvxpy"):
+        oo.derive_inverse(l1)
+    cons = oo.ImplicitPolicy(state=s, goal=r, action=a, objective=ca.sumsqr(a - r),
+                             constraints=[ca.fmax(a[0], a[1]) <= s])
+    with pytest.raises(DeclarationError, match="a constraint applies the nonsmooth operation "
+                                               "fmax"):
+        oo.derive_inverse(cons)
+    # Nonsmooth terms of the state, goal or params only are fine.
+    ok = oo.ImplicitPolicy(state=s, goal=r, action=a, objective=ca.sumsqr(a - ca.fabs(r)),
+                           constraints=[a <= ca.fmax(s, 0)])
+    assert ok.problem_class == "qp"
+    # The same L1 controller written with epigraph auxiliaries by hand solves correctly.
+    t = kind.sym("t", 2)
+    epi = oo.ImplicitPolicy(state=s, goal=r, action=a, objective=ca.sum1(t) + ca.sumsqr(a),
+                            constraints=[a <= s + 1, t >= a - r, t >= r - a], auxiliaries=t)
+    inv = oo.derive_inverse(epi)
+    S, R = np.array([[0.0], [-0.8]]), np.array([[2.0, 0.2], [-3.0, 1.0]])
+    # Per coordinate: min |a - r| + a^2 below s + 1 gives a = clip(r, -1/2, 1/2), then the
+    # bound s + 1.
+    expected = np.minimum(np.clip(R, -0.5, 0.5), S + 1)
+    np.testing.assert_allclose(inv.forward(S, R), expected, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- rank
+
+
+def test_auxiliary_dual_lp_rank_is_full_where_the_auxiliaries_are_pinned():
+    """z = max(a - 1, 0) is fixed by the observed a, so it absorbs no goal direction."""
+    s, g = cp.Parameter(2, name="s"), cp.Parameter(2, name="g")
+    a, z = cp.Variable(2, name="a"), cp.Variable(2, name="z", nonneg=True)
+    prob = cp.Problem(cp.Minimize(cp.sum(a) + cp.sum(z)), [a >= g + s, z >= a - 1, a <= 5])
+    inv = oo.derive_inverse(oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a))
+    rng = np.random.default_rng(2)
+    S, G = rng.uniform(0, 1, (10, 2)), rng.uniform(0, 1, (10, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", oo.IdentifiabilityWarning)
+        res = inv.solve(S, actions=inv.forward(S, G))
+    assert res.converged.all() and np.all(res.rank == 2)
+    np.testing.assert_allclose(res.goals, G, atol=1e-7)
+
+
+def test_auxiliary_dual_lp_rank_counts_goal_directions_the_auxiliaries_absorb():
+    """g[1] only bounds the unobserved z, which follows it: the data cannot see it."""
+    s, g = cp.Parameter(1, name="s"), cp.Parameter(2, name="g")
+    a, z = cp.Variable(1, name="a"), cp.Variable(1, name="z")
+    prob = cp.Problem(cp.Minimize(a + z), [a >= g[0] + s, z >= g[1], a <= 5, z <= 5])
+    pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=g, action=a)
+    inv = oo.derive_inverse(pol)
+    rng = np.random.default_rng(3)
+    S, G = rng.uniform(0, 1, (6, 1)), rng.uniform(0, 1, (6, 2))
+    with pytest.warns(oo.IdentifiabilityWarning, match="6 of 6 transitions.*rank 1 < 2"):
+        res = inv.solve(S, actions=inv.forward(S, G))
+    assert res.converged.all() and np.all(res.rank == 1) and res.n_rank_deficient == 6
+    np.testing.assert_allclose(res.goals[:, 0], G[:, 0], atol=1e-7)
+    assert "rank-deficient 6" in repr(res)
+
+
+def test_lp_auxiliary_rank_on_small_matrices():
+    from ohio_opt.inverse.base import lp_auxiliary_rank
+
+    B, A = np.eye(2), np.array([[0.0], [1.0]])
+    one = np.ones((1, 2), dtype=bool)
+    assert lp_auxiliary_rank(B, A, one, np.ones((1, 1), bool)).tolist() == [1]
+    assert lp_auxiliary_rank(B, A, one, np.zeros((1, 1), bool)).tolist() == [2]
+    # Only the second row tight: the movable auxiliary absorbs the goal's one direction.
+    tight = np.array([[False, True], [True, True]])
+    assert lp_auxiliary_rank(B, A, tight, np.ones((2, 1), bool)).tolist() == [0, 1]
