@@ -684,7 +684,12 @@ class ImplicitPolicy:
             The controller's LP/QP/NLP; its objective and constraints are translated atom
             by atom into CasADi expressions (``ohio_opt._cvxpy.SUPPORTED_ATOMS`` lists the
             atoms; any other is refused with a DeclarationError naming it). The variable
-            attributes ``nonneg``, ``nonpos`` and ``bounds`` become constraints.
+            attributes ``nonneg``, ``nonpos`` and ``bounds`` become constraints. The
+            piecewise-linear atoms of the decision variables (``abs``, ``norm1``,
+            ``norm_inf``, ``maximum``/``pos``, ``minimum``/``neg``, ``max``, ``min``)
+            become extra auxiliaries with linear rows (the epigraph reformulation, exact
+            where the problem is DCP in them; elsewhere they are refused), so an L1
+            objective gives an LP and a QP with an L1 term a QP.
         state, goal : cvxpy.Parameter or list of them
             The parameters holding the state and the goal, stacked in the order given
             (matrix parameters flattened column-major).
@@ -692,7 +697,8 @@ class ImplicitPolicy:
             The applied action: whole variables, or elements of one, such as the first
             move ``U[:, 0]`` of a plan ``U``, stacked in the order given. Every other
             element of every variable of the problem becomes an auxiliary (one auxiliary
-            symbol per variable, named after it).
+            symbol per variable, named after it), as do the epigraph variables (named
+            after their atom, such as ``norm1_epigraph``).
 
         Other parameters of the problem become ``params`` under their cvxpy names.
         """

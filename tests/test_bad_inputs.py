@@ -67,6 +67,13 @@ def sym(name="s", n=2):
     return ca.SX.sym(name, n)
 
 
+def cvxpy_policy(build):
+    import cvxpy as cp
+
+    s, g, a = cp.Parameter(2, name="s"), cp.Parameter(2, name="g"), cp.Variable(2, name="a")
+    return oo.ImplicitPolicy.from_cvxpy(build(cp, a, s, g), state=s, goal=g, action=a)
+
+
 def nan_gain_policy():
     s, u = sym(), sym("u")
     return oo.ExplicitPolicy(state=s, goal=u, action=ca.DM([[np.nan, -1.2]]) @ (s - u))
@@ -407,6 +414,14 @@ CASES = [
      "qp_solver must be 'batched' or 'casadi'"),
     ("gauss_newton fallback as an array", lambda: GaussNewtonSettings(fallback=np.ones(2)),
      InputError, "fallback must be 'cem' or None"),
+    ("nonsmooth CasADi objective of the decisions", lambda: oo.derive_inverse(
+        (lambda s, u, a: oo.ImplicitPolicy(state=s, goal=u, action=a,
+                                           objective=ca.sum1(ca.fabs(a - u))))(
+            sym(), sym("u"), sym("a"))),
+     DeclarationError, "objective applies the nonsmooth operation fabs.*t >= e and t >= -e"),
+    ("cvxpy abs maximised", lambda: cvxpy_policy(lambda cp, a, s, g: cp.Problem(
+        cp.Maximize(cp.sum(cp.abs(a - g))), [cp.abs(a) <= 1])), DeclarationError,
+     "atom abs .*not convex in it .*problem.is_dcp\\(\\) is False"),
 ]
 
 

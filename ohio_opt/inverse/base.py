@@ -67,7 +67,9 @@ class InverseResult:
         do not determine every goal component (an ``IdentifiabilityWarning`` says so): for
         the analytic methods the goal is the least-norm one in the free directions, for
         the iterative ones it keeps its starting value there. For ``dual_lp`` it is the
-        rank of the goal's effect on the constraints tight at the observed action. -1
+        rank of the goal's effect on the constraints tight at the observed action (with
+        auxiliaries, less the directions that the unobserved auxiliaries absorb, see
+        ``lp_auxiliary_rank``). -1
         means "not computed" (the default when a result is built without it).
     """
 
