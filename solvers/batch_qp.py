@@ -20,8 +20,8 @@ import numpy as np
 
 from .sensitivity import _single_thread_blas
 
-__all__ = ["BatchIPMResult", "solve_dense_qp_batch", "ActiveSetQPResult", "solve_qp_batch",
-           "active_set_jacobian"]
+__all__ = ["BatchIPMResult", "solve_dense_qp_batch", "ActiveSetQPResult", "KKTInverseCache",
+           "solve_qp_batch", "active_set_jacobian"]
 
 STEP_FRACTION = 0.99
 """Fraction of the distance to the boundary of the positive orthant taken per step."""
@@ -206,7 +206,8 @@ class ActiveSetQPResult:
     """``(N,)`` bool: the active-set iteration did not settle and the interior-point
     method of :func:`solve_dense_qp_batch` supplied the active set."""
     kkt_inverse: np.ndarray
-    """``(G, n + m, n + m)`` inverses of the distinct KKT matrices."""
+    """``(G, n + m, n + m)`` inverses of the distinct KKT matrices (with shared ``P`` and
+    ``C``: one per distinct set of active rows, whichever bound is active)."""
     group: np.ndarray
     """``(N,)`` index into ``kkt_inverse`` (``-1`` where not converged)."""
 
@@ -226,15 +227,26 @@ def _kkt_stack(P: np.ndarray, C: np.ndarray, act: np.ndarray) -> np.ndarray:
     return K
 
 
+def _pattern_keys(D: np.ndarray) -> np.ndarray:
+    """One comparable key per row of a boolean ``(N, m)`` array (its bits packed)."""
+    N = D.shape[0]
+    packed = np.packbits(D, axis=1)
+    width = packed.shape[1]
+    if width <= 8:  # up to 64 rows of constraints: one unsigned integer
+        padded = np.zeros((N, 8), dtype=np.uint8)
+        padded[:, :width] = packed
+        keys: np.ndarray = padded.view(np.uint64).reshape(N)
+        return keys
+    return np.ascontiguousarray(packed).view(np.dtype((np.void, width))).reshape(N)
+
+
 def group_rows(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distinct rows of a boolean ``(N, k)`` array: ``(first index of each, group of each
-    row)``, fast (the rows are packed into bytes and compared as one value each)."""
+    row)``, fast (the rows are packed into bits and compared as one value each)."""
     N = mask.shape[0]
-    packed = np.ascontiguousarray(np.packbits(mask, axis=1))
-    if packed.shape[1] == 0:
+    if mask.shape[1] == 0:
         return np.zeros(min(N, 1), dtype=int), np.zeros(N, dtype=int)
-    keys = packed.view(np.dtype((np.void, packed.shape[1]))).reshape(N)
-    _, first, group = np.unique(keys, return_index=True, return_inverse=True)
+    _, first, group = np.unique(_pattern_keys(mask), return_index=True, return_inverse=True)
     return first, group.reshape(-1)
 
 
@@ -253,6 +265,83 @@ def _invert(K: np.ndarray) -> np.ndarray:
     return inv
 
 
+class KKTInverseCache:
+    """Inverses of the KKT matrices of one QP structure, kept across solves.
+
+    With shared ``P`` and ``C`` the KKT matrix ``[[P, C^T D], [D C, I - D]]`` of an active
+    set depends only on which rows are active (``D``), not on ``q``, the bounds or which
+    bound is active. Passed to :func:`solve_qp_batch` as ``cache=``, it inverts each such
+    pattern once over all the solves that share ``P`` and ``C`` (the iterations of an
+    outer Gauss-Newton loop, whose goal moves only ``q`` and the bounds), and the
+    solutions and :func:`active_set_jacobian` use the same inverse. When more than
+    ``max_entries`` patterns are stored the cache starts afresh at the next solve.
+    """
+
+    def __init__(self, P: np.ndarray, C: np.ndarray, max_entries: int = 4096) -> None:
+        self.P = np.array(P, dtype=float)
+        self.C = np.array(C, dtype=float)
+        if self.P.ndim != 2 or self.C.ndim != 2 or self.P.shape[0] != self.P.shape[1] or (
+                self.C.shape[1] != self.P.shape[0]):
+            raise ValueError(
+                f"KKTInverseCache needs a square P (n, n) and C (m, n), got {self.P.shape} "
+                f"and {self.C.shape}.")
+        self.max_entries = int(max_entries)
+        d = self.P.shape[0] + self.C.shape[0]
+        self._slot: dict[bytes, int] = {}
+        self._inv = np.empty((0, d, d))
+        self._count = 0
+
+    def __len__(self) -> int:
+        return self._count
+
+    def matches(self, P: np.ndarray, C: np.ndarray) -> bool:
+        """Whether ``P`` and ``C`` are the matrices this cache was built for."""
+        return (P is self.P or (P.shape == self.P.shape and np.array_equal(P, self.P))) and (
+            C is self.C or (C.shape == self.C.shape and np.array_equal(C, self.C)))
+
+    def clear_if_full(self) -> None:
+        if self._count > self.max_entries:
+            self._slot.clear()
+            self._count = 0
+            self._inv = self._inv[:0]
+
+    @property
+    def inverses(self) -> np.ndarray:
+        """``(len(self), n + m, n + m)`` the stored inverses, indexed by slot."""
+        return self._inv[: self._count]
+
+    def slots(self, patterns: np.ndarray) -> np.ndarray:
+        """Slots of the inverses for boolean ``(G, m)`` active patterns, inverting (in one
+        stacked call) those not stored yet."""
+        keys = [row.tobytes() for row in np.packbits(patterns, axis=1)]
+        out = np.empty(len(keys), dtype=int)
+        missing: list[int] = []
+        for i, k in enumerate(keys):
+            slot = self._slot.get(k)
+            if slot is None:
+                missing.append(i)
+            else:
+                out[i] = slot
+        if missing:
+            new: dict[bytes, int] = {}  # a pattern may repeat within the call
+            fresh: list[int] = []
+            for i in missing:
+                if keys[i] not in new:
+                    new[keys[i]] = self._count + len(fresh)
+                    fresh.append(i)
+                out[i] = new[keys[i]]
+            inv = _invert(_kkt_stack(self.P, self.C, patterns[fresh]))
+            need = self._count + len(fresh)
+            if need > self._inv.shape[0]:
+                grown = np.empty((max(need, 2 * self._inv.shape[0], 8), *inv.shape[1:]))
+                grown[: self._count] = self._inv[: self._count]
+                self._inv = grown
+            self._inv[self._count : need] = inv
+            self._count = need
+            self._slot.update(new)
+        return out
+
+
 def solve_qp_batch(
     P: np.ndarray,
     q: np.ndarray,
@@ -261,6 +350,7 @@ def solve_qp_batch(
     u: np.ndarray,
     *,
     active: np.ndarray | None = None,
+    cache: KKTInverseCache | None = None,
     tol: float = 1e-9,
     max_iter: int = 20,
 ) -> ActiveSetQPResult:
@@ -270,12 +360,14 @@ def solve_qp_batch(
     equality-constrained KKT system of the current active set, then activate the violated
     bounds and release the bounds whose multiplier has the wrong sign, until nothing
     changes. Rows with ``l == u`` are equalities, always active. When ``P`` and ``C`` are
-    shared (2-D) the KKT matrix depends only on the active set, so instances with the same
-    active set share one inverse: a batch costs one small inversion per distinct active
-    set plus matrix products, which is what makes repeated solves in an outer loop (a
-    Gauss-Newton inverse) cheap. Instances where the iteration does not settle within
-    ``max_iter`` go to :func:`solve_dense_qp_batch` (interior point), whose active set is
-    then polished the same way; what still fails is reported in ``converged``.
+    shared (2-D) the KKT matrix depends only on which rows are active, so instances with
+    the same active rows share one inverse: a batch costs one small inversion per
+    distinct pattern plus matrix products, which is what makes repeated solves in an
+    outer loop (a Gauss-Newton inverse) cheap, the more so with the previous solve's
+    ``active`` sets as the start and a ``cache`` that keeps the inverses between solves.
+    Instances where the iteration does not settle within ``max_iter`` go to
+    :func:`solve_dense_qp_batch` (interior point), whose active set is then polished the
+    same way; what still fails is reported in ``converged``.
 
     Parameters
     ----------
@@ -285,7 +377,11 @@ def solve_qp_batch(
     l, u : (N, m) or (m,); ``-inf`` / ``inf`` for absent bounds
     active : (N, m) int, optional
         Starting active set (``1`` upper, ``-1`` lower, ``0`` inactive), e.g. the previous
-        solve's in an outer iteration; by default the equalities only.
+        solve's in an outer iteration; by default the equalities only. Only a hint: the
+        result does not depend on it where the solution's active set is unique.
+    cache : KKTInverseCache, optional
+        Inverses kept across solves with the same shared ``P`` and ``C`` (ignored for
+        per-instance matrices; refused when built for other matrices).
     tol : float
         Feasibility and multiplier-sign tolerance, relative to ``1 +`` the data's size.
     max_iter : int
@@ -295,42 +391,125 @@ def solve_qp_batch(
     -------
     ActiveSetQPResult
     """
+    P, C = np.asarray(P, dtype=float), np.asarray(C, dtype=float)
+    shared = P.ndim == 2 and C.ndim == 2
+    if shared:
+        if cache is None:
+            cache = KKTInverseCache(P, C)
+        elif not cache.matches(P, C):
+            raise ValueError("solve_qp_batch: the cache was built for other P and C.")
+        cache.clear_if_full()
     with _single_thread_blas(), np.errstate(invalid="ignore", over="ignore"):
-        return _active_set(P, q, C, l, u, active, tol, max_iter)
+        return _active_set(P, q, C, l, u, active, tol, max_iter, cache if shared else None,
+                           True)
 
 
-def _solve_active(
-    P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,
-    act: np.ndarray, shared: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """KKT solve for fixed active sets: ``x, z`` plus group indices and inverses."""
+def _iterate_shared(cache: KKTInverseCache, q: np.ndarray, l: np.ndarray, u: np.ndarray,
+                    act: np.ndarray, eq: np.ndarray, ftol: np.ndarray, dtol: np.ndarray,
+                    max_iter: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The active-set passes with shared ``P`` and ``C``: ``x, z, done, iterations`` and
+    each row's cache slot (``act`` is updated in place).
+
+    Each pass sorts its rows by active pattern, so that every pattern's rows are solved
+    by one product with the cached inverse on a contiguous block. Constraints that are
+    equalities for every row are always active and never checked.
+    """
     N, n = q.shape
-    m = act.shape[1]
+    C = cache.C
+    work = np.flatnonzero(~eq.all(axis=0)) if N else np.arange(C.shape[0])
+    Cw = C[work]
+    hi_w = u[:, work] + ftol[:, None]
+    lo_w = l[:, work] - ftol[:, None]
+    eq_w = eq[:, work]
+    mixed_eq = bool(eq_w.any())
+    iters = np.zeros(N, dtype=int)
+    done_rows: list[np.ndarray] = []
+    done_sol: list[np.ndarray] = []
+    done_slot: list[np.ndarray] = []
+    rows: np.ndarray | None = None  # None: every row, in order
+    for _ in range(max_iter):
+        a = act if rows is None else act[rows]
+        k = a.shape[0]
+        if k == 0:
+            break
+        D = a != 0
+        keys = _pattern_keys(D[:, work])
+        order = np.argsort(keys, kind="stable")
+        sk = keys[order]
+        starts = np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))
+        srt = order if rows is None else rows[order]
+        a_s = np.take(a, order, axis=0)
+        D_s = np.take(D, order, axis=0)
+        slots = cache.slots(D_s[starts])
+        Kinv = cache.inverses
+        rhs = np.empty((k, n + C.shape[0]))
+        np.negative(np.take(q, srt, axis=0), out=rhs[:, :n])
+        rhs[:, n:] = np.where(a_s > 0, np.take(u, srt, axis=0),
+                              np.where(a_s < 0, np.take(l, srt, axis=0), 0.0))
+        sol = np.empty_like(rhs)
+        ends = np.append(starts[1:], k)
+        for slot, lo_, hi_ in zip(slots.tolist(), starts.tolist(), ends.tolist(), strict=True):
+            np.matmul(rhs[lo_:hi_], Kinv[slot].T, out=sol[lo_:hi_])
+        x, z = sol[:, :n], sol[:, n:]
+        z *= D_s
+        iters[srt] += 1
+        Cx = x @ Cw.T
+        above = Cx > np.take(hi_w, srt, axis=0)
+        below = Cx < np.take(lo_w, srt, axis=0)
+        # z > 0 at an upper bound, z < 0 at a lower one (equalities take either sign).
+        a_w = a_s[:, work]
+        wrong = z[:, work] * a_w < -np.take(dtol, srt)[:, None]
+        if mixed_eq:
+            wrong &= ~np.take(eq_w, srt, axis=0)
+        finite = np.isfinite(sol.sum(axis=1))
+        ok = finite & ~(above | below | wrong).any(axis=1)
+        done_rows.append(srt[ok])
+        done_sol.append(sol[ok])
+        done_slot.append(np.repeat(slots, ends - starts)[ok])
+        redo = np.flatnonzero(~ok & finite)
+        if redo.size == 0:
+            break
+        new = a_w[redo]
+        new[wrong[redo]] = 0
+        new[above[redo]] = 1
+        new[below[redo]] = -1
+        rows = srt[redo]
+        sub = act[rows]
+        sub[:, work] = new
+        act[rows] = sub
+    # One gather puts the finished rows back in order; the others point at a NaN row.
+    ids = np.concatenate(done_rows) if done_rows else np.zeros(0, dtype=int)
+    sols = np.concatenate(done_sol + [np.full((1, n + C.shape[0]), np.nan)])
+    where = np.full(N, ids.size)
+    where[ids] = np.arange(ids.size)
+    sol = np.take(sols, where, axis=0)
+    slot = np.concatenate(done_slot + [np.array([-1])])[where]
+    done = where < ids.size
+    z = sol[:, n:]
+    z[~done] = 0.0
+    return sol[:, :n], z, done, iters, slot
+
+
+def _solve_each(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,
+                act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """KKT solves with per-instance matrices: ``x, z`` and the inverses."""
+    n = q.shape[1]
     bound = np.where(act > 0, u, np.where(act < 0, l, 0.0))
     rhs = np.concatenate([-q, bound], axis=1)
-    if shared:
-        first, group = group_rows(np.concatenate([act > 0, act < 0], axis=1))
-        keys = act[first]
-        Kinv = _invert(_kkt_stack(P, C, keys))
-        sol = np.empty((N, n + m))
-        order = np.argsort(group, kind="stable")
-        counts = np.bincount(group, minlength=keys.shape[0])
-        starts = np.concatenate([[0], np.cumsum(counts)])
-        for g in range(keys.shape[0]):
-            rows = order[starts[g] : starts[g + 1]]
-            sol[rows] = rhs[rows] @ Kinv[g].T
-    else:
-        group = np.arange(N)
-        Kinv = _invert(_kkt_stack(P, C, act))
-        sol = np.einsum("kij,kj->ki", Kinv, rhs)
-    return sol[:, :n], sol[:, n:], group, Kinv
+    Kinv = _invert(_kkt_stack(P, C, act))
+    sol = np.einsum("kij,kj->ki", Kinv, rhs)
+    return sol[:, :n], sol[:, n:], Kinv
 
 
 def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,
-                active: np.ndarray | None, tol: float, max_iter: int) -> ActiveSetQPResult:
+                active: np.ndarray | None, tol: float, max_iter: int,
+                cache: KKTInverseCache | None, compact: bool) -> ActiveSetQPResult:
+    """The iteration of :func:`solve_qp_batch`; with a cache and ``compact=False`` the
+    groups are the cache's slots."""
     q = np.asarray(q, dtype=float)
     N, n = q.shape
-    shared = P.ndim == 2 and C.ndim == 2
+    shared = cache is not None
     m = C.shape[-2]
     l = np.broadcast_to(np.asarray(l, dtype=float), (N, m))
     u = np.broadcast_to(np.asarray(u, dtype=float), (N, m))
@@ -348,42 +527,51 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
     dtol = tol * (1 + np.abs(q).max(axis=1, initial=0.0) + Cn)
     Pfull = np.broadcast_to(P, (N, n, n)) if P.ndim == 2 else P
     Cfull = np.broadcast_to(C, (N, m, n)) if C.ndim == 2 else C
-    todo = np.arange(N)
-    x = np.full((N, n), np.nan)
-    z = np.zeros((N, m))
-    done = np.zeros(N, dtype=bool)
-    iters = np.zeros(N, dtype=int)
-    group = np.full(N, -1, dtype=int)
     inverses: list[np.ndarray] = []
     offset = 0
-    for _ in range(max_iter):
-        if todo.size == 0:
+    if cache is not None:
+        x, z, done, iters, group = _iterate_shared(cache, q, l, u, act, eq, ftol, dtol,
+                                                   max_iter)
+        max_passes = 0
+    else:
+        x = np.full((N, n), np.nan)
+        z = np.zeros((N, m))
+        done = np.zeros(N, dtype=bool)
+        iters = np.zeros(N, dtype=int)
+        group = np.full(N, -1, dtype=int)
+        max_passes = max_iter
+    todo: np.ndarray | slice = slice(None)  # all rows, without copies, on the first pass
+    idx = np.arange(N)
+    for _ in range(max_passes):
+        rows = idx[todo]
+        if rows.size == 0:
             break
-        Ps = P if shared else Pfull[todo]
-        Cs = C if shared else Cfull[todo]
-        xt, zt, grp, Kinv = _solve_active(Ps, q[todo], Cs, l[todo], u[todo], act[todo],
-                                          shared)
-        iters[todo] += 1
-        Cx = (xt @ C.T) if C.ndim == 2 else np.einsum("kmn,kn->km", Cs, xt)
         a = act[todo]
-        zt = zt * (a != 0)
+        xt, zt, Kinv = _solve_each(Pfull[todo], q[todo], Cfull[todo], l[todo], u[todo], a)
+        grp = np.arange(rows.size) + offset
+        inverses.append(Kinv)
+        offset += rows.size
+        Cx = np.einsum("kmn,kn->km", Cfull[todo], xt)
+        iters[todo] += 1
+        zt *= a != 0
         above = Cx > u[todo] + ftol[todo, None]
         below = Cx < l[todo] - ftol[todo, None]
-        wrong = ((a > 0) & ~eq[todo] & (zt < -dtol[todo, None])) | (
-            (a < 0) & (zt > dtol[todo, None]))
+        # z > 0 at an upper bound, z < 0 at a lower one (equalities take either sign).
+        wrong = (zt * a < -dtol[todo, None]) & ~eq[todo]
         finite = np.isfinite(xt).all(axis=1)
-        ok = finite & ~(above.any(1) | below.any(1) | wrong.any(1))
-        x[todo[ok]], z[todo[ok]] = xt[ok], zt[ok]
-        done[todo[ok]] = True
-        group[todo[ok]] = grp[ok] + offset
-        inverses.append(Kinv)
-        offset += Kinv.shape[0]
+        ok = finite & ~(above | below | wrong).any(axis=1)
+        good = rows[ok]
+        x[good], z[good] = xt[ok], zt[ok]
+        done[good] = True
+        group[good] = grp[ok]
+        if ok.all():
+            break
         new = a.copy()
         new[wrong] = 0
         new[above] = 1
         new[below] = -1
         act[todo] = new
-        todo = todo[~ok & finite]
+        todo = rows[~ok & finite]
     used_ipm = np.zeros(N, dtype=bool)
     rest = np.flatnonzero(~done)
     if rest.size:
@@ -391,39 +579,51 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
         Pr, Cr = Pfull[rest], Cfull[rest]
         lr, ur, eqr = l[rest], u[rest], eq[rest]
         # Interior point form: A x = b (equalities), G x <= h (finite one-sided bounds).
+        # An absent bound becomes the row 0 <= 1, never tight (0 <= 0 would be always
+        # tight, and its arbitrary multiplier would hide the real ones).
         rows_eq = np.flatnonzero(eqr.all(axis=0))
         hi = np.isfinite(ur) & ~eqr
         lo = np.isfinite(lr) & ~eqr
         ipm = solve_dense_qp_batch(
             Pr, q[rest], Cr[:, rows_eq], lr[:, rows_eq],
             np.concatenate([Cr * hi[:, :, None], -Cr * lo[:, :, None]], axis=1),
-            np.concatenate([np.where(hi, ur, 0.0), np.where(lo, -lr, 0.0)], axis=1),
+            np.concatenate([np.where(hi, ur, 1.0), np.where(lo, -lr, 1.0)], axis=1),
             tol=tol,
         )
-        zi = ipm.z[:, :m] - ipm.z[:, m:]
+        # A bound is active where its multiplier exceeds its slack (complementarity makes
+        # one of the two vanish), which no fixed threshold on the multiplier decides.
+        Cx = np.einsum("kmn,kn->km", Cr, ipm.x)
+        z_hi, z_lo = ipm.z[:, :m] * hi, ipm.z[:, m:] * lo
+        up = hi & (z_hi > np.where(hi, ur - Cx, np.inf)) & (z_hi >= z_lo)
+        down = lo & (z_lo > np.where(lo, Cx - lr, np.inf)) & ~up
         a = np.zeros((rest.size, m), dtype=np.int8)
-        a[(zi > 1e-7) & hi] = 1
-        a[(zi < -1e-7) & lo] = -1
+        a[up] = 1
+        a[down] = -1
         a[eqr] = 1
         act[rest] = a
-        sub = _active_set(Pr if not shared else P, q[rest], Cr if not shared else C, lr, ur,
-                          a, tol, 2) if max_iter > 2 else None
-        if sub is not None:
+        if max_iter > 2:
+            sub = _active_set(P if shared else Pr, q[rest], C if shared else Cr, lr, ur, a,
+                              tol, 2, cache, False)
             x[rest], z[rest] = sub.x, sub.z
             act[rest] = sub.active
             done[rest] = sub.converged & ~sub.used_ipm
             iters[rest] += sub.iterations + ipm.iterations
-            group[rest] = np.where(sub.group >= 0, sub.group + offset, -1)
-            inverses.append(sub.kkt_inverse)
+            if cache is not None:
+                group[rest] = sub.group  # slots of the cache
+            else:
+                group[rest] = np.where(sub.group >= 0, sub.group + offset, -1)
+                inverses.append(sub.kkt_inverse)
     group[~done] = -1
-    Kinv = np.concatenate(inverses) if inverses else np.zeros((0, n + m, n + m))
-    if shared and done.any():
-        # One inverse per distinct final active set (iterations produced duplicates).
-        rows = np.flatnonzero(done)
-        first, grp = group_rows(np.concatenate([act[rows] > 0, act[rows] < 0], axis=1))
-        Kinv = Kinv[group[rows[first]]]
-        group[rows] = grp
     x[~done] = np.nan
+    if cache is not None and not compact:
+        Kinv = cache.inverses
+    elif cache is not None:
+        # One inverse per distinct final pattern, renumbered from the cache's slots.
+        used, renumbered = np.unique(group[done], return_inverse=True)
+        Kinv = cache.inverses[used]
+        group[done] = renumbered.reshape(-1)
+    else:
+        Kinv = np.concatenate(inverses) if inverses else np.zeros((0, n + m, n + m))
     return ActiveSetQPResult(x=x, z=z, active=act, converged=done, iterations=iters,
                              used_ipm=used_ipm, kkt_inverse=Kinv, group=group)
 
@@ -434,30 +634,47 @@ def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np
 
     With the KKT residual ``F = [P x + q + C^T z; D (C x - bound)]`` of the final active
     sets, ``d(x, z)/dtheta = -K^{-1} dF/dtheta``. The caller gives the partial derivatives
-    at fixed ``(x, z)``: ``L_theta (N, n, k)`` of the Lagrangian's gradient
-    ``P x + q + C^T z`` and ``g_theta (N, m, k)`` of ``C x - bound``; rows of inactive
-    constraints are ignored. Where an active constraint holds the solution the derivative
-    is that of the active branch. Non-converged instances give NaN.
+    at fixed ``(x, z)``: ``L_theta`` of the Lagrangian's gradient ``P x + q + C^T z`` and
+    ``g_theta`` of ``C x - bound``, either per instance ``(N, n, k)`` and ``(N, m, k)``
+    or, when they are the same for every instance (data affine in ``theta``), shared
+    ``(n, k)`` and ``(m, k)``: then the derivative is one matrix per distinct KKT matrix,
+    and the instances only gather it. Rows of inactive constraints are ignored. Where an
+    active constraint holds the solution the derivative is that of the active branch.
+    Non-converged instances give NaN.
 
     Returns
     -------
     (N, n, k) ndarray
     """
-    N, n, k = L_theta.shape
-    D = (res.active != 0)[:, :, None]
-    rhs = np.concatenate([L_theta, g_theta * D], axis=1)
-    out = np.full((N, n, k), np.nan)
+    N = res.group.shape[0]
+    n = res.x.shape[1]
+    k = L_theta.shape[-1]
     G = res.kkt_inverse.shape[0]
+    out = np.full((N, n, k), np.nan)
+    rows = np.flatnonzero(res.group >= 0)
+    if rows.size == 0:
+        return out
     with _single_thread_blas():
+        if L_theta.ndim == 2 and g_theta.ndim == 2:
+            first = np.zeros(G, dtype=int)
+            first[res.group[rows]] = rows  # any instance of each group: its pattern
+            D = (res.active[first] != 0)[:, :, None]
+            rhs = np.concatenate([np.broadcast_to(L_theta, (G, n, k)), g_theta * D], axis=1)
+            Jg = -(res.kkt_inverse[:, :n] @ rhs)
+            out[rows] = Jg[res.group[rows]]
+            return out
+        L_theta = np.broadcast_to(L_theta, (N, n, k))
+        g_theta = np.broadcast_to(g_theta, (N, res.active.shape[1], k))
+        D = (res.active != 0)[:, :, None]
+        rhs = np.concatenate([L_theta, g_theta * D], axis=1)
         if G > 64:  # per-instance matrices: one stacked product
-            rows = np.flatnonzero(res.group >= 0)
             out[rows] = -(res.kkt_inverse[res.group[rows]][:, :n] @ rhs[rows])
             return out
         order = np.argsort(res.group, kind="stable")
-        counts = np.bincount(res.group[res.group >= 0], minlength=G)
-        starts = np.concatenate([[0], np.cumsum(counts)]) + int((res.group < 0).sum())
+        counts = np.bincount(res.group[rows], minlength=G)
+        starts = np.concatenate([[0], np.cumsum(counts)]) + (N - rows.size)
         for g in range(G):
-            rows = order[starts[g] : starts[g + 1]]
-            if rows.size:
-                out[rows] = -(res.kkt_inverse[g][:n] @ rhs[rows])
+            sel = order[starts[g] : starts[g + 1]]
+            if sel.size:
+                out[sel] = -(res.kkt_inverse[g][:n] @ rhs[sel])
     return out

@@ -527,21 +527,67 @@ class _QPStep:
         # At fixed (x, z) the KKT residual's derivative in w: d grad_x L/dw, d g/dw.
         self.Lw_gw = _Affine([ca.jacobian(q, w), ca.jacobian(e, w)], w, params, "qp_dw")
         self.params = params
+        # Data affine in w with constant coefficients (the usual MPC): the derivatives are
+        # the same for every transition, and the Jacobian is one matrix per active set.
+        self.shared_dw: tuple[np.ndarray, np.ndarray] | None = None
+        if self.Lw_gw.const and not np.any(self.Lw_gw.M):
+            Lw, gw = np.split(self.Lw_gw.c, [self.n * self.nw])
+            self.shared_dw = (Lw.reshape(self.nw, self.n).T.copy(),
+                              gw.reshape(self.nw, self.m).T.copy())
+        from ohio_opt.solvers.batch_qp import KKTInverseCache
 
-    def solve(self, W: np.ndarray, P: list[np.ndarray], jacobian: bool
-              ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Decision vectors ``(N, n)`` and, if asked, ``dx/dw`` ``(N, n, nw)``."""
+        # The KKT inverses depend on the active set only: kept over the whole inverse.
+        self.cache = KKTInverseCache(self.P, self.C)
+
+    def solve(self, W: np.ndarray, P: list[np.ndarray], jacobian: bool,
+              active: np.ndarray | None = None, cols: slice = slice(None)
+              ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Decision vectors ``(N, n)``, if asked ``dx/dw[..., cols]`` ``(N, n, k)``, and
+        the final active sets (``active``: a starting guess for them)."""
         from ohio_opt.solvers.batch_qp import active_set_jacobian, solve_qp_batch
 
         N = W.shape[0]
         q, e = self.q_e(W, P)
-        res = solve_qp_batch(self.P, q, self.C, self.lbg - e, self.ubg - e)
+        res = solve_qp_batch(self.P, q, self.C, self.lbg - e, self.ubg - e, active=active,
+                             cache=self.cache)
         if not jacobian:
-            return res.x, None
+            return res.x, None, res.active
+        if self.shared_dw is not None:
+            Lw, gw = self.shared_dw
+            return res.x, active_set_jacobian(res, Lw[:, cols], gw[:, cols]), res.active
         Lw, gw = self.Lw_gw(W, P)
-        Lw = Lw.reshape(N, self.nw, self.n).transpose(0, 2, 1)
-        gw = gw.reshape(N, self.nw, self.m).transpose(0, 2, 1)
-        return res.x, active_set_jacobian(res, Lw, gw)
+        Lw = Lw.reshape(N, self.nw, self.n).transpose(0, 2, 1)[:, :, cols]
+        gw = gw.reshape(N, self.nw, self.m).transpose(0, 2, 1)[:, :, cols]
+        return res.x, active_set_jacobian(res, Lw, gw), res.active
+
+
+class _WarmStart:
+    """Each transition's last active set at one step, found again by a hash of the
+    transition's inputs, as the starting guess of its next solve (the Gauss-Newton
+    iterations move the goal little). Only a guess: the active-set iteration checks it,
+    so a collision or a stale entry costs iterations, never accuracy."""
+
+    def __init__(self) -> None:
+        self.keys: np.ndarray | None = None
+        self.act: np.ndarray | None = None
+
+    def get(self, h: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """``(active sets or None, positions of the hits or None)``."""
+        if self.keys is None or self.act is None or self.keys.size == 0:
+            return None, None
+        pos = np.minimum(np.searchsorted(self.keys, h), self.keys.size - 1)
+        hit = self.keys[pos] == h
+        if not hit.all():
+            return (np.where(hit[:, None], self.act[pos], 0).astype(np.int8) if hit.any()
+                    else None), None
+        return self.act[pos], pos
+
+    def put(self, h: np.ndarray, act: np.ndarray, pos: np.ndarray | None) -> None:
+        if pos is not None and self.act is not None:
+            self.act[pos] = act  # the same transitions (or a subset): update in place
+        else:
+            order = np.argsort(h, kind="stable")
+            self.keys, self.act = h[order], act[order]
 
 
 class _BatchedQPMap:
@@ -563,6 +609,7 @@ class _BatchedQPMap:
                 cache[id(p)] = _QPStep(p)
             self._steps.append(cache[id(p)])
         self._pol_params = [list(p.params) for p in pols]
+        self._warm = [_WarmStart() for _ in pols]
         self._dyns = None
         if dyns is not None:
             dcache: dict[int, Any] = {}
@@ -578,9 +625,37 @@ class _BatchedQPMap:
     def __getattr__(self, name: str) -> Any:
         return getattr(self._fmap, name)
 
+    def constraint_rows(self, t: int, S: np.ndarray, U: np.ndarray, A: np.ndarray,
+                        p_t: list[np.ndarray]) -> np.ndarray:
+        """Step ``t``'s constraint rows ``C a + e(s, u)`` ``(m, N)`` at given actions (a
+        controller without auxiliaries); columns are transitions."""
+        st = self._steps[t]
+        _, e = st.q_e(np.hstack([S.T, U.T]), p_t)
+        return (A.T @ st.C.T + e).T
+
     def _p(self, own: list[Any], p: tuple[np.ndarray, ...]) -> list[np.ndarray]:
         syms = self._fmap.layout.symbols
         return [p[_index_of(q, syms)] for q in own]
+
+    def _row_keys(self, z: np.ndarray, p: tuple[np.ndarray, ...]) -> np.ndarray:
+        """A hash of each transition's inputs (the map's ``z`` and its params)."""
+        N = z.shape[1]
+        if N == 0:
+            return np.zeros(0)
+        # A param block is (rows, N * cols): each transition's own columns.
+        parts = [z, *(np.asarray(q, dtype=float).reshape(q.shape[0], N, -1)
+                      .transpose(0, 2, 1).reshape(-1, N) for q in p)]
+        rows = np.concatenate(parts, axis=0) if len(parts) > 1 else z
+        r = np.random.default_rng(7).standard_normal(rows.shape[0])
+        return r @ rows
+
+    def _solve_step(self, t: int, keys: np.ndarray, W: np.ndarray, p: tuple[np.ndarray, ...],
+                    jac: bool, cols: slice) -> tuple[np.ndarray, np.ndarray | None]:
+        st = self._steps[t]
+        start, pos = self._warm[t].get(keys)
+        x, dx, act = st.solve(W, self._p(self._pol_params[t], p), jac, start, cols)
+        self._warm[t].put(keys, act, pos)
+        return x, dx
 
     def _run(self, z: np.ndarray, uT: np.ndarray, p: tuple[np.ndarray, ...], jac: bool
              ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -588,19 +663,23 @@ class _BatchedQPMap:
         U = uT.T
         N, nu = U.shape
         ns, na = fm.n_state, fm.n_action
+        keys = self._row_keys(np.asarray(z, dtype=float), p)
         if self._dyns is None:
             ys, Js = [], []
-            for t, st in enumerate(self._steps):
+            for t in range(len(self._steps)):
                 S = z[t * ns : (t + 1) * ns].T
-                x, dx = st.solve(np.hstack([S, U]), self._p(self._pol_params[t], p), jac)
+                # Only the goal's columns: the observed states are fixed.
+                x, dx = self._solve_step(t, keys, np.hstack([S, U]), p, jac, slice(ns, None))
                 ys.append(x[:, :na])
                 if jac and dx is not None:
-                    Js.append(dx[:, :na, ns:])
+                    Js.append(dx[:, :na])
+            if len(ys) == 1:
+                return ys[0], (Js[0] if jac else None)
             return np.hstack(ys), (np.concatenate(Js, axis=1) if jac else None)
         S = z.T
         dS = np.zeros((N, ns, nu))
-        for t, (st, dyn) in enumerate(zip(self._steps, self._dyns, strict=True)):
-            x, dx = st.solve(np.hstack([S, U]), self._p(self._pol_params[t], p), jac)
+        for t, dyn in enumerate(self._dyns):
+            x, dx = self._solve_step(t, keys, np.hstack([S, U]), p, jac, slice(None))
             A = x[:, :na]
             nxt, Jd = dyn(np.hstack([S, A]), self._p(self._dyn_params[t], p))
             if jac and dx is not None:
@@ -690,7 +769,11 @@ class KKT(GaussNewton):
             if lo.size == 0:
                 continue
             p_t = [batch.p[_index_of(q, fm.layout.symbols)] for q in pol.params]
-            (g,) = fn(batch.z[t * ns : (t + 1) * ns], U, batch.y[t * na : (t + 1) * na], *p_t)
+            S, A = batch.z[t * ns : (t + 1) * ns], batch.y[t * na : (t + 1) * na]
+            if isinstance(self.fmap, _BatchedQPMap):
+                g = self.fmap.constraint_rows(t, S, U, A, p_t)
+            else:
+                (g,) = fn(S, U, A, *p_t)
             v = np.maximum(lo[:, None] - g, g - hi[:, None])
             viol = np.maximum(viol, np.nan_to_num(v, nan=np.inf).max(axis=0, initial=0.0))
         return viol
