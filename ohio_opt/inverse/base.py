@@ -380,14 +380,18 @@ def lp_auxiliary_rank(B: Any, A_aux: Any, tight: np.ndarray, movable: np.ndarray
     Ad = A_aux.toarray() if hasattr(A_aux, "toarray") else np.asarray(A_aux, dtype=float)
     tight = np.asarray(tight, dtype=bool)
     movable = np.asarray(movable, dtype=bool)
-    n, nu, nz = tight.shape[0], Bd.shape[1], Ad.shape[1]
+    n, nu = tight.shape[0], Bd.shape[1]
     if n == 0:
         return np.zeros(0, dtype=int)
-    rows = np.flatnonzero(np.any(Bd != 0, axis=1) | np.any(Ad != 0, axis=1))
+    # Rows tight nowhere and auxiliaries movable nowhere play no part: drop them first.
+    rows = np.flatnonzero((np.any(Bd != 0, axis=1) | np.any(Ad != 0, axis=1))
+                          & tight.any(axis=0))
+    cols = np.flatnonzero(movable.any(axis=0))
     if rows.size == 0 or nu == 0:
         return np.zeros(n, dtype=int)
-    M = np.hstack([Bd[rows], Ad[rows]])
-    keys = np.hstack([tight[:, rows], movable])
+    M = np.hstack([Bd[rows], Ad[np.ix_(rows, cols)]])
+    nz = cols.size
+    keys = np.hstack([tight[:, rows], movable[:, cols]])
     patterns, inverse = np.unique(keys, axis=0, return_inverse=True)
     ranks = np.empty(patterns.shape[0], dtype=int)
     per = max(1, _RANK_CHUNK_ENTRIES // max(1, M.size))
