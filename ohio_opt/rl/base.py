@@ -1,7 +1,11 @@
 """The training loop, checkpoints and acting, shared by every algorithm.
 
-An algorithm subclasses :class:`OfflineAlgorithm`, builds its networks and its one
-optimiser in ``_build`` and implements ``_losses(batch) -> (loss, metrics)``: one scalar
+An algorithm subclasses :class:`OfflineAlgorithm`, builds its networks in ``_build``
+(with :meth:`~OfflineAlgorithm.build_actor_critic` for an actor and twin critics), hands
+its one optimiser, clip groups and polyak pairs to
+:meth:`~OfflineAlgorithm.configure_optimizer` (or
+:meth:`~OfflineAlgorithm.actor_critic_optimizer`) and implements
+``_losses(batch) -> (loss, metrics)``: one scalar
 whose terms each reach only their own parameters (targets are detached), so one backward
 pass and one fused Adam step serve every network. Metrics stay tensors inside the loop
 and are converted to floats (one host transfer) only every ``log_interval`` updates.
@@ -112,6 +116,10 @@ class TDConfig(CommonConfig):
     target_update_rate: float = 0.005
     # Number of Q-networks in the critic ensemble (targets use their minimum).
     n_critics: int = 2
+    # Learning rate of the policy.
+    actor_learning_rate: float = 3e-4
+    # Learning rate of the critics (and of IQL's value function).
+    critic_learning_rate: float = 3e-4
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -186,11 +194,13 @@ class OfflineAlgorithm(abc.ABC):
         ).to(self.device)
         self.total_updates = 0
         self._fit_progress = 0
-        self._reward_scale = float(getattr(config, "reward_scale", 1.0))
+        self._reward_scale = (float(config.reward_scale) if isinstance(config, TDConfig)
+                              else 1.0)
         self._clip_groups: list[list[nn.Parameter]] = []
         self._target_params: list[nn.Parameter] = []
         self._source_params: list[nn.Parameter] = []
-        self._target_rate = float(getattr(config, "target_update_rate", 0.0))
+        self._target_rate = (float(config.target_update_rate)
+                             if isinstance(config, TDConfig) else 0.0)
         self._build()
         for name in self.module_names:
             getattr(self, name).to(self.device)
@@ -226,15 +236,42 @@ class OfflineAlgorithm(abc.ABC):
         """Extra per-transition arrays an algorithm needs (Cal-QL's returns-to-go)."""
         return {}
 
-    def _build_actor_critic(self, head: str) -> None:
-        """The actor with ``head``, the twin critics and their frozen polyak target."""
-        cfg: Any = self.config
+    def _td_config(self) -> TDConfig:
+        if not isinstance(self.config, TDConfig):
+            raise InputError(f"{type(self).__name__} has no critics: its config "
+                             f"{type(self.config).__name__} is not a TDConfig")
+        return self.config
+
+    def build_actor_critic(self, head: str) -> None:
+        """The actor with ``head``, the twin critics and their frozen polyak target
+        (``self.actor``, ``self.critic``, ``self.critic_target``; a ``TDConfig`` gives the
+        ensemble size)."""
+        cfg = self._td_config()
         obs, act, net = self.observation_shape, self.action_shape, cfg.network
         self.actor = Actor(obs, act, net, head, self.graph, self.capacity, self.action_edges)
         self.critic = make_critic(obs, act, net, cfg.n_critics, self.graph)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
 
-    def _actor_critic_optimizer(
+    def configure_optimizer(
+        self,
+        optimizer: torch.optim.Optimizer,
+        clip_groups: Sequence[Sequence[nn.Parameter]] = (),
+        polyak: tuple[Sequence[nn.Parameter], Sequence[nn.Parameter]] | None = None,
+    ) -> None:
+        """Install the one optimiser of :meth:`update`.
+
+        ``clip_groups`` are clipped separately to ``config.grad_clip_norm`` before each
+        step; ``polyak = (targets, sources)`` are moved toward their sources by
+        ``target_update_rate`` after it.
+        """
+        self._optimizer = optimizer
+        self._clip_groups = [list(group) for group in clip_groups]
+        if polyak is None:
+            self._target_params, self._source_params = [], []
+        else:
+            self._target_params, self._source_params = list(polyak[0]), list(polyak[1])
+
+    def actor_critic_optimizer(
         self,
         actor: torch.nn.Module,
         critic: torch.nn.Module,
@@ -244,24 +281,24 @@ class OfflineAlgorithm(abc.ABC):
         """One fused Adam over critics, actor and learnable scalars (temperatures).
 
         ``scalars`` holds ``(module with log_value, learnable, learning rate)``; a scalar
-        that is not learned is frozen. Also sets the clip groups and the polyak pairs.
+        that is not learned is frozen. Also sets the clip groups (critics, actor) and the
+        polyak pairs (target critics toward the critics).
         """
-        cfg: Any = self.config
-        self._critic_params = list(critic.parameters())
-        self._actor_params = list(actor.parameters())
+        cfg = self._td_config()
+        critic_params = list(critic.parameters())
+        actor_params = list(actor.parameters())
         groups: list[dict[str, Any]] = [
-            {"params": self._critic_params, "lr": cfg.critic_learning_rate},
-            {"params": self._actor_params, "lr": cfg.actor_learning_rate},
+            {"params": critic_params, "lr": cfg.critic_learning_rate},
+            {"params": actor_params, "lr": cfg.actor_learning_rate},
         ]
         for scalar, learnable, lr in scalars:
             if learnable:
                 groups.append({"params": [scalar.log_value], "lr": lr})
             else:
                 scalar.requires_grad_(False)
-        self._optimizer = torch.optim.Adam(groups, fused=True)
-        self._clip_groups = [self._critic_params, self._actor_params]
-        self._target_params = list(critic_target.parameters())
-        self._source_params = self._critic_params
+        self.configure_optimizer(torch.optim.Adam(groups, fused=True),
+                                 [critic_params, actor_params],
+                                 (list(critic_target.parameters()), critic_params))
 
     @property
     def action_support(self) -> ActionSupport:
@@ -299,6 +336,14 @@ class OfflineAlgorithm(abc.ABC):
         self.total_updates += 1
         return self._to_floats(metrics)
 
+    def update_sampled(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """One gradient update on a batch drawn from a :class:`TransitionBuffer` (float
+        tensors on the device, raw: normalisation and reward scaling happen here);
+        returns its metrics as tensors (no host sync) and counts the update."""
+        metrics = self._update(self._prepare_sampled(batch))
+        self.total_updates += 1
+        return metrics
+
     @staticmethod
     def _to_floats(metrics: Mapping[str, torch.Tensor]) -> dict[str, float]:
         if not metrics:
@@ -313,7 +358,7 @@ class OfflineAlgorithm(abc.ABC):
         )
         extras = self._buffer_extras(dataset, buffer.numpy)
         for name, arr in extras.items():
-            buffer.tensors[name] = buffer._float(arr)
+            buffer.add_field(name, arr)
         return buffer
 
     def fit(

@@ -65,11 +65,11 @@ class BC(OfflineAlgorithm):
             self.observation_shape, self.action_shape, cfg.network, cfg.head,
             self.graph, self.capacity, self.action_edges,
         )
-        self._optimizer = torch.optim.Adam(
-            self.actor.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay,
-            fused=True,
+        self.configure_optimizer(
+            torch.optim.Adam(self.actor.parameters(), lr=cfg.learning_rate,
+                             weight_decay=cfg.weight_decay, fused=True),
+            [list(self.actor.parameters())],
         )
-        self._clip_groups = [list(self.actor.parameters())]
 
     def _losses(
         self, batch: dict[str, torch.Tensor]

@@ -114,12 +114,12 @@ class CQL(OfflineAlgorithm):
     def _build(self) -> None:
         cfg = self.config
         # The uniform proposal covers [-1, 1]^d, so the policy is a tanh-Gaussian.
-        self._build_actor_critic("tanh_gaussian")
+        self.build_actor_critic("tanh_gaussian")
         self.temperature = Temperature(cfg.initial_temperature)
         self.lagrange_multiplier = Temperature(1.0)
         self.action_dim = int(np.prod(self.action_shape))
         self.target_entropy = -float(self.action_dim)
-        self._actor_critic_optimizer(self.actor, self.critic, self.critic_target, [
+        self.actor_critic_optimizer(self.actor, self.critic, self.critic_target, [
             (self.temperature, cfg.autotune_temperature, cfg.temperature_learning_rate),
             (self.lagrange_multiplier, cfg.lagrange, cfg.lagrange_learning_rate),
         ])

@@ -97,20 +97,21 @@ class IQL(OfflineAlgorithm):
     def _build(self) -> None:
         cfg = self.config
         obs, net = self.observation_shape, cfg.network
-        self._build_actor_critic(cfg.head)
+        self.build_actor_critic(cfg.head)
         self.value = make_value_function(obs, net, 1, self.graph)
-        self._critic_params = [*self.critic.parameters(), *self.value.parameters()]
-        self._actor_params = list(self.actor.parameters())
-        self._optimizer = torch.optim.Adam(
+        critic_params = [*self.critic.parameters(), *self.value.parameters()]
+        actor_params = list(self.actor.parameters())
+        optimizer = torch.optim.Adam(
             [
-                {"params": self._critic_params, "lr": cfg.critic_learning_rate},
-                {"params": self._actor_params, "lr": cfg.actor_learning_rate},
+                {"params": critic_params, "lr": cfg.critic_learning_rate},
+                {"params": actor_params, "lr": cfg.actor_learning_rate},
             ],
             fused=True,
         )
-        self._clip_groups = [self._critic_params, self._actor_params]
-        self._target_params = list(self.critic_target.parameters())
-        self._source_params = list(self.critic.parameters())
+        self.configure_optimizer(
+            optimizer, [critic_params, actor_params],
+            (list(self.critic_target.parameters()), list(self.critic.parameters())),
+        )
 
     def _losses(
         self, batch: dict[str, torch.Tensor]

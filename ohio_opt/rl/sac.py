@@ -193,13 +193,13 @@ class SAC(OfflineAlgorithm):
 
     def _build(self) -> None:
         cfg = self.config
-        self._build_actor_critic(cfg.head)
+        self.build_actor_critic(cfg.head)
         self.temperature = Temperature(cfg.temperature)
         self.target_entropy = (
             float(-np.prod(self.action_shape)) if cfg.target_entropy is None
             else cfg.target_entropy
         )
-        self._actor_critic_optimizer(self.actor, self.critic, self.critic_target, [
+        self.actor_critic_optimizer(self.actor, self.critic, self.critic_target, [
             (self.temperature, cfg.autotune_temperature, cfg.temperature_learning_rate),
         ])
         self._update_actor = True
@@ -367,5 +367,4 @@ class SAC(OfflineAlgorithm):
         if offline is not None and n_off > 0:
             off = offline.sample(n_off, self.generator)
             batch = {k: torch.cat([batch[k], off[k]]) for k in batch}
-        self._update(self._prepare_sampled(batch))
-        self.total_updates += 1
+        self.update_sampled(batch)

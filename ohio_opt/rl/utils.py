@@ -263,9 +263,16 @@ class TransitionBuffer:
             "terminals": self._float(arrays["terminals"].astype(bool)),
         }
         for name, arr in (extra or {}).items():
-            if len(arr) != n:
-                raise DatasetError(f"extra field '{name}' has {len(arr)} rows, expected {n}")
-            self.tensors[name] = self._float(arr)
+            self.add_field(name, arr)
+
+    def add_field(self, name: str, arr: Any) -> None:
+        """Hold one more per-transition array (e.g. Cal-QL's returns-to-go) as a tensor;
+        :meth:`sample` draws it with the transition fields."""
+        arr = np.asarray(arr)
+        if len(arr) != self.size:
+            raise DatasetError(
+                f"extra field '{name}' has {len(arr)} rows, expected {self.size}")
+        self.tensors[name] = self._float(arr)
 
     def _float(self, arr: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.ascontiguousarray(arr, dtype=np.float32), device=self.device)
