@@ -1,0 +1,107 @@
+"""robosuite Lift and Door: environments, experts, collection, the OSC's inverse."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import ohio_opt as oo
+from ohio_opt.errors import InputError
+from ohio_opt.problems.robosuite import (
+    CONTROLLER_SETTINGS,
+    SUBSTEPS,
+    RobosuiteEnv,
+    collect,
+    controller_state,
+    episode_success,
+    make_expert,
+    observed_state_goals,
+    osc_inverse,
+    relabel_osc,
+    window_params,
+)
+
+
+@pytest.fixture(scope="module")
+def lift():
+    env = RobosuiteEnv("Lift", seed=0)
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def noisy_lift(lift):
+    return collect(lift, 1, noise=0.3, seed=1, steps=40)
+
+
+@pytest.mark.parametrize("task, n_obs", [("Lift", 35), ("Door", 39)])
+def test_env_steps(task, n_obs):
+    env = RobosuiteEnv(task, horizon=3, seed=0)
+    obs, info = env.reset(seed=4)
+    again, _ = env.reset(seed=4)
+    assert obs.shape == (n_obs,) and np.array_equal(obs, again)
+    assert info["initial_joints"].shape == (7,)
+    for t in range(3):
+        nxt, reward, terminated, truncated, step = env.step(np.zeros(7))
+        assert step["substep_states"].shape == (SUBSTEPS, 18)
+        assert step["torques"].shape == (SUBSTEPS, 7)
+        assert np.isfinite(reward) and not terminated and truncated == (t == 2)
+    with pytest.raises(InputError, match="shape"):
+        env.step(np.zeros(6))
+    env.close()
+
+
+def test_observation_is_the_next_steps_first_substep(lift):
+    obs, _ = lift.reset(seed=2)
+    for _ in range(3):
+        nxt, _, _, _, step = lift.step(np.full(7, 0.2))
+        assert np.array_equal(step["substep_states"][0], controller_state(obs))
+        obs = nxt
+
+
+def test_bad_arguments():
+    with pytest.raises(InputError, match="task"):
+        RobosuiteEnv("Stack")
+    with pytest.raises(InputError, match="noise"):
+        make_expert(RobosuiteEnv("Lift", horizon=2), noise=-1.0)
+
+
+def test_lift_expert_lifts(lift):
+    traj = collect(lift, 1, seed=3, steps=200)
+    assert episode_success(traj).tolist() == [True]
+    assert traj.actions.shape == (200, SUBSTEPS * 7)
+    assert traj.substep_states.shape == (200, SUBSTEPS, 18)
+    assert traj.metadata["controller"]["kp"] == [150.0] * 6
+
+
+def test_relabel_recovers_the_commands(noisy_lift):
+    inverse = osc_inverse()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
+        ds = relabel_osc(noisy_lift, inverse, progress=False)
+    truth = np.clip(noisy_lift.commands[ds.start_index, :6], -1, 1)
+    err = np.abs(ds.goals - truth).max(axis=1)
+    # Exact up to robosuite's float32 rotation, except where clipping hides the command.
+    assert np.median(err) < 1e-6 and np.mean(err < 1e-6) >= 0.9
+    assert np.allclose(ds.actions, ds.goals)
+    observed = observed_state_goals(noisy_lift)
+    assert observed.shape == (len(noisy_lift), 6)
+    assert np.abs(observed - np.clip(noisy_lift.commands[:, :6], -1, 1)).mean() > 0.1
+
+
+def test_modified_controller_goals_reproduce_the_torques(noisy_lift):
+    gains = CONTROLLER_SETTINGS["modified damping"]
+    inverse = osc_inverse(gains)
+    rows = np.arange(0, 40, 4)
+    x = controller_state(noisy_lift.observations[rows])
+    params = window_params(noisy_lift, rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
+        res = inverse.solve(x, actions=noisy_lift.actions[rows], params=params)
+    truth = np.clip(noisy_lift.commands[rows, :6], -1, 1)
+    assert np.abs(res.goals - truth).max() > 0.05  # other gains need other commands
+    fit = np.linalg.norm(inverse.forward(x, res.goals, params=params)
+                         - noisy_lift.actions[rows], axis=1)
+    assert np.array_equal(fit < 1e-3, np.asarray(res.residual) < 1e-3)
