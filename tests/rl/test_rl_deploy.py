@@ -252,3 +252,13 @@ def test_sac_trains_online_in_the_core_wrappers():
 def test_gym_is_the_env_base():
     assert issubclass(GoalConditionedEnv, gym.Wrapper) and issubclass(SupportActionEnv,
                                                                        gym.Wrapper)
+
+
+def test_the_env_wrappers_do_not_import_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, ohio_opt.envs, ohio_opt.agent; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
