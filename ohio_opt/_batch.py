@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from collections.abc import Iterator, Mapping, Sequence
 from contextvars import ContextVar
 from dataclasses import dataclass
@@ -28,6 +29,10 @@ __all__ = [
     "evaluate_batched",
     "merge_params",
 ]
+
+# CasADi's messages for a function that could not be evaluated at some inputs (a solver
+# inside it that failed, with error_on_fail, or the derivatives of such a solve).
+_FAILED = re.compile(r"Evaluation failed|process failed")
 
 # Below this many columns a serial map is faster than spawning threads.
 _THREAD_MIN_COLUMNS = 4096
@@ -290,10 +295,31 @@ class BatchedFunction:
         return m
 
     def __call__(self, *columns: np.ndarray) -> list[np.ndarray]:
-        """Evaluate with inputs of shape ``(rows, N*cols)``; outputs ``(rows, N*cols)``."""
+        """Evaluate with inputs of shape ``(rows, N*cols)``; outputs ``(rows, N*cols)``.
+
+        Where CasADi reports that the evaluation failed (a solver inside the function that
+        found no solution, and the derivatives of such a solve), the batch is split in
+        halves until the failing columns are isolated: those get NaN outputs, the others
+        their values, so that one bad transition never costs the batch.
+        """
         n = _batch_size(self.f, columns)
         if n == 0:
             return [np.zeros((self.f.size1_out(i), 0)) for i in range(self.f.n_out())]
+        try:
+            return self._evaluate(n, columns)
+        except RuntimeError as err:
+            if not _FAILED.search(str(err)):
+                raise
+        if n == 1:
+            return [np.full((self.f.size1_out(i), self.f.size2_out(i)), np.nan)
+                    for i in range(self.f.n_out())]
+        h = n // 2
+        parts = [[c[:, : h * self.f.size2_in(i)] for i, c in enumerate(columns)],
+                 [c[:, h * self.f.size2_in(i) :] for i, c in enumerate(columns)]]
+        first, second = (self(*part) for part in parts)
+        return [np.concatenate([a, b], axis=1) for a, b in zip(first, second, strict=True)]
+
+    def _evaluate(self, n: int, columns: Sequence[np.ndarray]) -> list[np.ndarray]:
         # Iterative methods shrink their active set every iteration; rounding the batch up
         # to a few sizes per octave (<= 12.5 % padding) lets them reuse the built maps.
         m = _bucket(n)

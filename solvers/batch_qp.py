@@ -504,9 +504,11 @@ def _solve_each(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
 
 def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: np.ndarray,
                 active: np.ndarray | None, tol: float, max_iter: int,
-                cache: KKTInverseCache | None, compact: bool) -> ActiveSetQPResult:
+                cache: KKTInverseCache | None, compact: bool, polish: bool = False
+                ) -> ActiveSetQPResult:
     """The iteration of :func:`solve_qp_batch`; with a cache and ``compact=False`` the
-    groups are the cache's slots."""
+    groups are the cache's slots; ``polish``: the passes after the interior-point method,
+    which is not called again."""
     q = np.asarray(q, dtype=float)
     N, n = q.shape
     shared = cache is not None
@@ -574,7 +576,7 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
         todo = rows[~ok & finite]
     used_ipm = np.zeros(N, dtype=bool)
     rest = np.flatnonzero(~done)
-    if rest.size:
+    if rest.size and not polish:
         used_ipm[rest] = True
         Pr, Cr = Pfull[rest], Cfull[rest]
         lr, ur, eqr = l[rest], u[rest], eq[rest]
@@ -603,7 +605,7 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
         act[rest] = a
         if max_iter > 2:
             sub = _active_set(P if shared else Pr, q[rest], C if shared else Cr, lr, ur, a,
-                              tol, 2, cache, False)
+                              tol, 2, cache, False, polish=True)
             x[rest], z[rest] = sub.x, sub.z
             act[rest] = sub.active
             done[rest] = sub.converged & ~sub.used_ipm

@@ -330,3 +330,31 @@ def test_kkt_batched_state_case_jacobian_matches_finite_differences(rng):
         dU[:, k] = h
         fd = (inv.forward(S, U + dU) - inv.forward(S, U - dU)) / (2 * h)
         np.testing.assert_allclose(J[:, :, k], fd, atol=1e-6)
+
+
+@pytest.mark.parametrize("controller", ["qp-batched", "qp-casadi", "nlp"])
+def test_kkt_flags_unreproducible_actions_on_every_solver_path(controller):
+    """Observed actions above the bound ``a <= 10`` make the forward problem infeasible at
+    the goals Gauss-Newton tries (``a >= u`` with ``u > 10``): those transitions are
+    flagged, the others solved, and the batch never fails (CasADi's solvers raise on an
+    infeasible instance; the batched evaluation isolates it)."""
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u"), ca.SX.sym("a")
+    curvature = a**4 if controller == "nlp" else 0.1 * a**2
+    pol = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=(a - s) ** 2 + curvature,
+                            constraints=[a >= u, a <= 10])
+    assert pol.problem_class == ("nlp" if controller == "nlp" else "qp")
+    options = {"qp_solver": "casadi"} if controller == "qp-casadi" else {}
+    actions = np.array([[12.0], [5.0], [3.0], [10.5]])
+    start = {}
+    if controller == "nlp":  # Gauss-Newton alone (CEM over SQP solves only costs time)
+        options["fallback"] = None
+        start["init"] = actions - 1.0
+    inv = oo.derive_inverse(pol, **options)
+    res = inv.solve(np.zeros((4, 1)), actions=actions, **start)
+    assert res.converged.tolist() == [False, True, True, False]
+    assert np.all(res.residual[[0, 3]] >= np.array([2.0, 0.5]) - 1e-9)
+    assert not np.isnan(res.residual).any()
+    np.testing.assert_allclose(res.goals[[1, 2], 0], [5.0, 3.0], atol=1e-7)
+    # The forward map at a goal with no feasible action: NaN, not an exception.
+    out = inv.forward(np.zeros((2, 1)), np.array([[11.0], [4.0]]))
+    assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()

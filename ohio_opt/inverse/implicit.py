@@ -56,9 +56,11 @@ from .problem import (
 
 __all__ = ["derive_implicit", "DualLP", "DualLPSettings", "KKT", "KKTSettings", "solver_function"]
 
-# Solver settings for the forward solves inside the map (quiet, tight).
-_QRQP_OPTIONS: dict[str, Any] = {"print_iter": False, "print_header": False, "print_info": False,
-                 "error_on_fail": False}
+# Solver settings for the forward solves inside the map (quiet, tight). A failed solve
+# (an infeasible QP, an SQP that does not converge) raises inside CasADi, and the batched
+# evaluation turns exactly those transitions into NaN rows (flagged, never a crash).
+_QRQP_OPTIONS: dict[str, Any] = {"print_iter": False, "print_header": False,
+                                 "print_info": False, "error_on_fail": True}
 _SQP_OPTIONS: dict[str, Any] = {
     "qpsol": "qrqp",
     "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
@@ -67,7 +69,7 @@ _SQP_OPTIONS: dict[str, Any] = {
     "print_header": False,
     "print_iteration": False,
     "print_status": False,
-    "error_on_fail": False,
+    "error_on_fail": True,
     "tol_pr": 1e-12,
     "tol_du": 1e-12,
     "max_iter": 200,
