@@ -17,14 +17,23 @@ The paper trains "IQL" on reacher; its code calls only the BC update, so BC it i
 Two choices differ from the research code, both because BC otherwise fails on the
 unbounded shoulder angle: the policies see ``(cos q, sin q, to_target, velocity)``, and
 the high-level policy predicts the goal relative to the window's start state.
+
+Experts: ``TableConfig(experts="sac")`` collects the datasets from the online SAC experts
+of ``train_experts`` (the paper's: flat SAC for E2E, hierarchical SAC for HR; their actions
+sampled from the stochastic policy); the default ``"scripted"`` uses the scripted experts
+of ``experts`` with behaviour noise. ``cells="paper"`` runs only the cells the paper
+reports (HR with the true model, the E2E rows with the learned model, Observed State and
+End-to-End on HR and E2E).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,6 +42,7 @@ from ohio_opt import HighLevelDataset
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import normalised_score
 from ohio_opt.models.reacher_lqr import ReacherLQR
+from ohio_opt.problems.paper import TABLE1
 
 from .collect import collect, episode_returns, episode_seeds, rollout
 from .env import controller_state
@@ -67,6 +77,9 @@ __all__ = [
     "train_bc",
     "evaluate_controller",
     "run_table",
+    "collect_datasets",
+    "find_expert",
+    "table_cells",
 ]
 
 log = logging.getLogger(__name__)
@@ -110,12 +123,29 @@ class TableConfig:
     learned_model: LearnedModelConfig = field(
         default_factory=lambda: LearnedModelConfig(max_transitions=20_000))
     """Training of the learned model (one per dataset) behind the ``(learned)`` columns."""
+    experts: str = "scripted"
+    """``"scripted"`` (noisy scripted experts) or ``"sac"`` (the trained SAC experts)."""
+    expert_dir: str | None = None
+    """Folder of the SAC experts (``<dir>/flat``, ``<dir>/hierarchical``); None: the
+    training default ``~/.cache/ohio-opt/reacher``."""
+    cells: str = "all"
+    """``"all"``: every row × ``columns``; ``"paper"``: only the cells the paper reports."""
 
     def __post_init__(self) -> None:
         for name, given, known in (("rows", self.rows, ROWS), ("columns", self.columns, COLUMNS)):
             unknown = [v for v in given if v not in known]
             if unknown:
                 raise InputError(f"unknown {name} {unknown}; choose from {known}.")
+        if self.experts not in ("scripted", "sac"):
+            raise InputError(f"experts must be 'scripted' or 'sac', got {self.experts!r}.")
+        if self.cells not in ("all", "paper"):
+            raise InputError(f"cells must be 'all' or 'paper', got {self.cells!r}.")
+
+
+def table_cells(cfg: TableConfig) -> list[tuple[str, str]]:
+    """The ``(row, column)`` cells a run fills, in the table's order."""
+    return [(r, c) for r in cfg.rows for c in COLUMNS if c in cfg.columns
+            and (cfg.cells == "all" or (r, c) in TABLE1)]
 
 
 def controller_for_row(row: str) -> ReacherLQR:
@@ -147,11 +177,15 @@ def goal_offsets(dataset: HighLevelDataset) -> np.ndarray:
 
 
 def train_bc(observations: Any, actions: Any, steps: int, seed: int,
-             batch_size: int = 256) -> Any:
-    """BC (mean squared error, tanh head) from raw observations to ``actions`` in [-1, 1]."""
+             batch_size: int = 256,
+             features: Callable[[np.ndarray], np.ndarray] = policy_features) -> Any:
+    """BC (mean squared error, tanh head) from observations to ``actions`` in [-1, 1].
+
+    The network sees ``features(observations)`` (default :func:`policy_features`).
+    """
     from ohio_opt.rl import BC, BCConfig
 
-    feats = policy_features(observations)
+    feats = np.asarray(features(np.asarray(observations, dtype=float)), dtype=float)
     acts = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
     n = feats.shape[0]
     data = {
@@ -208,12 +242,22 @@ class TableResult:
     relabel: dict[tuple[str, str], dict[str, float]] = field(default_factory=dict)
     dataset_sizes: dict[str, int] = field(default_factory=dict)
     model_metrics: dict[str, dict[str, float]] = field(default_factory=dict)
+    experts: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per dataset, what produced it (scripted expert and noise, or SAC checkpoint and
+    training steps)."""
     seconds: float = 0.0
 
-    def normalised(self, row: str, column: str) -> tuple[float, float]:
-        """Mean and standard deviation over seeds of ``100 × mean return / expert return``."""
+    def normalised(self, row: str, column: str, spread: str = "seeds") -> tuple[float, float]:
+        """Mean of ``100 × return / expert return`` and its standard deviation.
+
+        ``spread="seeds"``: over the seeds' mean returns; ``"episodes"``: over every
+        evaluation episode of every seed (the paper's "± std" over seeds × episodes).
+        """
         expert = float(np.mean(self.expert_returns["HR" if row == "HR" else "E2E"]))
         per_seed = [normalised_score(r, expert) for r in self.scores[(row, column)]]
+        if spread == "episodes":
+            every = 100.0 * np.concatenate(self.scores[(row, column)]) / expert
+            return float(np.mean(per_seed)), float(np.std(every))
         return float(np.mean(per_seed)), float(np.std(per_seed))
 
 
@@ -230,31 +274,27 @@ def run_table(config: TableConfig | None = None) -> TableResult:
     cfg = config or TableConfig()
     t0 = time.perf_counter()
     res = TableResult()
-    data = {
-        "HR": collect(hierarchical_expert(goal_noise=HR_GOAL_NOISE, seed=cfg.data_seed),
-                      cfg.episodes, seed=cfg.data_seed,
-                      metadata={"behaviour": "scripted hierarchical expert",
-                                "goal_noise": list(HR_GOAL_NOISE)}),
-        "E2E": collect(flat_expert(action_noise=E2E_ACTION_NOISE, seed=cfg.data_seed + 1),
-                       cfg.episodes, seed=cfg.data_seed + 1,
-                       metadata={"behaviour": "scripted flat PD expert",
-                                 "action_noise": E2E_ACTION_NOISE}),
-    }
-    used = {"HR" if row == "HR" else "E2E" for row in cfg.rows}
+    data, res.experts = collect_datasets(cfg)
+    cells = table_cells(cfg)
+    used = {"HR" if row == "HR" else "E2E" for row, _ in cells}
     models: dict[str, LinearModel] = {}
     for name, traj in data.items():
         res.expert_returns[name] = episode_returns(traj)
         res.dataset_sizes[name] = len(traj)
-        if name in used and any(c in LEARNED_COLUMNS for c in cfg.columns):
+        if name in used and any(c in LEARNED_COLUMNS and (r == "HR") == (name == "HR")
+                                for r, c in cells):
             models[name], res.model_metrics[name] = _fit_model(traj, cfg.learned_model)
     flat_cache: dict[tuple[str, int], np.ndarray] = {}
     for row in cfg.rows:
         source = "HR" if row == "HR" else "E2E"
         traj = data[source]
         lqr = controller_for_row(row)
+        columns = [c for r, c in cells if r == row]
+        if not columns:
+            continue
         datasets: dict[str, HighLevelDataset] = {}
         deploy_model: dict[str, LinearModel | None] = {}
-        for column in cfg.columns:
+        for column in columns:
             if column not in _METHOD_OF_COLUMN:
                 continue
             model = models[source] if column in LEARNED_COLUMNS else None
@@ -271,7 +311,7 @@ def run_table(config: TableConfig | None = None) -> TableResult:
                 else float("nan"),
             }
             datasets[column], deploy_model[column] = ds, model
-        if "Observed State" in cfg.columns:
+        if "Observed State" in columns:
             datasets["Observed State"] = observed_state_dataset(traj, lqr.horizon)
             deploy_model["Observed State"] = None
         for s_i, seed in enumerate(cfg.seeds):
@@ -283,7 +323,7 @@ def run_table(config: TableConfig | None = None) -> TableResult:
                 ret = evaluate_controller(ctrl, eval_seeds)
                 res.scores.setdefault((row, column), []).append(ret)
                 log.info("%s / %s / seed %d: return %.1f", row, column, seed, ret.mean())
-            if "End-to-End" not in cfg.columns:
+            if "End-to-End" not in columns:
                 continue
             key = (source, seed)
             if key not in flat_cache:
@@ -296,3 +336,54 @@ def run_table(config: TableConfig | None = None) -> TableResult:
             res.scores.setdefault((row, "End-to-End"), []).append(flat_cache[key])
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def find_expert(directory: str | Path | None, kind: str) -> tuple[Path, dict[str, Any]]:
+    """The SAC expert of ``kind`` in a training folder and what it is.
+
+    ``expert.pt`` when training finished, else the latest checkpoint (a partially trained
+    expert); the dict holds ``path``, ``finished``, ``env_steps`` and ``updates``.
+    """
+    from .train_experts import default_directory
+
+    folder = Path(directory or default_directory()) / kind
+    if (folder / "expert.pt").exists():
+        info = json.loads((folder / "expert.json").read_text())
+        return folder / "expert.pt", {"path": str(folder / "expert.pt"), "finished": True,
+                                      "env_steps": info["env_steps"], "updates": info["updates"]}
+    if (folder / "latest").exists():
+        ck = folder / (folder / "latest").read_text().strip()
+        state = json.loads((ck / "state.json").read_text())
+        curve = state["curve"]
+        return ck / "sac.pt", {"path": str(ck / "sac.pt"), "finished": False,
+                               "env_steps": int(curve[-1]["env_steps"]) if curve else 0,
+                               "updates": int(curve[-1]["updates"]) if curve else 0}
+    raise InputError(
+        f"no trained {kind} expert in {folder}; train one with `python -m "
+        f"ohio_opt.problems.reacher.train_experts --kind {kind} --steps N` (or pass its "
+        "folder), or use the scripted experts.")
+
+
+def collect_datasets(cfg: TableConfig) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """The HR and E2E datasets of a run and a description of the experts behind them."""
+    if cfg.experts == "scripted":
+        info: dict[str, dict[str, Any]] = {
+            "HR": {"behaviour": "scripted hierarchical expert",
+                   "goal_noise": list(HR_GOAL_NOISE)},
+            "E2E": {"behaviour": "scripted flat PD expert", "action_noise": E2E_ACTION_NOISE}}
+        hr_ctrl: Any = hierarchical_expert(goal_noise=HR_GOAL_NOISE, seed=cfg.data_seed)
+        e2e_ctrl: Any = flat_expert(action_noise=E2E_ACTION_NOISE, seed=cfg.data_seed + 1)
+    else:
+        from .train_experts import expert_controller, load_expert
+
+        info, ctrls = {}, {}
+        for name, kind in (("HR", "hierarchical"), ("E2E", "flat")):
+            path, meta = find_expert(cfg.expert_dir, kind)
+            info[name] = {"behaviour": f"SAC {kind} expert (stochastic actions)", **meta}
+            ctrls[name] = expert_controller(load_expert(path), kind, deterministic=False)
+        hr_ctrl, e2e_ctrl = ctrls["HR"], ctrls["E2E"]
+    data = {
+        "HR": collect(hr_ctrl, cfg.episodes, seed=cfg.data_seed, metadata=info["HR"]),
+        "E2E": collect(e2e_ctrl, cfg.episodes, seed=cfg.data_seed + 1, metadata=info["E2E"]),
+    }
+    return data, info

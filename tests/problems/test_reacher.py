@@ -387,3 +387,50 @@ def test_training_cli_refuses_a_changed_configuration(tmp_path):
         main([*args, "--steps", "2000", "--hidden", "16"])
     with pytest.raises(InputError, match="was started with --steps 2000"):
         main([*args, "--steps", "1000", "--hidden", "8"])
+
+
+def test_sac_experts_feed_the_table_datasets_labelled_with_their_steps(tmp_path):
+    from ohio_opt.problems.reacher.experiment import TableConfig, collect_datasets, find_expert
+    from ohio_opt.problems.reacher.train_experts import main
+
+    with pytest.raises(InputError, match="train_experts --kind flat"):
+        find_expert(tmp_path, "flat")
+    main(["--kind", "flat", "--steps", "1000", "--hidden", "8", "--warmup", "950",
+          "--eval-episodes", "0", "--dir", str(tmp_path)])
+    main(["--kind", "hierarchical", "--steps", "2000", "--hidden", "8", "--warmup", "150",
+          "--eval-episodes", "0", "--max-minutes", "0", "--dir", str(tmp_path)])
+    data, info = collect_datasets(TableConfig(experts="sac", expert_dir=str(tmp_path),
+                                              episodes=1))
+    assert info["E2E"]["finished"] and info["E2E"]["updates"] == 51
+    assert not info["HR"]["finished"] and info["HR"]["env_steps"] == 1000
+    assert info["HR"]["path"].endswith("checkpoint-000001/sac.pt")
+    assert len(data["HR"]) == len(data["E2E"]) == 1000
+    assert data["HR"].metadata["behaviour"].startswith("SAC hierarchical")
+    # The hierarchical expert's goals are recorded and are what the LQR tracked.
+    assert data["HR"].true_goals.shape == (1000, 4)
+    assert np.abs(data["E2E"].actions).max() <= 1.0
+
+
+def test_paper_cells_are_the_ones_the_paper_reports():
+    from ohio_opt.problems.paper import TABLE1
+    from ohio_opt.problems.reacher.experiment import TableConfig, table_cells
+
+    assert set(table_cells(TableConfig(cells="paper"))) == set(TABLE1)
+    assert len(table_cells(TableConfig())) == 4 * 8
+    with pytest.raises(InputError, match="experts"):
+        TableConfig(experts="trained")
+
+
+def test_observed_state_goal_is_undershot_by_the_lqr(hr_data):
+    from ohio_opt.problems.reacher.diagnostics import APPROACH_DISTANCE, window_study
+
+    ds = relabel_reacher(hr_data, reacher_inverse("gauss_newton"))
+    w = window_study(hr_data, ds, min_tip=APPROACH_DISTANCE)
+    assert 0 < w["windows"] < len(ds)
+    # OHIO's goal reproduces the observed x_5 through the closed loop; the observed x_5
+    # as goal is covered only in part (the LQR trades the terminal error against effort).
+    assert w["goal_miss"] < 1e-3 and abs(w["goal_progress"] - 1) < 1e-2
+    assert 0.2 < w["os_progress"] < 0.9 and w["os_miss"] > 0.05
+    assert w["goal_offset"] > 3 * w["os_goal_offset"]
+    assert w["tip_goal"] < w["tip_os"]
+    assert window_study(hr_data, ds, min_tip=10.0) == {"windows": 0.0}
