@@ -220,6 +220,50 @@ def observed_state(args, cfg: TableConfig) -> None:
         print(f"written to {args.results}")
 
 
+def learning_curves(args, cfg: TableConfig) -> None:
+    """The SAC experts' learning curves: training returns and deterministic evaluations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ohio_opt.problems.reacher.train_experts import default_directory, read_curve
+
+    root = Path(cfg.expert_dir) if cfg.expert_dir else default_directory()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharey=True)
+    summary = {}
+    for ax, kind in zip(axes, ("flat", "hierarchical"), strict=True):
+        if not (root / kind / "curve.csv").exists():
+            ax.set_title(f"{kind}: no training yet")
+            continue
+        rows = read_curve(root / kind)
+        steps = np.array([r["env_steps"] for r in rows])
+        ret = np.array([r["return"] for r in rows])
+        ev = np.array([r["eval_return"] for r in rows])
+        k = min(20, len(ret))
+        smooth = np.convolve(ret, np.ones(k) / k, mode="valid")
+        ax.plot(steps, ret, ".", ms=2, alpha=0.3, label="training episode (stochastic)")
+        ax.plot(steps[k - 1:], smooth, lw=1, label=f"training, mean of {k}")
+        have = np.isfinite(ev)
+        ax.plot(steps[have], ev[have], "o-", ms=3, label="evaluation (deterministic, 5 episodes)")
+        ax.set_title(f"SAC {kind}: {int(steps[-1])} env steps, {int(rows[-1]['updates'])} "
+                     "updates", fontsize=9)
+        ax.set_xlabel("environment steps")
+        summary[kind] = {"env_steps": int(steps[-1]), "updates": int(rows[-1]["updates"]),
+                         "seconds": rows[-1]["seconds"],
+                         "last_evaluations": ev[have][-5:].tolist(),
+                         "last_20_training_returns_mean": float(ret[-20:].mean())}
+    axes[0].set_ylabel("episode return")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    print(json.dumps(summary, indent=1))
+    if args.results:
+        args.results.mkdir(parents=True, exist_ok=True)
+        fig.savefig(args.results / "sac_learning_curves.png", dpi=120)
+        (args.results / "sac_learning_curves.json").write_text(json.dumps(summary, indent=1))
+        print(f"written to {args.results}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes for CI")
@@ -231,6 +275,9 @@ def main() -> None:
     parser.add_argument("--expert-dir", default=None,
                         help="folder of the SAC experts (default ~/.cache/ohio-opt/reacher)")
     parser.add_argument("--cells", choices=("all", "paper"), default="all")
+    parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS))
+    parser.add_argument("--curves", action="store_true",
+                        help="plot the SAC experts' learning curves (needs --results)")
     parser.add_argument("--observed-state", action="store_true",
                         help="measure the Observed-State baseline instead of the table")
     parser.add_argument("--results", type=Path, default=None,
@@ -250,12 +297,15 @@ def main() -> None:
         eval_episodes=args.eval_episodes or base.eval_episodes,
         seeds=tuple(range(args.seeds)) if args.seeds else base.seeds,
         bc_steps=args.bc_steps or base.bc_steps,
-        rows=ROWS,
+        rows=tuple(args.rows),
         learned_model=base.learned_model,
         experts=args.experts,
         expert_dir=args.expert_dir,
         cells=args.cells,
     )
+    if args.curves:
+        learning_curves(args, cfg)
+        return
     if args.observed_state:
         observed_state(args, cfg)
         return
@@ -270,7 +320,8 @@ def main() -> None:
     if args.results:
         record = table_record(result, cfg, seconds)
         args.results.mkdir(parents=True, exist_ok=True)
-        name = f"table1_{cfg.experts}_{cfg.cells}"
+        name = f"table1_{cfg.experts}_{cfg.cells}" + (
+            "" if cfg.rows == ROWS else "_" + "_".join(cfg.rows))
         (args.results / f"{name}.json").write_text(json.dumps(record, indent=1))
         (args.results / f"{name}.md").write_text(
             f"`{record['command']}` at commit {record['commit']}, {seconds:.0f} s\n\n"

@@ -19,7 +19,8 @@ Training is resumable: every ``checkpoint_episodes`` episodes (and when ``max_mi
 reached) the SAC state (networks, optimiser, RNGs), the replay buffer, this loop's
 counters and RNG state and the learning curve go to a new checkpoint folder, and a
 ``latest`` file is switched to it atomically. Running the same command again continues
-from there; the finished expert is ``<dir>/<kind>/expert.pt`` (``SAC.save``).
+from there (with a smaller ``--steps``, down to the steps already done, it ends there);
+the finished expert is ``<dir>/<kind>/expert.pt`` (``SAC.save``).
 
     python -m ohio_opt.problems.reacher.train_experts --kind flat --steps 400000
     python -m ohio_opt.problems.reacher.train_experts --kind hierarchical --steps 1000000
@@ -291,9 +292,11 @@ def train_expert(cfg: ExpertTrainingConfig, directory: Path | None = None,
             raise InputError(
                 f"{folder} holds a run with settings {saved}; resume it with those settings "
                 "(only --steps may change) or pass another --dir.")
-        if saved["steps"] > cfg.steps:
-            raise InputError(f"{folder} was started with --steps {saved['steps']}; pass at "
-                             "least that many to resume it.")
+        done = json.loads((ck / "state.json").read_text())["episode"]
+        if done > cfg.episodes:
+            raise InputError(
+                f"{folder} already holds {done} episodes ({done * EPISODE_STEPS} steps); pass "
+                f"--steps of at least that to resume it (that many ends it there).")
         sac.load(ck / "sac.pt")
         run.load(ck)
         log.info("resumed %s at episode %d (%d interactions)", folder, run.episode, run.size)

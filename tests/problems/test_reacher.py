@@ -385,7 +385,11 @@ def test_training_cli_refuses_a_changed_configuration(tmp_path):
     assert len(curve) == 2 and curve[1].startswith("1,1000,51,")
     with pytest.raises(InputError, match="resume it with those settings"):
         main([*args, "--steps", "2000", "--hidden", "16"])
-    with pytest.raises(InputError, match="was started with --steps 2000"):
+    # Fewer steps than first asked, but not fewer than done: it ends there.
+    main([*args, "--steps", "1000", "--hidden", "8"])
+    assert (tmp_path / "hierarchical" / "expert.pt").exists()
+    main([*args, "--steps", "2000", "--hidden", "8"])
+    with pytest.raises(InputError, match="already holds 2 episodes"):
         main([*args, "--steps", "1000", "--hidden", "8"])
 
 
