@@ -159,8 +159,12 @@ def observed_state_study(
         for vname, (bc, kind) in variants.items():
             policy = goal_policy(bc) if kind is None else absolute_goal_policy(bc)
             goals = policy(ds.observations)
-            dist, rew = fingertip_distance(HierarchicalController(policy, lqr), trace)
-            data = rollout(HierarchicalController(policy, lqr), eval_seeds)
+            seeds = list(eval_seeds) if trace in eval_seeds else [*eval_seeds, trace]
+            data = rollout(HierarchicalController(policy, lqr), seeds)
+            i = seeds.index(trace)
+            dist = np.linalg.norm(data["next_observations"][i, :, 2:4], axis=1)
+            rew = data["rewards"][i]
+            data = {k: v[: len(eval_seeds)] for k, v in data.items()}
             returns = data["rewards"].sum(axis=1)
             hit = data["rewards"] > 0
             first = np.where(hit.any(axis=1), hit.argmax(axis=1), hit.shape[1])

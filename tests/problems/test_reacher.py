@@ -438,3 +438,17 @@ def test_observed_state_goal_is_undershot_by_the_lqr(hr_data):
     assert w["goal_offset"] > 3 * w["os_goal_offset"]
     assert w["tip_goal"] < w["tip_os"]
     assert window_study(hr_data, ds, min_tip=10.0) == {"windows": 0.0}
+
+
+def test_observed_state_study_reports_every_variant(hr_data):
+    from ohio_opt.problems.reacher.diagnostics import observed_state_study
+
+    study = observed_state_study(hr_data, [7], bc_steps=20)
+    assert set(study["variants"]) == {f"{g} / {p}" for g in ("OHIO numerical", "Observed State")
+                                      for p in ("relative", "absolute, raw observation")}
+    for v in study["variants"].values():
+        assert len(v["returns"]) == 1 and len(v["trace"]) == 1000
+        assert v["returns"][0] == sum(v["trace_rewards"])
+        assert v["trace"][0] > 0 and 0 <= v["steps_to_first_reward"] <= 1000
+    os_ = study["variants"]["Observed State / relative"]
+    assert os_["goal_offset"] == pytest.approx(study["windows"]["os_goal_offset"])
