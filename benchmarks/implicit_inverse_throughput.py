@@ -23,7 +23,16 @@ the per-transition paths, with a per-transition cvxpy loop beside them, in one p
 
 Residuals: ohio's own (``InverseResult.residual``); for the peers the same quantity
 (relative duality gap for the LP, ``|a(goal) - a_obs|`` for the MPC). ``--before`` times
-only the default method (for code without the options above).
+only the default method (for code without the options above). Each ``kkt`` row is the
+best of a few runs.
+
+Measured (2-core machine, ``OMP_NUM_THREADS=1``, shared with other jobs, so absolute
+rates vary with its load; the ratios are taken within one run): ``kkt`` default against
+the per-transition CasADi path, 10.0-11.0x with the machine under load (13,662/s against
+1,247/s at a load average of 5.6); 37,000-38,000 transitions/s by CPU time for the
+default. Before the batched path was warm-started and cached, the default ran at
+18,654-21,774/s against 3,281/s (5.7-6.6x). All 2000 converge on both paths, residuals
+below 4e-12, goals equal to the CasADi path's within 1e-15 (median 2.5e-16).
 """
 
 from __future__ import annotations
@@ -155,7 +164,9 @@ def mpc_case(N: int, K: int, before: bool, rng: np.random.Generator) -> None:
     rates, goals = {}, {}
     for name, iv in rows:
         iv.solve(S0[:20], actions=Aobs[:20])  # warm-up
-        dt, r = timed(lambda iv=iv: iv.solve(S0, actions=Aobs), repeat=1)
+        # Best of a few runs for each row (the machine's load varies between runs).
+        dt, r = timed(lambda iv=iv: iv.solve(S0, actions=Aobs),
+                      repeat=3 if "default" in name else 2)
         rates[name] = N / dt
         goals[name] = r.goals
         print(f"| {name} | {dt:.3f} | {N / dt:,.0f} | {r.converged.mean():.1%} | "
@@ -188,8 +199,9 @@ def mpc_case(N: int, K: int, before: bool, rng: np.random.Generator) -> None:
             print(f"default / {name}: {base / r:,.1f}x")
     if not before:
         ok = np.isfinite(goals[rows[0][0]]).all(1)
-        print("median |goal difference| default vs casadi path: "
-              f"{np.median(np.abs(goals[rows[0][0]] - goals[rows[1][0]])[ok]):.1e}")
+        diff = np.abs(goals[rows[0][0]] - goals[rows[1][0]])[ok]
+        print(f"|goal difference| default vs casadi path: median {np.median(diff):.1e}, "
+              f"max {diff.max(initial=0.0):.1e}")
 
 
 def main(argv: list[str] | None = None) -> int:

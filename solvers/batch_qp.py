@@ -227,15 +227,27 @@ def _kkt_stack(P: np.ndarray, C: np.ndarray, act: np.ndarray) -> np.ndarray:
     return K
 
 
+def _finite_abs_max(v: np.ndarray) -> np.ndarray:
+    """Row maxima of ``|v|`` over its finite entries (0 where there are none)."""
+    a = np.abs(v)
+    np.putmask(a, ~(a < np.inf), 0.0)
+    out: np.ndarray = a.max(axis=1, initial=0.0)
+    return out
+
+
 def _pattern_keys(D: np.ndarray) -> np.ndarray:
     """One comparable key per row of a boolean ``(N, m)`` array (its bits packed)."""
     N = D.shape[0]
     packed = np.packbits(D, axis=1)
     width = packed.shape[1]
+    if width == 1:
+        keys: np.ndarray = packed.reshape(N)
+        return keys
     if width <= 8:  # up to 64 rows of constraints: one unsigned integer
-        padded = np.zeros((N, 8), dtype=np.uint8)
+        size = 2 if width == 2 else (4 if width <= 4 else 8)
+        padded = np.zeros((N, size), dtype=np.uint8)
         padded[:, :width] = packed
-        keys: np.ndarray = padded.view(np.uint64).reshape(N)
+        keys = padded.view(f"<u{size}").reshape(N)
         return keys
     return np.ascontiguousarray(packed).view(np.dtype((np.void, width))).reshape(N)
 
@@ -462,7 +474,7 @@ def _iterate_shared(cache: KKTInverseCache, q: np.ndarray, l: np.ndarray, u: np.
         wrong = z[:, work] * a_w < -np.take(dtol, srt)[:, None]
         if mixed_eq:
             wrong &= ~np.take(eq_w, srt, axis=0)
-        finite = np.isfinite(sol.sum(axis=1))
+        finite = np.isfinite(x.sum(axis=1))
         ok = finite & ~(above | below | wrong).any(axis=1)
         done_rows.append(srt[ok])
         done_sol.append(sol[ok])
@@ -520,15 +532,14 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
         act = np.zeros((N, m), dtype=np.int8)
     else:
         act = np.asarray(active, dtype=np.int8).copy()
-        act[(act > 0) & ~np.isfinite(u)] = 0
-        act[(act < 0) & ~np.isfinite(l)] = 0
-    act[eq] = 1
+        np.putmask(act, (act > 0) & ~np.isfinite(u), 0)
+        np.putmask(act, (act < 0) & ~np.isfinite(l), 0)
+    np.putmask(act, eq, 1)
     Cn = np.abs(C).max() if C.size else 0.0
-    ftol = tol * (1 + np.maximum(np.where(np.isfinite(l), np.abs(l), 0).max(1, initial=0.0),
-                                 np.where(np.isfinite(u), np.abs(u), 0).max(1, initial=0.0)))
+    ftol = tol * (1 + np.maximum(_finite_abs_max(l), _finite_abs_max(u)))
     dtol = tol * (1 + np.abs(q).max(axis=1, initial=0.0) + Cn)
-    Pfull = np.broadcast_to(P, (N, n, n)) if P.ndim == 2 else P
-    Cfull = np.broadcast_to(C, (N, m, n)) if C.ndim == 2 else C
+    Pfull = P if P.ndim == 3 else np.broadcast_to(P, (N, n, n))
+    Cfull = C if C.ndim == 3 else np.broadcast_to(C, (N, m, n))
     inverses: list[np.ndarray] = []
     offset = 0
     if cache is not None:

@@ -383,7 +383,7 @@ def levenberg_marquardt(
         if active.size == 0:
             break
         Ja, ra = J[active], r[active]
-        H = np.einsum("nji,njk->nik", Ja, Ja)
+        H = np.swapaxes(Ja, 1, 2) @ Ja  # J^T J (a stacked product: faster than einsum)
         g = np.einsum("nji,nj->ni", Ja, ra)
         diag = np.einsum("nii->ni", H)
         scale = np.maximum(diag, 1e-9 * np.maximum(diag.max(axis=1, keepdims=True), 1.0))
