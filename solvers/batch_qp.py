@@ -231,8 +231,7 @@ def _finite_abs_max(v: np.ndarray) -> np.ndarray:
     """Row maxima of ``|v|`` over its finite entries (0 where there are none)."""
     a = np.abs(v)
     np.putmask(a, ~(a < np.inf), 0.0)
-    out: np.ndarray = a.max(axis=1, initial=0.0)
-    return out
+    return _row_max(a)
 
 
 def _pattern_keys(D: np.ndarray) -> np.ndarray:
@@ -416,6 +415,15 @@ def solve_qp_batch(
                            True)
 
 
+def _row_max(v: np.ndarray) -> np.ndarray:
+    """``v.max(axis=1)`` of a C-ordered ``(N, k)`` array, fast for small ``k`` (numpy
+    reduces along the leading axis much faster than along a short trailing one)."""
+    if v.shape[1] == 0:
+        return np.zeros(v.shape[0])
+    out: np.ndarray = np.ascontiguousarray(v.T).max(axis=0)
+    return out
+
+
 def _iterate_shared(cache: KKTInverseCache, q: np.ndarray, l: np.ndarray, u: np.ndarray,
                     act: np.ndarray, eq: np.ndarray, ftol: np.ndarray, dtol: np.ndarray,
                     max_iter: int
@@ -429,12 +437,17 @@ def _iterate_shared(cache: KKTInverseCache, q: np.ndarray, l: np.ndarray, u: np.
     """
     N, n = q.shape
     C = cache.C
-    work = np.flatnonzero(~eq.all(axis=0)) if N else np.arange(C.shape[0])
+    m = C.shape[0]
+    work = np.flatnonzero(~eq.all(axis=0)) if N else np.arange(m)
     Cw = C[work]
     hi_w = u[:, work] + ftol[:, None]
     lo_w = l[:, work] - ftol[:, None]
     eq_w = eq[:, work]
     mixed_eq = bool(eq_w.any())
+    ones_w = np.ones(work.size)
+    ones_n = np.ones(n)
+    # Pattern keys: the active work rows as bits of one float (exact up to 52 rows).
+    pow2 = 2.0 ** np.arange(work.size) if work.size <= 52 else None
     iters = np.zeros(N, dtype=int)
     done_rows: list[np.ndarray] = []
     done_sol: list[np.ndarray] = []
@@ -445,17 +458,17 @@ def _iterate_shared(cache: KKTInverseCache, q: np.ndarray, l: np.ndarray, u: np.
         k = a.shape[0]
         if k == 0:
             break
-        D = a != 0
-        keys = _pattern_keys(D[:, work])
+        a_w = a[:, work]
+        keys = np.abs(a_w) @ pow2 if pow2 is not None else _pattern_keys(a_w != 0)
         order = np.argsort(keys, kind="stable")
         sk = keys[order]
         starts = np.flatnonzero(np.concatenate([[True], sk[1:] != sk[:-1]]))
         srt = order if rows is None else rows[order]
         a_s = np.take(a, order, axis=0)
-        D_s = np.take(D, order, axis=0)
+        D_s = a_s != 0
         slots = cache.slots(D_s[starts])
         Kinv = cache.inverses
-        rhs = np.empty((k, n + C.shape[0]))
+        rhs = np.empty((k, n + m))
         np.negative(np.take(q, srt, axis=0), out=rhs[:, :n])
         rhs[:, n:] = np.where(a_s > 0, np.take(u, srt, axis=0),
                               np.where(a_s < 0, np.take(l, srt, axis=0), 0.0))
@@ -467,32 +480,40 @@ def _iterate_shared(cache: KKTInverseCache, q: np.ndarray, l: np.ndarray, u: np.
         z *= D_s
         iters[srt] += 1
         Cx = x @ Cw.T
-        above = Cx > np.take(hi_w, srt, axis=0)
-        below = Cx < np.take(lo_w, srt, axis=0)
-        # z > 0 at an upper bound, z < 0 at a lower one (equalities take either sign).
-        a_w = a_s[:, work]
-        wrong = z[:, work] * a_w < -np.take(dtol, srt)[:, None]
-        if mixed_eq:
-            wrong &= ~np.take(eq_w, srt, axis=0)
-        finite = np.isfinite(x.sum(axis=1))
-        ok = finite & ~(above | below | wrong).any(axis=1)
+        hi_s, lo_s = np.take(hi_w, srt, axis=0), np.take(lo_w, srt, axis=0)
+        aw_s = a_s[:, work]
+        if mixed_eq:  # equalities take either sign
+            aw_s = np.where(np.take(eq_w, srt, axis=0), 0, aw_s)
+        zw = z[:, work]
+        # z > 0 at an upper bound, z < 0 at a lower one; violations summed per row.
+        viol = np.maximum(np.maximum(Cx - hi_s, lo_s - Cx),
+                          -(zw * aw_s) - np.take(dtol, srt)[:, None])
+        np.maximum(viol, 0.0, out=viol)
+        finite = np.isfinite(x @ ones_n)
+        ok = finite & ~(viol @ ones_w > 0)
+        if ok.all():
+            done_rows.append(srt)
+            done_sol.append(sol)
+            done_slot.append(np.repeat(slots, ends - starts))
+            break
         done_rows.append(srt[ok])
         done_sol.append(sol[ok])
         done_slot.append(np.repeat(slots, ends - starts)[ok])
         redo = np.flatnonzero(~ok & finite)
         if redo.size == 0:
             break
-        new = a_w[redo]
-        new[wrong[redo]] = 0
-        new[above[redo]] = 1
-        new[below[redo]] = -1
+        cx, zr, ar = Cx[redo], zw[redo], aw_s[redo]
+        new = a_s[redo][:, work]
+        new[zr * ar < -np.take(dtol, srt[redo])[:, None]] = 0
+        new[cx > hi_s[redo]] = 1
+        new[cx < lo_s[redo]] = -1
         rows = srt[redo]
         sub = act[rows]
         sub[:, work] = new
         act[rows] = sub
     # One gather puts the finished rows back in order; the others point at a NaN row.
     ids = np.concatenate(done_rows) if done_rows else np.zeros(0, dtype=int)
-    sols = np.concatenate(done_sol + [np.full((1, n + C.shape[0]), np.nan)])
+    sols = np.concatenate(done_sol + [np.full((1, n + m), np.nan)])
     where = np.full(N, ids.size)
     where[ids] = np.arange(ids.size)
     sol = np.take(sols, where, axis=0)
@@ -537,7 +558,7 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
     np.putmask(act, eq, 1)
     Cn = np.abs(C).max() if C.size else 0.0
     ftol = tol * (1 + np.maximum(_finite_abs_max(l), _finite_abs_max(u)))
-    dtol = tol * (1 + np.abs(q).max(axis=1, initial=0.0) + Cn)
+    dtol = tol * (1 + _row_max(np.abs(q)) + Cn)
     Pfull = P if P.ndim == 3 else np.broadcast_to(P, (N, n, n))
     Cfull = C if C.ndim == 3 else np.broadcast_to(C, (N, m, n))
     inverses: list[np.ndarray] = []
@@ -632,9 +653,10 @@ def _active_set(P: np.ndarray, q: np.ndarray, C: np.ndarray, l: np.ndarray, u: n
         Kinv = cache.inverses
     elif cache is not None:
         # One inverse per distinct final pattern, renumbered from the cache's slots.
-        used, renumbered = np.unique(group[done], return_inverse=True)
-        Kinv = cache.inverses[used]
-        group[done] = renumbered.reshape(-1)
+        present = np.zeros(len(cache), dtype=bool)
+        present[group[done]] = True
+        Kinv = cache.inverses[present]
+        group[done] = (np.cumsum(present) - 1)[group[done]]
     else:
         Kinv = np.concatenate(inverses) if inverses else np.zeros((0, n + m, n + m))
     return ActiveSetQPResult(x=x, z=z, active=act, converged=done, iterations=iters,

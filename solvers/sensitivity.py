@@ -151,6 +151,11 @@ def _single_thread_blas() -> AbstractContextManager[Any]:
             _BLAS_CONTROLLER = False
         else:
             _BLAS_CONTROLLER = ThreadpoolController()
+            # BLAS already on one thread (OMP_NUM_THREADS=1, a single core): nothing to
+            # limit, and entering the limit costs more than the small solves it guards.
+            blas = _BLAS_CONTROLLER.select(user_api="blas").lib_controllers
+            if all(lib.num_threads <= 1 for lib in blas):
+                _BLAS_CONTROLLER = False
     if _BLAS_CONTROLLER is False:
         return nullcontext()
     limited: AbstractContextManager[Any] = _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
