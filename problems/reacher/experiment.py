@@ -365,7 +365,8 @@ def find_expert(directory: str | Path | None, kind: str) -> tuple[Path, dict[str
 
 
 def collect_datasets(cfg: TableConfig) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """The HR and E2E datasets of a run and a description of the experts behind them."""
+    """The HR and E2E datasets of ``cfg.rows`` and a description of the experts behind them."""
+    need = {"HR" if row == "HR" else "E2E" for row in cfg.rows}
     if cfg.experts == "scripted":
         info: dict[str, dict[str, Any]] = {
             "HR": {"behaviour": "scripted hierarchical expert",
@@ -378,12 +379,16 @@ def collect_datasets(cfg: TableConfig) -> tuple[dict[str, Any], dict[str, dict[s
 
         info, ctrls = {}, {}
         for name, kind in (("HR", "hierarchical"), ("E2E", "flat")):
+            if name not in need:
+                continue
             path, meta = find_expert(cfg.expert_dir, kind)
             info[name] = {"behaviour": f"SAC {kind} expert (stochastic actions)", **meta}
             ctrls[name] = expert_controller(load_expert(path), kind, deterministic=False)
-        hr_ctrl, e2e_ctrl = ctrls["HR"], ctrls["E2E"]
-    data = {
-        "HR": collect(hr_ctrl, cfg.episodes, seed=cfg.data_seed, metadata=info["HR"]),
-        "E2E": collect(e2e_ctrl, cfg.episodes, seed=cfg.data_seed + 1, metadata=info["E2E"]),
-    }
-    return data, info
+        hr_ctrl, e2e_ctrl = ctrls.get("HR"), ctrls.get("E2E")
+    data = {}
+    if "HR" in need:
+        data["HR"] = collect(hr_ctrl, cfg.episodes, seed=cfg.data_seed, metadata=info["HR"])
+    if "E2E" in need:
+        data["E2E"] = collect(e2e_ctrl, cfg.episodes, seed=cfg.data_seed + 1,
+                              metadata=info["E2E"])
+    return data, {name: info[name] for name in data}
