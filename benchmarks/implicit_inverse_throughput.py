@@ -27,12 +27,13 @@ only the default method (for code without the options above). Each ``kkt`` row i
 best of a few runs.
 
 Measured (2-core machine, ``OMP_NUM_THREADS=1``, shared with other jobs, so absolute
-rates vary with its load; the ratios are taken within one run): ``kkt`` default against
-the per-transition CasADi path, 10.0-11.0x with the machine under load (13,662/s against
-1,247/s at a load average of 5.6); 37,000-38,000 transitions/s by CPU time for the
-default. Before the batched path was warm-started and cached, the default ran at
-18,654-21,774/s against 3,281/s (5.7-6.6x). All 2000 converge on both paths, residuals
-below 4e-12, goals equal to the CasADi path's within 1e-15 (median 2.5e-16).
+rates vary with its load; the ratios are taken within one run): ``kkt`` default 42,478
+transitions/s against 3,206/s for the per-transition CasADi path, 13.2x (12.9x against
+the 3,281/s the per-transition path had before the batched one existed); with the
+machine at a load average of 4, 11.2x (17,646/s against 1,580/s). Before the batched
+solves were warm-started and their KKT inverses cached, the default ran at
+18,654-21,774/s (5.7-6.6x). All 2000 converge on both paths, residuals below 4e-12,
+goals equal to the CasADi path's within 3.6e-15 (median 2.5e-16).
 """
 
 from __future__ import annotations

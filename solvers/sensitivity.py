@@ -141,7 +141,9 @@ def _single_thread_blas() -> AbstractContextManager[Any]:
     """Limit BLAS to one thread when ``threadpoolctl`` is installed (optional).
 
     Stacks of small factorisations run several times slower when OpenBLAS splits each
-    one over threads; without threadpoolctl this is a no-op.
+    one over threads; without threadpoolctl this is a no-op, and so it is when BLAS ran on
+    one thread when this was first called (``OMP_NUM_THREADS=1``), which is then assumed
+    to stay so.
     """
     global _BLAS_CONTROLLER
     if _BLAS_CONTROLLER is None:

@@ -11,10 +11,11 @@ does not declare non-negative are split into positive and negative parts; with
 goal.
 
 ``"kkt"`` (QPs and NLPs, both cases). The forward map (goal -> action, or goal -> state
-after the horizon through the dynamics) is evaluated with CasADi's own solvers inside the
-map: ``qrqp`` for QPs, ``sqpmethod`` over ``qrqp`` for NLPs; their parametric
-sensitivities (the implicit function theorem on the active-set KKT system, computed by
-CasADi) give the Jacobian, and the batched Gauss-Newton of ``numerical.py`` runs on it.
+after the horizon through the dynamics) is evaluated by batched active-set QP solves for
+QPs with constant matrices (``qp_solver='batched'``, see ``KKT``), otherwise with
+CasADi's own solvers inside the map: ``qrqp`` for QPs, ``sqpmethod`` over ``qrqp`` for
+NLPs; the parametric sensitivities (the implicit function theorem on the active-set KKT
+system) give the Jacobian, and the batched Gauss-Newton of ``numerical.py`` runs on it.
 Where an active constraint saturates the action the sensitivity vanishes; such
 transitions go to the CEM fallback like a clipped explicit controller, and whatever
 cannot be reproduced is flagged in ``converged``. (IPOPT is not used here: through
@@ -612,6 +613,7 @@ class _BatchedQPMap:
             self._steps.append(cache[id(p)])
         self._pol_params = [list(p.params) for p in pols]
         self._warm = [_WarmStart() for _ in pols]
+        self._hash_vector = np.zeros(0)
         self._dyns = None
         if dyns is not None:
             dcache: dict[int, Any] = {}
@@ -648,8 +650,9 @@ class _BatchedQPMap:
         parts = [z, *(np.asarray(q, dtype=float).reshape(q.shape[0], N, -1)
                       .transpose(0, 2, 1).reshape(-1, N) for q in p)]
         rows = np.concatenate(parts, axis=0) if len(parts) > 1 else z
-        r = np.random.default_rng(7).standard_normal(rows.shape[0])
-        return r @ rows
+        if self._hash_vector.size != rows.shape[0]:
+            self._hash_vector = np.random.default_rng(7).standard_normal(size=(rows.shape[0],))
+        return np.asarray(self._hash_vector @ rows)
 
     def _solve_step(self, t: int, keys: np.ndarray, W: np.ndarray, p: tuple[np.ndarray, ...],
                     jac: bool, cols: slice) -> tuple[np.ndarray, np.ndarray | None]:
@@ -709,15 +712,20 @@ class KKT(GaussNewton):
 
     QP controllers (constant Hessian and constraint matrix in the decision variables)
     are solved for the whole batch at once by default (``qp_solver='batched'``):
-    ``ohio_opt.solvers.solve_qp_batch`` runs an active-set iteration on every transition
-    together, sharing one KKT inverse between the transitions with the same active set,
-    and the sensitivities reuse those inverses (``active_set_jacobian``), so one
-    Gauss-Newton iteration costs a few matrix products per distinct active set.
+    ``ohio_opt.solvers.batch_qp.solve_qp_batch`` runs an active-set iteration on every
+    transition together, each started from the active set its previous Gauss-Newton
+    evaluation ended with, sharing one KKT inverse between the transitions with the same
+    active rows; the inverses are kept for the whole inverse (they depend on the active
+    rows only), and the sensitivities reuse them (``active_set_jacobian``; with data
+    affine in the state and goal, one Jacobian per active set), so one Gauss-Newton
+    iteration costs a few matrix products per distinct active set.
     ``qp_solver='casadi'``, and every NLP, calls CasADi (``qrqp`` / ``sqpmethod``) per
     transition. In the observed-action case an observed action that violates the
     controller's constraints at the recovered goal is never reproducible: its violation
     is added to the residual and it is not converged. Transitions whose forward solve
-    fails (an infeasible QP) get ``residual = inf``.
+    fails (an infeasible QP, an SQP that finds no solution) get NaN forward values, on
+    both paths: they end unconverged (``residual = inf`` where the solve fails at the
+    final goal), and the other transitions of the batch are unaffected.
     """
 
     name = "kkt"
