@@ -5,7 +5,8 @@ never cross an episode end (a trailing partial window is dropped and counted). F
 window the inverse recovers the goal from the start and end states (with dynamics) or
 from the observed states and actions (without); the high-level reward is the sum of the
 window's rewards. Goals are scaled to ``[-1, 1]`` with recorded bounds; windows whose
-residual exceeds ``max_residual`` are dropped and counted in the metadata.
+residual exceeds ``max_residual`` are dropped and counted in the metadata. Extra
+per-transition fields named in ``carry`` are copied from each kept window's first row.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import os
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ import numpy as np
 
 from ._batch import as_real_array, check_threads, thread_limit
 from ._files import atomic_write
-from .datasets import HighLevelDataset, Trajectories, scale
+from .datasets import FIELDS, HighLevelDataset, Trajectories, scale
 from .errors import DatasetError, IdentifiabilityWarning, InputError
 from .inverse import Inverse, InverseResult, warn_if_unidentifiable
 
@@ -43,6 +44,8 @@ _TARGET_CHUNK_S = 0.5
 # The bar appears once a run has taken this long (short runs stay quiet).
 _PROGRESS_DELAY_S = 2.0
 _CHECKPOINT_FORMAT = 1
+# The fields relabel gives every high-level dataset; a carried field may not reuse them.
+_OWN_FIELDS = (*FIELDS, "goals", "residual", "converged", "start_index")
 
 
 def window_starts(episode_ends: np.ndarray, horizon: int, stride: int) -> tuple[np.ndarray, int]:
@@ -290,6 +293,36 @@ def _goal_bounds(goal_bounds: Any, n_goal: int) -> tuple[np.ndarray, np.ndarray]
     return lo, hi
 
 
+def _carry_names(trajectories: Trajectories, carry: Iterable[str] | None) -> list[str]:
+    """The extra fields to copy into the high-level dataset, checked against the data."""
+    if carry is None:
+        return []
+    if isinstance(carry, str) or not isinstance(carry, Iterable):
+        raise InputError(
+            f"carry must be a list of field names of the trajectories, for instance "
+            f"carry=['episode'], got {carry!r}."
+        )
+    names = list(carry)
+    bad = [nm for nm in names if not isinstance(nm, str)]
+    if bad:
+        raise InputError(f"carry must hold field names (strings), got {bad[0]!r}.")
+    available = sorted(trajectories.extras)
+    taken = [nm for nm in names if nm in _OWN_FIELDS]
+    if taken:
+        raise InputError(
+            f"carry names {taken}, which the high-level dataset has itself (its fields are "
+            f"{list(_OWN_FIELDS)}); carry only extra fields of the trajectories: "
+            f"{available or 'it has none'}."
+        )
+    unknown = [nm for nm in names if nm not in trajectories]
+    if unknown:
+        raise DatasetError(
+            f"carry names {unknown}, which the trajectories do not have; their extra "
+            f"fields are {available or 'none'}."
+        )
+    return list(dict.fromkeys(names))
+
+
 def _default_params(trajectories: Trajectories, inverse: Inverse, starts: np.ndarray) -> Any:
     names = inverse.param_names
     if not names:
@@ -325,6 +358,7 @@ def relabel(
     chunk_size: int | None = None,
     checkpoint: str | os.PathLike[str] | None = None,
     threads: int | None = None,
+    carry: Iterable[str] | None = None,
 ) -> HighLevelDataset:
     """Turn low-level trajectories into a high-level dataset of recovered goals.
 
@@ -378,6 +412,15 @@ def relabel(
     threads : int, optional
         Threads for the batched evaluation of the controller's maps; by default
         ``OMP_NUM_THREADS`` if set, else all cores.
+    carry : list of str, optional
+        Extra fields of the trajectories (beyond the six core ones) to copy into the
+        high-level dataset under the same names, taken at each kept window's first row
+        (the row ``start_index`` points to, whose observation the high-level transition
+        starts from). Unknown names are refused (DatasetError, listing the extra fields
+        there are), and so are names the high-level dataset has itself (InputError):
+        the six core fields, ``goals``, ``residual``, ``converged`` and ``start_index``.
+        A checkpoint holds only the inverse's solutions, which ``carry`` does not change,
+        so a run may resume another's checkpoint with a different ``carry``.
 
     Returns
     -------
@@ -411,6 +454,7 @@ def relabel(
             f"rate), got {chunk_size!r}."
         )
     threads = check_threads(threads)
+    carried = _carry_names(trajectories, carry)
     if goal_bounds is not None:
         bounds = _goal_bounds(goal_bounds, inverse.n_goal)
     if reward_fn is None and trajectories.rewards is None:
@@ -551,4 +595,5 @@ def relabel(
         residual=result.residual[k],
         converged=result.converged[k],
         start_index=starts[k],
+        **{nm: trajectories[nm][starts[k]] for nm in carried},
     )

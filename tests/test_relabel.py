@@ -327,3 +327,83 @@ def test_checkpoint_resumes_an_interrupted_run(monkeypatch, tmp_path):
     inv_ridge = oo.derive_inverse(pols[0], dyn, ridge=1e-3)
     with pytest.raises(DatasetError, match="different run .*inverse"):
         oo.relabel(data, inv_ridge, chunk_size=40, progress=False, checkpoint=ckpt)
+
+
+def _with_fields(data, **extra):
+    return oo.Trajectories(**{k: data[k] for k in data.fields}, metadata=data.metadata,
+                           **extra)
+
+
+def test_carry_copies_extra_fields_at_each_kept_windows_first_row(rng, tmp_path):
+    """Horizon 2, stride 1, windows dropped by max_residual: carried rows follow
+    start_index (the window's first row), skipping the dropped windows."""
+    pol, dyn = saturated_pendulum()
+    inv = oo.derive_inverse(pol, dyn, horizon=2)
+    n = 30
+    obs = rng.uniform(-0.5, 0.5, (n, 2))
+    acts = rng.uniform(-1, 1, (n, 1))
+    nxt = dyn.step(obs, acts)
+    nxt[::4] += 5.0  # no goal explains these windows' ends
+    rows = np.arange(n)
+    episode = np.repeat(np.arange(3), 10)
+    ends = np.zeros(n, bool)
+    ends[9::10] = True
+    data = oo.Trajectories(observations=obs, actions=acts, rewards=np.ones(n),
+                           terminals=np.zeros(n, bool), timeouts=ends, next_observations=nxt,
+                           row=rows, episode=episode, tag=np.stack([rows, -rows], axis=1),
+                           other=rng.standard_normal(n))
+    kw = dict(stride=1, max_residual=1e-3, progress=False, chunk_size=16)
+    plain = oo.relabel(data, inv, **kw)
+    high = oo.relabel(data, inv, carry=["row", "episode", "tag", "row"], **kw)
+    starts = high["start_index"]
+    assert high.metadata["dropped_residual"] > 0 and len(high) < high.metadata["windows"]
+    np.testing.assert_array_equal(high["row"], starts)
+    np.testing.assert_array_equal(high["episode"], episode[starts])
+    np.testing.assert_array_equal(high["tag"], np.stack([starts, -starts], axis=1))
+    assert high["tag"].dtype == data["tag"].dtype
+    # Carrying adds the named fields and changes nothing else.
+    assert set(high.fields) - set(plain.fields) == {"row", "episode", "tag"}
+    for name in plain.fields:
+        np.testing.assert_array_equal(high[name], plain[name])
+    assert high.metadata == plain.metadata
+    # Nothing is carried unasked, and a carried field survives save and load.
+    assert "other" not in high
+    loaded = oo.HighLevelDataset.load(high.save(tmp_path / "high.npz"))
+    np.testing.assert_array_equal(loaded["tag"], high["tag"])
+
+
+def test_carry_refuses_unknown_and_colliding_names():
+    data, inv = _lqr_data(episodes=2, steps=4)
+    data = _with_fields(data, episode=np.repeat([0, 1], 4), goals=np.zeros((8, 2)))
+    with pytest.raises(DatasetError, match=r"carry names \['epsiode'\], which the "
+                                           r"trajectories do not have; their extra fields "
+                                           r"are \['episode', 'goals', 'true_goals'\]"):
+        oo.relabel(data, inv, carry=["episode", "epsiode"], progress=False)
+    for name in ("goals", "actions", "observations", "residual", "converged",
+                 "start_index", "rewards"):
+        with pytest.raises(InputError, match=rf"carry names \['{name}'\], which the "
+                                             r"high-level dataset has itself.*carry only "
+                                             r"extra fields of the trajectories"):
+            oo.relabel(data, inv, carry=[name], progress=False)
+    with pytest.raises(InputError, match="carry must be a list of field names"):
+        oo.relabel(data, inv, carry="episode", progress=False)
+    with pytest.raises(InputError, match="carry must hold field names"):
+        oo.relabel(data, inv, carry=["episode", 3], progress=False)
+    # The refusal comes before any inverse solve.
+    calls = []
+    solve = inv.solve
+    inv.solve = lambda **kw: (calls.append(1), solve(**kw))[1]
+    with pytest.raises(DatasetError):
+        oo.relabel(data, inv, carry=["nope"], progress=False)
+    assert calls == []
+
+
+def test_checkpoint_resumes_with_a_different_carry(tmp_path):
+    data, inv = _lqr_data()
+    data = _with_fields(data, episode=np.repeat(np.arange(30), 10))
+    ckpt = tmp_path / "ckpt"
+    first = oo.relabel(data, inv, chunk_size=64, progress=False, checkpoint=ckpt)
+    again = oo.relabel(data, inv, chunk_size=64, progress=False, checkpoint=ckpt,
+                       carry=["episode"])
+    np.testing.assert_array_equal(again["goals"], first["goals"])
+    np.testing.assert_array_equal(again["episode"], data["episode"][again["start_index"]])
