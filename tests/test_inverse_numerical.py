@@ -273,3 +273,44 @@ def test_sampled_goals_do_not_depend_on_the_batch_they_are_solved_in(method):
     if method == "cem":
         other = oo.derive_inverse(pol, dyn, horizon=3, method="cem", lower=-3, upper=3, seed=1)
         assert not np.array_equal(other.solve(S, target).goals, whole.goals)
+
+
+def _clipped_tracker():
+    """``a = clip(2 (g - s), -1, 1)``: from ``g = 0`` every action with ``s > 0.5`` is
+    clipped at -1 and Gauss-Newton sees a zero gradient."""
+    s, g = ca.SX.sym("s"), ca.SX.sym("g")
+    return oo.ExplicitPolicy(state=s, goal=g, action=ca.fmin(ca.fmax(2 * (g - s), -1), 1))
+
+
+@pytest.mark.filterwarnings("ignore::ohio_opt.IdentifiabilityWarning")
+def test_gauss_newton_restarts_leave_the_saturated_plateau():
+    rng = np.random.default_rng(0)
+    S = rng.uniform(0.6, 1.0, (40, 1))
+    truth = S + rng.uniform(-0.4, 0.4, (40, 1))
+    A = np.clip(2 * (truth - S), -1, 1)
+    pol = _clipped_tracker()
+    kw = dict(method="gauss_newton", lower=-1.5, upper=1.5, fallback=None)
+    stalled = oo.derive_inverse(pol, **kw).solve(S, actions=A)
+    assert not stalled.converged.any()  # zero gradient at the zero start
+    inv = oo.derive_inverse(pol, restarts=8, **kw)
+    res = inv.solve(S, actions=A)
+    assert res.converged.mean() >= 0.85
+    np.testing.assert_allclose(res.goals[res.converged], truth[res.converged], atol=1e-9)
+    # Each transition's draws are keyed to its data: any chunking gives the same bits.
+    parts = [inv.solve(S[i:j], actions=A[i:j]) for i, j in ((0, 5), (5, 6), (6, 40))]
+    np.testing.assert_array_equal(np.vstack([p.goals for p in parts]), res.goals)
+    np.testing.assert_array_equal(np.concatenate([p.iterations for p in parts]), res.iterations)
+    other = oo.derive_inverse(pol, restarts=8, seed=3, **kw).solve(S, actions=A)
+    assert not np.array_equal(other.iterations, res.iterations)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"restarts": -1}, "restarts"), ({"restarts": 1.5}, "restarts"),
+     ({"restarts": 2, "lower": None}, "finite lower= and upper="),
+     ({"seed": -2}, "seed")],
+)
+def test_gauss_newton_restarts_refused(kwargs, match):
+    kw = {"method": "gauss_newton", "lower": -1.0, "upper": 1.0, **kwargs}
+    with pytest.raises(oo.InputError, match=match):
+        oo.derive_inverse(_clipped_tracker(), **kw)

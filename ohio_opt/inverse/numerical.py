@@ -212,6 +212,18 @@ def _keyed_normals(keys: np.ndarray, iteration: int, k: int, nu: int) -> np.ndar
     return normal.reshape(len(keys), k, nu)
 
 
+# Keys of the restarts' draws: the row keys mixed with a constant, so they are not CEM's.
+_RESTART_STREAM = np.uint64(0x5245535441525453)
+
+
+def _keyed_uniforms(keys: np.ndarray, draw: int, nu: int) -> np.ndarray:
+    """``(len(keys), nu)`` uniforms in ``[0, 1)``, a pure function of each key and ``draw``."""
+    with np.errstate(over="ignore"):
+        counter = np.uint64(draw) * np.uint64(nu) + np.arange(nu, dtype=np.uint64)
+        bits = _splitmix64(_splitmix64(keys)[:, None] ^ (counter * _GOLDEN))
+    return (bits >> np.uint64(11)).astype(np.float64) / 2.0**53
+
+
 def run_cem(
     ev: _Evaluator,
     mean0: np.ndarray,
@@ -339,9 +351,20 @@ class GaussNewtonSettings(MethodSettings):
     saturated controllers); None disables it."""
     cem: CEMSettings | None = None
     """Settings of the fallback; default ``CEMSettings`` with this method's bounds."""
+    restarts: int = 0
+    """Transitions left unconverged from the initial goal are solved again from up to
+    this many random goals, drawn uniformly inside the goal box (finite ``lower`` and
+    ``upper`` needed), keeping the lowest residual; before the CEM fallback. Saturated
+    controllers have flat regions where Gauss-Newton stalls, and a start elsewhere in
+    the box often reaches the goal."""
+    seed: int = 0
+    """Seed of the restarts' draws. Each transition's draws depend only on the seed and
+    its own data (as CEM's samples), so results do not depend on the chunking."""
 
     def validate(self) -> None:
         _check_common(self)
+        check_positive_int(self.restarts, "restarts", minimum=0)
+        check_positive_int(self.seed, "seed", minimum=0)
         check_real(self.damping, "damping", minimum=0.0)
         check_real(self.step_tolerance, "step_tolerance", minimum=0.0, strict=False)
         if not (self.fallback is None or (isinstance(self.fallback, str)
@@ -424,19 +447,63 @@ def rank_at(ev: _Evaluator, goals: np.ndarray) -> np.ndarray:
 
 
 class GaussNewton(_NumericalMethod):
-    """Batched, box-projected Levenberg-Marquardt with a CEM fallback.
+    """Batched, box-projected Levenberg-Marquardt with restarts and a CEM fallback.
 
     Transitions left unconverged (typically stuck where a clipped controller saturates and
-    the Jacobian vanishes) are handed to CEM, whose answer Gauss-Newton then polishes; the
-    better of the two goals is kept.
+    the Jacobian vanishes) are solved again from ``restarts`` random goals in the box
+    (seeded per transition), then handed to CEM, whose answer Gauss-Newton polishes; the
+    best goal is kept.
     """
 
     name = "gauss_newton"
     Settings = GaussNewtonSettings
 
+    def __init__(self, fmap: Any, settings: Any) -> None:
+        super().__init__(fmap, settings)
+        n_goal = getattr(fmap, "n_goal", None)
+        if settings.restarts and isinstance(n_goal, int):
+            lo, hi = goal_box(settings.lower, settings.upper, n_goal)
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+                raise InputError(
+                    f"restarts={settings.restarts} draws starting goals inside the goal box; "
+                    f"give finite lower= and upper= bounds for every goal dimension (or "
+                    f"restarts=0)."
+                )
+
     @classmethod
     def applies_to(cls, fmap: Any) -> str | None:
         return _applies_numerically(fmap)
+
+    def _restart(
+        self,
+        batch: Batch,
+        ev: _Evaluator,
+        u: np.ndarray,
+        iters: np.ndarray,
+        J: np.ndarray,
+        residual: np.ndarray,
+        lo: np.ndarray,
+        hi: np.ndarray,
+        tol: np.ndarray,
+    ) -> None:
+        """Seeded random restarts of the unconverged rows, in place (best residual kept)."""
+        s = self.settings
+        failed = np.flatnonzero(~(residual <= tol))
+        if not s.restarts or failed.size == 0:
+            return
+        keys = _splitmix64(_row_keys(batch, s.seed) ^ _RESTART_STREAM)
+        for attempt in range(s.restarts):
+            if failed.size == 0:
+                break
+            u0 = lo + (hi - lo) * _keyed_uniforms(keys[failed], attempt, u.shape[1])
+            sub_ev = _Evaluator(ev.fmap, batch.take(failed), ev.Lt)
+            u_r, it_r, J_r = levenberg_marquardt(sub_ev, u0, s, lo, hi, tol[failed])
+            res_r = sub_ev.raw_residual_norm(u_r)
+            better = res_r < residual[failed]
+            idx = failed[better]
+            u[idx], J[idx], residual[idx] = u_r[better], J_r[better], res_r[better]
+            iters[failed] += it_r
+            failed = failed[~(residual[failed] <= tol[failed])]
 
     def solve(self, batch: Batch) -> InverseResult:
         s = self.settings
@@ -448,6 +515,7 @@ class GaussNewton(_NumericalMethod):
         u0 = initial_goals(s.init, batch, fmap, lo, hi)
         u, iters, J = levenberg_marquardt(ev, u0, s, lo, hi, tol)
         residual = ev.raw_residual_norm(u)
+        self._restart(batch, ev, u, iters, J, residual, lo, hi, tol)
         fallback_used = np.zeros(batch.n, dtype=bool)
         failed = np.flatnonzero(~(residual <= tol))
         if s.fallback == "cem" and failed.size:
