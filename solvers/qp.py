@@ -16,13 +16,13 @@ and ``solve_in_parallel`` (OpenMP threads in C++), so no Python loop runs the so
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
+from ._threads import available_threads
 from ._validation import as_batch, as_vector, batch_size_of
 from .status import SolveFailedError, SolverInputError, Status
 
@@ -49,8 +49,8 @@ class QPSettings:
     backend: str = "auto"
     """``"dense"``, ``"sparse"`` or ``"auto"`` (sparse when a matrix given is sparse)."""
     num_threads: int | None = None
-    """Threads for batched solves; None uses all cores (``os.cpu_count()``) for batches of
-    32 or more and one thread below."""
+    """Threads for batched solves; None uses ``OMP_NUM_THREADS`` if set, else all cores,
+    for batches of 32 or more, and one thread below."""
     check_duality_gap: bool = True
     """Also require the duality gap below ``eps_abs`` before declaring optimality."""
     verbose: bool = False
@@ -384,7 +384,7 @@ class QuadraticProgram:
             # proxsuite's own default runs one thread; use the cores unless told otherwise,
             # except for small batches where starting threads costs more than it saves.
             threads = self.settings.num_threads or (
-                (os.cpu_count() or 1) if len(good) >= _MIN_PARALLEL_BATCH else 1)
+                available_threads() if len(good) >= _MIN_PARALLEL_BATCH else 1)
             mod.solve_in_parallel(batch, num_threads=int(threads))
         out = QPBatchResult(
             status=[Status.INVALID_INPUT] * N,

@@ -284,3 +284,27 @@ def test_lp_solves_after_another_highs_user_started_the_thread_pool():
     batch = lp.solve_many(b_ub=np.array([[-2.0], [-3.0]]))
     assert all(s is Status.OPTIMAL for s in batch.status)
     np.testing.assert_allclose(batch.objective, [2.0, 3.0])
+
+
+@pytest.mark.parametrize(("env", "expected"), [("3", 3), ("1,2", 1), ("", None), ("x", None)])
+def test_batched_qp_threads_honour_omp_num_threads(monkeypatch, env, expected) -> None:
+    """Without num_threads a large batch uses OMP_NUM_THREADS, else all cores."""
+    import os
+
+    import proxsuite
+
+    rng = np.random.default_rng(3)
+    P, q, A, b, C, h = _random_qp(rng, 4, 1, 3)
+    qp = QuadraticProgram(P, q, A, b, C, None, h)
+    seen: list[int] = []
+    real = proxsuite.proxqp.dense.solve_in_parallel
+
+    def spy(batch, num_threads):
+        seen.append(num_threads)
+        return real(batch, num_threads=num_threads)
+
+    monkeypatch.setattr(proxsuite.proxqp.dense, "solve_in_parallel", spy)
+    monkeypatch.setenv("OMP_NUM_THREADS", env)
+    batch = qp.solve_many(q=q + rng.normal(size=(40, 4)))
+    assert all(s is Status.OPTIMAL for s in batch.status)
+    assert seen == [expected or max(1, os.cpu_count() or 1)]
