@@ -7,8 +7,8 @@ actions, the environment's rewards, ``timeouts`` at each episode's last step (ne
 ``step`` and ``violations``. The graph (adjacency, edge features) is in the metadata.
 
 ``relabel_dataset`` recovers the goals of every transition with the controller's
-``dual_lp`` inverse in one batched ``ohio_opt.relabel`` call (high-level step = one
-low-level step, as in the paper's network domains).
+``dual_lp`` inverse in one batched ``ohio_opt.relabel`` call on the graph observations
+(high-level step = one low-level step, as in the paper's network domains).
 """
 
 from __future__ import annotations
@@ -179,14 +179,18 @@ def collect(config: SupplyChainConfig | str, policy: Policy, episodes: int = 100
 
 
 def relabel_dataset(trajectories: oo.Trajectories, controller: LPController | None = None,
-                    max_residual: float | None = None) -> oo.HighLevelDataset:
-    """Recover every transition's goal with the LP's ``dual_lp`` inverse (``ohio_opt.relabel``).
+                    max_residual: float | None = None, **options: Any) -> oo.HighLevelDataset:
+    """Recover every transition's goal with the LP's ``dual_lp`` inverse: one
+    ``ohio_opt.relabel`` call (horizon 1).
 
-    The realised ``(production, shipments)`` are lifted to the LP's decision vector
-    (``LPController.lift``) and the observations flattened for the call (``relabel``'s
-    ``state_fn`` reads one row per transition); the result has the graph observations
-    back. Goals are scaled with the controller's natural bounds (production capacity,
-    store capacities).
+    ``state_fn`` reads the LP's state (the nodes' available stock) from the graph
+    observations, ``action_fn`` lifts the realised ``(production, shipments)`` to the LP's
+    decision vector (``LPController.lift``); goals are scaled with the controller's
+    natural bounds (production capacity, store capacities). The extra fields
+    ``controller_states``, ``episode`` and ``step`` (those present) are carried into the
+    high-level dataset; the metadata adds ``relabel_seconds`` and ``controller``.
+    ``options`` go to ``ohio_opt.relabel`` (``chunk_size``, ``progress``, ``checkpoint``,
+    ``threads``).
     """
     meta = trajectories.metadata
     if controller is None:
@@ -194,47 +198,22 @@ def relabel_dataset(trajectories: oo.Trajectories, controller: LPController | No
             raise InputError("pass the controller, or trajectories from collect() (their "
                              "metadata names the config).")
         controller = LPController(meta["config"])
+    ctrl = controller
     obs = trajectories.observations
-    if obs.ndim != 3 or obs.shape[1] != controller.n_stores + 1:
+    if obs.ndim != 3 or obs.shape[1] != ctrl.n_stores + 1:
         raise InputError(
-            f"observations must be graph features (N, {controller.n_stores + 1}, features), "
+            f"observations must be graph features (N, {ctrl.n_stores + 1}, features), "
             f"got {obs.shape}."
         )
-    n_rows, n_nodes, n_feat = obs.shape
-    cols = np.arange(n_nodes) * n_feat + AVAILABLE
-    lifted = controller.lift(obs[:, :, AVAILABLE], trajectories.actions)
-    flat = oo.Trajectories(
-        observations=obs.reshape(n_rows, -1),
-        actions=lifted,
-        rewards=trajectories.rewards,
-        terminals=trajectories.terminals,
-        timeouts=trajectories.timeouts,
-        next_observations=trajectories.next_observations.reshape(n_rows, -1),
-        metadata=meta,
-    )
+    carry = [nm for nm in ("controller_states", "episode", "step") if nm in trajectories]
     t0 = time.perf_counter()
-    hl = oo.relabel(flat, controller.inverse, max_residual=max_residual,
-                    state_fn=lambda x: x[:, cols],
-                    goal_bounds=(controller.goal_low, controller.goal_high))
+    hl = oo.relabel(trajectories, ctrl.inverse, max_residual=max_residual,
+                    state_fn=lambda o: o[:, :, AVAILABLE],
+                    action_fn=lambda o, a: ctrl.lift(o[:, :, AVAILABLE], a),
+                    goal_bounds=(ctrl.goal_low, ctrl.goal_high), carry=carry, **options)
     seconds = time.perf_counter() - t0
-    meta_hl = dict(hl.metadata)
-    meta_hl["relabel_seconds"] = seconds
-    meta_hl["controller"] = {"weight": controller.weight, "lexicographic": True}
-    extras = dict(hl.extras)
-    keep = extras["start_index"]
-    for name in ("controller_states", "episode", "step"):
-        if name in trajectories:
-            extras[name] = trajectories[name][keep]
-    extras["low_level_actions"] = trajectories.actions[keep]
+    hl.metadata["relabel_seconds"] = seconds
+    hl.metadata["controller"] = {"weight": ctrl.weight, "lexicographic": True}
     log.info("relabelled %d transitions in %.2f s (converged %.4f)", len(hl), seconds,
-             meta_hl["converged_rate"])
-    return oo.HighLevelDataset(
-        observations=hl.observations.reshape(-1, n_nodes, n_feat),
-        actions=hl.actions,
-        rewards=hl.rewards,
-        terminals=hl.terminals,
-        timeouts=hl.timeouts,
-        next_observations=hl.next_observations.reshape(-1, n_nodes, n_feat),
-        metadata=meta_hl,
-        **extras,
-    )
+             hl.metadata["converged_rate"])
+    return hl

@@ -304,6 +304,43 @@ def test_dual_lp_goals_equal_the_closed_form_on_every_transition(name, label, da
                                atol=1e-6)
 
 
+@pytest.mark.parametrize("name", ["1W3S", "1W10S"])
+@pytest.mark.parametrize("label", ["HEU", "MPC"])
+def test_one_relabel_call_on_graph_observations_gives_the_flattened_paths_goals(
+        name, label, datasets, controllers):
+    """relabel_dataset is one oo.relabel call on the graph observations (state_fn,
+    action_fn, carry); it gives bit for bit the goals of the former path, which flattened
+    the observations, lifted the actions outside relabel and re-attached the extra fields,
+    and those goals are the closed form."""
+    traj, _ = datasets[name, label]
+    ctrl = controllers[name]
+    hl = sc.relabel_dataset(traj, ctrl, chunk_size=32, progress=False)
+    n_rows, n_nodes, n_feat = traj.observations.shape
+    cols = np.arange(n_nodes) * n_feat + AVAILABLE
+    flat = oo.Trajectories(
+        observations=traj.observations.reshape(n_rows, -1),
+        actions=ctrl.lift(traj.observations[:, :, AVAILABLE], traj.actions),
+        rewards=traj.rewards, terminals=traj.terminals, timeouts=traj.timeouts,
+        next_observations=traj.next_observations.reshape(n_rows, -1), metadata=traj.metadata)
+    old = oo.relabel(flat, ctrl.inverse, state_fn=lambda x: x[:, cols],
+                     goal_bounds=(ctrl.goal_low, ctrl.goal_high), chunk_size=32,
+                     progress=False)
+    for field in ("goals", "actions", "residual", "converged", "start_index", "rewards",
+                  "terminals", "timeouts"):
+        np.testing.assert_array_equal(hl[field], old[field], err_msg=field)
+    np.testing.assert_array_equal(hl.observations.reshape(len(hl), -1), old.observations)
+    np.testing.assert_array_equal(hl.observations, traj.observations[hl.start_index])
+    np.testing.assert_array_equal(hl.next_observations, traj.next_observations[hl.start_index])
+    np.testing.assert_allclose(hl.goals, ctrl.closed_form_goals(traj.actions), atol=1e-6)
+    assert set(hl.extras) == {"goals", "residual", "converged", "start_index",
+                              "controller_states", "episode", "step"}
+    for field in ("controller_states", "episode", "step"):
+        np.testing.assert_array_equal(hl[field], traj[field][hl.start_index])
+    assert hl.metadata["relabel_seconds"] > 0 and hl.metadata["controller"]["lexicographic"]
+    for key in ("goal_low", "goal_high", "source", "windows", "kept", "converged_rate"):
+        assert hl.metadata[key] == old.metadata[key], key
+
+
 def test_datasets_have_the_documented_layout(datasets):
     traj, hl = datasets["1W3S", "HEU"]
     E, T = 4, 30
