@@ -389,7 +389,7 @@ def main(argv: list[str] | None = None) -> int:
             trajs[name] = traj
             elapsed = time.perf_counter() - t0
             starts = high["start_index"]
-            closed = closed_form_goals(traj["idle"][starts], traj.actions[starts], sc.n_regions)
+            closed = closed_form_goals(high["idle"], traj.actions[starts], sc.n_regions)
             gap = float(np.max(np.abs(high["goals"] - closed)))
             print(f"| {city} {name} | {len(traj)} | {traj.metadata['profit_mean']:,.0f} | "
                   f"{100 * float(np.mean(high['converged'])):.1f}% | {gap:.1e} | "

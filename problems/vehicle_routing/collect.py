@@ -2,9 +2,8 @@
 
 Datasets are ``oo.Trajectories`` with one row per decision step:
 
-- ``observations`` / ``next_observations``: the ``(n, 13)`` node features flattened
-  node-major to ``(n * 13,)`` (``node_features`` restores the shape); ``relabel`` reads
-  controller states through ``state_fn`` and that takes 2-D observations;
+- ``observations`` / ``next_observations``: the env's ``(n, 13)`` node features, as
+  graph observations ``(N, n, 13)``;
 - ``actions``: the applied rebalancing flows ``(n(n-1),)``;
 - ``rewards``: the step's profit; ``timeouts`` at the 20th step, ``terminals`` never;
 - extra fields ``idle`` (vehicles after matching: the controller's state ``q``),
@@ -91,10 +90,10 @@ def run_episode(env: VehicleRoutingEnv, policy: Any, seed: int,
             served += info["served"]
             requests += info["requests"]
         if record:
-            rec["observations"].append(obs.reshape(-1))
+            rec["observations"].append(obs)
             rec["actions"].append(info["rebalancing_flows"])
             rec["rewards"].append(r)
-            rec["next_observations"].append(nxt.reshape(-1))
+            rec["next_observations"].append(nxt)
             rec["idle"].append(idle)
         obs = nxt
     stats = EpisodeStats(profit, served, requests, reb, fleet0, info["fleet"])
@@ -196,13 +195,15 @@ def collect(city: str, policy: str, episodes: int, seed: int = 0, **settings: An
 
 
 def node_features(observations: Any, n_nodes: int) -> np.ndarray:
-    """``(N, n * 13)`` flattened observations back to ``(N, n, 13)``."""
+    """Observations as ``(N, n, 13)`` node features (flattened ``(N, n * 13)`` ones are
+    reshaped)."""
     x = np.asarray(observations, dtype=float)
     return x.reshape(x.shape[0], n_nodes, N_FEATURES)
 
 
 def idle_from_observations(observations: Any, n_nodes: int) -> np.ndarray:
-    """The controller's state (idle vehicles after matching) from flat observations."""
+    """The controller's state (idle vehicles after matching), ``(N, n)``, from
+    ``(N, n, 13)`` observations (or flattened ``(N, n * 13)`` ones)."""
     return np.rint(node_features(observations, n_nodes)[:, :, 0] / FEATURE_SCALE)
 
 
@@ -228,13 +229,17 @@ def goal_fractions(high: oo.HighLevelDataset) -> np.ndarray:
 
 def relabel_dataset(traj: oo.Trajectories, inverse: oo.Inverse | None = None, **kwargs: Any
                     ) -> oo.HighLevelDataset:
-    """``oo.relabel`` with the rebalancing LP's inverse (``"dual_lp"``).
+    """``oo.relabel`` with the rebalancing LP's inverse (``"dual_lp"``), in one call.
 
-    Goals are the desired idle-vehicle distributions; they are scaled to ``[-1, 1]`` with
-    bounds ``[0, fleet]`` unless ``goal_bounds`` is given.
+    Goals are the desired idle-vehicle distributions, recovered from the idle vehicles
+    read from the graph observations (``state_fn``) and the observed flows; they are
+    scaled to ``[-1, 1]`` with bounds ``[0, fleet]`` unless ``goal_bounds`` is given. The
+    extra fields ``idle``, ``episode`` and ``step`` (those present) are carried into the
+    high-level dataset unless ``carry`` is given; other ``kwargs`` go to ``oo.relabel``.
     """
     n = int(traj.metadata["nodes"])
     inv = inverse if inverse is not None else RebalancingLP(n).inverse()
     fleet = float(np.max(traj["idle"].sum(axis=1))) if len(traj) else 1.0
     kwargs.setdefault("goal_bounds", (np.zeros(n), np.full(n, max(fleet, 1.0))))
+    kwargs.setdefault("carry", [nm for nm in ("idle", "episode", "step") if nm in traj])
     return oo.relabel(traj, inv, state_fn=lambda x: idle_from_observations(x, n), **kwargs)

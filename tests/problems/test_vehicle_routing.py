@@ -280,6 +280,42 @@ def test_relabelled_goals_are_the_closed_form_and_make_flows_optimal(city, lps):
             assert hl.converged.all()
 
 
+@pytest.mark.parametrize("city", list(CITIES))
+def test_one_relabel_call_on_graph_observations_gives_the_flattened_paths_goals(city, lps):
+    """relabel_dataset is one oo.relabel call on the (N, n, 13) observations (state_fn,
+    goal_bounds, carry); its goals are bit for bit those of the former path, which
+    flattened the observations at collection, and the closed form."""
+    lp = lps[city]
+    inv = lp.inverse()
+    for name in ("PROP", "DTV"):
+        traj = collect(city, name, 2, seed=7)
+        assert traj.observations.shape == (40, lp.n, N_FEATURES)
+        high = relabel_dataset(traj, inv, chunk_size=16, progress=False)
+        rows = len(traj)
+        flat = oo.Trajectories(
+            **{k: traj[k] for k in traj.fields
+               if k not in ("observations", "next_observations")},
+            observations=traj.observations.reshape(rows, -1),
+            next_observations=traj.next_observations.reshape(rows, -1),
+            metadata=traj.metadata)
+        fleet = float(np.max(traj["idle"].sum(axis=1)))
+        old = oo.relabel(flat, inv, state_fn=lambda x: idle_from_observations(x, lp.n),
+                         goal_bounds=(np.zeros(lp.n), np.full(lp.n, fleet)), chunk_size=16,
+                         progress=False)
+        for field in ("goals", "actions", "residual", "converged", "start_index",
+                      "rewards", "timeouts"):
+            np.testing.assert_array_equal(high[field], old[field], err_msg=field)
+        np.testing.assert_array_equal(high.observations.reshape(len(high), -1),
+                                      old.observations)
+        starts = high["start_index"]
+        closed = closed_form_goals(traj["idle"][starts], traj.actions[starts], lp.n)
+        np.testing.assert_allclose(high["goals"], closed, atol=1e-9)
+        for field in ("idle", "episode", "step"):
+            np.testing.assert_array_equal(high[field], traj[field][starts])
+        assert "params" not in high
+        assert "episode" not in relabel_dataset(traj, inv, carry=["idle"], progress=False)
+
+
 # --------------------------------------------------------------------------- policies
 
 
@@ -311,7 +347,7 @@ def test_oracle_plans_are_integral_and_feasible():
 
 def test_trajectories_carry_what_relabelling_needs(tmp_path):
     traj = collect("nyc_brooklyn", "PROP", 1, seed=0)
-    assert traj.observations.shape == (20, 14 * N_FEATURES)
+    assert traj.observations.shape == (20, 14, N_FEATURES)
     assert traj.actions.shape == (20, 182) and traj.timeouts[-1] and not traj.terminals.any()
     assert traj.metadata["policy"] == "PROP" and traj.metadata["nodes"] == 14
     loaded = oo.Trajectories.load(traj.save(tmp_path / "prop.npz"))
