@@ -27,6 +27,12 @@ The law, as robosuite 1.5.2 computes it with ``input_type="delta"``,
 
   and ``τ`` is clipped to the actuators' range (±80 Nm on joints 1–5, ±12 Nm on 6–7).
 
+Everything but the goal's pose and the errors depends on the logged state alone:
+:func:`osc_terms` computes it (``p``, ``R``, ``J v``, ``J_pᵀ Λ_p``, ``J_oᵀ Λ_o`` and
+``h + Nᵀ M z`` at every substep), and ``osc_pose_policy(..., terms=True)`` is the law over
+those terms, the form an inverse iterates on (the rigid-body algorithms run once per
+transition, not once per Gauss-Newton iteration).
+
 Goals and poses are in the robot's base frame; robosuite's base orientation is the identity
 in Lift and Door and the gains are equal within the position and within the orientation
 block, so world and base axes give the same torques.
@@ -47,6 +53,7 @@ import casadi as ca
 import numpy as np
 
 from ohio_opt import ExplicitPolicy
+from ohio_opt._batch import BatchedFunction
 from ohio_opt.errors import DeclarationError, InputError
 
 from .rigid_body import RigidBodyModel
@@ -58,7 +65,9 @@ __all__ = [
     "TORQUE_LIMITS",
     "OUTPUT_MAX",
     "NULLSPACE_KP",
+    "TERMS_PER_SUBSTEP",
     "OSCGains",
+    "osc_terms",
     "panda_xml_path",
     "panda_rigid_body",
     "osc_pose_policy",
@@ -176,21 +185,22 @@ def _clip(x: Any, bound: Sequence[float]) -> Any:
     return ca.fmin(ca.fmax(x, -lim), lim)
 
 
-def osc_torques(
-    gains: OSCGains,
-    substeps: int,
-    *,
-    nullspace_kp: float = NULLSPACE_KP,
-) -> ca.Function:
-    """The OSC over one control step as a ``casadi.Function``.
+#: Goal-independent operational-space terms of one substep (see :func:`osc_terms`).
+TERMS_PER_SUBSTEP = 67
 
-    ``osc(joint_states (substeps*18,), command (6,), initial_joints (7,)) ->
-    torques (substeps*7,)``, where ``joint_states`` stacks ``(q (9), v (9))`` of the robot at
-    every substep (the state the controller reads there) and ``torques`` the clipped arm
-    torques it applies.
+
+@functools.cache
+def osc_terms(substeps: int, nullspace_kp: float = NULLSPACE_KP) -> ca.Function:
+    """What the OSC computes from the robot's state alone, at every substep.
+
+    ``terms(joint_states (substeps*18), initial_joints (7)) -> terms (substeps*67)``; per
+    substep, in this order: the end-effector position ``p`` (3) and rotation ``R`` (9,
+    column-major), its twist ``J v`` (6, linear first), ``J_pᵀ Λ_p`` (7 × 3, column-major),
+    ``J_oᵀ Λ_o`` (7 × 3) and the goal-free torques ``h + Nᵀ M z`` (7: bias and nullspace
+    pull). None depends on the command or on the gains (only on ``nullspace_kp``), so one
+    evaluation per logged state serves every controller setting's inverse.
     """
-    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
-        raise DeclarationError(f"substeps must be an integer >= 1, got {substeps!r}.")
+    _check_substeps(substeps)
     body = panda_rigid_body()
     fk = body.forward_kinematics(EEF_FRAME)
     jac = body.frame_jacobian(EEF_FRAME, "local_world_aligned")
@@ -198,17 +208,9 @@ def osc_torques(
     bias = body.nonlinear_effects()
     n = ROBOT_DOF
     x = ca.SX.sym("joint_states", 2 * n * substeps)
-    u = ca.SX.sym("command", 6)
     q0 = ca.SX.sym("initial_joints", ARM_DOF)
-    kp = ca.DM(list(gains.kp))
-    kd = ca.DM(gains.kd.tolist())
     kn, kvn = float(nullspace_kp), 2.0 * math.sqrt(float(nullspace_kp))
-
-    scaled = ca.DM(list(OUTPUT_MAX)) * _clip(u, (1.0,) * 6)
-    p_start, r_start = fk(x[0:n])
-    p_goal = p_start + scaled[0:3]
-    r_goal = _exp_so3(scaled[3:6]) @ r_start
-    torques = []
+    out = []
     for k in range(substeps):
         q = x[2 * n * k : 2 * n * k + n]
         v = x[2 * n * k + n : 2 * n * (k + 1)]
@@ -217,25 +219,73 @@ def osc_torques(
         j = jac(q)[:, 0:ARM_DOF]
         m = mass(q)[0:ARM_DOF, 0:ARM_DOF]
         h = bias(q, v)[0:ARM_DOF]
-        e_p = p_goal - p
-        e_o = 0.5 * sum(ca.cross(r[:, i], r_goal[:, i]) for i in range(3))
-        twist = j @ va
-        force = kp[0:3] * e_p - kd[0:3] * twist[0:3]
-        moment = kp[3:6] * e_o - kd[3:6] * twist[3:6]
         m_inv_jt = ca.solve(m, j.T)
         lam_inv = j @ m_inv_jt
-        wrench = ca.vertcat(
-            ca.solve(lam_inv[0:3, 0:3], force), ca.solve(lam_inv[3:6, 3:6], moment)
-        )
+        # J_bᵀ Λ_b = (Λ_b J_b)ᵀ with Λ_b = (J_b M⁻¹ J_bᵀ)⁻¹ per block (symmetric).
+        gain_p = ca.solve(lam_inv[0:3, 0:3], j[0:3, :]).T
+        gain_o = ca.solve(lam_inv[3:6, 3:6], j[3:6, :]).T
         z = kn * (q0 - qa) - kvn * va
-        mz = m @ z
-        null = mz - j.T @ ca.solve(lam_inv, j @ z)
-        tau = j.T @ wrench + h + null
-        torques.append(_clip(tau, TORQUE_LIMITS))
+        free = h + m @ z - j.T @ ca.solve(lam_inv, j @ z)
+        out += [p, ca.vec(r), j @ va, ca.vec(gain_p), ca.vec(gain_o), free]
+    return ca.Function(
+        "osc_terms", [x, q0], [ca.vertcat(*out)], ["joint_states", "initial_joints"], ["terms"]
+    )
+
+
+def _check_substeps(substeps: Any) -> None:
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise DeclarationError(f"substeps must be an integer >= 1, got {substeps!r}.")
+
+
+def _law(gains: OSCGains, substeps: int, terms: Any, u: Any, clip_mask: Any = None) -> Any:
+    """The torques ``(substeps*7,)`` from the terms and the command (symbolic), clipped to
+    the actuator range where ``clip_mask`` is 1 (everywhere when it is None)."""
+    kp = ca.DM(list(gains.kp))
+    kd = ca.DM(gains.kd.tolist())
+    w = TERMS_PER_SUBSTEP
+    scaled = ca.DM(list(OUTPUT_MAX)) * _clip(u, (1.0,) * 6)
+    p_goal = terms[0:3] + scaled[0:3]
+    r_goal = _exp_so3(scaled[3:6]) @ ca.reshape(terms[3:12], 3, 3)
+    torques = []
+    for k in range(substeps):
+        t = terms[w * k : w * (k + 1)]
+        p, r, twist = t[0:3], ca.reshape(t[3:12], 3, 3), t[12:18]
+        gain_p, gain_o = ca.reshape(t[18:39], ARM_DOF, 3), ca.reshape(t[39:60], ARM_DOF, 3)
+        e_p = p_goal - p
+        e_o = 0.5 * sum(ca.cross(r[:, i], r_goal[:, i]) for i in range(3))
+        force = kp[0:3] * e_p - kd[0:3] * twist[0:3]
+        moment = kp[3:6] * e_o - kd[3:6] * twist[3:6]
+        tau = gain_p @ force + gain_o @ moment + t[60:67]
+        if clip_mask is None:
+            torques.append(_clip(tau, TORQUE_LIMITS))
+        else:
+            c = clip_mask[ARM_DOF * k : ARM_DOF * (k + 1)]
+            torques.append(tau + c * (_clip(tau, TORQUE_LIMITS) - tau))
+    return ca.vertcat(*torques)
+
+
+def osc_torques(
+    gains: OSCGains,
+    substeps: int,
+    *,
+    nullspace_kp: float = NULLSPACE_KP,
+) -> ca.Function:
+    """The OSC over one control step as a ``casadi.Function``.
+
+    ``osc(joint_states (substeps*18), command (6,), initial_joints (7,)) ->
+    torques (substeps*7,)``, where ``joint_states`` stacks ``(q (9), v (9))`` of the robot at
+    every substep (the state the controller reads there) and ``torques`` the clipped arm
+    torques it applies.
+    """
+    _check_substeps(substeps)
+    terms = osc_terms(substeps, float(nullspace_kp))
+    x = ca.SX.sym("joint_states", 2 * ROBOT_DOF * substeps)
+    u = ca.SX.sym("command", 6)
+    q0 = ca.SX.sym("initial_joints", ARM_DOF)
     return ca.Function(
         "osc_pose",
         [x, u, q0],
-        [ca.vertcat(*torques)],
+        [_law(gains, substeps, terms(x, q0), u)],
         ["joint_states", "command", "initial_joints"],
         ["torques"],
     )
@@ -247,6 +297,7 @@ def osc_pose_policy(
     substeps: int = 5,
     *,
     nullspace_kp: float = NULLSPACE_KP,
+    terms: bool = False,
 ) -> ExplicitPolicy:
     """``OSC_POSE`` over one control step as an ``ExplicitPolicy`` (torque matching).
 
@@ -260,6 +311,19 @@ def osc_pose_policy(
         ``control_freq=100`` with the 0.002 s timestep, 25 at robosuite's default 20 Hz).
     nullspace_kp
         Gain of the nullspace term (robosuite: 10).
+    terms
+        False: the whole law, kinematics and dynamics included, over the logged joint
+        states. True: the law over the goal-independent :func:`osc_terms` of the logged
+        states, passed as the param ``osc_terms``; the same torques from a far smaller
+        expression, so an inverse evaluates the rigid-body algorithms once per transition
+        (in :func:`policy_params`) instead of at every iteration. A second param,
+        ``clip_mask`` (``substeps*7``), says which torques are clipped to the actuator
+        range: all ones is robosuite's law; the logged saturation pattern (1 where the
+        logged torque sits at its limit, from ``policy_params(..., torques=...)``) gives
+        an inverse with the same exact solutions (a torque logged inside its range is
+        reproduced unclipped only if clipping would not have changed it) but without the
+        flat regions where a torque logged inside its range is clipped at the iterate
+        and Gauss-Newton sees no gradient from it.
 
     Returns
     -------
@@ -267,16 +331,26 @@ def osc_pose_policy(
         state ``joint_state`` (18,): ``(q, v)`` of the 9 robot dofs at the control step's
         first substep; goal ``command`` (6,): the pose command in robosuite's action units
         (``[-1, 1]``, scaled to ±0.05 m, ±0.5 rad); action: the arm torques at every
-        substep, ``(substeps*7,)`` in substep order; params ``substep_joint_states``
-        (``(substeps-1)*18``, the ``(q, v)`` at substeps 1 …, absent for one substep) and
-        ``initial_joints`` (7, the episode's arm joints after reset). Derive the inverse
-        without dynamics: ``derive_inverse(policy)`` recovers the command from the logged
-        torques.
+        substep, ``(substeps*7,)`` in substep order. Params with ``terms=False``:
+        ``substep_joint_states`` (``(substeps-1)*18``, the ``(q, v)`` at substeps 1 …,
+        absent for one substep) and ``initial_joints`` (7, the episode's arm joints after
+        reset); with ``terms=True``: ``osc_terms`` (``substeps*67``; the state is then
+        read only through them) and ``clip_mask`` (``substeps*7``). :func:`policy_params`
+        gives either from logged states. Derive the inverse without dynamics:
+        ``derive_inverse(policy)`` recovers the command from the logged torques.
     """
     gains = OSCGains.make(kp, damping_ratio)
-    law = osc_torques(gains, substeps, nullspace_kp=nullspace_kp)
+    _check_substeps(substeps)
     state = ca.SX.sym("joint_state", 2 * ROBOT_DOF)
     goal = ca.SX.sym("command", 6)
+    if terms:
+        t = ca.SX.sym("osc_terms", TERMS_PER_SUBSTEP * substeps)
+        mask = ca.SX.sym("clip_mask", ARM_DOF * substeps)
+        return ExplicitPolicy(
+            state=state, goal=goal, action=_law(gains, substeps, t, goal, mask),
+            params=[t, mask],
+        )
+    law = osc_torques(gains, substeps, nullspace_kp=nullspace_kp)
     q0 = ca.SX.sym("initial_joints", ARM_DOF)
     params: list[Any] = []
     if substeps > 1:
@@ -290,7 +364,12 @@ def osc_pose_policy(
 
 
 def policy_params(
-    substep_states: Any, initial_joints: Any
+    substep_states: Any,
+    initial_joints: Any,
+    *,
+    terms: bool = False,
+    torques: Any = None,
+    nullspace_kp: float = NULLSPACE_KP,
 ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Split logged joint states into the policy's ``state`` and ``params``.
 
@@ -300,6 +379,16 @@ def policy_params(
         ``(q, v)`` of the robot at every substep of each control step.
     initial_joints : (N, 7)
         The episode's arm joints after reset, per row.
+    terms : bool
+        Params of ``osc_pose_policy(..., terms=True)``: :func:`osc_terms` evaluated on
+        every row at once (a mapped CasADi call, threads as ``ohio_opt``'s batched
+        evaluation: ``OMP_NUM_THREADS`` or all cores).
+    torques : (N, substeps*7), optional
+        The logged torques (``terms=True`` only): ``clip_mask`` is their saturation
+        pattern (1 where a torque sits at its actuator limit). Without them the mask is
+        all ones (robosuite's law, for forward evaluation).
+    nullspace_kp : float
+        The nullspace gain the terms are computed with (``terms=True`` only).
 
     Returns
     -------
@@ -307,7 +396,7 @@ def policy_params(
     """
     x = np.asarray(substep_states, dtype=float)
     q0 = np.asarray(initial_joints, dtype=float)
-    if x.ndim != 3 or x.shape[2] != 2 * ROBOT_DOF:
+    if x.ndim != 3 or x.shape[2] != 2 * ROBOT_DOF or x.shape[1] < 1:
         raise InputError(
             f"substep_states must have shape (N, substeps, {2 * ROBOT_DOF}), got {x.shape}."
         )
@@ -315,8 +404,26 @@ def policy_params(
         raise InputError(
             f"initial_joints must have shape ({x.shape[0]}, {ARM_DOF}), got {q0.shape}."
         )
+    if terms:
+        n, steps = x.shape[0], x.shape[1]
+        limits = np.tile(TORQUE_LIMITS, steps)
+        if torques is None:
+            mask = np.ones((n, ARM_DOF * steps))
+        else:
+            tau = np.asarray(torques, dtype=float)
+            if tau.shape != (n, ARM_DOF * steps):
+                raise InputError(
+                    f"torques must have shape ({n}, {ARM_DOF * steps}) (the arm torques of "
+                    f"every substep), got {tau.shape}."
+                )
+            mask = (np.abs(tau) >= limits * (1 - 1e-12)).astype(float)
+        if n == 0:
+            return x[:, 0, :], {"osc_terms": np.zeros((0, TERMS_PER_SUBSTEP * steps)),
+                                "clip_mask": mask}
+        f = BatchedFunction(osc_terms(steps, float(nullspace_kp)))
+        (out,) = f(x.reshape(n, -1).T, q0.T)
+        return x[:, 0, :], {"osc_terms": np.ascontiguousarray(out.T), "clip_mask": mask}
     params = {"initial_joints": q0}
     if x.shape[1] > 1:
         params["substep_joint_states"] = x[:, 1:, :].reshape(x.shape[0], -1)
     return x[:, 0, :], params
-

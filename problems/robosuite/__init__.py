@@ -6,8 +6,8 @@
 - ``experts``: scripted Lift and Door experts with exploration noise.
 - ``collect``: rollouts into ``ohio_opt.Trajectories`` (torques as actions, commands and
   substep states as fields).
-- ``inverses``: the OSC's inverse (``derive_inverse`` on ``models.osc``), batched solving
-  with restarts, relabelling, the Observed-State goals.
+- ``inverses``: the OSC's inverse (``derive_inverse`` on ``models.osc``), relabelling,
+  the Observed-State goals.
 """
 
 from .collect import SEED_STRIDE, collect, episode_success
@@ -23,10 +23,10 @@ from .env import (
 from .experts import NOISE_LEVELS, DoorExpert, LiftExpert, make_expert, pose_command
 from .inverses import (
     GOAL_BOUNDS,
+    RESTARTS,
     observed_state_goals,
     osc_inverse,
     relabel_osc,
-    solve_osc,
     window_params,
 )
 
@@ -47,8 +47,8 @@ __all__ = [
     "collect",
     "episode_success",
     "GOAL_BOUNDS",
+    "RESTARTS",
     "osc_inverse",
-    "solve_osc",
     "window_params",
     "relabel_osc",
     "observed_state_goals",

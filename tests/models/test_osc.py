@@ -11,6 +11,7 @@ from ohio_opt.errors import DeclarationError, InputError
 from ohio_opt.models.osc import (
     ARM_DOF,
     ROBOT_DOF,
+    TERMS_PER_SUBSTEP,
     TORQUE_LIMITS,
     OSCGains,
     osc_pose_policy,
@@ -72,6 +73,15 @@ def test_osc_reproduces_robosuite_torques(envs, setting, monkeypatch):
     limits = np.tile(TORQUE_LIMITS, SUBSTEPS)
     assert np.any(np.isclose(np.abs(torques), limits)), "no clipped torque was exercised"
     assert np.any(np.abs(torques) < limits - 1.0), "every torque clipped"
+    # The same law over the goal-independent terms (what the inverse iterates on).
+    light = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=SUBSTEPS, terms=True)
+    x_t, params_t = policy_params(states, q0, terms=True)
+    assert params_t["osc_terms"].shape == (STEPS, SUBSTEPS * TERMS_PER_SUBSTEP)
+    assert np.abs(light.evaluate(x_t, commands, params=params_t) - torques).max() < TOLERANCE
+    # Clipping only the torques logged at their limits reproduces the log as well.
+    _, masked = policy_params(states, q0, terms=True, torques=torques)
+    assert 0 < masked["clip_mask"].sum() < masked["clip_mask"].size
+    assert np.abs(light.evaluate(x_t, commands, params=masked) - torques).max() < TOLERANCE
 
 
 def test_osc_other_gains_do_not_reproduce(envs, monkeypatch):
@@ -107,6 +117,9 @@ def test_policy_layout():
     assert names == ("substep_joint_states", "initial_joints")
     single = osc_pose_policy(substeps=1)
     assert oo.derive_inverse(single).param_names == ("initial_joints",)
+    light = osc_pose_policy(substeps=3, terms=True)
+    assert (light.n_state, light.n_action) == (2 * ROBOT_DOF, 3 * ARM_DOF)
+    assert oo.derive_inverse(light).param_names == ("osc_terms", "clip_mask")
 
 
 @pytest.mark.parametrize(
@@ -124,6 +137,8 @@ def test_policy_params_shapes():
         policy_params(np.zeros((4, 18)), np.zeros((4, 7)))
     with pytest.raises(InputError, match="initial_joints"):
         policy_params(np.zeros((4, 5, 18)), np.zeros((3, 7)))
+    with pytest.raises(InputError, match="torques"):
+        policy_params(np.zeros((4, 5, 18)), np.zeros((4, 7)), terms=True, torques=np.zeros(4))
 
 
 def test_gains_config():
