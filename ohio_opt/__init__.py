@@ -1,12 +1,20 @@
 """ohio-opt: offline hierarchical reinforcement learning via inverse optimization.
 
-Declare a low-level controller and the dynamics in CasADi symbols, call
-:func:`derive_inverse`, relabel a low-level dataset into a high-level one with
-:func:`relabel`, and train a high-level policy offline with ``ohio_opt.rl``.
+Declare a low-level controller and the dynamics in CasADi symbols (or an
+``ImplicitPolicy`` from cvxpy), call :func:`derive_inverse`, relabel a low-level dataset
+into a high-level one with :func:`relabel`, train a high-level policy offline with
+``ohio_opt.rl``, deploy it with :class:`HierarchicalAgent` (or an end-to-end baseline with
+:class:`EndToEndAgent`) and score it with :func:`evaluate`.
 
-``import ohio_opt`` is kept light: torch is only imported by ``ohio_opt.rl`` and the agent.
+``import ohio_opt`` is kept light: torch is imported only by ``ohio_opt.rl`` (and the
+solvers' torch layer, ``ohio_opt.solvers.torch_layers``); the agents call a trained
+algorithm through its ``act``. The gymnasium wrappers ``GoalConditionedEnv`` and
+``SupportActionEnv`` live in ``ohio_opt.envs``, which imports gymnasium, and are not
+exported here.
 """
 
+from ._version import __version__
+from .agent import ActionSupport, EndToEndAgent, HierarchicalAgent
 from .datasets import HighLevelDataset, Trajectories
 from .errors import (
     DatasetError,
@@ -17,11 +25,10 @@ from .errors import (
     MethodNotApplicableError,
     OhioError,
 )
+from .evaluate import EvaluationResult, evaluate, normalised_score
 from .inverse import METHODS, Inverse, InverseResult, derive_inverse
 from .relabel import relabel
 from .symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
-
-__version__ = "0.1.0"
 
 __all__ = [
     "Dynamics",
@@ -34,6 +41,12 @@ __all__ = [
     "Trajectories",
     "HighLevelDataset",
     "relabel",
+    "ActionSupport",
+    "HierarchicalAgent",
+    "EndToEndAgent",
+    "evaluate",
+    "normalised_score",
+    "EvaluationResult",
     "OhioError",
     "DeclarationError",
     "InverseError",

@@ -1,4 +1,8 @@
-"""Translation of a cvxpy problem into an ``ImplicitPolicy`` (CasADi SX symbols).
+"""Translation of a cvxpy problem into the ingredients of an ``ImplicitPolicy``.
+
+``translate_cvxpy`` returns the CasADi SX symbols and expressions (state, goal, action,
+objective, constraints, params, auxiliaries) that ``ImplicitPolicy.from_cvxpy`` declares
+the policy with; this module does not build the declaration itself.
 
 The expression tree is walked atom by atom. Every cvxpy expression of shape ``()``,
 ``(n,)`` or ``(m, n)`` becomes a CasADi matrix of shape ``(1, 1)``, ``(n, 1)`` or
@@ -35,7 +39,7 @@ import numpy as np
 
 from .errors import DeclarationError
 
-__all__ = ["policy_from_cvxpy", "SUPPORTED_ATOMS"]
+__all__ = ["translate_cvxpy", "SUPPORTED_ATOMS"]
 
 SUPPORTED_ATOMS = (
     "Variable", "Parameter", "Constant", "AddExpression (+, -)", "NegExpression",
@@ -495,11 +499,13 @@ def _is_abs_bound(lhs: Any) -> bool:
     return isinstance(lhs, cp_abs) or (isinstance(lhs, norm_inf) and lhs.axis is None)
 
 
-def policy_from_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> Any:
-    """Build an ``ImplicitPolicy`` from a cvxpy ``Problem``; see ``ImplicitPolicy.from_cvxpy``."""
-    import cvxpy as cp
+def translate_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> dict[str, Any]:
+    """The ``ImplicitPolicy`` keyword arguments of a cvxpy ``Problem``.
 
-    from .symbolic import ImplicitPolicy
+    See ``ImplicitPolicy.from_cvxpy``; returns ``state``, ``goal``, ``action``,
+    ``objective``, ``constraints``, ``params`` and ``auxiliaries`` (None where empty).
+    """
+    import cvxpy as cp
 
     if not isinstance(problem, cp.Problem):
         raise DeclarationError(f"from_cvxpy needs a cvxpy.Problem, got {type(problem).__name__}.")
@@ -584,12 +590,12 @@ def policy_from_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> Any:
             )
     constraints.extend(tr.rows)
     auxiliaries.extend(tr.auxiliaries)
-    return ImplicitPolicy(
-        state=s_sym,
-        goal=u_sym,
-        action=a_sym,
-        objective=objective,
-        constraints=constraints,
-        params=params or None,
-        auxiliaries=auxiliaries or None,
-    )
+    return {
+        "state": s_sym,
+        "goal": u_sym,
+        "action": a_sym,
+        "objective": objective,
+        "constraints": constraints,
+        "params": params or None,
+        "auxiliaries": auxiliaries or None,
+    }

@@ -149,11 +149,10 @@ class HierarchicalAgent:
         callable ``observation -> goal``.
     low_level_policy
         An object with a batched ``evaluate(states, goals, params=None) -> actions``
-        (:class:`~ohio_opt.ExplicitPolicy`, or a domain's controller that solves its own
-        optimisation problem for a batch of states and goals), or a callable
+        (:class:`~ohio_opt.ExplicitPolicy`; :class:`~ohio_opt.ImplicitPolicy`, whose
+        ``evaluate`` solves its optimisation problem for the batch and applies the
+        action part of the solution; or a domain's own controller), or a callable
         ``(state, goal) -> action`` (``(state, goal, params)`` with ``params_fn``).
-        An :class:`~ohio_opt.ImplicitPolicy` declaration is not itself a low-level policy:
-        wrap the solver of its problem in one of these forms.
     horizon
         Low-level steps per goal (``T``).
     state_fn

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .datasets import HighLevelDataset, Trajectories, npz_path
 from .errors import InputError, OhioError
 from .inverse import METHODS, derive_inverse

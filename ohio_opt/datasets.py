@@ -38,7 +38,7 @@ D = TypeVar("D", bound="_Dataset")
 def _versions() -> dict[str, str]:
     import casadi
 
-    from . import __version__
+    from ._version import __version__
 
     return {
         "ohio_opt": __version__,

@@ -156,6 +156,33 @@ def _check_kind(owner: str, symbols: Sequence[tuple[str, Symbolic]]) -> Any:
     return kinds.pop()
 
 
+def _indexed(name: str, symbols: Sequence[Symbolic]) -> list[tuple[str, Symbolic]]:
+    """``[("params[0]", p0), ...]``: the roles of a list of symbols in messages."""
+    return [(f"{name}[{i}]", x) for i, x in enumerate(symbols)]
+
+
+def _check_declaration(
+    owner: str,
+    inputs: Sequence[tuple[str, Symbolic]],
+    outputs: Sequence[tuple[str, Symbolic]],
+) -> None:
+    """The checks every declaration shares, on its named inputs and expressions.
+
+    One symbol kind (SX or MX) throughout; inputs that are distinct, disjoint symbols;
+    expressions in the declared inputs only. Each refusal is a ``DeclarationError``
+    naming ``owner`` and the offending role.
+    """
+    _check_kind(owner, [*inputs, *outputs])
+    _check_distinct_inputs(owner, inputs)
+    _check_declared(outputs, [x for _, x in inputs], owner)
+
+
+def _freeze(obj: Any, **fields: Any) -> None:
+    """Set the fields of a frozen declaration once, after validation."""
+    for name, value in fields.items():
+        object.__setattr__(obj, name, value)
+
+
 def _nonfinite_constants(
     inputs: Sequence[Symbolic], outputs: Sequence[Symbolic], *, allow_inf: bool
 ) -> list[float]:
@@ -256,26 +283,17 @@ class Dynamics:
         action = _as_vector_symbol(action, "Dynamics action")
         next_state = _as_expression(next_state, "Dynamics next_state")
         pars = _as_params(params, "Dynamics params")
-        _check_kind(
-            "Dynamics",
-            [("state", state), ("action", action), ("next_state", next_state)]
-            + [(f"params[{i}]", p) for i, p in enumerate(pars)],
-        )
-        _check_distinct_inputs(
-            "Dynamics",
-            [("state", state), ("action", action)]
-            + [(f"params[{i}]", p) for i, p in enumerate(pars)],
-        )
         if next_state.shape[0] != state.shape[0]:
             raise DeclarationError(
                 f"Dynamics next_state has {next_state.shape[0]} elements but state has "
                 f"{state.shape[0]}; next_state must be the state one step later."
             )
-        _check_declared([("next_state", next_state)], [state, action, *pars], "Dynamics")
-        object.__setattr__(self, "state", state)
-        object.__setattr__(self, "action", action)
-        object.__setattr__(self, "next_state", next_state)
-        object.__setattr__(self, "params", pars)
+        _check_declaration(
+            "Dynamics",
+            [("state", state), ("action", action), *_indexed("params", pars)],
+            [("next_state", next_state)],
+        )
+        _freeze(self, state=state, action=action, next_state=next_state, params=pars)
 
     @property
     def n_state(self) -> int:
@@ -448,26 +466,17 @@ class ExplicitPolicy:
         goal = _as_vector_symbol(goal, "ExplicitPolicy goal")
         action = _as_expression(action, "ExplicitPolicy action")
         pars = _as_params(params, "ExplicitPolicy params")
-        _check_kind(
+        _check_declaration(
             "ExplicitPolicy",
-            [("state", state), ("goal", goal), ("action", action)]
-            + [(f"params[{i}]", p) for i, p in enumerate(pars)],
+            [("state", state), ("goal", goal), *_indexed("params", pars)],
+            [("action", action)],
         )
-        _check_distinct_inputs(
-            "ExplicitPolicy",
-            [("state", state), ("goal", goal)]
-            + [(f"params[{i}]", p) for i, p in enumerate(pars)],
-        )
-        _check_declared([("action", action)], [state, goal, *pars], "ExplicitPolicy")
         if not ca.depends_on(action, goal):
             raise DeclarationError(
                 "ExplicitPolicy action does not depend on the goal, so no goal can be "
                 "recovered from it; write the action in terms of the goal symbol."
             )
-        object.__setattr__(self, "state", state)
-        object.__setattr__(self, "goal", goal)
-        object.__setattr__(self, "action", action)
-        object.__setattr__(self, "params", pars)
+        _freeze(self, state=state, goal=goal, action=action, params=pars)
 
     @property
     def n_state(self) -> int:
@@ -629,25 +638,12 @@ class ImplicitPolicy:
                 f"{_describe(constraints)}; wrap a single one in a list."
             )
         parsed = tuple(_parse_constraint(c, i) for i, c in enumerate(constraints))
-        _check_kind(
+        _check_declaration(
             "ImplicitPolicy",
-            [("state", state), ("goal", goal), ("action", action), ("objective", objective)]
-            + [(f"params[{i}]", p) for i, p in enumerate(pars)]
-            + [(f"auxiliaries[{i}]", x) for i, x in enumerate(auxs)]
-            + [(f"constraints[{i}]", c.expr) for i, c in enumerate(parsed)],
-        )
-        _check_distinct_inputs(
-            "ImplicitPolicy",
-            [("state", state), ("goal", goal), ("action", action)]
-            + [(f"params[{i}]", p) for i, p in enumerate(pars)]
-            + [(f"auxiliaries[{i}]", x) for i, x in enumerate(auxs)]
-        )
-        declared = [state, goal, action, *auxs, *pars]
-        _check_declared([("objective", objective)], declared, "ImplicitPolicy")
-        _check_declared(
-            [(f"constraints[{i}]", c.expr) for i, c in enumerate(parsed)],
-            declared,
-            "ImplicitPolicy",
+            [("state", state), ("goal", goal), ("action", action), *_indexed("params", pars),
+             *_indexed("auxiliaries", auxs)],
+            [("objective", objective),
+             *[(f"constraints[{i}]", c.expr) for i, c in enumerate(parsed)]],
         )
         g_all = ca.vertcat(objective, *[c.expr for c in parsed])
         if not ca.depends_on(g_all, goal):
@@ -666,13 +662,8 @@ class ImplicitPolicy:
                     f"ImplicitPolicy: auxiliaries[{i}] ({x.shape[0]} elements) does not appear "
                     f"in the objective or the constraints; drop it."
                 )
-        object.__setattr__(self, "state", state)
-        object.__setattr__(self, "goal", goal)
-        object.__setattr__(self, "action", action)
-        object.__setattr__(self, "objective", objective)
-        object.__setattr__(self, "constraints", parsed)
-        object.__setattr__(self, "params", pars)
-        object.__setattr__(self, "auxiliaries", auxs)
+        _freeze(self, state=state, goal=goal, action=action, objective=objective,
+                constraints=parsed, params=pars, auxiliaries=auxs)
 
     @classmethod
     def from_cvxpy(cls, problem: Any, *, state: Any, goal: Any, action: Any) -> ImplicitPolicy:
@@ -702,9 +693,9 @@ class ImplicitPolicy:
 
         Other parameters of the problem become ``params`` under their cvxpy names.
         """
-        from ._cvxpy import policy_from_cvxpy
+        from ._cvxpy import translate_cvxpy
 
-        return policy_from_cvxpy(problem, state, goal, action)
+        return cls(**translate_cvxpy(problem, state, goal, action))
 
     @property
     def n_state(self) -> int:
@@ -730,6 +721,23 @@ class ImplicitPolicy:
     def n_decision(self) -> int:
         """Width of the full decision vector; ``n_action`` plus the auxiliaries'."""
         return int(self.decision.shape[0])
+
+    def evaluate(self, states: Any, goals: Any, params: Any = None) -> np.ndarray:
+        """Actions for a batch: ``(N, ns), (N, nu) -> (N, na)``, the controller's own solve.
+
+        The problem is solved for every row over the full decision vector and only the
+        applied action is returned (the auxiliaries are dropped). LPs are solved on their
+        matrices through ``ohio_opt.solvers`` (HiGHS, as ``derive_inverse(...).forward``
+        with ``dual_lp``), QPs with constant Hessian and constraint matrix by the batched
+        active-set solver ``ohio_opt.solvers.batch_qp.solve_qp_batch`` (as ``kkt``), other
+        QPs and NLPs by CasADi (``qrqp`` / ``sqpmethod``). Rows whose problem is
+        infeasible or unbounded, or whose solve fails, are NaN. ``params`` as for
+        ``Inverse.solve``: an ``(N, n_params)`` array or a dict by name. So a declaration
+        is itself a low-level policy for ``ohio_opt.HierarchicalAgent``.
+        """
+        from ._implicit import evaluate_implicit
+
+        return evaluate_implicit(self, states, goals, params)
 
     @property
     def constraint_expr(self) -> Symbolic:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TORCH_ALLOWED = ("ohio_opt/rl/", "ohio_opt/agent.py", "solvers/torch_layers.py")
+TORCH_ALLOWED = ("ohio_opt/rl/", "solvers/torch_layers.py")
 
 
 def imports(path: Path) -> list[str]:
@@ -75,3 +75,161 @@ def test_one_namespace_is_installed():
     assert Path(ohio_opt.solvers.__file__).parent.name == "solvers"
     assert Path(ohio_opt.models.__file__).parent.name == "models"
     assert Path(ohio_opt.problems.__file__).parent.name == "problems"
+
+
+# ------------------------------------------------------------------ no import loops
+
+# Packages as the installed distribution maps them (pyproject's package-dir).
+PACKAGES = {"ohio_opt": "ohio_opt", "ohio_opt.solvers": "solvers"}
+
+# Known loops, each still to be removed; the test fails once one is gone, so the entry
+# does not outlive it. ``relabel`` reads ``__version__`` from the package's ``__init__``
+# (lazily) instead of ``ohio_opt._version``.
+KNOWN_LOOPS = {("ohio_opt.relabel", "ohio_opt")}
+
+
+def module_files() -> dict[str, Path]:
+    out = {}
+    for pkg, folder in PACKAGES.items():
+        for f in py_files(folder):
+            parts = list(f.relative_to(ROOT / folder).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join([pkg, *parts])] = f
+    return out
+
+
+def _outside_type_checking(tree: ast.AST) -> list[ast.AST]:
+    """Every node except those under ``if TYPE_CHECKING:`` (annotations only)."""
+    skip: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            skip.update(id(n) for stmt in node.body for n in ast.walk(stmt))
+    return [n for n in ast.walk(tree) if id(n) not in skip]
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the package modules it imports (at the top or inside functions)."""
+    files = module_files()
+    graph: dict[str, set[str]] = {}
+    for name, path in files.items():
+        is_pkg = path.name == "__init__.py"
+        base = name.split(".") if is_pkg else name.split(".")[:-1]
+        edges = set()
+        for node in _outside_type_checking(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    anchor = base[: len(base) - (node.level - 1)]
+                    mod = ".".join(anchor + ([node.module] if node.module else []))
+                else:
+                    mod = node.module or ""
+                # ``from pkg import submodule`` imports the submodule.
+                subs = [f"{mod}.{a.name}" for a in node.names if f"{mod}.{a.name}" in files]
+                targets = subs if subs and len(subs) == len(node.names) else [mod, *subs]
+            else:
+                continue
+            for t in targets:
+                while t and t not in files:  # ``import a.b.c`` of a non-module name
+                    t = t.rpartition(".")[0]
+                if t and t != name:
+                    edges.add(t)
+        graph[name] = edges
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    colour: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        colour[n] = 1
+        stack.append(n)
+        for m in sorted(graph.get(n, ())):
+            if colour.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in colour:
+                found = visit(m)
+                if found:
+                    return found
+        stack.pop()
+        colour[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in colour:
+            found = visit(n)
+            if found:
+                return found
+    return None
+
+
+def test_import_graph_finds_a_loop():
+    # The checker itself: a loop through a function-level import is found.
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+    graph = import_graph()
+    assert "ohio_opt.inverse.base" in graph["ohio_opt.inverse.derive"]
+    assert "ohio_opt.solvers" in graph["ohio_opt.inverse.implicit"]
+
+
+def test_no_package_module_imports_one_that_imports_it_back():
+    graph = import_graph()
+    for src, dst in KNOWN_LOOPS:
+        assert dst in graph[src], f"{src} -> {dst} is gone: drop it from KNOWN_LOOPS"
+        graph[src] = graph[src] - {dst}
+    cycle = find_cycle(graph)
+    assert cycle is None, "import loop: " + " -> ".join(cycle or [])
+
+
+def test_every_module_imports():
+    import importlib
+
+    for name in module_files():
+        importlib.import_module(name)
+
+
+# ------------------------------------------------------------------ the public surface
+
+PUBLIC = [
+    "Dynamics", "ExplicitPolicy", "ImplicitPolicy", "derive_inverse", "Inverse",
+    "InverseResult", "METHODS", "Trajectories", "HighLevelDataset", "relabel",
+    "ActionSupport", "HierarchicalAgent", "EndToEndAgent", "evaluate", "normalised_score",
+    "EvaluationResult", "OhioError", "DeclarationError", "InverseError",
+    "MethodNotApplicableError", "InputError", "DatasetError", "IdentifiabilityWarning",
+    "__version__",
+]
+
+
+def test_public_surface_is_exactly_the_listed_names():
+    import ohio_opt
+
+    assert sorted(ohio_opt.__all__) == sorted(PUBLIC)
+    assert len(set(ohio_opt.__all__)) == len(ohio_opt.__all__)
+    for name in PUBLIC:
+        assert hasattr(ohio_opt, name), name
+    public = {n for n in vars(ohio_opt) if not n.startswith("_")}
+    # Everything else on the package is a submodule (no stray re-exports).
+    import types
+
+    extra = {n for n in public - set(PUBLIC)
+             if not isinstance(getattr(ohio_opt, n), types.ModuleType)}
+    assert not extra, extra
+
+
+def test_import_ohio_opt_leaves_out_gymnasium_and_the_implicit_methods():
+    code = ("import sys, ohio_opt; print(sorted(m for m in ('torch', 'gymnasium', "
+            "'scipy.sparse', 'cvxpy', 'ohio_opt.inverse.implicit') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_the_method_table_names_match_METHODS():
+    from ohio_opt.inverse import METHODS, registry
+
+    assert METHODS == ("auto", *dict.fromkeys(m.name for m in registry()))
+    for m in registry():
+        assert m.controllers in ("explicit", "implicit")
+        assert callable(m.applies_to) and m.Settings is not None

@@ -135,7 +135,7 @@ def test_kkt_observed_action_round_trip(kind, rng):
 def test_kkt_sensitivities_match_finite_differences(rng):
     qp, dyn = qp_controller()
     inv = oo.derive_inverse(qp, dyn, horizon=2)
-    fm = inv._fmap
+    fm = inv._fmap.casadi  # the composed map through CasADi's solvers
     S = rng.uniform(-0.5, 0.5, (4, 2))
     U = S + rng.uniform(-0.2, 0.2, (4, 2))
     _, J = fm.value_and_jacobian(S.T, U.T)

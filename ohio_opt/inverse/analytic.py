@@ -21,13 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
+from .adam import AdamFields, batched_adam
 from .base import (
     Batch,
     InverseMethod,
     InverseResult,
     MethodSettings,
-    check_positive_int,
     check_real,
     initial_goals,
     jacobian_rank,
@@ -70,24 +69,16 @@ def _weighted_rank(M: np.ndarray, Lt: np.ndarray | None) -> np.ndarray:
     return jacobian_rank(M if Lt is None else np.einsum("ij,njk->nik", Lt, M))
 
 
-def _predict(fmap: Any, batch: Batch, goals: np.ndarray) -> np.ndarray:
-    """``(N, ny)`` targets the controller produces under ``goals``."""
-    const = fmap.constant_affine
-    if const is not None:
-        M, Phi, c0 = const
-        return goals @ M.T + batch.z.T @ Phi.T + c0
-    M, c = _affine_parts(fmap, batch)
-    return np.einsum("nij,nj->ni", M, goals) + c
-
-
 class Analytic(InverseMethod):
     """Moore-Penrose (optionally weighted or ridge-regularised) inverse of an affine map."""
 
     name = "analytic"
     Settings = AnalyticSettings
 
+    auto = True
+
     @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
+    def check(cls, fmap: Any) -> str | None:
         if getattr(fmap, "is_affine", False):
             return None
         return (
@@ -140,100 +131,13 @@ class Analytic(InverseMethod):
         residual = np.linalg.norm(pred - y, axis=1)
         ok = np.isfinite(goals).all(axis=1)
         converged = ok & (residual <= tolerance_of(batch, self.settings.tolerance))
-        return InverseResult(
-            goals=goals,
-            residual=np.where(ok, residual, np.inf),
-            converged=converged,
-            iterations=np.zeros(n, dtype=int),
-            method=self.name,
-            fallback_used=np.zeros(n, dtype=bool),
-            rank=rank,
-        )
+        return self.result(goals, np.where(ok, residual, np.inf), converged, rank=rank)
 
 
 @dataclass(frozen=True)
-class RegularisedAnalyticSettings(MethodSettings):
-    """Settings of the paper's early-stopped "regularised analytic" inverse."""
-
-    learning_rate: float = 0.01
-    """Adam step size (the research code's 0.01)."""
-    max_iterations: int = 1000
-    """Adam steps at most (the research code's 1000)."""
-    check_every: int = 10
-    """Steps between two checks of the loss for early stopping."""
-    loss_change_tol: float = 1e-6
-    """Stop when the loss changed by less than this at ``patience`` consecutive checks."""
-    patience: int = 2
-    """Consecutive stalled checks that stop a transition."""
-    init: Any = "auto"
-    """'auto' (the observed target where it has the goal's width, else zeros), 'zeros',
-    'target', or an ``(N, nu)`` array passed to ``solve(init=...)``."""
-    covariance: Any = None
-    """Noise covariance weighting the fit, as for the analytic inverse."""
-    tolerance: float = 1e-6
-    """Residual tolerance for ``converged``, relative to ``1 + |y|``."""
-
-    def validate(self) -> None:
-        _validate_adam_like(self)
-
-
-def _validate_adam_like(s: Any) -> None:
-    check_real(s.learning_rate, "learning_rate", minimum=0.0)
-    for name in ("max_iterations", "check_every", "patience"):
-        check_positive_int(getattr(s, name), name)
-    check_real(s.loss_change_tol, "loss_change_tol", minimum=0.0, strict=False)
-    check_real(s.tolerance, "tolerance", minimum=0.0)
-    if not isinstance(s.init, str) or s.init not in ("auto", "zeros", "target"):
-        raise InputError(
-            f"init must be 'auto', 'zeros' or 'target' (pass arrays to solve(init=...)), "
-            f"got {s.init!r}."
-        )
-
-
-# Adam's moment decay rates and denominator guard (Kingma and Ba's defaults, as in torch).
-ADAM_BETA1 = 0.9
-ADAM_BETA2 = 0.999
-ADAM_EPS = 1e-8
-
-
-def batched_adam(
-    grad_and_loss: Any,
-    u0: np.ndarray,
-    settings: Any,
-    lo: np.ndarray | None = None,
-    hi: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Adam on every row of ``u0`` at once, each row stopping early on its own.
-
-    ``grad_and_loss(u, active)`` returns the gradient ``(k, nu)`` and the loss ``(k,)`` of
-    the rows ``active``. Returns the final goals and the iterations each row ran.
-    """
-    u = u0.copy()
-    n = u.shape[0]
-    m = np.zeros_like(u)
-    v = np.zeros_like(u)
-    iters = np.zeros(n, dtype=int)
-    active = np.arange(n)
-    last_loss = np.full(n, np.inf)
-    stalled = np.zeros(n, dtype=int)
-    for step in range(1, settings.max_iterations + 1):
-        if active.size == 0:
-            break
-        g, loss = grad_and_loss(u[active], active)
-        m[active] = ADAM_BETA1 * m[active] + (1 - ADAM_BETA1) * g
-        v[active] = ADAM_BETA2 * v[active] + (1 - ADAM_BETA2) * g * g
-        mhat = m[active] / (1 - ADAM_BETA1**step)
-        vhat = v[active] / (1 - ADAM_BETA2**step)
-        u[active] -= settings.learning_rate * mhat / (np.sqrt(vhat) + ADAM_EPS)
-        if lo is not None and hi is not None:
-            u[active] = np.clip(u[active], lo, hi)
-        iters[active] = step
-        if step % settings.check_every == 0:
-            change = np.abs(last_loss[active] - loss)
-            stalled[active] = np.where(change < settings.loss_change_tol, stalled[active] + 1, 0)
-            last_loss[active] = loss
-            active = active[stalled[active] < settings.patience]
-    return u, iters
+class RegularisedAnalyticSettings(AdamFields):
+    """Settings of the paper's early-stopped "regularised analytic" inverse: Adam's
+    (``AdamFields``: lr 0.01, at most 1000 steps, the research code's values)."""
 
 
 class RegularisedAnalytic(InverseMethod):
@@ -243,8 +147,8 @@ class RegularisedAnalytic(InverseMethod):
     Settings = RegularisedAnalyticSettings
 
     @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        return Analytic.applies_to(fmap)
+    def check(cls, fmap: Any) -> str | None:
+        return Analytic.check(fmap)
 
     def __init__(self, fmap: Any, settings: RegularisedAnalyticSettings) -> None:
         super().__init__(fmap, settings)
@@ -277,12 +181,5 @@ class RegularisedAnalytic(InverseMethod):
         goals, iters = batched_adam(grad_and_loss, u0, s)
         pred = np.einsum("nij,nj->ni", M, goals) + c
         residual = np.linalg.norm(pred - y, axis=1)
-        return InverseResult(
-            goals=goals,
-            residual=residual,
-            converged=residual <= tolerance_of(batch, s.tolerance),
-            iterations=iters,
-            method=self.name,
-            fallback_used=np.zeros(batch.n, dtype=bool),
-            rank=rank,
-        )
+        return self.result(goals, residual, residual <= tolerance_of(batch, s.tolerance),
+                           iterations=iters, rank=rank)

@@ -31,9 +31,11 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from .._implicit import LPForward
 from ..errors import InverseError
 from .base import Batch, InverseMethod, InverseResult, lp_auxiliary_rank
-from .problem import ForwardMap, _index_of
+from .implicit import DualLPSettings, lp_forward, lp_reason, lp_steps
+from .problem import ImplicitMap, _index_of
 
 __all__ = ["AuxiliaryDualLP"]
 
@@ -42,39 +44,33 @@ class AuxiliaryDualLP(InverseMethod):
     """``dual_lp`` for LPs whose decision vector has auxiliaries (see the module doc)."""
 
     name = "dual_lp"
+    Settings = DualLPSettings
+    controllers = "implicit"
+    auto = True
 
     @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        return None
+    def check(cls, fmap: Any) -> str | None:
+        reason = lp_reason(fmap)
+        if reason is None and not any(p.auxiliaries for p in fmap.policies):
+            return "the LP has no auxiliary decision variables (the plain inverse LP applies)"
+        return reason
 
-    def __init__(self, fmap: ForwardMap, settings: Any, policies: list[Any]) -> None:
+    def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
         super().__init__(fmap, settings)
         from ohio_opt.solvers import InverseLP, InverseLPSettings, LinearProgram
 
-        from .implicit import DualLP, _check_bounded, _lp_data
-
-        cache: dict[int, Any] = {}
-        for p in policies:
-            if id(p) not in cache:
-                cache[id(p)] = _lp_data(p)
-                _check_bounded(p, cache[id(p)])
-        self._steps = [cache[id(p)] for p in policies]
+        policies = fmap.policies
+        self._steps = lp_steps(policies)
         self._params = [list(p.params) for p in policies]
         self._na = [p.n_action for p in policies]
         self._nx = [p.n_decision for p in policies]
-        # The full primal's forward LPs: a DualLP over the decision vector, whose solutions
-        # are cut to the action.
         n_dec = self._nx[0]
         if any(n != n_dec for n in self._nx):
             raise InverseError(
                 "every step's LP must have the same decision width (action and auxiliaries)."
             )
-        full = ForwardMap(
-            case="action", horizon=fmap.horizon, n_state=fmap.n_state, n_goal=fmap.n_goal,
-            n_action=n_dec, n_input=fmap.n_input, n_target=n_dec * fmap.horizon,
-            layout=fmap.layout, z=None, u=None, p=(), y=None, implicit=True,
-        )
-        self._full = DualLP(full, settings, policies)
+        # The forward LPs over the full decision vector, whose solutions are cut to the action.
+        self._forward_lps: dict[int, LPForward] = {}
         # Split-space layout (x = x+ - x- for free columns), step after step.
         obs_cols, aux_cols, blocks_ub, blocks_eq, bu, be = [], [], [], [], [], []
         free_cols = []  # split columns of free variables (no bound at 0)
@@ -134,10 +130,8 @@ class AuxiliaryDualLP(InverseMethod):
         The LP is solved over the full decision vector; infeasible or unbounded instances
         give NaN rows.
         """
-        x = self._full.forward(z, u, p)
-        n_dec = self._nx[0]
-        cols = np.concatenate([t * n_dec + np.arange(na) for t, na in enumerate(self._na)])
-        return x[:, cols]
+        xs = lp_forward(self.fmap, self._steps, z, u, p, self._forward_lps)
+        return np.hstack([x[:, :na] for x, na in zip(xs, self._na, strict=True)])
 
     def _split_data(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                    np.ndarray]:
@@ -215,15 +209,8 @@ class AuxiliaryDualLP(InverseMethod):
                 break
             active = active[ok]
             Z[active] = np.maximum(zu.x[ok, : self._aux.size], 0.0)
-        return InverseResult(
-            goals=goals,
-            residual=residual,
-            converged=converged,
-            iterations=rounds,
-            method=self.name,
-            fallback_used=np.zeros(N, dtype=bool),
-            rank=self._rank(best, goals, b0_ub),
-        )
+        return self.result(goals, residual, converged, iterations=rounds,
+                           rank=self._rank(best, goals, b0_ub))
 
     def _rank(self, X: np.ndarray, goals: np.ndarray, b0_ub: np.ndarray) -> np.ndarray:
         """Identifiable rank of the goal with the auxiliaries unobserved (-1: no goal).

@@ -210,24 +210,79 @@ def _take_param(block: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
     return block.reshape(r, n, c)[:, idx, :].reshape(r, -1)
 
 
+# Why a method for one kind of controller does not apply to the other kind.
+_KIND_REASONS = {
+    "explicit": ("it inverts explicit policies (ExplicitPolicy); an ImplicitPolicy is "
+                 "inverted with 'dual_lp' (LPs) or 'kkt' (QPs and NLPs)"),
+    "implicit": ("it inverts optimisation-based controllers (ImplicitPolicy); this "
+                 "controller is explicit, use 'auto', 'analytic' or 'gauss_newton'"),
+}
+
+
 class InverseMethod(ABC):
-    """One way of inverting a forward map; subclasses register under ``name``."""
+    """One way of inverting a forward map, registered in ``ohio_opt.inverse.derive``.
+
+    ``controllers`` says which declarations it inverts: ``"explicit"`` (a ``ForwardMap``
+    composed from ``ExplicitPolicy``) or ``"implicit"`` (an ``ImplicitMap`` of
+    ``ImplicitPolicy``); ``auto`` whether ``method="auto"`` may choose it (the first
+    registered one that applies is chosen). Subclasses refine ``check``.
+    """
 
     name: ClassVar[str]
     Settings: ClassVar[type]
+    controllers: ClassVar[str] = "explicit"
+    auto: ClassVar[bool] = False
 
     def __init__(self, fmap: Any, settings: Any) -> None:
         self.fmap = fmap
         self.settings = settings
 
     @classmethod
-    @abstractmethod
     def applies_to(cls, fmap: Any) -> str | None:
         """None if the method applies to ``fmap``, else the reason it does not."""
+        kind = "implicit" if getattr(fmap, "implicit", False) else "explicit"
+        if kind != cls.controllers:
+            return _KIND_REASONS[cls.controllers]
+        return cls.check(fmap)
+
+    @classmethod
+    def check(cls, fmap: Any) -> str | None:
+        """Method-specific conditions on a map of the right kind (None: it applies)."""
+        return None
 
     @abstractmethod
     def solve(self, batch: Batch) -> InverseResult:
         """Recover goals for a validated batch."""
+
+    def forward(self, z: np.ndarray, u: np.ndarray, p: list[np.ndarray]) -> np.ndarray:
+        """What the controller produces under goals ``u`` ``(N, nu)``: ``(N, n_target)``.
+
+        ``z`` is ``(n_input, N)`` and ``p`` the param blocks, as in a ``Batch``.
+        """
+        (y,) = self.fmap.value(z, u.T, *p)
+        return np.asarray(y).T
+
+    def result(
+        self,
+        goals: np.ndarray,
+        residual: np.ndarray,
+        converged: np.ndarray,
+        *,
+        iterations: np.ndarray | None = None,
+        fallback_used: np.ndarray | None = None,
+        rank: np.ndarray | None = None,
+    ) -> InverseResult:
+        """This method's ``InverseResult``: no iterations and no fallback unless given."""
+        n = int(np.shape(goals)[0])
+        return InverseResult(
+            goals=goals,
+            residual=residual,
+            converged=converged,
+            iterations=np.zeros(n, dtype=int) if iterations is None else iterations,
+            method=self.name,
+            fallback_used=np.zeros(n, dtype=bool) if fallback_used is None else fallback_used,
+            rank=rank,
+        )
 
     @classmethod
     def make_settings(cls, options: dict[str, Any]) -> Any:

@@ -25,7 +25,6 @@ CasADi 3.8 its solution sensitivities come back as zeros.)
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +32,16 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .._batch import BatchedFunction, ParamLayout, as_real_array
+from .._batch import BatchedFunction, as_real_array
+from .._implicit import (
+    LPData,
+    LPForward,
+    QPStep,
+    _Affine,
+    _pure,
+    lp_data,
+    lp_structure_reason,
+)
 from ..errors import InputError, MethodNotApplicableError
 from ..symbolic import Dynamics, ImplicitPolicy
 from .base import (
@@ -46,89 +54,9 @@ from .base import (
     lp_tight_rank,
 )
 from .numerical import GaussNewton, GaussNewtonSettings
-from .problem import (
-    ForwardMap,
-    _as_dynamics_list,
-    _as_policy_list,
-    _check_compatible,
-    _index_of,
-    compose,
-)
+from .problem import ForwardMap, ImplicitMap, _index_of
 
-__all__ = ["derive_implicit", "DualLP", "DualLPSettings", "KKT", "KKTSettings", "solver_function"]
-
-# Solver settings for the forward solves inside the map (quiet, tight). A failed solve
-# (an infeasible QP, an SQP that does not converge) raises inside CasADi, and the batched
-# evaluation turns exactly those transitions into NaN rows (flagged, never a crash).
-_QRQP_OPTIONS: dict[str, Any] = {"print_iter": False, "print_header": False,
-                                 "print_info": False, "error_on_fail": True}
-_SQP_OPTIONS: dict[str, Any] = {
-    "qpsol": "qrqp",
-    "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
-                      "error_on_fail": False},
-    "print_time": False,
-    "print_header": False,
-    "print_iteration": False,
-    "print_status": False,
-    "error_on_fail": True,
-    "tol_pr": 1e-12,
-    "tol_du": 1e-12,
-    "max_iter": 200,
-}
-def _flat_params(policy: ImplicitPolicy) -> tuple[list[Any], list[Any]]:
-    """Pure-symbol vectors standing for each param, and the expressions they replace."""
-    flats, originals = [], []
-    for i, q in enumerate(policy.params):
-        if q.shape[1] == 1:
-            flats.append(q)
-        else:
-            flats.append(type(q).sym(f"_p{i}", q.numel()))
-        originals.append(q)
-    return flats, originals
-
-
-def solver_function(policy: ImplicitPolicy) -> ca.Function:
-    """``(s, u, *params) -> a``: the controller's optimisation problem as a CasADi function.
-
-    The problem is solved over the full decision vector ``(action, *auxiliaries)`` (an
-    MPC's plan and predicted states) and only the applied action is returned. QPs use
-    ``qrqp``, NLPs ``sqpmethod``, both through CasADi, so that the function can be
-    differentiated (parametric sensitivities). LPs are not built here: their inverse
-    and forward solves work on the LP's matrices through ``ohio_opt.solvers``.
-    """
-    flats, originals = _flat_params(policy)
-    subst_from = [q for q, f in zip(originals, flats, strict=True) if q is not f]
-    subst_to = [ca.reshape(f, q.shape) for q, f in zip(originals, flats, strict=True)
-                if q is not f]
-    f = policy.objective
-    g = policy.constraint_expr
-    if subst_from:
-        f = ca.substitute([f], subst_from, subst_to)[0]
-        g = ca.substitute([g], subst_from, subst_to)[0]
-    p = ca.vertcat(policy.state, policy.goal, *flats)
-    problem = {"x": policy.decision, "p": p, "f": f, "g": g}
-    cls = policy.problem_class
-    if cls == "lp":
-        raise MethodNotApplicableError(
-            "LP controllers are inverted with method='dual_lp' on their matrices; no "
-            "differentiable solver is built for them."
-        )
-    if cls == "qp":
-        solver = ca.qpsol("action_qp", "qrqp", problem, _QRQP_OPTIONS)
-    else:
-        solver = ca.nlpsol("action_nlp", "sqpmethod", problem, _SQP_OPTIONS)
-    lbg, ubg = policy.constraint_bounds
-    s_mx = ca.MX.sym("s", policy.n_state)
-    u_mx = ca.MX.sym("u", policy.n_goal)
-    p_mx = [ca.MX.sym(f"param{i}", *q.shape) for i, q in enumerate(originals)]
-    sol = solver(
-        x0=ca.DM.zeros(policy.n_decision),
-        p=ca.vertcat(s_mx, u_mx, *[ca.vec(q) for q in p_mx]),
-        lbg=ca.DM(lbg),
-        ubg=ca.DM(ubg),
-    )
-    action = sol["x"][: policy.n_action]
-    return ca.Function("implicit_policy", [s_mx, u_mx, *p_mx], [action])
+__all__ = ["DualLP", "DualLPSettings", "KKT", "KKTSettings", "lp_reason"]
 
 
 # --------------------------------------------------------------------------- dual LP
@@ -177,75 +105,7 @@ class DualLPSettings(MethodSettings):
                     )
 
 
-@dataclass(frozen=True)
-class _LPData:
-    """``G a + H u + e(s, p)`` rows and cost ``c(s, p)`` of one step's LP (sparse)."""
-
-    G: sp.csr_matrix
-    H: sp.csr_matrix
-    is_eq: np.ndarray
-    nonneg: np.ndarray
-    keep_rows: np.ndarray
-    c_and_e: BatchedFunction
-
-
-def _to_csr(m: Any) -> sp.csr_matrix:
-    dm = ca.DM(m)
-    colind, row = dm.sparsity().get_ccs()
-    return sp.csc_matrix((np.asarray(dm.nonzeros(), dtype=float), row, colind),
-                         shape=dm.shape).tocsr()
-
-
-def _lp_data(policy: ImplicitPolicy) -> _LPData:
-    """Read the LP's matrices off the declaration; refuse what the inverse LP cannot take.
-
-    The columns are the full decision vector ``(action, *auxiliaries)``.
-    """
-    a, u = policy.decision, policy.goal
-    g = policy.constraint_expr
-    lo, hi = policy.constraint_bounds
-    c = ca.gradient(policy.objective, a)
-    if ca.depends_on(c, u):
-        raise MethodNotApplicableError(
-            "method='dual_lp' needs the goal in the constraints' right-hand side only, but "
-            "the LP's cost depends on the goal; use method='kkt' on a QP formulation."
-        )
-    G = ca.jacobian(g, a)
-    H = ca.jacobian(g, u)
-    known = ca.vertcat(policy.state, *[ca.vec(q) for q in policy.params])
-    inputs = ca.vertcat(known, u)
-    for name, M in (("constraint matrix in the action", G), ("goal matrix", H)):
-        if ca.depends_on(M, inputs):
-            raise MethodNotApplicableError(
-                f"method='dual_lp' needs a constant {name} (the inverse LP shares its "
-                f"structure over the dataset), but it depends on the state, goal or params; "
-                f"write those terms into the right-hand side or use method='kkt'."
-            )
-    e = ca.substitute(
-        ca.substitute(g, a, ca.DM.zeros(policy.n_decision)), u, ca.DM.zeros(policy.n_goal)
-    )
-    G_, H_ = (_to_csr(m) for m in ca.Function("lp_const", [], [G, H]).call([]))
-    is_eq = lo == hi
-    # Rows "-a_j <= 0" are the non-negativity the inverse LP assumes: drop them and mark a_j.
-    rows_known, _ = ca.jacobian_sparsity(e, known).get_triplet() if known.numel() else ([], [])
-    e_fixed = np.ones(G_.shape[0], dtype=bool)
-    e_fixed[np.asarray(rows_known, dtype=int)] = False
-    e_at_zero = ca.Function("e0", [policy.state, *policy.params], [e])
-    zeros = [ca.DM.zeros(*x.shape) for x in (policy.state, *policy.params)]
-    e_val = np.asarray(e_at_zero.call(zeros)[0].full()).reshape(-1)
-    single = np.diff(G_.indptr) == 1
-    first = G_.indices[np.minimum(G_.indptr[:-1], max(G_.nnz - 1, 0))]
-    value = G_.data[np.minimum(G_.indptr[:-1], max(G_.nnz - 1, 0))] if G_.nnz else np.zeros(0)
-    bound_row = (
-        single & (value < 0) & (np.diff(H_.indptr) == 0) & ~is_eq & e_fixed & (e_val == 0)
-    )
-    nonneg = np.zeros(policy.n_decision, dtype=bool)
-    nonneg[first[bound_row]] = True
-    fn = ca.Function("lp_vectors", [policy.state, *policy.params], [c, e])
-    return _LPData(G_, H_, is_eq, nonneg, ~bound_row, BatchedFunction(fn))
-
-
-def _check_bounded(policy: ImplicitPolicy, d: _LPData) -> None:
+def _check_bounded(policy: ImplicitPolicy, d: LPData) -> None:
     """Refuse an LP whose constant cost is unbounded below for every goal.
 
     The goal moves only the right-hand side, so the recession cone ``{G d <= 0, d_j >= 0
@@ -280,6 +140,49 @@ def _check_bounded(policy: ImplicitPolicy, d: _LPData) -> None:
         )
 
 
+def lp_reason(fmap: ImplicitMap) -> str | None:
+    """Why the inverse LP (``dual_lp``) does not apply to ``fmap``, or None."""
+    if fmap.problem_class != "lp":
+        return (f"it needs a linear objective and linear constraints, but the controller is "
+                f"a {fmap.problem_class.upper()}; use method='kkt'")
+    if fmap.dynamics is not None:
+        return ("it recovers goals from the observed actions (the LP's solutions); derive "
+                "it without dynamics and pass actions= to solve")
+    seen: set[int] = set()
+    for p in fmap.policies:
+        if id(p) not in seen:
+            seen.add(id(p))
+            reason = lp_structure_reason(p)
+            if reason is not None:
+                return reason
+    return None
+
+
+def lp_steps(policies: tuple[ImplicitPolicy, ...]) -> list[LPData]:
+    """Each step's LP matrices (shared between repeated policies), checked bounded."""
+    cache: dict[int, LPData] = {}
+    for p in policies:
+        if id(p) not in cache:
+            cache[id(p)] = lp_data(p)
+            _check_bounded(p, cache[id(p)])
+    return [cache[id(p)] for p in policies]
+
+
+def lp_forward(fmap: ImplicitMap, steps: list[LPData], z: np.ndarray, u: np.ndarray,
+               p: list[np.ndarray], solvers: dict[int, LPForward]) -> list[np.ndarray]:
+    """Each step's LP solutions ``(N, n_decision)`` under goals ``u`` (HiGHS through
+    ``ohio_opt.solvers``), NaN rows where infeasible or unbounded; ``solvers`` caches
+    one ``LPForward`` per distinct step."""
+    ns = fmap.n_state
+    out = []
+    for t, d in enumerate(steps):
+        if id(d) not in solvers:
+            solvers[id(d)] = LPForward(d)
+        p_t = [p[_index_of(q, fmap.layout.symbols)] for q in fmap.policies[t].params]
+        out.append(solvers[id(d)].solve(z[t * ns : (t + 1) * ns], u, p_t))
+    return out
+
+
 class DualLP(InverseMethod):
     """Inverse LP: goals that make the observed actions optimal (observed-action case).
 
@@ -297,25 +200,25 @@ class DualLP(InverseMethod):
 
     name = "dual_lp"
     Settings = DualLPSettings
+    controllers = "implicit"
+    auto = True
 
     @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        return None
+    def check(cls, fmap: Any) -> str | None:
+        reason = lp_reason(fmap)
+        if reason is None and any(p.auxiliaries for p in fmap.policies):
+            return ("the LP has auxiliary decision variables, which the auxiliary-variable "
+                    "inverse LP handles")
+        return reason
 
-    def __init__(self, fmap: ForwardMap, settings: DualLPSettings, policies: list[Any]) -> None:
+    def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
         super().__init__(fmap, settings)
         from ohio_opt.solvers import InverseLP, InverseLPSettings
 
-        datas = []
-        cache: dict[int, _LPData] = {}
-        for p in policies:
-            if id(p) not in cache:
-                cache[id(p)] = _lp_data(p)
-                _check_bounded(p, cache[id(p)])
-            datas.append(cache[id(p)])
+        datas = lp_steps(fmap.policies)
         self._steps = datas
-        self._params = [list(p.params) for p in policies]
-        self._forward_lps: dict[int, Any] = {}
+        self._params = [list(p.params) for p in fmap.policies]
+        self._forward_lps: dict[int, LPForward] = {}
         blocks_ub, blocks_eq, bu, be = [], [], [], []
         for d in datas:
             G, H = d.G[d.keep_rows], d.H[d.keep_rows]
@@ -352,34 +255,7 @@ class DualLP(InverseMethod):
 
         Infeasible or unbounded instances give NaN rows.
         """
-        from ohio_opt.solvers import LinearProgram
-
-        fm = self.fmap
-        ns = fm.n_state
-        out = []
-        for t, d in enumerate(self._steps):
-            if id(d) not in self._forward_lps:
-                G, eq = d.G[d.keep_rows], d.is_eq[d.keep_rows]
-                self._forward_lps[id(d)] = LinearProgram(
-                    c=np.zeros(fm.n_action),
-                    A_ub=G[~eq] if (~eq).any() else None,
-                    b_ub=np.zeros(int((~eq).sum())) if (~eq).any() else None,
-                    A_eq=G[eq] if eq.any() else None,
-                    b_eq=np.zeros(int(eq.sum())) if eq.any() else None,
-                    lb=np.where(d.nonneg, 0.0, -np.inf),
-                )
-            lp = self._forward_lps[id(d)]
-            p_t = [p[_index_of(q, fm.layout.symbols)] for q in self._params[t]]
-            c, e = d.c_and_e(z[t * ns : (t + 1) * ns], *p_t)
-            rhs = -(e.T[:, d.keep_rows] + u @ d.H[d.keep_rows].T)
-            eq = d.is_eq[d.keep_rows]
-            res = lp.solve_many(
-                c=c.T,
-                b_ub=rhs[:, ~eq] if (~eq).any() else None,
-                b_eq=rhs[:, eq] if eq.any() else None,
-            )
-            out.append(np.where(res.ok[:, None], res.x, np.nan))
-        return np.hstack(out)
+        return np.hstack(lp_forward(self.fmap, self._steps, z, u, p, self._forward_lps))
 
     def solve(self, batch: Batch) -> InverseResult:
         fm = self.fmap
@@ -410,16 +286,9 @@ class DualLP(InverseMethod):
         )
         # Negative observed actions declared non-negative break x >= 0 for every goal:
         # InverseLP counts them in the violation, so the residual measures them.
-        return InverseResult(
-            goals=res.u,
-            residual=res.residual,
-            converged=res.converged,
-            iterations=np.zeros(batch.n, dtype=int),
-            method=self.name,
-            fallback_used=np.zeros(batch.n, dtype=bool),
-            rank=lp_tight_rank(self._A_ub, self._B_ub, self._B_eq, X, b0_ub, res.u,
-                               self.settings.feasibility_tol),
-        )
+        return self.result(res.u, res.residual, res.converged,
+                           rank=lp_tight_rank(self._A_ub, self._B_ub, self._B_eq, X, b0_ub,
+                                              res.u, self.settings.feasibility_tol))
 
 
 # --------------------------------------------------------------------------- KKT
@@ -443,125 +312,6 @@ class KKTSettings(GaussNewtonSettings):
         if not (isinstance(self.qp_solver, str) and self.qp_solver in ("batched", "casadi")):
             raise InputError(f"qp_solver must be 'batched' or 'casadi', got {self.qp_solver!r}.")
         check_real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
-
-
-class _Affine:
-    """``expr(w, p)`` evaluated batched: numpy ``M w + c`` when it is affine in ``w`` with
-    constant coefficients and free of params, else a batched CasADi function."""
-
-    def __init__(self, exprs: list[Any], w: Any, params: list[Any], name: str) -> None:
-        out = ca.vertcat(*[ca.vec(e) for e in exprs])
-        self.sizes = [int(e.numel()) for e in exprs]
-        pv = ca.vertcat(*[ca.vec(q) for q in params]) if params else None
-        M = ca.jacobian(out, w)
-        const = bool(ca.is_linear(out, w)) and not ca.depends_on(M, w) and (
-            pv is None or not ca.depends_on(out, pv))
-        self.const = const
-        if const:
-            c0 = ca.substitute(out, w, ca.DM.zeros(w.numel()))
-            M_, c_ = ca.Function(name, [], [M, c0]).call([])
-            self.M = np.asarray(M_.full(), dtype=float)
-            self.c = np.asarray(c_.full(), dtype=float).reshape(-1)
-        else:
-            f = ca.Function(name, [w, *params], [out])
-            if isinstance(w, ca.MX):
-                try:
-                    f = f.expand()
-                except RuntimeError:
-                    pass
-            self.fn = BatchedFunction(f)
-
-    def __call__(self, W: np.ndarray, P: list[np.ndarray]) -> list[np.ndarray]:
-        """``W`` is ``(N, nw)``; returns one ``(N, size)`` block per expression."""
-        if self.const:
-            full = W @ self.M.T + self.c
-        else:
-            (full,) = self.fn(W.T, *P)
-            full = full.T
-        return np.split(full, np.cumsum(self.sizes)[:-1], axis=1)
-
-
-def _pure(exprs: list[Any], groups: list[Any], name: str) -> tuple[Any, list[Any]]:
-    """One pure symbol standing for the stacked ``groups`` (MX needs one to differentiate
-    with respect to), and ``exprs`` rewritten in it."""
-    kind = type(groups[0])
-    sizes = [int(g.numel()) for g in groups]
-    w = kind.sym(name, sum(sizes))
-    parts, start = [], 0
-    for g, k in zip(groups, sizes, strict=True):
-        parts.append(ca.reshape(w[start : start + k], g.shape))
-        start += k
-    return w, list(ca.substitute(list(exprs), list(groups), parts))
-
-
-class _QPStep:
-    """One step's QP ``min 1/2 x^T P x + q^T x, lbg <= C x + e <= ubg`` over the decision
-    vector ``x = (a, aux)``, with the data and sensitivities as batched functions of
-    ``w = (s, u)`` (and the step's params)."""
-
-    def __init__(self, policy: ImplicitPolicy) -> None:
-        decision = [policy.action, *getattr(policy, "auxiliaries", ())]
-        self.na = policy.n_action
-        params = list(policy.params)
-        f, g = policy.objective, policy.constraint_expr
-        x, (f, g) = _pure([f, g], decision, "x")
-        w, (f, g) = _pure([f, g], [policy.state, policy.goal], "w")
-        self.n = int(x.numel())
-        self.nw = int(w.numel())
-        lbg, ubg = policy.constraint_bounds
-        self.lbg, self.ubg = np.asarray(lbg, float), np.asarray(ubg, float)
-        self.m = int(g.numel())
-        x0 = ca.DM.zeros(self.n)
-        grad = ca.gradient(f, x)
-        Pm = ca.hessian(f, x)[0]
-        Cm = ca.jacobian(g, x) if self.m else ca.DM.zeros(0, self.n)
-        q = ca.substitute(grad, x, x0)
-        e = ca.substitute(g, x, x0) if self.m else ca.DM.zeros(0, 1)
-        inputs = ca.vertcat(w, *[ca.vec(q_) for q_ in params])
-        if ca.depends_on(ca.vertcat(ca.vec(Pm), ca.vec(Cm)), inputs):
-            raise MethodNotApplicableError(
-                "qp_solver='batched' needs the QP's Hessian and constraint matrix to be "
-                "constant; use qp_solver='casadi' for this controller."
-            )
-        P_, C_ = ca.Function("qp_mats", [], [ca.densify(Pm), ca.densify(Cm)]).call([])
-        self.P = np.asarray(P_.full(), dtype=float).reshape(self.n, self.n)
-        self.C = np.asarray(C_.full(), dtype=float).reshape(self.m, self.n)
-        self.q_e = _Affine([q, e], w, params, "qp_vectors")
-        # At fixed (x, z) the KKT residual's derivative in w: d grad_x L/dw, d g/dw.
-        self.Lw_gw = _Affine([ca.jacobian(q, w), ca.jacobian(e, w)], w, params, "qp_dw")
-        self.params = params
-        # Data affine in w with constant coefficients (the usual MPC): the derivatives are
-        # the same for every transition, and the Jacobian is one matrix per active set.
-        self.shared_dw: tuple[np.ndarray, np.ndarray] | None = None
-        if self.Lw_gw.const and not np.any(self.Lw_gw.M):
-            Lw, gw = np.split(self.Lw_gw.c, [self.n * self.nw])
-            self.shared_dw = (Lw.reshape(self.nw, self.n).T.copy(),
-                              gw.reshape(self.nw, self.m).T.copy())
-        from ohio_opt.solvers.batch_qp import KKTInverseCache
-
-        # The KKT inverses depend on the active set only: kept over the whole inverse.
-        self.cache = KKTInverseCache(self.P, self.C)
-
-    def solve(self, W: np.ndarray, P: list[np.ndarray], jacobian: bool,
-              active: np.ndarray | None = None, cols: slice = slice(None)
-              ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """Decision vectors ``(N, n)``, if asked ``dx/dw[..., cols]`` ``(N, n, k)``, and
-        the final active sets (``active``: a starting guess for them)."""
-        from ohio_opt.solvers.batch_qp import active_set_jacobian, solve_qp_batch
-
-        N = W.shape[0]
-        q, e = self.q_e(W, P)
-        res = solve_qp_batch(self.P, q, self.C, self.lbg - e, self.ubg - e, active=active,
-                             cache=self.cache)
-        if not jacobian:
-            return res.x, None, res.active
-        if self.shared_dw is not None:
-            Lw, gw = self.shared_dw
-            return res.x, active_set_jacobian(res, Lw[:, cols], gw[:, cols]), res.active
-        Lw, gw = self.Lw_gw(W, P)
-        Lw = Lw.reshape(N, self.nw, self.n).transpose(0, 2, 1)[:, :, cols]
-        gw = gw.reshape(N, self.nw, self.m).transpose(0, 2, 1)[:, :, cols]
-        return res.x, active_set_jacobian(res, Lw, gw), res.active
 
 
 class _WarmStart:
@@ -596,20 +346,21 @@ class _WarmStart:
 class _BatchedQPMap:
     """The forward map of QP controllers evaluated with batched QP solves.
 
-    Stands in for the CasADi ``ForwardMap`` (same ``value`` / ``value_and_jacobian``
-    layouts, every other attribute delegated), so that Gauss-Newton runs unchanged on it.
+    Evaluates the ``ImplicitMap`` with the ``value`` / ``value_and_jacobian`` layouts of a
+    CasADi ``ForwardMap`` (every other attribute delegated to the ``ImplicitMap``), so
+    that Gauss-Newton runs unchanged on it.
     Observed-action case: ``y`` stacks each step's action at its observed state. State
     case: the actions drive the dynamics, and the Jacobian chains through them.
     """
 
-    def __init__(self, fmap: ForwardMap, pols: list[ImplicitPolicy],
+    def __init__(self, fmap: ImplicitMap, pols: list[ImplicitPolicy],
                  dyns: list[Dynamics] | None) -> None:
         self._fmap = fmap
-        cache: dict[int, _QPStep] = {}
+        cache: dict[int, QPStep] = {}
         self._steps = []
         for p in pols:
             if id(p) not in cache:
-                cache[id(p)] = _QPStep(p)
+                cache[id(p)] = QPStep(p)
             self._steps.append(cache[id(p)])
         self._pol_params = [list(p.params) for p in pols]
         self._warm = [_WarmStart() for _ in pols]
@@ -731,24 +482,28 @@ class KKT(GaussNewton):
     name = "kkt"
     Settings = KKTSettings
 
+    controllers = "implicit"
+    auto = True
+
     @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        if not getattr(fmap, "implicit", False):
-            return "method='kkt' inverts optimisation-based controllers (ImplicitPolicy)"
+    def check(cls, fmap: Any) -> str | None:
+        if fmap.problem_class == "lp":
+            return ("it does not apply to an LP: its solution is piecewise constant in the "
+                    "goal, so the sensitivities vanish; use method='dual_lp'")
         return None
 
-    def __init__(self, fmap: ForwardMap, settings: KKTSettings,
-                 pols: list[ImplicitPolicy] | None = None,
-                 dyns: list[Dynamics] | None = None) -> None:
-        super().__init__(fmap, settings)
-        self._casadi_map = fmap
-        self._pols = pols or []
-        all_qp = bool(self._pols) and all(p.problem_class == "qp" for p in self._pols)
-        if settings.qp_solver == "batched" and all_qp:
+    def __init__(self, fmap: ImplicitMap, settings: KKTSettings) -> None:
+        self._declared = fmap
+        self._pols = list(fmap.policies)
+        dyns = None if fmap.dynamics is None else list(fmap.dynamics)
+        batched: _BatchedQPMap | None = None
+        if settings.qp_solver == "batched" and fmap.problem_class == "qp":
             try:
-                self.fmap = _BatchedQPMap(fmap, self._pols, dyns)
+                batched = _BatchedQPMap(fmap, self._pols, dyns)
             except MethodNotApplicableError:
                 pass  # matrices that move with the state or goal: CasADi per transition
+        # Gauss-Newton runs on the batched QP map, or on CasADi's solvers inside the map.
+        super().__init__(fmap.casadi if batched is None else batched, settings)
         self._violation: list[Any] = []
         cache: dict[int, Any] = {}
         for p in self._pols:
@@ -760,14 +515,14 @@ class KKT(GaussNewton):
                     "constraint_rows", [p.state, p.goal, p.action, *p.params], [g]))
             self._violation.append(cache[id(p)])
 
-    def forward(self, z: np.ndarray, u: np.ndarray, p: list[np.ndarray]) -> np.ndarray:
-        """What the controllers produce under goals ``u`` ``(N, n_target)``."""
-        (y,) = self.fmap.value(z, u.T, *p)
-        return np.asarray(y).T
+    @property
+    def _casadi_map(self) -> ForwardMap:
+        """The forward map through CasADi's solvers (built on first use)."""
+        return self._declared.casadi
 
     def _observed_violation(self, batch: Batch, goals: np.ndarray) -> np.ndarray:
         """Largest violation of each step's constraints by the observed actions."""
-        fm = self._casadi_map
+        fm = self._declared
         ns, na = fm.n_state, fm.n_action
         viol = np.zeros(batch.n)
         bad = ~np.isfinite(goals).all(axis=1)
@@ -799,64 +554,3 @@ class KKT(GaussNewton):
             converged = converged & ~infeasible
         return dataclasses.replace(res, residual=residual, converged=converged)
 
-
-# --------------------------------------------------------------------------- dispatch
-
-_EXPLICIT_ONLY = ("analytic", "regularised_analytic", "gauss_newton", "adam", "cem")
-
-
-def derive_implicit(
-    policy: Any,
-    dynamics: Dynamics | Sequence[Dynamics] | None,
-    horizon: int,
-    method: str,
-    options: dict[str, Any],
-) -> Any:
-    """``derive_inverse`` for ``ImplicitPolicy`` (or a sequence of them)."""
-    from . import Inverse
-
-    pols = _as_policy_list(policy, horizon)
-    classes = {p.problem_class for p in pols}
-    cls = "nlp" if "nlp" in classes else ("qp" if "qp" in classes else "lp")
-    if method == "auto":
-        method = "dual_lp" if cls == "lp" else "kkt"
-    if method in _EXPLICIT_ONLY:
-        raise MethodNotApplicableError(
-            f"method={method!r} inverts explicit policies; an ImplicitPolicy is inverted with "
-            f"'dual_lp' (LPs) or 'kkt' (QPs and NLPs)."
-        )
-    if method == "dual_lp":
-        if cls != "lp":
-            raise MethodNotApplicableError(
-                f"method='dual_lp' needs a linear objective and linear constraints, but the "
-                f"controller is a {cls.upper()}; use method='kkt'."
-            )
-        if dynamics is not None:
-            raise MethodNotApplicableError(
-                "method='dual_lp' recovers goals from the observed actions (the LP's "
-                "solutions); derive it without dynamics and pass actions= to solve."
-            )
-        _check_compatible(pols, None)
-        ns, nu, na = pols[0].n_state, pols[0].n_goal, pols[0].n_action
-        # The inverse LP works on the LP's matrices, and its forward solves go through
-        # ohio_opt.solvers: the map needs shapes and params only, no symbolic solver.
-        fmap = ForwardMap(
-            case="action", horizon=horizon, n_state=ns, n_goal=nu, n_action=na,
-            n_input=ns * horizon, n_target=na * horizon,
-            layout=ParamLayout.from_groups([list(p.params) for p in pols]),
-            z=None, u=None, p=(), y=None, implicit=True,
-        )
-        settings = DualLP.make_settings(options)
-        if any(p.auxiliaries for p in pols):
-            from .auxiliary_lp import AuxiliaryDualLP
-
-            return Inverse(fmap, AuxiliaryDualLP(fmap, settings, pols))
-        return Inverse(fmap, DualLP(fmap, settings, pols))
-    if cls == "lp":
-        raise MethodNotApplicableError(
-            "method='kkt' does not apply to an LP: its solution is piecewise constant in the "
-            "goal, so the sensitivities vanish; use method='dual_lp'."
-        )
-    fmap = compose(pols, dynamics, horizon, policy_function=solver_function)
-    settings = KKT.make_settings(options)
-    return Inverse(fmap, KKT(fmap, settings, pols, _as_dynamics_list(dynamics, horizon)))

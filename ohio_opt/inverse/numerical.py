@@ -22,7 +22,7 @@ import numpy as np
 
 from .._batch import as_real_array
 from ..errors import InputError
-from .analytic import _validate_adam_like, batched_adam
+from .adam import AdamFields, batched_adam
 from .base import (
     Batch,
     InverseMethod,
@@ -91,12 +91,6 @@ class _Evaluator:
     def raw_residual_norm(self, u: np.ndarray) -> np.ndarray:
         (y_pred,) = self.fmap.value(self.batch.z, u.T, *self.batch.p)
         return np.linalg.norm(y_pred - self.batch.y, axis=0)
-
-
-def _applies_numerically(fmap: Any) -> str | None:
-    if getattr(fmap, "case", None) not in ("state", "action"):
-        return "numerical inverses need an explicit policy's forward map"
-    return None
 
 
 class _NumericalMethod(InverseMethod):
@@ -302,10 +296,6 @@ class CEM(_NumericalMethod):
     name = "cem"
     Settings = CEMSettings
 
-    @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        return _applies_numerically(fmap)
-
     def solve(self, batch: Batch) -> InverseResult:
         s = self.settings
         lo, hi = goal_box(s.lower, s.upper, self.fmap.n_goal)
@@ -314,15 +304,8 @@ class CEM(_NumericalMethod):
         u0 = initial_goals(s.init, batch, self.fmap, lo, hi)
         goals, _, iters = run_cem(ev, u0, s, lo, hi, tol)
         residual = ev.raw_residual_norm(goals)
-        return InverseResult(
-            goals=goals,
-            residual=residual,
-            converged=residual <= tol,
-            iterations=iters,
-            method=self.name,
-            fallback_used=np.zeros(batch.n, dtype=bool),
-            rank=rank_at(ev, goals),
-        )
+        return self.result(goals, residual, residual <= tol, iterations=iters,
+                           rank=rank_at(ev, goals))
 
 
 @dataclass(frozen=True)
@@ -457,6 +440,7 @@ class GaussNewton(_NumericalMethod):
 
     name = "gauss_newton"
     Settings = GaussNewtonSettings
+    auto = True
 
     def __init__(self, fmap: Any, settings: Any) -> None:
         super().__init__(fmap, settings)
@@ -469,10 +453,6 @@ class GaussNewton(_NumericalMethod):
                     f"give finite lower= and upper= bounds for every goal dimension (or "
                     f"restarts=0)."
                 )
-
-    @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        return _applies_numerically(fmap)
 
     def _restart(
         self,
@@ -531,45 +511,22 @@ class GaussNewton(_NumericalMethod):
             residual[idx] = res_pol[better]
             iters[failed] += it_cem + it_pol
             fallback_used[idx] = True
-        return InverseResult(
-            goals=u,
-            residual=residual,
-            converged=residual <= tol,
-            iterations=iters,
-            method=self.name,
-            fallback_used=fallback_used,
-            # The Jacobian Levenberg-Marquardt last evaluated is the one at the goals.
-            rank=jacobian_rank(J),
-        )
+        # The Jacobian Levenberg-Marquardt last evaluated is the one at the goals.
+        return self.result(u, residual, residual <= tol, iterations=iters,
+                           fallback_used=fallback_used, rank=jacobian_rank(J))
 
 
 @dataclass(frozen=True)
-class AdamSettings(MethodSettings):
-    """Settings of the batched Adam inverse (the paper's per-transition recipe)."""
+class AdamSettings(AdamFields):
+    """Settings of the batched Adam inverse (the paper's per-transition recipe): Adam's
+    (``AdamFields``), more steps, and goal bounds."""
 
-    learning_rate: float = 0.01
-    """Adam step size."""
     max_iterations: int = 10_000
     """Steps at most."""
-    check_every: int = 10
-    """Steps between two checks of the loss for early stopping."""
-    loss_change_tol: float = 1e-6
-    """Stop when the loss changed by less than this at ``patience`` consecutive checks."""
-    patience: int = 2
-    """Consecutive stalled checks that stop a transition."""
     lower: Any = None
     """Lower bounds of the goal; iterates are clipped to the box."""
     upper: Any = None
     """Upper bounds of the goal."""
-    init: Any = "auto"
-    """'auto', 'zeros', 'target', or ``solve(init=array)``."""
-    covariance: Any = None
-    """Noise covariance weighting the fit."""
-    tolerance: float = 1e-6
-    """Residual tolerance for ``converged``, relative to ``1 + |y|``."""
-
-    def validate(self) -> None:
-        _validate_adam_like(self)
 
 
 class Adam(_NumericalMethod):
@@ -577,10 +534,6 @@ class Adam(_NumericalMethod):
 
     name = "adam"
     Settings = AdamSettings
-
-    @classmethod
-    def applies_to(cls, fmap: Any) -> str | None:
-        return _applies_numerically(fmap)
 
     def solve(self, batch: Batch) -> InverseResult:
         s = self.settings
@@ -598,12 +551,5 @@ class Adam(_NumericalMethod):
         goals, iters = batched_adam(grad_and_loss, u0, s, lo, hi)
         residual = ev.raw_residual_norm(goals)
         tol = tolerance_of(batch, s.tolerance)
-        return InverseResult(
-            goals=goals,
-            residual=residual,
-            converged=residual <= tol,
-            iterations=iters,
-            method=self.name,
-            fallback_used=np.zeros(batch.n, dtype=bool),
-            rank=rank_at(ev, goals),
-        )
+        return self.result(goals, residual, residual <= tol, iterations=iters,
+                           rank=rank_at(ev, goals))

@@ -25,12 +25,12 @@ from .._batch import BatchedFunction, ParamLayout
 from ..errors import DeclarationError, InverseError
 from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
 
-__all__ = ["ForwardMap", "compose"]
+__all__ = ["ForwardMap", "ImplicitMap", "compose", "compose_implicit"]
 
 
 @dataclass(frozen=True, eq=False)
 class ForwardMap:
-    """``y = g(z, u, p)`` with its sizes and batched evaluators.
+    """``y = g(z, u, p)`` with its sizes and batched evaluators (a CasADi graph).
 
     Attributes
     ----------
@@ -199,6 +199,14 @@ def _index_of(sym: Any, symbols: Sequence[Any]) -> int:
     raise InverseError(f"internal: param {sym} not in the layout")  # pragma: no cover
 
 
+def _layout(pols: Sequence[Any], dyns: Sequence[Dynamics] | None) -> ParamLayout:
+    """The per-transition params of the window: the policies' then the dynamics'."""
+    groups = [list(p.params) for p in pols]
+    for d in dyns or []:
+        groups.append(list(d.params))
+    return ParamLayout.from_groups(groups)
+
+
 def compose(
     policy: Any,
     dynamics: Dynamics | Sequence[Dynamics] | None,
@@ -215,10 +223,7 @@ def compose(
     for d in dyns if dyns is not None else [None]:
         _check_compatible(pols, d)
     implicit = policy_function is not None
-    groups = [list(p.params) for p in pols]
-    for d in dyns or []:
-        groups.append(list(d.params))
-    layout = ParamLayout.from_groups(groups)
+    layout = _layout(pols, dyns)
     ns, nu, na = pols[0].n_state, pols[0].n_goal, pols[0].n_action
     make = policy_function or (lambda pol: pol.function())
     built: dict[int, Any] = {}
@@ -277,3 +282,76 @@ def compose(
     except RuntimeError:
         # Some MX operations (solver calls, interpolants) cannot be expanded to SX.
         return build(ca.MX)
+
+
+@dataclass(frozen=True, eq=False)
+class ImplicitMap:
+    """The forward map of implicit controllers (``ImplicitPolicy``): goal -> action, or
+    goal -> state after the horizon through the dynamics, where each action solves the
+    controller's optimisation problem.
+
+    It carries the sizes, the param layout and the declarations, but no CasADi graph:
+    the inverse LP works on the LPs' matrices and solves them through
+    ``ohio_opt.solvers``, so building a differentiable solver is left to the methods that
+    need one (``casadi``, built on first use, for ``kkt``).
+
+    Attributes
+    ----------
+    case, horizon, n_state, n_goal, n_action, n_input, n_target, layout
+        As for ``ForwardMap``.
+    policies : tuple of ImplicitPolicy
+        One per low-level step.
+    dynamics : tuple of Dynamics or None
+        One per low-level step (the state case), or None (the observed-action case).
+    problem_class : {"lp", "qp", "nlp"}
+        The widest class among the policies.
+    """
+
+    case: str
+    horizon: int
+    n_state: int
+    n_goal: int
+    n_action: int
+    n_input: int
+    n_target: int
+    layout: ParamLayout
+    policies: tuple[ImplicitPolicy, ...]
+    dynamics: tuple[Dynamics, ...] | None
+    problem_class: str
+    implicit: bool = True
+    is_affine: bool = False
+
+    @cached_property
+    def casadi(self) -> ForwardMap:
+        """The same map with each problem solved by a CasADi solver (differentiable)."""
+        from .._implicit import solver_function
+
+        return compose(list(self.policies), None if self.dynamics is None
+                       else list(self.dynamics), self.horizon, policy_function=solver_function)
+
+
+def compose_implicit(
+    policy: Any, dynamics: Dynamics | Sequence[Dynamics] | None, horizon: int
+) -> ImplicitMap:
+    """The ``ImplicitMap`` of an implicit policy (sequence) and optional dynamics."""
+    pols = _as_policy_list(policy, horizon)
+    dyns = _as_dynamics_list(dynamics, horizon)
+    for d in dyns if dyns is not None else [None]:
+        _check_compatible(pols, d)
+    classes = {p.problem_class for p in pols}
+    cls = "nlp" if "nlp" in classes else ("qp" if "qp" in classes else "lp")
+    ns, nu, na = pols[0].n_state, pols[0].n_goal, pols[0].n_action
+    state = dyns is not None
+    return ImplicitMap(
+        case="state" if state else "action",
+        horizon=horizon,
+        n_state=ns,
+        n_goal=nu,
+        n_action=na,
+        n_input=ns if state else ns * horizon,
+        n_target=ns if state else na * horizon,
+        layout=_layout(pols, dyns),
+        policies=tuple(pols),
+        dynamics=None if dyns is None else tuple(dyns),
+        problem_class=cls,
+    )

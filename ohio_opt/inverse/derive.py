@@ -1,0 +1,378 @@
+"""``Inverse`` and ``derive_inverse``: from a declared controller to a batched inverse.
+
+The declarations are composed into a forward map (``problem.py``: a ``ForwardMap`` for
+explicit policies, an ``ImplicitMap`` for implicit ones), and the method is chosen from
+``registry()``, where each method says through ``applies_to`` whether it inverts the map
+and, if not, why:
+
+============================  =====================================================
+declared controller            ``method="auto"`` gives
+============================  =====================================================
+explicit, affine in the goal   ``"analytic"`` (Moore-Penrose; ``"regularised_analytic"``
+                               selectable)
+explicit, nonlinear            ``"gauss_newton"`` (``"adam"``, ``"cem"`` selectable)
+implicit LP                    ``"dual_lp"`` (inverse LP; with auxiliary decision
+                               variables, the alternating auxiliary-variable one)
+implicit QP / NLP              ``"kkt"`` (Gauss-Newton on KKT sensitivities)
+============================  =====================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .._batch import as_batch, as_real_array
+from ..errors import IdentifiabilityWarning, InputError, InverseError, MethodNotApplicableError
+from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
+from .analytic import Analytic, RegularisedAnalytic
+from .base import Batch, InverseMethod, InverseResult
+from .numerical import CEM, Adam, GaussNewton
+from .problem import ForwardMap, ImplicitMap, compose, compose_implicit
+
+__all__ = ["derive_inverse", "choose_method", "Inverse", "InverseResult", "METHODS",
+           "registry", "warn_if_unidentifiable"]
+
+@functools.cache
+def registry() -> tuple[type[InverseMethod], ...]:
+    """Every inverse method: the one table ``derive_inverse`` chooses from.
+
+    In the order ``method="auto"`` tries them (among those with ``auto`` set and for the
+    controller's kind, the first whose ``applies_to`` accepts the map is chosen). Several
+    classes may share a name (``dual_lp``, with and without auxiliary decision
+    variables); a forced ``method=`` uses the first of them that applies. The methods of
+    implicit controllers are imported on the first call (they need scipy.sparse and the
+    solvers), which keeps ``import ohio_opt`` light.
+    """
+    from .auxiliary_lp import AuxiliaryDualLP
+    from .implicit import KKT, DualLP
+
+    return (Analytic, RegularisedAnalytic, GaussNewton, Adam, CEM, DualLP, AuxiliaryDualLP,
+            KKT)
+
+
+# The names of ``registry()``, without importing it (a test checks that they agree).
+METHODS: tuple[str, ...] = (
+    "auto", "analytic", "regularised_analytic", "gauss_newton", "adam", "cem", "dual_lp", "kkt",
+)
+
+
+class Inverse:
+    """A derived inverse: call ``solve`` on batches of transitions.
+
+    Attributes
+    ----------
+    method : str
+        The inverse method in use.
+    case : {"state", "action"}
+        ``"state"``: goals from start and end states (with dynamics); ``"action"``: goals
+        from observed states and actions.
+    horizon : int
+        Low-level steps per high-level step.
+    settings : dataclass
+        The method's settings, defaults filled in.
+    """
+
+    def __init__(self, fmap: ForwardMap | ImplicitMap, impl: InverseMethod) -> None:
+        self._fmap = fmap
+        self._impl = impl
+
+    @property
+    def method(self) -> str:
+        return self._impl.name
+
+    @property
+    def case(self) -> str:
+        return self._fmap.case
+
+    @property
+    def horizon(self) -> int:
+        return self._fmap.horizon
+
+    @property
+    def n_state(self) -> int:
+        return self._fmap.n_state
+
+    @property
+    def n_goal(self) -> int:
+        return self._fmap.n_goal
+
+    @property
+    def n_action(self) -> int:
+        return self._fmap.n_action
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """Names of the per-transition params, in the column order ``solve`` takes."""
+        return self._fmap.layout.names
+
+    @property
+    def settings(self) -> Any:
+        return self._impl.settings
+
+    def describe(self) -> dict[str, Any]:
+        """A JSON-serialisable summary, recorded in relabelled datasets' metadata."""
+        settings = {
+            k: (v if isinstance(v, int | float | str | bool | type(None)) else repr(v))
+            for k, v in dataclasses.asdict(self._impl.settings).items()
+        }
+        return {
+            "method": self.method,
+            "case": self.case,
+            "horizon": self.horizon,
+            "n_state": self.n_state,
+            "n_goal": self.n_goal,
+            "n_action": self.n_action,
+            "params": list(self.param_names),
+            "settings": settings,
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"Inverse(method={self.method!r}, case={self.case!r}, horizon={self.horizon}, "
+            f"n_goal={self.n_goal})"
+        )
+
+    def forward(self, states: Any, goals: Any, *, params: Any = None) -> np.ndarray:
+        """What the controller produces under ``goals``: ``s_T`` or the stacked actions.
+
+        Takes ``states`` as ``solve`` does and returns ``(N, n_target)``.
+        """
+        z = self._states(states)
+        n = z.shape[1]
+        u = as_batch(goals, "goals", self.n_goal, n)
+        p = self._fmap.layout.to_columns(params, n)
+        return np.asarray(self._impl.forward(z, u, p))
+
+    def _states(self, states: Any) -> np.ndarray:
+        fm = self._fmap
+        arr = as_real_array(states, "states", expected=f"array of shape (N, {fm.n_state})")
+        if fm.case == "action" and fm.horizon > 1 and arr.ndim == 3:
+            if arr.shape[1:] != (fm.horizon, fm.n_state):
+                raise InputError(
+                    f"states must have shape (N, {fm.horizon}, {fm.n_state}) (the observed "
+                    f"states of each window), got {arr.shape}."
+                )
+            arr = arr.reshape(arr.shape[0], -1)
+        if fm.case == "action" and fm.horizon > 1 and arr.ndim == 2 and arr.shape[1] == fm.n_state:
+            raise InputError(
+                f"with horizon={fm.horizon} and no dynamics, goals are recovered from the "
+                f"observed states of every step: pass states of shape (N, {fm.horizon}, "
+                f"{fm.n_state}), or pass dynamics to derive_inverse for the state-only case."
+            )
+        return as_batch(arr, "states", fm.n_input).T
+
+    def solve(
+        self,
+        states: Any,
+        targets: Any = None,
+        *,
+        actions: Any = None,
+        params: Any = None,
+        init: Any = None,
+    ) -> InverseResult:
+        """Recover the goal of every transition in a batch.
+
+        Parameters
+        ----------
+        states : (N, ns) array, or (N, horizon, ns) in the observed-action case
+            The state where each high-level step begins (with dynamics), or the observed
+            state at every low-level step of the window (without).
+        targets : (N, ns) array
+            The observed state after ``horizon`` low-level steps (state-only case).
+        actions : (N, na) or (N, horizon, na) array
+            The observed low-level actions (observed-action case).
+        params : (N, n_params) array or dict of arrays by name, optional
+            Values of the declared params per transition; see ``param_names``.
+        init : (N, nu) array, optional
+            Starting goals for iterative methods.
+
+        Returns
+        -------
+        InverseResult
+        """
+        fm = self._fmap
+        z = self._states(states)
+        n = z.shape[1]
+        if fm.case == "state":
+            if actions is not None:
+                raise InputError(
+                    "this inverse was derived with dynamics (the state-only case); pass the "
+                    "observed next states as targets, not actions."
+                )
+            if targets is None:
+                raise InputError(
+                    "targets are missing: pass the observed states after the horizon, shape "
+                    f"(N, {fm.n_state})."
+                )
+            y = as_batch(targets, "targets", fm.n_target, n)
+        else:
+            if targets is not None:
+                raise InputError(
+                    "this inverse was derived without dynamics (the observed-action case); "
+                    "pass the observed actions as actions=..., or derive the inverse with "
+                    "dynamics to use next states."
+                )
+            if actions is None:
+                raise InputError(
+                    f"actions are missing: pass the observed low-level actions, shape "
+                    f"(N, {fm.n_action})" + (f" or (N, {fm.horizon}, {fm.n_action})."
+                                              if fm.horizon > 1 else ".")
+                )
+            a = as_real_array(actions, "actions", expected=f"array of shape (N, {fm.n_action})")
+            if a.ndim == 3:
+                if a.shape[1:] != (fm.horizon, fm.n_action):
+                    raise InputError(
+                        f"actions must have shape (N, {fm.horizon}, {fm.n_action}), got "
+                        f"{a.shape}."
+                    )
+                a = a.reshape(a.shape[0], -1)
+            y = as_batch(a, "actions", fm.n_target, n)
+        u0 = None if init is None else as_batch(init, "init", fm.n_goal, n)
+        p = fm.layout.to_columns(params, n)
+        result = self._impl.solve(Batch(z=z, y=y.T, p=p, init=u0))
+        warn_if_unidentifiable(result, fm.n_goal)
+        return result
+
+
+# How each method fills the goal directions the data do not determine.
+_FREE_DIRECTIONS = {
+    "analytic": "the least-norm goal is returned in the free directions",
+    "regularised_analytic": "the free directions keep the starting goal (init)",
+    "dual_lp": "the least-norm goal is returned in the free directions",
+}
+
+
+# What ``InverseResult.rank`` measures, per method.
+_RANK_OF = {
+    "dual_lp": "the goal's effect on the constraints tight at the observed action",
+    "default": "the Jacobian of the target with respect to the goal",
+}
+
+
+def warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
+    """One ``IdentifiabilityWarning`` when some transitions' goal Jacobian is rank deficient.
+
+    Called by ``Inverse.solve`` (and once by ``relabel`` for all its chunks); the warning
+    points at the caller's caller.
+    """
+    rank = np.asarray(result.rank)
+    low = (rank >= 0) & (rank < n_goal)
+    count = int(low.sum())
+    if not count:
+        return
+    worst = int(rank[low].min())
+    free = _FREE_DIRECTIONS.get(
+        result.method, "the free directions keep the starting goal (init)"
+    )
+    saturated = " (rank 0: the controller saturates, or ignores the goal, there)"
+    warnings.warn(
+        f"the data do not determine the goal of {count} of {len(result)} transitions: "
+        f"{_RANK_OF.get(result.method, _RANK_OF['default'])} has rank {worst} < {n_goal} "
+        f"(n_goal) there, so other goals reproduce the observations equally well and "
+        f"{free}{saturated if worst == 0 else ''}. Use fewer goal dimensions (a goal of "
+        "width <= the rank, for instance only the components the controller acts on), or "
+        "put a prior on the goal (ridge= for the analytic method, bounds or init= for the "
+        "iterative ones); see InverseResult.rank.",
+        IdentifiabilityWarning,
+        stacklevel=3,
+    )
+
+
+def _check_horizon(horizon: Any) -> int:
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer):
+        raise InverseError(f"horizon must be a positive integer, got {horizon!r}.")
+    if horizon < 1:
+        raise InverseError(
+            f"horizon must be at least 1 (low-level steps per high-level step), got {horizon}."
+        )
+    return int(horizon)
+
+
+def _check_constants(policy: Any, dynamics: Any) -> None:
+    """Refuse NaN/inf constants in the declarations, naming the one that holds them."""
+    for label, decl in (("policy", policy), ("dynamics", dynamics)):
+        if isinstance(decl, Sequence) and not isinstance(decl, str):
+            seen: set[int] = set()
+            for i, d in enumerate(decl):
+                if id(d) not in seen:
+                    seen.add(id(d))
+                    check_finite_constants(d, f"{label}[{i}]")
+        elif decl is not None:
+            check_finite_constants(decl, label)
+
+
+def derive_inverse(
+    policy: ExplicitPolicy | ImplicitPolicy | Sequence[ExplicitPolicy],
+    dynamics: Dynamics | Sequence[Dynamics] | None = None,
+    horizon: int = 1,
+    method: str = "auto",
+    **options: Any,
+) -> Inverse:
+    """Derive a batched inverse of a low-level controller.
+
+    Parameters
+    ----------
+    policy : ExplicitPolicy, sequence of ExplicitPolicy, or ImplicitPolicy
+        The controller; a sequence gives one policy per low-level step (a finite-horizon
+        LQR has one gain per step) and must have ``horizon`` entries.
+    dynamics : Dynamics or sequence of Dynamics, optional
+        With dynamics, goals are recovered from start and end states (the paper's
+        Algorithm 2); without, from observed states and actions (Algorithm 3). A sequence
+        gives one model per low-level step (for instance linearisations at each observed
+        intermediate state, passed as differently named params).
+    horizon : int
+        Low-level steps per high-level step.
+    method : str
+        ``"auto"`` or one of ``METHODS``; a forced method that does not apply is refused
+        with the reason.
+    **options
+        Fields of the method's settings dataclass (for instance ``ridge=``,
+        ``covariance=``, ``lower=``/``upper=`` goal bounds, ``max_iterations=``).
+
+    Returns
+    -------
+    Inverse
+    """
+    horizon = _check_horizon(horizon)
+    if not isinstance(method, str) or method not in METHODS:
+        raise InverseError(f"unknown method {method!r}; choose one of {list(METHODS)}.")
+    _check_constants(policy, dynamics)
+    first = policy[0] if isinstance(policy, Sequence) and policy else policy
+    fmap: ForwardMap | ImplicitMap
+    if isinstance(first, ImplicitPolicy):
+        fmap = compose_implicit(policy, dynamics, horizon)
+    else:
+        fmap = compose(policy, dynamics, horizon)
+    chosen = choose_method(fmap, method)
+    return Inverse(fmap, chosen(fmap, chosen.make_settings(options)))
+
+
+def choose_method(fmap: ForwardMap | ImplicitMap, method: str) -> type[InverseMethod]:
+    """The registered method for ``fmap``: ``method`` (the first of that name that applies)
+    or, for ``"auto"``, the first ``auto`` method that applies; refused with the reasons."""
+    kind = "implicit" if fmap.implicit else "explicit"
+    if method == "auto":
+        candidates = [m for m in registry() if m.auto and m.controllers == kind]
+    else:
+        candidates = [m for m in registry() if m.name == method]
+    reasons: dict[str, str] = {}
+    for m in candidates:
+        reason = m.applies_to(fmap)
+        if reason is None:
+            return m
+        reasons.setdefault(m.name, reason)  # a name's first (most general) reason
+    if method != "auto":
+        raise MethodNotApplicableError(
+            f"method={method!r} does not apply: {reasons[method]}."
+        )
+    raise MethodNotApplicableError(
+        "no inverse method applies to this controller: "
+        + "; ".join(f"method={name!r} does not apply: {why}" for name, why in reasons.items())
+        + "."
+    )
