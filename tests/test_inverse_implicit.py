@@ -358,3 +358,65 @@ def test_kkt_flags_unreproducible_actions_on_every_solver_path(controller):
     # The forward map at a goal with no feasible action: NaN, not an exception.
     out = inv.forward(np.zeros((2, 1)), np.array([[11.0], [4.0]]))
     assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
+
+
+# --------------------------------------------------------------- the method table
+
+
+def test_every_method_says_why_it_does_not_apply():
+    from ohio_opt.inverse import registry
+    from ohio_opt.inverse.problem import compose, compose_implicit
+
+    lp = rebalancing_lp(2, [(0, 1), (1, 0)])
+    qp, dyn = qp_controller()
+    s, u = ca.SX.sym("s", 2), ca.SX.sym("u", 2)
+    explicit = compose(oo.ExplicitPolicy(state=s, goal=u, action=ca.sin(s - u)), None, 1)
+    maps = {"explicit": explicit, "lp": compose_implicit(lp, None, 1),
+            "qp": compose_implicit(qp, dyn, 1)}
+    applies = {(m.__name__, k): m.applies_to(f) is None
+               for m in registry() for k, f in maps.items()}
+    assert {k for k, ok in applies.items() if ok} == {
+        ("GaussNewton", "explicit"), ("Adam", "explicit"), ("CEM", "explicit"),
+        ("DualLP", "lp"), ("KKT", "qp"),
+    }
+    for (name, kind), ok in applies.items():
+        m = next(c for c in registry() if c.__name__ == name)
+        sibling = any(applies[(c.__name__, kind)] for c in registry()
+                      if c.name == m.name and c is not m)
+        if not ok and not sibling:  # a refusal users see names what to use instead
+            reason = m.applies_to(maps[kind])
+            assert any(f"'{other}'" in reason for other in oo.METHODS if other != m.name), (
+                name, kind, reason)
+
+
+def test_auto_refusal_lists_each_candidates_reason():
+    lp = rebalancing_lp(2, [(0, 1), (1, 0)])
+    d = oo.Dynamics(state=lp.state, action=lp.action,
+                    next_state=lp.state + ca.vertcat(lp.action[1] - lp.action[0],
+                                                     lp.action[0] - lp.action[1]))
+    with pytest.raises(MethodNotApplicableError) as err:
+        oo.derive_inverse(lp, d)
+    text = str(err.value)
+    assert text.startswith("no inverse method applies to this controller")
+    assert "method='dual_lp' does not apply" in text and "without dynamics" in text
+    assert "method='kkt' does not apply" in text and "piecewise constant" in text
+    assert "analytic" not in text  # only the methods for implicit controllers
+
+
+def test_forced_dual_lp_takes_the_auxiliary_variant_where_the_lp_has_auxiliaries():
+    from ohio_opt.inverse.auxiliary_lp import AuxiliaryDualLP
+    from ohio_opt.inverse.implicit import DualLP
+
+    s, u = ca.SX.sym("s", 1), ca.SX.sym("u", 1)
+    a, t = ca.SX.sym("a", 1), ca.SX.sym("t", 1)
+    # min t with t >= |a - u|, |a| <= s: the applied a tracks u within the box.
+    pol = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=t[0],
+                            constraints=[t >= a - u, t >= u - a, a <= s, -a <= s],
+                            auxiliaries=[t])
+    inv = oo.derive_inverse(pol, method="dual_lp")
+    assert type(inv._impl) is AuxiliaryDualLP and inv.method == "dual_lp"
+    plain = oo.derive_inverse(rebalancing_lp(2, [(0, 1), (1, 0)]), method="dual_lp")
+    assert type(plain._impl) is DualLP
+    S = np.array([[1.0], [2.0]])
+    np.testing.assert_allclose(inv.forward(S, np.array([[0.5], [3.0]])), [[0.5], [2.0]],
+                               atol=1e-9)
