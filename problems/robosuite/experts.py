@@ -2,16 +2,20 @@
 
 Both track a target pose with the OSC: the position command is ``(target − p) / 0.05``
 and the rotation command ``e_o / 0.5`` (``e_o`` robosuite's orientation error toward the
-gripper-down orientation of the episode's start), clipped to ``[-1, 1]``; so each command
-asks the OSC for the target itself where it lies within 5 cm / 0.5 rad.
+wanted orientation: Lift's gripper-down orientation of the episode's start, Door's
+sideways grasp), clipped to ``[-1, 1]``; so each command asks the OSC for the target
+itself where it lies within 5 cm / 0.5 rad.
 
-Lift: above the cube, descend, close, lift 25 cm. Door: the hinge axis is read from the
-simulator (a scripted behaviour policy may be privileged): reach above the handle, descend
-onto it, close the gripper, press it down (turning the latch), then pull along the arc
-around the hinge axis while holding the handle down. Status: the Lift expert succeeds; the
-Door expert does not open the door yet (with the gripper pointing down the open fingers
-stop about 2 cm short of the handle, against the door panel, so it never reaches the
-grasp phase); its data still serve the inverse, not the learning tables.
+Lift: above the cube, descend, close, lift 25 cm. Door (``use_latch``: the lever must be
+turned before the door moves): the hinge axis and the latch's pivot are read from the
+simulator (a scripted behaviour policy may be privileged); the gripper turns to point at
+the door with its fingers across the lever bar (a grasp from above fails: the hand, long
+along the fingers' axis, hits the door panel 8 cm behind the bar), grasps the bar at the
+handle site, presses it down until the latch has turned 1.1 rad, then pulls along the
+arc around the hinge axis. Under the original controller and the modified stiffness the
+Door expert opens the door in about 320 / 360 control steps; under the modified damping
+(ζ = 3) its saturated commands move the hand three times slower and the 500-step horizon
+runs out before the pull (the commands' ±5 cm reach, not the script, limits it).
 
 Exploration noise: Gaussian noise of standard deviation ``noise`` on the six pose commands
 (clipped back to ``[-1, 1]``), the way the paper's replay buffers span expert to poor
@@ -118,7 +122,22 @@ class LiftExpert(_Expert):
 
 
 class DoorExpert(_Expert):
-    """Reach the handle, grasp, press it down, pull the door open along its arc."""
+    """Grasp the lever handle from the side, press it down, pull the door along its arc.
+
+    Privileged: the hinge's anchor and axis are read from the simulator. The lever is a
+    horizontal bar about 8 cm in front of the door, too close to the panel for a grasp
+    from above (the hand, long along the fingers' axis, hits the door). The gripper
+    instead points at the door (along minus the arc's tangent at the handle) with its
+    fingers vertical, grasps the bar at robosuite's handle site, presses it down until
+    the latch has turned, then pulls along the circle around the hinge axis (toward the
+    robot), holding the lever down and turning with the door.
+    """
+
+    #: Position commands ask for this multiple of the way to the target while reaching
+    #: (the approach stays brisk under the overdamped controller setting).
+    LEAD = 2.0
+    #: Latch angle (rad) after which the expert starts pulling.
+    TURNED = 1.1
 
     def reset(self, observation: np.ndarray | None) -> None:
         super().reset(observation)
@@ -132,48 +151,61 @@ class DoorExpert(_Expert):
         return {
             "anchor": np.array(data.xanchor[hinge]) - base,
             "axis": np.array(data.xaxis[hinge]),
+            "base": np.array(base),
         }
 
+    def _side_rotation(self, tangent: np.ndarray, lever: np.ndarray) -> np.ndarray:
+        """Approach axis into the door (``-tangent``), fingers across the lever bar
+        (perpendicular to ``lever``, the bar's direction from its pivot), the upper one
+        of the two finger directions (the fingers are symmetric)."""
+        z = -tangent / max(float(np.linalg.norm(tangent)), 1e-9)
+        y = np.cross(z, lever)
+        y = y / max(float(np.linalg.norm(y)), 1e-9)
+        if y[2] < 0:
+            y = -y
+        return np.column_stack([np.cross(y, z), y, z])
+
     def act(self, obs: np.ndarray) -> np.ndarray:
-        p = obs[EEF_POS_SLICE]
-        base = self.env.robosuite_env.robots[0].part_controllers["right"].origin_pos
-        handle = obs[OBJECT_START + 3 : OBJECT_START + 6] - base
-        p = p - base
         if self._scene is None:
             self._scene = self._read_scene()
-        anchor, axis = self._scene["anchor"], self._scene["axis"]
-        # Unit vector from the hinge axis to the handle, horizontal; the door opens by
-        # moving the handle around the axis toward the robot.
+        base, anchor, axis = self._scene["base"], self._scene["anchor"], self._scene["axis"]
+        p = obs[EEF_POS_SLICE] - base
+        handle = obs[OBJECT_START + 3 : OBJECT_START + 6] - base
+        latch = float(obs[OBJECT_START + 13])
         radial = handle - anchor
         radial = radial - axis * (radial @ axis)
-        radius = float(np.linalg.norm(radial))
-        radial = radial / max(radius, 1e-9)
+        radial = radial / max(float(np.linalg.norm(radial)), 1e-9)
         tangent = np.cross(axis, radial)
-        if tangent[0] > 0:  # open toward the robot (negative x in the base frame)
+        if tangent[1] < 0:  # the door opens toward the robot (positive y in the base frame)
             tangent = -tangent
-        if self.phase == 0:
-            target = handle + np.array([0.0, 0.0, 0.06])
-            if np.linalg.norm(target - p) < 0.015:
+        sim = self.env.robosuite_env.sim
+        pivot = np.array(sim.data.body_xpos[sim.model.body_name2id("Door_latch")]) - base
+        grip = self._side_rotation(tangent, handle - pivot)
+        if self.phase == 0:  # in front of the lever, fingers open and vertical
+            target = handle + 0.1 * tangent
+            turned = np.linalg.norm(_orientation_error(grip, self._rotation(obs)))
+            if np.linalg.norm(target - p) < 0.015 and turned < 0.05:
                 self.phase = 1
-            return self._command(obs, target + base, -1.0)
-        if self.phase == 1:
-            target = handle + np.array([0.0, 0.0, -0.005])
-            if np.linalg.norm(target - p) < 0.012:
+            return self._command(obs, p + self.LEAD * (target - p) + base, -1.0, grip)
+        if self.phase == 1:  # onto the bar
+            target = handle - 0.005 * tangent
+            if np.linalg.norm(target - p) < 0.008:
                 self.phase, self.count = 2, 0
-            return self._command(obs, target + base, -1.0)
-        if self.phase == 2:
+            return self._command(obs, p + self.LEAD * (target - p) + base, -1.0, grip)
+        if self.phase == 2:  # close
             self.count += 1
-            if self.count >= 15:
+            if self.count >= 12:
                 self.phase, self.count = 3, 0
-            return self._command(obs, handle + base, 1.0)
-        if self.phase == 3:
+            return self._command(obs, handle - 0.005 * tangent + base, 1.0, grip)
+        if self.phase == 3:  # press the lever down (turning the latch)
             self.count += 1
-            if self.count >= 40:
+            if abs(latch) >= self.TURNED or self.count >= 150:
                 self.phase = 4
-            return self._command(obs, handle + np.array([0.0, 0.0, -0.06]) + base, 1.0)
-        # Pull: a point a few centimetres further along the arc, pressed down.
-        target = handle + 0.04 * tangent + np.array([0.0, 0.0, -0.03])
-        return self._command(obs, target + base, 1.0)
+            return self._command(obs, p + np.array([0.0, 0.0, -0.05]) + base, 1.0, grip)
+        # Pull along the arc from the grasp point, pressing again if the lever rises.
+        press = -0.03 if abs(latch) < self.TURNED - 0.2 else 0.0
+        target = handle + 0.035 * tangent + np.array([0.0, 0.0, press])
+        return self._command(obs, target + base, 1.0, grip)
 
 
 def make_expert(env: RobosuiteEnv, noise: float = 0.0, seed: int = 0) -> _Expert:

@@ -76,6 +76,15 @@ def test_lift_expert_lifts(lift):
     assert traj.metadata["controller"]["kp"] == [150.0] * 6
 
 
+def test_door_expert_opens_the_door():
+    env = RobosuiteEnv("Door", seed=0)
+    traj = collect(env, 1, seed=2, steps=380)
+    env.close()
+    assert episode_success(traj).tolist() == [True]
+    hinge = traj.observations[:, 31]  # object-state: the hinge angle after 6 + 1 entries
+    assert hinge.max() > 0.29
+
+
 def test_relabel_recovers_the_commands(noisy_lift):
     inverse = osc_inverse()
     with warnings.catch_warnings():
