@@ -27,6 +27,7 @@ import numpy as np
 
 from ._batch import as_real_array, check_threads, thread_limit
 from ._files import atomic_write
+from ._version import __version__
 from .datasets import FIELDS, HighLevelDataset, Trajectories, scale
 from .errors import DatasetError, IdentifiabilityWarning, InputError
 from .inverse import Inverse, InverseResult, warn_if_unidentifiable
@@ -511,8 +512,6 @@ def relabel(
 
     store = None
     if checkpoint is not None:
-        from . import __version__
-
         key = {
             "format": _CHECKPOINT_FORMAT,
             "ohio_opt": __version__,

@@ -85,7 +85,7 @@ PACKAGES = {"ohio_opt": "ohio_opt", "ohio_opt.solvers": "solvers"}
 # Known loops, each still to be removed; the test fails once one is gone, so the entry
 # does not outlive it. ``relabel`` reads ``__version__`` from the package's ``__init__``
 # (lazily) instead of ``ohio_opt._version``.
-KNOWN_LOOPS = {("ohio_opt.relabel", "ohio_opt")}
+KNOWN_LOOPS: set[tuple[str, str]] = set()
 
 
 def module_files() -> dict[str, Path]:
