@@ -36,7 +36,10 @@ from .env import EEF_POS_SLICE, EEF_QUAT_SLICE, OBJECT_START, RobosuiteEnv
 
 __all__ = ["NOISE_LEVELS", "LiftExpert", "DoorExpert", "make_expert", "pose_command"]
 
-#: Exploration-noise levels of the behaviour datasets (expert … poor).
+#: Exploration-noise levels of the behaviour datasets (expert … poor). Episodes that
+#: succeeded under the original controller (resets 200-203, one noise seed each): Lift
+#: 0.3: 4/4, 0.6: 3/4, 1.0: 1/4; Door 0.1 and 0.3: 4/4, 0.6: 2/4, 1.0: 0/4 (noise-free:
+#: Lift in every episode tried, Door 5/5 on resets 100-104).
 NOISE_LEVELS = (0.0, 0.3, 0.6, 1.0)
 
 _POS_SCALE = 0.05
