@@ -1,12 +1,16 @@
 """Dynamic vehicle routing: rebalancing a mobility-on-demand fleet (the paper's Section 5.3).
 
 - ``scenario``: the NYC Brooklyn and Shenzhen downtown west scenario files (shipped in
-  ``data/`` with their MIT licence) aggregated to decision steps, and the city settings;
+  ``data/`` with their MIT licence) aggregated to decision steps, the city settings (the
+  paper's: 4-minute steps in NYC, 3 in Shenzhen), and any other city's file by path
+  (``load_scenario(path=..., name=..., hour=...)``, ``register_city``); every function
+  taking a city takes a name, a ``CitySettings`` or a ``Scenario``;
 - ``env``: the simulator (gymnasium API), action = rebalancing flows on the edges;
 - ``controller``: the rebalancing LP declared as an ``oo.ImplicitPolicy`` (inverse
   ``"dual_lp"``), solved through ``ohio_opt.solvers`` (OR-Tools min-cost flow);
 - ``policies``: the behaviour policies INF, DTV, PROP, DISP and the MPC oracle;
-- ``collect``: episodes, datasets (``oo.Trajectories``), relabelling, normalised scores.
+- ``collect``: episodes, datasets (``oo.Trajectories``), relabelling, normalised scores
+  (by the 6-step receding-horizon oracle, the paper's normaliser, by default).
 - ``agents`` (imports torch, so not imported here): the OHIO and E2E agents of Table 4,
   trained offline with ``ohio_opt.rl`` and deployed through the LP or directly.
 """
@@ -33,21 +37,25 @@ from .env import N_FEATURES, VehicleRoutingEnv, match_requests
 from .policies import (
     DISP,
     DTV,
+    DTV_REQUESTS,
     INF,
     INF_SETTINGS,
+    ORACLE_HORIZON,
     POLICIES,
     PROP,
     Oracle,
     make_policy,
     planning_lp,
 )
-from .scenario import CITIES, CitySettings, Scenario, load_scenario
+from .scenario import CITIES, CitySettings, Scenario, city_name, load_scenario, register_city
 
 __all__ = [
     "CITIES",
     "CitySettings",
     "Scenario",
     "load_scenario",
+    "register_city",
+    "city_name",
     "VehicleRoutingEnv",
     "match_requests",
     "N_FEATURES",
@@ -65,6 +73,8 @@ __all__ = [
     "make_policy",
     "POLICIES",
     "INF_SETTINGS",
+    "ORACLE_HORIZON",
+    "DTV_REQUESTS",
     "EpisodeStats",
     "run_episode",
     "evaluate_policy",

@@ -403,7 +403,8 @@ def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
     return SupportActionEnv(goal_env, learner)
 
 
-def agent_returns(kind: str, learner: Any, city: str, episodes: int, seed: int) -> np.ndarray:
+def agent_returns(kind: str, learner: Any, city: str | Scenario, episodes: int, seed: int
+                  ) -> np.ndarray:
     """Profits of the deployed agent on the episodes ``seed * SEED_STRIDE + i``.
 
     These are the episodes of ``evaluate_policy(city, ..., episodes, seed)``, so agents

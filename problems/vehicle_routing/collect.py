@@ -6,6 +6,9 @@ Datasets are ``oo.Trajectories`` with one row per decision step:
   graph observations ``(N, n, 13)``;
 - ``actions``: the applied rebalancing flows ``(n(n-1),)``;
 - ``rewards``: the step's profit; ``timeouts`` at the 20th step, ``terminals`` never;
+- ``metadata``: city name, policy, episodes, seed, the city settings (step length
+  ``step_minutes`` included), the scenario file's path and SHA-256 checksum, all
+  JSON-safe;
 - extra fields ``idle`` (vehicles after matching: the controller's state ``q``),
   ``params`` (edge rebalancing times, the inverse's ``reb_time``), ``episode``, ``step``.
 """
@@ -25,6 +28,10 @@ from ohio_opt.evaluate import EvaluationResult, evaluate
 from .controller import RebalancingLP
 from .env import FEATURE_SCALE, N_FEATURES, VehicleRoutingEnv
 from .policies import Oracle, make_policy
+from .scenario import CitySettings, Scenario, load_scenario
+
+City = str | CitySettings | Scenario
+"""A city: a name (packaged or registered), settings given directly, or a loaded scenario."""
 
 __all__ = [
     "EpisodeStats",
@@ -59,11 +66,19 @@ class EpisodeStats:
     fleet_end: int
 
 
-def _env_and_policy(city: str, policy: str | Any, seed: int, **settings: Any
+def _env_and_policy(city: City, policy: str | Any, seed: int, **settings: Any
                     ) -> tuple[VehicleRoutingEnv, Any]:
-    pol = make_policy(policy, city, seed=seed) if isinstance(policy, str) else policy
+    if isinstance(city, Scenario):
+        if settings:
+            raise InputError(
+                "settings overrides apply to a city name or CitySettings, not a loaded "
+                "Scenario: load_scenario(..., **settings) it again.")
+        scenario = city
+    else:
+        scenario = load_scenario(city, **settings)
+    pol = make_policy(policy, scenario, seed=seed) if isinstance(policy, str) else policy
     matcher = pol.matcher if isinstance(pol, Oracle) else None
-    return VehicleRoutingEnv(city, matcher=matcher, **settings), pol
+    return VehicleRoutingEnv(scenario, matcher=matcher), pol
 
 
 def run_episode(env: VehicleRoutingEnv, policy: Any, seed: int,
@@ -137,19 +152,25 @@ def episode_stats(result: EvaluationResult) -> list[EpisodeStats]:
     return out
 
 
-def evaluate_policy(city: str, policy: str | Any, episodes: int, seed: int = 0,
+def evaluate_policy(city: City, policy: str | Any, episodes: int, seed: int = 0,
                     **settings: Any) -> list[EpisodeStats]:
     """Statistics of ``episodes`` episodes of a named policy (or a policy object), run
-    by ``ohio_opt.evaluate`` on the episodes ``seed * SEED_STRIDE + i``."""
+    by ``ohio_opt.evaluate`` on the episodes ``seed * SEED_STRIDE + i``.
+
+    ``city`` is a name, a ``CitySettings`` or a ``Scenario``; ``settings`` override the
+    city's (not a Scenario's). ``"oracle"`` is the 6-step receding-horizon oracle (the
+    paper's normaliser); pass ``Oracle(horizon=None)`` for the one planning to the end.
+    """
     env, pol = _env_and_policy(city, policy, seed, **settings)
     result = evaluate(EnvPolicyAgent(pol, env), lambda: env, episodes, seed * SEED_STRIDE,
                       record_infos=True, max_steps=env.episode_steps)
     return episode_stats(result)
 
 
-def collect(city: str, policy: str, episodes: int, seed: int = 0, **settings: Any
+def collect(city: City, policy: str | Any, episodes: int, seed: int = 0, **settings: Any
             ) -> oo.Trajectories:
-    """A low-level dataset of ``episodes`` episodes of a behaviour policy."""
+    """A low-level dataset of ``episodes`` episodes of a behaviour policy (a name or a
+    policy object) in ``city`` (a name, a ``CitySettings`` or a ``Scenario``)."""
     if episodes < 1:
         raise InputError(f"episodes must be a positive integer, got {episodes!r}.")
     env, pol = _env_and_policy(city, policy, seed, **settings)
@@ -165,13 +186,17 @@ def collect(city: str, policy: str, episodes: int, seed: int = 0, **settings: An
     steps = len(parts[0]["rewards"])
     timeouts = np.tile(np.arange(steps) == steps - 1, episodes)
     profits = [s.profit for s in stats]
+    sc = env.scenario
     meta = {
         "domain": "vehicle_routing",
-        "city": city,
-        "policy": policy,
-        "episodes": episodes,
-        "seed": seed,
-        "settings": {k: v for k, v in vars(env.scenario.settings).items()},
+        "city": sc.settings.name,
+        "policy": policy if isinstance(policy, str) else str(getattr(policy, "name", policy)),
+        "episodes": int(episodes),
+        "seed": int(seed),
+        "settings": sc.settings.to_json(),
+        "step_minutes": int(sc.settings.step_minutes),
+        "scenario_file": str(sc.meta.get("path", sc.meta.get("source", ""))),
+        "scenario_sha256": str(sc.meta.get("sha256", "")),
         "nodes": env.n,
         "node_features": N_FEATURES,
         "feature_scale": FEATURE_SCALE,

@@ -1,8 +1,9 @@
 """The mobility-on-demand rebalancing simulator (gymnasium API).
 
 Cities (``scenario.py``): NYC Brooklyn, 14 stations, 1,498 vehicles, demand ratio 9 from
-19:00; Shenzhen downtown west, 17 stations, 1,768 vehicles, demand ratio 2.5 from 08:00;
-3-minute steps, 20 steps per episode, ``beta = 0.5 * step_minutes``.
+19:00, 4-minute steps; Shenzhen downtown west, 17 stations, 1,768 vehicles, demand ratio
+2.5 from 08:00, 3-minute steps; 20 steps per episode, ``beta = 0.5 * step_minutes``; any
+other city by its scenario file (``load_scenario(path=...)``).
 
 One decision step (``step_minutes`` of city time, see ``scenario.py``):
 
@@ -43,7 +44,7 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 
-from .scenario import Scenario, load_scenario
+from .scenario import CitySettings, Scenario, load_scenario
 
 __all__ = [
     "VehicleRoutingEnv",
@@ -85,23 +86,26 @@ class VehicleRoutingEnv(gym.Env):  # type: ignore[misc]
 
     Parameters
     ----------
-    city : str or Scenario
-        ``"nyc_brooklyn"``, ``"shenzhen_downtown_west"`` or a loaded :class:`Scenario`.
+    city : str, CitySettings or Scenario
+        ``"nyc_brooklyn"``, ``"shenzhen_downtown_west"``, a city registered with
+        ``register_city``, settings given directly, or a loaded :class:`Scenario`.
     matcher : callable ``env -> (n, n) flows``, optional
         Replaces the matching LP (the oracle plans matching and rebalancing together); its
         flows are clipped to the requests and the idle vehicles.
     **settings
-        City settings to override when ``city`` is a name (``step_minutes=4``).
+        City settings to override when ``city`` is a name or settings (``step_minutes=3``).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, city: str | Scenario = "nyc_brooklyn", *, matcher: Matcher | None = None,
-                 **settings: Any) -> None:
+    def __init__(self, city: str | CitySettings | Scenario = "nyc_brooklyn", *,
+                 matcher: Matcher | None = None, **settings: Any) -> None:
         super().__init__()
         if isinstance(city, Scenario):
             if settings:
-                raise InputError("settings overrides apply to a city name, not a Scenario.")
+                raise InputError(
+                    "settings overrides apply to a city name or CitySettings, not a loaded "
+                    "Scenario: load_scenario(..., **settings) it again.")
             self.scenario = city
         else:
             self.scenario = load_scenario(city, **settings)

@@ -17,21 +17,31 @@ distribution when the policy sets one.
   of the paper's vehicle-to-region assignment with horizon ``H`` and weight ``rho``
   (vehicles in one station are interchangeable, so the two coincide); defaults are the
   paper's grid-search picks (NYC ``H = 6, rho = 3``, Shenzhen ``H = 3, rho = 1``).
-- :class:`DTV` (dynamic trip-vehicle assignment): idle vehicles are assigned to the
-  requests expected at ``t+1`` that arriving vehicles will not cover, minimising the
-  pickup (rebalancing) time; a region-level transportation problem (OR-Tools min-cost
-  flow), equivalent to the vehicle-by-request assignment.
+- :class:`DTV` (dynamic trip-vehicle assignment, as the paper's appendix states it): the
+  idle vehicles are assigned to the open requests minimising the total pickup time
+  (minutes between stations; 0 within one), assigning all idle vehicles or all open
+  requests, ``sum y = min(|V_idle|, |R_open|)``; a vehicle assigned to a request at
+  another station moves there. Open requests are, by default, next step's expected
+  requests, rounded (``requests="forecast"``); the other reading, ``requests=
+  "unserved"``, takes the current step's requests that the matching left unserved. The
+  forecast reading is the closer to the paper's behaviour scores (10 episodes, normalised
+  by the 6-step oracle: NYC 84.8 forecast / 73.3 unserved, paper 89.4; Shenzhen 86.3 /
+  86.3, paper 92.8). A region-level
+  transportation problem (OR-Tools min-cost flow), equivalent to the vehicle-by-request
+  assignment since vehicles (and requests) at one station are interchangeable.
 - :class:`Oracle`: model-predictive control with perfect knowledge of the realised
   requests. At every step one LP on a time-expanded network plans passenger flows
   (``<=`` the realised requests), rebalancing flows and idle carry-over, with vehicles
   returning after their trip or move, maximising
   ``sum x (price - trip_steps * beta) - beta * sum r * reb_steps``; the first step's
   passenger flows replace the matching, its rebalancing flows are applied, and it
-  re-plans (receding horizon). By default (``horizon=None``) it plans over the remaining
-  steps of the episode; ``horizon=6`` is the research code's six-step oracle,
-  which is myopic in this simulator (trips and moves longer than the horizon earn nothing
-  after it; INF beats it in NYC). The network matrix is totally unimodular, so HiGHS'
-  simplex vertices are integral.
+  re-plans (receding horizon). By default (``horizon=6``) it plans six steps ahead: the
+  paper's "MPC-Oracle (T = 6)", the normaliser of its Table 4 (the raw INF returns of its
+  grid search and the normalised INF scores imply its oracle's return); it is myopic
+  (trips and moves longer than the horizon earn nothing after it), so a behaviour policy
+  may beat it in an episode. ``horizon=None`` plans over the remaining steps of the
+  episode, a stronger and slower reference that lowers every normalised score. The
+  network matrix is totally unimodular, so HiGHS' simplex vertices are integral.
 """
 
 from __future__ import annotations
@@ -46,23 +56,25 @@ from ohio_opt.solvers import NetworkFlow, Status, solve_lp_auto
 
 from .controller import RebalancingLP, apportion
 from .env import VehicleRoutingEnv, match_requests
+from .scenario import CitySettings, Scenario, city_name
 
 __all__ = ["PROP", "DISP", "INF", "DTV", "Oracle", "planning_lp", "make_policy", "POLICIES",
-           "INF_SETTINGS"]
+           "INF_SETTINGS", "ORACLE_HORIZON", "DTV_REQUESTS"]
 
 log = logging.getLogger(__name__)
 
 PROP_STEPS = 5
 """PROP's goal uses the expected requests over steps t+1 .. t+5."""
-ORACLE_HORIZON: int | None = None
-"""Steps the oracle plans over; None plans to the episode end."""
+ORACLE_HORIZON: int | None = 6
+"""Steps the oracle plans over by default (the paper's normaliser); None plans to the
+episode end."""
+DTV_REQUESTS = ("forecast", "unserved")
+"""DTV's readings of "open requests"; the first is the default."""
 INF_SETTINGS: dict[str, tuple[int, float]] = {
     "nyc_brooklyn": (6, 3.0),
     "shenzhen_downtown_west": (3, 1.0),
 }
 """(H, rho) of INF per city: the paper's grid-search choices."""
-# A dummy supplier covers requests beyond the idle fleet in DTV at this cost per unit.
-_UNCOVERED_COST = 1e4
 
 
 class _Policy:
@@ -174,26 +186,46 @@ class INF(_Policy):
 
 
 class DTV(_Policy):
-    """Dynamic trip-vehicle assignment of idle vehicles to next step's expected requests."""
+    """Assignment of the idle vehicles to the open requests, minimising pickup time.
+
+    Parameters
+    ----------
+    requests : {"forecast", "unserved"}
+        The open requests: next step's expected requests (rounded), or the current
+        step's requests the matching left unserved.
+    """
 
     name = "DTV"
 
+    def __init__(self, requests: str = DTV_REQUESTS[0]) -> None:
+        super().__init__()
+        if requests not in DTV_REQUESTS:
+            raise InputError(f"DTV's requests must be one of {DTV_REQUESTS}, got {requests!r}.")
+        self.requests = requests
+
+    def open_requests(self, env: VehicleRoutingEnv) -> np.ndarray:
+        """``(n,)`` open requests per station (origin) for the current state."""
+        if self.requests == "unserved":
+            return (env.demand[env.time] - env.last_served).sum(axis=1).astype(float)
+        return np.rint(env.expected_requests([1])[0].sum(axis=1))
+
     def act(self, env: VehicleRoutingEnv) -> np.ndarray:
         n = env.n
-        expected = env.expected_requests([1])[0].sum(axis=1)
-        need = np.clip(np.rint(expected) - env.incoming[env.time + 1], 0, None)
+        need = self.open_requests(env)
         supply = env.idle.astype(float)
         if need.sum() == 0 or supply.sum() == 0:
             return np.zeros(env.n_edges)
-        cost = env.reb_steps.astype(float)
-        short = max(0.0, need.sum() - supply.sum())
-        cost = np.vstack([cost, np.full((1, n), _UNCOVERED_COST)])
-        supply = np.append(supply, short)
+        # Surplus vehicles stay put; requests beyond the idle fleet go to a zero-cost dummy
+        # supplier, so exactly min(|V_idle|, |R_open|) are assigned.
+        cost = np.round(np.asarray(env.scenario.pickup_minutes, dtype=float), 2)
+        gap = need.sum() - supply.sum()
+        if gap > 0:
+            cost, supply = np.vstack([cost, np.zeros((1, n))]), np.append(supply, gap)
         res = NetworkFlow.transportation(cost, supply, need).solve()
         if res.status is not Status.OPTIMAL:
             log.warning("DTV: assignment %s; not rebalancing", res.status.value)
             return np.zeros(env.n_edges)
-        flows = res.flow.reshape(n + 1, n)[:n]
+        flows = res.flow.reshape(cost.shape)[:n, :n]
         return _edge_flows(env, flows)
 
 
@@ -330,8 +362,14 @@ def planning_lp(idle: np.ndarray, incoming: np.ndarray, trip_steps: np.ndarray,
 POLICIES = ("INF", "DTV", "PROP", "DISP")
 
 
-def make_policy(name: str, city: str, *, seed: int | None = None) -> _Policy:
-    """A behaviour policy (or ``"oracle"``) with the city's settings."""
+def make_policy(name: str, city: str | CitySettings | Scenario, *, seed: int | None = None
+                ) -> _Policy:
+    """A behaviour policy (or ``"oracle"``, the 6-step one) with the city's settings.
+
+    ``city`` is a name, a :class:`CitySettings` or a :class:`Scenario`; INF takes the
+    city's ``(H, rho)`` from :data:`INF_SETTINGS` (``(6, 3)`` for a city not listed).
+    """
+    city = city_name(city)
     if name == "PROP":
         return PROP()
     if name == "DISP":

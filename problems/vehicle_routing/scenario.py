@@ -15,16 +15,25 @@ A scenario JSON (``nlat``, ``nlon``, ``demand``, ``totalAcc``, ``rebTime``,
 - ``topology_graph`` serves only as the GNN's edge list; vehicles move on the complete
   graph.
 
-City settings follow the published research code: demand ratio 9
-at hour 19 for NYC Brooklyn (14 stations), 2.5 at hour 8 for Shenzhen downtown west (17
-stations), ``beta = 0.5 * step_minutes`` per step of travel, 20 steps per episode. The
-research code collects data with 3-minute steps in both cities and tests NYC with
-4-minute steps; here one step length (3 minutes by default) serves both collection and
-evaluation, and ``step_minutes=4`` gives the code's NYC test setting.
+City settings follow the paper's main table: demand ratio 9 at hour 19 and 4-minute
+steps for NYC Brooklyn (14 stations), 2.5 at hour 8 and 3-minute steps for Shenzhen
+downtown west (17 stations), ``beta = 0.5`` per vehicle-minute of travel (``0.5 *
+step_minutes`` per step), 20 steps per episode. One step length serves both collection
+and evaluation (the published research code collects NYC data with 3-minute steps:
+``step_minutes=3``); the step is recorded in every dataset's metadata.
+
+Any other city in the same file format loads by path with its own settings::
+
+    load_scenario(path="scenario_porto.json", name="porto", demand_ratio=1.0, hour=8,
+                  step_minutes=3, beta_per_minute=0.1)
+
+or once registered (``register_city(CitySettings(...))``) by name; a
+:class:`CitySettings` is accepted in place of a name too.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, field, replace
 from importlib import resources
@@ -35,12 +44,14 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 
-__all__ = ["CitySettings", "Scenario", "CITIES", "load_scenario", "scenario_path"]
+__all__ = ["CitySettings", "Scenario", "CITIES", "load_scenario", "register_city",
+           "scenario_path", "city_name"]
 
 EPISODE_STEPS = 20
 """Decision steps per episode (the paper's setting)."""
 BETA_PER_MINUTE = 0.5
-"""Operating cost per vehicle-minute of travel: ``beta = 0.5 * step_minutes`` per step."""
+"""Operating cost per vehicle-minute of travel of the packaged cities: ``beta = 0.5 *
+step_minutes`` per step."""
 
 
 @dataclass(frozen=True)
@@ -50,7 +61,7 @@ class CitySettings:
     name: str
     """Short name used on the command line and in dataset metadata."""
     file: str
-    """Scenario file inside the package's ``data`` folder."""
+    """Scenario file: a name inside the package's ``data`` folder, or a path."""
     demand_ratio: float
     """Scale of the recorded request rates."""
     hour: int
@@ -59,31 +70,108 @@ class CitySettings:
     """Minutes per decision step."""
     episode_steps: int = EPISODE_STEPS
     """Decision steps per episode."""
+    beta_per_minute: float = BETA_PER_MINUTE
+    """Operating cost per vehicle-minute of travel (the research code calibrates 0.5 for
+    NYC and Shenzhen, 0.1 for Porto and Rome, 0.2 for San Francisco)."""
 
     @property
     def beta(self) -> float:
         """Operating cost per vehicle and step of travel."""
-        return BETA_PER_MINUTE * self.step_minutes
+        return self.beta_per_minute * self.step_minutes
+
+    def validate(self) -> CitySettings:
+        """``self`` when every setting is usable; an ``InputError`` that names the bad one."""
+        if not (isinstance(self.step_minutes, int | np.integer) and self.step_minutes >= 1):
+            raise InputError(
+                f"step_minutes must be a positive integer, got {self.step_minutes!r}.")
+        if not (isinstance(self.episode_steps, int | np.integer) and self.episode_steps >= 1):
+            raise InputError(
+                f"episode_steps must be a positive integer, got {self.episode_steps!r}.")
+        if not (isinstance(self.hour, int | np.integer) and 0 <= self.hour):
+            raise InputError(f"hour must be a non-negative integer, got {self.hour!r}.")
+        for key, lowest, word in (("demand_ratio", 1e-300, "positive"),
+                                  ("beta_per_minute", 0.0, "non-negative")):
+            value = getattr(self, key)
+            if not (isinstance(value, int | float | np.number) and np.isfinite(value)
+                    and value >= lowest):
+                raise InputError(f"{key} must be a {word} number, got {value!r}.")
+        return self
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings as JSON-safe values (for dataset metadata)."""
+        return {"name": str(self.name), "file": str(self.file),
+                "demand_ratio": float(self.demand_ratio), "hour": int(self.hour),
+                "step_minutes": int(self.step_minutes),
+                "episode_steps": int(self.episode_steps),
+                "beta_per_minute": float(self.beta_per_minute), "beta": float(self.beta)}
 
 
 CITIES: dict[str, CitySettings] = {
-    "nyc_brooklyn": CitySettings("nyc_brooklyn", "scenario_nyc_brooklyn.json", 9.0, 19),
+    "nyc_brooklyn": CitySettings(
+        "nyc_brooklyn", "scenario_nyc_brooklyn.json", 9.0, 19, step_minutes=4
+    ),
     "shenzhen_downtown_west": CitySettings(
-        "shenzhen_downtown_west", "scenario_shenzhen_downtown_west.json", 2.5, 8
+        "shenzhen_downtown_west", "scenario_shenzhen_downtown_west.json", 2.5, 8,
+        step_minutes=3,
     ),
 }
+"""The packaged cities, and those added with :func:`register_city`."""
+_PACKAGED = frozenset(CITIES)
 
 
-def scenario_path(city: str) -> Path:
-    """Path of a city's scenario file shipped with the package."""
-    settings = _city(city)
-    ref = resources.files("ohio_opt.problems.vehicle_routing") / "data" / settings.file
-    return Path(str(ref))
+def register_city(settings: CitySettings, *, replace_existing: bool = False) -> CitySettings:
+    """Add a city to :data:`CITIES` so that every function taking a city name accepts it.
+
+    ``settings.file`` is the scenario file's path (checked here). The packaged cities
+    cannot be replaced; another registered name only with ``replace_existing=True``.
+    """
+    if not isinstance(settings, CitySettings):
+        raise InputError(f"register_city takes a CitySettings, got {type(settings).__name__}.")
+    settings.validate()
+    if settings.name in _PACKAGED or (settings.name in CITIES and not replace_existing):
+        raise InputError(
+            f"the city {settings.name!r} is already registered; choose another name"
+            + ("" if settings.name in _PACKAGED else " or pass replace_existing=True") + ".")
+    if not _file_of(settings).is_file():
+        raise InputError(f"the scenario file {settings.file!r} of {settings.name!r} does not "
+                         "exist; give its path.")
+    CITIES[settings.name] = settings
+    return settings
+
+
+def _file_of(settings: CitySettings) -> Path:
+    if settings.name in _PACKAGED and CITIES[settings.name].file == settings.file:
+        ref = resources.files("ohio_opt.problems.vehicle_routing") / "data" / settings.file
+        return Path(str(ref))
+    return Path(settings.file)
+
+
+def scenario_path(city: str | CitySettings) -> Path:
+    """Path of a city's scenario file (shipped with the package for the packaged cities)."""
+    return _file_of(city if isinstance(city, CitySettings) else _city(city))
+
+
+def city_name(city: Any) -> str:
+    """The name of a city given as a name, a :class:`CitySettings` or a :class:`Scenario`."""
+    if isinstance(city, Scenario):
+        return city.settings.name
+    if isinstance(city, CitySettings):
+        return city.name
+    if isinstance(city, str):
+        return city
+    raise InputError(
+        f"a city is a name, a CitySettings or a Scenario, got {type(city).__name__}.")
 
 
 def _city(city: str) -> CitySettings:
+    if not isinstance(city, str):
+        raise InputError(
+            f"a city is a name, a CitySettings or a Scenario, got {type(city).__name__}.")
     if city not in CITIES:
-        raise InputError(f"unknown city {city!r}; choose one of {sorted(CITIES)}.")
+        raise InputError(
+            f"unknown city {city!r}; choose one of {sorted(CITIES)}, register it with "
+            "register_city(CitySettings(...)), or load its file with "
+            "load_scenario(path=FILE, name=..., demand_ratio=..., hour=...).")
     return CITIES[city]
 
 
@@ -110,6 +198,17 @@ class Scenario:
     topology: np.ndarray
     """``(2, m)`` int edges of the GNN graph (``topology_graph``), as (source, target)."""
     meta: dict[str, Any] = field(default_factory=dict)
+    """What was read: ``source`` (file name), ``records``, ``path``, ``sha256``, ``settings``."""
+    reb_minutes: np.ndarray | None = None
+    """``(n, n)`` rebalancing times in minutes at the scenario hour (before rounding to
+    steps); None where the scenario was built without them (then :attr:`reb_steps`)."""
+
+    @property
+    def pickup_minutes(self) -> np.ndarray:
+        """``(n, n)`` travel time between stations in minutes (DTV's pickup times)."""
+        if self.reb_minutes is not None:
+            return self.reb_minutes
+        return self.reb_steps * float(self.settings.step_minutes)
 
     @property
     def n_regions(self) -> int:
@@ -145,43 +244,67 @@ class Scenario:
 
 
 def load_scenario(
-    city: str = "nyc_brooklyn", *, path: str | Path | None = None, **overrides: Any
+    city: str | CitySettings | None = None, *, path: str | Path | None = None,
+    **overrides: Any
 ) -> Scenario:
     """Read a city's scenario file and aggregate it to decision steps.
 
     Parameters
     ----------
-    city : str
-        A key of :data:`CITIES`.
+    city : str or CitySettings, optional
+        A key of :data:`CITIES` (the packaged cities and those registered with
+        :func:`register_city`) or settings given directly. Leave it out to load a file by
+        ``path`` with its own settings.
     path : path, optional
-        A scenario file to read instead of the packaged one.
+        A scenario file to read. With a city it replaces the city's file; without one it
+        loads the file with ``name`` (default: the file's stem), ``demand_ratio``
+        (default 1) and ``hour`` (required) and the other settings' defaults.
     **overrides
-        Fields of :class:`CitySettings` to change (``step_minutes=4``, ``demand_ratio=...``).
+        Fields of :class:`CitySettings` to set (``step_minutes=3``, ``demand_ratio=...``,
+        ``beta_per_minute=...``).
 
     Returns
     -------
     Scenario
+        Its ``meta`` records the file's path, SHA-256 checksum and the settings.
     """
-    settings = _city(city)
-    bad = [k for k in overrides if k not in CitySettings.__dataclass_fields__]
+    fields = CitySettings.__dataclass_fields__
+    bad = [k for k in overrides if k not in fields or k == "file"]
     if bad:
         raise InputError(
-            f"unknown city settings {bad}; choose from {list(CitySettings.__dataclass_fields__)}."
-        )
-    settings = replace(settings, **overrides)
-    if not (isinstance(settings.step_minutes, int) and settings.step_minutes >= 1):
-        raise InputError(f"step_minutes must be a positive integer, got {settings.step_minutes!r}.")
-    if not settings.demand_ratio > 0:
-        raise InputError(f"demand_ratio must be positive, got {settings.demand_ratio!r}.")
-    file = Path(path) if path is not None else scenario_path(city)
+            f"unknown city settings {bad}; choose from "
+            f"{[f for f in fields if f != 'file']} (give the file as path=).")
+    if city is None:
+        if path is None:
+            raise InputError("give a city name, a CitySettings, or a scenario file path=.")
+        if "hour" not in overrides:
+            raise InputError(
+                "loading a scenario file by path needs its hour=: the episode's start, "
+                "and the hour of its rebTime and totalAcc records.")
+        overrides.setdefault("name", Path(path).stem)
+        overrides.setdefault("demand_ratio", 1.0)
+        settings = CitySettings(file=str(path), **overrides)
+    else:
+        base = city if isinstance(city, CitySettings) else _city(city)
+        settings = replace(base, **overrides)
+        if path is not None:
+            settings = replace(settings, file=str(path))
+    settings.validate()
+    file = _file_of(settings)
     try:
-        data = json.loads(file.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        raw = file.read_bytes()
+        data = json.loads(raw)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read the scenario file {file}: {err}") from err
+    if not isinstance(data, dict):
+        raise InputError(f"scenario file {file} does not hold a JSON object.")
     missing = [k for k in ("nlat", "nlon", "demand", "totalAcc", "rebTime") if k not in data]
     if missing:
         raise InputError(f"scenario file {file} lacks the fields {missing}.")
-    return _aggregate(data, settings, str(file))
+    sc = _aggregate(data, settings, str(file))
+    sc.meta.update({"path": str(file.resolve()), "sha256": hashlib.sha256(raw).hexdigest(),
+                    "settings": settings.to_json()})
+    return sc
 
 
 def _aggregate(data: dict[str, Any], settings: CitySettings, source: str) -> Scenario:
@@ -247,4 +370,5 @@ def _aggregate(data: dict[str, Any], settings: CitySettings, source: str) -> Sce
         fleet=fleet,
         topology=topology,
         meta={"source": Path(source).name, "records": int(keep.sum())},
+        reb_minutes=np.where(off, reb, 0.0),
     )

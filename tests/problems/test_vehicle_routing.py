@@ -18,6 +18,7 @@ from ohio_opt.problems.paper import TABLE4
 from ohio_opt.problems.vehicle_routing import (
     CITIES,
     DISP,
+    DTV,
     N_FEATURES,
     GoalController,
     Oracle,
@@ -36,6 +37,7 @@ from ohio_opt.problems.vehicle_routing import (
     match_requests,
     node_features,
     rebalancing_policy,
+    register_city,
     relabel_dataset,
     run_episode,
 )
@@ -115,6 +117,26 @@ def test_unknown_city_and_settings_are_refused():
         load_scenario("paris")
     with pytest.raises(InputError, match="unknown city settings"):
         load_scenario("nyc_brooklyn", speed=3)
+    with pytest.raises(InputError, match="path=FILE"):
+        VehicleRoutingEnv("porto")
+    with pytest.raises(InputError, match="step_minutes"):
+        load_scenario("nyc_brooklyn", step_minutes=0)
+    with pytest.raises(InputError, match="beta_per_minute"):
+        load_scenario("nyc_brooklyn", beta_per_minute=-1.0)
+
+
+def test_defaults_are_the_papers_step_and_oracle(scenarios):
+    """NYC runs 4-minute steps and Shenzhen 3 (the paper's Table 4 setting); the oracle
+    that normalises is the 6-step receding-horizon one; the full-horizon one stays."""
+    nyc, shz = scenarios["nyc_brooklyn"].settings, scenarios["shenzhen_downtown_west"].settings
+    assert (nyc.step_minutes, shz.step_minutes) == (4, 3)
+    assert (nyc.beta, shz.beta) == (2.0, 1.5)
+    assert make_policy("oracle", "nyc_brooklyn").horizon == 6 and Oracle().horizon == 6
+    assert Oracle(horizon=None).horizon is None
+    # The step stays a setting (the research code collects NYC with 3-minute steps).
+    assert load_scenario("nyc_brooklyn", step_minutes=3).beta == 1.5
+    traj = collect("nyc_brooklyn", "PROP", 1, seed=0, step_minutes=3)
+    assert traj.metadata["step_minutes"] == 3 and traj.metadata["settings"]["beta"] == 1.5
 
 
 # --------------------------------------------------------------------------- matching
@@ -320,8 +342,11 @@ def test_one_relabel_call_on_graph_observations_gives_the_flattened_paths_goals(
 
 
 def test_oracle_bounds_every_behaviour_policy():
+    # The oracle planning to the episode end bounds them; the 6-step one may not.
     profits = {p: evaluate_policy("nyc_brooklyn", p, 1, seed=2)[0].profit
-               for p in ("INF", "DTV", "PROP", "DISP", "oracle")}
+               for p in ("INF", "DTV", "PROP", "DISP")}
+    profits["oracle"] = evaluate_policy("nyc_brooklyn", Oracle(horizon=None), 1,
+                                        seed=2)[0].profit
     assert all(profits["oracle"] >= v for v in profits.values())
     assert profits["DISP"] < profits["PROP"]
 
@@ -428,7 +453,9 @@ def test_goal_controller_drives_a_hierarchical_agent_and_replays_relabelled_goal
 def test_oracle_bounds_every_policy_episode_by_episode(city):
     episodes = 1 if os.environ.get("OHIO_QUICK") else 5
     profits = {p: np.array([s.profit for s in evaluate_policy(city, p, episodes, seed=21)])
-               for p in ("INF", "DTV", "PROP", "DISP", "oracle")}
+               for p in ("INF", "DTV", "PROP", "DISP")}
+    profits["oracle"] = np.array([s.profit for s in evaluate_policy(
+        city, Oracle(horizon=None), episodes, seed=21)])
     for name, v in profits.items():
         assert np.all(profits["oracle"] >= v - 1e-9), name
     assert profits["DISP"].mean() < min(profits[p].mean() for p in ("INF", "DTV", "PROP"))
@@ -685,3 +712,107 @@ def test_example_transfer_quick_form_fine_tunes_on_the_other_city(tmp_path):
     assert "normalised: 0: " in out and "evaluations above the behaviour policy: " in out
     assert "episodes above the behaviour policy:" in out and "of 2" in out
     assert (tmp_path / "dvr_transfer.png").is_file()
+
+
+# --------------------------------------------------------------------------- DTV
+
+
+@pytest.mark.parametrize("reading", ["unserved", "forecast"])
+def test_dtv_assigns_min_of_idle_and_open_at_least_pickup_time(reading):
+    """DTV is the assignment of the appendix: exactly min(|V_idle|, |R_open|) vehicles
+    assigned, at the least total pickup time (checked against HiGHS on the same LP)."""
+    env = VehicleRoutingEnv("shenzhen_downtown_west")
+    policy = DTV(reading)
+    cost = env.scenario.pickup_minutes
+    checked = 0
+    for seed in (0, 1):
+        env.reset(seed=seed)
+        for _ in range(6):
+            open_ = policy.open_requests(env)
+            flows = policy.act(env)
+            stay = np.minimum(env.idle, open_)  # free pickups at the vehicle's own station
+            moved = np.zeros((env.n, env.n))
+            moved[env.origins, env.destinations] = flows
+            assigned = moved.sum() + np.minimum(env.idle - moved.sum(axis=1), open_).sum()
+            assert assigned == min(env.idle.sum(), open_.sum())
+            assert np.all(moved.sum(axis=1) <= env.idle)
+            # The LP: min sum c y, sum_j y_ij <= idle_i, sum_i y_ij <= open_j, sum y = k.
+            n = env.n
+            a_ub = np.vstack([np.kron(np.eye(n), np.ones(n)), np.kron(np.ones(n), np.eye(n))])
+            k = min(env.idle.sum(), open_.sum())
+            ref = LinearProgram(cost.ravel(), A_ub=a_ub, b_ub=np.concatenate([env.idle, open_]),
+                                A_eq=np.ones((1, n * n)), b_eq=[k], lb=0.0).solve()
+            total = float((moved * cost).sum())
+            assert total == pytest.approx(ref.objective, abs=0.05 * max(1, moved.sum()))
+            checked += int(stay.sum() + moved.sum() > 0)
+            env.step(flows)
+    assert checked > 0
+    with pytest.raises(InputError, match="requests must be one of"):
+        DTV("next")
+
+
+# --------------------------------------------------------------------------- any city
+
+
+def _write_city(path: Path, n_lat: int = 1, n_lon: int = 3, minutes: int = 60) -> Path:
+    """A small scenario file in the packaged files' format (not shipped)."""
+    n = n_lat * n_lon
+    rng = np.random.default_rng(0)
+    demand = [{"time_stamp": 7 * 60 + m, "origin": o, "destination": d,
+               "demand": float(rng.uniform(0.2, 1.0)), "travel_time": float(4 + 3 * abs(o - d)),
+               "price": float(10 + 5 * abs(o - d))}
+              for m in range(minutes) for o in range(n) for d in range(n) if o != d]
+    reb = [{"time_stamp": h, "origin": o, "destination": d, "reb_time": 3.5 * abs(o - d)}
+           for h in (7, 8) for o in range(n) for d in range(n)]
+    data = {"nlat": n_lat, "nlon": n_lon, "demand": demand, "rebTime": reb,
+            "totalAcc": [{"hour": 7, "acc": 30}, {"hour": 8, "acc": 30}],
+            "topology_graph": [{"i": i, "j": j} for i in range(n) for j in range(n) if i != j]}
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_any_city_by_path_runs_collect_relabel_train_and_evaluate(tmp_path, one_thread):
+    from ohio_opt.problems.vehicle_routing.agents import (
+        AgentSettings,
+        agent_returns,
+        make_learner,
+        ohio_dataset,
+    )
+
+    file = _write_city(tmp_path / "scenario_tinyville.json")
+    sc = load_scenario(path=file, name="tinyville", demand_ratio=2.0, hour=7, step_minutes=2,
+                       beta_per_minute=0.1)
+    assert sc.n_regions == 3 and int(sc.fleet.sum()) == 30
+    assert sc.beta == pytest.approx(0.2) and sc.settings.name == "tinyville"
+    assert sc.reb_steps[0, 2] == 4  # round(7 / 2)
+    traj = collect(sc, "PROP", 2, seed=1)
+    meta = traj.metadata
+    assert meta["city"] == "tinyville" and meta["step_minutes"] == 2
+    assert meta["scenario_file"] == str(file.resolve())
+    assert meta["scenario_sha256"] == __import__("hashlib").sha256(file.read_bytes()).hexdigest()
+    assert meta["settings"]["beta_per_minute"] == 0.1
+    json.dumps(meta)  # JSON-safe, so the dataset saves
+    loaded = oo.Trajectories.load(traj.save(tmp_path / "tiny.npz"))
+    assert loaded.metadata["scenario_sha256"] == meta["scenario_sha256"]
+    high = relabel_dataset(traj)
+    assert len(high) == 40 and high.converged.all()
+    learner = make_learner("OHIO", "BC", sc, 0, AgentSettings(hidden=8, batch_size=16))
+    learner.fit(ohio_dataset(high, sc.n_regions, learner), 1, progress=False)
+    profits = agent_returns("OHIO", learner, sc, 1, seed=3)
+    behaviour = evaluate_policy(sc, "INF", 1, seed=3)[0]
+    assert np.isfinite(profits).all() and behaviour.fleet_end == 30
+    # The same settings given directly, or registered once and used by name.
+    assert load_scenario(sc.settings).meta["sha256"] == meta["scenario_sha256"]
+    settings = CitySettings("tinyville_reg", str(file), 2.0, 7, step_minutes=2,
+                                  beta_per_minute=0.1)
+    try:
+        register_city(settings)
+        assert VehicleRoutingEnv("tinyville_reg").beta == pytest.approx(0.2)
+        with pytest.raises(InputError, match="already registered"):
+            register_city(settings)
+    finally:
+        CITIES.pop("tinyville_reg", None)
+    with pytest.raises(InputError, match="hour="):
+        load_scenario(path=file, name="tinyville")
+    with pytest.raises(InputError, match="already registered"):
+        register_city(CitySettings("nyc_brooklyn", str(file), 1.0, 7))
