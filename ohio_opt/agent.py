@@ -21,8 +21,8 @@ import numpy as np
 from ohio_opt.datasets import scale, unscale
 from ohio_opt.errors import InputError
 
-__all__ = ["ActionSupport", "HierarchicalAgent", "EndToEndAgent", "unscale", "scale",
-           "support_of"]
+__all__ = ["ActionSupport", "HierarchicalAgent", "EndToEndAgent", "LowLevelCall", "unscale",
+           "scale", "support_of"]
 
 SupportKind = Literal["interval", "simplex", "box", "real"]
 
@@ -139,6 +139,46 @@ def _policy_fn(policy: Any, deterministic: bool) -> Callable[[np.ndarray], np.nd
     )
 
 
+class LowLevelCall:
+    """Calls a low-level policy on one state or on a batch, whatever form it takes.
+
+    ``policy`` is an object with a batched ``evaluate(states, goals[, params])`` (an
+    :class:`~ohio_opt.ExplicitPolicy`, an :class:`~ohio_opt.ImplicitPolicy` or a domain's
+    controller) or a function ``(state, goal[, params]) -> action``. Anything else is
+    refused here, when the agent or env wrapper is built.
+    """
+
+    def __init__(self, policy: Any) -> None:
+        if hasattr(policy, "evaluate"):
+            self.batched = True
+        elif callable(policy):
+            self.batched = False
+        else:
+            raise InputError(
+                f"low_level_policy {type(policy).__name__} has no evaluate() and is not "
+                "callable; pass an object with a batched evaluate(states, goals) (e.g. an "
+                "ExplicitPolicy) or a function (state, goal) -> action"
+            )
+        self.policy = policy
+
+    def many(self, states: np.ndarray, goals: np.ndarray, params: Any = None) -> np.ndarray:
+        """Actions for a batch (needs a batched ``evaluate``)."""
+        if params is None:
+            return np.asarray(self.policy.evaluate(states, goals))
+        return np.asarray(self.policy.evaluate(states, goals, params))
+
+    def one(self, state: np.ndarray, goal: np.ndarray, params: Any = None) -> np.ndarray:
+        """The action for one state (a batch of one through a batched ``evaluate``)."""
+        if self.batched:
+            if params is not None:
+                params = ([np.asarray(q)[None] for q in params]
+                          if isinstance(params, list | tuple) else np.asarray(params)[None])
+            return self.many(state[None], goal[None], params)[0]
+        if params is None:
+            return np.asarray(self.policy(state, goal))
+        return np.asarray(self.policy(state, goal, params))
+
+
 class HierarchicalAgent:
     """High-level goals every ``horizon`` steps, low-level control in between.
 
@@ -195,17 +235,8 @@ class HierarchicalAgent:
         self.horizon = int(horizon)
         self._high = _policy_fn(high_level_policy, deterministic)
         self.low_level_policy = low_level_policy
-        if hasattr(low_level_policy, "evaluate"):
-            self._evaluates = True
-        elif callable(low_level_policy):
-            self._evaluates = False
-        else:
-            raise InputError(
-                f"low_level_policy {type(low_level_policy).__name__} has no evaluate() and "
-                "is not callable; pass an object with a batched evaluate(states, goals) "
-                "(e.g. an ExplicitPolicy) or a function (state, goal) -> action"
-            )
-        if batched and not self._evaluates:
+        self._low = LowLevelCall(low_level_policy)
+        if batched and not self._low.batched:
             raise InputError("batched=True needs a low_level_policy with a batched "
                              "evaluate(states, goals)")
         self.batched = bool(batched)
@@ -237,22 +268,9 @@ class HierarchicalAgent:
         state = np.asarray(self.state_fn(obs) if self.state_fn else obs, dtype=np.float64)
         params = self.params_fn(obs, info or {}) if self.params_fn else None
         if self.batched:
-            if params is None:
-                action = np.asarray(self.low_level_policy.evaluate(state, goal))
-            else:
-                action = np.asarray(self.low_level_policy.evaluate(state, goal, params))
-        elif self._evaluates:
-            if params is None:
-                out = self.low_level_policy.evaluate(state[None], goal[None])
-            else:
-                batched = [np.asarray(p)[None] for p in params] if isinstance(
-                    params, list | tuple) else np.asarray(params)[None]
-                out = self.low_level_policy.evaluate(state[None], goal[None], batched)
-            action = np.asarray(out)[0]
-        elif params is None:
-            action = np.asarray(self.low_level_policy(state, goal))
+            action = self._low.many(state, goal, params)
         else:
-            action = np.asarray(self.low_level_policy(state, goal, params))
+            action = self._low.one(state, goal, params)
         if self.action_bounds is not None:
             action = np.clip(action, *self.action_bounds)
         return action

@@ -18,7 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ohio_opt.agent import ActionSupport
+from ohio_opt.agent import ActionSupport, LowLevelCall
 from ohio_opt.errors import InputError
 
 __all__ = ["GoalConditionedEnv", "SupportActionEnv"]
@@ -65,16 +65,7 @@ class GoalConditionedEnv(gym.Wrapper):
         params_fn: Callable[[Any, dict], Any] | None = None,
     ) -> None:
         super().__init__(env)
-        if hasattr(low_level_policy, "evaluate"):
-            self._evaluates = True
-        elif callable(low_level_policy):
-            self._evaluates = False
-        else:
-            raise InputError(
-                f"low_level_policy {type(low_level_policy).__name__} has no evaluate() and "
-                "is not callable; pass an object with a batched evaluate(states, goals) or a "
-                "function (state, goal) -> action"
-            )
+        self._low = LowLevelCall(low_level_policy)
         lo = np.asarray(goal_low, dtype=np.float64)
         hi = np.asarray(goal_high, dtype=np.float64)
         if lo.shape != hi.shape or lo.ndim == 0 or not np.all(hi >= lo):
@@ -104,16 +95,7 @@ class GoalConditionedEnv(gym.Wrapper):
         state = np.asarray(self.state_fn(self._obs) if self.state_fn else self._obs,
                            dtype=np.float64)
         params = self.params_fn(self._obs, self._info) if self.params_fn else None
-        if self._evaluates:
-            if params is None:
-                out = self.low_level_policy.evaluate(state[None], goal[None])
-            else:
-                out = self.low_level_policy.evaluate(state[None], goal[None],
-                                                     np.asarray(params)[None])
-            return np.asarray(out)[0]
-        if params is None:
-            return np.asarray(self.low_level_policy(state, goal))
-        return np.asarray(self.low_level_policy(state, goal, params))
+        return self._low.one(state, goal, params)
 
     def step(self, action: Any):
         low = self.low_level_action(action)
