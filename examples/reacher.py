@@ -166,7 +166,7 @@ def observed_state(args, cfg: TableConfig) -> None:
                        cfg.episodes, seed=cfg.data_seed)
     t = time.perf_counter()
     study = observed_state_study(traj, episode_seeds(cfg.eval_episodes, EVAL_SEED_OFFSET),
-                                 bc_steps=cfg.bc_steps)
+                                 bc_steps=cfg.bc_steps, alternatives=True)
     expert = float(traj.rewards.sum() / cfg.episodes)
     lines = [f"Observed State on HR data ({cfg.experts} expert, {cfg.episodes} episodes, "
              f"return {expert:.0f}); BC {cfg.bc_steps} steps, {cfg.eval_episodes} evaluation "

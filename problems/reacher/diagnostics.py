@@ -11,6 +11,7 @@ window, for the Observed-State goal and for OHIO's relabelled goal of the same w
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -119,7 +120,7 @@ def absolute_goal_policy(bc: Any) -> Any:
 
 def observed_state_study(
     trajectories: Trajectories, eval_seeds: list[int], bc_steps: int = 5000, seed: int = 0,
-    lqr: ReacherLQR | None = None, trace_seed: int | None = None,
+    lqr: ReacherLQR | None = None, trace_seed: int | None = None, alternatives: bool = False,
 ) -> dict[str, Any]:
     """OHIO (numerical inverse) against Observed State on one hierarchical dataset.
 
@@ -129,7 +130,9 @@ def observed_state_study(
     ``eval_seeds``. Returns per variant the returns, the median number of steps to the
     first reward, the training error of the BC's goal (angles, rad, median over windows)
     and the fingertip trace of ``trace_seed`` (default the first evaluation seed); plus
-    :func:`window_study` for both goal sources.
+    :func:`window_study` for both goal sources. ``alternatives`` adds two other readings
+    of "the observed state as goal" (relative BC only): the state one step later, and the
+    angles 5 steps later at rest (zero velocity).
     """
     from ohio_opt import datasets
 
@@ -139,7 +142,7 @@ def observed_state_study(
 
     lqr = lqr or ReacherLQR()
     lo, hi = GOAL_BOUNDS
-    sources = {"OHIO numerical": relabel_reacher(trajectories,
+    sources: dict[str, Any] = {"OHIO numerical": relabel_reacher(trajectories,
                                                  reacher_inverse("gauss_newton", lqr)),
                "Observed State": observed_state_dataset(trajectories, lqr.horizon)}
     out: dict[str, Any] = {
@@ -148,14 +151,23 @@ def observed_state_study(
                                          min_tip=APPROACH_DISTANCE),
         "variants": {}}
     trace = eval_seeds[0] if trace_seed is None else trace_seed
+    if alternatives:
+        os_ = sources["Observed State"]
+        starts = np.asarray(os_.start_index, dtype=int)
+        one_step = controller_state(trajectories.next_observations[starts])
+        at_rest = np.concatenate([os_.goals[:, :2], np.zeros_like(os_.goals[:, 2:])], axis=1)
+        sources["Observed State x_1"] = SimpleNamespace(observations=os_.observations,
+                                                        goals=one_step)
+        sources["Observed State (q_5, v = 0)"] = SimpleNamespace(
+            observations=os_.observations, goals=at_rest)
     for name, ds in sources.items():
         x0 = controller_state(ds.observations)
-        variants = {
-            "relative": (train_bc(ds.observations, goal_offsets(ds), bc_steps, seed), None),
-            "absolute, raw observation": (train_bc(
+        variants: dict[str, tuple[Any, str | None]] = {
+            "relative": (train_bc(ds.observations, goal_offsets(ds), bc_steps, seed), None)}
+        if not isinstance(ds, SimpleNamespace):
+            variants["absolute, raw observation"] = (train_bc(
                 ds.observations, np.clip(datasets.scale(ds.goals, lo, hi), -1.0, 1.0),
-                bc_steps, seed, features=raw_observations), "absolute"),
-        }
+                bc_steps, seed, features=raw_observations), "absolute")
         for vname, (bc, kind) in variants.items():
             policy = goal_policy(bc) if kind is None else absolute_goal_policy(bc)
             goals = policy(ds.observations)
