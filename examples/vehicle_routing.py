@@ -3,9 +3,13 @@
 For each city (NYC Brooklyn, Shenzhen downtown west) this prints
 
 1. the profit of the oracle (receding-horizon time-expanded LP with the realised
-   requests, planned to the episode end; the six-step variant beside it) and of the four
-   behaviour policies INF, DTV, PROP, DISP, as mean +- std over the evaluation episodes,
-   with the paper's normalised score ``100 * profit / oracle``;
+   requests) planning 6 steps ahead, the paper's "MPC-Oracle (T = 6)" and the normaliser
+   of its Table 4, and of the one planning to the episode end, and of the four behaviour
+   policies INF, DTV, PROP, DISP, as mean +- std over the evaluation episodes, with the
+   normalised score ``100 * profit / oracle`` by either oracle and the paper's behaviour
+   score beside it. The settings are the paper's: 4-minute steps in NYC, 3 in Shenzhen
+   (``--step-minutes`` overrides them); DTV reads "open requests" as next step's expected
+   requests (``--dtv-requests unserved``: the current step's unserved ones);
 2. the eight datasets (city x policy) collected with ``oo.Trajectories`` and relabelled
    with ``oo.relabel`` through ``oo.derive_inverse`` of the rebalancing LP (``"dual_lp"``):
    transitions, windows whose observed flows are optimal for the recovered goal, the
@@ -13,7 +17,15 @@ For each city (NYC Brooklyn, Shenzhen downtown west) this prints
 
 Profits are not directly comparable with the paper's: its simulator overwrote passenger
 flows arriving on one pair at one step and lost 3-10 % of the fleet per episode; ours
-conserves it (see ``problems/vehicle_routing/env.py``).
+conserves it (see ``problems/vehicle_routing/env.py``). Measured with this simulator (10
+episodes, normalised by the 6-step oracle), the behaviour scores are NYC INF 95.3, DTV
+84.8, PROP 80.8, DISP 41.4 and Shenzhen 92.1 / 86.3 / 81.0 / 64.2 (paper 98.5 / 89.4 /
+85.7 / 45.8 and 90.9 / 92.8 / 84.5 / 73.5). The PROP and DISP gaps come mostly from fleet
+conservation: the research code, which loses vehicles, differs from the paper there too.
+
+With ``--inf-grid`` it prints INF's mean profit over the appendix's grid (NYC H = 2..7 x
+rho = 1..7, Shenzhen H = 2..6 x rho = 1..6), each cell beside the paper's raw return; the
+default INF settings are the paper's picks (NYC H = 6, rho = 3; Shenzhen H = 3, rho = 1).
 
 With ``--agents`` it also trains agents offline on each relabelled dataset, and online with
 SAC on each city, and prints the paper's Table 4 (``problems/vehicle_routing/agents.py``
@@ -23,8 +35,8 @@ describes the agents):
    SAC / BC / IQL / CQL and OHIO SAC / BC / IQL / CQL. Each cell is the normalised score
    ``100 * profit / oracle`` as mean +- std over ``--seeds`` training seeds of each
    agent's mean profit over the evaluation episodes (the behaviour policy: over its
-   episodes), with the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``; the paper
-   normalises by a 6-step receding-horizon oracle, see that module). SAC is
+   episodes), with the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``;
+   both normalise by the 6-step receding-horizon oracle). SAC is
    trained online from scratch (``train_sac``: ``--sac-episodes`` episodes, uniform random
    actions for the first ``--sac-warmup`` env steps, then one update per step) on each
    city, not on a dataset, so the four rows of a city share its SAC cells; its
@@ -61,6 +73,7 @@ With ``--transfer`` it runs a small version of the paper's fine-tuning figure in
    Shenzhen behaviour policy's, and plots them (``--out``, default ``examples/output``).
 
     python examples/vehicle_routing.py --quick          # CI: 2 episodes each
+    python examples/vehicle_routing.py --episodes 3 --inf-grid   # the appendix's INF grid
     python examples/vehicle_routing.py [--episodes 10] [--dataset-episodes 50] [--out DIR]
     python examples/vehicle_routing.py --quick --agents [--algos SAC,BC,IQL,CQL] [--kinds E2E,OHIO]
     python examples/vehicle_routing.py --agents --episodes 3 --dataset-episodes 10 \
@@ -83,6 +96,8 @@ from ohio_opt.evaluate import normalised_score
 from ohio_opt.problems.paper import TABLE4, cell_text
 from ohio_opt.problems.vehicle_routing import (
     CITIES,
+    DTV,
+    DTV_REQUESTS,
     INF,
     POLICIES,
     Oracle,
@@ -111,8 +126,24 @@ from ohio_opt.rl import FineTuneSchedule
 # Evaluation and collection draw from separate seed streams.
 EVAL_SEED = 100
 DATA_SEED = 200
-INF_HORIZONS = (1, 3, 6)
-INF_RHOS = (0.5, 1.0, 3.0, 5.0)
+# The appendix's INF grid search: raw returns in thousands, rows H, columns rho = 1, 2, ...
+PAPER_INF_GRID: dict[str, dict[int, tuple[float, ...]]] = {
+    "nyc_brooklyn": {
+        2: (27.25, 27.20, 27.18, 27.09, 26.95, 26.89, 26.89),
+        3: (39.70, 38.30, 39.17, 39.30, 29.30, 39.30, 39.30),
+        4: (49.50, 50.08, 50.54, 50.55, 50.55, 50.55, 50.55),
+        5: (52.88, 54.21, 54.23, 54.23, 54.23, 54.23, 54.20),
+        6: (56.22, 57.24, 57.25, 57.25, 57.25, 57.25, 57.25),
+        7: (56.68, 56.04, 56.04, 56.22, 56.22, 56.22, 56.20),
+    },
+    "shenzhen_downtown_west": {
+        2: (60.1, 60.2, 60.1, 60.1, 60.1, 60.0),
+        3: (60.9, 59.6, 59.6, 59.8, 60.0, 60.1),
+        4: (52.97, 50.65, 51.50, 51.79, 52.00, 60.10),
+        5: (50.83, 44.62, 44.19, 44.19, 44.19, 52.10),
+        6: (48.61, 43.13, 43.44, 43.44, 43.44, 44.19),
+    },
+}
 # Table 4's columns: agent families and algorithms (SAC online, the others offline).
 TABLE_KINDS = ("E2E", "OHIO")
 TABLE_ALGOS = ("SAC", "BC", "IQL", "CQL")
@@ -127,9 +158,28 @@ QUICK_SAC_WARMUP = 20
 HIDDEN, QUICK_HIDDEN = 256, 16
 
 
-def _row(name: str, profits: np.ndarray, oracle_mean: float) -> str:
+def _row(name: str, profits: np.ndarray, oracle_mean: float, oracle_end_mean: float,
+         paper: str = "–") -> str:
     return (f"| {name} | {profits.mean():,.0f} ± {profits.std():,.0f} | "
-            f"{normalised_score(profits, oracle_mean):.1f} |")
+            f"{normalised_score(profits, oracle_mean):.1f} | "
+            f"{normalised_score(profits, oracle_end_mean):.1f} | {paper} |")
+
+
+def inf_grid(city: str, episodes: int, **settings: object) -> str:
+    """INF's mean profit (thousands) over the appendix's grid, the paper's in parentheses."""
+    paper = PAPER_INF_GRID.get(city)
+    if paper is None:
+        return f"(no INF grid in the paper for {city})"
+    rhos = range(1, len(next(iter(paper.values()))) + 1)
+    lines = ["| H | " + " | ".join(f"rho {r}" for r in rhos) + " |",
+             "|---|" + "---:|" * len(rhos)]
+    for h, row in paper.items():
+        cells = [np.mean([s.profit for s in evaluate_policy(city, INF(h, float(r)), episodes,
+                                                            EVAL_SEED, **settings)]) / 1e3
+                 for r in rhos]
+        lines.append(f"| {h} | " + " | ".join(
+            f"{c:.2f} ({p:.2f})" for c, p in zip(cells, row, strict=True)) + " |")
+    return "\n".join(lines)
 
 
 def _score_cell(values: np.ndarray, oracle_mean: float, paper: str) -> str:
@@ -247,7 +297,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="save the datasets here")
     parser.add_argument("--cities", nargs="*", default=list(CITIES))
     parser.add_argument("--inf-grid", action="store_true",
-                        help="also print INF's profit over a grid of (H, rho)")
+                        help="also print INF's profit over the appendix's (H, rho) grid, "
+                             "beside the paper's")
+    parser.add_argument("--step-minutes", type=int, default=None,
+                        help="minutes per step in every city (default: the paper's, NYC 4, "
+                             "Shenzhen 3)")
+    parser.add_argument("--dtv-requests", default=DTV_REQUESTS[0], choices=DTV_REQUESTS,
+                        help="DTV's open requests: next step's forecast or this step's "
+                             "unserved ones")
     parser.add_argument("--agents", action="store_true",
                         help="train E2E and OHIO agents offline on every dataset (Table 4)")
     parser.add_argument("--algos", default=",".join(TABLE_ALGOS),
@@ -326,6 +383,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
     table_rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]] = []
     t_agents = t_sac = 0.0
+    if args.step_minutes is not None and args.step_minutes < 1:
+        parser.error("--step-minutes must be positive")
+    city_settings: dict[str, object] = (
+        {} if args.step_minutes is None else {"step_minutes": args.step_minutes})
 
     if args.transfer:
         if args.transfer_episodes < 1 or args.transfer_eval_every < 1:
@@ -338,39 +399,39 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     for city in args.cities:
-        sc = load_scenario(city)
+        sc = load_scenario(city, **city_settings)
         st = sc.settings
         print(f"\n## {city}: {sc.n_regions} stations, fleet {int(sc.fleet.sum())}, "
               f"demand ratio {st.demand_ratio}, {st.step_minutes}-minute steps, "
               f"{st.episode_steps} steps, beta {st.beta}\n")
         t0 = time.perf_counter()
-        oracle = np.array([s.profit for s in evaluate_policy(city, "oracle", episodes,
+        oracle = np.array([s.profit for s in evaluate_policy(sc, "oracle", episodes,
                                                               EVAL_SEED)])
         oracle_time = time.perf_counter() - t0
-        oracle6 = np.array([s.profit for s in evaluate_policy(city, Oracle(horizon=6),
-                                                               episodes, EVAL_SEED)])
-        print(f"Profit over {episodes} episodes (normalised score = 100 x profit / oracle)\n")
-        print("| policy | profit | normalised |")
-        print("|---|---|---|")
-        print(_row("oracle (to episode end)", oracle, oracle.mean()))
-        print(_row("oracle, 6-step horizon", oracle6, oracle.mean()))
+        oracle_end = np.array([s.profit for s in evaluate_policy(sc, Oracle(horizon=None),
+                                                                  episodes, EVAL_SEED)])
+        print(f"Profit over {episodes} episodes; normalised score = 100 x profit / oracle, "
+              "by the 6-step oracle (the paper's normaliser) and by the oracle planning to "
+              "the episode end; the paper's behaviour score\n")
+        print("| policy | profit | normalised (6-step oracle) | normalised (oracle to end) "
+              "| paper |")
+        print("|---|---|---|---|---|")
+        print(_row("oracle, 6-step horizon", oracle, oracle.mean(), oracle_end.mean()))
+        print(_row("oracle (to episode end)", oracle_end, oracle.mean(), oracle_end.mean()))
         served: dict[str, float] = {}
         behaviour: dict[str, np.ndarray] = {}
         for name in POLICIES:
-            stats = evaluate_policy(city, name, episodes, EVAL_SEED)
+            pol = DTV(args.dtv_requests) if name == "DTV" else name
+            stats = evaluate_policy(sc, pol, episodes, EVAL_SEED)
             profits = np.array([s.profit for s in stats])
             behaviour[name] = profits
             served[name] = float(np.mean([s.served / s.requests for s in stats]))
-            print(_row(name, profits, oracle.mean()))
+            print(_row(name, profits, oracle.mean(), oracle_end.mean(),
+                       cell_text(TABLE4, f"{city} {name}", "behaviour")))
         if args.inf_grid:
-            print("\nINF grid (mean profit; rows H, columns rho)\n")
-            print("| H | " + " | ".join(f"rho {r}" for r in INF_RHOS) + " |")
-            print("|---|" + "---|" * len(INF_RHOS))
-            for h in INF_HORIZONS:
-                cells = [np.mean([s.profit for s in evaluate_policy(city, INF(h, r), episodes,
-                                                                    EVAL_SEED)])
-                         for r in INF_RHOS]
-                print(f"| {h} | " + " | ".join(f"{c:,.0f}" for c in cells) + " |")
+            print("\nINF grid: mean profit in thousands, rows H, columns rho (paper's raw "
+                  "return in parentheses)\n")
+            print(inf_grid(city, episodes, **city_settings))
         print(f"\n(oracle: {oracle_time / episodes:.2f} s per episode; share of requests "
               "served: " + ", ".join(f"{k} {100 * v:.0f}%" for k, v in served.items()) + ")")
 
@@ -382,7 +443,8 @@ def main(argv: list[str] | None = None) -> int:
         highs: dict[str, oo.HighLevelDataset] = {}
         trajs: dict[str, oo.Trajectories] = {}
         for name in POLICIES:
-            traj = collect(city, name, data_episodes, DATA_SEED)
+            traj = collect(sc, DTV(args.dtv_requests) if name == "DTV" else name,
+                           data_episodes, DATA_SEED)
             t0 = time.perf_counter()
             high = relabel_dataset(traj, inverse)
             highs[name] = high
@@ -410,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
                     sac_cells[f"{kind} SAC"] = np.asarray([
                         agent_returns(kind, train_sac(kind, sc, features, sac_episodes, seed,
                                                       settings, sac_warmup)[0],
-                                      city, episodes, EVAL_SEED).mean()
+                                      sc, episodes, EVAL_SEED).mean()
                         for seed in range(n_seeds)])
                 t_sac += time.perf_counter() - t0
                 print(f"[SAC {city}: {time.perf_counter() - t0:.0f} s] " + ", ".join(
@@ -428,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
                             data = (ohio_dataset(highs[name], sc.n_regions, learner)
                                     if kind == "OHIO" else e2e_dataset(trajs[name], sc, learner))
                             learner.fit(data, settings.steps_for(algo), progress=False)
-                            means.append(agent_returns(kind, learner, city, episodes,
+                            means.append(agent_returns(kind, learner, sc, episodes,
                                                        EVAL_SEED).mean())
                         agents[f"{kind} {algo}"] = np.asarray(means)
                 table_rows.append((f"{city} {name}", behaviour[name], float(oracle.mean()),

@@ -393,6 +393,14 @@ def test_example_and_benchmark_quick_forms_run():
                           "--quick", "--cities", "nyc_brooklyn"],
                          capture_output=True, text=True, timeout=120, check=True).stdout
     assert "| oracle (to episode end) |" in out and "| nyc_brooklyn DISP | 40 |" in out
+    # Normalised by the 6-step oracle (100.0 in its own row), both oracles' rows, and the
+    # paper's behaviour score beside ours.
+    assert "| oracle, 6-step horizon |" in out and "normalised (6-step oracle)" in out
+    six = next(line for line in out.splitlines() if line.startswith("| oracle, 6-step"))
+    assert six.split(" | ")[2] == "100.0"
+    inf = next(line for line in out.splitlines() if line.startswith("| INF |"))
+    assert inf.endswith(f"| {TABLE4['nyc_brooklyn INF', 'behaviour']} |")
+    assert "4-minute steps" in out
     bench = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "dvr_inference_runtime.py"),
                             "--quick", "--steps", "2"],
                            capture_output=True, text=True, timeout=120, check=True).stdout
