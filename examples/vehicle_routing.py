@@ -26,6 +26,10 @@ conservation: the research code, which loses vehicles, differs from the paper th
 With ``--inf-grid`` it prints INF's mean profit over the appendix's grid (NYC H = 2..7 x
 rho = 1..7, Shenzhen H = 2..6 x rho = 1..6), each cell beside the paper's raw return; the
 default INF settings are the paper's picks (NYC H = 6, rho = 3; Shenzhen H = 3, rho = 1).
+Measured (2 episodes per cell), our INF is nearly flat over the grid (NYC 53-59k, Shenzhen
+61-65k) where the paper's rises with H in NYC (27k at H = 2 to 57k at H = 6) and falls
+for H >= 4 in Shenzhen (61k to 43-53k): our region-level surplus-to-deficit reading of
+INF does not reproduce the paper's sensitivity to H, though it matches its best cells.
 
 With ``--agents`` it also trains agents offline on each relabelled dataset, and online with
 SAC on each city, and prints the paper's Table 4 (``problems/vehicle_routing/agents.py``
