@@ -1,11 +1,13 @@
 """Per-step inference time of OHIO's low-level controller on large synthetic cities.
 
-The paper's runtime table times OHIO's inference (policy + rebalancing LP) per step on
-complete graphs with about 16,000, 40,000 and 90,000 edges: 0.09 s, 5.61 s and 14.90 s
-(CPLEX, their machine). Here the rebalancing LP is the declared ``oo.ImplicitPolicy`` of
-``problems/vehicle_routing/controller.py`` solved through ``ohio_opt.solvers``
-(network structure detected once, then OR-Tools min-cost flow on integer data). Per graph
-we report
+The paper's runtime table times, per step, OHIO's inference (policy + rebalancing LP), the
+E2E network's and the MPC oracle's over 6 and 12 steps ("MPC-Oracle (T = 6)" and
+"(T = 12)") on complete graphs with about 16,000, 10,000, 40,000 and 90,000 edges (its
+column order; CPLEX, their machine); every cell here prints the paper's figure
+(``ohio_opt.problems.paper.RUNTIME``) in parentheses beside ours. Here the rebalancing
+LP is the declared ``oo.ImplicitPolicy`` of ``problems/vehicle_routing/controller.py``
+solved through ``ohio_opt.solvers`` (network structure detected once, then OR-Tools
+min-cost flow on integer data). Per graph we report
 
 * build: declaring the CasADi policy, reading its matrices, detecting the network (once);
 * LP per step: median over steps of a solve with fresh idle vehicles, goal and edge times;
@@ -19,15 +21,15 @@ we report
 
 * oracle per step: the MPC oracle's planning LP (``planning_lp`` of
   ``problems/vehicle_routing/policies.py``: passenger, rebalancing and carry-over flows on a
-  time-expanded network over ``--oracle-horizon`` steps, default 6, the research
-  code's receding-horizon oracle) built from synthetic requests, prices and trip times and solved
+  time-expanded network over each of ``--oracle-horizons`` steps, default 6 and 12, the
+  paper's two oracles) built from synthetic requests, prices and trip times and solved
   with HiGHS, as the oracle does. It is told the realised requests, so it bounds what any
   policy can earn; it is not a deployable policy. With 90,000 edges and 6 steps the LP has
   about 1.1 million columns.
 
 Stations ``n`` give ``n (n - 1)`` edges (no self-loops: staying is free).
 
-    python benchmarks/dvr_inference_runtime.py            # 16k, 40k, 90k edges
+    python benchmarks/dvr_inference_runtime.py            # 16k, 10k, 40k, 90k edges
     python benchmarks/dvr_inference_runtime.py --quick    # small graphs, seconds
 """
 
@@ -40,14 +42,21 @@ from typing import Any
 
 import numpy as np
 
+from ohio_opt.problems.paper import RUNTIME
 from ohio_opt.problems.vehicle_routing import N_FEATURES, RebalancingLP, apportion
 from ohio_opt.problems.vehicle_routing.agents import shares_to_flows
 from ohio_opt.problems.vehicle_routing.policies import planning_lp
 from ohio_opt.solvers import Status, solve_lp_auto
 
-PAPER_SECONDS = {16_000: 0.09, 40_000: 5.61, 90_000: 14.90}
-"""OHIO's per-step inference time in the paper's runtime table."""
 HIDDEN = 256
+# Stations of the complete graphs and the paper's edge column each stands for (its order).
+SIZES = ((127, 16_000), (101, 10_000), (201, 40_000), (300, 90_000))
+QUICK_SIZES = ((20, None), (40, None))
+
+
+def _paper(method: str, edges: int | None) -> str:
+    cell = RUNTIME.get((method, edges)) if edges is not None else None
+    return "" if cell is None else f" ({cell})"
 
 
 def gcn_forward(x: np.ndarray, adj: np.ndarray, weights: list[np.ndarray]) -> np.ndarray:
@@ -90,7 +99,7 @@ def oracle_step(n: int, horizon: int, rng: np.random.Generator) -> float:
 
 
 def run(n: int, steps: int, rng: np.random.Generator,
-        oracle_horizon: int) -> dict[str, Any]:
+        oracle_horizons: tuple[int, ...]) -> dict[str, Any]:
     t0 = time.perf_counter()
     lp = RebalancingLP(n)
     build = time.perf_counter() - t0
@@ -124,8 +133,8 @@ def run(n: int, steps: int, rng: np.random.Generator,
         if status is not Status.OPTIMAL:
             raise RuntimeError(f"rebalancing LP {status.value} on n={n}")
         backends.add(lp.last_backend)
-    oracle = statistics.median(oracle_step(n, oracle_horizon, rng)
-                               for _ in range(max(1, steps // 2)))
+    oracle = {h: statistics.median(oracle_step(n, h, rng) for _ in range(max(1, steps // 2)))
+              for h in oracle_horizons}
     return {"edges": n * (n - 1), "build": build, "lp": statistics.median(lp_times),
             "gcn": statistics.median(gcn_times), "e2e": statistics.median(e2e_times),
             "oracle": oracle, "backend": ",".join(sorted(backends))}
@@ -135,23 +144,34 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--oracle-horizon", type=int, default=6,
-                        help="steps of the oracle's planning LP (default 6)")
+    parser.add_argument("--oracle-horizons", default="6,12",
+                        help="comma-separated steps of the oracle's planning LP (default "
+                             "6,12: the paper's two oracles)")
+    parser.add_argument("--oracle-horizon", type=int, default=None,
+                        help="a single oracle horizon (replaces --oracle-horizons)")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.oracle_horizon < 1:
-        parser.error("--steps and --oracle-horizon must be positive")
-    sizes = [(20, None), (40, None)] if args.quick else [(127, 16_000), (201, 40_000),
-                                                        (300, 90_000)]
+    try:
+        horizons = ((args.oracle_horizon,) if args.oracle_horizon is not None else
+                    tuple(int(h) for h in args.oracle_horizons.split(",") if h.strip()))
+    except ValueError:
+        parser.error("--oracle-horizons takes comma-separated positive integers")
+    if args.steps < 1 or not horizons or min(horizons) < 1:
+        parser.error("--steps and the oracle horizons must be positive")
+    sizes = QUICK_SIZES if args.quick else SIZES
     rng = np.random.default_rng(0)
-    print("| edges | stations | build s | LP s/step | GCN s/step | OHIO s/step | paper OHIO "
-          f"s/step | E2E s/step | oracle s/step (H={args.oracle_horizon}) | solver |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("Seconds per step, ours (the paper's in parentheses, its graph of about the same "
+          "edge count)\n")
+    print("| edges | stations | build s | LP s/step | GCN s/step | OHIO s/step | E2E s/step | "
+          + " | ".join(f"oracle s/step (H={h})" for h in horizons) + " | solver |")
+    print("|---|---|---|---|---|---|---|" + "---|" * len(horizons) + "---|")
     for n, paper_key in sizes:
-        r = run(n, args.steps, rng, args.oracle_horizon)
-        paper = f"{PAPER_SECONDS[paper_key]:.2f}" if paper_key else "-"
+        r = run(n, args.steps, rng, horizons)
+        oracle = " | ".join(f"{r['oracle'][h]:.3f}{_paper(f'MPC-Oracle (T = {h})', paper_key)}"
+                            for h in horizons)
         print(f"| {r['edges']:,} | {n} | {r['build']:.2f} | {r['lp']:.4f} | {r['gcn']:.4f} | "
-              f"{r['lp'] + r['gcn']:.4f} | {paper} | {r['e2e']:.4f} | {r['oracle']:.3f} | "
-              f"{r['backend']} |")
+              f"{r['lp'] + r['gcn']:.4f}{_paper('OHIO', paper_key)} | "
+              f"{r['e2e']:.4f}{_paper('E2E', paper_key)} | {oracle} | {r['backend']} |",
+              flush=True)
     return 0
 
 

@@ -405,7 +405,23 @@ def test_example_and_benchmark_quick_forms_run():
                             "--quick", "--steps", "2"],
                            capture_output=True, text=True, timeout=120, check=True).stdout
     assert "| 380 | 20 |" in bench and "ortools" in bench
-    assert "oracle s/step (H=6)" in bench
+    assert "oracle s/step (H=6)" in bench and "oracle s/step (H=12)" in bench
+
+
+def test_runtime_benchmark_prints_the_papers_four_columns_and_both_oracles():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "dvr_inference_runtime", ROOT / "benchmarks" / "dvr_inference_runtime.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    # The paper's column order, each graph of about the paper's edge count.
+    assert [e for _, e in bench.SIZES] == [16_000, 10_000, 40_000, 90_000]
+    for n, edges in bench.SIZES:
+        assert abs(n * (n - 1) - edges) / edges < 0.02
+    assert bench._paper("MPC-Oracle (T = 12)", 10_000) == " (45.21 ± 3.5)"
+    assert bench._paper("OHIO", 90_000) == " (14.9 ± 0.25)" and bench._paper("E2E", None) == ""
 
 
 def test_planning_lp_is_a_network_matrix_and_checks_shapes():
