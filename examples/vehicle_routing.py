@@ -58,7 +58,9 @@ describes the agents):
    sampled actions, no Lagrange; BC mean squared error on the Dirichlet mean (OHIO) or
    the tanh mean (E2E), learning rate 1e-3; SAC discount 0.97, reward scale 0.01, fixed
    temperature 0.3 (``--sac-temperature``), learning rates 3e-4. The paper trains for
-   200k updates on 50-episode datasets; the defaults here are far smaller (``--steps``),
+   200k updates; its datasets hold 10,000 transitions (500 twenty-step episodes), the
+   default ``--dataset-episodes`` here (collection is cheap), while the
+   update counts here are far smaller (``--steps``),
    so the numbers are a reduced-scale reproduction. Every agent is evaluated with
    ``oo.evaluate`` on the episodes of the behaviour policies.
 
@@ -78,7 +80,7 @@ With ``--transfer`` it runs a small version of the paper's fine-tuning figure in
 
     python examples/vehicle_routing.py --quick          # CI: 2 episodes each
     python examples/vehicle_routing.py --episodes 3 --inf-grid   # the appendix's INF grid
-    python examples/vehicle_routing.py [--episodes 10] [--dataset-episodes 50] [--out DIR]
+    python examples/vehicle_routing.py [--episodes 10] [--dataset-episodes 500] [--out DIR]
     python examples/vehicle_routing.py --quick --agents [--algos SAC,BC,IQL,CQL] [--kinds E2E,OHIO]
     python examples/vehicle_routing.py --agents --episodes 3 --dataset-episodes 10 \
         --steps 500 --hidden 64 --seeds 3      # a reduced-scale Table 4
@@ -130,6 +132,8 @@ from ohio_opt.rl import FineTuneSchedule
 # Evaluation and collection draw from separate seed streams.
 EVAL_SEED = 100
 DATA_SEED = 200
+# Episodes per offline dataset: the research code's 10,000 transitions of 20 steps.
+DATASET_EPISODES = 500
 # The appendix's INF grid search: raw returns in thousands, rows H, columns rho = 1, 2, ...
 PAPER_INF_GRID: dict[str, dict[int, tuple[float, ...]]] = {
     "nyc_brooklyn": {
@@ -297,7 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="2 episodes per row (CI)")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
-    parser.add_argument("--dataset-episodes", type=int, default=50)
+    parser.add_argument("--dataset-episodes", type=int, default=DATASET_EPISODES,
+                        help=f"episodes per dataset (default {DATASET_EPISODES}: the research "
+                             "code's 10,000 transitions)")
     parser.add_argument("--out", type=Path, default=None, help="save the datasets here")
     parser.add_argument("--cities", nargs="*", default=list(CITIES))
     parser.add_argument("--inf-grid", action="store_true",
