@@ -90,8 +90,15 @@ class GoalConditionedEnv(gym.Wrapper):
         """The controller's action for ``goal`` in the current state."""
         if self._obs is None:
             raise InputError("no episode is running; call reset() first")
-        goal = np.clip(np.asarray(goal, dtype=np.float64).reshape(self.goal_low.shape),
-                       self.goal_low, self.goal_high)
+        goal = np.asarray(goal, dtype=np.float64)
+        if goal.shape[1:] == self.goal_low.shape and goal.shape[:1] == (1,):
+            goal = goal[0]
+        if goal.shape != self.goal_low.shape:
+            raise InputError(
+                f"a goal must have the goal space's shape {self.goal_low.shape}, got "
+                f"{goal.shape}; pass one goal per step (goals are never reshaped)"
+            )
+        goal = np.clip(goal, self.goal_low, self.goal_high)
         state = np.asarray(self.state_fn(self._obs) if self.state_fn else self._obs,
                            dtype=np.float64)
         params = self.params_fn(self._obs, self._info) if self.params_fn else None

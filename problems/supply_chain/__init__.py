@@ -9,50 +9,74 @@ evaluation, datasets, relabelling) and ``agents`` (the end-to-end baseline's dat
 bounds and deployment, SAC's environments and online training; it imports torch, so it
 is imported explicitly: ``from ohio_opt.problems.supply_chain import agents``).
 
-Choices where the paper is silent or differs from its research code:
+Two variants of every setting (``get_config(name, variant=...)``). The default,
+``"research_code"``, is the environment of the paper's research code, which produced the
+paper's Table 5; ``"paper_text"`` is the environment as the paper's text describes it.
+Where they differ:
 
-- Parameters are the paper's appendix tables, with its backorder cost 1.5 for both 1W3S
-  and 1W10S (the code used 1 for 1W3S): the tables are what the paper reports, and the
-  normalised score divides the difference out largely. 1W10S's demand noise, not in its
-  table, is 2 as for 1W3S.
-- Demand is the paper's ``floor(d_max/2 (1 + cos(f pi (2r + t)/T)) + U(0, d_var))`` with
-  ``T = 30`` (the code used integer noise in {-2..1} and period 31): the paper's form is
-  the documented one, and its noise has a known mean the MPC forecast can use.
-- Initial stock is the code's (10 per 1W3S store, 5 per 1W10S store); the warehouse
-  starts empty (neither source says otherwise).
-- Stock above a capacity is discarded at 1.5 x price = 22.5 per unit (the code's
-  number; the paper gives none). Shipments beyond the warehouse stock are scaled down
-  proportionally, not processed in random order as in the code, so that rollouts are
-  deterministic given the seed; the code's extra penalty of 6 per unit ordered beyond
-  the stock is off by default (``unshippable_penalty``), as in the paper's reward. Both
-  events are counted as constraint violations in ``info``.
-- Each step's demand is revealed before acting, so a store's stock after its sales is
-  known to the LP; with travel and production time 1, shipments and production are in
-  stock at the next step. Longer delays are refused (the LP would no longer be exact).
-- Observations are node features (stock, stock after this step's sales, demand, backlog,
+- Holding cost: research code, on the stock after sales (stores) and after shipping
+  (warehouse), so units in transit pay only transport; paper text, on the stock at the
+  end of the step, arrivals included.
+- Store capacity: research code, soft: stock above it after sales is kept and charged
+  1.5 x price = 22.5 per unit and step, and the MPC plans with a capacity slack that it
+  minimises first (lexicographically, ``policies.MPC_SLACK_WEIGHT``); paper text, stock
+  above it after arrivals is discarded at 22.5 per unit and the MPC treats it as a hard
+  bound (which caps a store's sales per step at its capacity).
+- Demand: research code, ``max(0, round(m_t + k))`` with integer ``k`` uniform in
+  ``{-d_var, ..., d_var - 1}`` and ``m_t = d_max/2 (1 + cos(f pi (2r + t)/(T + 1)))`` over
+  steps ``t = 1..T``; paper text, ``floor(m_t + U(0, d_var))`` with period ``T`` over
+  ``t = 0..T-1``.
+- Order-up-to rule: research code, store ``i`` is sent ``S_i - (x_i - d_i - b_i)`` (its
+  inventory position nets the backlog, which the order covers); paper text,
+  ``S_i - max(0, x_i - d_i - b_i)``.
+- Actions: research code, production and shipments are rounded to integers by the
+  environment and the policies act in whole units; paper text, continuous.
+- Backorder cost for 1W3S: 1 in the research code, 1.5 in the paper's table (1W10S: 1.5 in
+  both).
+- The low-level LP's store state (``env.SupplyChainSimulator.controller_stock``): research
+  code, the most stock that can remain after the next step's sales, so the LP never
+  leaves stock above capacity after sales (what that variant charges) and does not cap
+  sales at the capacity; paper text, the stock after this step's sales.
+
+Common to both:
+
+- Parameters are the paper's appendix tables; 1W10S's demand noise, not in its table, is
+  2 as for 1W3S. Initial stock is the code's (10 per 1W3S store, 5 per 1W10S store); the
+  warehouse starts empty.
+- Shipments beyond the warehouse stock are rationed proportionally, not processed in
+  random order as in the code, so that rollouts are deterministic given the seed; the
+  code's extra penalty of 6 per unit ordered beyond the stock is off by default
+  (``unshippable_penalty``). Both these and capacity excess are counted as constraint
+  violations in ``info``; negative actions are refused (``InputError``), production
+  above capacity is cut and counted.
+- Each step's demand is revealed before acting; with travel and production time 1,
+  shipments and production are in stock at the next step. Longer delays are refused.
+- Observations are node features (stock, the LP's store state, demand, backlog,
   capacity, storage cost, warehouse flag, production capacity, steps left, 10 steps of
-  expected demand) and edge features (travel time, transport cost). Nothing is in transit
-  when acting (delays of 1), so "incoming flows for the coming steps" as node features would
-  be identically zero and are left out.
+  expected demand) and edge features (travel time, transport cost).
 - The store goal is the desired inflow (the code's semantics), which is what makes the
   appendix's closed-form inverse "store goal = incoming flow".
 - The LP is lexicographic as in the code (store-capacity excess first, then L1
   deviations), solved as one LP with a weight that provably gives the same solutions
   (``controller.CAPACITY_WEIGHT``); warehouse capacity is a hard row.
 - MPC: a MILP over 10 steps (integer production and shipments) on the demand's expected
-  value rounded to integers (unbiased up to rounding); MPC-Oracle: the same on the
-  realised demand.
+  value rounded to integers; MPC-Oracle: the same on the realised demand.
+- Behaviour policies (``collect.behaviour_policy``): ``"heuristic"`` is order-up-to with
+  the levels of the paper's Heur datasets (``collect.PAPER_HEURISTIC_LEVELS``),
+  ``"heuristic_tuned"`` the grid-searched order-up-to policy.
 """
 
 from .collect import (
     BEHAVIOUR_POLICIES,
+    PAPER_HEURISTIC_LEVELS,
     EvaluationResult,
     behaviour_policy,
     collect,
     evaluate,
+    paper_heuristic,
     relabel_dataset,
 )
-from .config import CONFIGS, SupplyChainConfig, get_config
+from .config import CONFIGS, VARIANTS, SupplyChainConfig, get_config
 from .controller import (
     CAPACITY_WEIGHT,
     ControllerResult,
@@ -67,6 +91,7 @@ from .env import (
     controller_state,
     expected_demand,
     graph_arrays,
+    minimum_demand,
     sample_demand,
     sample_demands,
 )
@@ -77,6 +102,8 @@ __all__ = [
     "CAPACITY_WEIGHT",
     "CONFIGS",
     "FEATURES",
+    "PAPER_HEURISTIC_LEVELS",
+    "VARIANTS",
     "ControllerResult",
     "EvaluationResult",
     "GridSearchResult",
@@ -96,6 +123,8 @@ __all__ = [
     "get_config",
     "graph_arrays",
     "grid_search_order_up_to",
+    "minimum_demand",
+    "paper_heuristic",
     "relabel_dataset",
     "sample_demand",
     "sample_demands",

@@ -6,12 +6,14 @@ End-to-end agents map the graph observation ``(nodes, features)`` straight to th
 environment's action ``(production, shipment to store 1, ..., store N)``: one entry per
 node (node 0 carries the production, store ``i`` the shipment it receives), so the MPNN's
 per-node head applies, as for the OHIO agents whose goals have the same layout. The action
-bounds are ``[0, action_high(config)]`` with ``action_high = (production capacity, store
-capacities)``: a store cannot usefully receive more than its capacity, and the warehouse
-cannot produce more than its capacity. These bounds do not make an action feasible: the
-sum of shipments can exceed the warehouse's stock and a shipment can overfill a store that
-still holds stock, so E2E agents can break constraints; the simulator rations and discards
-and counts each event in ``info["violations"]``. OHIO agents act through the LP and cannot.
+bounds are ``[0, action_high(config)]`` with ``action_high = (production capacity,
+config.shipment_high)``: the warehouse cannot produce more than its capacity, and no
+shipment can exceed the warehouse's capacity (the default ``"research_code"`` variant,
+where store capacity is soft) or the store's capacity (``"paper_text"``). These bounds do
+not make an action feasible: the sum of shipments can exceed the warehouse's stock and a
+shipment can leave a store above its capacity, so E2E agents can break constraints; the
+simulator rations, charges (or discards) and counts each event in ``info["violations"]``.
+OHIO agents act through the LP and cannot.
 
 Heads: BC and IQL use Beta heads scaled per node by ``action_high`` (raw units); CQL's
 uniform proposal lives on ``[-1, 1]^d``, so ``ohio_opt.rl.CQL`` always uses a tanh-Gaussian
@@ -60,9 +62,11 @@ __all__ = [
 
 
 def action_high(config: SupplyChainConfig | str) -> np.ndarray:
-    """Upper bounds of the per-node actions: ``(production capacity, store capacities)``."""
+    """Upper bounds of the per-node actions: ``(production capacity, shipment bounds)``,
+    the shipment bounds ``config.shipment_high`` (the store capacities where they are hard,
+    the warehouse capacity in the default ``"research_code"`` variant)."""
     c = get_config(config)
-    return np.concatenate([[c.production_capacity], c.store_capacity]).astype(float)
+    return np.concatenate([[c.production_capacity], c.shipment_high]).astype(float)
 
 
 def rl_graph(config: SupplyChainConfig | str) -> Any:
@@ -169,7 +173,7 @@ def random_observations(config: SupplyChainConfig | str, episodes: int, seed: in
         out.append(sim.observation())
         a = rng.uniform(0.0, 1.0, (episodes, high.shape[0])) * high
         if controller is not None:
-            a = controller.act(sim.available, a)
+            a = controller.act(sim.controller_stock, a)
         sim.step(a)
     return np.concatenate(out)
 

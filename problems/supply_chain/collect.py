@@ -34,13 +34,15 @@ from .env import (
     graph_arrays,
     sample_demands,
 )
-from .policies import MPCPolicy, Policy, grid_search_order_up_to
+from .policies import MPCPolicy, OrderUpToPolicy, Policy, grid_search_order_up_to
 
 __all__ = [
     "BEHAVIOUR_POLICIES",
     "EvaluationResult",
+    "PAPER_HEURISTIC_LEVELS",
     "SimulatorPolicyAgent",
     "behaviour_policy",
+    "paper_heuristic",
     "collect",
     "evaluate",
     "relabel_dataset",
@@ -48,15 +50,44 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-BEHAVIOUR_POLICIES = ("heuristic", "mpc", "mpc_oracle")
+BEHAVIOUR_POLICIES = ("heuristic", "heuristic_tuned", "mpc", "mpc_oracle")
+
+PAPER_HEURISTIC_LEVELS: dict[str, tuple[tuple[float, ...], float]] = {
+    "1W3S": ((3.0, 9.0, 13.0), 46.0),
+    "1W10S": ((2.0,) * 4 + (6.0,) * 3 + (10.0,) * 3, 79.0),
+}
+"""Order-up-to levels (stores, warehouse) of the paper's Heur datasets, per network; the
+1W10S levels serve 1W10S-CAP too. They are deliberately weak (the paper's Heur datasets
+score about 82 and 15 against MPC-Oracle); ``"heuristic_tuned"`` is the grid-searched
+policy."""
+
+
+def paper_heuristic(config: SupplyChainConfig | str) -> OrderUpToPolicy:
+    """The order-up-to policy of the paper's Heur datasets (``PAPER_HEURISTIC_LEVELS``)."""
+    c = get_config(config)
+    base = c.name.split("-")[0]
+    if base not in PAPER_HEURISTIC_LEVELS or len(PAPER_HEURISTIC_LEVELS[base][0]) != c.n_stores:
+        raise InputError(
+            f"no paper heuristic levels for config {c.name!r} (known: "
+            f"{list(PAPER_HEURISTIC_LEVELS)}); use 'heuristic_tuned' or OrderUpToPolicy."
+        )
+    stores, warehouse = PAPER_HEURISTIC_LEVELS[base]
+    return OrderUpToPolicy(c, stores, warehouse, name="heuristic")
 
 
 def behaviour_policy(config: SupplyChainConfig | str, name: str, *, grid_episodes: int = 20,
                      seed: int = 0, **options: Any) -> Policy:
-    """``"heuristic"`` (order-up-to, levels by grid search on ``grid_episodes`` paths drawn
-    from ``seed``), ``"mpc"`` (expected-demand forecast) or ``"mpc_oracle"``."""
+    """``"heuristic"`` (order-up-to with the levels of the paper's Heur datasets,
+    ``PAPER_HEURISTIC_LEVELS``), ``"heuristic_tuned"`` (order-up-to, levels by grid search
+    on ``grid_episodes`` paths drawn from ``seed``; ``options`` go to
+    ``grid_search_order_up_to``), ``"mpc"`` (expected-demand forecast) or ``"mpc_oracle"``
+    (``options`` go to ``MPCPolicy``)."""
     c = get_config(config)
     if name == "heuristic":
+        if options:
+            raise InputError(f"the paper heuristic takes no options, got {sorted(options)}.")
+        return paper_heuristic(c)
+    if name == "heuristic_tuned":
         return grid_search_order_up_to(c, episodes=grid_episodes, seed=seed, **options).policy(c)
     if name == "mpc":
         return MPCPolicy(c, forecast="expected", **options)
@@ -89,7 +120,7 @@ def _rollout(c: SupplyChainConfig, policy: Policy, demand: np.ndarray, record: b
     viol = np.zeros(E, dtype=int)
     excess = np.zeros(E)
     while not sim.done:
-        state = sim.available
+        state = sim.controller_stock
         nxt, r, _, info = sim.step(policy.act(sim))
         if record:
             buf["obs"].append(obs)

@@ -1,9 +1,10 @@
 """Settings of the supply-chain domain: one warehouse (node 0) and ``n_stores`` stores.
 
 The numbers are the paper's appendix tables (1W3S, 1W10S) and the transfer setting
-1W10S-CAP (store capacities 15 -> 10). Where the paper is silent, or differs from its
-research code, the choice made here is stated beside the field; the package docstring
-collects them.
+1W10S-CAP (store capacities 15 -> 10). Each setting comes in two variants (``variant``):
+``"research_code"`` (the default), the environment of the paper's research code, which
+produced the paper's Table 5, and ``"paper_text"``, the environment as the paper's text
+describes it. The package docstring lists where they differ.
 """
 
 from __future__ import annotations
@@ -16,7 +17,11 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 
-__all__ = ["SupplyChainConfig", "CONFIGS", "get_config", "expected_floor_uniform", "seasonal_mean"]
+__all__ = ["SupplyChainConfig", "CONFIGS", "VARIANTS", "get_config", "expected_floor_uniform",
+           "seasonal_mean"]
+
+VARIANTS = ("research_code", "paper_text")
+"""The environment variants: the research code's (default) and the paper text's."""
 
 
 def _vector(x: Any, n: int, name: str) -> tuple[float, ...]:
@@ -43,11 +48,15 @@ class SupplyChainConfig:
     demand_phase: tuple[float, ...]
     """``r`` per store: phase shift of the cosine."""
     demand_noise: float = 2.0
-    """``d_var``: demand adds ``U(0, d_var)`` before the floor (the paper's form)."""
+    """``d_var``. ``"research_code"``: an integer ``k`` uniform in ``{-d_var, ..., d_var - 1}``
+    is added before rounding; ``"paper_text"``: ``U(0, d_var)`` before the floor."""
     storage_capacity: tuple[float, ...] = ()
-    """Per node; stock beyond it is discarded at the capacity-violation cost."""
+    """Per node. ``"research_code"``: stock above it after sales is kept and charged the
+    capacity-violation cost per unit and step (soft); ``"paper_text"``: stock above it after
+    arrivals is discarded at that cost."""
     storage_cost: tuple[float, ...] = ()
-    """Per node, per unit held at the end of a step."""
+    """Per node, per unit held: on the stock after sales and shipping (``"research_code"``),
+    or at the end of the step, arrivals included (``"paper_text"``)."""
     production_cost: float = 5.0
     """Per unit produced."""
     production_capacity: float = 25.0
@@ -57,26 +66,32 @@ class SupplyChainConfig:
     price: float = 15.0
     """Revenue per unit sold."""
     backorder_cost: float = 1.5
-    """Per unit of unmet demand carried to the next step (paper; the code used 1 for 1W3S)."""
+    """Per unit of unmet demand carried to the next step (1W3S: 1 in the research code, 1.5 in
+    the paper's table)."""
     capacity_violation_cost: float = 22.5
-    """Per unit discarded above a storage capacity (the code's 1.5 x price; paper silent)."""
+    """Per unit above a storage capacity (the code's 1.5 x price; paper silent)."""
     unshippable_penalty: float = 0.0
     """Per unit ordered beyond the warehouse stock (the code's extra 6; paper: none)."""
     initial_inventory: tuple[float, ...] = ()
     """Per node at reset (the code's 10 per 1W3S store, 5 per 1W10S store; warehouse 0)."""
     episode_length: int = 30
-    """``T``: steps per episode, also the period of the demand's cosine (paper)."""
+    """``T``: steps per episode. The demand's cosine has period ``T + 1`` over steps
+    ``1..T`` (``"research_code"``) or period ``T`` over steps ``0..T-1`` (``"paper_text"``)."""
     travel_time: int = 1
     """Steps from shipping to arrival (the paper's 1; the only value supported)."""
     production_time: int = 1
     """Steps from ordering production to stock (the paper's 1; the only value supported)."""
     forecast_steps: int = 10
     """Steps of expected demand in each store's observation (the code's 10)."""
+    variant: str = "research_code"
+    """``"research_code"`` (the environment of the paper's numbers) or ``"paper_text"``."""
     extra: dict[str, Any] = field(default_factory=dict, compare=False)
     """Free-form notes recorded into dataset metadata."""
 
     def __post_init__(self) -> None:
         n = self.n_stores
+        if self.variant not in VARIANTS:
+            raise InputError(f"variant must be one of {VARIANTS}, got {self.variant!r}.")
         if not (isinstance(n, int) and n >= 1):
             raise InputError(f"n_stores must be a positive integer, got {n!r}.")
         for name in ("demand_max", "demand_frequency", "demand_phase"):
@@ -104,6 +119,12 @@ class SupplyChainConfig:
             raise InputError("initial inventories must lie within [0, storage capacity].")
         if self.demand_noise < 0 or any(d < 0 for d in self.demand_max):
             raise InputError("demand_max and demand_noise must be non-negative.")
+        if self.research_code and self.demand_noise != round(self.demand_noise):
+            raise InputError(
+                "the research code's demand noise is an integer in {-d_var, ..., d_var - 1}: "
+                f"demand_noise must be a whole number, got {self.demand_noise}; or use "
+                "variant='paper_text' for U(0, d_var)."
+            )
         if self.forecast_steps < 1:
             raise InputError(f"forecast_steps must be >= 1, got {self.forecast_steps}.")
 
@@ -113,8 +134,42 @@ class SupplyChainConfig:
         return self.n_stores + 1
 
     @property
+    def research_code(self) -> bool:
+        """True for the research code's environment (the default variant)."""
+        return self.variant == "research_code"
+
+    @property
+    def integer_actions(self) -> bool:
+        """Actions are rounded to integers by the environment (research code)."""
+        return self.research_code
+
+    @property
+    def soft_store_capacity(self) -> bool:
+        """Capacity excess is penalised, not discarded (research code)."""
+        return self.research_code
+
+    @property
+    def demand_period(self) -> int:
+        """Period of the demand's cosine: ``T + 1`` (research code) or ``T``."""
+        return self.episode_length + 1 if self.research_code else self.episode_length
+
+    @property
+    def demand_step_offset(self) -> int:
+        """Episode step ``t`` enters the cosine as ``t + offset`` (1 in the research code)."""
+        return 1 if self.research_code else 0
+
+    @property
     def store_capacity(self) -> np.ndarray:
         return np.asarray(self.storage_capacity[1:])
+
+    @property
+    def shipment_high(self) -> np.ndarray:
+        """``(stores,)`` natural bound of one shipment: the store's capacity where it is hard
+        (``"paper_text"``); the warehouse capacity, which bounds any shipment, where store
+        capacity is soft and stores may receive more to cover backlog and demand."""
+        if self.soft_store_capacity:
+            return np.full(self.n_stores, self.warehouse_capacity)
+        return self.store_capacity
 
     @property
     def warehouse_capacity(self) -> float:
@@ -154,7 +209,8 @@ _CONFIG_1W3S = SupplyChainConfig(
     production_capacity=25.0,
     transport_cost=0.5,
     price=15.0,
-    backorder_cost=1.5,
+    # The research code's 1W3S backorder cost (the paper's table: 1.5, the "paper_text" variant).
+    backorder_cost=1.0,
     initial_inventory=(0.0, 10.0, 10.0, 10.0),
 )
 
@@ -183,13 +239,29 @@ CONFIGS: dict[str, SupplyChainConfig] = {
 }
 
 
-def get_config(name: str | SupplyChainConfig) -> SupplyChainConfig:
-    """A configuration by name (``"1W3S"``, ``"1W10S"``, ``"1W10S-CAP"``) or passed through."""
+PAPER_TEXT_CONFIGS: dict[str, SupplyChainConfig] = {
+    k: replace(v, variant="paper_text", backorder_cost=1.5) for k, v in CONFIGS.items()
+}
+
+
+def get_config(name: str | SupplyChainConfig, variant: str | None = None
+               ) -> SupplyChainConfig:
+    """A configuration by name (``"1W3S"``, ``"1W10S"``, ``"1W10S-CAP"``) or passed through.
+
+    ``variant``: ``"research_code"`` (the default for names: the environment that produced
+    the paper's Table 5) or ``"paper_text"`` (the paper's description, with backorder
+    cost 1.5 for 1W3S too). A configuration object passed with another variant gets
+    only its ``variant`` field changed.
+    """
+    if variant is not None and variant not in VARIANTS:
+        raise InputError(f"variant must be one of {VARIANTS}, got {variant!r}.")
     if isinstance(name, SupplyChainConfig):
-        return name
+        if variant is None or variant == name.variant:
+            return name
+        return replace(name, variant=variant)
     if name not in CONFIGS:
         raise InputError(f"unknown supply-chain config {name!r}; choose one of {list(CONFIGS)}.")
-    return CONFIGS[name]
+    return PAPER_TEXT_CONFIGS[name] if variant == "paper_text" else CONFIGS[name]
 
 
 def expected_floor_uniform(mean: np.ndarray, width: float) -> np.ndarray:
@@ -207,9 +279,24 @@ def expected_floor_uniform(mean: np.ndarray, width: float) -> np.ndarray:
 
 
 def seasonal_mean(config: SupplyChainConfig, t: np.ndarray) -> np.ndarray:
-    """``d_max/2 (1 + cos(f pi (2 r + t) / T))`` for steps ``t`` (any shape) -> (..., stores)."""
-    t = np.asarray(t, dtype=float)[..., None]
+    """``d_max/2 (1 + cos(f pi (2 r + t + o) / P))`` for episode steps ``t`` (any shape) ->
+    ``(..., stores)``, with ``o`` and ``P`` the variant's ``demand_step_offset`` and
+    ``demand_period`` (research code: 1 and ``T + 1``; paper text: 0 and ``T``)."""
+    t = np.asarray(t, dtype=float)[..., None] + config.demand_step_offset
     dmax = np.asarray(config.demand_max)
     f = np.asarray(config.demand_frequency)
     r = np.asarray(config.demand_phase)
-    return dmax / 2 * (1 + np.cos(f * math.pi * (2 * r + t) / config.episode_length))
+    return dmax / 2 * (1 + np.cos(f * math.pi * (2 * r + t) / config.demand_period))
+
+
+def noise_offsets(config: SupplyChainConfig) -> np.ndarray:
+    """The research code's integer demand noise values ``{-d_var, ..., d_var - 1}``."""
+    k = int(round(config.demand_noise))
+    return np.arange(-k, k, dtype=float) if k > 0 else np.zeros(1)
+
+
+def expected_rounded_noise(mean: np.ndarray, config: SupplyChainConfig) -> np.ndarray:
+    """``E[max(0, round(m + k))]`` with ``k`` uniform on ``noise_offsets``, elementwise."""
+    m = np.asarray(mean, dtype=float)
+    ks = noise_offsets(config)
+    return np.mean([np.maximum(0.0, np.round(m + k)) for k in ks], axis=0)

@@ -1,8 +1,14 @@
 """The low-level LP controller of the supply chain, declared in CasADi, and its inverse.
 
 Given the goal ``u = (desired production, desired shipment to each store)`` and the state
-``s = (warehouse stock, stock each store keeps after this step's sales)``, the controller
-chooses production ``p`` and shipments ``f``:
+``s = (warehouse stock, store stock s_i)``, the controller chooses production ``p`` and
+shipments ``f``. ``s_i`` is ``env.SupplyChainSimulator.controller_stock``: in the default
+``"research_code"`` variant the most stock that can remain after the next step's sales
+(``x_i - d_i - b_i - dmin_i(t+1)``, negative when backlog or coming demand exceed the
+stock), so the capacity row rules out the excess after sales that this variant charges
+(OHIO never violates it) without capping sales at the capacity; in ``"paper_text"`` the
+stock after this step's sales, so it bounds the stock on arrival. The shipment goals'
+natural bound is ``config.shipment_high``.
 
     lexicographically minimise   ( sum_i e_i ,  |p - u_0| + sum_i |f_i - u_i| )
     subject to   s_i + f_i - e_i <= cap_i      (store capacity, e >= 0 the excess)
@@ -86,8 +92,8 @@ class LPController:
     cost : (4 stores + 3,)
         The LP's cost vector (weight on the excess, 1 on each deviation).
     goal_low, goal_high : (1 + stores,)
-        Natural goal bounds: production within capacity, shipments within the store
-        capacities.
+        Natural goal bounds: production within capacity, shipments within
+        ``config.shipment_high``.
     """
 
     def __init__(self, config: SupplyChainConfig | str, weight: float = CAPACITY_WEIGHT) -> None:
@@ -124,7 +130,7 @@ class LPController:
                                         constraints=constraints)
         self.inverse = oo.derive_inverse(self.policy)
         self.goal_low = np.zeros(n + 1)
-        self.goal_high = np.concatenate([[c.production_capacity], c.store_capacity])
+        self.goal_high = np.concatenate([[c.production_capacity], c.shipment_high])
         self._build_lp(s, u, a)
 
     # ------------------------------------------------------------------ forward
@@ -166,6 +172,12 @@ class LPController:
         w = self.n_stores + 1
         if S.ndim != 2 or S.shape[1] != w:
             raise InputError(f"states must have shape (N, {w}), got {np.shape(states)}.")
+        if U.ndim != 2 or U.shape[1] != w:
+            raise InputError(
+                f"goals must have shape (N, {w}) (production, then one shipment per store), "
+                f"got {np.shape(goals)}; a high-level policy (goal_fn) must return {w} goal "
+                "entries per state."
+            )
         if U.shape != S.shape:
             raise InputError(
                 f"goals must have the states' shape {S.shape} (production, then one shipment "
@@ -181,7 +193,7 @@ class LPController:
         Parameters
         ----------
         states : (N, 1 + stores)
-            Warehouse stock, then each store's stock after this step's sales.
+            Warehouse stock, then each store's ``controller_stock``.
         goals : (N, 1 + stores)
             Desired production, then desired shipment to each store.
         """
@@ -202,7 +214,7 @@ class LPController:
             bad = int(np.flatnonzero(~res.ok)[0])
             raise InputError(
                 f"the controller LP failed for row {bad} (state {np.atleast_2d(states)[bad]}); "
-                f"states must be non-negative stocks within the capacities."
+                f"the warehouse stock must be non-negative and within its capacity."
             )
         return res.actions
 
@@ -212,9 +224,8 @@ class LPController:
         natural bounds ``[goal_low, goal_high]`` and solved by :meth:`act`."""
         if params is not None:
             raise InputError("the supply-chain LP has no per-step parameters; pass params=None.")
-        goals = np.clip(np.atleast_2d(np.asarray(goals, dtype=float)), self.goal_low,
-                        self.goal_high)
-        return self.act(states, goals)
+        S, U = self._check(states, goals)
+        return self.act(S, np.clip(U, self.goal_low, self.goal_high))
 
     def solve_lexicographic(self, states: Any, goals: Any) -> ControllerResult:
         """The two-solve reference: least excess first, then least deviation at that excess."""

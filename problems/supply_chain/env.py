@@ -1,22 +1,37 @@
 """The supply-chain simulator (vectorised over episodes) and its gymnasium environment.
 
-One step ``t`` of every episode, in order:
+One step ``t`` of every episode, in order (``config.variant``, default ``"research_code"``):
 
 1. The demand ``d_t`` of every store is revealed (it is in the observation).
-2. The action ``(production, shipment to store 1, ..., shipment to store N)`` is applied:
-   production is clipped to ``[0, production_capacity]``; shipments are clipped at 0 and,
-   where they exceed the warehouse stock, scaled down proportionally (the units that
-   could not be shipped are counted as a stock violation).
+2. The action ``(production, shipment to store 1, ..., shipment to store N)`` is applied.
+   Negative entries (below ``-ACTION_TOL``) are refused with an ``InputError``; production
+   above the production capacity is cut to it and counted as a violation
+   (``production_violation``). In the ``"research_code"`` variant production and shipments
+   are rounded to the nearest integers (the research code's integer actions; fractional
+   entries are rounded, not refused, and ``info["rounded"]`` counts the entries changed by
+   more than ``ACTION_TOL``). Shipments beyond the warehouse stock are rationed
+   proportionally (integer units where actions are integers, the remainder to the largest
+   fractional shares, ties to the lower store index); the units that could not be shipped
+   are counted as a stock violation.
 3. Stores sell ``min(stock, d_t + backlog)`` from the stock they held at the start of the
    step; unmet demand is backordered.
-4. Shipments arrive (travel time 1) and production is stocked (production time 1); stock
-   above a node's capacity is discarded (a capacity violation).
-5. Reward: ``price x sold - storage_cost x end stock - production_cost x produced -
-   transport_cost x shipped - capacity_violation_cost x discarded - backorder_cost x
-   backlog (- unshippable_penalty x unshipped)``.
+4. ``"research_code"``: holding cost is charged on the stock after sales (stores) and after
+   shipping (warehouse), so units in transit pay only transport; stock above a node's
+   capacity at that point is kept and charged ``capacity_violation_cost`` per unit (a soft
+   capacity). Then shipments arrive and production is stocked.
+   ``"paper_text"``: shipments arrive and production is stocked first; stock above a
+   node's capacity is discarded at ``capacity_violation_cost`` per unit, and holding cost
+   is charged on the stock at the end of the step.
+5. Reward: ``price x sold - holding - production_cost x produced - transport_cost x
+   shipped - capacity_violation_cost x excess - backorder_cost x backlog
+   (- unshippable_penalty x unshipped)``.
 
 Since the demand of the step is known when acting, the stock a store holds after its
-sales, ``y_i = max(0, x_i - d_i - b_i)``, is known too: the low-level LP uses it.
+sales, ``y_i = max(0, x_i - d_i - b_i)``, is known too. The low-level LP's state is
+``SupplyChainSimulator.controller_stock``: ``y_i`` in ``"paper_text"``, and in
+``"research_code"`` the most stock that can remain after the next step's sales,
+``x_i - d_i - b_i - dmin_i(t+1)``, so that the LP's capacity row bounds what this variant
+charges.
 """
 
 from __future__ import annotations
@@ -30,7 +45,14 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 
-from .config import SupplyChainConfig, expected_floor_uniform, get_config, seasonal_mean
+from .config import (
+    SupplyChainConfig,
+    expected_floor_uniform,
+    expected_rounded_noise,
+    get_config,
+    noise_offsets,
+    seasonal_mean,
+)
 
 __all__ = [
     "FEATURES",
@@ -45,12 +67,14 @@ __all__ = [
     "sample_demands",
     "episode_rngs",
     "expected_demand",
+    "minimum_demand",
+    "ration",
 ]
 
 # Node features of an observation, in column order; forecast columns follow.
 FEATURES: tuple[str, ...] = (
     "inventory",  # stock on hand at the start of the step
-    "available",  # stock left after this step's sales (warehouse: its stock)
+    "available",  # the LP's state: SupplyChainSimulator.controller_stock
     "demand",  # this step's demand (warehouse: 0)
     "backlog",  # unmet demand carried into this step (warehouse: 0)
     "capacity",  # storage capacity
@@ -65,17 +89,58 @@ AVAILABLE = FEATURES.index("available")
 EDGE_FEATURES: tuple[str, ...] = ("travel_time", "transport_cost")
 # Tolerance below which a discarded or unshipped quantity is rounding, not a violation.
 VIOLATION_TOL = 1e-7
+# Actions below -ACTION_TOL are refused; smaller negatives (solver round-off) count as 0.
+ACTION_TOL = 1e-6
+
+
+def ration(requested: np.ndarray, stock: np.ndarray, integer: bool) -> np.ndarray:
+    """Shipments ``(B, stores)`` from orders ``requested`` and warehouse ``stock (B,)``:
+    unchanged where the stock covers them, else scaled down proportionally; with
+    ``integer`` the scaled orders are floored and the remaining whole units go to the
+    largest fractional parts (ties to the lower store index)."""
+    total = requested.sum(axis=1)
+    short = total > stock + VIOLATION_TOL
+    ratio = np.where(short, stock / np.maximum(total, 1e-300), 1.0)
+    ship = requested * ratio[:, None]
+    if not integer or not short.any():
+        return ship
+    base = np.where(short[:, None], np.floor(ship + 1e-9), ship)
+    left = np.where(short, np.floor(stock + 1e-9) - base.sum(axis=1), 0.0)
+    frac = ship - base
+    order = np.argsort(-frac, axis=1, kind="stable")
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(ship.shape[1])[None].repeat(len(ship), 0), axis=1)
+    return base + ((rank < left[:, None]) & short[:, None])
 
 
 def expected_demand(config: SupplyChainConfig, t: Any) -> np.ndarray:
     """The demand's conditional mean at steps ``t`` (any shape) -> ``(..., stores)``."""
-    return expected_floor_uniform(seasonal_mean(config, np.asarray(t)), config.demand_noise)
+    m = seasonal_mean(config, np.asarray(t))
+    if config.research_code:
+        return expected_rounded_noise(m, config)
+    return expected_floor_uniform(m, config.demand_noise)
+
+
+def minimum_demand(config: SupplyChainConfig, t: Any) -> np.ndarray:
+    """The smallest value the demand can take at steps ``t`` (any shape) -> ``(..., stores)``:
+    ``max(0, round(m_t - d_var))`` (``"research_code"``) or ``floor(m_t)``."""
+    m = seasonal_mean(config, np.asarray(t))
+    if config.research_code:
+        return np.maximum(0.0, np.round(m + noise_offsets(config).min()))
+    return np.floor(m)
 
 
 def sample_demand(config: SupplyChainConfig, rng: np.random.Generator) -> np.ndarray:
-    """One episode's demand, ``(T, stores)``: ``floor(mean_t + U(0, d_var))``."""
+    """One episode's demand, ``(T, stores)``: ``max(0, round(m_t + k))`` with ``k`` an integer
+    uniform in ``{-d_var, ..., d_var - 1}`` (``"research_code"``) or ``floor(m_t + U(0,
+    d_var))`` (``"paper_text"``)."""
     t = np.arange(config.episode_length)
-    noise = rng.uniform(0.0, config.demand_noise, size=(config.episode_length, config.n_stores))
+    shape = (config.episode_length, config.n_stores)
+    if config.research_code:
+        ks = noise_offsets(config)
+        k = ks[rng.integers(0, ks.size, size=shape)]
+        return np.maximum(0.0, np.round(seasonal_mean(config, t) + k))
+    noise = rng.uniform(0.0, config.demand_noise, size=shape)
     return np.floor(seasonal_mean(config, t) + noise)
 
 
@@ -147,6 +212,10 @@ class SupplyChainSimulator:
         # (T, K, stores); no demand after the episode's end.
         self._forecast = np.where((steps < c.episode_length)[..., None],
                                   expected_demand(c, steps), 0.0)
+        # Smallest demand of step t + 1 for t = 0..T (zero after the end).
+        nxt = np.arange(c.episode_length + 1) + 1
+        self._next_min = np.where((nxt < c.episode_length)[:, None], minimum_demand(c, nxt),
+                                  0.0)
 
     # ------------------------------------------------------------------ state
     @property
@@ -161,6 +230,23 @@ class SupplyChainSimulator:
         """``(B, nodes)``: stock left after this step's sales (warehouse: its stock)."""
         out = self.inventory.copy()
         out[:, 1:] = np.maximum(0.0, self.inventory[:, 1:] - self.demand - self.backlog)
+        return out
+
+    @property
+    def controller_stock(self) -> np.ndarray:
+        """``(B, nodes)``: the low-level LP's state, the ``"available"`` feature.
+
+        Warehouse: its stock. Stores, ``"paper_text"``: the stock left after this step's
+        sales, ``y_i``. Stores, ``"research_code"``: ``x_i - d_i - b_i - dmin_i(t+1)``, the
+        most stock that can remain after the next step's sales if nothing is shipped
+        (``dmin`` the smallest value the next demand can take, ``minimum_demand``; negative
+        where backlog or the coming demand exceed the stock). The LP's capacity row
+        ``s_i + f_i <= cap_i`` then guarantees no capacity excess after sales, which is
+        what this variant charges, without capping a store's sales at its capacity.
+        """
+        out = self.available
+        if self.config.research_code:
+            out[:, 1:] = out[:, 1:] - self.backlog_after_sales - self._next_min[self.t]
         return out
 
     @property
@@ -197,7 +283,7 @@ class SupplyChainSimulator:
         B, n = self.batch_size, self.n_nodes
         obs = np.zeros((B, n, N_BASE_FEATURES + c.forecast_steps))
         obs[:, :, 0] = self.inventory
-        obs[:, :, 1] = self.available
+        obs[:, :, 1] = self.controller_stock
         obs[:, 1:, 2] = self.demand
         obs[:, 1:, 3] = self.backlog
         obs[:, :, 4] = self.capacity
@@ -230,10 +316,20 @@ class SupplyChainSimulator:
         T, n = self.config.episode_length, self.n_stores
         if demand is not None:
             d = np.asarray(demand, dtype=float)
-            if d.shape != (self.batch_size, T, n) or not np.all(np.isfinite(d)) or np.any(d < 0):
+            if d.shape != (self.batch_size, T, n):
                 raise InputError(
-                    f"demand must be a finite non-negative array of shape "
-                    f"({self.batch_size}, {T}, {n}), got {d.shape}."
+                    f"demand must have shape ({self.batch_size}, {T}, {n}) (episodes, steps, "
+                    f"stores), got {d.shape}."
+                )
+            if not np.all(np.isfinite(d)):
+                raise InputError(f"demand must be finite; {int((~np.isfinite(d)).sum())} "
+                                 "entries are NaN or infinite.")
+            if np.any(d < 0):
+                e, t, i = np.argwhere(d < 0)[0]
+                raise InputError(
+                    f"demand must be non-negative; {int((d < 0).sum())} entries are negative, "
+                    f"the first at episode {e}, step {t}, store {i} ({d[e, t, i]:g}). Clip "
+                    "the paths at 0."
                 )
             self.demand_path = d.copy()
         else:
@@ -256,9 +352,12 @@ class SupplyChainSimulator:
 
         Returns ``(observation, reward (B,), done, info)``; ``info`` holds per-episode
         arrays: the realised ``production`` and ``shipments``, ``sold``,
-        ``capacity_violation`` (units discarded), ``stock_violation`` (units ordered beyond
-        the warehouse stock), ``violations`` (count of nodes or orders that broke a
-        constraint this step) and the reward's terms.
+        ``capacity_violation`` (units above a capacity: kept and charged in
+        ``"research_code"``, discarded in ``"paper_text"``), ``stock_violation`` (units
+        ordered beyond the warehouse stock), ``production_violation`` (1 where production
+        above capacity was cut), ``rounded`` (action entries rounded to integers by more than
+        ``ACTION_TOL``), ``violations`` (count of nodes or orders that broke a constraint
+        this step) and the reward's terms. Negative actions raise ``InputError``.
         """
         if not self._reset_called:
             raise InputError("call reset() before step().")
@@ -275,26 +374,44 @@ class SupplyChainSimulator:
             )
         if not np.all(np.isfinite(a)):
             raise InputError("actions must be finite.")
-        production = np.clip(a[:, 0], 0.0, c.production_capacity)
-        requested = np.clip(a[:, 1:], 0.0, None)
+        if np.any(a < -ACTION_TOL):
+            raise InputError(
+                f"actions must be non-negative (production and shipments), got minimum "
+                f"{a.min():g}; clip them at 0 before stepping."
+            )
+        a = np.maximum(a, 0.0)
+        if c.integer_actions:
+            r = np.round(a)
+            rounded = (np.abs(r - a) > ACTION_TOL).sum(axis=1)
+            a = r
+        else:
+            rounded = np.zeros(self.batch_size, dtype=int)
+        over_production = a[:, 0] > c.production_capacity + ACTION_TOL
+        production = np.minimum(a[:, 0], c.production_capacity)
+        requested = a[:, 1:]
         total = requested.sum(axis=1)
         stock = self.inventory[:, 0]
-        ratio = np.where(total > stock, stock / np.maximum(total, 1e-300), 1.0)
-        shipments = requested * ratio[:, None]
+        shipments = ration(requested, stock, c.integer_actions)
         unshipped = total - shipments.sum(axis=1)
 
         store = self.inventory[:, 1:]
         owed = self.demand + self.backlog
         sold = np.minimum(store, owed)
         backlog = owed - sold
-        warehouse = np.maximum(0.0, stock - shipments.sum(axis=1)) + production
-        stores = store - sold + shipments
-        new_inv = np.concatenate([warehouse[:, None], stores], axis=1)
-        excess = np.maximum(0.0, new_inv - self.capacity)
-        new_inv = new_inv - excess
+        warehouse_after = np.maximum(0.0, stock - shipments.sum(axis=1))
+        if c.soft_store_capacity:
+            held = np.concatenate([warehouse_after[:, None], store - sold], axis=1)
+            excess = np.maximum(0.0, held - self.capacity)
+            storage = held @ self.storage_cost
+            new_inv = held + np.concatenate([production[:, None], shipments], axis=1)
+        else:
+            new_inv = np.concatenate([(warehouse_after + production)[:, None],
+                                      store - sold + shipments], axis=1)
+            excess = np.maximum(0.0, new_inv - self.capacity)
+            new_inv = new_inv - excess
+            storage = new_inv @ self.storage_cost
 
         revenue = c.price * sold.sum(axis=1)
-        storage = new_inv @ self.storage_cost
         production_cost = c.production_cost * production
         transport = c.transport_cost * shipments.sum(axis=1)
         capacity_cost = c.capacity_violation_cost * excess.sum(axis=1)
@@ -303,7 +420,8 @@ class SupplyChainSimulator:
         reward = (revenue - storage - production_cost - transport - capacity_cost - backorder
                   - penalty)
 
-        violations = (excess > VIOLATION_TOL).sum(axis=1) + (unshipped > VIOLATION_TOL)
+        violations = ((excess > VIOLATION_TOL).sum(axis=1) + (unshipped > VIOLATION_TOL)
+                      + over_production)
         info = {
             "production": production,
             "shipments": shipments,
@@ -311,6 +429,8 @@ class SupplyChainSimulator:
             "backlog": backlog.sum(axis=1),
             "capacity_violation": excess.sum(axis=1),
             "stock_violation": unshipped,
+            "production_violation": over_production.astype(int),
+            "rounded": rounded,
             "violations": violations.astype(int),
             "revenue": revenue,
             "storage_cost": storage,
@@ -326,8 +446,8 @@ class SupplyChainSimulator:
 
 
 def controller_state(observations: Any) -> np.ndarray:
-    """The LP's state from node features ``(..., nodes, features)``: each node's stock
-    after this step's sales (the ``"available"`` column), ``(..., nodes)``."""
+    """The LP's state from node features ``(..., nodes, features)``: the ``"available"``
+    column (``SupplyChainSimulator.controller_stock``), ``(..., nodes)``."""
     return np.asarray(observations, dtype=float)[..., AVAILABLE]
 
 

@@ -2,9 +2,11 @@
 
 A policy maps the simulator's current state to actions for every episode of the batch,
 ``policy.act(sim) -> (B, 1 + stores)`` (production, then shipments). Both policies keep
-their actions feasible for the low-level LP (within the warehouse stock, the warehouse
-capacity and the store capacities), so every transition they produce is explained by a
-goal (see ``controller.py``).
+their actions within the warehouse stock, the warehouse capacity and the production
+capacity, and integral where the configuration's actions are (``"research_code"``). In the
+``"paper_text"`` variant they also never overfill a store (hard store capacity); in the
+``"research_code"`` variant store capacity is soft, as in the research code: the
+order-up-to rule covers the backlog and the MPC plans with a capacity slack.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from ohio_opt.errors import InputError
 from ohio_opt.solvers import SolveFailedError, Status
 
 from .config import SupplyChainConfig, get_config
-from .env import SupplyChainSimulator, sample_demands
+from .env import SupplyChainSimulator, ration, sample_demands
 
 __all__ = [
     "Policy",
@@ -47,23 +49,28 @@ class Policy(Protocol):
 class OrderUpToPolicy:
     """S-type policy: ship each store up to its level, produce the warehouse up to its level.
 
-    Store ``i`` is sent ``max(0, S_i - y_i)`` (``y_i`` its stock after this step's sales;
-    nothing is in transit with travel time 1); when the warehouse cannot cover all orders
-    they are scaled down proportionally. The warehouse then produces
-    ``S_0 - (stock - shipped)``, within the production capacity and the warehouse capacity.
-    Levels are clipped to the capacities, so the policy never overfills a node.
+    Store ``i`` with stock ``x_i``, demand ``d_i`` and backlog ``b_i`` is sent
+    ``max(0, S_i - (x_i - d_i - b_i))`` in the ``"research_code"`` variant (the research
+    code's inventory position, which covers the backlog), or ``max(0, S_i - y_i)`` with
+    ``y_i = max(0, x_i - d_i - b_i)`` in ``"paper_text"`` (nothing is in transit with
+    travel time 1). When the warehouse cannot cover all orders they are rationed
+    proportionally (in whole units where actions are integers). The warehouse then
+    produces ``S_0 - (stock - shipped)``, within the production capacity and the warehouse
+    capacity. Levels are clipped to the capacities.
 
     Parameters
     ----------
     config : SupplyChainConfig or str
     store_levels : (stores,) or (B, stores)
     warehouse_level : float or (B,)
+    name : str
+        Label in results and dataset metadata.
     """
 
     name = "heuristic"
 
     def __init__(self, config: SupplyChainConfig | str, store_levels: Any,
-                 warehouse_level: Any) -> None:
+                 warehouse_level: Any, *, name: str = "heuristic") -> None:
         self.config = c = get_config(config)
         sl = np.asarray(store_levels, dtype=float)
         wl = np.asarray(warehouse_level, dtype=float)
@@ -74,20 +81,29 @@ class OrderUpToPolicy:
             )
         if wl.ndim > 1:
             raise InputError(f"warehouse_level must be a scalar or (B,), got {wl.shape}.")
+        if not (np.all(np.isfinite(sl)) and np.all(np.isfinite(wl))):
+            raise InputError(
+                f"order-up-to levels must be finite numbers, got store_levels "
+                f"{sl.tolist()} and warehouse_level {wl.tolist()}."
+            )
+        if np.any(sl < 0) or np.any(wl < 0):
+            raise InputError("order-up-to levels must be non-negative.")
         self.store_levels = np.clip(sl, 0.0, c.store_capacity)
         self.warehouse_level = np.clip(wl, 0.0, c.warehouse_capacity)
+        self.name = name
 
     def act(self, sim: SupplyChainSimulator) -> np.ndarray:
         c = self.config
         y = sim.available
-        orders = np.maximum(0.0, self.store_levels - y[:, 1:])
-        total = orders.sum(axis=1)
+        position = y[:, 1:] - sim.backlog_after_sales if c.research_code else y[:, 1:]
+        orders = np.maximum(0.0, self.store_levels - position)
         stock = y[:, 0]
-        ratio = np.where(total > stock, stock / np.maximum(total, 1e-300), 1.0)
-        orders = orders * ratio[:, None]
-        position = np.maximum(0.0, stock - orders.sum(axis=1))
-        room = np.minimum(c.production_capacity, c.warehouse_capacity - position)
-        production = np.clip(self.warehouse_level - position, 0.0, room)
+        orders = ration(orders, stock, c.integer_actions)
+        left = np.maximum(0.0, stock - orders.sum(axis=1))
+        room = np.minimum(c.production_capacity, c.warehouse_capacity - left)
+        production = np.clip(self.warehouse_level - left, 0.0, room)
+        if c.integer_actions:
+            production = np.floor(production + 1e-9)
         return np.concatenate([production[:, None], orders], axis=1)
 
     def describe(self) -> dict[str, Any]:
@@ -122,8 +138,9 @@ class GridSearchResult:
     evaluated: int
     """Number of level combinations tried."""
 
-    def policy(self, config: SupplyChainConfig | str) -> OrderUpToPolicy:
-        return OrderUpToPolicy(config, self.store_levels, self.warehouse_level)
+    def policy(self, config: SupplyChainConfig | str, name: str = "heuristic_tuned"
+               ) -> OrderUpToPolicy:
+        return OrderUpToPolicy(config, self.store_levels, self.warehouse_level, name=name)
 
 
 def _evaluate_levels(c: SupplyChainConfig, stores: np.ndarray, warehouse: np.ndarray,
@@ -190,6 +207,11 @@ def grid_search_order_up_to(
 # --------------------------------------------------------------------------- MPC
 
 
+MPC_SLACK_WEIGHT = 1000.0
+"""Weight of the MPC's store-capacity slack in the ``"research_code"`` variant: large
+against every per-unit profit (<= 15 + 22.5), so capacity slack is minimised first."""
+
+
 class _MPCModel:
     """The planning MILP for ``h`` decision steps, built once in HiGHS, re-solved with new
     initial state and demand.
@@ -197,10 +219,15 @@ class _MPCModel:
     Variables per decision step ``k``: production ``p_k``, shipments ``f_k``, warehouse
     stock ``W_{k+1}``, store stock on arrival ``I_{k+1}``; where step ``k+1`` is still in
     the episode, sales ``S_{k+1}``, stock after sales ``Y_{k+1}`` and backlog ``B_{k+1}``.
+
+    ``soft`` (the research code's environment): holding is charged on ``Y`` and on the
+    warehouse stock after shipping, ``I`` is unbounded, and ``Y_{k+1} <= cap + E_{k+1}``
+    with the slack ``E`` weighted ``MPC_SLACK_WEIGHT`` (lexicographically first). Otherwise
+    holding is charged on ``I`` and ``W`` and ``I <= cap`` is a hard bound.
     """
 
     def __init__(self, c: SupplyChainConfig, h: int, final_sales: bool, integer: bool,
-                 time_limit: float, mip_rel_gap: float) -> None:
+                 time_limit: float, mip_rel_gap: float, soft: bool = False) -> None:
         import highspy
 
         n = c.n_stores
@@ -220,16 +247,25 @@ class _MPCModel:
             return np.arange(start, start + count)
 
         hs = np.asarray(c.storage_cost)
-        P, F, W, I, S, Y, B = [], [], [], [], [], [], []
+        P, F, W, I, S, Y, B, E = [], [], [], [], [], [], [], []
         for k in range(h):
             P.append(add(1, 0.0, c.production_capacity, c.production_cost, integer)[0])
-            F.append(add(n, 0.0, np.inf, c.transport_cost, integer))
-            W.append(add(1, 0.0, c.warehouse_capacity, hs[0], False)[0])
-            I.append(add(n, 0.0, c.store_capacity, hs[1:], False))
+            if soft:
+                # Warehouse holding hs0 (W_k - sum f_k) for k = 0..h-1 (W_0 is given).
+                F.append(add(n, 0.0, np.inf, c.transport_cost - hs[0], integer))
+                W.append(add(1, 0.0, c.warehouse_capacity, hs[0] if k < h - 1 else 0.0,
+                             False)[0])
+                I.append(add(n, 0.0, np.inf, 0.0, False))
+            else:
+                F.append(add(n, 0.0, np.inf, c.transport_cost, integer))
+                W.append(add(1, 0.0, c.warehouse_capacity, hs[0], False)[0])
+                I.append(add(n, 0.0, c.store_capacity, hs[1:], False))
             if k < h - 1 or final_sales:
                 S.append(add(n, 0.0, np.inf, -c.price, False))
-                Y.append(add(n, 0.0, np.inf, 0.0, False))
+                Y.append(add(n, 0.0, np.inf, hs[1:] if soft else 0.0, False))
                 B.append(add(n, 0.0, np.inf, c.backorder_cost, False))
+                if soft:
+                    E.append(add(n, 0.0, np.inf, MPC_SLACK_WEIGHT, False))
         rows: list[tuple[list[int], list[float]]] = []
         lo: list[float] = []
         hi: list[float] = []
@@ -278,6 +314,10 @@ class _MPCModel:
                         idx.append(B[k - 1][i])
                         val.append(-1.0)
                     self.backlog_rows[k, i] = row(idx, val, 0.0, 0.0)
+                    if soft:
+                        # Y_{k+1} - E_{k+1} <= cap (soft store capacity after sales).
+                        row([Y[k][i], E[k][i]], [1.0, -1.0], -np.inf,
+                            float(c.store_capacity[i]))
         self.row_lo = np.array(lo)
         self.row_hi = np.array(hi)
         self.n_sales = len(S)
@@ -384,7 +424,8 @@ class MPCPolicy:
         key = (h, t + h <= T - 1)
         if key not in self._models:
             self._models[key] = _MPCModel(self.config, h, key[1], self.integer,
-                                          self.time_limit, self.mip_rel_gap)
+                                          self.time_limit, self.mip_rel_gap,
+                                          soft=self.config.soft_store_capacity)
         return self._models[key]
 
     def act(self, sim: SupplyChainSimulator) -> np.ndarray:
@@ -412,12 +453,12 @@ class MPCPolicy:
 
 
 def _feasible(c: SupplyChainConfig, y: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Clip solver round-off so that actions satisfy the controller LP's constraints."""
+    """Clip solver round-off so that actions stay within the warehouse stock, the warehouse
+    and production capacities and (hard capacity only) the store capacities."""
     out = np.maximum(a, 0.0)
-    out[:, 1:] = np.minimum(out[:, 1:], np.maximum(0.0, c.store_capacity - y[:, 1:]))
-    total = out[:, 1:].sum(axis=1)
-    ratio = np.where(total > y[:, 0], y[:, 0] / np.maximum(total, 1e-300), 1.0)
-    out[:, 1:] *= ratio[:, None]
+    if not c.soft_store_capacity:
+        out[:, 1:] = np.minimum(out[:, 1:], np.maximum(0.0, c.store_capacity - y[:, 1:]))
+    out[:, 1:] = ration(out[:, 1:], y[:, 0], c.integer_actions)
     position = y[:, 0] - out[:, 1:].sum(axis=1)
     out[:, 0] = np.clip(out[:, 0], 0.0,
                         np.maximum(0.0, np.minimum(c.production_capacity,

@@ -58,8 +58,18 @@ def test_configs_follow_the_paper_tables():
     assert a.demand_max == (5, 15, 20) and a.demand_frequency == (2, 4, 6)
     assert a.demand_phase == (1, 3, 6) and a.storage_capacity == (50, 15, 15, 15)
     assert a.storage_cost == (0.1, 0.5, 0.5, 0.5) and a.production_capacity == 25
-    assert (a.price, a.backorder_cost, a.production_cost, a.transport_cost) == (15, 1.5, 5, 0.5)
+    # The research code's environment by default: 1W3S backorder cost 1 (the table's 1.5 is
+    # the "paper_text" variant's).
+    assert (a.price, a.backorder_cost, a.production_cost, a.transport_cost) == (15, 1.0, 5, 0.5)
+    assert a.variant == "research_code" and a.integer_actions and a.soft_store_capacity
+    assert (a.demand_period, a.demand_step_offset) == (31, 1)
+    p = sc.get_config("1W3S", variant="paper_text")
+    assert p.backorder_cost == 1.5 and not p.integer_actions and not p.soft_store_capacity
+    assert (p.demand_period, p.demand_step_offset) == (30, 0)
+    assert sc.get_config("1W10S", variant="paper_text").backorder_cost == 1.5
+    assert sc.get_config(a, variant="paper_text").variant == "paper_text"
     b = sc.get_config("1W10S")
+    assert b.backorder_cost == 1.5
     assert b.demand_max == (5,) * 4 + (10,) * 3 + (18,) * 3 and b.production_capacity == 60
     assert b.storage_capacity == (80,) + (15,) * 10 and b.storage_cost == (0.005,) + (2,) * 10
     cap = sc.get_config("1W10S-CAP")
@@ -70,6 +80,12 @@ def test_configs_follow_the_paper_tables():
 def test_config_errors_say_what_to_do():
     with pytest.raises(InputError, match="choose one of"):
         sc.get_config("2W5S")
+    with pytest.raises(InputError, match="variant must be one of"):
+        sc.get_config("1W3S", variant="paper")
+    with pytest.raises(InputError, match="whole number"):
+        sc.SupplyChainConfig(name="x", n_stores=1, demand_max=5, demand_frequency=1,
+                             demand_phase=0, demand_noise=1.5, storage_capacity=(10, 10),
+                             storage_cost=(1, 1), initial_inventory=(0, 0))
     with pytest.raises(InputError, match="travel_time and production_time must be 1"):
         sc.SupplyChainConfig(name="x", n_stores=1, demand_max=5, demand_frequency=1,
                              demand_phase=0, storage_capacity=(10, 10), storage_cost=(1, 1),
@@ -80,8 +96,24 @@ def test_config_errors_say_what_to_do():
                              initial_inventory=(0,))
 
 
-def test_demand_is_the_papers_seasonal_formula():
+def test_demand_is_the_research_codes_seasonal_formula():
+    """max(0, round(m + k)), k uniform in {-2..1}, period 31 over steps 1..30."""
     c = sc.get_config("1W3S")
+    d = sc.sample_demand(c, np.random.default_rng(3))
+    k = np.array([-2.0, -1.0, 0.0, 1.0])[np.random.default_rng(3).integers(0, 4, (30, 3))]
+    t = np.arange(1, 31)[:, None]
+    dmax, f, r = np.array([5, 15, 20]), np.array([2, 4, 6]), np.array([1, 3, 6])
+    mean = dmax / 2 * (1 + np.cos(f * math.pi * (2 * r + t) / 31))
+    np.testing.assert_array_equal(d, np.maximum(0, np.round(mean + k)))
+    rng = np.random.default_rng(0)
+    many = np.stack([sc.sample_demand(c, rng) for _ in range(4000)])
+    np.testing.assert_allclose(many.mean(axis=0), sc.expected_demand(c, np.arange(30)),
+                               atol=0.06)
+    np.testing.assert_array_equal(many.min(axis=0), sc.minimum_demand(c, np.arange(30)))
+
+
+def test_demand_is_the_papers_seasonal_formula_in_the_paper_text_variant():
+    c = sc.get_config("1W3S", variant="paper_text")
     d = sc.sample_demand(c, np.random.default_rng(3))
     noise = np.random.default_rng(3).uniform(0, 2, (30, 3))
     t = np.arange(30)[:, None]
@@ -130,9 +162,31 @@ def test_env_is_deterministic_given_the_seed():
     assert a[1] == b[1] and a[1] != other[1]
 
 
-def test_one_step_by_hand():
-    """Sales from the stock held, arrivals after, capacity excess discarded and charged."""
+def test_one_step_by_hand_research_code():
+    """Sales from the stock held; holding and capacity excess charged on the stock after
+    sales (kept, soft); arrivals after; actions rounded to integers."""
     c = sc.get_config("1W3S")
+    sim = sc.SupplyChainSimulator(c, 1)
+    demand = np.zeros((1, 30, 3))
+    demand[0, 0] = (4, 12, 3)
+    sim.reset(demand=demand)
+    sim.inventory = np.array([[20.0, 10.0, 10.0, 19.0]])
+    # Produce 30 (cut to 25, a violation); ship 2.4 -> 2, 5, 12 (stock 20 covers 19).
+    _, reward, _, info = sim.step(np.array([[30.0, 2.4, 5.0, 12.0]]))
+    sold = np.array([4.0, 10.0, 3.0])
+    held = np.array([20 - 19, 10 - 4, 10 - 10, 19 - 3])  # store 3: 16 > 15 after sales
+    np.testing.assert_array_equal(sim.inventory[0], held + [25, 2, 5, 12])
+    np.testing.assert_array_equal(sim.backlog[0], [0, 2, 0])
+    assert info["capacity_violation"][0] == 1 and info["production_violation"][0] == 1
+    assert info["violations"][0] == 2 and info["rounded"][0] == 1
+    expected = (15 * sold.sum() - held @ np.array(c.storage_cost) - 5 * 25 - 0.5 * 19
+                - 22.5 * 1 - 1.0 * 2)
+    assert reward[0] == pytest.approx(expected)
+
+
+def test_one_step_by_hand_paper_text():
+    """Sales from the stock held, arrivals after, capacity excess discarded and charged."""
+    c = sc.get_config("1W3S", variant="paper_text")
     sim = sc.SupplyChainSimulator(c, 1)
     demand = np.zeros((1, 30, 3))
     demand[0, 0] = (4, 12, 3)
@@ -144,18 +198,22 @@ def test_one_step_by_hand():
     stock = np.array([20 - 19 + 25, 10 - 4 + 2, 10 - 10 + 5, 15.0])
     np.testing.assert_array_equal(sim.inventory[0], stock)
     np.testing.assert_array_equal(sim.backlog[0], [0, 2, 0])
-    assert info["capacity_violation"][0] == 4 and info["violations"][0] == 1
+    assert info["capacity_violation"][0] == 4 and info["violations"][0] == 2
     expected = (15 * sold.sum() - stock @ np.array(c.storage_cost) - 5 * 25 - 0.5 * 19
                 - 22.5 * 4 - 1.5 * 2)
     assert reward[0] == pytest.approx(expected)
 
 
-def test_orders_beyond_the_stock_are_rationed_and_counted():
-    sim = sc.SupplyChainSimulator("1W3S", 1)
+@pytest.mark.parametrize("variant,shipped", [("paper_text", [3.0, 1.5, 1.5]),
+                                             ("research_code", [3.0, 2.0, 1.0])])
+def test_orders_beyond_the_stock_are_rationed_and_counted(variant, shipped):
+    """Proportional rationing; with integer actions, whole units (remainder to the largest
+    fractional share, ties to the lower store index)."""
+    sim = sc.SupplyChainSimulator(sc.get_config("1W3S", variant=variant), 1)
     sim.reset(seed=0)
     sim.inventory = np.array([[6.0, 0.0, 0.0, 0.0]])
     _, _, _, info = sim.step(np.array([[0.0, 6.0, 3.0, 3.0]]))
-    np.testing.assert_allclose(info["shipments"][0], [3.0, 1.5, 1.5])
+    np.testing.assert_allclose(info["shipments"][0], shipped)
     assert info["stock_violation"][0] == pytest.approx(6.0) and info["violations"][0] == 1
     assert sim.inventory[0, 0] == 0.0
 
@@ -167,6 +225,38 @@ def test_env_rejects_bad_actions():
     sim.reset(seed=0)
     with pytest.raises(InputError, match=r"shape \(2, 4\)"):
         sim.step(np.zeros((2, 3)))
+    # Negative actions are refused (never clipped silently); solver round-off is not.
+    with pytest.raises(InputError, match="non-negative"):
+        sim.step(np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]))
+    _, _, _, info = sim.step(np.full((2, 4), -1e-9))
+    assert info["violations"].sum() == 0
+    # Fractional actions are rounded (the research code's integer actions) and counted.
+    _, _, _, info = sim.step(np.array([[1.4, 0.0, 0.0, 0.0], [2.0, 0.0, 0.0, 0.0]]))
+    np.testing.assert_array_equal(info["production"], [1.0, 2.0])
+    np.testing.assert_array_equal(info["rounded"], [1, 0])
+    paper = sc.SupplyChainSimulator(sc.get_config("1W3S", variant="paper_text"), 1)
+    paper.reset(seed=0)
+    _, _, _, info = paper.step(np.array([[1.4, 0.0, 0.0, 0.0]]))
+    assert info["production"][0] == 1.4 and info["rounded"][0] == 0
+
+
+def test_bad_demand_and_levels_say_what_is_wrong():
+    sim = sc.SupplyChainSimulator("1W3S", 1)
+    demand = np.ones((1, 30, 3))
+    demand[0, 4, 2] = -2.0
+    with pytest.raises(InputError, match="negative, the first at episode 0, step 4, store 2"):
+        sim.reset(demand=demand)
+    demand[0, 4, 2] = np.nan
+    with pytest.raises(InputError, match="finite"):
+        sim.reset(demand=demand)
+    with pytest.raises(InputError, match=r"shape \(1, 30, 3\)"):
+        sim.reset(demand=np.ones((1, 29, 3)))
+    with pytest.raises(InputError, match="finite"):
+        sc.OrderUpToPolicy("1W3S", [3, float("nan"), 13], 46)
+    with pytest.raises(InputError, match="finite"):
+        sc.OrderUpToPolicy("1W3S", [3, 9, 13], float("nan"))
+    with pytest.raises(InputError, match="non-negative"):
+        sc.OrderUpToPolicy("1W3S", [3, -1, 13], 46)
 
 
 def test_graph_arrays_match_the_rl_convention():
@@ -423,6 +513,24 @@ def test_goal_conditioned_env_runs_the_lp(controllers):
     assert np.all(stock[1:] + low[1:] <= 15 + 1e-9) and info["violations"] == 0
     with pytest.raises(InputError, match="no per-step parameters"):
         ctrl.evaluate(stock[None], ctrl.goal_high[None], params=np.ones(1))
+    # A (2, 2) goal is refused, not flattened; so are wrong goal lengths.
+    for bad in (np.ones((2, 2)), np.ones(3), np.ones(5)):
+        with pytest.raises(InputError, match=r"goal space's shape \(4,\)"):
+            env.step(bad)
+
+
+def test_wrong_goal_widths_are_refused_by_the_controller(controllers):
+    ctrl = controllers["1W3S"]
+    states = np.zeros((2, 4))
+    for bad in (np.ones((2, 3)), np.ones(5)):
+        with pytest.raises(InputError, match=r"goals must have shape \(N, 4\)"):
+            ctrl.evaluate(states, bad)
+    # A goal_fn of the wrong width, through HierarchicalAgent.
+    agent = HierarchicalAgent(lambda obs: np.ones((obs.shape[0], 3)), ctrl, 1,
+                              state_fn=sc.controller_state, batched=True)
+    obs = sc.SupplyChainSimulator("1W3S", 2).reset(seed=0)
+    with pytest.raises(InputError, match="must return 4 goal entries"):
+        agent.step(obs)
 
 
 # ------------------------------------------------------------------------ learning agents
@@ -436,7 +544,9 @@ def test_e2e_beta_heads_stay_within_the_node_capacities():
     from ohio_opt.problems.supply_chain import agents as sca
     from ohio_opt.rl import IQL, IQLConfig, NetworkConfig
 
-    name = "1W10S"
+    # Research code: store capacity is soft, a shipment is bounded by the warehouse's.
+    assert np.all(sca.action_high("1W10S") == [60] + [80] * 10)
+    name = sc.get_config("1W10S", variant="paper_text")
     high = sca.action_high(name)
     assert high[0] == 60 and np.all(high[1:] == 15)
     traj = _tiny_transitions(name)
