@@ -16,21 +16,27 @@ hierarchical SAC for HR; a partially trained one is used from its latest checkpo
 labelled with its step count); ``--experts scripted`` (default) the scripted experts with
 behaviour noise. ``--cells paper`` runs only the cells the paper reports.
 
-Observed State. Its goal is the state observed 5 steps later, ``z = x_5``: a step of a few
-hundredths of a radian (the expert's own motion in 0.1 s), where OHIO's goal is what the
-LQR must be told to produce that motion (tenths of a radian to radians ahead). The
-LQR told ``x_5`` covers only about 60 % of that step in the 5 steps, so deployed it moves
-the arm toward the target more slowly than the expert but still reaches it: 58-78 here,
-not the paper's ≈ 0. The parameterisation decides it: trained, as in the research code,
-on absolute goals scaled to ±4π from the raw observation, the BC's goal error is as
-large as the whole Observed-State step and the policy stalls or drifts (``--observed-state``
-measures all of this, and plots one episode's fingertip distance under OHIO and
-Observed State; see its printout for the numbers of a run).
+Observed State. Its goal is the state observed 5 steps later, ``z = x_5`` (angles and
+velocities). Measured on the SAC hierarchical expert's data (100 episodes,
+``--observed-state``): that step is small (median |q_5 - q_0| 0.19 rad; 0.44 rad while the
+arm approaches the target) where OHIO's goal lies 2.3 rad (2.8) ahead, because the LQR has
+to be told far more than where the arm should be in 0.1 s. Told ``x_5``, the LQR regulates
+toward it at every step, velocities included, and covers only 66 % (72 %) of the step, so
+deployed the arm gets to the target about half as fast (median 64 against 32 steps to
+the first reward) and then stays there: the baseline scores about as OHIO does (105 vs
+110 % of the data's return there; 99.8 in the HR row of the table), not the paper's
+≈ 0. Neither the research code's parameterisation (absolute goals scaled to ±4π from the
+raw observation: 79), nor the state one step later (92), nor the angles 5 steps later at
+rest (40, it creeps) brings it near 0; ours follows the stated definition.
 
     python examples/reacher.py            # 50 episodes per dataset, 30 evaluation episodes, 3 seeds
     python examples/reacher.py --quick    # a smoke run for CI (about a minute)
-    python examples/reacher.py --experts sac --cells paper --episodes 100 --results results/reacher
-    python examples/reacher.py --observed-state --results results/reacher
+    # like for like with the paper, from the shipped SAC experts (results/reacher/experts)
+    python examples/reacher.py --experts sac --expert-dir results/reacher/experts \
+        --cells paper --episodes 250 --results results/reacher
+    python examples/reacher.py --experts sac --expert-dir results/reacher/experts --rows HR \
+        --observed-state --episodes 100 --results results/reacher
+    python examples/reacher.py --curves --results results/reacher   # SAC learning curves
 """
 
 from __future__ import annotations

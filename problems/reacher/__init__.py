@@ -9,7 +9,13 @@
   Observed-State baseline.
 - ``learned_model``: ``ohio_opt.rl.dynamics``'s MLP ``x -> (A(x), B(x))`` fitted on
   reacher data (imports torch through ``ohio_opt.rl``; imported on demand).
-- ``experiment``: the paper's Table 1 (BC per column, evaluation, normalised scores).
+- ``experiment``: the paper's Table 1 (BC per column, evaluation, normalised scores), from
+  the scripted or the SAC experts.
+- ``train_experts``: the paper's online SAC experts, flat and hierarchical (goal -> LQR),
+  resumable (``python -m ohio_opt.problems.reacher.train_experts``; imports torch through
+  ``ohio_opt.rl`` on demand).
+- ``diagnostics``: measurements of the Observed-State baseline (its goal, what the LQR
+  does with it, deployment).
 """
 
 from .collect import collect, episode_returns, episode_seeds, rollout

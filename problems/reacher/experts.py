@@ -1,6 +1,7 @@
 """Scripted experts and the controllers that drive a batch of reacher episodes.
 
-The paper trains SAC experts; here they are scripted (the brief keeps SAC out of scope):
+The paper's experts are online SAC policies (``train_experts`` trains them); these
+scripted ones are the alternative that needs no training:
 
 - the hierarchical expert (HR data): every 5 steps a goal ``z = (q + g e, c e)`` with
   ``e = q* - q`` and ``q*`` the inverse-kinematics solution that puts the fingertip on the
