@@ -2,12 +2,15 @@
 LP's inverse, and (with ``--agents``) end-to-end and OHIO agents trained offline with
 BC / IQL / CQL and online with SAC.
 
-Prints, as markdown: the behaviour-policy rows (order-up-to heuristic, MPC, MPC-Oracle:
-mean return ± std, normalised score 100 x return / MPC-Oracle, constraint violations) for
-1W3S, 1W10S and 1W10S-CAP; the datasets (size, relabel time, agreement of the ``dual_lp``
-goals with the appendix's closed form); and, with ``--agents``, Table 5: rows 1W3S-Heur,
-1W3S-MPC, 1W10S-Heur, 1W10S-MPC and the transfer row (trained on 1W10S-MPC, tested on
-1W10S-CAP); columns the behaviour policy, E2E SAC/BC/IQL/CQL and OHIO SAC/BC/IQL/CQL;
+Runs the default environment, the research code's (see ``ohio_opt.problems.supply_chain``).
+Prints, as markdown: the behaviour-policy rows (order-up-to heuristic with the paper's Heur
+levels, the grid-searched order-up-to heuristic, MPC, MPC-Oracle: mean return ± std,
+normalised score 100 x return / MPC-Oracle, constraint violations) for 1W3S, 1W10S and
+1W10S-CAP; the behaviour scores beside the paper's Beh. column, each checked within 3
+points; the datasets (HEU from the paper-level heuristic; size, relabel time, agreement
+of the ``dual_lp`` goals with the appendix's closed form); and, with ``--agents``, Table 5:
+rows 1W3S-Heur, 1W3S-MPC, 1W10S-Heur, 1W10S-MPC and the transfer row (trained on 1W10S-MPC,
+tested on 1W10S-CAP); columns the behaviour policy, E2E SAC/BC/IQL/CQL and OHIO SAC/BC/IQL/CQL;
 mean ± std over seeds of the normalised score with the paper's number beside each
 (``ohio_opt.problems.paper.TABLE5``; "–" where the paper has none), a second table of
 constraint violations per column, training seconds per column and the paper's claims
@@ -65,33 +68,60 @@ def fmt(mean: float, std: float) -> str:
     return f"{mean:.0f} ± {std:.0f}"
 
 
+# The paper's Beh. column: (Table 5 row, configuration, behaviour policy).
+BEHAVIOUR_CHECK: tuple[tuple[str, str, str], ...] = (
+    ("1W3S-Heur", "1W3S", "heuristic"),
+    ("1W3S-MPC", "1W3S", "mpc"),
+    ("1W10S-Heur", "1W10S", "heuristic"),
+    ("1W10S-MPC", "1W10S", "mpc"),
+    ("1W10S-MPC -> CAP", "1W10S-CAP", "mpc"),
+)
+BEHAVIOUR_TOLERANCE = 3.0
+
+
 def behaviour_rows(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     policies: dict[str, Any] = {}
     lines = [
-        "| config | heuristic | MPC | MPC-Oracle | score heuristic | score MPC | "
-        "violations (H/M/O) | seconds (H/M/O) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| config | heuristic (paper levels) | heuristic (tuned) | MPC | MPC-Oracle | "
+        "score heuristic | score tuned | score MPC | violations (H/T/M/O) | "
+        "seconds (H/T/M/O) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in CONFIGS:
         c = sc.get_config(name)
         demand = sc.sample_demands(c, args.eval, EVAL_SEED)
-        heu = sc.behaviour_policy(c, "heuristic", grid_episodes=args.grid_episodes,
-                                  seed=GRID_SEED)
+        heu = sc.behaviour_policy(c, "heuristic")
+        tuned = sc.behaviour_policy(c, "heuristic_tuned", grid_episodes=args.grid_episodes,
+                                    seed=GRID_SEED)
         mpc = sc.behaviour_policy(c, "mpc")
-        policies[name] = {"heuristic": heu, "mpc": mpc}
+        policies[name] = {"heuristic": heu, "heuristic_tuned": tuned, "mpc": mpc}
         res = [sc.evaluate(c, p, demand=demand)
-               for p in (heu, mpc, sc.behaviour_policy(c, "mpc_oracle"))]
-        ref = res[2].returns
+               for p in (heu, tuned, mpc, sc.behaviour_policy(c, "mpc_oracle"))]
+        ref = res[3].returns
         policies[name]["oracle_returns"] = ref
-        policies[name]["results"] = {"heuristic": res[0], "mpc": res[1]}
+        policies[name]["results"] = {"heuristic": res[0], "heuristic_tuned": res[1],
+                                     "mpc": res[2]}
         lines.append(
-            f"| {name} | {fmt(res[0].mean, res[0].std)} | {fmt(res[1].mean, res[1].std)} | "
-            f"{fmt(res[2].mean, res[2].std)} | {normalised_score(res[0].returns, ref):.1f} | "
-            f"{normalised_score(res[1].returns, ref):.1f} | "
+            f"| {name} | " + " | ".join(fmt(r.mean, r.std) for r in res) + " | "
+            + " | ".join(f"{normalised_score(r.returns, ref):.1f}" for r in res[:3]) + " | "
             f"{'/'.join(str(int(r.violations.sum())) for r in res)} | "
             f"{'/'.join(f'{r.seconds:.1f}' for r in res)} |"
         )
     return policies, lines
+
+
+def behaviour_check(policies: dict[str, Any]) -> list[str]:
+    """Our behaviour scores beside the paper's Beh. column, each checked within
+    ``BEHAVIOUR_TOLERANCE`` points."""
+    lines = ["| row | ours | paper | difference | within 3 |", "|---|---|---|---|---|"]
+    for row, name, key in BEHAVIOUR_CHECK:
+        ours = normalised_score(policies[name]["results"][key].returns,
+                                policies[name]["oracle_returns"])
+        paper = TABLE5[row, "behaviour"].mean
+        ok = abs(ours - paper) <= BEHAVIOUR_TOLERANCE
+        lines.append(f"| {row} | {ours:.1f} | {paper:.1f} | {ours - paper:+.1f} | "
+                     f"{'yes' if ok else 'NO'} |")
+    return lines
 
 
 def dataset_rows(args: argparse.Namespace, policies: dict[str, Any]
@@ -389,10 +419,14 @@ def main(argv: list[str] | None = None) -> int:
     policies, lines = behaviour_rows(args)
     print(f"## Behaviour policies ({args.eval} evaluation episodes, common demand paths)\n")
     print("\n".join(lines))
+    check = behaviour_check(policies)
+    print("\n## Behaviour scores against the paper's Beh. column (within 3 points)\n")
+    print("\n".join(check))
     data, dlines = dataset_rows(args, policies)
     print("\n## Datasets relabelled with derive_inverse (dual_lp)\n")
     print("\n".join(dlines))
-    out_lines = ["## Behaviour policies", *lines, "", "## Datasets", *dlines]
+    out_lines = ["## Behaviour policies", *lines, "", "## Behaviour against the paper",
+                 *check, "", "## Datasets", *dlines]
     result: dict[str, Any] = {}
     if args.agents:
         alines, result = table5(args, data, policies)
