@@ -443,12 +443,19 @@ def test_observed_state_goal_is_undershot_by_the_lqr(hr_data):
 def test_observed_state_study_reports_every_variant(hr_data):
     from ohio_opt.problems.reacher.diagnostics import observed_state_study
 
-    study = observed_state_study(hr_data, [7], bc_steps=20)
+    study = observed_state_study(hr_data, [7], bc_steps=20, alternatives=True)
     assert set(study["variants"]) == {f"{g} / {p}" for g in ("OHIO numerical", "Observed State")
-                                      for p in ("relative", "absolute, raw observation")}
+                                      for p in ("relative", "absolute, raw observation")} | {
+        "Observed State x_1 / relative", "Observed State (q_5, v = 0) / relative"}
     for v in study["variants"].values():
         assert len(v["returns"]) == 1 and len(v["trace"]) == 1000
         assert v["returns"][0] == sum(v["trace_rewards"])
         assert v["trace"][0] > 0 and 0 <= v["steps_to_first_reward"] <= 1000
     os_ = study["variants"]["Observed State / relative"]
     assert os_["goal_offset"] == pytest.approx(study["windows"]["os_goal_offset"])
+    # One step covers less than the window (medians: both 0 where the arm rests at the
+    # target); at rest keeps the angles' offset.
+    assert study["variants"]["Observed State x_1 / relative"]["goal_offset"] <= \
+        os_["goal_offset"]
+    assert study["variants"]["Observed State (q_5, v = 0) / relative"]["goal_offset"] == \
+        pytest.approx(os_["goal_offset"])
