@@ -206,17 +206,30 @@ class DirichletHead(ActionHead):
 
 
 class BetaHead(ActionHead):
-    """``a = capacity · x``, ``x ~ Beta(α, β)`` with ``α, β > 1`` (unimodal)."""
+    """``a = capacity · x``, ``x ~ Beta(α, β)`` with ``α = softplus(raw_α) + floor`` and
+    ``β = softplus(raw_β) + floor``.
+
+    The default ``floor`` 0 lets the concentrations fall below 1, as in the research code's
+    end-to-end actor: logged actions that sit at a bound (a production at capacity, a
+    shipment of zero) then have a bounded likelihood with a finite maximiser (α or β
+    below 1, mass piled near the bound). With ``floor=1`` the density is unimodal, and a
+    bound action's likelihood keeps rising as the other concentration grows without limit.
+    A numerical ``MIN_CONCENTRATION`` keeps both strictly positive.
+    """
 
     n_params = 2
     capacity: torch.Tensor
 
-    def __init__(self, action_shape: tuple[int, ...], capacity: float | np.ndarray) -> None:
+    def __init__(self, action_shape: tuple[int, ...], capacity: float | np.ndarray,
+                 floor: float = 0.0) -> None:
         super().__init__(action_shape)
         cap = torch.tensor(np.broadcast_to(capacity, action_shape), dtype=torch.float32)
         if not torch.all(cap > 0):
             raise InputError(f"Beta head capacity must be positive; got {capacity}")
+        if not (np.isfinite(floor) and floor >= 0):
+            raise InputError(f"Beta head floor must be a finite number >= 0; got {floor}")
         self.register_buffer("capacity", cap.clone())
+        self.floor = float(floor) + MIN_CONCENTRATION
 
     @property
     def support(self) -> ActionSupport:
@@ -224,8 +237,8 @@ class BetaHead(ActionHead):
         return ActionSupport("box", self.capacity.detach().cpu().numpy().astype(np.float64))
 
     def _dist(self, raw: torch.Tensor) -> torch.distributions.Beta:
-        alpha = F.softplus(raw[..., 0]) + 1.0
-        beta = F.softplus(raw[..., 1]) + 1.0
+        alpha = F.softplus(raw[..., 0]) + self.floor
+        beta = F.softplus(raw[..., 1]) + self.floor
         return torch.distributions.Beta(alpha, beta, validate_args=False)
 
     def mode(self, raw: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,7 @@ import pytest
 import torch
 from rl_helpers import make_dataset
 
+from ohio_opt.errors import InputError
 from ohio_opt.rl import SAC, FineTuneSchedule, NetworkConfig, SACConfig
 from ohio_opt.rl.cql import cql_logsumexp, uniform_log_density
 from ohio_opt.rl.iql import (
@@ -131,19 +132,52 @@ def test_tanh_gaussian_log_prob_matches_torch():
     torch.testing.assert_close(head.log_prob(raw, a), logp, atol=1e-3, rtol=1e-4)
 
 
-def test_beta_head_scaled_to_capacity():
+@pytest.mark.parametrize("floor", [0.0, 1.0])
+def test_beta_head_scaled_to_capacity(floor):
     cap = np.array([5.0, 20.0])
-    head = BetaHead((2,), cap)
+    head = BetaHead((2,), cap, floor=floor)
     raw = torch.randn(1000, 2, 2)
     a, logp = head.sample(raw)
     assert torch.all(a >= 0) and torch.all(a <= torch.tensor(cap, dtype=torch.float32))
     x = a / torch.tensor(cap, dtype=torch.float32)
-    beta = torch.distributions.Beta(
-        torch.nn.functional.softplus(raw[..., 0]) + 1, torch.nn.functional.softplus(raw[..., 1]) + 1
-    )
+    sp = torch.nn.functional.softplus
+    beta = torch.distributions.Beta(sp(raw[..., 0]) + floor + 1e-3, sp(raw[..., 1]) + floor + 1e-3)
     expected = (beta.log_prob(x.clamp(1e-6, 1 - 1e-6)) - torch.log(torch.tensor(cap))).sum(-1)
-    torch.testing.assert_close(logp, expected.float(), atol=1e-4, rtol=1e-4)
+    # Concentrations below 1 put draws within float32 rounding of a bound, where a/cap does
+    # not give back x exactly and the density is steep: compare the draws inside.
+    inside = ((x > 1e-3) & (x < 1 - 1e-3)).all(-1)
+    assert inside.float().mean() > 0.5
+    torch.testing.assert_close(logp[inside], expected.float()[inside], atol=1e-4, rtol=1e-4)
     assert torch.all(head.mode(raw) <= torch.tensor(cap, dtype=torch.float32))
+
+
+def _fit_beta_to_bound_actions(floor, steps=800):
+    """Maximum likelihood of one Beta head on actions 90 % at the upper bound (as a
+    production at capacity in a logged dataset), 10 % inside: the concentrations reached,
+    the mean log-likelihood and the mean log-likelihood of the inside actions."""
+    head = BetaHead((1,), 10.0, floor=floor)
+    raw = torch.zeros(1, 1, 2, requires_grad=True)
+    x = torch.cat([torch.full((90, 1), 10.0), torch.linspace(1.0, 9.0, 10)[:, None]])
+    opt = torch.optim.Adam([raw], lr=0.1)
+    for _ in range(steps):
+        opt.zero_grad()
+        (-head.log_prob(raw.expand(100, 1, 2), x).mean()).backward()
+        opt.step()
+    lp = head.log_prob(raw.detach().expand(100, 1, 2), x)
+    conc = torch.nn.functional.softplus(raw.detach()).flatten() + floor
+    return conc, float(lp.mean()), float(lp[90:].mean())
+
+
+def test_beta_head_fits_bound_actions_without_crushing_the_rest():
+    """Floor 0 (the research code's softplus, the default): a concentration below 1 piles
+    mass at the bound and the inside actions keep their likelihood. Floor 1 (unimodal):
+    the bound can only be reached by a large concentration, which crushes them."""
+    free, free_ll, free_inside = _fit_beta_to_bound_actions(0.0)
+    unimodal, uni_ll, uni_inside = _fit_beta_to_bound_actions(1.0)
+    assert free.max() < 3 and free.min() < 1 and unimodal.max() > 8
+    assert free_ll > uni_ll + 5 and free_inside > -5 > -8 > uni_inside
+    with pytest.raises(InputError, match="floor"):
+        BetaHead((1,), 1.0, floor=-1.0)
 
 
 def test_dirichlet_head_on_the_simplex():
