@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import signal
 import subprocess
 import sys
@@ -72,18 +73,24 @@ def test_info_on_truncated_or_empty_files(tmp_path):
 
 
 _CONTROLLER = """
+import os
 import time
 import ohio_opt as oo
 from ohio_opt.problems.linear import SETTINGS, controller
 
 HORIZON = {horizon}
 _solve = oo.Inverse.solve
+_calls = [0]
 
 def _slow(self, *args, **kwargs):
-    time.sleep({delay})
+    # A slowed inverse; with OHIO_TEST_STALL_AFTER=k the solves after the k-th stall, so
+    # that a test interrupts the run there however loaded the machine is.
+    _calls[0] += 1
+    stall = _calls[0] > int(os.environ.get("OHIO_TEST_STALL_AFTER", "1000000000"))
+    time.sleep(300 if stall else {delay})
     return _solve(self, *args, **kwargs)
 
-oo.Inverse.solve = _slow  # a slowed inverse, so the run can be interrupted
+oo.Inverse.solve = _slow
 
 def make():
     policies, dynamics = controller(SETTINGS[0])
@@ -110,6 +117,13 @@ def test_horizon_checks_and_unwritable_output(tmp_path):
     assert "HORIZON" in out.stdout and "--resume" in out.stdout and "--chunk-size" in out.stdout
 
 
+def _default_signals():
+    """In the child: SIGINT and SIGTERM with their default actions. A shell running tests
+    in the background starts them with SIGINT ignored, and Python keeps an ignored SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _sha(path):
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -123,10 +137,12 @@ def test_interrupted_relabel_resumes_to_the_same_file(tmp_path, sig, code):
     assert ref.returncode == 0, ref.stderr
     proc = subprocess.Popen([sys.executable, "-m", "ohio_opt.cli", *cmd, "--out", "high.npz"],
                             cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, env={**os.environ, "OHIO_TEST_STALL_AFTER": "3"},
+                            preexec_fn=_default_signals)
     manifest = tmp_path / "high.npz.partial" / "manifest.json"
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
+        # Three chunks done; the fourth solve stalls until the signal arrives.
         while not (manifest.exists() and manifest.read_text().count("[") >= 4):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.01)

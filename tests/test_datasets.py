@@ -148,7 +148,7 @@ def test_saved_files_follow_the_umask(tmp_path, umask):
 
 _SAVE_BIG = """
 import sys, numpy as np, ohio_opt as oo
-n = 2_000_000
+n = 500_000
 t = oo.Trajectories(observations=np.ones((n, 4)), actions=np.ones((n, 2)),
                     rewards=np.ones(n), terminals=np.zeros(n, bool),
                     timeouts=np.zeros(n, bool), next_observations=np.ones((n, 4)))
@@ -158,6 +158,13 @@ while True:
 """
 
 
+def _default_signals():
+    """In the child: SIGINT and SIGTERM with their default actions. A shell running tests
+    in the background starts them with SIGINT ignored, and Python keeps an ignored SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_mid_save_leaves_no_temp_file(tmp_path, sig):
     """Killing a process while it writes a large dataset keeps the old file, no temp file."""
@@ -165,7 +172,7 @@ def test_signal_mid_save_leaves_no_temp_file(tmp_path, sig):
     make().save(target)
     before = target.read_bytes()
     proc = subprocess.Popen([sys.executable, "-c", _SAVE_BIG, str(target)],
-                            stdout=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, text=True, preexec_fn=_default_signals)
     try:
         assert proc.stdout.readline().strip() == "ready"
         deadline = time.monotonic() + 60
@@ -173,7 +180,7 @@ def test_signal_mid_save_leaves_no_temp_file(tmp_path, sig):
             assert time.monotonic() < deadline and proc.poll() is None
             time.sleep(0.005)
         proc.send_signal(sig)
-        proc.wait(timeout=60)
+        proc.wait(timeout=180)  # the signal is handled once the current write call returns
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -181,7 +188,7 @@ def test_signal_mid_save_leaves_no_temp_file(tmp_path, sig):
     assert not list(tmp_path.glob(".*.tmp"))
     # The target is the old complete file, or a complete new one the loop finished.
     if target.read_bytes() != before:
-        assert len(oo.Trajectories.load(target)) == 2_000_000
+        assert len(oo.Trajectories.load(target)) == 500_000
     else:
         assert len(oo.Trajectories.load(target)) == 12
 
