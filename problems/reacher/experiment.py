@@ -10,8 +10,9 @@ row's dataset with an episode split; those policies are deployed with the LQR's 
 the same learned model, so no simulator knowledge enters the column), the Observed-State
 baseline (the observed state after the window is the goal) and End-to-End (BC on the raw
 low-level actions, deployed flat). Scores are raw returns over evaluation episodes, normalised as
-``100 × score / expert return`` with the expert return of the row's dataset (the noisy
-behaviour policy that produced it, see ``experts.HR_GOAL_NOISE``/``E2E_ACTION_NOISE``).
+``100 × score / expert return`` with the mean return of the row's dataset (of the
+behaviour policy that produced it: the noisy scripted expert, see
+``experts.HR_GOAL_NOISE``/``E2E_ACTION_NOISE``, or the SAC expert's stochastic policy).
 
 The paper trains "IQL" on reacher; its code calls only the BC update, so BC it is here.
 Two choices differ from the research code, both because BC otherwise fails on the
