@@ -7,9 +7,10 @@ environment's action ``(production, shipment to store 1, ..., store N)``: one en
 node (node 0 carries the production, store ``i`` the shipment it receives), so the MPNN's
 per-node head applies, as for the OHIO agents whose goals have the same layout. The action
 bounds are ``[0, action_high(config)]`` with ``action_high = (production capacity,
-config.shipment_high)``: the warehouse cannot produce more than its capacity, and no
-shipment can exceed the warehouse's capacity (the default ``"research_code"`` variant,
-where store capacity is soft) or the store's capacity (``"paper_text"``). These bounds do
+config.shipment_high)``: the warehouse cannot produce more than its capacity, and a
+shipment is bounded by the store's capacity plus its peak demand (the default
+``"research_code"`` variant, where store capacity is soft) or by the store's capacity
+(``"paper_text"``). These bounds do
 not make an action feasible: the sum of shipments can exceed the warehouse's stock and a
 shipment can leave a store above its capacity, so E2E agents can break constraints; the
 simulator rations, charges (or discards) and counts each event in ``info["violations"]``.
@@ -64,7 +65,7 @@ __all__ = [
 def action_high(config: SupplyChainConfig | str) -> np.ndarray:
     """Upper bounds of the per-node actions: ``(production capacity, shipment bounds)``,
     the shipment bounds ``config.shipment_high`` (the store capacities where they are hard,
-    the warehouse capacity in the default ``"research_code"`` variant)."""
+    capacity plus peak demand in the default ``"research_code"`` variant)."""
     c = get_config(config)
     return np.concatenate([[c.production_capacity], c.shipment_high]).astype(float)
 

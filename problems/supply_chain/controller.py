@@ -221,11 +221,17 @@ class LPController:
     def evaluate(self, states: Any, goals: Any, params: Any = None) -> np.ndarray:
         """The low-level policy of ``ohio_opt.HierarchicalAgent`` and
         ``ohio_opt.envs.GoalConditionedEnv``: goals ``(N, 1 + stores)`` are clipped to the
-        natural bounds ``[goal_low, goal_high]`` and solved by :meth:`act`."""
+        natural bounds ``[goal_low, goal_high]`` and solved by :meth:`act`. Where the
+        environment's actions are integers (``"research_code"``) the solution is floored,
+        which with integral states keeps every LP constraint, so the environment's rounding
+        cannot break one."""
         if params is not None:
             raise InputError("the supply-chain LP has no per-step parameters; pass params=None.")
         S, U = self._check(states, goals)
-        return self.act(S, np.clip(U, self.goal_low, self.goal_high))
+        actions = self.act(S, np.clip(U, self.goal_low, self.goal_high))
+        if self.config.integer_actions:
+            actions = np.floor(actions + 1e-6)
+        return actions
 
     def solve_lexicographic(self, states: Any, goals: Any) -> ControllerResult:
         """The two-solve reference: least excess first, then least deviation at that excess."""

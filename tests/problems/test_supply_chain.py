@@ -544,8 +544,8 @@ def test_e2e_beta_heads_stay_within_the_node_capacities():
     from ohio_opt.problems.supply_chain import agents as sca
     from ohio_opt.rl import IQL, IQLConfig, NetworkConfig
 
-    # Research code: store capacity is soft, a shipment is bounded by the warehouse's.
-    assert np.all(sca.action_high("1W10S") == [60] + [80] * 10)
+    # Research code: store capacity is soft, a shipment is bounded by capacity + peak demand.
+    assert np.all(sca.action_high("1W10S") == [60] + [22] * 4 + [27] * 3 + [35] * 3)
     name = sc.get_config("1W10S", variant="paper_text")
     high = sca.action_high(name)
     assert high[0] == 60 and np.all(high[1:] == 15)
