@@ -42,7 +42,7 @@ from .._implicit import (
     lp_data,
     lp_structure_reason,
 )
-from ..errors import InputError, MethodNotApplicableError
+from ..errors import InputError, InverseError, MethodNotApplicableError
 from ..symbolic import Dynamics, ImplicitPolicy
 from .base import (
     Batch,
@@ -453,7 +453,8 @@ class _BatchedQPMap:
     def value_and_jacobian(self, z: np.ndarray, uT: np.ndarray, *p: np.ndarray
                            ) -> list[np.ndarray]:
         y, J = self._run(z, uT, p, True)
-        assert J is not None
+        if J is None:  # _run returns the Jacobian whenever it is asked for
+            raise InverseError("the batched QP map returned no Jacobian")
         N, ny, nu = J.shape
         return [y.T, J.transpose(1, 0, 2).reshape(ny, N * nu)]
 

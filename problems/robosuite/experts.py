@@ -25,6 +25,7 @@ takes about 1M environment steps per task, hours per core on this machine.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Any
 
 import numpy as np
@@ -63,7 +64,7 @@ def pose_command(
     return np.clip(cmd, -1.0, 1.0)
 
 
-class _Expert:
+class _Expert(ABC):
     def __init__(self, env: RobosuiteEnv, noise: float = 0.0, seed: int = 0) -> None:
         if not np.isfinite(noise) or noise < 0:
             raise InputError(f"noise must be a non-negative number, got {noise!r}.")
@@ -93,8 +94,9 @@ class _Expert:
             pose = np.clip(pose + self.noise * self.rng.standard_normal(6), -1.0, 1.0)
         return np.append(pose, grip)
 
-    def act(self, obs: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abstractmethod
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The 7-D robosuite action (pose command and gripper) for ``obs``."""
 
 
 class LiftExpert(_Expert):
