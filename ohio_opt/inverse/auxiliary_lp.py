@@ -26,34 +26,22 @@ flagged, never reported as recovered.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 import scipy.sparse as sp
 
 from .._implicit import LPForward
 from ..errors import InverseError
-from .base import Batch, InverseMethod, InverseResult, lp_auxiliary_rank
-from .implicit import DualLPSettings, lp_forward, lp_reason, lp_steps
+from .base import Batch, InverseResult, lp_auxiliary_rank
+from .implicit import DualLPSettings, InverseLPMethod, lp_forward, lp_steps
 from .problem import ImplicitMap, _index_of
 
 __all__ = ["AuxiliaryDualLP"]
 
 
-class AuxiliaryDualLP(InverseMethod):
+class AuxiliaryDualLP(InverseLPMethod):
     """``dual_lp`` for LPs whose decision vector has auxiliaries (see the module doc)."""
 
-    name = "dual_lp"
-    Settings = DualLPSettings
-    controllers = "implicit"
-    auto = True
-
-    @classmethod
-    def check(cls, fmap: Any) -> str | None:
-        reason = lp_reason(fmap)
-        if reason is None and not any(p.auxiliaries for p in fmap.policies):
-            return "the LP has no auxiliary decision variables (the plain inverse LP applies)"
-        return reason
+    auxiliaries = True
 
     def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
         super().__init__(fmap, settings)

@@ -183,7 +183,34 @@ def lp_forward(fmap: ImplicitMap, steps: list[LPData], z: np.ndarray, u: np.ndar
     return out
 
 
-class DualLP(InverseMethod):
+class InverseLPMethod(InverseMethod):
+    """What both ``dual_lp`` variants share: the name, settings and applicability.
+
+    ``dual_lp`` is registered twice, for LPs without and with auxiliary decision
+    variables (:class:`DualLP`, :class:`~ohio_opt.inverse.auxiliary_lp.AuxiliaryDualLP`);
+    ``auxiliaries`` says which one a subclass is, and exactly one applies to an LP.
+    """
+
+    name = "dual_lp"
+    Settings = DualLPSettings
+    controllers = "implicit"
+    auto = True
+    auxiliaries: bool = False
+
+    @classmethod
+    def check(cls, fmap: Any) -> str | None:
+        reason = lp_reason(fmap)
+        if reason is not None:
+            return reason
+        if any(p.auxiliaries for p in fmap.policies) == cls.auxiliaries:
+            return None
+        if cls.auxiliaries:
+            return "the LP has no auxiliary decision variables (the plain inverse LP applies)"
+        return ("the LP has auxiliary decision variables, which the auxiliary-variable "
+                "inverse LP handles")
+
+
+class DualLP(InverseLPMethod):
     """Inverse LP: goals that make the observed actions optimal (observed-action case).
 
     ``residual`` is ``violation + gap / (1 + |c^T a|)``: the largest violation of the
@@ -197,19 +224,6 @@ class DualLP(InverseMethod):
     the batch; degenerate or non-optimal transitions are certified by block-diagonal
     HiGHS LPs.
     """
-
-    name = "dual_lp"
-    Settings = DualLPSettings
-    controllers = "implicit"
-    auto = True
-
-    @classmethod
-    def check(cls, fmap: Any) -> str | None:
-        reason = lp_reason(fmap)
-        if reason is None and any(p.auxiliaries for p in fmap.policies):
-            return ("the LP has auxiliary decision variables, which the auxiliary-variable "
-                    "inverse LP handles")
-        return reason
 
     def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
         super().__init__(fmap, settings)

@@ -362,7 +362,7 @@ def main(argv: list[str] | None = None) -> None:
                                checkpoint_episodes=args.checkpoint_episodes,
                                eval_episodes=args.eval_episodes, hidden=args.hidden)
     folder = train_expert(cfg, args.dir, args.max_minutes, args.warmup)
-    print(f"{cfg.kind} expert: {folder}")
+    log.info("%s expert: %s", cfg.kind, folder)
 
 
 if __name__ == "__main__":
