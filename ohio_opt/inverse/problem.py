@@ -29,7 +29,22 @@ __all__ = ["ForwardMap", "ImplicitMap", "compose", "compose_implicit"]
 
 
 @dataclass(frozen=True, eq=False)
-class ForwardMap:
+class MapSizes:
+    """What every forward map states: its case, horizon, widths and parameter layout
+    (see :class:`ForwardMap` for each field)."""
+
+    case: str
+    horizon: int
+    n_state: int
+    n_goal: int
+    n_action: int
+    n_input: int
+    n_target: int
+    layout: ParamLayout
+
+
+@dataclass(frozen=True, eq=False)
+class ForwardMap(MapSizes):
     """``y = g(z, u, p)`` with its sizes and batched evaluators (a CasADi graph).
 
     Attributes
@@ -47,14 +62,6 @@ class ForwardMap:
         The per-transition parameters in the order ``solve(params=...)`` takes them.
     """
 
-    case: str
-    horizon: int
-    n_state: int
-    n_goal: int
-    n_action: int
-    n_input: int
-    n_target: int
-    layout: ParamLayout
     z: Any
     u: Any
     p: tuple[Any, ...]
@@ -285,7 +292,7 @@ def compose(
 
 
 @dataclass(frozen=True, eq=False)
-class ImplicitMap:
+class ImplicitMap(MapSizes):
     """The forward map of implicit controllers (``ImplicitPolicy``): goal -> action, or
     goal -> state after the horizon through the dynamics, where each action solves the
     controller's optimisation problem.
@@ -307,14 +314,6 @@ class ImplicitMap:
         The widest class among the policies.
     """
 
-    case: str
-    horizon: int
-    n_state: int
-    n_goal: int
-    n_action: int
-    n_input: int
-    n_target: int
-    layout: ParamLayout
     policies: tuple[ImplicitPolicy, ...]
     dynamics: tuple[Dynamics, ...] | None
     problem_class: str
