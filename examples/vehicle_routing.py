@@ -8,8 +8,9 @@ For each city (NYC Brooklyn, Shenzhen downtown west) this prints
    policies INF, DTV, PROP, DISP, as mean +- std over the evaluation episodes, with the
    normalised score ``100 * profit / oracle`` by either oracle and the paper's behaviour
    score beside it. The settings are the paper's: 4-minute steps in NYC, 3 in Shenzhen
-   (``--step-minutes`` overrides them); DTV reads "open requests" as next step's expected
-   requests (``--dtv-requests unserved``: the current step's unserved ones);
+   (``--step-minutes`` overrides them); DTV's open requests are the requests expected
+   over the next 15 minutes (``--dtv-steps K``: over the next K steps; ``--dtv-requests
+   unserved``: the current step's unserved ones);
 2. the eight datasets (city x policy) collected with ``oo.Trajectories`` and relabelled
    with ``oo.relabel`` through ``oo.derive_inverse`` of the rebalancing LP (``"dual_lp"``):
    transitions, windows whose observed flows are optimal for the recovered goal, the
@@ -17,11 +18,13 @@ For each city (NYC Brooklyn, Shenzhen downtown west) this prints
 
 Profits are not directly comparable with the paper's: its simulator overwrote passenger
 flows arriving on one pair at one step and lost 3-10 % of the fleet per episode; ours
-conserves it (see ``problems/vehicle_routing/env.py``). Measured with this simulator (10
-episodes, normalised by the 6-step oracle), the behaviour scores are NYC INF 95.3, DTV
-84.8, PROP 80.8, DISP 41.4 and Shenzhen 92.1 / 86.3 / 81.0 / 64.2 (paper 98.5 / 89.4 /
-85.7 / 45.8 and 90.9 / 92.8 / 84.5 / 73.5). The PROP and DISP gaps come mostly from fleet
-conservation: the research code, which loses vehicles, differs from the paper there too.
+conserves it (see ``problems/vehicle_routing/env.py``). Measured with this simulator (30
+episodes, normalised by the 6-step oracle), the behaviour scores are NYC INF 95.7, DTV
+89.5, PROP 81.4, DISP 42.5 and Shenzhen 92.1 / 92.8 / 80.9 / 66.7 (paper 98.5 / 89.4 /
+85.7 / 45.8 and 90.9 / 92.8 / 84.5 / 73.5). DTV's 15-minute window is the one that
+matches the paper's two DTV scores (next step's forecast alone gives 84.9 / 86.5; see
+``DTV``). The PROP and DISP gaps come mostly from fleet conservation: the research code,
+which loses vehicles, differs from the paper there too.
 
 With ``--inf-grid`` it prints INF's mean profit over the appendix's grid (NYC H = 2..7 x
 rho = 1..7, Shenzhen H = 2..6 x rho = 1..6), each cell beside the paper's raw return; the
@@ -313,8 +316,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="minutes per step in every city (default: the paper's, NYC 4, "
                              "Shenzhen 3)")
     parser.add_argument("--dtv-requests", default=DTV_REQUESTS[0], choices=DTV_REQUESTS,
-                        help="DTV's open requests: next step's forecast or this step's "
-                             "unserved ones")
+                        help="DTV's open requests: the forecast over its window or this "
+                             "step's unserved ones")
+    parser.add_argument("--dtv-steps", type=int, default=None,
+                        help="DTV's forecast window in steps (default: the steps in 15 "
+                             "minutes, NYC 4, Shenzhen 5)")
     parser.add_argument("--agents", action="store_true",
                         help="train E2E and OHIO agents offline on every dataset (Table 4)")
     parser.add_argument("--algos", default=",".join(TABLE_ALGOS),
@@ -395,6 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     t_agents = t_sac = 0.0
     if args.step_minutes is not None and args.step_minutes < 1:
         parser.error("--step-minutes must be positive")
+    if args.dtv_steps is not None and args.dtv_steps < 1:
+        parser.error("--dtv-steps must be positive")
     city_settings: dict[str, object] = (
         {} if args.step_minutes is None else {"step_minutes": args.step_minutes})
 
@@ -431,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
         served: dict[str, float] = {}
         behaviour: dict[str, np.ndarray] = {}
         for name in POLICIES:
-            pol = DTV(args.dtv_requests) if name == "DTV" else name
+            pol = DTV(args.dtv_requests, steps=args.dtv_steps) if name == "DTV" else name
             stats = evaluate_policy(sc, pol, episodes, EVAL_SEED)
             profits = np.array([s.profit for s in stats])
             behaviour[name] = profits
@@ -453,7 +461,8 @@ def main(argv: list[str] | None = None) -> int:
         highs: dict[str, oo.HighLevelDataset] = {}
         trajs: dict[str, oo.Trajectories] = {}
         for name in POLICIES:
-            traj = collect(sc, DTV(args.dtv_requests) if name == "DTV" else name,
+            traj = collect(sc, (DTV(args.dtv_requests, steps=args.dtv_steps)
+                                if name == "DTV" else name),
                            data_episodes, DATA_SEED)
             t0 = time.perf_counter()
             high = relabel_dataset(traj, inverse)

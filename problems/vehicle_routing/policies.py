@@ -19,16 +19,20 @@ distribution when the policy sets one.
   paper's grid-search picks (NYC ``H = 6, rho = 3``, Shenzhen ``H = 3, rho = 1``).
 - :class:`DTV` (dynamic trip-vehicle assignment, as the paper's appendix states it): the
   idle vehicles are assigned to the open requests minimising the total pickup time
-  (minutes between stations; 0 within one), assigning all idle vehicles or all open
-  requests, ``sum y = min(|V_idle|, |R_open|)``; a vehicle assigned to a request at
-  another station moves there. Open requests are, by default, next step's expected
-  requests, rounded (``requests="forecast"``); the other reading, ``requests=
-  "unserved"``, takes the current step's requests that the matching left unserved. The
-  forecast reading is the closer to the paper's behaviour scores (10 episodes, normalised
-  by the 6-step oracle: NYC 84.8 forecast / 73.3 unserved, paper 89.4; Shenzhen 86.3 /
-  86.3, paper 92.8). A region-level
-  transportation problem (OR-Tools min-cost flow), equivalent to the vehicle-by-request
-  assignment since vehicles (and requests) at one station are interchangeable.
+  (minutes between stations at the scenario hour; 0 within one), assigning all idle
+  vehicles or all open requests, ``sum y = min(|V_idle|, |R_open|)``; a vehicle assigned
+  to a request at another station moves there. Open requests are, by default, the
+  requests expected over the next ``window_minutes = 15`` minutes (steps ``t+1 .. t+k``,
+  ``k = max(1, round(15 / step_minutes))``: 4 steps in NYC, 5 in Shenzhen), rounded
+  (``requests="forecast"``); ``steps=`` sets ``k`` directly. The other reading,
+  ``requests="unserved"``, takes the current step's requests that the matching left
+  unserved. The paper does not say which requests are open or over which window;
+  measured on 30 episodes normalised by the 6-step oracle, the 15-minute forecast gives
+  NYC 89.5 and Shenzhen 92.8 (paper 89.4 and 92.8), next step's forecast alone
+  (``steps=1``) 84.9 and 86.5, three steps 90.2 / 90.5, six steps 84.1 / 92.2, and the
+  unserved requests 73.3 / 86.3 (10 episodes). A region-level transportation problem
+  (OR-Tools min-cost flow), equivalent to the vehicle-by-request assignment since
+  vehicles (and requests) at one station are interchangeable.
 - :class:`Oracle`: model-predictive control with perfect knowledge of the realised
   requests. At every step one LP on a time-expanded network plans passenger flows
   (``<=`` the realised requests), rebalancing flows and idle carry-over, with vehicles
@@ -59,7 +63,7 @@ from .env import VehicleRoutingEnv, match_requests
 from .scenario import CitySettings, Scenario, city_name
 
 __all__ = ["PROP", "DISP", "INF", "DTV", "Oracle", "planning_lp", "make_policy", "POLICIES",
-           "INF_SETTINGS", "ORACLE_HORIZON", "DTV_REQUESTS"]
+           "INF_SETTINGS", "ORACLE_HORIZON", "DTV_REQUESTS", "DTV_WINDOW_MINUTES"]
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +74,8 @@ ORACLE_HORIZON: int | None = 6
 episode end."""
 DTV_REQUESTS = ("forecast", "unserved")
 """DTV's readings of "open requests"; the first is the default."""
+DTV_WINDOW_MINUTES = 15.0
+"""Minutes of expected requests that DTV's forecast reading counts as open."""
 INF_SETTINGS: dict[str, tuple[int, float]] = {
     "nyc_brooklyn": (6, 3.0),
     "shenzhen_downtown_west": (3, 1.0),
@@ -191,23 +197,46 @@ class DTV(_Policy):
     Parameters
     ----------
     requests : {"forecast", "unserved"}
-        The open requests: next step's expected requests (rounded), or the current
-        step's requests the matching left unserved.
+        The open requests: the expected requests over the next steps (rounded), or the
+        current step's requests the matching left unserved.
+    window_minutes : float
+        The forecast reading's window: steps ``t+1 .. t+k`` with ``k = max(1,
+        round(window_minutes / step_minutes))`` of the env's city.
+    steps : int, optional
+        ``k`` itself (``steps=1``: next step's expected requests only); overrides
+        ``window_minutes``.
     """
 
     name = "DTV"
 
-    def __init__(self, requests: str = DTV_REQUESTS[0]) -> None:
+    def __init__(self, requests: str = DTV_REQUESTS[0], *,
+                 window_minutes: float = DTV_WINDOW_MINUTES, steps: int | None = None
+                 ) -> None:
         super().__init__()
         if requests not in DTV_REQUESTS:
             raise InputError(f"DTV's requests must be one of {DTV_REQUESTS}, got {requests!r}.")
+        if not (isinstance(window_minutes, int | float) and np.isfinite(window_minutes)
+                and window_minutes > 0):
+            raise InputError(
+                f"DTV's window_minutes must be a positive number, got {window_minutes!r}.")
+        if steps is not None and not (isinstance(steps, int | np.integer) and steps >= 1):
+            raise InputError(f"DTV's steps must be a positive integer or None, got {steps!r}.")
         self.requests = requests
+        self.window_minutes = float(window_minutes)
+        self.steps = None if steps is None else int(steps)
+
+    def forecast_steps(self, env: VehicleRoutingEnv) -> int:
+        """``k``: the steps of expected requests the forecast reading counts in ``env``."""
+        if self.steps is not None:
+            return self.steps
+        return max(1, round(self.window_minutes / env.scenario.settings.step_minutes))
 
     def open_requests(self, env: VehicleRoutingEnv) -> np.ndarray:
         """``(n,)`` open requests per station (origin) for the current state."""
         if self.requests == "unserved":
             return (env.demand[env.time] - env.last_served).sum(axis=1).astype(float)
-        return np.rint(env.expected_requests([1])[0].sum(axis=1))
+        k = np.arange(1, self.forecast_steps(env) + 1)
+        return np.rint(env.expected_requests(k).sum(axis=(0, 2)))
 
     def act(self, env: VehicleRoutingEnv) -> np.ndarray:
         n = env.n

@@ -773,6 +773,38 @@ def test_dtv_assigns_min_of_idle_and_open_at_least_pickup_time(reading):
     assert checked > 0
     with pytest.raises(InputError, match="requests must be one of"):
         DTV("next")
+    with pytest.raises(InputError, match="steps must be a positive integer"):
+        DTV(steps=0)
+    with pytest.raises(InputError, match="window_minutes must be a positive"):
+        DTV(window_minutes=-3)
+
+
+@pytest.mark.parametrize(("city", "steps"), [("nyc_brooklyn", 4), ("shenzhen_downtown_west", 5)])
+def test_dtv_forecast_counts_the_requests_of_the_next_15_minutes(city, steps):
+    """The forecast reading's open requests: expected requests over t+1 .. t+k, k the
+    steps in 15 minutes (4 at NYC's 4-minute steps, 5 at Shenzhen's 3); steps= sets k."""
+    env = VehicleRoutingEnv(city)
+    env.reset(seed=3)
+    env.step(np.zeros(env.n_edges))
+    rates = env.scenario.rates
+    policy = DTV()
+    assert policy.forecast_steps(env) == steps
+    expected = np.rint(rates[env.time + 1 : env.time + steps + 1].sum(axis=(0, 2)))
+    np.testing.assert_array_equal(policy.open_requests(env), expected)
+    np.testing.assert_array_equal(DTV(steps=1).open_requests(env),
+                                  np.rint(rates[env.time + 1].sum(axis=1)))
+    minutes = env.scenario.settings.step_minutes
+    assert DTV(window_minutes=60).forecast_steps(env) == round(60 / minutes)
+
+
+@pytest.mark.parametrize(("city", "paper"), [("nyc_brooklyn", 89.4),
+                                             ("shenzhen_downtown_west", 92.8)])
+def test_dtv_scores_near_the_papers_behaviour_score(city, paper):
+    """Normalised by the 6-step oracle, DTV's default lands within 2 points of the paper's
+    Beh. column (next step's forecast alone sat 4.6 / 6.5 below it)."""
+    oracle = np.mean([s.profit for s in evaluate_policy(city, "oracle", 6, seed=100)])
+    dtv = np.mean([s.profit for s in evaluate_policy(city, "DTV", 6, seed=100)])
+    assert abs(100 * dtv / oracle - paper) < 2.0
 
 
 # --------------------------------------------------------------------------- any city
