@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	# torch first and exactly pinned: any other request pulls a multi-GB CUDA build.
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ".[dev,robosuite]"
+	$(PY) -m pip install --quiet -e ".[dev,robosuite,ray]"
 	# robosuite without its requirements: its mink==0.0.5 (whole-body IK only) needs
 	# numpy < 2; the runtime requirements it does use are the `robosuite` extra above.
 	$(PY) -m pip install --quiet --no-deps robosuite==1.5.2

@@ -1,0 +1,344 @@
+"""What a domain gives the runner: its grid of cells, how to run one, its paper table.
+
+A domain is a :class:`Domain` instance that its package exposes and names in the
+``ohio_opt.domains`` entry-point group
+(``reacher = "ohio_opt.problems.reacher.experiment:DOMAIN"``); :func:`domain` and
+:func:`domains` look them up, so the core never imports a domain.
+:func:`register` adds one in-process (tests, notebooks).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import pickle
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy as np
+
+from ohio_opt._files import atomic_write
+from ohio_opt.errors import InputError
+
+from .cells import Cell, Options, Preset, slug
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .table import ResultTable
+
+__all__ = [
+    "Domain",
+    "CellContext",
+    "CellOutcome",
+    "ClaimCheck",
+    "ENTRY_POINT_GROUP",
+    "cache_root",
+    "domain",
+    "domains",
+    "register",
+    "fit_resumable",
+]
+
+ENTRY_POINT_GROUP = "ohio_opt.domains"
+T = TypeVar("T")
+
+
+def cache_root() -> Path:
+    """``$OHIO_CACHE`` if set, else ``~/.cache/ohio-opt``: checkpoints and shared artefacts."""
+    env = os.environ.get("OHIO_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "ohio-opt"
+
+
+@dataclass(frozen=True)
+class ClaimCheck:
+    """One of the paper's claims about a table and whether ours bears it out.
+
+    ``holds`` is None when the table lacks the entries the claim needs.
+    """
+
+    claim: str
+    holds: bool | None
+    detail: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"claim": self.claim, "holds": self.holds, "detail": self.detail}
+
+
+@dataclass
+class CellOutcome:
+    """What :meth:`Domain.run_cell` returns: raw scores and what the table needs to score them.
+
+    ``scores`` holds the raw return of every evaluation episode. ``reference`` (and
+    ``random``, for a ``100 · (score − random) / (reference − random)`` normalisation) are
+    the raw values the table normalises with (:meth:`Domain.normalise`); None leaves the
+    scores raw. ``violations`` counts constraint violations per evaluation episode where
+    the domain has constraints. ``budget`` overrides or extends the preset's sizes with
+    the values actually used.
+    """
+
+    scores: Sequence[float]
+    reference: float | None = None
+    random: float | None = None
+    violations: Sequence[float] | None = None
+    metrics: dict[str, Any] = field(default_factory=dict)
+    budget: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        scores = np.asarray(self.scores, dtype=float).reshape(-1)
+        if scores.size == 0:
+            raise InputError("a cell's outcome needs at least one evaluation score.")
+        self.scores = [float(v) for v in scores]
+        if self.violations is not None:
+            viol = np.asarray(self.violations, dtype=float).reshape(-1)
+            if viol.size != scores.size:
+                raise InputError(f"violations has {viol.size} entries for {scores.size} "
+                                 "evaluation episodes; give one count per episode.")
+            self.violations = [float(v) for v in viol]
+        for name in ("reference", "random"):
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, float(value))
+
+
+class CellContext:
+    """Where a running cell keeps its files and what it may use.
+
+    ``checkpoint_dir`` is the cell's own folder for training checkpoints (outside git, kept
+    until the cell's result is stored, so an interrupted cell resumes there);
+    ``cache_dir`` holds artefacts the cells of a domain share (datasets, relabelled
+    datasets, experts, learned models), built once through :meth:`shared`. ``device`` is
+    ``"cpu"`` or ``"cuda"``, ``threads`` the CPU threads the cell may use, ``budget`` the
+    preset's sizes, ``log`` a logger named after the cell.
+    """
+
+    def __init__(self, cell: Cell, preset: Preset, *, root: str | os.PathLike[str] | None = None,
+                 device: str = "cpu", threads: int = 1) -> None:
+        base = Path(root) if root is not None else cache_root() / "experiments"
+        self.cell = cell
+        self.preset = preset
+        self.budget: dict[str, Any] = preset.budget()
+        self.checkpoint_dir = base / slug(cell.domain) / cell.preset / cell.id
+        self.cache_dir = base / slug(cell.domain) / "shared"
+        self.device = device
+        self.threads = int(threads)
+        self.log = logging.getLogger(f"ohio_opt.experiments.{cell.domain}.{cell.id}")
+        self._memo: dict[Path, Any] = _PROCESS_MEMO
+
+    def shared(self, key: str | Sequence[Any], build: Callable[[], T], *,
+               save: Callable[[T, Path], None] | None = None,
+               load: Callable[[Path], T] | None = None) -> T:
+        """The artefact named ``key``, built by ``build()`` the first time any cell asks.
+
+        ``key`` names the artefact and every setting it depends on (``("dataset", "HR",
+        250)``): cells asking for the same key get the same object. The first caller builds
+        it under a file lock (a second process asking meanwhile waits, then loads), writes it
+        atomically, and later callers load it; within one process it is also kept in
+        memory. ``save(obj, path)`` / ``load(path)`` give the file format (default: pickle
+        of ``obj``, for artefacts of this package's own making).
+        """
+        parts = [key] if isinstance(key, str) else list(key)
+        text = json.dumps(parts, sort_keys=True, default=str)
+        name = slug("-".join(str(p) for p in parts))[:80] + "-" + hashlib.sha256(
+            text.encode()).hexdigest()[:10]
+        path = self.cache_dir / name
+        if path in self._memo:
+            return self._memo[path]  # type: ignore[no-any-return]
+        load_fn = load or _pickle_load
+        save_fn = save or _pickle_save
+        with _file_lock(self.cache_dir / f".{name}.lock"):
+            if path.exists():
+                obj = load_fn(path)
+            else:
+                obj = build()
+                save_fn(obj, path)
+                (self.cache_dir / f"{name}.key.json").write_text(text + "\n")
+        self._memo[path] = obj
+        return obj
+
+    def clear_checkpoints(self) -> None:
+        """Remove the cell's checkpoint folder (the runner calls it once the result is stored)."""
+        import shutil
+
+        shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
+
+
+_PROCESS_MEMO: dict[Path, Any] = {}
+
+
+def _pickle_save(obj: Any, path: Path) -> None:
+    with atomic_write(path) as fh:
+        pickle.dump(obj, fh, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _pickle_load(path: Path) -> Any:
+    with open(path, "rb") as fh:
+        return pickle.load(fh)  # noqa: S301 - our own cache files
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    import fcntl
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def fit_resumable(learner: Any, dataset: Any, steps: int, context: CellContext, *,
+                  name: str = "learner", every: int = 1000) -> Any:
+    """Train an ``ohio_opt.rl`` learner for ``steps`` updates, checkpointing every ``every``.
+
+    The checkpoint is ``context.checkpoint_dir / f"{name}.pt"``; when it exists (the cell
+    was interrupted) training resumes from it, so the updates already done count toward
+    ``steps`` and the result is the one an uninterrupted run gives. Returns the learner.
+    """
+    if every < 1:
+        raise InputError(f"every must be a positive number of updates; got {every}.")
+    context.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    learner.fit(dataset, steps, checkpoint_path=context.checkpoint_dir / f"{name}.pt",
+                checkpoint_interval=every, progress=False)
+    return learner
+
+
+class Domain(ABC):
+    """A domain's results table: its grid of cells, how one runs, the paper's figures.
+
+    Subclasses set the class attributes and implement :meth:`grid` and :meth:`run_cell`.
+
+    ``paper_table`` maps ``(row, column)`` to the paper's figure (an object with ``mean``
+    and ``std``, e.g. ``ohio_opt.problems.paper.PaperCell``), handed in by the domain;
+    ``rows`` and ``columns`` are the table's labels in order; ``presets`` the budgets by
+    name; ``normalisation`` one line saying what 100 means; ``spread`` which standard
+    deviation the table prints: ``"seeds"`` (over the seeds' mean scores) or
+    ``"episodes"`` (over every evaluation episode of every seed).
+    """
+
+    name: str = ""
+    paper_table: Mapping[tuple[str, str], Any] = {}
+    rows: tuple[str, ...] = ()
+    columns: tuple[str, ...] = ()
+    presets: Mapping[str, Preset] = {}
+    normalisation: str = ""
+    spread: str = "seeds"
+
+    @abstractmethod
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        """Every cell of the table at ``preset`` for ``seeds``, in the table's order."""
+
+    @abstractmethod
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        """Train and evaluate one cell (resuming from ``context.checkpoint_dir`` if there)."""
+
+    def claims(self, table: ResultTable) -> list[ClaimCheck]:
+        """The paper's claims checked on ``table``; none by default."""
+        return []
+
+    def normalise(self, scores: np.ndarray, reference: float | None,
+                  random: float | None = None) -> np.ndarray:
+        """Per-episode normalised scores: ``100 · (score − random) / (reference − random)``.
+
+        With no reference the raw scores are returned.
+        """
+        scores = np.asarray(scores, dtype=float)
+        if reference is None:
+            return scores
+        low = 0.0 if random is None else float(random)
+        if reference == low:
+            raise InputError(f"{self.name}: the normalisation reference equals the random "
+                             f"score ({reference}); the normalised score is undefined.")
+        return 100.0 * (scores - low) / (float(reference) - low)
+
+    # ------------------------------------------------------------------ concrete helpers
+    def preset(self, name: str) -> Preset:
+        """The preset ``name``, or an error listing the known ones."""
+        try:
+            return self.presets[name]
+        except KeyError:
+            raise InputError(f"domain {self.name!r} has no preset {name!r}; choose from "
+                             f"{sorted(self.presets)}.") from None
+
+    def cells(self, preset: str, rows: Sequence[str] | None = None,
+              columns: Sequence[str] | None = None,
+              seeds: int | Sequence[int] | None = None) -> list[Cell]:
+        """The grid at ``preset``, restricted to ``rows`` / ``columns`` when given.
+
+        ``seeds``: a count ``N`` (seeds ``0 … N−1``), a sequence of seeds, or None for the
+        preset's own.
+        """
+        p = self.preset(preset)
+        for what, given, known in (("row", rows, self.rows), ("column", columns, self.columns)):
+            unknown = [v for v in (given or ()) if v not in known]
+            if unknown:
+                raise InputError(f"domain {self.name!r} has no {what} {unknown}; choose "
+                                 f"from {list(known)}.")
+        if seeds is None:
+            chosen: tuple[int, ...] = p.seeds
+        elif isinstance(seeds, int):
+            if seeds < 1:
+                raise InputError(f"seeds must be a positive count; got {seeds}.")
+            chosen = tuple(range(seeds))
+        else:
+            chosen = tuple(int(s) for s in seeds)
+        out = [c for c in self.grid(p, chosen)
+               if (rows is None or c.dataset in rows) and (columns is None or c.column in columns)]
+        return out
+
+    def cell(self, dataset: str, column: str, family: str, algorithm: str, seed: int,
+             preset: str | Preset, **options: Any) -> Cell:
+        """A :class:`Cell` of this domain (a convenience for :meth:`grid`)."""
+        name = preset.name if isinstance(preset, Preset) else preset
+        return Cell(self.name, dataset, column, family, algorithm, seed, name, Options(options))
+
+
+_REGISTERED: dict[str, Domain] = {}
+
+
+def register(instance: Domain) -> Domain:
+    """Make ``instance`` known to :func:`domain` in this process (tests, notebooks)."""
+    if not isinstance(instance, Domain):
+        raise InputError(f"register() takes a Domain instance; got {type(instance).__name__}.")
+    if not instance.name:
+        raise InputError("a domain needs a name before it is registered.")
+    _REGISTERED[instance.name] = instance
+    return instance
+
+
+def _entry_points() -> dict[str, metadata.EntryPoint]:
+    return {ep.name: ep for ep in metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def domains() -> list[str]:
+    """Names of the known domains (entry points and :func:`register`-ed), sorted."""
+    return sorted({*_entry_points(), *_REGISTERED})
+
+
+def domain(name: str) -> Domain:
+    """The domain called ``name``: registered in-process, else loaded from its entry point."""
+    if name in _REGISTERED:
+        return _REGISTERED[name]
+    eps = _entry_points()
+    if name not in eps:
+        raise InputError(f"unknown domain {name!r}; known domains: {domains()}. A domain "
+                         f"is registered through the {ENTRY_POINT_GROUP!r} entry-point "
+                         "group or ohio_opt.experiments.register().")
+    try:
+        obj = eps[name].load()
+    except (ImportError, AttributeError) as err:
+        raise InputError(f"domain {name!r} is declared as {eps[name].value!r} but cannot be "
+                         f"loaded ({type(err).__name__}: {err}); is its package complete "
+                         "and installed (pip install -e .)?") from err
+    if not isinstance(obj, Domain):
+        raise InputError(f"entry point {name!r} = {eps[name].value!r} is a "
+                         f"{type(obj).__name__}, not a Domain instance.")
+    _REGISTERED[name] = obj
+    return obj

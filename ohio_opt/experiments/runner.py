@@ -1,0 +1,277 @@
+"""Running a grid of cells: in-process, or as Ray tasks on this machine or a cluster.
+
+:func:`run_cells` skips cells the store already has, runs the others and stores each result
+as soon as it arrives, so an interrupted grid loses at most the cells in flight (and those
+resume from their training checkpoints). A failing cell is reported with its traceback
+and never stops the others.
+
+Ray Core rather than Ray Tune: a cell is one self-contained training-and-evaluation job
+with a fixed budget, not a trial of a hyper-parameter search; Core tasks give exactly the
+scheduling needed (per-task ``num_cpus`` / ``num_gpus``, retries when a worker dies)
+without Tune's trial directories, reporters and search state, and results go to our own
+store rather than Tune's. ``ray`` is imported only when ``backend="ray"``.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ohio_opt.errors import InputError
+
+from .cells import Cell
+from .domain import CellContext, CellOutcome, Domain, domain
+from .store import Store, run_info
+
+__all__ = ["run_cells", "RunReport", "CellFailure", "execute_cell", "BACKENDS"]
+
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class CellFailure:
+    """A cell that raised (or whose worker died): the error's one line and its traceback."""
+
+    cell: Cell
+    error: str
+    traceback: str
+
+
+@dataclass
+class RunReport:
+    """What :func:`run_cells` did: cells stored now, skipped (already stored), failed."""
+
+    done: list[Cell] = field(default_factory=list)
+    skipped: list[Cell] = field(default_factory=list)
+    failed: list[CellFailure] = field(default_factory=list)
+    wall_seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """Whether no cell failed."""
+        return not self.failed
+
+    def summary(self) -> str:
+        text = (f"{len(self.done)} cell(s) run, {len(self.skipped)} already stored, "
+                f"{len(self.failed)} failed, in {self.wall_seconds:.1f} s.")
+        if not self.failed:
+            return text
+        parts = [text, "", "Failed cells:"]
+        for f in self.failed:
+            parts += [f"- {f.cell} ({f.cell.id}): {f.error}", _indent(f.traceback.rstrip())]
+        return "\n".join(parts)
+
+
+def _indent(text: str) -> str:
+    return "\n".join("    " + line for line in text.splitlines())
+
+
+def _set_threads(threads: int) -> None:
+    # Torch is never imported here; a domain that has loaded it gets the cell's threads.
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        torch.set_num_threads(threads)
+
+
+def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: str = "cpu",
+                 threads: int = 1) -> dict[str, Any]:
+    """Run one cell where this is called (the Ray task's body, and the local backend's).
+
+    Returns ``{"outcome", "wall_seconds", "machine"}``; the outcome's budget is the
+    preset's sizes updated with what the domain reported. The cell's checkpoints are
+    removed once it has finished.
+    """
+    context = CellContext(cell, dom.preset(cell.preset), root=cache, device=device,
+                          threads=threads)
+    _set_threads(threads)
+    t0 = time.perf_counter()
+    outcome = dom.run_cell(cell, context)
+    wall = time.perf_counter() - t0
+    if not isinstance(outcome, CellOutcome):
+        raise InputError(f"{dom.name}.run_cell returned a {type(outcome).__name__}; it must "
+                         "return a CellOutcome.")
+    outcome.budget = {**context.budget, **outcome.budget}
+    context.clear_checkpoints()
+    return {"outcome": outcome, "wall_seconds": wall,
+            "machine": {"cores": os.cpu_count(), "hostname": platform.node(),
+                        "threads": threads, "device": device}}
+
+
+def _resolve(cells: Sequence[Cell], domains: dict[str, Domain] | None) -> dict[str, Domain]:
+    out = dict(domains or {})
+    for name in {c.domain for c in cells}:
+        if name not in out:
+            out[name] = domain(name)
+    return out
+
+
+def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | None = None,
+              device: str = "cpu", cpus_per_cell: int = 1,
+              store: Store | str | os.PathLike[str] = "results", progress: bool = True,
+              command: str | None = None, cache: str | os.PathLike[str] | None = None,
+              max_retries: int = 3, domains: dict[str, Domain] | None = None) -> RunReport:
+    """Run every cell of ``cells`` that ``store`` lacks and store each result as it arrives.
+
+    Parameters
+    ----------
+    cells
+        From :meth:`Domain.cells`; the domains are looked up by name (:func:`domain`)
+        unless given in ``domains``.
+    backend
+        ``"local"``: one after another in this process (no Ray). ``"ray"``: one Ray task
+        per cell; ``ray.init()`` on this machine's cores unless Ray is already initialised,
+        or joins the cluster at ``address``.
+    device, cpus_per_cell
+        Each cell's resources: ``num_cpus=cpus_per_cell`` and, for ``device="cuda"``,
+        ``num_gpus=1``; the cell sees them as ``context.device`` / ``context.threads``.
+    store
+        A :class:`Store` or its root folder.
+    progress
+        A tqdm bar (cells done / running / failed, ETA) and, at the end, the failure
+        report on stderr.
+    command
+        The command recorded with each result (default: this process's command line).
+    cache
+        Root of the checkpoints and shared artefacts (default
+        ``$OHIO_CACHE/experiments`` or ``~/.cache/ohio-opt/experiments``).
+    max_retries
+        Ray only: how often a cell whose worker died is started again; it resumes from its
+        checkpoint. A cell that raises is not retried.
+
+    Returns a :class:`RunReport`; failed cells are in ``report.failed`` with tracebacks.
+    """
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {BACKENDS}; got {backend!r}.")
+    if device not in ("cpu", "cuda"):
+        raise InputError(f"device must be 'cpu' or 'cuda'; got {device!r}.")
+    if cpus_per_cell < 1:
+        raise InputError(f"cpus_per_cell must be at least 1; got {cpus_per_cell}.")
+    if address is not None and backend != "ray":
+        raise InputError("address joins a Ray cluster; pass backend='ray' with it.")
+    st = store if isinstance(store, Store) else Store(store)
+    doms = _resolve(cells, domains)
+    for cell in cells:
+        doms[cell.domain].preset(cell.preset)  # refuse an unknown preset before any work
+    t0 = time.perf_counter()
+    report = RunReport()
+    todo: list[Cell] = []
+    for cell in dict.fromkeys(cells):
+        (report.skipped if st.has(cell) else todo).append(cell)
+    info = run_info(command=command, device=device)
+    cache_s = None if cache is None else str(Path(cache).resolve())
+    bar = _Progress(len(todo), progress)
+    try:
+        if backend == "local":
+            _run_local(todo, doms, st, info, cache_s, device, cpus_per_cell, report, bar)
+        else:
+            _run_ray(todo, doms, st, info, cache_s, device, cpus_per_cell, address,
+                     max_retries, report, bar)
+    finally:
+        bar.close()
+        report.wall_seconds = time.perf_counter() - t0
+    if progress and report.failed:
+        print(report.summary(), file=sys.stderr)
+    return report
+
+
+def _store(st: Store, cell: Cell, result: dict[str, Any], info: dict[str, Any]) -> None:
+    machine = {**info["machine"], **result["machine"]}
+    st.save(cell, result["outcome"], result["wall_seconds"], {**info, "machine": machine})
+
+
+def _run_local(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[str, Any],
+               cache: str | None, device: str, threads: int, report: RunReport,
+               bar: _Progress) -> None:
+    for cell in todo:
+        bar.update(running=1)
+        try:
+            result = execute_cell(doms[cell.domain], cell, cache=cache, device=device,
+                                  threads=threads)
+        except Exception as err:  # one failing cell never stops the others
+            report.failed.append(CellFailure(cell, f"{type(err).__name__}: {err}",
+                                             traceback.format_exc()))
+            bar.update(running=0, failed=1)
+            continue
+        _store(st, cell, result, info)
+        report.done.append(cell)
+        bar.update(running=0, done=1)
+
+
+def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[str, Any],
+             cache: str | None, device: str, cpus: int, address: str | None,
+             max_retries: int, report: RunReport, bar: _Progress) -> None:
+    try:
+        import ray
+    except ImportError as err:
+        raise InputError("backend='ray' needs Ray: pip install 'ohio-opt[ray]'.") from err
+    if not todo:
+        return
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    try:
+        task = ray.remote(_ray_task).options(
+            num_cpus=cpus, num_gpus=1 if device == "cuda" else 0, max_retries=max_retries,
+            retry_exceptions=False)
+        pending = {task.remote(doms[c.domain], c, cache, device, cpus): c for c in todo}
+        total_cpus = float(ray.cluster_resources().get("CPU", cpus))
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in ready:
+                cell = pending.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except Exception as err:  # the task raised or its worker died for good
+                    cause = getattr(err, "cause", None) or err
+                    report.failed.append(CellFailure(
+                        cell, f"{type(cause).__name__}: {cause}".splitlines()[0],
+                        str(err)))
+                    bar.update(failed=1)
+                    continue
+                _store(st, cell, result, info)
+                report.done.append(cell)
+                bar.update(done=1)
+            free = float(ray.available_resources().get("CPU", 0.0))
+            bar.update(running=min(len(pending), int(round((total_cpus - free) / cpus))))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _ray_task(dom: Domain, cell: Cell, cache: str | None, device: str,
+              threads: int) -> dict[str, Any]:
+    return execute_cell(dom, cell, cache=cache, device=device, threads=threads)
+
+
+class _Progress:
+    """A tqdm bar over the cells to run: done, running and failed counts, and the ETA."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.counts = {"done": 0, "running": 0, "failed": 0}
+        self.bar: Any = None
+        if enabled and total:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, desc="cells", unit="cell", dynamic_ncols=True)
+
+    def update(self, *, done: int = 0, failed: int = 0, running: int | None = None) -> None:
+        self.counts["done"] += done
+        self.counts["failed"] += failed
+        if running is not None:
+            self.counts["running"] = running
+        if self.bar is not None:
+            if done or failed:
+                self.bar.update(done + failed)
+            self.bar.set_postfix(self.counts, refresh=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

@@ -1,0 +1,180 @@
+"""A domain's results table from the store: ours (mean ± std over seeds) beside the paper's."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ohio_opt.errors import InputError
+
+from .domain import ClaimCheck, Domain
+from .store import CellRecord, Store
+
+__all__ = ["Entry", "ResultTable", "build_table", "render_markdown", "render_json"]
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One table entry over its seeds: normalised mean and spreads, and the paper's figure.
+
+    ``mean`` is the mean of the seeds' mean normalised scores; ``std_seeds`` the standard
+    deviation of those seed means; ``std_episodes`` that of every evaluation episode of
+    every seed. ``std`` is the one the domain prints (``Domain.spread``).
+    """
+
+    row: str
+    column: str
+    mean: float
+    std: float
+    std_seeds: float
+    std_episodes: float
+    seeds: tuple[int, ...]
+    episodes: int
+    violations: float | None
+    paper: Any | None
+
+    def text(self, digits: int = 1) -> str:
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+
+    def to_dict(self) -> dict[str, Any]:
+        paper = None if self.paper is None else {"mean": float(self.paper.mean),
+                                                 "std": float(self.paper.std)}
+        return {"row": self.row, "column": self.column, "mean": self.mean, "std": self.std,
+                "std_seeds": self.std_seeds, "std_episodes": self.std_episodes,
+                "seeds": list(self.seeds), "episodes": self.episodes,
+                "violations_mean": self.violations, "paper": paper}
+
+
+@dataclass
+class ResultTable:
+    """The entries of one domain at one preset, in the domain's row and column order."""
+
+    domain: str
+    preset: str
+    rows: tuple[str, ...]
+    columns: tuple[str, ...]
+    entries: dict[tuple[str, str], Entry]
+    budget: dict[str, list[Any]]
+    normalisation: str
+    spread: str
+    wall_seconds: float
+    claims: list[ClaimCheck] = field(default_factory=list)
+    migrated: int = 0
+
+    def get(self, row: str, column: str) -> Entry | None:
+        """The entry at ``(row, column)``, None when the store has none."""
+        return self.entries.get((row, column))
+
+    def budget_line(self) -> str:
+        parts = []
+        for key, values in self.budget.items():
+            shown = " / ".join(_fmt(v) for v in values)
+            parts.append(f"{key} {shown}")
+        return f"Budget `{self.preset}`: " + ", ".join(parts) + "."
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, list):
+        return ", ".join(_fmt(v) for v in value)
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10_000:
+        return f"{value:,}"
+    return str(value)
+
+
+def build_table(domain: Domain, store: Store, preset: str) -> ResultTable:
+    """The table of ``domain`` at ``preset`` from ``store``'s records (seeds grouped)."""
+    records = store.records(domain.name, preset)
+    if not records:
+        have = store.presets(domain.name)
+        raise InputError(f"the store {store.root} has no results for {domain.name!r} at preset "
+                         f"{preset!r}" + (f" (it has {have})" if have else "") +
+                         f"; run `ohio run {domain.name} --preset {preset}` first.")
+    if domain.spread not in ("seeds", "episodes"):
+        raise InputError(f"{domain.name}: spread must be 'seeds' or 'episodes'; got "
+                         f"{domain.spread!r}.")
+    groups: dict[tuple[str, str], list[CellRecord]] = {}
+    for rec in records:
+        groups.setdefault(rec.cell.entry, []).append(rec)
+    entries = {key: _entry(domain, key, recs) for key, recs in groups.items()}
+    rows = tuple(r for r in domain.rows if any(k[0] == r for k in entries)) + tuple(
+        sorted({k[0] for k in entries} - set(domain.rows)))
+    columns = tuple(c for c in domain.columns if any(k[1] == c for k in entries)) + tuple(
+        sorted({k[1] for k in entries} - set(domain.columns)))
+    budget: dict[str, list[Any]] = {}
+    for rec in records:
+        for key, value in rec.outcome.budget.items():
+            if key == "seeds":
+                continue
+            seen = budget.setdefault(key, [])
+            if value not in seen:
+                seen.append(value)
+    seeds = sorted({rec.cell.seed for rec in records})
+    budget["seeds"] = [seeds]
+    table = ResultTable(domain.name, preset, rows, columns, entries, budget,
+                        domain.normalisation, domain.spread,
+                        float(sum(r.wall_seconds for r in records)),
+                        migrated=sum(1 for r in records if r.info.get("migrated")))
+    table.claims = list(domain.claims(table))
+    return table
+
+
+def _entry(domain: Domain, key: tuple[str, str], recs: Sequence[CellRecord]) -> Entry:
+    recs = sorted(recs, key=lambda r: r.cell.seed)
+    per_seed = [domain.normalise(np.asarray(r.outcome.scores), r.outcome.reference,
+                                 r.outcome.random) for r in recs]
+    means = np.array([s.mean() for s in per_seed])
+    every = np.concatenate(per_seed)
+    std_seeds, std_episodes = float(means.std()), float(every.std())
+    viol = [v for r in recs if (v := r.outcome.violations) is not None]
+    return Entry(row=key[0], column=key[1], mean=float(means.mean()),
+                 std=std_episodes if domain.spread == "episodes" else std_seeds,
+                 std_seeds=std_seeds, std_episodes=std_episodes,
+                 seeds=tuple(r.cell.seed for r in recs), episodes=int(every.size),
+                 violations=float(np.mean(np.concatenate(viol))) if viol else None,
+                 paper=domain.paper_table.get(key))
+
+
+def render_markdown(table: ResultTable, digits: int = 1) -> str:
+    """The table as markdown: ``ours (paper)`` per entry, then the budget line and claims."""
+    spread = ("std over every evaluation episode of every seed" if table.spread == "episodes"
+              else "std over the seeds' means")
+    lines = [f"{table.normalisation} Ours: mean over seeds ± {spread}; the paper's in "
+             "parentheses.", "",
+             "| dataset | " + " | ".join(table.columns) + " |",
+             "|---|" + "---|" * len(table.columns)]
+    for row in table.rows:
+        cells = []
+        for column in table.columns:
+            entry = table.get(row, column)
+            if entry is None:
+                cells.append("–")
+                continue
+            paper = "" if entry.paper is None else f" ({entry.paper})"
+            cells.append(f"{entry.text(digits)}{paper}")
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    lines += ["", table.budget_line()]
+    if table.migrated:
+        lines.append(f"{table.migrated} of the cells were migrated from earlier result files "
+                     "(their records keep the original command and commit).")
+    if table.claims:
+        lines += ["", "Claims:"]
+        for check in table.claims:
+            mark = {True: "holds", False: "does not hold", None: "not checked"}[check.holds]
+            detail = f" — {check.detail}" if check.detail else ""
+            lines.append(f"- {check.claim}: **{mark}**{detail}")
+    return "\n".join(lines) + "\n"
+
+
+def render_json(table: ResultTable) -> str:
+    """The table as JSON for tools."""
+    return json.dumps({
+        "domain": table.domain, "preset": table.preset, "rows": list(table.rows),
+        "columns": list(table.columns), "normalisation": table.normalisation,
+        "spread": table.spread, "budget": table.budget, "wall_seconds": table.wall_seconds,
+        "entries": [e.to_dict() for e in table.entries.values()],
+        "claims": [c.to_dict() for c in table.claims],
+    }, indent=1) + "\n"

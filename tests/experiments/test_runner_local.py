@@ -1,0 +1,88 @@
+"""The local backend: skip stored cells, resume from checkpoints, report failures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+from toy_domain import BUILDS_FILE, DOMAIN
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import Cell, CellContext, Store, run_cells
+
+
+def _run(cells, tmp_path, **kw):
+    return run_cells(cells, store=Store(tmp_path / "results"), progress=False,
+                     cache=tmp_path / "cache", domains={"toy": DOMAIN}, **kw)
+
+
+def test_grid_runs_stores_and_skips_what_is_stored(tmp_path):
+    cells = DOMAIN.cells("quick")
+    first = _run(cells, tmp_path)
+    assert first.ok and len(first.done) == len(cells) and not first.skipped
+    # Datasets are shared: built once per row however many cells use them.
+    assert sorted((tmp_path / "cache" / "toy" / "shared" / BUILDS_FILE).read_text().split()) == [
+        "easy", "hard"]
+    # Checkpoints of finished cells are gone.
+    assert not any((tmp_path / "cache" / "toy" / "quick").glob("*/progress.json"))
+    again = _run(cells, tmp_path)
+    assert again.done == [] and len(again.skipped) == len(cells)
+
+
+def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path):
+    good = DOMAIN.cells("quick", rows=["easy"])
+    bad = Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 9, "quick", {"fail": True})
+    report = _run([good[0], bad, *good[1:]], tmp_path)
+    assert not report.ok and [f.cell for f in report.failed] == [bad]
+    assert "RuntimeError: cell" in report.failed[0].error
+    assert "told to fail" in report.failed[0].traceback and "run_cell" in report.failed[0].traceback
+    assert report.done == good
+    store = Store(tmp_path / "results")
+    assert all(store.has(c) for c in good) and not store.has(bad)
+    assert "Failed cells:" in report.summary() and bad.id in report.summary()
+
+
+def test_an_interrupted_cell_resumes_from_its_checkpoint(tmp_path):
+    cell = Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 0, "quick",
+                {"die_at": 2, "marker": str(tmp_path / "die-once")})
+    (tmp_path / "die-once").write_text("")
+    # The first run's process ends mid-cell (as a killed job would) ...
+    code = (f"import sys; sys.path.insert(0, {str(tmp_path.parent)!r}); "
+            f"sys.path.insert(0, {__file__.rsplit('/', 1)[0]!r}); "
+            "from toy_domain import DOMAIN; from ohio_opt.experiments import *; "
+            f"run_cells([Cell.from_dict({cell.to_dict()!r})], store={str(tmp_path / 'results')!r},"
+            f" cache={str(tmp_path / 'cache')!r}, progress=False, domains={{'toy': DOMAIN}})")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 3, proc.stderr
+    ctx = CellContext(cell, DOMAIN.preset("quick"), root=tmp_path / "cache")
+    assert json.loads((ctx.checkpoint_dir / "progress.json").read_text()) == {"step": 2}
+    # ... and the same command again resumes there.
+    report = _run([cell], tmp_path)
+    assert report.ok
+    rec = Store(tmp_path / "results").load(cell)
+    assert rec is not None and rec.outcome.metrics["resumed_from"] == 2
+    assert rec.outcome.budget["updates"] == 3
+
+
+def test_bad_arguments_are_refused_before_any_work(tmp_path):
+    cells = DOMAIN.cells("quick")[:1]
+    with pytest.raises(InputError, match="backend must be one of"):
+        _run(cells, tmp_path, backend="dask")
+    with pytest.raises(InputError, match="device must be"):
+        _run(cells, tmp_path, device="tpu")
+    with pytest.raises(InputError, match="backend='ray'"):
+        _run(cells, tmp_path, address="ray://head:10001")
+    with pytest.raises(InputError, match="no preset 'huge'"):
+        _run([Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 0, "huge")], tmp_path)
+    assert not (tmp_path / "results").exists()
+
+
+def test_import_ohio_opt_experiments_imports_neither_ray_nor_torch():
+    code = ("import sys, ohio_opt, ohio_opt.experiments, ohio_opt.cli; "
+            "print('ray' in sys.modules, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True)
+    assert out.stdout.strip() == "False False"

@@ -1,0 +1,98 @@
+"""A tiny domain for the runner's tests: seconds per grid, deterministic scores.
+
+Each cell "trains" for ``updates`` steps, one checkpoint file per step in its
+``checkpoint_dir`` (so an interrupted cell resumes where it stopped), on a "dataset" built
+once per row through ``context.shared``, and scores ``episodes`` evaluation episodes drawn
+from a generator seeded by the cell. Options steer the failure modes the tests need:
+``fail=True`` raises, ``die_at=K`` ends the process at step K once (while a marker file
+named by ``marker`` exists), ``sleep`` slows each step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ohio_opt.experiments import CellOutcome, ClaimCheck, Domain, Preset
+from ohio_opt.problems.paper import PaperCell
+
+PAPER = {("easy", "OHIO BC"): PaperCell(98.0, 2.0), ("easy", "E2E BC"): PaperCell(90.0, 5.0),
+         ("hard", "OHIO BC"): PaperCell(80.0, 10.0)}
+BUILDS_FILE = "builds.txt"
+
+
+class ToyDomain(Domain):
+    name = "toy"
+    paper_table = PAPER
+    rows = ("easy", "hard")
+    columns = ("OHIO BC", "E2E BC")
+    presets = {"quick": Preset("quick", {"updates": 3, "episodes": 4, "width": 8},
+                               seeds=(0, 1)),
+               "paper": Preset("paper", {"updates": 5, "episodes": 6, "width": 64},
+                               seeds=(0, 1, 2))}
+    normalisation = "Normalised score 100 × return / 50."
+    spread = "seeds"
+
+    def grid(self, preset, seeds):
+        return [self.cell(r, c, c.split()[0], "BC", s, preset)
+                for r in self.rows for c in self.columns for s in seeds]
+
+    def run_cell(self, cell, context):
+        opts = dict(cell.options)
+        if opts.get("fail"):
+            raise RuntimeError(f"cell {cell.id} was told to fail")
+        data = context.shared(("data", cell.dataset), lambda: _build(context, cell.dataset))
+        ck = context.checkpoint_dir / "progress.json"
+        context.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        done = json.loads(ck.read_text())["step"] if ck.exists() else 0
+        resumed_from = done
+        while done < context.budget["updates"]:
+            if opts.get("die_at") == done and Path(opts["marker"]).exists():
+                Path(opts["marker"]).unlink()
+                os._exit(3)
+            time.sleep(float(opts.get("sleep", 0.0)))
+            done += 1
+            ck.write_text(json.dumps({"step": done}))
+        rng = np.random.default_rng([cell.seed, len(cell.dataset), len(cell.column)])
+        base = 49.0 if cell.column.startswith("OHIO") else 45.0
+        scores = base + data["offset"] + rng.normal(0.0, 1.0, context.budget["episodes"])
+        return CellOutcome(scores=scores, reference=50.0,
+                           metrics={"resumed_from": resumed_from, "pid": os.getpid()},
+                           budget={"updates": done})
+
+    def claims(self, table):
+        ohio, e2e = table.get("easy", "OHIO BC"), table.get("easy", "E2E BC")
+        if ohio is None or e2e is None:
+            return [ClaimCheck("OHIO beats E2E on easy", None, "entries missing")]
+        return [ClaimCheck("OHIO beats E2E on easy", ohio.mean > e2e.mean,
+                           f"{ohio.mean:.1f} vs {e2e.mean:.1f}")]
+
+
+def _build(context, row):
+    with open(context.cache_dir / BUILDS_FILE, "a") as fh:
+        fh.write(f"{row}\n")
+    return {"offset": 0.0 if row == "easy" else -10.0}
+
+
+DOMAIN = ToyDomain()
+
+
+def race_shared(args):
+    """``context.shared`` from another process: a slow build that counts its calls."""
+    from ohio_opt.experiments import CellContext
+
+    root, key = args
+    cell = DOMAIN.cells("quick")[0]
+    ctx = CellContext(cell, DOMAIN.preset("quick"), root=root)
+
+    def build():
+        with open(ctx.cache_dir / "count.txt", "a") as fh:
+            fh.write("built\n")
+        time.sleep(0.3)
+        return {"value": 42}
+
+    return ctx.shared(key, build)["value"]
