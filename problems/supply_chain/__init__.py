@@ -27,8 +27,11 @@ Where they differ:
   steps ``t = 1..T``; paper text, ``floor(m_t + U(0, d_var))`` with period ``T`` over
   ``t = 0..T-1``.
 - Order-up-to rule: research code, store ``i`` is sent ``S_i - (x_i - d_i - b_i)`` (its
-  inventory position nets the backlog, which the order covers); paper text,
-  ``S_i - max(0, x_i - d_i - b_i)``.
+  inventory position nets the backlog, which the order covers), and orders beyond the
+  warehouse stock are rationed from the stock *before* this step's finished production
+  is added, each share rounded down (``policies.OrderUpToPolicy``; this is what puts the
+  paper's Heur levels at its Beh. scores, 81 and 15); paper text,
+  ``S_i - max(0, x_i - d_i - b_i)``, rationed from the full stock.
 - Actions: research code, production and shipments are rounded to integers by the
   environment and the policies act in whole units; paper text, continuous.
 - Backorder cost for 1W3S: 1 in the research code, 1.5 in the paper's table (1W10S: 1.5 in

@@ -206,6 +206,9 @@ class SupplyChainSimulator:
         self.demand_path = np.zeros((self.batch_size, c.episode_length, c.n_stores))
         self.inventory = np.zeros((self.batch_size, c.n_nodes))
         self.backlog = np.zeros((self.batch_size, c.n_stores))
+        self.arriving_production = np.zeros(self.batch_size)
+        """``(B,)`` production ordered at the previous step, stocked at the warehouse at the
+        start of this one (included in ``inventory[:, 0]``; zero at reset)."""
         self._reset_called = False
         # Forecast features: expected demand over t+1..t+K, precomputed for every t.
         steps = np.arange(c.episode_length)[:, None] + 1 + np.arange(c.forecast_steps)[None, :]
@@ -343,6 +346,7 @@ class SupplyChainSimulator:
         self.inventory = np.broadcast_to(np.asarray(self.config.initial_inventory),
                                          (self.batch_size, self.n_nodes)).copy()
         self.backlog = np.zeros((self.batch_size, self.n_stores))
+        self.arriving_production = np.zeros(self.batch_size)
         self.t = 0
         self._reset_called = True
         return self.observation()
@@ -441,6 +445,7 @@ class SupplyChainSimulator:
         }
         self.inventory = new_inv
         self.backlog = backlog
+        self.arriving_production = production.copy()
         self.t += 1
         return self.observation(), reward, self.done, info
 

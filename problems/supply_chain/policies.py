@@ -49,14 +49,23 @@ class Policy(Protocol):
 class OrderUpToPolicy:
     """S-type policy: ship each store up to its level, produce the warehouse up to its level.
 
-    Store ``i`` with stock ``x_i``, demand ``d_i`` and backlog ``b_i`` is sent
+    Store ``i`` with stock ``x_i``, demand ``d_i`` and backlog ``b_i`` orders
     ``max(0, S_i - (x_i - d_i - b_i))`` in the ``"research_code"`` variant (the research
     code's inventory position, which covers the backlog), or ``max(0, S_i - y_i)`` with
     ``y_i = max(0, x_i - d_i - b_i)`` in ``"paper_text"`` (nothing is in transit with
-    travel time 1). When the warehouse cannot cover all orders they are rationed
-    proportionally (in whole units where actions are integers). The warehouse then
-    produces ``S_0 - (stock - shipped)``, within the production capacity and the warehouse
-    capacity. Levels are clipped to the capacities.
+    travel time 1). The warehouse then produces ``S_0 - (stock - shipped)``, within the
+    production capacity and the warehouse capacity. Levels are clipped to the capacities.
+
+    When the orders exceed the warehouse stock they are rationed proportionally. In the
+    ``"research_code"`` variant the rule is the research code's: the orders are checked
+    against, and rationed from, the warehouse stock *before* the production finishing this
+    step is stocked (``stock - SupplyChainSimulator.arriving_production``), and each share is
+    rounded down with no remainder handed out; the warehouse's production then counts the
+    full stock. So after a step of heavy production the stores get less than the warehouse
+    holds, which is what makes the paper's Heur datasets as weak as they are (1W10S with the
+    paper's levels: 15 % of MPC-Oracle under this rule, 81 % if the full stock were
+    rationed). In ``"paper_text"`` the full stock is rationed, in whole units where actions
+    are integers, the remainder to the largest fractional shares.
 
     Parameters
     ----------
@@ -95,10 +104,13 @@ class OrderUpToPolicy:
     def act(self, sim: SupplyChainSimulator) -> np.ndarray:
         c = self.config
         y = sim.available
-        position = y[:, 1:] - sim.backlog_after_sales if c.research_code else y[:, 1:]
-        orders = np.maximum(0.0, self.store_levels - position)
         stock = y[:, 0]
-        orders = ration(orders, stock, c.integer_actions)
+        if c.research_code:
+            orders = np.maximum(0.0, self.store_levels - (y[:, 1:] - sim.backlog_after_sales))
+            orders = _ration_down(orders, stock - sim.arriving_production)
+        else:
+            orders = np.maximum(0.0, self.store_levels - y[:, 1:])
+            orders = ration(orders, stock, c.integer_actions)
         left = np.maximum(0.0, stock - orders.sum(axis=1))
         room = np.minimum(c.production_capacity, c.warehouse_capacity - left)
         production = np.clip(self.warehouse_level - left, 0.0, room)
@@ -109,6 +121,15 @@ class OrderUpToPolicy:
     def describe(self) -> dict[str, Any]:
         return {"policy": self.name, "store_levels": np.asarray(self.store_levels).tolist(),
                 "warehouse_level": np.asarray(self.warehouse_level).tolist()}
+
+
+def _ration_down(orders: np.ndarray, stock: np.ndarray) -> np.ndarray:
+    """The research code's rationing: where ``orders (B, stores)`` exceed ``stock (B,)``,
+    each store gets ``floor(stock x its share of the orders)``; elsewhere the orders."""
+    total = orders.sum(axis=1)
+    short = total > stock + 1e-9
+    share = np.where(short, np.maximum(stock, 0.0) / np.maximum(total, 1e-300), 1.0)
+    return np.where(short[:, None], np.floor(orders * share[:, None] + 1e-9), orders)
 
 
 def simulate_returns(config: SupplyChainConfig, policy: Policy, demand: np.ndarray

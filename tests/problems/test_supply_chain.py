@@ -348,6 +348,49 @@ def test_grid_search_is_deterministic_and_beats_its_start():
     assert best.mean == pytest.approx(a.mean_return) and best.mean > empty.mean
 
 
+def test_order_up_to_rations_the_stock_before_this_steps_production_research_code():
+    """The research code's S-type rule: orders ``S - (x - d - b)`` are rationed from the
+    warehouse stock without the production finishing this step, each share rounded down;
+    production tops the full stock up to the warehouse level."""
+    c = sc.get_config("1W3S")
+    sim = sc.SupplyChainSimulator(c, 1)
+    demand = np.zeros((1, 30, 3))
+    demand[0, 0] = 2.0
+    sim.reset(demand=demand)
+    np.testing.assert_array_equal(sim.arriving_production, [0.0])
+    sim.inventory = np.array([[20.0, 1.0, 1.0, 1.0]])
+    sim.arriving_production = np.array([12.0])
+    policy = sc.OrderUpToPolicy(c, [3, 9, 13], 46)
+    # Orders 4, 10, 14 (28) against 20 - 12 = 8 units: floor(8 x share) = 1, 2, 4.
+    # Production: 46 - (20 - 7) = 33, cut to the production capacity 25.
+    np.testing.assert_array_equal(policy.act(sim), [[25.0, 1.0, 2.0, 4.0]])
+    _, _, _, info = sim.step(policy.act(sim))
+    np.testing.assert_array_equal(sim.arriving_production, info["production"])
+    # The paper-text rule rations the full stock (whole units, remainder to the largest
+    # fractional share): orders 3, 9, 13 (25) against 20.
+    paper = sc.get_config("1W3S", variant="paper_text")
+    sim = sc.SupplyChainSimulator(paper, 1)
+    sim.reset(demand=demand)
+    sim.inventory = np.array([[20.0, 1.0, 1.0, 1.0]])
+    sim.arriving_production = np.array([12.0])
+    np.testing.assert_allclose(sc.OrderUpToPolicy(paper, [3, 9, 13], 46).act(sim),
+                               [[25.0, 2.4, 7.2, 10.4]])
+
+
+@pytest.mark.parametrize("name,row", [("1W3S", "1W3S-Heur"), ("1W10S", "1W10S-Heur")])
+def test_paper_heuristic_levels_give_the_papers_behaviour_scores(name, row):
+    """The paper's Heur levels under the research code's rule score within 3 points of the
+    paper's Beh. column against MPC-Oracle (81.7 and 15.3; rationing the full warehouse
+    stock instead gave 87.5 and 80.7)."""
+    c = sc.get_config(name)
+    demand = sc.sample_demands(c, 6, 200)
+    heu = sc.evaluate(c, sc.behaviour_policy(c, "heuristic"), demand=demand)
+    oracle = sc.evaluate(c, sc.behaviour_policy(c, "mpc_oracle"), demand=demand)
+    score = normalised_score(heu.returns, oracle.returns)
+    assert abs(score - TABLE5[row, "behaviour"].mean) <= 3.0, score
+    assert heu.violations.sum() == 0
+
+
 def test_behaviour_policies_rank_as_expected_without_violations():
     c = sc.get_config("1W3S")
     demand = sc.sample_demands(c, 3, 21)
