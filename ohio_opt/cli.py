@@ -1,4 +1,4 @@
-"""The ``ohio`` command: relabel datasets on disk and inspect them.
+"""The ``ohio`` command: relabel datasets on disk, inspect them, run and render result tables.
 
     ohio info DATA.npz
     ohio relabel LOW.npz --controller my_pkg.my_mod:make_controller --out HIGH.npz \
@@ -19,6 +19,22 @@ with ``--resume`` continues from the last completed chunk and writes the same fi
 for byte, that an uninterrupted run would have (for ``dual_lp`` and ``kkt``, which solve
 windows in groups, give a fixed ``--chunk-size`` to be sure of every bit). The
 checkpoint is removed once the output is written.
+
+The experiment runner (``ohio_opt.experiments``)::
+
+    ohio run DOMAIN --preset P [--rows R ...] [--columns C ...] [--seeds N] \
+        [--backend local|ray] [--address A] [--device cpu|cuda] [--cpus-per-cell N] \
+        [--results DIR] [--quiet]
+    ohio results table DOMAIN [--preset P] [--format markdown|json] [--results DIR]
+    ohio results readme [--check] [--file README.md] [--results DIR]
+    ohio results domains
+
+``ohio run`` runs the domain's grid at the preset, skipping cells already in the store
+(``--results``, default ``results``); it exits with 1 when a cell failed, after the others
+finished and the failures were listed. ``ohio results table`` prints the table from the
+store beside the paper's figures. ``ohio results readme`` regenerates the blocks between
+``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``;
+with ``--check`` it changes nothing and exits with 1 when a block differs from the store.
 
 Exit codes: 0 success; 1 an unexpected error (with a traceback); 2 a bad argument, input
 file or controller (one line on stderr); 130 interrupted by Ctrl-C (SIGINT); 143 ended by
@@ -194,6 +210,68 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .experiments import domain, run_cells
+
+    dom = domain(args.domain)
+    cells = dom.cells(args.preset, rows=args.rows, columns=args.columns, seeds=args.seeds)
+    if not cells:
+        raise InputError(f"no cells of {args.domain!r} at preset {args.preset!r} match the "
+                         "given rows and columns.")
+    command = "ohio " + " ".join(args._argv)
+    report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,
+                       cpus_per_cell=args.cpus_per_cell, store=args.results,
+                       progress=not args.quiet, command=command)
+    if report.failed and args.quiet:  # without --quiet run_cells has listed them
+        print(report.summary(), file=sys.stderr)
+    print(report.summary() if not report.failed else
+          report.summary().splitlines()[0] + " (failures listed on stderr)")
+    return 0 if report.ok else 1
+
+
+def _cmd_results_table(args: argparse.Namespace) -> int:
+    from .experiments import Store, build_table, domain, render_json, render_markdown
+
+    store = Store(args.results)
+    dom = domain(args.domain)
+    preset = args.preset
+    if preset is None:
+        have = store.presets(dom.name)
+        if len(have) != 1:
+            raise InputError(f"the store {store.root} has results for {dom.name!r} at "
+                             f"{have or 'no preset'}; choose one with --preset.")
+        preset = have[0]
+    table = build_table(dom, store, preset)
+    print(render_json(table) if args.format == "json" else render_markdown(table), end="")
+    return 0
+
+
+def _cmd_results_readme(args: argparse.Namespace) -> int:
+    from .experiments import Store
+    from .experiments.readme import blocks, stale_blocks, update_blocks
+
+    path = Path(args.file)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise InputError(f"cannot read {path}: {err}") from err
+    store = Store(args.results)
+    found = blocks(text)
+    if args.check:
+        stale = stale_blocks(text, store)
+        for dom, preset in stale:
+            print(f"{path}: the results:{dom}:{preset} block differs from the store; run "
+                  f"`ohio results readme` to regenerate it", file=sys.stderr)
+        if not stale:
+            print(f"{path}: {len(found)} result block(s) agree with the store")
+        return 1 if stale else 0
+    new = update_blocks(text, store)
+    if new != text:
+        path.write_text(new)
+    print(f"{path}: {len(found)} result block(s) regenerated")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -206,7 +284,7 @@ def _positive_int(text: str) -> int:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="ohio", description="ohio-opt datasets on disk",
+        prog="ohio", description="ohio-opt datasets on disk and result tables",
         epilog="exit codes: 0 success, 2 bad argument/input (one line on stderr), "
                "130 Ctrl-C, 143 SIGTERM",
     )
@@ -252,7 +330,47 @@ def _parser() -> argparse.ArgumentParser:
                        help="continue an interrupted run from its checkpoint")
     p_rel.add_argument("--quiet", action="store_true", help="no progress bar")
     p_rel.set_defaults(func=_cmd_relabel)
+
+    p_run = sub.add_parser("run", help="run a domain's results table (skips stored cells)")
+    p_run.add_argument("domain", help="a domain name (see `ohio results domains`)")
+    p_run.add_argument("--preset", required=True, help="budget preset, e.g. quick, paper")
+    p_run.add_argument("--rows", nargs="+", default=None, help="only these rows (datasets)")
+    p_run.add_argument("--columns", nargs="+", default=None, help="only these columns")
+    p_run.add_argument("--seeds", type=_positive_int, default=None,
+                       help="seeds 0..N-1 (default: the preset's)")
+    p_run.add_argument("--backend", choices=("local", "ray"), default="local")
+    p_run.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
+    p_run.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    p_run.add_argument("--cpus-per-cell", type=_positive_int, default=1)
+    p_run.add_argument("--results", default="results", help="the results store's folder")
+    p_run.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_run.set_defaults(func=_cmd_run)
+
+    p_res = sub.add_parser("results", help="render result tables from the store")
+    res_sub = p_res.add_subparsers(dest="results_command", required=True)
+    p_tab = res_sub.add_parser("table", help="a domain's table beside the paper's")
+    p_tab.add_argument("domain")
+    p_tab.add_argument("--preset", default=None,
+                       help="budget preset (default: the only one stored)")
+    p_tab.add_argument("--format", choices=("markdown", "json"), default="markdown")
+    p_tab.add_argument("--results", default="results", help="the results store's folder")
+    p_tab.set_defaults(func=_cmd_results_table)
+    p_rd = res_sub.add_parser("readme", help="regenerate a markdown file's result blocks")
+    p_rd.add_argument("--check", action="store_true",
+                      help="change nothing; exit 1 when a block differs from the store")
+    p_rd.add_argument("--file", default="README.md")
+    p_rd.add_argument("--results", default="results", help="the results store's folder")
+    p_rd.set_defaults(func=_cmd_results_readme)
+    p_dom = res_sub.add_parser("domains", help="list the known domains")
+    p_dom.set_defaults(func=_cmd_domains)
     return parser
+
+
+def _cmd_domains(args: argparse.Namespace) -> int:
+    from .experiments import domains
+
+    print("\n".join(domains()))
+    return 0
 
 
 def _on_sigterm(signum: int, frame: Any) -> None:
@@ -260,7 +378,9 @@ def _on_sigterm(signum: int, frame: Any) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    args._argv = argv
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     previous = signal.getsignal(signal.SIGTERM)
     in_main = True

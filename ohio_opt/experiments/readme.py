@@ -1,0 +1,59 @@
+"""Result blocks of a markdown file, regenerated from the store.
+
+A block is the text between ``<!-- results:DOMAIN:PRESET begin -->`` and
+``<!-- results:DOMAIN:PRESET end -->``; :func:`update_blocks` replaces each block's body with
+the table :func:`render_markdown` makes from the store, and :func:`stale_blocks` names the
+blocks whose body differs from it (what ``ohio results readme --check`` and the tests use).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+
+from ohio_opt.errors import InputError
+
+from .domain import Domain, domain
+from .store import Store
+from .table import build_table, render_markdown
+
+__all__ = ["BLOCK", "blocks", "update_blocks", "stale_blocks"]
+
+BLOCK = re.compile(
+    r"(<!-- results:(?P<domain>[\w.-]+):(?P<preset>[\w.-]+) begin -->\n)(?P<body>.*?)"
+    r"(<!-- results:(?P=domain):(?P=preset) end -->)", re.S)
+
+
+def blocks(text: str) -> list[tuple[str, str]]:
+    """The ``(domain, preset)`` of every result block in ``text``, in order."""
+    found = [(m["domain"], m["preset"]) for m in BLOCK.finditer(text)]
+    opened = len(re.findall(r"<!-- results:[\w.-]+:[\w.-]+ begin -->", text))
+    if opened != len(found):
+        raise InputError(f"{opened} result block(s) begin but only {len(found)} end with the "
+                         "matching '<!-- results:DOMAIN:PRESET end -->' marker.")
+    return found
+
+
+def _render(store: Store, lookup: Callable[[str], Domain]) -> Callable[[re.Match[str]], str]:
+    def render(m: re.Match[str]) -> str:
+        table = build_table(lookup(m["domain"]), store, m["preset"])
+        return m.group(1) + render_markdown(table) + m.group(5)
+
+    return render
+
+
+def update_blocks(text: str, store: Store,
+                  lookup: Callable[[str], Domain] = domain) -> str:
+    """``text`` with every result block's body regenerated from ``store``."""
+    blocks(text)
+    return BLOCK.sub(_render(store, lookup), text)
+
+
+def stale_blocks(text: str, store: Store,
+                 lookup: Callable[[str], Domain] = domain) -> list[tuple[str, str]]:
+    """The ``(domain, preset)`` blocks of ``text`` whose body differs from the store."""
+    out = []
+    for m in BLOCK.finditer(text):
+        if _render(store, lookup)(m) != m.group(0):
+            out.append((m["domain"], m["preset"]))
+    return out

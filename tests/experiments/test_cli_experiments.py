@@ -1,0 +1,90 @@
+"""``ohio run`` / ``ohio results table|readme|domains`` on the toy domain."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from toy_domain import DOMAIN
+
+from ohio_opt.cli import main
+from ohio_opt.experiments import Cell, Store, register
+
+
+@pytest.fixture(autouse=True)
+def _toy():
+    register(DOMAIN)
+
+
+def test_run_then_table_markdown_and_json(tmp_path, capsys):
+    res = str(tmp_path / "results")
+    assert main(["run", "toy", "--preset", "quick", "--rows", "easy", "--seeds", "1",
+                 "--results", res, "--quiet"]) == 0
+    assert "2 cell(s) run, 0 already stored, 0 failed" in capsys.readouterr().out
+    store = Store(res)
+    recs = store.records("toy", "quick")
+    assert len(recs) == 2 and {r.cell.seed for r in recs} == {0}
+    assert recs[0].info["command"] == ("ohio run toy --preset quick --rows easy --seeds 1 "
+                                       f"--results {res} --quiet")
+    assert main(["run", "toy", "--preset", "quick", "--rows", "easy", "--seeds", "1",
+                 "--results", res, "--quiet"]) == 0
+    assert "0 cell(s) run, 2 already stored" in capsys.readouterr().out
+    assert main(["results", "table", "toy", "--results", res]) == 0
+    out = capsys.readouterr().out
+    assert "| easy |" in out and "(98.0 ± 2.0)" in out and "Budget `quick`" in out
+    assert main(["results", "table", "toy", "--results", res, "--format", "json"]) == 0
+    js = json.loads(capsys.readouterr().out)
+    assert js["preset"] == "quick" and len(js["entries"]) == 2
+
+
+def test_run_exits_1_when_a_cell_fails_and_keeps_the_others(tmp_path, capsys, monkeypatch):
+    res = str(tmp_path / "results")
+    real = DOMAIN.grid
+
+    def grid(preset, seeds):
+        return [*real(preset, seeds)[:1],
+                Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 9, preset.name, {"fail": True})]
+
+    monkeypatch.setattr(DOMAIN, "grid", grid)
+    assert main(["run", "toy", "--preset", "quick", "--results", res, "--quiet"]) == 1
+    captured = capsys.readouterr()
+    assert "1 failed" in captured.out and "told to fail" in captured.err
+    assert len(Store(res).records("toy", "quick")) == 1
+
+
+def test_bad_domain_preset_and_rows_are_one_line_errors(tmp_path, capsys):
+    assert main(["run", "nope", "--preset", "quick"]) == 2
+    assert "unknown domain 'nope'; known domains:" in capsys.readouterr().err
+    assert main(["run", "toy", "--preset", "huge", "--results", str(tmp_path)]) == 2
+    assert "no preset 'huge'" in capsys.readouterr().err
+    assert main(["run", "toy", "--preset", "quick", "--rows", "x"]) == 2
+    assert "no row ['x']" in capsys.readouterr().err
+    assert main(["results", "table", "toy", "--results", str(tmp_path)]) == 2
+    assert "choose one with --preset" in capsys.readouterr().err
+
+
+def test_readme_blocks_regenerate_and_check(tmp_path, capsys):
+    res = str(tmp_path / "results")
+    assert main(["run", "toy", "--preset", "quick", "--results", res, "--quiet"]) == 0
+    readme = tmp_path / "README.md"
+    readme.write_text("# Title\n\n<!-- results:toy:quick begin -->\nstale body\n"
+                      "<!-- results:toy:quick end -->\n\nafter\n")
+    assert main(["results", "readme", "--check", "--file", str(readme), "--results", res]) == 1
+    assert "results:toy:quick block differs" in capsys.readouterr().err
+    assert main(["results", "readme", "--file", str(readme), "--results", res]) == 0
+    text = readme.read_text()
+    assert "stale body" not in text and "| easy |" in text and text.endswith("\nafter\n")
+    assert main(["results", "readme", "--check", "--file", str(readme), "--results", res]) == 0
+    # A new result makes the block stale again.
+    assert main(["run", "toy", "--preset", "quick", "--seeds", "3", "--results", res,
+                 "--quiet"]) == 0
+    assert main(["results", "readme", "--check", "--file", str(readme), "--results", res]) == 1
+    readme.write_text("<!-- results:toy:quick begin -->\nno end\n")
+    assert main(["results", "readme", "--file", str(readme), "--results", res]) == 2
+    assert "matching" in capsys.readouterr().err
+
+
+def test_domains_lists_the_entry_points(capsys):
+    assert main(["results", "domains"]) == 0
+    names = capsys.readouterr().out.split()
+    assert "reacher" in names and "toy" in names
