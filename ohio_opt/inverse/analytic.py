@@ -28,8 +28,10 @@ from .base import (
     InverseResult,
     MethodSettings,
     check_real,
+    goal_uncertainty,
     initial_goals,
     jacobian_rank,
+    prior_converged,
     tolerance_of,
     whitener,
 )
@@ -93,6 +95,7 @@ class Analytic(InverseMethod):
         const = fmap.constant_affine
         self._operator: np.ndarray | None = None
         self._rank: int | None = None
+        self._prior_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         if const is not None:
             self._operator = self._solve_operator(const[0][None])[0]
             # The same map for every transition: its rank is computed once.
@@ -112,26 +115,80 @@ class Analytic(InverseMethod):
             op = np.linalg.pinv(Mw, rcond=PINV_RCOND)
         return op if W_half is None else np.einsum("nij,jk->nik", op, W_half)
 
+    def _prior_operators(self, M: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(N, nu, ny)`` and ``(N, nu, nu)`` operators of the goal under a prior.
+
+        The goal minimising ``|L^T (M u + c - y)|^2 + ridge |u|^2 + |W (u - g0)|^2`` is the
+        least-squares solution of the stacked system ``[L^T M; sqrt(ridge) I; W] u =
+        [L^T (y - c); 0; W g0]``, so ``u = D (y - c) + P g0``. The Moore-Penrose solution
+        of the stack keeps this continuous as ``W -> 0`` (today's least-norm goal).
+        """
+        k, ny, nu = M.shape
+        Mw = M if self.Lt is None else np.einsum("ij,njk->nik", self.Lt, M)
+        blocks = [Mw]
+        if self.settings.ridge > 0:
+            blocks.append(np.broadcast_to(np.sqrt(self.settings.ridge) * np.eye(nu),
+                                          (k, nu, nu)))
+        blocks.append(np.broadcast_to(W, (k, nu, nu)))
+        P = np.linalg.pinv(np.concatenate(blocks, axis=1), rcond=PINV_RCOND)
+        data = P[:, :, :ny]
+        if self.Lt is not None:
+            data = data @ self.Lt
+        return data, P[:, :, -nu:] @ W
+
+    def _constant_prior_operators(self, M: np.ndarray, W: np.ndarray
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The prior operators of a constant map, computed once per weight."""
+        key = W.tobytes()
+        ops = self._prior_cache.get(key)
+        if ops is None:
+            d, p = self._prior_operators(M[None], W)
+            ops = (d[0], p[0])
+            if len(self._prior_cache) >= 8:
+                self._prior_cache.clear()
+            self._prior_cache[key] = ops
+        return ops
+
     def solve(self, batch: Batch) -> InverseResult:
         n = batch.n
         y = batch.y.T
         const = self.fmap.constant_affine
+        W = batch.prior_weight
+        g0 = batch.prior
         if const is not None and self._operator is not None:
             M, Phi, c0 = const
             offset = batch.z.T @ Phi.T + c0
-            goals = (y - offset) @ self._operator.T
+            if g0 is not None and W is not None:
+                D, P = self._constant_prior_operators(M, W)
+                goals = (y - offset) @ D.T + g0 @ P.T
+            else:
+                goals = (y - offset) @ self._operator.T
             pred = goals @ M.T + offset
             rank = np.full(n, self._rank, dtype=int)
+            J = M[None]
         else:
             Mb, c = _affine_parts(self.fmap, batch)
-            op = self._solve_operator(Mb)
-            goals = np.einsum("nij,nj->ni", op, y - c)
+            if g0 is not None and W is not None:
+                D, P = self._prior_operators(Mb, W)
+                goals = np.einsum("nij,nj->ni", D, y - c) + np.einsum("nij,nj->ni", P, g0)
+            else:
+                op = self._solve_operator(Mb)
+                goals = np.einsum("nij,nj->ni", op, y - c)
             pred = np.einsum("nij,nj->ni", Mb, goals) + c
             rank = _weighted_rank(Mb, self.Lt)
+            J = Mb
         residual = np.linalg.norm(pred - y, axis=1)
         ok = np.isfinite(goals).all(axis=1)
-        converged = ok & (residual <= tolerance_of(batch, self.settings.tolerance))
-        return self.result(goals, np.where(ok, residual, np.inf), converged, rank=rank)
+        Jw = J if self.Lt is None else np.einsum("ij,njk->nik", self.Lt, J)
+        r_w = (pred - y) if self.Lt is None else (pred - y) @ self.Lt.T
+        ridge = self.settings.ridge
+        extra = ridge * np.eye(self.fmap.n_goal) if ridge > 0 else None
+        tol = tolerance_of(batch, self.settings.tolerance)
+        converged = prior_converged(batch, goals, Jw, r_w, residual, tol, rank, extra)
+        residual = np.where(ok, residual, np.inf)
+        return self.result(goals, residual, converged, rank=rank,
+                           uncertainty=goal_uncertainty(batch, Jw, residual,
+                                                        self.Lt is not None, extra))
 
 
 @dataclass(frozen=True)
@@ -174,6 +231,11 @@ class RegularisedAnalytic(InverseMethod):
             # Mean squared error, as torch's MSELoss in the research code.
             loss = np.einsum("ni,ni->n", r, wr) / ny
             grad = 2.0 / ny * np.einsum("nij,ni->nj", M[rows], wr)
+            pr = batch.prior_residual(u, rows)
+            if pr is not None and batch.prior_weight is not None:
+                # The prior term |W (u - g0)|^2 on the same (mean) scale as the fit.
+                loss = loss + np.einsum("ni,ni->n", pr, pr) / ny
+                grad = grad + 2.0 / ny * pr @ batch.prior_weight
             return grad, loss
 
         u0 = initial_goals(s.init, batch, fmap, np.full(fmap.n_goal, -np.inf), np.full(
@@ -181,5 +243,11 @@ class RegularisedAnalytic(InverseMethod):
         goals, iters = batched_adam(grad_and_loss, u0, s)
         pred = np.einsum("nij,nj->ni", M, goals) + c
         residual = np.linalg.norm(pred - y, axis=1)
-        return self.result(goals, residual, residual <= tolerance_of(batch, s.tolerance),
-                           iterations=iters, rank=rank)
+        Jw = M if self.Lt is None else np.einsum("ij,njk->nik", self.Lt, M)
+        r_w = (pred - y) if self.Lt is None else (pred - y) @ self.Lt.T
+        tol = tolerance_of(batch, s.tolerance)
+        return self.result(goals, residual,
+                           prior_converged(batch, goals, Jw, r_w, residual, tol, rank),
+                           iterations=iters, rank=rank,
+                           uncertainty=goal_uncertainty(batch, Jw, residual,
+                                                        self.Lt is not None))

@@ -42,6 +42,9 @@ class AuxiliaryDualLP(InverseLPMethod):
     """``dual_lp`` for LPs whose decision vector has auxiliaries (see the module doc)."""
 
     auxiliaries = True
+    prior = ("the auxiliary-variable inverse LP has no goal prior yet (the unobserved "
+             "auxiliaries make the optimal-making goals a bilinear set); solve without "
+             "prior=, or declare the LP without auxiliary decision variables")
 
     def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
         super().__init__(fmap, settings)

@@ -25,10 +25,13 @@ __all__ = [
     "MethodSettings",
     "RANK_RTOL",
     "goal_box",
+    "goal_uncertainty",
     "initial_goals",
     "jacobian_rank",
     "lp_auxiliary_rank",
     "lp_tight_rank",
+    "prior_converged",
+    "prior_terms",
     "tight_constraint_rank",
     "whitener",
 ]
@@ -52,7 +55,13 @@ class InverseResult:
         recovered goal and what was observed (the next state, or the stacked actions).
     converged : (N,) bool ndarray
         True where the residual is within the method's tolerance
-        (``tolerance * (1 + |target|)``), i.e. the goal reproduces the observation.
+        (``tolerance * (1 + |target|)``), i.e. the goal reproduces the observation. Under
+        a prior (``solve(..., prior=)``) a goal that trades some data fit for closeness to
+        the prior also counts as converged when it solves the regularised problem: the
+        gradient of ``|L^T r|^2 + |W (g - g0)|^2`` is within ``tolerance * (1 + |target|)
+        * (|J|_F + |W|_F)`` and the data move the target at all there (``rank > 0``: a
+        goal where the controller saturates and only the prior acts is not a solution).
+        For ``dual_lp`` it stays the optimality certificate of the observed action.
     iterations : (N,) int ndarray
         Iterations the method spent on each transition (0 for closed forms).
     method : str
@@ -71,6 +80,28 @@ class InverseResult:
         auxiliaries, less the directions that the unobserved auxiliaries absorb, see
         ``lp_auxiliary_rank``). -1
         means "not computed" (the default when a result is built without it).
+    goal_std : (N, nu) ndarray or None
+        Laplace (Gauss-Newton) standard deviation of each goal component: the square root
+        of the diagonal of ``sigma^2 (J^T J + W^T W)^{-1}``, with ``J`` the (whitened)
+        Jacobian of the target with respect to the goal at the recovered goal and ``W``
+        the prior weight (zero without a prior; a ``ridge`` counts as ``sqrt(ridge) I``).
+        ``inf`` in directions neither the data nor a prior determine; NaN where the noise
+        variance cannot be estimated (see ``noise_variance``). None for ``dual_lp``, which
+        has no Jacobian.
+    goal_covariance : (N, nu, nu) ndarray or None
+        The full covariance ``sigma^2 (J^T J + W^T W)^{-1}``, only when asked for
+        (``solve(..., return_covariance=True)``); undetermined components have ``inf`` on
+        the diagonal and zeros elsewhere in their row and column.
+    noise_variance : (N,) ndarray or None
+        The ``sigma^2`` used for each transition: the one given to ``solve``, else 1 when
+        the method's ``covariance`` setting specifies the target noise, else the pooled
+        estimate ``sum |residual|^2 / sum residual_dof`` over the batch (NaN where the
+        data leave no degrees of freedom, for instance as many targets as goal components
+        and no prior: then pass ``noise_variance=``).
+    residual_dof : (N,) ndarray or None
+        Residual degrees of freedom of each transition, ``n_target - tr(J (J^T J +
+        W^T W)^{-1} J^T)`` (the effective number of parameters subtracted), which the
+        pooled noise estimate divides by.
     """
 
     goals: np.ndarray
@@ -80,6 +111,10 @@ class InverseResult:
     method: str
     fallback_used: np.ndarray
     rank: np.ndarray | None = None
+    goal_std: np.ndarray | None = None
+    goal_covariance: np.ndarray | None = None
+    noise_variance: np.ndarray | None = None
+    residual_dof: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = int(np.shape(self.goals)[0])
@@ -189,6 +224,14 @@ class Batch:
     y: np.ndarray
     p: list[np.ndarray]
     init: np.ndarray | None
+    prior: np.ndarray | None = None
+    """``(N, nu)`` prior goals ``g0``, or None (no prior)."""
+    prior_weight: np.ndarray | None = None
+    """``(nu, nu)`` prior weight ``W`` of ``|W (g - g0)|^2`` (set whenever ``prior`` is)."""
+    noise_variance: float | None = None
+    """A known ``sigma^2`` for the goals' covariance, or None (estimated)."""
+    return_covariance: bool = False
+    """Whether the result carries the full ``(N, nu, nu)`` goal covariance."""
 
     @property
     def n(self) -> int:
@@ -201,7 +244,19 @@ class Batch:
             y=self.y[:, idx],
             p=[_take_param(b, idx, self.n) for b in self.p],
             init=None if self.init is None else self.init[idx],
+            prior=None if self.prior is None else self.prior[idx],
+            prior_weight=self.prior_weight,
+            noise_variance=self.noise_variance,
+            return_covariance=self.return_covariance,
         )
+
+    def prior_residual(self, u: np.ndarray, rows: np.ndarray | None = None
+                       ) -> np.ndarray | None:
+        """``W (u - g0)`` ``(k, nu)`` for the goals ``u`` of ``rows`` (None without a prior)."""
+        if self.prior is None or self.prior_weight is None:
+            return None
+        g0 = self.prior if rows is None else self.prior[rows]
+        return (u - g0) @ self.prior_weight.T
 
 
 def _take_param(block: np.ndarray, idx: np.ndarray, n: int) -> np.ndarray:
@@ -232,6 +287,8 @@ class InverseMethod(ABC):
     Settings: ClassVar[type]
     controllers: ClassVar[str] = "explicit"
     auto: ClassVar[bool] = False
+    prior: ClassVar[str | None] = None
+    """None where ``solve(..., prior=)`` is supported, else why it is not."""
 
     def __init__(self, fmap: Any, settings: Any) -> None:
         self.fmap = fmap
@@ -271,9 +328,15 @@ class InverseMethod(ABC):
         iterations: np.ndarray | None = None,
         fallback_used: np.ndarray | None = None,
         rank: np.ndarray | None = None,
+        uncertainty: tuple[np.ndarray | None, ...] | None = None,
     ) -> InverseResult:
-        """This method's ``InverseResult``: no iterations and no fallback unless given."""
+        """This method's ``InverseResult``: no iterations and no fallback unless given.
+
+        ``uncertainty`` is ``goal_uncertainty``'s ``(std, covariance, noise_variance,
+        dof)``, or None where the method has none.
+        """
         n = int(np.shape(goals)[0])
+        std, cov, var, dof = uncertainty if uncertainty is not None else (None,) * 4
         return InverseResult(
             goals=goals,
             residual=residual,
@@ -282,6 +345,10 @@ class InverseMethod(ABC):
             method=self.name,
             fallback_used=np.zeros(n, dtype=bool) if fallback_used is None else fallback_used,
             rank=rank,
+            goal_std=std,
+            goal_covariance=cov,
+            noise_variance=var,
+            residual_dof=dof,
         )
 
     @classmethod
@@ -527,3 +594,154 @@ def initial_goals(init: Any, batch: Batch, fmap: Any, lo: np.ndarray, hi: np.nda
 def tolerance_of(batch: Batch, tolerance: float) -> np.ndarray:
     """Per-transition residual tolerance ``tolerance * (1 + |y|)``."""
     return tolerance * (1.0 + np.linalg.norm(batch.y, axis=0))
+
+
+def prior_terms(prior: Any, prior_weight: Any, n: int, nu: int
+                ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Validated ``(g0 (n, nu), W (nu, nu))`` of a goal prior ``|W (g - g0)|^2``.
+
+    ``prior`` is ``(n, nu)`` or ``(nu,)`` (one prior goal for every transition);
+    ``prior_weight`` a scalar (``w I``), a ``(nu,)`` diagonal or a ``(nu, nu)`` matrix,
+    default 1. Both None: no prior. Refuses a weight without a prior, wrong shapes,
+    non-finite values and negative scalar or diagonal weights (``InputError``).
+    """
+    if prior is None:
+        if prior_weight is not None:
+            raise InputError(
+                "prior_weight was given without prior; pass prior=(N, n_goal) or (n_goal,) "
+                "prior goals as well, or drop prior_weight."
+            )
+        return None, None
+    g0 = as_real_array(prior, "prior", expected=f"array of shape (N, {nu}) or ({nu},)")
+    if g0.ndim == 1 and g0.shape == (nu,):
+        g0 = np.broadcast_to(g0, (n, nu))
+    if g0.shape != (n, nu):
+        raise InputError(
+            f"prior must have shape ({n}, {nu}) (one prior goal per transition) or ({nu},) "
+            f"(the same for all), got {g0.shape}."
+        )
+    if not np.all(np.isfinite(g0)):
+        row = int(np.argwhere(~np.isfinite(g0))[0][0])
+        raise InputError(
+            f"prior contains non-finite values (first in row {row}); give a finite prior "
+            f"goal for every transition."
+        )
+    w = 1.0 if prior_weight is None else prior_weight
+    W = as_real_array(w, "prior_weight", expected=f"scalar, ({nu},) or ({nu}, {nu}) array")
+    if not np.all(np.isfinite(W)):
+        raise InputError("prior_weight must be finite.")
+    if W.ndim == 0 or W.shape == (nu,):
+        if np.any(W < 0):
+            raise InputError(
+                f"prior_weight must be >= 0 (a scalar or a diagonal), got {w!r}; the "
+                f"penalty is |W (g - g0)|^2."
+            )
+        W = np.diag(np.broadcast_to(W, (nu,)).astype(float))
+    elif W.shape != (nu, nu):
+        raise InputError(
+            f"prior_weight must be a scalar, a length-{nu} diagonal or a ({nu}, {nu}) matrix, "
+            f"got shape {W.shape}."
+        )
+    return np.ascontiguousarray(g0, dtype=float), np.ascontiguousarray(W, dtype=float)
+
+
+def prior_converged(
+    batch: Batch,
+    goals: np.ndarray,
+    J: np.ndarray,
+    r_w: np.ndarray,
+    residual: np.ndarray,
+    tol: np.ndarray,
+    rank: np.ndarray,
+    extra: np.ndarray | None = None,
+) -> np.ndarray:
+    """``InverseResult.converged``, with the regularised-problem rule under a prior.
+
+    ``J`` ``(N or 1, ny, nu)`` and ``r_w`` ``(N, ny)`` are the whitened Jacobian and
+    residual at ``goals``, ``residual`` the data residual and ``tol`` its per-transition
+    tolerance; ``extra`` an added ``(nu, nu)`` precision (a ridge, toward zero).
+    """
+    ok = np.isfinite(goals).all(axis=1) & (residual <= tol)
+    pr = batch.prior_residual(goals)
+    if pr is None or batch.prior_weight is None:
+        return ok
+    W = batch.prior_weight
+    grad = np.einsum("nji,nj->ni", np.broadcast_to(J, (goals.shape[0], *J.shape[1:])), r_w)
+    grad = grad + pr @ W
+    jn = np.linalg.norm(J.reshape(J.shape[0], -1), axis=1)
+    scale = jn + np.linalg.norm(W)
+    if extra is not None:
+        grad = grad + goals @ extra.T
+        scale = scale + np.linalg.norm(extra)
+    stationary = np.linalg.norm(grad, axis=1) <= tol * scale
+    stationary &= np.isfinite(grad).all(axis=1)
+    return ok | (stationary & (np.asarray(rank) > 0) & np.isfinite(goals).all(axis=1))
+
+
+def goal_uncertainty(
+    batch: Batch,
+    J: np.ndarray,
+    residual: np.ndarray,
+    whitened: bool,
+    extra: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+    """Laplace covariance of the recovered goals: ``sigma^2 (J^T J + W^T W + extra)^{-1}``.
+
+    ``J`` is the whitened ``(N, ny, nu)`` Jacobian at the goals (or ``(1, ny, nu)``
+    shared by all), ``residual`` the ``(N,)`` data residual, ``whitened`` whether the
+    method weights the fit by a given target covariance (then ``sigma^2 = 1``), ``extra``
+    an added ``(nu, nu)`` precision (a ridge). Returns ``(std (N, nu), covariance or None,
+    noise_variance (N,), residual_dof (N,))`` as documented on ``InverseResult``.
+    """
+    n = int(residual.shape[0])
+    J = np.asarray(J, dtype=float)
+    nu = J.shape[2]
+    ny = J.shape[1]
+    rows = [np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)]
+    if batch.prior_weight is not None:
+        rows.append(np.broadcast_to(batch.prior_weight, (J.shape[0], nu, nu)))
+    if extra is not None:
+        # A precision P = R^T R enters as the rows R (its symmetric square root).
+        vals, vecs = np.linalg.eigh(extra)
+        root = (vecs * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+        rows.append(np.broadcast_to(root, (J.shape[0], nu, nu)))
+    stacked = np.concatenate(rows, axis=1) if len(rows) > 1 else rows[0]
+    if J.shape[0] == 0 or nu == 0:
+        empty = np.zeros((n, nu))
+        return (empty, np.zeros((n, nu, nu)) if batch.return_covariance else None,
+                np.full(n, np.nan), np.zeros(n))
+    _, sv, vt = np.linalg.svd(stacked, full_matrices=False)
+    top = sv[:, :1]
+    good = sv > RANK_RTOL * np.maximum(top, 1e-300)
+    inv_sq = np.where(good, 1.0 / np.where(good, sv, 1.0) ** 2, 0.0)  # (K, nu)
+    V = np.swapaxes(vt, 1, 2)  # columns are the right singular vectors
+    # Components with weight on an undetermined direction have infinite variance.
+    free = np.einsum("kjm,km->kj", V * V, (~good).astype(float)) > 1e-12
+    C = np.einsum("kjm,km,klm->kjl", V, inv_sq, V)
+    JtJ = np.swapaxes(rows[0], 1, 2) @ rows[0]
+    dof = ny - np.einsum("kjl,kjl->k", C, JtJ)
+    dof = np.maximum(dof, 0.0)
+    if J.shape[0] == 1 and n != 1:
+        C = np.broadcast_to(C, (n, nu, nu))
+        free = np.broadcast_to(free, (n, nu))
+        dof = np.broadcast_to(dof, (n,))
+    if batch.noise_variance is not None:
+        sigma2 = float(batch.noise_variance)
+    elif whitened:
+        sigma2 = 1.0
+    else:
+        fin = np.isfinite(residual)
+        denom = float(np.sum(dof[fin]))
+        sigma2 = (float(np.sum(residual[fin] ** 2)) / denom
+                  if denom > 1e-9 * max(1, n) else float("nan"))
+    var = sigma2 * np.einsum("nii->ni", C)
+    std = np.where(free, np.inf, np.sqrt(np.maximum(var, 0.0)))
+    cov = None
+    if batch.return_covariance:
+        cov = sigma2 * np.array(C, dtype=float)
+        fr = np.asarray(free)
+        cov = np.where(fr[:, :, None] | fr[:, None, :], 0.0, cov)
+        idx = np.arange(nu)
+        cov[:, idx, idx] = np.where(fr, np.inf, cov[:, idx, idx])
+    return (np.ascontiguousarray(std), cov, np.full(n, sigma2),
+            np.ascontiguousarray(dof, dtype=float))

@@ -31,7 +31,7 @@ from .._batch import as_batch, as_real_array
 from ..errors import IdentifiabilityWarning, InputError, InverseError, MethodNotApplicableError
 from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from .analytic import Analytic, RegularisedAnalytic
-from .base import Batch, InverseMethod, InverseResult
+from .base import Batch, InverseMethod, InverseResult, check_real, prior_terms
 from .numerical import CEM, Adam, GaussNewton
 from .problem import ForwardMap, ImplicitMap, compose, compose_implicit
 
@@ -175,8 +175,21 @@ class Inverse:
         actions: Any = None,
         params: Any = None,
         init: Any = None,
+        prior: Any = None,
+        prior_weight: Any = None,
+        noise_variance: float | None = None,
+        return_covariance: bool = False,
     ) -> InverseResult:
         """Recover the goal of every transition in a batch.
+
+        With a ``prior`` every method minimises ``|f(s, g) - target|^2_{Sigma^-1} + |W (g -
+        g0)|^2`` instead of the data term alone: the analytic method in closed form (a
+        batched stacked least squares), Gauss-Newton and ``kkt`` with the prior as extra
+        residual rows ``W (g - g0)`` (restarts and the CEM fallback too), Adam,
+        ``regularised_analytic`` and CEM with the prior term in their objective, and
+        ``dual_lp`` with an L1 prior: among the goals that keep the observed action
+        optimal, one with the least ``|W (g - g0)|_1``. ``InverseResult.residual`` stays the
+        data mismatch alone; see ``InverseResult.converged`` for its meaning under a prior.
 
         Parameters
         ----------
@@ -191,6 +204,17 @@ class Inverse:
             Values of the declared params per transition; see ``param_names``.
         init : (N, nu) array, optional
             Starting goals for iterative methods.
+        prior : (N, nu) or (nu,) array, optional
+            Prior goals ``g0`` (one per transition, or one for all).
+        prior_weight : scalar, (nu,) or (nu, nu) array, optional
+            ``W`` of the penalty ``|W (g - g0)|^2``: ``w I``, a diagonal, or a matrix;
+            default 1 when a prior is given. As ``W -> 0`` the goals tend to those without
+            a prior; in directions the data do not determine they take the prior's value.
+        noise_variance : float, optional
+            A known ``sigma^2`` of the target noise for ``goal_std``; by default it is
+            estimated from the residuals (see ``InverseResult.noise_variance``).
+        return_covariance : bool
+            Also return the full ``(N, nu, nu)`` goal covariance (``goal_covariance``).
 
         Returns
         -------
@@ -235,8 +259,23 @@ class Inverse:
             y = as_batch(a, "actions", fm.n_target, n)
         u0 = None if init is None else as_batch(init, "init", fm.n_goal, n)
         p = fm.layout.to_columns(params, n)
-        result = self._impl.solve(Batch(z=z, y=y.T, p=p, init=u0))
-        warn_if_unidentifiable(result, fm.n_goal)
+        g0, W = prior_terms(prior, prior_weight, n, fm.n_goal)
+        if g0 is not None and self._impl.prior is not None:
+            raise MethodNotApplicableError(
+                f"method={self.method!r} takes no prior here: {self._impl.prior}."
+            )
+        if noise_variance is not None:
+            noise_variance = check_real(noise_variance, "noise_variance", minimum=0.0)
+        if not isinstance(return_covariance, bool | np.bool_):
+            raise InputError(
+                f"return_covariance must be True or False, got {return_covariance!r}."
+            )
+        batch = Batch(z=z, y=y.T, p=p, init=u0, prior=g0, prior_weight=W,
+                      noise_variance=noise_variance,
+                      return_covariance=bool(return_covariance))
+        result = self._impl.solve(batch)
+        if g0 is None:  # under a prior the free directions take the prior's values
+            warn_if_unidentifiable(result, fm.n_goal)
         return result
 
 
@@ -277,8 +316,8 @@ def warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
         f"(n_goal) there, so other goals reproduce the observations equally well and "
         f"{free}{saturated if worst == 0 else ''}. Use fewer goal dimensions (a goal of "
         "width <= the rank, for instance only the components the controller acts on), or "
-        "put a prior on the goal (ridge= for the analytic method, bounds or init= for the "
-        "iterative ones); see InverseResult.rank.",
+        "put a prior on the goal (solve(..., prior=g0, prior_weight=W), or relabel(..., "
+        "prior=)); see InverseResult.rank.",
         IdentifiabilityWarning,
         stacklevel=3,
     )

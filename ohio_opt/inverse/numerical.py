@@ -31,8 +31,10 @@ from .base import (
     check_positive_int,
     check_real,
     goal_box,
+    goal_uncertainty,
     initial_goals,
     jacobian_rank,
+    prior_converged,
     tolerance_of,
     whitener,
 )
@@ -91,6 +93,20 @@ class _Evaluator:
     def raw_residual_norm(self, u: np.ndarray) -> np.ndarray:
         (y_pred,) = self.fmap.value(self.batch.z, u.T, *self.batch.p)
         return np.linalg.norm(y_pred - self.batch.y, axis=0)
+
+    @property
+    def has_prior(self) -> bool:
+        return self.batch.prior is not None
+
+    def prior_cost(self, u: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray | float:
+        """``|W (u - g0)|^2`` per row (0 without a prior)."""
+        pr = self.batch.prior_residual(u, rows)
+        return 0.0 if pr is None else np.sum(pr * pr, axis=1)
+
+    def objective(self, u: np.ndarray) -> np.ndarray:
+        """The minimised cost ``|L^T r|^2 + |W (u - g0)|^2`` of every row of the batch."""
+        r = self.residual(u)
+        return np.sum(r * r, axis=1) + self.prior_cost(u)
 
 
 class _NumericalMethod(InverseMethod):
@@ -246,7 +262,7 @@ def run_cem(
     jitter = s.min_std**2 * np.eye(nu)
     mean = mean0.copy()
     best_u = mean0.copy()
-    best_cost = np.sum(ev.residual(mean0) ** 2, axis=1)
+    best_cost = np.sum(ev.residual(mean0) ** 2, axis=1) + ev.prior_cost(mean0)
     stale = np.zeros(n, dtype=int)
     iters = np.zeros(n, dtype=int)
     active = np.flatnonzero(np.sqrt(best_cost) > tol)
@@ -262,7 +278,9 @@ def run_cem(
         rows = np.repeat(active, k)
         sub = ev.batch.take(rows)
         sub_ev = _Evaluator(ev.fmap, sub, ev.Lt)
-        cost = np.sum(sub_ev.residual(cand.reshape(m * k, nu)) ** 2, axis=1).reshape(m, k)
+        flat = cand.reshape(m * k, nu)
+        cost = (np.sum(sub_ev.residual(flat) ** 2, axis=1)
+                + sub_ev.prior_cost(flat)).reshape(m, k)
         cost = np.where(np.isfinite(cost), cost, np.inf)
         order = np.argsort(cost, axis=1)[:, :n_elite]
         elite = np.take_along_axis(cand, order[:, :, None], axis=1)
@@ -304,8 +322,7 @@ class CEM(_NumericalMethod):
         u0 = initial_goals(s.init, batch, self.fmap, lo, hi)
         goals, _, iters = run_cem(ev, u0, s, lo, hi, tol)
         residual = ev.raw_residual_norm(goals)
-        return self.result(goals, residual, residual <= tol, iterations=iters,
-                           rank=rank_at(ev, goals))
+        return finish(self, ev, goals, residual, tol, iterations=iters)
 
 
 @dataclass(frozen=True)
@@ -378,7 +395,10 @@ def levenberg_marquardt(
     u = u0.copy()
     n, nu = u.shape
     r, J = ev.residual_and_jacobian(u)
-    cost = np.sum(r * r, axis=1)
+    cost = np.sum(r * r, axis=1) + ev.prior_cost(u)
+    # A prior |W (u - g0)|^2 adds the rows W (u - g0) to the residual and W to the Jacobian.
+    Wp = ev.batch.prior_weight if ev.has_prior else None
+    WtW = None if Wp is None else Wp.T @ Wp
     lam = np.full(n, s.damping)
     iters = np.zeros(n, dtype=int)
     rejected = np.zeros(n, dtype=int)
@@ -391,13 +411,17 @@ def levenberg_marquardt(
         Ja, ra = J[active], r[active]
         H = np.swapaxes(Ja, 1, 2) @ Ja  # J^T J (a stacked product: faster than einsum)
         g = np.einsum("nji,nj->ni", Ja, ra)
+        if Wp is not None and WtW is not None:
+            pr = ev.batch.prior_residual(u[active], active)
+            H = H + WtW
+            g = g + pr @ Wp
         diag = np.einsum("nii->ni", H)
         scale = np.maximum(diag, 1e-9 * np.maximum(diag.max(axis=1, keepdims=True), 1.0))
         Hd = H + lam[active, None, None] * scale[:, :, None] * eye
         step = -np.linalg.solve(Hd, g[:, :, None])[:, :, 0]
         u_try = np.clip(u[active] + step, lo, hi)
         r_try, J_try = ev.residual_and_jacobian(u_try, active)
-        cost_try = np.sum(r_try * r_try, axis=1)
+        cost_try = np.sum(r_try * r_try, axis=1) + ev.prior_cost(u_try, active)
         accept = np.isfinite(cost_try) & (cost_try < cost[active])
         acc = active[accept]
         moved = np.linalg.norm(u_try[accept] - u[acc], axis=1)
@@ -421,12 +445,41 @@ def levenberg_marquardt(
     return u, iters, J
 
 
-def rank_at(ev: _Evaluator, goals: np.ndarray) -> np.ndarray:
-    """``InverseResult.rank``: the goal Jacobian's numerical rank at ``goals``, batched."""
-    if goals.shape[0] == 0:
-        return np.zeros(0, dtype=int)
-    _, J = ev.residual_and_jacobian(goals)
-    return jacobian_rank(J)
+def finish(
+    method: InverseMethod,
+    ev: _Evaluator,
+    goals: np.ndarray,
+    residual: np.ndarray,
+    tol: np.ndarray,
+    *,
+    iterations: np.ndarray,
+    fallback_used: np.ndarray | None = None,
+    J: np.ndarray | None = None,
+) -> InverseResult:
+    """The ``InverseResult`` of a numerical method: rank, convergence and uncertainty from
+    the (whitened) Jacobian at ``goals`` (evaluated here unless given)."""
+    n, nu, ny = goals.shape[0], goals.shape[1], ev.fmap.n_target
+    if n == 0:
+        r_w, J = np.zeros((0, ny)), np.zeros((0, ny, nu))
+    elif J is None:
+        r_w, J = ev.residual_and_jacobian(goals)
+    else:
+        r_w = ev.residual(goals) if ev.has_prior else np.zeros((n, ny))
+    rank = jacobian_rank(J)
+    converged = prior_converged(ev.batch, goals, J, r_w, residual, tol, rank)
+    return method.result(goals, residual, converged, iterations=iterations,
+                         fallback_used=fallback_used, rank=rank,
+                         uncertainty=goal_uncertainty(ev.batch, J, residual,
+                                                      ev.Lt is not None))
+
+
+def prior_ok(ev: _Evaluator, u: np.ndarray, J: np.ndarray, residual: np.ndarray,
+             tol: np.ndarray) -> np.ndarray:
+    """Rows that need no restart or fallback: converged as ``InverseResult`` defines it."""
+    if not ev.has_prior:
+        return residual <= tol
+    r_w = ev.residual(u)
+    return prior_converged(ev.batch, u, J, r_w, residual, tol, jacobian_rank(J))
 
 
 class GaussNewton(_NumericalMethod):
@@ -468,8 +521,10 @@ class GaussNewton(_NumericalMethod):
     ) -> None:
         """Seeded random restarts of the unconverged rows, in place (best residual kept)."""
         s = self.settings
-        failed = np.flatnonzero(~(residual <= tol))
-        if not s.restarts or failed.size == 0:
+        if not s.restarts:
+            return
+        failed = np.flatnonzero(~prior_ok(ev, u, J, residual, tol))
+        if failed.size == 0:
             return
         keys = _splitmix64(_row_keys(batch, s.seed) ^ _RESTART_STREAM)
         for attempt in range(s.restarts):
@@ -479,11 +534,16 @@ class GaussNewton(_NumericalMethod):
             sub_ev = _Evaluator(ev.fmap, batch.take(failed), ev.Lt)
             u_r, it_r, J_r = levenberg_marquardt(sub_ev, u0, s, lo, hi, tol[failed])
             res_r = sub_ev.raw_residual_norm(u_r)
-            better = res_r < residual[failed]
+            if ev.has_prior:  # compare what is minimised: fit and prior together
+                better = sub_ev.objective(u_r) < sub_ev.objective(u[failed])
+            else:
+                better = res_r < residual[failed]
             idx = failed[better]
             u[idx], J[idx], residual[idx] = u_r[better], J_r[better], res_r[better]
             iters[failed] += it_r
-            failed = failed[~(residual[failed] <= tol[failed])]
+            sub = _Evaluator(ev.fmap, batch.take(failed), ev.Lt)
+            failed = failed[~prior_ok(sub, u[failed], J[failed], residual[failed],
+                                      tol[failed])]
 
     def solve(self, batch: Batch) -> InverseResult:
         s = self.settings
@@ -497,14 +557,18 @@ class GaussNewton(_NumericalMethod):
         residual = ev.raw_residual_norm(u)
         self._restart(batch, ev, u, iters, J, residual, lo, hi, tol)
         fallback_used = np.zeros(batch.n, dtype=bool)
-        failed = np.flatnonzero(~(residual <= tol))
+        failed = (np.flatnonzero(~prior_ok(ev, u, J, residual, tol)) if s.fallback == "cem"
+                  else np.zeros(0, dtype=int))
         if s.fallback == "cem" and failed.size:
             cem_s = s.cem or CEMSettings(lower=s.lower, upper=s.upper, tolerance=s.tolerance)
             sub_ev = _Evaluator(fmap, batch.take(failed), Lt)
             u_cem, _, it_cem = run_cem(sub_ev, u[failed], cem_s, lo, hi, tol[failed])
             u_pol, it_pol, J_pol = levenberg_marquardt(sub_ev, u_cem, s, lo, hi, tol[failed])
             res_pol = sub_ev.raw_residual_norm(u_pol)
-            better = res_pol < residual[failed]
+            if sub_ev.has_prior:
+                better = sub_ev.objective(u_pol) < sub_ev.objective(u[failed])
+            else:
+                better = res_pol < residual[failed]
             idx = failed[better]
             u[idx] = u_pol[better]
             J[idx] = J_pol[better]
@@ -512,8 +576,8 @@ class GaussNewton(_NumericalMethod):
             iters[failed] += it_cem + it_pol
             fallback_used[idx] = True
         # The Jacobian Levenberg-Marquardt last evaluated is the one at the goals.
-        return self.result(u, residual, residual <= tol, iterations=iters,
-                           fallback_used=fallback_used, rank=jacobian_rank(J))
+        return finish(self, ev, u, residual, tol, iterations=iters,
+                      fallback_used=fallback_used, J=J)
 
 
 @dataclass(frozen=True)
@@ -545,11 +609,15 @@ class Adam(_NumericalMethod):
         def grad_and_loss(u: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             r, J = ev.residual_and_jacobian(u, rows)
             loss = np.sum(r * r, axis=1) / ny
-            return 2.0 / ny * np.einsum("nji,nj->ni", J, r), loss
+            grad = 2.0 / ny * np.einsum("nji,nj->ni", J, r)
+            pr = batch.prior_residual(u, rows)
+            if pr is not None and batch.prior_weight is not None:
+                loss = loss + np.sum(pr * pr, axis=1) / ny
+                grad = grad + 2.0 / ny * pr @ batch.prior_weight
+            return grad, loss
 
         u0 = initial_goals(s.init, batch, fmap, lo, hi)
         goals, iters = batched_adam(grad_and_loss, u0, s, lo, hi)
         residual = ev.raw_residual_norm(goals)
         tol = tolerance_of(batch, s.tolerance)
-        return self.result(goals, residual, residual <= tol, iterations=iters,
-                           rank=rank_at(ev, goals))
+        return finish(self, ev, goals, residual, tol, iterations=iters)
