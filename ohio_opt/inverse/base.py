@@ -690,20 +690,24 @@ def goal_uncertainty(
     ``J`` is the whitened ``(N, ny, nu)`` Jacobian at the goals (or ``(1, ny, nu)``
     shared by all), ``residual`` the ``(N,)`` data residual, ``whitened`` whether the
     method weights the fit by a given target covariance (then ``sigma^2 = 1``), ``extra``
-    an added ``(nu, nu)`` precision (a ridge). Returns ``(std (N, nu), covariance or None,
+    an added precision, ``(nu, nu)`` or one per transition ``(N, nu, nu)`` (a ridge, a
+    temporal prior). Returns ``(std (N, nu), covariance or None,
     noise_variance (N,), residual_dof (N,))`` as documented on ``InverseResult``.
     """
     n = int(residual.shape[0])
     J = np.asarray(J, dtype=float)
     nu = J.shape[2]
     ny = J.shape[1]
+    if extra is not None and extra.ndim == 3 and J.shape[0] != extra.shape[0]:
+        J = np.broadcast_to(J, (extra.shape[0], ny, nu))
     rows = [np.nan_to_num(J, nan=0.0, posinf=0.0, neginf=0.0)]
     if batch.prior_weight is not None:
         rows.append(np.broadcast_to(batch.prior_weight, (J.shape[0], nu, nu)))
     if extra is not None:
         # A precision P = R^T R enters as the rows R (its symmetric square root).
         vals, vecs = np.linalg.eigh(extra)
-        root = (vecs * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+        root = (vecs * np.sqrt(np.maximum(vals, 0.0))[..., None, :]) @ np.swapaxes(
+            vecs, -1, -2)
         rows.append(np.broadcast_to(root, (J.shape[0], nu, nu)))
     stacked = np.concatenate(rows, axis=1) if len(rows) > 1 else rows[0]
     if J.shape[0] == 0 or nu == 0:

@@ -31,7 +31,14 @@ from .._batch import as_batch, as_real_array
 from ..errors import IdentifiabilityWarning, InputError, InverseError, MethodNotApplicableError
 from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from .analytic import Analytic, RegularisedAnalytic
-from .base import Batch, InverseMethod, InverseResult, check_real, prior_terms
+from .base import (
+    Batch,
+    InverseMethod,
+    InverseResult,
+    check_positive_int,
+    check_real,
+    prior_terms,
+)
 from .numerical import CEM, Adam, GaussNewton
 from .problem import ForwardMap, ImplicitMap, compose, compose_implicit
 
@@ -220,6 +227,87 @@ class Inverse:
         -------
         InverseResult
         """
+        batch = self._batch(states, targets, actions, params, init, prior, prior_weight,
+                            noise_variance, return_covariance)
+        result = self._impl.solve(batch)
+        if batch.prior is None:  # under a prior the free directions take the prior's values
+            warn_if_unidentifiable(result, self.n_goal)
+        return result
+
+    def solve_trajectory(
+        self,
+        states: Any,
+        targets: Any = None,
+        *,
+        episodes: Any,
+        temporal_prior: float,
+        actions: Any = None,
+        params: Any = None,
+        init: Any = None,
+        prior: Any = None,
+        prior_weight: Any = None,
+        noise_variance: float | None = None,
+        return_covariance: bool = False,
+        max_iterations: int = 50,
+    ) -> InverseResult:
+        """Recover the goals of consecutive windows jointly, with a smoothness prior.
+
+        Minimises ``sum_k |f(s_k, g_k) - target_k|^2_{Sigma^-1} + |W (g_k - g0_k)|^2 +
+        temporal_prior * sum |g_k - g_{k-1}|^2`` over all goals of the batch, the last sum
+        over consecutive rows of the same episode (rows must be in episode order). Maps
+        affine in the goal are solved exactly by one banded Cholesky factorisation of the
+        block-tridiagonal normal equations for all episodes at once; nonlinear maps (any
+        explicit method, and ``kkt``) by Levenberg-Marquardt on the same structure,
+        started from ``init`` or else from this method's per-window goals. ``dual_lp`` is
+        refused. ``goal_std`` is each goal's Laplace standard deviation given its
+        neighbours' goals.
+
+        Parameters
+        ----------
+        episodes : (N,) array
+            An episode label per row; row ``k`` is linked to row ``k - 1`` when they have
+            the same label.
+        temporal_prior : float
+            ``lambda >= 0``; 0 gives the per-window goals (with the same priors).
+        max_iterations : int
+            Levenberg-Marquardt iterations at most (nonlinear maps).
+
+        The other parameters are those of ``solve``.
+        """
+        from .trajectory import solve_joint
+
+        lam = check_real(temporal_prior, "temporal_prior", minimum=0.0, strict=False)
+        iters = check_positive_int(max_iterations, "max_iterations")
+        batch = self._batch(states, targets, actions, params, init, prior, prior_weight,
+                            noise_variance, return_covariance)
+        labels = np.asarray(episodes)
+        if labels.shape != (batch.n,):
+            raise InputError(
+                f"episodes must hold one label per row, shape ({batch.n},), got "
+                f"{labels.shape}."
+            )
+        link = np.zeros(batch.n, dtype=bool)
+        link[1:] = labels[1:] == labels[:-1]
+        start = None
+        if not getattr(self._fmap, "is_affine", False) or self._has_bounds():
+            start = batch.init
+            if start is None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", IdentifiabilityWarning)
+                    start = self._impl.solve(batch).goals
+        result = solve_joint(self._impl, batch, link, lam, start, iters)
+        if batch.prior is None and lam == 0:
+            warn_if_unidentifiable(result, self.n_goal)
+        return result
+
+    def _has_bounds(self) -> bool:
+        s = self._impl.settings
+        return getattr(s, "lower", None) is not None or getattr(s, "upper", None) is not None
+
+    def _batch(self, states: Any, targets: Any, actions: Any, params: Any, init: Any,
+               prior: Any, prior_weight: Any, noise_variance: Any,
+               return_covariance: Any) -> Batch:
+        """The validated ``Batch`` of a solve (see ``solve`` for the arguments)."""
         fm = self._fmap
         z = self._states(states)
         n = z.shape[1]
@@ -273,10 +361,7 @@ class Inverse:
         batch = Batch(z=z, y=y.T, p=p, init=u0, prior=g0, prior_weight=W,
                       noise_variance=noise_variance,
                       return_covariance=bool(return_covariance))
-        result = self._impl.solve(batch)
-        if g0 is None:  # under a prior the free directions take the prior's values
-            warn_if_unidentifiable(result, fm.n_goal)
-        return result
+        return batch
 
 
 # How each method fills the goal directions the data do not determine.
