@@ -1,0 +1,394 @@
+"""The paper's Table 5 (supply chain) on the experiment runner: ``ohio run supply_chain``.
+
+Rows (training dataset -> test configuration): 1W3S-Heur, 1W3S-MPC, 1W10S-Heur,
+1W10S-MPC and the transfer row "1W10S-MPC -> CAP" (the 1W10S-MPC agents tested on
+1W10S-CAP). Columns: the behaviour policy, then E2E and OHIO x SAC / BC / IQL / CQL. Each
+cell is one seed; its scores are the returns of the evaluation episodes (demand paths
+drawn from ``EVAL_SEED``, common to every column of a test configuration), normalised by
+the table with the mean return of MPC-Oracle on the same paths.
+
+What a cell does (``SupplyChainDomain.run_cell``):
+
+- Datasets (shared between cells through ``CellContext.shared``): the row's behaviour
+  policy (``"heuristic"``: order-up-to at the paper's Heur levels; ``"mpc"``) rolled out
+  for ``ceil(transitions / T)`` episodes from ``DATA_SEED`` (the research code's 20,000
+  transitions by default: 667 episodes, 20,010 transitions), relabelled with the LP's
+  ``dual_lp`` inverse for OHIO.
+- Offline agents (BC, IQL, CQL; shared between the rows that train on the same dataset,
+  i.e. 1W10S-MPC and the transfer row): trained for the preset's updates with a
+  checkpoint every ``validation_every`` updates (resumed after an interruption), scored
+  at each checkpoint on ``validation_episodes`` demand paths from ``VALIDATION_SEED``
+  (never the evaluation paths). The cell's scores are the **last** checkpoint's (what the
+  research code's test script loads); the checkpoint that scored best on validation is
+  evaluated on the same evaluation paths and stored beside it in the cell's metrics
+  (``"selected"``), with the validation curve.
+- SAC learns online from scratch, one agent per configuration, family and seed (it serves
+  the Heur and MPC rows of its configuration; the 1W10S agent also the transfer row); its
+  training returns are kept in the metrics (``"training_returns"``) for the training-curve
+  figure.
+- Networks: one MPNN layer and a two-layer MLP of the preset's width per algorithm; batch
+  100, reward scale 0.1, discount 0.99; IQL expectile 0.9, temperature 3, actor 1e-4 /
+  critics 3e-4; CQL alpha 1 without Lagrange and SAC temperature 0.3, both with gradient
+  norms clipped at ``grad_clip`` (the research code clips its SAC / CQL critics at 10;
+  ``ohio_opt.rl`` clips the actor's group too); BC and IQL unclipped (the research code's
+  IQL never applies its clip).
+
+Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of the
+earlier defaults, about 40 minutes of one core for the table), ``wide`` (width 256 for BC
+and IQL at the updates that fit two CPU cores, CQL and SAC at width 32) and ``paper`` (the
+research code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC 500,000
+environment steps; for a GPU, ``--device cuda``). Every size is in the stored record.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ohio_opt.errors import InputError
+from ohio_opt.evaluate import normalised_score
+from ohio_opt.experiments import Cell, CellContext, CellOutcome, ClaimCheck, Domain, Preset, slug
+from ohio_opt.problems.paper import TABLE5
+
+from .collect import behaviour_policy, collect, evaluate, relabel_dataset
+from .config import get_config
+from .controller import LPController
+from .env import sample_demands
+
+__all__ = ["ALGOS", "COLUMNS", "DOMAIN", "ROWS", "SupplyChainDomain", "dataset_episodes"]
+
+ROWS: dict[str, tuple[str, str, str]] = {
+    # row: (training configuration, behaviour policy, test configuration)
+    "1W3S-Heur": ("1W3S", "heuristic", "1W3S"),
+    "1W3S-MPC": ("1W3S", "mpc", "1W3S"),
+    "1W10S-Heur": ("1W10S", "heuristic", "1W10S"),
+    "1W10S-MPC": ("1W10S", "mpc", "1W10S"),
+    "1W10S-MPC -> CAP": ("1W10S", "mpc", "1W10S-CAP"),
+}
+ALGOS = ("SAC", "BC", "IQL", "CQL")
+COLUMNS = ("behaviour", *(f"E2E {a}" for a in ALGOS), *(f"OHIO {a}" for a in ALGOS))
+# Demand seeds: datasets, validation and evaluation never share paths.
+DATA_SEED, EVAL_SEED, VALIDATION_SEED = 100, 200, 300
+RESEARCH_CODE_TRANSITIONS = 20_000
+
+
+def dataset_episodes(transitions: int, episode_length: int = 30) -> int:
+    """Whole episodes holding at least ``transitions`` transitions."""
+    return max(1, math.ceil(transitions / episode_length))
+
+
+def _sizes(**over: Any) -> dict[str, Any]:
+    base = {"transitions": RESEARCH_CODE_TRANSITIONS, "eval_episodes": 20,
+            "validation_episodes": 5, "validation_every": 500,
+            "bc_width": 32, "iql_width": 32, "cql_width": 32, "sac_width": 32,
+            "bc_updates": 3000, "iql_updates": 2000, "cql_updates": 800, "cql_samples": 5,
+            "sac_episodes": 40, "sac_warmup": 300, "grad_clip": 10.0}
+    base.update(over)
+    return base
+
+
+PRESETS = {
+    "quick": Preset("quick", _sizes(transitions=120, eval_episodes=2, validation_episodes=2,
+                                    validation_every=10, bc_width=16, iql_width=16,
+                                    cql_width=16, sac_width=16, bc_updates=20, iql_updates=20,
+                                    cql_updates=10, cql_samples=2, sac_episodes=2,
+                                    sac_warmup=30), seeds=(0,),
+                    description="CI smoke run: seconds per cell"),
+    "reduced": Preset("reduced", _sizes(), seeds=(0, 1, 2),
+                      description="width 32, a few thousand updates: two CPU cores"),
+    "wide": Preset("wide", _sizes(bc_width=256, iql_width=256, bc_updates=5000,
+                                  iql_updates=4000, validation_every=1000, eval_episodes=10),
+                   seeds=(0,),
+                   description="the paper's width 256 for BC and IQL at the updates that fit "
+                               "two CPU cores; CQL and SAC at width 32"),
+    "paper": Preset("paper", _sizes(bc_width=256, iql_width=256, cql_width=256, sac_width=256,
+                                    bc_updates=500_000, iql_updates=500_000,
+                                    cql_updates=500_000, cql_samples=10,
+                                    sac_episodes=16_667, sac_warmup=200,
+                                    validation_every=10_000, eval_episodes=10),
+                    seeds=(0, 1, 2),
+                    description="the research code's sizes (10,000 x 50 updates, 20,000 "
+                                "transitions, SAC 500,000 environment steps); for a GPU"),
+}
+
+
+class SupplyChainDomain(Domain):
+    """Table 5 of the paper as a grid of cells (see the module docstring)."""
+
+    name = "supply_chain"
+    paper_table = TABLE5
+    rows = tuple(ROWS)
+    columns = COLUMNS
+    presets = PRESETS
+    normalisation = ("Normalised score 100 × return / MPC-Oracle's mean return on the same "
+                     "evaluation demand paths (the research code's environment).")
+    spread = "seeds"
+
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        out = []
+        for row in self.rows:
+            for column in self.columns:
+                if column == "behaviour":
+                    out.append(self.cell(row, column, "behaviour", "behaviour", 0, preset))
+                    continue
+                family, algo = column.split()
+                out += [self.cell(row, column, family, algo, s, preset) for s in seeds]
+        return out
+
+    # ------------------------------------------------------------------ one cell
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        if cell.dataset not in ROWS or cell.column not in COLUMNS:
+            raise InputError(f"supply_chain has no cell ({cell.dataset!r}, {cell.column!r}); "
+                             f"rows {list(ROWS)}, columns {list(COLUMNS)}.")
+        variant = str(dict(cell.options).get("variant", "research_code"))
+        train_name, behaviour, test_name = ROWS[cell.dataset]
+        test = get_config(test_name, variant)
+        b = context.budget
+        demand = sample_demands(test, int(b["eval_episodes"]), EVAL_SEED)
+        oracle = context.shared(
+            ("oracle", variant, test_name, int(b["eval_episodes"]), EVAL_SEED),
+            lambda: evaluate(test, behaviour_policy(test, "mpc_oracle"), demand=demand).returns)
+        reference = float(np.mean(oracle))
+        if cell.column == "behaviour":
+            res = evaluate(test, behaviour_policy(test, behaviour), demand=demand)
+            return CellOutcome(scores=res.returns.tolist(), reference=reference,
+                               violations=_violations(res),
+                               budget={"variant": variant, "policy": behaviour})
+        import torch
+
+        torch.set_num_threads(max(1, context.threads))
+        family, algo = cell.family, cell.algorithm
+        if algo == "SAC":
+            policy_of, metrics, used = self._sac(cell, context, variant, train_name)
+        else:
+            policy_of, metrics, used = self._offline(cell, context, variant, train_name,
+                                                     behaviour)
+        res = evaluate(test, policy_of("last", test_name), demand=demand)
+        if algo != "SAC":
+            sel = evaluate(test, policy_of("selected", test_name), demand=demand)
+            metrics["selected"] = {
+                "update": metrics.get("selected_update"),
+                "scores": [float(v) for v in sel.returns],
+                "normalised": normalised_score(sel.returns, oracle),
+                "violations": _violations(sel)}
+        metrics["normalised_last"] = normalised_score(res.returns, oracle)
+        return CellOutcome(scores=res.returns.tolist(), reference=reference,
+                           violations=_violations(res),
+                           metrics=metrics,
+                           budget={"variant": variant, "family": family, **used})
+
+    # ------------------------------------------------------------------ training
+    def _datasets(self, context: CellContext, variant: str, name: str, behaviour: str
+                  ) -> tuple[Any, Any]:
+        c = get_config(name, variant)
+        episodes = dataset_episodes(int(context.budget["transitions"]), c.episode_length)
+        key = (variant, name, behaviour, episodes, DATA_SEED)
+        traj = context.shared(("dataset", *key), lambda: collect(
+            c, behaviour_policy(c, behaviour), episodes=episodes, seed=DATA_SEED))
+        hl = context.shared(("relabelled", *key),
+                            lambda: relabel_dataset(traj, LPController(c)))
+        return traj, hl
+
+    def _offline(self, cell: Cell, context: CellContext, variant: str, train_name: str,
+                 behaviour: str) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+        from . import agents as sca
+
+        b = context.budget
+        algo, family = cell.algorithm, cell.family
+        width = int(b[f"{algo.lower()}_width"])
+        steps = int(b[f"{algo.lower()}_updates"])
+        every = max(1, min(int(b["validation_every"]), steps))
+        samples = int(b["cql_samples"]) if algo == "CQL" else None
+        clip = float(b["grad_clip"]) if algo == "CQL" else None
+        traj, hl = self._datasets(context, variant, train_name, behaviour)
+        c = get_config(train_name, variant)
+        e2e = family == "E2E"
+        used = {"width": width, "updates": steps, "dataset_transitions": len(traj.rewards),
+                "dataset_episodes": int(traj.metadata["episodes"]),
+                "validation_every": every, "validation_episodes": int(b["validation_episodes"]),
+                "grad_clip": clip, **({"cql_samples": samples} if samples else {})}
+        key = ("offline", variant, family, algo, train_name, behaviour, len(traj.rewards),
+               cell.seed, width, steps, every, int(b["validation_episodes"]), samples, clip)
+        folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
+
+        def make() -> Any:
+            return _make_offline(algo, family, train_name, variant, cell.seed, width, samples,
+                                 clip, traj)
+
+        def build() -> dict[str, Any]:
+            learner = make()
+            data = sca.e2e_dataset(traj, learner) if e2e else hl
+
+            def deploy(agent: Any) -> Any:
+                return (sca.e2e_agent(agent, c) if e2e
+                        else sca.ohio_agent(agent, c, hl.goal_low, hl.goal_high))
+
+            val = sample_demands(c, int(b["validation_episodes"]), VALIDATION_SEED)
+            return _train_with_validation(learner, data, steps, every, folder, deploy, c, val)
+
+        run = context.shared(key, build)
+        cls = type(make())
+
+        def policy_of(which: str, test_name: str) -> Any:
+            path = Path(run["last" if which == "last" else "best"])
+            agent = cls.from_checkpoint(path, graph=sca.rl_graph(c),
+                                        capacity=sca.action_high(c) if e2e else None)
+            if e2e:
+                return sca.e2e_agent(agent, c)  # the training bounds
+            return sca.ohio_agent(agent, get_config(test_name, variant), hl.goal_low,
+                                  hl.goal_high)
+
+        metrics = {"train_seconds": run["seconds"], "validation_curve": run["curve"],
+                   "selected_update": run["best_update"]}
+        return policy_of, metrics, used
+
+    def _sac(self, cell: Cell, context: CellContext, variant: str, train_name: str
+             ) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+        from ohio_opt.rl import SAC
+        from ohio_opt.rl.networks import NetworkConfig
+
+        from . import agents as sca
+
+        b = context.budget
+        c = get_config(train_name, variant)
+        width, episodes = int(b["sac_width"]), int(b["sac_episodes"])
+        warmup, clip = int(b["sac_warmup"]), float(b["grad_clip"])
+        hierarchical = cell.family == "OHIO"
+        key = ("sac", variant, cell.family, train_name, cell.seed, width, episodes, warmup, clip)
+        folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
+
+        def build() -> dict[str, Any]:
+            net = NetworkConfig(encoder="mpnn", hidden_dims=(width, width),
+                                graph_hidden_dim=width)
+            t0 = time.perf_counter()
+            agent, returns = sca.train_sac(c, hierarchical, episodes, cell.seed, net,
+                                           warmup_steps=warmup, grad_clip_norm=clip)
+            folder.mkdir(parents=True, exist_ok=True)
+            agent.save(folder / "last.pt")
+            return {"last": str(folder / "last.pt"), "returns": [float(r) for r in returns],
+                    "seconds": time.perf_counter() - t0}
+
+        run = context.shared(key, build)
+        high = sca.action_high(c)
+
+        def policy_of(which: str, test_name: str) -> Any:
+            agent = SAC.from_checkpoint(Path(run["last"]), graph=sca.rl_graph(c))
+            if not hierarchical:
+                return sca.e2e_agent(agent, c)
+            return sca.ohio_agent(agent, get_config(test_name, variant), np.zeros_like(high),
+                                  high)
+
+        used = {"width": width, "sac_episodes": episodes, "sac_warmup": warmup,
+                "env_steps": episodes * c.episode_length, "grad_clip": clip}
+        return policy_of, {"train_seconds": run["seconds"],
+                           "training_returns": run["returns"]}, used
+
+    # ------------------------------------------------------------------ claims
+    def claims(self, table: Any) -> list[ClaimCheck]:
+        def m(row: str, column: str) -> float | None:
+            e = table.get(row, column)
+            return None if e is None else float(e.mean)
+
+        out = []
+        pairs = [(r, a) for r in ("1W3S-Heur", "1W3S-MPC") for a in ALGOS]
+        got = [(r, a, m(r, f"OHIO {a}"), m(r, f"E2E {a}")) for r, a in pairs]
+        have = [(r, a, o, e) for r, a, o, e in got if o is not None and e is not None]
+        out.append(ClaimCheck(
+            "OHIO >= E2E on 1W3S", (all(o >= e for *_, o, e in have) if have else None),
+            "; ".join(f"{r} {a}: {o:.1f} vs {e:.1f}" for r, a, o, e in have)))
+        cql = [(r, m(r, "E2E CQL"), m(r, "OHIO CQL")) for r in ("1W10S-Heur", "1W10S-MPC")]
+        ok = [(r, e, o) for r, e, o in cql if e is not None and o is not None]
+        out.append(ClaimCheck(
+            "E2E CQL collapses on 1W10S (paper -1,220 / -1,678), OHIO CQL less so",
+            (all(e < 0 and o > e for _, e, o in ok) if ok else None),
+            "; ".join(f"{r}: E2E {e:.1f}, OHIO {o:.1f}" for r, e, o in ok)))
+        cap = "1W10S-MPC -> CAP"
+        o, e = m(cap, "OHIO IQL"), m(cap, "E2E IQL")
+        out.append(ClaimCheck("transfer: OHIO IQL > E2E IQL on 1W10S-CAP (paper 89.9 vs 45.8)",
+                              None if o is None or e is None else o > e,
+                              "" if o is None or e is None else f"{o:.1f} vs {e:.1f}"))
+        viol = [table.get(r, col) for r in self.rows for col in COLUMNS if col.startswith("OHIO")]
+        vals = [v.violations for v in viol if v is not None and v.violations is not None]
+        out.append(ClaimCheck("zero constraint violations for OHIO",
+                              (all(v == 0 for v in vals) if vals else None),
+                              f"mean violations per episode over {len(vals)} OHIO entries: "
+                              f"{max(vals) if vals else float('nan'):g} at most"))
+        sac = [(r, m(r, "OHIO SAC"), m(r, "E2E SAC")) for r in ("1W3S-MPC", "1W10S-MPC")]
+        ok2 = [(r, o2, e2) for r, o2, e2 in sac if o2 is not None and e2 is not None]
+        out.append(ClaimCheck("OHIO SAC >= E2E SAC (paper 96.1 vs 95.9, 90.7 vs 87.5)",
+                              (all(o2 >= e2 for _, o2, e2 in ok2) if ok2 else None),
+                              "; ".join(f"{r}: {o2:.1f} vs {e2:.1f}" for r, o2, e2 in ok2)))
+        return out
+
+
+def _violations(result: Any) -> list[float] | None:
+    v = result.violations
+    return None if v is None else [float(x) for x in v]
+
+
+def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, width: int,
+                  samples: int | None, clip: float | None, traj: Any) -> Any:
+    from ohio_opt.rl import BC, CQL, IQL, BCConfig, CQLConfig, IQLConfig
+    from ohio_opt.rl.networks import NetworkConfig
+
+    from . import agents as sca
+
+    c = get_config(name, variant)
+    net = NetworkConfig(encoder="mpnn", hidden_dims=(width, width), graph_hidden_dim=width)
+    td: dict[str, Any] = dict(network=net, seed=seed, batch_size=100, reward_scale=0.1,
+                              discount=0.99)
+    e2e = family == "E2E"
+    cls: Any
+    cfg: Any
+    if algo == "BC":
+        # E2E: Beta x bounds, MSE on its mean; OHIO: tanh output on the scaled goals.
+        cls, cfg = BC, BCConfig(network=net, seed=seed, batch_size=100, loss="mse",
+                                head="beta" if e2e else "deterministic")
+    elif algo == "IQL":
+        cls, cfg = IQL, IQLConfig(**td, head="beta" if e2e else "gaussian",
+                                  actor_learning_rate=1e-4, critic_learning_rate=3e-4)
+    elif algo == "CQL":
+        cls, cfg = CQL, CQLConfig(**td, num_sampled_actions=int(samples or 10),
+                                  grad_clip_norm=clip)
+    else:
+        raise InputError(f"unknown offline algorithm {algo!r}; choose BC, IQL or CQL.")
+    return cls(cfg, traj.observations.shape[1:], (traj.actions.shape[1],),
+               graph=sca.rl_graph(c), capacity=sca.action_high(c) if e2e else None)
+
+
+def _train_with_validation(learner: Any, data: Any, steps: int, every: int, folder: Path,
+                           deploy: Any, config: Any, validation: np.ndarray) -> dict[str, Any]:
+    """Train ``steps`` updates in chunks of ``every``; after each, save the checkpoint
+    (``last.pt``) and score the deployed agent on the ``validation`` demand paths, keeping
+    the best (``best.pt``). Resumes from the folder's files after an interruption."""
+    folder.mkdir(parents=True, exist_ok=True)
+    last, best, log = folder / "last.pt", folder / "best.pt", folder / "selection.json"
+    state = (json.loads(log.read_text()) if log.exists()
+             else {"curve": [], "best_update": None, "best": None, "seconds": 0.0})
+    done = {int(u) for u, _ in state["curve"]}
+    target = 0
+    while target < steps:
+        target = min(steps, target + every)
+        if target in done:
+            continue
+        t0 = time.perf_counter()
+        learner.fit(data, target, checkpoint_path=last, checkpoint_interval=every,
+                    progress=False)
+        state["seconds"] += time.perf_counter() - t0
+        score = float(np.mean(evaluate(config, deploy(learner), demand=validation).returns))
+        state["curve"].append([target, score])
+        if state["best"] is None or score > state["best"]:
+            learner.save(best)
+            state["best"], state["best_update"] = score, target
+        log.write_text(json.dumps(state))
+    return {"last": str(last), "best": str(best), "curve": state["curve"],
+            "best_update": state["best_update"], "seconds": state["seconds"]}
+
+
+DOMAIN = SupplyChainDomain()

@@ -1,0 +1,100 @@
+"""Supply chain's Table 5 on the experiment runner (quick preset: seconds per cell)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import CellContext, Store, build_table, domain, run_cells
+from ohio_opt.problems.supply_chain import experiment as scx
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def test_the_domain_is_registered_with_the_papers_grid():
+    d = domain("supply_chain")
+    assert d is scx.DOMAIN and d.rows == tuple(scx.ROWS) and d.columns == scx.COLUMNS
+    cells = d.cells("quick", seeds=2)
+    # One behaviour cell per row, then 8 learner columns x 2 seeds.
+    assert len(cells) == 5 * (1 + 8 * 2)
+    assert {c.column for c in cells} == set(scx.COLUMNS)
+    assert set(d.presets) >= {"quick", "reduced", "wide", "paper"}
+    # The research code's dataset size, in whole episodes.
+    assert d.preset("paper")["transitions"] == 20_000 and scx.dataset_episodes(20_000) == 667
+    assert len({scx.DATA_SEED, scx.EVAL_SEED, scx.VALIDATION_SEED}) == 3
+
+
+def test_an_offline_cell_reports_the_last_and_the_validation_selected_checkpoint(cache):
+    d = scx.DOMAIN
+    cell = next(c for c in d.cells("quick", rows=["1W3S-MPC"], columns=["OHIO BC"]))
+    ctx = CellContext(cell, d.preset("quick"))
+    out = d.run_cell(cell, ctx)
+    b = d.preset("quick")
+    assert len(out.scores) == b["eval_episodes"] and out.reference > 0
+    assert out.budget["dataset_transitions"] == scx.dataset_episodes(b["transitions"]) * 30
+    curve = out.metrics["validation_curve"]
+    assert [u for u, _ in curve] == [10, 20]  # every validation_every updates
+    best = max(curve, key=lambda p: p[1])
+    assert out.metrics["selected"]["update"] == best[0]
+    assert len(out.metrics["selected"]["scores"]) == len(out.scores)
+    # OHIO acts through the LP: no constraint can break.
+    assert sum(out.violations) == 0 and sum(out.metrics["selected"]["violations"]) == 0
+    # The transfer row reuses the 1W10S-MPC agent: a second cell on the same dataset does
+    # not train again (the shared run is loaded, its seconds unchanged).
+    cap = next(c for c in d.cells("quick", rows=["1W10S-MPC"], columns=["E2E IQL"]))
+    first = d.run_cell(cap, CellContext(cap, d.preset("quick")))
+    cap2 = next(c for c in d.cells("quick", rows=["1W10S-MPC -> CAP"], columns=["E2E IQL"]))
+    second = d.run_cell(cap2, CellContext(cap2, d.preset("quick")))
+    assert second.metrics["train_seconds"] == first.metrics["train_seconds"]
+    assert second.metrics["validation_curve"] == first.metrics["validation_curve"]
+
+
+def test_an_interrupted_training_resumes_from_its_checkpoint(cache):
+    d = scx.DOMAIN
+    cell = next(c for c in d.cells("quick", rows=["1W3S-Heur"], columns=["OHIO IQL"]))
+    ctx = CellContext(cell, d.preset("quick"))
+    folder = ctx.cache_dir / "training"
+    d.run_cell(cell, ctx)
+    (log,) = folder.glob("*/selection.json")
+    state = json.loads(log.read_text())
+    # Forget the shared result and the last validation point: the run resumes at update 10
+    # (its checkpoint says 20 updates were done) and validates again, same numbers.
+    for f in ctx.cache_dir.glob("offline-*"):
+        f.unlink()
+    ctx._memo.clear()
+    log.write_text(json.dumps({**state, "curve": state["curve"][:1]}))
+    last = log.parent / "last.pt"
+    written = last.stat().st_mtime_ns
+    again = d.run_cell(cell, CellContext(cell, d.preset("quick")))
+    np.testing.assert_allclose(again.metrics["validation_curve"], state["curve"])
+    # No update was trained again: the checkpoint was loaded, not rewritten.
+    assert last.stat().st_mtime_ns == written
+
+
+def test_the_runner_stores_the_table_with_the_papers_figures(cache, tmp_path):
+    d = scx.DOMAIN
+    cells = d.cells("quick", rows=["1W3S-Heur"], columns=["behaviour", "OHIO SAC", "E2E SAC"])
+    report = run_cells(cells, store=tmp_path / "results", progress=False)
+    assert report.ok, report.failed
+    table = build_table(d, Store(tmp_path / "results"), "quick")
+    beh = table.get("1W3S-Heur", "behaviour")
+    assert beh is not None and abs(beh.mean - 81.7) < 10 and beh.paper.mean == 81.7
+    record = json.loads(next((tmp_path / "results" / "supply_chain" / "quick").glob(
+        "*ohio-sac*.json")).read_text())
+    assert len(record["metrics"]["training_returns"]) == d.preset("quick")["sac_episodes"]
+    claims = {c.claim: c for c in d.claims(table)}
+    assert any(k.startswith("OHIO SAC >= E2E SAC") for k in claims)
+
+
+def test_unknown_cells_are_refused(cache):
+    d = scx.DOMAIN
+    cell = d.cell("1W3S-MPC", "OHIO XYZ", "OHIO", "XYZ", 0, "quick")
+    with pytest.raises(InputError, match="no cell"):
+        d.run_cell(cell, CellContext(cell, d.preset("quick")))
