@@ -160,9 +160,6 @@ class SupplyChainDomain(Domain):
             return CellOutcome(scores=res.returns.tolist(), reference=reference,
                                violations=_violations(res),
                                budget={"variant": variant, "policy": behaviour})
-        import torch
-
-        torch.set_num_threads(max(1, context.threads))
         family, algo = cell.family, cell.algorithm
         if algo == "SAC":
             policy_of, metrics, used = self._sac(cell, context, variant, train_name)
