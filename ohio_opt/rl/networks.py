@@ -345,6 +345,104 @@ class Encoder(nn.Module):
         return h
 
 
+#: Rows (per ensemble member) of one block of the fused sampled-action trunk: small enough
+#: that a block's activations stay in cache between its elementwise steps and its matmuls.
+FUSED_BLOCK_ROWS = 4096
+
+
+class _SampledNodeTrunk(torch.autograd.Function):
+    """Per-node critic trunk over sampled actions, fused and evaluated block by block.
+
+    Computes ``q[e, b, s] = Σ_n out(relu(... relu(W_1 relu(x_0) + b_1) ...))`` with the
+    first pre-activation ``x_0[e, b, s, n] = state[e, b, n] + actions[b, s, n] @ wa[e]``.
+    The state part is read once per state and broadcast over the sampled actions inside
+    each block; a one-number-per-node action term is one in-place multiply-add
+    (``addcmul``) instead of a matmul with inner dimension 1; the ReLUs run in place. Only
+    the post-activation of every hidden layer is kept for the backward pass, which runs
+    block by block as well (each block's gradient products accumulate into the weight
+    gradients), so no expanded intermediate other than those activations is ever
+    materialised. Gradients flow to ``state``, ``wa`` and the layer parameters, not to
+    ``actions``.
+    """
+
+    @staticmethod
+    def forward(ctx, state, actions, wa, *params):  # type: ignore[override]
+        # state (E, B, n, H0) with the first layer's bias; actions (B, S, n, k);
+        # wa (E, k, H0); params: (W_l (E, in, out), b_l (E, 1, out)) per layer, the last
+        # one the output layer (out = 1).
+        e, batch, n, h0 = state.shape
+        samples, k = actions.shape[1], actions.shape[3]
+        per_state = samples * n
+        step = max(1, FUSED_BLOCK_ROWS // per_state)
+        layers = [(params[i], params[i + 1]) for i in range(0, len(params), 2)]
+        q = state.new_empty(e, batch, samples)
+        blocks: list[list[torch.Tensor]] = []
+        for start in range(0, batch, step):
+            stop = min(batch, start + step)
+            c = stop - start
+            act = actions[start:stop]
+            if k == 1:
+                x = torch.addcmul(state[:, start:stop].unsqueeze(2), act.unsqueeze(0),
+                                  wa.reshape(e, 1, 1, 1, h0))
+            else:
+                x = torch.matmul(act.reshape(1, -1, k), wa).view(e, c, samples, n, h0)
+                x.add_(state[:, start:stop].unsqueeze(2))
+            x = x.view(e, c * per_state, h0).relu_()
+            kept = [x]
+            for w, b in layers[:-1]:
+                x = torch.baddbmm(b, x, w).relu_()
+                kept.append(x)
+            w, b = layers[-1]
+            q[:, start:stop] = torch.baddbmm(b, x, w).view(e, c, samples, n).sum(-1)
+            blocks.append(kept)
+        ctx.blocks, ctx.step, ctx.n_layers = blocks, step, len(layers)
+        ctx.save_for_backward(actions, wa, *params)
+        return q
+
+    @staticmethod
+    def backward(ctx, grad_q):  # type: ignore[override]
+        actions, wa, *params = ctx.saved_tensors
+        layers = [(params[i], params[i + 1]) for i in range(0, len(params), 2)]
+        e, batch, samples = grad_q.shape
+        n, k = actions.shape[2], actions.shape[3]
+        h0 = wa.shape[-1]
+        need_state, need_wa = ctx.needs_input_grad[0], ctx.needs_input_grad[2]
+        need_params = any(ctx.needs_input_grad[3:])
+        grad_state = grad_q.new_zeros(e, batch, n, h0) if need_state else None
+        grad_wa = torch.zeros_like(wa) if need_wa else None
+        grads = [torch.zeros_like(p) for p in params] if need_params else []
+        grad_q = grad_q.contiguous()
+        for i, kept in enumerate(ctx.blocks):
+            start = i * ctx.step
+            stop = min(batch, start + ctx.step)
+            c = stop - start
+            rows = c * samples * n
+            g = grad_q[:, start:stop].unsqueeze(-1).expand(e, c, samples, n)
+            g = g.reshape(e, rows, 1)
+            w_out = layers[-1][0]
+            if need_params:
+                gw, gb = grads[-2], grads[-1]
+                gw.baddbmm_(kept[-1].transpose(1, 2), g)
+                gb.add_(g.sum(1, keepdim=True))
+            gx = g * w_out.transpose(1, 2)  # (E, rows, H_L)
+            for layer in range(ctx.n_layers - 2, -1, -1):
+                gx = torch.ops.aten.threshold_backward(gx, kept[layer + 1], 0)
+                w = layers[layer][0]
+                if need_params:
+                    grads[2 * layer].baddbmm_(kept[layer].transpose(1, 2), gx)
+                    grads[2 * layer + 1].add_(gx.sum(1, keepdim=True))
+                gx = torch.bmm(gx, w.transpose(1, 2))
+            gx = torch.ops.aten.threshold_backward(gx, kept[0], 0)
+            if grad_state is not None:
+                grad_state[:, start:stop] = gx.view(e, c, samples, n, h0).sum(2)
+            if grad_wa is not None:
+                act = actions[start:stop].reshape(1, rows, k).transpose(1, 2)
+                grad_wa.add_(torch.matmul(act, gx))
+        out = [grad_state, None, grad_wa]
+        out += [grads[i] if ctx.needs_input_grad[3 + i] else None for i in range(len(params))]
+        return tuple(out)
+
+
 class Critic(nn.Module):
     """An ensemble of ``Q(s, a)`` networks returning ``(E, B)`` or ``(E, B, S)`` values.
 
@@ -395,6 +493,8 @@ class Critic(nn.Module):
         self.trunk = EnsembleMLP(
             ensemble_size, h0, config.hidden_dims[1:], 1, config.activation, config.layer_norm
         )
+        # Sampled actions on a per-node critic go through the fused trunk (ReLU, no norms).
+        self.fused = self.per_node and config.activation == "relu" and not config.layer_norm
 
     def _blocks(self, detach_params: bool):
         w, b = self.input_layer._params(detach_params)
@@ -424,6 +524,12 @@ class Critic(nn.Module):
                 return q.sum(-1)
             ws, wa, b = self._blocks(detach_params)
             state = torch.matmul(feats, ws.unsqueeze(1)) + b.unsqueeze(1)  # (E, B, n, H)
+            if self.fused and not actions.requires_grad and not torch.is_autocast_enabled():
+                params: list[torch.Tensor] = []
+                for layer in [*self.trunk.layers, self.trunk.out]:
+                    params.extend(layer._params(detach_params))
+                act = actions.reshape(batch, -1, n, k)
+                return _SampledNodeTrunk.apply(state, act, wa, *params)
             act = actions.reshape(1, batch, -1, n, k)
             h = state.unsqueeze(2) + torch.matmul(act, wa[:, None, None])  # (E, B, S, n, H)
             return self.trunk(self.act(self.norm0(h)), detach_params).squeeze(-1).sum(-1)

@@ -19,6 +19,7 @@ from ohio_opt.rl import (
     IQLConfig,
     NetworkConfig,
     SACConfig,
+    networks,
 )
 from ohio_opt.rl.networks import (
     EnsembleLinear,
@@ -133,6 +134,65 @@ def test_per_node_critic_sum_pools_over_nodes(kind):
     obs, act = torch.randn(4, N_NODES, FEATURES), torch.rand(4, N_NODES)
     torch.testing.assert_close(twin(obs[:, perm], act[:, perm]), critic(obs, act))
     assert critic(obs, torch.rand(4, 7, N_NODES)).shape == (2, 4, 7)
+
+
+def _sampled_q_and_grads(critic, obs, actions, fused: bool):
+    critic.fused = fused
+    q = critic(obs, actions)
+    # A loss that weights every sample and member differently.
+    weight = torch.arange(q.numel(), dtype=q.dtype).reshape(q.shape).sin()
+    grads = torch.autograd.grad((q * weight).sum(), list(critic.parameters()))
+    return q.detach(), grads
+
+
+@pytest.mark.parametrize("kind", ["gcn", "mpnn"])
+@pytest.mark.parametrize("per_node_actions", [1, 2])
+def test_fused_sampled_critic_matches_the_layer_by_layer_pass(kind, per_node_actions,
+                                                              monkeypatch):
+    # Small blocks so that the states are split over several blocks (the last one short).
+    monkeypatch.setattr(networks, "FUSED_BLOCK_ROWS", 3 * 4 * N_NODES)
+    torch.manual_seed(0)
+    config = NetworkConfig(encoder=kind, hidden_dims=(8, 7, 6), graph_hidden_dim=5)
+    shape = (N_NODES,) if per_node_actions == 1 else (N_NODES, per_node_actions)
+    critic = make_critic((N_NODES, FEATURES), shape, config, 2, ring_graph())
+    assert critic.fused
+    obs = torch.randn(7, N_NODES, FEATURES)
+    actions = torch.rand(7, 4, *shape) * 2 - 1
+    q_fused, g_fused = _sampled_q_and_grads(critic, obs, actions, True)
+    q_plain, g_plain = _sampled_q_and_grads(critic, obs, actions, False)
+    torch.testing.assert_close(q_fused, q_plain)
+    for (name, _), a, b in zip(critic.named_parameters(), g_fused, g_plain, strict=True):
+        torch.testing.assert_close(a, b, msg=name)
+    # detach_params: values unchanged, no gradient reaches the parameters.
+    critic.fused = True
+    q = critic(obs, actions, detach_params=True)
+    torch.testing.assert_close(q, q_plain)
+    assert not q.requires_grad
+
+
+def test_fused_sampled_trunk_gradients_match_finite_differences(monkeypatch):
+    monkeypatch.setattr(networks, "FUSED_BLOCK_ROWS", 20)
+    torch.manual_seed(0)
+    e, b, s, n, h = 2, 5, 3, 4, 6
+    f64 = dict(dtype=torch.float64, requires_grad=True)
+    state = torch.randn(e, b, n, h, **f64)
+    wa = torch.randn(e, 1, h, **f64)
+    params = [torch.randn(e, h, 7, **f64), torch.randn(e, 1, 7, **f64),
+              torch.randn(e, 7, 1, **f64), torch.randn(e, 1, 1, **f64)]
+    actions = torch.rand(b, s, n, 1, dtype=torch.float64)
+    assert torch.autograd.gradcheck(
+        lambda st, w, *p: networks._SampledNodeTrunk.apply(st, actions, w, *p),
+        (state, wa, *params),
+    )
+
+
+def test_critic_without_relu_or_with_layer_norm_is_not_fused():
+    for config in (NetworkConfig(encoder="gcn", hidden_dims=(8, 8), activation="tanh"),
+                   NetworkConfig(encoder="gcn", hidden_dims=(8, 8), layer_norm=True)):
+        critic = make_critic((N_NODES, FEATURES), (N_NODES,), config, 2, ring_graph())
+        assert not critic.fused
+    mlp = make_critic((3,), (2,), NetworkConfig(hidden_dims=(8, 8)), 2)
+    assert not mlp.fused
 
 
 def test_graph_actor_dirichlet_and_beta():
