@@ -62,7 +62,7 @@ def _as_flags(x: Any, name: str, n: int) -> np.ndarray:
     )
 
 
-def _as_numeric(x: Any, name: str, n: int | None) -> np.ndarray:
+def _as_numeric(x: Any, name: str, n: int | None, nonfinite_ok: bool = False) -> np.ndarray:
     try:
         arr = np.array(x)
     except (TypeError, ValueError) as err:  # pragma: no cover - numpy accepts nearly all
@@ -76,7 +76,7 @@ def _as_numeric(x: Any, name: str, n: int | None) -> np.ndarray:
             f"{name} has {arr.shape[0]} rows but observations have {n}; every field needs "
             f"one row per transition."
         )
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+    if arr.dtype.kind == "f" and not nonfinite_ok and not np.all(np.isfinite(arr)):
         bad = int(np.argwhere(~np.isfinite(arr.reshape(arr.shape[0], -1)))[0][0])
         raise DatasetError(
             f"{name} contains non-finite values (first in row {bad}); drop or repair those "
@@ -133,6 +133,8 @@ class _Dataset:
 
     KIND: ClassVar[str] = ""
     OPTIONAL: ClassVar[tuple[str, ...]] = ()
+    # Extra fields that may hold inf / NaN (with a documented meaning).
+    NONFINITE: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
         self,
@@ -178,7 +180,7 @@ class _Dataset:
                 raise DatasetError(f"{name} given twice.")
             if not name.isidentifier() or name.startswith("_"):
                 raise DatasetError(f"extra field name {name!r} must be a plain identifier.")
-            data[name] = _as_numeric(value, name, n)
+            data[name] = _as_numeric(value, name, n, nonfinite_ok=name in self.NONFINITE)
         if metadata is not None and not isinstance(metadata, Mapping):
             raise DatasetError(
                 f"metadata must be a mapping (a dict of JSON-serialisable values, for "
@@ -402,9 +404,17 @@ class HighLevelDataset(_Dataset):
     ``actions`` are the recovered goals scaled to ``[-1, 1]`` with the bounds in
     ``metadata["goal_low"]``/``["goal_high"]``; the raw goals are the field ``goals`` and
     the inverse's residual the field ``residual``.
+
+    Where the inverse reports the uncertainty of its goals, ``relabel`` adds the field
+    ``goal_std`` ``(N, n_goal)`` (the Laplace standard deviation of each raw goal
+    component: ``inf`` where neither the data nor a prior determine it, NaN where the
+    noise variance is unknown) and, when asked, ``goal_covariance`` ``(N, n_goal,
+    n_goal)``; ``metadata["uncertainty"]`` records how they were computed.
+    ``confidence_weights()`` turns them into per-sample weights for offline RL.
     """
 
     KIND = "HighLevelDataset"
+    NONFINITE = ("goal_std", "goal_covariance")
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -437,6 +447,32 @@ class HighLevelDataset(_Dataset):
     def scale_goals(self, goals: Any) -> np.ndarray:
         """Map goals to ``[-1, 1]`` with the dataset's bounds."""
         return scale(np.asarray(goals, dtype=float), self.goal_low, self.goal_high)
+
+    def confidence_weights(self, floor: float = 1e-3) -> np.ndarray:
+        """Per-sample weights from the goals' uncertainty, mean 1 over the dataset.
+
+        ``w_i = 1 / (floor + mean_j (goal_std_ij / half_width_j)^2)``: the inverse of the
+        mean variance of the sample's scaled goal (``actions`` units), so that dimensions
+        are compared on the policy's scale; ``floor`` bounds the weight of a near-exact
+        goal. A goal with an undetermined component (``inf``) gets weight 0. Without a
+        ``goal_std`` field, or where every variance is unknown (NaN), the weights are all 1.
+        """
+        if not (isinstance(floor, int | float | np.floating) and np.isfinite(floor)
+                and floor > 0):
+            raise DatasetError(f"floor must be a positive finite number, got {floor!r}.")
+        n = len(self)
+        if "goal_std" not in self._data or n == 0:
+            return np.ones(n)
+        std = np.asarray(self._data["goal_std"], dtype=float).reshape(n, -1)
+        half = _half_width(self.goal_low, self.goal_high).reshape(-1)
+        var = np.mean((std / half) ** 2, axis=1)
+        known = ~np.isnan(var)
+        if not known.any():
+            return np.ones(n)
+        w = np.where(np.isinf(var), 0.0, 1.0 / (floor + np.where(np.isfinite(var), var, 0.0)))
+        mean = float(np.mean(w[known])) if np.any(w[known] > 0) else 1.0
+        w = np.where(known, w / mean, 1.0)
+        return w
 
 
 def _half_width(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -46,7 +46,8 @@ _TARGET_CHUNK_S = 0.5
 _PROGRESS_DELAY_S = 2.0
 _CHECKPOINT_FORMAT = 1
 # The fields relabel gives every high-level dataset; a carried field may not reuse them.
-_OWN_FIELDS = (*FIELDS, "goals", "residual", "converged", "start_index")
+_OWN_FIELDS = (*FIELDS, "goals", "residual", "converged", "start_index", "goal_std",
+               "goal_covariance")
 
 
 def window_starts(episode_ends: np.ndarray, horizon: int, stride: int) -> tuple[np.ndarray, int]:
@@ -197,6 +198,7 @@ def _solve_chunked(
     chunk_size: int | None,
     progress: bool,
     checkpoint: _Checkpoint | None,
+    fixed: dict[str, Any] | None = None,
 ) -> InverseResult:
     from tqdm.auto import tqdm
 
@@ -212,7 +214,7 @@ def _solve_chunked(
             hi = min(m, lo + size)
             sub = {k: _rows(v, lo, hi) for k, v in kwargs.items()}
             t0 = time.perf_counter()
-            part = inverse.solve(**sub)
+            part = inverse.solve(**sub, **(fixed or {}))
             elapsed = time.perf_counter() - t0
             parts.append(part)
             if checkpoint is not None:
@@ -360,6 +362,11 @@ def relabel(
     checkpoint: str | os.PathLike[str] | None = None,
     threads: int | None = None,
     carry: Iterable[str] | None = None,
+    prior: Any = None,
+    prior_weight: Any = None,
+    temporal_prior: float | None = None,
+    noise_variance: float | None = None,
+    goal_covariance: bool = False,
 ) -> HighLevelDataset:
     """Turn low-level trajectories into a high-level dataset of recovered goals.
 
@@ -422,6 +429,31 @@ def relabel(
         the six core fields, ``goals``, ``residual``, ``converged`` and ``start_index``.
         A checkpoint holds only the inverse's solutions, which ``carry`` does not change,
         so a run may resume another's checkpoint with a different ``carry``.
+    prior : array or callable, optional
+        Prior goals ``g0`` for ``Inverse.solve(prior=)``: a ``(n_goal,)`` array (the same
+        for every window), a ``(len(trajectories), n_goal)`` array (taken at each window's
+        first row), or a callable receiving a dict of the windows' fields and returning
+        ``(n_windows, n_goal)``: ``observations`` (each window's first observation),
+        ``next_observations`` (its last next observation), ``start_index``, and what the
+        inverse is given, ``states`` and ``targets`` (state case) or ``actions``, and
+        ``params``. For instance ``prior=lambda w: w["targets"]`` pulls each goal toward
+        the observed end state.
+    prior_weight : scalar, (n_goal,) or (n_goal, n_goal) array, optional
+        ``W`` of the prior's penalty ``|W (g - g0)|^2`` (default 1 with a prior).
+    temporal_prior : float, optional
+        ``lambda >= 0``: the windows of each episode are solved jointly with
+        ``lambda * sum |g_k - g_{k-1}|^2`` over consecutive windows
+        (``Inverse.solve_trajectory``): for maps affine in the goal one banded solve for
+        all episodes, otherwise Levenberg-Marquardt on the same structure started from the
+        per-window goals (which the ``checkpoint`` holds; the joint step runs after them).
+        Recorded in ``metadata["trajectory"]``.
+    noise_variance : float, optional
+        A known ``sigma^2`` of the target noise for ``goal_std``; by default it is pooled
+        over the whole dataset, ``sum residual^2 / sum residual_dof`` (or 1 where the
+        inverse's ``covariance`` setting gives the target noise).
+    goal_covariance : bool
+        Also export the full ``(N, n_goal, n_goal)`` goal covariance as the field
+        ``goal_covariance`` (``goal_std`` is exported whenever the method reports it).
 
     Returns
     -------
@@ -456,6 +488,17 @@ def relabel(
         )
     threads = check_threads(threads)
     carried = _carry_names(trajectories, carry)
+    if temporal_prior is not None and not (
+        isinstance(temporal_prior, int | float | np.integer | np.floating)
+        and not isinstance(temporal_prior, bool) and np.isfinite(temporal_prior)
+        and temporal_prior >= 0
+    ):
+        raise InputError(
+            f"temporal_prior must be a finite number >= 0 (the weight of |g_k - g_(k-1)|^2), "
+            f"got {temporal_prior!r}."
+        )
+    if not isinstance(goal_covariance, bool | np.bool_):
+        raise InputError(f"goal_covariance must be True or False, got {goal_covariance!r}.")
     if goal_bounds is not None:
         bounds = _goal_bounds(goal_bounds, inverse.n_goal)
     if reward_fn is None and trajectories.rewards is None:
@@ -509,6 +552,25 @@ def relabel(
         solve_kwargs["params"] = params_fn(trajectories, starts)
     else:
         solve_kwargs["params"] = _default_params(trajectories, inverse, starts)
+    prior_kind = None
+    if prior is not None:
+        prior_kind, solve_kwargs["prior"] = _window_prior(
+            prior, trajectories, inverse.n_goal, starts, obs[starts], nxt[last], solve_kwargs)
+    elif prior_weight is not None:
+        raise InputError(
+            "prior_weight was given without prior; pass prior= as well, or drop prior_weight."
+        )
+    # Without a known noise variance the chunks report unit-variance spreads, scaled by
+    # the variance pooled over the whole dataset below.
+    whitened = getattr(inverse.settings, "covariance", None) is not None
+    pool = noise_variance is None and not whitened
+    fixed: dict[str, Any] = {
+        "prior_weight": prior_weight,
+        "noise_variance": 1.0 if pool else noise_variance,
+        "return_covariance": bool(goal_covariance),
+    }
+    if prior is None:
+        del fixed["prior_weight"]
 
     store = None
     if checkpoint is not None:
@@ -522,13 +584,30 @@ def relabel(
             "windows": int(m),
             "chunk_size": "auto" if chunk_size is None else int(chunk_size),
         }
+        if prior is not None:
+            key["prior_weight"] = _hash_inputs({"w": np.asarray(
+                1.0 if prior_weight is None else prior_weight, dtype=float)})
+        if noise_variance is not None:
+            key["noise_variance"] = float(noise_variance)
+        if goal_covariance:
+            key["goal_covariance"] = True
         store = _Checkpoint(checkpoint, key)
     chunk = None if chunk_size is None else int(chunk_size)
+    trajectory_meta = None
     with thread_limit(threads), warnings.catch_warnings():
         # One IdentifiabilityWarning for the whole dataset, not one per chunk.
         warnings.simplefilter("ignore", IdentifiabilityWarning)
-        result = _solve_chunked(inverse, solve_kwargs, m, chunk, bool(progress), store)
-    warn_if_unidentifiable(result, inverse.n_goal)
+        if temporal_prior is None:
+            result = _solve_chunked(inverse, solve_kwargs, m, chunk, bool(progress), store,
+                                    fixed)
+        else:
+            result, trajectory_meta = _solve_trajectories(
+                inverse, solve_kwargs, fixed, trajectories.episode_ends, starts,
+                float(temporal_prior), m, chunk, bool(progress), store)
+    if prior is None and temporal_prior is None:
+        warn_if_unidentifiable(result, inverse.n_goal)
+    result, uncertainty_meta = _pooled_uncertainty(result, pool, noise_variance, whitened,
+                                                   bool(goal_covariance))
 
     if reward_fn is not None:
         flat_obs = obs[steps].reshape(m * T, *obs.shape[1:])
@@ -575,6 +654,13 @@ def relabel(
         "goal_high": hi.tolist(),
         # Given bounds may not cover every goal; those scale beyond [-1, 1].
         "goals_outside_bounds": int(np.any((goals < lo) | (goals > hi), axis=1).sum()),
+        "prior": None if prior is None else {
+            "kind": prior_kind,
+            "weight": np.asarray(1.0 if prior_weight is None else prior_weight,
+                                 dtype=float).tolist(),
+        },
+        "trajectory": trajectory_meta,
+        "uncertainty": uncertainty_meta,
     }
     if dropped_residual or (~finite).any():
         log.info(
@@ -594,5 +680,95 @@ def relabel(
         residual=result.residual[k],
         converged=result.converged[k],
         start_index=starts[k],
+        **_uncertainty_fields(result, k),
         **{nm: trajectories[nm][starts[k]] for nm in carried},
     )
+
+
+def _window_prior(prior: Any, trajectories: Trajectories, n_goal: int, starts: np.ndarray,
+                  first_obs: np.ndarray, last_next: np.ndarray,
+                  solve_kwargs: Mapping[str, Any]) -> tuple[str, np.ndarray]:
+    """``relabel``'s prior goals of every window ``(m, n_goal)``, and their kind."""
+    m = starts.size
+    if callable(prior):
+        fields = {"observations": first_obs, "next_observations": last_next,
+                  "start_index": starts, **solve_kwargs}
+        out = as_real_array(prior(fields), "prior's output",
+                            expected=f"({m}, {n_goal}) array")
+        if out.shape != (m, n_goal):
+            raise InputError(
+                f"prior must return one prior goal per window, shape ({m}, {n_goal}); it "
+                f"returned shape {out.shape}."
+            )
+        return "callable", out
+    arr = as_real_array(prior, "prior", expected=f"({n_goal},) or (N, {n_goal}) array")
+    if arr.shape == (n_goal,):
+        return "constant", np.broadcast_to(arr, (m, n_goal)).copy()
+    if arr.shape == (len(trajectories), n_goal):
+        return "per_row", arr[starts]
+    raise InputError(
+        f"prior must be a ({n_goal},) goal, a ({len(trajectories)}, {n_goal}) array (one "
+        f"per low-level row, taken at each window's first row), or a callable of the "
+        f"windows' fields; got shape {arr.shape}."
+    )
+
+
+def _solve_trajectories(
+    inverse: Inverse, solve_kwargs: dict[str, Any], fixed: dict[str, Any],
+    episode_ends: np.ndarray, starts: np.ndarray, lam: float, m: int, chunk: int | None,
+    progress: bool, store: _Checkpoint | None,
+) -> tuple[InverseResult, dict[str, Any]]:
+    """The trajectory-level relabelling: every episode's windows solved jointly."""
+    ends = np.flatnonzero(episode_ends)
+    episode = np.searchsorted(ends, starts)
+    affine = bool(getattr(inverse._fmap, "is_affine", False)) and not inverse._has_bounds()
+    init = None
+    if not affine:  # Levenberg-Marquardt starts from the per-window goals
+        init = _solve_chunked(inverse, solve_kwargs, m, chunk, progress, store, fixed).goals
+        init = np.where(np.isfinite(init), init, 0.0)
+    kwargs = {k: v for k, v in solve_kwargs.items() if k != "params" or v is not None}
+    result = inverse.solve_trajectory(**kwargs, **fixed, episodes=episode,
+                                      temporal_prior=lam, init=init)
+    meta = {"temporal_prior": lam,
+            "solver": "banded_cholesky" if affine else "levenberg_marquardt_banded",
+            "episodes": int(np.unique(episode).size)}
+    return result, meta
+
+
+def _pooled_uncertainty(result: InverseResult, pool: bool, given: float | None,
+                        whitened: bool, covariance: bool
+                        ) -> tuple[InverseResult, dict[str, Any] | None]:
+    """Scale unit-variance goal spreads by the noise variance pooled over the dataset."""
+    if result.goal_std is None:
+        return result, None
+    sigma2 = 1.0 if whitened else (given if given is not None else float("nan"))
+    source = "target covariance" if whitened else "given"
+    if pool:
+        res, dof = np.asarray(result.residual), np.asarray(result.residual_dof)
+        fin = np.isfinite(res)
+        denom = float(np.sum(dof[fin]))
+        sigma2 = (float(np.sum(res[fin] ** 2)) / denom if denom > 1e-9 * max(1, res.size)
+                  else float("nan"))
+        source = "estimated"
+        std = result.goal_std * np.sqrt(sigma2)
+        cov = None if result.goal_covariance is None else result.goal_covariance * sigma2
+        # inf stays inf (undetermined); NaN where nothing can be estimated.
+        std = np.where(np.isinf(result.goal_std), np.inf, std)
+        result = dataclasses.replace(result, goal_std=std, goal_covariance=cov,
+                                     noise_variance=np.full(len(result), sigma2))
+    meta = {
+        "method": "laplace",
+        "noise_variance": None if not np.isfinite(sigma2) else float(sigma2),
+        "noise_variance_source": source,
+        "covariance": bool(covariance),
+    }
+    return result, meta
+
+
+def _uncertainty_fields(result: InverseResult, keep: np.ndarray) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    if result.goal_std is not None:
+        out["goal_std"] = result.goal_std[keep]
+    if result.goal_covariance is not None:
+        out["goal_covariance"] = result.goal_covariance[keep]
+    return out

@@ -340,3 +340,108 @@ def test_auxiliary_lp_refuses_a_prior():
     inv = oo.derive_inverse(pol)
     with pytest.raises(MethodNotApplicableError, match="no goal prior"):
         inv.solve(np.zeros((2, 1)), actions=np.ones((2, 1)), prior=np.zeros(1))
+
+
+# ------------------------------------------------------------------ relabel
+
+
+def noisy_lqr_trajectories(noise=0.05, episodes=8, steps=15):
+    data, pol, dyn = lqr_data(n_episodes=episodes, steps=steps)
+    rng = np.random.default_rng(11)
+    fields = data.as_dict()
+    fields["next_observations"] = fields["next_observations"] + rng.normal(
+        0, noise, fields["next_observations"].shape)
+    core = {k: fields.pop(k) for k in ("observations", "actions", "rewards", "terminals",
+                                       "timeouts", "next_observations")}
+    return oo.Trajectories(**core, **fields, metadata=data.metadata), pol, dyn
+
+
+def test_relabel_prior_toward_the_end_state_and_pooled_std(tmp_path):
+    data, pol, dyn = noisy_lqr_trajectories()
+    inv = oo.derive_inverse(pol, dyn)
+    high = oo.relabel(data, inv, prior=lambda w: w["targets"], prior_weight=0.2,
+                      progress=False)
+    direct = inv.solve(data.observations, data.next_observations,
+                       prior=data.next_observations, prior_weight=0.2)
+    np.testing.assert_allclose(high["goals"], direct.goals, atol=1e-12)
+    # The noise variance is pooled over the whole dataset, the same in any chunking.
+    np.testing.assert_allclose(high["goal_std"], direct.goal_std, rtol=1e-9)
+    chunked = oo.relabel(data, inv, prior=lambda w: w["targets"], prior_weight=0.2,
+                         progress=False, chunk_size=7)
+    np.testing.assert_allclose(chunked["goal_std"], high["goal_std"], rtol=1e-9)
+    meta = high.metadata
+    assert meta["prior"] == {"kind": "callable", "weight": 0.2}
+    assert meta["uncertainty"]["noise_variance_source"] == "estimated"
+    np.testing.assert_allclose(meta["uncertainty"]["noise_variance"],
+                               direct.noise_variance[0], rtol=1e-9)
+    assert "goal_covariance" not in high
+    # The dataset keeps its uncertainty through a file.
+    loaded = oo.HighLevelDataset.load(high.save(tmp_path / "high"))
+    np.testing.assert_array_equal(loaded["goal_std"], high["goal_std"])
+
+
+def test_relabel_exports_covariance_and_given_noise():
+    data, pol, dyn = noisy_lqr_trajectories()
+    inv = oo.derive_inverse(pol, dyn)
+    high = oo.relabel(data, inv, prior=np.zeros(2), prior_weight=0.5, noise_variance=0.01,
+                      goal_covariance=True, progress=False)
+    direct = inv.solve(data.observations, data.next_observations, prior=np.zeros(2),
+                       prior_weight=0.5, noise_variance=0.01, return_covariance=True)
+    np.testing.assert_allclose(high["goal_covariance"], direct.goal_covariance, rtol=1e-9)
+    assert high.metadata["uncertainty"] == {"method": "laplace", "noise_variance": 0.01,
+                                            "noise_variance_source": "given",
+                                            "covariance": True}
+    assert high.metadata["prior"]["kind"] == "constant"
+
+
+def test_relabel_prior_per_row_is_taken_at_window_starts():
+    data, pol, dyn = noisy_lqr_trajectories()
+    inv = oo.derive_inverse(pol, dyn)
+    per_row = data["true_goals"]
+    high = oo.relabel(data, inv, prior=per_row, progress=False)
+    direct = inv.solve(data.observations, data.next_observations, prior=per_row)
+    np.testing.assert_allclose(high["goals"], direct.goals, atol=1e-12)
+    assert high.metadata["prior"]["kind"] == "per_row"
+    # Toward the true goals the free direction is exact: the goal error shrinks.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        plain = oo.relabel(data, inv, progress=False)
+    err = np.linalg.norm(high["goals"] - per_row, axis=1).mean()
+    err_plain = np.linalg.norm(plain["goals"] - per_row, axis=1).mean()
+    assert err < 0.5 * err_plain
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(prior=np.zeros(3)), "prior must be a"),
+    (dict(prior=lambda w: np.zeros((2, 2))), "one prior goal per window"),
+    (dict(prior_weight=1.0), "without prior"),
+    (dict(temporal_prior=-1.0), "temporal_prior"),
+    (dict(goal_covariance=1), "goal_covariance"),
+])
+def test_relabel_refuses_bad_priors(kwargs, match):
+    data, pol, dyn = noisy_lqr_trajectories()
+    inv = oo.derive_inverse(pol, dyn)
+    with pytest.raises(InputError, match=match):
+        oo.relabel(data, inv, progress=False, **kwargs)
+
+
+def test_confidence_weights():
+    data, pol, dyn = noisy_lqr_trajectories()
+    inv = oo.derive_inverse(pol, dyn)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        plain = oo.relabel(data, inv, progress=False)
+    # Rank one, no prior: every goal has an undetermined component, so weight 0 ...
+    assert np.isinf(plain["goal_std"]).any(axis=1).all()
+    np.testing.assert_array_equal(plain.confidence_weights(), 0.0)
+    high = oo.relabel(data, inv, prior=lambda w: w["targets"], prior_weight=0.2,
+                      progress=False)
+    w = high.confidence_weights()
+    np.testing.assert_allclose(w.mean(), 1.0)
+    assert np.all(w > 0)
+    # ... and more uncertain goals weigh less.
+    var = np.mean((high["goal_std"] / ((high.goal_high - high.goal_low) / 2)) ** 2, axis=1)
+    order = np.argsort(var)
+    assert np.all(np.diff(w[order]) <= 1e-12)
+    with pytest.raises(oo.errors.DatasetError, match="floor"):
+        high.confidence_weights(floor=0.0)
