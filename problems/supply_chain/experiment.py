@@ -102,8 +102,8 @@ PRESETS = {
                     description="CI smoke run: seconds per cell"),
     "reduced": Preset("reduced", _sizes(), seeds=(0, 1, 2),
                       description="width 32, a few thousand updates: two CPU cores"),
-    "wide": Preset("wide", _sizes(bc_width=256, iql_width=256, bc_updates=5000,
-                                  iql_updates=4000, validation_every=1000, eval_episodes=10),
+    "wide": Preset("wide", _sizes(bc_width=256, iql_width=256, bc_updates=3000,
+                                  iql_updates=2000, validation_every=500, eval_episodes=10),
                    seeds=(0,),
                    description="the paper's width 256 for BC and IQL at the updates that fit "
                                "two CPU cores; CQL and SAC at width 32"),
