@@ -67,6 +67,22 @@ describes the agents):
    so the numbers are a reduced-scale reproduction. Every agent is evaluated with
    ``oo.evaluate`` on the episodes of the behaviour policies.
 
+After the table it prints each of the paper's claims with the measured figures: OHIO >=
+E2E with the same algorithm (cells where it holds, and those where it fails); OHIO >= the
+behaviour policy (per dataset, the best OHIO cell against the behaviour score); E2E SAC
+fails while OHIO SAC holds (per city). With ``--diagnostics`` it trains the first seed of
+every offline learner through ``fit_with_diagnostics`` and prints, every
+``--diagnostics-every`` updates (default a fifth), the mean log-probability of the
+dataset actions per entry, the mean distance between the deployed action and the
+dataset's, the Dirichlet concentrations (sum, median, share below one, share at the
+numerical floor) and the Gaussian scales (``agents.head_diagnostics``).
+
+``--preset paper`` sets the paper's budget where the flags are left at their defaults:
+width 256, 200k updates per offline agent, 3 seeds, 10 evaluation episodes, 500-episode
+datasets, 3,000 online SAC episodes, and for ``--transfer`` 200 critic-only episodes with
+the offline share decaying 0.5 -> 0 over 3,000 episodes. Meant for a GPU: add ``--device
+cuda`` (an error names the problem when torch sees no GPU).
+
 With ``--transfer`` it runs a small version of the paper's fine-tuning figure instead:
 
 4. an OHIO CQL agent trained offline on the NYC dataset of ``--transfer-policy`` is
@@ -89,6 +105,9 @@ With ``--transfer`` it runs a small version of the paper's fine-tuning figure in
         --steps 500 --hidden 64 --seeds 3      # a reduced-scale Table 4
     python examples/vehicle_routing.py --agents --algos SAC --sac-episodes 30  # SAC only
     python examples/vehicle_routing.py --transfer [--transfer-episodes 30]
+    python examples/vehicle_routing.py --agents --diagnostics --cities nyc_brooklyn
+    python examples/vehicle_routing.py --agents --preset paper --device cuda  # a GPU
+    python examples/vehicle_routing.py --transfer --preset paper --device cuda
 """
 
 from __future__ import annotations
@@ -124,6 +143,7 @@ from ohio_opt.problems.vehicle_routing.agents import (
     AgentSettings,
     agent_returns,
     e2e_dataset,
+    fit_with_diagnostics,
     make_env,
     make_learner,
     make_sac,
@@ -167,6 +187,26 @@ SAC_EPISODES, QUICK_SAC_EPISODES = 30, 2
 QUICK_SAC_WARMUP = 20
 # Paper's GNN: one GCN layer with a residual, MLP 256 per node (a narrower one in --quick).
 HIDDEN, QUICK_HIDDEN = 256, 16
+# Transfer: online SAC episodes on Shenzhen.
+TRANSFER_EPISODES = 30
+# --preset paper: the paper's budget (200k updates, width 256; SAC's schedule: 200
+# critic-only episodes, then the offline share decays 0.5 -> 0 over 3,000 episodes).
+PAPER_PRESET: dict[str, int] = {
+    "hidden": 256, "steps": 200_000, "seeds": 3, "episodes": 10,
+    "sac_episodes": 3_000, "transfer_episodes": 3_000, "transfer_critic_episodes": 200,
+    "dataset_episodes": DATASET_EPISODES,
+}
+
+
+def apply_preset(args: argparse.Namespace) -> None:
+    """Fill the settings left at their defaults from ``--preset`` (explicit flags win)."""
+    if args.preset == "paper":
+        defaults = {"episodes": 10, "dataset_episodes": DATASET_EPISODES}
+        for key, value in PAPER_PRESET.items():
+            if getattr(args, key) is None or getattr(args, key) == defaults.get(key):
+                setattr(args, key, value)
+    if args.transfer_episodes is None:
+        args.transfer_episodes = TRANSFER_EPISODES
 
 
 def _row(name: str, profits: np.ndarray, oracle_mean: float, oracle_end_mean: float,
@@ -214,6 +254,69 @@ def table4(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> 
             cells.append(_score_cell(agents[col], oracle_mean, paper) if col in agents
                          else f"not run ({paper})")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _mean_score(values: np.ndarray, oracle_mean: float) -> float:
+    return float(np.mean([normalised_score(v, oracle_mean) for v in np.atleast_1d(values)]))
+
+
+def claims(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> str:
+    """The paper's Table 4 claims, each with the measured figures (normalised scores)."""
+    lines = []
+    pairs, held = [], 0
+    for name, _, oracle_mean, agents in rows:
+        for algo in TABLE_ALGOS:
+            if f"OHIO {algo}" in agents and f"E2E {algo}" in agents:
+                o = _mean_score(agents[f"OHIO {algo}"], oracle_mean)
+                e = _mean_score(agents[f"E2E {algo}"], oracle_mean)
+                held += o >= e
+                if o < e:
+                    pairs.append(f"{name} {algo} {o:.1f} < {e:.1f}")
+    total = sum(f"OHIO {a}" in ag and f"E2E {a}" in ag for *_, ag in rows for a in TABLE_ALGOS)
+    if total:
+        lines.append(f"- OHIO >= E2E with the same algorithm (paper: in every cell): holds in "
+                     f"{held} of {total} cells" + (f"; fails: {'; '.join(pairs)}" if pairs
+                                                    else ""))
+    beh = []
+    for name, behaviour, oracle_mean, agents in rows:
+        b = _mean_score(behaviour, oracle_mean)
+        ohio = {a: _mean_score(agents[f"OHIO {a}"], oracle_mean) for a in TABLE_ALGOS
+                if f"OHIO {a}" in agents}
+        if ohio:
+            best = max(ohio, key=lambda a: ohio[a])
+            beh.append((name, b, best, ohio[best], sum(v >= b for v in ohio.values()),
+                        len(ohio)))
+    if beh:
+        lines.append(
+            "- OHIO >= the behaviour policy (paper: NYC INF 98.1 vs 98.5, DISP 94.1 vs "
+            "45.8): best OHIO >= behaviour in "
+            f"{sum(r[3] >= r[1] for r in beh)} of {len(beh)} datasets; "
+            + "; ".join(f"{n}: OHIO {a} {v:.1f} vs {b:.1f} ({k} of {m} OHIO cells >=)"
+                        for n, b, a, v, k, m in beh))
+    sac = {}
+    for name, _, oracle_mean, agents in rows:
+        city = name.rsplit(" ", 1)[0]
+        if "E2E SAC" in agents and "OHIO SAC" in agents and city not in sac:
+            sac[city] = (_mean_score(agents["E2E SAC"], oracle_mean),
+                         _mean_score(agents["OHIO SAC"], oracle_mean))
+    if sac:
+        lines.append(
+            "- E2E SAC fails while OHIO SAC holds (paper: -35.2 vs 98.0 NYC, -7.7 vs 95.5 "
+            "Shenzhen): " + "; ".join(f"{c}: E2E {e:.1f}, OHIO {o:.1f}"
+                                      for c, (e, o) in sac.items()))
+    return "\n".join(lines) if lines else "(no cells to compare)"
+
+
+def _diagnostics_lines(diag: dict[str, list[dict[str, float]]]) -> str:
+    """One line per learner and diagnostics checkpoint (``head_diagnostics``)."""
+    keys = ("log_prob_per_entry", "mode_abs_error", "concentration_sum",
+            "concentration_median", "below_one", "at_floor", "std_mean")
+    lines = []
+    for label, rows in diag.items():
+        for r in rows:
+            lines.append(f"{label} @ {int(r['updates'])}: " + ", ".join(
+                f"{k} {r[k]:.3g}" for k in keys if k in r))
     return "\n".join(lines)
 
 
@@ -355,14 +458,29 @@ def main(argv: list[str] | None = None) -> int:
                         help="fine-tune an NYC-trained OHIO agent on Shenzhen with SAC (only)")
     parser.add_argument("--transfer-policy", default="INF", choices=POLICIES,
                         help="behaviour policy of the transfer's datasets")
-    parser.add_argument("--transfer-episodes", type=int, default=30,
-                        help="online SAC episodes on Shenzhen")
+    parser.add_argument("--transfer-episodes", type=int, default=None,
+                        help="online SAC episodes on Shenzhen (default 30; --preset paper "
+                             f"{PAPER_PRESET['transfer_episodes']})")
     parser.add_argument("--transfer-critic-episodes", type=int, default=None,
                         help="episodes in which only the critics learn (default: a fifth "
                              "of --transfer-episodes)")
     parser.add_argument("--transfer-eval-every", type=int, default=10,
                         help="evaluate the deterministic policy every this many episodes")
+    parser.add_argument("--preset", choices=("paper",), default=None,
+                        help="the paper's budget: width 256, 200k updates per offline agent, "
+                             "3 seeds, 10 evaluation episodes, SAC 3,000 episodes, transfer "
+                             "200 critic-only episodes then the offline share 0.5 -> 0 over "
+                             "3,000 (with --device cuda on a GPU); explicit flags win")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the agents (cpu, cuda)")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="with --agents: log-probabilities of the dataset actions, the "
+                             "Dirichlet concentrations and Gaussian scales of every offline "
+                             "learner's first seed during training")
+    parser.add_argument("--diagnostics-every", type=int, default=None,
+                        help="updates between diagnostics (default: a fifth of the updates)")
     args = parser.parse_args(argv)
+    apply_preset(args)
     episodes = 2 if args.quick else args.episodes
     data_episodes = 2 if args.quick else args.dataset_episodes
     algos = [a.strip().upper() for a in args.algos.split(",") if a.strip()]
@@ -391,8 +509,15 @@ def main(argv: list[str] | None = None) -> int:
     for flag, value in (("--iql-steps", iql_steps), ("--cql-steps", cql_steps)):
         if value is not None and value < 1:
             parser.error(f"{flag} must be positive")
-    settings = AgentSettings(steps=steps, hidden=hidden, iql_steps=iql_steps,
-                             cql_steps=cql_steps, sac_temperature=args.sac_temperature)
+    try:
+        settings = AgentSettings(steps=steps, hidden=hidden, iql_steps=iql_steps,
+                                 cql_steps=cql_steps, sac_temperature=args.sac_temperature,
+                                 device=args.device)
+    except oo.OhioError as err:
+        parser.error(str(err))
+    if args.diagnostics_every is not None and args.diagnostics_every < 1:
+        parser.error("--diagnostics-every must be positive")
+    diagnostics: dict[str, list[dict[str, float]]] = {}
     if args.agents or args.transfer:
         import torch
 
@@ -508,7 +633,15 @@ def main(argv: list[str] | None = None) -> int:
                             # Targets in the learner's action_support (2 s - 1 for tanh).
                             data = (ohio_dataset(highs[name], sc.n_regions, learner)
                                     if kind == "OHIO" else e2e_dataset(trajs[name], sc, learner))
-                            learner.fit(data, settings.steps_for(algo), progress=False)
+                            updates = settings.steps_for(algo)
+                            if args.diagnostics and seed == 0:
+                                diagnostics[f"{city} {name} {kind} {algo}"] = (
+                                    fit_with_diagnostics(
+                                        learner, data, updates,
+                                        args.diagnostics_every or max(1, updates // 5),
+                                        goal_shares=kind == "OHIO"))
+                            else:
+                                learner.fit(data, updates, progress=False)
                             means.append(agent_returns(kind, learner, sc, episodes,
                                                        EVAL_SEED).mean())
                         agents[f"{kind} {algo}"] = np.asarray(means)
@@ -531,6 +664,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{hidden}, {data_episodes} dataset episodes, {episodes} evaluation episodes; "
               f"{sac_note})\n")
         print(table4(table_rows))
+        print("\n## Claims of Table 4, measured\n")
+        print(claims(table_rows))
+        if diagnostics:
+            print("\n## Head diagnostics (first seed; dataset actions' mean log-probability "
+                  "per entry, mean |deployed - dataset| share, Dirichlet concentrations, "
+                  "Gaussian scales)\n")
+            print(_diagnostics_lines(diagnostics))
         print(f"\n(agents: offline {t_agents:.1f} s, SAC {t_sac:.1f} s)")
     return 0
 

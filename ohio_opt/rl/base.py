@@ -93,6 +93,7 @@ class CommonConfig:
             )
         if self.log_interval < 1:
             raise InputError(f"log_interval must be at least 1; got {self.log_interval}")
+        check_device(self.device)
         if self.observation_statistics not in OBSERVATION_STATISTICS:
             raise InputError(
                 f"observation_statistics must be one of {OBSERVATION_STATISTICS}; got "
@@ -133,6 +134,20 @@ class TDConfig(CommonConfig):
             )
         if self.n_critics < 1:
             raise InputError(f"n_critics must be at least 1; got {self.n_critics}")
+
+
+def check_device(device: str) -> torch.device:
+    """The torch device named ``device``; an ``InputError`` for a name torch does not know
+    or a CUDA device when torch sees no GPU."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"device must be a torch device name such as 'cpu' or 'cuda'; got "
+                         f"{device!r}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {device!r} asked for but torch sees no CUDA GPU; use "
+                         "device='cpu'")
+    return dev
 
 
 def _config_to_dict(config: CommonConfig) -> dict[str, Any]:

@@ -71,6 +71,8 @@ from ohio_opt.rl import (
     NetworkConfig,
     SACConfig,
 )
+from ohio_opt.rl.base import check_device
+from ohio_opt.rl.diagnostics import head_statistics
 
 from .collect import SEED_STRIDE, controller_state, goal_fractions, node_features
 from .controller import GoalController
@@ -93,6 +95,8 @@ __all__ = [
     "make_sac",
     "train_sac",
     "SAC_WARMUP_STEPS",
+    "head_diagnostics",
+    "fit_with_diagnostics",
 ]
 
 ALGOS = ("BC", "IQL", "CQL")
@@ -109,7 +113,8 @@ class AgentSettings:
 
     Defaults follow the research code (IQL: discount 0.97, temperature 3, expectile
     0.9, batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL: alpha 0.3, 10
-    sampled actions, no Lagrange) except the update count (the paper: 200k).
+    sampled actions, no Lagrange) except the update count (the paper: 200k). ``device``
+    is every learner's torch device (an ``InputError`` for ``"cuda"`` without a GPU).
     """
 
     # Gradient updates per agent; IQL and CQL use their own counts where given.
@@ -127,6 +132,8 @@ class AgentSettings:
     batch_size: int = 100
     # SAC's fixed entropy temperature (the paper's default 0.3).
     sac_temperature: float = 0.3
+    # Torch device of every learner ("cuda" for a GPU).
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         counts = (self.steps, self.iql_steps, self.cql_steps, self.hidden, self.batch_size,
@@ -136,6 +143,7 @@ class AgentSettings:
                 "steps, iql_steps, cql_steps, hidden, graph_width and batch_size must be "
                 "positive integers."
             )
+        check_device(self.device)
         if self.bc_learning_rate <= 0 or self.sac_temperature <= 0:
             raise InputError("bc_learning_rate and sac_temperature must be positive, got "
                              f"{self.bc_learning_rate} and {self.sac_temperature}.")
@@ -252,7 +260,7 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     graph = Graph(scenario.adjacency)
     common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
-                                  observation_statistics="feature")
+                                  observation_statistics="feature", device=s.device)
     td: dict[str, Any] = dict(discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4,
                               critic_learning_rate=3e-4, **common)
     if algo == "BC":
@@ -310,7 +318,7 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     cfg = SACConfig(discount=0.97, reward_scale=0.01, batch_size=s.batch_size, seed=seed,
                     temperature=s.sac_temperature, network=_network(s),
-                    observation_statistics="feature",
+                    observation_statistics="feature", device=s.device,
                     schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps)
     edges = None if kind == "OHIO" else scenario.edges
     return SAC(cfg, (n, N_FEATURES), act_shape, graph=Graph(scenario.adjacency),
@@ -413,3 +421,68 @@ def agent_returns(kind: str, learner: Any, city: str | Scenario, episodes: int, 
     env = VehicleRoutingEnv(city)
     result = evaluate(make_agent(kind, learner, env), lambda: env, episodes, seed * SEED_STRIDE)
     return np.asarray(result.returns, dtype=float)
+
+
+# --------------------------------------------------------------------------- diagnostics
+
+
+def head_diagnostics(learner: Any, data: dict[str, np.ndarray], max_transitions: int = 2000,
+                     seed: int = 0, goal_shares: bool = False) -> dict[str, float]:
+    """How well the learner's action head explains the dataset's actions.
+
+    On up to ``max_transitions`` transitions of ``data`` (drawn with ``seed``; the actions
+    encoded in the learner's ``action_support``, as :func:`ohio_dataset` and
+    :func:`e2e_dataset` give them):
+
+    - ``log_prob``: mean log-probability of the dataset actions per transition, and
+      ``log_prob_per_entry`` divided by the action's entries;
+    - ``mode_abs_error``: mean absolute error between the deterministic action (the one
+      deployed: the Dirichlet mean, the tanh mean) and the dataset action, in shares;
+      with ``goal_shares`` (OHIO goals, which :class:`GoalController` rescales to sum to
+      one) both are first divided by their sum over stations;
+    - Dirichlet heads: ``concentration_sum`` (mean over states of ``sum_i alpha_i``: the
+      larger, the tighter around the mean), ``concentration_min`` / ``_max`` / ``_median``
+      over all entries, ``below_one`` (share of ``alpha_i < 1``: mass piled on the
+      simplex's faces) and ``at_floor`` (share within 1e-2 of the numerical floor);
+    - Gaussian heads: ``std_mean`` / ``std_min`` of the (state-independent) scale;
+      tanh-Gaussian heads: the same of the state-dependent scale over the states.
+    """
+    n = len(data["actions"])
+    idx = np.random.default_rng(seed).permutation(n)[: max(1, int(max_transitions))]
+    target = np.asarray(data["actions"], dtype=np.float64)[idx]
+    out, mode = head_statistics(learner, np.asarray(data["observations"])[idx], target)
+    support = learner.action_support
+    mode, target = support.decode(mode, 0.0, 1.0), support.decode(target, 0.0, 1.0)
+    if goal_shares:
+        mode, target = (np.clip(x, 0.0, None) for x in (mode, target))
+        mode, target = (x / np.maximum(x.sum(-1, keepdims=True), 1e-12)
+                        for x in (mode, target))
+    out["mode_abs_error"] = float(np.mean(np.abs(mode - target)))
+    return out
+
+
+def fit_with_diagnostics(learner: Any, data: dict[str, np.ndarray], steps: int, every: int,
+                         max_transitions: int = 2000, goal_shares: bool = False
+                         ) -> list[dict[str, float]]:
+    """Train ``learner`` for ``steps`` updates on ``data``, recording
+    :func:`head_diagnostics` before the first update and every ``every`` updates.
+
+    Each row holds ``updates`` and the diagnostics; the training is the one of
+    ``learner.fit(data, steps)`` (the same batches, in ``every``-update chunks).
+    """
+    if steps < 1 or every < 1:
+        raise InputError(f"steps and every must be positive integers, got {steps}, {every}.")
+    if learner.total_updates == 0:
+        learner.normalizer.fit(np.asarray(data["observations"]))
+    def row(done: int) -> dict[str, float]:
+        return {"updates": float(done),
+                **head_diagnostics(learner, data, max_transitions, goal_shares=goal_shares)}
+
+    rows = [row(0)]
+    done = 0
+    while done < steps:
+        chunk = min(every, steps - done)
+        learner.fit(data, chunk, progress=False)
+        done += chunk
+        rows.append(row(done))
+    return rows

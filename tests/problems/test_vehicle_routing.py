@@ -499,8 +499,9 @@ TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "OHIO") for a in ("SAC", "BC", "IQ
 
 def test_example_agents_quick_form_prints_table4():
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
-                          "--quick", "--agents", "--cities", "nyc_brooklyn", "--seeds", "1"],
-                         capture_output=True, text=True, timeout=60, check=True).stdout
+                          "--quick", "--agents", "--cities", "nyc_brooklyn", "--seeds", "1",
+                          "--diagnostics"],
+                         capture_output=True, text=True, timeout=90, check=True).stdout
     rows = _table4(out)
     assert [r[0] for r in rows] == [f"nyc_brooklyn {p}" for p in ("INF", "DTV", "PROP", "DISP")]
     for row in rows:
@@ -515,6 +516,14 @@ def test_example_agents_quick_form_prints_table4():
     assert len({(r[2], r[6]) for r in rows}) == 1
     assert "1 seed(s)" in out and "BC 50, IQL 20, CQL 10" in out
     assert "SAC trained online per city" in out and "2 episodes from scratch" in out
+    claims = out[out.index("## Claims of Table 4, measured"):]
+    assert "- OHIO >= E2E with the same algorithm (paper: in every cell): holds in " in claims
+    assert " of 16 cells" in claims and "best OHIO >= behaviour in " in claims
+    assert "nyc_brooklyn: E2E " in claims and ", OHIO " in claims
+    # Diagnostics at 0 and every fifth of the updates for each offline learner.
+    assert "nyc_brooklyn INF OHIO IQL @ 0: log_prob_per_entry " in out
+    assert "nyc_brooklyn DISP OHIO BC @ 50: " in out and "concentration_sum" in out
+    assert "nyc_brooklyn PROP E2E IQL @ 20: " in out and "std_mean" in out
 
 
 # --------------------------------------------------------------------------- agents
@@ -653,6 +662,103 @@ def test_gcn_residual_lets_bc_fit_a_time_only_goal(one_thread):
         errors[width] = float(((bc.act(data["observations"]) - data["actions"]) ** 2)
                               .sum(axis=1).mean())
     assert errors[N_FEATURES] < 0.3 * errors[None], errors
+
+
+def test_head_diagnostics_follow_the_fit_of_the_dataset_actions(one_thread):
+    """Log-probabilities of the dataset goals rise and the deployed goal nears them while
+    a Dirichlet IQL trains; the concentrations and the E2E Gaussian scale are reported."""
+    from ohio_opt.problems.vehicle_routing.agents import (
+        AgentSettings,
+        e2e_dataset,
+        fit_with_diagnostics,
+        head_diagnostics,
+        make_learner,
+        ohio_dataset,
+    )
+
+    sc = load_scenario("nyc_brooklyn")
+    traj = collect(sc, "PROP", 2, seed=0)
+    high = relabel_dataset(traj, progress=False)
+    settings = AgentSettings(hidden=16)
+    iql = make_learner("OHIO", "IQL", sc, 0, settings)
+    data = ohio_dataset(high, sc.n_regions, iql)
+    rows = fit_with_diagnostics(iql, data, 60, 30, goal_shares=True)
+    assert [r["updates"] for r in rows] == [0, 30, 60]
+    assert rows[-1]["log_prob"] > rows[0]["log_prob"]
+    assert rows[-1]["mode_abs_error"] < rows[0]["mode_abs_error"]
+    assert iql.total_updates == 60
+    for key in ("concentration_sum", "concentration_min", "concentration_median",
+                "below_one", "at_floor"):
+        assert np.isfinite(rows[-1][key])
+    assert 0 <= rows[-1]["below_one"] <= 1
+    assert rows[-1]["log_prob_per_entry"] == pytest.approx(rows[-1]["log_prob"] / sc.n_regions)
+    # The deployed Dirichlet mean against the goal shares, by hand.
+    import torch
+
+    with torch.no_grad():
+        mean = iql.actor(iql.normalizer(torch.as_tensor(data["observations"],
+                                                         dtype=torch.float32))).numpy()
+    full = head_diagnostics(iql, data, max_transitions=len(data["actions"]))
+    assert full["mode_abs_error"] == pytest.approx(
+        np.mean(np.abs(mean - data["actions"])), rel=1e-4)
+    e2e = make_learner("E2E", "IQL", sc, 0, settings)
+    diag = head_diagnostics(e2e, e2e_dataset(traj, sc, e2e))
+    assert diag["std_mean"] == pytest.approx(1.0) and "concentration_sum" not in diag
+    cql = make_learner("OHIO", "CQL", sc, 0, settings)
+    assert "std_mean" in head_diagnostics(cql, ohio_dataset(high, sc.n_regions, cql))
+    with pytest.raises(InputError, match="positive"):
+        fit_with_diagnostics(iql, data, 10, 0)
+
+
+def test_agent_settings_carry_the_device_to_every_learner(one_thread):
+    import torch
+
+    from ohio_opt.problems.vehicle_routing.agents import AgentSettings, make_learner, make_sac
+
+    sc = load_scenario("shenzhen_downtown_west")
+    settings = AgentSettings(hidden=8, device="cpu")
+    assert make_learner("E2E", "IQL", sc, 0, settings).config.device == "cpu"
+    assert make_sac(sc, 0, settings=settings).config.device == "cpu"
+    if torch.cuda.is_available():
+        learner = make_learner("OHIO", "BC", sc, 0, AgentSettings(hidden=8, device="cuda"))
+        assert next(learner.actor.parameters()).is_cuda
+    else:
+        with pytest.raises(InputError, match="no CUDA GPU"):
+            AgentSettings(device="cuda")
+    with pytest.raises(InputError, match="torch device name"):
+        AgentSettings(device="")
+
+
+def test_example_paper_preset_and_claims():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import vehicle_routing as example
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    import argparse
+
+    def preset(**given):
+        args = argparse.Namespace(preset="paper", hidden=None, steps=None, seeds=None,
+                                  episodes=10, sac_episodes=None, transfer_episodes=None,
+                                  transfer_critic_episodes=None, dataset_episodes=500)
+        vars(args).update(given)
+        example.apply_preset(args)
+        return args
+
+    args = preset()
+    assert (args.hidden, args.steps, args.seeds, args.sac_episodes) == (256, 200_000, 3, 3000)
+    assert (args.transfer_episodes, args.transfer_critic_episodes) == (3000, 200)
+    assert preset(steps=500, hidden=64).steps == 500 and preset(hidden=64).hidden == 64
+    # OHIO >= E2E per algorithm, OHIO >= behaviour, SAC: counted with the figures.
+    oracle = 100.0
+    agents = {"OHIO BC": np.array([90.0]), "E2E BC": np.array([95.0]),
+              "OHIO IQL": np.array([97.0]), "E2E IQL": np.array([50.0]),
+              "OHIO SAC": np.array([96.0]), "E2E SAC": np.array([-30.0])}
+    text = example.claims([("nyc_brooklyn INF", np.array([96.5]), oracle, agents)])
+    assert "holds in 2 of 3 cells; fails: nyc_brooklyn INF BC 90.0 < 95.0" in text
+    assert "best OHIO >= behaviour in 1 of 1 datasets" in text
+    assert "nyc_brooklyn INF: OHIO IQL 97.0 vs 96.5 (1 of 3 OHIO cells >=)" in text
+    assert "nyc_brooklyn: E2E -30.0, OHIO 96.0" in text
 
 
 def test_agent_settings_and_learners_refuse_bad_input():
