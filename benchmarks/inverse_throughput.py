@@ -12,6 +12,13 @@ per-transition Adam loop of the research code, on the same data, in one process.
    start at the observed s_T): the wall-time ratio (target >= 1,000x) and both median
    residuals (ours must not be worse). ``--adam-transitions K`` runs the Adam loop on the
    first K transitions only and scales its time to all of them (stated in the output).
+3. Goal priors and the trajectory-level inverse on a Reacher-sized dataset (the paper's
+   250 episodes of 199 five-step windows, the reacher LQR's analytic inverse with its
+   per-window linearisation and gains as params; 40 episodes with ``--quick``): windows/s
+   of the per-window inverse, the same with a prior toward the observed end state, and
+   ``solve_trajectory`` (temporal prior, every episode jointly), each with its ratio to
+   the per-window inverse (target: the trajectory-level inverse within 3x). Then the
+   saturated controller of 2., Gauss-Newton per window, with a prior, and jointly.
 """
 
 from __future__ import annotations
@@ -152,7 +159,79 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nspeed-up: {t_adam_all / t_gn:,.0f}x (target >= 1,000x); median residual on the "
           f"same {k} transitions: ours {np.median(res.residual[:k]):.1e}, Adam "
           f"{np.median(res_adam):.1e}")
+    prior_and_trajectory(args.quick, rng, inv, S0, ST)
     return 0
+
+
+def _best_of(fn, repeats: int = 3) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def prior_and_trajectory(quick: bool, rng: np.random.Generator, gn_inv, S0, ST) -> None:
+    """Section 3: priors and the trajectory-level inverse beside the per-window inverse."""
+    import warnings
+
+    from ohio_opt.errors import IdentifiabilityWarning
+    from ohio_opt.problems.reacher import reacher_inverse
+
+    warnings.simplefilter("ignore", IdentifiabilityWarning)
+    episodes, windows = (40 if quick else 250), 199
+    n = episodes * windows
+    ri = reacher_inverse("analytic")
+    x0 = rng.uniform(-1, 1, (n, 4))
+    params = ri.params(x0)
+    inv = ri.inverse
+    xT = inv.forward(x0, x0 + rng.normal(0, 0.5, (n, 4)), params=params)
+    xT = xT + rng.normal(0, 0.01, xT.shape)
+    labels = np.repeat(np.arange(episodes), windows)
+    inv.solve(x0[:64], xT[:64], params={k: v[:64] for k, v in params.items()})  # warm-up
+    rows = [
+        ("analytic, per window", lambda: inv.solve(x0, xT, params=params)),
+        ("analytic + prior (end state, W = 0.1)",
+         lambda: inv.solve(x0, xT, params=params, prior=xT, prior_weight=0.1)),
+        ("trajectory-level (temporal prior 0.1)",
+         lambda: inv.solve_trajectory(x0, xT, params=params, episodes=labels,
+                                      temporal_prior=0.1)),
+        ("trajectory-level + prior",
+         lambda: inv.solve_trajectory(x0, xT, params=params, episodes=labels,
+                                      temporal_prior=0.1, prior=xT, prior_weight=0.1)),
+    ]
+    print(f"\n## Priors and the trajectory-level inverse (reacher LQR, analytic, {episodes} "
+          f"episodes x {windows} windows = {n:,})")
+    print("| inverse | wall time (s) | windows/s | time / per-window |")
+    print("|---|---|---|---|")
+    base = None
+    for label, fn in rows:
+        t = _best_of(fn)
+        base = base or t
+        print(f"| {label} | {t:.3f} | {n / t:,.0f} | {t / base:.2f}x |")
+    print("target: the trajectory-level inverse within 3x of the per-window one")
+
+    m = S0.shape[0]
+    per_episode = 20
+    labels = np.repeat(np.arange(m // per_episode + 1), per_episode)[:m]
+    rows = [
+        ("gauss_newton, per window", lambda: gn_inv.solve(S0, ST)),
+        ("gauss_newton + prior (end state, W = 0.1)",
+         lambda: gn_inv.solve(S0, ST, prior=ST, prior_weight=0.1)),
+        ("trajectory-level Levenberg-Marquardt (temporal prior 0.1)",
+         lambda: gn_inv.solve_trajectory(S0, ST, episodes=labels, temporal_prior=0.1)),
+    ]
+    print(f"\n## Priors and the trajectory-level inverse (saturated controller, {m} windows, "
+          f"episodes of {per_episode})")
+    print("| inverse | wall time (s) | windows/s | time / per-window |")
+    print("|---|---|---|---|")
+    base = None
+    for label, fn in rows:
+        t = _best_of(fn, 1 if quick else 2)
+        base = base or t
+        print(f"| {label} | {t:.3f} | {m / t:,.0f} | {t / base:.2f}x |")
+    print("(the joint solve includes the per-window solve that starts it)")
 
 
 if __name__ == "__main__":

@@ -170,6 +170,9 @@ def solve_joint(
         rhs = np.einsum("nji,nj->ni", np.broadcast_to(Mw, (n, *Mw.shape[1:])), b) + prior_rhs()
         goals = block_tridiagonal_solve(D, link, lam, rhs)
         J = Mw
+        pred = np.einsum("nij,nj->ni", np.broadcast_to(M, (n, *M.shape[1:])), goals) + c
+        pred_res = np.linalg.norm(pred - y, axis=1)
+        r_w = (pred - y) if Lt is None else (pred - y) @ Lt.T
     else:
         if init is None:
             raise MethodNotApplicableError(
@@ -210,11 +213,12 @@ def solve_joint(
                           mu * DAMPING_INCREASE)
             small = accept & (gain <= 1e-14 * (1.0 + obj))
             active &= ~small & (mu < DAMPING_MAX)
-    pred_res = ev.raw_residual_norm(goals) if n else np.zeros(0)
-    rank = jacobian_rank(np.broadcast_to(J, (n, *J.shape[1:]))) if n else np.zeros(0, int)
+        pred_res = ev.raw_residual_norm(goals) if n else np.zeros(0)
+        r_w = ev.residual(goals) if n else np.zeros((0, fmap.n_target))
+    rank = (np.full(n, jacobian_rank(J)[0]) if J.shape[0] == 1 and n
+            else jacobian_rank(np.broadcast_to(J, (n, *J.shape[1:]))))
     # Converged: the data fit within tolerance, or the joint objective stationary (and
     # the data acting on the goal there).
-    r_w = ev.residual(goals) if n else np.zeros((0, fmap.n_target))
     Jb = np.broadcast_to(J, (n, *J.shape[1:]))
     grad = np.einsum("nji,nj->ni", Jb, r_w) + ridge * goals + lam * _laplacian(goals, link)
     pr = batch.prior_residual(goals)
