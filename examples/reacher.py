@@ -10,11 +10,11 @@ deploy an LQR whose control or state cost is ten times the paper's. Scores are
 ``100 × return / dataset return``: mean over seeds ± std over every evaluation episode,
 the paper's beside in parentheses.
 
-Experts: ``--experts sac`` takes the online SAC experts of
+Experts: the ``paper`` preset takes the online SAC experts of
 ``python -m ohio_opt.problems.reacher.train_experts`` (the paper's: flat SAC for E2E,
 hierarchical SAC for HR; a partially trained one is used from its latest checkpoint and
-labelled with its step count); ``--experts scripted`` (default) the scripted experts with
-behaviour noise. ``--cells paper`` runs only the cells the paper reports.
+labelled with its step count) and runs only the cells the paper reports; ``quick`` and
+``reduced`` use the scripted experts with behaviour noise and run every cell.
 
 Observed State. Its goal is the state observed 5 steps later, ``z = x_5`` (angles and
 velocities). Measured on the SAC hierarchical expert's data (100 episodes,
@@ -29,11 +29,17 @@ the first reward) and then stays there: the baseline scores about as OHIO does (
 raw observation: 79), nor the state one step later (92), nor the angles 5 steps later at
 rest (40, it creeps) brings it near 0; ours follows the stated definition.
 
-    python examples/reacher.py            # 50 episodes per dataset, 30 evaluation episodes, 3 seeds
-    python examples/reacher.py --quick    # a smoke run for CI (about a minute)
-    # like for like with the paper, from the shipped SAC experts (results/reacher/experts)
-    python examples/reacher.py --experts sac --expert-dir results/reacher/experts \
-        --cells paper --episodes 250 --results results/reacher
+The table runs on the experiment runner (``ohio_opt.problems.reacher.experiment.DOMAIN``):
+this script is ``ohio run reacher --preset P`` followed by ``ohio results table reacher
+--preset P``; finished cells are kept in the results store (``--results``, default
+``results``) and skipped when run again, and an interrupted cell resumes from its BC
+checkpoint.
+
+    python examples/reacher.py            # preset "reduced": scripted experts, 50 episodes
+    python examples/reacher.py --quick    # preset "quick": a smoke run for CI
+    # like for like with the paper, from the SAC experts (preset "paper", 250 episodes)
+    python examples/reacher.py --preset paper --expert-dir results/reacher/experts
+    python examples/reacher.py --preset paper --backend ray          # one Ray task per cell
     python examples/reacher.py --experts sac --expert-dir results/reacher/experts --rows HR \
         --observed-state --episodes 100 --results results/reacher
     python examples/reacher.py --curves --results results/reacher   # SAC learning curves
@@ -44,119 +50,32 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ohio_opt.problems.paper import TABLE1, cell_text
+from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
 from ohio_opt.problems.reacher.collect import collect, episode_seeds
 from ohio_opt.problems.reacher.experiment import (
     COLUMNS,
     EVAL_SEED_OFFSET,
+    PRESETS,
     ROWS,
+    ReacherDomain,
     TableConfig,
     collect_datasets,
-    run_table,
-    table_cells,
+    config_of,
 )
-from ohio_opt.problems.reacher.learned_model import LearnedModelConfig
-
-
-def _expert_text(name: str, info: dict) -> str:
-    if "env_steps" not in info:
-        return f"{name}: {info['behaviour']}"
-    state = "trained" if info["finished"] else "partially trained, latest checkpoint"
-    return (f"{name}: {info['behaviour']}, {state} ({info['env_steps']} env steps, "
-            f"{info['updates']} updates)")
-
-
-def render(result, cfg: TableConfig) -> str:
-    ran = set(table_cells(cfg))
-    lines = [
-        f"Reacher (hard), normalised score 100 × return / dataset return (mean over seeds ± "
-        f"std over all evaluation episodes); BC, {len(cfg.seeds)} seed(s) × "
-        f"{cfg.eval_episodes} evaluation episodes; {cfg.episodes} episodes per dataset. "
-        "Ours (paper).",
-        "Experts: " + "; ".join(_expert_text(n, i) for n, i in result.experts.items()) + ".",
-        "",
-        "| dataset | " + " | ".join(f"OHIO {c}" if i < 6 else c for i, c in enumerate(COLUMNS))
-        + " |",
-        "|---|" + "---:|" * len(COLUMNS),
-    ]
-    for row in cfg.rows:
-        cells = []
-        for column in COLUMNS:
-            paper = cell_text(TABLE1, row, column)
-            if (row, column) not in ran:
-                cells.append(f"– ({paper})")
-                continue
-            mean, std = result.normalised(row, column, spread="episodes")
-            cells.append(f"{mean:.1f} ± {std:.1f} ({paper})")
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
-    lines.append("")
-    for name, ret in result.expert_returns.items():
-        lines.append(f"- expert return on {name} data: {ret.mean():.1f} ± {ret.std():.1f} "
-                     f"({result.dataset_sizes[name]} steps)")
-    for name, m in result.model_metrics.items():
-        lines.append(
-            f"- learned model on {name} data ({m['train_transitions']:.0f} training "
-            f"transitions, {m['validation_episodes']:.0f} held-out episodes): one-step mse "
-            f"train {m['train_mse']:.2e}, validation {m['validation_mse']:.2e} (no-motion "
-            f"predictor {m['still_mse']:.2e}), {m['seconds']:.0f} s")
-    lines.append("")
-    lines.append("(learned): inverse and deployed LQR gains from the learned model; "
-                 "mean closed-loop residual below is measured with those gains.")
-    lines.append("")
-    lines.append("| relabelling | windows | kept | mean residual (own model) | "
-                 "mean closed-loop residual (true reacher) | seconds |")
-    lines.append("|---|---:|---:|---:|---:|---:|")
-    for (row, column), rec in result.relabel.items():
-        lines.append(f"| {row} / {column} | {rec['windows']:.0f} | {rec['kept']:.0f} | "
-                     f"{rec['residual_mean']:.2e} | {rec['closed_loop_residual_mean']:.2e} | "
-                     f"{rec['seconds']:.2f} |")
-    lines.append("")
-    lines.append(f"total time {result.seconds:.0f} s")
-    return "\n".join(lines)
 
 
 def _commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, cwd=Path(__file__).parent,
-                               timeout=10).stdout.strip()
-        return out.stdout.strip() + (" (with uncommitted changes)" if dirty else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
+    from ohio_opt.experiments.store import run_info
 
-
-def table_record(result, cfg: TableConfig, seconds: float) -> dict:
-    """The run as JSON: command, commit, budget, experts, every cell ours and the paper's."""
-    cells = {}
-    for row, column in table_cells(cfg):
-        mean, std = result.normalised(row, column, spread="episodes")
-        _, seed_std = result.normalised(row, column)
-        cells[f"{row} / {column}"] = {
-            "mean": mean, "std_episodes": std, "std_seeds": seed_std,
-            "paper": cell_text(TABLE1, row, column),
-            "returns": [r.tolist() for r in result.scores[(row, column)]]}
-    return {
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "commit": _commit(),
-        "budget": {"episodes": cfg.episodes, "eval_episodes": cfg.eval_episodes,
-                   "seeds": list(cfg.seeds), "bc_steps": cfg.bc_steps, "cells": cfg.cells},
-        "wall_seconds": seconds,
-        "experts": result.experts,
-        "dataset_returns": {n: {"mean": float(r.mean()), "std": float(r.std())}
-                            for n, r in result.expert_returns.items()},
-        "cells": cells,
-        "relabel": {f"{r} / {c}": v for (r, c), v in result.relabel.items()},
-    }
+    return str(run_info()["commit"])
 
 
 def observed_state(args, cfg: TableConfig) -> None:
@@ -272,67 +191,66 @@ def learning_curves(args, cfg: TableConfig) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="tiny sizes for CI")
-    parser.add_argument("--episodes", type=int, default=None)
-    parser.add_argument("--eval-episodes", type=int, default=None)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="reduced",
+                        help="the table's budget (default: reduced)")
+    parser.add_argument("--quick", action="store_true", help="--preset quick")
+    parser.add_argument("--rows", nargs="+", choices=ROWS, default=None)
+    parser.add_argument("--columns", nargs="+", choices=COLUMNS, default=None)
     parser.add_argument("--seeds", type=int, default=None, help="number of BC seeds")
-    parser.add_argument("--bc-steps", type=int, default=None)
-    parser.add_argument("--experts", choices=("scripted", "sac"), default="scripted")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--address", default=None, help="Ray cluster to join")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--cpus-per-cell", type=int, default=1)
     parser.add_argument("--expert-dir", default=None,
-                        help="folder of the SAC experts (default ~/.cache/ohio-opt/reacher)")
-    parser.add_argument("--cells", choices=("all", "paper"), default="all")
-    parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS))
+                        help="folder of the SAC experts (default ~/.cache/ohio-opt/reacher, "
+                             "else results/reacher/experts)")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the results store (default: results); with --observed-state "
+                             "or --curves, where to write their files")
     parser.add_argument("--curves", action="store_true",
                         help="plot the SAC experts' learning curves (needs --results)")
     parser.add_argument("--observed-state", action="store_true",
                         help="measure the Observed-State baseline instead of the table")
-    parser.add_argument("--results", type=Path, default=None,
-                        help="also write JSON and markdown (command, commit, budget) here")
+    # Sizes of the --observed-state study (the table's sizes are its preset's).
+    parser.add_argument("--experts", choices=("scripted", "sac"), default=None)
+    parser.add_argument("--episodes", type=int, default=None)
+    parser.add_argument("--eval-episodes", type=int, default=None)
+    parser.add_argument("--bc-steps", type=int, default=None)
     parser.add_argument("--verbose", action="store_true", help="log every cell as it finishes")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "output")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s: %(message)s")
     torch.set_num_threads(1)
+    preset = "quick" if args.quick else args.preset
 
-    base = (TableConfig(episodes=2, eval_episodes=2, seeds=(0,), bc_steps=100,
-                        learned_model=LearnedModelConfig(epochs=3, max_transitions=1000))
-            if args.quick else TableConfig())
-    cfg = TableConfig(
-        episodes=args.episodes or base.episodes,
-        eval_episodes=args.eval_episodes or base.eval_episodes,
-        seeds=tuple(range(args.seeds)) if args.seeds else base.seeds,
-        bc_steps=args.bc_steps or base.bc_steps,
-        rows=tuple(args.rows),
-        learned_model=base.learned_model,
-        experts=args.experts,
-        expert_dir=args.expert_dir,
-        cells=args.cells,
-    )
-    if args.curves:
-        learning_curves(args, cfg)
+    if args.curves or args.observed_state:
+        base = config_of(PRESETS[preset], args.expert_dir)
+        cfg = replace(base, episodes=args.episodes or base.episodes,
+                      eval_episodes=args.eval_episodes or base.eval_episodes,
+                      bc_steps=args.bc_steps or base.bc_steps,
+                      experts=args.experts or base.experts,
+                      rows=tuple(args.rows or ROWS))
+        (learning_curves if args.curves else observed_state)(args, cfg)
         return
-    if args.observed_state:
-        observed_state(args, cfg)
-        return
-    t = time.perf_counter()
-    result = run_table(cfg)
-    seconds = time.perf_counter() - t
-    text = render(result, cfg)
+    if args.experts or args.episodes or args.eval_episodes or args.bc_steps:
+        parser.error("the table's sizes and experts are its preset's (--preset); "
+                     "--experts/--episodes/--eval-episodes/--bc-steps size --observed-state")
+    domain = ReacherDomain(expert_dir=args.expert_dir)
+    store = Store(args.results or "results")
+    cells = domain.cells(preset, rows=args.rows, columns=args.columns, seeds=args.seeds)
+    command = " ".join([Path(sys.executable).name, *sys.argv])
+    report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,
+                       cpus_per_cell=args.cpus_per_cell, store=store, command=command,
+                       domains={"reacher": domain})
+    text = render_markdown(build_table(domain, store, preset))
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "reacher_table1.md").write_text(text + "\n")
-    print(f"\nwritten to {args.out / 'reacher_table1.md'} in {seconds:.0f} s")
-    if args.results:
-        record = table_record(result, cfg, seconds)
-        args.results.mkdir(parents=True, exist_ok=True)
-        name = f"table1_{cfg.experts}_{cfg.cells}" + (
-            "" if cfg.rows == ROWS else "_" + "_".join(cfg.rows))
-        (args.results / f"{name}.json").write_text(json.dumps(record, indent=1))
-        (args.results / f"{name}.md").write_text(
-            f"`{record['command']}` at commit {record['commit']}, {seconds:.0f} s\n\n"
-            + text + "\n")
-        print(f"written to {args.results / name}.json/.md")
+    (args.out / "reacher_table1.md").write_text(text)
+    print(report.summary())
+    print(f"written to {args.out / 'reacher_table1.md'}; the cells are in {store.root}")
+    if not report.ok:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

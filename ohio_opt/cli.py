@@ -24,15 +24,16 @@ The experiment runner (``ohio_opt.experiments``)::
 
     ohio run DOMAIN --preset P [--rows R ...] [--columns C ...] [--seeds N] \
         [--backend local|ray] [--address A] [--device cpu|cuda] [--cpus-per-cell N] \
-        [--results DIR] [--quiet]
+        [--results DIR] [--quiet] [--verbose]
     ohio results table DOMAIN [--preset P] [--format markdown|json] [--results DIR]
-    ohio results readme [--check] [--file README.md] [--results DIR]
+    ohio results readme [--check] [--file F ...] [--results DIR]
     ohio results domains
 
 ``ohio run`` runs the domain's grid at the preset, skipping cells already in the store
 (``--results``, default ``results``); it exits with 1 when a cell failed, after the others
 finished and the failures were listed. ``ohio results table`` prints the table from the
-store beside the paper's figures. ``ohio results readme`` regenerates the blocks between
+store beside the paper's figures. ``ohio results readme`` regenerates, in ``README.md``
+and the store's ``<domain>/README.md`` files (or ``--file``), the blocks between
 ``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``;
 with ``--check`` it changes nothing and exits with 1 when a block differs from the store.
 
@@ -219,6 +220,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise InputError(f"no cells of {args.domain!r} at preset {args.preset!r} match the "
                          "given rows and columns.")
     command = "ohio " + " ".join(args._argv)
+    if not args.verbose:  # the progress bar says what runs; learners log at INFO
+        logging.getLogger().setLevel(logging.WARNING)
     report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,
                        cpus_per_cell=args.cpus_per_cell, store=args.results,
                        progress=not args.quiet, command=command)
@@ -250,26 +253,30 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
     from .experiments import Store
     from .experiments.readme import blocks, stale_blocks, update_blocks
 
-    path = Path(args.file)
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise InputError(f"cannot read {path}: {err}") from err
     store = Store(args.results)
-    found = blocks(text)
-    if args.check:
-        stale = stale_blocks(text, store)
-        for dom, preset in stale:
-            print(f"{path}: the results:{dom}:{preset} block differs from the store; run "
-                  f"`ohio results readme` to regenerate it", file=sys.stderr)
-        if not stale:
-            print(f"{path}: {len(found)} result block(s) agree with the store")
-        return 1 if stale else 0
-    new = update_blocks(text, store)
-    if new != text:
-        path.write_text(new)
-    print(f"{path}: {len(found)} result block(s) regenerated")
-    return 0
+    files = [Path(f) for f in args.file] if args.file else [
+        Path("README.md"), *sorted(store.root.glob("*/README.md"))]
+    status = 0
+    for path in files:
+        try:
+            text = path.read_text()
+        except OSError as err:
+            raise InputError(f"cannot read {path}: {err}") from err
+        found = blocks(text)
+        if args.check:
+            stale = stale_blocks(text, store)
+            for dom, preset in stale:
+                print(f"{path}: the results:{dom}:{preset} block differs from the store; "
+                      "run `ohio results readme` to regenerate it", file=sys.stderr)
+            if not stale:
+                print(f"{path}: {len(found)} result block(s) agree with the store")
+            status = max(status, 1 if stale else 0)
+            continue
+        new = update_blocks(text, store)
+        if new != text:
+            path.write_text(new)
+        print(f"{path}: {len(found)} result block(s) regenerated")
+    return status
 
 
 def _positive_int(text: str) -> int:
@@ -344,6 +351,7 @@ def _parser() -> argparse.ArgumentParser:
     p_run.add_argument("--cpus-per-cell", type=_positive_int, default=1)
     p_run.add_argument("--results", default="results", help="the results store's folder")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
+    p_run.add_argument("--verbose", action="store_true", help="log the cells' progress")
     p_run.set_defaults(func=_cmd_run)
 
     p_res = sub.add_parser("results", help="render result tables from the store")
@@ -358,7 +366,8 @@ def _parser() -> argparse.ArgumentParser:
     p_rd = res_sub.add_parser("readme", help="regenerate a markdown file's result blocks")
     p_rd.add_argument("--check", action="store_true",
                       help="change nothing; exit 1 when a block differs from the store")
-    p_rd.add_argument("--file", default="README.md")
+    p_rd.add_argument("--file", nargs="+", default=None,
+                      help="markdown files (default: README.md and RESULTS/*/README.md)")
     p_rd.add_argument("--results", default="results", help="the results store's folder")
     p_rd.set_defaults(func=_cmd_results_readme)
     p_dom = res_sub.add_parser("domains", help="list the known domains")

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
+import numpy.typing as npt
 
 from ohio_opt._files import atomic_write
 from ohio_opt.errors import InputError
@@ -82,10 +83,10 @@ class CellOutcome:
     the values actually used.
     """
 
-    scores: Sequence[float]
+    scores: npt.ArrayLike
     reference: float | None = None
     random: float | None = None
-    violations: Sequence[float] | None = None
+    violations: npt.ArrayLike | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
     budget: dict[str, Any] = field(default_factory=dict)
 
@@ -220,7 +221,8 @@ class Domain(ABC):
     ``rows`` and ``columns`` are the table's labels in order; ``presets`` the budgets by
     name; ``normalisation`` one line saying what 100 means; ``spread`` which standard
     deviation the table prints: ``"seeds"`` (over the seeds' mean scores) or
-    ``"episodes"`` (over every evaluation episode of every seed).
+    ``"episodes"`` (over every evaluation episode of every seed); ``column_labels`` the
+    header a rendered table shows for a column where it differs from the label.
     """
 
     name: str = ""
@@ -230,6 +232,7 @@ class Domain(ABC):
     presets: Mapping[str, Preset] = {}
     normalisation: str = ""
     spread: str = "seeds"
+    column_labels: Mapping[str, str] = {}
 
     @abstractmethod
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:

@@ -64,6 +64,8 @@ class ResultTable:
     wall_seconds: float
     claims: list[ClaimCheck] = field(default_factory=list)
     migrated: int = 0
+    labels: dict[str, str] = field(default_factory=dict)
+    """Column headers where they differ from the column labels."""
 
     def get(self, row: str, column: str) -> Entry | None:
         """The entry at ``(row, column)``, None when the store has none."""
@@ -117,7 +119,8 @@ def build_table(domain: Domain, store: Store, preset: str) -> ResultTable:
     table = ResultTable(domain.name, preset, rows, columns, entries, budget,
                         domain.normalisation, domain.spread,
                         float(sum(r.wall_seconds for r in records)),
-                        migrated=sum(1 for r in records if r.info.get("migrated")))
+                        migrated=sum(1 for r in records if r.info.get("migrated")),
+                        labels=dict(domain.column_labels))
     table.claims = list(domain.claims(table))
     return table
 
@@ -144,7 +147,7 @@ def render_markdown(table: ResultTable, digits: int = 1) -> str:
               else "std over the seeds' means")
     lines = [f"{table.normalisation} Ours: mean over seeds ± {spread}; the paper's in "
              "parentheses.", "",
-             "| dataset | " + " | ".join(table.columns) + " |",
+             "| dataset | " + " | ".join(table.labels.get(c, c) for c in table.columns) + " |",
              "|---|" + "---|" * len(table.columns)]
     for row in table.rows:
         cells = []

@@ -25,6 +25,11 @@ sampled from the stochastic policy); the default ``"scripted"`` uses the scripte
 of ``experts`` with behaviour noise. ``cells="paper"`` runs only the cells the paper
 reports (HR with the true model, the E2E rows with the learned model, Observed State and
 End-to-End on HR and E2E).
+
+``DOMAIN`` is the table on the experiment runner (``ohio run reacher --preset P``,
+``ohio results table reacher``): one cell per row, column and BC seed, at the budgets of
+``PRESETS`` (``quick``, ``reduced``, ``paper``), its claims checked by
+:func:`reacher_claims`.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,7 +46,15 @@ import numpy as np
 
 from ohio_opt import HighLevelDataset
 from ohio_opt.errors import InputError
-from ohio_opt.evaluate import normalised_score
+from ohio_opt.experiments import (
+    Cell,
+    CellContext,
+    CellOutcome,
+    ClaimCheck,
+    Domain,
+    Preset,
+    ResultTable,
+)
 from ohio_opt.models.reacher_lqr import ReacherLQR
 from ohio_opt.problems.paper import TABLE1
 
@@ -77,8 +90,13 @@ __all__ = [
     "flat_policy",
     "train_bc",
     "evaluate_controller",
-    "run_table",
+    "collect_dataset",
     "collect_datasets",
+    "config_of",
+    "PRESETS",
+    "ReacherDomain",
+    "reacher_claims",
+    "DOMAIN",
     "find_expert",
     "table_cells",
 ]
@@ -179,10 +197,13 @@ def goal_offsets(dataset: HighLevelDataset) -> np.ndarray:
 
 def train_bc(observations: Any, actions: Any, steps: int, seed: int,
              batch_size: int = 256,
-             features: Callable[[np.ndarray], np.ndarray] = policy_features) -> Any:
+             features: Callable[[np.ndarray], np.ndarray] = policy_features,
+             checkpoint: str | Path | None = None, checkpoint_interval: int = 1000) -> Any:
     """BC (mean squared error, tanh head) from observations to ``actions`` in [-1, 1].
 
-    The network sees ``features(observations)`` (default :func:`policy_features`).
+    The network sees ``features(observations)`` (default :func:`policy_features`). With
+    ``checkpoint`` the learner is saved there every ``checkpoint_interval`` updates and an
+    interrupted run resumes from it (to the same result as an uninterrupted one).
     """
     from ohio_opt.rl import BC, BCConfig
 
@@ -199,7 +220,8 @@ def train_bc(observations: Any, actions: Any, steps: int, seed: int,
     }
     config = BCConfig(seed=seed, batch_size=batch_size, log_interval=max(1, steps))
     bc = BC(config, observation_shape=feats.shape[1:], action_shape=acts.shape[1:])
-    bc.fit(data, steps, progress=False)
+    bc.fit(data, steps, progress=False, checkpoint_path=checkpoint,
+           checkpoint_interval=min(checkpoint_interval, max(1, steps)))
     return bc
 
 
@@ -229,39 +251,6 @@ def flat_policy(bc: Any) -> Callable[[np.ndarray], np.ndarray]:
     return policy
 
 
-@dataclass
-class TableResult:
-    """Returns per (row, column) and seed, the experts' returns and relabelling records.
-
-    ``model_metrics`` holds, per dataset (``"HR"``, ``"E2E"``), the learned model's
-    ``train_mse`` and ``validation_mse`` (per state entry, on held-out episodes), the same
-    for predicting no motion (``still_mse``, a scale) and its training seconds.
-    """
-
-    scores: dict[tuple[str, str], list[np.ndarray]] = field(default_factory=dict)
-    expert_returns: dict[str, np.ndarray] = field(default_factory=dict)
-    relabel: dict[tuple[str, str], dict[str, float]] = field(default_factory=dict)
-    dataset_sizes: dict[str, int] = field(default_factory=dict)
-    model_metrics: dict[str, dict[str, float]] = field(default_factory=dict)
-    experts: dict[str, dict[str, Any]] = field(default_factory=dict)
-    """Per dataset, what produced it (scripted expert and noise, or SAC checkpoint and
-    training steps)."""
-    seconds: float = 0.0
-
-    def normalised(self, row: str, column: str, spread: str = "seeds") -> tuple[float, float]:
-        """Mean of ``100 × return / expert return`` and its standard deviation.
-
-        ``spread="seeds"``: over the seeds' mean returns; ``"episodes"``: over every
-        evaluation episode of every seed (the paper's "± std" over seeds × episodes).
-        """
-        expert = float(np.mean(self.expert_returns["HR" if row == "HR" else "E2E"]))
-        per_seed = [normalised_score(r, expert) for r in self.scores[(row, column)]]
-        if spread == "episodes":
-            every = 100.0 * np.concatenate(self.scores[(row, column)]) / expert
-            return float(np.mean(per_seed)), float(np.std(every))
-        return float(np.mean(per_seed)), float(np.std(per_seed))
-
-
 def _fit_model(traj: Any, config: LearnedModelConfig) -> tuple[Any, dict[str, float]]:
     t = time.perf_counter()
     model = fit_learned_model(traj, config)
@@ -270,73 +259,201 @@ def _fit_model(traj: Any, config: LearnedModelConfig) -> tuple[Any, dict[str, fl
     return model, {**model.metrics, "still_mse": still, "seconds": time.perf_counter() - t}
 
 
-def run_table(config: TableConfig | None = None) -> TableResult:
-    """Collect, relabel, train and evaluate every cell of Table 1 (``config.columns``)."""
-    cfg = config or TableConfig()
-    t0 = time.perf_counter()
-    res = TableResult()
-    data, res.experts = collect_datasets(cfg)
-    cells = table_cells(cfg)
-    used = {"HR" if row == "HR" else "E2E" for row, _ in cells}
-    models: dict[str, LinearModel] = {}
-    for name, traj in data.items():
-        res.expert_returns[name] = episode_returns(traj)
-        res.dataset_sizes[name] = len(traj)
-        if name in used and any(c in LEARNED_COLUMNS and (r == "HR") == (name == "HR")
-                                for r, c in cells):
-            models[name], res.model_metrics[name] = _fit_model(traj, cfg.learned_model)
-    flat_cache: dict[tuple[str, int], np.ndarray] = {}
-    for row in cfg.rows:
-        source = "HR" if row == "HR" else "E2E"
-        traj = data[source]
+def _family(column: str) -> str:
+    if column in _METHOD_OF_COLUMN:
+        return "OHIO"
+    return "E2E" if column == "End-to-End" else column
+
+
+def _source(row: str) -> str:
+    return "HR" if row == "HR" else "E2E"
+
+
+#: Budgets of Table 1. ``quick`` is a smoke run (seconds per cell, CI); ``reduced`` the
+#: scripted experts at 50 episodes per dataset, every cell; ``paper`` the paper's setting
+#: with the online SAC experts: 250 episodes per dataset, the cells the paper reports.
+PRESETS = {
+    "quick": Preset("quick", {"experts": "scripted", "episodes": 2, "eval_episodes": 2,
+                              "bc_steps": 100, "bc_batch_size": 256, "cells": "all",
+                              "model_epochs": 3, "model_transitions": 1000},
+                    seeds=(0,), description="smoke run: seconds per cell"),
+    "reduced": Preset("reduced", {"experts": "scripted", "episodes": 50, "eval_episodes": 30,
+                                  "bc_steps": 5000, "bc_batch_size": 256, "cells": "all",
+                                  "model_epochs": LearnedModelConfig().epochs,
+                                  "model_transitions": 20_000},
+                      seeds=(0, 1, 2), description="scripted experts, every cell"),
+    "paper": Preset("paper", {"experts": "sac", "episodes": 250, "eval_episodes": 30,
+                              "bc_steps": 5000, "bc_batch_size": 256, "cells": "paper",
+                              "model_epochs": LearnedModelConfig().epochs,
+                              "model_transitions": 20_000},
+                    seeds=(0, 1, 2), description="SAC experts, the paper's cells"),
+}
+
+
+def config_of(preset: Preset, expert_dir: str | None = None) -> TableConfig:
+    """The :class:`TableConfig` of a preset (one dataset size, BC budget, experts)."""
+    return TableConfig(
+        episodes=int(preset["episodes"]), eval_episodes=int(preset["eval_episodes"]),
+        seeds=preset.seeds, bc_steps=int(preset["bc_steps"]),
+        bc_batch_size=int(preset["bc_batch_size"]), experts=str(preset["experts"]),
+        expert_dir=expert_dir, cells=str(preset["cells"]),
+        learned_model=LearnedModelConfig(epochs=int(preset["model_epochs"]),
+                                         max_transitions=int(preset["model_transitions"])))
+
+
+class ReacherDomain(Domain):
+    """Table 1 on the experiment runner: one cell per (row, column, BC seed).
+
+    A cell collects (or loads) its row's dataset, relabels it with its column's inverse
+    (or builds the Observed-State dataset), trains BC with checkpoints in the cell's folder
+    and evaluates ``eval_episodes`` episodes on the seed stream ``EVAL_SEED_OFFSET + seed``.
+    Datasets, learned models, relabelled datasets and the End-to-End returns (the same
+    for every row on one dataset) are artefacts shared between cells. ``expert_dir``: the
+    SAC experts' folder (None: the training default, else the shipped
+    ``results/reacher/experts`` of a checkout).
+    """
+
+    name = "reacher"
+    paper_table = TABLE1
+    rows = ROWS
+    columns = COLUMNS
+    presets = PRESETS
+    normalisation = ("Reacher (hard), BC; normalised score 100 × return / the row's dataset "
+                     "return (the behaviour episodes' mean).")
+    spread = "episodes"
+    column_labels = {c: f"OHIO {c}" for c in _METHOD_OF_COLUMN}
+
+    def __init__(self, expert_dir: str | None = None) -> None:
+        self.expert_dir = expert_dir
+
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        cfg = config_of(preset)
+        return [self.cell(r, c, _family(c), "BC", s, preset)
+                for r, c in table_cells(cfg) for s in seeds]
+
+    def _expert_dir(self) -> str | None:
+        if self.expert_dir is not None:
+            return self.expert_dir
+        from .train_experts import default_directory
+
+        shipped = Path("results") / "reacher" / "experts"
+        if not (Path(default_directory()) / "flat").exists() and shipped.exists():
+            return str(shipped)
+        return None
+
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        import torch
+
+        torch.set_num_threads(context.threads)
+        expert_dir = self._expert_dir() if context.budget["experts"] == "sac" else None
+        cfg = config_of(context.preset, expert_dir)
+        row, column, source = cell.dataset, cell.column, _source(cell.dataset)
+        data_key = ("dataset", source, cfg.experts, cfg.episodes, cfg.data_seed,
+                    str(Path(expert_dir).resolve()) if expert_dir else None)
+        traj = context.shared(data_key, lambda: collect_dataset(cfg, source))
+        expert_return = float(np.mean(episode_returns(traj)))
+        eval_seeds = episode_seeds(cfg.eval_episodes, EVAL_SEED_OFFSET + cell.seed)
+        metrics: dict[str, Any] = {"experts": dict(traj.metadata), "dataset_steps": len(traj),
+                                   "dataset_return_std": float(np.std(episode_returns(traj)))}
         lqr = controller_for_row(row)
-        columns = [c for r, c in cells if r == row]
-        if not columns:
-            continue
-        datasets: dict[str, HighLevelDataset] = {}
-        deploy_model: dict[str, LinearModel | None] = {}
-        for column in columns:
-            if column not in _METHOD_OF_COLUMN:
-                continue
-            model = models[source] if column in LEARNED_COLUMNS else None
+        bc_args: dict[str, Any] = dict(steps=cfg.bc_steps, seed=cell.seed,
+                                       batch_size=cfg.bc_batch_size,
+                                       checkpoint=context.checkpoint_dir / "bc.pt")
+        if column == "End-to-End":
+            def flat_returns() -> np.ndarray:
+                bc = train_bc(traj.observations, traj.actions, **bc_args)
+                return evaluate_controller(FlatController(flat_policy(bc)), eval_seeds)
+
+            returns = context.shared((*data_key, "end-to-end", cell.seed, cfg.bc_steps,
+                                      cfg.bc_batch_size, cfg.eval_episodes), flat_returns)
+            return CellOutcome(scores=returns, reference=expert_return, metrics=metrics)
+        model: LinearModel | None = None
+        if column == "Observed State":
+            ds = observed_state_dataset(traj, lqr.horizon)
+        else:
+            if column in LEARNED_COLUMNS:
+                fitted = context.shared(
+                    (*data_key, "learned-model", cfg.learned_model.epochs,
+                     cfg.learned_model.max_transitions),
+                    lambda: _fit_model(traj, cfg.learned_model))
+                model, metrics["learned_model"] = fitted
             inv = reacher_inverse(_METHOD_OF_COLUMN[column], lqr, model=model)
-            t = time.perf_counter()
-            ds = relabel_reacher(traj, inv)
-            res.relabel[(row, column)] = {
-                "seconds": time.perf_counter() - t,
-                "windows": float(ds.metadata["windows"]),
-                "kept": float(len(ds)),
-                "residual_mean": float(np.mean(ds.residual)) if len(ds) else float("nan"),
-                "closed_loop_residual_mean": float(np.mean(
-                    closed_loop_residual(ds, traj, lqr, model=model))) if len(ds)
-                else float("nan"),
-            }
-            datasets[column], deploy_model[column] = ds, model
-        if "Observed State" in columns:
-            datasets["Observed State"] = observed_state_dataset(traj, lqr.horizon)
-            deploy_model["Observed State"] = None
-        for s_i, seed in enumerate(cfg.seeds):
-            eval_seeds = episode_seeds(cfg.eval_episodes, EVAL_SEED_OFFSET + s_i)
-            for column, ds in datasets.items():
-                bc = train_bc(ds.observations, goal_offsets(ds), cfg.bc_steps, seed,
-                              cfg.bc_batch_size)
-                ctrl = HierarchicalController(goal_policy(bc), lqr, model=deploy_model[column])
-                ret = evaluate_controller(ctrl, eval_seeds)
-                res.scores.setdefault((row, column), []).append(ret)
-                log.info("%s / %s / seed %d: return %.1f", row, column, seed, ret.mean())
-            if "End-to-End" not in columns:
-                continue
-            key = (source, seed)
-            if key not in flat_cache:
-                bc = train_bc(traj.observations, traj.actions, cfg.bc_steps, seed,
-                              cfg.bc_batch_size)
-                flat_cache[key] = evaluate_controller(FlatController(flat_policy(bc)),
-                                                      eval_seeds)
-                log.info("%s / End-to-End / seed %d: return %.1f", source, seed,
-                         flat_cache[key].mean())
-            res.scores.setdefault((row, "End-to-End"), []).append(flat_cache[key])
-    res.seconds = time.perf_counter() - t0
-    return res
+
+            def relabelled() -> tuple[HighLevelDataset, dict[str, float]]:
+                t = time.perf_counter()
+                out = relabel_reacher(traj, inv)
+                return out, {
+                    "seconds": time.perf_counter() - t,
+                    "windows": float(out.metadata["windows"]), "kept": float(len(out)),
+                    "residual_mean": float(np.mean(out.residual)) if len(out) else float("nan"),
+                    "closed_loop_residual_mean": float(np.mean(closed_loop_residual(
+                        out, traj, lqr, model=model))) if len(out) else float("nan")}
+
+            ds, metrics["relabel"] = context.shared(
+                (*data_key, "relabelled", row, column, cfg.learned_model.epochs,
+                 cfg.learned_model.max_transitions), relabelled)
+        bc = train_bc(ds.observations, goal_offsets(ds), **bc_args)
+        ctrl = HierarchicalController(goal_policy(bc), lqr, model=model)
+        returns = evaluate_controller(ctrl, eval_seeds)
+        context.log.info("%s / %s / seed %d: return %.1f", row, column, cell.seed,
+                         returns.mean())
+        return CellOutcome(scores=returns, reference=expert_return, metrics=metrics)
+
+    def claims(self, table: ResultTable) -> list[ClaimCheck]:
+        return reacher_claims(table)
+
+
+def _means(table: ResultTable, pairs: Sequence[tuple[str, str]]) -> list[float] | None:
+    entries = [table.get(r, c) for r, c in pairs]
+    if any(e is None for e in entries):
+        return None
+    return [e.mean for e in entries if e is not None]
+
+
+def reacher_claims(table: ResultTable) -> list[ClaimCheck]:
+    """The paper's claims about Table 1, checked on ``table``.
+
+    1. OHIO matches the dataset on HR: every true-model OHIO column scores at least 90.
+    2. OHIO numerical ≈ End-to-End on E2E data: the gap is at most twice the larger of the
+       two seed-level standard deviations.
+    3. Observed State ≈ 0: it scores below 10 on HR and E2E.
+    4. The analytic inverse is more sensitive to a misspecified controller than the
+       numerical one: analytic (learned) below numerical (learned) on E2E-10C and E2E-10S.
+    """
+    out = []
+    hr = _means(table, [("HR", c) for c in _OHIO])
+    out.append(ClaimCheck(
+        "OHIO matches the dataset on HR (paper 97–98)", None if hr is None else min(hr) >= 90,
+        "" if hr is None else "ours " + " / ".join(f"{v:.1f}" for v in hr)))
+    num, e2e = table.get("E2E", "numerical (learned)"), table.get("E2E", "End-to-End")
+    if num is None or e2e is None:
+        out.append(ClaimCheck("OHIO numerical ≈ End-to-End on E2E data (paper 99.2 vs 99.3)",
+                              None))
+    else:
+        tol = 2.0 * max(num.std_seeds, e2e.std_seeds)
+        out.append(ClaimCheck(
+            "OHIO numerical ≈ End-to-End on E2E data (paper 99.2 vs 99.3)",
+            abs(num.mean - e2e.mean) <= tol,
+            f"ours {num.mean:.1f} vs {e2e.mean:.1f}; seed-level std {num.std_seeds:.1f} and "
+            f"{e2e.std_seeds:.1f}"))
+    obs = _means(table, [("HR", "Observed State"), ("E2E", "Observed State")])
+    out.append(ClaimCheck(
+        "Observed State ≈ 0 (paper 0.05 / 0.04)", None if obs is None else max(obs) < 10,
+        "" if obs is None else "ours " + " / ".join(f"{v:.1f}" for v in obs)))
+    pairs = [(r, c) for r in ("E2E-10C", "E2E-10S")
+             for c in ("analytic (learned)", "numerical (learned)")]
+    mis = _means(table, pairs)
+    out.append(ClaimCheck(
+        "The analytic inverse is more sensitive to a misspecified controller than the "
+        "numerical one (paper E2E-10C 91.8 vs 95.3, E2E-10S 93.5 vs 98.4)",
+        None if mis is None else (mis[0] < mis[1] and mis[2] < mis[3]),
+        "" if mis is None else
+        f"ours E2E-10C {mis[0]:.1f} vs {mis[1]:.1f}, E2E-10S {mis[2]:.1f} vs {mis[3]:.1f}"))
+    return out
+
+
+#: The entry point of ``ohio run reacher``.
+DOMAIN = ReacherDomain()
 
 
 def find_expert(directory: str | Path | None, kind: str) -> tuple[Path, dict[str, Any]]:
@@ -365,31 +482,31 @@ def find_expert(directory: str | Path | None, kind: str) -> tuple[Path, dict[str
         "folder), or use the scripted experts.")
 
 
-def collect_datasets(cfg: TableConfig) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
-    """The HR and E2E datasets of ``cfg.rows`` and a description of the experts behind them."""
-    need = {"HR" if row == "HR" else "E2E" for row in cfg.rows}
+def collect_dataset(cfg: TableConfig, name: str) -> Any:
+    """The ``"HR"`` or ``"E2E"`` dataset of ``cfg``; its metadata say what produced it."""
+    if name not in ("HR", "E2E"):
+        raise InputError(f"the datasets are 'HR' and 'E2E'; got {name!r}.")
     if cfg.experts == "scripted":
-        info: dict[str, dict[str, Any]] = {
-            "HR": {"behaviour": "scripted hierarchical expert",
-                   "goal_noise": list(HR_GOAL_NOISE)},
-            "E2E": {"behaviour": "scripted flat PD expert", "action_noise": E2E_ACTION_NOISE}}
-        hr_ctrl: Any = hierarchical_expert(goal_noise=HR_GOAL_NOISE, seed=cfg.data_seed)
-        e2e_ctrl: Any = flat_expert(action_noise=E2E_ACTION_NOISE, seed=cfg.data_seed + 1)
+        if name == "HR":
+            info: dict[str, Any] = {"behaviour": "scripted hierarchical expert",
+                                    "goal_noise": list(HR_GOAL_NOISE)}
+            ctrl: Any = hierarchical_expert(goal_noise=HR_GOAL_NOISE, seed=cfg.data_seed)
+        else:
+            info = {"behaviour": "scripted flat PD expert", "action_noise": E2E_ACTION_NOISE}
+            ctrl = flat_expert(action_noise=E2E_ACTION_NOISE, seed=cfg.data_seed + 1)
     else:
         from .train_experts import expert_controller, load_expert
 
-        info, ctrls = {}, {}
-        for name, kind in (("HR", "hierarchical"), ("E2E", "flat")):
-            if name not in need:
-                continue
-            path, meta = find_expert(cfg.expert_dir, kind)
-            info[name] = {"behaviour": f"SAC {kind} expert (stochastic actions)", **meta}
-            ctrls[name] = expert_controller(load_expert(path), kind, deterministic=False)
-        hr_ctrl, e2e_ctrl = ctrls.get("HR"), ctrls.get("E2E")
-    data = {}
-    if "HR" in need:
-        data["HR"] = collect(hr_ctrl, cfg.episodes, seed=cfg.data_seed, metadata=info["HR"])
-    if "E2E" in need:
-        data["E2E"] = collect(e2e_ctrl, cfg.episodes, seed=cfg.data_seed + 1,
-                              metadata=info["E2E"])
-    return data, {name: info[name] for name in data}
+        kind = "hierarchical" if name == "HR" else "flat"
+        path, meta = find_expert(cfg.expert_dir, kind)
+        info = {"behaviour": f"SAC {kind} expert (stochastic actions)", **meta}
+        ctrl = expert_controller(load_expert(path), kind, deterministic=False)
+    return collect(ctrl, cfg.episodes, seed=cfg.data_seed + (0 if name == "HR" else 1),
+                   metadata=info)
+
+
+def collect_datasets(cfg: TableConfig) -> tuple[dict[str, Any], dict[str, dict[str, Any]]]:
+    """The HR and E2E datasets of ``cfg.rows`` and a description of the experts behind them."""
+    need = [n for n in ("HR", "E2E") if any((row == "HR") == (n == "HR") for row in cfg.rows)]
+    data = {name: collect_dataset(cfg, name) for name in need}
+    return data, {name: dict(data[name].metadata) for name in data}

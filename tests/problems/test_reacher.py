@@ -334,7 +334,8 @@ def test_policy_targets_are_invariant_to_the_shoulder_winding(hr_data):
 @pytest.mark.slow
 def test_example_prints_table_one(tmp_path):
     out = subprocess.run(
-        [sys.executable, str(ROOT / "examples" / "reacher.py"), "--quick", "--out", str(tmp_path)],
+        [sys.executable, str(ROOT / "examples" / "reacher.py"), "--quick", "--out", str(tmp_path),
+         "--results", str(tmp_path / "results")],
         capture_output=True, text=True, timeout=600, cwd=ROOT,
     )
     assert out.returncode == 0, out.stdout + out.stderr
@@ -342,6 +343,8 @@ def test_example_prints_table_one(tmp_path):
         assert f"| {row} |" in out.stdout
     assert "Observed State" in out.stdout and "End-to-End" in out.stdout
     assert (tmp_path / "reacher_table1.md").exists()
+    # Every cell of the quick grid is in the store.
+    assert len(list((tmp_path / "results" / "reacher" / "quick").glob("*.json"))) == 4 * 8
 
 
 # ------------------------------------------------------------ SAC experts
