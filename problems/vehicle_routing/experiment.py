@@ -1,0 +1,256 @@
+"""The paper's Table 4 (dynamic vehicle routing) on the experiment runner: ``ohio run
+vehicle_routing``.
+
+Rows: the eight datasets ``"<city> <policy>"`` (NYC Brooklyn and Shenzhen downtown west x
+INF, DTV, PROP, DISP) at the paper's settings (4-minute steps in NYC, 3 in Shenzhen).
+Columns: the behaviour policy, then E2E and OHIO x SAC / BC / IQL / CQL. Each cell is one
+seed; its scores are the profits of the evaluation episodes (requests drawn from
+``EVAL_SEED``, the same for every column of a city), normalised by the table with the
+mean profit of the 6-step receding-horizon oracle ("MPC-Oracle (T = 6)", the paper's
+normaliser) on the same episodes.
+
+What a cell does (``VehicleRoutingDomain.run_cell``):
+
+- Datasets (shared between cells through ``CellContext.shared``): the row's behaviour
+  policy rolled out for the preset's ``dataset_episodes`` from ``DATA_SEED`` (the research
+  code's 500 twenty-step episodes, 10,000 transitions, by default) and relabelled with the
+  rebalancing LP's ``dual_lp`` inverse for OHIO.
+- Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width, trained
+  for the preset's updates with checkpoints in the cell's folder (``fit_resumable``: an
+  interrupted cell resumes), deployed through the LP (OHIO) or as edge flows (E2E) and
+  evaluated on the evaluation episodes (``agents.agent_returns``).
+- SAC learns online from scratch, one agent per city, family and seed, shared by the
+  city's four rows (``agents.train_sac``; observation statistics fitted on the city's four
+  behaviour datasets pooled); its training profits are kept in the metrics.
+- Settings (``agents.AgentSettings``): IQL discount 0.97, temperature 3, expectile 0.9,
+  batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10 sampled
+  actions, no Lagrange; BC mean squared error, learning rate 1e-3; SAC discount 0.97,
+  reward scale 0.01, temperature 0.3.
+
+Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 64, 1,000 updates for BC
+and IQL, 200 for CQL, 500-episode datasets, 5 evaluation episodes, SAC 20 episodes, one
+seed: what two shared CPU cores afford for the whole table in about an hour) and
+``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episodes, SAC 3,000 episodes;
+for a GPU, ``--device cuda``). Every size is in the stored record.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import (
+    Cell,
+    CellContext,
+    CellOutcome,
+    ClaimCheck,
+    Domain,
+    Preset,
+    fit_resumable,
+    slug,
+)
+from ohio_opt.problems.paper import TABLE4
+
+from .collect import collect, evaluate_policy, node_features, relabel_dataset
+from .policies import POLICIES
+from .scenario import CITIES, load_scenario
+
+__all__ = ["ALGOS", "COLUMNS", "DOMAIN", "ROWS", "VehicleRoutingDomain"]
+
+CITY_ORDER = ("nyc_brooklyn", "shenzhen_downtown_west")
+ROWS: dict[str, tuple[str, str]] = {f"{c} {p}": (c, p) for c in CITY_ORDER for p in POLICIES}
+ALGOS = ("SAC", "BC", "IQL", "CQL")
+COLUMNS = ("behaviour", *(f"E2E {a}" for a in ALGOS), *(f"OHIO {a}" for a in ALGOS))
+# Request seeds: datasets and evaluation never share episodes (the example's streams).
+EVAL_SEED, DATA_SEED = 100, 200
+
+
+def _sizes(**over: Any) -> dict[str, Any]:
+    base = {"dataset_episodes": 500, "eval_episodes": 5, "width": 64,
+            "bc_updates": 1000, "iql_updates": 1000, "cql_updates": 200,
+            "checkpoint_every": 500, "sac_episodes": 20, "sac_warmup": 100}
+    base.update(over)
+    return base
+
+
+PRESETS = {
+    "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
+                                    bc_updates=20, iql_updates=20, cql_updates=5,
+                                    checkpoint_every=10, sac_episodes=2, sac_warmup=20),
+                    seeds=(0,), description="CI smoke run: seconds per cell"),
+    "reduced": Preset("reduced", _sizes(), seeds=(0,),
+                      description="width 64, 1,000 updates (CQL 200), 500-episode datasets, "
+                                  "SAC 20 episodes: two shared CPU cores"),
+    "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
+                                    cql_updates=200_000, checkpoint_every=10_000,
+                                    eval_episodes=10, sac_episodes=3_000),
+                    seeds=(0, 1, 2),
+                    description="the paper's sizes (width 256, 200k updates, SAC 3,000 "
+                                "episodes); for a GPU"),
+}
+
+
+class VehicleRoutingDomain(Domain):
+    """Table 4 of the paper as a grid of cells (see the module docstring)."""
+
+    name = "vehicle_routing"
+    paper_table = TABLE4
+    rows = tuple(ROWS)
+    columns = COLUMNS
+    presets = PRESETS
+    normalisation = ("Normalised score 100 × profit / the 6-step receding-horizon oracle's "
+                     "mean profit on the same evaluation episodes (MPC-Oracle T = 6).")
+    spread = "seeds"
+
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        out = []
+        for row in self.rows:
+            for column in self.columns:
+                if column == "behaviour":
+                    out.append(self.cell(row, column, "behaviour", "behaviour", 0, preset))
+                    continue
+                family, algo = column.split()
+                out += [self.cell(row, column, family, algo, s, preset) for s in seeds]
+        return out
+
+    # ------------------------------------------------------------------ one cell
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        if cell.dataset not in ROWS or cell.column not in COLUMNS:
+            raise InputError(f"vehicle_routing has no cell ({cell.dataset!r}, "
+                             f"{cell.column!r}); rows {list(ROWS)}, columns {list(COLUMNS)}.")
+        city, policy = ROWS[cell.dataset]
+        b = context.budget
+        episodes = int(b["eval_episodes"])
+        sc = load_scenario(city)
+        oracle = context.shared(
+            ("oracle", city, episodes, EVAL_SEED, CITIES[city].step_minutes),
+            lambda: [s.profit for s in evaluate_policy(sc, "oracle", episodes, EVAL_SEED)])
+        reference = float(np.mean(oracle))
+        if cell.column == "behaviour":
+            stats = evaluate_policy(sc, policy, episodes, EVAL_SEED)
+            return CellOutcome(scores=[s.profit for s in stats], reference=reference,
+                               metrics={"served": float(np.mean(
+                                   [s.served / max(s.requests, 1) for s in stats]))},
+                               budget={"policy": policy, "eval_episodes": episodes})
+        if cell.algorithm == "SAC":
+            scores, metrics, used = self._sac(cell, context, city)
+        else:
+            scores, metrics, used = self._offline(cell, context, city, policy)
+        return CellOutcome(scores=scores, reference=reference, metrics=metrics,
+                           budget={"eval_episodes": episodes, **used})
+
+    # ------------------------------------------------------------------ artefacts
+    def _datasets(self, context: CellContext, city: str, policy: str) -> tuple[Any, Any]:
+        episodes = int(context.budget["dataset_episodes"])
+        key = (city, policy, episodes, DATA_SEED, CITIES[city].step_minutes)
+        traj = context.shared(("dataset", *key),
+                              lambda: collect(city, policy, episodes, DATA_SEED))
+        high = context.shared(("relabelled", *key),
+                              lambda: relabel_dataset(traj, progress=False))
+        return traj, high
+
+    def _settings(self, context: CellContext, algo: str) -> Any:
+        from .agents import AgentSettings
+
+        b = context.budget
+        steps = int(b[f"{algo.lower()}_updates"]) if algo != "SAC" else 1
+        return AgentSettings(steps=steps, hidden=int(b["width"]), device=context.device)
+
+    def _offline(self, cell: Cell, context: CellContext, city: str, policy: str
+                 ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
+        from .agents import agent_returns, e2e_dataset, make_learner, ohio_dataset
+
+        b = context.budget
+        algo, kind = cell.algorithm, cell.family
+        traj, high = self._datasets(context, city, policy)
+        sc = load_scenario(city)
+        settings = self._settings(context, algo)
+        learner = make_learner(kind, algo, sc, cell.seed, settings)
+        data = (ohio_dataset(high, sc.n_regions, learner) if kind == "OHIO"
+                else e2e_dataset(traj, sc, learner))
+        steps = settings.steps_for(algo)
+        t0 = time.perf_counter()
+        fit_resumable(learner, data, steps, context, name=slug(f"{kind}-{algo}"),
+                      every=max(1, min(int(b["checkpoint_every"]), steps)))
+        seconds = time.perf_counter() - t0
+        scores = agent_returns(kind, learner, sc, int(b["eval_episodes"]), EVAL_SEED)
+        used = {"family": kind, "width": settings.hidden, "updates": steps,
+                "dataset_episodes": int(traj.metadata["episodes"]),
+                "dataset_transitions": len(traj), "batch_size": settings.batch_size}
+        return [float(v) for v in scores], {"train_seconds": seconds}, used
+
+    def _sac(self, cell: Cell, context: CellContext, city: str
+             ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
+        from ohio_opt.rl import SAC, Graph
+
+        from .agents import agent_returns, train_sac
+
+        b = context.budget
+        kind = cell.family
+        sc = load_scenario(city)
+        settings = self._settings(context, "SAC")
+        episodes, warmup = int(b["sac_episodes"]), int(b["sac_warmup"])
+        key = ("sac", city, kind, cell.seed, settings.hidden, episodes, warmup,
+               int(b["dataset_episodes"]), CITIES[city].step_minutes)
+        folder = context.cache_dir / "training" / slug("-".join(str(k) for k in key))[:120]
+
+        def build() -> dict[str, Any]:
+            features = np.concatenate([
+                node_features(self._datasets(context, city, p)[0].observations, sc.n_regions)
+                for p in POLICIES])
+            t0 = time.perf_counter()
+            sac, returns = train_sac(kind, sc, features, episodes, cell.seed, settings, warmup)
+            folder.mkdir(parents=True, exist_ok=True)
+            sac.save(folder / "last.pt")
+            return {"last": str(folder / "last.pt"), "returns": [float(r) for r in returns],
+                    "seconds": time.perf_counter() - t0}
+
+        run = context.shared(key, build)
+        edges = None if kind == "OHIO" else sc.edges
+        sac = SAC.from_checkpoint(run["last"], graph=Graph(sc.adjacency), action_edges=edges)
+        scores = agent_returns(kind, sac, sc, int(b["eval_episodes"]), EVAL_SEED)
+        used = {"family": kind, "width": settings.hidden, "sac_episodes": episodes,
+                "sac_warmup": warmup, "env_steps": episodes * sc.settings.episode_steps}
+        return ([float(v) for v in scores],
+                {"train_seconds": run["seconds"], "training_returns": run["returns"]}, used)
+
+    # ------------------------------------------------------------------ claims
+    def claims(self, table: Any) -> list[ClaimCheck]:
+        def m(row: str, column: str) -> float | None:
+            e = table.get(row, column)
+            return None if e is None else float(e.mean)
+
+        out = []
+        pairs = [(r, a, m(r, f"OHIO {a}"), m(r, f"E2E {a}")) for r in self.rows for a in ALGOS]
+        have = [(r, a, o, e) for r, a, o, e in pairs if o is not None and e is not None]
+        fails = [f"{r} {a}: {o:.1f} < {e:.1f}" for r, a, o, e in have if o < e]
+        out.append(ClaimCheck(
+            "OHIO >= E2E with the same algorithm in every cell",
+            (not fails) if have else None,
+            f"holds in {len(have) - len(fails)} of {len(have)}"
+            + (f"; fails: {'; '.join(fails)}" if fails else "")))
+        beh = []
+        for r in self.rows:
+            b = m(r, "behaviour")
+            ohio = {a: v for a in ALGOS if (v := m(r, f"OHIO {a}")) is not None}
+            if b is not None and ohio:
+                best = max(ohio, key=lambda a: ohio[a])
+                beh.append((r, b, best, ohio[best]))
+        out.append(ClaimCheck(
+            "OHIO >= the behaviour policy (paper: NYC INF 98.1 vs 98.5, DISP 94.1 vs 45.8)",
+            all(v >= b for _, b, _, v in beh) if beh else None,
+            "; ".join(f"{r}: OHIO {a} {v:.1f} vs {b:.1f}" for r, b, a, v in beh)))
+        sac = [(c, m(f"{c} INF", "E2E SAC"), m(f"{c} INF", "OHIO SAC")) for c in CITY_ORDER]
+        ok = [(c, e, o) for c, e, o in sac if e is not None and o is not None]
+        out.append(ClaimCheck(
+            "E2E SAC fails while OHIO SAC holds (paper: -35.2 vs 98.0 NYC, -7.7 vs 95.5 "
+            "Shenzhen)", all(o > e for _, e, o in ok) if ok else None,
+            "; ".join(f"{c}: E2E {e:.1f}, OHIO {o:.1f}" for c, e, o in ok)))
+        return out
+
+
+DOMAIN = VehicleRoutingDomain()

@@ -1,0 +1,105 @@
+"""Vehicle routing's Table 4 on the experiment runner (quick preset: seconds per cell)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import CellContext, Store, build_table, domain, run_cells
+from ohio_opt.problems.paper import TABLE4
+from ohio_opt.problems.vehicle_routing import evaluate_policy
+from ohio_opt.problems.vehicle_routing import experiment as vrx
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+@pytest.fixture()
+def one_thread():
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_the_domain_is_registered_with_the_papers_grid():
+    d = domain("vehicle_routing")
+    assert d is vrx.DOMAIN and d.columns == vrx.COLUMNS
+    assert d.rows == tuple(TABLE4_rows())
+    cells = d.cells("quick", seeds=2)
+    assert len(cells) == 8 * (1 + 8 * 2)
+    assert all((c.dataset, c.column) in TABLE4 for c in cells)
+    assert set(d.presets) >= {"quick", "reduced", "paper"}
+    paper = d.preset("paper")
+    assert (paper["width"], paper["iql_updates"], paper["dataset_episodes"]) == (256, 200_000,
+                                                                                 500)
+    assert vrx.DATA_SEED != vrx.EVAL_SEED
+    with pytest.raises(InputError, match="has no row"):
+        d.cells("quick", rows=["porto INF"])
+
+
+def TABLE4_rows() -> list[str]:
+    return list(dict.fromkeys(r for r, _ in TABLE4))
+
+
+def test_cells_run_through_the_store_into_table4_with_the_claims(cache, tmp_path, one_thread):
+    d = vrx.DOMAIN
+    cols = ["behaviour", "E2E BC", "OHIO BC", "E2E SAC", "OHIO SAC"]
+    cells = d.cells("quick", rows=["nyc_brooklyn INF", "nyc_brooklyn DISP"], columns=cols)
+    report = run_cells(cells, store=tmp_path / "results", progress=False,
+                       domains={"vehicle_routing": d})
+    assert not report.failed
+    store = Store(tmp_path / "results")
+    records = store.records("vehicle_routing", "quick")
+    assert len(records) == len(cells) == 10
+    b = d.preset("quick")
+    # The behaviour cell is the policy's profit on the evaluation episodes, normalised by
+    # the 6-step oracle on the same episodes.
+    beh = next(r for r in records if r.cell.column == "behaviour"
+               and r.cell.dataset == "nyc_brooklyn INF")
+    expected = [s.profit for s in evaluate_policy("nyc_brooklyn", "INF", b["eval_episodes"],
+                                                  vrx.EVAL_SEED)]
+    np.testing.assert_allclose(beh.outcome.scores, expected)
+    oracle = [s.profit for s in evaluate_policy("nyc_brooklyn", "oracle", b["eval_episodes"],
+                                                vrx.EVAL_SEED)]
+    assert beh.outcome.reference == pytest.approx(np.mean(oracle))
+    # SAC is trained once per city, family and seed: both rows hold the same scores.
+    sac = [r for r in records if r.cell.column == "OHIO SAC"]
+    assert len(sac) == 2 and sac[0].outcome.scores == sac[1].outcome.scores
+    assert len(sac[0].outcome.metrics["training_returns"]) == b["sac_episodes"]
+    bc = next(r for r in records if r.cell.column == "OHIO BC")
+    assert bc.outcome.budget["updates"] == b["bc_updates"]
+    assert bc.outcome.budget["width"] == b["width"]
+    assert bc.outcome.budget["dataset_episodes"] == b["dataset_episodes"]
+    table = build_table(d, store, "quick")
+    assert table.get("nyc_brooklyn INF", "OHIO BC") is not None
+    claims = {c.claim.split(" (")[0]: c for c in d.claims(table)}
+    assert claims["OHIO >= E2E with the same algorithm in every cell"].holds is not None
+    assert "nyc_brooklyn: E2E " in claims["E2E SAC fails while OHIO SAC holds"].detail
+    # A second run finds every cell stored and runs none.
+    again = run_cells(cells, store=tmp_path / "results", progress=False,
+                      domains={"vehicle_routing": d})
+    assert not again.done and len(again.skipped) == len(cells)
+
+
+def test_an_offline_cell_resumes_from_its_checkpoint(cache, one_thread):
+    d = vrx.DOMAIN
+    cell = next(iter(d.cells("quick", rows=["shenzhen_downtown_west PROP"],
+                             columns=["OHIO IQL"])))
+    ctx = CellContext(cell, d.preset("quick"))
+    first = d.run_cell(cell, ctx)
+    (ckpt,) = ctx.checkpoint_dir.glob("*.pt")
+    written = ckpt.stat().st_mtime_ns
+    # The checkpoint holds every update: a rerun loads it, trains nothing, scores alike.
+    again = d.run_cell(cell, CellContext(cell, d.preset("quick")))
+    assert ckpt.stat().st_mtime_ns == written
+    np.testing.assert_allclose(again.scores, first.scores)
+    with pytest.raises(InputError, match="has no cell"):
+        d.run_cell(type(cell)("vehicle_routing", "porto INF", "OHIO IQL", "OHIO", "IQL", 0,
+                              "quick"), ctx)
