@@ -445,3 +445,35 @@ def test_confidence_weights():
     assert np.all(np.diff(w[order]) <= 1e-12)
     with pytest.raises(oo.errors.DatasetError, match="floor"):
         high.confidence_weights(floor=0.0)
+
+
+def test_offline_rl_samples_in_proportion_to_the_weights():
+    """BC and IQL take per-sample weights: zero-weight samples are never drawn."""
+    import torch
+
+    from ohio_opt.rl import BC, IQL, BCConfig, IQLConfig
+    from ohio_opt.rl.utils import TransitionBuffer
+
+    n = 400
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n, 2))
+    # Two conflicting labels for the same inputs: the weights decide which one is learnt.
+    actions = np.where(np.arange(n)[:, None] % 2 == 0, 0.6, -0.6) * np.ones((1, 1))
+    data = {"observations": obs, "actions": actions, "rewards": np.zeros(n),
+            "next_observations": obs, "terminals": np.zeros(n, bool),
+            "timeouts": np.zeros(n, bool)}
+    weights = (np.arange(n) % 2 == 0).astype(float)
+    buf = TransitionBuffer(data, (2,), (1,))
+    buf.set_sample_weights(weights)
+    drawn = buf.sample(2000, torch.Generator().manual_seed(0))["actions"]
+    assert torch.all(drawn > 0)
+    bc = BC(BCConfig(seed=0, batch_size=64, log_interval=400), (2,), (1,))
+    bc.fit(data, 400, progress=False, sample_weights=weights)
+    assert np.all(bc.act(obs[:20]) > 0.3)
+    iql = IQL(IQLConfig(seed=0, batch_size=64, log_interval=200), (2,), (1,))
+    iql.fit(data, 200, progress=False, sample_weights=1.0 - weights)
+    assert np.all(iql.act(obs[:20]) < -0.1)
+    with pytest.raises(oo.errors.DatasetError, match="sample_weights"):
+        bc.fit(data, 1, progress=False, sample_weights=np.zeros(n))
+    with pytest.raises(oo.errors.DatasetError, match="one weight per transition"):
+        bc.fit(data, 1, progress=False, sample_weights=np.ones(3))

@@ -385,6 +385,7 @@ class OfflineAlgorithm(abc.ABC):
         checkpoint_interval: int | None = None,
         metrics_path: str | os.PathLike[str] | None = None,
         progress: bool = True,
+        sample_weights: Any = None,
     ) -> list[dict[str, float]]:
         """Train for ``steps`` gradient updates on ``dataset``.
 
@@ -403,6 +404,12 @@ class OfflineAlgorithm(abc.ABC):
             CSV file receiving one row of metrics every ``log_interval`` updates.
         progress
             Show a tqdm progress bar.
+        sample_weights
+            Optional ``(N,)`` non-negative per-transition weights: batches draw each
+            transition with probability proportional to its weight, which weights its loss
+            terms (BC's, IQL's and the others') by it in expectation; for instance
+            ``HighLevelDataset.confidence_weights()`` to trust confidently recovered goals
+            more. None: uniform.
 
         Returns
         -------
@@ -419,6 +426,7 @@ class OfflineAlgorithm(abc.ABC):
         elif self.total_updates == 0:
             self.normalizer.fit(_get(dataset, "observations"))
         buffer = self.make_buffer(dataset)
+        buffer.set_sample_weights(sample_weights)
         writer = MetricsWriter(metrics_path) if metrics_path is not None else None
         interval = checkpoint_interval or cfg.log_interval
         history: list[dict[str, float]] = []

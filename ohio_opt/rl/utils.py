@@ -253,6 +253,7 @@ class TransitionBuffer:
             raise DatasetError("dataset field 'rewards' contains NaN or inf")
         self.numpy = arrays
         self.size = n
+        self._weights: torch.Tensor | None = None
         self.device = torch.device(device)
         self.tensors: dict[str, torch.Tensor] = {
             "observations": self._float(arrays["observations"]),
@@ -280,9 +281,36 @@ class TransitionBuffer:
     def __len__(self) -> int:
         return self.size
 
+    def set_sample_weights(self, weights: Any) -> None:
+        """Draw transitions in proportion to ``weights`` ``(N,)`` (None: uniformly again).
+
+        Weighted sampling weights every loss term of a sample by its weight in
+        expectation (the weights are normalised to a distribution). Weights must be finite,
+        non-negative and not all zero (``DatasetError`` otherwise).
+        """
+        if weights is None:
+            self._weights = None
+            return
+        w = np.asarray(weights, dtype=float).reshape(-1)
+        if w.shape != (self.size,):
+            raise DatasetError(
+                f"sample_weights must have one weight per transition, shape ({self.size},), "
+                f"got {np.shape(weights)}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0) or not np.any(w > 0):
+            raise DatasetError(
+                "sample_weights must be finite and >= 0, with at least one positive weight "
+                "(for instance HighLevelDataset.confidence_weights())")
+        self._weights = torch.as_tensor(w / w.sum(), dtype=torch.float64)
+
     def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, Any]:
-        """Draw ``batch_size`` transitions uniformly with replacement."""
-        idx = torch.randint(self.size, (batch_size,), generator=generator).to(self.device)
+        """Draw ``batch_size`` transitions with replacement: uniformly, or in proportion to
+        the weights of :meth:`set_sample_weights`."""
+        if self._weights is None:
+            idx = torch.randint(self.size, (batch_size,), generator=generator)
+        else:
+            idx = torch.multinomial(self._weights, batch_size, replacement=True,
+                                    generator=generator)
+        idx = idx.to(self.device)
         return {k: v.index_select(0, idx) for k, v in self.tensors.items()}
 
 
