@@ -13,9 +13,19 @@ the door with its fingers across the lever bar (a grasp from above fails: the ha
 along the fingers' axis, hits the door panel 8 cm behind the bar), grasps the bar at the
 handle site, presses it down until the latch has turned 1.1 rad, then pulls along the
 arc around the hinge axis. Under the original controller and the modified stiffness the
-Door expert opens the door in about 320 / 360 control steps; under the modified damping
-(ζ = 3) its saturated commands move the hand three times slower and the 500-step horizon
-runs out before the pull (the commands' ±5 cm reach, not the script, limits it).
+Door expert opens the door in about 320 / 360 control steps. Under the modified damping
+(ζ = 3) a saturated command (the goal 5 cm away) moves the hand at about 0.1 m/s instead
+of 0.3 (measured: 1 mm per control step on the approach), so the script reads the
+controller's position damping ratio ``ζ`` and adapts to it: it stands off ``0.1 / √ζ`` m
+in front of the lever instead of 0.1, leads its approach commands ``ζ`` times more, presses
+the lever for up to ``150 ζ`` steps and pulls ``min(5, 3.5 ζ)`` cm ahead along the arc
+(at ζ = 1 all as before). Without this the press ran out at 150 steps with the latch at
+0.21 rad and every episode ended unopened (0/5); with it 2 of 5 episodes open the door, at
+steps 464 and 481 of 500: the approach (about 110 steps at the 0.1 m/s limit), the press
+(about 195 steps until the latch has turned 1.1 rad) and the pull (about 80) leave no
+margin in the horizon. Starting the pull at 0.8 rad with the lever still pressed opened
+none (0/5). Measured on ``collect(env, 5, seed=100)`` under each setting: original 5/5
+(steps 316-327), modified stiffness 5/5 (357-363), modified damping 2/5.
 
 Exploration noise: Gaussian noise of standard deviation ``noise`` on the six pose commands
 (clipped back to ``[-1, 1]``), the way the paper's replay buffers span expert to poor
@@ -129,7 +139,8 @@ class LiftExpert(_Expert):
 class DoorExpert(_Expert):
     """Grasp the lever handle from the side, press it down, pull the door along its arc.
 
-    Privileged: the hinge's anchor and axis are read from the simulator. The lever is a
+    Privileged: the hinge's anchor and axis are read from the simulator, the OSC's
+    position damping ratio from the environment (the module docstring). The lever is a
     horizontal bar about 8 cm in front of the door, too close to the panel for a grasp
     from above (the hand, long along the fingers' axis, hits the door). The gripper
     instead points at the door (along minus the arc's tangent at the handle) with its
@@ -138,8 +149,8 @@ class DoorExpert(_Expert):
     robot), holding the lever down and turning with the door.
     """
 
-    #: Position commands ask for this multiple of the way to the target while reaching
-    #: (the approach stays brisk under the overdamped controller setting).
+    #: Position commands ask for this multiple (times the damping ratio) of the way to the
+    #: target while reaching (the approach stays brisk under the overdamped controller).
     LEAD = 2.0
     #: Latch angle (rad) after which the expert starts pulling.
     TURNED = 1.1
@@ -147,6 +158,9 @@ class DoorExpert(_Expert):
     def reset(self, observation: np.ndarray | None) -> None:
         super().reset(observation)
         self._scene: dict[str, Any] | None = None
+        # The controller's position damping ratio: an overdamped OSC moves the hand
+        # ``zeta`` times slower per command, so the script leads and waits that much more.
+        self.zeta = float(np.mean(self.env.gains.damping_ratio[:3]))
 
     def _read_scene(self) -> dict[str, Any]:
         sim = self.env.robosuite_env.sim
@@ -187,16 +201,16 @@ class DoorExpert(_Expert):
         pivot = np.array(sim.data.body_xpos[sim.model.body_name2id("Door_latch")]) - base
         grip = self._side_rotation(tangent, handle - pivot)
         if self.phase == 0:  # in front of the lever, fingers open and vertical
-            target = handle + 0.1 * tangent
+            target = handle + 0.1 / np.sqrt(self.zeta) * tangent
             turned = np.linalg.norm(_orientation_error(grip, self._rotation(obs)))
             if np.linalg.norm(target - p) < 0.015 and turned < 0.05:
                 self.phase = 1
-            return self._command(obs, p + self.LEAD * (target - p) + base, -1.0, grip)
+            return self._command(obs, p + self.LEAD * self.zeta * (target - p) + base, -1.0, grip)
         if self.phase == 1:  # onto the bar
             target = handle - 0.005 * tangent
             if np.linalg.norm(target - p) < 0.008:
                 self.phase, self.count = 2, 0
-            return self._command(obs, p + self.LEAD * (target - p) + base, -1.0, grip)
+            return self._command(obs, p + self.LEAD * self.zeta * (target - p) + base, -1.0, grip)
         if self.phase == 2:  # close
             self.count += 1
             if self.count >= 12:
@@ -204,12 +218,12 @@ class DoorExpert(_Expert):
             return self._command(obs, handle - 0.005 * tangent + base, 1.0, grip)
         if self.phase == 3:  # press the lever down (turning the latch)
             self.count += 1
-            if abs(latch) >= self.TURNED or self.count >= 150:
+            if abs(latch) >= self.TURNED or self.count >= 150 * self.zeta:
                 self.phase = 4
             return self._command(obs, p + np.array([0.0, 0.0, -0.05]) + base, 1.0, grip)
         # Pull along the arc from the grasp point, pressing again if the lever rises.
         press = -0.03 if abs(latch) < self.TURNED - 0.2 else 0.0
-        target = handle + 0.035 * tangent + np.array([0.0, 0.0, press])
+        target = handle + min(0.05, 0.035 * self.zeta) * tangent + np.array([0.0, 0.0, press])
         return self._command(obs, target + base, 1.0, grip)
 
 

@@ -11,6 +11,7 @@ import ohio_opt as oo
 from ohio_opt.errors import InputError
 from ohio_opt.problems.robosuite import (
     CONTROLLER_SETTINGS,
+    SEED_STRIDE,
     SUBSTEPS,
     RobosuiteEnv,
     collect,
@@ -83,6 +84,27 @@ def test_door_expert_opens_the_door():
     assert episode_success(traj).tolist() == [True]
     hinge = traj.observations[:, 31]  # object-state: the hinge angle after 6 + 1 entries
     assert hinge.max() > 0.29
+
+
+def test_door_expert_opens_the_door_under_modified_damping():
+    # The overdamped OSC moves the hand three times slower per command; the script's
+    # standoff, lead, press and pull adapt to the damping ratio. Without the adaptation
+    # (zeta taken as 1) the same episode ends with the door shut.
+    env = RobosuiteEnv("Door", CONTROLLER_SETTINGS["modified damping"], seed=0)
+    opened = []
+    for adapt in (True, False):
+        obs, _ = env.reset(seed=100 * SEED_STRIDE + 2)
+        expert = make_expert(env)
+        expert.reset(obs)
+        if not adapt:
+            expert.zeta = 1.0
+        success = False
+        for _ in range(500):
+            obs, _, _, _, info = env.step(expert.act(obs))
+            success = success or info["success"]
+        opened.append(success)
+    env.close()
+    assert opened == [True, False]
 
 
 def test_relabel_recovers_the_commands(noisy_lift):
