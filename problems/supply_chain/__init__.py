@@ -7,7 +7,9 @@ networkx graph), ``controller`` (the low-level LP declared as an ``ImplicitPolic
 heuristic with grid search, MPC and MPC-Oracle MILPs in HiGHS), ``collect`` (rollouts,
 evaluation, datasets, relabelling) and ``agents`` (the end-to-end baseline's datasets,
 bounds and deployment, SAC's environments and online training; it imports torch, so it
-is imported explicitly: ``from ohio_opt.problems.supply_chain import agents``).
+is imported explicitly: ``from ohio_opt.problems.supply_chain import agents``) and
+``experiment`` (the paper's Table 5 as a grid of cells for ``ohio_opt.experiments``:
+``DOMAIN``, run with ``ohio run supply_chain --preset P``).
 
 Two variants of every setting (``get_config(name, variant=...)``). The default,
 ``"research_code"``, is the environment of the paper's research code, which produced the

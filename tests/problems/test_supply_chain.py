@@ -742,11 +742,13 @@ def _table(stdout, title):
 
 
 def test_example_prints_table5(tmp_path):
-    """The example's quick form with agents (under a minute): behaviour rows, relabelled
-    datasets, and Table 5 with every column, its violations and the plot."""
+    """The example's quick form with agents (about a minute): behaviour rows, relabelled
+    datasets, and Table 5 through the runner with every column, its violations, the
+    validation-selected checkpoints, the claims and the plot."""
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "supply_chain.py"),
-                          "--quick", "--agents", "--out", str(tmp_path)], capture_output=True,
-                         text=True, timeout=300, cwd=ROOT)
+                          "--quick", "--agents", "--out", str(tmp_path),
+                          "--cache", str(tmp_path / "cache")], capture_output=True,
+                         text=True, timeout=400, cwd=ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     for row in ("1W3S", "1W10S", "1W10S-CAP", "1W3S-HEU", "1W3S-MPC", "1W10S-HEU",
                 "1W10S-MPC"):
@@ -771,6 +773,13 @@ def test_example_prints_table5(tmp_path):
         # agents by 90-170 counts per cell).
         assert sum(int(violations[row][c]) for c in columns if c.startswith("E2E")) > 0
     assert "- OHIO constraint violations: 0" in out.stdout
+    for claim in ("OHIO >= E2E on 1W3S", "E2E CQL collapses on 1W10S", "transfer:",
+                  "zero constraint violations for OHIO", "OHIO SAC >= E2E SAC"):
+        assert f"- {claim}" in out.stdout
+    _, selection = _table(out.stdout, "Checkpoint selection")
+    assert "1W3S-Heur" in selection
+    # The cells landed in the store the example reads back.
+    assert len(list((tmp_path / "results" / "supply_chain" / "quick").glob("*.json"))) == 45
     assert (tmp_path / "supply_chain_tables.md").exists()
     assert (tmp_path / "supply_chain_returns.png").stat().st_size > 0
 
