@@ -268,7 +268,8 @@ def plot(result: dict[str, Any], path: Path) -> str:
         axes[1].plot(curve, label=name)
     axes[1].set_xlabel("online episode")
     axes[1].set_ylabel("training return")
-    axes[1].legend(fontsize=7)
+    if result["curves"]:
+        axes[1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
