@@ -3,7 +3,8 @@
     ohio info DATA.npz
     ohio relabel LOW.npz --controller my_pkg.my_mod:make_controller --out HIGH.npz \
         [--horizon T] [--method auto] [--max-residual R] [--stride K] [--chunk-size C] \
-        [--threads N] [--resume] [--checkpoint DIR] [--quiet]
+        [--threads N] [--resume] [--checkpoint DIR] [--backend local|ray] [--address A] \
+        [--quiet]
 
 ``--controller`` names a function taking no arguments that returns the controller as
 ``(policy, dynamics)``, ``(policy, dynamics, horizon)`` or a mapping with keys
@@ -182,6 +183,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_relabel(args: argparse.Namespace) -> int:
     out = npz_path(args.out)
     _check_writable(out)
+    if args.backend == "ray" and (args.resume or args.checkpoint):
+        raise InputError("--backend ray keeps no checkpoint; drop --resume / --checkpoint.")
+    if args.address is not None and args.backend != "ray":
+        raise InputError("--address joins a Ray cluster; pass --backend ray with it.")
+    if args.backend == "ray":
+        return _relabel_ray(args, out)
     ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".partial")
     _check_writable(ckpt)
     traj = Trajectories.load(args.path)
@@ -279,6 +286,22 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
     return status
 
 
+def _relabel_ray(args: argparse.Namespace, out: Path) -> int:
+    traj = Trajectories.load(args.path)
+    policy, dynamics, stated = _controller(args.controller)
+    horizon = _horizon(args, policy, stated)
+    inverse = derive_inverse(policy, dynamics, horizon=horizon, method=args.method)
+    high = relabel(traj, inverse, max_residual=args.max_residual, stride=args.stride,
+                   progress=not args.quiet, chunk_size=args.chunk_size, threads=args.threads,
+                   backend="ray", address=args.address)
+    high.metadata["controller"] = args.controller
+    written = high.save(out)
+    m = high.metadata
+    print(f"{m['windows']} windows -> {m['kept']} high-level transitions (method "
+          f"{inverse.method}, on Ray); wrote {written}")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -335,6 +358,10 @@ def _parser() -> argparse.ArgumentParser:
                        help="checkpoint directory (default: OUT.partial next to --out)")
     p_rel.add_argument("--resume", action="store_true",
                        help="continue an interrupted run from its checkpoint")
+    p_rel.add_argument("--backend", choices=("local", "ray"), default="local",
+                       help="ray: solve the windows as Ray tasks, sharded by episode")
+    p_rel.add_argument("--address", default=None,
+                       help="Ray cluster to join (with --backend ray)")
     p_rel.add_argument("--quiet", action="store_true", help="no progress bar")
     p_rel.set_defaults(func=_cmd_relabel)
 

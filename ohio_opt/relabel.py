@@ -367,6 +367,8 @@ def relabel(
     temporal_prior: float | None = None,
     noise_variance: float | None = None,
     goal_covariance: bool = False,
+    backend: str = "local",
+    address: str | None = None,
 ) -> HighLevelDataset:
     """Turn low-level trajectories into a high-level dataset of recovered goals.
 
@@ -454,6 +456,14 @@ def relabel(
     goal_covariance : bool
         Also export the full ``(N, n_goal, n_goal)`` goal covariance as the field
         ``goal_covariance`` (``goal_std`` is exported whenever the method reports it).
+    backend : ``"local"`` or ``"ray"``
+        ``"ray"`` solves the windows as Ray tasks, sharded by episode (by whole chunks
+        when ``chunk_size`` is fixed), with the same result as the local run, byte for
+        byte where the chunking does not change it (see ``chunk_size``); Ray is started
+        on this machine's cores unless it is running already. Not combined with
+        ``checkpoint`` or ``temporal_prior``. Needs the ``ray`` extra.
+    address : str, optional
+        With ``backend="ray"``: the Ray cluster to join.
 
     Returns
     -------
@@ -487,6 +497,14 @@ def relabel(
             f"rate), got {chunk_size!r}."
         )
     threads = check_threads(threads)
+    if backend not in ("local", "ray"):
+        raise InputError(f"backend must be 'local' or 'ray', got {backend!r}.")
+    if backend == "ray" and (checkpoint is not None or temporal_prior is not None):
+        raise InputError(
+            "backend='ray' shards the windows over workers and keeps no checkpoint and no "
+            "temporal prior; drop checkpoint= / temporal_prior=, or use backend='local'.")
+    if address is not None and backend != "ray":
+        raise InputError("address joins a Ray cluster; pass backend='ray' with it.")
     carried = _carry_names(trajectories, carry)
     if temporal_prior is not None and not (
         isinstance(temporal_prior, int | float | np.integer | np.floating)
@@ -597,7 +615,15 @@ def relabel(
     with thread_limit(threads), warnings.catch_warnings():
         # One IdentifiabilityWarning for the whole dataset, not one per chunk.
         warnings.simplefilter("ignore", IdentifiabilityWarning)
-        if temporal_prior is None:
+        if backend == "ray":
+            from .experiments.sharding import solve_sharded
+
+            result = solve_sharded(inverse, solve_kwargs, fixed,
+                                   np.searchsorted(np.flatnonzero(trajectories.episode_ends),
+                                                   starts), chunk, address=address,
+                                   progress=bool(progress), solve=_solve_chunked,
+                                   concat=_concat)
+        elif temporal_prior is None:
             result = _solve_chunked(inverse, solve_kwargs, m, chunk, bool(progress), store,
                                     fixed)
         else:

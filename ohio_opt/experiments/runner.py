@@ -74,7 +74,9 @@ def _indent(text: str) -> str:
 
 
 def _set_threads(threads: int) -> None:
-    # Torch is never imported here; a domain that has loaded it gets the cell's threads.
+    # Torch is never imported here: a torch loaded already gets the cell's threads, one
+    # imported later reads OMP_NUM_THREADS (unless the caller has set it).
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     torch = sys.modules.get("torch")
     if torch is not None:
         torch.set_num_threads(threads)
@@ -84,6 +86,7 @@ def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: s
                  threads: int = 1) -> dict[str, Any]:
     """Run one cell where this is called (the Ray task's body, and the local backend's).
 
+    The cell gets ``threads`` CPU threads (torch's, and ``OMP_NUM_THREADS`` unless set).
     Returns ``{"outcome", "wall_seconds", "machine"}``; the outcome's budget is the
     preset's sizes updated with what the domain reported. The cell's checkpoints are
     removed once it has finished.

@@ -342,9 +342,6 @@ class ReacherDomain(Domain):
         return None
 
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
-        import torch
-
-        torch.set_num_threads(context.threads)
         expert_dir = self._expert_dir() if context.budget["experts"] == "sac" else None
         cfg = config_of(context.preset, expert_dir)
         row, column, source = cell.dataset, cell.column, _source(cell.dataset)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import os
 
+import numpy as np
 import pytest
 import ray  # the `ray` extra, which the Makefile installs
 import toy_domain
@@ -76,3 +78,115 @@ def test_a_failing_cell_is_reported_while_the_others_finish(cluster, tmp_path):
     assert "died" in failed[dies].error.lower() or "crash" in failed[dies].error.lower()
     store = Store(tmp_path / "results")
     assert all(store.has(c) for c in good) and not store.has(bad) and not store.has(dies)
+
+
+# ------------------------------------------------------------------ relabelling shards
+
+
+def _pendulum_data(episodes=6, steps=12):
+    from systems import saturated_pendulum
+
+    import ohio_opt as oo
+
+    pol, dyn = saturated_pendulum()
+    rng = np.random.default_rng(3)
+    acts = rng.uniform(-2.0, 2.0, (episodes, steps, 1))
+    obs = np.zeros((episodes, steps, 2))
+    nxt = np.zeros((episodes, steps, 2))
+    x = rng.uniform(-0.5, 0.5, (episodes, 2))
+    for t in range(steps):  # batched over episodes
+        obs[:, t] = x
+        x = np.asarray(dyn.step(x, acts[:, t]))
+        nxt[:, t] = x
+    n = episodes * steps
+    timeouts = np.zeros((episodes, steps), bool)
+    timeouts[:, -1] = True
+    traj = oo.Trajectories(observations=obs.reshape(n, 2), actions=acts.reshape(n, 1),
+                           rewards=rng.standard_normal(n), terminals=np.zeros(n, bool),
+                           timeouts=timeouts.reshape(n), next_observations=nxt.reshape(n, 2))
+    return traj, pol, dyn
+
+
+def _same(a, b):
+    assert a.fields == b.fields
+    for name in a.fields:
+        x, y = np.asarray(a[name]), np.asarray(b[name])
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
+    assert json.dumps(a.metadata, sort_keys=True, default=str) == json.dumps(
+        b.metadata, sort_keys=True, default=str)
+
+
+@pytest.mark.filterwarnings("ignore::ohio_opt.errors.IdentifiabilityWarning")
+@pytest.mark.parametrize("method", ["analytic", "gauss_newton", "cem"])
+def test_relabel_on_ray_is_byte_identical_to_serial(cluster, method):
+    import ohio_opt as oo
+    from ohio_opt.problems.linear import SETTINGS, collect, controller
+
+    if method == "analytic":
+        traj = collect(SETTINGS[6], episodes=6, steps=21, horizon=3, finite_horizon=True)
+        pols, dyn = controller(SETTINGS[6], horizon=3)
+        inv = oo.derive_inverse(pols, dyn, horizon=3)
+    else:  # gauss_newton on a saturated controller; cem draws samples keyed to each window
+        traj, pol, dyn = _pendulum_data()
+        inv = oo.derive_inverse(pol, dyn, horizon=3, method=method)
+    serial = oo.relabel(traj, inv, progress=False)
+    sharded = oo.relabel(traj, inv, progress=False, backend="ray")
+    _same(serial, sharded)
+    # With a fixed chunk size the shards cut on the serial run's chunk boundaries.
+    _same(oo.relabel(traj, inv, progress=False, chunk_size=5),
+          oo.relabel(traj, inv, progress=False, chunk_size=5, backend="ray"))
+
+
+def test_shards_cut_between_episodes_or_on_chunk_boundaries():
+    from ohio_opt.experiments.sharding import shard_bounds
+
+    episode = np.repeat(np.arange(5), [4, 4, 1, 6, 5])  # 20 windows in 5 episodes
+    bounds = shard_bounds(episode, 3)
+    assert bounds[0][0] == 0 and bounds[-1][1] == 20
+    assert all(a[1] == b[0] for a, b in zip(bounds[:-1], bounds[1:], strict=True))
+    assert all(lo == 0 or episode[lo] != episode[lo - 1] for lo, _ in bounds)
+    assert len(bounds) == 3
+    assert all(lo % 6 == 0 for lo, _ in shard_bounds(episode, 3, chunk_size=6))
+    assert shard_bounds(episode, 100) == [(0, 4), (4, 8), (8, 9), (9, 15), (15, 20)]
+
+
+@pytest.mark.filterwarnings("ignore::ohio_opt.errors.IdentifiabilityWarning")
+def test_relabel_backend_arguments_are_checked(tmp_path):
+    import ohio_opt as oo
+    from ohio_opt.errors import InputError
+
+    traj, pol, dyn = _pendulum_data(episodes=2, steps=6)
+    inv = oo.derive_inverse(pol, dyn, horizon=3)
+    with pytest.raises(InputError, match="backend must be"):
+        oo.relabel(traj, inv, backend="dask")
+    with pytest.raises(InputError, match="no checkpoint"):
+        oo.relabel(traj, inv, backend="ray", checkpoint=tmp_path / "ck")
+    with pytest.raises(InputError, match="backend='ray' with it"):
+        oo.relabel(traj, inv, address="ray://x:1")
+
+
+@pytest.mark.filterwarnings("ignore::ohio_opt.errors.IdentifiabilityWarning")
+def test_ohio_relabel_backend_ray_writes_the_serial_file(cluster, tmp_path, monkeypatch, capsys):
+    import textwrap
+
+    import ohio_opt as oo
+    from ohio_opt.cli import main
+    from ohio_opt.problems.linear import SETTINGS, collect
+
+    collect(SETTINGS[0], episodes=4, steps=6).save(tmp_path / "low.npz")
+    (tmp_path / "ray_controller.py").write_text(textwrap.dedent("""
+        from ohio_opt.problems.linear import SETTINGS, controller
+
+        def make():
+            policies, dynamics = controller(SETTINGS[0])
+            return policies[0], dynamics, 1
+    """))
+    monkeypatch.chdir(tmp_path)
+    args = ["relabel", "low.npz", "--controller", "ray_controller:make", "--quiet"]
+    assert main([*args, "--out", "serial.npz"]) == 0
+    assert main([*args, "--out", "ray.npz", "--backend", "ray"]) == 0
+    assert "on Ray" in capsys.readouterr().out
+    _same(oo.HighLevelDataset.load(tmp_path / "serial.npz"),
+          oo.HighLevelDataset.load(tmp_path / "ray.npz"))
+    assert main([*args, "--out", "x.npz", "--backend", "ray", "--resume"]) == 2
+    assert "keeps no checkpoint" in capsys.readouterr().err

@@ -1,0 +1,117 @@
+"""Relabelling on Ray: the windows' inverse solves sharded by episode over Ray tasks.
+
+``relabel(..., backend="ray")`` hands its windows here. The windows are cut into shards of
+whole episodes (or, with a fixed ``chunk_size``, of whole chunks, so every shard solves the
+same chunks the serial run does); each shard is one Ray task that solves its windows in
+chunks exactly as the serial run would, and the results are concatenated in order. The
+explicit-policy methods solve each window on its own (CEM's samples are keyed to the
+window's data), so the sharded result is byte-identical to the serial one; the implicit
+methods (``dual_lp``, ``kkt``) are when ``chunk_size`` is fixed.
+
+The inverse travels to the workers pickled inside CasADi's pickle context (its maps are
+CasADi functions). ``ray`` is imported only here, when this backend is used.
+"""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ohio_opt.errors import InputError
+
+__all__ = ["shard_bounds", "solve_sharded"]
+
+
+def shard_bounds(window_episode: np.ndarray, shards: int, chunk_size: int | None = None
+                 ) -> list[tuple[int, int]]:
+    """Contiguous ``(lo, hi)`` window ranges, about equal in size, cut between episodes.
+
+    ``window_episode`` gives each window's episode (non-decreasing). With ``chunk_size``
+    the cuts fall on multiples of it instead (the serial run's chunk boundaries).
+    """
+    m = int(window_episode.shape[0])
+    if m == 0:
+        return []
+    shards = max(1, min(int(shards), m))
+    if chunk_size is not None:
+        cuts = np.arange(0, m, int(chunk_size))[1:]
+    else:
+        cuts = np.flatnonzero(np.diff(window_episode)) + 1  # first window of each episode
+    want = np.linspace(0, m, shards + 1)[1:-1]
+    chosen = sorted({int(cuts[np.argmin(np.abs(cuts - w))]) for w in want} if cuts.size
+                    else set())
+    edges = [0, *chosen, m]
+    return [(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True) if hi > lo]
+
+
+def _rows(v: Any, lo: int, hi: int) -> Any:
+    if v is None:
+        return None
+    if isinstance(v, dict):
+        return {k: np.asarray(x)[lo:hi] for k, x in v.items()}
+    return np.asarray(v)[lo:hi]
+
+
+def _solve_shard(solve: Callable[..., Any], blob: bytes, kwargs: dict[str, Any],
+                 fixed: dict[str, Any], chunk_size: int | None, threads: int) -> Any:
+    import casadi as ca
+
+    from ohio_opt._batch import thread_limit
+
+    with ca.global_unpickle_context():
+        inverse = pickle.loads(blob)  # noqa: S301 - our own pickle of the caller's inverse
+    m = int(next(np.asarray(v).shape[0] for v in kwargs.values()
+                 if v is not None and not isinstance(v, dict)))
+    with thread_limit(threads):
+        return solve(inverse, kwargs, m, chunk_size, False, None, fixed)
+
+
+def solve_sharded(inverse: Any, kwargs: dict[str, Any], fixed: dict[str, Any],
+                  window_episode: np.ndarray, chunk_size: int | None, *,
+                  address: str | None = None, shards: int | None = None,
+                  cpus_per_shard: int = 1, progress: bool = True,
+                  solve: Callable[..., Any], concat: Callable[[list[Any]], Any]) -> Any:
+    """Solve every window on Ray, shard by shard; the windows' results in order.
+
+    ``kwargs`` are the solve's per-window arrays (``states``, ``targets`` or ``actions``,
+    ``params``, ``prior``), ``fixed`` its other arguments; ``solve`` is the serial run's
+    chunked solver (``(inverse, kwargs, m, chunk_size, progress, checkpoint, fixed)``) that
+    each shard runs, ``concat`` joins the shards' results. ``shards`` defaults to four per
+    CPU of the cluster. Ray is initialised here unless it already is (locally, or at
+    ``address``), and shut down again if it was.
+    """
+    try:
+        import ray
+    except ImportError as err:
+        raise InputError("backend='ray' needs Ray: pip install 'ohio-opt[ray]'.") from err
+    import casadi as ca
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    try:
+        cpus = float(ray.cluster_resources().get("CPU", 1.0))
+        n = shards or max(1, int(4 * cpus / cpus_per_shard))
+        bounds = shard_bounds(np.asarray(window_episode), n, chunk_size)
+        with ca.global_pickle_context():
+            blob = ray.put(pickle.dumps(inverse))
+        task = ray.remote(_solve_shard).options(num_cpus=cpus_per_shard)
+        refs = [task.remote(solve, blob, {k: _rows(v, lo, hi) for k, v in kwargs.items()}, fixed,
+                            chunk_size, cpus_per_shard) for lo, hi in bounds]
+        from tqdm.auto import tqdm
+
+        with tqdm(total=len(refs), desc=f"relabel on Ray ({inverse.method})", unit="shard",
+                  disable=not progress) as bar:
+            pending = list(refs)
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                bar.update(len(done))
+        parts = ray.get(refs)
+    finally:
+        if started:
+            ray.shutdown()
+    return parts[0] if len(parts) == 1 else concat(parts)
