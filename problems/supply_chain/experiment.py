@@ -34,10 +34,11 @@ What a cell does (``SupplyChainDomain.run_cell``):
   IQL never applies its clip).
 
 Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of the
-earlier defaults, about 40 minutes of one core for the table), ``wide`` (width 256 for BC
-and IQL at the updates that fit two CPU cores, CQL and SAC at width 32) and ``paper`` (the
-research code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC 500,000
-environment steps; for a GPU, ``--device cuda``). Every size is in the stored record.
+earlier defaults), ``wide`` (width 256 for BC and IQL at the updates that fit a shared
+two-core machine: 3,000 BC and 1,000 IQL updates, one seed; CQL and SAC at width 32) and
+``paper`` (the research code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC
+500,000 environment steps; for a GPU, ``--device cuda``). Every size is in the stored
+record.
 """
 
 from __future__ import annotations
@@ -103,7 +104,7 @@ PRESETS = {
     "reduced": Preset("reduced", _sizes(), seeds=(0, 1, 2),
                       description="width 32, a few thousand updates: two CPU cores"),
     "wide": Preset("wide", _sizes(bc_width=256, iql_width=256, bc_updates=3000,
-                                  iql_updates=2000, validation_every=500, eval_episodes=10),
+                                  iql_updates=1000, validation_every=500, eval_episodes=10),
                    seeds=(0,),
                    description="the paper's width 256 for BC and IQL at the updates that fit "
                                "two CPU cores; CQL and SAC at width 32"),
