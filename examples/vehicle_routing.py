@@ -77,6 +77,13 @@ dataset actions per entry, the mean distance between the deployed action and the
 dataset's, the Dirichlet concentrations (sum, median, share below one, share at the
 numerical floor) and the Gaussian scales (``agents.head_diagnostics``).
 
+The same table runs cell by cell on the experiment runner, resumable, each finished cell
+stored as JSON under ``results/vehicle_routing/<preset>/`` (``problems/vehicle_routing/
+experiment.py``, presets ``quick``, ``reduced``, ``paper``)::
+
+    ohio run vehicle_routing --preset reduced
+    ohio results table vehicle_routing --preset reduced
+
 ``--preset paper`` sets the paper's budget where the flags are left at their defaults:
 width 256, 200k updates per offline agent, 3 seeds, 10 evaluation episodes, 500-episode
 datasets, 3,000 online SAC episodes, and for ``--transfer`` 200 critic-only episodes with
