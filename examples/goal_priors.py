@@ -16,8 +16,10 @@ measured directly, on evaluation episodes; the prior weight ``W`` and the tempor
 Part 2 (``--reacher``), dm_control's reacher, the E2E dataset (the scripted flat PD
 expert with action noise 0.5, so OHIO's analytic inverse fits the noise of every
 5-step window exactly): OHIO BC (the analytic inverse) with (a) no prior, (b) a prior
-toward the observed end state ``x_5``, (c) the temporal prior, (d) (b) with confidence
-weighting (BC batches drawn in proportion to ``HighLevelDataset.confidence_weights()``),
+toward the observed end state ``x_5``, (c) the temporal prior, (d) the prior of (b) (at
+least the grid's smallest positive weight, so that the noise variance can be estimated)
+with confidence weighting (BC batches drawn in proportion to
+``HighLevelDataset.confidence_weights()``),
 and End-to-End BC on the raw actions beside. ``W`` and ``lambda`` are chosen on held-out
 episodes of the same expert by the teacher-forced action error (the LQR's actions under
 the recovered goal at the window's observed states against the logged actions), never on
@@ -47,6 +49,10 @@ from ohio_opt.problems.linear.domain import gains
 
 W_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
 LAMBDA_GRID = (0.01, 0.1, 1.0, 10.0)
+# The reacher's 5-step map shrinks the goal (median |goal - x_0| 2.4 against state offsets
+# of 0.06 to 1.9), so its weights live on a finer scale; 0 lets held-out data refuse one.
+REACHER_W_GRID = (0.0, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1)
+REACHER_LAMBDA_GRID = (0.0, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2)
 
 
 # --------------------------------------------------------------------------- part 1
@@ -235,23 +241,29 @@ def reacher_part(args: argparse.Namespace) -> None:
     for row in args.rows:
         lqr = controller_for_row(row)
         ri = reacher_inverse("analytic", lqr)
-        w_end = min(W_GRID, key=lambda v: action_error(held, ri, prior=end_prior,
-                                                       prior_weight=v))
-        lam = min(LAMBDA_GRID, key=lambda v: action_error(held, ri, temporal_prior=v))
+        w_end = min(REACHER_W_GRID, key=lambda v: action_error(
+            held, ri, **({} if v == 0 else {"prior": end_prior, "prior_weight": v})))
+        lam = min(REACHER_LAMBDA_GRID, key=lambda v: action_error(
+            held, ri, **({} if v == 0 else {"temporal_prior": v})))
+        prior_kw = {} if w_end == 0 else {"prior": end_prior, "prior_weight": w_end}
+        temporal_kw = {} if lam == 0 else {"temporal_prior": lam}
         chosen = {"none": action_error(held, ri),
-                  f"end-state prior W={w_end:g}": action_error(held, ri, prior=end_prior,
-                                                                prior_weight=w_end),
-                  f"temporal lambda={lam:g}": action_error(held, ri, temporal_prior=lam)}
+                  f"end-state prior W={w_end:g}": action_error(held, ri, **prior_kw),
+                  f"temporal lambda={lam:g}": action_error(held, ri, **temporal_kw)}
         print(f"### {row}: held-out teacher-forced action error (MSE) of the chosen "
               f"settings: " + ", ".join(f"{k} {v:.4f}" for k, v in chosen.items()))
         variants = {
             "(a) no prior": relabel(traj, ri),
-            f"(b) prior -> x_5 (W={w_end:g})": relabel(traj, ri, prior=end_prior,
-                                                      prior_weight=w_end),
-            f"(c) temporal (lambda={lam:g})": relabel(traj, ri, temporal_prior=lam),
+            f"(b) prior -> x_5 (W={w_end:g})": relabel(traj, ri, **prior_kw),
+            f"(c) temporal (lambda={lam:g})": relabel(traj, ri, **temporal_kw),
         }
-        variants["(d) (b) + confidence weights"] = variants[
-            f"(b) prior -> x_5 (W={w_end:g})"]
+        # Confidence weights need a noise variance, which an exact fit (no prior: 4
+        # targets, 4 goal components) leaves undetermined: (d) keeps a prior of at least
+        # the grid's smallest positive weight.
+        w_d = max(w_end, REACHER_W_GRID[1])
+        variants[f"(d) prior (W={w_d:g}) + confidence weights"] = (
+            variants[f"(b) prior -> x_5 (W={w_end:g})"] if w_d == w_end
+            else relabel(traj, ri, prior=end_prior, prior_weight=w_d))
         scores: dict[str, list[np.ndarray]] = {k: [] for k in (*variants, "End-to-End BC")}
         for seed in args.seeds:
             eval_seeds = episode_seeds(args.eval_episodes, EVAL_SEED_OFFSET + seed)

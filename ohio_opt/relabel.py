@@ -7,6 +7,9 @@ from the observed states and actions (without); the high-level reward is the sum
 window's rewards. Goals are scaled to ``[-1, 1]`` with recorded bounds; windows whose
 residual exceeds ``max_residual`` are dropped and counted in the metadata. Extra
 per-transition fields named in ``carry`` are copied from each kept window's first row.
+Goal priors (``prior=``, ``prior_weight=``) and the trajectory-level inverse
+(``temporal_prior=``) are passed to the inverse; the goals' Laplace standard deviations
+become the field ``goal_std`` (the noise variance pooled over the whole dataset).
 """
 
 from __future__ import annotations

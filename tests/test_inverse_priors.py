@@ -477,3 +477,47 @@ def test_offline_rl_samples_in_proportion_to_the_weights():
         bc.fit(data, 1, progress=False, sample_weights=np.zeros(n))
     with pytest.raises(oo.errors.DatasetError, match="one weight per transition"):
         bc.fit(data, 1, progress=False, sample_weights=np.ones(3))
+
+
+def test_relabel_checkpoint_is_keyed_to_the_prior(tmp_path):
+    data, pol, dyn = noisy_lqr_trajectories()
+    inv = oo.derive_inverse(pol, dyn)
+    ck = tmp_path / "ck"
+    first = oo.relabel(data, inv, prior=np.zeros(2), prior_weight=0.5, checkpoint=ck,
+                       chunk_size=16, progress=False)
+    again = oo.relabel(data, inv, prior=np.zeros(2), prior_weight=0.5, checkpoint=ck,
+                       chunk_size=16, progress=False)
+    np.testing.assert_array_equal(again["goals"], first["goals"])
+    np.testing.assert_array_equal(again["goal_std"], first["goal_std"])
+    with pytest.raises(oo.errors.DatasetError, match="different run"):
+        oo.relabel(data, inv, prior=np.zeros(2), prior_weight=0.7, checkpoint=ck,
+                   chunk_size=16, progress=False)
+    with pytest.raises(oo.errors.DatasetError, match="different run"):
+        oo.relabel(data, inv, prior=np.ones(2), prior_weight=0.5, checkpoint=ck,
+                   chunk_size=16, progress=False)
+
+
+def test_a_prior_silences_the_identifiability_warning():
+    data, pol, dyn = lqr_data()
+    inv = oo.derive_inverse(pol, dyn)
+    S, T = data.observations, data.next_observations
+    with pytest.warns(IdentifiabilityWarning, match="put a prior on the goal"):
+        inv.solve(S, T)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", IdentifiabilityWarning)
+        res = inv.solve(S, T, prior=np.zeros(2))
+    np.testing.assert_array_equal(res.rank, 1)  # the rank still describes the data alone
+
+
+def test_a_given_target_covariance_is_the_noise_model(rng):
+    inv = oo.derive_inverse(two_step_affine(), horizon=2, covariance=np.diag([1e-2, 4e-2,
+                                                                              1e-2, 4e-2]))
+    S = rng.uniform(-1, 1, (6, 2, 2))
+    A = inv.forward(S, rng.uniform(-1, 1, (6, 2))).reshape(6, 2, 2)
+    res = inv.solve(S, actions=A + rng.normal(0, 0.1, A.shape), return_covariance=True)
+    np.testing.assert_array_equal(res.noise_variance, 1.0)
+    G = np.array([[1.0, 0.5], [-0.3, 1.2]])
+    M = np.vstack([G, G])
+    expected = np.linalg.inv(M.T @ np.diag([1e2, 25.0, 1e2, 25.0]) @ M)
+    np.testing.assert_allclose(res.goal_covariance, np.broadcast_to(expected, (6, 2, 2)),
+                               rtol=1e-9)

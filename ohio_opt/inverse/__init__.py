@@ -6,7 +6,10 @@
   ``ImplicitMap`` of implicit ones);
 - ``analytic``, ``adam``, ``numerical``: the methods for explicit policies;
 - ``implicit``, ``auxiliary_lp``: the methods for implicit policies (``dual_lp``, ``kkt``);
-- ``base``: the contract every method shares and ``InverseResult``.
+- ``trajectory``: the trajectory-level inverse behind ``Inverse.solve_trajectory`` (the
+  windows of one episode solved jointly under a smoothness prior);
+- ``base``: the contract every method shares, ``InverseResult``, and the goal prior and
+  Laplace uncertainty every method reports through it.
 """
 
 from .base import InverseResult
