@@ -200,3 +200,35 @@ def test_relabel_temporal_prior_matches_solve_trajectory(rng):
         warnings.simplefilter("ignore", IdentifiabilityWarning)
         plain = oo.relabel(data, inv, progress=False)
     assert not np.allclose(plain["goals"], high["goals"])
+
+
+def test_goal_std_is_the_marginal_of_the_joint_posterior(rng):
+    inv = oo.derive_inverse(affine_policy(), horizon=2)
+    labels = episodes_of([4, 1, 3])
+    n = labels.size
+    S = rng.uniform(-1, 1, (n, 2, 2))
+    A = inv.forward(S, rng.uniform(-1, 1, (n, 2))).reshape(n, 2, 2)
+    lam, sigma2, W = 0.7, 0.01, np.diag([0.3, 0.5])
+    res = inv.solve_trajectory(S, actions=A, episodes=labels, temporal_prior=lam,
+                               prior=np.zeros(2), prior_weight=W, noise_variance=sigma2,
+                               return_covariance=True)
+    # The dense joint Hessian and its inverse's diagonal blocks.
+    H = np.zeros((2 * n, 2 * n))
+    hat = 0.0
+    Ms = []
+    for k in range(n):
+        c = inv.forward(S[k:k + 1], np.zeros((1, 2)))[0]
+        M = np.column_stack([inv.forward(S[k:k + 1], np.eye(2)[i:i + 1])[0] - c
+                             for i in range(2)])
+        Ms.append(M)
+        H[2 * k:2 * k + 2, 2 * k:2 * k + 2] += M.T @ M + W.T @ W
+        if k and labels[k] == labels[k - 1]:
+            for a, b, sign in ((k, k, 1), (k - 1, k - 1, 1), (k, k - 1, -1), (k - 1, k, -1)):
+                H[2 * a:2 * a + 2, 2 * b:2 * b + 2] += sign * lam * np.eye(2)
+    C = np.linalg.inv(H)
+    for k in range(n):
+        np.testing.assert_allclose(res.goal_covariance[k], sigma2 * C[2 * k:2 * k + 2,
+                                                                      2 * k:2 * k + 2],
+                                   rtol=1e-8, atol=1e-14)
+        hat += np.trace(Ms[k] @ C[2 * k:2 * k + 2, 2 * k:2 * k + 2] @ Ms[k].T)
+    np.testing.assert_allclose(res.residual_dof.sum(), 4 * n - hat, rtol=1e-8)

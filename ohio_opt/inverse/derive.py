@@ -259,8 +259,8 @@ class Inverse:
         block-tridiagonal normal equations for all episodes at once; nonlinear maps (any
         explicit method, and ``kkt``) by Levenberg-Marquardt on the same structure,
         started from ``init`` or else from this method's per-window goals. ``dual_lp`` is
-        refused. ``goal_std`` is each goal's Laplace standard deviation given its
-        neighbours' goals.
+        refused. ``goal_std`` is the Laplace standard deviation of each goal's marginal
+        in the joint problem.
 
         Parameters
         ----------

@@ -38,7 +38,7 @@ from .base import (
 )
 from .numerical import DAMPING_DECREASE, DAMPING_INCREASE, DAMPING_MAX, _Evaluator
 
-__all__ = ["solve_joint", "block_tridiagonal_solve"]
+__all__ = ["solve_joint", "block_tridiagonal_solve", "marginal_precision"]
 
 # Relative jitter on the diagonal: keeps the factorisation defined where neither the data,
 # a prior nor a neighbour determine a direction (it then tends to the least-norm goal).
@@ -69,6 +69,36 @@ def block_tridiagonal_solve(D: np.ndarray, link: np.ndarray, lam: float, rhs: np
             ab[nu, base[nxt] + a] = -lam
     x = solveh_banded(ab, rhs.reshape(-1), lower=True, check_finite=False)
     return np.asarray(x).reshape(n, nu)
+
+
+def marginal_precision(D: np.ndarray, link: np.ndarray, lam: float) -> np.ndarray:
+    """Precision of each goal's marginal under the joint Gaussian ``N(., A^-1)``.
+
+    ``A`` is the block-tridiagonal matrix of ``block_tridiagonal_solve`` (diagonal blocks
+    ``D``, ``-lam I`` between linked rows). Along each chain, the messages from the left,
+    ``S_k = D_k - lam^2 S_{k-1}^-1``, and from the right, ``T_k = D_k - lam^2 T_{k+1}^-1``,
+    give ``((A^-1)_kk)^-1 = S_k + T_k - D_k``. The loop runs over the position within an
+    episode, every episode at once.
+    """
+    n = D.shape[0]
+    if n == 0 or lam == 0:
+        return np.array(D, dtype=float)
+    idx = np.arange(n)
+    first = np.maximum.accumulate(np.where(~link, idx, 0))
+    nxt_link = np.zeros(n, dtype=bool)
+    nxt_link[:-1] = link[1:]
+    last = np.minimum.accumulate(np.where(~nxt_link, idx, n - 1)[::-1])[::-1]
+    pos, rpos = idx - first, last - idx
+    S = np.array(D, dtype=float)
+    T = np.array(D, dtype=float)
+    lam2 = lam * lam
+    for p in range(1, int(pos.max()) + 1):
+        rows = np.flatnonzero(pos == p)
+        S[rows] = D[rows] - lam2 * np.linalg.inv(S[rows - 1])
+    for p in range(1, int(rpos.max()) + 1):
+        rows = np.flatnonzero(rpos == p)
+        T[rows] = D[rows] - lam2 * np.linalg.inv(T[rows + 1])
+    return S + T - D
 
 
 def _laplacian(g: np.ndarray, link: np.ndarray) -> np.ndarray:
@@ -119,8 +149,9 @@ def solve_joint(
     ``impl`` is the inverse's method: its forward map, target covariance, tolerance,
     ridge (analytic) and goal bounds (numerical) are used. ``init`` are the per-window
     goals that start the nonlinear iteration (required there). The result's
-    ``goal_std`` is the Laplace standard deviation of each goal given its neighbours'
-    goals (the temporal term enters each window's precision as ``lambda * degree * I``).
+    ``goal_std`` is the Laplace standard deviation of each goal's marginal in the joint
+    problem (``marginal_precision``), and ``residual_dof`` sums to the joint problem's
+    ``n_target * N - tr(hat matrix)``.
     """
     if getattr(impl.fmap, "implicit", False) and impl.name == "dual_lp":
         raise MethodNotApplicableError(
@@ -229,7 +260,13 @@ def solve_joint(
     stationary = np.linalg.norm(grad, axis=1) <= tol * scale
     finite = np.isfinite(goals).all(axis=1)
     converged = finite & ((pred_res <= tol) | (stationary & (rank > 0)))
-    extra = (lam * deg)[:, None, None] * eye + ridge * eye
+    # The goals' marginal precision in the joint problem (the Laplace approximation at the
+    # solution); what it adds to each window's own J^T J + W^T W enters as ``extra``.
+    Jf = np.nan_to_num(np.broadcast_to(J, (n, *J.shape[1:])))
+    JtJ = np.swapaxes(Jf, 1, 2) @ Jf
+    D = JtJ + base_prec + (lam * deg)[:, None, None] * eye
+    extra = marginal_precision(D, link, lam) - JtJ - WtW
+    extra = (extra + np.swapaxes(extra, 1, 2)) / 2.0
     uncertainty = goal_uncertainty(batch, J, pred_res, Lt is not None, extra)
     return impl.result(goals, np.where(finite, pred_res, np.inf), converged,
                        iterations=iters, rank=rank, uncertainty=uncertainty)
