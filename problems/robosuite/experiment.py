@@ -1,6 +1,8 @@
 """The paper's Tables 2 and 3 on robosuite Lift and Door: data, relabelling, IQL, deployment.
 
-One run per task:
+``DOMAIN`` is the table on the experiment runner (``ohio run robosuite --preset P``,
+``ohio results table robosuite --preset P``): rows are the controller deployed, columns
+``"<task> <learner>"``, one cell per seed; see :class:`RobosuiteDomain`. Per task:
 
 1. **Data**: the task's scripted expert (:mod:`.experts`) under the original OSC, the same
    number of episodes at every exploration-noise level of ``TableConfig.noise_levels``
@@ -27,24 +29,23 @@ One run per task:
    level is robosuite's own OSC with the row's gains, which turns the goal into torques at
    each of the step's 5 substeps inside ``env.step`` (:class:`EnvOSC` hands the goal to it).
 
-Scores are ``100 × mean return / reference`` (``ohio_opt.evaluate.normalised_score``),
-mean ± std over training seeds (each seed's score from its evaluation episodes). The
-paper's reference is the return of its online RL (SAC) agent; here it is the noise-free
-scripted expert's mean return under the original controller on the same evaluation
-resets, the best behaviour policy available here. The expert's own score under every
-controller setting is reported too (``expert`` rows).
+Scores are ``100 × return / reference``, mean over seeds ± std over the seeds' means.
+The paper's reference is the return of its online RL (SAC) agent; here it is the
+noise-free scripted expert's mean return under the original controller on the same
+evaluation resets (every seed's), the best behaviour policy available here. The expert's
+own score under every controller setting is a column too (``"<task> expert"``).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 import warnings
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, cast
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,16 @@ import ohio_opt as oo
 from ohio_opt import Trajectories
 from ohio_opt.agent import HierarchicalAgent
 from ohio_opt.errors import InputError
-from ohio_opt.evaluate import evaluate, normalised_score
+from ohio_opt.evaluate import evaluate
+from ohio_opt.experiments import (
+    Cell,
+    CellContext,
+    CellOutcome,
+    ClaimCheck,
+    Domain,
+    Preset,
+    ResultTable,
+)
 from ohio_opt.models.osc import OSCGains
 from ohio_opt.problems.paper import TABLE2, TABLE3
 
@@ -64,10 +74,13 @@ from .inverses import observed_state_goals, osc_inverse, relabel_osc
 __all__ = [
     "SETTINGS",
     "COLUMNS",
+    "TABLE_COLUMNS",
     "IQL_SETTINGS",
     "EVAL_SEED",
+    "PRESETS",
+    "PAPER_TABLE",
     "TableConfig",
-    "QUICK",
+    "config_of",
     "EnvOSC",
     "collect_dataset",
     "concatenate",
@@ -75,9 +88,10 @@ __all__ = [
     "train_iql",
     "deploy",
     "expert_reference",
-    "run_task",
-    "summarise",
-    "markdown_tables",
+    "eval_seed",
+    "RobosuiteDomain",
+    "robosuite_claims",
+    "DOMAIN",
 ]
 
 log = logging.getLogger(__name__)
@@ -96,11 +110,8 @@ EVAL_SEED = 900_000_000
 
 @dataclass(frozen=True)
 class TableConfig:
-    """Sizes of one run of Tables 2 and 3."""
+    """Sizes of the data, IQL and evaluation behind Tables 2 and 3 (from a preset)."""
 
-    tasks: tuple[str, ...] = TASKS
-    settings: tuple[str, ...] = SETTINGS
-    columns: tuple[str, ...] = COLUMNS
     noise_levels: tuple[float, ...] = NOISE_LEVELS
     """Exploration-noise levels of the behaviour data, one block of episodes each."""
     episodes_per_level: int = 5
@@ -121,13 +132,6 @@ class TableConfig:
     """Extra ``IQLConfig`` fields (e.g. ``{"network": {"hidden_dims": (64, 64)}}``)."""
 
     def __post_init__(self) -> None:
-        for name, given, known in (("tasks", self.tasks, TASKS),
-                                   ("settings", self.settings, SETTINGS),
-                                   ("columns", self.columns, COLUMNS)):
-            unknown = [v for v in given if v not in known]
-            if unknown or not given:
-                raise InputError(f"{name} must be a non-empty subset of {known}, got "
-                                 f"{list(given)}.")
         for name in ("episodes_per_level", "horizon", "iql_steps", "eval_episodes", "threads"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -138,12 +142,6 @@ class TableConfig:
             raise InputError(f"noise_levels must be non-negative, got {self.noise_levels}.")
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
-
-
-#: CI-sized run (seconds per task): two noise levels, 30-step episodes, one seed.
-QUICK = TableConfig(noise_levels=(0.0, 0.3), episodes_per_level=1, horizon=30, seeds=(0,),
-                    iql_steps=20, eval_episodes=1,
-                    iql_overrides={"network": {"hidden_dims": (32, 32)}})
 
 
 class EnvOSC:
@@ -173,11 +171,8 @@ def concatenate(parts: list[Trajectories], metadata: dict[str, Any]) -> Trajecto
     return Trajectories(**arrays, metadata=metadata)
 
 
-def collect_dataset(task: str, cfg: TableConfig, cache: Path | None = None) -> Trajectories:
+def collect_dataset(task: str, cfg: TableConfig) -> Trajectories:
     """The task's behaviour data: ``cfg.episodes_per_level`` episodes per noise level."""
-    path = None if cache is None else cache / f"{task}_data.npz"
-    if path is not None and path.exists():
-        return Trajectories.load(path)
     env = RobosuiteEnv(task, seed=cfg.data_seed, horizon=cfg.horizon)
     parts = [collect(env, cfg.episodes_per_level, noise=level, seed=cfg.data_seed * 16 + i)
              for i, level in enumerate(cfg.noise_levels)]
@@ -187,9 +182,6 @@ def collect_dataset(task: str, cfg: TableConfig, cache: Path | None = None) -> T
                                "episodes_per_level": cfg.episodes_per_level,
                                "success_per_level": success})
     log.info("%s data: %d transitions, success per level %s", task, len(traj), success)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        traj.save(path)
     return traj
 
 
@@ -221,8 +213,11 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
 
 
 def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
-              overrides: dict[str, Any] | None = None) -> Any:
-    """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``)."""
+              overrides: dict[str, Any] | None = None, checkpoint: Path | None = None) -> Any:
+    """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``).
+
+    With ``checkpoint`` training is checkpointed there and resumes from it.
+    """
     from ohio_opt.rl import IQL, IQLConfig
 
     config = IQLConfig(discount=0.97, actor_learning_rate=1e-3, critic_learning_rate=1e-3,
@@ -231,7 +226,8 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
                        **(overrides or {}))
     agent = IQL(config, data["observations"].shape[1:], (7,))
     agent.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
-                                    "terminals", "timeouts")}, steps, progress=False)
+                                    "terminals", "timeouts")}, steps, progress=False,
+              checkpoint_path=checkpoint)
     return agent
 
 
@@ -240,13 +236,6 @@ def _env_factory(task: str, setting: str, horizon: int, seed: int) -> Callable[[
     # every policy and the expert meet the same scenes.
     return lambda: RobosuiteEnv(task, CONTROLLER_SETTINGS[setting], horizon=horizon,
                                 seed=seed)
-
-
-def _result_row(result: Any, reference: float) -> dict[str, Any]:
-    success = result.info_totals("success") > 0
-    return {"returns": result.returns.tolist(), "success": success.astype(int).tolist(),
-            "score": normalised_score(result.returns, reference),
-            "seconds": result.seconds}
 
 
 def deploy(policy: Any, task: str, setting: str, episodes: int, seed: int,
@@ -285,199 +274,182 @@ def expert_reference(task: str, setting: str, episodes: int, seed: int,
                     max_steps=horizon, name="expert")
 
 
-def _policy_targets(cfg: TableConfig) -> list[tuple[str, str | None]]:
-    """(column, setting the targets are made for) pairs: one policy each per seed."""
-    out: list[tuple[str, str | None]] = []
-    for column in cfg.columns:
-        if column == "OHIO":
-            out += [(column, s) for s in cfg.settings]
-        else:
-            out.append((column, None))
-    return out
+def config_of(preset: Preset) -> TableConfig:
+    """The :class:`TableConfig` of a preset (data, IQL and evaluation sizes)."""
+    hidden = int(preset["hidden"])
+    return TableConfig(
+        noise_levels=tuple(float(n) for n in preset["noise_levels"]),
+        episodes_per_level=int(preset["episodes_per_level"]), horizon=int(preset["horizon"]),
+        seeds=preset.seeds, iql_steps=int(preset["iql_steps"]),
+        eval_episodes=int(preset["eval_episodes"]),
+        iql_overrides={} if hidden == 256 else {"network": {"hidden_dims": (hidden, hidden)}})
 
 
-def _deployed_to(column: str, made_for: str | None, cfg: TableConfig) -> list[str]:
-    """The settings a policy is evaluated under: OHIO's under the one its goals were
-    recovered for, IQL's under every one, Observed State's under the original only (Table
-    3's column)."""
-    if made_for is not None:
-        return [made_for]
-    if column == "Observed State":
-        return [s for s in cfg.settings if s == "original"]
-    return list(cfg.settings)
+#: Budgets. ``quick``: a smoke run for CI (30-step episodes, two noise levels, 20 IQL
+#: updates; seconds per cell). ``reduced``: what this 2-core machine affords, 5 episodes of
+#: 500 steps per noise level (10,000 transitions per task), 2,000 IQL updates, 4 evaluation
+#: episodes per seed and setting, 3 seeds. The paper's budget (SAC replay buffers of
+#: 750k-1M transitions) is not offered: its behaviour data cannot be made here.
+PRESETS = {
+    "quick": Preset("quick", {"noise_levels": [0.0, 0.3], "episodes_per_level": 1,
+                              "horizon": 30, "iql_steps": 20, "eval_episodes": 1,
+                              "hidden": 32}, seeds=(0,), description="smoke run: seconds per cell"),
+    "reduced": Preset("reduced", {"noise_levels": list(NOISE_LEVELS), "episodes_per_level": 5,
+                                  "horizon": HORIZON, "iql_steps": 2000, "eval_episodes": 4,
+                                  "hidden": 256}, seeds=(0, 1, 2),
+                      description="scripted experts at 4 noise levels, 10k transitions per task"),
+}
+
+#: The table's columns: ``"<task> <learner>"``; the experts' own rows come last.
+TABLE_COLUMNS = tuple(f"{t} {c}" for c in ("IQL", "OHIO") for t in TASKS) + tuple(
+    f"{t} Observed State" for t in TASKS) + tuple(f"{t} expert" for t in TASKS)
+
+#: The paper's figures on this table's grid: Table 2, and Table 3's Observed State under
+#: the original controller.
+PAPER_TABLE = MappingProxyType({
+    **TABLE2, **{("original", f"{t} Observed State"): TABLE3[(t, "Observed State")]
+                 for t in TASKS}})
 
 
-def run_task(task: str, cfg: TableConfig, out: Path | None = None) -> dict[str, Any]:
-    """Every cell of ``task``: the expert per setting, then each column × setting × seed.
+def _split(column: str) -> tuple[str, str]:
+    task, learner = column.split(" ", 1)
+    return task, learner
 
-    With ``out``, the dataset, relabelled targets and every finished cell are saved under
-    ``out / task`` and a rerun resumes from them.
+
+class RobosuiteDomain(Domain):
+    """Tables 2 and 3 on the experiment runner: one cell per (controller, column, seed).
+
+    Rows are the controller deployed (:data:`SETTINGS`), columns ``"<task> <learner>"``
+    (IQL, OHIO, Observed State; Observed State only under the original controller, its
+    Table 3 column) and ``"<task> expert"`` (the noise-free scripted expert). Shared
+    artefacts: each task's dataset, the expert's returns under the original controller
+    (the normalisation reference), the training targets (OHIO's relabelled per deployed
+    controller) and the IQL and Observed-State policies (trained once per seed, deployed
+    under every row); OHIO's IQL checkpoints in the cell's folder.
     """
-    if task not in cfg.tasks:
-        raise InputError(f"task {task!r} is not in the config's tasks {cfg.tasks}.")
-    folder = None if out is None else Path(out) / task
-    cells_dir = None if folder is None else folder / "cells"
-    if cells_dir is not None:
-        cells_dir.mkdir(parents=True, exist_ok=True)
 
-    def cached(name: str, make: Callable[[], dict[str, Any]]) -> dict[str, Any]:
-        path = None if cells_dir is None else cells_dir / f"{name}.json"
-        if path is not None and path.exists():
-            return dict(json.loads(path.read_text()))
-        t0 = time.perf_counter()
-        value = make()
-        value["wall_s"] = time.perf_counter() - t0
-        if path is not None:
-            path.write_text(json.dumps(value))
-        log.info("%s %s: %s", task, name, {k: v for k, v in value.items()
-                                           if k in ("score", "wall_s")})
-        return value
+    name = "robosuite"
+    paper_table = PAPER_TABLE
+    rows = SETTINGS
+    columns = TABLE_COLUMNS
+    presets = PRESETS
+    normalisation = ("robosuite Lift / Door, IQL; normalised score 100 × return / the "
+                     "noise-free scripted expert's mean return under the original OSC on "
+                     "the same evaluation resets (the paper: its online SAC agent's).")
+    spread = "seeds"
 
-    t_start = time.perf_counter()
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        out = []
+        for row in SETTINGS:
+            for column in TABLE_COLUMNS:
+                learner = _split(column)[1]
+                if learner == "Observed State" and row != "original":
+                    continue
+                family = {"OHIO": "OHIO", "IQL": "E2E"}.get(learner, learner)
+                algorithm = "scripted" if learner == "expert" else "IQL"
+                out += [self.cell(row, column, family, algorithm, s, preset) for s in seeds]
+        return out
 
-    def eval_seed(k: int) -> int:
-        return EVAL_SEED + SEED_STRIDE * k
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        import torch
 
-    def expert_rows(setting: str) -> dict[str, Any]:
-        results = [expert_reference(task, setting, cfg.eval_episodes, eval_seed(k),
-                                    cfg.horizon) for k in cfg.seeds]
-        return {"per_seed": [{"returns": r.returns.tolist(),
-                              "success": (r.info_totals("success") > 0).astype(int).tolist()}
-                             for r in results]}
+        torch.set_num_threads(context.threads)
+        cfg = replace(config_of(context.preset), threads=context.threads)
+        task, learner = _split(cell.column)
+        setting, seed = cell.dataset, cell.seed
+        seeds = tuple(context.preset.seeds)
+        data_key = ("dataset", task, cfg.noise_levels, cfg.episodes_per_level, cfg.horizon,
+                    cfg.data_seed)
 
-    experts = {
-        setting: cached(f"expert_{setting.replace(' ', '_')}",
-                        lambda s=setting: expert_rows(s))  # type: ignore[misc]
-        for setting in dict.fromkeys(("original", *cfg.settings))}
-    reference = float(np.mean([x for p in experts["original"]["per_seed"]
-                               for x in p["returns"]]))
-    t0 = time.perf_counter()
-    traj = collect_dataset(task, cfg, folder)
-    data_s = time.perf_counter() - t0
-    cells: dict[str, Any] = {}
-    relabel_s: dict[str, float] = {}
-    made: dict[tuple[str, str | None], dict[str, np.ndarray]] = {}
+        def expert_returns(where: str) -> list[list[float]]:
+            return context.shared(
+                ("expert", task, where, seeds, cfg.eval_episodes, cfg.horizon),
+                lambda: [expert_reference(task, where, cfg.eval_episodes, eval_seed(k),
+                                          cfg.horizon).returns.tolist() for k in seeds])
 
-    def targets_of(column: str, made_for: str | None) -> dict[str, np.ndarray]:
-        if (column, made_for) not in made:
-            t1 = time.perf_counter()
-            made[(column, made_for)] = _targets(traj, column, made_for, cfg.threads, folder)
-            relabel_s[f"{column} {made_for or ''}".strip()] = time.perf_counter() - t1
-        return made[(column, made_for)]
+        reference = float(np.mean(expert_returns("original")))
+        if learner == "expert":
+            returns = expert_returns(setting)[seeds.index(seed)] if seed in seeds else (
+                expert_reference(task, setting, cfg.eval_episodes, eval_seed(seed),
+                                 cfg.horizon).returns.tolist())
+            return CellOutcome(scores=returns, reference=reference)
+        traj = context.shared(data_key, lambda: collect_dataset(task, cfg))
+        made_for = setting if learner == "OHIO" else None
+        metrics: dict[str, Any] = {"dataset": dict(traj.metadata), "transitions": len(traj)}
 
-    # Seeds outermost: a run stopped early leaves whole tables for the seeds it finished.
-    for k in cfg.seeds:
-        for column, made_for in _policy_targets(cfg):
-            names = {s: f"{column.replace(' ', '_')}_{s.replace(' ', '_')}_seed{k}"
-                     for s in _deployed_to(column, made_for, cfg)}
-            if all(cells_dir is not None and (cells_dir / f"{n}.json").exists()
-                   for n in names.values()):
-                cells.update({n: json.loads((cells_dir / f"{n}.json").read_text())
-                              for n in names.values()} if cells_dir is not None else {})
-                continue
-            targets = targets_of(column, made_for)
-            t1 = time.perf_counter()
-            policy = train_iql(targets, task, k, cfg.iql_steps, cfg.iql_overrides)
-            train_s = time.perf_counter() - t1
-            for s, name in names.items():
-                def run(s: str = s, k: int = k, policy: Any = policy, train_s: float = train_s,
-                        targets: dict[str, np.ndarray] = targets) -> dict[str, Any]:
-                    result = deploy(policy, task, s, cfg.eval_episodes, eval_seed(k),
-                                    cfg.horizon)
-                    row = _result_row(result, reference)
-                    row["train_s"] = train_s
-                    if "residual" in targets:
-                        row["share_residual_over_1e-3"] = float(
-                            np.mean(targets["residual"] > 1e-3))
-                    return row
-                cells[name] = cached(name, run)
-    return {"task": task, "config": _jsonable_config(cfg), "reference": reference,
-            "experts": experts, "cells": cells, "data": traj.metadata,
-            "wall_s": {"total": time.perf_counter() - t_start, "data": data_s,
-                       **{f"relabel {k}": v for k, v in relabel_s.items()}}}
+        def build_targets() -> tuple[dict[str, np.ndarray], float]:
+            t0 = time.perf_counter()
+            out = training_targets(traj, learner, CONTROLLER_SETTINGS[made_for]
+                                   if made_for else None, threads=cfg.threads)
+            return out, time.perf_counter() - t0
+
+        targets, metrics["targets_seconds"] = context.shared(
+            (*data_key, "targets", learner, made_for), build_targets)
+        if "residual" in targets:
+            metrics["share_residual_over_1e-3"] = float(np.mean(targets["residual"] > 1e-3))
+        if learner == "OHIO":
+            policy = train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
+                               checkpoint=context.checkpoint_dir / "iql.pt")
+        else:
+            policy = context.shared(
+                (*data_key, "policy", learner, seed, cfg.iql_steps, repr(cfg.iql_overrides)),
+                lambda: train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides),
+                save=lambda agent, path: agent.save(path), load=_load_iql)
+        result = deploy(policy, task, setting, cfg.eval_episodes, eval_seed(seed), cfg.horizon)
+        metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
+        context.log.info("%s / %s / seed %d: return %.1f", setting, cell.column, seed,
+                         result.mean)
+        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
+
+    def claims(self, table: ResultTable) -> list[ClaimCheck]:
+        return robosuite_claims(table)
 
 
-def _targets(traj: Trajectories, column: str, made_for: str | None, threads: int,
-             folder: Path | None) -> dict[str, np.ndarray]:
-    """:func:`training_targets`, saved in ``folder`` (and read back from there)."""
-    path = None if folder is None else folder / (
-        f"targets_{column.replace(' ', '_')}_{str(made_for).replace(' ', '_')}.npz")
-    if path is not None and path.exists():
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
-    gains = CONTROLLER_SETTINGS[made_for] if made_for else None
-    targets = training_targets(traj, column, gains, threads=threads)
-    if path is not None:
-        np.savez(path, **cast(dict[str, Any], targets))
-    return targets
+def _load_iql(path: Path) -> Any:
+    from ohio_opt.rl import IQL
+
+    return IQL.from_checkpoint(path)
 
 
-def _jsonable_config(cfg: TableConfig) -> dict[str, Any]:
-    return json.loads(json.dumps(asdict(cfg), default=list))
+def eval_seed(k: int) -> int:
+    """First evaluation reset of IQL seed ``k`` (the expert's reference uses the same)."""
+    return EVAL_SEED + SEED_STRIDE * k
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
-    return float(np.mean(values)), float(np.std(values))
+def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
+    """The paper's claims about Tables 2 and 3, checked on ``table``.
 
-
-def summarise(run: dict[str, Any]) -> dict[tuple[str, str], tuple[float, float, float]]:
-    """``(setting, column) -> (score mean, score std over seeds, success rate)``, with
-    ``column="expert"`` for the scripted expert's rows."""
-    cfg, ref = run["config"], run["reference"]
-    out: dict[tuple[str, str], tuple[float, float, float]] = {}
-    for setting, value in run["experts"].items():
-        scores = [normalised_score(p["returns"], ref) for p in value["per_seed"]]
-        success = float(np.mean([x for p in value["per_seed"] for x in p["success"]]))
-        out[(setting, "expert")] = (*_mean_std(scores), success)
-    for column in cfg["columns"]:
-        for setting in cfg["settings"]:
-            rows = [run["cells"].get(f"{column.replace(' ', '_')}_{setting.replace(' ', '_')}"
-                                     f"_seed{k}") for k in cfg["seeds"]]
-            rows = [r for r in rows if r is not None]
-            if rows:
-                success = float(np.mean([x for r in rows for x in r["success"]]))
-                out[(setting, column)] = (*_mean_std([r["score"] for r in rows]), success)
+    1. OHIO ≈ IQL under the original controller: per task, the gap is at most twice the
+       larger seed-level standard deviation.
+    2. IQL on raw commands loses under the modified damping while OHIO holds: per task,
+       OHIO above IQL there.
+    3. Observed State fails: below 10 per task.
+    """
+    out = []
+    for task in TASKS:
+        iql, ohio = table.get("original", f"{task} IQL"), table.get("original", f"{task} OHIO")
+        name = f"{task}: OHIO ≈ IQL under the original controller"
+        if iql is None or ohio is None:
+            out.append(ClaimCheck(name, None))
+        else:
+            tol = 2.0 * max(iql.std_seeds, ohio.std_seeds)
+            out.append(ClaimCheck(name, abs(iql.mean - ohio.mean) <= tol,
+                                  f"ours {ohio.mean:.1f} vs {iql.mean:.1f}"))
+    for task in TASKS:
+        iql = table.get("modified damping", f"{task} IQL")
+        ohio = table.get("modified damping", f"{task} OHIO")
+        paper = [PAPER_TABLE[("modified damping", f"{task} {c}")].mean for c in ("IQL", "OHIO")]
+        name = (f"{task}: under the modified damping OHIO holds where IQL drops (paper "
+                f"{paper[1]} vs {paper[0]})")
+        out.append(ClaimCheck(name, None) if iql is None or ohio is None else ClaimCheck(
+            name, ohio.mean > iql.mean, f"ours {ohio.mean:.1f} vs {iql.mean:.1f}"))
+    obs = [table.get("original", f"{t} Observed State") for t in TASKS]
+    out.append(ClaimCheck(
+        "Observed State fails (paper 0.1 / 0.4)",
+        None if any(o is None for o in obs) else all(o.mean < 10 for o in obs if o),
+        " / ".join(f"{o.mean:.1f}" for o in obs if o is not None)))
     return out
 
 
-def _cell(value: tuple[float, float, float] | None) -> str:
-    if value is None:
-        return "–"
-    return f"{value[0]:.1f} ± {value[1]:.1f} ({100 * value[2]:.0f}% succ.)"
-
-
-def markdown_tables(runs: dict[str, dict[str, Any]]) -> str:
-    """Tables 2 and 3 and the experts' rows as markdown, the paper's figures beside ours."""
-    summaries = {task: summarise(run) for task, run in runs.items()}
-    lines = ["## Table 2: IQL vs OHIO, normalised to the scripted expert (original OSC)", "",
-             "| controller at deployment | task | IQL (ours) | IQL (paper) | OHIO (ours) "
-             "| OHIO (paper) |", "|---|---|---|---|---|---|"]
-    for setting in SETTINGS:
-        for task, summary in summaries.items():
-            if not any(k[0] == setting for k in summary):
-                continue
-            paper = [TABLE2.get((setting, f"{task} {c}")) for c in ("IQL", "OHIO")]
-            lines.append(f"| {setting} | {task} | {_cell(summary.get((setting, 'IQL')))} | "
-                         f"{paper[0] or '–'} | {_cell(summary.get((setting, 'OHIO')))} | "
-                         f"{paper[1] or '–'} |")
-    lines += ["", "## Table 3: baselines (original controller)", "",
-              "| task | OHIO (ours) | OHIO (paper) | Observed State (ours) | "
-              "Observed State (paper) | HRL joint goal (paper) | HRL reduced goal (paper) |",
-              "|---|---|---|---|---|---|---|"]
-    for task, summary in summaries.items():
-        p = {c: TABLE3.get((task, c)) for c in ("OHIO", "Observed State", "HRL joint goal",
-                                                "HRL reduced goal")}
-        lines.append(f"| {task} | {_cell(summary.get(('original', 'OHIO')))} | "
-                     f"{p['OHIO'] or '–'} | {_cell(summary.get(('original', 'Observed State')))}"
-                     f" | {p['Observed State'] or '–'} | {p['HRL joint goal'] or '–'} | "
-                     f"{p['HRL reduced goal'] or '–'} |")
-    lines += ["", "## The scripted expert under each controller (normalised the same way)", "",
-              "| controller | " + " | ".join(summaries) + " |",
-              "|---|" + "---|" * len(summaries)]
-    for setting in SETTINGS:
-        lines.append(f"| {setting} | " + " | ".join(
-            _cell(s.get((setting, "expert"))) for s in summaries.values()) + " |")
-    lines += ["", "References (the 100 of each task's scores): the noise-free scripted "
-              "expert's mean return under the original OSC on the evaluation resets: "
-              + ", ".join(f"{t} {r['reference']:.1f}" for t, r in runs.items()) + "."]
-    return "\n".join(lines)
+#: The entry point of ``ohio run robosuite``.
+DOMAIN = RobosuiteDomain()

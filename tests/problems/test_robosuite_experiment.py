@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
 from ohio_opt.errors import InputError
+from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
 from ohio_opt.problems.paper import TABLE2
 from ohio_opt.problems.robosuite import RobosuiteEnv, collect, episode_success
 from ohio_opt.problems.robosuite import experiment as ex
@@ -66,31 +65,45 @@ def test_deploy_sends_the_goal_to_the_env_osc():
 
 
 def test_config_refuses_bad_values():
-    with pytest.raises(InputError, match="tasks"):
-        ex.TableConfig(tasks=("Stack",))
     with pytest.raises(InputError, match="iql_steps"):
         ex.TableConfig(iql_steps=0)
     with pytest.raises(InputError, match="horizon"):
         ex.TableConfig(horizon=501)
+    with pytest.raises(InputError, match="noise_levels"):
+        ex.TableConfig(noise_levels=(-0.1,))
 
 
-def test_quick_run_resumes_and_prints_the_paper(tmp_path, monkeypatch):
-    cfg = replace(ex.QUICK, tasks=("Lift",), settings=("original", "modified damping"),
-                  columns=("IQL", "OHIO"), horizon=15)
-    run = ex.run_task("Lift", cfg, tmp_path)
-    assert set(run["cells"]) == {"IQL_original_seed0", "IQL_modified_damping_seed0",
-                                 "OHIO_original_seed0", "OHIO_modified_damping_seed0"}
-    summary = ex.summarise(run)
-    assert summary[("original", "expert")][0] == pytest.approx(100.0)
-    assert all(np.isfinite(v[0]) for v in summary.values())
+def test_grid_matches_the_paper_tables():
+    cells = ex.DOMAIN.cells("reduced")
+    keys = {(c.dataset, c.column) for c in cells}
+    assert set(ex.PAPER_TABLE) <= keys
+    assert ("modified damping", "Lift Observed State") not in keys
+    assert len(cells) == 3 * (3 * 6 + 2)  # seeds x (rows x IQL/OHIO/expert + Observed State)
+    assert len({c.id for c in cells}) == len(cells)
 
-    def no_training(*args, **kwargs):
-        raise AssertionError("a finished cell was trained again")
 
-    monkeypatch.setattr(ex, "train_iql", no_training)
-    again = ex.run_task("Lift", cfg, tmp_path)
-    assert {k: v["score"] for k, v in again["cells"].items()} == {
-        k: v["score"] for k, v in run["cells"].items()}
-    table = ex.markdown_tables({"Lift": again})
-    assert str(TABLE2[("modified damping", "Lift OHIO")]) in table
-    assert "Lift" in table and "expert" in table
+def test_quick_cells_on_the_runner(tmp_path, monkeypatch):
+    trained = []
+    real = ex.train_iql
+
+    def counting(*args, **kwargs):
+        trained.append(args[1])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(ex, "train_iql", counting)
+    store = Store(tmp_path / "results")
+    cells = ex.DOMAIN.cells("quick", rows=["original", "modified damping"],
+                            columns=["Lift IQL", "Lift OHIO"])
+    report = run_cells(cells, store=store, cache=tmp_path / "cache", progress=False,
+                       domains={"robosuite": ex.DOMAIN})
+    assert report.ok, report.summary()
+    assert len(report.done) == 4
+    # One IQL policy on the raw commands serves both rows; OHIO trains one per controller.
+    assert len(trained) == 3
+    table = build_table(ex.DOMAIN, store, "quick")
+    assert np.isfinite(table.get("modified damping", "Lift OHIO").mean)
+    text = render_markdown(table)
+    assert str(TABLE2[("modified damping", "Lift OHIO")]) in text
+    again = run_cells(cells, store=store, cache=tmp_path / "cache", progress=False,
+                      domains={"robosuite": ex.DOMAIN})
+    assert len(again.skipped) == 4 and len(trained) == 3
