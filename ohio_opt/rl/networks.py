@@ -8,9 +8,17 @@ construction. Actors and value functions use the same layers with ``E = 1``.
 Graph encoders are written in dense torch. The GCN multiplies by the normalised adjacency
 ``Â = D^-1/2 (A + I) D^-1/2`` (sum aggregation, Kipf and Welling 2017) as one small GEMM;
 the MPNN (Gilmer et al. 2017) gathers messages on the edge list and sums them with
-``index_add_``. torch-geometric is not a dependency: for the 14-100-node graphs here the
-whole batch is one dense matmul (GCN) or one gather/scatter (MPNN), which is what
+``index_add_``; the edge convolution (the OHIO research code's supply-chain layer) sums a
+two-layer message MLP over each node's edges and appends the sum to the node's features.
+torch-geometric is not a dependency: for the 14-100-node graphs here the whole batch is
+one dense matmul (GCN) or one gather/scatter (MPNN, edge convolution), which is what
 torch-geometric's kernels would do, without its per-batch graph collation.
+
+Per-node critics evaluate CQL's sampled actions through one fused trunk
+(:data:`FUSED_BLOCK_ROWS` rows at a time): the state part is computed once per state,
+the one-number-per-node action term is a multiply-add, the ReLUs run in place and the
+backward pass runs block by block, so the ``samples x nodes``-expanded activations are
+written once per layer and never copied.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ __all__ = [
     "EnsembleMLP",
     "GCNLayer",
     "MPNNLayer",
+    "EdgeConvLayer",
     "Encoder",
     "Critic",
     "ValueFunction",
@@ -41,18 +50,20 @@ __all__ = [
     "normalized_adjacency",
 ]
 
-EncoderKind = Literal["mlp", "gcn", "mpnn"]
+EncoderKind = Literal["mlp", "gcn", "mpnn", "edgeconv"]
 
 
 @dataclass(frozen=True)
 class NetworkConfig:
     """Architecture of actors and critics (one config serves both, so twins match)."""
 
-    # "mlp" flattens observations; "gcn" / "mpnn" read (n_nodes, features) observations.
+    # "mlp" flattens observations; "gcn" / "mpnn" / "edgeconv" read (n_nodes, features)
+    # observations.
     encoder: EncoderKind = "mlp"
     # Hidden widths of the MLP (after the graph layers for graph encoders).
     hidden_dims: tuple[int, ...] = (256, 256)
-    # Width of the node embeddings produced by graph layers.
+    # Width of the node embeddings produced by graph layers ("edgeconv": of the messages
+    # appended to the node's features).
     graph_hidden_dim: int = 256
     # Number of message-passing / graph-convolution layers (the paper uses one).
     graph_layers: int = 1
@@ -64,8 +75,10 @@ class NetworkConfig:
     normalize_adjacency: bool = True
 
     def __post_init__(self) -> None:
-        if self.encoder not in ("mlp", "gcn", "mpnn"):
-            raise InputError(f"encoder must be 'mlp', 'gcn' or 'mpnn'; got {self.encoder!r}")
+        if self.encoder not in ("mlp", "gcn", "mpnn", "edgeconv"):
+            raise InputError(
+                f"encoder must be 'mlp', 'gcn', 'mpnn' or 'edgeconv'; got {self.encoder!r}"
+            )
         if not self.hidden_dims or any(int(h) <= 0 for h in self.hidden_dims):
             raise InputError(f"hidden_dims must be positive ints; got {self.hidden_dims}")
         if self.graph_layers < 1 or self.graph_hidden_dim < 1:
@@ -284,11 +297,71 @@ class MPNNLayer(nn.Module):
         return out + h if self.residual else out
 
 
+class EdgeConvLayer(nn.Module):
+    """Edge convolution ``h_i' = [h_i, Σ_j W_2 act(W_1 [h_i, h_j, e_ij] + b_1) + b_2]``.
+
+    The message MLP has no activation after its second layer, so that layer is applied
+    once per receiving node to the summed hidden messages (``W_2 Σ_j m_ij + deg_i b_2``,
+    the same numbers as on every edge): only the first layer runs per edge, split into
+    its three input blocks so ``h_i`` and ``h_j`` are projected once per node. Output
+    width ``in_features + out_features``. Nodes without incoming edges get ``[h_i, 0]``.
+    """
+
+    src: torch.Tensor
+    dst: torch.Tensor
+    edge_attr: torch.Tensor
+    in_degree: torch.Tensor
+
+    def __init__(
+        self,
+        ensemble_size: int,
+        in_features: int,
+        out_features: int,
+        graph: Graph,
+        activation: str = "relu",
+    ) -> None:
+        super().__init__()
+        adj = torch.as_tensor(graph.adjacency)
+        dst, src = torch.nonzero(adj != 0, as_tuple=True)
+        self.register_buffer("src", src)
+        self.register_buffer("dst", dst)
+        if graph.edge_features is not None:
+            ef = torch.as_tensor(graph.edge_features, dtype=torch.float32)[dst, src]
+        else:
+            ef = torch.zeros(len(src), 0)
+        self.register_buffer("edge_attr", ef)
+        degree = torch.zeros(graph.n_nodes).index_add_(0, dst, torch.ones(len(dst)))
+        self.register_buffer("in_degree", degree[:, None])
+        self.n_nodes = graph.n_nodes
+        e = ensemble_size
+        self.msg_dst = EnsembleLinear(e, in_features, out_features)
+        self.msg_src = EnsembleLinear(e, in_features, out_features)
+        self.msg_edge = EnsembleLinear(e, ef.shape[1], out_features) if ef.shape[1] else None
+        self.msg_out = EnsembleLinear(e, out_features, out_features)
+        self.act = _ACTIVATIONS[activation]()
+        self.out_features = in_features + out_features
+
+    def forward(self, h: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        # h: (E, B, n, F)
+        pre = self.msg_dst(h, detach_params).index_select(2, self.dst)
+        pre = pre + self.msg_src(h, detach_params).index_select(2, self.src)
+        if self.msg_edge is not None:
+            pre = pre + self.msg_edge.shared(self.edge_attr, detach_params)[:, None]
+        hidden = self.act(pre)  # (E, B, edges, H)
+        agg = hidden.new_zeros(*hidden.shape[:2], self.n_nodes, hidden.shape[-1])
+        agg = agg.index_add(2, self.dst, hidden)
+        # W_2 Σ_j m_ij + deg_i b_2: msg_out adds its bias once, the rest deg_i - 1 times.
+        bias = self.msg_out._params(detach_params)[1].unsqueeze(1)
+        msg = self.msg_out(agg, detach_params) + (self.in_degree - 1.0) * bias
+        return torch.cat([h, msg], -1)
+
+
 class Encoder(nn.Module):
     """Observation encoder with a leading ensemble axis.
 
     ``mlp``: returns the flattened observation ``(E, B, obs_size)`` (the MLP that follows
-    does the work). ``gcn`` / ``mpnn``: returns node embeddings ``(E, B, n, H)``.
+    does the work). ``gcn`` / ``mpnn``: returns node embeddings ``(E, B, n, H)``;
+    ``edgeconv``: ``(E, B, n, F + H)`` (the observation's features and the messages).
     """
 
     def __init__(
@@ -318,23 +391,28 @@ class Encoder(nn.Module):
             raise InputError(
                 f"graph has {graph.n_nodes} nodes, observations have {observation_shape[0]}"
             )
-        dims = [observation_shape[1]] + [config.graph_hidden_dim] * config.graph_layers
+        width, o = observation_shape[1], config.graph_hidden_dim
         layers: list[nn.Module] = []
-        for i, o in zip(dims[:-1], dims[1:], strict=True):
+        for _ in range(config.graph_layers):
             if self.kind == "gcn":
                 adj = normalized_adjacency(graph.adjacency, config.normalize_adjacency)
-                layers.append(GCNLayer(ensemble_size, i, o, adj, config.activation))
+                layers.append(GCNLayer(ensemble_size, width, o, adj, config.activation))
+                width = o
+            elif self.kind == "mpnn":
+                layers.append(MPNNLayer(ensemble_size, width, o, graph, config.activation))
+                width = o
             else:
-                layers.append(MPNNLayer(ensemble_size, i, o, graph, config.activation))
+                layers.append(EdgeConvLayer(ensemble_size, width, o, graph, config.activation))
+                width += o
         self.layers = nn.ModuleList(layers)
-        self.out_features = config.graph_hidden_dim
+        self.out_features = width
         self.node_wise = True
 
     def forward(self, obs: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         """``obs (B, *observation_shape)`` -> features.
 
         ``mlp``: the flattened observations ``(B, F)``, shared by every member.
-        Graph encoders: node embeddings ``(E, B, n, H)``.
+        Graph encoders: node embeddings ``(E, B, n, out_features)``.
         """
         batch = obs.shape[0]
         if self.kind == "mlp":
@@ -523,7 +601,10 @@ class Critic(nn.Module):
                 q = self.trunk(self.act(self.norm0(h)), detach_params).squeeze(-1)
                 return q.sum(-1)
             ws, wa, b = self._blocks(detach_params)
-            state = torch.matmul(feats, ws.unsqueeze(1)) + b.unsqueeze(1)  # (E, B, n, H)
+            # One batched matmul per member over all B * n nodes (a broadcast matmul would
+            # copy the weights per state).
+            state = torch.baddbmm(b, feats.reshape(e, -1, feats.shape[-1]), ws)
+            state = state.view(e, batch, n, -1)  # (E, B, n, H)
             if self.fused and not actions.requires_grad and not torch.is_autocast_enabled():
                 params: list[torch.Tensor] = []
                 for layer in [*self.trunk.layers, self.trunk.out]:

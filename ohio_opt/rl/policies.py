@@ -393,7 +393,8 @@ def _edge_endpoints(
     """Validated ``(origins, destinations)`` index tensors of an edge-wise actor."""
     if not node_wise:
         raise InputError(
-            "action_edges need a graph encoder (NetworkConfig(encoder='gcn' or 'mpnn'))"
+            "action_edges need a graph encoder "
+            "(NetworkConfig(encoder='gcn', 'mpnn' or 'edgeconv'))"
         )
     try:
         origins, destinations = (np.asarray(e) for e in edges)

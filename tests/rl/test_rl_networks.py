@@ -22,6 +22,7 @@ from ohio_opt.rl import (
     networks,
 )
 from ohio_opt.rl.networks import (
+    EdgeConvLayer,
     EnsembleLinear,
     GCNLayer,
     MPNNLayer,
@@ -121,7 +122,29 @@ def test_mpnn_reads_edge_features():
     assert not torch.allclose(layer(h), other(h))
 
 
-@pytest.mark.parametrize("kind", ["gcn", "mpnn"])
+def test_edge_conv_matches_the_per_edge_formula():
+    torch.manual_seed(0)
+    graph = ring_graph()
+    graph.adjacency[0, 2] = 1.0  # node 0 receives three messages, the others two
+    layer = EdgeConvLayer(2, FEATURES, 4, graph)
+    h = torch.randn(2, 3, N_NODES, FEATURES)
+    out = layer(h)
+    assert out.shape == (2, 3, N_NODES, FEATURES + 4)
+    for e in range(2):
+        w1 = torch.cat([layer.msg_dst.weight[e], layer.msg_src.weight[e],
+                        layer.msg_edge.weight[e]])
+        b1 = layer.msg_dst.bias[e, 0] + layer.msg_src.bias[e, 0] + layer.msg_edge.bias[e, 0]
+        w2, b2 = layer.msg_out.weight[e], layer.msg_out.bias[e, 0]
+        for i in range(N_NODES):
+            expected = torch.zeros(3, 4)
+            for j in np.nonzero(graph.adjacency[i])[0]:
+                edge = torch.as_tensor(graph.edge_features[i, j], dtype=torch.float32)
+                x = torch.cat([h[e, :, i], h[e, :, j], edge.expand(3, -1)], -1)
+                expected += torch.relu(x @ w1 + b1) @ w2 + b2  # second layer on every edge
+            torch.testing.assert_close(out[e, :, i], torch.cat([h[e, :, i], expected], -1))
+
+
+@pytest.mark.parametrize("kind", ["gcn", "mpnn", "edgeconv"])
 def test_per_node_critic_sum_pools_over_nodes(kind):
     torch.manual_seed(0)
     config = NetworkConfig(encoder=kind, hidden_dims=(8, 8), graph_hidden_dim=6)
@@ -145,7 +168,7 @@ def _sampled_q_and_grads(critic, obs, actions, fused: bool):
     return q.detach(), grads
 
 
-@pytest.mark.parametrize("kind", ["gcn", "mpnn"])
+@pytest.mark.parametrize("kind", ["gcn", "mpnn", "edgeconv"])
 @pytest.mark.parametrize("per_node_actions", [1, 2])
 def test_fused_sampled_critic_matches_the_layer_by_layer_pass(kind, per_node_actions,
                                                               monkeypatch):
@@ -272,7 +295,8 @@ def test_actor_draws_several_samples_from_one_pass():
 @pytest.mark.parametrize(
     ("cls", "config_cls", "kind", "head"),
     [(IQL, IQLConfig, "gcn", "dirichlet"), (CQL, CQLConfig, "mpnn", None),
-     (SAC, SACConfig, "gcn", "beta")],
+     (SAC, SACConfig, "gcn", "beta"), (IQL, IQLConfig, "edgeconv", "gaussian"),
+     (BC, BCConfig, "edgeconv", None)],
 )
 def test_training_with_graph_encoders(cls, config_cls, kind, head):
     net = NetworkConfig(encoder=kind, hidden_dims=(8, 8), graph_hidden_dim=8)
