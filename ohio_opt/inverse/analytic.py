@@ -180,7 +180,9 @@ class Analytic(InverseMethod):
         residual = np.linalg.norm(pred - y, axis=1)
         ok = np.isfinite(goals).all(axis=1)
         Jw = J if self.Lt is None else np.einsum("ij,njk->nik", self.Lt, J)
-        r_w = (pred - y) if self.Lt is None else (pred - y) @ self.Lt.T
+        # The whitened residual only enters the convergence rule under a prior.
+        r_w = (np.zeros((0, y.shape[1])) if g0 is None
+               else (pred - y) if self.Lt is None else (pred - y) @ self.Lt.T)
         ridge = self.settings.ridge
         extra = ridge * np.eye(self.fmap.n_goal) if ridge > 0 else None
         tol = tolerance_of(batch, self.settings.tolerance)

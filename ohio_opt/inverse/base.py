@@ -725,9 +725,8 @@ def goal_uncertainty(
     JtJ = np.swapaxes(rows[0], 1, 2) @ rows[0]
     dof = ny - np.einsum("kjl,kjl->k", C, JtJ)
     dof = np.maximum(dof, 0.0)
-    if J.shape[0] == 1 and n != 1:
-        C = np.broadcast_to(C, (n, nu, nu))
-        free = np.broadcast_to(free, (n, nu))
+    shared = J.shape[0] == 1 and n != 1  # one map for the whole batch: broadcast views
+    if shared:
         dof = np.broadcast_to(dof, (n,))
     if batch.noise_variance is not None:
         sigma2 = float(batch.noise_variance)
@@ -743,9 +742,10 @@ def goal_uncertainty(
     cov = None
     if batch.return_covariance:
         cov = sigma2 * np.array(C, dtype=float)
-        fr = np.asarray(free)
-        cov = np.where(fr[:, :, None] | fr[:, None, :], 0.0, cov)
+        cov = np.where(free[:, :, None] | free[:, None, :], 0.0, cov)
         idx = np.arange(nu)
-        cov[:, idx, idx] = np.where(fr, np.inf, cov[:, idx, idx])
-    return (np.ascontiguousarray(std), cov, np.full(n, sigma2),
-            np.ascontiguousarray(dof, dtype=float))
+        cov[:, idx, idx] = np.where(free, np.inf, cov[:, idx, idx])
+    if shared:
+        std = np.broadcast_to(std, (n, nu))
+        cov = None if cov is None else np.broadcast_to(cov, (n, nu, nu))
+    return std, cov, np.broadcast_to(np.float64(sigma2), (n,)), dof
