@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -107,3 +111,17 @@ def test_quick_cells_on_the_runner(tmp_path, monkeypatch):
     again = run_cells(cells, store=store, cache=tmp_path / "cache", progress=False,
                       domains={"robosuite": ex.DOMAIN})
     assert len(again.skipped) == 4 and len(trained) == 3
+
+
+@pytest.mark.slow
+def test_example_prints_the_table(tmp_path):
+    # The script is named like the package: it must still import the installed robosuite.
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, str(root / "examples" / "robosuite.py"), "--quick", "--rows",
+         "original", "--columns", "Lift IQL", "Lift OHIO", "--results",
+         str(tmp_path / "results"), "--cache", str(tmp_path / "cache"), "--out",
+         str(tmp_path)], capture_output=True, text=True, timeout=600, cwd=root)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "| original |" in out.stdout and str(TABLE2[("original", "Lift OHIO")]) in out.stdout
+    assert len(list((tmp_path / "results" / "robosuite" / "quick").glob("*.json"))) == 2
