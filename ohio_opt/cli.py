@@ -38,7 +38,8 @@ and the store's ``<domain>/README.md`` files (or ``--file``), the blocks between
 ``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``;
 with ``--check`` it changes nothing and exits with 1 when a block differs from the store.
 
-Exit codes: 0 success; 1 an unexpected error (with a traceback); 2 a bad argument, input
+Exit codes: 0 success; 1 an unexpected error (with a traceback), a failed cell (``ohio
+run``) or a stale result block (``ohio results readme --check``); 2 a bad argument, input
 file or controller (one line on stderr); 130 interrupted by Ctrl-C (SIGINT); 143 ended by
 SIGTERM.
 """
@@ -315,8 +316,9 @@ def _positive_int(text: str) -> int:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ohio", description="ohio-opt datasets on disk and result tables",
-        epilog="exit codes: 0 success, 2 bad argument/input (one line on stderr), "
-               "130 Ctrl-C, 143 SIGTERM",
+        epilog="exit codes: 0 success, 1 a cell failed (ohio run) or a result block is "
+               "stale (ohio results readme --check), 2 bad argument/input (one line on "
+               "stderr), 130 Ctrl-C, 143 SIGTERM",
     )
     parser.add_argument("--version", action="version", version=f"ohio-opt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)

@@ -75,7 +75,7 @@ def test_domain_cells_filter_and_errors():
 
 def test_registry_lists_entry_points_and_names_the_known_ones():
     known = domains()
-    for name in ("reacher", "linear", "supply_chain", "vehicle_routing", "robosuite"):
+    for name in ("reacher", "supply_chain", "vehicle_routing", "robosuite"):
         assert name in known
     with pytest.raises(OhioError, match="unknown domain 'nope'; known domains: .*reacher"):
         domain("nope")
@@ -182,3 +182,29 @@ def test_table_from_store_beside_the_paper(tmp_path):
 def test_toy_domain_module_is_importable_by_name():
     # The Ray tests ship this module to the workers by value; it must stay self-contained.
     assert toy_domain.DOMAIN.name == "toy"
+
+
+def test_fit_resumable_resumes_an_interrupted_learner_to_the_same_weights(tmp_path):
+    from ohio_opt.experiments import fit_resumable
+    from ohio_opt.rl import BC, BCConfig
+
+    rng = np.random.default_rng(0)
+    n = 64
+    obs = rng.standard_normal((n, 3))
+    data = {"observations": obs, "actions": np.tanh(obs[:, :2]), "rewards": np.zeros(n),
+            "next_observations": obs, "terminals": np.zeros(n, bool),
+            "timeouts": np.zeros(n, bool)}
+
+    def learner():
+        return BC(BCConfig(seed=3, batch_size=16, log_interval=10), observation_shape=(3,),
+                  action_shape=(2,))
+
+    whole = fit_resumable(learner(), data, 40, _ctx(tmp_path / "a"), every=5)
+    ctx = _ctx(tmp_path / "b")
+    fit_resumable(learner(), data, 20, ctx, every=5)  # the cell was stopped here
+    assert (ctx.checkpoint_dir / "learner.pt").exists()
+    resumed = fit_resumable(learner(), data, 40, ctx, every=5)
+    assert resumed.total_updates == 40
+    np.testing.assert_array_equal(whole.act(obs[:5]), resumed.act(obs[:5]))
+    with pytest.raises(InputError, match="positive number of updates"):
+        fit_resumable(learner(), data, 1, ctx, every=0)

@@ -1,0 +1,118 @@
+"""The experiment layer on Ray: a quick grid on 1 and 2 workers, relabelling 10^6 windows.
+
+1. Reacher's quick grid (``--rows``, default HR: 8 cells, each collecting or loading the
+   shared dataset, relabelling, training BC and evaluating) run in-process
+   (``backend="local"``) and as Ray tasks on a local Ray with 1 and with 2 CPUs; every run
+   starts from an empty store and an empty cache. Printed: wall times and the speed-up of
+   2 workers over 1 (and over in-process).
+2. Relabelling 10^6 windows of the linear domain's finite-horizon LQR (horizon 3, batched
+   Gauss-Newton) serially on one thread, serially on two threads, and sharded by episode
+   over 2 Ray workers of one thread each; the outputs are checked to be byte-identical.
+   Printed: wall times and the ratios.
+
+    python benchmarks/experiments_scaling.py            # the full run
+    python benchmarks/experiments_scaling.py --quick    # 2 cells, 10^5 windows
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+import ray  # noqa: E402
+
+import ohio_opt as oo  # noqa: E402
+from ohio_opt.experiments import Store, run_cells  # noqa: E402
+from ohio_opt.problems.linear import SETTINGS, collect, controller  # noqa: E402
+from ohio_opt.problems.reacher.experiment import ReacherDomain  # noqa: E402
+
+
+def grid(rows: list[str], columns: list[str] | None) -> None:
+    domain = ReacherDomain()
+    cells = domain.cells("quick", rows=rows, columns=columns)
+    times = {}
+    for label, backend, cpus in (("in-process", "local", None), ("Ray, 1 worker", "ray", 1),
+                                 ("Ray, 2 workers", "ray", 2)):
+        with tempfile.TemporaryDirectory() as tmp:
+            if cpus is not None:
+                ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False,
+                         configure_logging=False)
+            t = time.perf_counter()
+            report = run_cells(cells, backend=backend, store=Store(Path(tmp) / "results"),
+                               cache=Path(tmp) / "cache", progress=False,
+                               domains={"reacher": domain})
+            times[label] = time.perf_counter() - t
+            if cpus is not None:
+                ray.shutdown()
+            if not report.ok:
+                raise SystemExit(report.summary())
+        print(f"  {label:<16} {len(cells)} cells  {times[label]:7.1f} s", flush=True)
+    one, two = times["Ray, 1 worker"], times["Ray, 2 workers"]
+    print(f"  speed-up 2 workers / 1 worker: {one / two:.2f}x; 2 workers / in-process: "
+          f"{times['in-process'] / two:.2f}x")
+
+
+def relabel(windows: int) -> None:
+    steps = 150  # 50 windows of 3 steps per episode
+    episodes = windows // (steps // 3)
+    traj = collect(SETTINGS[6], episodes=episodes, steps=steps, horizon=3, finite_horizon=True)
+    pols, dyn = controller(SETTINGS[6], horizon=3)
+    inv = oo.derive_inverse(pols, dyn, horizon=3, method="gauss_newton")
+    n = len(traj) // 3
+    print(f"  {n:,} windows ({episodes:,} episodes of {steps} steps), Gauss-Newton, T = 3",
+          flush=True)
+    runs = {}
+    out = {}
+    for label, kw in (("serial, 1 thread", {"threads": 1}),
+                      ("serial, 2 threads", {"threads": 2}),
+                      ("Ray, 2 workers x 1 thread", {"backend": "ray"})):
+        if kw.get("backend") == "ray":
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                     configure_logging=False)
+        t = time.perf_counter()
+        out[label] = oo.relabel(traj, inv, progress=False, **kw)
+        runs[label] = time.perf_counter() - t
+        if kw.get("backend") == "ray":
+            ray.shutdown()
+        print(f"  {label:<26} {runs[label]:7.1f} s  ({n / runs[label]:,.0f} windows/s)",
+              flush=True)
+    ref = out["serial, 1 thread"]
+    for label, ds in out.items():
+        same = all(np.asarray(ref[f]).tobytes() == np.asarray(ds[f]).tobytes()
+                   for f in ref.fields)
+        if not same:
+            raise SystemExit(f"{label}: the relabelled dataset differs from the serial one")
+    print("  every output byte-identical to the serial one")
+    s1, s2, r2 = (runs[k] for k in ("serial, 1 thread", "serial, 2 threads",
+                                     "Ray, 2 workers x 1 thread"))
+    print(f"  Ray 2 workers vs serial 1 thread: {s1 / r2:.2f}x; vs serial 2 threads: "
+          f"{s2 / r2:.2f}x")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="2 cells and 10^5 windows")
+    parser.add_argument("--rows", nargs="+", default=["HR"])
+    parser.add_argument("--windows", type=int, default=None)
+    parser.add_argument("--skip-grid", action="store_true")
+    parser.add_argument("--skip-relabel", action="store_true")
+    args = parser.parse_args()
+    print(f"machine: {os.cpu_count()} cores, load average "
+          f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    if not args.skip_grid:
+        columns = ["analytic", "End-to-End"] if args.quick else None
+        print(f"1. Reacher quick grid, rows {args.rows}")
+        grid(args.rows, columns)
+    if not args.skip_relabel:
+        print("2. relabelling")
+        relabel(args.windows or (100_000 if args.quick else 1_000_000))
+
+
+if __name__ == "__main__":
+    main()
