@@ -277,12 +277,15 @@ def reacher_part(args: argparse.Namespace) -> None:
             ret = evaluate_controller(FlatController(flat_policy(bc)), eval_seeds)
             scores["End-to-End BC"].append(100.0 * ret / reference)
             print(f"  (seed {seed} done, {time.perf_counter() - t_start:.0f} s)")
-        print(f"| {row} | score (mean over seeds ± std over episodes) |")
-        print("|---|---|")
+        print(f"| {row} | score (mean over seeds ± std over episodes) | per seed | "
+              f"standard error |")
+        print("|---|---|---|---|")
         for name, per_seed in scores.items():
             allep = np.concatenate(per_seed)
             means = [float(np.mean(s)) for s in per_seed]
-            print(f"| {name} | {np.mean(means):.1f} ± {np.std(allep):.1f} |")
+            print(f"| {name} | {np.mean(means):.1f} ± {np.std(allep):.1f} | "
+                  + ", ".join(f"{m:.1f}" for m in means)
+                  + f" | {np.std(allep) / np.sqrt(allep.size):.1f} |")
         print()
 
 
