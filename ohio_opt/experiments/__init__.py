@@ -63,6 +63,10 @@ failed cells with their tracebacks (:class:`RunReport`) and shows a progress bar
 folder, so a cell whose worker died resumes where it stopped. The ``ohio run`` and ``ohio
 results`` commands wrap these.
 
+**Relabelling on Ray**: ``relabel(..., backend="ray", address=None)`` shards the windows
+by episode over Ray tasks (``sharding``) and returns the serial run's dataset byte for
+byte (``ohio relabel --backend ray``).
+
 Nothing here imports torch; ray is imported only when the Ray backend is used.
 """
 
