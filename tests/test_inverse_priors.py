@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import ohio_opt as oo
-from ohio_opt.errors import IdentifiabilityWarning, InputError, MethodNotApplicableError
+from ohio_opt.errors import IdentifiabilityWarning, InputError
 from ohio_opt.problems.linear import SETTINGS, collect, controller
 
 
@@ -331,15 +331,22 @@ def test_numerical_methods_report_the_laplace_std(rng):
 
 
 @pytest.mark.solvers
-def test_auxiliary_lp_refuses_a_prior():
-    s, u = ca.SX.sym("s", 1), ca.SX.sym("u", 1)
+def test_auxiliary_lp_prior_picks_the_optimal_goal_nearest_the_prior():
+    """min -a + 0.1 z s.t. a <= z, z <= u0, z <= u1: the auxiliary z completes a = min(u)."""
+    s, u = ca.SX.sym("s", 1), ca.SX.sym("u", 2)
     x = ca.SX.sym("x", 2)  # the action and one auxiliary
     pol = oo.ImplicitPolicy(state=s, goal=u, action=x[:1], auxiliaries=[x[1:]],
                             objective=-x[0] + 0.1 * x[1],
-                            constraints=[x[0] <= x[1], x[1] <= u[0], x >= 0])
+                            constraints=[x[0] <= x[1], x[1] <= u[0], x[1] <= u[1], x >= 0,
+                                         x[1] <= 10 + s])
     inv = oo.derive_inverse(pol)
-    with pytest.raises(MethodNotApplicableError, match="no goal prior"):
-        inv.solve(np.zeros((2, 1)), actions=np.ones((2, 1)), prior=np.zeros(1))
+    assert inv.method == "dual_lp"
+    S, A = np.zeros((2, 1)), np.ones((2, 1))
+    g0 = np.array([[1.0, 3.0], [5.0, 2.0]])
+    res = inv.solve(S, actions=A, prior=g0)
+    np.testing.assert_allclose(res.goals, [[1.0, 3.0], [5.0, 1.0]], atol=1e-7)
+    assert res.converged.all()
+    np.testing.assert_allclose(inv.forward(S, res.goals), A, atol=1e-7)
 
 
 # ------------------------------------------------------------------ relabel

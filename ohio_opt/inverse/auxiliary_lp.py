@@ -22,6 +22,10 @@ guess: ``converged`` means that ``(a, z)`` is feasible and optimal (gap within t
 at the recovered goal, so the observed action is the action part of an optimal solution.
 The alternation can stop at a partial optimum with a positive gap; such transitions are
 flagged, never reported as recovered.
+
+With a goal prior (``solve(..., prior=)``), the auxiliaries are held at the values that
+certified each transition and the L1 prior of the plain inverse LP runs on the full
+primal ``(a, z)``: the goal nearest the prior among those keeping ``(a, z)`` optimal.
 """
 
 from __future__ import annotations
@@ -42,9 +46,6 @@ class AuxiliaryDualLP(InverseLPMethod):
     """``dual_lp`` for LPs whose decision vector has auxiliaries (see the module doc)."""
 
     auxiliaries = True
-    prior = ("the auxiliary-variable inverse LP has no goal prior yet (the unobserved "
-             "auxiliaries make the optimal-making goals a bilinear set); solve without "
-             "prior=, or declare the LP without auxiliary decision variables")
 
     def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
         super().__init__(fmap, settings)
@@ -200,6 +201,12 @@ class AuxiliaryDualLP(InverseLPMethod):
                 break
             active = active[ok]
             Z[active] = np.maximum(zu.x[ok, : self._aux.size], 0.0)
+        if batch.prior is not None and batch.prior_weight is not None:
+            # With the auxiliaries held at their completed values, the plain inverse LP's
+            # L1 prior applies to the full primal.
+            goals, residual, converged = self._l1_prior(
+                batch.prior, batch.prior_weight, best, C, b0_ub, b0_eq, goals, residual,
+                converged, None)
         return self.result(goals, residual, converged, iterations=rounds,
                            rank=self._rank(best, goals, b0_ub))
 

@@ -287,8 +287,6 @@ class InverseMethod(ABC):
     Settings: ClassVar[type]
     controllers: ClassVar[str] = "explicit"
     auto: ClassVar[bool] = False
-    prior: ClassVar[str | None] = None
-    """None where ``solve(..., prior=)`` is supported, else why it is not."""
 
     def __init__(self, fmap: Any, settings: Any) -> None:
         self.fmap = fmap

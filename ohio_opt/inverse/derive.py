@@ -348,10 +348,6 @@ class Inverse:
         u0 = None if init is None else as_batch(init, "init", fm.n_goal, n)
         p = fm.layout.to_columns(params, n)
         g0, W = prior_terms(prior, prior_weight, n, fm.n_goal)
-        if g0 is not None and self._impl.prior is not None:
-            raise MethodNotApplicableError(
-                f"method={self.method!r} takes no prior here: {self._impl.prior}."
-            )
         if noise_variance is not None:
             noise_variance = check_real(noise_variance, "noise_variance", minimum=0.0)
         if not isinstance(return_covariance, bool | np.bool_):

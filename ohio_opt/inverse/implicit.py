@@ -209,6 +209,159 @@ class InverseLPMethod(InverseMethod):
         return ("the LP has auxiliary decision variables, which the auxiliary-variable "
                 "inverse LP handles")
 
+    def __init__(self, fmap: ImplicitMap, settings: DualLPSettings) -> None:
+        super().__init__(fmap, settings)
+        # The L1 prior's LPs, built on first use (the subclasses set the matrices).
+        self._cert_lp: Any = None
+        self._goal_lps: dict[bytes, Any] = {}
+        self._A_ub: Any = None
+        self._A_eq: Any = None
+        self._B_ub: Any = None
+        self._B_eq: Any = None
+
+    def _certificate_lp(self) -> Any:
+        """The LP over the duals ``(lam >= 0, mu)`` of the L1 prior (built on first use).
+
+        Reduced costs ``c + A^T lam`` non-negative, zero where the observed ``x > 0``;
+        ``lam`` zero on rows that no goal can make tight; per-call cost ``sum_r w_r lam_r``
+        with ``w_r`` the slack the prior goal leaves on row ``r`` over ``|B_r|_1`` (how far
+        binding the row moves the goal from the prior), so the certificate prefers rows
+        the prior already (nearly) makes tight.
+        """
+        if self._cert_lp is None:
+            from ohio_opt.solvers import LinearProgram
+
+            m_ub, m_eq = self._A_ub.shape[0], self._A_eq.shape[0]
+            At = sp.hstack([self._A_ub.T, self._A_eq.T], format="csr")
+            self._cert_lp = LinearProgram(
+                c=np.zeros(m_ub + m_eq),
+                A_ub=sp.vstack([-At, At], format="csr"),
+                b_ub=np.zeros(2 * At.shape[0]),
+                lb=np.concatenate([np.zeros(m_ub), np.full(m_eq, -np.inf)]),
+                ub=np.inf,
+            )
+        return self._cert_lp
+
+    def _goal_lp(self, W: np.ndarray) -> Any:
+        """The LP over ``(u, t)`` of the L1 prior with weight ``W`` (cached per weight).
+
+        Rows: ``-B u <= b0 - A x`` (the observed ``x`` feasible at ``u``), ``B u <= A x -
+        b0`` on the rows the certificate binds (``+inf`` elsewhere), ``W u - t <= W g0``
+        and ``-W u - t <= -W g0``; the equalities ``B_eq u = A_eq x - b0_eq``; minimise
+        ``sum t = |W (u - g0)|_1``, inside the goal bounds.
+        """
+        key = W.tobytes()
+        if key not in self._goal_lps:
+            from ohio_opt.solvers import LinearProgram
+
+            B_ub, B_eq = self._B_ub, self._B_eq
+            m_ub, m_eq, k = B_ub.shape[0], B_eq.shape[0], B_ub.shape[1]
+            eye = sp.eye(k, format="csr")
+            Wm = sp.csr_matrix(W)
+            none = sp.csr_matrix((m_ub, k))
+            A = sp.vstack([sp.hstack([-B_ub, none]), sp.hstack([B_ub, none]),
+                           sp.hstack([Wm, -eye]), sp.hstack([-Wm, -eye])], format="csr")
+            s = self.settings
+            lower = np.full(k, -np.inf) if s.lower is None else np.broadcast_to(
+                np.asarray(s.lower, float), (k,))
+            upper = np.full(k, np.inf) if s.upper is None else np.broadcast_to(
+                np.asarray(s.upper, float), (k,))
+            if len(self._goal_lps) >= 8:
+                self._goal_lps.clear()
+            self._goal_lps[key] = LinearProgram(
+                c=np.concatenate([np.zeros(k), np.ones(k)]),
+                A_ub=A,
+                b_ub=np.zeros(A.shape[0]),
+                A_eq=sp.hstack([B_eq, sp.csr_matrix((m_eq, k))], format="csr") if m_eq
+                else None,
+                b_eq=np.zeros(m_eq) if m_eq else None,
+                lb=np.concatenate([lower, np.zeros(k)]),
+                ub=np.concatenate([upper, np.full(k, np.inf)]),
+            )
+        return self._goal_lps[key]
+
+    def _l1_prior(
+        self, g0: np.ndarray, W: np.ndarray, X: np.ndarray, C: np.ndarray,
+        b0_ub: np.ndarray, b0_eq: np.ndarray, goals: np.ndarray, residual: np.ndarray,
+        converged: np.ndarray, duals: np.ndarray | None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Goals nearest ``g0`` in ``|W (u - g0)|_1`` that keep the observed action optimal.
+
+        ``X`` is the split-space primal (with auxiliaries, the completed one), ``goals``,
+        ``residual``, ``converged`` the certified solution and ``duals`` its certificate
+        ``(N, m_ub + m_eq)`` (None: the certificate LP must find one).
+        Runs on the certified transitions (the others keep their goal): a
+        certificate that binds rows the prior (nearly) makes tight, then the goal LP
+        (``_certificate_lp``, ``_goal_lp``), each through ``LinearProgram.solve_many`` for
+        the batch. A goal is kept where the observed action is feasible and optimal for it
+        (the duality gap of the certificate within ``gap_tol``); elsewhere the certified
+        goal stays. Only goals optimal under the chosen certificate are searched, a convex
+        part of the (in general non-convex) set of goals that make the action optimal.
+        """
+        from ohio_opt.solvers import Status
+
+        s = self.settings
+        goals, residual = goals.copy(), residual.copy()
+        converged = converged.copy()
+        rows = np.flatnonzero(converged)
+        scale_w = float(np.abs(W).max(initial=0.0))
+        if rows.size == 0 or scale_w == 0.0:
+            return goals, residual, converged
+        # A positive factor does not move the minimiser; HiGHS drops entries below 1e-9.
+        W = W / scale_w
+        A_ub, A_eq, B_ub, B_eq = self._A_ub, self._A_eq, self._B_ub, self._B_eq
+        m_ub, m_eq, k = A_ub.shape[0], A_eq.shape[0], B_ub.shape[1]
+        x, c, u0, g = X[rows], C[rows], g0[rows], goals[rows]
+        ax_ub = np.asarray(A_ub @ x.T).T.reshape(rows.size, m_ub)
+        ax_eq = np.asarray(A_eq @ x.T).T.reshape(rows.size, m_eq)
+        bu, be = b0_ub[rows], b0_eq[rows]
+        tol = s.feasibility_tol * (1.0 + np.abs(ax_ub))
+        controlled = np.asarray(abs(B_ub).sum(axis=1)).reshape(-1) > 0
+        slack_obs = bu - ax_ub  # slack of uncontrolled rows, the same for every goal
+        slack_g0 = bu + np.asarray(B_ub @ u0.T).T.reshape(rows.size, m_ub) - ax_ub
+        cert_lp = self._certificate_lp()
+        pos = x > 1e-9 * (1.0 + np.abs(x).max(axis=1, keepdims=True))
+        # rc = c + A^T lam >= 0 everywhere and <= 0 where x > 0.
+        b_cert = np.hstack([c, np.where(pos, -c, np.inf)])
+        lam_ub_cap = np.where(~controlled[None, :] & (slack_obs > tol), 0.0, np.inf)
+        # Binding row r moves the goal by about its slack at g0 over |B_r|: that is the cost.
+        b_norm = np.asarray(abs(B_ub).sum(axis=1)).reshape(-1)
+        weight = np.where(slack_g0 > tol, slack_g0, 0.0) / np.maximum(b_norm, 1e-300)
+        cost = np.hstack([np.where(controlled[None, :], weight, 0.0),
+                          np.zeros((rows.size, m_eq))])
+        cert = cert_lp.solve_many(
+            c=cost, b_ub=b_cert,
+            ub=np.hstack([lam_ub_cap, np.full((rows.size, m_eq), np.inf)]), basis=False)
+        ok_cert = np.array([st is Status.OPTIMAL for st in cert.status], dtype=bool)
+        fallback = np.zeros((rows.size, m_ub + m_eq)) if duals is None else duals[rows]
+        lam = np.where(ok_cert[:, None], np.nan_to_num(cert.x, nan=0.0), fallback)
+        lam_ub = np.maximum(lam[:, :m_ub], 0.0)
+        bound = lam_ub > 1e-9 * (1.0 + np.abs(lam_ub).max(axis=1, keepdims=True))
+        wg0 = u0 @ W.T
+        b_goal = np.hstack([bu - ax_ub, np.where(bound, ax_ub - bu, np.inf), wg0, -wg0])
+        sol = self._goal_lp(W).solve_many(b_ub=b_goal,
+                                 b_eq=(ax_eq - be) if m_eq else None, basis=False)
+        ok = np.array([st is Status.OPTIMAL for st in sol.status], dtype=bool)
+        u_new = np.where(ok[:, None], np.nan_to_num(sol.x[:, :k], nan=0.0), g)
+        # Check the new goals: x feasible, and the certificate's gap within tolerance.
+        slack = bu + np.asarray(B_ub @ u_new.T).T.reshape(rows.size, m_ub) - ax_ub
+        viol = np.maximum(np.clip(-slack, 0, None).max(axis=1, initial=0.0),
+                          np.abs(ax_eq - be - np.asarray(B_eq @ u_new.T).T.reshape(
+                              rows.size, m_eq)).max(axis=1, initial=0.0))
+        viol = np.maximum(viol, np.clip(-x, 0, None).max(axis=1, initial=0.0))
+        rc = c + np.asarray(sp.hstack([A_ub.T, A_eq.T], format="csr") @ lam.T).T
+        gap = (np.einsum("ij,ij->i", x, np.maximum(rc, 0.0))
+               + np.einsum("ij,ij->i", lam_ub, np.maximum(slack, 0.0)))
+        scale = 1.0 + np.abs(np.einsum("ij,ij->i", c, x))
+        good = ok & (viol <= s.feasibility_tol) & (gap <= s.gap_tol * scale)
+        if duals is None:
+            good &= ok_cert
+        sel = rows[good]
+        goals[sel] = u_new[good]
+        residual[sel] = viol[good] + gap[good] / scale[good]
+        converged[sel] = True
+        return goals, residual, converged
+
 
 class DualLP(InverseLPMethod):
     """Inverse LP: goals that make the observed actions optimal (observed-action case).
@@ -233,8 +386,6 @@ class DualLP(InverseLPMethod):
         self._steps = datas
         self._params = [list(p.params) for p in fmap.policies]
         self._forward_lps: dict[int, LPForward] = {}
-        self._cert_lp: Any = None
-        self._goal_lps: dict[bytes, Any] = {}
         blocks_ub, blocks_eq, bu, be = [], [], [], []
         for d in datas:
             G, H = d.G[d.keep_rows], d.H[d.keep_rows]
@@ -304,149 +455,14 @@ class DualLP(InverseLPMethod):
         goals, residual, converged = res.u, res.residual, res.converged
         if batch.prior is not None and batch.prior_weight is not None:
             goals, residual, converged = self._l1_prior(
-                batch.prior, batch.prior_weight, X, np.hstack(cs), b0_ub, b0_eq, res)
+                batch.prior, batch.prior_weight, X, np.hstack(cs), b0_ub, b0_eq, goals,
+                residual, converged, np.hstack([res.duals_ub, res.duals_eq]))
         # Negative observed actions declared non-negative break x >= 0 for every goal:
         # InverseLP counts them in the violation, so the residual measures them.
         return self.result(goals, residual, converged,
                            rank=lp_tight_rank(self._A_ub, self._B_ub, self._B_eq, X, b0_ub,
                                               goals, self.settings.feasibility_tol))
 
-    def _certificate_lp(self) -> Any:
-        """The LP over the duals ``(lam >= 0, mu)`` of the L1 prior (built on first use).
-
-        Reduced costs ``c + A^T lam`` non-negative, zero where the observed ``x > 0``;
-        ``lam`` zero on rows that no goal can make tight; per-call cost ``sum_r w_r lam_r``
-        with ``w_r`` the slack the prior goal leaves on row ``r`` over ``|B_r|_1`` (how far
-        binding the row moves the goal from the prior), so the certificate prefers rows
-        the prior already (nearly) makes tight.
-        """
-        if self._cert_lp is None:
-            from ohio_opt.solvers import LinearProgram
-
-            m_ub, m_eq = self._A_ub.shape[0], self._A_eq.shape[0]
-            At = sp.hstack([self._A_ub.T, self._A_eq.T], format="csr")
-            self._cert_lp = LinearProgram(
-                c=np.zeros(m_ub + m_eq),
-                A_ub=sp.vstack([-At, At], format="csr"),
-                b_ub=np.zeros(2 * At.shape[0]),
-                lb=np.concatenate([np.zeros(m_ub), np.full(m_eq, -np.inf)]),
-                ub=np.inf,
-            )
-        return self._cert_lp
-
-    def _goal_lp(self, W: np.ndarray) -> Any:
-        """The LP over ``(u, t)`` of the L1 prior with weight ``W`` (cached per weight).
-
-        Rows: ``-B u <= b0 - A x`` (the observed ``x`` feasible at ``u``), ``B u <= A x -
-        b0`` on the rows the certificate binds (``+inf`` elsewhere), ``W u - t <= W g0``
-        and ``-W u - t <= -W g0``; the equalities ``B_eq u = A_eq x - b0_eq``; minimise
-        ``sum t = |W (u - g0)|_1``, inside the goal bounds.
-        """
-        key = W.tobytes()
-        if key not in self._goal_lps:
-            from ohio_opt.solvers import LinearProgram
-
-            B_ub, B_eq = self._B_ub, self._B_eq
-            m_ub, m_eq, k = B_ub.shape[0], B_eq.shape[0], B_ub.shape[1]
-            eye = sp.eye(k, format="csr")
-            Wm = sp.csr_matrix(W)
-            none = sp.csr_matrix((m_ub, k))
-            A = sp.vstack([sp.hstack([-B_ub, none]), sp.hstack([B_ub, none]),
-                           sp.hstack([Wm, -eye]), sp.hstack([-Wm, -eye])], format="csr")
-            s = self.settings
-            lower = np.full(k, -np.inf) if s.lower is None else np.broadcast_to(
-                np.asarray(s.lower, float), (k,))
-            upper = np.full(k, np.inf) if s.upper is None else np.broadcast_to(
-                np.asarray(s.upper, float), (k,))
-            if len(self._goal_lps) >= 8:
-                self._goal_lps.clear()
-            self._goal_lps[key] = LinearProgram(
-                c=np.concatenate([np.zeros(k), np.ones(k)]),
-                A_ub=A,
-                b_ub=np.zeros(A.shape[0]),
-                A_eq=sp.hstack([B_eq, sp.csr_matrix((m_eq, k))], format="csr") if m_eq
-                else None,
-                b_eq=np.zeros(m_eq) if m_eq else None,
-                lb=np.concatenate([lower, np.zeros(k)]),
-                ub=np.concatenate([upper, np.full(k, np.inf)]),
-            )
-        return self._goal_lps[key]
-
-    def _l1_prior(
-        self, g0: np.ndarray, W: np.ndarray, X: np.ndarray, C: np.ndarray,
-        b0_ub: np.ndarray, b0_eq: np.ndarray, res: Any,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Goals nearest ``g0`` in ``|W (u - g0)|_1`` that keep the observed action optimal.
-
-        Runs on the transitions ``InverseLP`` certified (the others keep its goal): a
-        certificate that binds rows the prior (nearly) makes tight, then the goal LP
-        (``_certificate_lp``, ``_goal_lp``), each through ``LinearProgram.solve_many`` for
-        the batch. A goal is kept where the observed action is feasible and optimal for it
-        (the duality gap of the certificate within ``gap_tol``); elsewhere the certified
-        goal stays. Only goals optimal under the chosen certificate are searched, a convex
-        part of the (in general non-convex) set of goals that make the action optimal.
-        """
-        from ohio_opt.solvers import Status
-
-        s = self.settings
-        goals, residual = res.u.copy(), res.residual.copy()
-        converged = res.converged.copy()
-        rows = np.flatnonzero(res.converged)
-        scale_w = float(np.abs(W).max(initial=0.0))
-        if rows.size == 0 or scale_w == 0.0:
-            return goals, residual, converged
-        # A positive factor does not move the minimiser; HiGHS drops entries below 1e-9.
-        W = W / scale_w
-        A_ub, A_eq, B_ub, B_eq = self._A_ub, self._A_eq, self._B_ub, self._B_eq
-        m_ub, m_eq, k = A_ub.shape[0], A_eq.shape[0], B_ub.shape[1]
-        x, c, u0, g = X[rows], C[rows], g0[rows], goals[rows]
-        ax_ub = np.asarray(A_ub @ x.T).T.reshape(rows.size, m_ub)
-        ax_eq = np.asarray(A_eq @ x.T).T.reshape(rows.size, m_eq)
-        bu, be = b0_ub[rows], b0_eq[rows]
-        tol = s.feasibility_tol * (1.0 + np.abs(ax_ub))
-        controlled = np.asarray(abs(B_ub).sum(axis=1)).reshape(-1) > 0
-        slack_obs = bu - ax_ub  # slack of uncontrolled rows, the same for every goal
-        slack_g0 = bu + np.asarray(B_ub @ u0.T).T.reshape(rows.size, m_ub) - ax_ub
-        cert_lp = self._certificate_lp()
-        pos = x > 1e-9 * (1.0 + np.abs(x).max(axis=1, keepdims=True))
-        # rc = c + A^T lam >= 0 everywhere and <= 0 where x > 0.
-        b_cert = np.hstack([c, np.where(pos, -c, np.inf)])
-        lam_ub_cap = np.where(~controlled[None, :] & (slack_obs > tol), 0.0, np.inf)
-        # Binding row r moves the goal by about its slack at g0 over |B_r|: that is the cost.
-        b_norm = np.asarray(abs(B_ub).sum(axis=1)).reshape(-1)
-        weight = np.where(slack_g0 > tol, slack_g0, 0.0) / np.maximum(b_norm, 1e-300)
-        cost = np.hstack([np.where(controlled[None, :], weight, 0.0),
-                          np.zeros((rows.size, m_eq))])
-        cert = cert_lp.solve_many(
-            c=cost, b_ub=b_cert,
-            ub=np.hstack([lam_ub_cap, np.full((rows.size, m_eq), np.inf)]), basis=False)
-        ok_cert = np.array([st is Status.OPTIMAL for st in cert.status], dtype=bool)
-        lam = np.where(ok_cert[:, None], np.nan_to_num(cert.x, nan=0.0),
-                       np.hstack([res.duals_ub[rows], res.duals_eq[rows]]))
-        lam_ub = np.maximum(lam[:, :m_ub], 0.0)
-        bound = lam_ub > 1e-9 * (1.0 + np.abs(lam_ub).max(axis=1, keepdims=True))
-        wg0 = u0 @ W.T
-        b_goal = np.hstack([bu - ax_ub, np.where(bound, ax_ub - bu, np.inf), wg0, -wg0])
-        sol = self._goal_lp(W).solve_many(b_ub=b_goal,
-                                 b_eq=(ax_eq - be) if m_eq else None, basis=False)
-        ok = np.array([st is Status.OPTIMAL for st in sol.status], dtype=bool)
-        u_new = np.where(ok[:, None], np.nan_to_num(sol.x[:, :k], nan=0.0), g)
-        # Check the new goals: x feasible, and the certificate's gap within tolerance.
-        slack = bu + np.asarray(B_ub @ u_new.T).T.reshape(rows.size, m_ub) - ax_ub
-        viol = np.maximum(np.clip(-slack, 0, None).max(axis=1, initial=0.0),
-                          np.abs(ax_eq - be - np.asarray(B_eq @ u_new.T).T.reshape(
-                              rows.size, m_eq)).max(axis=1, initial=0.0))
-        viol = np.maximum(viol, np.clip(-x, 0, None).max(axis=1, initial=0.0))
-        rc = c + np.asarray(sp.hstack([A_ub.T, A_eq.T], format="csr") @ lam.T).T
-        gap = (np.einsum("ij,ij->i", x, np.maximum(rc, 0.0))
-               + np.einsum("ij,ij->i", lam_ub, np.maximum(slack, 0.0)))
-        scale = 1.0 + np.abs(np.einsum("ij,ij->i", c, x))
-        good = ok & (viol <= s.feasibility_tol) & (gap <= s.gap_tol * scale)
-        sel = rows[good]
-        goals[sel] = u_new[good]
-        residual[sel] = viol[good] + gap[good] / scale[good]
-        converged[sel] = True
-        return goals, residual, converged
 
 
 # --------------------------------------------------------------------------- KKT
