@@ -165,7 +165,7 @@ def table5(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
                          **options)
              for c in DOMAIN.cells(args.preset, rows=rows, columns=cols, seeds=args.seeds)]
     report = run_cells(cells, store=args.results, progress=not args.quick,
-                       cache=args.cache, cpus_per_cell=args.threads)
+                       cache=args.cache, cpus_per_cell=args.threads, device=args.device)
     if not report.ok:
         for failure in report.failed:
             print(failure, file=sys.stderr)
@@ -301,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="Table 5 rows to run, 1-based: 1W3S-Heur=1, 1W3S-MPC=2, "
                              "1W10S-Heur=3, 1W10S-MPC=4, transfer=5")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per cell")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the learners (cuda for --preset paper)")
     parser.add_argument("--algos", type=lambda x: x.split(","), default=list(ALGOS),
                         help="comma-separated subset of SAC,BC,IQL,CQL (both families)")
     parser.add_argument("--results", type=Path, default=None,

@@ -182,10 +182,11 @@ def random_observations(config: SupplyChainConfig | str, episodes: int, seed: in
 def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
              warmup_steps: int, replay_capacity: int, batch_size: int = 100,
              reward_scale: float = 0.1, discount: float = 0.99, temperature: float = 0.3,
-             learning_rate: float = 3e-4, grad_clip_norm: float | None = None) -> Any:
+             learning_rate: float = 3e-4, grad_clip_norm: float | None = None,
+             device: str = "cpu") -> Any:
     """A tanh-Gaussian SAC with the MPNN over the configuration's graph; ``grad_clip_norm``
     clips the critics' and the actor's gradient norms (the research code clips its SAC
-    critics at 10)."""
+    critics at 10); ``device`` is torch's."""
     from ohio_opt.rl import SAC, SACConfig
 
     c = get_config(config)
@@ -193,7 +194,8 @@ def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
                     reward_scale=reward_scale, discount=discount, temperature=temperature,
                     head="tanh_gaussian", warmup_steps=warmup_steps,
                     replay_capacity=replay_capacity, actor_learning_rate=learning_rate,
-                    critic_learning_rate=learning_rate, grad_clip_norm=grad_clip_norm)
+                    critic_learning_rate=learning_rate, grad_clip_norm=grad_clip_norm,
+                    device=device)
     n_feat = SupplyChainEnv(c).observation_space["nodes"].shape[1]  # type: ignore[index]
     return SAC(cfg, (c.n_nodes, n_feat), (c.n_nodes,), graph=rl_graph(c))
 

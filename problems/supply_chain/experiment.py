@@ -217,7 +217,7 @@ class SupplyChainDomain(Domain):
 
         def make() -> Any:
             return _make_offline(algo, family, train_name, variant, cell.seed, width, samples,
-                                 clip, traj)
+                                 clip, traj, device=context.device)
 
         def build() -> dict[str, Any]:
             learner = make()
@@ -266,7 +266,8 @@ class SupplyChainDomain(Domain):
                                 graph_hidden_dim=width)
             t0 = time.perf_counter()
             agent, returns = sca.train_sac(c, hierarchical, episodes, cell.seed, net,
-                                           warmup_steps=warmup, grad_clip_norm=clip)
+                                           warmup_steps=warmup, grad_clip_norm=clip,
+                                           device=context.device)
             folder.mkdir(parents=True, exist_ok=True)
             agent.save(folder / "last.pt")
             return {"last": str(folder / "last.pt"), "returns": [float(r) for r in returns],
@@ -331,7 +332,8 @@ def _violations(result: Any) -> list[float] | None:
 
 
 def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, width: int,
-                  samples: int | None, clip: float | None, traj: Any) -> Any:
+                  samples: int | None, clip: float | None, traj: Any, device: str = "cpu"
+                  ) -> Any:
     from ohio_opt.rl import BC, CQL, IQL, BCConfig, CQLConfig, IQLConfig
     from ohio_opt.rl.networks import NetworkConfig
 
@@ -340,14 +342,14 @@ def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, wi
     c = get_config(name, variant)
     net = NetworkConfig(encoder="mpnn", hidden_dims=(width, width), graph_hidden_dim=width)
     td: dict[str, Any] = dict(network=net, seed=seed, batch_size=100, reward_scale=0.1,
-                              discount=0.99)
+                              discount=0.99, device=device)
     e2e = family == "E2E"
     cls: Any
     cfg: Any
     if algo == "BC":
         # E2E: Beta x bounds, MSE on its mean; OHIO: tanh output on the scaled goals.
         cls, cfg = BC, BCConfig(network=net, seed=seed, batch_size=100, loss="mse",
-                                head="beta" if e2e else "deterministic")
+                                head="beta" if e2e else "deterministic", device=device)
     elif algo == "IQL":
         cls, cfg = IQL, IQLConfig(**td, head="beta" if e2e else "gaussian",
                                   actor_learning_rate=1e-4, critic_learning_rate=3e-4)
