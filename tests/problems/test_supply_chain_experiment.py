@@ -98,3 +98,19 @@ def test_unknown_cells_are_refused(cache):
     cell = d.cell("1W3S-MPC", "OHIO XYZ", "OHIO", "XYZ", 0, "quick")
     with pytest.raises(InputError, match="no cell"):
         d.run_cell(cell, CellContext(cell, d.preset("quick")))
+
+
+def test_cql_and_sac_clip_their_gradients_as_the_research_code_bc_and_iql_do_not(cache):
+    from ohio_opt.problems.supply_chain import agents as sca
+    from ohio_opt.rl.networks import NetworkConfig
+
+    d = scx.DOMAIN
+    clips = {}
+    for column in ("OHIO CQL", "OHIO BC", "E2E SAC"):
+        cell = next(c for c in d.cells("quick", rows=["1W3S-Heur"], columns=[column]))
+        clips[column] = d.run_cell(cell, CellContext(cell, d.preset("quick"))).budget[
+            "grad_clip"]
+    assert clips == {"OHIO CQL": 10.0, "OHIO BC": None, "E2E SAC": 10.0}
+    net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
+    sac = sca.make_sac("1W3S", net, 0, warmup_steps=10, replay_capacity=30, grad_clip_norm=10.0)
+    assert sac.config.grad_clip_norm == 10.0
