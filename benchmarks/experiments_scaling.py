@@ -3,8 +3,8 @@
 1. Reacher's quick grid (``--rows``, default HR: 8 cells, each collecting or loading the
    shared dataset, relabelling, training BC and evaluating) run in-process
    (``backend="local"``) and as Ray tasks on a local Ray with 1 and with 2 CPUs; every run
-   starts from an empty store and an empty cache. Printed: wall times and the speed-up of
-   2 workers over 1 (and over in-process).
+   starts from an empty store and an empty cache (after one untimed warm-up cell).
+   Printed: wall times and the speed-up of 2 workers over 1 (and over in-process).
 2. Relabelling 10^6 windows of the linear domain's finite-horizon LQR (horizon 3, batched
    Gauss-Newton) serially on one thread, serially on two threads, and sharded by episode
    over 2 Ray workers of one thread each; the outputs are checked to be byte-identical.
@@ -36,6 +36,11 @@ from ohio_opt.problems.reacher.experiment import ReacherDomain  # noqa: E402
 def grid(rows: list[str], columns: list[str] | None) -> None:
     domain = ReacherDomain()
     cells = domain.cells("quick", rows=rows, columns=columns)
+    # One untimed cell first: imports and compiled maps are then warm for the in-process run
+    # (the Ray workers are fresh processes and pay them in their timings).
+    with tempfile.TemporaryDirectory() as tmp:
+        run_cells(cells[:1], store=Store(Path(tmp) / "r"), cache=Path(tmp) / "c",
+                  progress=False, domains={"reacher": domain})
     times = {}
     for label, backend, cpus in (("in-process", "local", None), ("Ray, 1 worker", "ray", 1),
                                  ("Ray, 2 workers", "ray", 2)):
