@@ -500,14 +500,16 @@ class _SampledNodeTrunk(torch.autograd.Function):
             w_out = layers[-1][0]
             if need_params:
                 gw, gb = grads[-2], grads[-1]
-                gw.baddbmm_(kept[-1].transpose(1, 2), g)
+                # bmm then add (a 256 x 256 temporary), not baddbmm_: the same cost,
+                # and FLOP counters see the product.
+                gw.add_(torch.bmm(kept[-1].transpose(1, 2), g))
                 gb.add_(g.sum(1, keepdim=True))
             gx = g * w_out.transpose(1, 2)  # (E, rows, H_L)
             for layer in range(ctx.n_layers - 2, -1, -1):
                 gx = torch.ops.aten.threshold_backward(gx, kept[layer + 1], 0)
                 w = layers[layer][0]
                 if need_params:
-                    grads[2 * layer].baddbmm_(kept[layer].transpose(1, 2), gx)
+                    grads[2 * layer].add_(torch.bmm(kept[layer].transpose(1, 2), gx))
                     grads[2 * layer + 1].add_(gx.sum(1, keepdim=True))
                 gx = torch.bmm(gx, w.transpose(1, 2))
             gx = torch.ops.aten.threshold_backward(gx, kept[0], 0)
