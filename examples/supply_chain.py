@@ -226,9 +226,11 @@ def table5(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     e2e = sum(total_violations(label, col) for label in rows for col in cols
               if col.startswith("E2E"))
     lines.append(f"- OHIO constraint violations: {ohio} (E2E: {e2e})")
-    curves = {f"{r.cell.family} SAC {r.cell.dataset.split('-')[0]}":
-              r.outcome.metrics["training_returns"] for r in records
-              if r.cell.algorithm == "SAC" and r.cell.dataset.endswith("MPC")}
+    curves: dict[str, list[list[float]]] = {}
+    for r in records:
+        if r.cell.algorithm == "SAC" and r.cell.dataset.endswith("MPC"):
+            name = f"{r.cell.family} SAC {r.cell.dataset.split('-')[0]}"
+            curves.setdefault(name, []).append(r.outcome.metrics["training_returns"])
     result = {"table": table, "records": by, "rows": rows, "columns": cols, "curves": curves}
     return lines, result
 
@@ -264,10 +266,10 @@ def plot(result: dict[str, Any], path: Path) -> str:
     axes[0].set_xticks(np.arange(len(rows)), rows)
     axes[0].set_ylabel("mean episode return")
     axes[0].legend(fontsize=7, ncol=2)
-    for name, curve in sorted(result["curves"].items()):
-        axes[1].plot(curve, label=name)
+    for name, runs in sorted(result["curves"].items()):
+        axes[1].plot(np.mean(runs, axis=0), label=f"{name} ({len(runs)} seed(s))")
     axes[1].set_xlabel("online episode")
-    axes[1].set_ylabel("training return")
+    axes[1].set_ylabel("training return (mean over seeds)")
     if result["curves"]:
         axes[1].legend(fontsize=7)
     fig.tight_layout()
