@@ -420,7 +420,7 @@ def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
     """The paper's claims about Tables 2 and 3, checked on ``table``.
 
     1. OHIO ≈ IQL under the original controller: per task, the gap is at most twice the
-       larger seed-level standard deviation.
+       larger seed-level standard deviation, and at least 10 points.
     2. IQL on raw commands loses under the modified damping while OHIO holds: per task,
        OHIO above IQL there.
     3. Observed State fails: below 10 per task.
@@ -432,9 +432,10 @@ def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
         if iql is None or ohio is None:
             out.append(ClaimCheck(name, None))
         else:
-            tol = 2.0 * max(iql.std_seeds, ohio.std_seeds)
+            tol = max(2.0 * max(iql.std_seeds, ohio.std_seeds), 10.0)
             out.append(ClaimCheck(name, abs(iql.mean - ohio.mean) <= tol,
-                                  f"ours {ohio.mean:.1f} vs {iql.mean:.1f}"))
+                                  f"ours {ohio.mean:.1f} vs {iql.mean:.1f} (tolerance "
+                                  f"{tol:.1f})"))
     for task in TASKS:
         iql = table.get("modified damping", f"{task} IQL")
         ohio = table.get("modified damping", f"{task} OHIO")

@@ -38,9 +38,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, default=Path("~/.cache/ohio-opt/robosuite"))
     parser.add_argument("--skip", nargs="*", default=[], help='"<row>/<column>" to leave out')
+    parser.add_argument("--results", type=Path, default=HERE.parent, help="the store's root")
     args = parser.parse_args()
     cache = args.cache.expanduser()
-    store = Store(HERE.parent)
+    store = Store(args.results)
     preset = DOMAIN.preset("reduced")
     cells = {(c.dataset, c.column, c.seed): c for c in DOMAIN.cells("reduced")}
     written = 0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ohio_opt.errors import InputError
-from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
+from ohio_opt.experiments import CellOutcome, Store, build_table, render_markdown, run_cells
 from ohio_opt.problems.paper import TABLE2
 from ohio_opt.problems.robosuite import RobosuiteEnv, collect, episode_success
 from ohio_opt.problems.robosuite import experiment as ex
@@ -125,3 +125,20 @@ def test_example_prints_the_table(tmp_path):
     assert out.returncode == 0, out.stdout + out.stderr
     assert "| original |" in out.stdout and str(TABLE2[("original", "Lift OHIO")]) in out.stdout
     assert len(list((tmp_path / "results" / "robosuite" / "quick").glob("*.json"))) == 2
+
+
+def test_claims_read_the_table(tmp_path):
+    store = Store(tmp_path)
+    scores = {"Lift IQL": 80.0, "Door IQL": 90.0, "Lift OHIO": 85.0, "Door OHIO": 50.0,
+              "Lift Observed State": 3.0, "Door Observed State": 30.0}
+    for cell in ex.DOMAIN.cells("quick"):
+        value = scores.get(cell.column, 100.0)
+        if cell.dataset == "modified damping" and cell.column.endswith("IQL"):
+            value = 20.0
+        store.save(cell, CellOutcome(scores=[value, value], reference=100.0), 1.0)
+    claims = {c.claim.split(" (")[0]: c.holds
+              for c in ex.robosuite_claims(build_table(ex.DOMAIN, store, "quick"))}
+    assert claims["Lift: OHIO ≈ IQL under the original controller"] is True
+    assert claims["Door: OHIO ≈ IQL under the original controller"] is False
+    assert claims["Lift: under the modified damping OHIO holds where IQL drops"] is True
+    assert claims["Observed State fails"] is False
