@@ -26,6 +26,8 @@ the recovered goal at the window's observed states against the logged actions), 
 returns. Scores are ``100 x return / dataset return``, mean over seeds (std over all
 evaluation episodes), as in ``examples/reacher.py``.
 
+Measured (the tables and what helped): ``results/goal_priors/README.md``.
+
     python examples/goal_priors.py                     # part 1 (seconds)
     python examples/goal_priors.py --reacher           # and part 2, reduced sizes
     python examples/goal_priors.py --reacher --episodes 250 --eval-episodes 30 \\
