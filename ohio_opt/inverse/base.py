@@ -75,7 +75,9 @@ class InverseResult:
         times the largest one (0 where the Jacobian vanishes). Below ``n_goal`` the data
         do not determine every goal component (an ``IdentifiabilityWarning`` says so): for
         the analytic methods the goal is the least-norm one in the free directions, for
-        the iterative ones it keeps its starting value there. For ``dual_lp`` it is the
+        the iterative ones it keeps its starting value there (under an isotropic prior
+        both take the prior's value there). The rank describes the data alone, with or
+        without a prior. For ``dual_lp`` it is the
         rank of the goal's effect on the constraints tight at the observed action (with
         auxiliaries, less the directions that the unobserved auxiliaries absorb, see
         ``lp_auxiliary_rank``). -1
