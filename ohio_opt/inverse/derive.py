@@ -215,8 +215,10 @@ class Inverse:
             Prior goals ``g0`` (one per transition, or one for all).
         prior_weight : scalar, (nu,) or (nu, nu) array, optional
             ``W`` of the penalty ``|W (g - g0)|^2``: ``w I``, a diagonal, or a matrix;
-            default 1 when a prior is given. As ``W -> 0`` the goals tend to those without
-            a prior; in directions the data do not determine they take the prior's value.
+            default 1 when a prior is given. As ``W -> 0`` the goals tend to the best fit
+            nearest ``g0``: the goals without a prior where the data determine them, the
+            prior's values in the directions they do not (for any ``W > 0``, with an
+            isotropic ``W`` and the closed form or Gauss-Newton).
         noise_variance : float, optional
             A known ``sigma^2`` of the target noise for ``goal_std``; by default it is
             estimated from the residuals (see ``InverseResult.noise_variance``).
