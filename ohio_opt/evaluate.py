@@ -212,6 +212,8 @@ def evaluate(
     record_infos: bool = False,
     reset_options: dict[str, Any] | None = None,
     name: str | None = None,
+    backend: str = "local",
+    address: str | None = None,
 ) -> EvaluationResult:
     """Run ``agent`` for ``episodes`` episodes in environments made by ``env_factory``.
 
@@ -222,10 +224,11 @@ def evaluate(
         ``reset()`` is called at the start of each episode when present
         (``reset(seed=...)`` with the episode's seed where it takes one).
     env_factory
-        Returns a gymnasium environment; called once. An environment with ``num_envs``
-        runs that many episodes side by side: ``reset(seed=seed + k)`` starts episodes
-        ``k .. k + num_envs - 1`` (the environment derives one stream per episode), and
-        the agent gets the batched observations.
+        Returns a gymnasium environment; called once (once per Ray task with
+        ``backend="ray"``). An environment with ``num_envs`` runs that many episodes side
+        by side: ``reset(seed=seed + k)`` starts episodes ``k .. k + num_envs - 1`` (the
+        environment derives one stream per episode), and the agent gets the batched
+        observations.
     episodes
         Number of episodes (a multiple of ``num_envs`` for a batched environment).
     seed
@@ -246,6 +249,25 @@ def evaluate(
         Passed as ``env.reset(options=...)`` (e.g. given exogenous paths).
     name
         The result's name (default: the agent's ``name`` attribute, else its type).
+    backend
+        ``"local"``: every episode here, one after another. ``"ray"``: the episodes are
+        cut into contiguous shards (whole ``num_envs`` batches, one shard per CPU of the
+        Ray cluster) run as Ray tasks of one CPU each; every task unpickles the agent and
+        ``env_factory`` and builds its own environment. Episode ``i`` still starts from
+        ``reset(seed=seed + i)`` and the agent's ``reset(seed=seed + i)``, so the result
+        is the serial one, episode for episode, wherever an episode depends only on its
+        seed (what an agent carries from one episode into the next does not cross
+        shards). The agent, ``env_factory`` and ``reset_options`` travel pickled
+        together (cloudpickle, CasADi functions through CasADi's serialisation), so an
+        agent holding the environment that ``env_factory`` returns gets that
+        environment's copy on the worker; lambdas and closures travel by value, but an
+        object holding an open resource (a running simulator, a file, a lock, a thread)
+        does not pickle and is refused (InputError, naming which argument): build it
+        inside ``env_factory`` instead. The infos kept travel back pickled too. Ray is
+        started on this machine's cores unless it is running already, and shut down
+        again if it was started here. Needs the ``ray`` extra.
+    address
+        With ``backend="ray"``: the Ray cluster to join.
 
     Returns
     -------
@@ -255,26 +277,83 @@ def evaluate(
         raise InputError(f"episodes must be at least 1; got {episodes}")
     if reference is not None:
         normalised_score(reference, reference)  # refuses a reference the score cannot use
-    env = env_factory()
-    step = _step_fn(agent)
-    reset_agent = _reset_fn(agent)
-    width = getattr(env, "num_envs", None)
-    batch = 1 if width is None else int(width)
-    if batch < 1 or episodes % batch:
-        raise InputError(f"episodes ({episodes}) must be a multiple of the environment's "
-                         f"num_envs ({width})")
-    returns = np.zeros(episodes)
-    lengths = np.zeros(episodes, dtype=int)
-    violations = np.zeros(episodes)
-    reported = False
-    infos: list[dict[str, Any]] = []
-    recorded: list[list[dict[str, Any]]] = []
+    if backend not in ("local", "ray"):
+        raise InputError(f"backend must be 'local' or 'ray', got {backend!r}.")
+    if address is not None and backend != "ray":
+        raise InputError("address joins a Ray cluster; pass backend='ray' with it.")
+    options: dict[str, Any] = {"violations_key": violations_key, "max_steps": int(max_steps),
+               "keep_infos": bool(keep_infos), "record_infos": bool(record_infos),
+               "reset_options": reset_options}
     t0 = time.perf_counter()
+    if backend == "ray":
+        _step_fn(agent)  # refuses an agent that cannot act before anything is sent
+        if not callable(env_factory):
+            raise InputError(f"env_factory must be a callable returning an environment; got "
+                             f"{type(env_factory).__name__}.")
+        from .experiments.sharding import evaluate_sharded
+
+        parts = evaluate_sharded(_run_episodes, _env_width, agent, env_factory, int(episodes),
+                                 int(seed), options, address=address)
+    else:
+        parts = [_run_episodes(agent, env_factory, 0, int(episodes), int(seed), **options)]
+    reported = any(p["reported"] for p in parts)
+    result = EvaluationResult(
+        returns=np.concatenate([p["returns"] for p in parts]),
+        lengths=np.concatenate([p["lengths"] for p in parts]),
+        violations=(np.concatenate([p["violations"] for p in parts]).astype(int)
+                    if reported else None),
+        reference=reference,
+        infos=[i for p in parts for i in p["infos"]],
+        episode_infos=[i for p in parts for i in p["recorded"]],
+        name=name if name is not None else str(getattr(agent, "name", type(agent).__name__)),
+        seconds=time.perf_counter() - t0,
+    )
+    logger.info("evaluate: %s", result.summary())
+    return result
+
+
+def _env_width(env_factory: Callable[[], Any]) -> int | None:
+    """``num_envs`` of the environment ``env_factory`` makes (None when it has none)."""
+    env = env_factory()
     try:
+        width = getattr(env, "num_envs", None)
+    finally:
+        close = getattr(env, "close", None)
+        if close is not None:
+            close()
+    return None if width is None else int(width)
+
+
+def _run_episodes(agent: Any, env_factory: Callable[[], Any], first_episode: int,
+                 episodes: int, seed: int, *, violations_key: str, max_steps: int,
+                 keep_infos: bool, record_infos: bool,
+                 reset_options: dict[str, Any] | None) -> dict[str, Any]:
+    """Episodes ``first_episode .. first_episode + episodes - 1`` of :func:`evaluate`.
+
+    Builds the environment, runs the episodes (episode ``i`` from ``reset(seed=seed +
+    i)``) and returns their ``returns``, ``lengths``, ``violations``, ``reported`` (whether
+    any step reported violations), ``infos`` and ``recorded``; both backends run this.
+    """
+    env = env_factory()
+    try:
+        step = _step_fn(agent)
+        reset_agent = _reset_fn(agent)
+        width = getattr(env, "num_envs", None)
+        batch = 1 if width is None else int(width)
+        if batch < 1 or episodes % batch or first_episode % batch:
+            raise InputError(f"episodes ({episodes}) must be a multiple of the environment's "
+                             f"num_envs ({width})")
+        returns = np.zeros(episodes)
+        lengths = np.zeros(episodes, dtype=int)
+        violations = np.zeros(episodes)
+        reported = False
+        infos: list[dict[str, Any]] = []
+        recorded: list[list[dict[str, Any]]] = []
         for first in range(0, episodes, batch):
             rows = slice(first, first + batch)
-            reset_agent(seed + first)
-            obs, info = env.reset(seed=seed + first, options=reset_options)
+            episode_seed = seed + first_episode + first
+            reset_agent(episode_seed)
+            obs, info = env.reset(seed=episode_seed, options=reset_options)
             steps: list[dict[str, Any]] = [info] if record_infos else []
             done = np.zeros(batch, dtype=bool)
             total = np.zeros(batch) if width is not None else 0.0
@@ -313,18 +392,8 @@ def evaluate(
         close = getattr(env, "close", None)
         if close is not None:
             close()
-    result = EvaluationResult(
-        returns=returns,
-        lengths=lengths,
-        violations=violations.astype(int) if reported else None,
-        reference=reference,
-        infos=infos,
-        episode_infos=recorded,
-        name=name if name is not None else str(getattr(agent, "name", type(agent).__name__)),
-        seconds=time.perf_counter() - t0,
-    )
-    logger.info("evaluate: %s", result.summary())
-    return result
+    return {"returns": returns, "lengths": lengths, "violations": violations,
+            "reported": reported, "infos": infos, "recorded": recorded}
 
 
 class LearningCurve:

@@ -14,12 +14,14 @@ store rather than Tune's. ``ray`` is imported only when ``backend="ray"``.
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
 import os
 import platform
 import sys
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,38 +75,66 @@ def _indent(text: str) -> str:
     return "\n".join("    " + line for line in text.splitlines())
 
 
-def _set_threads(threads: int) -> None:
-    # Torch is never imported here: a torch loaded already gets the cell's threads, one
-    # imported later reads OMP_NUM_THREADS (unless the caller has set it).
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
-    torch = sys.modules.get("torch")
-    if torch is not None:
-        torch.set_num_threads(threads)
+@contextlib.contextmanager
+def worker_threads(threads: int, *, import_torch: bool = True) -> Iterator[None]:
+    """Within the block, one cell (or shard) runs on ``threads`` CPU threads.
+
+    torch's intra-op threads (``ohio_opt.rl.utils.torch_threads``; torch is imported for
+    it when installed, unless ``import_torch=False``, where only a torch already loaded is
+    set), CasADi's batched maps (``thread_limit``) and ``OMP_NUM_THREADS`` for libraries
+    loaded during the block; each is restored on exit. The caller's ``OMP_NUM_THREADS``
+    does not override the cell's count.
+    """
+    from ohio_opt._batch import thread_limit
+
+    saved = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = str(int(threads))
+    try:
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(thread_limit(int(threads)))
+            if "torch" in sys.modules or (
+                    import_torch and importlib.util.find_spec("torch") is not None):
+                from ohio_opt.rl.utils import torch_threads
+
+                stack.enter_context(torch_threads(int(threads)))
+            yield
+    finally:
+        if saved is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = saved
 
 
 def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: str = "cpu",
-                 threads: int = 1) -> dict[str, Any]:
+                 threads: int = 1, clear: bool = True) -> dict[str, Any]:
     """Run one cell where this is called (the Ray task's body, and the local backend's).
 
-    The cell gets ``threads`` CPU threads (torch's, and ``OMP_NUM_THREADS`` unless set).
-    Returns ``{"outcome", "wall_seconds", "machine"}``; the outcome's budget is the
-    preset's sizes updated with what the domain reported. The cell's checkpoints are
-    removed once it has finished.
+    The cell runs inside :func:`worker_threads` with ``threads`` threads (torch's,
+    CasADi's and ``OMP_NUM_THREADS``, whatever the caller's environment says). Returns
+    ``{"outcome", "wall_seconds", "machine"}``; the outcome's budget is the preset's sizes
+    updated with what the domain reported. With ``clear`` the cell's checkpoints are
+    removed once it has finished; the runner passes ``clear=False`` and removes them only
+    after the result is stored, so a run interrupted in between resumes from them.
     """
     context = CellContext(cell, dom.preset(cell.preset), root=cache, device=device,
                           threads=threads)
-    _set_threads(threads)
     t0 = time.perf_counter()
-    outcome = dom.run_cell(cell, context)
+    with worker_threads(threads):
+        outcome = dom.run_cell(cell, context)
     wall = time.perf_counter() - t0
     if not isinstance(outcome, CellOutcome):
         raise InputError(f"{dom.name}.run_cell returned a {type(outcome).__name__}; it must "
                          "return a CellOutcome.")
     outcome.budget = {**context.budget, **outcome.budget}
-    context.clear_checkpoints()
+    if clear:
+        context.clear_checkpoints()
     return {"outcome": outcome, "wall_seconds": wall,
             "machine": {"cores": os.cpu_count(), "hostname": platform.node(),
                         "threads": threads, "device": device}}
+
+
+def _clear(dom: Domain, cell: Cell, cache: str | None) -> None:
+    CellContext(cell, dom.preset(cell.preset), root=cache).clear_checkpoints()
 
 
 def _resolve(cells: Sequence[Cell], domains: dict[str, Domain] | None) -> dict[str, Domain]:
@@ -196,13 +226,14 @@ def _run_local(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[
         bar.update(running=1)
         try:
             result = execute_cell(doms[cell.domain], cell, cache=cache, device=device,
-                                  threads=threads)
+                                  threads=threads, clear=False)
         except Exception as err:  # one failing cell never stops the others
             report.failed.append(CellFailure(cell, f"{type(err).__name__}: {err}",
                                              traceback.format_exc()))
             bar.update(running=0, failed=1)
             continue
         _store(st, cell, result, info)
+        _clear(doms[cell.domain], cell, cache)  # only once the result is safe
         report.done.append(cell)
         bar.update(running=0, done=1)
 
@@ -221,10 +252,15 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
     try:
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
         task = ray.remote(_ray_task).options(
             num_cpus=cpus, num_gpus=1 if device == "cuda" else 0, max_retries=max_retries,
             retry_exceptions=False)
-        pending = {task.remote(doms[c.domain], c, cache, device, cpus): c for c in todo}
+        clear = ray.remote(num_cpus=0)(_clear)
+        cleared: list[Any] = []
+        refs = {name: ray.put(doms[name]) for name in {c.domain for c in todo}}
+        pending = {task.remote(refs[c.domain], c, cache, device, cpus): c for c in todo}
         total_cpus = float(ray.cluster_resources().get("CPU", cpus))
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
@@ -240,10 +276,17 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
                     bar.update(failed=1)
                     continue
                 _store(st, cell, result, info)
+                # The checkpoints live on the node that ran the cell: cleared there, and
+                # only now that the result is stored.
+                where = NodeAffinitySchedulingStrategy(result["node"], soft=True)
+                cleared.append(clear.options(scheduling_strategy=where).remote(
+                    refs[cell.domain], cell, cache))
                 report.done.append(cell)
                 bar.update(done=1)
             free = float(ray.available_resources().get("CPU", 0.0))
             bar.update(running=min(len(pending), int(round((total_cpus - free) / cpus))))
+        if cleared:
+            ray.wait(cleared, num_returns=len(cleared), timeout=60.0)
     finally:
         if started:
             ray.shutdown()
@@ -251,7 +294,11 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
 
 def _ray_task(dom: Domain, cell: Cell, cache: str | None, device: str,
               threads: int) -> dict[str, Any]:
-    return execute_cell(dom, cell, cache=cache, device=device, threads=threads)
+    import ray
+
+    result = execute_cell(dom, cell, cache=cache, device=device, threads=threads,
+                          clear=False)
+    return {**result, "node": ray.get_runtime_context().get_node_id()}
 
 
 class _Progress:

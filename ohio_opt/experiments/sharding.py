@@ -1,4 +1,4 @@
-"""Relabelling on Ray: the windows' inverse solves sharded by episode over Ray tasks.
+"""Relabelling and evaluation on Ray: windows or episodes sharded over Ray tasks.
 
 ``relabel(..., backend="ray")`` hands its windows here. The windows are cut into shards of
 whole episodes (or, with a fixed ``chunk_size``, of whole chunks, so every shard solves the
@@ -8,8 +8,14 @@ explicit-policy methods solve each window on its own (CEM's samples are keyed to
 window's data), so the sharded result is byte-identical to the serial one; the implicit
 methods (``dual_lp``, ``kkt``) are when ``chunk_size`` is fixed.
 
-The inverse travels to the workers pickled inside CasADi's pickle context (its maps are
-CasADi functions). ``ray`` is imported only here, when this backend is used.
+``evaluate(..., backend="ray")`` hands its episodes here (:func:`evaluate_sharded`): they
+are cut into contiguous shards of whole ``num_envs`` batches, one per CPU of the cluster;
+each Ray task unpickles the agent and the environment factory, builds its environment and
+runs its episodes with their own seeds, and the shards' results are joined in order.
+
+The inverse, the agent and the factory travel to the workers pickled inside CasADi's
+pickle context (their maps may be CasADi functions). ``ray`` is imported only here, when
+this backend is used.
 """
 
 from __future__ import annotations
@@ -20,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from ohio_opt.errors import InputError
+from ohio_opt.errors import InputError, OhioError
 
-__all__ = ["shard_bounds", "solve_sharded"]
+__all__ = ["shard_bounds", "solve_sharded", "evaluate_sharded"]
 
 
 def shard_bounds(window_episode: np.ndarray, shards: int, chunk_size: int | None = None
@@ -45,6 +51,25 @@ def shard_bounds(window_episode: np.ndarray, shards: int, chunk_size: int | None
                     else set())
     edges = [0, *chosen, m]
     return [(lo, hi) for lo, hi in zip(edges[:-1], edges[1:], strict=True) if hi > lo]
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as err:
+        raise InputError("backend='ray' needs Ray: pip install 'ohio-opt[ray]'.") from err
+    return ray
+
+
+def _gather(ray: Any, refs: Any) -> Any:
+    """``ray.get(refs)``, re-raising a task's own refusal (an OhioError) as itself."""
+    try:
+        return ray.get(refs)
+    except ray.exceptions.RayTaskError as err:
+        cause = getattr(err, "cause", None)
+        if isinstance(cause, OhioError):
+            raise cause from None
+        raise
 
 
 def _rows(v: Any, lo: int, hi: int) -> Any:
@@ -83,10 +108,7 @@ def solve_sharded(inverse: Any, kwargs: dict[str, Any], fixed: dict[str, Any],
     CPU of the cluster. Ray is initialised here unless it already is (locally, or at
     ``address``), and shut down again if it was.
     """
-    try:
-        import ray
-    except ImportError as err:
-        raise InputError("backend='ray' needs Ray: pip install 'ohio-opt[ray]'.") from err
+    ray = _import_ray()
     import casadi as ca
 
     started = not ray.is_initialized()
@@ -110,8 +132,104 @@ def solve_sharded(inverse: Any, kwargs: dict[str, Any], fixed: dict[str, Any],
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 bar.update(len(done))
-        parts = ray.get(refs)
+        parts = _gather(ray, refs)
     finally:
         if started:
             ray.shutdown()
     return parts[0] if len(parts) == 1 else concat(parts)
+
+
+# ------------------------------------------------------------------ evaluation
+
+
+def _pickle_for_workers(agent: Any, env_factory: Any, reset_options: Any) -> bytes:
+    """The agent, the factory and the reset options pickled together (shared objects stay
+    shared), or an InputError naming the one that does not pickle."""
+    import casadi as ca
+    from ray import cloudpickle
+
+    def dumps(obj: Any) -> bytes:
+        with ca.global_pickle_context():
+            return cloudpickle.dumps(obj)
+
+    try:
+        return dumps((agent, env_factory, reset_options))
+    except Exception as together:  # noqa: BLE001 - any pickling failure is reported below
+        error: Exception = together
+        culprit = "the agent and env_factory together"
+    for what, obj in (("the agent", agent), ("env_factory", env_factory),
+                      ("reset_options", reset_options)):
+        try:
+            dumps(obj)
+        except Exception as own:  # noqa: BLE001
+            error, culprit = own, f"{what} ({type(obj).__name__})"
+            break
+    raise InputError(
+        f"evaluate(backend='ray') sends the agent, env_factory and reset_options to the "
+        f"Ray workers pickled, and {culprit} cannot be pickled ({type(error).__name__}: "
+        f"{error}). Lambdas and closures travel by value, but not an object holding an "
+        "open resource (a running simulator, a file, a lock, a thread): build such "
+        "things inside env_factory, or evaluate with backend='local'.") from error
+
+
+def _unpickle(blob: bytes) -> Any:
+    import casadi as ca
+
+    with ca.global_unpickle_context():
+        return pickle.loads(blob)  # noqa: S301 - our own pickle of the caller's objects
+
+
+def _probe_width(width: Callable[[Any], int | None], blob: bytes) -> int | None:
+    _, env_factory, _ = _unpickle(blob)
+    return width(env_factory)
+
+
+def _evaluate_shard(run: Callable[..., dict[str, Any]], blob: bytes, first: int, count: int,
+                    seed: int, options: dict[str, Any]) -> dict[str, Any]:
+    from .runner import worker_threads
+
+    agent, env_factory, reset_options = _unpickle(blob)
+    with worker_threads(1, import_torch=False):
+        return run(agent, env_factory, first, count, seed,
+                   **{**options, "reset_options": reset_options})
+
+
+def evaluate_sharded(run: Callable[..., dict[str, Any]], width: Callable[[Any], int | None],
+                     agent: Any, env_factory: Callable[[], Any], episodes: int, seed: int,
+                     options: dict[str, Any], *, address: str | None = None
+                     ) -> list[dict[str, Any]]:
+    """The episodes of ``evaluate`` on Ray: one part per shard, in episode order.
+
+    ``run(agent, env_factory, first, count, seed, **options)`` runs episodes ``first ..
+    first + count - 1`` (the serial run's episode loop); ``width(env_factory)`` gives the
+    environment's ``num_envs`` (asked once, on a worker), so that shards hold whole
+    batches. One shard per CPU of the cluster, at most one per batch, each a Ray task of
+    one CPU with one thread. Ray is initialised here unless it already is (locally, or at
+    ``address``), and shut down again if it was.
+    """
+    ray = _import_ray()
+    blob = _pickle_for_workers(agent, env_factory, options.get("reset_options"))
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    try:
+        ref = ray.put(blob)
+        size = _gather(ray, ray.remote(_probe_width).options(num_cpus=1).remote(width, ref))
+        batch = 1 if size is None else int(size)
+        if batch < 1 or episodes % batch:
+            raise InputError(f"episodes ({episodes}) must be a multiple of the environment's "
+                             f"num_envs ({size})")
+        cpus = float(ray.cluster_resources().get("CPU", 1.0))
+        batches = episodes // batch
+        n = max(1, min(batches, int(cpus)))
+        edges = np.linspace(0, batches, n + 1).round().astype(int) * batch
+        task = ray.remote(_evaluate_shard).options(num_cpus=1)
+        rest = {k: v for k, v in options.items() if k != "reset_options"}  # in the blob
+        refs = [task.remote(run, ref, int(lo), int(hi - lo), seed, rest)
+                for lo, hi in zip(edges[:-1], edges[1:], strict=True) if hi > lo]
+        parts: list[dict[str, Any]] = _gather(ray, refs)
+    finally:
+        if started:
+            ray.shutdown()
+    return parts

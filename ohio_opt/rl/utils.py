@@ -7,11 +7,12 @@ here so each algorithm file only holds its networks and its losses.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import os
 import random
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from ohio_opt.errors import DatasetError, InputError
 __all__ = [
     "TRANSITION_FIELDS",
     "seed_everything",
+    "torch_threads",
     "polyak_update",
     "clip_grad_norm",
     "ObservationNormalizer",
@@ -78,6 +80,24 @@ def seed_everything(seed: int) -> torch.Generator:
     generator = torch.Generator()
     generator.manual_seed(seed)
     return generator
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int) -> Iterator[int]:
+    """Within the block torch runs its CPU operators on ``threads`` threads.
+
+    ``torch.set_num_threads(threads)`` on entry and the previous count restored on exit;
+    yields the previous count. The experiment runner wraps every cell in it, whatever
+    ``OMP_NUM_THREADS`` says.
+    """
+    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
+        raise InputError(f"threads must be a positive integer; got {threads!r}.")
+    previous = torch.get_num_threads()
+    torch.set_num_threads(int(threads))
+    try:
+        yield previous
+    finally:
+        torch.set_num_threads(previous)
 
 
 @torch.no_grad()

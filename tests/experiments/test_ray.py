@@ -190,3 +190,79 @@ def test_ohio_relabel_backend_ray_writes_the_serial_file(cluster, tmp_path, monk
           oo.HighLevelDataset.load(tmp_path / "ray.npz"))
     assert main([*args, "--out", "x.npz", "--backend", "ray", "--resume"]) == 2
     assert "keeps no checkpoint" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ threads and checkpoints
+
+
+def test_a_cell_on_ray_runs_on_its_declared_cpus(cluster, tmp_path):
+    cell = Cell("toy", "hard", "OHIO BC", "OHIO", "BC", 0, "quick", {"report_threads": True})
+    report = _run([cell], tmp_path, cpus_per_cell=2)
+    assert report.ok, report.summary()
+    metrics = Store(tmp_path / "results").load(cell).outcome.metrics
+    assert metrics["torch_threads"] == 2 and metrics["casadi_threads"] == 2
+
+
+def test_checkpoints_on_ray_are_kept_until_the_result_is_stored(cluster, tmp_path,
+                                                                monkeypatch):
+    from ohio_opt.experiments import CellContext
+
+    cell = DOMAIN.cells("quick", rows=["hard"])[0]
+    ctx = CellContext(cell, DOMAIN.preset("quick"), root=tmp_path / "cache")
+    real_save = Store.save
+
+    def interrupted(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Store, "save", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run([cell], tmp_path)
+    assert json.loads((ctx.checkpoint_dir / "progress.json").read_text()) == {"step": 3}
+    monkeypatch.setattr(Store, "save", real_save)
+    report = _run([cell], tmp_path)
+    assert report.ok and Store(tmp_path / "results").load(cell).outcome.metrics[
+        "resumed_from"] == 3
+    assert not ctx.checkpoint_dir.exists()  # cleared on the node that ran the cell
+
+
+# ------------------------------------------------------------------ evaluation shards
+
+
+def _same_evaluation(a, b):
+    assert a.returns.tobytes() == b.returns.tobytes()
+    assert a.lengths.tolist() == b.lengths.tolist()
+    assert a.violations.tolist() == b.violations.tolist()
+    assert a.name == b.name
+    strip = [{k: v for k, v in i.items() if k not in ("pid", "env")} for i in a.infos]
+    other = [{k: v for k, v in i.items() if k not in ("pid", "env")} for i in b.infos]
+    assert len(strip) == len(other) and all(
+        x.keys() == y.keys() and all(np.array_equal(x[k], y[k]) for k in x)
+        for x, y in zip(strip, other, strict=True))
+
+
+def test_evaluate_on_ray_gives_the_serial_episodes(cluster):
+    from toy_domain import DriftEnv, EnvReadingAgent, NoisyAgent
+
+    import ohio_opt as oo
+
+    kw = {"keep_infos": True, "record_infos": True, "reset_options": {"extra": 1}}
+    serial = oo.evaluate(NoisyAgent(), DriftEnv, 7, seed=11, **kw)
+    sharded = oo.evaluate(NoisyAgent(), DriftEnv, 7, seed=11, backend="ray", **kw)
+    _same_evaluation(serial, sharded)
+    assert [len(e) for e in sharded.episode_infos] == (sharded.lengths + 1).tolist()
+    # Two shards (one per CPU), each with its own environment, on the workers.
+    assert len({i["env"] for i in sharded.infos}) == 2
+    assert os.getpid() not in {i["pid"] for i in sharded.infos}
+    # A batched environment: shards hold whole batches of num_envs episodes.
+    batched = [oo.evaluate(NoisyAgent(), lambda: DriftEnv(num_envs=2), 6, seed=3,
+                           keep_infos=True, backend=b) for b in ("local", "ray")]
+    _same_evaluation(*batched)
+    # An agent holding the environment env_factory returns keeps holding it on a worker.
+    env = DriftEnv()
+    held = [oo.evaluate(EnvReadingAgent(env), lambda: env, 4, seed=0, keep_infos=True,
+                        backend=b) for b in ("local", "ray")]
+    _same_evaluation(*held)
+    from ohio_opt.errors import InputError
+
+    with pytest.raises(InputError, match="multiple of the environment's num_envs"):
+        oo.evaluate(NoisyAgent(), lambda: DriftEnv(num_envs=2), 5, seed=0, backend="ray")

@@ -86,3 +86,61 @@ def test_import_ohio_opt_experiments_imports_neither_ray_nor_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)
     assert out.stdout.strip() == "False False"
+
+
+def test_every_cell_runs_on_its_own_threads_whatever_omp_num_threads_says(tmp_path,
+                                                                           monkeypatch):
+    import torch
+
+    from ohio_opt._batch import default_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    before = torch.get_num_threads()
+    cell = Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 0, "quick", {"report_threads": True})
+    report = _run([cell], tmp_path, cpus_per_cell=2)
+    assert report.ok, report.summary()
+    metrics = Store(tmp_path / "results").load(cell).outcome.metrics
+    assert metrics["torch_threads"] == 2
+    assert metrics["casadi_threads"] == 2 and metrics["omp_num_threads"] == "2"
+    # This process's settings are its own again once the cell is done.
+    assert torch.get_num_threads() == before and default_threads() == 1
+    import os
+
+    assert os.environ["OMP_NUM_THREADS"] == "1"
+
+
+def test_a_cell_importing_torch_itself_gets_the_cells_threads(tmp_path):
+    # torch is not loaded when the cell starts and OMP_NUM_THREADS says 1.
+    cell = Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 0, "quick", {"report_threads": True})
+    code = (f"import sys; sys.path.insert(0, {__file__.rsplit('/', 1)[0]!r}); "
+            "from toy_domain import DOMAIN; from ohio_opt.experiments import *; "
+            f"r = run_cells([Cell.from_dict({cell.to_dict()!r})], cpus_per_cell=3, "
+            f"store={str(tmp_path / 'results')!r}, cache={str(tmp_path / 'cache')!r}, "
+            "progress=False, domains={'toy': DOMAIN}); assert r.ok, r.summary()")
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    metrics = Store(tmp_path / "results").load(cell).outcome.metrics
+    assert metrics["torch_threads"] == 3 and metrics["casadi_threads"] == 3
+
+
+def test_checkpoints_are_kept_until_the_result_is_stored(tmp_path, monkeypatch):
+    cell = DOMAIN.cells("quick")[0]
+    ctx = CellContext(cell, DOMAIN.preset("quick"), root=tmp_path / "cache")
+    real_save = Store.save
+
+    def interrupted(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Store, "save", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run([cell], tmp_path)
+    # The cell finished but its result was not stored: its checkpoint is still there ...
+    assert json.loads((ctx.checkpoint_dir / "progress.json").read_text()) == {"step": 3}
+    monkeypatch.setattr(Store, "save", real_save)
+    report = _run([cell], tmp_path)
+    # ... so the next run resumes at the end of training instead of starting over.
+    assert report.ok and Store(tmp_path / "results").load(cell).outcome.metrics[
+        "resumed_from"] == 3
+    assert not ctx.checkpoint_dir.exists()

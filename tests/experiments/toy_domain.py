@@ -5,7 +5,9 @@ Each cell "trains" for ``updates`` steps, one checkpoint file per step in its
 once per row through ``context.shared``, and scores ``episodes`` evaluation episodes drawn
 from a generator seeded by the cell. Options steer the failure modes the tests need:
 ``fail=True`` raises, ``die_at=K`` ends the process at step K once (while a marker file
-named by ``marker`` exists), ``sleep`` slows each step.
+named by ``marker`` exists), ``sleep`` slows each step; ``report_threads=True`` imports
+torch in the cell and records the threads it runs on (torch's, CasADi's batched maps',
+``OMP_NUM_THREADS``) in the metrics.
 """
 
 from __future__ import annotations
@@ -57,11 +59,19 @@ class ToyDomain(Domain):
             time.sleep(float(opts.get("sleep", 0.0)))
             done += 1
             ck.write_text(json.dumps({"step": done}))
+        metrics = {"resumed_from": resumed_from, "pid": os.getpid()}
+        if opts.get("report_threads"):
+            import torch
+
+            from ohio_opt._batch import default_threads
+
+            metrics.update(torch_threads=torch.get_num_threads(),
+                           casadi_threads=default_threads(),
+                           omp_num_threads=os.environ.get("OMP_NUM_THREADS"))
         rng = np.random.default_rng([cell.seed, len(cell.dataset), len(cell.column)])
         base = 49.0 if cell.column.startswith("OHIO") else 45.0
         scores = base + data["offset"] + rng.normal(0.0, 1.0, context.budget["episodes"])
-        return CellOutcome(scores=scores, reference=50.0,
-                           metrics={"resumed_from": resumed_from, "pid": os.getpid()},
+        return CellOutcome(scores=scores, reference=50.0, metrics=metrics,
                            budget={"updates": done})
 
     def claims(self, table):
@@ -96,3 +106,70 @@ def race_shared(args):
         return {"value": 42}
 
     return ctx.shared(key, build)["value"]
+
+
+# ------------------------------------------------------------------ evaluation on Ray
+
+
+class DriftEnv:
+    """A seeded scalar drift: ``x' = x + a + noise``, reward ``-x^2``, a random length.
+
+    Reports a constraint violation when ``|a| > 1``, and in its infos the process's pid and
+    a token naming the environment instance.
+    With ``num_envs`` it runs that many episodes side by side (one generator per
+    episode, all ending together after the first one's length).
+    """
+
+    def __init__(self, num_envs=None):
+        if num_envs is not None:
+            self.num_envs = num_envs
+        self.width = num_envs or 1
+        self.closed = False
+        self.token = os.urandom(8).hex()
+
+    def reset(self, seed=None, options=None):
+        self.rngs = [np.random.default_rng(seed + k) for k in range(self.width)]
+        self.x = np.array([r.normal() for r in self.rngs])
+        self.left = 3 + int(self.rngs[0].integers(0, 5)) + int((options or {}).get("extra", 0))
+        return self._obs(), {"pid": os.getpid(), "env": self.token}
+
+    def _obs(self):
+        return self.x.copy() if hasattr(self, "num_envs") else self.x[:1].copy()
+
+    def step(self, action):
+        a = np.asarray(action, dtype=float).reshape(self.width)
+        self.x = self.x + a + np.array([0.1 * r.normal() for r in self.rngs])
+        self.left -= 1
+        done = np.full(self.width, self.left <= 0)
+        reward = -self.x ** 2
+        info = {"constraint_violations": np.abs(a) > 1.0, "x": self.x.copy(),
+                "pid": os.getpid(), "env": self.token}
+        if not hasattr(self, "num_envs"):
+            return (self._obs(), float(reward[0]), bool(done[0]), False,
+                    {**info, "constraint_violations": bool(info["constraint_violations"][0])})
+        return self._obs(), reward, done, np.zeros(self.width, bool), info
+
+    def close(self):
+        self.closed = True
+
+
+class NoisyAgent:
+    """Pushes toward 0 with noise from its own generator, reseeded by ``reset(seed=)``."""
+
+    name = "noisy"
+
+    def reset(self, seed=None):
+        self.rng = np.random.default_rng(1000 + seed)
+
+    def act(self, obs):
+        return -0.8 * np.asarray(obs) + self.rng.normal(0.0, 0.8, np.shape(obs))
+
+
+class EnvReadingAgent:
+    """Acts from the environment it holds (not from the observation it is given)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def act(self, obs):
+        return -0.5 * self.env.x[:1]
