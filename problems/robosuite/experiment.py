@@ -351,9 +351,7 @@ class RobosuiteDomain(Domain):
         return out
 
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
-        import torch
-
-        torch.set_num_threads(context.threads)
+        # The runner sets torch's threads to context.threads for the cell.
         cfg = replace(config_of(context.preset), threads=context.threads)
         task, learner = _split(cell.column)
         setting, seed = cell.dataset, cell.seed
