@@ -3,8 +3,8 @@
     ohio info DATA.npz
     ohio relabel LOW.npz --controller my_pkg.my_mod:make_controller --out HIGH.npz \
         [--horizon T] [--method auto] [--max-residual R] [--stride K] [--chunk-size C] \
-        [--threads N] [--resume] [--checkpoint DIR] [--backend local|ray] [--address A] \
-        [--quiet]
+        [--threads N] [--carry FIELD ...] [--resume] [--checkpoint DIR] \
+        [--backend local|ray] [--address A] [--quiet]
 
 ``--controller`` names a function taking no arguments that returns the controller as
 ``(policy, dynamics)``, ``(policy, dynamics, horizon)`` or a mapping with keys
@@ -13,6 +13,9 @@ for the observed-action case and ``policy`` may be a sequence of policies, one p
 low-level step. The horizon (low-level steps per goal) is ``--horizon``, else what the
 module states: the returned horizon, a module attribute ``HORIZON``, or the length of a
 sequence of policies. With one policy and no stated horizon the command refuses to guess.
+``--carry`` names extra fields of the trajectories to copy into the output, taken at each
+kept window's first row (``relabel(carry=...)``); an unknown name is refused before any
+window is solved.
 
 ``ohio relabel`` saves every completed chunk in a checkpoint directory (``--checkpoint``,
 default ``OUT.partial/`` next to the output); after an interruption, the same command
@@ -205,7 +208,7 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     args._checkpoint_dir = ckpt
     high = relabel(traj, inverse, max_residual=args.max_residual, stride=args.stride,
                    progress=not args.quiet, chunk_size=args.chunk_size, threads=args.threads,
-                   checkpoint=ckpt)
+                   checkpoint=ckpt, carry=args.carry)
     high.metadata["controller"] = args.controller
     written = high.save(out)
     _clear_checkpoint(ckpt)
@@ -294,7 +297,7 @@ def _relabel_ray(args: argparse.Namespace, out: Path) -> int:
     inverse = derive_inverse(policy, dynamics, horizon=horizon, method=args.method)
     high = relabel(traj, inverse, max_residual=args.max_residual, stride=args.stride,
                    progress=not args.quiet, chunk_size=args.chunk_size, threads=args.threads,
-                   backend="ray", address=args.address)
+                   backend="ray", address=args.address, carry=args.carry)
     high.metadata["controller"] = args.controller
     written = high.save(out)
     m = high.metadata
@@ -356,6 +359,9 @@ def _parser() -> argparse.ArgumentParser:
     p_rel.add_argument("--threads", type=_positive_int, default=None,
                        help="threads for batched evaluation (default: OMP_NUM_THREADS, "
                             "else all cores)")
+    p_rel.add_argument("--carry", nargs="+", default=None, metavar="FIELD",
+                       help="extra fields of the trajectories to copy into the output (at "
+                            "each kept window's first row)")
     p_rel.add_argument("--checkpoint", default=None,
                        help="checkpoint directory (default: OUT.partial next to --out)")
     p_rel.add_argument("--resume", action="store_true",

@@ -50,6 +50,27 @@ def test_relabel_and_info(tmp_path):
     assert '"method": "analytic"' in info.stdout
 
 
+def test_relabel_carries_extra_fields(tmp_path):
+    low = collect(SETTINGS[0], episodes=3, steps=6)
+    n = len(low)
+    episode, cost = np.repeat(np.arange(3), 6), np.arange(n, dtype=float) ** 2
+    oo.Trajectories(low.observations, low.actions, low.rewards, low.terminals, low.timeouts,
+                    low.next_observations, metadata=low.metadata, episode=episode,
+                    cost=cost).save(tmp_path / "low.npz")
+    (tmp_path / "ctl.py").write_text(_CONTROLLER.format(horizon=2, delay=0))
+    base = ["relabel", "low.npz", "--controller", "ctl:make", "--out", "high.npz", "--quiet"]
+    out = run(*base, "--carry", "episode", "cost", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    high = oo.HighLevelDataset.load(tmp_path / "high.npz")
+    np.testing.assert_array_equal(high["episode"], episode[high.start_index])
+    np.testing.assert_array_equal(high["cost"], cost[high.start_index])
+    out = run(*base, "--carry", "episode", "weather", cwd=tmp_path)
+    assert out.returncode == 2 and "['weather']" in out.stderr and "cost" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+    out = run(*base, "--carry", "goals", cwd=tmp_path)
+    assert out.returncode == 2 and "the high-level dataset has itself" in out.stderr
+
+
 def test_errors_are_reported_not_raised(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"garbage")
     out = run("info", "bad.npz", cwd=tmp_path)
