@@ -458,8 +458,10 @@ def test_offline_rl_samples_in_proportion_to_the_weights():
     """BC and IQL take per-sample weights: zero-weight samples are never drawn."""
     import torch
 
-    from ohio_opt.rl import BC, IQL, BCConfig, IQLConfig
+    from ohio_opt.rl import BC, IQL, BCConfig, IQLConfig, NetworkConfig
     from ohio_opt.rl.utils import TransitionBuffer
+
+    small = NetworkConfig(hidden_dims=(32, 32))
 
     n = 400
     rng = np.random.default_rng(0)
@@ -474,11 +476,11 @@ def test_offline_rl_samples_in_proportion_to_the_weights():
     buf.set_sample_weights(weights)
     drawn = buf.sample(2000, torch.Generator().manual_seed(0))["actions"]
     assert torch.all(drawn > 0)
-    bc = BC(BCConfig(seed=0, batch_size=64, log_interval=400), (2,), (1,))
-    bc.fit(data, 400, progress=False, sample_weights=weights)
+    bc = BC(BCConfig(seed=0, batch_size=64, log_interval=300, network=small), (2,), (1,))
+    bc.fit(data, 300, progress=False, sample_weights=weights)
     assert np.all(bc.act(obs[:20]) > 0.3)
-    iql = IQL(IQLConfig(seed=0, batch_size=64, log_interval=200), (2,), (1,))
-    iql.fit(data, 200, progress=False, sample_weights=1.0 - weights)
+    iql = IQL(IQLConfig(seed=0, batch_size=64, log_interval=150, network=small), (2,), (1,))
+    iql.fit(data, 150, progress=False, sample_weights=1.0 - weights)
     assert np.all(iql.act(obs[:20]) < -0.1)
     with pytest.raises(oo.errors.DatasetError, match="sample_weights"):
         bc.fit(data, 1, progress=False, sample_weights=np.zeros(n))
