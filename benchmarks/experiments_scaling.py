@@ -9,14 +9,20 @@
    Gauss-Newton) serially on one thread, serially on two threads, and sharded by episode
    over 2 Ray workers of one thread each; the outputs are checked to be byte-identical.
    Printed: wall times and the ratios.
+3. Evaluating a hierarchical agent (a high-level map, the point mass's explicit low-level
+   policy through CasADi) for 400 episodes of 200 steps, serially and sharded over 2 Ray
+   workers (``evaluate(..., backend="ray")``); the returns and lengths are checked to be
+   the serial ones, bit for bit. Printed: wall times and the ratios, with the workers
+   started in the timed run and with them warm (a second run on the same Ray).
 
     python benchmarks/experiments_scaling.py            # the full run
-    python benchmarks/experiments_scaling.py --quick    # 2 cells, 10^5 windows
+    python benchmarks/experiments_scaling.py --quick    # 2 cells, 10^5 windows, 100 episodes
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import tempfile
 import time
@@ -100,6 +106,45 @@ def relabel(windows: int) -> None:
           f"{s2 / r2:.2f}x")
 
 
+def evaluation(episodes: int) -> None:
+    import casadi as ca
+
+    from ohio_opt.agent import HierarchicalAgent
+    from ohio_opt.rl import pointmass as pm
+    from ohio_opt.symbolic import ExplicitPolicy
+
+    s, u = ca.SX.sym("s", 2), ca.SX.sym("u", 2)
+    v = (u - s) / pm.STEP
+    low = ExplicitPolicy(state=s, goal=u, action=v / ca.fmax(1.0, ca.norm_2(v)))
+    agent = HierarchicalAgent(lambda obs: 0.5 * np.asarray(obs), low, horizon=5,
+                              state_fn=lambda obs: obs[:2])
+    make = functools.partial(pm.PointMassEnv, horizon=200)
+    print(f"  {episodes} episodes of 200 steps, hierarchical agent (explicit low level)",
+          flush=True)
+    runs, out = {}, {}
+    # The first Ray run starts its workers (imports included); the second reuses them.
+    for label, backend in (("serial", "local"), ("Ray, 2 workers", "ray"),
+                           ("Ray, 2 workers, warm", "ray")):
+        if label == "Ray, 2 workers":
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                     configure_logging=False)
+        t = time.perf_counter()
+        out[label] = oo.evaluate(agent, make, episodes, seed=0, backend=backend)
+        runs[label] = time.perf_counter() - t
+        print(f"  {label:<26} {runs[label]:7.1f} s  ({episodes * 200 / runs[label]:,.0f} "
+              "steps/s)", flush=True)
+    ray.shutdown()
+    a = out["serial"]
+    for b in (out["Ray, 2 workers"], out["Ray, 2 workers, warm"]):
+        if (a.returns.tobytes() != b.returns.tobytes()
+                or a.lengths.tolist() != b.lengths.tolist()):
+            raise SystemExit("the episodes evaluated on Ray differ from the serial ones")
+    print("  every episode identical to the serial run")
+    print(f"  Ray 2 workers vs serial: {runs['serial'] / runs['Ray, 2 workers']:.2f}x "
+          f"(workers started in the run), "
+          f"{runs['serial'] / runs['Ray, 2 workers, warm']:.2f}x (workers warm)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="2 cells and 10^5 windows")
@@ -107,6 +152,8 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=None)
     parser.add_argument("--skip-grid", action="store_true")
     parser.add_argument("--skip-relabel", action="store_true")
+    parser.add_argument("--episodes", type=int, default=None)
+    parser.add_argument("--skip-evaluate", action="store_true")
     args = parser.parse_args()
     print(f"machine: {os.cpu_count()} cores, load average "
           f"{', '.join(f'{v:.1f}' for v in os.getloadavg())}")
@@ -117,6 +164,9 @@ def main() -> None:
     if not args.skip_relabel:
         print("2. relabelling")
         relabel(args.windows or (100_000 if args.quick else 1_000_000))
+    if not args.skip_evaluate:
+        print("3. evaluation")
+        evaluation(args.episodes or (100 if args.quick else 400))
 
 
 if __name__ == "__main__":

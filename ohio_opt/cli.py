@@ -17,12 +17,12 @@ sequence of policies. With one policy and no stated horizon the command refuses 
 kept window's first row (``relabel(carry=...)``); an unknown name is refused before any
 window is solved.
 
-``ohio relabel`` saves every completed chunk in a checkpoint directory (``--checkpoint``,
-default ``OUT.partial/`` next to the output); after an interruption, the same command
-with ``--resume`` continues from the last completed chunk and writes the same file, byte
-for byte, that an uninterrupted run would have (for ``dual_lp`` and ``kkt``, which solve
-windows in groups, give a fixed ``--chunk-size`` to be sure of every bit). The
-checkpoint is removed once the output is written.
+``ohio relabel`` (with the local backend) saves every completed chunk in a checkpoint
+directory (``--checkpoint``, default ``OUT.partial/`` next to the output); after an
+interruption, the same command with ``--resume`` continues from the last completed chunk and
+writes the same file, byte for byte, that an uninterrupted run would have (for ``dual_lp``
+and ``kkt``, which solve windows in groups, give a fixed ``--chunk-size`` to be sure of
+every bit). The checkpoint is removed once the output is written.
 
 The experiment runner (``ohio_opt.experiments``)::
 
@@ -35,7 +35,9 @@ The experiment runner (``ohio_opt.experiments``)::
 
 ``ohio run`` runs the domain's grid at the preset, skipping cells already in the store
 (``--results``, default ``results``); it exits with 1 when a cell failed, after the others
-finished and the failures were listed. ``ohio results table`` prints the table from the
+finished and the failures were listed. Each result is stored as its cell finishes: after an
+interruption the same command runs the cells still missing, a cell that was running
+resuming from its training checkpoint. ``ohio results table`` prints the table from the
 store beside the paper's figures. ``ohio results readme`` regenerates, in ``README.md``
 and the store's ``<domain>/README.md`` files (or ``--file``), the blocks between
 ``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``;
@@ -225,6 +227,8 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from .experiments import domain, run_cells
 
+    if args.address is not None and args.backend != "ray":
+        raise InputError("--address joins a Ray cluster; pass --backend ray with it.")
     dom = domain(args.domain)
     cells = dom.cells(args.preset, rows=args.rows, columns=args.columns, seeds=args.seeds)
     if not cells:
@@ -233,6 +237,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     command = "ohio " + " ".join(args._argv)
     if not args.verbose:  # the progress bar says what runs; learners log at INFO
         logging.getLogger().setLevel(logging.WARNING)
+    args._resume_hint = (f"the finished cells are stored in {args.results}: rerun the same "
+                         "command to run the others (a cell that was running resumes from "
+                         "its checkpoint)")
     report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,
                        cpus_per_cell=args.cpus_per_cell, store=args.results,
                        progress=not args.quiet, command=command)
@@ -338,8 +345,9 @@ def _parser() -> argparse.ArgumentParser:
             "the one the controller states (returned, a module attribute HORIZON, or the\n"
             "number of policies in a sequence); one policy with no stated horizon is\n"
             "refused rather than guessed.\n\n"
-            "Completed chunks are checkpointed (--checkpoint, default OUT.partial/); after\n"
-            "an interruption rerun the same command with --resume."
+            "With the local backend completed chunks are checkpointed (--checkpoint,\n"
+            "default OUT.partial/); after an interruption rerun the same command with\n"
+            "--resume."
         ),
     )
     p_rel.add_argument("path", help="Trajectories file (.npz)")
@@ -440,9 +448,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, _Terminated) as err:
         what = "interrupted" if isinstance(err, KeyboardInterrupt) else "terminated"
         ckpt = getattr(args, "_checkpoint_dir", None)
+        hint = getattr(args, "_resume_hint", None)
         if ckpt is not None and (ckpt / "manifest.json").exists():
             print(f"ohio: {what}; completed chunks are saved in {ckpt}: rerun the same "
                   f"command with --resume to continue", file=sys.stderr)
+        elif hint is not None:
+            print(f"ohio: {what}; {hint}", file=sys.stderr)
         else:
             print(f"ohio: {what}", file=sys.stderr)
         return EXIT_SIGINT if isinstance(err, KeyboardInterrupt) else EXIT_SIGTERM

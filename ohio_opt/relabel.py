@@ -424,14 +424,16 @@ def relabel(
         The directory is kept afterwards; delete it when done.
     threads : int, optional
         Threads for the batched evaluation of the controller's maps; by default
-        ``OMP_NUM_THREADS`` if set, else all cores.
+        ``OMP_NUM_THREADS`` if set, else all cores. With ``backend="ray"``: the threads
+        of each shard, a Ray task of that many CPUs (default 1).
     carry : list of str, optional
         Extra fields of the trajectories (beyond the six core ones) to copy into the
         high-level dataset under the same names, taken at each kept window's first row
         (the row ``start_index`` points to, whose observation the high-level transition
         starts from). Unknown names are refused (DatasetError, listing the extra fields
         there are), and so are names the high-level dataset has itself (InputError):
-        the six core fields, ``goals``, ``residual``, ``converged`` and ``start_index``.
+        the six core fields, ``goals``, ``residual``, ``converged``, ``start_index``,
+        ``goal_std`` and ``goal_covariance``.
         A checkpoint holds only the inverse's solutions, which ``carry`` does not change,
         so a run may resume another's checkpoint with a different ``carry``.
     prior : array or callable, optional
@@ -624,6 +626,7 @@ def relabel(
             result = solve_sharded(inverse, solve_kwargs, fixed,
                                    np.searchsorted(np.flatnonzero(trajectories.episode_ends),
                                                    starts), chunk, address=address,
+                                   cpus_per_shard=threads or 1,
                                    progress=bool(progress), solve=_solve_chunked,
                                    concat=_concat)
         elif temporal_prior is None:

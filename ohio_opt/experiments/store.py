@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ohio_opt._files import atomic_write
-from ohio_opt.errors import DatasetError
+from ohio_opt.errors import DatasetError, InputError
 
 from .cells import Cell
 from .domain import CellOutcome
@@ -105,18 +105,27 @@ class CellRecord:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "a record") -> CellRecord:
-        if data.get("format") != FORMAT:
+        if not isinstance(data, Mapping) or data.get("format") != FORMAT:
+            fmt = data.get("format") if isinstance(data, Mapping) else type(data).__name__
             raise DatasetError(f"{source} is not a cell result ({FORMAT}); its format is "
-                               f"{data.get('format')!r}.")
+                               f"{fmt!r}.")
         known = {"format", "id", "cell", "scores", "mean", "std", "episodes", "reference",
                  "random", "violations", "violations_mean", "metrics", "budget", "wall_seconds"}
-        outcome = CellOutcome(scores=data["scores"], reference=data.get("reference"),
-                              random=data.get("random"), violations=data.get("violations"),
-                              metrics=dict(data.get("metrics") or {}),
-                              budget=dict(data.get("budget") or {}))
+        missing = [k for k in ("cell", "scores") if k not in data]
+        if missing:
+            raise DatasetError(f"{source} lacks {missing}; it is not a complete cell result. "
+                               "Delete the file to run the cell again.")
+        try:
+            outcome = CellOutcome(scores=data["scores"], reference=data.get("reference"),
+                                  random=data.get("random"), violations=data.get("violations"),
+                                  metrics=dict(data.get("metrics") or {}),
+                                  budget=dict(data.get("budget") or {}))
+            cell = Cell.from_dict(data["cell"])
+        except (InputError, TypeError, ValueError) as err:
+            raise DatasetError(f"{source} is not a valid cell result ({err}); delete the file "
+                               "to run the cell again.") from err
         info = {k: v for k, v in data.items() if k not in known}
-        return cls(Cell.from_dict(data["cell"]), outcome, float(data.get("wall_seconds", 0.0)),
-                   info)
+        return cls(cell, outcome, float(data.get("wall_seconds", 0.0)), info)
 
 
 class Store:

@@ -88,3 +88,25 @@ def test_domains_lists_the_entry_points(capsys):
     assert main(["results", "domains"]) == 0
     names = capsys.readouterr().out.split()
     assert "reacher" in names and "toy" in names
+
+
+def test_an_interrupted_run_says_how_to_continue_and_keeps_what_finished(tmp_path, capsys,
+                                                                          monkeypatch):
+    res = str(tmp_path / "results")
+    real = DOMAIN.run_cell
+
+    def run_cell(cell, context):
+        if cell.dataset == "hard":
+            raise KeyboardInterrupt
+        return real(cell, context)
+
+    monkeypatch.setattr(DOMAIN, "run_cell", run_cell)
+    assert main(["run", "toy", "--preset", "quick", "--seeds", "1", "--results", res,
+                 "--quiet"]) == 130
+    err = capsys.readouterr().err
+    assert f"interrupted; the finished cells are stored in {res}" in err
+    assert "rerun the same command" in err
+    assert len(Store(res).records("toy", "quick")) == 2  # the easy row's cells
+    assert main(["run", "toy", "--preset", "quick", "--address", "ray://head:10001",
+                 "--results", res]) == 2
+    assert "pass --backend ray with it" in capsys.readouterr().err

@@ -143,6 +143,23 @@ def test_store_records_everything_and_round_trips(tmp_path):
         store.records("toy")
 
 
+def test_an_incomplete_or_malformed_record_is_a_dataset_error(tmp_path):
+    store = Store(tmp_path / "results")
+    cell = DOMAIN.cells("quick")[0]
+    _run_and_store(store, [cell], tmp_path)
+    path = store.path(cell)
+    good = json.loads(path.read_text())
+    for broken in ({k: v for k, v in good.items() if k != "scores"},
+                   {**good, "cell": {**good["cell"], "seed": "zero"}},
+                   {**good, "scores": []}):
+        path.write_text(json.dumps(broken))
+        with pytest.raises(DatasetError, match="delete the file|Delete the file"):
+            store.load(cell)
+    path.write_text("[1, 2]")
+    with pytest.raises(DatasetError, match="not a cell result"):
+        store.load(cell)
+
+
 def test_outcome_checks_its_arrays():
     with pytest.raises(InputError, match="at least one"):
         CellOutcome(scores=[])

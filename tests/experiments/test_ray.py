@@ -137,6 +137,27 @@ def test_relabel_on_ray_is_byte_identical_to_serial(cluster, method):
           oo.relabel(traj, inv, progress=False, chunk_size=5, backend="ray"))
 
 
+@pytest.mark.filterwarnings("ignore::ohio_opt.errors.IdentifiabilityWarning")
+def test_relabel_threads_are_each_shards_cpus_on_ray(cluster, monkeypatch):
+    import ohio_opt as oo
+    from ohio_opt.experiments import sharding
+
+    traj, pol, dyn = _pendulum_data(episodes=4, steps=6)
+    inv = oo.derive_inverse(pol, dyn, horizon=3)
+    seen = []
+    real = sharding.solve_sharded
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["cpus_per_shard"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sharding, "solve_sharded", spy)
+    _same(oo.relabel(traj, inv, progress=False, threads=2, backend="ray"),
+          oo.relabel(traj, inv, progress=False))
+    oo.relabel(traj, inv, progress=False, backend="ray")
+    assert seen == [2, 1]
+
+
 def test_shards_cut_between_episodes_or_on_chunk_boundaries():
     from ohio_opt.experiments.sharding import shard_bounds
 
