@@ -63,9 +63,15 @@ failed cells with their tracebacks (:class:`RunReport`) and shows a progress bar
 folder, so a cell whose worker died resumes where it stopped. The ``ohio run`` and ``ohio
 results`` commands wrap these.
 
-**Relabelling on Ray**: ``relabel(..., backend="ray", address=None)`` shards the windows
-by episode over Ray tasks (``sharding``) and returns the serial run's dataset byte for
-byte (``ohio relabel --backend ray``).
+Each cell runs on ``cpus_per_cell`` threads: torch's, CasADi's batched maps' and
+``OMP_NUM_THREADS`` are set for the cell and restored after it, on either backend. A cell's
+checkpoints are removed only once its result is stored.
+
+**Relabelling and evaluation on Ray**: ``relabel(..., backend="ray", address=None)``
+shards the windows by episode over Ray tasks (``sharding``) and returns the serial run's
+dataset byte for byte (``ohio relabel --backend ray``); ``evaluate(..., backend="ray")``
+shards the episodes, each task building its environment from the pickled factory, and
+returns the serial run's episodes.
 
 Nothing here imports torch; ray is imported only when the Ray backend is used.
 """

@@ -114,8 +114,9 @@ class CellContext:
     until the cell's result is stored, so an interrupted cell resumes there);
     ``cache_dir`` holds artefacts the cells of a domain share (datasets, relabelled
     datasets, experts, learned models), built once through :meth:`shared`. ``device`` is
-    ``"cpu"`` or ``"cuda"``, ``threads`` the CPU threads the cell may use, ``budget`` the
-    preset's sizes, ``log`` a logger named after the cell.
+    ``"cpu"`` or ``"cuda"``, ``threads`` the CPU threads the cell may use (the runner has
+    set torch's and CasADi's thread counts to it), ``budget`` the preset's sizes, ``log``
+    a logger named after the cell.
     """
 
     def __init__(self, cell: Cell, preset: Preset, *, root: str | os.PathLike[str] | None = None,
