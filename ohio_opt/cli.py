@@ -366,7 +366,8 @@ def _parser() -> argparse.ArgumentParser:
                             "dual_lp and kkt output")
     p_rel.add_argument("--threads", type=_positive_int, default=None,
                        help="threads for batched evaluation (default: OMP_NUM_THREADS, "
-                            "else all cores)")
+                            "else all cores); with --backend ray, each shard's CPUs "
+                            "(default 1)")
     p_rel.add_argument("--carry", nargs="+", default=None, metavar="FIELD",
                        help="extra fields of the trajectories to copy into the output (at "
                             "each kept window's first row)")

@@ -254,6 +254,12 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
     try:
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+        from .sharding import check_fits
+
+        check_fits(ray, cpus, 1 if device == "cuda" else 0, "cell",
+                   "cpus_per_cell (--cpus-per-cell)" + (" or use device='cpu'"
+                                                         if device == "cuda" else ""))
+
         task = ray.remote(_ray_task).options(
             num_cpus=cpus, num_gpus=1 if device == "cuda" else 0, max_retries=max_retries,
             retry_exceptions=False)

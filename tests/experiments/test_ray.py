@@ -287,3 +287,21 @@ def test_evaluate_on_ray_gives_the_serial_episodes(cluster):
 
     with pytest.raises(InputError, match="multiple of the environment's num_envs"):
         oo.evaluate(NoisyAgent(), lambda: DriftEnv(num_envs=2), 5, seed=0, backend="ray")
+
+
+@pytest.mark.filterwarnings("ignore::ohio_opt.errors.IdentifiabilityWarning")
+def test_a_task_no_node_can_run_is_refused_instead_of_waiting_for_ever(cluster, tmp_path):
+    import ohio_opt as oo
+    from ohio_opt.errors import InputError
+
+    cells = DOMAIN.cells("quick")[:1]
+    with pytest.raises(InputError, match=r"each cell needs 3 CPU\(s\) but no node.*the "
+                                         r"largest has 2 CPU\(s\)"):
+        _run(cells, tmp_path, cpus_per_cell=3)
+    with pytest.raises(InputError, match=r"1 GPU\(s\).*use device='cpu'"):
+        _run(cells, tmp_path, device="cuda")
+    traj, pol, dyn = _pendulum_data(episodes=2, steps=6)
+    inv = oo.derive_inverse(pol, dyn, horizon=3)
+    with pytest.raises(InputError, match="relabelling shard needs 3 CPU.*lower threads"):
+        oo.relabel(traj, inv, progress=False, threads=3, backend="ray")
+    assert not Store(tmp_path / "results").has(cells[0])
