@@ -9,7 +9,9 @@ constraint violations where the environment reports them in ``info`` (by default
 episodes side by side (a ``num_envs`` attribute, observations and rewards with a leading
 axis of that size, all episodes of one reset ending together) are run a batch at a time.
 Policies that need more than the observation read ``info`` (``step(observation, info)``)
-or hold the environment they act in. :class:`LearningCurve` collects
+or hold the environment they act in. ``backend="ray"`` shards the episodes over Ray
+tasks, each building its own environment, with the serial run's episodes as the result
+(see :func:`evaluate`). :class:`LearningCurve` collects
 evaluations over training and saves them as a PNG (matplotlib, Agg backend) and CSV.
 Torch is not imported here.
 """
@@ -257,7 +259,9 @@ def evaluate(
         ``reset(seed=seed + i)`` and the agent's ``reset(seed=seed + i)``, so the result
         is the serial one, episode for episode, wherever an episode depends only on its
         seed (what an agent carries from one episode into the next does not cross
-        shards). The agent, ``env_factory`` and ``reset_options`` travel pickled
+        shards; each task runs on one thread, so arithmetic whose rounding depends on the
+        thread count, such as large multi-threaded torch products, may differ in the last
+        bits). The agent, ``env_factory`` and ``reset_options`` travel pickled
         together (cloudpickle, CasADi functions through CasADi's serialisation), so an
         agent holding the environment that ``env_factory`` returns gets that
         environment's copy on the worker; lambdas and closures travel by value, but an

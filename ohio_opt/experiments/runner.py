@@ -14,14 +14,12 @@ store rather than Tune's. ``ray`` is imported only when ``backend="ray"``.
 
 from __future__ import annotations
 
-import contextlib
-import importlib.util
 import os
 import platform
 import sys
 import time
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +28,7 @@ from ohio_opt.errors import InputError
 
 from .cells import Cell
 from .domain import CellContext, CellOutcome, Domain, domain
+from .resources import worker_threads
 from .store import Store, run_info
 
 __all__ = ["run_cells", "RunReport", "CellFailure", "execute_cell", "BACKENDS"]
@@ -73,36 +72,6 @@ class RunReport:
 
 def _indent(text: str) -> str:
     return "\n".join("    " + line for line in text.splitlines())
-
-
-@contextlib.contextmanager
-def worker_threads(threads: int, *, import_torch: bool = True) -> Iterator[None]:
-    """Within the block, one cell (or shard) runs on ``threads`` CPU threads.
-
-    torch's intra-op threads (``ohio_opt.rl.utils.torch_threads``; torch is imported for
-    it when installed, unless ``import_torch=False``, where only a torch already loaded is
-    set), CasADi's batched maps (``thread_limit``) and ``OMP_NUM_THREADS`` for libraries
-    loaded during the block; each is restored on exit. The caller's ``OMP_NUM_THREADS``
-    does not override the cell's count.
-    """
-    from ohio_opt._batch import thread_limit
-
-    saved = os.environ.get("OMP_NUM_THREADS")
-    os.environ["OMP_NUM_THREADS"] = str(int(threads))
-    try:
-        with contextlib.ExitStack() as stack:
-            stack.enter_context(thread_limit(int(threads)))
-            if "torch" in sys.modules or (
-                    import_torch and importlib.util.find_spec("torch") is not None):
-                from ohio_opt.rl.utils import torch_threads
-
-                stack.enter_context(torch_threads(int(threads)))
-            yield
-    finally:
-        if saved is None:
-            os.environ.pop("OMP_NUM_THREADS", None)
-        else:
-            os.environ["OMP_NUM_THREADS"] = saved
 
 
 def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: str = "cpu",
@@ -254,7 +223,7 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
     try:
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        from .sharding import check_fits
+        from .resources import check_fits
 
         check_fits(ray, cpus, 1 if device == "cuda" else 0, "cell",
                    "cpus_per_cell (--cpus-per-cell)" + (" or use device='cpu'"

@@ -72,19 +72,6 @@ def _gather(ray: Any, refs: Any) -> Any:
         raise
 
 
-def check_fits(ray: Any, cpus: float, gpus: float, what: str, knob: str) -> None:
-    """Refuse a task that no node of the Ray cluster can run (Ray would wait for ever)."""
-    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
-    if any(r.get("CPU", 0.0) >= cpus and r.get("GPU", 0.0) >= gpus for r in nodes):
-        return
-    most = max((r.get("CPU", 0.0) for r in nodes), default=0.0)
-    gpu = max((r.get("GPU", 0.0) for r in nodes), default=0.0)
-    need = f"{cpus:g} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else "")
-    raise InputError(f"each {what} needs {need} but no node of the Ray cluster has that "
-                     f"(the largest has {most:g} CPU(s) and {gpu:g} GPU(s)); lower {knob}, "
-                     "or join a cluster with such a node (address=).")
-
-
 def _rows(v: Any, lo: int, hi: int) -> Any:
     if v is None:
         return None
@@ -129,6 +116,8 @@ def solve_sharded(inverse: Any, kwargs: dict[str, Any], fixed: dict[str, Any],
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
     try:
+        from .resources import check_fits
+
         check_fits(ray, cpus_per_shard, 0, "relabelling shard", "threads")
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
         n = shards or max(1, int(4 * cpus / cpus_per_shard))
@@ -200,7 +189,7 @@ def _probe_width(width: Callable[[Any], int | None], blob: bytes) -> int | None:
 
 def _evaluate_shard(run: Callable[..., dict[str, Any]], blob: bytes, first: int, count: int,
                     seed: int, options: dict[str, Any]) -> dict[str, Any]:
-    from .runner import worker_threads
+    from .resources import worker_threads
 
     agent, env_factory, reset_options = _unpickle(blob)
     with worker_threads(1, import_torch=False):
