@@ -84,6 +84,10 @@ experiment.py``, presets ``quick``, ``reduced``, ``paper``)::
     ohio run vehicle_routing --preset reduced
     ohio results table vehicle_routing --preset reduced
 
+or from here, ``--runner PRESET [--results DIR] [--seeds N] [--cities ...]
+[--runner-columns ...]``: the cities' rows run through ``run_cells`` (cells already
+stored are skipped) and Table 4 is printed from the store with the claims.
+
 ``--preset paper`` sets the paper's budget where the flags are left at their defaults:
 width 256, 200k updates per offline agent, 3 seeds, 10 evaluation episodes, 500-episode
 datasets, 3,000 online SAC episodes, and for ``--transfer`` 200 critic-only episodes with
@@ -410,6 +414,29 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
     print(f"\nplot: {path} ({time.perf_counter() - t0:.0f} s)")
 
 
+def run_table(preset: str, cities: list[str], seeds: int | None, results: Path,
+              device: str, columns: list[str] | None = None) -> int:
+    """Table 4's cells of ``cities`` through ``run_cells``, printed from the store."""
+    from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
+    from ohio_opt.problems.vehicle_routing.experiment import DOMAIN
+
+    unknown = [c for c in cities if c not in {r.rsplit(" ", 1)[0] for r in DOMAIN.rows}]
+    if unknown:
+        raise SystemExit(f"Table 4 has no rows for {unknown}; choose from "
+                         f"{sorted({r.rsplit(' ', 1)[0] for r in DOMAIN.rows})}")
+    rows = [r for r in DOMAIN.rows if r.rsplit(" ", 1)[0] in cities]
+    try:
+        cells = DOMAIN.cells(preset, rows=rows, columns=columns, seeds=seeds)
+    except oo.OhioError as err:
+        raise SystemExit(str(err)) from err
+    report = run_cells(cells, store=results, device=device, progress=False,
+                       domains={DOMAIN.name: DOMAIN})
+    print(render_markdown(build_table(DOMAIN, Store(results), preset)))
+    for failure in report.failed:
+        print(f"failed: {failure.cell}: {failure.error}", file=sys.stderr)
+    return 1 if report.failed else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="2 episodes per row (CI)")
@@ -486,7 +513,18 @@ def main(argv: list[str] | None = None) -> int:
                              "learner's first seed during training")
     parser.add_argument("--diagnostics-every", type=int, default=None,
                         help="updates between diagnostics (default: a fifth of the updates)")
+    parser.add_argument("--runner", metavar="PRESET", default=None,
+                        help="run Table 4 on the experiment runner at this preset (quick, "
+                             "reduced, paper) and print it from the store")
+    parser.add_argument("--results", type=Path, default=Path("results"),
+                        help="the results store of --runner")
+    parser.add_argument("--runner-columns", nargs="*", default=None,
+                        help="only these columns of Table 4 with --runner (e.g. behaviour "
+                             "'OHIO IQL')")
     args = parser.parse_args(argv)
+    if args.runner is not None:
+        return run_table(args.runner, args.cities, args.seeds, args.results, args.device,
+                         args.runner_columns)
     apply_preset(args)
     episodes = 2 if args.quick else args.episodes
     data_episodes = 2 if args.quick else args.dataset_episodes

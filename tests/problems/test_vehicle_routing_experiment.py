@@ -103,3 +103,21 @@ def test_an_offline_cell_resumes_from_its_checkpoint(cache, one_thread):
     with pytest.raises(InputError, match="has no cell"):
         d.run_cell(type(cell)("vehicle_routing", "porto INF", "OHIO IQL", "OHIO", "IQL", 0,
                               "quick"), ctx)
+
+
+def test_the_example_runs_its_table_through_the_runner(cache, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[2] / "examples" / "vehicle_routing.py"
+    cmd = [sys.executable, str(example), "--runner", "quick", "--cities", "nyc_brooklyn",
+           "--runner-columns", "behaviour", "OHIO BC", "--results", str(tmp_path / "res")]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=True).stdout
+    assert "| nyc_brooklyn DISP | " in out and "(45.8 ± 0.7)" in out
+    assert "shenzhen_downtown_west" not in out.split("Budget")[0]
+    assert len(Store(tmp_path / "res").records("vehicle_routing", "quick")) == 8
+    assert "Claims:" in out and "OHIO >= the behaviour policy" in out
+    bad = subprocess.run([*cmd[:4], "--cities", "porto"], capture_output=True, text=True,
+                         timeout=120)
+    assert bad.returncode != 0 and "no rows for ['porto']" in bad.stderr
