@@ -34,90 +34,57 @@ Measured (2 episodes per cell), our INF is nearly flat over the grid (NYC 53-59k
 for H >= 4 in Shenzhen (61k to 43-53k): our region-level surplus-to-deficit reading of
 INF does not reproduce the paper's sensitivity to H, though it matches its best cells.
 
-With ``--agents`` it also trains agents offline on each relabelled dataset, and online with
-SAC on each city, and prints the paper's Table 4 (``problems/vehicle_routing/agents.py``
-describes the agents):
+With ``--agents`` it also prints the paper's Table 4, run by ``ohio_opt.experiments.run_cells``
+over the cells of ``ohio_opt.problems.vehicle_routing.experiment.DOMAIN`` at ``--preset``
+(``quick``, ``reduced``, ``paper``; that module's docstring lists every size and what a
+cell does). Cells already in the store (``--results``, default ``results``) are read back,
+not rerun, so this is the same table as ``ohio run vehicle_routing --preset P`` followed by
+``ohio results table vehicle_routing --preset P``:
 
-3. eight dataset rows (city x behaviour policy); columns the behaviour policy, E2E
-   SAC / BC / IQL / CQL and OHIO SAC / BC / IQL / CQL. Each cell is the normalised score
-   ``100 * profit / oracle`` as mean +- std over ``--seeds`` training seeds of each
-   agent's mean profit over the evaluation episodes (the behaviour policy: over its
-   episodes), with the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``;
-   both normalise by the 6-step receding-horizon oracle). SAC is
-   trained online from scratch (``train_sac``: ``--sac-episodes`` episodes, uniform random
-   actions for the first ``--sac-warmup`` env steps, then one update per step) on each
-   city, not on a dataset, so the four rows of a city share its SAC cells; its
-   per-feature observation statistics are fitted on the observations of the city's four
-   behaviour datasets pooled. OHIO SAC acts through ``make_env`` (goal
-   shares ``2 s - 1`` -> the LP), E2E SAC through ``make_env`` (edge shares ``2 p - 1`` ->
-   ``floor(share * idle)``, as deployed). OHIO: GCN + Dirichlet over stations
-   (tanh-Gaussian on ``2 s - 1`` for CQL and SAC), deployed as an
-   ``oo.HierarchicalAgent`` (horizon 1) over ``GoalController`` (shares -> integer
-   counts -> rebalancing LP). E2E: the same GCN, a Gaussian per edge
-   from the two endpoint embeddings (the share of the origin's idle vehicles), deployed
-   directly with flows ``floor(share * idle)``, capped so no station sends more vehicles
-   than it has. Settings (``AgentSettings``): IQL discount 0.97, temperature 3, expectile
-   0.9, batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10
-   sampled actions, no Lagrange; BC mean squared error on the Dirichlet mean (OHIO) or
-   the tanh mean (E2E), learning rate 1e-3; SAC discount 0.97, reward scale 0.01, fixed
-   temperature 0.3 (``--sac-temperature``), learning rates 3e-4. The paper trains for
-   200k updates; its datasets hold 10,000 transitions (500 twenty-step episodes), the
-   default ``--dataset-episodes`` here (collection is cheap), while the
-   update counts here are far smaller (``--steps``),
-   so the numbers are a reduced-scale reproduction. Every agent is evaluated with
-   ``oo.evaluate`` on the episodes of the behaviour policies.
+3. eight dataset rows (city x behaviour policy; ``--cities`` / ``--rows`` select them),
+   columns the behaviour policy, E2E SAC / BC / IQL / CQL and OHIO SAC / BC / IQL / CQL
+   (``--columns``), each cell the normalised score ``100 * profit / oracle`` (the 6-step
+   oracle) as mean +- std over the seeds (``--seeds N``: seeds 0..N-1; default the
+   preset's), the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``); then
+   the budget line and each of the paper's claims checked on the numbers (OHIO >= E2E with
+   the same algorithm, OHIO >= the behaviour policy, E2E SAC fails while OHIO SAC holds),
+   and the online SAC agents' training profits (normalised, mean over seeds, from the
+   stored records). ``--backend ray`` runs one Ray task per cell; ``--device cuda`` trains
+   on a GPU (meant for ``--preset paper``: width 256, 200k updates, 3 seeds).
 
-After the table it prints each of the paper's claims with the measured figures: OHIO >=
-E2E with the same algorithm (cells where it holds, and those where it fails); OHIO >= the
-behaviour policy (per dataset, the best OHIO cell against the behaviour score); E2E SAC
-fails while OHIO SAC holds (per city). With ``--diagnostics`` it trains the first seed of
-every offline learner through ``fit_with_diagnostics`` and prints, every
-``--diagnostics-every`` updates (default a fifth), the mean log-probability of the
-dataset actions per entry, the mean distance between the deployed action and the
-dataset's, the Dirichlet concentrations (sum, median, share below one, share at the
-numerical floor) and the Gaussian scales (``agents.head_diagnostics``).
+Two separate modes train agents outside the table (their numbers are not Table 4 cells):
 
-The same table runs cell by cell on the experiment runner, resumable, each finished cell
-stored as JSON under ``results/vehicle_routing/<preset>/`` (``problems/vehicle_routing/
-experiment.py``, presets ``quick``, ``reduced``, ``paper``)::
-
-    ohio run vehicle_routing --preset reduced
-    ohio results table vehicle_routing --preset reduced
-
-or from here, ``--runner PRESET [--results DIR] [--seeds N] [--cities ...]
-[--runner-columns ...]``: the cities' rows run through ``run_cells`` (cells already
-stored are skipped) and Table 4 is printed from the store with the claims.
-
-``--preset paper`` sets the paper's budget where the flags are left at their defaults:
-width 256, 200k updates per offline agent, 3 seeds, 10 evaluation episodes, 500-episode
-datasets, 3,000 online SAC episodes, and for ``--transfer`` 200 critic-only episodes with
-the offline share decaying 0.5 -> 0 over 3,000 episodes. Meant for a GPU: add ``--device
-cuda`` (an error names the problem when torch sees no GPU).
-
-With ``--transfer`` it runs a small version of the paper's fine-tuning figure instead:
-
-4. an OHIO CQL agent trained offline on the NYC dataset of ``--transfer-policy`` is
-   copied into an OHIO SAC agent on Shenzhen (the GCN and per-node MLPs share weights
-   over stations, and the observation statistics are per feature, so only the graph
-   changes: ``SAC.initialize_from``), evaluated there zero-shot, fine-tuned online for
-   ``--transfer-episodes`` episodes with ``SAC.train_online(..., offline_dataset=...)``
-   (the Shenzhen dataset of the same policy; the critics learn alone for the first
-   ``--transfer-critic-episodes`` episodes, by default a fifth of them, and the offline
-   share of each batch falls from 0.5 to 0 over the run), with the deterministic policy
-   evaluated every ``--transfer-eval-every`` episodes and at the end. It prints those
-   evaluations and the normalised score of each (stochastic) training episode beside the
-   Shenzhen behaviour policy's, and plots them (``--out``, default ``examples/output``).
+- ``--diagnostics`` trains the first seed of every offline learner (E2E and OHIO x BC, IQL,
+  CQL) on each relabelled dataset at the preset's width and updates through
+  ``fit_with_diagnostics`` and prints, every ``--diagnostics-every`` updates (default a
+  fifth), the mean log-probability of the dataset actions per entry, the mean distance
+  between the deployed action and the dataset's, the Dirichlet concentrations (sum,
+  median, share below one, share at the numerical floor) and the Gaussian scales
+  (``agents.head_diagnostics``).
+- ``--transfer`` runs a small version of the paper's fine-tuning figure instead of the
+  rows above: an OHIO CQL agent trained offline (the preset's width, CQL updates and
+  dataset size) on the NYC dataset of ``--transfer-policy`` is copied into an OHIO SAC
+  agent on Shenzhen (the GCN and per-node MLPs share weights over stations, and the
+  observation statistics are per feature, so only the graph changes:
+  ``SAC.initialize_from``), evaluated there zero-shot, fine-tuned online for
+  ``--transfer-episodes`` episodes (by preset: quick 2, reduced 30, paper 3,000) with
+  ``SAC.train_online(..., offline_dataset=...)`` (the Shenzhen dataset of the same policy;
+  the critics learn alone for the first ``--transfer-critic-episodes`` episodes, by default
+  a fifth of them, 200 at ``paper``, and the offline share of each batch falls from 0.5 to
+  0 over the run), with the deterministic policy evaluated every ``--transfer-eval-every``
+  episodes and at the end. It prints those evaluations and the normalised score of each
+  (stochastic) training episode beside the Shenzhen behaviour policy's, and plots them
+  (``--out``, default ``examples/output``).
 
     python examples/vehicle_routing.py --quick          # CI: 2 episodes each
     python examples/vehicle_routing.py --episodes 3 --inf-grid   # the appendix's INF grid
     python examples/vehicle_routing.py [--episodes 10] [--dataset-episodes 500] [--out DIR]
-    python examples/vehicle_routing.py --quick --agents [--algos SAC,BC,IQL,CQL] [--kinds E2E,OHIO]
-    python examples/vehicle_routing.py --agents --episodes 3 --dataset-episodes 10 \
-        --steps 500 --hidden 64 --seeds 3      # a reduced-scale Table 4
-    python examples/vehicle_routing.py --agents --algos SAC --sac-episodes 30  # SAC only
-    python examples/vehicle_routing.py --transfer [--transfer-episodes 30]
-    python examples/vehicle_routing.py --agents --diagnostics --cities nyc_brooklyn
+    python examples/vehicle_routing.py --quick --agents --cities nyc_brooklyn
+    python examples/vehicle_routing.py --agents --preset reduced    # the stored Table 4
+    python examples/vehicle_routing.py --agents --columns behaviour "OHIO IQL" --seeds 3
     python examples/vehicle_routing.py --agents --preset paper --device cuda  # a GPU
+    python examples/vehicle_routing.py --diagnostics --cities nyc_brooklyn
+    python examples/vehicle_routing.py --transfer [--transfer-episodes 30]
     python examples/vehicle_routing.py --transfer --preset paper --device cuda
 """
 
@@ -127,6 +94,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -145,29 +113,13 @@ from ohio_opt.problems.vehicle_routing import (
     collect,
     evaluate_policy,
     load_scenario,
-    node_features,
     relabel_dataset,
 )
-from ohio_opt.problems.vehicle_routing.agents import (
-    KINDS,
-    SAC_WARMUP_STEPS,
-    AgentSettings,
-    agent_returns,
-    e2e_dataset,
-    fit_with_diagnostics,
-    make_env,
-    make_learner,
-    make_sac,
-    ohio_dataset,
-    train_sac,
-)
-from ohio_opt.rl import FineTuneSchedule
+from ohio_opt.problems.vehicle_routing.experiment import DOMAIN
 
-# Evaluation and collection draw from separate seed streams.
+# Evaluation and collection draw from separate seed streams (the DOMAIN's).
 EVAL_SEED = 100
 DATA_SEED = 200
-# Episodes per offline dataset: the research code's 10,000 transitions of 20 steps.
-DATASET_EPISODES = 500
 # The appendix's INF grid search: raw returns in thousands, rows H, columns rho = 1, 2, ...
 PAPER_INF_GRID: dict[str, dict[int, tuple[float, ...]]] = {
     "nyc_brooklyn": {
@@ -186,38 +138,21 @@ PAPER_INF_GRID: dict[str, dict[int, tuple[float, ...]]] = {
         6: (48.61, 43.13, 43.44, 43.44, 43.44, 44.19),
     },
 }
-# Table 4's columns: agent families and algorithms (SAC online, the others offline).
-TABLE_KINDS = ("E2E", "OHIO")
-TABLE_ALGOS = ("SAC", "BC", "IQL", "CQL")
-# Training updates per agent (the paper: 200k) and seeds; --quick uses the QUICK_* values.
-STEPS, QUICK_STEPS = 2000, 50
-QUICK_IQL_STEPS, QUICK_CQL_STEPS = 20, 10
-SEEDS, QUICK_SEEDS = 3, 2
-# SAC from scratch: online episodes (20 steps each) and warm-up env steps per agent.
-SAC_EPISODES, QUICK_SAC_EPISODES = 30, 2
-QUICK_SAC_WARMUP = 20
-# Paper's GNN: one GCN layer with a residual, MLP 256 per node (a narrower one in --quick).
-HIDDEN, QUICK_HIDDEN = 256, 16
-# Transfer: online SAC episodes on Shenzhen.
-TRANSFER_EPISODES = 30
-# --preset paper: the paper's budget (200k updates, width 256; SAC's schedule: 200
-# critic-only episodes, then the offline share decays 0.5 -> 0 over 3,000 episodes).
-PAPER_PRESET: dict[str, int] = {
-    "hidden": 256, "steps": 200_000, "seeds": 3, "episodes": 10,
-    "sac_episodes": 3_000, "transfer_episodes": 3_000, "transfer_critic_episodes": 200,
-    "dataset_episodes": DATASET_EPISODES,
-}
+# --transfer: online SAC episodes on Shenzhen per preset, and critic-only episodes at
+# ``paper`` (the paper's schedule: 200, then the offline share decays 0.5 -> 0 over 3,000).
+TRANSFER_EPISODES = {"quick": 2, "reduced": 30, "paper": 3_000}
+PAPER_CRITIC_EPISODES = 200
+OFFLINE_ALGOS = ("BC", "IQL", "CQL")
+FAMILIES = ("E2E", "OHIO")
 
 
-def apply_preset(args: argparse.Namespace) -> None:
-    """Fill the settings left at their defaults from ``--preset`` (explicit flags win)."""
-    if args.preset == "paper":
-        defaults = {"episodes": 10, "dataset_episodes": DATASET_EPISODES}
-        for key, value in PAPER_PRESET.items():
-            if getattr(args, key) is None or getattr(args, key) == defaults.get(key):
-                setattr(args, key, value)
-    if args.transfer_episodes is None:
-        args.transfer_episodes = TRANSFER_EPISODES
+def agent_settings(preset: str, device: str, algo: str = "CQL") -> Any:
+    """``AgentSettings`` at the runner preset's width and ``algo``'s updates."""
+    from ohio_opt.problems.vehicle_routing.agents import AgentSettings
+
+    sizes = DOMAIN.preset(preset).sizes
+    return AgentSettings(steps=int(sizes[f"{algo.lower()}_updates"]),
+                         hidden=int(sizes["width"]), device=device)
 
 
 def _row(name: str, profits: np.ndarray, oracle_mean: float, oracle_end_mean: float,
@@ -244,79 +179,63 @@ def inf_grid(city: str, episodes: int, **settings: object) -> str:
     return "\n".join(lines)
 
 
-def _score_cell(values: np.ndarray, oracle_mean: float, paper: str) -> str:
-    score = np.array([normalised_score(v, oracle_mean) for v in np.atleast_1d(values)])
-    return f"{score.mean():.1f} ± {score.std():.1f} ({paper})"
+def table4(preset: str, rows: list[str], columns: list[str] | None, seeds: int | None,
+           results: Path, backend: str, device: str, progress: bool) -> tuple[str, bool]:
+    """Table 4's cells of ``rows`` through ``run_cells`` (stored cells are read back), the
+    table rendered from the store with the claims and the SAC training profits.
+
+    Returns the text and whether every cell ran."""
+    from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
+
+    cells = DOMAIN.cells(preset, rows=rows, columns=columns, seeds=seeds)
+    report = run_cells(cells, store=results, backend=backend, device=device,
+                       progress=progress, domains={DOMAIN.name: DOMAIN})
+    for failure in report.failed:
+        print(f"failed: {failure.cell}: {failure.error}", file=sys.stderr)
+    store = Store(results)
+    lines = [render_markdown(build_table(DOMAIN, store, preset))]
+    wanted = {c.id for c in cells}
+    curves: dict[str, list[np.ndarray]] = {}
+    for r in store.records(DOMAIN.name, preset):
+        if r.cell.id in wanted and r.cell.algorithm == "SAC" and r.cell.dataset.endswith(
+                " INF"):
+            city = r.cell.dataset.rsplit(" ", 1)[0]
+            returns = np.asarray(r.outcome.metrics["training_returns"], dtype=float)
+            curves.setdefault(f"{city} {r.cell.family} SAC", []).append(
+                100 * returns / r.outcome.reference)
+    if curves:
+        lines += ["", "Online SAC training episodes (stochastic policy), normalised, mean "
+                  "over seeds:", ""]
+        lines += [f"- {name} ({len(runs)} seed(s)): " + ", ".join(
+            f"{v:.0f}" for v in np.mean(runs, axis=0)) for name, runs in curves.items()]
+    return "\n".join(lines), report.ok
 
 
-def table4(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> str:
-    """Table 4 as markdown from ``(dataset, behaviour profits, oracle mean, agents)``.
+def diagnostics(preset: str, device: str, city: str, highs: dict[str, oo.HighLevelDataset],
+                trajs: dict[str, oo.Trajectories], every: int | None) -> str:
+    """The first seed of every offline learner on ``city``'s datasets through
+    ``fit_with_diagnostics`` at the preset's sizes: one line per diagnostics checkpoint."""
+    from ohio_opt.problems.vehicle_routing.agents import (
+        e2e_dataset,
+        fit_with_diagnostics,
+        make_learner,
+        ohio_dataset,
+    )
 
-    ``agents`` maps a column (``"OHIO BC"``) to the seeds' mean profits; columns without
-    an entry print "not run".
-    """
-    columns = [f"{k} {a}" for k in TABLE_KINDS for a in TABLE_ALGOS]
-    lines = ["| dataset | behaviour | " + " | ".join(columns) + " |",
-             "|---|" + "---:|" * (len(columns) + 1)]
-    for name, behaviour, oracle_mean, agents in rows:
-        cells = [_score_cell(behaviour, oracle_mean, cell_text(TABLE4, name, "behaviour"))]
-        for col in columns:
-            paper = cell_text(TABLE4, name, col)
-            cells.append(_score_cell(agents[col], oracle_mean, paper) if col in agents
-                         else f"not run ({paper})")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def _mean_score(values: np.ndarray, oracle_mean: float) -> float:
-    return float(np.mean([normalised_score(v, oracle_mean) for v in np.atleast_1d(values)]))
-
-
-def claims(rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]]) -> str:
-    """The paper's Table 4 claims, each with the measured figures (normalised scores)."""
-    lines = []
-    pairs, held = [], 0
-    for name, _, oracle_mean, agents in rows:
-        for algo in TABLE_ALGOS:
-            if f"OHIO {algo}" in agents and f"E2E {algo}" in agents:
-                o = _mean_score(agents[f"OHIO {algo}"], oracle_mean)
-                e = _mean_score(agents[f"E2E {algo}"], oracle_mean)
-                held += o >= e
-                if o < e:
-                    pairs.append(f"{name} {algo} {o:.1f} < {e:.1f}")
-    total = sum(f"OHIO {a}" in ag and f"E2E {a}" in ag for *_, ag in rows for a in TABLE_ALGOS)
-    if total:
-        lines.append(f"- OHIO >= E2E with the same algorithm (paper: in every cell): holds in "
-                     f"{held} of {total} cells" + (f"; fails: {'; '.join(pairs)}" if pairs
-                                                    else ""))
-    beh = []
-    for name, behaviour, oracle_mean, agents in rows:
-        b = _mean_score(behaviour, oracle_mean)
-        ohio = {a: _mean_score(agents[f"OHIO {a}"], oracle_mean) for a in TABLE_ALGOS
-                if f"OHIO {a}" in agents}
-        if ohio:
-            best = max(ohio, key=lambda a: ohio[a])
-            beh.append((name, b, best, ohio[best], sum(v >= b for v in ohio.values()),
-                        len(ohio)))
-    if beh:
-        lines.append(
-            "- OHIO >= the behaviour policy (paper: NYC INF 98.1 vs 98.5, DISP 94.1 vs "
-            "45.8): best OHIO >= behaviour in "
-            f"{sum(r[3] >= r[1] for r in beh)} of {len(beh)} datasets; "
-            + "; ".join(f"{n}: OHIO {a} {v:.1f} vs {b:.1f} ({k} of {m} OHIO cells >=)"
-                        for n, b, a, v, k, m in beh))
-    sac = {}
-    for name, _, oracle_mean, agents in rows:
-        city = name.rsplit(" ", 1)[0]
-        if "E2E SAC" in agents and "OHIO SAC" in agents and city not in sac:
-            sac[city] = (_mean_score(agents["E2E SAC"], oracle_mean),
-                         _mean_score(agents["OHIO SAC"], oracle_mean))
-    if sac:
-        lines.append(
-            "- E2E SAC fails while OHIO SAC holds (paper: -35.2 vs 98.0 NYC, -7.7 vs 95.5 "
-            "Shenzhen): " + "; ".join(f"{c}: E2E {e:.1f}, OHIO {o:.1f}"
-                                      for c, (e, o) in sac.items()))
-    return "\n".join(lines) if lines else "(no cells to compare)"
+    sc = load_scenario(city)
+    diag: dict[str, list[dict[str, float]]] = {}
+    for name in POLICIES:
+        for kind in FAMILIES:
+            for algo in OFFLINE_ALGOS:
+                settings = agent_settings(preset, device, algo)
+                learner = make_learner(kind, algo, sc, 0, settings)
+                data = (ohio_dataset(highs[name], sc.n_regions, learner) if kind == "OHIO"
+                        else e2e_dataset(trajs[name], sc, learner))
+                updates = settings.steps_for(algo)
+                diag[f"{city} {name} {kind} {algo}"] = fit_with_diagnostics(
+                    learner, data, updates, every or max(1, updates // 5),
+                    goal_shares=kind == "OHIO")
+    return _diagnostics_lines(diag)
 
 
 def _diagnostics_lines(diag: dict[str, list[dict[str, float]]]) -> str:
@@ -331,14 +250,23 @@ def _diagnostics_lines(diag: dict[str, list[dict[str, float]]]) -> str:
     return "\n".join(lines)
 
 
-def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_episodes: int,
+def transfer(settings: Any, policy: str, online_episodes: int, data_episodes: int,
              eval_episodes: int, eval_every: int, critic_episodes: int | None,
              out: Path) -> None:
-    """NYC-trained OHIO CQL -> Shenzhen SAC fine-tuning (see the module docstring, 4)."""
+    """NYC-trained OHIO CQL -> Shenzhen SAC fine-tuning (see the module docstring)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from ohio_opt.problems.vehicle_routing.agents import (
+        agent_returns,
+        make_env,
+        make_learner,
+        make_sac,
+        ohio_dataset,
+    )
+    from ohio_opt.rl import FineTuneSchedule
 
     source, target = "nyc_brooklyn", "shenzhen_downtown_west"
     t0 = time.perf_counter()
@@ -414,44 +342,26 @@ def transfer(settings: AgentSettings, policy: str, online_episodes: int, data_ep
     print(f"\nplot: {path} ({time.perf_counter() - t0:.0f} s)")
 
 
-def run_table(preset: str, cities: list[str], seeds: int | None, results: Path,
-              device: str, columns: list[str] | None = None) -> int:
-    """Table 4's cells of ``cities`` through ``run_cells``, printed from the store."""
-    from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
-    from ohio_opt.problems.vehicle_routing.experiment import DOMAIN
-
-    unknown = [c for c in cities if c not in {r.rsplit(" ", 1)[0] for r in DOMAIN.rows}]
-    if unknown:
-        raise SystemExit(f"Table 4 has no rows for {unknown}; choose from "
-                         f"{sorted({r.rsplit(' ', 1)[0] for r in DOMAIN.rows})}")
-    rows = [r for r in DOMAIN.rows if r.rsplit(" ", 1)[0] in cities]
-    try:
-        cells = DOMAIN.cells(preset, rows=rows, columns=columns, seeds=seeds)
-    except oo.OhioError as err:
-        raise SystemExit(str(err)) from err
-    report = run_cells(cells, store=results, device=device, progress=False,
-                       domains={DOMAIN.name: DOMAIN})
-    print(render_markdown(build_table(DOMAIN, Store(results), preset)))
-    for failure in report.failed:
-        print(f"failed: {failure.cell}: {failure.error}", file=sys.stderr)
-    return 1 if report.failed else 0
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="2 episodes per row (CI)")
-    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
-    parser.add_argument("--dataset-episodes", type=int, default=DATASET_EPISODES,
-                        help=f"episodes per dataset (default {DATASET_EPISODES}: the research "
-                             "code's 10,000 transitions)")
-    parser.add_argument("--out", type=Path, default=None, help="save the datasets here")
+    parser.add_argument("--quick", action="store_true",
+                        help="2 episodes per row and the runner's quick preset (CI)")
+    parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes of "
+                        "the behaviour rows (Table 4 uses the preset's)")
+    parser.add_argument("--dataset-episodes", type=int, default=None,
+                        help="episodes per dataset of the relabelling rows and --diagnostics "
+                             "(default: the preset's, 500 = the research code's 10,000 "
+                             "transitions; --quick 2)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="save the datasets here (and --transfer's plot; default "
+                             "examples/output for the plot)")
     parser.add_argument("--cities", nargs="*", default=list(CITIES))
     parser.add_argument("--inf-grid", action="store_true",
                         help="also print INF's profit over the appendix's (H, rho) grid, "
                              "beside the paper's")
     parser.add_argument("--step-minutes", type=int, default=None,
-                        help="minutes per step in every city (default: the paper's, NYC 4, "
-                             "Shenzhen 3)")
+                        help="minutes per step in every city of the behaviour rows (default: "
+                             "the paper's, NYC 4, Shenzhen 3)")
     parser.add_argument("--dtv-requests", default=DTV_REQUESTS[0], choices=DTV_REQUESTS,
                         help="DTV's open requests: the forecast over its window or this "
                              "step's unserved ones")
@@ -459,133 +369,85 @@ def main(argv: list[str] | None = None) -> int:
                         help="DTV's forecast window in steps (default: the steps in 15 "
                              "minutes, NYC 4, Shenzhen 5)")
     parser.add_argument("--agents", action="store_true",
-                        help="train E2E and OHIO agents offline on every dataset (Table 4)")
-    parser.add_argument("--algos", default=",".join(TABLE_ALGOS),
-                        help="comma-separated algorithms for --agents (SAC online; BC, IQL, "
-                             "CQL offline)")
-    parser.add_argument("--kinds", default=",".join(KINDS),
-                        help="comma-separated agent families for --agents (E2E, OHIO)")
-    parser.add_argument("--hidden", type=int, default=None,
-                        help=f"GCN / MLP width of the agents (default {HIDDEN}; --quick "
-                             f"{QUICK_HIDDEN})")
-    parser.add_argument("--steps", type=int, default=None,
-                        help=f"training updates per agent (default {STEPS}; --quick "
-                             f"{QUICK_STEPS})")
-    parser.add_argument("--iql-steps", type=int, default=None,
-                        help="training updates of IQL agents (default: --steps; --quick "
-                             f"{QUICK_IQL_STEPS})")
-    parser.add_argument("--cql-steps", type=int, default=None,
-                        help="training updates of CQL agents (default: --steps; --quick "
-                             f"{QUICK_CQL_STEPS})")
-    parser.add_argument("--sac-episodes", type=int, default=None,
-                        help=f"online episodes of each SAC agent (default {SAC_EPISODES}; "
-                             f"--quick {QUICK_SAC_EPISODES})")
-    parser.add_argument("--sac-temperature", type=float, default=0.3,
-                        help="SAC's fixed entropy temperature (default 0.3, the paper's)")
-    parser.add_argument("--sac-warmup", type=int, default=None,
-                        help="env steps of random actions before SAC learns (default "
-                             f"{SAC_WARMUP_STEPS}; --quick {QUICK_SAC_WARMUP})")
+                        help="Table 4 through the experiment runner at --preset, printed from "
+                             "the store with the claims")
+    parser.add_argument("--preset", choices=sorted(DOMAIN.presets), default=None,
+                        help="the runner's budget: quick, reduced (default) or paper "
+                             "(--quick: quick)")
+    parser.add_argument("--rows", nargs="+", choices=DOMAIN.rows, default=None,
+                        help="Table 4 rows (default: every row of --cities)")
+    parser.add_argument("--columns", nargs="+", choices=DOMAIN.columns, default=None,
+                        help="Table 4 columns (e.g. behaviour 'OHIO IQL'; default all)")
     parser.add_argument("--seeds", type=int, default=None,
-                        help=f"training seeds per agent (default {SEEDS}; --quick "
-                             f"{QUICK_SEEDS})")
+                        help="seeds 0..N-1 per agent cell (default: the preset's)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local",
+                        help="run the cells here one after another, or one Ray task each")
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the agents (cpu, cuda)")
+    parser.add_argument("--results", type=Path, default=Path("results"),
+                        help="the results store of Table 4")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="separately from the table: log-probabilities of the dataset "
+                             "actions, the Dirichlet concentrations and Gaussian scales of "
+                             "every offline learner's first seed during training")
+    parser.add_argument("--diagnostics-every", type=int, default=None,
+                        help="updates between diagnostics (default: a fifth of the updates)")
     parser.add_argument("--transfer", action="store_true",
                         help="fine-tune an NYC-trained OHIO agent on Shenzhen with SAC (only)")
     parser.add_argument("--transfer-policy", default="INF", choices=POLICIES,
                         help="behaviour policy of the transfer's datasets")
     parser.add_argument("--transfer-episodes", type=int, default=None,
-                        help="online SAC episodes on Shenzhen (default 30; --preset paper "
-                             f"{PAPER_PRESET['transfer_episodes']})")
+                        help="online SAC episodes on Shenzhen (default by preset: quick 2, "
+                             "reduced 30, paper 3,000)")
     parser.add_argument("--transfer-critic-episodes", type=int, default=None,
                         help="episodes in which only the critics learn (default: a fifth "
-                             "of --transfer-episodes)")
+                             f"of --transfer-episodes; paper {PAPER_CRITIC_EPISODES})")
     parser.add_argument("--transfer-eval-every", type=int, default=10,
                         help="evaluate the deterministic policy every this many episodes")
-    parser.add_argument("--preset", choices=("paper",), default=None,
-                        help="the paper's budget: width 256, 200k updates per offline agent, "
-                             "3 seeds, 10 evaluation episodes, SAC 3,000 episodes, transfer "
-                             "200 critic-only episodes then the offline share 0.5 -> 0 over "
-                             "3,000 (with --device cuda on a GPU); explicit flags win")
-    parser.add_argument("--device", default="cpu",
-                        help="torch device of the agents (cpu, cuda)")
-    parser.add_argument("--diagnostics", action="store_true",
-                        help="with --agents: log-probabilities of the dataset actions, the "
-                             "Dirichlet concentrations and Gaussian scales of every offline "
-                             "learner's first seed during training")
-    parser.add_argument("--diagnostics-every", type=int, default=None,
-                        help="updates between diagnostics (default: a fifth of the updates)")
-    parser.add_argument("--runner", metavar="PRESET", default=None,
-                        help="run Table 4 on the experiment runner at this preset (quick, "
-                             "reduced, paper) and print it from the store")
-    parser.add_argument("--results", type=Path, default=Path("results"),
-                        help="the results store of --runner")
-    parser.add_argument("--runner-columns", nargs="*", default=None,
-                        help="only these columns of Table 4 with --runner (e.g. behaviour "
-                             "'OHIO IQL')")
     args = parser.parse_args(argv)
-    if args.runner is not None:
-        return run_table(args.runner, args.cities, args.seeds, args.results, args.device,
-                         args.runner_columns)
-    apply_preset(args)
+    preset = args.preset or ("quick" if args.quick else "reduced")
+    sizes = DOMAIN.preset(preset).sizes
     episodes = 2 if args.quick else args.episodes
-    data_episodes = 2 if args.quick else args.dataset_episodes
-    algos = [a.strip().upper() for a in args.algos.split(",") if a.strip()]
-    kinds = [k.strip().upper() for k in args.kinds.split(",") if k.strip()]
-    unknown = [a for a in algos if a not in TABLE_ALGOS] + [k for k in kinds if k not in KINDS]
-    if unknown:
-        parser.error(f"unknown --algos / --kinds {unknown}; choose from "
-                     f"{', '.join(TABLE_ALGOS)} and {', '.join(KINDS)}")
-    offline_algos = [a for a in algos if a != "SAC"]
-    sac_episodes = args.sac_episodes if args.sac_episodes is not None else (
-        QUICK_SAC_EPISODES if args.quick else SAC_EPISODES)
-    sac_warmup = args.sac_warmup if args.sac_warmup is not None else (
-        QUICK_SAC_WARMUP if args.quick else SAC_WARMUP_STEPS)
-    if sac_episodes < 1 or sac_warmup < 1 or args.sac_temperature <= 0:
-        parser.error("--sac-episodes, --sac-warmup and --sac-temperature must be positive")
-    steps = args.steps if args.steps is not None else (QUICK_STEPS if args.quick else STEPS)
-    n_seeds = args.seeds if args.seeds is not None else (QUICK_SEEDS if args.quick else SEEDS)
-    hidden = args.hidden if args.hidden is not None else (
-        QUICK_HIDDEN if args.quick else HIDDEN)
-    if steps < 1 or n_seeds < 1 or hidden < 1:
-        parser.error("--steps, --seeds and --hidden must be positive")
-    iql_steps = args.iql_steps if args.iql_steps is not None or not args.quick else (
-        QUICK_IQL_STEPS)
-    cql_steps = args.cql_steps if args.cql_steps is not None or not args.quick else (
-        QUICK_CQL_STEPS)
-    for flag, value in (("--iql-steps", iql_steps), ("--cql-steps", cql_steps)):
+    data_episodes = args.dataset_episodes or (2 if args.quick
+                                              else int(sizes["dataset_episodes"]))
+    for flag, value in (("--episodes", episodes), ("--dataset-episodes", data_episodes),
+                        ("--step-minutes", args.step_minutes), ("--dtv-steps", args.dtv_steps),
+                        ("--seeds", args.seeds), ("--diagnostics-every",
+                                                  args.diagnostics_every)):
         if value is not None and value < 1:
             parser.error(f"{flag} must be positive")
-    try:
-        settings = AgentSettings(steps=steps, hidden=hidden, iql_steps=iql_steps,
-                                 cql_steps=cql_steps, sac_temperature=args.sac_temperature,
-                                 device=args.device)
-    except oo.OhioError as err:
-        parser.error(str(err))
-    if args.diagnostics_every is not None and args.diagnostics_every < 1:
-        parser.error("--diagnostics-every must be positive")
-    diagnostics: dict[str, list[dict[str, float]]] = {}
-    if args.agents or args.transfer:
+    unknown = [c for c in args.cities if c not in CITIES]
+    if unknown:
+        parser.error(f"no scenario for {unknown}; choose from {sorted(CITIES)}")
+    if args.agents or args.transfer or args.diagnostics:
         import torch
 
         torch.set_num_threads(1)
-    table_rows: list[tuple[str, np.ndarray, float, dict[str, np.ndarray]]] = []
-    t_agents = t_sac = 0.0
-    if args.step_minutes is not None and args.step_minutes < 1:
-        parser.error("--step-minutes must be positive")
-    if args.dtv_steps is not None and args.dtv_steps < 1:
-        parser.error("--dtv-steps must be positive")
-    city_settings: dict[str, object] = (
-        {} if args.step_minutes is None else {"step_minutes": args.step_minutes})
+        try:
+            settings = agent_settings(preset, args.device)
+        except oo.OhioError as err:
+            parser.error(str(err))
 
     if args.transfer:
-        if args.transfer_episodes < 1 or args.transfer_eval_every < 1:
+        online = (TRANSFER_EPISODES[preset] if args.transfer_episodes is None
+                  else args.transfer_episodes)
+        critic = args.transfer_critic_episodes
+        if critic is None and preset == "paper":
+            critic = PAPER_CRITIC_EPISODES
+        if online < 1 or args.transfer_eval_every < 1:
             parser.error("--transfer-episodes and --transfer-eval-every must be positive")
-        if args.transfer_critic_episodes is not None and args.transfer_critic_episodes < 0:
+        if critic is not None and critic < 0:
             parser.error("--transfer-critic-episodes must be non-negative")
-        transfer(settings, args.transfer_policy, args.transfer_episodes, data_episodes,
-                 episodes, args.transfer_eval_every, args.transfer_critic_episodes,
+        transfer(settings, args.transfer_policy, online, data_episodes, episodes,
+                 args.transfer_eval_every, critic,
                  args.out or Path(__file__).parent / "output")
         return 0
 
+    city_settings: dict[str, object] = (
+        {} if args.step_minutes is None else {"step_minutes": args.step_minutes})
+    if args.diagnostics and city_settings:
+        parser.error("--diagnostics trains on the paper's step lengths; drop --step-minutes")
+    diag_lines: list[str] = []
     for city in args.cities:
         sc = load_scenario(city, **city_settings)
         st = sc.settings
@@ -607,12 +469,10 @@ def main(argv: list[str] | None = None) -> int:
         print(_row("oracle, 6-step horizon", oracle, oracle.mean(), oracle_end.mean()))
         print(_row("oracle (to episode end)", oracle_end, oracle.mean(), oracle_end.mean()))
         served: dict[str, float] = {}
-        behaviour: dict[str, np.ndarray] = {}
         for name in POLICIES:
             pol = DTV(args.dtv_requests, steps=args.dtv_steps) if name == "DTV" else name
             stats = evaluate_policy(sc, pol, episodes, EVAL_SEED)
             profits = np.array([s.profit for s in stats])
-            behaviour[name] = profits
             served[name] = float(np.mean([s.served / s.requests for s in stats]))
             print(_row(name, profits, oracle.mean(), oracle_end.mean(),
                        cell_text(TABLE4, f"{city} {name}", "behaviour")))
@@ -636,8 +496,7 @@ def main(argv: list[str] | None = None) -> int:
                            data_episodes, DATA_SEED)
             t0 = time.perf_counter()
             high = relabel_dataset(traj, inverse)
-            highs[name] = high
-            trajs[name] = traj
+            highs[name], trajs[name] = high, traj
             elapsed = time.perf_counter() - t0
             starts = high["start_index"]
             closed = closed_form_goals(high["idle"], traj.actions[starts], sc.n_regions)
@@ -649,74 +508,31 @@ def main(argv: list[str] | None = None) -> int:
                 args.out.mkdir(parents=True, exist_ok=True)
                 traj.save(args.out / f"dvr_{city}_{name}.npz")
                 high.save(args.out / f"dvr_{city}_{name}_relabelled.npz")
+        if args.diagnostics:
+            diag_lines.append(diagnostics(preset, args.device, city, highs, trajs,
+                                          args.diagnostics_every))
 
-        if args.agents:
-            # SAC: trained online per city; the same cells in the city's four rows.
-            sac_cells: dict[str, np.ndarray] = {}
-            if "SAC" in algos:
-                t0 = time.perf_counter()
-                features = np.concatenate(
-                    [node_features(trajs[p].observations, sc.n_regions) for p in POLICIES])
-                for kind in kinds:
-                    sac_cells[f"{kind} SAC"] = np.asarray([
-                        agent_returns(kind, train_sac(kind, sc, features, sac_episodes, seed,
-                                                      settings, sac_warmup)[0],
-                                      sc, episodes, EVAL_SEED).mean()
-                        for seed in range(n_seeds)])
-                t_sac += time.perf_counter() - t0
-                print(f"[SAC {city}: {time.perf_counter() - t0:.0f} s] " + ", ".join(
-                    f"{k} {100 * v.mean() / oracle.mean():.1f}" for k, v in sac_cells.items()),
-                      file=sys.stderr, flush=True)
-            t0 = time.perf_counter()
-            for name in POLICIES:
-                agents: dict[str, np.ndarray] = dict(sac_cells)
-                for kind in kinds:
-                    for algo in offline_algos:
-                        means = []
-                        for seed in range(n_seeds):
-                            learner = make_learner(kind, algo, sc, seed, settings)
-                            # Targets in the learner's action_support (2 s - 1 for tanh).
-                            data = (ohio_dataset(highs[name], sc.n_regions, learner)
-                                    if kind == "OHIO" else e2e_dataset(trajs[name], sc, learner))
-                            updates = settings.steps_for(algo)
-                            if args.diagnostics and seed == 0:
-                                diagnostics[f"{city} {name} {kind} {algo}"] = (
-                                    fit_with_diagnostics(
-                                        learner, data, updates,
-                                        args.diagnostics_every or max(1, updates // 5),
-                                        goal_shares=kind == "OHIO"))
-                            else:
-                                learner.fit(data, updates, progress=False)
-                            means.append(agent_returns(kind, learner, sc, episodes,
-                                                       EVAL_SEED).mean())
-                        agents[f"{kind} {algo}"] = np.asarray(means)
-                table_rows.append((f"{city} {name}", behaviour[name], float(oracle.mean()),
-                                   agents))
-                # Progress on stderr: the row as it will appear in the table.
-                print(f"[{t_agents + time.perf_counter() - t0:.0f} s] "
-                      + table4(table_rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
-            t_agents += time.perf_counter() - t0
-
+    if diag_lines:
+        print(f"\n## Head diagnostics (preset {preset}'s width and updates, first seed, not "
+              "Table 4 cells; dataset actions' mean log-probability per entry, mean "
+              "|deployed - dataset| share, Dirichlet concentrations, Gaussian scales)\n")
+        print("\n".join(diag_lines))
     if args.agents:
-        print(f"\n## Table 4: normalised score 100 x profit / oracle, mean ± std over "
-              f"{n_seeds} seed(s) (behaviour: over episodes); paper in parentheses\n")
-        updates = ", ".join(f"{a} {settings.steps_for(a)}" for a in offline_algos)
-        sac_note = (f"SAC trained online per city, not per dataset (the same SAC cells in a "
-                    f"city's four rows): {sac_episodes} episodes from scratch, {sac_warmup} "
-                    "warm-up steps, features standardised on the city's four behaviour "
-                    "datasets pooled" if "SAC" in algos else "SAC not run")
-        print(f"({', '.join(kinds)} x {', '.join(algos)}; updates {updates or 'none'}; width "
-              f"{hidden}, {data_episodes} dataset episodes, {episodes} evaluation episodes; "
-              f"{sac_note})\n")
-        print(table4(table_rows))
-        print("\n## Claims of Table 4, measured\n")
-        print(claims(table_rows))
-        if diagnostics:
-            print("\n## Head diagnostics (first seed; dataset actions' mean log-probability "
-                  "per entry, mean |deployed - dataset| share, Dirichlet concentrations, "
-                  "Gaussian scales)\n")
-            print(_diagnostics_lines(diagnostics))
-        print(f"\n(agents: offline {t_agents:.1f} s, SAC {t_sac:.1f} s)")
+        rows = args.rows or [r for r in DOMAIN.rows if r.rsplit(" ", 1)[0] in args.cities]
+        if not rows:
+            parser.error("no Table 4 rows for --cities; choose from "
+                         f"{sorted({r.rsplit(' ', 1)[0] for r in DOMAIN.rows})}")
+        t0 = time.perf_counter()
+        try:
+            text, ok = table4(preset, rows, args.columns, args.seeds, args.results,
+                              args.backend, args.device, progress=not args.quick)
+        except oo.OhioError as err:
+            parser.error(str(err))
+        print(f"\n## Table 4 (runner preset `{preset}`, store {args.results})\n")
+        print(text)
+        print(f"\n(Table 4: {time.perf_counter() - t0:.1f} s)")
+        if not ok:
+            return 1
     return 0
 
 

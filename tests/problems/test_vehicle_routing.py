@@ -490,18 +490,27 @@ def _table4(out: str) -> list[list[str]]:
     header = ("| dataset | behaviour | E2E SAC | E2E BC | E2E IQL | E2E CQL | OHIO SAC | "
               "OHIO BC | OHIO IQL | OHIO CQL |")
     table = out[out.index(header):].split("\n\n")[0].splitlines()
-    assert table[1] == "|---|" + "---:|" * 9
+    assert table[1] == "|---|" + "---|" * 9
     return [row.strip("| ").split(" | ") for row in table[2:]]
 
 
 TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "OHIO") for a in ("SAC", "BC", "IQL", "CQL")]
 
 
-def test_example_agents_quick_form_prints_table4():
+def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path):
+    env = {**os.environ, "OHIO_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
+    results = tmp_path / "results"
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
-                          "--quick", "--agents", "--cities", "nyc_brooklyn", "--seeds", "1",
-                          "--diagnostics"],
-                         capture_output=True, text=True, timeout=90, check=True).stdout
+                          "--quick", "--agents", "--cities", "nyc_brooklyn", "--diagnostics",
+                          "--results", str(results)],
+                         capture_output=True, text=True, timeout=180, check=True, env=env).stdout
+    # The table's cells are the runner's: one stored record per cell of the quick preset.
+    from ohio_opt.experiments import Store
+
+    records = Store(results).records("vehicle_routing", "quick")
+    assert len(records) == 4 * 9
+    assert {r.cell.dataset for r in records} == {f"nyc_brooklyn {p}"
+                                                 for p in ("INF", "DTV", "PROP", "DISP")}
     rows = _table4(out)
     assert [r[0] for r in rows] == [f"nyc_brooklyn {p}" for p in ("INF", "DTV", "PROP", "DISP")]
     for row in rows:
@@ -514,16 +523,35 @@ def test_example_agents_quick_form_prints_table4():
             assert np.isfinite(mean) and std >= 0, row
     # SAC is trained per city: the same cells in the city's four rows.
     assert len({(r[2], r[6]) for r in rows}) == 1
-    assert "1 seed(s)" in out and "BC 50, IQL 20, CQL 10" in out
-    assert "SAC trained online per city" in out and "2 episodes from scratch" in out
-    claims = out[out.index("## Claims of Table 4, measured"):]
-    assert "- OHIO >= E2E with the same algorithm (paper: in every cell): holds in " in claims
-    assert " of 16 cells" in claims and "best OHIO >= behaviour in " in claims
+    assert "Budget `quick`" in out and "bc_updates 20" in out
+    claims = out[out.index("Claims:"):]
+    assert "OHIO >= E2E with the same algorithm in every cell" in claims
+    assert "holds in " in claims and " of 16" in claims
     assert "nyc_brooklyn: E2E " in claims and ", OHIO " in claims
-    # Diagnostics at 0 and every fifth of the updates for each offline learner.
+    # The online SAC agents' training profits, read from the stored records.
+    assert "- nyc_brooklyn OHIO SAC (1 seed(s)): " in out
+    # Diagnostics (a separate mode, not table cells) at 0 and every fifth of the updates.
     assert "nyc_brooklyn INF OHIO IQL @ 0: log_prob_per_entry " in out
-    assert "nyc_brooklyn DISP OHIO BC @ 50: " in out and "concentration_sum" in out
+    assert "nyc_brooklyn DISP OHIO BC @ 20: " in out and "concentration_sum" in out
     assert "nyc_brooklyn PROP E2E IQL @ 20: " in out and "std_mean" in out
+    # Run again: every cell is read back from the store, none retrained.
+    mtimes = sorted(f.stat().st_mtime_ns for f in results.rglob("*.json"))
+    again = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
+                            "--quick", "--agents", "--cities", "nyc_brooklyn", "--columns",
+                            "behaviour", "--results", str(results)],
+                           capture_output=True, text=True, timeout=120, check=True, env=env)
+    assert sorted(f.stat().st_mtime_ns for f in results.rglob("*.json")) == mtimes
+    assert _table4(again.stdout) == rows
+
+
+def test_example_has_one_table_path():
+    """The old flags of the example's own training loop are gone; --preset is the runner's."""
+    for flags in (["--runner", "quick"], ["--algos", "BC"], ["--steps", "5"],
+                  ["--preset", "wide"]):
+        bad = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
+                              "--quick", "--agents", *flags],
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2, flags
 
 
 # --------------------------------------------------------------------------- agents
@@ -729,36 +757,18 @@ def test_agent_settings_carry_the_device_to_every_learner(one_thread):
         AgentSettings(device="")
 
 
-def test_example_paper_preset_and_claims():
+def test_example_sizes_come_from_the_runners_presets():
     sys.path.insert(0, str(ROOT / "examples"))
     try:
         import vehicle_routing as example
     finally:
         sys.path.remove(str(ROOT / "examples"))
-    import argparse
-
-    def preset(**given):
-        args = argparse.Namespace(preset="paper", hidden=None, steps=None, seeds=None,
-                                  episodes=10, sac_episodes=None, transfer_episodes=None,
-                                  transfer_critic_episodes=None, dataset_episodes=500)
-        vars(args).update(given)
-        example.apply_preset(args)
-        return args
-
-    args = preset()
-    assert (args.hidden, args.steps, args.seeds, args.sac_episodes) == (256, 200_000, 3, 3000)
-    assert (args.transfer_episodes, args.transfer_critic_episodes) == (3000, 200)
-    assert preset(steps=500, hidden=64).steps == 500 and preset(hidden=64).hidden == 64
-    # OHIO >= E2E per algorithm, OHIO >= behaviour, SAC: counted with the figures.
-    oracle = 100.0
-    agents = {"OHIO BC": np.array([90.0]), "E2E BC": np.array([95.0]),
-              "OHIO IQL": np.array([97.0]), "E2E IQL": np.array([50.0]),
-              "OHIO SAC": np.array([96.0]), "E2E SAC": np.array([-30.0])}
-    text = example.claims([("nyc_brooklyn INF", np.array([96.5]), oracle, agents)])
-    assert "holds in 2 of 3 cells; fails: nyc_brooklyn INF BC 90.0 < 95.0" in text
-    assert "best OHIO >= behaviour in 1 of 1 datasets" in text
-    assert "nyc_brooklyn INF: OHIO IQL 97.0 vs 96.5 (1 of 3 OHIO cells >=)" in text
-    assert "nyc_brooklyn: E2E -30.0, OHIO 96.0" in text
+    paper = example.agent_settings("paper", "cpu", "BC")
+    assert (paper.hidden, paper.steps) == (256, 200_000)
+    quick = example.agent_settings("quick", "cpu", "CQL")
+    assert (quick.hidden, quick.steps) == (16, 5)
+    assert example.TRANSFER_EPISODES == {"quick": 2, "reduced": 30, "paper": 3_000}
+    assert set(example.TRANSFER_EPISODES) == set(example.DOMAIN.presets)
 
 
 def test_agent_settings_and_learners_refuse_bad_input():

@@ -111,8 +111,8 @@ def test_the_example_runs_its_table_through_the_runner(cache, tmp_path):
     from pathlib import Path
 
     example = Path(__file__).resolve().parents[2] / "examples" / "vehicle_routing.py"
-    cmd = [sys.executable, str(example), "--runner", "quick", "--cities", "nyc_brooklyn",
-           "--runner-columns", "behaviour", "OHIO BC", "--results", str(tmp_path / "res")]
+    cmd = [sys.executable, str(example), "--quick", "--agents", "--cities", "nyc_brooklyn",
+           "--columns", "behaviour", "OHIO BC", "--results", str(tmp_path / "res")]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=True).stdout
     assert "| nyc_brooklyn DISP | " in out and "(45.8 ± 0.7)" in out
     assert "shenzhen_downtown_west" not in out.split("Budget")[0]
@@ -120,4 +120,4 @@ def test_the_example_runs_its_table_through_the_runner(cache, tmp_path):
     assert "Claims:" in out and "OHIO >= the behaviour policy" in out
     bad = subprocess.run([*cmd[:4], "--cities", "porto"], capture_output=True, text=True,
                          timeout=120)
-    assert bad.returncode != 0 and "no rows for ['porto']" in bad.stderr
+    assert bad.returncode != 0 and "no scenario for ['porto']" in bad.stderr
