@@ -771,6 +771,25 @@ def test_example_sizes_come_from_the_runners_presets():
     assert set(example.TRANSFER_EPISODES) == set(example.DOMAIN.presets)
 
 
+def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import vehicle_routing as example
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    store = ROOT / "results"
+    folder = store / "vehicle_routing" / "reduced"
+    before = {f: f.stat().st_mtime_ns for f in folder.glob("*.json")}
+    assert len(before) >= 72
+    text, ok = example.table4("reduced", list(example.DOMAIN.rows), None, None, store,
+                              "local", "cpu", progress=False)
+    assert ok and {f: f.stat().st_mtime_ns for f in folder.glob("*.json")} == before
+    rows = _table4(text)
+    assert [r[0] for r in rows] == list(example.DOMAIN.rows)
+    assert "Budget `reduced`" in text and "Claims:" in text
+    assert "- shenzhen_downtown_west OHIO SAC (1 seed(s)): " in text
+
+
 def test_agent_settings_and_learners_refuse_bad_input():
     from ohio_opt.problems.vehicle_routing.agents import AgentSettings, make_learner, make_sac
 
