@@ -303,6 +303,26 @@ class Domain(ABC):
         name = preset.name if isinstance(preset, Preset) else preset
         return Cell(self.name, dataset, column, family, algorithm, seed, name, Options(options))
 
+    def family_algorithm_grid(self, preset: Preset, seeds: Sequence[int],
+                              single: Sequence[str] = ("behaviour",)) -> list[Cell]:
+        """The grid of a table whose columns read ``"<family> <algorithm>"``
+        (``"OHIO IQL"``): every row × column × seed, in the table's order; a column named
+        in ``single`` (a behaviour policy's own score) is one cell of seed 0 whose family
+        and algorithm are the column's name."""
+        out = []
+        for row in self.rows:
+            for column in self.columns:
+                if column in single:
+                    out.append(self.cell(row, column, column, column, 0, preset))
+                    continue
+                parts = column.split()
+                if len(parts) != 2:
+                    raise InputError(
+                        f"{self.name}: column {column!r} is not '<family> <algorithm>'; "
+                        f"name it so, list it in single=, or write the domain's own grid().")
+                out += [self.cell(row, column, parts[0], parts[1], s, preset) for s in seeds]
+        return out
+
 
 _REGISTERED: dict[str, Domain] = {}
 

@@ -107,15 +107,7 @@ class VehicleRoutingDomain(Domain):
     spread = "seeds"
 
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
-        out = []
-        for row in self.rows:
-            for column in self.columns:
-                if column == "behaviour":
-                    out.append(self.cell(row, column, "behaviour", "behaviour", 0, preset))
-                    continue
-                family, algo = column.split()
-                out += [self.cell(row, column, family, algo, s, preset) for s in seeds]
-        return out
+        return self.family_algorithm_grid(preset, seeds)
 
     # ------------------------------------------------------------------ one cell
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:

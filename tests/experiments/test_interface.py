@@ -225,3 +225,34 @@ def test_fit_resumable_resumes_an_interrupted_learner_to_the_same_weights(tmp_pa
     np.testing.assert_array_equal(whole.act(obs[:5]), resumed.act(obs[:5]))
     with pytest.raises(InputError, match="positive number of updates"):
         fit_resumable(learner(), data, 1, ctx, every=0)
+
+
+def test_family_algorithm_grid_reads_the_columns():
+    from ohio_opt.errors import InputError
+    from ohio_opt.experiments import Domain, Preset
+
+    class Table(Domain):
+        name = "grid_demo"
+        rows = ("A", "B")
+        columns = ("behaviour", "OHIO IQL", "E2E BC")
+        presets = {"quick": Preset("quick", {}, seeds=(0, 1))}
+
+        def grid(self, preset, seeds):
+            return self.family_algorithm_grid(preset, seeds)
+
+        def run_cell(self, cell, context):
+            raise AssertionError("not run")
+
+    dom = Table()
+    cells = dom.cells("quick")
+    assert [(c.dataset, c.column, c.family, c.algorithm, c.seed) for c in cells[:5]] == [
+        ("A", "behaviour", "behaviour", "behaviour", 0), ("A", "OHIO IQL", "OHIO", "IQL", 0),
+        ("A", "OHIO IQL", "OHIO", "IQL", 1), ("A", "E2E BC", "E2E", "BC", 0),
+        ("A", "E2E BC", "E2E", "BC", 1)]
+    assert len(cells) == 10
+    class Unnamed(Table):
+        name = "grid_demo_unnamed"
+        columns = ("expert",)
+
+    with pytest.raises(InputError, match="not '<family> <algorithm>'"):
+        Unnamed().family_algorithm_grid(Unnamed.presets["quick"], (0,))
