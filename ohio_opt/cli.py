@@ -275,6 +275,7 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
     files = [Path(f) for f in args.file] if args.file else [
         Path("README.md"), *sorted(store.root.glob("*/README.md"))]
     status = 0
+    lines: list[tuple[str, bool]] = []  # (line, on stderr): printed once every file is done
     for path in files:
         try:
             text = path.read_text()
@@ -283,17 +284,20 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
         found = blocks(text)
         if args.check:
             stale = stale_blocks(text, store)
-            for dom, preset in stale:
-                print(f"{path}: the results:{dom}:{preset} block differs from the store; "
-                      "run `ohio results readme` to regenerate it", file=sys.stderr)
+            lines += [(f"{path}: the results:{dom}:{preset} block differs from the store; "
+                       "run `ohio results readme` to regenerate it", True)
+                      for dom, preset in stale]
             if not stale:
-                print(f"{path}: {len(found)} result block(s) agree with the store")
+                lines.append((f"{path}: {len(found)} result block(s) agree with the store",
+                              False))
             status = max(status, 1 if stale else 0)
             continue
         new = update_blocks(text, store)
         if new != text:
             path.write_text(new)
-        print(f"{path}: {len(found)} result block(s) regenerated")
+        lines.append((f"{path}: {len(found)} result block(s) regenerated", False))
+    for line, to_stderr in lines:
+        print(line, file=sys.stderr if to_stderr else sys.stdout)
     return status
 
 
