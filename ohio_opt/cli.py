@@ -243,7 +243,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,
                        cpus_per_cell=args.cpus_per_cell, store=args.results,
                        progress=not args.quiet, command=command)
-    if report.failed and args.quiet:  # without --quiet run_cells has listed them
+    if report.failed:
         print(report.summary(), file=sys.stderr)
     print(report.summary() if not report.failed else
           report.summary().splitlines()[0] + " (failures listed on stderr)")

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import os
 import platform
-import sys
 import time
 import traceback
 from collections.abc import Sequence
@@ -136,8 +135,8 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
     store
         A :class:`Store` or its root folder.
     progress
-        A tqdm bar (cells done / running / failed, ETA) and, at the end, the failure
-        report on stderr.
+        A tqdm bar (cells done / running / failed, ETA). Nothing else is printed: the
+        caller reports ``report.failed`` (``report.summary()`` lists them).
     command
         The command recorded with each result (default: this process's command line).
     cache
@@ -178,8 +177,6 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
     finally:
         bar.close()
         report.wall_seconds = time.perf_counter() - t0
-    if progress and report.failed:
-        print(report.summary(), file=sys.stderr)
     return report
 
 

@@ -52,6 +52,17 @@ def test_run_exits_1_when_a_cell_fails_and_keeps_the_others(tmp_path, capsys, mo
     assert len(Store(res).records("toy", "quick")) == 1
 
 
+def test_run_without_quiet_lists_the_failures_on_stderr(tmp_path, capsys, monkeypatch):
+    def grid(preset, seeds):  # the toy grid replaced by one failing cell
+        return [Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 9, preset.name, {"fail": True})]
+
+    monkeypatch.setattr(DOMAIN, "grid", grid)
+    res = str(tmp_path / "results")
+    assert main(["run", "toy", "--preset", "quick", "--results", res]) == 1
+    captured = capsys.readouterr()
+    assert "told to fail" in captured.err and "failures listed on stderr" in captured.out
+
+
 def test_bad_domain_preset_and_rows_are_one_line_errors(tmp_path, capsys):
     assert main(["run", "nope", "--preset", "quick"]) == 2
     assert "unknown domain 'nope'; known domains:" in capsys.readouterr().err
