@@ -10,6 +10,7 @@ Normalisations, as the paper states them:
 
 - Table 1 (Reacher, BC): 100 × return / the dataset's own (expert) return.
 - Tables 2 and 3 (robosuite, IQL): 100 × return / the online-RL agent's return.
+- The Door expert-data table (robosuite, BC / IQL): the same.
 - Table 4 (vehicle routing): 100 × profit / the MPC oracle's profit. The printed behaviour
   scores and the appendix's raw INF returns (NYC 57.25k, Shenzhen 60.9k) imply an oracle
   of about 58,100 (NYC) and 67,000 (Shenzhen): a 6-step receding-horizon oracle, not one
@@ -33,6 +34,7 @@ __all__ = [
     "TABLE1",
     "TABLE2",
     "TABLE3",
+    "TABLE_DOOR_EXPERT",
     "TABLE4",
     "TABLE5",
     "RUNTIME",
@@ -104,6 +106,17 @@ TABLE3 = _table({
     "Door": {"OHIO": (94.1, 14.1), "Observed State": (0.4, 0.1),
              "HRL joint goal": (84.3, 25.8), "HRL reduced goal": (0.07, 0.1)},
     "Door reduced data": {"OHIO": (88.2, 25.4), "HRL joint goal": (72.7, 34.8)},
+})
+
+#: robosuite Door on expert data (the appendix): ``"expert"`` 250 episodes of one expert
+#: under the original OSC, ``"combined"`` 200 episodes each of three experts under the
+#: original, modified-stiffness and modified-damping OSC; HIL is BC on the logged
+#: commands, OHIO-IL BC and OHIO-IQL IQL on the recovered goals, HRL a learned high level
+#: over a learned low level; normalised to online RL. The expert row has no HRL / OHIO-IQL.
+TABLE_DOOR_EXPERT = _table({
+    "expert": {"HIL": (57.73, 39.2), "OHIO-IL": (26.44, 37.9)},
+    "combined": {"HIL": (29.89, 34.8), "HRL": (64.75, 37.7), "OHIO-IL": (81.85, 33.1),
+                 "OHIO-IQL": (91.1, 23.2)},
 })
 
 # --------------------------------------------------------------------------- Table 4

@@ -1,0 +1,393 @@
+"""The paper's Door expert-data table: HIL, OHIO-IL, HRL and OHIO-IQL on expert demonstrations.
+
+``DOMAIN`` is the table on the experiment runner (``ohio run robosuite_door_expert --preset
+P``): rows are the dataset, columns the learner, one cell per seed (:class:`DoorExpertDomain`).
+
+Datasets (the noise-free scripted Door expert of :mod:`.experts`, logged by
+:func:`~.collect.collect` with the torques and substep states the inverse needs):
+
+- ``"expert"``: ``expert_episodes`` episodes under the original OSC;
+- ``"combined"``: ``episodes_per_controller`` episodes under each of the original, the
+  modified-stiffness (kp = [150, 150, 150, 50, 50, 50]) and the modified-damping
+  (damping ratio [3, 3, 3, 1, 1, 1]) OSC, concatenated; the field ``controller`` holds each
+  row's controller (an index into :data:`COMBINED_SETTINGS`, constant over an episode) and
+  the metadata its name. The expert reads the controller's damping ratio and adapts to it
+  (it leads its commands ``ζ`` times more under the overdamped OSC), so the same scene
+  makes different commands under different controllers.
+
+The original block of ``"combined"`` is the ``"expert"`` dataset's own block when both have
+the same number of episodes (the same seed stream; the ``reduced`` preset), a separate
+collection otherwise. The paper's experts are three online RL agents, each trained under
+its controller; this scripted expert stands in for them (online RL costs hours per task
+here).
+
+Reading of the table (the paper's appendix): every policy is **deployed under the original
+OSC**. HIL ("hierarchical imitation learning") clones the logged high-level commands
+(the raw actions); on the combined data those commands were made for three different
+controllers, so for the deployed original OSC they disagree with each other (the damped
+expert's commands ask for three times the step the original OSC should get). OHIO
+relabels every transition with the command that reproduces its logged torques under the
+deployed original OSC (:func:`~.inverses.relabel_osc`, Gauss-Newton), so all three
+experts' transitions become consistent goals for the controller the policy meets.
+OHIO-IL clones those goals (``ohio_opt.rl.BC``), OHIO-IQL runs IQL on them
+(:func:`~.experiment.train_iql`, the paper's Door settings). HRL is a learned high level
+over a learned low level (:mod:`.hrl`, where that module provides it; the column is run
+only then, see :data:`HRL_AVAILABLE`).
+
+Deployment is :func:`~.experiment.deploy` (one goal per control step through robosuite's
+OSC with the original gains). Scores are ``100 × return / reference``, mean over seeds ±
+std over the seeds' means; the reference is the noise-free scripted expert's mean return
+under the original OSC on the same evaluation resets (:func:`~.experiment.expert_reference`,
+as in Table 2); the paper normalises by its online RL agent.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ohio_opt import Trajectories
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import (
+    Cell,
+    CellContext,
+    CellOutcome,
+    ClaimCheck,
+    Domain,
+    Preset,
+    ResultTable,
+)
+from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
+
+from .collect import collect, episode_success
+from .env import CONTROLLER_SETTINGS, HORIZON, RobosuiteEnv
+from .experiment import (
+    concatenate,
+    deploy,
+    eval_seed,
+    expert_reference,
+    train_iql,
+    training_targets,
+)
+
+__all__ = [
+    "TASK",
+    "DEPLOYED",
+    "ROWS",
+    "COLUMNS",
+    "COMBINED_SETTINGS",
+    "HRL_AVAILABLE",
+    "PRESETS",
+    "ExpertDataConfig",
+    "config_of",
+    "collect_block",
+    "expert_dataset",
+    "combined_dataset",
+    "learner_targets",
+    "train_bc",
+    "DoorExpertDomain",
+    "expert_data_claims",
+    "DOMAIN",
+]
+
+log = logging.getLogger(__name__)
+
+TASK = "Door"
+#: The controller every policy is deployed under.
+DEPLOYED = "original"
+#: The datasets (the table's rows).
+ROWS = ("expert", "combined")
+#: The learners (the table's columns).
+COLUMNS = ("HIL", "OHIO-IL", "HRL", "OHIO-IQL")
+#: The controllers of the combined dataset's blocks, in order (the ``controller`` field).
+COMBINED_SETTINGS = ("original", "modified stiffness", "modified damping")
+#: The paper's entries per row: the expert-only row has HIL and OHIO-IL only.
+_ROW_COLUMNS = {"expert": ("HIL", "OHIO-IL"), "combined": COLUMNS}
+_FAMILY = {"HIL": ("HIL", "BC"), "OHIO-IL": ("OHIO", "BC"), "HRL": ("HRL", "BC"),
+           "OHIO-IQL": ("OHIO", "IQL")}
+
+
+def _hrl_module() -> Any:
+    try:
+        module = importlib.import_module(f"{__package__}.hrl")
+    except ImportError:
+        return None
+    return module if all(hasattr(module, n) for n in ("train_hrl", "deploy_hrl")) else None
+
+
+#: Whether the HRL column can run: :mod:`.hrl` provides ``train_hrl`` and ``deploy_hrl``.
+HRL_AVAILABLE = _hrl_module() is not None
+
+
+@dataclass(frozen=True)
+class ExpertDataConfig:
+    """Sizes of the expert-data table (from a preset)."""
+
+    expert_episodes: int = 10
+    """Episodes of the ``"expert"`` dataset (the paper: 250)."""
+    episodes_per_controller: int = 10
+    """Episodes per controller setting in ``"combined"`` (the paper: 200)."""
+    horizon: int = HORIZON
+    """Control steps per episode, in the data and at evaluation."""
+    bc_steps: int = 2_000
+    """BC gradient updates (HIL, OHIO-IL)."""
+    iql_steps: int = 2_000
+    """IQL gradient updates (OHIO-IQL)."""
+    eval_episodes: int = 4
+    """Evaluation episodes per seed."""
+    hidden: int = 256
+    """Width of the two hidden layers of every network."""
+    data_seed: int = 0
+    """Seed stream of the datasets (block ``i`` uses stream ``data_seed * 16 + i``)."""
+    threads: int = 1
+    """Threads of the relabelling's batched evaluation."""
+
+    def __post_init__(self) -> None:
+        for name in ("expert_episodes", "episodes_per_controller", "horizon", "bc_steps",
+                     "iql_steps", "eval_episodes", "hidden", "threads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise InputError(f"{name} must be a positive integer, got {value!r}.")
+        if self.horizon > HORIZON:
+            raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
+
+    @property
+    def network(self) -> dict[str, Any]:
+        return {"hidden_dims": (self.hidden, self.hidden)}
+
+
+def config_of(preset: Preset, threads: int = 1) -> ExpertDataConfig:
+    """The :class:`ExpertDataConfig` of ``preset``."""
+    return ExpertDataConfig(**{k: int(v) for k, v in preset.sizes.items()}, threads=threads)
+
+
+def collect_block(setting: str, episodes: int, stream: int, horizon: int) -> Trajectories:
+    """``episodes`` noise-free Door expert episodes under ``setting``'s OSC, seed ``stream``."""
+    if setting not in CONTROLLER_SETTINGS:
+        raise InputError(f"setting must be one of {tuple(CONTROLLER_SETTINGS)}, got "
+                         f"{setting!r}.")
+    env = RobosuiteEnv(TASK, CONTROLLER_SETTINGS[setting], seed=stream, horizon=horizon)
+    try:
+        traj = collect(env, episodes, noise=0.0, seed=stream)
+    finally:
+        env.close()
+    log.info("Door expert under %s: %d episodes, success %.2f", setting, episodes,
+             episode_success(traj).mean())
+    return traj
+
+
+def _block_stream(cfg: ExpertDataConfig, setting: str) -> int:
+    return cfg.data_seed * 16 + COMBINED_SETTINGS.index(setting)
+
+
+def expert_dataset(cfg: ExpertDataConfig, block: Any = collect_block) -> Trajectories:
+    """The ``"expert"`` dataset: ``cfg.expert_episodes`` episodes under the original OSC.
+
+    ``block(setting, episodes, stream, horizon)`` makes a block (default
+    :func:`collect_block`; the domain passes a cached one).
+    """
+    traj = block("original", cfg.expert_episodes, _block_stream(cfg, "original"), cfg.horizon)
+    return _label(traj, [0], [cfg.expert_episodes])
+
+
+def combined_dataset(cfg: ExpertDataConfig, block: Any = collect_block) -> Trajectories:
+    """The ``"combined"`` dataset: ``cfg.episodes_per_controller`` episodes per controller.
+
+    Blocks in :data:`COMBINED_SETTINGS`' order; the field ``controller`` is the block's
+    index there, ``metadata["controllers"]`` the names, ``metadata["success_per_controller"]``
+    the share of episodes that opened the door.
+    """
+    n = cfg.episodes_per_controller
+    parts = [block(s, n, _block_stream(cfg, s), cfg.horizon) for s in COMBINED_SETTINGS]
+    return _label(concatenate(parts, dict(parts[0].metadata)),
+                  list(range(len(parts))), [n] * len(parts),
+                  [float(episode_success(p).mean()) for p in parts])
+
+
+def _label(traj: Trajectories, controllers: list[int], episodes: list[int],
+           success: list[float] | None = None) -> Trajectories:
+    steps = int(traj.metadata["steps"])
+    per_row = np.repeat(np.asarray(controllers, dtype=np.int64),
+                        np.asarray(episodes) * steps)
+    if len(per_row) != len(traj):
+        raise InputError(f"{len(traj)} transitions for {sum(episodes)} episodes of {steps} "
+                         "steps; the blocks do not add up.")
+    names = [k for k in traj.fields if k != "controller"]
+    meta = {**traj.metadata, "controllers": [COMBINED_SETTINGS[c] for c in controllers],
+            "episodes_per_controller": episodes}
+    meta.pop("controller", None)
+    if success is not None:
+        meta["success_per_controller"] = success
+    return Trajectories(**{k: traj[k] for k in names}, controller=per_row, metadata=meta)
+
+
+def learner_targets(traj: Trajectories, column: str, threads: int = 1) -> dict[str, np.ndarray]:
+    """The training transitions of ``column``, actions in ``[-1, 1]`` (pose, gripper).
+
+    HIL: the logged commands; OHIO-IL / OHIO-IQL: the commands recovered for the deployed
+    (original) OSC; HRL: the transitions themselves (its module relabels them).
+    """
+    if column == "HIL":
+        return training_targets(traj, "IQL")
+    if column in ("OHIO-IL", "OHIO-IQL"):
+        return training_targets(traj, "OHIO", CONTROLLER_SETTINGS[DEPLOYED], threads=threads)
+    raise InputError(f"column must be one of {COLUMNS[:2] + COLUMNS[3:]} (HRL trains on the "
+                     f"trajectories); got {column!r}.")
+
+
+def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 256) -> Any:
+    """``ohio_opt.rl.BC`` (mean squared error, tanh head) on ``data``'s actions in ``[-1, 1]``."""
+    from ohio_opt.rl import BC, BCConfig, NetworkConfig
+
+    config = BCConfig(seed=seed, batch_size=256, log_interval=max(1, min(1000, steps)),
+                      network=NetworkConfig(hidden_dims=(hidden, hidden)))
+    bc = BC(config, data["observations"].shape[1:], data["actions"].shape[1:])
+    bc.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
+                                 "terminals", "timeouts")}, steps, progress=False)
+    return bc
+
+
+#: Budgets. ``quick``: CI smoke (20-step episodes, one episode per block, 20 updates).
+#: ``reduced``: what this shared 2-core machine affords (an episode costs 10-20 s):
+#: 10 expert episodes, 10 per controller (15,000 transitions combined), 2,000 BC / IQL
+#: updates, 4 evaluation episodes per seed, 3 seeds. ``paper``: the paper's 250 / 200
+#: episodes per dataset (hours of collection per core here; not run).
+PRESETS = {
+    "quick": Preset("quick", {"expert_episodes": 1, "episodes_per_controller": 1,
+                              "horizon": 20, "bc_steps": 20, "iql_steps": 20,
+                              "eval_episodes": 1, "hidden": 32}, seeds=(0,),
+                    description="smoke run: seconds per cell"),
+    "reduced": Preset("reduced", {"expert_episodes": 10, "episodes_per_controller": 10,
+                                  "horizon": HORIZON, "bc_steps": 2000, "iql_steps": 2000,
+                                  "eval_episodes": 4, "hidden": 256}, seeds=(0, 1, 2),
+                      description="10 expert episodes; 10 per controller combined"),
+    "paper": Preset("paper", {"expert_episodes": 250, "episodes_per_controller": 200,
+                              "horizon": HORIZON, "bc_steps": 100_000,
+                              "iql_steps": 100_000, "eval_episodes": 10, "hidden": 256},
+                    seeds=(0, 1, 2), description="the paper's dataset sizes"),
+}
+
+
+class DoorExpertDomain(Domain):
+    """The Door expert-data table on the runner: one cell per (dataset, learner, seed).
+
+    Shared artefacts: each controller's block of expert episodes, the two datasets, their
+    targets (the OHIO relabelling once per dataset) and the expert's reference returns.
+    The HRL column's cells are in the grid only where :data:`HRL_AVAILABLE`.
+    """
+
+    name = "robosuite_door_expert"
+    paper_table = TABLE_DOOR_EXPERT
+    rows = ROWS
+    columns = COLUMNS
+    presets = PRESETS
+    normalisation = ("robosuite Door on expert data, deployed under the original OSC; "
+                     "normalised score 100 × return / the noise-free scripted expert's mean "
+                     "return under the original OSC on the same evaluation resets (the "
+                     "paper: its online RL agent's).")
+    spread = "seeds"
+
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        out = []
+        for row in ROWS:
+            for column in _ROW_COLUMNS[row]:
+                if column == "HRL" and not HRL_AVAILABLE:
+                    continue
+                family, algorithm = _FAMILY[column]
+                out += [self.cell(row, column, family, algorithm, s, preset) for s in seeds]
+        return out
+
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        cfg = config_of(context.preset, threads=context.threads)
+        seeds = tuple(context.preset.seeds)
+        row, column, seed = cell.dataset, cell.column, cell.seed
+
+        def block(setting: str, episodes: int, stream: int, horizon: int) -> Trajectories:
+            return context.shared(("block", TASK, setting, episodes, stream, horizon),
+                                  lambda: collect_block(setting, episodes, stream, horizon))
+
+        data_key = ("dataset", row, cfg.expert_episodes, cfg.episodes_per_controller,
+                    cfg.horizon, cfg.data_seed)
+        make = expert_dataset if row == "expert" else combined_dataset
+        traj = context.shared(data_key, lambda: make(cfg, block))
+        returns = context.shared(
+            ("expert reference", TASK, DEPLOYED, seeds, cfg.eval_episodes, cfg.horizon),
+            lambda: [expert_reference(TASK, DEPLOYED, cfg.eval_episodes, eval_seed(k),
+                                      cfg.horizon).returns.tolist() for k in seeds])
+        reference = float(np.mean(returns))
+        metrics: dict[str, Any] = {"dataset": dict(traj.metadata), "transitions": len(traj)}
+        if column == "HRL":
+            hrl = _hrl_module()
+            if hrl is None:
+                raise InputError("the HRL column needs problems/robosuite/hrl.py's "
+                                 "train_hrl and deploy_hrl; run the other columns.")
+            policy = hrl.train_hrl(traj, seed=seed, config=cfg, context=context)
+            result = hrl.deploy_hrl(policy, TASK, DEPLOYED, cfg.eval_episodes,
+                                    eval_seed(seed), cfg.horizon)
+        else:
+            target_kind = "HIL" if column == "HIL" else "OHIO"
+
+            def build() -> tuple[dict[str, np.ndarray], float]:
+                t0 = time.perf_counter()
+                out = learner_targets(traj, column, threads=cfg.threads)
+                return out, time.perf_counter() - t0
+
+            targets, metrics["targets_seconds"] = context.shared(
+                (*data_key, "targets", target_kind, DEPLOYED), build)
+            if "residual" in targets:
+                metrics["share_residual_over_1e-3"] = float(
+                    np.mean(targets["residual"] > 1e-3))
+                metrics["share_goal_equals_command"] = float(np.mean(np.all(
+                    np.abs(targets["actions"][:, :6] - np.clip(traj.commands[:, :6], -1, 1))
+                    < 1e-4, axis=1)))
+            if column == "OHIO-IQL":
+                policy = train_iql(targets, TASK, seed, cfg.iql_steps,
+                                   {"network": cfg.network},
+                                   checkpoint=context.checkpoint_dir / "iql.pt")
+            else:
+                policy = train_bc(targets, seed, cfg.bc_steps, cfg.hidden)
+            result = deploy(policy, TASK, DEPLOYED, cfg.eval_episodes, eval_seed(seed),
+                            cfg.horizon)
+        metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
+        metrics["reference_returns"] = returns
+        context.log.info("%s / %s / seed %d: return %.1f (reference %.1f)", row, column, seed,
+                         result.mean, reference)
+        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
+
+    def claims(self, table: ResultTable) -> list[ClaimCheck]:
+        return expert_data_claims(table)
+
+
+def expert_data_claims(table: ResultTable) -> list[ClaimCheck]:
+    """The paper's claims about the expert-data table, checked on ``table`` (means).
+
+    1. OHIO-IL > HIL on the combined data (paper 81.85 vs 29.89);
+    2. OHIO-IQL ≥ OHIO-IL on the combined data (paper 91.1 vs 81.85);
+    3. HIL ≥ OHIO-IL on the expert-only data (paper 57.73 vs 26.44);
+    4. OHIO-IL and OHIO-IQL > HRL on the combined data (paper 81.85 / 91.1 vs 64.75).
+    """
+    checks = (("combined", "OHIO-IL", "HIL", False), ("combined", "OHIO-IQL", "OHIO-IL", True),
+              ("expert", "HIL", "OHIO-IL", True), ("combined", "OHIO-IL", "HRL", False),
+              ("combined", "OHIO-IQL", "HRL", False))
+    out = []
+    for row, a, b, ties in checks:
+        pa, pb = TABLE_DOOR_EXPERT[(row, a)], TABLE_DOOR_EXPERT[(row, b)]
+        name = (f"{a} {'≥' if ties else '>'} {b} on the {row} data (paper {pa.mean} vs "
+                f"{pb.mean})")
+        ea, eb = table.get(row, a), table.get(row, b)
+        if ea is None or eb is None:
+            out.append(ClaimCheck(name, None))
+            continue
+        holds = ea.mean >= eb.mean if ties else ea.mean > eb.mean
+        out.append(ClaimCheck(name, bool(holds), f"ours {ea.mean:.1f} vs {eb.mean:.1f}"))
+    return out
+
+
+#: The entry point of ``ohio run robosuite_door_expert``.
+DOMAIN = DoorExpertDomain()
