@@ -1,0 +1,107 @@
+"""robosuite Door expert-data table: the grid, the datasets, quick cells, the claims."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import CellOutcome, Store, build_table, domain, render_markdown, run_cells
+from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
+from ohio_opt.problems.robosuite import expert_data as xd
+
+
+@pytest.fixture(scope="module")
+def combined():
+    cfg = xd.ExpertDataConfig(expert_episodes=1, episodes_per_controller=1, horizon=8)
+    return xd.combined_dataset(cfg)
+
+
+def test_grid_is_the_paper_table():
+    assert domain("robosuite_door_expert") is xd.DOMAIN
+    cells = xd.DOMAIN.cells("reduced")
+    keys = {(c.dataset, c.column) for c in cells}
+    expected = {k for k in TABLE_DOOR_EXPERT if xd.HRL_AVAILABLE or k[1] != "HRL"}
+    assert keys == expected
+    assert len(cells) == 3 * len(expected)
+    assert len({c.id for c in cells}) == len(cells)
+    assert {(c.family, c.algorithm) for c in cells if c.column == "OHIO-IQL"} == {("OHIO", "IQL")}
+    assert {c.algorithm for c in cells if c.column in ("HIL", "OHIO-IL")} == {"BC"}
+    paper = xd.DOMAIN.preset("paper")
+    assert (paper["expert_episodes"], paper["episodes_per_controller"]) == (250, 200)
+
+
+def test_combined_dataset_carries_each_episodes_controller(combined):
+    assert len(combined) == 24
+    assert combined.controller.tolist() == [0] * 8 + [1] * 8 + [2] * 8
+    assert combined.episode.tolist() == [0] * 8 + [1] * 8 + [2] * 8
+    assert combined.metadata["controllers"] == list(xd.COMBINED_SETTINGS)
+    assert len(combined.metadata["success_per_controller"]) == 3
+    # Under the original OSC the recovered goals are the damped expert's commands nowhere:
+    # the same torques need other goals there (the point of relabelling the combined data).
+    targets = xd.learner_targets(combined, "OHIO-IL")
+    same = np.all(np.abs(targets["actions"][:, :6] - np.clip(combined.commands[:, :6], -1, 1))
+                  < 1e-4, axis=1)
+    assert same[:8].any() and not same[16:].any()
+    raw = xd.learner_targets(combined, "HIL")
+    assert np.array_equal(raw["actions"], np.clip(combined.commands, -1, 1))
+    with pytest.raises(InputError, match="column"):
+        xd.learner_targets(combined, "HRL")
+
+
+def test_expert_dataset_shares_the_combined_original_block():
+    calls = []
+
+    def block(setting, episodes, stream, horizon):
+        calls.append((setting, episodes, stream))
+        return xd.collect_block(setting, episodes, stream, horizon)
+
+    cfg = xd.ExpertDataConfig(expert_episodes=1, episodes_per_controller=1, horizon=3)
+    expert = xd.expert_dataset(cfg, block)
+    assert expert.controller.tolist() == [0, 0, 0]
+    assert expert.metadata["controllers"] == ["original"]
+    xd.combined_dataset(cfg, block)
+    # Same size, same seed stream: the domain's cache hands the expert block on.
+    assert calls[0] == calls[1] and len(set(calls)) == 3
+
+
+def test_config_and_settings_refuse_bad_values():
+    with pytest.raises(InputError, match="bc_steps"):
+        xd.ExpertDataConfig(bc_steps=0)
+    with pytest.raises(InputError, match="horizon"):
+        xd.ExpertDataConfig(horizon=501)
+    with pytest.raises(InputError, match="setting"):
+        xd.collect_block("stiff", 1, 0, 3)
+
+
+def test_quick_cells_on_the_runner(tmp_path):
+    store = Store(tmp_path / "results")
+    cells = xd.DOMAIN.cells("quick", columns=["HIL", "OHIO-IL", "OHIO-IQL"])
+    report = run_cells(cells, store=store, cache=tmp_path / "cache", progress=False,
+                       domains={xd.DOMAIN.name: xd.DOMAIN})
+    assert report.ok, report.summary()
+    assert len(report.done) == 5
+    table = build_table(xd.DOMAIN, store, "quick")
+    assert np.isfinite(table.get("combined", "OHIO-IQL").mean)
+    record = next(r for r in store.records(xd.DOMAIN.name, "quick")
+                  if r.cell.entry == ("combined", "OHIO-IL"))
+    assert record.outcome.metrics["transitions"] == 3 * 20
+    assert 0 <= record.outcome.metrics["share_goal_equals_command"] < 1
+    text = render_markdown(table)
+    assert str(TABLE_DOOR_EXPERT[("combined", "OHIO-IQL")]) in text
+
+
+def test_claims_read_the_table(tmp_path):
+    store = Store(tmp_path)
+    scores = {("expert", "HIL"): 60.0, ("expert", "OHIO-IL"): 60.0,
+              ("combined", "HIL"): 30.0, ("combined", "OHIO-IL"): 80.0,
+              ("combined", "OHIO-IQL"): 70.0}
+    for cell in xd.DOMAIN.cells("quick"):
+        value = scores.get(cell.entry, 50.0)
+        store.save(cell, CellOutcome(scores=[value], reference=100.0), 1.0)
+    claims = {c.claim.split(" (")[0]: c.holds
+              for c in xd.expert_data_claims(build_table(xd.DOMAIN, store, "quick"))}
+    assert claims["OHIO-IL > HIL on the combined data"] is True
+    assert claims["OHIO-IQL ≥ OHIO-IL on the combined data"] is False
+    assert claims["HIL ≥ OHIO-IL on the expert data"] is True
+    assert (claims["OHIO-IL > HRL on the combined data"] is True) is xd.HRL_AVAILABLE
