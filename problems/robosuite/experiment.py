@@ -224,7 +224,7 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
                        batch_size=256, target_update_rate=0.005, seed=seed,
                        log_interval=max(1, min(1000, steps)), **IQL_SETTINGS[task],
                        **(overrides or {}))
-    agent = IQL(config, data["observations"].shape[1:], (7,))
+    agent = IQL(config, data["observations"].shape[1:], data["actions"].shape[1:])
     agent.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
                                     "terminals", "timeouts")}, steps, progress=False,
               checkpoint_path=checkpoint)

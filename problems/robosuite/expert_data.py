@@ -31,8 +31,10 @@ deployed original OSC (:func:`~.inverses.relabel_osc`, Gauss-Newton), so all thr
 experts' transitions become consistent goals for the controller the policy meets.
 OHIO-IL clones those goals (``ohio_opt.rl.BC``), OHIO-IQL runs IQL on them
 (:func:`~.experiment.train_iql`, the paper's Door settings). HRL is a learned high level
-over a learned low level (:mod:`.hrl`, where that module provides it; the column is run
-only then, see :data:`HRL_AVAILABLE`).
+over a learned low level (:mod:`.hrl`, Table 3's "HRL joint goal"): IQL on the joint
+position one control step later as the goal, over an MLP fitted to the logged torques
+(state and goal to the 5 substeps' torques), deployed through robosuite's joint-torque
+controller; the column runs where :mod:`.hrl` provides it (:data:`HRL_AVAILABLE`).
 
 Deployment is :func:`~.experiment.deploy` (one goal per control step through robosuite's
 OSC with the original gains). Scores are ``100 × return / reference``, mean over seeds ±
@@ -78,6 +80,7 @@ from .experiment import (
 
 __all__ = [
     "TASK",
+    "HRL_GOAL",
     "DEPLOYED",
     "ROWS",
     "COLUMNS",
@@ -99,6 +102,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 TASK = "Door"
+#: The goal space of the HRL column's learned low level (:mod:`.hrl`).
+HRL_GOAL = "joint"
 #: The controller every policy is deployed under.
 DEPLOYED = "original"
 #: The datasets (the table's rows).
@@ -109,7 +114,7 @@ COLUMNS = ("HIL", "OHIO-IL", "HRL", "OHIO-IQL")
 COMBINED_SETTINGS = ("original", "modified stiffness", "modified damping")
 #: The paper's entries per row: the expert-only row has HIL and OHIO-IL only.
 _ROW_COLUMNS = {"expert": ("HIL", "OHIO-IL"), "combined": COLUMNS}
-_FAMILY = {"HIL": ("HIL", "BC"), "OHIO-IL": ("OHIO", "BC"), "HRL": ("HRL", "BC"),
+_FAMILY = {"HIL": ("HIL", "BC"), "OHIO-IL": ("OHIO", "BC"), "HRL": ("HRL", "IQL"),
            "OHIO-IQL": ("OHIO", "IQL")}
 
 
@@ -118,10 +123,12 @@ def _hrl_module() -> Any:
         module = importlib.import_module(f"{__package__}.hrl")
     except ImportError:
         return None
-    return module if all(hasattr(module, n) for n in ("train_hrl", "deploy_hrl")) else None
+    return module if all(hasattr(module, n) for n in _HRL_API) else None
 
 
-#: Whether the HRL column can run: :mod:`.hrl` provides ``train_hrl`` and ``deploy_hrl``.
+_HRL_API = ("hrl_targets", "train_low_level", "deploy_hrl")
+#: Whether the HRL column can run: :mod:`.hrl` provides ``hrl_targets``,
+#: ``train_low_level`` and ``deploy_hrl``.
 HRL_AVAILABLE = _hrl_module() is not None
 
 
@@ -138,7 +145,9 @@ class ExpertDataConfig:
     bc_steps: int = 2_000
     """BC gradient updates (HIL, OHIO-IL)."""
     iql_steps: int = 2_000
-    """IQL gradient updates (OHIO-IQL)."""
+    """IQL gradient updates (OHIO-IQL, HRL's high level)."""
+    low_level_steps: int = 5_000
+    """Gradient updates of HRL's learned low level."""
     eval_episodes: int = 4
     """Evaluation episodes per seed."""
     hidden: int = 256
@@ -150,7 +159,7 @@ class ExpertDataConfig:
 
     def __post_init__(self) -> None:
         for name in ("expert_episodes", "episodes_per_controller", "horizon", "bc_steps",
-                     "iql_steps", "eval_episodes", "hidden", "threads"):
+                     "iql_steps", "low_level_steps", "eval_episodes", "hidden", "threads"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"{name} must be a positive integer, got {value!r}.")
@@ -256,20 +265,24 @@ def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 2
 #: Budgets. ``quick``: CI smoke (20-step episodes, one episode per block, 20 updates).
 #: ``reduced``: what this shared 2-core machine affords (an episode costs 10-20 s):
 #: 10 expert episodes, 10 per controller (15,000 transitions combined), 2,000 BC / IQL
-#: updates, 4 evaluation episodes per seed, 3 seeds. ``paper``: the paper's 250 / 200
-#: episodes per dataset (hours of collection per core here; not run).
+#: updates (5,000 for HRL's low level), 4 evaluation episodes per seed, 3 seeds.
+#: ``paper``: the paper's 250 / 200 episodes per dataset (hours of collection per core
+#: here; not run).
 PRESETS = {
     "quick": Preset("quick", {"expert_episodes": 1, "episodes_per_controller": 1,
                               "horizon": 20, "bc_steps": 20, "iql_steps": 20,
-                              "eval_episodes": 1, "hidden": 32}, seeds=(0,),
+                              "low_level_steps": 20, "eval_episodes": 1, "hidden": 32},
+                    seeds=(0,),
                     description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"expert_episodes": 10, "episodes_per_controller": 10,
                                   "horizon": HORIZON, "bc_steps": 2000, "iql_steps": 2000,
-                                  "eval_episodes": 4, "hidden": 256}, seeds=(0, 1, 2),
+                                  "low_level_steps": 5000, "eval_episodes": 4,
+                                  "hidden": 256}, seeds=(0, 1, 2),
                       description="10 expert episodes; 10 per controller combined"),
     "paper": Preset("paper", {"expert_episodes": 250, "episodes_per_controller": 200,
                               "horizon": HORIZON, "bc_steps": 100_000,
-                              "iql_steps": 100_000, "eval_episodes": 10, "hidden": 256},
+                              "iql_steps": 100_000, "low_level_steps": 100_000,
+                              "eval_episodes": 10, "hidden": 256},
                     seeds=(0, 1, 2), description="the paper's dataset sizes"),
 }
 
@@ -325,11 +338,17 @@ class DoorExpertDomain(Domain):
         if column == "HRL":
             hrl = _hrl_module()
             if hrl is None:
-                raise InputError("the HRL column needs problems/robosuite/hrl.py's "
-                                 "train_hrl and deploy_hrl; run the other columns.")
-            policy = hrl.train_hrl(traj, seed=seed, config=cfg, context=context)
-            result = hrl.deploy_hrl(policy, TASK, DEPLOYED, cfg.eval_episodes,
-                                    eval_seed(seed), cfg.horizon)
+                raise InputError("the HRL column needs the hrl module's "
+                                 f"{', '.join(_HRL_API)}; run the other columns.")
+            # Joint-space goals (Table 3's working HRL): no controller is inverted, so
+            # the three controllers' transitions enter as they were logged.
+            targets, _ = hrl.hrl_targets(traj, HRL_GOAL)
+            low, metrics["low_level_fit"] = hrl.train_low_level(
+                traj, HRL_GOAL, seed, cfg.low_level_steps, hidden=cfg.hidden)
+            policy = train_iql(targets, TASK, seed, cfg.iql_steps, {"network": cfg.network},
+                               checkpoint=context.checkpoint_dir / "iql.pt")
+            result = hrl.deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
+                                    cfg.horizon)
         else:
             target_kind = "HIL" if column == "HIL" else "OHIO"
 

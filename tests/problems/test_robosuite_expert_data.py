@@ -76,11 +76,11 @@ def test_config_and_settings_refuse_bad_values():
 
 def test_quick_cells_on_the_runner(tmp_path):
     store = Store(tmp_path / "results")
-    cells = xd.DOMAIN.cells("quick", columns=["HIL", "OHIO-IL", "OHIO-IQL"])
+    cells = xd.DOMAIN.cells("quick")
     report = run_cells(cells, store=store, cache=tmp_path / "cache", progress=False,
                        domains={xd.DOMAIN.name: xd.DOMAIN})
     assert report.ok, report.summary()
-    assert len(report.done) == 5
+    assert len(report.done) == len(cells) == 5 + xd.HRL_AVAILABLE
     table = build_table(xd.DOMAIN, store, "quick")
     assert np.isfinite(table.get("combined", "OHIO-IQL").mean)
     record = next(r for r in store.records(xd.DOMAIN.name, "quick")
