@@ -13,6 +13,15 @@ agent, which costs hours per task here), mean over seeds ± std over the seeds' 
 the scripted expert's own columns and the paper's claims checked. The HRL baselines with a
 learned low level are not run.
 
+It then prints the appendix's Door expert-data table
+(``ohio_opt.problems.robosuite.expert_data``): BC on the logged commands (HIL) and on the
+goals the OSC's inverse recovers for the deployed original controller (OHIO-IL), IQL on
+those goals (OHIO-IQL) and a learned high level over a learned low level (HRL), on
+noise-free expert episodes under the original OSC ("expert") and under all three
+controller settings ("combined"); ``--tables robosuite`` leaves it out, ``--tables
+robosuite_door_expert`` prints it alone (``--rows`` / ``--columns`` select Tables 2-3's
+cells only).
+
     python examples/robosuite.py --quick                  # CI-sized: seconds per cell
     python examples/robosuite.py --preset reduced         # about 40 CPU-minutes
     python examples/robosuite.py --preset reduced --columns "Door IQL" "Door OHIO"
@@ -35,6 +44,7 @@ sys.path[:] = [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE]
 
 from ohio_opt.experiments import Store, build_table, render_markdown, run_cells  # noqa: E402
 from ohio_opt.problems.robosuite.experiment import DOMAIN, PRESETS  # noqa: E402
+from ohio_opt.problems.robosuite.expert_data import DOMAIN as EXPERT_DATA  # noqa: E402
 
 
 def main() -> None:
@@ -50,21 +60,30 @@ def main() -> None:
                         help="checkpoints and shared artefacts (default ~/.cache/ohio-opt)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "output")
     parser.add_argument("--verbose", action="store_true", help="log every cell as it finishes")
+    parser.add_argument("--tables", nargs="+", choices=(DOMAIN.name, EXPERT_DATA.name),
+                        default=[DOMAIN.name, EXPERT_DATA.name],
+                        help="Tables 2-3 (robosuite) and / or the Door expert-data table")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s: %(message)s")
     preset = "quick" if args.quick else args.preset
     store = Store(args.results)
-    cells = DOMAIN.cells(preset, rows=args.rows, columns=args.columns, seeds=args.seeds)
-    report = run_cells(cells, backend=args.backend, store=store, cache=args.cache,
-                       command=" ".join([Path(sys.executable).name, *sys.argv]),
-                       domains={DOMAIN.name: DOMAIN})
-    text = render_markdown(build_table(DOMAIN, store, preset))
-    print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"robosuite_{preset}.md").write_text(text + "\n")
-    print(report.summary())
-    if not report.ok:
+    ok = True
+    for dom in (DOMAIN, EXPERT_DATA):
+        if dom.name not in args.tables:
+            continue
+        picked = {"rows": args.rows, "columns": args.columns} if dom is DOMAIN else {}
+        cells = dom.cells(preset, seeds=args.seeds, **picked)
+        report = run_cells(cells, backend=args.backend, store=store, cache=args.cache,
+                           command=" ".join([Path(sys.executable).name, *sys.argv]),
+                           domains={dom.name: dom})
+        text = render_markdown(build_table(dom, store, preset))
+        print(text)
+        (args.out / f"{dom.name}_{preset}.md").write_text(text + "\n")
+        print(report.summary())
+        ok = ok and report.ok
+    if not ok:
         raise SystemExit(1)
 
 

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -105,3 +109,18 @@ def test_claims_read_the_table(tmp_path):
     assert claims["OHIO-IQL ≥ OHIO-IL on the combined data"] is False
     assert claims["HIL ≥ OHIO-IL on the expert data"] is True
     assert (claims["OHIO-IL > HRL on the combined data"] is True) is xd.HRL_AVAILABLE
+
+
+@pytest.mark.slow
+def test_example_prints_the_expert_data_table(tmp_path):
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, str(root / "examples" / "robosuite.py"), "--quick", "--tables",
+         xd.DOMAIN.name, "--results", str(tmp_path / "results"), "--cache",
+         str(tmp_path / "cache"), "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=600, cwd=root)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "| combined |" in out.stdout
+    assert str(TABLE_DOOR_EXPERT[("expert", "HIL")]) in out.stdout
+    assert (tmp_path / f"{xd.DOMAIN.name}_quick.md").exists()
+    assert not (tmp_path / "results" / "robosuite").exists()
