@@ -67,6 +67,7 @@ __all__ = [
     "NULLSPACE_KP",
     "TERMS_PER_SUBSTEP",
     "OSCGains",
+    "command_range",
     "osc_terms",
     "panda_xml_path",
     "panda_rigid_body",
@@ -237,13 +238,39 @@ def _check_substeps(substeps: Any) -> None:
         raise DeclarationError(f"substeps must be an integer >= 1, got {substeps!r}.")
 
 
-def _law(gains: OSCGains, substeps: int, terms: Any, u: Any, clip_mask: Any = None) -> Any:
+def command_range(output_max: Any = None) -> tuple[float, ...]:
+    """robosuite's ``output_max`` of ``OSC_POSE`` (what a unit command moves), checked.
+
+    ``None`` gives the default :data:`OUTPUT_MAX` (±0.05 m, ±0.5 rad, the same in
+    robosuite 1.4.1 and 1.5.2); a number scales that default (``2`` doubles both); six
+    positive numbers set it per axis ``(x, y, z, rx, ry, rz)``, metres and radians. The
+    controller's ``output_min`` is its negative.
+    """
+    if output_max is None:
+        return OUTPUT_MAX
+    try:
+        arr = np.asarray(output_max, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.full(0, np.nan)
+    if arr.ndim == 0:
+        arr = arr * np.asarray(OUTPUT_MAX)
+    if arr.shape != (6,) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+        raise DeclarationError(
+            f"output_max must be a positive number (a multiple of robosuite's default "
+            f"{OUTPUT_MAX}) or 6 positive numbers (metres, radians), got {output_max!r}."
+        )
+    return tuple(float(x) for x in arr)
+
+
+def _law(gains: OSCGains, substeps: int, terms: Any, u: Any, clip_mask: Any = None,
+         output_max: Sequence[float] = OUTPUT_MAX) -> Any:
     """The torques ``(substeps*7,)`` from the terms and the command (symbolic), clipped to
-    the actuator range where ``clip_mask`` is 1 (everywhere when it is None)."""
+    the actuator range where ``clip_mask`` is 1 (everywhere when it is None); a unit
+    command moves the goal by ``output_max``."""
     kp = ca.DM(list(gains.kp))
     kd = ca.DM(gains.kd.tolist())
     w = TERMS_PER_SUBSTEP
-    scaled = ca.DM(list(OUTPUT_MAX)) * _clip(u, (1.0,) * 6)
+    scaled = ca.DM(list(output_max)) * _clip(u, (1.0,) * 6)
     p_goal = terms[0:3] + scaled[0:3]
     r_goal = _exp_so3(scaled[3:6]) @ ca.reshape(terms[3:12], 3, 3)
     torques = []
@@ -269,15 +296,17 @@ def osc_torques(
     substeps: int,
     *,
     nullspace_kp: float = NULLSPACE_KP,
+    output_max: Any = None,
 ) -> ca.Function:
     """The OSC over one control step as a ``casadi.Function``.
 
     ``osc(joint_states (substeps*18), command (6,), initial_joints (7,)) ->
     torques (substeps*7,)``, where ``joint_states`` stacks ``(q (9), v (9))`` of the robot at
     every substep (the state the controller reads there) and ``torques`` the clipped arm
-    torques it applies.
+    torques it applies. ``output_max``: the command range (:func:`command_range`).
     """
     _check_substeps(substeps)
+    out_max = command_range(output_max)
     terms = osc_terms(substeps, float(nullspace_kp))
     x = ca.SX.sym("joint_states", 2 * ROBOT_DOF * substeps)
     u = ca.SX.sym("command", 6)
@@ -285,7 +314,7 @@ def osc_torques(
     return ca.Function(
         "osc_pose",
         [x, u, q0],
-        [_law(gains, substeps, terms(x, q0), u)],
+        [_law(gains, substeps, terms(x, q0), u, output_max=out_max)],
         ["joint_states", "command", "initial_joints"],
         ["torques"],
     )
@@ -298,6 +327,7 @@ def osc_pose_policy(
     *,
     nullspace_kp: float = NULLSPACE_KP,
     terms: bool = False,
+    output_max: Any = None,
 ) -> ExplicitPolicy:
     """``OSC_POSE`` over one control step as an ``ExplicitPolicy`` (torque matching).
 
@@ -324,6 +354,11 @@ def osc_pose_policy(
         reproduced unclipped only if clipping would not have changed it) but without the
         flat regions where a torque logged inside its range is clipped at the iterate
         and Gauss-Newton sees no gradient from it.
+    output_max
+        What a unit command moves the goal by (robosuite's ``output_max``; ``output_min``
+        is its negative): ``None`` for the default ±0.05 m / ±0.5 rad, a number to scale
+        that, or six numbers (:func:`command_range`). The command stays clipped to
+        ``[-1, 1]``; a wider range lets it ask for larger pose offsets.
 
     Returns
     -------
@@ -341,16 +376,17 @@ def osc_pose_policy(
     """
     gains = OSCGains.make(kp, damping_ratio)
     _check_substeps(substeps)
+    out_max = command_range(output_max)
     state = ca.SX.sym("joint_state", 2 * ROBOT_DOF)
     goal = ca.SX.sym("command", 6)
     if terms:
         t = ca.SX.sym("osc_terms", TERMS_PER_SUBSTEP * substeps)
         mask = ca.SX.sym("clip_mask", ARM_DOF * substeps)
         return ExplicitPolicy(
-            state=state, goal=goal, action=_law(gains, substeps, t, goal, mask),
+            state=state, goal=goal, action=_law(gains, substeps, t, goal, mask, out_max),
             params=[t, mask],
         )
-    law = osc_torques(gains, substeps, nullspace_kp=nullspace_kp)
+    law = osc_torques(gains, substeps, nullspace_kp=nullspace_kp, output_max=out_max)
     q0 = ca.SX.sym("initial_joints", ARM_DOF)
     params: list[Any] = []
     if substeps > 1:

@@ -35,7 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 from ohio_opt.errors import InputError
-from ohio_opt.models.osc import ARM_DOF, ROBOT_DOF, OSCGains
+from ohio_opt.models.osc import ARM_DOF, ROBOT_DOF, OSCGains, command_range
 
 __all__ = [
     "TASKS",
@@ -96,6 +96,11 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         Control steps per second (100: 5 substeps).
     seed : int, optional
         Seed of robosuite's initialisation noise and object placement.
+    output_max : float or 6 floats, optional
+        The OSC's command range (robosuite's ``output_max``, ``output_min`` its negative):
+        ``None`` for robosuite's ±0.05 m / ±0.5 rad (the same default in robosuite 1.4.1
+        and 1.5.2, what every table uses), a number to scale it, or six values
+        (``models.osc.command_range``).
 
     ``step`` returns ``info`` with ``success`` (robosuite's ``_check_success``),
     ``substep_states`` ``(substeps, 18)`` and ``torques`` ``(substeps, 7)``; ``reset``
@@ -112,6 +117,7 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         horizon: int = HORIZON,
         control_freq: int = CONTROL_FREQ,
         seed: int | None = None,
+        output_max: Any = None,
     ) -> None:
         if task not in TASKS:
             raise InputError(f"task must be one of {TASKS}, got {task!r}.")
@@ -123,7 +129,11 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         self.task = task
         self.gains = gains or CONTROLLER_SETTINGS["original"]
         config = load_composite_controller_config(robot="Panda")
-        config["body_parts"]["right"].update(self.gains.as_config())
+        right = config["body_parts"]["right"]
+        #: The OSC's command range per axis (what a unit command moves the goal by).
+        self.output_max = command_range(output_max)
+        right.update(self.gains.as_config())
+        right.update(output_max=list(self.output_max), output_min=[-x for x in self.output_max])
         self._env = suite.make(
             task,
             robots="Panda",

@@ -43,16 +43,24 @@ RESTARTS = 2
 
 
 def osc_inverse(
-    gains: OSCGains | None = None, substeps: int = SUBSTEPS, **options: Any
+    gains: OSCGains | None = None,
+    substeps: int = SUBSTEPS,
+    *,
+    output_max: Any = None,
+    **options: Any,
 ) -> oo.Inverse:
     """Gauss-Newton inverse of the OSC with ``gains``, :data:`RESTARTS` restarts, no CEM.
 
-    ``options`` go to ``derive_inverse`` (``restarts=``, ``fallback="cem"``,
+    ``output_max`` is the command range of the controller the goals are recovered for
+    (``models.osc.command_range``: ``None`` for robosuite's ±0.05 m / ±0.5 rad, a number
+    to scale it); the goals stay in :data:`GOAL_BOUNDS`, so a wider range admits larger
+    pose offsets. ``options`` go to ``derive_inverse`` (``restarts=``, ``fallback="cem"``,
     ``max_iterations=``, ``tolerance=``, …). Its params are ``osc_terms``, from
     :func:`window_params` (or ``models.osc.policy_params(..., terms=True)``).
     """
     gains = gains or OSCGains.make()
-    policy = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=substeps, terms=True)
+    policy = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=substeps, terms=True,
+                             output_max=output_max)
     lo, hi = GOAL_BOUNDS
     options.setdefault("fallback", None)
     options.setdefault("restarts", RESTARTS)

@@ -10,10 +10,12 @@ import ohio_opt as oo
 from ohio_opt.errors import DeclarationError, InputError
 from ohio_opt.models.osc import (
     ARM_DOF,
+    OUTPUT_MAX,
     ROBOT_DOF,
     TERMS_PER_SUBSTEP,
     TORQUE_LIMITS,
     OSCGains,
+    command_range,
     osc_pose_policy,
     policy_params,
 )
@@ -110,6 +112,37 @@ def test_unpatched_robosuite_matches_up_to_float32_rotation(envs):
     assert np.abs(policy.evaluate(x, commands, params=params) - torques).max() < 1e-3
 
 
+def test_output_max_scales_the_command_as_robosuite_does(monkeypatch):
+    # robosuite's output_max / output_min set what a unit command moves the goal by.
+    import robosuite.utils.transform_utils as transform
+
+    monkeypatch.setattr(transform, "quat2mat", _float64_quat2mat)
+    gains = CONTROLLER_SETTINGS["modified damping"]
+    env = RobosuiteEnv("Lift", gains, seed=0, output_max=3.0)
+    assert env.output_max == tuple(3.0 * np.array(OUTPUT_MAX))
+    commands = _commands(9) * 0.6
+    try:
+        states, torques, q0 = _record(env, commands, seed=9)
+    finally:
+        env.close()
+    x, params = policy_params(states, q0)
+    for wide in (3.0, [0.15, 0.15, 0.15, 1.5, 1.5, 1.5]):
+        law = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=SUBSTEPS, output_max=wide)
+        assert np.abs(law.evaluate(x, commands, params=params) - torques).max() < TOLERANCE
+        light = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=SUBSTEPS, terms=True,
+                                output_max=wide)
+        x_t, params_t = policy_params(states, q0, terms=True)
+        assert np.abs(light.evaluate(x_t, commands, params=params_t) - torques).max() < TOLERANCE
+    default = osc_pose_policy(gains.kp, gains.damping_ratio, substeps=SUBSTEPS)
+    assert np.abs(default.evaluate(x, commands, params=params) - torques).max() > 1e-3
+
+
+def test_command_range():
+    assert command_range() == OUTPUT_MAX == (0.05, 0.05, 0.05, 0.5, 0.5, 0.5)
+    assert command_range(2) == (0.1, 0.1, 0.1, 1.0, 1.0, 1.0)
+    assert command_range([1, 2, 3, 4, 5, 6]) == (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+
+
 def test_policy_layout():
     policy = osc_pose_policy(substeps=3)
     assert (policy.n_state, policy.n_goal, policy.n_action) == (2 * ROBOT_DOF, 6, 3 * ARM_DOF)
@@ -125,7 +158,8 @@ def test_policy_layout():
 @pytest.mark.parametrize(
     "kwargs",
     [{"kp": -1.0}, {"kp": [150, 150]}, {"damping_ratio": float("nan")}, {"kp": "stiff"},
-     {"substeps": 0}],
+     {"substeps": 0}, {"output_max": 0.0}, {"output_max": [0.1, 0.1]},
+     {"output_max": -1.0}, {"output_max": "wide"}],
 )
 def test_bad_gains_refused(kwargs):
     with pytest.raises(DeclarationError):

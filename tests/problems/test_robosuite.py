@@ -136,3 +136,20 @@ def test_modified_controller_goals_reproduce_the_torques(noisy_lift):
     fit = np.linalg.norm(inverse.forward(x, res.goals, params=params)
                          - noisy_lift.actions[rows], axis=1)
     assert np.array_equal(fit < 1e-3, np.asarray(res.residual) < 1e-3)
+
+
+def test_wider_command_range_recovers_larger_pose_offsets():
+    # Data under a controller whose unit command moves twice as far: its inverse recovers
+    # the sent commands; the default range cannot reproduce those torques.
+    gains = CONTROLLER_SETTINGS["modified damping"]
+    env = RobosuiteEnv("Lift", gains, seed=0, horizon=12, output_max=2.0)
+    traj = collect(env, 1, noise=0.3, seed=1)
+    env.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
+        wide = relabel_osc(traj, osc_inverse(gains, output_max=2.0), progress=False)
+        narrow = relabel_osc(traj, osc_inverse(gains), progress=False)
+    truth = np.clip(traj.commands[wide.start_index, :6], -1, 1)
+    err = np.abs(wide.goals - truth).max(axis=1)
+    assert np.mean(err < 1e-6) >= 0.9
+    assert np.mean(np.asarray(narrow.residual) > 1e-3) >= 0.5
