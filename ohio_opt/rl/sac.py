@@ -8,6 +8,12 @@ first ``critic_only_episodes`` episodes, and the offline share of each batch dec
 linearly from ``offline_ratio_start`` to ``offline_ratio_end`` over
 ``offline_decay_episodes`` episodes.
 
+``train_online`` also takes a vectorised environment (a gymnasium ``VectorEnv`` such as
+``gymnasium.vector.SyncVectorEnv``): the policy acts for all sub-environments in one
+forward pass, their transitions enter the replay at once, and each vector step is
+followed by ``updates_per_step`` updates per transition collected, so the
+update-to-data ratio is the single environment's.
+
 As in the other algorithms, critic, actor and temperature losses are summed into one
 backward pass: the actor's Q-values use the critic with detached parameters, and the
 critic's target uses no gradient, so each loss reaches only its own parameters.
@@ -96,8 +102,17 @@ class SACConfig(TDConfig):
     target_entropy: float | None = None
     # Policy head.
     head: str = "tanh_gaussian"
-    # Online: gradient updates per environment step.
-    updates_per_step: int = 1
+    # Online: gradient updates per environment transition. With a vectorised env of N
+    # sub-environments one vector step gives N transitions and so updates_per_step * N
+    # updates (fractions carry over: 0.25 with 8 envs gives 2 per vector step). The
+    # default 1 is the paper's update-to-data ratio.
+    updates_per_step: float = 1
+    # Online: transitions per online update; None uses batch_size (the paper's). The
+    # larger-batch option pairs a larger online_batch_size with a smaller
+    # updates_per_step (e.g. 200 and 0.25: a quarter of the updates, each on twice the
+    # batch, so half the sampled transitions per env step); it changes learning, unlike
+    # the number of environments.
+    online_batch_size: int | None = None
     # Online: environment steps with uniform random actions before learning (from scratch).
     warmup_steps: int = 1000
     # Online: replay buffer capacity (transitions).
@@ -113,6 +128,15 @@ class SACConfig(TDConfig):
             raise InputError("SAC needs a stochastic head; use 'tanh_gaussian'")
         if isinstance(self.schedule, dict):
             object.__setattr__(self, "schedule", FineTuneSchedule(**self.schedule))
+        if not (isinstance(self.updates_per_step, int | float) and self.updates_per_step > 0):
+            raise InputError(
+                f"updates_per_step must be a positive number; got {self.updates_per_step!r}"
+            )
+        if self.online_batch_size is not None and self.online_batch_size < 1:
+            raise InputError(
+                "online_batch_size must be a positive integer or None (batch_size); got "
+                f"{self.online_batch_size!r}"
+            )
 
 
 class Temperature(torch.nn.Module):
@@ -172,6 +196,25 @@ class _Replay:
         self.next_obs[i], self.terminals[i] = next_obs, float(terminal)
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+
+    def add_batch(self, obs, actions, rewards, next_obs, terminals) -> None:
+        """Add ``len(obs)`` transitions at once (oldest overwritten past capacity)."""
+        n = len(obs)
+        if n == 0:
+            return
+        if n > self.capacity:  # only the newest ``capacity`` survive, as with add()
+            cut = n - self.capacity
+            self.pos = (self.pos + cut) % self.capacity
+            obs, actions, rewards = obs[cut:], actions[cut:], rewards[cut:]
+            next_obs, terminals = next_obs[cut:], terminals[cut:]
+            n = self.capacity
+        idx = (self.pos + np.arange(n)) % self.capacity
+        self.obs[idx], self.actions[idx] = obs, actions
+        self.rewards[idx] = np.asarray(rewards, np.float32).reshape(-1)
+        self.next_obs[idx] = next_obs
+        self.terminals[idx] = np.asarray(terminals, np.float32).reshape(-1)
+        self.pos = (self.pos + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
 
     def sample(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         idx = rng.integers(0, self.size, n)
@@ -301,69 +344,135 @@ class SAC(OfflineAlgorithm):
         ----------
         env
             A gymnasium environment with observations of ``observation_shape`` and actions
-            of ``action_shape``.
+            of ``action_shape``, or a vectorised one (a gymnasium ``VectorEnv``, e.g.
+            ``gymnasium.vector.SyncVectorEnv``, or any env with ``num_envs`` and the batched
+            ``reset`` / ``step``). A vectorised env runs its ``num_envs`` sub-environments
+            in rounds: all reset together, the policy acts for all in one forward pass,
+            their transitions enter the replay at once, and each vector step is followed
+            by ``updates_per_step`` updates per transition (the single environment's
+            update-to-data ratio). A round ends when every sub-environment has finished
+            one episode; a sub-environment that finishes earlier is stepped on with its
+            transitions discarded, which needs gymnasium's ``NEXT_STEP`` or ``SAME_STEP``
+            autoreset (an env without ``metadata["autoreset_mode"]`` is taken as
+            ``NEXT_STEP``: its observation on the finishing step is the final one).
         episodes
-            Episodes to run.
+            Episodes to run; with a vectorised env a multiple of ``num_envs``.
         offline_dataset
             When given, fine-tune with ``config.schedule``: batches mix offline and online
-            transitions and the actor waits ``critic_only_episodes`` episodes.
+            transitions and the actor waits ``critic_only_episodes`` episodes. With a
+            vectorised env the schedule's episode is the round's first (the episodes
+            finished before it), for all its sub-environments.
         seed
-            Seed of the first ``env.reset`` (later resets continue its stream).
+            Seed of the first ``env.reset`` (later resets continue its stream; a
+            gymnasium vector env seeds sub-environment ``i`` with ``seed + i``).
         callback
             Called as ``callback(episode, episode_return)`` after every episode (0-based),
             e.g. to evaluate the deterministic policy during training; its result is
-            ignored.
+            ignored. With a vectorised env it is called after each round for the round's
+            episodes in sub-environment order (round ``r``'s are ``r * num_envs + i``).
 
         Returns
         -------
         list of float
-            The undiscounted return of each episode.
+            The undiscounted return of each episode (a round's in sub-environment order).
         """
         cfg = self.config
         sched = cfg.schedule
+        num_envs = getattr(env, "num_envs", None)
+        vector = isinstance(num_envs, int)
+        n_envs = num_envs if isinstance(num_envs, int) else 1
+        if vector and (n_envs < 1 or episodes % n_envs):
+            raise InputError(
+                f"episodes ({episodes}) must be a multiple of the vectorised env's num_envs "
+                f"({n_envs}): every round runs one episode in each sub-environment"
+            )
+        meta = getattr(env, "metadata", None)
+        mode = meta.get("autoreset_mode", "NextStep") if isinstance(meta, dict) else "NextStep"
+        mode = str(getattr(mode, "value", mode))  # gymnasium's AutoresetMode or its value
+        same_step, disabled = vector and mode == "SameStep", vector and mode == "Disabled"
+        space = getattr(env, "single_action_space" if vector else "action_space", None)
+        low = getattr(space, "low", -np.ones(self.action_shape))
+        high = getattr(space, "high", np.ones(self.action_shape))
         replay = _Replay(cfg.replay_capacity, self.observation_shape, self.action_shape)
         offline: TransitionBuffer | None = None
         if offline_dataset is not None:
             offline = self.make_buffer(offline_dataset)
+        batch = cfg.online_batch_size or cfg.batch_size
         returns: list[float] = []
         env_steps = 0
-        bar = tqdm(range(episodes), disable=not progress, desc="SAC online", leave=False)
-        low = getattr(env.action_space, "low", -np.ones(self.action_shape))
-        high = getattr(env.action_space, "high", np.ones(self.action_shape))
-        for episode in bar:
-            obs, _ = env.reset(seed=(seed if seed is not None else cfg.seed) if episode == 0
+        credit = 0.0  # updates owed (fractional updates_per_step carries over)
+        rounds = episodes // n_envs
+        bar = tqdm(range(rounds), disable=not progress, desc="SAC online", leave=False)
+        for r in bar:
+            episode = r * n_envs
+            obs, _ = env.reset(seed=(seed if seed is not None else cfg.seed) if r == 0
                                else None)
-            done, total = False, 0.0
+            obs = np.asarray(obs) if vector else np.asarray(obs)[None]
             ratio = sched.offline_ratio(episode) if offline is not None else 0.0
             self._update_actor = offline is None or sched.update_actor(episode)
-            while not done:
+            active = np.ones(n_envs, dtype=bool)
+            totals = np.zeros(n_envs)
+            while active.any():
                 if offline is None and env_steps < cfg.warmup_steps:
-                    action = self._rng.uniform(low, high).astype(np.float32)
+                    action = self._rng.uniform(
+                        low, high, (n_envs, *self.action_shape)).astype(np.float32)
                 else:
                     action = self.act(obs, deterministic=False)
-                next_obs, reward, terminated, truncated, _ = env.step(action)
-                replay.add(obs, action, reward, next_obs, terminated)
-                total += float(reward)
-                obs, done = next_obs, bool(terminated or truncated)
-                env_steps += 1
-                learn = replay.size >= cfg.batch_size and (
+                if vector:
+                    next_obs, reward, terminated, truncated, info = env.step(action)
+                    next_obs = np.asarray(next_obs)
+                else:
+                    one = env.step(action[0])
+                    next_obs, info = np.asarray(one[0])[None], one[4]
+                    reward, terminated, truncated = (np.array([x]) for x in one[1:4])
+                reward = np.asarray(reward, dtype=np.float64).reshape(n_envs)
+                terminated = np.asarray(terminated, dtype=bool).reshape(n_envs)
+                done = terminated | np.asarray(truncated, dtype=bool).reshape(n_envs)
+                final = next_obs
+                if same_step and (done & active).any():
+                    final = next_obs.copy()
+                    for j in np.flatnonzero(done & active):
+                        final[j] = info["final_obs"][j]
+                new = int(np.count_nonzero(active))
+                if new == n_envs:
+                    replay.add_batch(obs, action, reward, final, terminated)
+                else:
+                    replay.add_batch(obs[active], action[active], reward[active],
+                                     final[active], terminated[active])
+                totals[active] += reward[active]
+                env_steps += new
+                active &= ~done
+                if disabled and active.any() and done.any():
+                    raise InputError(
+                        "sub-environments finished their episodes at different steps "
+                        "under autoreset_mode DISABLED; build the vector env with "
+                        "autoreset_mode=NEXT_STEP (gymnasium's default) or SAME_STEP"
+                    )
+                obs = next_obs
+                learn = replay.size >= batch and (
                     offline is not None or env_steps >= cfg.warmup_steps
                 )
                 if learn:
-                    for _ in range(cfg.updates_per_step):
-                        self._online_update(replay, offline, ratio)
-            returns.append(total)
-            bar.set_postfix(ret=f"{total:.3g}")
-            if callback is not None:
-                callback(episode, total)
+                    credit += cfg.updates_per_step * new
+                    count = math.floor(credit + 1e-9)
+                    credit -= count
+                    for _ in range(count):
+                        self._online_update(replay, offline, ratio, batch)
+            for i in range(n_envs):
+                returns.append(float(totals[i]))
+                if callback is not None:
+                    callback(episode + i, float(totals[i]))
+            bar.set_postfix(ret=f"{float(totals.mean()):.3g}")
         self._update_actor = True
         return returns
 
     def _online_update(
-        self, replay: _Replay, offline: TransitionBuffer | None, ratio: float
+        self, replay: _Replay, offline: TransitionBuffer | None, ratio: float,
+        size: int | None = None,
     ) -> None:
-        n_off = int(round(ratio * self.config.batch_size)) if offline is not None else 0
-        batch = replay.sample(self.config.batch_size - n_off, self._rng)
+        size = self.config.batch_size if size is None else size
+        n_off = int(round(ratio * size)) if offline is not None else 0
+        batch = replay.sample(size - n_off, self._rng)
         if offline is not None and n_off > 0:
             off = offline.sample(n_off, self.generator)
             batch = {k: torch.cat([batch[k], off[k]]) for k in batch}

@@ -220,6 +220,7 @@ ALTERNATIVES = {
                                  offline_ratio_end=1.0),
     "warmup_steps": 0,
     "replay_capacity": 5,
+    "online_batch_size": 8,
     "head": {"BC": "gaussian", "IQL": "tanh_gaussian", "SAC": "tanh_gaussian"},
     "loss": "nll",
     "precision": "bfloat16",
@@ -236,7 +237,8 @@ BASES = {
 }
 #: SAC fields that act only in train_online: from scratch, or fine-tuning from a dataset.
 ONLINE_FIELDS = {"updates_per_step": "finetune", "warmup_steps": "scratch",
-                 "replay_capacity": "scratch", "schedule": "finetune"}
+                 "replay_capacity": "scratch", "schedule": "finetune",
+                 "online_batch_size": "finetune"}
 #: Fields left out here: ``device`` has no second value on a CPU-only test machine;
 #: ``compile`` changes speed, not values (test_compiled_losses_match_eager covers it);
 #: ``observation_statistics`` acts only on observations with a node axis (the probe here is
