@@ -96,6 +96,10 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         Control steps per second (100: 5 substeps).
     seed : int, optional
         Seed of robosuite's initialisation noise and object placement.
+    arm_controller : dict, optional
+        A robosuite part-controller config that replaces the OSC for the arm (e.g.
+        ``{"type": "JOINT_TORQUE", ...}``; ``gains`` are then unused); the action is then
+        that controller's input followed by the gripper command.
     output_max : float or 6 floats, optional
         The OSC's command range (robosuite's ``output_max``, ``output_min`` its negative):
         ``None`` for robosuite's ±0.05 m / ±0.5 rad (the same default in robosuite 1.4.1
@@ -117,6 +121,7 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         horizon: int = HORIZON,
         control_freq: int = CONTROL_FREQ,
         seed: int | None = None,
+        arm_controller: dict[str, Any] | None = None,
         output_max: Any = None,
     ) -> None:
         if task not in TASKS:
@@ -132,8 +137,12 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         right = config["body_parts"]["right"]
         #: The OSC's command range per axis (what a unit command moves the goal by).
         self.output_max = command_range(output_max)
-        right.update(self.gains.as_config())
-        right.update(output_max=list(self.output_max), output_min=[-x for x in self.output_max])
+        if arm_controller is None:
+            right.update(self.gains.as_config())
+            right.update(output_max=list(self.output_max),
+                         output_min=[-x for x in self.output_max])
+        else:
+            config["body_parts"]["right"] = {**arm_controller, "gripper": right["gripper"]}
         self._env = suite.make(
             task,
             robots="Panda",
@@ -169,7 +178,7 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         self._t = 0
         obs, _ = self.reset()
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, obs.shape, np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (7,), np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (self._env.action_dim,), np.float64)
 
     # -- gymnasium API ------------------------------------------------------------------
 
@@ -189,8 +198,10 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         self, action: Any
     ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.asarray(action, dtype=float)
-        if a.shape != (7,):
-            raise InputError(f"action must have shape (7,) (6 pose, 1 gripper), got {a.shape}.")
+        n = self._env.action_dim
+        if a.shape != (n,):
+            raise InputError(f"action must have shape ({n},) (the arm controller's input, then "
+                             f"the gripper), got {a.shape}.")
         self._records.clear()
         raw, reward, _, _ = self._env.step(a)
         self._t += 1

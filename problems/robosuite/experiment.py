@@ -1,8 +1,11 @@
 """The paper's Tables 2 and 3 on robosuite Lift and Door: data, relabelling, IQL, deployment.
 
 ``DOMAIN`` is the table on the experiment runner (``ohio run robosuite --preset P``,
-``ohio results table robosuite --preset P``): rows are the controller deployed, columns
-``"<task> <learner>"``, one cell per seed; see :class:`RobosuiteDomain`. Per task:
+``ohio results table robosuite --preset P``): rows are the controller deployed (and Table
+3's ``"Door reduced data"``), columns ``"<task> <learner>"``, one cell per seed; see
+:class:`RobosuiteDomain`. Tables 2 and 3 are one grid: Table 2 is the IQL and OHIO columns
+under the three controllers, Table 3 the original controller's row of OHIO, Observed State,
+HRL-joint and HRL-reduced, and the reduced-data row. Per task:
 
 1. **Data**: the task's scripted expert (:mod:`.experts`) under the original OSC, the same
    number of episodes at every exploration-noise level of ``TableConfig.noise_levels``
@@ -16,8 +19,11 @@
    controller *deployed* in that row (the goals that reproduce the logged torques under
    the original, modified-stiffness or modified-damping OSC); ``"Observed State"`` the
    command toward the observed next pose (:func:`~.inverses.observed_state_goals`),
-   deployed under the original controller only (Table 3's column). The gripper command
-   is logged and appended unchanged (the OSC does not drive it).
+   deployed under the original controller only (Table 3's column); ``"HRL-joint"`` /
+   ``"HRL-reduced"`` the hindsight goals of :mod:`.hrl` (the arm joints, or the
+   end-effector pose only, one control step ahead), deployed through a low level learned
+   from the logged torques instead of the OSC, under the original controller only. The
+   gripper command is logged and appended unchanged (the OSC does not drive it).
 3. **IQL** (``ohio_opt.rl.IQL``) on each target set with the paper's settings: learning
    rate 1e-3 (actor and critics), γ 0.97, batch 256, temperature 3 / 1 and expectile
    0.7 / 0.9 (Lift / Door); one policy per (task, column, controller the targets are made
@@ -27,7 +33,13 @@
    :class:`~ohio_opt.agent.HierarchicalAgent`: one goal (the 6-D pose command and the
    gripper) per control step, decoded from the policy's ``[-1, 1]`` outputs; the low
    level is robosuite's own OSC with the row's gains, which turns the goal into torques at
-   each of the step's 5 substeps inside ``env.step`` (:class:`EnvOSC` hands the goal to it).
+   each of the step's 5 substeps inside ``env.step`` (:class:`EnvOSC` hands the goal to it);
+   for the HRL columns the low level is the learned one, its torques applied through
+   robosuite's ``JOINT_TORQUE`` controller (:func:`.hrl.deploy_hrl`).
+5. **Reduced data** (row ``"Door reduced data"``, OHIO and HRL-joint): the Door dataset
+   cut to its first ``TableConfig.reduced_episodes_per_level`` episodes at every noise
+   level (every level kept; the reduced preset keeps 2 of 5, 40 % of the transitions),
+   deployed under the original controller.
 
 Scores are ``100 × return / reference``, mean over seeds ± std over the seeds' means.
 The paper's reference is the return of its online RL (SAC) agent; here it is the
@@ -69,11 +81,15 @@ from ohio_opt.problems.paper import TABLE2, TABLE3
 from .collect import SEED_STRIDE, collect, episode_success
 from .env import CONTROLLER_SETTINGS, HORIZON, TASKS, RobosuiteEnv
 from .experts import NOISE_LEVELS, make_expert
+from .hrl import deploy_hrl, hrl_targets, track_episode, train_low_level
 from .inverses import observed_state_goals, osc_inverse, relabel_osc
 
 __all__ = [
     "SETTINGS",
+    "REDUCED_DATA",
+    "ROWS",
     "COLUMNS",
+    "HRL_GOALS",
     "TABLE_COLUMNS",
     "IQL_SETTINGS",
     "EVAL_SEED",
@@ -84,6 +100,7 @@ __all__ = [
     "EnvOSC",
     "collect_dataset",
     "concatenate",
+    "reduced_dataset",
     "training_targets",
     "train_iql",
     "deploy",
@@ -98,8 +115,14 @@ log = logging.getLogger(__name__)
 
 #: Controller settings at deployment (the rows of Table 2).
 SETTINGS = tuple(CONTROLLER_SETTINGS)
-#: Learners (the columns): IQL on raw commands, OHIO, Observed State.
-COLUMNS = ("IQL", "OHIO", "Observed State")
+#: Table 3's reduced-data row (Door, under the original controller).
+REDUCED_DATA = "Door reduced data"
+#: The table's rows: the deployed controllers, then the reduced-data row.
+ROWS = (*SETTINGS, REDUCED_DATA)
+#: Learners (the columns): IQL on raw commands, OHIO, Observed State, the HRL baselines.
+COLUMNS = ("IQL", "OHIO", "Observed State", "HRL-joint", "HRL-reduced")
+#: The HRL columns' goal spaces (:data:`.hrl.GOAL_KINDS`).
+HRL_GOALS = {"HRL-joint": "joint", "HRL-reduced": "reduced"}
 #: The paper's IQL settings per task (temperature, expectile); the rest in :func:`train_iql`.
 IQL_SETTINGS: dict[str, dict[str, Any]] = {"Lift": {"temperature": 3.0, "expectile": 0.7},
                 "Door": {"temperature": 1.0, "expectile": 0.9}}
@@ -130,9 +153,16 @@ class TableConfig:
     """Threads of the relabelling's batched evaluation."""
     iql_overrides: dict[str, Any] = field(default_factory=dict)
     """Extra ``IQLConfig`` fields (e.g. ``{"network": {"hidden_dims": (64, 64)}}``)."""
+    low_level_steps: int = 5_000
+    """Minibatch updates of the HRL columns' learned low level."""
+    reduced_episodes_per_level: int = 2
+    """Episodes per noise level kept in the reduced-data row."""
+    hidden: int = 256
+    """Hidden units of the learned low level's two layers."""
 
     def __post_init__(self) -> None:
-        for name in ("episodes_per_level", "horizon", "iql_steps", "eval_episodes", "threads"):
+        for name in ("episodes_per_level", "horizon", "iql_steps", "eval_episodes", "threads",
+                     "low_level_steps", "reduced_episodes_per_level", "hidden"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"{name} must be a positive integer, got {value!r}.")
@@ -142,6 +172,10 @@ class TableConfig:
             raise InputError(f"noise_levels must be non-negative, got {self.noise_levels}.")
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
+        if self.reduced_episodes_per_level > self.episodes_per_level:
+            raise InputError(
+                f"reduced_episodes_per_level ({self.reduced_episodes_per_level}) must not "
+                f"exceed episodes_per_level ({self.episodes_per_level}).")
 
 
 class EnvOSC:
@@ -171,6 +205,20 @@ def concatenate(parts: list[Trajectories], metadata: dict[str, Any]) -> Trajecto
     return Trajectories(**arrays, metadata=metadata)
 
 
+def reduced_dataset(traj: Trajectories, keep: int) -> Trajectories:
+    """The first ``keep`` episodes of every noise level of a :func:`collect_dataset` set."""
+    per_level = int(traj.metadata["episodes_per_level"])
+    if isinstance(keep, bool) or not isinstance(keep, int) or not 1 <= keep <= per_level:
+        raise InputError(f"keep must be an integer in [1, {per_level}], got {keep!r}.")
+    mask = traj.episode % per_level < keep
+    arrays = {k: traj[k][mask] for k in traj.fields}
+    _, arrays["episode"] = np.unique(arrays["episode"], return_inverse=True)
+    success = episode_success(traj).reshape(-1, per_level)[:, :keep].mean(axis=1)
+    return Trajectories(**arrays, metadata={**traj.metadata, "episodes_per_level": keep,
+                                            "reduced_from": per_level,
+                                            "success_per_level": success.tolist()})
+
+
 def collect_dataset(task: str, cfg: TableConfig) -> Trajectories:
     """The task's behaviour data: ``cfg.episodes_per_level`` episodes per noise level."""
     env = RobosuiteEnv(task, seed=cfg.data_seed, horizon=cfg.horizon)
@@ -191,8 +239,9 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
 
     ``gains`` (OHIO only) is the controller the goals are recovered for.
     """
-    if column not in COLUMNS:
-        raise InputError(f"column must be one of {COLUMNS}, got {column!r}.")
+    if column not in ("IQL", "OHIO", "Observed State"):
+        raise InputError(f"column must be one of IQL, OHIO, Observed State, got {column!r} "
+                         "(the HRL columns' targets are hrl.hrl_targets).")
     base = {k: traj[k] for k in ("observations", "rewards", "next_observations",
                                  "terminals", "timeouts")}
     gripper = traj.commands[:, 6:7]
@@ -214,7 +263,7 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
 
 def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
               overrides: dict[str, Any] | None = None, checkpoint: Path | None = None) -> Any:
-    """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``).
+    """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``, any width).
 
     With ``checkpoint`` training is checkpointed there and resumes from it.
     """
@@ -282,33 +331,46 @@ def config_of(preset: Preset) -> TableConfig:
         episodes_per_level=int(preset["episodes_per_level"]), horizon=int(preset["horizon"]),
         seeds=preset.seeds, iql_steps=int(preset["iql_steps"]),
         eval_episodes=int(preset["eval_episodes"]),
-        iql_overrides={} if hidden == 256 else {"network": {"hidden_dims": (hidden, hidden)}})
+        iql_overrides={} if hidden == 256 else {"network": {"hidden_dims": (hidden, hidden)}},
+        low_level_steps=int(preset["low_level_steps"]),
+        reduced_episodes_per_level=int(preset["reduced_episodes_per_level"]), hidden=hidden)
 
 
 #: Budgets. ``quick``: a smoke run for CI (30-step episodes, two noise levels, 20 IQL
 #: updates; seconds per cell). ``reduced``: what this 2-core machine affords, 5 episodes of
 #: 500 steps per noise level (10,000 transitions per task), 2,000 IQL updates, 4 evaluation
-#: episodes per seed and setting, 3 seeds. The paper's budget (SAC replay buffers of
+#: episodes per seed and setting, 3 seeds; the HRL low level 5,000 updates; the reduced
+#: Door data 2 of the 5 episodes per level. The paper's budget (SAC replay buffers of
 #: 750k-1M transitions) is not offered: its behaviour data cannot be made here.
 PRESETS = {
     "quick": Preset("quick", {"noise_levels": [0.0, 0.3], "episodes_per_level": 1,
                               "horizon": 30, "iql_steps": 20, "eval_episodes": 1,
-                              "hidden": 32}, seeds=(0,), description="smoke run: seconds per cell"),
+                              "hidden": 32, "low_level_steps": 50,
+                              "reduced_episodes_per_level": 1},
+                    seeds=(0,), description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"noise_levels": list(NOISE_LEVELS), "episodes_per_level": 5,
                                   "horizon": HORIZON, "iql_steps": 2000, "eval_episodes": 4,
-                                  "hidden": 256}, seeds=(0, 1, 2),
+                                  "hidden": 256, "low_level_steps": 5000,
+                                  "reduced_episodes_per_level": 2}, seeds=(0, 1, 2),
                       description="scripted experts at 4 noise levels, 10k transitions per task"),
 }
 
 #: The table's columns: ``"<task> <learner>"``; the experts' own rows come last.
-TABLE_COLUMNS = tuple(f"{t} {c}" for c in ("IQL", "OHIO") for t in TASKS) + tuple(
-    f"{t} Observed State" for t in TASKS) + tuple(f"{t} expert" for t in TASKS)
+TABLE_COLUMNS = tuple(f"{t} {c}" for c in ("IQL", "OHIO", "Observed State", "HRL-joint",
+                                           "HRL-reduced") for t in TASKS) + tuple(
+    f"{t} expert" for t in TASKS)
+#: The paper's Table 3 column of each of our learners.
+_TABLE3_COLUMN = {"OHIO": "OHIO", "Observed State": "Observed State",
+                  "HRL-joint": "HRL joint goal", "HRL-reduced": "HRL reduced goal"}
 
-#: The paper's figures on this table's grid: Table 2, and Table 3's Observed State under
-#: the original controller.
+#: The paper's figures on this table's grid: Table 2, Table 3's baselines under the
+#: original controller, and its reduced-data row (Door OHIO and HRL-joint).
 PAPER_TABLE = MappingProxyType({
-    **TABLE2, **{("original", f"{t} Observed State"): TABLE3[(t, "Observed State")]
-                 for t in TASKS}})
+    **TABLE2,
+    **{("original", f"{t} {c}"): TABLE3[(t, p)] for t in TASKS
+       for c, p in _TABLE3_COLUMN.items() if c != "OHIO"},
+    **{(REDUCED_DATA, f"Door {c}"): TABLE3[(REDUCED_DATA, p)] for c, p in _TABLE3_COLUMN.items()
+       if (REDUCED_DATA, p) in TABLE3}})
 
 
 def _split(column: str) -> tuple[str, str]:
@@ -319,18 +381,21 @@ def _split(column: str) -> tuple[str, str]:
 class RobosuiteDomain(Domain):
     """Tables 2 and 3 on the experiment runner: one cell per (controller, column, seed).
 
-    Rows are the controller deployed (:data:`SETTINGS`), columns ``"<task> <learner>"``
-    (IQL, OHIO, Observed State; Observed State only under the original controller, its
-    Table 3 column) and ``"<task> expert"`` (the noise-free scripted expert). Shared
+    Rows are the controller deployed (:data:`SETTINGS`) and Table 3's reduced-data row
+    (:data:`REDUCED_DATA`: Door OHIO and Door HRL-joint on the cut dataset, original
+    controller); columns ``"<task> <learner>"`` (IQL, OHIO, Observed State, HRL-joint,
+    HRL-reduced; Observed State and the HRL columns only under the original controller,
+    as in Table 3) and ``"<task> expert"`` (the noise-free scripted expert). Shared
     artefacts: each task's dataset, the expert's returns under the original controller
     (the normalisation reference), the training targets (OHIO's relabelled per deployed
-    controller) and the IQL and Observed-State policies (trained once per seed, deployed
-    under every row); OHIO's IQL checkpoints in the cell's folder.
+    controller and dataset) and the IQL and Observed-State policies (trained once per
+    seed, deployed under every row); OHIO's and the HRL columns' IQL checkpoints in the
+    cell's folder (the HRL low level is trained in the cell, seconds to a minute).
     """
 
     name = "robosuite"
     paper_table = PAPER_TABLE
-    rows = SETTINGS
+    rows = ROWS
     columns = TABLE_COLUMNS
     presets = PRESETS
     normalisation = ("robosuite Lift / Door, IQL; normalised score 100 × return / the "
@@ -340,10 +405,13 @@ class RobosuiteDomain(Domain):
 
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
         out = []
-        for row in SETTINGS:
+        for row in ROWS:
             for column in TABLE_COLUMNS:
                 learner = _split(column)[1]
-                if learner == "Observed State" and row != "original":
+                if row == REDUCED_DATA:
+                    if column not in ("Door OHIO", "Door HRL-joint"):
+                        continue
+                elif row != "original" and learner in ("Observed State", *HRL_GOALS):
                     continue
                 family = {"OHIO": "OHIO", "IQL": "E2E"}.get(learner, learner)
                 algorithm = "scripted" if learner == "expert" else "IQL"
@@ -354,10 +422,11 @@ class RobosuiteDomain(Domain):
         # The runner sets torch's threads to context.threads for the cell.
         cfg = replace(config_of(context.preset), threads=context.threads)
         task, learner = _split(cell.column)
-        setting, seed = cell.dataset, cell.seed
+        reduced = cell.dataset == REDUCED_DATA
+        setting, seed = ("original" if reduced else cell.dataset), cell.seed
         seeds = tuple(context.preset.seeds)
-        data_key = ("dataset", task, cfg.noise_levels, cfg.episodes_per_level, cfg.horizon,
-                    cfg.data_seed)
+        data_key: tuple[Any, ...] = ("dataset", task, cfg.noise_levels, cfg.episodes_per_level,
+                                     cfg.horizon, cfg.data_seed)
 
         def expert_returns(where: str) -> list[list[float]]:
             return context.shared(
@@ -372,8 +441,14 @@ class RobosuiteDomain(Domain):
                                  cfg.horizon).returns.tolist())
             return CellOutcome(scores=returns, reference=reference)
         traj = context.shared(data_key, lambda: collect_dataset(task, cfg))
-        made_for = setting if learner == "OHIO" else None
+        if reduced:
+            traj = reduced_dataset(traj, cfg.reduced_episodes_per_level)
+            data_key = (*data_key, "reduced", cfg.reduced_episodes_per_level)
         metrics: dict[str, Any] = {"dataset": dict(traj.metadata), "transitions": len(traj)}
+        if learner in HRL_GOALS:
+            return self._run_hrl(cell, context, cfg, traj, task, HRL_GOALS[learner],
+                                 reference, metrics)
+        made_for = setting if learner == "OHIO" else None
 
         def build_targets() -> tuple[dict[str, np.ndarray], float]:
             t0 = time.perf_counter()
@@ -399,6 +474,30 @@ class RobosuiteDomain(Domain):
                          result.mean)
         return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
 
+    def _run_hrl(self, cell: Cell, context: CellContext, cfg: TableConfig, traj: Trajectories,
+                 task: str, kind: str, reference: float,
+                 metrics: dict[str, Any]) -> CellOutcome:
+        """An HRL cell: the learned low level, IQL on its goals, deployment on torques."""
+        t0 = time.perf_counter()
+        low, fit = train_low_level(traj, kind, cell.seed, cfg.low_level_steps,
+                                   hidden=cfg.hidden)
+        metrics["low_level_seconds"] = time.perf_counter() - t0
+        metrics["low_level_holdout"] = fit
+        # The low level alone retracing the first (noise-free) episode of the data.
+        metrics["low_level_retrace"] = track_episode(
+            low, traj, 0, env_seed=cfg.data_seed,
+            reset_seed=int(traj.metadata["seed"]) * SEED_STRIDE)
+        targets, _ = hrl_targets(traj, kind, low.scale)
+        policy = train_iql(targets, task, cell.seed, cfg.iql_steps, cfg.iql_overrides,
+                           checkpoint=context.checkpoint_dir / "iql.pt")
+        result = deploy_hrl(policy, low, task, cfg.eval_episodes, eval_seed(cell.seed),
+                            cfg.horizon)
+        metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
+        context.log.info("%s / %s / seed %d: return %.1f (low level held-out RMSE %.2f Nm, "
+                         "%.3f of zero's)", cell.dataset, cell.column, cell.seed, result.mean,
+                         fit["rmse"], fit["ratio"])
+        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
+
     def claims(self, table: ResultTable) -> list[ClaimCheck]:
         return robosuite_claims(table)
 
@@ -421,7 +520,11 @@ def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
        larger seed-level standard deviation, and at least 10 points.
     2. IQL on raw commands loses under the modified damping while OHIO holds: per task,
        OHIO above IQL there.
-    3. Observed State fails: below 10 per task.
+    3. Observed State and the reduced-goal HRL fail: below 10 per task.
+    4. OHIO beats HRL (joint) under the original controller: per task, OHIO's mean above
+       HRL-joint's.
+    5. ... more so on reduced data: on Door's reduced data OHIO is above HRL-joint by more
+       than on the full Door data.
     """
     out = []
     for task in TASKS:
@@ -442,11 +545,34 @@ def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
                 f"{paper[1]} vs {paper[0]})")
         out.append(ClaimCheck(name, None) if iql is None or ohio is None else ClaimCheck(
             name, ohio.mean > iql.mean, f"ours {ohio.mean:.1f} vs {iql.mean:.1f}"))
-    obs = [table.get("original", f"{t} Observed State") for t in TASKS]
+    fail = [table.get("original", f"{t} {c}") for c in ("Observed State", "HRL-reduced")
+            for t in TASKS]
     out.append(ClaimCheck(
-        "Observed State fails (paper 0.1 / 0.4)",
-        None if any(o is None for o in obs) else all(o.mean < 10 for o in obs if o),
-        " / ".join(f"{o.mean:.1f}" for o in obs if o is not None)))
+        "Observed State and the reduced-goal HRL fail (paper 0.1 / 0.4 and 0.02 / 0.07)",
+        None if any(o is None for o in fail) else all(o.mean < 10 for o in fail if o),
+        "Observed State " + " / ".join(f"{o.mean:.1f}" for o in fail[:2] if o is not None)
+        + ", HRL-reduced " + " / ".join(f"{o.mean:.1f}" for o in fail[2:] if o is not None)))
+    for task in TASKS:
+        ohio, hrl = (table.get("original", f"{task} {c}") for c in ("OHIO", "HRL-joint"))
+        paper = [PAPER_TABLE[("original", f"{task} {c}")].mean for c in ("OHIO", "HRL-joint")]
+        name = f"{task}: OHIO beats the joint-goal HRL (paper {paper[0]} vs {paper[1]})"
+        out.append(ClaimCheck(name, None) if ohio is None or hrl is None else ClaimCheck(
+            name, ohio.mean > hrl.mean, f"ours {ohio.mean:.1f} vs {hrl.mean:.1f}"))
+    full = [table.get("original", f"Door {c}") for c in ("OHIO", "HRL-joint")]
+    cut = [table.get(REDUCED_DATA, f"Door {c}") for c in ("OHIO", "HRL-joint")]
+    paper_cut, paper_full = ([PAPER_TABLE[(row, f"Door {c}")].mean for c in ("OHIO", "HRL-joint")]
+                             for row in (REDUCED_DATA, "original"))
+    name = (f"Door: OHIO beats the joint-goal HRL by more on reduced data (paper "
+            f"{paper_cut[0]} vs {paper_cut[1]}, gap {paper_cut[0] - paper_cut[1]:.1f} against "
+            f"{paper_full[0] - paper_full[1]:.1f})")
+    if any(e is None for e in (*full, *cut)):
+        out.append(ClaimCheck(name, None))
+    else:
+        gap_full = full[0].mean - full[1].mean  # type: ignore[union-attr]
+        gap_cut = cut[0].mean - cut[1].mean  # type: ignore[union-attr]
+        out.append(ClaimCheck(name, gap_cut > 0 and gap_cut > gap_full,
+                              f"ours {cut[0].mean:.1f} vs {cut[1].mean:.1f}, gap "  # type: ignore[union-attr]
+                              f"{gap_cut:.1f} against {gap_full:.1f}"))
     return out
 
 

@@ -82,7 +82,13 @@ def test_grid_matches_the_paper_tables():
     keys = {(c.dataset, c.column) for c in cells}
     assert set(ex.PAPER_TABLE) <= keys
     assert ("modified damping", "Lift Observed State") not in keys
-    assert len(cells) == 3 * (3 * 6 + 2)  # seeds x (rows x IQL/OHIO/expert + Observed State)
+    # seeds x (rows x IQL/OHIO/expert + Observed State and HRL under the original
+    # controller + the reduced-data row's Door OHIO and HRL-joint)
+    assert len(cells) == 3 * (3 * 6 + 2 + 4 + 2)
+    assert ("modified stiffness", "Door HRL-joint") not in keys
+    assert {c.column for c in cells if c.dataset == ex.REDUCED_DATA} == {
+        "Door OHIO", "Door HRL-joint"}
+    assert ("original", "Lift HRL-reduced") in keys
     assert len({c.id for c in cells}) == len(cells)
 
 
@@ -130,15 +136,23 @@ def test_example_prints_the_table(tmp_path):
 def test_claims_read_the_table(tmp_path):
     store = Store(tmp_path)
     scores = {"Lift IQL": 80.0, "Door IQL": 90.0, "Lift OHIO": 85.0, "Door OHIO": 50.0,
-              "Lift Observed State": 3.0, "Door Observed State": 30.0}
+              "Lift Observed State": 3.0, "Door Observed State": 30.0,
+              "Lift HRL-reduced": 1.0, "Door HRL-reduced": 2.0, "Lift HRL-joint": 70.0,
+              "Door HRL-joint": 60.0}
     for cell in ex.DOMAIN.cells("quick"):
         value = scores.get(cell.column, 100.0)
         if cell.dataset == "modified damping" and cell.column.endswith("IQL"):
             value = 20.0
+        if cell.dataset == ex.REDUCED_DATA:
+            value = {"Door OHIO": 45.0, "Door HRL-joint": 40.0}[cell.column]
         store.save(cell, CellOutcome(scores=[value, value], reference=100.0), 1.0)
     claims = {c.claim.split(" (")[0]: c.holds
               for c in ex.robosuite_claims(build_table(ex.DOMAIN, store, "quick"))}
     assert claims["Lift: OHIO ≈ IQL under the original controller"] is True
     assert claims["Door: OHIO ≈ IQL under the original controller"] is False
     assert claims["Lift: under the modified damping OHIO holds where IQL drops"] is True
-    assert claims["Observed State fails"] is False
+    assert claims["Observed State and the reduced-goal HRL fail"] is False
+    assert claims["Lift: OHIO beats the joint-goal HRL"] is True
+    assert claims["Door: OHIO beats the joint-goal HRL"] is False
+    # Door's gap: -10 on the full data, +5 on the reduced data.
+    assert claims["Door: OHIO beats the joint-goal HRL by more on reduced data"] is True
