@@ -56,6 +56,7 @@ __all__ = [
     "make_sac",
     "ohio_agent",
     "online_env",
+    "online_vector_env",
     "random_observations",
     "rl_graph",
     "train_sac",
@@ -159,6 +160,17 @@ def online_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool
     return SupportActionEnv(env, learner, np.zeros_like(high), high)
 
 
+def online_vector_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool,
+                      num_envs: int) -> gym.vector.SyncVectorEnv:
+    """``num_envs`` copies of :func:`online_env` stepped side by side (gymnasium's
+    ``SyncVectorEnv``) for ``SAC.train_online``: one forward pass acts for all of them."""
+    if not (isinstance(num_envs, int) and num_envs >= 1):
+        raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
+    c = get_config(config)
+    return gym.vector.SyncVectorEnv([lambda: online_env(c, learner, hierarchical)
+                                     for _ in range(num_envs)])
+
+
 def random_observations(config: SupplyChainConfig | str, episodes: int, seed: int,
                         controller: LPController | None = None) -> np.ndarray:
     """Observations ``(episodes x T, nodes, features)`` of uniformly random actions in
@@ -201,12 +213,14 @@ def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
 
 
 def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int, seed: int,
-              network: Any, *, warmup_steps: int = 300, **options: Any
+              network: Any, *, warmup_steps: int = 300, num_envs: int = 1, **options: Any
               ) -> tuple[Any, list[float]]:
     """Train SAC from scratch online for ``episodes`` episodes.
 
     ``hierarchical``: the action is the LP's goal (OHIO SAC); otherwise the environment
-    action (E2E SAC); see :func:`online_env`. The observation
+    action (E2E SAC); see :func:`online_env`. ``num_envs`` > 1 runs that many episodes side
+    by side (:func:`online_vector_env`; ``episodes`` a multiple of it) with the same one
+    update per transition. The observation
     normaliser is fitted on random-action rollouts first (no dataset is used). Returns the
     agent and the return of every training episode.
     """
@@ -216,7 +230,8 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
     ctrl = LPController(c) if hierarchical else None
     agent = make_sac(c, network, seed, warmup_steps=warmup_steps,
                      replay_capacity=episodes * c.episode_length, **options)
-    env = online_env(c, agent, hierarchical)
+    env = (online_env(c, agent, hierarchical) if num_envs == 1
+           else online_vector_env(c, agent, hierarchical, num_envs))
     # train_online never refits the normaliser, so these statistics stay.
     agent.normalizer.fit(random_observations(c, 4, seed + 10_000, ctrl))
     returns = agent.train_online(env, episodes, seed=seed, progress=False)

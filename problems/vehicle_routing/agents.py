@@ -43,7 +43,9 @@ SAC (:func:`make_sac`, :func:`train_sac`) in :func:`make_env`'s environment: the
 (OHIO: the goal shares through the rebalancing LP; E2E: the edge shares through
 :class:`EdgeFlows`), under ``ohio_opt.envs.SupportActionEnv`` (``2 s - 1`` / ``2 p - 1``),
 the path of the deployed agents. Uniform random actions for ``warmup_steps`` env steps, then one
-update per step; no dataset is needed, so SAC is trained per city.
+update per step; no dataset is needed, so SAC is trained per city. :func:`make_vector_env`
+runs several episodes side by side (``train_sac(..., num_envs=N)``), with the same one
+update per transition.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 import ohio_opt as oo
@@ -92,6 +95,7 @@ __all__ = [
     "make_agent",
     "agent_returns",
     "make_env",
+    "make_vector_env",
     "make_sac",
     "train_sac",
     "SAC_WARMUP_STEPS",
@@ -327,7 +331,8 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
 
 def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, seed: int,
               settings: AgentSettings | None = None,
-              warmup_steps: int = SAC_WARMUP_STEPS) -> tuple[SAC, np.ndarray]:
+              warmup_steps: int = SAC_WARMUP_STEPS, num_envs: int = 1
+              ) -> tuple[SAC, np.ndarray]:
     """Train a ``kind`` SAC agent online from scratch on ``scenario``'s city.
 
     Parameters
@@ -347,6 +352,9 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
         starts right after the warm-up.
     warmup_steps : int
         Env steps of uniform random actions before the first update.
+    num_envs : int
+        Episodes run side by side (:func:`make_vector_env`; ``episodes`` a multiple of
+        it), one update per transition as with one: 1 (default) runs :func:`make_env`.
 
     Returns
     -------
@@ -362,7 +370,8 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     s = replace(s, batch_size=min(s.batch_size, warmup_steps))
     sac = make_sac(scenario, seed, settings=s, kind=kind, warmup_steps=warmup_steps)
     sac.normalizer.fit(observations)
-    env = make_env(kind, scenario, sac)
+    env = (make_env(kind, scenario, sac) if num_envs == 1
+           else make_vector_env(kind, scenario, sac, num_envs))
     returns = sac.train_online(env, episodes, seed=seed * SEED_STRIDE + 1, progress=False)
     return sac, np.asarray(returns, dtype=float)
 
@@ -409,6 +418,19 @@ def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
     goal_env = GoalConditionedEnv(env, low_level, np.zeros(width), np.ones(width),
                                   state_fn=controller_state)
     return SupportActionEnv(goal_env, learner)
+
+
+def make_vector_env(kind: str, city: str | Scenario, learner: Any, num_envs: int
+                    ) -> gym.vector.SyncVectorEnv:
+    """``num_envs`` copies of :func:`make_env`'s environment stepped side by side
+    (gymnasium's ``SyncVectorEnv``) for ``SAC.train_online``: one forward pass acts for
+    all of them. Synchronous: on 2 cores the updates, not the simulator, take the time,
+    so worker processes would only compete with them."""
+    if not (isinstance(num_envs, int) and num_envs >= 1):
+        raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
+    scenario = city if isinstance(city, Scenario) else VehicleRoutingEnv(city).scenario
+    return gym.vector.SyncVectorEnv([lambda: make_env(kind, scenario, learner)
+                                     for _ in range(num_envs)])
 
 
 def agent_returns(kind: str, learner: Any, city: str | Scenario, episodes: int, seed: int

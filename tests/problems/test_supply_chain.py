@@ -727,6 +727,27 @@ def test_online_sac_trains_for_both_families():
         sca.train_sac("1W3S", False, 0, 0, net)
 
 
+def test_online_sac_trains_in_vectorised_envs():
+    from ohio_opt.problems.supply_chain import agents as sca
+    from ohio_opt.rl import NetworkConfig
+
+    net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
+    agent = sca.make_sac("1W3S", net, 0, warmup_steps=10, replay_capacity=100)
+    envs = sca.online_vector_env("1W3S", agent, True, 2)
+    obs, _ = envs.reset(seed=3)
+    single, _ = sca.online_env("1W3S", agent, True).reset(seed=4)
+    np.testing.assert_array_equal(obs[1], single)  # sub-environment i gets seed + i
+    for hierarchical in (False, True):
+        agent, returns = sca.train_sac("1W3S", hierarchical, 4, 0, net, warmup_steps=40,
+                                       batch_size=16, num_envs=2)
+        assert len(returns) == 4 and np.all(np.isfinite(returns))
+        # 2 rounds of 30 vector steps, 2 transitions each: learning from the 20th (40
+        # warm-up transitions), one update per transition.
+        assert agent.total_updates == 2 * (60 - 20 + 1)
+    with pytest.raises(InputError, match="num_envs"):
+        sca.online_vector_env("1W3S", agent, False, 0)
+
+
 def _table(stdout, title):
     """The markdown table that follows ``title`` in ``stdout`` as {row: {column: cell}}."""
     lines = stdout[stdout.index(title):].splitlines()

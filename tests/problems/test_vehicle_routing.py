@@ -862,6 +862,37 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
         train_sac("OHIO", sc, features, 1, 0, warmup_steps=0)
 
 
+def test_sac_trains_online_in_vectorised_envs(one_thread):
+    from ohio_opt.problems.vehicle_routing.agents import (
+        AgentSettings,
+        make_env,
+        make_sac,
+        make_vector_env,
+        train_sac,
+    )
+
+    sc = load_scenario("nyc_brooklyn")
+    sac = make_sac(sc, 0, settings=AgentSettings(hidden=8))
+    envs = make_vector_env("OHIO", sc, sac, 3)
+    # Sub-environment i is make_env's environment reset with seed + i.
+    obs, _ = envs.reset(seed=7)
+    for i in range(3):
+        np.testing.assert_array_equal(obs[i], make_env("OHIO", sc, sac).reset(seed=7 + i)[0])
+    assert envs.single_action_space.shape == (14,)
+    features = node_features(collect("nyc_brooklyn", "PROP", 1, seed=5).observations,
+                             sc.n_regions)
+    sac, returns = train_sac("OHIO", sc, features, 4, 0, AgentSettings(hidden=8),
+                             warmup_steps=20, num_envs=2)
+    # 2 rounds of 2 episodes x 20 steps; the warm-up's 20 transitions end at the 10th
+    # vector step, then 2 updates (one per transition) per vector step: 31 steps.
+    assert returns.shape == (4,) and np.all(np.isfinite(returns))
+    assert sac.total_updates == 2 * 31 and len(set(returns.tolist())) == 4
+    with pytest.raises(InputError, match="num_envs"):
+        make_vector_env("OHIO", sc, sac, 0)
+    with pytest.raises(InputError, match="multiple of the vectorised env's num_envs"):
+        train_sac("OHIO", sc, features, 3, 0, AgentSettings(hidden=8), num_envs=2)
+
+
 def test_example_transfer_quick_form_fine_tunes_on_the_other_city(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
                           "--quick", "--transfer", "--transfer-episodes", "2",
