@@ -1,4 +1,4 @@
-"""Tables 2 and 3 of the paper on robosuite Lift and Door: IQL, OHIO and Observed State.
+"""Tables 2 and 3 of the paper on robosuite Lift and Door: IQL, OHIO, Observed State, HRL.
 
 A front end over the experiment runner (``ohio_opt.problems.robosuite.experiment``'s
 ``DOMAIN``): each task's behaviour data (the scripted expert at several exploration-noise
@@ -6,12 +6,17 @@ levels under the original OSC) is relabelled with the OSC's inverse for every co
 setting; IQL (the paper's settings) is trained on the raw commands ("IQL"), on the
 recovered goals ("OHIO", one policy per deployed controller) and on the observed next
 pose ("Observed State"); every policy is deployed through robosuite's OSC under the
-original, modified-stiffness and modified-damping gains with ``ohio_opt.evaluate``. The
+original, modified-stiffness and modified-damping gains with ``ohio_opt.evaluate``.
+Table 3's HRL baselines learn the low level too: IQL on hindsight goals (the arm joints,
+"HRL-joint", or the end-effector pose only, "HRL-reduced", one control step ahead) over an
+MLP fitted to the logged torques, deployed on robosuite's JOINT_TORQUE controller under
+the original gains; its "Door reduced data" row repeats Door OHIO and HRL-joint on 2 of
+the 5 episodes per noise level. The
 table prints ours beside the paper's, normalised as ``100 × return / the noise-free
 scripted expert's return under the original OSC`` (the paper's reference is its online SAC
 agent, which costs hours per task here), mean over seeds ± std over the seeds' means, with
-the scripted expert's own columns and the paper's claims checked. The HRL baselines with a
-learned low level are not run.
+the scripted expert's own columns and the paper's claims checked, then the same figures in
+Table 3's layout.
 
 It then prints the appendix's Door expert-data table
 (``ohio_opt.problems.robosuite.expert_data``): BC on the logged commands (HIL) and on the
@@ -43,7 +48,7 @@ _HERE = str(Path(__file__).resolve().parent)
 sys.path[:] = [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE]
 
 from ohio_opt.experiments import Store, build_table, render_markdown, run_cells  # noqa: E402
-from ohio_opt.problems.robosuite.experiment import DOMAIN, PRESETS  # noqa: E402
+from ohio_opt.problems.robosuite.experiment import DOMAIN, PRESETS, table3_markdown  # noqa: E402
 from ohio_opt.problems.robosuite.expert_data import DOMAIN as EXPERT_DATA  # noqa: E402
 
 
@@ -78,7 +83,10 @@ def main() -> None:
         report = run_cells(cells, backend=args.backend, store=store, cache=args.cache,
                            command=" ".join([Path(sys.executable).name, *sys.argv]),
                            domains={dom.name: dom})
-        text = render_markdown(build_table(dom, store, preset))
+        table = build_table(dom, store, preset)
+        text = render_markdown(table)
+        if dom is DOMAIN:
+            text += "\n\nTable 3 (ours, the paper's in parentheses):\n\n" + table3_markdown(table)
         print(text)
         (args.out / f"{dom.name}_{preset}.md").write_text(text + "\n")
         print(report.summary())

@@ -108,6 +108,7 @@ __all__ = [
     "eval_seed",
     "RobosuiteDomain",
     "robosuite_claims",
+    "table3_markdown",
     "DOMAIN",
 ]
 
@@ -574,6 +575,29 @@ def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
                               f"ours {cut[0].mean:.1f} vs {cut[1].mean:.1f}, gap "  # type: ignore[union-attr]
                               f"{gap_cut:.1f} against {gap_full:.1f}"))
     return out
+
+
+def table3_markdown(table: ResultTable, digits: int = 1) -> str:
+    """The paper's Table 3 layout of ``table``: tasks by OHIO / Observed State / HRL columns.
+
+    Rows Lift, Door (the original controller's entries) and Door reduced data; each entry
+    ``ours (paper)``, "–" where a cell was not run or the paper has none.
+    """
+    head = ["task", *(_TABLE3_COLUMN[c] for c in _TABLE3_COLUMN)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for label, row, task in (("Lift", "original", "Lift"), ("Door", "original", "Door"),
+                             (REDUCED_DATA, REDUCED_DATA, "Door")):
+        cells = []
+        for learner, paper_column in _TABLE3_COLUMN.items():
+            entry = table.get(row, f"{task} {learner}")
+            paper = TABLE3.get((label, paper_column))
+            if entry is None and paper is None:
+                cells.append("–")
+                continue
+            ours = "–" if entry is None else entry.text(digits)
+            cells.append(ours if paper is None else f"{ours} ({paper})")
+        lines.append("| " + " | ".join([label, *cells]) + " |")
+    return "\n".join(lines)
 
 
 #: The entry point of ``ohio run robosuite``.

@@ -130,6 +130,12 @@ def test_table3_cells_on_the_runner(tmp_path):
                   if r.cell.column == "Lift HRL-joint")
     assert record.outcome.metrics["low_level_holdout"]["rmse"] > 0
     assert "low_level_retrace" in record.outcome.metrics
+    text = ex.table3_markdown(table)
+    lift = next(line for line in text.splitlines() if line.startswith("| Lift |"))
+    assert f"{entry.text()} ({TABLE3[('Lift', 'HRL joint goal')]})" in lift
+    assert "– (0.1 ± 0.0)" in lift  # Observed State: not run here, the paper's beside it
+    cut = next(line for line in text.splitlines() if line.startswith("| Door reduced data |"))
+    assert cut.count("–") == 4  # no OHIO / HRL-joint here; no Observed State / reduced goal
     assert ex.PAPER_TABLE[("original", "Lift HRL-joint")] == TABLE3[("Lift", "HRL joint goal")]
     assert ex.PAPER_TABLE[(ex.REDUCED_DATA, "Door HRL-joint")] == TABLE3[
         ("Door reduced data", "HRL joint goal")]
