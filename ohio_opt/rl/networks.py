@@ -18,7 +18,9 @@ Per-node critics evaluate CQL's sampled actions through one fused trunk
 (:data:`FUSED_BLOCK_ROWS` rows at a time): the state part is computed once per state,
 the one-number-per-node action term is a multiply-add, the ReLUs run in place and the
 backward pass runs block by block, so the ``samples x nodes``-expanded activations are
-written once per layer and never copied.
+written once per layer and never copied. Per-node critics apply their (linear) output
+layer once to the node sum of the last hidden layer, and narrow outputs of several
+members run one matmul per member (torch's CPU ``bmm`` is slow at matrix-vector shapes).
 """
 
 from __future__ import annotations
@@ -137,11 +139,55 @@ def normalized_adjacency(adjacency: np.ndarray, normalize: bool = True) -> torch
     return d[:, None] * a * d[None, :]
 
 
+#: Output widths up to this go through :class:`_MemberwiseLinear` when ``E > 1``: torch's
+#: CPU ``bmm`` runs a matrix-vector shape (an output layer of width 1) 5-18x slower than
+#: one ``mm`` per member, forward and backward.
+NARROW_OUTPUT = 8
+
+
+class _MemberwiseLinear(torch.autograd.Function):
+    """``baddbmm(b, x, w)`` as one ``addmm`` per ensemble member, forward and backward
+    (the same products; for the narrow outputs where ``bmm`` is slow)."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):  # type: ignore[override]
+        out = x.new_empty(x.shape[0], x.shape[1], w.shape[-1])
+        for i in range(x.shape[0]):
+            torch.addmm(b[i], x[i], w[i], out=out[i])
+        ctx.save_for_backward(x, w)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        x, w = ctx.saved_tensors
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = x.new_empty(x.shape)
+            for i in range(x.shape[0]):
+                torch.mm(grad[i], w[i].t(), out=grad_x[i])
+        if ctx.needs_input_grad[1]:
+            grad_w = w.new_empty(w.shape)
+            for i in range(x.shape[0]):
+                torch.mm(x[i].t(), grad[i], out=grad_w[i])
+        if ctx.needs_input_grad[2]:
+            grad_b = grad.sum(1, keepdim=True)
+        return grad_x, grad_w, grad_b
+
+
+def _ensemble_affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``b + x @ w`` per member: ``x (E, R, in)``, ``w (E, in, out)``, ``b (E, 1, out)``."""
+    if (x.shape[0] > 1 and w.shape[-1] <= NARROW_OUTPUT and x.dtype == w.dtype == b.dtype
+            and x.device.type == "cpu"):
+        return _MemberwiseLinear.apply(x, w, b)
+    return torch.baddbmm(b, x, w)
+
+
 class EnsembleLinear(nn.Module):
     """``E`` independent linear layers evaluated with one batched matmul.
 
     Input ``(E, ..., in)`` or ``(..., in)`` (shared by all members); output ``(E, ..., out)``.
-    Each member is initialised like ``nn.Linear``.
+    Each member is initialised like ``nn.Linear``. Narrow outputs (at most
+    :data:`NARROW_OUTPUT` wide) of several members run one matmul per member instead.
     """
 
     def __init__(self, ensemble_size: int, in_features: int, out_features: int) -> None:
@@ -171,7 +217,7 @@ class EnsembleLinear(nn.Module):
                 "use shared() for inputs common to all members"
             )
         lead = x.shape[1:-1]
-        out = torch.baddbmm(b, x.reshape(e, -1, x.shape[-1]), w)
+        out = _ensemble_affine(b, x.reshape(e, -1, x.shape[-1]), w)
         return out.reshape(e, *lead, self.out_features)
 
     def shared(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
@@ -206,9 +252,17 @@ class EnsembleMLP(nn.Module):
         self.out = EnsembleLinear(ensemble_size, dims[-1], out_features) if out_features else None
         self.out_features = out_features or dims[-1]
 
-    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+    def hidden(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """The hidden layers only (the input of the output layer)."""
+        relu = isinstance(self.act, nn.ReLU)
         for layer, norm in zip(self.layers, self.norms, strict=True):
-            x = self.act(norm(layer(x, detach_params)))
+            h = norm(layer(x, detach_params))
+            # A fresh linear output is not needed by its own backward: ReLU in place.
+            x = h.relu_() if relu and isinstance(norm, nn.Identity) else self.act(h)
+        return x
+
+    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        x = self.hidden(x, detach_params)
         if self.out is not None:
             # The output layer stays in float32 under autocast: Q-values and action
             # parameters need more than bfloat16's 8 bits of mantissa.
@@ -470,8 +524,11 @@ class _SampledNodeTrunk(torch.autograd.Function):
             for w, b in layers[:-1]:
                 x = torch.baddbmm(b, x, w).relu_()
                 kept.append(x)
+            # The output layer is linear: once on the node sum (w · Σ_n x_n + n b).
             w, b = layers[-1]
-            q[:, start:stop] = torch.baddbmm(b, x, w).view(e, c, samples, n).sum(-1)
+            pooled = x.view(e, c * samples, n, -1).sum(2)
+            kept.append(pooled)
+            q[:, start:stop] = _ensemble_affine(b * n, pooled, w).view(e, c, samples)
             blocks.append(kept)
         ctx.blocks, ctx.step, ctx.n_layers = blocks, step, len(layers)
         ctx.save_for_backward(actions, wa, *params)
@@ -495,16 +552,19 @@ class _SampledNodeTrunk(torch.autograd.Function):
             stop = min(batch, start + ctx.step)
             c = stop - start
             rows = c * samples * n
-            g = grad_q[:, start:stop].unsqueeze(-1).expand(e, c, samples, n)
-            g = g.reshape(e, rows, 1)
+            g_q = grad_q[:, start:stop].reshape(e, c * samples, 1)
             w_out = layers[-1][0]
+            pooled = kept[-1]
             if need_params:
                 gw, gb = grads[-2], grads[-1]
-                # bmm then add (a 256 x 256 temporary), not baddbmm_: the same cost,
-                # and FLOP counters see the product.
-                gw.add_(torch.bmm(kept[-1].transpose(1, 2), g))
-                gb.add_(g.sum(1, keepdim=True))
-            gx = g * w_out.transpose(1, 2)  # (E, rows, H_L)
+                # One matmul per member (bmm is slow at this narrow shape), then add (a
+                # 256 x 1 temporary): FLOP counters see the product.
+                for m in range(e):
+                    gw[m].add_(torch.mm(pooled[m].t(), g_q[m]))
+                gb.add_(n * g_q.sum(1, keepdim=True))
+            # Every node's last hidden layer gets the same gradient g_q · w_out.
+            gx = (g_q * w_out.transpose(1, 2)).view(e, c * samples, 1, -1)
+            gx = gx.expand(e, c * samples, n, gx.shape[-1]).reshape(e, rows, -1)
             for layer in range(ctx.n_layers - 2, -1, -1):
                 gx = torch.ops.aten.threshold_backward(gx, kept[layer + 1], 0)
                 w = layers[layer][0]
@@ -576,6 +636,26 @@ class Critic(nn.Module):
         # Sampled actions on a per-node critic go through the fused trunk (ReLU, no norms).
         self.fused = self.per_node and config.activation == "relu" and not config.layer_norm
 
+    def _first_activation(self, h: torch.Tensor) -> torch.Tensor:
+        # h is a fresh first-layer output: a ReLU without a norm runs in place.
+        if isinstance(self.act, nn.ReLU) and isinstance(self.norm0, nn.Identity):
+            return h.relu_()
+        return self.act(self.norm0(h))
+
+    def _node_sum(self, h: torch.Tensor, detach_params: bool) -> torch.Tensor:
+        """``Σ_n Q_n`` from first-layer outputs ``h (E, ..., n, H0)``: the output layer is
+        linear, so it runs once on the node sum of the last hidden layer (``w · Σ_n x_n +
+        n b``) instead of once per node."""
+        x = self.trunk.hidden(self._first_activation(h), detach_params)
+        out = self.trunk.out
+        assert out is not None
+        b = out._params(detach_params)[1]
+        with torch.autocast(x.device.type, enabled=False):
+            pooled = x.float().sum(-2)
+            q = out(pooled, detach_params) + (x.shape[-2] - 1) * b.reshape(
+                b.shape[0], *([1] * (pooled.dim() - 2)), 1)
+        return q.squeeze(-1)
+
     def _blocks(self, detach_params: bool):
         w, b = self.input_layer._params(detach_params)
         return w[:, : self.state_features], w[:, self.state_features :], b
@@ -600,8 +680,7 @@ class Critic(nn.Module):
             if not sampled:
                 act = actions.reshape(1, batch, n, k).expand(e, -1, -1, -1)
                 h = self.input_layer(torch.cat([feats, act], -1), detach_params)
-                q = self.trunk(self.act(self.norm0(h)), detach_params).squeeze(-1)
-                return q.sum(-1)
+                return self._node_sum(h, detach_params)
             ws, wa, b = self._blocks(detach_params)
             # One batched matmul per member over all B * n nodes (a broadcast matmul would
             # copy the weights per state).
@@ -615,7 +694,7 @@ class Critic(nn.Module):
                 return _SampledNodeTrunk.apply(state, act, wa, *params)
             act = actions.reshape(1, batch, -1, n, k)
             h = state.unsqueeze(2) + torch.matmul(act, wa[:, None, None])  # (E, B, S, n, H)
-            return self.trunk(self.act(self.norm0(h)), detach_params).squeeze(-1).sum(-1)
+            return self._node_sum(h, detach_params)
         flat = feats.reshape(e, batch, -1) if self.encoder.node_wise else feats
         if not sampled:
             if actions is None:
@@ -627,14 +706,14 @@ class Critic(nn.Module):
                 x = torch.cat([flat, act], -1)
             h = self.input_layer(x, detach_params) if self.encoder.node_wise else (
                 self.input_layer.shared(x, detach_params))
-            return self.trunk(self.act(self.norm0(h)), detach_params).squeeze(-1)
+            return self.trunk(self._first_activation(h), detach_params).squeeze(-1)
         if actions is None:
             raise InputError("sampled actions need an action input")
         ws, wa, b = self._blocks(detach_params)
         state = torch.matmul(flat, ws) + b  # (E, B, H), flat shared or per member
         act = actions.reshape(1, -1, self.action_features)  # (1, B*S, A)
         h = state.unsqueeze(2) + torch.matmul(act, wa).reshape(e, batch, -1, wa.shape[-1])
-        return self.trunk(self.act(self.norm0(h)), detach_params).squeeze(-1)  # (E, B, S)
+        return self.trunk(self._first_activation(h), detach_params).squeeze(-1)  # (E, B, S)
 
 
 class ValueFunction(Critic):

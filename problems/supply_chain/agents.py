@@ -54,6 +54,7 @@ __all__ = [
     "e2e_agent",
     "e2e_dataset",
     "make_sac",
+    "offline_network",
     "ohio_agent",
     "online_env",
     "online_vector_env",
@@ -83,6 +84,24 @@ def rl_graph(config: SupplyChainConfig | str) -> Any:
 
     adj, ef = graph_arrays(get_config(config))
     return Graph(np.maximum(adj, adj.T), ef + ef.transpose(1, 0, 2))
+
+
+def offline_network(width: int, encoder: str = "mpnn") -> Any:
+    """The ``ohio_opt.rl.NetworkConfig`` of the offline learners (BC, IQL, CQL) at ``width``.
+
+    ``"mpnn"`` (the default): one message-passing layer of ``width`` (message and update
+    networks), then two per-node layers of ``width``. ``"edgeconv"``: the research code's
+    supply-chain layers, one edge convolution (a two-layer message MLP of ``width``
+    whose sum is appended to each node's features), then one per-node layer of ``width``.
+    """
+    from ohio_opt.rl import NetworkConfig
+
+    if encoder == "mpnn":
+        return NetworkConfig(encoder="mpnn", hidden_dims=(width, width), graph_hidden_dim=width)
+    if encoder == "edgeconv":
+        return NetworkConfig(encoder="edgeconv", hidden_dims=(width,), graph_hidden_dim=width)
+    raise InputError(f"the supply chain's offline network is 'mpnn' or 'edgeconv'; got "
+                     f"{encoder!r}.")
 
 
 def e2e_dataset(trajectories: oo.Trajectories, support: Any,

@@ -196,20 +196,25 @@ class SupplyChainDomain(Domain):
         every = max(1, min(int(b["validation_every"]), steps))
         samples = int(b["cql_samples"]) if algo == "CQL" else None
         clip = float(b["grad_clip"]) if algo == "CQL" else None
+        # The graph layer of BC / IQL / CQL (agents.offline_network); a budget may name
+        # "edgeconv" (the research code's layer) instead of the default MPNN.
+        encoder = str(b.get("encoder", "mpnn"))
         traj, hl = self._datasets(context, variant, train_name, behaviour)
         c = get_config(train_name, variant)
         e2e = family == "E2E"
         used = {"width": width, "updates": steps, "dataset_transitions": len(traj.rewards),
                 "dataset_episodes": int(traj.metadata["episodes"]),
                 "validation_every": every, "validation_episodes": int(b["validation_episodes"]),
-                "grad_clip": clip, **({"cql_samples": samples} if samples else {})}
+                "grad_clip": clip, **({"cql_samples": samples} if samples else {}),
+                **({"encoder": encoder} if encoder != "mpnn" else {})}
         key = ("offline", variant, family, algo, train_name, behaviour, len(traj.rewards),
-               cell.seed, width, steps, every, int(b["validation_episodes"]), samples, clip)
+               cell.seed, width, steps, every, int(b["validation_episodes"]), samples, clip,
+               *((encoder,) if encoder != "mpnn" else ()))
         folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
 
         def make() -> Any:
             return _make_offline(algo, family, train_name, variant, cell.seed, width, samples,
-                                 clip, traj, device=context.device)
+                                 clip, traj, device=context.device, encoder=encoder)
 
         def build() -> dict[str, Any]:
             learner = make()
@@ -324,15 +329,14 @@ def _violations(result: Any) -> list[float] | None:
 
 
 def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, width: int,
-                  samples: int | None, clip: float | None, traj: Any, device: str = "cpu"
-                  ) -> Any:
+                  samples: int | None, clip: float | None, traj: Any, device: str = "cpu",
+                  encoder: str = "mpnn") -> Any:
     from ohio_opt.rl import BC, CQL, IQL, BCConfig, CQLConfig, IQLConfig
-    from ohio_opt.rl.networks import NetworkConfig
 
     from . import agents as sca
 
     c = get_config(name, variant)
-    net = NetworkConfig(encoder="mpnn", hidden_dims=(width, width), graph_hidden_dim=width)
+    net = sca.offline_network(width, encoder)
     td: dict[str, Any] = dict(network=net, seed=seed, batch_size=100, reward_scale=0.1,
                               discount=0.99, device=device)
     e2e = family == "E2E"

@@ -114,3 +114,24 @@ def test_cql_and_sac_clip_their_gradients_as_the_research_code_bc_and_iql_do_not
     net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
     sac = sca.make_sac("1W3S", net, 0, warmup_steps=10, replay_capacity=30, grad_clip_norm=10.0)
     assert sac.config.grad_clip_norm == 10.0
+
+
+def test_a_budget_can_train_the_research_codes_edge_convolution(cache):
+    from ohio_opt.experiments import Preset
+    from ohio_opt.problems.supply_chain import agents as sca
+
+    d = scx.DOMAIN
+    quick = d.preset("quick")
+    preset = Preset("quick-edgeconv", {**quick.budget(), "encoder": "edgeconv"}, seeds=(0,))
+    cell = d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick-edgeconv")
+    out = d.run_cell(cell, CellContext(cell, preset))
+    assert out.budget["encoder"] == "edgeconv" and len(out.scores) == quick["eval_episodes"]
+    # The default (MPNN + 2 layers) records no encoder: its stored cells keep their keys.
+    assert "encoder" not in d.run_cell(
+        d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick"),
+        CellContext(d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick"), quick)).budget
+    net = sca.offline_network(16, "edgeconv")
+    assert (net.encoder, net.hidden_dims) == ("edgeconv", (16,))
+    assert sca.offline_network(16).hidden_dims == (16, 16)
+    with pytest.raises(InputError, match="mpnn' or 'edgeconv"):
+        sca.offline_network(16, "gcn")

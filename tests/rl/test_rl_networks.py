@@ -64,6 +64,67 @@ def test_ensemble_linear_equals_separate_layers():
         layer(torch.randn(2, 7, 4))
 
 
+def _op_flops(fn) -> dict[str, int]:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return {str(op).split(".")[1]: n for op, n in counter.get_flop_counts()["Global"].items()}
+
+
+@pytest.mark.parametrize("out_features", [1, 3, 9])
+def test_narrow_ensemble_outputs_run_one_matmul_per_member(out_features):
+    torch.manual_seed(0)
+    layer = EnsembleLinear(2, 6, out_features)
+    x = torch.randn(2, 11, 6, requires_grad=True)
+    weight = torch.randn(2, 11, out_features)
+
+    def loss():
+        (layer(x) * weight).sum().backward()
+
+    ops = _op_flops(loss)
+    # Width 1 to NARROW_OUTPUT: addmm / mm per member (torch's bmm is slow there).
+    narrow = out_features <= networks.NARROW_OUTPUT
+    assert ("bmm" not in ops and "baddbmm" not in ops) == narrow, ops
+    grads = (x.grad.clone(), layer.weight.grad.clone(), layer.bias.grad.clone())
+    x.grad = layer.weight.grad = layer.bias.grad = None
+    (torch.baddbmm(layer.bias, x, layer.weight) * weight).sum().backward()
+    for got, want in zip(grads, (x.grad, layer.weight.grad, layer.bias.grad), strict=True):
+        torch.testing.assert_close(got, want)
+    f64 = dict(dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        networks._MemberwiseLinear.apply,
+        (torch.randn(2, 5, 4, **f64), torch.randn(2, 4, 2, **f64), torch.randn(2, 1, 2, **f64)),
+    )
+
+
+@pytest.mark.parametrize("kind", ["gcn", "edgeconv"])
+def test_per_node_critic_applies_its_output_layer_once_per_state(kind):
+    torch.manual_seed(0)
+    config = NetworkConfig(encoder=kind, hidden_dims=(8, 7), graph_hidden_dim=6)
+    critic = make_critic((N_NODES, FEATURES), (N_NODES,), config, 2, ring_graph())
+    obs, act = torch.randn(4, N_NODES, FEATURES), torch.rand(4, N_NODES)
+    q = critic(obs, act)
+    # The per-node MLP written out node by node, its outputs summed.
+    feats = critic.encoder(obs)
+    expected = torch.zeros(2, 4)
+    for node in range(N_NODES):
+        x = torch.cat([feats[:, :, node], act[:, node].expand(2, 4)[..., None]], -1)
+        x = torch.relu(critic.input_layer(x))
+        for layer in critic.trunk.layers:
+            x = torch.relu(layer(x))
+        expected += critic.trunk.out(x)[..., 0]
+    torch.testing.assert_close(q, expected)
+    # The output layer (7 -> 1) runs on the node sum: 2 x members x states x 7 FLOPs, not
+    # once per node.
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        critic(obs, act)
+    out_flops = counter.get_flop_counts()["Critic.trunk.out"]
+    assert sum(out_flops.values()) == 2 * 2 * 4 * 7
+
+
 def test_ensemble_members_do_not_share_gradients():
     critic = make_critic((3,), (2,), NetworkConfig(hidden_dims=(8, 8)), ensemble_size=2)
     q = critic(torch.randn(6, 3), torch.randn(6, 2))
