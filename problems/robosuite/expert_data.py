@@ -342,9 +342,11 @@ class DoorExpertDomain(Domain):
                                  f"{', '.join(_HRL_API)}; run the other columns.")
             # Joint-space goals (Table 3's working HRL): no controller is inverted, so
             # the three controllers' transitions enter as they were logged.
-            targets, _ = hrl.hrl_targets(traj, HRL_GOAL)
-            low, metrics["low_level_fit"] = hrl.train_low_level(
+            t0 = time.perf_counter()
+            low, metrics["low_level_holdout"] = hrl.train_low_level(
                 traj, HRL_GOAL, seed, cfg.low_level_steps, hidden=cfg.hidden)
+            metrics["low_level_seconds"] = time.perf_counter() - t0
+            targets, _ = hrl.hrl_targets(traj, HRL_GOAL, low.scale)
             policy = train_iql(targets, TASK, seed, cfg.iql_steps, {"network": cfg.network},
                                checkpoint=context.checkpoint_dir / "iql.pt")
             result = hrl.deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
