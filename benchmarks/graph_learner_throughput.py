@@ -741,8 +741,8 @@ def count_flops(fn) -> float:
 
 ROWS = ("vr-ohio-iql", "vr-ohio-bc", "vr-ohio-cql", "vr-e2e-iql", "vr-e2e-bc", "sc-iql",
         "sc-bc", "sc-cql", "sc-ec-iql", "sc-ec-bc")
-#: Ratios the benchmark checks: IQL and BC at least 2x the research code.
-TARGET_RATIO = {"iql": 2.0, "bc": 2.0}
+#: Ratios the benchmark checks: IQL and BC at least 2x the research code, CQL 1.8x.
+TARGET_RATIO = {"iql": 2.0, "bc": 2.0, "cql": 1.8}
 
 
 def main() -> None:
@@ -781,6 +781,7 @@ def main() -> None:
     print(header)
     print("|---" * 13 + "|")
     shapes = vehicle_routing_shapes(args.rows) + supply_chain_shapes(args.rows)
+    verdicts: list[str] = []
     for shape in sorted(shapes, key=lambda s: args.rows.index(s.name)):
         steps = max(2, args.steps // 4) if shape.name.endswith("cql") else args.steps
         has_research = shape.research is not None
@@ -803,15 +804,38 @@ def main() -> None:
             wall, cpu = time_ours(shape, steps)
             ours, ours_cpu = max(ours, wall), max(ours_cpu, cpu)
         ratio, cpu_ratio = ours / theirs, ours_cpu / theirs_cpu
-        target = TARGET_RATIO.get(shape.name.rsplit("-", 1)[-1])
+        target = TARGET_RATIO.get(shape.name.rsplit("-", 1)[-1]) if has_research else None
         met = "–" if target is None else (
             f"≥ {target:g}× {'met' if min(ratio, cpu_ratio) >= target else 'NOT met'}")
         achieved = ours_flops * ours_cpu / 1e9
+        ceiling = peak * 1e9 / ours_flops / theirs_cpu
+        verdicts.append(_verdict(shape, target, ratio, cpu_ratio, ceiling,
+                                 100 * achieved / peak))
         print(f"| {shape.label} | {_num(theirs)} | {_num(ours)} | {_num(ratio, '×')} | "
               f"{_num(theirs_cpu)} | {_num(ours_cpu)} | {_num(cpu_ratio, '×')} | {met} | "
               f"{_num(research_flops / 1e9)} | {ours_flops / 1e9:.2f} | {achieved:.1f} | "
               f"{100 * achieved / peak:.0f} % | "
-              f"{_num(peak * 1e9 / ours_flops / theirs_cpu, '×')} |", flush=True)
+              f"{_num(ceiling, '×')} |", flush=True)
+    print("\nverdicts (the lower of the wall and cpu ratios against the target; ceiling: "
+          "the ratio at the 2048^3 matmul rate for every FLOP of ours):")
+    for line in verdicts:
+        print(line)
+
+
+def _verdict(shape: Shape, target: float | None, ratio: float, cpu_ratio: float,
+             ceiling: float, percent: float) -> str:
+    """One line per row: target met, or not met with the measured ceiling."""
+    name = shape.name
+    if target is None:
+        return (f"- {name}: no target (no comparable research-code update); ours at "
+                f"{percent:.0f} % of the 2048^3 matmul rate")
+    got = min(ratio, cpu_ratio)
+    if got >= target:
+        return f"- {name}: ≥ {target:g}× met ({got:.2f}×)"
+    why = (f"the FLOP ceiling is {ceiling:.2f}×, below the target: ours needs fewer "
+           "FLOPs, not faster kernels" if ceiling < target else
+           f"ceiling {ceiling:.2f}× at the matmul rate; ours runs at {percent:.0f} % of it")
+    return f"- {name}: ≥ {target:g}× NOT met ({got:.2f}×): {why}"
 
 
 def _num(value: float, unit: str = "") -> str:

@@ -207,8 +207,10 @@ class EnsembleLinear(nn.Module):
             return self.weight.detach(), self.bias.detach()
         return self.weight, self.bias
 
-    def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
-        """``x (E, ..., in)`` with one slice per member -> ``(E, ..., out)``."""
+    def forward(self, x: torch.Tensor, detach_params: bool = False,
+                relu: bool = False) -> torch.Tensor:
+        """``x (E, ..., in)`` with one slice per member -> ``(E, ..., out)``; ``relu``
+        applies a ReLU in place to the fresh product (no second buffer)."""
         w, b = self._params(detach_params)
         e = self.ensemble_size
         if x.shape[0] != e:
@@ -218,6 +220,8 @@ class EnsembleLinear(nn.Module):
             )
         lead = x.shape[1:-1]
         out = _ensemble_affine(b, x.reshape(e, -1, x.shape[-1]), w)
+        if relu:
+            out = out.relu_()  # before the reshape: in place on a view costs a copy later
         return out.reshape(e, *lead, self.out_features)
 
     def shared(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
@@ -256,9 +260,11 @@ class EnsembleMLP(nn.Module):
         """The hidden layers only (the input of the output layer)."""
         relu = isinstance(self.act, nn.ReLU)
         for layer, norm in zip(self.layers, self.norms, strict=True):
-            h = norm(layer(x, detach_params))
-            # A fresh linear output is not needed by its own backward: ReLU in place.
-            x = h.relu_() if relu and isinstance(norm, nn.Identity) else self.act(h)
+            if relu and isinstance(norm, nn.Identity):
+                # A linear output is not needed by its own backward: ReLU in place.
+                x = layer(x, detach_params, relu=True)
+            else:
+                x = self.act(norm(layer(x, detach_params)))
         return x
 
     def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
@@ -636,17 +642,22 @@ class Critic(nn.Module):
         # Sampled actions on a per-node critic go through the fused trunk (ReLU, no norms).
         self.fused = self.per_node and config.activation == "relu" and not config.layer_norm
 
+    @property
+    def _plain_relu(self) -> bool:
+        return isinstance(self.act, nn.ReLU) and isinstance(self.norm0, nn.Identity)
+
     def _first_activation(self, h: torch.Tensor) -> torch.Tensor:
-        # h is a fresh first-layer output: a ReLU without a norm runs in place.
-        if isinstance(self.act, nn.ReLU) and isinstance(self.norm0, nn.Identity):
+        # A fresh first-layer output that is no view: a ReLU without a norm runs in place.
+        if self._plain_relu and not h._is_view():
             return h.relu_()
         return self.act(self.norm0(h))
 
-    def _node_sum(self, h: torch.Tensor, detach_params: bool) -> torch.Tensor:
-        """``Σ_n Q_n`` from first-layer outputs ``h (E, ..., n, H0)``: the output layer is
-        linear, so it runs once on the node sum of the last hidden layer (``w · Σ_n x_n +
-        n b``) instead of once per node."""
-        x = self.trunk.hidden(self._first_activation(h), detach_params)
+    def _node_sum(self, h: torch.Tensor, detach_params: bool,
+                  activated: bool = False) -> torch.Tensor:
+        """``Σ_n Q_n`` from first-layer outputs ``h (E, ..., n, H0)`` (``activated``: after
+        their activation): the output layer is linear, so it runs once on the node sum of
+        the last hidden layer (``w · Σ_n x_n + n b``) instead of once per node."""
+        x = self.trunk.hidden(h if activated else self._first_activation(h), detach_params)
         out = self.trunk.out
         assert out is not None
         b = out._params(detach_params)[1]
@@ -679,8 +690,11 @@ class Critic(nn.Module):
                 raise InputError("a per-node critic needs actions")
             if not sampled:
                 act = actions.reshape(1, batch, n, k).expand(e, -1, -1, -1)
-                h = self.input_layer(torch.cat([feats, act], -1), detach_params)
-                return self._node_sum(h, detach_params)
+                x = torch.cat([feats, act], -1)
+                if self._plain_relu:
+                    h = self.input_layer(x, detach_params, relu=True)
+                    return self._node_sum(h, detach_params, activated=True)
+                return self._node_sum(self.input_layer(x, detach_params), detach_params)
             ws, wa, b = self._blocks(detach_params)
             # One batched matmul per member over all B * n nodes (a broadcast matmul would
             # copy the weights per state).
