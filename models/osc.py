@@ -12,7 +12,9 @@ The law, as robosuite 1.5.2 computes it with ``input_type="delta"``,
 ``input_ref_frame="base"`` and ``uncouple_pos_ori=True`` (the Panda's default config):
 
 * the command ``u`` (6,) is clipped to ``[-1, 1]`` and scaled to ``±0.05 m`` and
-  ``±0.5 rad``; at the control step's first substep the goal is set relative to the pose
+  ``±0.5 rad`` (robosuite's default ``output_max``, the same in robosuite 1.4.1; the
+  ``output_max`` argument sets another, see :func:`command_range`); at the control step's
+  first substep the goal is set relative to the pose
   achieved there: ``p_g = p + 0.05 u[:3]``, ``R_g = Exp(0.5 u[3:]) R``;
 * at every substep ``k`` (state ``q_k``, ``v_k``), with ``J`` the arm's 6 × 7 Jacobian
   (linear rows first, world axes), ``M`` the arm's 7 × 7 mass matrix and ``h`` its bias

@@ -1,6 +1,6 @@
 """One Door episode under a modified controller: IQL, OHIO and the scripted expert.
 
-Usage (about 3 minutes on a quiet core once the OHIO targets exist)::
+Usage (344 s on the shared 2-core machine at load 5-8, with the OHIO targets cached)::
 
     OMP_NUM_THREADS=1 python results/robosuite/door_episode.py \
         [--setting "modified damping"] [--seed 0] \
