@@ -316,19 +316,46 @@ class DoorExpertDomain(Domain):
                 out += [self.cell(row, column, family, algorithm, s, preset) for s in seeds]
         return out
 
-    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+    @staticmethod
+    def _data_key(row: str, cfg: ExpertDataConfig) -> tuple[Any, ...]:
+        return ("dataset", row, cfg.expert_episodes, cfg.episodes_per_controller,
+                cfg.horizon, cfg.data_seed)
+
+    def dataset(self, row: str, context: CellContext) -> Trajectories:
+        """The dataset of ``row`` at ``context``'s preset, a shared artefact of the cells."""
+        if row not in ROWS:
+            raise InputError(f"row must be one of {ROWS}, got {row!r}.")
         cfg = config_of(context.preset, threads=context.threads)
-        seeds = tuple(context.preset.seeds)
-        row, column, seed = cell.dataset, cell.column, cell.seed
 
         def block(setting: str, episodes: int, stream: int, horizon: int) -> Trajectories:
             return context.shared(("block", TASK, setting, episodes, stream, horizon),
                                   lambda: collect_block(setting, episodes, stream, horizon))
 
-        data_key = ("dataset", row, cfg.expert_episodes, cfg.episodes_per_controller,
-                    cfg.horizon, cfg.data_seed)
         make = expert_dataset if row == "expert" else combined_dataset
-        traj = context.shared(data_key, lambda: make(cfg, block))
+        return context.shared(self._data_key(row, cfg), lambda: make(cfg, block))
+
+    def targets(self, row: str, column: str,
+                context: CellContext) -> tuple[dict[str, np.ndarray], float]:
+        """:func:`learner_targets` of ``row``'s dataset for ``column`` (shared) and the
+        seconds they took to build (HIL, OHIO-IL and OHIO-IQL; the OHIO ones are one
+        relabelling)."""
+        cfg = config_of(context.preset, threads=context.threads)
+        traj = self.dataset(row, context)
+        target_kind = "HIL" if column == "HIL" else "OHIO"
+
+        def build() -> tuple[dict[str, np.ndarray], float]:
+            t0 = time.perf_counter()
+            out = learner_targets(traj, column, threads=cfg.threads)
+            return out, time.perf_counter() - t0
+
+        return context.shared(  # type: ignore[no-any-return]
+            (*self._data_key(row, cfg), "targets", target_kind, DEPLOYED), build)
+
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        cfg = config_of(context.preset, threads=context.threads)
+        seeds = tuple(context.preset.seeds)
+        row, column, seed = cell.dataset, cell.column, cell.seed
+        traj = self.dataset(row, context)
         returns = context.shared(
             ("expert reference", TASK, DEPLOYED, seeds, cfg.eval_episodes, cfg.horizon),
             lambda: [expert_reference(TASK, DEPLOYED, cfg.eval_episodes, eval_seed(k),
@@ -352,15 +379,7 @@ class DoorExpertDomain(Domain):
             result = hrl.deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
                                     cfg.horizon)
         else:
-            target_kind = "HIL" if column == "HIL" else "OHIO"
-
-            def build() -> tuple[dict[str, np.ndarray], float]:
-                t0 = time.perf_counter()
-                out = learner_targets(traj, column, threads=cfg.threads)
-                return out, time.perf_counter() - t0
-
-            targets, metrics["targets_seconds"] = context.shared(
-                (*data_key, "targets", target_kind, DEPLOYED), build)
+            targets, metrics["targets_seconds"] = self.targets(row, column, context)
             if "residual" in targets:
                 metrics["share_residual_over_1e-3"] = float(
                     np.mean(targets["residual"] > 1e-3))
