@@ -25,7 +25,7 @@ Reading of the table (the paper's appendix): every policy is **deployed under th
 OSC**. HIL ("hierarchical imitation learning") clones the logged high-level commands
 (the raw actions); on the combined data those commands were made for three different
 controllers, so for the deployed original OSC they disagree with each other (the damped
-expert's commands ask for three times the step the original OSC should get). OHIO
+expert leads its approach commands three times more than the original one). OHIO
 relabels every transition with the command that reproduces its logged torques under the
 deployed original OSC (:func:`~.inverses.relabel_osc`, Gauss-Newton), so all three
 experts' transitions become consistent goals for the controller the policy meets.
