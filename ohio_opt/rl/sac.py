@@ -86,7 +86,17 @@ class FineTuneSchedule:
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig(TDConfig):
-    """SAC settings."""
+    """SAC settings.
+
+    Online, the defaults keep the paper's update-to-data ratio whatever the number of
+    environments: one update of ``batch_size`` transitions per transition collected
+    (``updates_per_step=1``, ``online_batch_size=None``), so N vectorised envs give N
+    updates per vector step. The larger-batch option (``online_batch_size`` above
+    ``batch_size`` with ``updates_per_step`` below 1) does fewer updates on bigger
+    batches; it samples fewer transitions per env step, which is where its speed comes
+    from (at width 256 an update on a CPU costs about in proportion to its batch), and it
+    changes learning.
+    """
 
     # Learning rate of the policy.
     actor_learning_rate: float = 3e-4
