@@ -41,10 +41,12 @@ timing does not depend on the values).
 with width 256 (GCN keeping the 13 features with a residual, as the research code), and
 the supply-chain example's MPNN learners at width 256 (MPNN with message and update
 networks, then two per-node layers: about three times the research code's FLOPs); the
-``sc-ec-*`` rows build ours with the research code's supply-chain shapes instead
-(``NetworkConfig(encoder="edgeconv", hidden_dims=(256,))``: one edge convolution whose
-message sum is appended to the node features, one per-node layer). All are timed through
-``fit`` (batch sampling included).
+``sc-ec-*`` rows build ours with the edge-convolution option instead
+(``supply_chain.agents.offline_network(256, "edgeconv")``: one edge convolution whose
+message sum is appended to the node features, one per-node layer), and the ``sc-rc-*``
+rows with exactly the research code's networks (``actor_hidden_dims=()``: the actor's
+heads on the edge convolution's output; ``pool_nodes=True``: the value function on the
+node sum). All are timed through ``fit`` (batch sampling included).
 
 A timed run is ``--steps`` updates; the two sides alternate ``--repeats`` times and the
 best rate of each is kept. FLOPs per update are counted with
@@ -664,19 +666,30 @@ def supply_chain_shapes(rows: list[str]) -> list[Shape]:
          "bc_update"),
         ("sc-cql", "supply chain 1W10S, OHIO CQL (MPNN + 2 × 256, the example's; the "
          "research code's CQL never back-propagates its penalty: no peer)", CQL, net, None),
-        ("sc-ec-iql", "supply chain 1W10S, OHIO IQL (edge conv + 1 × 256, the research "
-         "code's shapes)", IQL, "edgeconv", "update"),
-        ("sc-ec-bc", "supply chain 1W10S, OHIO BC (edge conv + 1 × 256, the research "
-         "code's shapes)", BC, "edgeconv", "bc_update"),
+        ("sc-ec-iql", "supply chain 1W10S, OHIO IQL (edge conv + 1 × 256, the domain's "
+         "edgeconv option)", IQL, "edgeconv", "update"),
+        ("sc-ec-bc", "supply chain 1W10S, OHIO BC (edge conv + 1 × 256, the domain's "
+         "edgeconv option)", BC, "edgeconv", "bc_update"),
+        ("sc-rc-iql", "supply chain 1W10S, OHIO IQL (the research code's networks: heads on "
+         "the edge conv, value on the node sum)", IQL, "research", "update"),
+        ("sc-rc-bc", "supply chain 1W10S, OHIO BC (the research code's actor: heads on the "
+         "edge conv)", BC, "research", "bc_update"),
     ]
     for name, label, cls, network, step in specs:
         if name not in rows:
             continue
         if network == "edgeconv":
-            # The research code's layer shapes: one edge convolution of 2 x 256 whose sum
-            # is appended to the node's features, then one per-node layer of 256.
+            # The supply chain's edge-convolution option (agents.offline_network): one
+            # edge convolution of 2 x 256 whose sum is appended to the node's features,
+            # then one per-node layer of 256 (actor, critic) or the concatenated nodes
+            # into 256 (value function).
+            network = sca.offline_network(HIDDEN, "edgeconv")
+        elif network == "research":
+            # Exactly the research code's networks: the actor's heads straight on the
+            # edge convolution's output, the value function on the node sum.
             network = NetworkConfig(encoder="edgeconv", hidden_dims=(HIDDEN,),
-                                    graph_hidden_dim=HIDDEN)
+                                    graph_hidden_dim=HIDDEN, actor_hidden_dims=(),
+                                    pool_nodes=True)
         if cls is IQL:
             cfg = IQLConfig(network=network, batch_size=BATCH, reward_scale=0.1,
                             discount=0.99, head="gaussian")
@@ -740,7 +753,7 @@ def count_flops(fn) -> float:
 
 
 ROWS = ("vr-ohio-iql", "vr-ohio-bc", "vr-ohio-cql", "vr-e2e-iql", "vr-e2e-bc", "sc-iql",
-        "sc-bc", "sc-cql", "sc-ec-iql", "sc-ec-bc")
+        "sc-bc", "sc-cql", "sc-ec-iql", "sc-ec-bc", "sc-rc-iql", "sc-rc-bc")
 #: Ratios the benchmark checks: IQL and BC at least 2x the research code, CQL 1.8x.
 TARGET_RATIO = {"iql": 2.0, "bc": 2.0, "cql": 1.8}
 

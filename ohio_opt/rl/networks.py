@@ -75,6 +75,12 @@ class NetworkConfig:
     activation: Literal["relu", "tanh", "elu", "silu"] = "relu"
     # Symmetric normalisation of the GCN adjacency; False gives plain sum aggregation.
     normalize_adjacency: bool = True
+    # The actor's hidden widths when they differ from ``hidden_dims``; ``()`` puts the head
+    # straight on the encoder's features (the OHIO research code's supply-chain actor).
+    actor_hidden_dims: tuple[int, ...] | None = None
+    # Graph encoders: value functions (and critics whose actions are not per node) read
+    # the sum of the node embeddings instead of their concatenation.
+    pool_nodes: bool = False
 
     def __post_init__(self) -> None:
         if self.encoder not in ("mlp", "gcn", "mpnn", "edgeconv"):
@@ -83,6 +89,12 @@ class NetworkConfig:
             )
         if not self.hidden_dims or any(int(h) <= 0 for h in self.hidden_dims):
             raise InputError(f"hidden_dims must be positive ints; got {self.hidden_dims}")
+        if self.actor_hidden_dims is not None:
+            dims = tuple(int(h) for h in self.actor_hidden_dims)
+            if any(h <= 0 for h in dims):
+                raise InputError(
+                    f"actor_hidden_dims must be positive ints; got {self.actor_hidden_dims}")
+            object.__setattr__(self, "actor_hidden_dims", dims)
         if self.graph_layers < 1 or self.graph_hidden_dim < 1:
             raise InputError("graph_layers and graph_hidden_dim must be at least 1")
 
@@ -619,11 +631,13 @@ class Critic(nn.Module):
         self.per_node = bool(
             self.encoder.node_wise and action_shape and action_shape[0] == observation_shape[0]
         )
+        self.pool_nodes = config.pool_nodes and self.encoder.node_wise and not self.per_node
         if self.per_node:
             state_in = self.encoder.out_features
             action_in = n_act // observation_shape[0]
         elif self.encoder.node_wise:
-            state_in = self.encoder.out_features * observation_shape[0]
+            pooled = config.pool_nodes
+            state_in = self.encoder.out_features * (1 if pooled else observation_shape[0])
             action_in = n_act
         else:
             state_in = self.encoder.out_features
@@ -709,7 +723,10 @@ class Critic(nn.Module):
             act = actions.reshape(1, batch, -1, n, k)
             h = state.unsqueeze(2) + torch.matmul(act, wa[:, None, None])  # (E, B, S, n, H)
             return self._node_sum(h, detach_params)
-        flat = feats.reshape(e, batch, -1) if self.encoder.node_wise else feats
+        if self.pool_nodes:
+            flat = feats.sum(2)  # (E, B, H): the node sum
+        else:
+            flat = feats.reshape(e, batch, -1) if self.encoder.node_wise else feats
         if not sampled:
             if actions is None:
                 x = flat

@@ -281,15 +281,17 @@ def make_head(
 class Actor(nn.Module):
     """Encoder, MLP trunk and action head.
 
-    With a graph encoder and per-node actions (``action_shape[0] == n_nodes``) the trunk
-    and the head run on each node's embedding; otherwise the features are flattened.
+    The trunk's widths are ``config.actor_hidden_dims`` where given (``()``: the head on
+    the encoder's features), else ``config.hidden_dims``. With a graph encoder and
+    per-node actions (``action_shape[0] == n_nodes``) the trunk and the head run on each
+    node's embedding; otherwise the features are flattened.
 
     With ``action_edges = (origins, destinations)`` (a graph encoder and one action per
     listed edge, ``action_shape == (n_edges,)``), each edge's action comes from its two
     endpoint embeddings: the first layer is ``W_o h_i + W_d h_j + b`` (split by endpoint,
-    so each node's products are computed once), then the rest of ``hidden_dims`` and the
-    head, shared over edges (end-to-end flows on a network). The edges need not be the
-    encoder's graph.
+    so each node's products are computed once), then the rest of the trunk's widths and
+    the head, shared over edges (end-to-end flows on a network). The edges need not be
+    the encoder's graph.
     """
 
     def __init__(
@@ -307,7 +309,8 @@ class Actor(nn.Module):
         self.action_shape = action_shape
         self.encoder = Encoder(1, observation_shape, config, graph)
         self.edge_wise = action_edges is not None
-        hidden = tuple(config.hidden_dims)
+        hidden = tuple(config.hidden_dims if config.actor_hidden_dims is None
+                       else config.actor_hidden_dims)
         self.per_node = bool(
             self.encoder.node_wise and not self.edge_wise
             and action_shape[0] == observation_shape[0]
@@ -318,7 +321,10 @@ class Actor(nn.Module):
             )
             self.register_buffer("origins", origins)
             self.register_buffer("destinations", destinations)
-            width = config.hidden_dims[0]
+            if not hidden:
+                raise InputError("an edge-wise actor needs a hidden layer: give "
+                                 "actor_hidden_dims at least one width")
+            width = hidden[0]
             self.from_origin = EnsembleLinear(1, self.encoder.out_features, width)
             self.from_destination = EnsembleLinear(1, self.encoder.out_features, width)
             self.edge_norm = nn.LayerNorm(width) if config.layer_norm else nn.Identity()
@@ -337,7 +343,7 @@ class Actor(nn.Module):
             1, in_features, hidden, None, config.activation, config.layer_norm
         )
         self.head = make_head(head, action_shape, capacity)
-        self.out = EnsembleLinear(1, config.hidden_dims[-1], per_entry * self.head.n_params)
+        self.out = EnsembleLinear(1, self.trunk.out_features, per_entry * self.head.n_params)
 
     def raw(self, observations: torch.Tensor) -> torch.Tensor:
         """Raw head inputs ``(B, *action_shape, n_params)``."""

@@ -439,3 +439,45 @@ def test_sac_initialises_from_cql_trained_on_another_graph(kind):
                           normalize_observations=False), (n, FEATURES), (n,), graph=_ring(n))
     with pytest.raises(InputError, match="shapes differ"):
         wider.initialize_from(cql)
+
+
+def test_actor_hidden_dims_and_node_pooled_value_functions():
+    from ohio_opt.rl.networks import make_value_function
+
+    torch.manual_seed(0)
+    config = NetworkConfig(encoder="edgeconv", hidden_dims=(8,), graph_hidden_dim=6,
+                           actor_hidden_dims=[], pool_nodes=True)
+    assert config.actor_hidden_dims == ()
+    graph = ring_graph()
+    actor = Actor((N_NODES, FEATURES), (N_NODES,), config, "dirichlet", graph)
+    # The head reads the encoder's features (3 + 6 per node) directly: no hidden layer.
+    assert len(actor.trunk.layers) == 0 and actor.out.in_features == FEATURES + 6
+    obs = torch.randn(4, N_NODES, FEATURES)
+    action = actor(obs)
+    torch.testing.assert_close(action.sum(-1), torch.ones(4))
+    value = make_value_function((N_NODES, FEATURES), config, 1, graph)
+    assert value.input_layer.in_features == FEATURES + 6  # the node sum, not 5 x 9
+    feats = value.encoder(obs)
+    expected = value.trunk(torch.relu(value.input_layer(feats.sum(2))))[..., 0]
+    torch.testing.assert_close(value(obs), expected)
+    # Node sums make the value function invariant to a relabelling of the nodes.
+    perm = np.array([2, 0, 4, 1, 3])
+    twin = make_value_function((N_NODES, FEATURES), config, 1, permuted(graph, perm))
+    twin.load_state_dict(weights(value), strict=False)
+    torch.testing.assert_close(twin(obs[:, perm]), value(obs))
+    # The per-node critic is unaffected (per-node actions are never pooled away).
+    assert make_critic((N_NODES, FEATURES), (N_NODES,), config, 2, graph).per_node
+    with pytest.raises(InputError, match="actor_hidden_dims"):
+        NetworkConfig(actor_hidden_dims=(0,))
+    with pytest.raises(InputError, match="edge-wise actor needs a hidden layer"):
+        Actor((N_NODES, FEATURES), (2,), config, "gaussian", graph,
+              action_edges=(np.array([0, 1]), np.array([1, 2])))
+    learner = IQL(IQLConfig(network=config, batch_size=16, head="dirichlet"),
+                  (N_NODES, FEATURES), (N_NODES,), graph=graph)
+    rng = np.random.default_rng(0)
+    data = {"observations": rng.normal(size=(64, N_NODES, FEATURES)),
+            "next_observations": rng.normal(size=(64, N_NODES, FEATURES)),
+            "actions": rng.dirichlet(np.ones(N_NODES), 64), "rewards": rng.normal(size=64),
+            "terminals": np.zeros(64), "timeouts": np.zeros(64)}
+    history = learner.fit(data, 5, progress=False)
+    assert np.isfinite(history[-1]["critic/q_loss"])
