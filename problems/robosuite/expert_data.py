@@ -34,7 +34,7 @@ OHIO-IL clones those goals (``ohio_opt.rl.BC``), OHIO-IQL runs IQL on them
 over a learned low level (:mod:`.hrl`, Table 3's "HRL joint goal"): IQL on the joint
 position one control step later as the goal, over an MLP fitted to the logged torques
 (state and goal to the 5 substeps' torques), deployed through robosuite's joint-torque
-controller; the column runs where :mod:`.hrl` provides it (:data:`HRL_AVAILABLE`).
+controller (:func:`~.hrl.train_low_level`, :func:`~.hrl.deploy_hrl`).
 
 Deployment is :func:`~.experiment.deploy` (one goal per control step through robosuite's
 OSC with the original gains). Scores are ``100 × return / reference``, mean over seeds ±
@@ -45,7 +45,6 @@ as in Table 2); the paper normalises by its online RL agent.
 
 from __future__ import annotations
 
-import importlib
 import logging
 import time
 from collections.abc import Sequence
@@ -77,6 +76,7 @@ from .experiment import (
     train_iql,
     training_targets,
 )
+from .hrl import deploy_hrl, hrl_targets, train_low_level
 
 __all__ = [
     "TASK",
@@ -85,7 +85,6 @@ __all__ = [
     "ROWS",
     "COLUMNS",
     "COMBINED_SETTINGS",
-    "HRL_AVAILABLE",
     "PRESETS",
     "ExpertDataConfig",
     "config_of",
@@ -118,18 +117,6 @@ _FAMILY = {"HIL": ("HIL", "BC"), "OHIO-IL": ("OHIO", "BC"), "HRL": ("HRL", "IQL"
            "OHIO-IQL": ("OHIO", "IQL")}
 
 
-def _hrl_module() -> Any:
-    try:
-        module = importlib.import_module(f"{__package__}.hrl")
-    except ImportError:
-        return None
-    return module if all(hasattr(module, n) for n in _HRL_API) else None
-
-
-_HRL_API = ("hrl_targets", "train_low_level", "deploy_hrl")
-#: Whether the HRL column can run: :mod:`.hrl` provides ``hrl_targets``,
-#: ``train_low_level`` and ``deploy_hrl``.
-HRL_AVAILABLE = _hrl_module() is not None
 
 
 @dataclass(frozen=True)
@@ -240,14 +227,14 @@ def learner_targets(traj: Trajectories, column: str, threads: int = 1) -> dict[s
     """The training transitions of ``column``, actions in ``[-1, 1]`` (pose, gripper).
 
     HIL: the logged commands; OHIO-IL / OHIO-IQL: the commands recovered for the deployed
-    (original) OSC; HRL: the transitions themselves (its module relabels them).
+    (original) OSC. HRL's targets are :func:`~.hrl.hrl_targets` (joint goals), not these.
     """
     if column == "HIL":
         return training_targets(traj, "IQL")
     if column in ("OHIO-IL", "OHIO-IQL"):
         return training_targets(traj, "OHIO", CONTROLLER_SETTINGS[DEPLOYED], threads=threads)
-    raise InputError(f"column must be one of {COLUMNS[:2] + COLUMNS[3:]} (HRL trains on the "
-                     f"trajectories); got {column!r}.")
+    raise InputError(f"column must be one of {COLUMNS[:2] + COLUMNS[3:]} (HRL's targets are "
+                     f"hrl.hrl_targets); got {column!r}.")
 
 
 def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 256) -> Any:
@@ -292,7 +279,6 @@ class DoorExpertDomain(Domain):
 
     Shared artefacts: each controller's block of expert episodes, the two datasets, their
     targets (the OHIO relabelling once per dataset) and the expert's reference returns.
-    The HRL column's cells are in the grid only where :data:`HRL_AVAILABLE`.
     """
 
     name = "robosuite_door_expert"
@@ -310,8 +296,6 @@ class DoorExpertDomain(Domain):
         out = []
         for row in ROWS:
             for column in _ROW_COLUMNS[row]:
-                if column == "HRL" and not HRL_AVAILABLE:
-                    continue
                 family, algorithm = _FAMILY[column]
                 out += [self.cell(row, column, family, algorithm, s, preset) for s in seeds]
         return out
@@ -363,20 +347,16 @@ class DoorExpertDomain(Domain):
         reference = float(np.mean(returns))
         metrics: dict[str, Any] = {"dataset": dict(traj.metadata), "transitions": len(traj)}
         if column == "HRL":
-            hrl = _hrl_module()
-            if hrl is None:
-                raise InputError("the HRL column needs the hrl module's "
-                                 f"{', '.join(_HRL_API)}; run the other columns.")
             # Joint-space goals (Table 3's working HRL): no controller is inverted, so
             # the three controllers' transitions enter as they were logged.
             t0 = time.perf_counter()
-            low, metrics["low_level_holdout"] = hrl.train_low_level(
+            low, metrics["low_level_holdout"] = train_low_level(
                 traj, HRL_GOAL, seed, cfg.low_level_steps, hidden=cfg.hidden)
             metrics["low_level_seconds"] = time.perf_counter() - t0
-            targets, _ = hrl.hrl_targets(traj, HRL_GOAL, low.scale)
+            targets, _ = hrl_targets(traj, HRL_GOAL, low.scale)
             policy = train_iql(targets, TASK, seed, cfg.iql_steps, {"network": cfg.network},
                                checkpoint=context.checkpoint_dir / "iql.pt")
-            result = hrl.deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
+            result = deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
                                     cfg.horizon)
         else:
             targets, metrics["targets_seconds"] = self.targets(row, column, context)

@@ -25,7 +25,7 @@ def test_grid_is_the_paper_table():
     assert domain("robosuite_door_expert") is xd.DOMAIN
     cells = xd.DOMAIN.cells("reduced")
     keys = {(c.dataset, c.column) for c in cells}
-    expected = {k for k in TABLE_DOOR_EXPERT if xd.HRL_AVAILABLE or k[1] != "HRL"}
+    expected = set(TABLE_DOOR_EXPERT)
     assert keys == expected
     assert len(cells) == 3 * len(expected)
     assert len({c.id for c in cells}) == len(cells)
@@ -84,7 +84,7 @@ def test_quick_cells_on_the_runner(tmp_path):
     report = run_cells(cells, store=store, cache=tmp_path / "cache", progress=False,
                        domains={xd.DOMAIN.name: xd.DOMAIN})
     assert report.ok, report.summary()
-    assert len(report.done) == len(cells) == 5 + xd.HRL_AVAILABLE
+    assert len(report.done) == len(cells) == 6
     table = build_table(xd.DOMAIN, store, "quick")
     assert np.isfinite(table.get("combined", "OHIO-IQL").mean)
     record = next(r for r in store.records(xd.DOMAIN.name, "quick")
@@ -108,7 +108,8 @@ def test_claims_read_the_table(tmp_path):
     assert claims["OHIO-IL > HIL on the combined data"] is True
     assert claims["OHIO-IQL ≥ OHIO-IL on the combined data"] is False
     assert claims["HIL ≥ OHIO-IL on the expert data"] is True
-    assert (claims["OHIO-IL > HRL on the combined data"] is True) is xd.HRL_AVAILABLE
+    assert claims["OHIO-IL > HRL on the combined data"] is True
+    assert claims["OHIO-IQL > HRL on the combined data"] is True
 
 
 @pytest.mark.slow
