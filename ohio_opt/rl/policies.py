@@ -350,10 +350,14 @@ class Actor(nn.Module):
         batch = observations.shape[0]
         feats = self.encoder(observations)
         if self.edge_wise:  # (1, B, n, H) -> (1, B, n_edges, width)
-            feats = self.edge_act(self.edge_norm(
-                self.from_origin(feats).index_select(2, self.origins)
-                + self.from_destination(feats).index_select(2, self.destinations)
-            ))
+            pre = self.from_origin(feats).index_select(2, self.origins)
+            # The gathers are fresh tensors that their backward does not read: the sum
+            # and a plain ReLU run in place on the widest activation of the actor.
+            pre = pre.add_(self.from_destination(feats).index_select(2, self.destinations))
+            if isinstance(self.edge_act, nn.ReLU) and isinstance(self.edge_norm, nn.Identity):
+                feats = pre.relu_()
+            else:
+                feats = self.edge_act(self.edge_norm(pre))
         elif not self.encoder.node_wise:
             feats = feats.unsqueeze(0)
         elif not self.per_node:
