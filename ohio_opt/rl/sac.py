@@ -226,15 +226,18 @@ class _Replay:
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def sample(self, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    def sample(self, n: int, rng: np.random.Generator,
+               device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+        """``n`` transitions drawn uniformly, as tensors on ``device`` (the learner's)."""
         idx = rng.integers(0, self.size, n)
-        return {
-            "observations": torch.from_numpy(self.obs[idx]),
-            "actions": torch.from_numpy(self.actions[idx]),
-            "rewards": torch.from_numpy(self.rewards[idx]),
-            "next_observations": torch.from_numpy(self.next_obs[idx]),
-            "terminals": torch.from_numpy(self.terminals[idx]),
+        arrays = {
+            "observations": self.obs[idx],
+            "actions": self.actions[idx],
+            "rewards": self.rewards[idx],
+            "next_observations": self.next_obs[idx],
+            "terminals": self.terminals[idx],
         }
+        return {k: torch.from_numpy(v).to(device) for k, v in arrays.items()}
 
 
 class SAC(OfflineAlgorithm):
@@ -482,7 +485,7 @@ class SAC(OfflineAlgorithm):
     ) -> None:
         size = self.config.batch_size if size is None else size
         n_off = int(round(ratio * size)) if offline is not None else 0
-        batch = replay.sample(size - n_off, self._rng)
+        batch = replay.sample(size - n_off, self._rng, self.device)
         if offline is not None and n_off > 0:
             off = offline.sample(n_off, self.generator)
             batch = {k: torch.cat([batch[k], off[k]]) for k in batch}

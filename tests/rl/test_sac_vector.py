@@ -222,3 +222,23 @@ def test_a_batched_env_without_gymnasium_metadata_is_stepped_as_next_step():
     rb = b.train_online(SyncVectorEnv([lambda: PointMassEnv(horizon=4)] * 2), 4, seed=2,
                         progress=False)
     assert ra == rb and _same(a, b)
+
+
+def test_online_batches_are_drawn_onto_the_learners_device():
+    replay = _Replay(50, (2,), (2,))
+    rng = np.random.default_rng(0)
+    replay.add_batch(rng.normal(size=(20, 2)), rng.normal(size=(20, 2)), np.ones(20),
+                     rng.normal(size=(20, 2)), np.zeros(20))
+    on_meta = replay.sample(5, rng, torch.device("meta"))
+    assert all(t.device.type == "meta" for t in on_meta.values())
+    sac = _sac()
+    asked = []
+    real_sample = replay.sample
+
+    def spy(n, rng, device="cpu"):
+        asked.append(torch.device(device))
+        return real_sample(n, rng, device)
+
+    replay.sample = spy
+    sac._online_update(replay, None, 0.0)
+    assert asked == [sac.device]
