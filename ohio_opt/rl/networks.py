@@ -189,7 +189,7 @@ class _MemberwiseLinear(torch.autograd.Function):
 def _ensemble_affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``b + x @ w`` per member: ``x (E, R, in)``, ``w (E, in, out)``, ``b (E, 1, out)``."""
     if (x.shape[0] > 1 and w.shape[-1] <= NARROW_OUTPUT and x.dtype == w.dtype == b.dtype
-            and x.device.type == "cpu"):
+            and x.device.type == "cpu" and not torch.is_autocast_enabled("cpu")):
         return _MemberwiseLinear.apply(x, w, b)
     return torch.baddbmm(b, x, w)
 

@@ -91,6 +91,9 @@ def test_narrow_ensemble_outputs_run_one_matmul_per_member(out_features):
     (torch.baddbmm(layer.bias, x, layer.weight) * weight).sum().backward()
     for got, want in zip(grads, (x.grad, layer.weight.grad, layer.bias.grad), strict=True):
         torch.testing.assert_close(got, want)
+    # Under autocast a narrow layer runs in bfloat16 like every other layer.
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert layer(x).dtype == torch.bfloat16
     f64 = dict(dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(
         networks._MemberwiseLinear.apply,
