@@ -54,7 +54,11 @@ best rate of each is kept. FLOPs per update are counted with
 beside the single-thread float32 matmul rate measured in the same run (at 2048^3 and at
 the CQL critic's widest layer, 43,400 x 256 x 256). Rates are given per second of
 wall-clock time and, as "cpu ratio", per second of each side's own CPU time, which other
-processes on a shared machine disturb less; a target counts as met when both ratios meet it.
+processes on a shared machine disturb less; a target (IQL and BC 2x, CQL 1.8x the
+research code) counts as met when both ratios meet it. The table ends with one verdict
+line per row: met, or not met with its ceiling, the ratio ours would reach if every FLOP
+of its update ran at the 2048^3 matmul rate (below the target, only fewer FLOPs per
+update could meet it).
 """
 
 from __future__ import annotations
@@ -845,7 +849,7 @@ def _verdict(shape: Shape, target: float | None, ratio: float, cpu_ratio: float,
     got = min(ratio, cpu_ratio)
     if got >= target:
         return f"- {name}: ≥ {target:g}× met ({got:.2f}×)"
-    why = (f"the FLOP ceiling is {ceiling:.2f}×, below the target: ours needs fewer "
+    why = (f"the FLOP ceiling is {ceiling:.3f}×, below the target: ours needs fewer "
            "FLOPs, not faster kernels" if ceiling < target else
            f"ceiling {ceiling:.2f}× at the matmul rate; ours runs at {percent:.0f} % of it")
     return f"- {name}: ≥ {target:g}× NOT met ({got:.2f}×): {why}"
