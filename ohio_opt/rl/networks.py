@@ -167,6 +167,7 @@ class _MemberwiseLinear(torch.autograd.Function):
         for i in range(x.shape[0]):
             torch.addmm(b[i], x[i], w[i], out=out[i])
         ctx.save_for_backward(x, w)
+        ctx.bias_rows = b.shape[1]
         return out
 
     @staticmethod
@@ -182,12 +183,13 @@ class _MemberwiseLinear(torch.autograd.Function):
             for i in range(x.shape[0]):
                 torch.mm(x[i].t(), grad[i], out=grad_w[i])
         if ctx.needs_input_grad[2]:
-            grad_b = grad.sum(1, keepdim=True)
+            grad_b = grad.sum(1, keepdim=True) if ctx.bias_rows == 1 else grad
         return grad_x, grad_w, grad_b
 
 
 def _ensemble_affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``b + x @ w`` per member: ``x (E, R, in)``, ``w (E, in, out)``, ``b (E, 1, out)``."""
+    """``b + x @ w`` per member: ``x (E, R, in)``, ``w (E, in, out)``, ``b (E, 1, out)`` or
+    ``(E, R, out)``."""
     if (x.shape[0] > 1 and w.shape[-1] <= NARROW_OUTPUT and x.dtype == w.dtype == b.dtype
             and x.device.type == "cpu" and not torch.is_autocast_enabled("cpu")):
         return _MemberwiseLinear.apply(x, w, b)
@@ -415,17 +417,21 @@ class EdgeConvLayer(nn.Module):
 
     def forward(self, h: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         # h: (E, B, n, F)
+        # The gathers are fresh tensors their backward does not read: sums and a plain
+        # ReLU run in place.
         pre = self.msg_dst(h, detach_params).index_select(2, self.dst)
-        pre = pre + self.msg_src(h, detach_params).index_select(2, self.src)
+        pre = pre.add_(self.msg_src(h, detach_params).index_select(2, self.src))
         if self.msg_edge is not None:
-            pre = pre + self.msg_edge.shared(self.edge_attr, detach_params)[:, None]
-        hidden = self.act(pre)  # (E, B, edges, H)
-        agg = hidden.new_zeros(*hidden.shape[:2], self.n_nodes, hidden.shape[-1])
-        agg = agg.index_add(2, self.dst, hidden)
-        # W_2 Σ_j m_ij + deg_i b_2: msg_out adds its bias once, the rest deg_i - 1 times.
-        bias = self.msg_out._params(detach_params)[1].unsqueeze(1)
-        msg = self.msg_out(agg, detach_params) + (self.in_degree - 1.0) * bias
-        return torch.cat([h, msg], -1)
+            pre = pre.add_(self.msg_edge.shared(self.edge_attr, detach_params)[:, None])
+        hidden = pre.relu_() if isinstance(self.act, nn.ReLU) else self.act(pre)
+        e, batch, _, width = hidden.shape  # (E, B, edges, H)
+        agg = hidden.new_zeros(e, batch, self.n_nodes, width).index_add_(2, self.dst, hidden)
+        # W_2 Σ_j m_ij + deg_i b_2, the bias term entering the matmul's accumulator.
+        w, b = self.msg_out._params(detach_params)
+        bias = (self.in_degree * b.unsqueeze(1)).expand(e, batch, self.n_nodes, -1)
+        msg = _ensemble_affine(bias.reshape(e, batch * self.n_nodes, -1),
+                               agg.view(e, batch * self.n_nodes, width), w)
+        return torch.cat([h, msg.view(e, batch, self.n_nodes, -1)], -1)
 
 
 class Encoder(nn.Module):

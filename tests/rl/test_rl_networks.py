@@ -99,6 +99,11 @@ def test_narrow_ensemble_outputs_run_one_matmul_per_member(out_features):
         networks._MemberwiseLinear.apply,
         (torch.randn(2, 5, 4, **f64), torch.randn(2, 4, 2, **f64), torch.randn(2, 1, 2, **f64)),
     )
+    # A bias per row (the edge convolution's degree-weighted bias) gets its own gradient.
+    assert torch.autograd.gradcheck(
+        networks._MemberwiseLinear.apply,
+        (torch.randn(2, 5, 4, **f64), torch.randn(2, 4, 2, **f64), torch.randn(2, 5, 2, **f64)),
+    )
 
 
 @pytest.mark.parametrize("kind", ["gcn", "edgeconv"])
