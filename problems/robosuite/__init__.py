@@ -8,6 +8,9 @@
   substep states as fields).
 - ``inverses``: the OSC's inverse (``derive_inverse`` on ``models.osc``), relabelling,
   the Observed-State goals.
+- ``hrl``: Table 3's HRL baselines, a learned low level (state and hindsight joint or
+  end-effector goal to the substeps' torques) deployed on robosuite's ``JOINT_TORQUE``
+  controller (``TorqueEnv``).
 """
 
 from .collect import SEED_STRIDE, collect, episode_success
