@@ -29,7 +29,7 @@ The experiment runner (``ohio_opt.experiments``)::
     ohio run DOMAIN --preset P [--rows R ...] [--columns C ...] [--seeds N] \
         [--backend local|ray] [--address A] [--device cpu|cuda] [--cpus-per-cell N] \
         [--results DIR] [--quiet] [--verbose]
-    ohio results table DOMAIN [--preset P] [--format markdown|json] [--results DIR]
+    ohio results table DOMAIN [--preset P] [--format markdown|json] [--view V] [--results DIR]
     ohio results readme [--check] [--file F ...] [--results DIR]
     ohio results domains
 
@@ -38,10 +38,12 @@ The experiment runner (``ohio_opt.experiments``)::
 finished and the failures were listed. Each result is stored as its cell finishes: after an
 interruption the same command runs the cells still missing, a cell that was running
 resuming from its training checkpoint. ``ohio results table`` prints the table from the
-store beside the paper's figures. ``ohio results readme`` regenerates, in ``README.md``
-and the store's ``<domain>/README.md`` files (or ``--file``), the blocks between
-``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``;
-with ``--check`` it changes nothing and exits with 1 when a block differs from the store.
+store beside the paper's figures (``--view V``: the domain's other layout ``V`` of it,
+e.g. a paper table arranged differently). ``ohio results readme`` regenerates, in
+``README.md`` and the store's ``<domain>/README.md`` files (or ``--file``), the blocks
+between ``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``
+(``results:DOMAIN:PRESET:V`` for a view); with ``--check`` it changes nothing and exits
+with 1 when a block differs from the store.
 
 Exit codes: 0 success; 1 an unexpected error (with a traceback), a failed cell (``ohio
 run``) or a stale result block (``ohio results readme --check``); 2 a bad argument, input
@@ -262,8 +264,15 @@ def _cmd_results_table(args: argparse.Namespace) -> int:
             raise InputError(f"the store {store.root} has results for {dom.name!r} at "
                              f"{have or 'no preset'}; choose one with --preset.")
         preset = have[0]
+    if args.view is not None and args.format == "json":
+        raise InputError("--view renders markdown; drop --format json (the JSON holds every "
+                         "entry of the table).")
+    render = dom.view(args.view) if args.view is not None else None  # refuse before work
     table = build_table(dom, store, preset)
-    print(render_json(table) if args.format == "json" else render_markdown(table), end="")
+    if render is not None:
+        print(render(table).rstrip("\n"))
+    else:
+        print(render_json(table) if args.format == "json" else render_markdown(table), end="")
     return 0
 
 
@@ -409,6 +418,8 @@ def _parser() -> argparse.ArgumentParser:
     p_tab.add_argument("--preset", default=None,
                        help="budget preset (default: the only one stored)")
     p_tab.add_argument("--format", choices=("markdown", "json"), default="markdown")
+    p_tab.add_argument("--view", default=None,
+                       help="another layout of the table that the domain offers (by name)")
     p_tab.add_argument("--results", default="results", help="the results store's folder")
     p_tab.set_defaults(func=_cmd_results_table)
     p_rd = res_sub.add_parser("readme", help="regenerate a markdown file's result blocks")

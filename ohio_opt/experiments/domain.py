@@ -247,6 +247,23 @@ class Domain(ABC):
         """The paper's claims checked on ``table``; none by default."""
         return []
 
+    def views(self) -> Mapping[str, Callable[[ResultTable], str]]:
+        """Other markdown layouts of the table by name (e.g. a paper table that arranges
+        some of the grid's entries differently); none by default.
+
+        ``ohio results table DOMAIN --view NAME`` prints one, and a README block
+        ``<!-- results:DOMAIN:PRESET:NAME begin -->`` is regenerated from it.
+        """
+        return {}
+
+    def view(self, name: str) -> Callable[[ResultTable], str]:
+        """The view ``name``, or an error listing the known ones."""
+        known = self.views()
+        if name not in known:
+            raise InputError(f"domain {self.name!r} has no view {name!r}; choose from "
+                             f"{sorted(known)}.")
+        return known[name]
+
     def normalise(self, scores: np.ndarray, reference: float | None,
                   random: float | None = None) -> np.ndarray:
         """Per-episode normalised scores: ``100 · (score − random) / (reference − random)``.

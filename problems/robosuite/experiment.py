@@ -502,6 +502,10 @@ class RobosuiteDomain(Domain):
     def claims(self, table: ResultTable) -> list[ClaimCheck]:
         return robosuite_claims(table)
 
+    def views(self) -> dict[str, Callable[[ResultTable], str]]:
+        """``"table3"``: :func:`table3_markdown`, the paper's Table 3 layout."""
+        return {"table3": table3_markdown}
+
 
 def _load_iql(path: Path) -> Any:
     from ohio_opt.rl import IQL

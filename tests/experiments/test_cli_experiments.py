@@ -95,6 +95,30 @@ def test_readme_blocks_regenerate_and_check(tmp_path, capsys):
     assert "matching" in capsys.readouterr().err
 
 
+def test_a_domains_view_prints_and_fills_its_readme_block(tmp_path, capsys):
+    res = str(tmp_path / "results")
+    assert main(["run", "toy", "--preset", "quick", "--results", res, "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["results", "table", "toy", "--results", res, "--view", "gap"]) == 0
+    view = capsys.readouterr().out
+    assert view.startswith("| dataset | OHIO − E2E |") and "| easy | " in view
+    assert main(["results", "table", "toy", "--results", res, "--view", "nope"]) == 2
+    assert "has no view 'nope'; choose from ['gap']" in capsys.readouterr().err
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- results:toy:quick begin -->\nSTALE\n<!-- results:toy:quick end -->\n"
+                      "<!-- results:toy:quick:gap begin -->\nSTALE\n"
+                      "<!-- results:toy:quick:gap end -->\n")
+    assert main(["results", "readme", "--check", "--file", str(readme), "--results", res]) == 1
+    assert "results:toy:quick:gap block differs" in capsys.readouterr().err
+    assert main(["results", "readme", "--file", str(readme), "--results", res]) == 0
+    text = readme.read_text()
+    assert "STALE" not in text and "| easy |" in text
+    assert "<!-- results:toy:quick:gap begin -->\n" + view in text
+    assert main(["results", "readme", "--check", "--file", str(readme), "--results", res]) == 0
+    readme.write_text("<!-- results:toy:quick:gap begin -->\nx\n<!-- results:toy:quick end -->\n")
+    assert main(["results", "readme", "--file", str(readme), "--results", res]) == 2
+
+
 def test_domains_lists_the_entry_points(capsys):
     assert main(["results", "domains"]) == 0
     names = capsys.readouterr().out.split()

@@ -81,6 +81,17 @@ class ToyDomain(Domain):
         return [ClaimCheck("OHIO beats E2E on easy", ohio.mean > e2e.mean,
                            f"{ohio.mean:.1f} vs {e2e.mean:.1f}")]
 
+    def views(self):
+        def gap(table):  # one line per row: OHIO BC minus E2E BC
+            lines = ["| dataset | OHIO − E2E |", "|---|---|"]
+            for row in table.rows:
+                ohio, e2e = table.get(row, "OHIO BC"), table.get(row, "E2E BC")
+                text = "–" if ohio is None or e2e is None else f"{ohio.mean - e2e.mean:.1f}"
+                lines.append(f"| {row} | {text} |")
+            return "\n".join(lines)
+
+        return {"gap": gap}
+
 
 def _build(context, row):
     with open(context.cache_dir / BUILDS_FILE, "a") as fh:
