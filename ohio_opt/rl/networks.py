@@ -338,15 +338,7 @@ class MPNNLayer(nn.Module):
         activation: str = "relu",
     ) -> None:
         super().__init__()
-        adj = torch.as_tensor(graph.adjacency)
-        dst, src = torch.nonzero(adj != 0, as_tuple=True)
-        self.register_buffer("src", src)
-        self.register_buffer("dst", dst)
-        if graph.edge_features is not None:
-            ef = torch.as_tensor(graph.edge_features, dtype=torch.float32)[dst, src]
-        else:
-            ef = torch.zeros(len(src), 0)
-        self.register_buffer("edge_attr", ef)
+        src, dst, ef = _register_edges(self, graph)
         self.n_nodes = graph.n_nodes
         e = ensemble_size
         self.msg_dst = EnsembleLinear(e, in_features, out_features)
@@ -369,6 +361,23 @@ class MPNNLayer(nn.Module):
         agg = agg.index_add(2, self.dst, msg)
         out = self.act(self.update_self(h, detach_params) + self.update_msg(agg, detach_params))
         return out + h if self.residual else out
+
+
+def _register_edges(module: nn.Module, graph: Graph
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Register ``graph``'s edges on ``module`` as buffers ``src``, ``dst`` (edge j → i has
+    ``src = j``, ``dst = i``) and ``edge_attr`` (``(edges, features)``, width 0 without
+    edge features); returns the three tensors."""
+    adj = torch.as_tensor(graph.adjacency)
+    dst, src = torch.nonzero(adj != 0, as_tuple=True)
+    if graph.edge_features is not None:
+        ef = torch.as_tensor(graph.edge_features, dtype=torch.float32)[dst, src]
+    else:
+        ef = torch.zeros(len(src), 0)
+    module.register_buffer("src", src)
+    module.register_buffer("dst", dst)
+    module.register_buffer("edge_attr", ef)
+    return src, dst, ef
 
 
 class EdgeConvLayer(nn.Module):
@@ -395,15 +404,7 @@ class EdgeConvLayer(nn.Module):
         activation: str = "relu",
     ) -> None:
         super().__init__()
-        adj = torch.as_tensor(graph.adjacency)
-        dst, src = torch.nonzero(adj != 0, as_tuple=True)
-        self.register_buffer("src", src)
-        self.register_buffer("dst", dst)
-        if graph.edge_features is not None:
-            ef = torch.as_tensor(graph.edge_features, dtype=torch.float32)[dst, src]
-        else:
-            ef = torch.zeros(len(src), 0)
-        self.register_buffer("edge_attr", ef)
+        src, dst, ef = _register_edges(self, graph)
         degree = torch.zeros(graph.n_nodes).index_add_(0, dst, torch.ones(len(dst)))
         self.register_buffer("in_degree", degree[:, None])
         self.n_nodes = graph.n_nodes
@@ -679,7 +680,8 @@ class Critic(nn.Module):
         the last hidden layer (``w · Σ_n x_n + n b``) instead of once per node."""
         x = self.trunk.hidden(h if activated else self._first_activation(h), detach_params)
         out = self.trunk.out
-        assert out is not None
+        if out is None:  # every per-node critic ends in its output layer
+            raise RuntimeError("a per-node critic's trunk has no output layer")
         b = out._params(detach_params)[1]
         with torch.autocast(x.device.type, enabled=False):
             pooled = x.float().sum(-2)
