@@ -416,7 +416,9 @@ class EdgeConvLayer(nn.Module):
         self.act = _ACTIVATIONS[activation]()
         self.out_features = in_features + out_features
 
-    def forward(self, h: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+    def aggregate(self, h: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """``Σ_j act(W_1 [h_i, h_j, e_ij] + b_1)`` per receiving node, ``(E, B, n, H)``:
+        the summed hidden messages, before the message MLP's (linear) second layer."""
         # h: (E, B, n, F)
         # The gathers are fresh tensors their backward does not read: sums and a plain
         # ReLU run in place.
@@ -426,7 +428,11 @@ class EdgeConvLayer(nn.Module):
             pre = pre.add_(self.msg_edge.shared(self.edge_attr, detach_params)[:, None])
         hidden = pre.relu_() if isinstance(self.act, nn.ReLU) else self.act(pre)
         e, batch, _, width = hidden.shape  # (E, B, edges, H)
-        agg = hidden.new_zeros(e, batch, self.n_nodes, width).index_add_(2, self.dst, hidden)
+        return hidden.new_zeros(e, batch, self.n_nodes, width).index_add_(2, self.dst, hidden)
+
+    def forward(self, h: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        agg = self.aggregate(h, detach_params)
+        e, batch, _, width = agg.shape
         # W_2 Σ_j m_ij + deg_i b_2, the bias term entering the matmul's accumulator.
         w, b = self.msg_out._params(detach_params)
         bias = (self.in_degree * b.unsqueeze(1)).expand(e, batch, self.n_nodes, -1)
