@@ -175,6 +175,9 @@ class OfflineAlgorithm(abc.ABC):
     config_class: ClassVar[type[CommonConfig]] = CommonConfig
     #: Modules saved in checkpoints, by attribute name.
     module_names: ClassVar[tuple[str, ...]] = ("actor",)
+    #: The buffer fields ``_losses`` reads; ``fit`` samples (and normalises) only these.
+    #: None: every field.
+    batch_fields: ClassVar[tuple[str, ...] | None] = None
     actor: Actor
     _optimizer: torch.optim.Optimizer
 
@@ -434,7 +437,7 @@ class OfflineAlgorithm(abc.ABC):
         bar = tqdm(total=steps, initial=self._fit_progress, disable=not progress,
                    desc=type(self).__name__, leave=False)
         for _ in range(max(0, remaining)):
-            batch = buffer.sample(cfg.batch_size, self.generator)
+            batch = buffer.sample(cfg.batch_size, self.generator, self.batch_fields)
             metrics = self._update(self._prepare_sampled(batch))
             self.total_updates += 1
             self._fit_progress += 1
@@ -453,10 +456,12 @@ class OfflineAlgorithm(abc.ABC):
         return history
 
     def _prepare_sampled(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        # Buffer batches are already float tensors on the device.
+        # Buffer batches are already float tensors on the device; an algorithm's
+        # batch_fields may leave out the next observations and the rewards.
         batch["observations"] = self.normalizer(batch["observations"])
-        batch["next_observations"] = self.normalizer(batch["next_observations"])
-        if self._reward_scale != 1.0:
+        if "next_observations" in batch:
+            batch["next_observations"] = self.normalizer(batch["next_observations"])
+        if self._reward_scale != 1.0 and "rewards" in batch:
             batch["rewards"] = batch["rewards"] * self._reward_scale
         return batch
 

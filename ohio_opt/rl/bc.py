@@ -58,6 +58,7 @@ class BC(OfflineAlgorithm):
 
     config_class = BCConfig
     config: BCConfig
+    batch_fields = ("observations", "actions")
 
     def _build(self) -> None:
         cfg = self.config

@@ -322,16 +322,24 @@ class TransitionBuffer:
                 "(for instance HighLevelDataset.confidence_weights())")
         self._weights = torch.as_tensor(w / w.sum(), dtype=torch.float64)
 
-    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> dict[str, Any]:
+    def sample(self, batch_size: int, generator: torch.Generator | None = None,
+               fields: Sequence[str] | None = None) -> dict[str, Any]:
         """Draw ``batch_size`` transitions with replacement: uniformly, or in proportion to
-        the weights of :meth:`set_sample_weights`."""
+        the weights of :meth:`set_sample_weights`. ``fields`` names the fields to gather
+        (None: all); the same transitions are drawn whichever fields are asked for."""
         if self._weights is None:
             idx = torch.randint(self.size, (batch_size,), generator=generator)
         else:
             idx = torch.multinomial(self._weights, batch_size, replacement=True,
                                     generator=generator)
         idx = idx.to(self.device)
-        return {k: v.index_select(0, idx) for k, v in self.tensors.items()}
+        if fields is None:
+            return {k: v.index_select(0, idx) for k, v in self.tensors.items()}
+        missing = [k for k in fields if k not in self.tensors]
+        if missing:
+            raise InputError(f"the buffer has no field(s) {missing}; it holds "
+                             f"{sorted(self.tensors)}")
+        return {k: self.tensors[k].index_select(0, idx) for k in fields}
 
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> None:
