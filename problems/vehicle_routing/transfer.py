@@ -1,0 +1,278 @@
+"""The paper's fine-tuning figure (NYC-trained OHIO CQL fine-tuned online on Shenzhen with
+SAC) on the experiment runner: ``ohio run vehicle_routing_transfer``.
+
+Rows: the behaviour policy of both cities' datasets (``"INF"``, ``"DTV"``, ``"PROP"``,
+``"DISP"``). Columns:
+
+- ``"behaviour"``: the row's policy on Shenzhen (one cell, seed 0);
+- ``"zero-shot"``: the OHIO CQL agent trained offline on the NYC dataset of the row's
+  policy, copied into an OHIO SAC agent on Shenzhen (``SAC.initialize_from``: the GCN and
+  per-node MLPs share weights over stations and the observation statistics are per
+  feature, so only the graph changes), deployed there as it is;
+- ``"fine-tuned"``: that SAC agent after ``online_episodes`` online episodes on Shenzhen
+  (``SAC.train_online(..., offline_dataset=...)`` with the Shenzhen dataset of the same
+  policy: the critics learn alone for the first ``critic_episodes`` episodes and the
+  offline share of each batch falls from 0.5 to 0 over the run).
+
+Every cell's scores are the profits of the deterministic policy on the Shenzhen
+evaluation episodes (requests from ``EVAL_SEED``), normalised by the table with the mean
+profit of the 6-step oracle on the same episodes, as in Table 4. A ``fine-tuned`` cell
+also keeps the learning curve in its metrics, normalised the same way:
+``eval_episodes_done`` / ``eval_scores`` (the deterministic policy's mean score after that
+many online episodes, every ``eval_every`` episodes, 0 = zero-shot, and at the end),
+``training_scores`` (each stochastic training episode), ``zero_shot``, ``behaviour`` and
+``critic_only_episodes``.
+
+The CQL pretraining is shared by a seed's two agent cells (``CellContext.shared``) and
+checkpointed every ``checkpoint_every`` updates in the shared cache, so an interrupted run
+resumes it; the online fine-tuning restarts with its cell.
+
+A cell's options override the preset's sizes of the same name (``online_episodes``,
+``critic_episodes``, ``eval_every``, ``num_envs``, ...): :meth:`TransferDomain.transfer_cells`
+builds such cells (``examples/vehicle_routing.py --transfer``), and they are stored apart
+from the preset's own.
+
+Presets: ``quick`` (CI, seconds), ``reduced`` (width 64, CQL 200 updates, 500-episode
+datasets, 10 evaluation episodes, 30 online episodes of which 6 critic-only, evaluated
+every 10) and ``paper`` (width 256, 200k CQL updates, 3,000 online episodes of which 200
+critic-only, evaluated every 50, 3 seeds; for a GPU). ``num_envs`` (default 1, the
+paper's one-environment loop) runs that many episodes side by side
+(``agents.make_vector_env``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import (
+    Cell,
+    CellContext,
+    CellOutcome,
+    Domain,
+    Options,
+    Preset,
+    slug,
+)
+
+from .collect import SEED_STRIDE, collect, evaluate_policy, relabel_dataset
+from .policies import POLICIES
+from .scenario import CITIES, load_scenario
+
+__all__ = ["COLUMNS", "DOMAIN", "SOURCE", "TARGET", "TransferDomain"]
+
+SOURCE, TARGET = "nyc_brooklyn", "shenzhen_downtown_west"
+COLUMNS = ("behaviour", "zero-shot", "fine-tuned")
+# The Table 4 domain's request streams: datasets and evaluation never share episodes.
+EVAL_SEED, DATA_SEED = 100, 200
+_OVERRIDABLE = ("dataset_episodes", "eval_episodes", "width", "cql_updates",
+                "checkpoint_every", "online_episodes", "critic_episodes", "eval_every",
+                "num_envs")
+
+
+def _sizes(**over: Any) -> dict[str, Any]:
+    base = {"dataset_episodes": 500, "eval_episodes": 10, "width": 64, "cql_updates": 200,
+            "checkpoint_every": 500, "online_episodes": 30, "critic_episodes": 6,
+            "eval_every": 10, "num_envs": 1}
+    base.update(over)
+    return base
+
+
+PRESETS = {
+    "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
+                                    cql_updates=5, checkpoint_every=5, online_episodes=2,
+                                    critic_episodes=1, eval_every=1),
+                    seeds=(0,), description="CI smoke run: seconds per cell"),
+    "reduced": Preset("reduced", _sizes(), seeds=(0,),
+                      description="width 64, CQL 200 updates, 500-episode datasets, 30 "
+                                  "online episodes (6 critic-only): two shared CPU cores"),
+    "paper": Preset("paper", _sizes(width=256, cql_updates=200_000, checkpoint_every=10_000,
+                                    online_episodes=3_000, critic_episodes=200,
+                                    eval_every=50),
+                    seeds=(0, 1, 2),
+                    description="the paper's schedule (3,000 online episodes, 200 "
+                                "critic-only; width 256, 200k CQL updates); for a GPU"),
+}
+
+
+class TransferDomain(Domain):
+    """NYC OHIO CQL -> Shenzhen SAC fine-tuning as a grid of cells (module docstring)."""
+
+    name = "vehicle_routing_transfer"
+    rows = tuple(POLICIES)
+    columns = COLUMNS
+    presets = PRESETS
+    normalisation = (f"Normalised score 100 × profit on {TARGET} / the 6-step "
+                     "receding-horizon oracle's mean profit on the same evaluation episodes; "
+                     f"agents pretrained offline (OHIO CQL) on {SOURCE}.")
+    spread = "seeds"
+
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        out = []
+        for row in self.rows:
+            out.append(self.cell(row, "behaviour", "behaviour", row, 0, preset))
+            for column in COLUMNS[1:]:
+                out += [self.cell(row, column, "OHIO", "CQL-SAC", s, preset) for s in seeds]
+        return out
+
+    def transfer_cells(self, preset: str, rows: Sequence[str] | None = None,
+                       seeds: int | Sequence[int] | None = None, **overrides: int
+                       ) -> list[Cell]:
+        """The grid's cells of ``rows`` and ``seeds`` with ``overrides`` of the preset's
+        sizes as options (the agent cells only; the behaviour cells have none)."""
+        unknown = sorted(set(overrides) - set(_OVERRIDABLE))
+        if unknown:
+            raise InputError(f"{self.name} cannot override {unknown}; choose from "
+                             f"{list(_OVERRIDABLE)}.")
+        given = {k: v for k, v in overrides.items() if v is not None}
+        return [c if c.column == "behaviour" or not given
+                else dataclasses.replace(c, options=Options({**dict(c.options), **given}))
+                for c in self.cells(preset, rows=rows, seeds=seeds)]
+
+    # ------------------------------------------------------------------ one cell
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        if cell.dataset not in self.rows or cell.column not in COLUMNS:
+            raise InputError(f"{self.name} has no cell ({cell.dataset!r}, {cell.column!r}); "
+                             f"rows {list(self.rows)}, columns {list(COLUMNS)}.")
+        b = _budget(cell, context)
+        policy, episodes = cell.dataset, b["eval_episodes"]
+        reference = float(np.mean(self._profits(context, "oracle", episodes)))
+        behaviour = self._profits(context, policy, episodes)
+        if cell.column == "behaviour":
+            return CellOutcome(scores=behaviour, reference=reference,
+                               budget={"policy": policy, "eval_episodes": episodes})
+        scores, metrics, used = self._agent(cell, context, b, reference, behaviour)
+        return CellOutcome(scores=scores, reference=reference, metrics=metrics,
+                           budget={**b, **used})
+
+    # ------------------------------------------------------------------ artefacts
+    def _profits(self, context: CellContext, policy: str, episodes: int) -> list[float]:
+        """``policy``'s (or the oracle's) profits on the Shenzhen evaluation episodes."""
+        key = ("profits", TARGET, policy, episodes, EVAL_SEED, CITIES[TARGET].step_minutes)
+        return context.shared(key, lambda: [float(s.profit) for s in evaluate_policy(
+            TARGET, policy, episodes, EVAL_SEED)])
+
+    def _relabelled(self, context: CellContext, city: str, policy: str, episodes: int
+                    ) -> Any:
+        key = ("relabelled", city, policy, episodes, DATA_SEED, CITIES[city].step_minutes)
+        return context.shared(key, lambda: relabel_dataset(
+            collect(city, policy, episodes, DATA_SEED), progress=False))
+
+    def _pretrained(self, cell: Cell, context: CellContext, b: dict[str, int]) -> Any:
+        """The seed's OHIO CQL agent trained on the NYC dataset (built once, resumable)."""
+        from ohio_opt.rl import CQL, Graph
+
+        from .agents import AgentSettings, make_learner, ohio_dataset
+
+        key = ("cql", SOURCE, cell.dataset, cell.seed, b["width"], b["cql_updates"],
+               b["dataset_episodes"], CITIES[SOURCE].step_minutes)
+        folder = context.cache_dir / "training" / slug("-".join(str(k) for k in key))[:120]
+        sc = load_scenario(SOURCE)
+
+        def build() -> dict[str, Any]:
+            high = self._relabelled(context, SOURCE, cell.dataset, b["dataset_episodes"])
+            settings = AgentSettings(steps=b["cql_updates"], hidden=b["width"],
+                                     device=context.device)
+            cql = make_learner("OHIO", "CQL", sc, cell.seed, settings)
+            folder.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            # Checkpointed in the shared folder: whichever cell of the seed resumes it.
+            cql.fit(ohio_dataset(high, sc.n_regions, cql), b["cql_updates"],
+                    checkpoint_path=folder / "progress.pt",
+                    checkpoint_interval=max(1, min(b["checkpoint_every"], b["cql_updates"])),
+                    progress=False)
+            cql.save(folder / "last.pt")
+            return {"last": str(folder / "last.pt"), "seconds": time.perf_counter() - t0}
+
+        run = context.shared(key, build)
+        cql = CQL.from_checkpoint(run["last"], graph=Graph(sc.adjacency))
+        return cql, float(run["seconds"])
+
+    def _agent(self, cell: Cell, context: CellContext, b: dict[str, int], reference: float,
+               behaviour: list[float]) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
+        from ohio_opt.rl import FineTuneSchedule
+
+        from .agents import (
+            AgentSettings,
+            agent_returns,
+            make_env,
+            make_sac,
+            make_vector_env,
+            ohio_dataset,
+        )
+
+        cql, pretrain_seconds = self._pretrained(cell, context, b)
+        sc = load_scenario(TARGET)
+        online, critic = b["online_episodes"], b["critic_episodes"]
+        schedule = FineTuneSchedule(critic_only_episodes=critic, offline_ratio_start=0.5,
+                                    offline_ratio_end=0.0, offline_decay_episodes=online)
+        settings = AgentSettings(hidden=b["width"], device=context.device)
+        sac = make_sac(sc, cell.seed, schedule, settings)
+        sac.initialize_from(cql)  # weights and feature statistics; Shenzhen's graph stays
+        episodes = b["eval_episodes"]
+        before = agent_returns("OHIO", sac, TARGET, episodes, EVAL_SEED)
+        used = {"family": "OHIO", "batch_size": settings.batch_size}
+        if cell.column == "zero-shot":
+            return [float(v) for v in before], {"pretrain_seconds": pretrain_seconds}, used
+        # The Shenzhen dataset; the copied per-feature statistics standardise it as the
+        # NYC policy saw its training data.
+        data = ohio_dataset(self._relabelled(context, TARGET, cell.dataset,
+                                             b["dataset_episodes"]), sc.n_regions, cql)
+        checks: dict[int, float] = {0: float(before.mean())}
+        every = b["eval_every"]
+
+        def check(episode: int, _: float) -> None:
+            if (episode + 1) % every == 0 and episode + 1 < online:
+                checks[episode + 1] = float(agent_returns("OHIO", sac, TARGET, episodes,
+                                                          EVAL_SEED).mean())
+
+        env = (make_env("OHIO", sc, sac) if b["num_envs"] == 1
+               else make_vector_env("OHIO", sc, sac, b["num_envs"]))
+        t0 = time.perf_counter()
+        train = np.asarray(sac.train_online(
+            env, online, offline_dataset=data, seed=DATA_SEED + 1 + cell.seed * SEED_STRIDE,
+            progress=False, callback=check), dtype=float)
+        seconds = time.perf_counter() - t0
+        after = agent_returns("OHIO", sac, TARGET, episodes, EVAL_SEED)
+        checks[online] = float(after.mean())
+        norm = 100.0 / reference
+        done = sorted(checks)
+        metrics = {
+            "eval_episodes_done": done,
+            "eval_scores": [norm * checks[k] for k in done],
+            "training_scores": [float(v) for v in norm * train],
+            "zero_shot": norm * float(before.mean()),
+            "behaviour": norm * float(np.mean(behaviour)),
+            "critic_only_episodes": critic,
+            "pretrain_seconds": pretrain_seconds,
+            "train_seconds": seconds,
+        }
+        return [float(v) for v in after], metrics, {
+            **used, "env_steps": online * sc.settings.episode_steps}
+
+
+def _budget(cell: Cell, context: CellContext) -> dict[str, int]:
+    """The preset's sizes with the cell's options over them, checked."""
+    b: dict[str, int] = {}
+    for name in _OVERRIDABLE:
+        value = cell.options.get(name, context.budget[name])
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{cell}: {name} must be an integer; got {value!r}.")
+        b[name] = value
+    for name in _OVERRIDABLE:
+        if b[name] < (0 if name == "critic_episodes" else 1):
+            raise InputError(f"{cell}: {name} must be "
+                             f"{'non-negative' if name == 'critic_episodes' else 'positive'}; "
+                             f"got {b[name]}.")
+    if b["online_episodes"] % b["num_envs"]:
+        raise InputError(f"{cell}: online_episodes ({b['online_episodes']}) must be a "
+                         f"multiple of num_envs ({b['num_envs']}).")
+    return b
+
+
+DOMAIN = TransferDomain()
