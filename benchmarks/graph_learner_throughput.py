@@ -826,8 +826,11 @@ def main() -> None:
             f"≥ {target:g}× {'met' if min(ratio, cpu_ratio) >= target else 'NOT met'}")
         achieved = ours_flops * ours_cpu / 1e9
         ceiling = peak * 1e9 / ours_flops / theirs_cpu
+        kernels = None
+        if target is not None and min(ratio, cpu_ratio) < target <= ceiling:
+            kernels = matmul_kernel_ms(shape, steps)
         verdicts.append(_verdict(shape, target, ratio, cpu_ratio, ceiling,
-                                 100 * achieved / peak))
+                                 100 * achieved / peak, kernels, 1e3 / theirs_cpu))
         print(f"| {shape.label} | {_num(theirs)} | {_num(ours)} | {_num(ratio, '×')} | "
               f"{_num(theirs_cpu)} | {_num(ours_cpu)} | {_num(cpu_ratio, '×')} | {met} | "
               f"{_num(research_flops / 1e9)} | {ours_flops / 1e9:.2f} | {achieved:.1f} | "
@@ -839,9 +842,26 @@ def main() -> None:
         print(line)
 
 
+def matmul_kernel_ms(shape: Shape, steps: int) -> tuple[float, float]:
+    """Milliseconds per update of ours spent in matmul kernels, and in all operators
+    (``torch.profiler`` self times over ``steps`` updates through ``fit``)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        shape.ours.fit(shape.ours_data, steps, progress=False)
+    events = prof.key_averages()
+    matmuls = {"aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::baddbmm_"}
+    kernel = sum(e.self_cpu_time_total for e in events if e.key in matmuls)
+    total = sum(e.self_cpu_time_total for e in events)
+    return kernel / steps / 1e3, total / steps / 1e3
+
+
 def _verdict(shape: Shape, target: float | None, ratio: float, cpu_ratio: float,
-             ceiling: float, percent: float) -> str:
-    """One line per row: target met, or not met with the measured ceiling."""
+             ceiling: float, percent: float, kernels: tuple[float, float] | None = None,
+             research_ms: float = float("nan")) -> str:
+    """One line per row: target met, or not met with the measured ceiling (and, where
+    that ceiling allows the target, the ratio at which ours' own matmul kernels alone
+    would run, measured with the profiler)."""
     name = shape.name
     if target is None:
         return (f"- {name}: no target (no comparable research-code update); ours at "
@@ -852,6 +872,12 @@ def _verdict(shape: Shape, target: float | None, ratio: float, cpu_ratio: float,
     why = (f"the FLOP ceiling is {ceiling:.3f}×, below the target: ours needs fewer "
            "FLOPs, not faster kernels" if ceiling < target else
            f"ceiling {ceiling:.2f}× at the matmul rate; ours runs at {percent:.0f} % of it")
+    if kernels is not None:
+        bound = research_ms / kernels[0]
+        why += (f"; its matmul kernels alone take {kernels[0]:.2f} of its {kernels[1]:.2f} "
+                f"ms per update (profiled), {bound:.2f}× with no other work"
+                + (" (below the target: the layers' shapes, narrow or cache-cold, keep the "
+                   "kernels under the 2048^3 rate)" if bound < target else ""))
     return f"- {name}: ≥ {target:g}× NOT met ({got:.2f}×): {why}"
 
 
