@@ -61,20 +61,26 @@ Two separate modes train agents outside the table (their numbers are not Table 4
   between the deployed action and the dataset's, the Dirichlet concentrations (sum,
   median, share below one, share at the numerical floor) and the Gaussian scales
   (``agents.head_diagnostics``).
-- ``--transfer`` runs a small version of the paper's fine-tuning figure instead of the
-  rows above: an OHIO CQL agent trained offline (the preset's width, CQL updates and
-  dataset size) on the NYC dataset of ``--transfer-policy`` is copied into an OHIO SAC
-  agent on Shenzhen (the GCN and per-node MLPs share weights over stations, and the
-  observation statistics are per feature, so only the graph changes:
-  ``SAC.initialize_from``), evaluated there zero-shot, fine-tuned online for
-  ``--transfer-episodes`` episodes (by preset: quick 2, reduced 30, paper 3,000) with
-  ``SAC.train_online(..., offline_dataset=...)`` (the Shenzhen dataset of the same policy;
-  the critics learn alone for the first ``--transfer-critic-episodes`` episodes, by default
-  a fifth of them, 200 at ``paper``, and the offline share of each batch falls from 0.5 to
-  0 over the run), with the deterministic policy evaluated every ``--transfer-eval-every``
-  episodes and at the end. It prints those evaluations and the normalised score of each
-  (stochastic) training episode beside the Shenzhen behaviour policy's, and plots them
-  (``--out``, default ``examples/output``).
+- ``--transfer`` runs the paper's fine-tuning figure instead of the rows above, as the
+  cells of ``ohio_opt.problems.vehicle_routing.transfer.DOMAIN`` (``ohio run
+  vehicle_routing_transfer``; that module's docstring gives every size) through
+  ``run_cells`` at ``--preset``, into the ``--results`` store (cells already there are
+  read back, not rerun): an OHIO CQL agent trained offline on the NYC dataset of
+  ``--transfer-policy`` is copied into an OHIO SAC agent on Shenzhen
+  (``SAC.initialize_from``), evaluated there zero-shot and fine-tuned online for
+  ``--transfer-episodes`` episodes (by preset: quick 2, reduced 30, paper 3,000) with the
+  Shenzhen dataset of the same policy as the offline share of each batch (0.5 falling to
+  0; the critics learn alone for the first ``--transfer-critic-episodes`` episodes: quick
+  1, reduced 6, paper 200, a fifth of ``--transfer-episodes`` when that is given), with
+  the deterministic policy evaluated every ``--transfer-eval-every`` episodes and at the
+  end. It prints, from the stored records (mean over ``--seeds``), the Shenzhen behaviour
+  policy, the zero-shot and the fine-tuned scores, those evaluations and the normalised
+  score of each (stochastic) training episode, and plots them (``--out``, default
+  ``examples/output``). The flags override the preset's sizes of the agent cells, which
+  are then stored apart from the preset's own; the evaluation episodes are the preset's
+  (``--episodes`` does not apply), and ``--dataset-episodes`` sets both cities' datasets.
+  (Before the runner domain, this mode trained in the example itself, evaluating on
+  ``--episodes`` episodes; the numbers now come from the store.)
 
     python examples/vehicle_routing.py --quick          # CI: 2 episodes each
     python examples/vehicle_routing.py --episodes 3 --inf-grid   # the appendix's INF grid
@@ -116,6 +122,8 @@ from ohio_opt.problems.vehicle_routing import (
     relabel_dataset,
 )
 from ohio_opt.problems.vehicle_routing.experiment import DOMAIN
+from ohio_opt.problems.vehicle_routing.transfer import DOMAIN as TRANSFER
+from ohio_opt.problems.vehicle_routing.transfer import SOURCE, TARGET
 
 # Evaluation and collection draw from separate seed streams (the DOMAIN's).
 EVAL_SEED = 100
@@ -138,10 +146,6 @@ PAPER_INF_GRID: dict[str, dict[int, tuple[float, ...]]] = {
         6: (48.61, 43.13, 43.44, 43.44, 43.44, 44.19),
     },
 }
-# --transfer: online SAC episodes on Shenzhen per preset, and critic-only episodes at
-# ``paper`` (the paper's schedule: 200, then the offline share decays 0.5 -> 0 over 3,000).
-TRANSFER_EPISODES = {"quick": 2, "reduced": 30, "paper": 3_000}
-PAPER_CRITIC_EPISODES = 200
 OFFLINE_ALGOS = ("BC", "IQL", "CQL")
 FAMILIES = ("E2E", "OHIO")
 
@@ -250,96 +254,81 @@ def _diagnostics_lines(diag: dict[str, list[dict[str, float]]]) -> str:
     return "\n".join(lines)
 
 
-def transfer(settings: Any, policy: str, online_episodes: int, data_episodes: int,
-             eval_episodes: int, eval_every: int, critic_episodes: int | None,
-             out: Path) -> None:
-    """NYC-trained OHIO CQL -> Shenzhen SAC fine-tuning (see the module docstring)."""
+def transfer(preset: str, policy: str, seeds: int | None, overrides: dict[str, int | None],
+             results: Path, backend: str, device: str, out: Path, progress: bool
+             ) -> tuple[str, bool]:
+    """The transfer cells of ``policy`` through ``run_cells`` (stored cells are read back),
+    summarised from the store, and the learning curve plotted to ``out``.
+
+    Returns the text and whether every cell ran."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ohio_opt.problems.vehicle_routing.agents import (
-        agent_returns,
-        make_env,
-        make_learner,
-        make_sac,
-        ohio_dataset,
-    )
-    from ohio_opt.rl import FineTuneSchedule
+    from ohio_opt.experiments import Store, run_cells
 
-    source, target = "nyc_brooklyn", "shenzhen_downtown_west"
-    t0 = time.perf_counter()
-    sc_s, sc_t = load_scenario(source), load_scenario(target)
-    oracle = float(np.mean([s.profit for s in evaluate_policy(target, "oracle", eval_episodes,
-                                                               EVAL_SEED)]))
-    behaviour = np.array([s.profit for s in evaluate_policy(target, policy, eval_episodes,
-                                                             EVAL_SEED)])
-    high_s = relabel_dataset(collect(source, policy, data_episodes, DATA_SEED))
-    cql = make_learner("OHIO", "CQL", sc_s, 0, settings)
-    cql.fit(ohio_dataset(high_s, sc_s.n_regions, cql), settings.steps_for("CQL"),
-            progress=False)
-    # The Shenzhen dataset; the copied per-feature statistics standardise it as the NYC
-    # policy saw its training data.
-    high_t = relabel_dataset(collect(target, policy, data_episodes, DATA_SEED))
-    data_t = ohio_dataset(high_t, sc_t.n_regions, cql)
-    critic_only = max(1, online_episodes // 5) if critic_episodes is None else critic_episodes
-    schedule = FineTuneSchedule(critic_only_episodes=critic_only,
-                                offline_ratio_start=0.5, offline_ratio_end=0.0,
-                                offline_decay_episodes=online_episodes)
-    sac = make_sac(sc_t, 0, schedule, settings)
-    sac.initialize_from(cql)  # weights and feature statistics; Shenzhen's graph stays
-    before = agent_returns("OHIO", sac, target, eval_episodes, EVAL_SEED)
-    # The deterministic policy on the evaluation episodes, every eval_every episodes.
-    checks: dict[int, float] = {0: float(before.mean())}
+    cells = TRANSFER.transfer_cells(preset, rows=[policy], seeds=seeds, **overrides)
+    report = run_cells(cells, store=results, backend=backend, device=device,
+                       progress=progress, domains={TRANSFER.name: TRANSFER})
+    for failure in report.failed:
+        print(f"failed: {failure.cell}: {failure.error}", file=sys.stderr)
+    wanted = {c.id for c in cells}
+    records = [r for r in Store(results).records(TRANSFER.name, preset) if r.cell.id in wanted]
+    by_column: dict[str, list[Any]] = {}
+    for r in records:
+        by_column.setdefault(r.cell.column, []).append(r)
+    if "fine-tuned" not in by_column:
+        return "(no fine-tuned cell in the store)", report.ok
 
-    def check(episode: int, _: float) -> None:
-        if (episode + 1) % eval_every == 0 and episode + 1 < online_episodes:
-            checks[episode + 1] = float(agent_returns("OHIO", sac, target, eval_episodes,
-                                                      EVAL_SEED).mean())
+    def score(column: str) -> str:
+        means = [float(np.mean(TRANSFER.normalise(np.asarray(r.outcome.scores),
+                                                  r.outcome.reference)))
+                 for r in by_column.get(column, [])]
+        return f"{np.mean(means):.1f} ± {np.std(means):.1f}" if means else "–"
 
-    train = np.asarray(sac.train_online(make_env("OHIO", target, sac), online_episodes,
-                                        offline_dataset=data_t, seed=DATA_SEED + 1,
-                                        progress=False, callback=check))
-    after = agent_returns("OHIO", sac, target, eval_episodes, EVAL_SEED)
-    checks[online_episodes] = float(after.mean())
-    score = 100 * train / oracle
-    b = 100 * behaviour.mean() / oracle
-    evals = {k: 100 * v / oracle for k, v in sorted(checks.items())}
-    print(f"\n## Transfer: OHIO CQL on {source} {policy} ({data_episodes} episodes, "
-          f"{settings.steps_for('CQL')} updates, width {settings.hidden}) -> SAC fine-tuning "
-          f"on {target}, {online_episodes} episodes (actor frozen for "
-          f"{schedule.critic_only_episodes}; offline share 0.5 -> 0)\n")
-    print("| | normalised score |")
-    print("|---|---:|")
-    print(f"| {target} {policy} (behaviour) | {b:.1f} ± "
-          f"{100 * behaviour.std() / oracle:.1f} |")
-    print(f"| zero-shot (before fine-tuning) | {100 * before.mean() / oracle:.1f} ± "
-          f"{100 * before.std() / oracle:.1f} |")
-    print(f"| after fine-tuning | {100 * after.mean() / oracle:.1f} ± "
-          f"{100 * after.std() / oracle:.1f} |")
-    print(f"\ndeterministic policy after k episodes ({eval_episodes} evaluation episodes "
-          "each), normalised: " + ", ".join(f"{k}: {v:.1f}" for k, v in evals.items()))
-    above = sum(v > b for v in evals.values())
-    print(f"evaluations above the behaviour policy: {above} of {len(evals)}")
-    print("training episodes (stochastic policy), normalised: "
-          + ", ".join(f"{v:.0f}" for v in score))
-    print(f"training episodes above the behaviour policy: {int((score > b).sum())} of "
-          f"{score.size}")
+    tuned = by_column["fine-tuned"]
+    m0, b = tuned[0].outcome.metrics, tuned[0].outcome.budget
+    done = list(m0["eval_episodes_done"])
+    evals = np.mean([r.outcome.metrics["eval_scores"] for r in tuned], axis=0)
+    train = np.mean([r.outcome.metrics["training_scores"] for r in tuned], axis=0)
+    behaviour = float(m0["behaviour"])
+    lines = [
+        f"## Transfer: OHIO CQL on {SOURCE} {policy} ({b['dataset_episodes']} episodes, "
+        f"{b['cql_updates']} updates, width {b['width']}) -> SAC fine-tuning on {TARGET}, "
+        f"{b['online_episodes']} episodes (actor frozen for {m0['critic_only_episodes']}; "
+        f"offline share 0.5 -> 0); runner preset `{preset}`, {len(tuned)} seed(s), store "
+        f"{results}", "",
+        "| | normalised score (mean ± std over seeds) |", "|---|---:|",
+        f"| {TARGET} {policy} (behaviour) | {score('behaviour')} |",
+        f"| zero-shot (before fine-tuning) | {score('zero-shot')} |",
+        f"| after fine-tuning | {score('fine-tuned')} |", "",
+        f"deterministic policy after k episodes ({b['eval_episodes']} evaluation episodes "
+        "each), normalised: " + ", ".join(f"{k}: {v:.1f}" for k, v in zip(done, evals,
+                                                                         strict=True)),
+        f"evaluations above the behaviour policy: {int((evals > behaviour).sum())} of "
+        f"{evals.size}",
+        "training episodes (stochastic policy), normalised: "
+        + ", ".join(f"{v:.0f}" for v in train),
+        f"training episodes above the behaviour policy: {int((train > behaviour).sum())} of "
+        f"{train.size}"]
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    ax.plot(np.arange(1, score.size + 1), score, lw=0.8, alpha=0.6,
+    ax.plot(np.arange(1, train.size + 1), train, lw=0.8, alpha=0.6,
             label="training episodes (stochastic)")
-    ax.plot(list(evals), list(evals.values()), "o-", label="deterministic policy")
-    ax.axhline(b, color="k", ls="--", label=f"{policy} behaviour")
-    ax.axvline(schedule.critic_only_episodes + 0.5, color="grey", ls=":", label="actor starts")
-    ax.set_xlabel("online episode on Shenzhen")
+    ax.plot(done, evals, "o-", label="deterministic policy")
+    ax.axhline(behaviour, color="k", ls="--", label=f"{policy} behaviour")
+    ax.axvline(float(m0["critic_only_episodes"]) + 0.5, color="grey", ls=":",
+               label="actor starts")
+    ax.set_xlabel(f"online episode on {TARGET}")
     ax.set_ylabel("normalised score")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     path = out / "dvr_transfer.png"
     fig.savefig(path, dpi=120)
-    print(f"\nplot: {path} ({time.perf_counter() - t0:.0f} s)")
+    plt.close(fig)
+    lines += ["", f"plot: {path}"]
+    return "\n".join(lines), report.ok
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -385,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu",
                         help="torch device of the agents (cpu, cuda)")
     parser.add_argument("--results", type=Path, default=Path("results"),
-                        help="the results store of Table 4")
+                        help="the results store of Table 4 and --transfer")
     parser.add_argument("--diagnostics", action="store_true",
                         help="separately from the table: log-probabilities of the dataset "
                              "actions, the Dirichlet concentrations and Gaussian scales of "
@@ -397,13 +386,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--transfer-policy", default="INF", choices=POLICIES,
                         help="behaviour policy of the transfer's datasets")
     parser.add_argument("--transfer-episodes", type=int, default=None,
-                        help="online SAC episodes on Shenzhen (default by preset: quick 2, "
-                             "reduced 30, paper 3,000)")
+                        help="online SAC episodes on Shenzhen (default: the preset's, quick "
+                             "2, reduced 30, paper 3,000)")
     parser.add_argument("--transfer-critic-episodes", type=int, default=None,
-                        help="episodes in which only the critics learn (default: a fifth "
-                             f"of --transfer-episodes; paper {PAPER_CRITIC_EPISODES})")
-    parser.add_argument("--transfer-eval-every", type=int, default=10,
-                        help="evaluate the deterministic policy every this many episodes")
+                        help="episodes in which only the critics learn (default: the "
+                             "preset's, quick 1, reduced 6, paper 200; a fifth of "
+                             "--transfer-episodes when that is given)")
+    parser.add_argument("--transfer-eval-every", type=int, default=None,
+                        help="evaluate the deterministic policy every this many episodes "
+                             "(default: the preset's, quick 1, reduced 10, paper 50)")
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "reduced")
     sizes = DOMAIN.preset(preset).sizes
@@ -424,24 +415,33 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(1)
         try:
-            settings = agent_settings(preset, args.device)
+            agent_settings(preset, args.device)
         except oo.OhioError as err:
             parser.error(str(err))
 
     if args.transfer:
-        online = (TRANSFER_EPISODES[preset] if args.transfer_episodes is None
-                  else args.transfer_episodes)
-        critic = args.transfer_critic_episodes
-        if critic is None and preset == "paper":
-            critic = PAPER_CRITIC_EPISODES
-        if online < 1 or args.transfer_eval_every < 1:
-            parser.error("--transfer-episodes and --transfer-eval-every must be positive")
+        online, critic = args.transfer_episodes, args.transfer_critic_episodes
+        if critic is None and online is not None:
+            critic = max(1, online // 5)
+        for flag, value in (("--transfer-episodes", online),
+                            ("--transfer-eval-every", args.transfer_eval_every)):
+            if value is not None and value < 1:
+                parser.error(f"{flag} must be positive")
         if critic is not None and critic < 0:
             parser.error("--transfer-critic-episodes must be non-negative")
-        transfer(settings, args.transfer_policy, online, data_episodes, episodes,
-                 args.transfer_eval_every, critic,
-                 args.out or Path(__file__).parent / "output")
-        return 0
+        overrides = {"online_episodes": online, "critic_episodes": critic,
+                     "eval_every": args.transfer_eval_every,
+                     "dataset_episodes": args.dataset_episodes}
+        t0 = time.perf_counter()
+        try:
+            text, ok = transfer(preset, args.transfer_policy, args.seeds, overrides,
+                                args.results, args.backend, args.device,
+                                args.out or Path(__file__).parent / "output",
+                                progress=not args.quick)
+        except oo.OhioError as err:
+            parser.error(str(err))
+        print("\n" + text + f" ({time.perf_counter() - t0:.0f} s)")
+        return 0 if ok else 1
 
     city_settings: dict[str, object] = (
         {} if args.step_minutes is None else {"step_minutes": args.step_minutes})

@@ -893,17 +893,6 @@ def test_sac_trains_online_in_vectorised_envs(one_thread):
         train_sac("OHIO", sc, features, 3, 0, AgentSettings(hidden=8), num_envs=2)
 
 
-def test_example_transfer_quick_form_fine_tunes_on_the_other_city(tmp_path):
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
-                          "--quick", "--transfer", "--transfer-episodes", "2",
-                          "--transfer-eval-every", "1", "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=120, check=True).stdout
-    assert "| after fine-tuning |" in out
-    assert "normalised: 0: " in out and "evaluations above the behaviour policy: " in out
-    assert "episodes above the behaviour policy:" in out and "of 2" in out
-    assert (tmp_path / "dvr_transfer.png").is_file()
-
-
 # --------------------------------------------------------------------------- DTV
 
 
