@@ -54,6 +54,7 @@ from ohio_opt.experiments import (
     Cell,
     CellContext,
     CellOutcome,
+    ClaimCheck,
     Domain,
     Options,
     Preset,
@@ -254,6 +255,25 @@ class TransferDomain(Domain):
         }
         return [float(v) for v in after], metrics, {
             **used, "env_steps": online * sc.settings.episode_steps}
+
+    # ------------------------------------------------------------------ claims
+    def claims(self, table: Any) -> list[ClaimCheck]:
+        """Whether fine-tuning improves on the zero-shot copy, and whether the fine-tuned
+        policy reaches the Shenzhen behaviour policy of its row."""
+        def m(row: str, column: str) -> float | None:
+            e = table.get(row, column)
+            return None if e is None else float(e.mean)
+
+        out = []
+        for claim, base in (("fine-tuning improves on the zero-shot transfer", "zero-shot"),
+                            ("the fine-tuned policy reaches the behaviour policy",
+                             "behaviour")):
+            have = [(r, t, z) for r in self.rows
+                    if (t := m(r, "fine-tuned")) is not None and (z := m(r, base)) is not None]
+            out.append(ClaimCheck(
+                claim, all(t >= z for _, t, z in have) if have else None,
+                "; ".join(f"{r}: fine-tuned {t:.1f} vs {base} {z:.1f}" for r, t, z in have)))
+        return out
 
 
 def _budget(cell: Cell, context: CellContext) -> dict[str, int]:

@@ -92,6 +92,9 @@ def test_quick_cells_run_through_the_store_with_the_learning_curve(tmp_path, one
     assert len(list(cache.rglob("last.pt"))) == 1 and list(cache.rglob("progress.pt"))
     table = build_table(d, Store(tmp_path / "results"), "quick")
     assert table.get("INF", "fine-tuned") is not None
+    tuned = scores["fine-tuned"].mean()
+    assert [c.holds for c in d.claims(table)] == [tuned >= scores["zero-shot"].mean(),
+                                                  tuned >= scores["behaviour"].mean()]
     again = run_cells(cells, store=tmp_path / "results", cache=cache, progress=False,
                       domains={d.name: d})
     assert again.ok and not again.done and len(again.skipped) == len(cells)
