@@ -114,3 +114,14 @@ def test_example_transfer_quick_form_runs_the_cells_and_plots(tmp_path):
     stored = sorted(p.name for p in (tmp_path / "results" / "vehicle_routing_transfer"
                                      / "quick").glob("*.json"))
     assert len(stored) == 3
+
+
+@pytest.mark.parametrize("flags", [["--transfer-episodes", "0"],
+                                   ["--transfer-critic-episodes", "-1"],
+                                   ["--transfer-eval-every", "0"]])
+def test_example_transfer_refuses_bad_sizes_before_running(tmp_path, flags):
+    bad = subprocess.run([sys.executable, str(ROOT / "examples" / "vehicle_routing.py"),
+                          "--quick", "--transfer", *flags, "--results", str(tmp_path)],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and flags[0] in bad.stderr
+    assert not any(tmp_path.iterdir())
