@@ -29,8 +29,8 @@ resumes it; the online fine-tuning restarts with its cell.
 
 A cell's options override the preset's sizes of the same name (``online_episodes``,
 ``critic_episodes``, ``eval_every``, ``num_envs``, ...): :meth:`TransferDomain.transfer_cells`
-builds such cells (``examples/vehicle_routing.py --transfer``), and they are stored apart
-from the preset's own.
+builds such cells (the repository's vehicle-routing example uses it for ``--transfer``), and
+they are stored apart from the preset's own.
 
 Presets: ``quick`` (CI, seconds), ``reduced`` (width 64, CQL 200 updates, 500-episode
 datasets, 10 evaluation episodes, 30 online episodes of which 6 critic-only, evaluated
