@@ -767,8 +767,10 @@ def test_example_sizes_come_from_the_runners_presets():
     assert (paper.hidden, paper.steps) == (256, 200_000)
     quick = example.agent_settings("quick", "cpu", "CQL")
     assert (quick.hidden, quick.steps) == (16, 5)
-    assert example.TRANSFER_EPISODES == {"quick": 2, "reduced": 30, "paper": 3_000}
-    assert set(example.TRANSFER_EPISODES) == set(example.DOMAIN.presets)
+    online = {p: example.TRANSFER.preset(p)["online_episodes"]
+              for p in example.TRANSFER.presets}
+    assert online == {"quick": 2, "reduced": 30, "paper": 3_000}
+    assert set(example.TRANSFER.presets) == set(example.DOMAIN.presets)
 
 
 def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():

@@ -125,3 +125,21 @@ def test_example_transfer_refuses_bad_sizes_before_running(tmp_path, flags):
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and flags[0] in bad.stderr
     assert not any(tmp_path.iterdir())
+
+
+def test_example_prints_the_stored_reduced_transfer_without_rerunning_a_cell(tmp_path):
+    sys.path.insert(0, str(ROOT / "examples"))
+    try:
+        import vehicle_routing as example
+    finally:
+        sys.path.remove(str(ROOT / "examples"))
+    folder = ROOT / "results" / "vehicle_routing_transfer" / "reduced"
+    before = {f: f.stat().st_mtime_ns for f in folder.glob("*.json")}
+    assert len(before) >= 3 * len(POLICIES)
+    overrides = dict.fromkeys(("online_episodes", "critic_episodes", "eval_every",
+                               "dataset_episodes"))
+    text, ok = example.transfer("reduced", "INF", None, overrides, ROOT / "results",
+                                "local", "cpu", tmp_path, progress=False)
+    assert ok and {f: f.stat().st_mtime_ns for f in folder.glob("*.json")} == before
+    assert "30 episodes (actor frozen for 6" in text and "0: " in text and "30: " in text
+    assert (tmp_path / "dvr_transfer.png").is_file()
