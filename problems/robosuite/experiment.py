@@ -85,6 +85,7 @@ from .hrl import deploy_hrl, hrl_targets, track_episode, train_low_level
 from .inverses import observed_state_goals, osc_inverse, relabel_osc
 
 __all__ = [
+    "check_positive_fields",
     "SETTINGS",
     "REDUCED_DATA",
     "ROWS",
@@ -132,6 +133,14 @@ IQL_SETTINGS: dict[str, dict[str, Any]] = {"Lift": {"temperature": 3.0, "expecti
 EVAL_SEED = 900_000_000
 
 
+def check_positive_fields(config: Any, names: Sequence[str]) -> None:
+    """Refuse a size setting of ``config`` (by attribute name) that is not an integer ≥ 1."""
+    for name in names:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise InputError(f"{name} must be a positive integer, got {value!r}.")
+
+
 @dataclass(frozen=True)
 class TableConfig:
     """Sizes of the data, IQL and evaluation behind Tables 2 and 3 (from a preset)."""
@@ -162,11 +171,9 @@ class TableConfig:
     """Hidden units of the learned low level's two layers."""
 
     def __post_init__(self) -> None:
-        for name in ("episodes_per_level", "horizon", "iql_steps", "eval_episodes", "threads",
-                     "low_level_steps", "reduced_episodes_per_level", "hidden"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InputError(f"{name} must be a positive integer, got {value!r}.")
+        check_positive_fields(self, ("episodes_per_level", "horizon", "iql_steps",
+                                     "eval_episodes", "threads", "low_level_steps",
+                                     "reduced_episodes_per_level", "hidden"))
         if not self.seeds or not self.noise_levels:
             raise InputError("seeds and noise_levels must be non-empty.")
         if any(not np.isfinite(n) or n < 0 for n in self.noise_levels):

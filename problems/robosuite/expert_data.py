@@ -69,6 +69,7 @@ from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
 from .collect import collect, episode_success
 from .env import CONTROLLER_SETTINGS, HORIZON, RobosuiteEnv
 from .experiment import (
+    check_positive_fields,
     concatenate,
     deploy,
     eval_seed,
@@ -145,11 +146,9 @@ class ExpertDataConfig:
     """Threads of the relabelling's batched evaluation."""
 
     def __post_init__(self) -> None:
-        for name in ("expert_episodes", "episodes_per_controller", "horizon", "bc_steps",
-                     "iql_steps", "low_level_steps", "eval_episodes", "hidden", "threads"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise InputError(f"{name} must be a positive integer, got {value!r}.")
+        check_positive_fields(self, ("expert_episodes", "episodes_per_controller", "horizon",
+                                     "bc_steps", "iql_steps", "low_level_steps",
+                                     "eval_episodes", "hidden", "threads"))
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
 
