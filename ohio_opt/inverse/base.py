@@ -104,6 +104,17 @@ class InverseResult:
         Residual degrees of freedom of each transition, ``n_target - tr(J (J^T J +
         W^T W)^{-1} J^T)`` (the effective number of parameters subtracted), which the
         pooled noise estimate divides by.
+    goal_range : (N, nu, 2) ndarray or None
+        Where the inverse is set-valued (a constraint of the controller is active, or the
+        goal enters only through a saturating map), the interval ``[lo, hi]`` of each goal
+        component over which, the other components held at the recovered goal, the
+        controller still reproduces the observation: ``lo == hi == goal`` where the
+        component is determined, infinite ends where nothing bounds it. None where the
+        method does not compute it (NaN rows: not computed for that transition).
+    non_unique : (N,) bool ndarray
+        True where distinct starting goals reached different goals of equal fit (within
+        the tolerance): the inverse has several isolated solutions there and the one
+        returned is one of them (a prior is the way to choose).
     """
 
     goals: np.ndarray
@@ -117,9 +128,16 @@ class InverseResult:
     goal_covariance: np.ndarray | None = None
     noise_variance: np.ndarray | None = None
     residual_dof: np.ndarray | None = None
+    goal_range: np.ndarray | None = None
+    non_unique: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = int(np.shape(self.goals)[0])
+        if self.non_unique is None:
+            object.__setattr__(self, "non_unique", np.zeros(n, dtype=bool))
+        else:
+            nu_ = np.asarray(self.non_unique, dtype=bool)
+            object.__setattr__(self, "non_unique", np.broadcast_to(nu_, (n,)).copy())
         if self.rank is None:
             object.__setattr__(self, "rank", np.full(n, -1, dtype=int))
         else:
@@ -133,6 +151,26 @@ class InverseResult:
     def success_rate(self) -> float:
         """Share of transitions whose goal reproduces the observation."""
         return float(np.mean(self.converged)) if len(self) else 1.0
+
+    @property
+    def determined(self) -> np.ndarray:
+        """``(N,)`` bool: the goal reproduces the observation and is the only one that does.
+
+        True where the transition converged, the Jacobian has full rank (or the rank was
+        not computed), no other start found a different goal of equal fit
+        (``non_unique``) and, where ``goal_range`` is computed, every component's interval
+        has zero width. A goal that is not determined is still a valid explanation of the
+        data; a prior picks among the alternatives.
+        """
+        nu = int(np.shape(self.goals)[1]) if np.ndim(self.goals) == 2 else 0
+        r = np.asarray(self.rank)
+        ok = np.asarray(self.converged, dtype=bool) & ((r < 0) | (r >= nu))
+        ok &= ~np.asarray(self.non_unique, dtype=bool)
+        if self.goal_range is not None:
+            width = self.goal_range[..., 1] - self.goal_range[..., 0]
+            scale = 1.0 + np.abs(np.nan_to_num(self.goals))
+            ok &= ~np.any(np.nan_to_num(width, nan=0.0) > 1e-6 * scale, axis=1)
+        return ok
 
     @property
     def n_rank_deficient(self) -> int:
