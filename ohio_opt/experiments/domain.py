@@ -29,6 +29,7 @@ from ohio_opt._files import atomic_write
 from ohio_opt.errors import InputError
 
 from .cells import Cell, Options, Preset, slug
+from .claims import ClaimCheck
 
 if TYPE_CHECKING:  # pragma: no cover
     from .table import ResultTable
@@ -54,21 +55,6 @@ def cache_root() -> Path:
     """``$OHIO_CACHE`` if set, else ``~/.cache/ohio-opt``: checkpoints and shared artefacts."""
     env = os.environ.get("OHIO_CACHE")
     return Path(env).expanduser() if env else Path.home() / ".cache" / "ohio-opt"
-
-
-@dataclass(frozen=True)
-class ClaimCheck:
-    """One of the paper's claims about a table and whether ours bears it out.
-
-    ``holds`` is None when the table lacks the entries the claim needs.
-    """
-
-    claim: str
-    holds: bool | None
-    detail: str = ""
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"claim": self.claim, "holds": self.holds, "detail": self.detail}
 
 
 @dataclass
