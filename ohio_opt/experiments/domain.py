@@ -10,11 +10,14 @@ A domain is a :class:`Domain` instance that its package exposes and names in the
 from __future__ import annotations
 
 import contextlib
+import datetime as _dt
 import hashlib
 import json
 import logging
 import os
 import pickle
+import platform
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -67,6 +70,16 @@ class CellOutcome:
     scores raw. ``violations`` counts constraint violations per evaluation episode where
     the domain has constraints. ``budget`` overrides or extends the preset's sizes with
     the values actually used.
+
+    ``learner`` says whether the cell trains a learner (True), or scores something that
+    is not trained in it, such as a behaviour policy, an oracle, a scripted expert (False);
+    None: not stated (records from before the field). ``validation_curve`` holds a learner
+    cell's ``[step, score]`` pairs: its mean score on held-out validation episodes (never
+    the evaluation ones) before and during training, in the same raw units as ``scores``;
+    steps are gradient updates for offline learners and episodes for online SAC (see
+    :mod:`ohio_opt.experiments.convergence`). ``converged`` is
+    :func:`~ohio_opt.experiments.convergence.assess` of that curve unless given: None
+    when the curve is missing or too short (unknown) and for cells that train nothing.
     """
 
     scores: npt.ArrayLike
@@ -75,12 +88,23 @@ class CellOutcome:
     violations: npt.ArrayLike | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
     budget: dict[str, Any] = field(default_factory=dict)
+    validation_curve: list[list[float]] | None = None
+    converged: bool | None = None
+    learner: bool | None = None
 
     def __post_init__(self) -> None:
         scores = np.asarray(self.scores, dtype=float).reshape(-1)
         if scores.size == 0:
             raise InputError("a cell's outcome needs at least one evaluation score.")
         self.scores = [float(v) for v in scores]
+        if self.validation_curve is not None:
+            from .convergence import assess
+
+            verdict = assess(self.validation_curve)  # refuses what is not [step, score]s
+            pairs = np.asarray(self.validation_curve, dtype=float).reshape(-1, 2)
+            self.validation_curve = [[int(s), float(v)] for s, v in pairs]
+            if self.converged is None:
+                self.converged = verdict.converged
         if self.violations is not None:
             viol = np.asarray(self.violations, dtype=float).reshape(-1)
             if viol.size != scores.size:
@@ -103,10 +127,20 @@ class CellContext:
     ``"cpu"`` or ``"cuda"``, ``threads`` the CPU threads the cell may use (the runner has
     set torch's and CasADi's thread counts to it), ``budget`` the preset's sizes, ``log``
     a logger named after the cell.
+
+    ``code`` is the fingerprint of the code that makes the domain's cells
+    (:func:`ohio_opt.experiments.provenance.code_fingerprint`; the runner passes it), part
+    of every shared artefact's key; None computes it from the domain the cell names when
+    that domain is known in this process (registered or an entry point), else from
+    ``ohio_opt``'s own packages alone. ``commit`` is the commit the cell started at, written
+    beside the artefacts it builds. ``reused`` lists, as the cell runs, the shared artefacts
+    it was handed that another cell or process had built (the runner stores it in the
+    record's provenance).
     """
 
     def __init__(self, cell: Cell, preset: Preset, *, root: str | os.PathLike[str] | None = None,
-                 device: str = "cpu", threads: int = 1) -> None:
+                 device: str = "cpu", threads: int = 1, code: str | None = None,
+                 commit: str | None = None) -> None:
         base = Path(root) if root is not None else cache_root() / "experiments"
         self.cell = cell
         self.preset = preset
@@ -116,7 +150,23 @@ class CellContext:
         self.device = device
         self.threads = int(threads)
         self.log = logging.getLogger(f"ohio_opt.experiments.{cell.domain}.{cell.id}")
+        self.commit = commit
+        self.reused: list[dict[str, Any]] = []
+        self._code = code
         self._memo: dict[Path, Any] = _PROCESS_MEMO
+
+    @property
+    def code(self) -> str:
+        """The code fingerprint that keys this cell's shared artefacts."""
+        if self._code is None:
+            try:
+                module = type(domain(self.cell.domain)).__module__
+            except InputError:  # a domain this process does not know: the core's code alone
+                module = "ohio_opt"
+            from .provenance import code_fingerprint
+
+            self._code = code_fingerprint(module)
+        return self._code
 
     def shared(self, key: str | Sequence[Any], build: Callable[[], T], *,
                save: Callable[[T, Path], None] | None = None,
@@ -124,30 +174,65 @@ class CellContext:
         """The artefact named ``key``, built by ``build()`` the first time any cell asks.
 
         ``key`` names the artefact and every setting it depends on (``("dataset", "HR",
-        250)``): cells asking for the same key get the same object. The first caller builds
-        it under a file lock (a second process asking meanwhile waits, then loads), writes it
-        atomically, and later callers load it; within one process it is also kept in
-        memory. ``save(obj, path)`` / ``load(path)`` give the file format (default: pickle
-        of ``obj``, for artefacts of this package's own making).
+        250)``): cells asking for the same key get the same object, as long as the code
+        that makes them is the same (:attr:`code` is part of the key, so an artefact built
+        by other code is never handed out; a changed statement or data file of the
+        domain's package or of ``ohio_opt``'s computing packages builds it afresh, a changed
+        comment or docstring does not). The first caller builds it under a file lock (a
+        second process asking meanwhile waits, then loads), writes it atomically, and
+        later callers load it; within one process it is also kept in memory.
+        ``save(obj, path)`` / ``load(path)`` give the file format (default: pickle of
+        ``obj``, for artefacts of this package's own making).
+
+        Beside the artefact, ``<name>.key.json`` holds the key and ``<name>.built.json``
+        its builder (cell id, domain, preset, commit, code, process, host, when, and the
+        seconds ``build()`` took). When the artefact handed out was built by another cell,
+        or by another process, an entry ``{"key", "built_by"}`` is appended to
+        :attr:`reused` (``built_by`` None when the builder was not written down).
         """
         parts = [key] if isinstance(key, str) else list(key)
         text = json.dumps(parts, sort_keys=True, default=str)
-        name = slug("-".join(str(p) for p in parts))[:80] + "-" + hashlib.sha256(
-            text.encode()).hexdigest()[:10]
+        digest = hashlib.sha256(json.dumps({"key": parts, "code": self.code}, sort_keys=True,
+                                           default=str).encode()).hexdigest()
+        name = slug("-".join(str(p) for p in parts))[:80] + "-" + digest[:10]
         path = self.cache_dir / name
         if path in self._memo:
+            self._note_reuse(json.loads(text), _BUILT_BY.get(path))
             return self._memo[path]  # type: ignore[no-any-return]
         load_fn = load or _pickle_load
         save_fn = save or _pickle_save
+        meta = self.cache_dir / f"{name}.built.json"
         with _file_lock(self.cache_dir / f".{name}.lock"):
             if path.exists():
                 obj = load_fn(path)
+                try:
+                    built_by = json.loads(meta.read_text())
+                except (OSError, ValueError):
+                    built_by = None
+                self._note_reuse(json.loads(text), built_by)
             else:
+                t0 = time.perf_counter()
                 obj = build()
+                seconds = time.perf_counter() - t0
                 save_fn(obj, path)
                 (self.cache_dir / f"{name}.key.json").write_text(text + "\n")
+                built_by = {"cell": self.cell.id, "domain": self.cell.domain,
+                            "preset": self.cell.preset, "commit": self.commit,
+                            "code": self.code, "pid": os.getpid(), "host": platform.node(),
+                            "finished": _dt.datetime.now(_dt.UTC).isoformat(
+                                timespec="seconds"), "seconds": round(seconds, 3)}
+                with atomic_write(meta) as fh:
+                    fh.write((json.dumps(built_by) + "\n").encode())
         self._memo[path] = obj
+        _BUILT_BY[path] = built_by
         return obj
+
+    def _note_reuse(self, key: Any, built_by: dict[str, Any] | None) -> None:
+        own = (built_by is not None and built_by.get("cell") == self.cell.id
+               and built_by.get("pid") == os.getpid())
+        if own or any(r["key"] == key for r in self.reused):
+            return
+        self.reused.append({"key": key, "built_by": built_by})
 
     def clear_checkpoints(self) -> None:
         """Remove the cell's checkpoint folder (the runner calls it once the result is stored)."""
@@ -157,6 +242,7 @@ class CellContext:
 
 
 _PROCESS_MEMO: dict[Path, Any] = {}
+_BUILT_BY: dict[Path, dict[str, Any] | None] = {}  # who built each artefact in _PROCESS_MEMO
 
 
 def _pickle_save(obj: Any, path: Path) -> None:

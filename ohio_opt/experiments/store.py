@@ -99,6 +99,9 @@ class CellRecord:
                 np.asarray(viol, dtype=float))),
             "metrics": self.outcome.metrics,
             "budget": self.outcome.budget,
+            "learner": self.outcome.learner,
+            "validation_curve": self.outcome.validation_curve,
+            "converged": self.outcome.converged,
             "wall_seconds": float(self.wall_seconds),
             **self.info,
         }
@@ -110,7 +113,8 @@ class CellRecord:
             raise DatasetError(f"{source} is not a cell result ({FORMAT}); its format is "
                                f"{fmt!r}.")
         known = {"format", "id", "cell", "scores", "mean", "std", "episodes", "reference",
-                 "random", "violations", "violations_mean", "metrics", "budget", "wall_seconds"}
+                 "random", "violations", "violations_mean", "metrics", "budget", "wall_seconds",
+                 "learner", "validation_curve", "converged"}
         missing = [k for k in ("cell", "scores") if k not in data]
         if missing:
             raise DatasetError(f"{source} lacks {missing}; it is not a complete cell result. "
@@ -119,7 +123,9 @@ class CellRecord:
             outcome = CellOutcome(scores=data["scores"], reference=data.get("reference"),
                                   random=data.get("random"), violations=data.get("violations"),
                                   metrics=dict(data.get("metrics") or {}),
-                                  budget=dict(data.get("budget") or {}))
+                                  budget=dict(data.get("budget") or {}),
+                                  validation_curve=data.get("validation_curve"),
+                                  converged=data.get("converged"), learner=data.get("learner"))
             cell = Cell.from_dict(data["cell"])
         except (InputError, TypeError, ValueError) as err:
             raise DatasetError(f"{source} is not a valid cell result ({err}); delete the file "

@@ -13,6 +13,12 @@ With ``compile=True`` the loss computation goes through ``torch.compile``; with
 ``precision="bfloat16"`` it runs under ``torch.autocast`` (bfloat16 matmuls, float32
 parameters, optimiser state and network outputs), which AMX/AVX-512-BF16 CPUs run several
 times faster.
+
+``fit(..., validate=score, validate_every=K)`` scores the learner with ``score(self)`` (a
+callable returning one float, e.g. the mean return of a few held-out validation episodes)
+before the first update, every ``K`` updates and after the last, and appends
+``[update, score]`` to :attr:`~OfflineAlgorithm.validation_curve`, which checkpoints keep.
+Without ``validate`` the loop does nothing more than before.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import copy
 import dataclasses
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -150,6 +156,20 @@ def check_device(device: str) -> torch.device:
     return dev
 
 
+def check_validation(validate: Any, every: int | None, unit: str) -> None:
+    """Refuse a ``validate`` that is not callable or lacks a positive ``validate_every``."""
+    if validate is None:
+        return
+    if not callable(validate):
+        raise InputError(f"validate must be a callable learner -> float; got "
+                         f"{type(validate).__name__}")
+    if every is None:
+        raise InputError(f"validate needs validate_every, the {unit} between two "
+                         "validations")
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise InputError(f"validate_every must be a positive number of {unit}; got {every!r}")
+
+
 def _config_to_dict(config: CommonConfig) -> dict[str, Any]:
     return dataclasses.asdict(config)
 
@@ -212,6 +232,10 @@ class OfflineAlgorithm(abc.ABC):
         ).to(self.device)
         self.total_updates = 0
         self._fit_progress = 0
+        #: ``[step, score]`` of every validation so far: ``fit``'s steps are total updates,
+        #: ``SAC.train_online``'s episodes (see their ``validate`` argument); empty when
+        #: nothing was validated. Saved in checkpoints.
+        self.validation_curve: list[list[float]] = []
         self._reward_scale = (float(config.reward_scale) if isinstance(config, TDConfig)
                               else 1.0)
         self._clip_groups: list[list[nn.Parameter]] = []
@@ -389,6 +413,8 @@ class OfflineAlgorithm(abc.ABC):
         metrics_path: str | os.PathLike[str] | None = None,
         progress: bool = True,
         sample_weights: Any = None,
+        validate: Callable[[Any], float] | None = None,
+        validate_every: int | None = None,
     ) -> list[dict[str, float]]:
         """Train for ``steps`` gradient updates on ``dataset``.
 
@@ -413,6 +439,14 @@ class OfflineAlgorithm(abc.ABC):
             terms (BC's, IQL's and the others') by it in expectation; for instance
             ``HighLevelDataset.confidence_weights()`` to trust confidently recovered goals
             more. None: uniform.
+        validate, validate_every
+            ``validate(self) -> float`` scores the learner (e.g. the mean return of a few
+            validation episodes, never the evaluation ones); it is called before the first
+            update (unless :attr:`validation_curve` already ends at the current update),
+            every ``validate_every`` updates of this run and after the last, each score
+            appended to :attr:`validation_curve` as ``[total_updates, score]`` before that
+            update's checkpoint is written (so a resumed run keeps the curve). It must not
+            change the learner; acting with ``act`` draws no random numbers of training.
 
         Returns
         -------
@@ -421,6 +455,7 @@ class OfflineAlgorithm(abc.ABC):
         """
         if steps < 0:
             raise InputError(f"steps must be non-negative; got {steps}")
+        check_validation(validate, validate_every, "updates")
         cfg = self.config
         self._fit_progress = 0
         if checkpoint_path is not None and Path(checkpoint_path).exists():
@@ -436,6 +471,9 @@ class OfflineAlgorithm(abc.ABC):
         remaining = steps - self._fit_progress
         bar = tqdm(total=steps, initial=self._fit_progress, disable=not progress,
                    desc=type(self).__name__, leave=False)
+        if validate is not None and (not self.validation_curve
+                                     or self.validation_curve[-1][0] < self.total_updates):
+            self.record_validation(self.total_updates, validate)
         for _ in range(max(0, remaining)):
             batch = buffer.sample(cfg.batch_size, self.generator, self.batch_fields)
             metrics = self._update(self._prepare_sampled(batch))
@@ -450,10 +488,28 @@ class OfflineAlgorithm(abc.ABC):
                     writer.write(row)
                 bar.set_postfix({k: f"{v:.3g}" for k, v in list(row.items())[1:4]})
                 logger.info("update %d: %s", self.total_updates, row)
+            if validate is not None and (done % int(validate_every or 1) == 0 or done == steps):
+                self.record_validation(self.total_updates, validate)
             if checkpoint_path is not None and (done % interval == 0 or done == steps):
                 self.save(checkpoint_path)
         bar.close()
         return history
+
+    def record_validation(self, step: int, validate: Callable[[Any], float]) -> float:
+        """Score the learner with ``validate(self)`` and append ``[step, score]`` to
+        :attr:`validation_curve`; returns the score."""
+        score = validate(self)
+        try:
+            value = float(score)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"validate returned {score!r}; it must return one number, the "
+                             "learner's validation score") from exc
+        if not np.isfinite(value):
+            raise InputError(f"validate returned {value} at step {step}; it must return a "
+                             "finite score (check the validation episodes)")
+        self.validation_curve.append([int(step), value])
+        logger.info("validation at %d: %.6g", step, value)
+        return value
 
     def _prepare_sampled(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         # Buffer batches are already float tensors on the device; an algorithm's
@@ -501,6 +557,7 @@ class OfflineAlgorithm(abc.ABC):
             "extra": self._extra_state(),
             "total_updates": self.total_updates,
             "fit_progress": self._fit_progress,
+            "validation_curve": [list(point) for point in self.validation_curve],
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
         }
@@ -531,6 +588,9 @@ class OfflineAlgorithm(abc.ABC):
         self._load_extra_state(state["extra"])
         self.total_updates = int(state["total_updates"])
         self._fit_progress = int(state["fit_progress"])
+        # Checkpoints written before the validation hook have no curve.
+        self.validation_curve = [[int(s), float(v)] for s, v in
+                                 state.get("validation_curve", [])]
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
 

@@ -32,7 +32,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ohio_opt.errors import InputError
-from ohio_opt.rl.base import OfflineAlgorithm, TDConfig
+from ohio_opt.rl.base import OfflineAlgorithm, TDConfig, check_validation
 from ohio_opt.rl.utils import TransitionBuffer
 
 __all__ = [
@@ -350,6 +350,8 @@ class SAC(OfflineAlgorithm):
         seed: int | None = None,
         progress: bool = True,
         callback: Callable[[int, float], object] | None = None,
+        validate: Callable[[Any], float] | None = None,
+        validate_every: int | None = None,
     ) -> list[float]:
         """Train in a gymnasium environment for ``episodes`` episodes.
 
@@ -383,6 +385,13 @@ class SAC(OfflineAlgorithm):
             e.g. to evaluate the deterministic policy during training; its result is
             ignored. With a vectorised env it is called after each round for the round's
             episodes in sub-environment order (round ``r``'s are ``r * num_envs + i``).
+        validate, validate_every
+            ``validate(self) -> float`` scores the policy (e.g. the mean return of a few
+            validation episodes in another environment, never the evaluation ones); it is
+            called before the first episode, whenever the episodes done reach a multiple
+            of ``validate_every`` (with a vectorised env, checked after each round) and
+            after the last, and :attr:`validation_curve` is restarted with one
+            ``[episodes done, score]`` per call (after the callbacks of that episode).
 
         Returns
         -------
@@ -391,6 +400,7 @@ class SAC(OfflineAlgorithm):
         """
         cfg = self.config
         sched = cfg.schedule
+        check_validation(validate, validate_every, "episodes")
         num_envs = getattr(env, "num_envs", None)
         vector = isinstance(num_envs, int)
         n_envs = num_envs if isinstance(num_envs, int) else 1
@@ -416,6 +426,9 @@ class SAC(OfflineAlgorithm):
         credit = 0.0  # updates owed (fractional updates_per_step carries over)
         rounds = episodes // n_envs
         bar = tqdm(range(rounds), disable=not progress, desc="SAC online", leave=False)
+        if validate is not None:
+            self.validation_curve = []
+            self.record_validation(0, validate)
         for r in bar:
             episode = r * n_envs
             obs, _ = env.reset(seed=(seed if seed is not None else cfg.seed) if r == 0
@@ -475,6 +488,11 @@ class SAC(OfflineAlgorithm):
                 returns.append(float(totals[i]))
                 if callback is not None:
                     callback(episode + i, float(totals[i]))
+            finished = episode + n_envs
+            if validate is not None and (finished // int(validate_every or 1)
+                                         > episode // int(validate_every or 1)
+                                         or finished == episodes):
+                self.record_validation(finished, validate)
             bar.set_postfix(ret=f"{float(totals.mean()):.3g}")
         self._update_actor = True
         return returns

@@ -1,0 +1,119 @@
+"""Convergence of a learner cell from its validation curve, and the record that keeps it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ohio_opt.errors import InputError
+from ohio_opt.experiments import Cell, CellOutcome, Options, Store
+from ohio_opt.experiments.convergence import (
+    MIN_POINTS,
+    Convergence,
+    assess,
+    validation_interval,
+)
+
+
+def _curve(scores, every=100):
+    return [[i * every, float(v)] for i, v in enumerate(scores)]
+
+
+def test_a_plateau_is_converged():
+    rng = np.random.default_rng(0)
+    rise = 100 * (1 - np.exp(-np.arange(9) / 1.2))
+    got = assess(_curve(rise + rng.normal(0, 1.5, 9)))
+    assert got == Convergence(True, got.reason, got.margin)
+    assert got.converged is True and "within" in got.reason
+
+
+def test_a_flat_noisy_curve_is_converged():
+    # Converged before the first validation: the curve is noise around one level.
+    got = assess(_curve([50.2, 49.1, 50.8, 49.7, 50.5, 49.4, 50.1, 50.9, 49.6]))
+    assert got.converged is True
+
+
+def test_a_rising_curve_is_not_converged():
+    got = assess(_curve([0, 10, 20, 30, 40, 50, 60, 70, 80]))
+    assert got.converged is False and "rising" in got.reason
+
+
+def test_a_curve_still_rising_at_its_end_is_not_converged():
+    # Flat, then a climb in the last third.
+    got = assess(_curve([10, 11, 10, 11, 10, 12, 30, 50, 70]))
+    assert got.converged is False and "rising" in got.reason
+
+
+def test_a_curve_that_dropped_from_its_best_is_not_converged():
+    got = assess(_curve([0, 40, 80, 95, 100, 96, 70, 55, 40]))
+    assert got.converged is False and "below the best" in got.reason
+
+
+def test_too_short_a_curve_is_unknown():
+    got = assess(_curve([0, 50, 60, 61, 60]))
+    assert got.converged is None and str(MIN_POINTS) in got.reason
+    assert assess(None).converged is None and assess([]).converged is None
+
+
+def test_a_constant_curve_is_converged():
+    assert assess(_curve([3.0] * 8)).converged is True
+
+
+def test_bad_curves_are_refused():
+    with pytest.raises(InputError, match="increasing"):
+        assess([[0, 1.0], [10, 2.0], [5, 3.0], [20, 1.0], [30, 1.0], [40, 1.0]])
+    with pytest.raises(InputError, match="finite"):
+        assess(_curve([0, 1, 2, float("nan"), 4, 5]))
+    with pytest.raises(InputError, match=r"\[step, score\]"):
+        assess([1.0, 2.0, 3.0])
+
+
+def test_the_plateau_test_rarely_calls_noise_unconverged():
+    # A policy that converged before the first point: its curve is noise. The margin's
+    # noise term keeps false alarms rare.
+    rng = np.random.default_rng(1)
+    verdicts = [assess(_curve(rng.normal(0, 1, 9))).converged for _ in range(400)]
+    assert np.mean(verdicts) > 0.85
+
+
+def test_validation_interval_gives_the_points_asked_for():
+    assert validation_interval(1000) == 125
+    assert validation_interval(20, 8) == 3
+    assert validation_interval(3, 8) == 1
+    with pytest.raises(InputError):
+        validation_interval(0)
+
+
+def test_the_outcome_fills_converged_from_its_curve_and_the_store_keeps_both(tmp_path):
+    curve = _curve([0, 40, 80, 95, 100, 99, 100, 98, 100])
+    out = CellOutcome(scores=[1.0, 2.0], validation_curve=curve, learner=True)
+    assert out.converged is True and out.validation_curve == curve
+    assert CellOutcome(scores=[1.0]).converged is None
+    assert CellOutcome(scores=[1.0]).learner is None
+    assert CellOutcome(scores=[1.0], learner=False).converged is None
+    cell = Cell("toy", "A", "OHIO BC", "OHIO", "BC", 0, "quick", Options({}))
+    store = Store(tmp_path)
+    path = store.save(cell, out, 1.0)
+    data = json.loads(path.read_text())
+    assert data["validation_curve"] == curve and data["converged"] is True
+    assert data["learner"] is True
+    back = store.load(cell)
+    assert back is not None
+    assert back.outcome.validation_curve == curve and back.outcome.converged is True
+    assert back.outcome.learner is True
+    assert "validation_curve" not in back.info
+
+
+def test_a_record_without_a_curve_reads_back_as_unknown(tmp_path):
+    cell = Cell("toy", "A", "OHIO BC", "OHIO", "BC", 0, "quick", Options({}))
+    store = Store(tmp_path)
+    path = store.save(cell, CellOutcome(scores=[1.0]), 1.0)
+    data = json.loads(path.read_text())
+    for key in ("validation_curve", "converged", "learner"):
+        data.pop(key, None)
+    path.write_text(json.dumps(data))
+    back = store.load(cell)
+    assert back is not None and back.outcome.converged is None
+    assert back.outcome.validation_curve is None and back.outcome.learner is None
