@@ -291,6 +291,7 @@ class QPStep:
         lbg, ubg = policy.constraint_bounds
         self.lbg, self.ubg = np.asarray(lbg, float), np.asarray(ubg, float)
         self.m = int(g.numel())
+        self.ns = policy.n_state
         x0 = ca.DM.zeros(self.n)
         grad = ca.gradient(f, x)
         Pm = ca.hessian(f, x)[0]
@@ -306,6 +307,16 @@ class QPStep:
         P_, C_ = ca.Function("qp_mats", [], [ca.densify(Pm), ca.densify(Cm)]).call([])
         self.P = np.asarray(P_.full(), dtype=float).reshape(self.n, self.n)
         self.C = np.asarray(C_.full(), dtype=float).reshape(self.m, self.n)
+        # Rows an observed action decides: they involve no auxiliary (unobserved) and
+        # their right-hand side does not move with the goal, so whether the observed
+        # action leaves them slack is known before any goal is.
+        e_goal = np.zeros(self.m, dtype=bool)
+        if self.m:
+            r_list, c_list = ca.jacobian_sparsity(e, w).get_triplet()
+            r_arr, c_arr = np.asarray(r_list, dtype=int), np.asarray(c_list, dtype=int)
+            e_goal[r_arr[c_arr >= self.ns]] = True
+        self.observed_rows = ~e_goal & ~np.any(self.C[:, self.na:] != 0, axis=1) & (
+            self.lbg != self.ubg)
         self.q_e = _Affine([q, e], w, params, "qp_vectors")
         # At fixed (x, z) the KKT residual's derivative in w: d grad_x L/dw, d g/dw.
         self.Lw_gw = _Affine([ca.jacobian(q, w), ca.jacobian(e, w)], w, params, "qp_dw")
@@ -322,25 +333,66 @@ class QPStep:
         # The KKT inverses depend on the active set only: kept over the whole inverse.
         self.cache = KKTInverseCache(self.P, self.C)
 
-    def solve(self, W: np.ndarray, P: list[np.ndarray], jacobian: bool,
-              active: np.ndarray | None = None, cols: slice = slice(None)
-              ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        """Decision vectors ``(N, n)``, if asked ``dx/dw[..., cols]`` ``(N, n, k)``, and
-        the final active sets (``active``: a starting guess for them)."""
-        from ohio_opt.solvers.batch_qp import active_set_jacobian, solve_qp_batch
+    def observed_slack(self, S: np.ndarray, A: np.ndarray, P: list[np.ndarray], tol: float
+                       ) -> np.ndarray:
+        """``(N, m)`` bool: the ``observed_rows`` that the observed actions ``A`` ``(N,
+        na)`` at states ``S`` leave slack by more than ``tol`` (relative to ``1 +`` the
+        bound): no goal that reproduces the action has them active."""
+        N = S.shape[0]
+        out = np.zeros((N, self.m), dtype=bool)
+        if not self.observed_rows.any() or N == 0:
+            return out
+        # Those rows do not involve the goal: any goal gives their right-hand side.
+        _, e = self.q_e(np.hstack([S, np.zeros((N, self.nw - self.ns))]), P)
+        rows = np.flatnonzero(self.observed_rows)
+        g = A @ self.C[rows, : self.na].T + e[:, rows]
+        lo, hi = self.lbg[rows], self.ubg[rows]
+        with np.errstate(invalid="ignore"):
+            slack = np.minimum(np.where(np.isfinite(lo), g - lo, np.inf),
+                               np.where(np.isfinite(hi), hi - g, np.inf))
+            scale = 1.0 + np.maximum(np.where(np.isfinite(lo), np.abs(lo), 0.0),
+                                     np.where(np.isfinite(hi), np.abs(hi), 0.0))
+            out[:, rows] = slack > tol * scale
+        return out
 
-        N = W.shape[0]
-        q, e = self.q_e(W, P)
-        res = solve_qp_batch(self.P, q, self.C, self.lbg - e, self.ubg - e, active=active,
-                             cache=self.cache)
-        if not jacobian:
-            return res.x, None, res.active
+    def derivatives_w(self, W: np.ndarray, P: list[np.ndarray], cols: slice
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The KKT residual's partial derivatives in ``w[cols]``: shared ``(n, k)`` and
+        ``(m, k)`` where the data are affine in ``w``, else per row ``(N, n, k)`` and
+        ``(N, m, k)``."""
         if self.shared_dw is not None:
             Lw, gw = self.shared_dw
-            return res.x, active_set_jacobian(res, Lw[:, cols], gw[:, cols]), res.active
+            return Lw[:, cols], gw[:, cols]
+        N = W.shape[0]
         Lw, gw = self.Lw_gw(W, P)
         Lw = Lw.reshape(N, self.nw, self.n).transpose(0, 2, 1)[:, :, cols]
         gw = gw.reshape(N, self.nw, self.m).transpose(0, 2, 1)[:, :, cols]
+        return Lw, gw
+
+    def bounds(self, W: np.ndarray, P: list[np.ndarray]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``q`` ``(N, n)`` and the bounds ``lbg - e``, ``ubg - e`` ``(N, m)`` on ``C x``."""
+        q, e = self.q_e(W, P)
+        return q, self.lbg - e, self.ubg - e
+
+    def solve(self, W: np.ndarray, P: list[np.ndarray], jacobian: bool,
+              active: np.ndarray | None = None, cols: slice = slice(None),
+              relax: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Decision vectors ``(N, n)``, if asked ``dx/dw[..., cols]`` ``(N, n, k)``, and
+        the final active sets (``active``: a starting guess for them). ``relax`` ``(N,
+        m)`` bool drops those rows of those transitions (their bounds become infinite)."""
+        from ohio_opt.solvers.batch_qp import active_set_jacobian, solve_qp_batch
+
+        q, lo, hi = self.bounds(W, P)
+        if relax is not None and relax.any():
+            lo, hi = np.where(relax, -np.inf, lo), np.where(relax, np.inf, hi)
+            if active is not None:
+                active = np.where(relax, 0, active).astype(np.int8)
+        res = solve_qp_batch(self.P, q, self.C, lo, hi, active=active, cache=self.cache)
+        if not jacobian:
+            return res.x, None, res.active
+        Lw, gw = self.derivatives_w(W, P, cols)
         return res.x, active_set_jacobian(res, Lw, gw), res.active
 
 

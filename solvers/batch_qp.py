@@ -21,7 +21,8 @@ import numpy as np
 from .sensitivity import _single_thread_blas
 
 __all__ = ["BatchIPMResult", "solve_dense_qp_batch", "ActiveSetQPResult", "KKTInverseCache",
-           "solve_qp_batch", "active_set_jacobian"]
+           "solve_qp_batch", "active_set_jacobian", "active_set_derivatives",
+           "fix_active_set"]
 
 STEP_FRACTION = 0.99
 """Fraction of the distance to the boundary of the positive orthant taken per step."""
@@ -681,11 +682,57 @@ def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np
     -------
     (N, n, k) ndarray
     """
+    return _derivatives(res, L_theta, g_theta, res.x.shape[1])
+
+
+def active_set_derivatives(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """``(dx/dtheta, dz/dtheta)`` with the active sets of ``res`` held fixed.
+
+    As :func:`active_set_jacobian` (same arguments), and also the derivative of the
+    signed multipliers ``z`` (zero on inactive rows): how far ``theta`` can move before
+    an active multiplier changes sign is what bounds the active set's validity.
+
+    Returns
+    -------
+    (N, n, k) and (N, m, k) ndarrays
+    """
+    n = res.x.shape[1]
+    d = _derivatives(res, L_theta, g_theta, None)
+    return d[:, :n], d[:, n:]
+
+
+def fix_active_set(cache: KKTInverseCache, x: np.ndarray, active: np.ndarray
+                   ) -> ActiveSetQPResult:
+    """An ``ActiveSetQPResult`` at given points ``x`` ``(N, n)`` with the active sets
+    ``active`` ``(N, m)`` imposed (``1`` upper, ``-1`` lower, ``0`` inactive), its KKT
+    inverses from ``cache`` (shared ``P`` and ``C``): the input of
+    :func:`active_set_jacobian` / :func:`active_set_derivatives` for a branch other than
+    the one a solve ended on, such as the rows an observation shows tight. Instances with
+    non-finite ``x`` are marked not converged."""
+    active = np.asarray(active, dtype=np.int8)
+    N = active.shape[0]
+    ok = np.isfinite(x).all(axis=1)
+    group = np.full(N, -1, dtype=int)
+    if ok.any():
+        first, grp = group_rows(active[ok] != 0)
+        slots = cache.slots(active[ok][first] != 0)
+        group[ok] = slots[grp]
+    return ActiveSetQPResult(x=x, z=np.zeros(active.shape), active=active, converged=ok,
+                             iterations=np.zeros(N, dtype=int),
+                             used_ipm=np.zeros(N, dtype=bool),
+                             kkt_inverse=cache.inverses, group=group)
+
+
+def _derivatives(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np.ndarray,
+                 n_out: int | None) -> np.ndarray:
+    """``-K^{-1} dF/dtheta`` per instance: the first ``n_out`` rows (all where None)."""
     N = res.group.shape[0]
     n = res.x.shape[1]
     k = L_theta.shape[-1]
     G = res.kkt_inverse.shape[0]
-    out = np.full((N, n, k), np.nan)
+    width = res.kkt_inverse.shape[1] if n_out is None else n_out
+    out = np.full((N, width, k), np.nan)
     rows = np.flatnonzero(res.group >= 0)
     if rows.size == 0:
         return out
@@ -693,9 +740,12 @@ def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np
         if L_theta.ndim == 2 and g_theta.ndim == 2:
             first = np.zeros(G, dtype=int)
             first[res.group[rows]] = rows  # any instance of each group: its pattern
-            D = (res.active[first] != 0)[:, :, None]
-            rhs = np.concatenate([np.broadcast_to(L_theta, (G, n, k)), g_theta * D], axis=1)
-            Jg = -(res.kkt_inverse[:, :n] @ rhs)
+            used = np.unique(res.group[rows])
+            D = (res.active[first[used]] != 0)[:, :, None]
+            rhs = np.concatenate([np.broadcast_to(L_theta, (used.size, n, k)),
+                                  g_theta * D], axis=1)
+            Jg = np.empty((G, width, k))
+            Jg[used] = -(res.kkt_inverse[used][:, :width] @ rhs)
             out[rows] = Jg[res.group[rows]]
             return out
         L_theta = np.broadcast_to(L_theta, (N, n, k))
@@ -703,7 +753,7 @@ def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np
         D = (res.active != 0)[:, :, None]
         rhs = np.concatenate([L_theta, g_theta * D], axis=1)
         if G > 64:  # per-instance matrices: one stacked product
-            out[rows] = -(res.kkt_inverse[res.group[rows]][:, :n] @ rhs[rows])
+            out[rows] = -(res.kkt_inverse[res.group[rows]][:, :width] @ rhs[rows])
             return out
         order = np.argsort(res.group, kind="stable")
         counts = np.bincount(res.group[rows], minlength=G)
@@ -711,5 +761,5 @@ def active_set_jacobian(res: ActiveSetQPResult, L_theta: np.ndarray, g_theta: np
         for g in range(G):
             sel = order[starts[g] : starts[g + 1]]
             if sel.size:
-                out[sel] = -(res.kkt_inverse[g][:n] @ rhs[sel])
+                out[sel] = -(res.kkt_inverse[g][:width] @ rhs[sel])
     return out

@@ -51,7 +51,9 @@ from .base import (
     MethodSettings,
     check_positive_int,
     check_real,
+    jacobian_rank,
     lp_tight_rank,
+    tolerance_of,
 )
 from .numerical import GaussNewton, GaussNewtonSettings
 from .problem import ForwardMap, ImplicitMap, _index_of
@@ -539,6 +541,9 @@ class _BatchedQPMap:
         self._pol_params = [list(p.params) for p in pols]
         self._warm = [_WarmStart() for _ in pols]
         self._hash_vector = np.zeros(0)
+        # While a solve runs (``observe``): per step, the rows the observed actions leave
+        # slack, found by the hash of each transition's inputs (sorted keys, masks).
+        self._relax: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._dyns = None
         if dyns is not None:
             dcache: dict[int, Any] = {}
@@ -579,11 +584,51 @@ class _BatchedQPMap:
             self._hash_vector = np.random.default_rng(7).standard_normal(size=(rows.shape[0],))
         return np.asarray(self._hash_vector @ rows)
 
+    def observe(self, batch: Batch | None, tol: float) -> None:
+        """Invert on the relaxed QPs of ``batch``'s observed actions (None: the true ones).
+
+        In the observed-action case a constraint that involves neither the goal nor an
+        auxiliary and that the observed action leaves slack is inactive at every goal that
+        reproduces the action. Dropping it per transition leaves those goals' solutions
+        unchanged (the observed action is feasible for it and optimal without it), and
+        removes the flat regions where the constraint would hold an iterate's action
+        with a vanishing Jacobian (a bound the observed action is far from). Transitions
+        are found again by the hash of their inputs; transitions sharing a hash keep only
+        the rows slack for all of their observations.
+        """
+        if batch is None or self._dyns is not None:
+            self._relax = None
+            return
+        fm = self._fmap
+        ns, na = fm.n_state, fm.n_action
+        keys = self._row_keys(batch.z, tuple(batch.p))
+        uniq, inverse = np.unique(keys, return_inverse=True)
+        inverse = np.asarray(inverse).reshape(-1)
+        out = []
+        for t, st in enumerate(self._steps):
+            S = batch.z[t * ns : (t + 1) * ns].T
+            A = batch.y[t * na : (t + 1) * na].T
+            slack = st.observed_slack(S, A, self._p(self._pol_params[t], tuple(batch.p)), tol)
+            mask = np.ones((uniq.size, st.m), dtype=bool)
+            np.logical_and.at(mask, inverse, slack)
+            out.append((uniq, mask))
+        self._relax = out
+
+    def _relaxed(self, t: int, keys: np.ndarray) -> np.ndarray | None:
+        if self._relax is None:
+            return None
+        uniq, mask = self._relax[t]
+        if uniq.size == 0:
+            return None
+        pos = np.minimum(np.searchsorted(uniq, keys), uniq.size - 1)
+        return mask[pos] & (uniq[pos] == keys)[:, None]
+
     def _solve_step(self, t: int, keys: np.ndarray, W: np.ndarray, p: tuple[np.ndarray, ...],
                     jac: bool, cols: slice) -> tuple[np.ndarray, np.ndarray | None]:
         st = self._steps[t]
         start, pos = self._warm[t].get(keys)
-        x, dx, act = st.solve(W, self._p(self._pol_params[t], p), jac, start, cols)
+        x, dx, act = st.solve(W, self._p(self._pol_params[t], p), jac, start, cols,
+                              relax=self._relaxed(t, keys))
         self._warm[t].put(keys, act, pos)
         return x, dx
 
@@ -719,13 +764,146 @@ class KKT(GaussNewton):
         return viol
 
     def solve(self, batch: Batch) -> InverseResult:
-        res = super().solve(batch)
+        fm = self.fmap
+        relaxed = isinstance(fm, _BatchedQPMap) and fm.case == "action"
+        if relaxed and isinstance(fm, _BatchedQPMap):
+            fm.observe(batch, self.settings.feasibility_tol)
+        try:
+            res = super().solve(batch)
+        finally:
+            if relaxed and isinstance(fm, _BatchedQPMap):
+                fm.observe(None, 0.0)
         residual = np.where(np.isfinite(res.residual), res.residual, np.inf)
         converged = res.converged & np.isfinite(residual)
+        changes: dict[str, Any] = {}
+        if relaxed and isinstance(fm, _BatchedQPMap) and batch.n:
+            # The relaxed QPs reproduce the observation exactly where the true ones do;
+            # report the true controller's residual, and trust no goal where they differ.
+            true = _true_residual(fm, batch, res.goals)
+            tol = tolerance_of(batch, self.settings.tolerance)
+            converged = converged & (np.abs(true - residual) <= tol)
+            residual = true
+            rank, goal_range = observed_identifiability(fm, batch, res.goals, converged,
+                                                        self.settings.feasibility_tol)
+            old_rank = np.full(batch.n, -1) if res.rank is None else res.rank
+            changes = {"rank": np.where(converged, rank, old_rank), "goal_range": goal_range}
         if self.fmap.case == "action" and self._pols:
             viol = self._observed_violation(batch, res.goals)
             infeasible = viol > self.settings.feasibility_tol
             residual = np.where(infeasible, residual + viol, residual)
             converged = converged & ~infeasible
-        return dataclasses.replace(res, residual=residual, converged=converged)
+        return dataclasses.replace(res, residual=residual, converged=converged, **changes)
 
+
+def _true_residual(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray) -> np.ndarray:
+    """``|a(u) - y|`` of the (unrelaxed) controller at ``goals`` (inf where it fails)."""
+    ok = np.isfinite(goals).all(axis=1)
+    (y,) = fm.value(batch.z, np.where(ok[:, None], goals, 0.0).T, *batch.p)
+    r = np.linalg.norm(np.asarray(y) - batch.y, axis=0)
+    return np.where(ok & np.isfinite(r), r, np.inf)
+
+
+def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray,
+                             rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rank and per-component goal ranges of QP controllers, seen from the observation.
+
+    At the recovered goal, every constraint the observed action holds tight is kept as
+    an equality: the reduced sensitivity of the action to the goal on that active set
+    has rank ``rank``; goal directions that only move the active rows' multipliers do
+    not move the action. Along a goal component that does not move the action (its
+    column of the reduced sensitivity vanishes, at every step of the window) the action
+    stays the observed one while the active multipliers keep their signs and the other
+    constraints stay satisfied: a ratio test on the first-order change of both (exact
+    where the data are affine in the goal) gives the interval ``[lo, hi]``, with
+    infinite ends where nothing limits it. Rows tight with a zero multiplier (a goal on
+    the edge of the set, where Gauss-Newton typically stops) may be active or not: both
+    branches are taken (all such rows active, all released), the rank is the smaller and
+    the interval the union. Other components get ``lo == hi == goal``. The intervals
+    are inner bounds: beyond them another active set may still explain the action.
+    Returns ``(N,)`` ranks and ``(N, nu, 2)`` ranges (NaN rows outside ``rows``).
+    """
+    from ohio_opt.solvers.batch_qp import solve_qp_batch
+
+    ns, na = fm.n_state, fm.n_action
+    N, nu = goals.shape
+    rank = np.full(N, -1, dtype=int)
+    goal_range = np.full((N, nu, 2), np.nan)
+    idx = np.flatnonzero(rows & np.isfinite(goals).all(axis=1))
+    if idx.size == 0:
+        return rank, goal_range
+    sub = batch.take(idx)
+    U = goals[idx]
+    steps = []
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for t, st in enumerate(fm._steps):
+            S = sub.z[t * ns : (t + 1) * ns].T
+            A = sub.y[t * na : (t + 1) * na].T
+            P_t = fm._p(fm._pol_params[t], tuple(sub.p))
+            W = np.hstack([S, U])
+            q, lo, hi = st.bounds(W, P_t)
+            res = solve_qp_batch(st.P, q, st.C, lo, hi, cache=st.cache)
+            x = res.x.copy()
+            x[:, :na] = A
+            g = x @ st.C.T
+            eq = np.broadcast_to(lo == hi, g.shape)
+            up = np.isfinite(hi) & (hi - g <= tol * (1 + np.abs(hi)))
+            down = np.isfinite(lo) & (g - lo <= tol * (1 + np.abs(lo))) & ~up
+            ztol = tol * (1.0 + np.abs(q).max(axis=1, initial=0.0) + np.abs(res.z).max(
+                axis=1, initial=0.0))
+            degenerate = (up | down) & ~eq & (np.abs(res.z) <= ztol[:, None])
+            act_on = res.active.copy()
+            act_on[(act_on == 0) & up] = 1
+            act_on[(act_on == 0) & down] = -1
+            act_off = np.where(degenerate, 0, act_on).astype(np.int8)
+            z = np.where(degenerate, 0.0, res.z)
+            Lw, gw = st.derivatives_w(W, P_t, slice(ns, None))
+            steps.append((st, x, g, lo, hi, eq, z, (act_on, act_off), Lw, gw))
+        branches = [_branch(steps, b, na, U.shape) for b in (0, 1)]
+    J_on, free_on, lo_on, hi_on = branches[0]
+    J_off, free_off, lo_off, hi_off = branches[1]
+    finite = np.isfinite(J_on).all(axis=(1, 2)) & np.isfinite(J_off).all(axis=(1, 2))
+    r = np.minimum(jacobian_rank(np.where(finite[:, None, None], J_on, 0.0)),
+                   jacobian_rank(np.where(finite[:, None, None], J_off, 0.0)))
+    rank[idx] = np.where(finite, r, -1)
+    lo_end = np.minimum(np.where(free_on, U + lo_on, U), np.where(free_off, U + lo_off, U))
+    hi_end = np.maximum(np.where(free_on, U + hi_on, U), np.where(free_off, U + hi_off, U))
+    goal_range[idx] = np.where(finite[:, None, None], np.stack([lo_end, hi_end], axis=2),
+                               np.nan)
+    return rank, goal_range
+
+
+def _branch(steps: list[Any], b: int, na: int, shape: tuple[int, int]
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One active-set branch of ``observed_identifiability``: the window's stacked
+    reduced sensitivity ``(n, T na, nu)``, which components it leaves free, and the
+    ratio test's ``t_lo <= 0 <= t_hi`` along each."""
+    from ohio_opt.solvers.batch_qp import active_set_derivatives, fix_active_set
+
+    n_idx, nu = shape
+    t_lo, t_hi = np.full((n_idx, nu), -np.inf), np.full((n_idx, nu), np.inf)
+    moves, scale = np.zeros((n_idx, nu)), np.zeros((n_idx, nu))
+    Js = []
+    for st, x, g, lo, hi, eq, z, acts, Lw, gw in steps:
+        act = acts[b]
+        dx, dz = active_set_derivatives(fix_active_set(st.cache, x, act), Lw, gw)
+        J = dx[:, :na, :]
+        Js.append(J)
+        moves += np.linalg.norm(J, axis=1) ** 2
+        scale += np.linalg.norm(dx, axis=1) ** 2 + np.linalg.norm(dz, axis=1) ** 2
+        # Each limit is alpha + t beta >= 0 with alpha >= 0: active rows keep their
+        # multiplier's sign, inactive rows their bounds.
+        dg = np.einsum("mn,Nnk->Nmk", st.C, dx) + np.broadcast_to(gw, (n_idx, st.m, nu))
+        on = (act != 0) & ~eq
+        alphas = [np.where(on, np.maximum(act * z, 0.0), np.inf),
+                  np.where(act == 0, np.maximum(hi - g, 0.0), np.inf),
+                  np.where(act == 0, np.maximum(g - lo, 0.0), np.inf)]
+        betas = [act.astype(float)[:, :, None] * dz, -dg, dg]
+        for alpha, beta in zip(alphas, betas, strict=True):
+            alpha = np.where(np.isnan(alpha), np.inf, alpha)[:, :, None]
+            big = np.abs(beta) > 1e-12 * (1.0 + np.abs(beta).max(axis=1, keepdims=True))
+            limit = np.where(big & np.isfinite(alpha), alpha / np.abs(beta), np.inf)
+            t_hi = np.minimum(t_hi, np.where(beta < 0, limit, np.inf).min(axis=1))
+            t_lo = np.maximum(t_lo, np.where(beta > 0, -limit, -np.inf).max(axis=1))
+    free = (np.sqrt(moves) <= 1e-9 * np.sqrt(scale) + 1e-14) & (t_lo <= t_hi)
+    return (np.concatenate(Js, axis=1), free, np.minimum(t_lo, 0.0),
+            np.maximum(t_hi, 0.0))

@@ -1,0 +1,112 @@
+"""Set-valued inverses: where a constraint holds the action, a range of goals explains it."""
+
+from __future__ import annotations
+
+import casadi as ca
+import cvxpy as cp
+import numpy as np
+import pytest
+
+import ohio_opt as oo
+
+
+def _linear_cost_qp():
+    """``min 1/2 |a - s|^2 - u.a`` in a box cut by ``sum(a) <= 1.5``: ``a`` is the
+    projection of ``s + u``, so a goal pushing into an active constraint is not seen."""
+    s, u, a = cp.Parameter(3), cp.Parameter(3), cp.Variable(3)
+    prob = cp.Problem(cp.Minimize(0.5 * cp.sum_squares(a - s) - cp.sum(cp.multiply(u, a))),
+                      [a <= 1.0, a >= -1.0, cp.sum(a) <= 1.5])
+    return oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=u, action=a)
+
+
+def test_kkt_reports_rows_whose_goal_an_active_constraint_hides():
+    rng = np.random.default_rng(0)
+    inv = oo.derive_inverse(_linear_cost_qp(), method="kkt")
+    N = 300
+    S, U = rng.normal(0, 0.3, (N, 3)), rng.normal(0, 0.4, (N, 3))
+    A = inv.forward(S, U)
+    tight = (np.abs(A) > 1 - 1e-7).any(axis=1) | (A.sum(axis=1) > 1.5 - 1e-7)
+    assert 20 < tight.sum() < 150
+    with pytest.warns(oo.errors.IdentifiabilityWarning):
+        res = inv.solve(S, actions=A)
+    assert res.converged.all()
+    err = np.abs(res.goals - U).max(axis=1)
+    # Every row whose goal a constraint hides is reported; every reported one is right.
+    assert not res.determined[tight].any()
+    assert res.determined[~tight].all()
+    assert err[res.determined].max() < 1e-6
+    assert np.all(res.rank[tight] < 3) and np.all(res.rank[~tight] == 3)
+    gr = res.goal_range
+    assert gr is not None and gr.shape == (N, 3, 2)
+    assert np.all(gr[..., 0] <= res.goals + 1e-12) and np.all(res.goals <= gr[..., 1] + 1e-12)
+    # Rows whose only tight constraint is one bound: that component is free to one side,
+    # and every goal in the range gives the observed action.
+    one_bound = tight & ((np.abs(A) > 1 - 1e-7).sum(axis=1) == 1) & (A.sum(axis=1) < 1.4)
+    assert one_bound.sum() >= 5
+    rows = np.flatnonzero(one_bound)
+    k = np.argmax(np.abs(A[rows]), axis=1)
+    width = gr[rows, k, 1] - gr[rows, k, 0]
+    assert np.all(np.isinf(width))
+    probe = res.goals[rows].copy()
+    side = np.sign(A[rows, k])
+    probe[np.arange(rows.size), k] += 2.0 * side  # deeper into the active bound
+    np.testing.assert_allclose(inv.forward(S[rows], probe), A[rows], atol=1e-9)
+
+
+def test_kkt_goal_range_of_a_saturated_tracking_qp():
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u"), ca.SX.sym("a")
+    pol = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=(a - u) ** 2 + 0 * s,
+                            constraints=[a <= 1, a >= -1])
+    inv = oo.derive_inverse(pol, method="kkt")
+    U = np.array([[-2.5], [-0.3], [0.4], [1.7]])
+    S = np.zeros((4, 1))
+    res = inv.solve(S, actions=inv.forward(S, U))
+    gr = res.goal_range
+    assert gr is not None
+    np.testing.assert_allclose(gr[0, 0], [-np.inf, -1.0], atol=1e-8)
+    np.testing.assert_allclose(gr[3, 0], [1.0, np.inf], atol=1e-8)
+    np.testing.assert_allclose(gr[1:3, 0, 0], U[1:3, 0], atol=1e-8)
+    np.testing.assert_allclose(gr[1:3, 0, 1], U[1:3, 0], atol=1e-8)
+    assert res.determined.tolist() == [False, True, True, False]
+    assert res.rank.tolist() == [0, 1, 1, 0]
+
+
+def test_kkt_goal_in_an_active_constraint_is_determined():
+    """A goal that is the bound itself is seen where the bound holds the action."""
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u"), ca.SX.sym("a")
+    pol = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=(a - s) ** 2,
+                            constraints=[a <= u])
+    inv = oo.derive_inverse(pol, method="kkt")
+    S, U = np.array([[2.0], [2.0]]), np.array([[0.5], [3.0]])
+    res = inv.solve(S, actions=inv.forward(S, U), init=np.array([[0.0], [0.0]]))
+    assert res.goal_range is not None
+    assert res.determined[0] and res.rank[0] == 1
+    np.testing.assert_allclose(res.goals[0], [0.5], atol=1e-8)
+    # Slack at the observation: any goal at or above the action explains it.
+    assert not res.determined[1] and res.rank[1] == 0
+    assert res.goal_range[1, 0, 1] == np.inf and res.goal_range[1, 0, 0] <= 2.0 + 1e-8
+
+
+@pytest.mark.parametrize("nu", [2, 3])
+def test_kkt_box_tracking_interior_actions_converge(nu):
+    """Observed actions inside the box have one goal (in closed form); the inverse finds
+    it even where an iterate's action would hit a bound the observation is far from."""
+    rng = np.random.default_rng(1 + nu)
+    s, u, a = cp.Parameter(nu), cp.Parameter(nu), cp.Variable(nu)
+    M = rng.normal(size=(nu, nu))
+    prob = cp.Problem(cp.Minimize(cp.sum_squares(a - 2.0 * (u - s))
+                                  + 0.1 * cp.sum_squares(M @ a)), [a <= 1.0, a >= -1.0])
+    inv = oo.derive_inverse(oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=u, action=a),
+                            method="kkt")
+    N = 1000
+    S = rng.normal(0, 1, (N, nu))
+    U = S + rng.normal(0, 0.6, (N, nu))
+    A = inv.forward(S, U)
+    interior = (np.abs(A) < 1 - 1e-6).all(axis=1)
+    res = inv.solve(S, actions=A)
+    assert interior.sum() > 200
+    assert res.converged[interior].all()
+    assert not res.fallback_used[interior].any()
+    assert np.abs(res.goals[interior] - U[interior]).max() < 1e-6
+    assert res.determined[interior].all()
+    assert res.converged.all()
