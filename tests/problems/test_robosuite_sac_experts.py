@@ -1,0 +1,132 @@
+"""Online SAC experts on robosuite: resumable training whose replay buffer is the dataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ohio_opt.errors import InputError
+from ohio_opt.problems.robosuite import SUBSTEPS, controller_state
+from ohio_opt.problems.robosuite.sac_experts import (
+    REPLAY_FIELDS,
+    SACExpertConfig,
+    export_results,
+    load_expert,
+    read_curve,
+    replay_checksums,
+    replay_trajectories,
+    sac_config,
+    train_sac_expert,
+)
+
+HORIZON = 12
+TINY = SACExpertConfig(task="Lift", episodes=5, horizon=HORIZON, hidden=16, batch_size=8,
+                       warmup_steps=20, eval_every=2, eval_episodes=1)
+
+
+def _parameters(sac) -> dict[str, torch.Tensor]:
+    return {f"{m}.{k}": v for m in ("actor", "critic", "critic_target")
+            for k, v in getattr(sac, m).state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("whole")
+    return train_sac_expert(TINY, root, checkpoint_minutes=0)
+
+
+def test_paper_settings():
+    cfg = SACExpertConfig(task="Door")
+    assert cfg.episodes == 1500 and SACExpertConfig().episodes == 2000
+    sac = sac_config(cfg)
+    assert (sac.actor_learning_rate, sac.critic_learning_rate, sac.discount) == (1e-3, 1e-3, 0.97)
+    assert (sac.batch_size, sac.temperature, sac.target_update_rate) == (100, 0.3, 0.005)
+    assert not sac.autotune_temperature and sac.network.hidden_dims == (256, 256)
+    assert sac.replay_capacity == 1500 * 500
+
+
+def test_replay_is_every_transition_with_the_inverse_fields(uninterrupted):
+    traj = replay_trajectories(uninterrupted)
+    n = TINY.episodes * HORIZON
+    assert len(traj.rewards) == n
+    assert traj.actions.shape == (n, SUBSTEPS * 7) and traj.commands.shape == (n, 7)
+    assert traj.substep_states.shape == (n, SUBSTEPS, 18)
+    assert traj.initial_joints.shape == (n, 7)
+    # the state the controller read at the first substep is the observation's
+    np.testing.assert_array_equal(traj.substep_states[:, 0], controller_state(traj.observations))
+    # consecutive steps chain inside an episode; the last one times out
+    same = np.diff(traj.episode) == 0
+    np.testing.assert_array_equal(traj.next_observations[:-1][same], traj.observations[1:][same])
+    assert traj.timeouts.sum() == TINY.episodes and traj.timeouts[HORIZON - 1]
+    assert not traj.terminals.any()
+    assert np.all(np.abs(traj.commands) <= 1)
+    # after the warmup the commands come from the policy, not the uniform draws
+    curve = read_curve(uninterrupted)
+    assert [r["episode"] for r in curve] == [1, 2, 3, 4, 5]
+    assert curve[-1]["updates"] == n - TINY.warmup_steps + 1
+    assert np.isfinite(curve[1]["eval_return"]) and np.isnan(curve[0]["eval_return"])
+    np.testing.assert_allclose([r["return"] for r in curve],
+                               traj.rewards.reshape(-1, HORIZON).sum(1))
+
+
+def test_killed_and_resumed_run_equals_uninterrupted(tmp_path, uninterrupted):
+    # killed mid-episode 4 (steps 36-47), after the checkpoint of episode 3
+    train_sac_expert(TINY, tmp_path, checkpoint_minutes=0, stop_after_steps=3 * HORIZON + 5)
+    part = replay_trajectories(tmp_path / "Lift")
+    assert len(part.rewards) == 3 * HORIZON
+    train_sac_expert(TINY, tmp_path, checkpoint_minutes=0)
+    a, b = replay_trajectories(uninterrupted), replay_trajectories(tmp_path / "Lift")
+    for k in REPLAY_FIELDS:
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+    assert replay_checksums(uninterrupted) == replay_checksums(tmp_path / "Lift")
+    pa = _parameters(load_expert(uninterrupted / "expert.pt"))
+    pb = _parameters(load_expert(tmp_path / "Lift" / "expert.pt"))
+    for k in pa:
+        torch.testing.assert_close(pa[k], pb[k], rtol=0, atol=0, msg=k)
+    ca, cb = read_curve(uninterrupted), read_curve(tmp_path / "Lift")
+    for ra, rb in zip(ca, cb, strict=True):
+        for k in ("return", "updates", "eval_return", "eval_success"):
+            assert ra[k] == rb[k] or (np.isnan(ra[k]) and np.isnan(rb[k])), k
+
+
+def test_a_finished_run_extends_with_more_episodes(tmp_path, uninterrupted):
+    short = SACExpertConfig(**{**TINY.__dict__, "episodes": 3})
+    train_sac_expert(short, tmp_path, checkpoint_minutes=60)
+    train_sac_expert(TINY, tmp_path, checkpoint_minutes=60)
+    a, b = replay_trajectories(uninterrupted), replay_trajectories(tmp_path / "Lift")
+    np.testing.assert_array_equal(a.observations, b.observations)
+    with pytest.raises(InputError, match="already holds 5 episodes"):
+        train_sac_expert(short, tmp_path)
+
+
+def test_export(tmp_path, uninterrupted):
+    target = export_results(uninterrupted, tmp_path)
+    info = json.loads((target / "run.json").read_text())
+    assert info["finished"] and info["transitions"] == TINY.episodes * HORIZON
+    assert len(info["sessions"]) == 1 and "commit" in info["sessions"][0]
+    sums = json.loads((target / "replay_checksums.json").read_text())
+    assert sums == json.loads(json.dumps(replay_checksums(uninterrupted)))
+    actor = load_expert(target / "actor.pt")
+    full = load_expert(uninterrupted / "expert.pt")
+    obs = replay_trajectories(uninterrupted).observations[:4].astype(np.float32)
+    np.testing.assert_array_equal(actor.act(obs), full.act(obs))
+
+
+def test_input_validation(tmp_path):
+    with pytest.raises(InputError, match="task"):
+        SACExpertConfig(task="Stack")
+    with pytest.raises(InputError, match="episodes"):
+        SACExpertConfig(episodes=0)
+    with pytest.raises(InputError, match="discount"):
+        SACExpertConfig(discount=1.5)
+    with pytest.raises(InputError, match="checkpoint_minutes"):
+        train_sac_expert(TINY, tmp_path, checkpoint_minutes=-1)
+    with pytest.raises(InputError, match="no checkpoint"):
+        replay_trajectories(tmp_path)
+    train_sac_expert(TINY, tmp_path, checkpoint_minutes=0, stop_after_steps=HORIZON)
+    other = SACExpertConfig(**{**TINY.__dict__, "hidden": 32})
+    with pytest.raises(InputError, match="settings"):
+        train_sac_expert(other, tmp_path)
