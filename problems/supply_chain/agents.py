@@ -232,7 +232,8 @@ def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
 
 
 def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int, seed: int,
-              network: Any, *, warmup_steps: int = 300, num_envs: int = 1, **options: Any
+              network: Any, *, warmup_steps: int = 300, num_envs: int = 1,
+              validate: Any = None, validate_every: int | None = None, **options: Any
               ) -> tuple[Any, list[float]]:
     """Train SAC from scratch online for ``episodes`` episodes.
 
@@ -240,8 +241,10 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
     action (E2E SAC); see :func:`online_env`. ``num_envs`` > 1 runs that many episodes side
     by side (:func:`online_vector_env`; ``episodes`` a multiple of it) with the same one
     update per transition. The observation
-    normaliser is fitted on random-action rollouts first (no dataset is used). Returns the
-    agent and the return of every training episode.
+    normaliser is fitted on random-action rollouts first (no dataset is used).
+    ``validate(agent) -> float`` is scored every ``validate_every`` episodes (``SAC.train_online``;
+    the curve in ``agent.validation_curve``). Returns the agent and the return of every
+    training episode.
     """
     if not (isinstance(episodes, int) and episodes >= 1):
         raise InputError(f"episodes must be a positive integer, got {episodes!r}.")
@@ -253,5 +256,6 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
            else online_vector_env(c, agent, hierarchical, num_envs))
     # train_online never refits the normaliser, so these statistics stay.
     agent.normalizer.fit(random_observations(c, 4, seed + 10_000, ctrl))
-    returns = agent.train_online(env, episodes, seed=seed, progress=False)
+    returns = agent.train_online(env, episodes, seed=seed, progress=False, validate=validate,
+                                 validate_every=validate_every)
     return agent, returns

@@ -16,16 +16,22 @@ What a cell does (``SupplyChainDomain.run_cell``):
   ``dual_lp`` inverse for OHIO.
 - Offline agents (BC, IQL, CQL; shared between the rows that train on the same dataset,
   i.e. 1W10S-MPC and the transfer row): trained for the preset's updates with a
-  checkpoint every ``validation_every`` updates (resumed after an interruption), scored
-  at each checkpoint on ``validation_episodes`` demand paths from ``VALIDATION_SEED``
-  (never the evaluation paths). The cell's scores are the **last** checkpoint's (what the
-  research code's test script loads); the checkpoint that scored best on validation is
-  evaluated on the same evaluation paths and stored beside it in the cell's metrics
-  (``"selected"``), with the validation curve.
+  checkpoint every ``validation_every`` updates (or more often, so that a curve has
+  ``convergence.VALIDATION_POINTS`` points; resumed after an interruption), scored at each
+  checkpoint on ``validation_episodes`` demand paths from ``VALIDATION_SEED`` (never the
+  evaluation paths). The cell's scores are the **last** checkpoint's (what the research
+  code's test script loads); the checkpoint that scored best on validation is evaluated
+  on the same evaluation paths and stored beside it in the cell's metrics
+  (``"selected"``). The validation curve (mean raw return per checkpoint, steps in
+  updates) is in the metrics and is the record's ``validation_curve``, from which
+  ``converged`` is judged.
 - SAC learns online from scratch, one agent per configuration, family and seed (it serves
   the Heur and MPC rows of its configuration; the 1W10S agent also the transfer row); its
   training returns are kept in the metrics (``"training_returns"``) for the training-curve
-  figure.
+  figure, and its validation curve (steps in episodes: the deterministic policy on the
+  same validation demand paths, every ``sac_episodes / VALIDATION_POINTS`` episodes) is
+  the record's ``validation_curve``. The behaviour cells train nothing (``learner``
+  False, no curve).
 - Networks: one MPNN layer and a two-layer MLP of the preset's width per algorithm; batch
   100, reward scale 0.1, discount 0.99; IQL expectile 0.9, temperature 3, actor 1e-4 /
   critics 3e-4; CQL alpha 1 without Lagrange and SAC temperature 0.3, both with gradient
@@ -55,6 +61,7 @@ import numpy as np
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import normalised_score
 from ohio_opt.experiments import Cell, CellContext, CellOutcome, ClaimCheck, Domain, Preset, slug
+from ohio_opt.experiments.convergence import validation_interval
 from ohio_opt.problems.paper import TABLE5
 
 from .collect import behaviour_policy, collect, evaluate, relabel_dataset
@@ -151,7 +158,7 @@ class SupplyChainDomain(Domain):
         if cell.column == "behaviour":
             res = evaluate(test, behaviour_policy(test, behaviour), demand=demand)
             return CellOutcome(scores=res.returns.tolist(), reference=reference,
-                               violations=_violations(res),
+                               violations=_violations(res), learner=False,
                                budget={"variant": variant, "policy": behaviour})
         family, algo = cell.family, cell.algorithm
         if algo == "SAC":
@@ -169,7 +176,8 @@ class SupplyChainDomain(Domain):
                 "violations": _violations(sel)}
         metrics["normalised_last"] = normalised_score(res.returns, oracle)
         return CellOutcome(scores=res.returns.tolist(), reference=reference,
-                           violations=_violations(res),
+                           violations=_violations(res), learner=True,
+                           validation_curve=metrics["validation_curve"],
                            metrics=metrics,
                            budget={"variant": variant, "family": family, **used})
 
@@ -193,7 +201,8 @@ class SupplyChainDomain(Domain):
         algo, family = cell.algorithm, cell.family
         width = int(b[f"{algo.lower()}_width"])
         steps = int(b[f"{algo.lower()}_updates"])
-        every = max(1, min(int(b["validation_every"]), steps))
+        # At most validation_every apart, and at least VALIDATION_POINTS points.
+        every = max(1, min(int(b["validation_every"]), validation_interval(max(1, steps))))
         samples = int(b["cql_samples"]) if algo == "CQL" else None
         clip = float(b["grad_clip"]) if algo == "CQL" else None
         # The graph layer of BC / IQL / CQL (agents.offline_network); a budget may name
@@ -255,23 +264,31 @@ class SupplyChainDomain(Domain):
         width, episodes = int(b["sac_width"]), int(b["sac_episodes"])
         warmup, clip = int(b["sac_warmup"]), float(b["grad_clip"])
         hierarchical = cell.family == "OHIO"
-        key = ("sac", variant, cell.family, train_name, cell.seed, width, episodes, warmup, clip)
+        n_val, every = int(b["validation_episodes"]), validation_interval(episodes)
+        key = ("sac", variant, cell.family, train_name, cell.seed, width, episodes, warmup, clip,
+               "validation", n_val, every, VALIDATION_SEED)
         folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
+        high = sca.action_high(c)
+
+        def deploy(agent: Any) -> Any:
+            return (sca.ohio_agent(agent, c, np.zeros_like(high), high) if hierarchical
+                    else sca.e2e_agent(agent, c))
 
         def build() -> dict[str, Any]:
             net = NetworkConfig(encoder="mpnn", hidden_dims=(width, width),
                                 graph_hidden_dim=width)
+            val = sample_demands(c, n_val, VALIDATION_SEED)
             t0 = time.perf_counter()
-            agent, returns = sca.train_sac(c, hierarchical, episodes, cell.seed, net,
-                                           warmup_steps=warmup, grad_clip_norm=clip,
-                                           device=context.device)
+            agent, returns = sca.train_sac(
+                c, hierarchical, episodes, cell.seed, net, warmup_steps=warmup,
+                grad_clip_norm=clip, device=context.device, validate_every=every,
+                validate=lambda a: float(np.mean(evaluate(c, deploy(a), demand=val).returns)))
             folder.mkdir(parents=True, exist_ok=True)
             agent.save(folder / "last.pt")
             return {"last": str(folder / "last.pt"), "returns": [float(r) for r in returns],
-                    "seconds": time.perf_counter() - t0}
+                    "curve": agent.validation_curve, "seconds": time.perf_counter() - t0}
 
         run = context.shared(key, build)
-        high = sca.action_high(c)
 
         def policy_of(which: str, test_name: str) -> Any:
             agent = SAC.from_checkpoint(Path(run["last"]), graph=sca.rl_graph(c))
@@ -281,9 +298,10 @@ class SupplyChainDomain(Domain):
                                   high)
 
         used = {"width": width, "sac_episodes": episodes, "sac_warmup": warmup,
-                "env_steps": episodes * c.episode_length, "grad_clip": clip}
-        return policy_of, {"train_seconds": run["seconds"],
-                           "training_returns": run["returns"]}, used
+                "env_steps": episodes * c.episode_length, "grad_clip": clip,
+                "validation_every_episodes": every, "validation_episodes": n_val}
+        return policy_of, {"train_seconds": run["seconds"], "training_returns": run["returns"],
+                           "validation_curve": run["curve"]}, used
 
     # ------------------------------------------------------------------ claims
     def claims(self, table: Any) -> list[ClaimCheck]:

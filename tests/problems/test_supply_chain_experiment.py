@@ -40,7 +40,10 @@ def test_an_offline_cell_reports_the_last_and_the_validation_selected_checkpoint
     assert len(out.scores) == b["eval_episodes"] and out.reference > 0
     assert out.budget["dataset_transitions"] == scx.dataset_episodes(b["transitions"]) * 30
     curve = out.metrics["validation_curve"]
-    assert [u for u, _ in curve] == [10, 20]  # every validation_every updates
+    # Every ceil(20 / VALIDATION_POINTS) = 3 updates (below validation_every) and at the end.
+    assert [u for u, _ in curve] == [3, 6, 9, 12, 15, 18, 20]
+    assert out.learner is True and out.validation_curve == curve
+    assert out.converged is not None  # seven points: judged
     best = max(curve, key=lambda p: p[1])
     assert out.metrics["selected"]["update"] == best[0]
     assert len(out.metrics["selected"]["scores"]) == len(out.scores)
@@ -64,12 +67,13 @@ def test_an_interrupted_training_resumes_from_its_checkpoint(cache):
     d.run_cell(cell, ctx)
     (log,) = folder.glob("*/selection.json")
     state = json.loads(log.read_text())
-    # Forget the shared result and the last validation point: the run resumes at update 10
-    # (its checkpoint says 20 updates were done) and validates again, same numbers.
+    # Forget the shared result and the last validation point: the run resumes at the
+    # last checkpoint (its checkpoint says 20 updates were done) and validates again, same
+    # numbers.
     for f in ctx.cache_dir.glob("offline-*"):
         f.unlink()
     ctx._memo.clear()
-    log.write_text(json.dumps({**state, "curve": state["curve"][:1]}))
+    log.write_text(json.dumps({**state, "curve": state["curve"][:-1]}))
     last = log.parent / "last.pt"
     written = last.stat().st_mtime_ns
     again = d.run_cell(cell, CellContext(cell, d.preset("quick")))
@@ -89,6 +93,9 @@ def test_the_runner_stores_the_table_with_the_papers_figures(cache, tmp_path):
     record = json.loads(next((tmp_path / "results" / "supply_chain" / "quick").glob(
         "*ohio-sac*.json")).read_text())
     assert len(record["metrics"]["training_returns"]) == d.preset("quick")["sac_episodes"]
+    # SAC's validation curve is in episodes: untrained, then every episode of the two.
+    assert [s for s, _ in record["validation_curve"]] == [0, 1, 2]
+    assert record["learner"] is True and record["converged"] is None  # 3 points: unknown
     claims = {c.claim: c for c in d.claims(table)}
     assert any(k.startswith("OHIO SAC >= E2E SAC") for k in claims)
 
