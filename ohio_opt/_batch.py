@@ -46,14 +46,21 @@ def _what(x: Any, arr: np.ndarray | None) -> str:
     return f"{type(x).__name__} of dtype {arr.dtype}" + (f" ({kind})" if kind else "")
 
 
+# Arrays that are the controller's states or decisions: never boolean.
+_REAL_ONLY = ("states", "targets", "actions", "goals", "init", "state_fn's output",
+              "action_fn's output")
+
+
 def as_real_array(
     x: Any, name: str, *, error: type[Exception] = InputError, expected: str = "array"
 ) -> np.ndarray:
     """``x`` as a float ndarray, refusing what is not real numbers.
 
     Strings, objects and complex values are refused with ``error`` (the imaginary part is
-    never dropped silently); booleans and integers are converted. ``expected`` names what
-    was wanted in the message ("array", "matrix", ...).
+    never dropped silently); integers are converted, and so are booleans except for the
+    controller's states, targets, actions, goals and starting goals (``name`` one of
+    ``_REAL_ONLY``), where a boolean array is a mask passed by mistake. ``expected`` names
+    what was wanted in the message ("array", "matrix", ...).
     """
     try:
         raw = np.asarray(x)
@@ -62,6 +69,12 @@ def as_real_array(
             f"{name} must be a real numeric {expected} (floats), got {type(x).__name__} that "
             f"is not a regular array ({str(err).rstrip('.')}); give every row the same length."
         ) from err
+    if raw.dtype.kind == "b" and name in _REAL_ONLY:
+        what = name.split("'")[0]
+        raise error(
+            f"{name} is a boolean array, but the controller's {what} are real numbers; if "
+            f"True/False are meant as 1/0, convert with .astype(float)."
+        )
     if raw.dtype.kind == "c":
         raise error(
             f"{name} must be real, got {_what(x, raw)}; pass the real part explicitly "

@@ -116,10 +116,18 @@ def _bounds(low: Any, high: Any, what: str) -> tuple[np.ndarray, np.ndarray] | N
     if low is None or high is None:
         raise InputError(f"give both {what}_low and {what}_high, or neither")
     lo, hi = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-    if lo.shape != hi.shape or not np.all(hi > lo):
+    if lo.shape != hi.shape:
         raise InputError(
-            f"{what}_high must exceed {what}_low elementwise with the same shape; "
-            f"got shapes {lo.shape} and {hi.shape}"
+            f"{what}_low and {what}_high must have the same shape; got shapes {lo.shape} "
+            f"and {hi.shape}"
+        )
+    bad = np.flatnonzero(~(hi > lo).reshape(-1))
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            f"{what}_low must be below {what}_high in every component, but {bad.size} "
+            f"component(s) have low >= high (first: component {i}, low "
+            f"{lo.reshape(-1)[i]:g} >= high {hi.reshape(-1)[i]:g}); swap or fix the bounds"
         )
     return lo, hi
 

@@ -3,19 +3,28 @@
     ohio info DATA.npz
     ohio relabel LOW.npz --controller my_pkg.my_mod:make_controller --out HIGH.npz \
         [--horizon T] [--method auto] [--max-residual R] [--stride K] [--chunk-size C] \
-        [--threads N] [--carry FIELD ...] [--resume] [--checkpoint DIR] \
-        [--backend local|ray] [--address A] [--quiet]
+        [--threads N] [--carry FIELD ...] [--init zeros|target|start|FILE.npy] [--resume] \
+        [--checkpoint DIR] [--backend local|ray] [--address A] [--quiet]
 
 ``--controller`` names a function taking no arguments that returns the controller as
-``(policy, dynamics)``, ``(policy, dynamics, horizon)`` or a mapping with keys
-``policy``, ``dynamics`` (optional) and ``horizon`` (optional); ``dynamics`` may be None
-for the observed-action case and ``policy`` may be a sequence of policies, one per
-low-level step. The horizon (low-level steps per goal) is ``--horizon``, else what the
-module states: the returned horizon, a module attribute ``HORIZON``, or the length of a
-sequence of policies. With one policy and no stated horizon the command refuses to guess.
-``--carry`` names extra fields of the trajectories to copy into the output, taken at each
-kept window's first row (``relabel(carry=...)``); an unknown name is refused before any
-window is solved.
+``(policy, dynamics)``, ``(policy, dynamics, horizon)`` or a mapping. The mapping holds
+``policy`` and optionally ``dynamics``, ``horizon``, ``method``, ``options`` (a dict of
+``derive_inverse`` options: bounds, restarts, init, ...) and any relabel option a command
+line cannot hold: ``state_fn``, ``action_fn``, ``params_fn``, ``reward_fn``, ``prior``,
+``prior_weight``, ``init``, ``temporal_prior``, ``noise_variance``, ``goal_bounds``,
+``stride``, ``max_residual``, ``carry`` (as ``relabel`` takes them). An unknown key is
+refused, naming the known ones; an option stated both by the module and by its flag is
+refused (state it in one place). A function that raises is reported in one line (exit 2).
+``dynamics`` may be None for the observed-action case and ``policy`` may be a sequence of
+policies, one per low-level step. The horizon (low-level steps per goal) is ``--horizon``,
+else what the module states: the returned horizon, a module attribute ``HORIZON``, or the
+length of a sequence of policies. With one policy and no stated horizon the command
+refuses to guess. ``--carry`` names extra fields of the trajectories to copy into the
+output, taken at each kept window's first row (``relabel(carry=...)``); an unknown name is
+refused before any window is solved. ``--init`` gives the iterative inverses' starting
+goals (``relabel(init=...)``): ``zeros``, ``target`` (each window's end state) or
+``start`` (its start state), where the goal has the state's width, or a ``.npy`` file of
+one ``(n_goal,)`` goal or one row per low-level row.
 
 ``ohio relabel`` (with the local backend) saves every completed chunk in a checkpoint
 directory (``--checkpoint``, default ``OUT.partial/`` next to the output); after an
@@ -28,10 +37,11 @@ The experiment runner (``ohio_opt.experiments``)::
 
     ohio run DOMAIN --preset P [--rows R ...] [--columns C ...] [--seeds N] \
         [--backend local|ray] [--address A] [--device cpu|cuda] [--cpus-per-cell N] \
-        [--results DIR] [--quiet] [--verbose]
+        [--results DIR] [--allow-dirty] [--quiet] [--verbose]
     ohio results table DOMAIN [--preset P] [--format markdown|json] [--view V] [--results DIR]
     ohio results readme [--check] [--file F ...] [--results DIR]
     ohio results domains
+    ohio results audit DOMAIN [--preset P] [--mark] [--results DIR]
 
 ``ohio run`` runs the domain's grid at the preset, skipping cells already in the store
 (``--results``, default ``results``); it exits with 1 when a cell failed, after the others
@@ -88,14 +98,31 @@ class _Terminated(BaseException):
 def _load_any(path: Path) -> Trajectories | HighLevelDataset:
     kind = ""
     with contextlib.suppress(Exception):  # Trajectories.load reports what is wrong.
-        with np.load(path, allow_pickle=False) as z:
+        # Opened here so that a truncated file leaves no handle open.
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             kind = str(z["__kind__"]) if "__kind__" in z.files else ""
     cls = HighLevelDataset if kind == HighLevelDataset.KIND else Trajectories
     return cls.load(path)
 
 
-def _controller(spec: str) -> tuple[Any, Any, int | None]:
-    """``(policy, dynamics, stated horizon or None)`` from ``module:function``."""
+# What a controller module's mapping may state: the controller (for derive_inverse) and
+# every relabel option a command line cannot hold (functions, arrays).
+_DERIVE_KEYS = ("policy", "dynamics", "horizon", "method", "options")
+_RELABEL_KEYS = ("state_fn", "action_fn", "params_fn", "reward_fn", "prior", "prior_weight",
+                 "init", "temporal_prior", "noise_variance", "goal_bounds", "stride",
+                 "max_residual", "carry")
+CONTROLLER_KEYS = (*_DERIVE_KEYS, *_RELABEL_KEYS)
+# Options that also have a flag: stated in one place only.
+_FLAGS = {"method": "--method", "stride": "--stride", "max_residual": "--max-residual",
+          "carry": "--carry", "init": "--init"}
+
+
+def _controller(spec: str) -> dict[str, Any]:
+    """What the controller module states, from ``module:function``.
+
+    A dict with ``policy``, ``dynamics``, ``horizon`` (the stated horizon or None) and any
+    other key of ``CONTROLLER_KEYS`` the function's mapping holds.
+    """
     if ":" not in spec:
         raise InputError(f"--controller must look like 'module:function', got {spec!r}.")
     mod_name, func_name = spec.split(":", 1)
@@ -104,28 +131,111 @@ def _controller(spec: str) -> tuple[Any, Any, int | None]:
         module = importlib.import_module(mod_name)
     except ImportError as err:
         raise InputError(f"cannot import module {mod_name!r}: {err}") from err
-    func = getattr(module, func_name, None)
-    if not callable(func):
+    if not hasattr(module, func_name):
         raise InputError(f"{mod_name!r} has no function {func_name!r}.")
-    out = func()
+    func = getattr(module, func_name)
+    if not callable(func):
+        raise InputError(
+            f"{mod_name}.{func_name} is not callable: it is a {type(func).__name__}; "
+            f"--controller names a function taking no arguments that returns the controller."
+        )
+    try:
+        out = func()
+    except Exception as err:  # the user's code: one line, not a traceback
+        lines = str(err).strip().splitlines()
+        said = f": {lines[0]}" if lines else ""
+        raise InputError(
+            f"{spec}() raised {type(err).__name__}{said}; fix the controller module (call "
+            f"{func_name}() in Python to see the traceback)."
+        ) from err
     horizon = getattr(module, "HORIZON", None)
-    if isinstance(out, Mapping) and "policy" in out:
-        policy, dynamics = out["policy"], out.get("dynamics")
-        horizon = out.get("horizon", horizon)
+    if isinstance(out, Mapping):
+        unknown = sorted(str(k) for k in out if k not in CONTROLLER_KEYS)
+        if unknown:
+            raise InputError(
+                f"{spec} returned a mapping with unknown key(s) {unknown}; the known keys "
+                f"are {list(CONTROLLER_KEYS)}."
+            )
+        if "policy" not in out:
+            raise InputError(f"{spec} returned a mapping without 'policy' (the controller).")
+        stated = dict(out)
+        stated.setdefault("dynamics", None)
+        horizon = stated.get("horizon", horizon)
     elif isinstance(out, tuple) and len(out) in (2, 3):
-        policy, dynamics = out[0], out[1]
+        stated = {"policy": out[0], "dynamics": out[1]}
         if len(out) == 3:
             horizon = out[2]
     else:
         raise InputError(
             f"{spec} must return (policy, dynamics), (policy, dynamics, horizon) or a dict "
-            f"with 'policy', 'dynamics' and 'horizon', got {type(out).__name__}."
+            f"with 'policy' and optionally 'dynamics', 'horizon' and relabel options (known "
+            f"keys: {list(CONTROLLER_KEYS)}), got {type(out).__name__}."
         )
     if horizon is not None and (
         isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1
     ):
         raise InputError(f"{spec} states horizon {horizon!r}; it must be a positive integer.")
-    return policy, dynamics, None if horizon is None else int(horizon)
+    stated["horizon"] = None if horizon is None else int(horizon)
+    options = stated.get("options")
+    if options is not None and not isinstance(options, Mapping):
+        raise InputError(
+            f"{spec} states options of type {type(options).__name__}; 'options' must be a "
+            f"dict of derive_inverse options, e.g. {{'restarts': 5}}."
+        )
+    return stated
+
+
+def _relabel_options(args: argparse.Namespace, stated: Mapping[str, Any],
+                     n_goal: int) -> dict[str, Any]:
+    """The relabel options: the controller module's and the flags' (never both)."""
+    flags = {"stride": args.stride, "max_residual": args.max_residual, "carry": args.carry,
+             "init": args.init}
+    both = [k for k, v in flags.items() if v is not None and k in stated]
+    if both:
+        k = both[0]
+        raise InputError(
+            f"{_FLAGS[k]} is given and the controller module states {k!r} too; state it in "
+            f"one place."
+        )
+    merged = {k: v for k, v in stated.items() if k in _RELABEL_KEYS}
+    merged.update({k: v for k, v in flags.items() if v is not None})
+    if isinstance(merged.get("init"), str):
+        merged["init"] = _init_from_flag(merged["init"], n_goal)
+    return merged
+
+
+def _init_from_flag(text: str, n_goal: int) -> Any:
+    """``--init``: ``zeros``, ``target`` (each window's end state), ``start`` (its start
+    state) or a ``.npy`` file of starting goals (``relabel(init=)``'s array forms)."""
+    if text == "zeros":
+        return np.zeros(n_goal)
+    if text in ("target", "start"):
+        return lambda w: _window_state(w, text, n_goal)
+    path = Path(text)
+    if path.suffix != ".npy":
+        raise InputError(
+            f"--init takes zeros, target, start or a FILE.npy of starting goals, got {text!r}."
+        )
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise InputError(f"--init {text}: cannot read the array ({err}).") from err
+
+
+def _window_state(w: Mapping[str, Any], which: str, n_goal: int) -> np.ndarray:
+    key = "targets" if which == "target" else "states"
+    if "targets" not in w:
+        raise InputError(
+            f"--init {which} needs the state case (a controller with dynamics); this inverse "
+            f"recovers goals from observed actions: use --init zeros or a FILE.npy."
+        )
+    x = np.asarray(w[key])
+    if x.shape[1] != n_goal:
+        raise InputError(
+            f"--init {which} needs a goal of the state's width {x.shape[1]}, but the goal has "
+            f"width {n_goal}; use --init zeros or a FILE.npy."
+        )
+    return x
 
 
 def _horizon(args: argparse.Namespace, policy: Any, stated: int | None) -> int:
@@ -146,6 +256,22 @@ def _horizon(args: argparse.Namespace, policy: Any, stated: int | None) -> int:
         "are unknown; pass --horizon T (the horizon the data were collected with), or state "
         "it in the controller module (HORIZON = T, or return (policy, dynamics, T))."
     )
+
+
+def _prepare(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The inverse of the controller module's controller, and the relabel options."""
+    stated = _controller(args.controller)
+    policy = stated["policy"]
+    horizon = _horizon(args, policy, stated["horizon"])
+    method = stated.get("method", "auto")
+    if args.method != "auto" and "method" in stated:
+        raise InputError("--method is given and the controller module states 'method' too; "
+                         "state it in one place.")
+    if args.method != "auto":
+        method = args.method
+    inverse = derive_inverse(policy, stated["dynamics"], horizon=horizon, method=method,
+                             **dict(stated.get("options") or {}))
+    return inverse, _relabel_options(args, stated, inverse.n_goal)
 
 
 def _check_writable(out: Path) -> None:
@@ -200,9 +326,7 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".partial")
     _check_writable(ckpt)
     traj = Trajectories.load(args.path)
-    policy, dynamics, stated = _controller(args.controller)
-    horizon = _horizon(args, policy, stated)
-    inverse = derive_inverse(policy, dynamics, horizon=horizon, method=args.method)
+    inverse, options = _prepare(args)
     if (ckpt / "manifest.json").exists() and not args.resume:
         print(f"ohio: starting over; removing the checkpoint in {ckpt} (pass --resume to "
               f"continue it instead)", file=sys.stderr)
@@ -210,9 +334,8 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     elif args.resume and not (ckpt / "manifest.json").exists():
         print(f"ohio: no checkpoint in {ckpt}; starting from the beginning", file=sys.stderr)
     args._checkpoint_dir = ckpt
-    high = relabel(traj, inverse, max_residual=args.max_residual, stride=args.stride,
-                   progress=not args.quiet, chunk_size=args.chunk_size, threads=args.threads,
-                   checkpoint=ckpt, carry=args.carry)
+    high = relabel(traj, inverse, progress=not args.quiet, chunk_size=args.chunk_size,
+                   threads=args.threads, checkpoint=ckpt, **options)
     high.metadata["controller"] = args.controller
     written = high.save(out)
     _clear_checkpoint(ckpt)
@@ -244,7 +367,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
                          "its checkpoint)")
     report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,
                        cpus_per_cell=args.cpus_per_cell, store=args.results,
-                       progress=not args.quiet, command=command)
+                       progress=not args.quiet, command=command,
+                       allow_dirty=args.allow_dirty)
     if report.failed:
         print(report.summary(), file=sys.stderr)
     print(report.summary() if not report.failed else
@@ -312,12 +436,9 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
 
 def _relabel_ray(args: argparse.Namespace, out: Path) -> int:
     traj = Trajectories.load(args.path)
-    policy, dynamics, stated = _controller(args.controller)
-    horizon = _horizon(args, policy, stated)
-    inverse = derive_inverse(policy, dynamics, horizon=horizon, method=args.method)
-    high = relabel(traj, inverse, max_residual=args.max_residual, stride=args.stride,
-                   progress=not args.quiet, chunk_size=args.chunk_size, threads=args.threads,
-                   backend="ray", address=args.address, carry=args.carry)
+    inverse, options = _prepare(args)
+    high = relabel(traj, inverse, progress=not args.quiet, chunk_size=args.chunk_size,
+                   threads=args.threads, backend="ray", address=args.address, **options)
     high.metadata["controller"] = args.controller
     written = high.save(out)
     m = high.metadata
@@ -354,7 +475,11 @@ def _parser() -> argparse.ArgumentParser:
         description=(
             "Relabel low-level trajectories into a high-level dataset of recovered goals.\n\n"
             "The controller function returns (policy, dynamics), (policy, dynamics, horizon)\n"
-            "or a dict with 'policy', 'dynamics', 'horizon'. The horizon is --horizon, else\n"
+            "or a dict with 'policy' and optionally 'dynamics', 'horizon', 'method',\n"
+            "'options' (derive_inverse options) and relabel options (state_fn, action_fn,\n"
+            "params_fn, reward_fn, prior, prior_weight, init, temporal_prior,\n"
+            "noise_variance, goal_bounds, stride, max_residual, carry). The horizon is\n"
+            "--horizon, else\n"
             "the one the controller states (returned, a module attribute HORIZON, or the\n"
             "number of policies in a sequence); one policy with no stated horizon is\n"
             "refused rather than guessed.\n\n"
@@ -384,6 +509,11 @@ def _parser() -> argparse.ArgumentParser:
     p_rel.add_argument("--carry", nargs="+", default=None, metavar="FIELD",
                        help="extra fields of the trajectories to copy into the output (at "
                             "each kept window's first row)")
+    p_rel.add_argument("--init", default=None, metavar="zeros|target|start|FILE.npy",
+                       help="starting goals of the iterative inverses: zeros, each window's "
+                            "end state (target) or start state (start), where the goal has "
+                            "the state's width, or a .npy array of (n_goal,) or one row per "
+                            "low-level row (default: the inverse's own start)")
     p_rel.add_argument("--checkpoint", default=None,
                        help="checkpoint directory (default: OUT.partial next to --out)")
     p_rel.add_argument("--resume", action="store_true",
@@ -409,6 +539,9 @@ def _parser() -> argparse.ArgumentParser:
     p_run.add_argument("--results", default="results", help="the results store's folder")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.add_argument("--verbose", action="store_true", help="log the cells' progress")
+    p_run.add_argument("--allow-dirty", action="store_true",
+                       help="store cells run from uncommitted code (the diff's hash and the "
+                            "changed files are recorded); refused without it")
     p_run.set_defaults(func=_cmd_run)
 
     p_res = sub.add_parser("results", help="render result tables from the store")
@@ -431,7 +564,28 @@ def _parser() -> argparse.ArgumentParser:
     p_rd.set_defaults(func=_cmd_results_readme)
     p_dom = res_sub.add_parser("domains", help="list the known domains")
     p_dom.set_defaults(func=_cmd_domains)
+    p_aud = res_sub.add_parser("audit", help="list each stored record's provenance issues")
+    p_aud.add_argument("domain")
+    p_aud.add_argument("--preset", default=None, help="only this preset (default: all)")
+    p_aud.add_argument("--mark", action="store_true",
+                       help="write the findings into the older records (no number changes)")
+    p_aud.add_argument("--results", default="results", help="the results store's folder")
+    p_aud.set_defaults(func=_cmd_results_audit)
     return parser
+
+
+def _cmd_results_audit(args: argparse.Namespace) -> int:
+    from .experiments.store import Store, audit, mark_provenance
+
+    store = Store(args.results)
+    rows = audit(store, args.domain, args.preset)
+    for rec, issues in rows:
+        print(f"{store.path(rec.cell)}: " + ("ok" if not issues else "; ".join(issues)))
+    bad = sum(1 for _, issues in rows if issues)
+    print(f"{bad} of {len(rows)} record(s) of {args.domain!r} have provenance issues.")
+    if args.mark:
+        print(f"{len(mark_provenance(store, args.domain, args.preset))} record(s) marked.")
+    return 0
 
 
 def _cmd_domains(args: argparse.Namespace) -> int:

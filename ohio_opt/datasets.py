@@ -30,6 +30,10 @@ __all__ = ["Trajectories", "HighLevelDataset"]
 
 FIELDS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
 _FLAGS = ("terminals", "timeouts")
+# Fields that hold states or controls: never boolean.
+_REAL_FIELDS = ("observations", "actions", "next_observations")
+# The first bytes of a zip archive (an .npz): a local file header or an empty archive.
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 _FORMAT_VERSION = 1
 
 D = TypeVar("D", bound="_Dataset")
@@ -69,6 +73,11 @@ def _as_numeric(x: Any, name: str, n: int | None, nonfinite_ok: bool = False) ->
         raise DatasetError(f"{name} must be an array.") from err
     if arr.dtype.kind not in "biuf":
         raise DatasetError(f"{name} must be numeric, got dtype {arr.dtype}.")
+    if arr.dtype.kind == "b" and name in _REAL_FIELDS:
+        raise DatasetError(
+            f"{name} is a boolean array, but {name} are real-valued states or controls; if "
+            f"True/False are meant as 1/0, pass {name}.astype(float)."
+        )
     if arr.ndim == 0:
         raise DatasetError(f"{name} must have one row per transition, got a scalar.")
     if n is not None and arr.shape[0] != n:
@@ -106,6 +115,36 @@ def npz_path(path: str | os.PathLike[str]) -> Path:
             f"another file name."
         )
     return out
+
+
+def read_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` archive ``path``, refusing anything else clearly.
+
+    The file is opened (and closed) here, so a truncated archive leaks no file handle, and
+    a file that is not a zip archive at all is named as such (numpy would try to read it
+    as a pickle and advise ``allow_pickle``). Raises ``DatasetError``.
+    """
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+            if head not in _ZIP_MAGIC:
+                what = "an empty file" if not head else f"its first bytes are {head!r}"
+                raise DatasetError(
+                    f"{str(path)!r} is not a readable ohio-opt dataset: it is not an .npz "
+                    f"archive at all ({what}, not a zip header), so the file is corrupt or "
+                    f"of another kind; regenerate it or restore it from a backup."
+                )
+            fh.seek(0)
+            with np.load(fh, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
+        if isinstance(err, DatasetError):
+            raise
+        raise DatasetError(
+            f"{str(path)!r} is not a readable ohio-opt dataset (corrupt or truncated "
+            f"file: {err}); regenerate it or restore it from a backup."
+        ) from err
 
 
 def _jsonable(meta: Any, where: str = "metadata") -> Any:
@@ -285,14 +324,7 @@ class _Dataset:
         path = Path(path)
         if not path.exists():
             raise DatasetError(f"no dataset file at {str(path)!r}.")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                contents = {k: z[k] for k in z.files}
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
-            raise DatasetError(
-                f"{str(path)!r} is not a readable ohio-opt dataset (corrupt or truncated "
-                f"file: {err}); regenerate it or restore it from a backup."
-            ) from err
+        contents = read_npz(path)
         for key in ("__kind__", "__meta__", "__checksum__"):
             if key not in contents:
                 raise DatasetError(

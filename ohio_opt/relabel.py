@@ -348,6 +348,90 @@ def _default_params(trajectories: Trajectories, inverse: Inverse, starts: np.nda
     )
 
 
+# Goals beyond this many interquartile ranges outside the quartiles set no scaling bound.
+_SCALE_FENCE_IQR = 10.0
+
+
+def _scaling_bounds(goals: np.ndarray, converged: np.ndarray, n_goal: int
+                    ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """``relabel``'s default goal scaling: the range of the converged, non-outlying goals.
+
+    Returns ``(low, high, record)``; the record (``metadata["goal_scaling"]``) says which
+    goals set the range and how many kept windows were left out, and why.
+    """
+    n = goals.shape[0]
+    use = np.asarray(converged, dtype=bool).copy()
+    source = "converged"
+    if not use.any():  # nothing converged (for instance noisy targets): all kept goals
+        use = np.ones(n, dtype=bool)
+        source = "kept (no kept window converged)"
+    unconverged = int(n - use.sum())
+    cand = goals[use]
+    outliers = 0
+    if cand.shape[0]:
+        q1, q3 = np.quantile(cand, [0.25, 0.75], axis=0)
+        iqr = q3 - q1
+        fence_lo = np.where(iqr > 0, q1 - _SCALE_FENCE_IQR * iqr, -np.inf)
+        fence_hi = np.where(iqr > 0, q3 + _SCALE_FENCE_IQR * iqr, np.inf)
+        inside = np.all((cand >= fence_lo) & (cand <= fence_hi), axis=1)
+        outliers = int((~inside).sum())
+        cand = cand[inside]
+    if cand.shape[0]:
+        lo, hi = cand.min(axis=0), cand.max(axis=0)
+    else:
+        lo = hi = np.zeros(n_goal)
+    record = {"source": source, "windows": int(cand.shape[0]),
+              "left_out_unconverged": unconverged, "left_out_outliers": outliers,
+              "outlier_fence_iqr": _SCALE_FENCE_IQR}
+    return lo, hi, record
+
+
+def _next_observation_breaks(trajectories: Trajectories) -> np.ndarray:
+    """Rows ``t`` whose ``next_observations[t]`` is not ``observations[t+1]`` in one episode.
+
+    Compared with a relative tolerance of 1e-8 (and 1e-10 absolute); the last row of an
+    episode is never a break.
+    """
+    obs, nxt = trajectories.observations, trajectories.next_observations
+    n = len(trajectories)
+    out = np.zeros(n, dtype=bool)
+    if n > 1:
+        same = ~trajectories.episode_ends[:-1]
+        close = np.isclose(nxt[:-1], obs[1:], rtol=1e-8, atol=1e-10)
+        out[:-1] = same & ~close.reshape(n - 1, -1).all(axis=1)
+    return out
+
+
+def _warn_breaks(breaks: np.ndarray, steps: np.ndarray, result: InverseResult,
+                 n_goal: int) -> None:
+    """Say that misaligned next_observations, not the controller, may explain bad goals.
+
+    Only where some windows' goals did not converge or are not determined: with noisy
+    observations rows need not chain, and nothing is said while every goal fits.
+    """
+    rank = np.asarray(result.rank)
+    doubtful = ~np.asarray(result.converged, dtype=bool) | ((rank >= 0) & (rank < n_goal))
+    if not doubtful.any():
+        return
+    first = int(np.flatnonzero(breaks)[0])
+    inside = breaks[steps[:, :-1]].any(axis=1) if steps.shape[1] > 1 else np.zeros(
+        steps.shape[0], dtype=bool)
+    where = (f"; {int((inside & doubtful).sum())} of those windows do not chain inside "
+             f"(their first state and last next state are then not {steps.shape[1]} steps "
+             f"of one trajectory)" if inside.any() else "")
+    warnings.warn(
+        f"{int(doubtful.sum())} of {len(result)} windows have a goal that did not converge "
+        f"or is not determined, and next_observations[t] differs from observations[t+1] "
+        f"at {int(breaks.sum())} rows inside episodes (first at row {first}){where}. "
+        f"Unless the observations are noisy, next_observations are misaligned (each must "
+        f"be the observation after actions[t], within one episode; mark episode ends with "
+        f"terminals/timeouts), and that, not the controller, explains those goals; see "
+        f"metadata['next_observation_breaks'].",
+        UserWarning,
+        stacklevel=3,
+    )
+
+
 def relabel(
     trajectories: Trajectories,
     inverse: Inverse,
@@ -367,6 +451,7 @@ def relabel(
     carry: Iterable[str] | None = None,
     prior: Any = None,
     prior_weight: Any = None,
+    init: Any = None,
     temporal_prior: float | None = None,
     noise_variance: float | None = None,
     goal_covariance: bool = False,
@@ -390,7 +475,14 @@ def relabel(
     stride : int, optional
         Rows between window starts; defaults to ``horizon`` (non-overlapping windows).
     goal_bounds : (low, high), optional
-        Bounds for scaling goals to ``[-1, 1]``; default the kept goals' range.
+        Bounds for scaling goals to ``[-1, 1]``. By default the range of the kept goals
+        that converged, without gross outliers: a goal more than 10 interquartile ranges
+        beyond the quartiles (per component, where that range is not zero) sets no bound.
+        Where no kept window converged, all kept goals are used, outliers still left out.
+        The windows left out of the scaling stay in the dataset (their actions fall
+        outside ``[-1, 1]``, counted in ``metadata["goals_outside_bounds"]``);
+        ``metadata["goal_scaling"]`` records how many were left out and why, and the
+        module's logger says so at INFO level.
     state_fn : callable ``(K, *observation_shape) -> (K, n_state)``, optional
         Maps observations (graph-shaped ones included) to the controller's state;
         by default observations are the (flattened) controller state.
@@ -447,6 +539,14 @@ def relabel(
         the observed end state.
     prior_weight : scalar, (n_goal,) or (n_goal, n_goal) array, optional
         ``W`` of the prior's penalty ``|W (g - g0)|^2`` (default 1 with a prior).
+    init : array or callable, optional
+        Starting goals of the iterative methods, passed to ``Inverse.solve(init=)`` chunk
+        by chunk: a ``(n_goal,)`` array (the same for every window), a
+        ``(len(trajectories), n_goal)`` array (taken at each window's first row), or a
+        callable receiving the same dict of the windows' fields as a callable ``prior``
+        and returning ``(n_windows, n_goal)``; for instance ``init=lambda w: w["states"]``
+        starts each goal at the window's start state. Part of the ``checkpoint``'s inputs.
+        Without it the inverse's own start (its ``init`` setting) is used.
     temporal_prior : float, optional
         ``lambda >= 0``: the windows of each episode are solved jointly with
         ``lambda * sum |g_k - g_{k-1}|^2`` over consecutive windows
@@ -583,6 +683,12 @@ def relabel(
         raise InputError(
             "prior_weight was given without prior; pass prior= as well, or drop prior_weight."
         )
+    init_kind = None
+    if init is not None:
+        init_kind, solve_kwargs["init"] = _window_prior(
+            init, trajectories, inverse.n_goal, starts, obs[starts], nxt[last], solve_kwargs,
+            what="init")
+    breaks = _next_observation_breaks(trajectories) if inverse.case == "state" else None
     # Without a known noise variance the chunks report unit-variance spreads, scaled by
     # the variance pooled over the whole dataset below.
     whitened = getattr(inverse.settings, "covariance", None) is not None
@@ -636,6 +742,8 @@ def relabel(
             result, trajectory_meta = _solve_trajectories(
                 inverse, solve_kwargs, fixed, trajectories.episode_ends, starts,
                 float(temporal_prior), m, chunk, bool(progress), store)
+    if breaks is not None and breaks.any():
+        _warn_breaks(breaks, steps, result, inverse.n_goal)
     if prior is None and temporal_prior is None:
         warn_if_unidentifiable(result, inverse.n_goal)
     result, uncertainty_meta = _pooled_uncertainty(result, pool, noise_variance, whitened,
@@ -665,10 +773,20 @@ def relabel(
     goals = result.goals[keep]
     if goal_bounds is not None:
         lo, hi = bounds
-    elif goals.shape[0]:
-        lo, hi = goals.min(axis=0), goals.max(axis=0)
+        scaling: dict[str, Any] = {"source": "goal_bounds", "windows": int(keep.sum()),
+                                   "left_out_unconverged": 0, "left_out_outliers": 0}
     else:
-        lo = hi = np.zeros(inverse.n_goal)
+        lo, hi, scaling = _scaling_bounds(goals, np.asarray(result.converged)[keep],
+                                          inverse.n_goal)
+        left = scaling["left_out_unconverged"] + scaling["left_out_outliers"]
+        if left:
+            log.info(
+                "relabel: goal scaling (goal_low/goal_high) from %d of %d kept windows; left "
+                "out: %d unconverged, %d outlying (beyond %g interquartile ranges); their "
+                "scaled goals may fall outside [-1, 1]",
+                scaling["windows"], goals.shape[0], scaling["left_out_unconverged"],
+                scaling["left_out_outliers"], _SCALE_FENCE_IQR,
+            )
 
     meta = {
         "source": dict(trajectories.metadata),
@@ -686,6 +804,9 @@ def relabel(
         "goal_high": hi.tolist(),
         # Given bounds may not cover every goal; those scale beyond [-1, 1].
         "goals_outside_bounds": int(np.any((goals < lo) | (goals > hi), axis=1).sum()),
+        "goal_scaling": scaling,
+        "next_observation_breaks": None if breaks is None else int(breaks.sum()),
+        "init": init_kind,
         "prior": None if prior is None else {
             "kind": prior_kind,
             "weight": np.asarray(1.0 if prior_weight is None else prior_weight,
@@ -719,30 +840,45 @@ def relabel(
 
 def _window_prior(prior: Any, trajectories: Trajectories, n_goal: int, starts: np.ndarray,
                   first_obs: np.ndarray, last_next: np.ndarray,
-                  solve_kwargs: Mapping[str, Any]) -> tuple[str, np.ndarray]:
-    """``relabel``'s prior goals of every window ``(m, n_goal)``, and their kind."""
+                  solve_kwargs: Mapping[str, Any], what: str = "prior"
+                  ) -> tuple[str, np.ndarray]:
+    """``relabel``'s prior (or starting) goals of every window ``(m, n_goal)``, and their kind.
+
+    ``what`` names the argument in messages (``prior`` or ``init``).
+    """
     m = starts.size
+    noun = "prior goal" if what == "prior" else "starting goal"
     if callable(prior):
         fields = {"observations": first_obs, "next_observations": last_next,
-                  "start_index": starts, **solve_kwargs}
-        out = as_real_array(prior(fields), "prior's output",
+                  "start_index": starts,
+                  **{k: v for k, v in solve_kwargs.items() if k not in ("prior", "init")}}
+        out = as_real_array(prior(fields), f"{what}'s output",
                             expected=f"({m}, {n_goal}) array")
         if out.shape != (m, n_goal):
             raise InputError(
-                f"prior must return one prior goal per window, shape ({m}, {n_goal}); it "
+                f"{what} must return one {noun} per window, shape ({m}, {n_goal}); it "
                 f"returned shape {out.shape}."
             )
-        return "callable", out
-    arr = as_real_array(prior, "prior", expected=f"({n_goal},) or (N, {n_goal}) array")
-    if arr.shape == (n_goal,):
-        return "constant", np.broadcast_to(arr, (m, n_goal)).copy()
-    if arr.shape == (len(trajectories), n_goal):
-        return "per_row", arr[starts]
-    raise InputError(
-        f"prior must be a ({n_goal},) goal, a ({len(trajectories)}, {n_goal}) array (one "
-        f"per low-level row, taken at each window's first row), or a callable of the "
-        f"windows' fields; got shape {arr.shape}."
-    )
+        kind, arr = "callable", out
+    else:
+        arr = as_real_array(prior, what, expected=f"({n_goal},) or (N, {n_goal}) array")
+        if arr.shape == (n_goal,):
+            kind, arr = "constant", np.broadcast_to(arr, (m, n_goal)).copy()
+        elif arr.shape == (len(trajectories), n_goal):
+            kind, arr = "per_row", arr[starts]
+        else:
+            raise InputError(
+                f"{what} must be a ({n_goal},) goal, a ({len(trajectories)}, {n_goal}) array "
+                f"(one per low-level row, taken at each window's first row), or a callable "
+                f"of the windows' fields; got shape {arr.shape}."
+            )
+    if what == "init" and not np.all(np.isfinite(arr)):
+        row = int(np.argwhere(~np.isfinite(arr))[0][0])
+        raise InputError(
+            f"init holds non-finite starting goals (first for window {row}, starting at row "
+            f"{int(starts[row])}); give finite starting goals."
+        )
+    return kind, arr
 
 
 def _solve_trajectories(
@@ -758,7 +894,8 @@ def _solve_trajectories(
     if not affine:  # Levenberg-Marquardt starts from the per-window goals
         init = _solve_chunked(inverse, solve_kwargs, m, chunk, progress, store, fixed).goals
         init = np.where(np.isfinite(init), init, 0.0)
-    kwargs = {k: v for k, v in solve_kwargs.items() if k != "params" or v is not None}
+    kwargs = {k: v for k, v in solve_kwargs.items()
+              if k != "init" and (k != "params" or v is not None)}
     result = inverse.solve_trajectory(**kwargs, **fixed, episodes=episode,
                                       temporal_prior=lam, init=init)
     meta = {"temporal_prior": lam,
