@@ -305,15 +305,30 @@ class RigidBodyModel:
         damping: Sequence[float] | None = None,
         armature: Sequence[float] | None = None,
     ) -> RigidBodyModel:
-        """Load a URDF file with ``pinocchio.buildModelFromUrdf`` and translate it.
+        """Load a URDF, from a file or from its XML text, with pinocchio and translate it.
 
-        Damping defaults to the URDF's ``<dynamics damping=...>``; armature to zero.
+        Parameters
+        ----------
+        path
+            A path to a ``.urdf`` file (``pinocchio.buildModelFromUrdf``), or the URDF's
+            XML text itself, a string starting with ``<`` (``pinocchio.buildModelFromXML``).
+        damping, armature
+            As in :meth:`from_pinocchio`. Damping defaults to the URDF's ``<dynamics
+            damping=...>``; armature to zero.
         """
         import pinocchio as pin
 
-        return cls.from_pinocchio(
-            pin.buildModelFromUrdf(str(_existing(path))), damping=damping, armature=armature
-        )
+        if isinstance(path, str) and path.lstrip().startswith("<"):
+            try:
+                model = pin.buildModelFromXML(path)
+            except (RuntimeError, ValueError) as exc:
+                raise DeclarationError(
+                    f"the URDF XML text could not be parsed by pinocchio: {exc}"
+                ) from exc
+        else:
+            model = pin.buildModelFromUrdf(str(_existing(
+                path, " (from_urdf also takes the URDF's XML text, a string starting with '<')")))
+        return cls.from_pinocchio(model, damping=damping, armature=armature)
 
     # -- description ------------------------------------------------------------------
 
@@ -488,6 +503,13 @@ class RigidBodyModel:
         :meth:`forward_dynamics`. The torque is held over the substeps, as MuJoCo holds
         ``ctrl``.
 
+        The default therefore matches MuJoCo, not a plain explicit-Euler rollout of
+        pinocchio's ``aba(q, v, tau - damping·v)``: with damped joints the two differ by
+        ``O(h·damping)`` per step (on a double pendulum with damping 0.5, ``h = 0.01``,
+        after 100 steps by about 6e-4 in ``q`` and 4e-3 in ``v``). To reproduce such a
+        rollout (or a simulator that integrates damping explicitly) exactly, pass
+        ``implicit_damping=False``; without damping the two agree either way.
+
         Parameters
         ----------
         timestep
@@ -495,7 +517,8 @@ class RigidBodyModel:
         substeps
             Number of simulator steps per call (dm_control's ``n_sub_steps``), at least 1.
         implicit_damping
-            Replicate MuJoCo's implicit treatment of joint damping.
+            Replicate MuJoCo's implicit treatment of joint damping (default); False
+            integrates damping explicitly, as a plain ``aba`` rollout does.
 
         Returns
         -------
@@ -671,8 +694,8 @@ def _per_dof(name: str, values: Any, nv: int) -> list[float]:
     return flat
 
 
-def _existing(path: str | Path) -> Path:
+def _existing(path: str | Path, hint: str = "") -> Path:
     p = Path(path)
     if not p.is_file():
-        raise DeclarationError(f"model file {str(p)!r} does not exist.")
+        raise DeclarationError(f"model file {str(p)!r} does not exist{hint}.")
     return p
