@@ -152,6 +152,7 @@ def table5(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     read back, not rerun) and render them beside the paper's, with the violations, the
     validation-selected checkpoints beside the last ones and the paper's claims."""
     from ohio_opt.experiments import Store, build_table, run_cells
+    from ohio_opt.experiments.table import claim_line
     from ohio_opt.problems.supply_chain.experiment import DOMAIN
 
     unknown = set(args.algos) - set(ALGOS)
@@ -219,8 +220,7 @@ def table5(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
         f"{col} {seconds[col]:.0f}" for col in cols[1:]), "", table.budget_line()]
     lines += ["", "Claims of the paper, checked on these numbers:", ""]
     for check in DOMAIN.claims(table):
-        mark = {True: "holds", False: "does not hold", None: "not checked"}[check.holds]
-        lines.append(f"- {check.claim}: {mark}" + (f" ({check.detail})" if check.detail else ""))
+        lines.append(claim_line(check))
     ohio = sum(total_violations(label, col) for label in rows for col in cols
                if col.startswith("OHIO"))
     e2e = sum(total_violations(label, col) for label in rows for col in cols

@@ -31,7 +31,8 @@ is that of their evaluation episodes.
 
 **Combining.** :func:`all_of` does not hold when any part does not hold, holds when
 every part holds, else is undetermined; :func:`at_least_count` (``k`` of ``n``) holds
-when at least ``k`` parts hold, does not hold when more than ``n − k`` do not hold.
+when at least ``k`` parts hold, does not hold when more than ``n − k`` do not hold, else
+is undetermined.
 
 **The paper's numbers** (:func:`paper_figures`) are single values: no seeds, converged
 by assumption, zero standard error, so each comparison is decided by its point
@@ -131,7 +132,7 @@ class Figure:
                       _weakest(self.converged, other.converged))
 
     def __str__(self) -> str:
-        return f"{self.label} {self.mean:.1f}"
+        return f"{self.label} {self.mean:.1f}" if self.label else f"{self.mean:g}"
 
 
 def _fewest(a: int | None, b: int | None) -> int | None:
@@ -242,15 +243,12 @@ class Figures:
         if entry is None or not entry.records:
             return None
         curves = [rec.outcome.metrics.get(metric) for rec in entry.records]
-        if any(not isinstance(c, list) or not c for c in curves) or len(
-                {len(c) for c in curves}) != 1:  # type: ignore[arg-type]
+        lists = [c for c in curves if isinstance(c, list) and c]
+        if len(lists) != len(curves) or len({len(c) for c in lists}) != 1:
             return None
-        points = list(zip(*curves, strict=True))  # type: ignore[call-overload]
-        out = []
-        for k, values in enumerate(points):
-            out.append(_over_seeds(f"{label or column}[{k}]", [float(v) for v in values],
-                                   entry.converged))
-        return out
+        return [_over_seeds(f"{label or column}[{k}]", [float(v) for v in values],
+                            entry.converged)
+                for k, values in enumerate(zip(*lists, strict=True))]
 
 
 def _over_seeds(label: str, means: Sequence[float], converged: bool | None) -> Figure:
@@ -307,7 +305,7 @@ Value = Figure | float
 
 
 def _fig(v: Value) -> Figure:
-    return v if isinstance(v, Figure) else Figure(f"{float(v):g}", float(v))
+    return v if isinstance(v, Figure) else Figure("", float(v))
 
 
 def _soundness(figs: Sequence[Figure]) -> list[str]:
@@ -334,7 +332,8 @@ def _decide(lean: bool, decisive: bool, figs: Sequence[Figure], text: str) -> Ve
     return Verdict(HOLDS if lean else FAILS, lean, (), text)
 
 
-def _compare(a: Value, b: Value, by: float, strict: bool, text: str) -> Verdict | None:
+def _compare(a: Value | None, b: Value | None, by: float, strict: bool,
+             text: str) -> Verdict | None:
     if a is None or b is None:
         return None
     fa, fb = _fig(a), _fig(b)
@@ -347,19 +346,19 @@ def _compare(a: Value, b: Value, by: float, strict: bool, text: str) -> Verdict 
 
 def above(a: Value | None, b: Value | None, by: float = 0.0, text: str = "") -> Verdict | None:
     """``a > b + by``; None when either is missing."""
-    return _compare(a, b, by, True, text)  # type: ignore[arg-type]
+    return _compare(a, b, by, True, text)
 
 
 def at_least(a: Value | None, b: Value | None, by: float = 0.0,
              text: str = "") -> Verdict | None:
     """``a ≥ b + by``; None when either is missing."""
-    return _compare(a, b, by, False, text)  # type: ignore[arg-type]
+    return _compare(a, b, by, False, text)
 
 
 def below(a: Value | None, level: Value | None, text: str = "") -> Verdict | None:
     """``a < level``; None when either is missing."""
-    return _compare(level, a, 0.0, True, text or (  # type: ignore[arg-type]
-        "" if a is None or level is None else f"{_fig(a)} vs {_fig(level).mean:g}"))
+    return _compare(level, a, 0.0, True, text or (
+        "" if a is None or level is None else f"{_fig(a)} vs {_fig(level)}"))
 
 
 def near(a: Value | None, b: Value | None, tolerance: float = NEAR_POINTS,
@@ -432,20 +431,25 @@ def all_of(verdicts: Iterable[Verdict | None], text: str = "") -> Verdict | None
 
 def at_least_count(verdicts: Iterable[Verdict | None], k: int,
                    text: str = "") -> Verdict | None:
-    """At least ``k`` of the parts hold (missing parts count as not holding)."""
+    """At least ``k`` of the ``n`` parts hold: holds when ``k`` hold, does not hold when
+    more than ``n − k`` do not hold, else undetermined (missing parts, None, count as
+    neither: they leave it undetermined unless the others decide it). The text gives the
+    counts and the parts whose point estimates go against the claim."""
     given = list(verdicts)
     parts = _parts(given)
     if not parts:
         return None
-    n = len(given)
+    n, missing = len(given), len(given) - len(parts)
     held = sum(v.outcome == HOLDS for v in parts)
-    failed = sum(v.outcome == FAILS for v in parts) + (n - len(parts))
+    failed = sum(v.outcome == FAILS for v in parts)
     leaning = sum(v.lean for v in parts)
-    reasons, joined = _join(parts, "")
-    missing = f", {n - len(parts)} missing" if n > len(parts) else ""
+    reasons, _ = _join(parts, "")
+    if missing:
+        reasons = (*reasons, f"{missing} of the {n} entries missing")
+    against = "; ".join(v.text for v in parts if not v.lean and v.text)
     count = (f"{leaning} of {n} by the point estimates ({held} hold, {failed} do not hold "
-             f"beyond the spread{missing})")
-    body = text or (count + (f"; {joined}" if joined else ""))
+             f"beyond the spread{f', {missing} missing' if missing else ''})")
+    body = text or (count + (f"; against: {against}" if against else ""))
     if held >= k:
         return Verdict(HOLDS, True, (), body)
     if failed > n - k:

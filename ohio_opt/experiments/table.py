@@ -1,4 +1,12 @@
-"""A domain's results table from the store: ours (mean ± std over seeds) beside the paper's."""
+"""A domain's results table from the store: ours (mean ± std over seeds) beside the paper's.
+
+An entry of one seed prints as ``81.2 (1 seed)`` (a domain whose spread is over the
+seeds' means has none to show; one whose spread is over episodes prints
+``81.2 ± 3.0 (1 seed)``), never ``± 0.0``. An entry one of whose records says its learner
+did not converge (``outcome.converged`` False) is marked ``†``; the line under the table
+counts the entries with no convergence record. The claims print their three-valued
+verdict (:mod:`.claims`) on ours and on the paper's numbers.
+"""
 
 from __future__ import annotations
 
@@ -11,10 +19,11 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 
-from .domain import ClaimCheck, Domain
+from .claims import HOLDS, ClaimCheck
+from .domain import Domain
 from .store import CellRecord, Store
 
-__all__ = ["Entry", "ResultTable", "build_table", "render_markdown", "render_json"]
+__all__ = ["Entry", "ResultTable", "build_table", "claim_line", "render_markdown", "render_json"]
 
 
 @dataclass(frozen=True)
@@ -23,7 +32,11 @@ class Entry:
 
     ``mean`` is the mean of the seeds' mean normalised scores; ``std_seeds`` the standard
     deviation of those seed means; ``std_episodes`` that of every evaluation episode of
-    every seed. ``std`` is the one the domain prints (``Domain.spread``).
+    every seed. ``std`` is the one the domain prints (``Domain.spread``); ``spread`` says
+    which (``"seeds"`` or ``"episodes"``). ``converged`` is True when every record says
+    its learner converged, False when one says it did not, None when a record does not
+    say (``outcome.converged`` missing or None). ``records`` are the seeds' records (for
+    claims that read their metrics, e.g. a learning curve).
     """
 
     row: str
@@ -36,9 +49,18 @@ class Entry:
     episodes: int
     violations: float | None
     paper: Any | None
+    spread: str = "seeds"
+    converged: bool | None = None
+    records: tuple[CellRecord, ...] = field(default=(), repr=False, compare=False)
 
     def text(self, digits: int = 1) -> str:
-        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+        """``mean ± std``; ``mean (1 seed)`` for one seed (``mean ± std (1 seed)`` when the
+        spread is over episodes); ``†`` after it when a seed did not converge."""
+        mark = " †" if self.converged is False else ""
+        if len(self.seeds) == 1:
+            std = f" ± {self.std:.{digits}f}" if self.spread == "episodes" else ""
+            return f"{self.mean:.{digits}f}{std} (1 seed){mark}"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}{mark}"
 
     def to_dict(self) -> dict[str, Any]:
         paper = None if self.paper is None else {"mean": float(self.paper.mean),
@@ -46,7 +68,8 @@ class Entry:
         return {"row": self.row, "column": self.column, "mean": self.mean, "std": self.std,
                 "std_seeds": self.std_seeds, "std_episodes": self.std_episodes,
                 "seeds": list(self.seeds), "episodes": self.episodes,
-                "violations_mean": self.violations, "paper": paper}
+                "violations_mean": self.violations, "converged": self.converged,
+                "paper": paper}
 
 
 @dataclass
@@ -133,12 +156,16 @@ def _entry(domain: Domain, key: tuple[str, str], recs: Sequence[CellRecord]) -> 
     every = np.concatenate(per_seed)
     std_seeds, std_episodes = float(means.std()), float(every.std())
     viol = [v for r in recs if (v := r.outcome.violations) is not None]
+    flags = [getattr(r.outcome, "converged", None) for r in recs]
+    converged = (False if any(f is False for f in flags)
+                 else True if all(f is True for f in flags) else None)
     return Entry(row=key[0], column=key[1], mean=float(means.mean()),
                  std=std_episodes if domain.spread == "episodes" else std_seeds,
                  std_seeds=std_seeds, std_episodes=std_episodes,
                  seeds=tuple(r.cell.seed for r in recs), episodes=int(every.size),
                  violations=float(np.mean(np.concatenate(viol))) if viol else None,
-                 paper=domain.paper_table.get(key))
+                 paper=domain.paper_table.get(key), spread=domain.spread,
+                 converged=converged, records=tuple(recs))
 
 
 def render_markdown(table: ResultTable, digits: int = 1) -> str:
@@ -163,13 +190,29 @@ def render_markdown(table: ResultTable, digits: int = 1) -> str:
     if table.migrated:
         lines.append(f"{table.migrated} of the cells were migrated from earlier result files "
                      "(their records keep the original command and commit).")
+    entries = list(table.entries.values())
+    unknown = sum(1 for e in entries if e.converged is None)
+    if any(e.converged is False for e in entries):
+        lines.append("† a seed's learner did not converge (its record's validation curve).")
+    if unknown:
+        lines.append(f"{unknown} of the {len(entries)} entries have no convergence record.")
     if table.claims:
-        lines += ["", "Claims:"]
-        for check in table.claims:
-            mark = {True: "holds", False: "does not hold", None: "not checked"}[check.holds]
-            detail = f" — {check.detail}" if check.detail else ""
-            lines.append(f"- {check.claim}: **{mark}**{detail}")
+        lines += ["", "Claims (three-valued: a claim holds only on converged cells of at least "
+                  "3 seeds with the difference beyond their spread; ours, then the paper's "
+                  "own numbers):"]
+        lines += [claim_line(check) for check in table.claims]
     return "\n".join(lines) + "\n"
+
+
+def claim_line(check: ClaimCheck) -> str:
+    """One claim as a markdown list item: our verdict (with why it is undetermined and
+    which way the point estimates lean), what was compared, the paper's verdict."""
+    why = ""
+    if check.ours is not None and check.reasons:
+        lean = HOLDS if check.lean else "does not hold"
+        why = f" ({'; '.join(check.reasons)}; the point estimates lean to {lean})"
+    detail = f" — {check.text}" if check.text else ""
+    return f"- {check.claim}: **{check.verdict}**{why}{detail}; paper: {check.paper_verdict}"
 
 
 def render_json(table: ResultTable) -> str:

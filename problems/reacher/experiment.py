@@ -55,6 +55,16 @@ from ohio_opt.experiments import (
     Preset,
     ResultTable,
 )
+from ohio_opt.experiments.claims import (
+    Figures,
+    Verdict,
+    above,
+    all_of,
+    at_least,
+    below,
+    check,
+    near,
+)
 from ohio_opt.models.reacher_lqr import ReacherLQR
 from ohio_opt.problems.paper import TABLE1
 
@@ -400,53 +410,45 @@ class ReacherDomain(Domain):
         return reacher_claims(table)
 
 
-def _means(table: ResultTable, pairs: Sequence[tuple[str, str]]) -> list[float] | None:
-    entries = [table.get(r, c) for r, c in pairs]
-    if any(e is None for e in entries):
-        return None
-    return [e.mean for e in entries if e is not None]
+#: "OHIO matches the dataset": at least this normalised score (100 = the dataset's own
+#: return; the paper's HR OHIO columns score 97.1–98.2).
+MATCHES_AT = 90.0
+#: "Observed State ≈ 0": below this normalised score (the paper's 0.05 / 0.04).
+FAILS_BELOW = 10.0
 
 
 def reacher_claims(table: ResultTable) -> list[ClaimCheck]:
-    """The paper's claims about Table 1, checked on ``table``.
+    """The paper's claims about Table 1, checked on ``table`` and on the paper's numbers
+    (three-valued, :mod:`ohio_opt.experiments.claims`).
 
-    1. OHIO matches the dataset on HR: every true-model OHIO column scores at least 90.
-    2. OHIO numerical ≈ End-to-End on E2E data: the gap is at most twice the larger of the
-       two seed-level standard deviations.
-    3. Observed State ≈ 0: it scores below 10 on HR and E2E.
+    1. OHIO matches the dataset on HR: every true-model OHIO column at least
+       :data:`MATCHES_AT`.
+    2. OHIO numerical ≈ End-to-End on E2E data (:func:`~ohio_opt.experiments.claims.near`).
+    3. Observed State ≈ 0: below :data:`FAILS_BELOW` on HR and E2E.
     4. The analytic inverse is more sensitive to a misspecified controller than the
        numerical one: analytic (learned) below numerical (learned) on E2E-10C and E2E-10S.
     """
-    out = []
-    hr = _means(table, [("HR", c) for c in _OHIO])
-    out.append(ClaimCheck(
-        "OHIO matches the dataset on HR (paper 97–98)", None if hr is None else min(hr) >= 90,
-        "" if hr is None else "ours " + " / ".join(f"{v:.1f}" for v in hr)))
-    num, e2e = table.get("E2E", "numerical (learned)"), table.get("E2E", "End-to-End")
-    if num is None or e2e is None:
-        out.append(ClaimCheck("OHIO numerical ≈ End-to-End on E2E data (paper 99.2 vs 99.3)",
-                              None))
-    else:
-        tol = 2.0 * max(num.std_seeds, e2e.std_seeds)
-        out.append(ClaimCheck(
-            "OHIO numerical ≈ End-to-End on E2E data (paper 99.2 vs 99.3)",
-            abs(num.mean - e2e.mean) <= tol,
-            f"ours {num.mean:.1f} vs {e2e.mean:.1f}; seed-level std {num.std_seeds:.1f} and "
-            f"{e2e.std_seeds:.1f}"))
-    obs = _means(table, [("HR", "Observed State"), ("E2E", "Observed State")])
-    out.append(ClaimCheck(
-        "Observed State ≈ 0 (paper 0.05 / 0.04)", None if obs is None else max(obs) < 10,
-        "" if obs is None else "ours " + " / ".join(f"{v:.1f}" for v in obs)))
-    pairs = [(r, c) for r in ("E2E-10C", "E2E-10S")
-             for c in ("analytic (learned)", "numerical (learned)")]
-    mis = _means(table, pairs)
-    out.append(ClaimCheck(
-        "The analytic inverse is more sensitive to a misspecified controller than the "
-        "numerical one (paper E2E-10C 91.8 vs 95.3, E2E-10S 93.5 vs 98.4)",
-        None if mis is None else (mis[0] < mis[1] and mis[2] < mis[3]),
-        "" if mis is None else
-        f"ours E2E-10C {mis[0]:.1f} vs {mis[1]:.1f}, E2E-10S {mis[2]:.1f} vs {mis[3]:.1f}"))
-    return out
+    def matches(f: Figures) -> Verdict | None:
+        return all_of(at_least(f.get("HR", c), MATCHES_AT) for c in _OHIO)
+
+    def observed(f: Figures) -> Verdict | None:
+        return all_of(below(f.get(r, "Observed State", f"{r} Observed State"), FAILS_BELOW)
+                      for r in ("HR", "E2E"))
+
+    def sensitive(f: Figures) -> Verdict | None:
+        return all_of(above(f.get(r, "numerical (learned)", f"{r} numerical"),
+                            f.get(r, "analytic (learned)", "analytic"))
+                      for r in ("E2E-10C", "E2E-10S"))
+
+    rules: list[tuple[str, Callable[[Figures], Verdict | None]]] = [
+        ("OHIO matches the dataset on HR (paper 97–98)", matches),
+        ("OHIO numerical ≈ End-to-End on E2E data (paper 99.2 vs 99.3)",
+         lambda f: near(f.get("E2E", "numerical (learned)", "numerical"),
+                        f.get("E2E", "End-to-End"))),
+        ("Observed State ≈ 0 (paper 0.05 / 0.04)", observed),
+        ("The analytic inverse is more sensitive to a misspecified controller than the "
+         "numerical one (paper E2E-10C 91.8 vs 95.3, E2E-10S 93.5 vs 98.4)", sensitive)]
+    return [check(name, rule, table, TABLE1) for name, rule in rules]
 
 
 #: The entry point of ``ohio run reacher``.

@@ -75,6 +75,19 @@ from ohio_opt.experiments import (
     Preset,
     ResultTable,
 )
+from ohio_opt.experiments.claims import (
+    Figure,
+    Figures,
+    Verdict,
+    above,
+    all_of,
+    below,
+    check,
+    collapses,
+    keeps_level,
+    near,
+    works,
+)
 from ohio_opt.models.osc import OSCGains
 from ohio_opt.problems.paper import TABLE2, TABLE3
 
@@ -525,67 +538,101 @@ def eval_seed(k: int) -> int:
     return EVAL_SEED + SEED_STRIDE * k
 
 
-def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
-    """The paper's claims about Tables 2 and 3, checked on ``table``.
+def _is_expert(column: str) -> bool:
+    return column.endswith(" expert")
 
-    1. OHIO ≈ IQL under the original controller: per task, the gap is at most twice the
-       larger seed-level standard deviation, and at least 10 points.
-    2. IQL on raw commands loses under the modified damping while OHIO holds: per task,
-       OHIO above IQL there.
-    3. Observed State and the reduced-goal HRL fail: below 10 per task.
-    4. OHIO beats HRL (joint) under the original controller: per task, OHIO's mean above
-       HRL-joint's.
-    5. ... more so on reduced data: on Door's reduced data OHIO is above HRL-joint by more
-       than on the full Door data.
+
+def robosuite_claims(table: ResultTable) -> list[ClaimCheck]:
+    """The paper's claims about Tables 2 and 3, checked on ``table`` and on the paper's
+    numbers (three-valued, :mod:`ohio_opt.experiments.claims`; the expert columns are
+    fixed policies).
+
+    1. OHIO ≈ IQL under the original controller, per task
+       (:func:`~ohio_opt.experiments.claims.near`: within 5 points or 2 standard errors).
+    2. Under the modified stiffness OHIO keeps its level (its original-controller score,
+       :func:`~ohio_opt.experiments.claims.keeps_level`): on Door while IQL collapses
+       (:func:`~ohio_opt.experiments.claims.collapses`, against IQL's original score;
+       paper 92.7 vs 18.6), on Lift while staying above IQL (paper 98.9 vs 86.8: IQL
+       does not collapse there).
+    3. Under the modified damping OHIO keeps its level while IQL collapses, per task.
+    4. Observed State and the reduced-goal HRL fail: below 10 per task.
+    5. OHIO beats a working joint-goal HRL under the original controller, per task: OHIO
+       above HRL-joint, and HRL-joint a working learner
+       (:func:`~ohio_opt.experiments.claims.works`; the paper's is at 77.4 / 84.3: beating a
+       collapsed baseline is not the paper's claim).
+    6. ... by more on reduced data: on Door's reduced data OHIO's gap over HRL-joint is
+       positive and above the full data's, HRL-joint working there too.
     """
-    out = []
+    def get(f: Figures, row: str, column: str) -> Figure | None:
+        label = column if row == "original" else (
+            f"{column} (reduced data)" if row == REDUCED_DATA else f"{column} ({row})")
+        return f.get(row, column, label)
+
+    def similar(task: str) -> Callable[[Figures], Verdict | None]:
+        return lambda f: near(get(f, "original", f"{task} OHIO"),
+                              get(f, "original", f"{task} IQL"))
+
+    def robust(task: str, setting: str, iql_collapses: bool) -> Callable[[Figures],
+                                                                         Verdict | None]:
+        def rule(f: Figures) -> Verdict | None:
+            ohio = get(f, setting, f"{task} OHIO")
+            iql = get(f, setting, f"{task} IQL")
+            return all_of([
+                keeps_level(ohio, get(f, "original", f"{task} OHIO")),
+                collapses(iql, get(f, "original", f"{task} IQL")) if iql_collapses
+                else above(ohio, iql)])
+        return rule
+
+    def beats_hrl(task: str) -> Callable[[Figures], Verdict | None]:
+        return lambda f: all_of([above(get(f, "original", f"{task} OHIO"),
+                                       get(f, "original", f"{task} HRL-joint")),
+                                 works(get(f, "original", f"{task} HRL-joint"))])
+
+    def baselines_fail(f: Figures) -> Verdict | None:
+        return all_of(below(get(f, "original", f"{t} {c}"), 10.0)
+                      for c in ("Observed State", "HRL-reduced") for t in TASKS)
+
+    rules: list[tuple[str, Callable[[Figures], Verdict | None]]] = []
     for task in TASKS:
-        iql, ohio = table.get("original", f"{task} IQL"), table.get("original", f"{task} OHIO")
-        name = f"{task}: OHIO ≈ IQL under the original controller"
-        if iql is None or ohio is None:
-            out.append(ClaimCheck(name, None))
-        else:
-            tol = max(2.0 * max(iql.std_seeds, ohio.std_seeds), 10.0)
-            out.append(ClaimCheck(name, abs(iql.mean - ohio.mean) <= tol,
-                                  f"ours {ohio.mean:.1f} vs {iql.mean:.1f} (tolerance "
-                                  f"{tol:.1f})"))
+        rules.append((f"{task}: OHIO ≈ IQL under the original controller (paper "
+                      f"{_paper(('original', task, 'OHIO'))} vs "
+                      f"{_paper(('original', task, 'IQL'))})", similar(task)))
+    for setting in ("modified stiffness", "modified damping"):
+        for task in TASKS:
+            o, i = (_paper((setting, task, c)) for c in ("OHIO", "IQL"))
+            iql_collapses = not (setting == "modified stiffness" and task == "Lift")
+            words = "while IQL collapses" if iql_collapses else "and stays above IQL"
+            rules.append((
+                f"{task}: under the {setting} OHIO keeps its level {words} (paper {o} vs {i})",
+                robust(task, setting, iql_collapses)))
+    rules.append(("Observed State and the reduced-goal HRL fail (paper 0.1 / 0.4 and "
+                  "0.02 / 0.07)", baselines_fail))
     for task in TASKS:
-        iql = table.get("modified damping", f"{task} IQL")
-        ohio = table.get("modified damping", f"{task} OHIO")
-        paper = [PAPER_TABLE[("modified damping", f"{task} {c}")].mean for c in ("IQL", "OHIO")]
-        name = (f"{task}: under the modified damping OHIO holds where IQL drops (paper "
-                f"{paper[1]} vs {paper[0]})")
-        out.append(ClaimCheck(name, None) if iql is None or ohio is None else ClaimCheck(
-            name, ohio.mean > iql.mean, f"ours {ohio.mean:.1f} vs {iql.mean:.1f}"))
-    fail = [table.get("original", f"{t} {c}") for c in ("Observed State", "HRL-reduced")
-            for t in TASKS]
-    out.append(ClaimCheck(
-        "Observed State and the reduced-goal HRL fail (paper 0.1 / 0.4 and 0.02 / 0.07)",
-        None if any(o is None for o in fail) else all(o.mean < 10 for o in fail if o),
-        "Observed State " + " / ".join(f"{o.mean:.1f}" for o in fail[:2] if o is not None)
-        + ", HRL-reduced " + " / ".join(f"{o.mean:.1f}" for o in fail[2:] if o is not None)))
-    for task in TASKS:
-        ohio, hrl = (table.get("original", f"{task} {c}") for c in ("OHIO", "HRL-joint"))
-        paper = [PAPER_TABLE[("original", f"{task} {c}")].mean for c in ("OHIO", "HRL-joint")]
-        name = f"{task}: OHIO beats the joint-goal HRL (paper {paper[0]} vs {paper[1]})"
-        out.append(ClaimCheck(name, None) if ohio is None or hrl is None else ClaimCheck(
-            name, ohio.mean > hrl.mean, f"ours {ohio.mean:.1f} vs {hrl.mean:.1f}"))
-    full = [table.get("original", f"Door {c}") for c in ("OHIO", "HRL-joint")]
-    cut = [table.get(REDUCED_DATA, f"Door {c}") for c in ("OHIO", "HRL-joint")]
-    paper_cut, paper_full = ([PAPER_TABLE[(row, f"Door {c}")].mean for c in ("OHIO", "HRL-joint")]
-                             for row in (REDUCED_DATA, "original"))
-    name = (f"Door: OHIO beats the joint-goal HRL by more on reduced data (paper "
-            f"{paper_cut[0]} vs {paper_cut[1]}, gap {paper_cut[0] - paper_cut[1]:.1f} against "
-            f"{paper_full[0] - paper_full[1]:.1f})")
-    if any(e is None for e in (*full, *cut)):
-        out.append(ClaimCheck(name, None))
-    else:
-        gap_full = full[0].mean - full[1].mean  # type: ignore[union-attr]
-        gap_cut = cut[0].mean - cut[1].mean  # type: ignore[union-attr]
-        out.append(ClaimCheck(name, gap_cut > 0 and gap_cut > gap_full,
-                              f"ours {cut[0].mean:.1f} vs {cut[1].mean:.1f}, gap "  # type: ignore[union-attr]
-                              f"{gap_cut:.1f} against {gap_full:.1f}"))
-    return out
+        o, h = (_paper(("original", task, c)) for c in ("OHIO", "HRL-joint"))
+        rules.append((f"{task}: OHIO beats a working joint-goal HRL (paper {o} vs {h})",
+                      beats_hrl(task)))
+
+    def reduced(f: Figures) -> Verdict | None:
+        full = [get(f, "original", f"Door {c}") for c in ("OHIO", "HRL-joint")]
+        cut = [get(f, REDUCED_DATA, f"Door {c}") for c in ("OHIO", "HRL-joint")]
+        if any(e is None for e in (*full, *cut)):
+            return None
+        gap_full = full[0] - full[1]  # type: ignore[operator]
+        gap_cut = cut[0] - cut[1]  # type: ignore[operator]
+        return all_of([above(gap_cut, 0.0, text=f"gap on reduced data {gap_cut.mean:.1f}"),
+                       above(gap_cut, gap_full, text=f"against {gap_full.mean:.1f} on the "
+                             "full data"), works(cut[1])])
+
+    pc, ph = (_paper((REDUCED_DATA, "Door", c)) for c in ("OHIO", "HRL-joint"))
+    po, pj = (_paper(("original", "Door", c)) for c in ("OHIO", "HRL-joint"))
+    rules.append((f"Door: OHIO beats a working joint-goal HRL by more on reduced data (paper "
+                  f"{pc} vs {ph}, gap {pc - ph:.1f} against {po - pj:.1f})", reduced))
+    return [check(name, rule, table, PAPER_TABLE, fixed=_is_expert) for name, rule in rules]
+
+
+def _paper(key: tuple[str, str, str]) -> float:
+    row, task, learner = key
+    return float(PAPER_TABLE[(row, f"{task} {learner}")].mean)
 
 
 def table3_markdown(table: ResultTable, digits: int = 1) -> str:

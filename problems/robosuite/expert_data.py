@@ -64,6 +64,7 @@ from ohio_opt.experiments import (
     Preset,
     ResultTable,
 )
+from ohio_opt.experiments.claims import Figures, Verdict, above, all_of, at_least, check, works
 from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
 
 from .collect import collect, episode_success
@@ -384,12 +385,15 @@ class DoorExpertDomain(Domain):
 
 
 def expert_data_claims(table: ResultTable) -> list[ClaimCheck]:
-    """The paper's claims about the expert-data table, checked on ``table`` (means).
+    """The paper's claims about the expert-data table, checked on ``table`` and on the
+    paper's numbers (three-valued, :mod:`ohio_opt.experiments.claims`).
 
     1. OHIO-IL > HIL on the combined data (paper 81.85 vs 29.89);
     2. OHIO-IQL ≥ OHIO-IL on the combined data (paper 91.1 vs 81.85);
     3. HIL ≥ OHIO-IL on the expert-only data (paper 57.73 vs 26.44);
-    4. OHIO-IL and OHIO-IQL > HRL on the combined data (paper 81.85 / 91.1 vs 64.75).
+    4. OHIO-IL and OHIO-IQL > a working HRL on the combined data (paper 81.85 / 91.1 vs
+       64.75): HRL at least :data:`~ohio_opt.experiments.claims.WORKS_AT` (beating a
+       collapsed baseline is not the paper's claim).
     """
     checks = (("combined", "OHIO-IL", "HIL", False), ("combined", "OHIO-IQL", "OHIO-IL", True),
               ("expert", "HIL", "OHIO-IL", True), ("combined", "OHIO-IL", "HRL", False),
@@ -397,14 +401,17 @@ def expert_data_claims(table: ResultTable) -> list[ClaimCheck]:
     out = []
     for row, a, b, ties in checks:
         pa, pb = TABLE_DOOR_EXPERT[(row, a)], TABLE_DOOR_EXPERT[(row, b)]
-        name = (f"{a} {'≥' if ties else '>'} {b} on the {row} data (paper {pa.mean} vs "
-                f"{pb.mean})")
-        ea, eb = table.get(row, a), table.get(row, b)
-        if ea is None or eb is None:
-            out.append(ClaimCheck(name, None))
-            continue
-        holds = ea.mean >= eb.mean if ties else ea.mean > eb.mean
-        out.append(ClaimCheck(name, bool(holds), f"ours {ea.mean:.1f} vs {eb.mean:.1f}"))
+        working = " a working" if b == "HRL" else ""
+        name = (f"{a} {'≥' if ties else '>'}{working} {b} on the {row} data (paper {pa.mean} "
+                f"vs {pb.mean})")
+
+        def rule(f: Figures, row: str = row, a: str = a, b: str = b,
+                 ties: bool = ties) -> Verdict | None:
+            compare = at_least if ties else above
+            verdict = compare(f.get(row, a), f.get(row, b))
+            return verdict if b != "HRL" else all_of([verdict, works(f.get(row, b))])
+
+        out.append(check(name, rule, table, TABLE_DOOR_EXPERT))
     return out
 
 

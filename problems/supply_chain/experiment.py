@@ -61,6 +61,19 @@ import numpy as np
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import normalised_score
 from ohio_opt.experiments import Cell, CellContext, CellOutcome, ClaimCheck, Domain, Preset, slug
+from ohio_opt.experiments.claims import (
+    FAILS,
+    HOLDS,
+    Figures,
+    Verdict,
+    above,
+    all_of,
+    at_least,
+    at_least_count,
+    check,
+    collapses,
+    keeps_level,
+)
 from ohio_opt.experiments.convergence import validation_interval
 from ohio_opt.problems.paper import TABLE5
 
@@ -305,40 +318,67 @@ class SupplyChainDomain(Domain):
 
     # ------------------------------------------------------------------ claims
     def claims(self, table: Any) -> list[ClaimCheck]:
-        def m(row: str, column: str) -> float | None:
-            e = table.get(row, column)
-            return None if e is None else float(e.mean)
+        """The paper's claims about Table 5, checked on ``table`` and on the paper's
+        numbers (three-valued, :mod:`ohio_opt.experiments.claims`; the behaviour column is
+        a fixed policy).
 
-        out = []
+        1. OHIO ≥ E2E with the same algorithm on 1W3S in at least 5 of the 8 cells: what
+           the paper shows (its OHIO BC 79.4 < 80.3 and 95.4 < 97.1, IQL 96.0 < 97.6;
+           "OHIO ≥ E2E on 1W3S" in every cell fails on the paper's own numbers).
+        2. E2E CQL collapses on 1W10S (40+ points below the behaviour policy), OHIO CQL
+           above it.
+        3. On the 1W10S-CAP transfer OHIO IQL is above E2E IQL.
+        4. OHIO's deployments violate no constraint: a count, exact by construction (the
+           LP's feasible set), so decided on the counts alone; the paper's tables print no
+           counts (not checked there).
+        5. OHIO SAC ≥ E2E SAC on the MPC rows, with OHIO SAC at the level of the MPC
+           behaviour policy (within 20 points): a SAC that has collapsed is not the
+           paper's (96.1 vs 95.9 and 90.7 vs 87.5 beside a behaviour of 98.4 / 96.1).
+        """
         pairs = [(r, a) for r in ("1W3S-Heur", "1W3S-MPC") for a in ALGOS]
-        got = [(r, a, m(r, f"OHIO {a}"), m(r, f"E2E {a}")) for r, a in pairs]
-        have = [(r, a, o, e) for r, a, o, e in got if o is not None and e is not None]
-        out.append(ClaimCheck(
-            "OHIO >= E2E on 1W3S", (all(o >= e for *_, o, e in have) if have else None),
-            "; ".join(f"{r} {a}: {o:.1f} vs {e:.1f}" for r, a, o, e in have)))
-        cql = [(r, m(r, "E2E CQL"), m(r, "OHIO CQL")) for r in ("1W10S-Heur", "1W10S-MPC")]
-        ok = [(r, e, o) for r, e, o in cql if e is not None and o is not None]
-        out.append(ClaimCheck(
-            "E2E CQL collapses on 1W10S (paper -1,220 / -1,678), OHIO CQL less so",
-            (all(e < 0 and o > e for _, e, o in ok) if ok else None),
-            "; ".join(f"{r}: E2E {e:.1f}, OHIO {o:.1f}" for r, e, o in ok)))
+
+        def ohio_vs_e2e(f: Figures) -> Verdict | None:
+            return at_least_count(
+                [at_least(f.get(r, f"OHIO {a}", f"{r} OHIO {a}"), f.get(r, f"E2E {a}", "E2E"))
+                 for r, a in pairs], 5)
+
+        def cql(f: Figures) -> Verdict | None:
+            return all_of(all_of([
+                collapses(f.get(r, "E2E CQL", f"{r} E2E CQL"), f.get(r, "behaviour")),
+                above(f.get(r, "OHIO CQL", "OHIO CQL"), f.get(r, "E2E CQL", "E2E CQL"))])
+                for r in ("1W10S-Heur", "1W10S-MPC"))
+
         cap = "1W10S-MPC -> CAP"
-        o, e = m(cap, "OHIO IQL"), m(cap, "E2E IQL")
-        out.append(ClaimCheck("transfer: OHIO IQL > E2E IQL on 1W10S-CAP (paper 89.9 vs 45.8)",
-                              None if o is None or e is None else o > e,
-                              "" if o is None or e is None else f"{o:.1f} vs {e:.1f}"))
-        viol = [table.get(r, col) for r in self.rows for col in COLUMNS if col.startswith("OHIO")]
-        vals = [v.violations for v in viol if v is not None and v.violations is not None]
-        out.append(ClaimCheck("zero constraint violations for OHIO",
-                              (all(v == 0 for v in vals) if vals else None),
-                              f"mean violations per episode over {len(vals)} OHIO entries: "
-                              f"{max(vals) if vals else float('nan'):g} at most"))
-        sac = [(r, m(r, "OHIO SAC"), m(r, "E2E SAC")) for r in ("1W3S-MPC", "1W10S-MPC")]
-        ok2 = [(r, o2, e2) for r, o2, e2 in sac if o2 is not None and e2 is not None]
-        out.append(ClaimCheck("OHIO SAC >= E2E SAC (paper 96.1 vs 95.9, 90.7 vs 87.5)",
-                              (all(o2 >= e2 for _, o2, e2 in ok2) if ok2 else None),
-                              "; ".join(f"{r}: {o2:.1f} vs {e2:.1f}" for r, o2, e2 in ok2)))
-        return out
+
+        def violations(f: Figures) -> Verdict | None:
+            if f.table is None:
+                return None
+            entries = [f.entry(r, c) for r in self.rows for c in COLUMNS if c.startswith("OHIO")]
+            vals = [e.violations for e in entries if e is not None and e.violations is not None]
+            if not vals:
+                return None
+            zero = all(v == 0 for v in vals)
+            return Verdict(HOLDS if zero else FAILS, zero, (),
+                           f"mean violations per episode over {len(vals)} OHIO entries: "
+                           f"{max(vals):g} at most")
+
+        def sac(f: Figures) -> Verdict | None:
+            return all_of(all_of([
+                keeps_level(f.get(r, "OHIO SAC", f"{r} OHIO SAC"), f.get(r, "behaviour")),
+                at_least(f.get(r, "OHIO SAC", "OHIO SAC"), f.get(r, "E2E SAC"))])
+                for r in ("1W3S-MPC", "1W10S-MPC"))
+
+        rules = [
+            ("OHIO >= E2E with the same algorithm on 1W3S in at least 5 of 8 cells (paper: 5 "
+             "of 8; BC 79.4 vs 80.3 and 95.4 vs 97.1, IQL 96.0 vs 97.6 below)", ohio_vs_e2e),
+            ("E2E CQL collapses on 1W10S (paper -1,220 / -1,678), OHIO CQL less so", cql),
+            ("transfer: OHIO IQL > E2E IQL on 1W10S-CAP (paper 89.9 vs 45.8)",
+             lambda f: above(f.get(cap, "OHIO IQL"), f.get(cap, "E2E IQL"))),
+            ("zero constraint violations for OHIO", violations),
+            ("OHIO SAC >= E2E SAC, OHIO SAC at the behaviour policy's level (paper 96.1 vs "
+             "95.9, 90.7 vs 87.5; behaviour 98.4 / 96.1)", sac)]
+        return [check(name, rule, table, self.paper_table, fixed=("behaviour",))
+                for name, rule in rules]
 
 
 def _violations(result: Any) -> list[float] | None:

@@ -53,6 +53,16 @@ from ohio_opt.experiments import (
     fit_resumable,
     slug,
 )
+from ohio_opt.experiments.claims import (
+    Figures,
+    Verdict,
+    all_of,
+    at_least,
+    at_least_count,
+    check,
+    collapses,
+    keeps_level,
+)
 from ohio_opt.problems.paper import TABLE4
 
 from .collect import collect, evaluate_policy, node_features, relabel_dataset
@@ -212,37 +222,48 @@ class VehicleRoutingDomain(Domain):
 
     # ------------------------------------------------------------------ claims
     def claims(self, table: Any) -> list[ClaimCheck]:
-        def m(row: str, column: str) -> float | None:
-            e = table.get(row, column)
-            return None if e is None else float(e.mean)
+        """The paper's claims about Table 4, checked on ``table`` and on the paper's
+        numbers (three-valued, :mod:`ohio_opt.experiments.claims`; the behaviour column is
+        a fixed policy). Two are restated as what the paper's numbers show:
 
-        out = []
-        pairs = [(r, a, m(r, f"OHIO {a}"), m(r, f"E2E {a}")) for r in self.rows for a in ALGOS]
-        have = [(r, a, o, e) for r, a, o, e in pairs if o is not None and e is not None]
-        fails = [f"{r} {a}: {o:.1f} < {e:.1f}" for r, a, o, e in have if o < e]
-        out.append(ClaimCheck(
-            "OHIO >= E2E with the same algorithm in every cell",
-            (not fails) if have else None,
-            f"holds in {len(have) - len(fails)} of {len(have)}"
-            + (f"; fails: {'; '.join(fails)}" if fails else "")))
-        beh = []
-        for r in self.rows:
-            b = m(r, "behaviour")
-            ohio = {a: v for a in ALGOS if (v := m(r, f"OHIO {a}")) is not None}
-            if b is not None and ohio:
-                best = max(ohio, key=lambda a: ohio[a])
-                beh.append((r, b, best, ohio[best]))
-        out.append(ClaimCheck(
-            "OHIO >= the behaviour policy (paper: NYC INF 98.1 vs 98.5, DISP 94.1 vs 45.8)",
-            all(v >= b for _, b, _, v in beh) if beh else None,
-            "; ".join(f"{r}: OHIO {a} {v:.1f} vs {b:.1f}" for r, b, a, v in beh)))
-        sac = [(c, m(f"{c} INF", "E2E SAC"), m(f"{c} INF", "OHIO SAC")) for c in CITY_ORDER]
-        ok = [(c, e, o) for c, e, o in sac if e is not None and o is not None]
-        out.append(ClaimCheck(
-            "E2E SAC fails while OHIO SAC holds (paper: -35.2 vs 98.0 NYC, -7.7 vs 95.5 "
-            "Shenzhen)", all(o > e for _, e, o in ok) if ok else None,
-            "; ".join(f"{c}: E2E {e:.1f}, OHIO {o:.1f}" for c, e, o in ok)))
-        return out
+        1. OHIO ≥ E2E with the same algorithm in at least 29 of the 32 cells (the paper's
+           Shenzhen INF BC 87.0 < 90.1, PROP BC 83.3 < 85.5 and IQL 83.6 < 86.5 are
+           below: "in every cell" fails on its own numbers).
+        2. The best OHIO agent of a row ≥ the row's behaviour policy in at least 7 of the
+           8 rows (the paper's NYC INF: 98.1 < 98.5).
+        3. E2E SAC collapses (40+ points below the city's INF behaviour policy) while
+           OHIO SAC keeps that level (within 20 points), per city.
+        """
+        def ohio_vs_e2e(f: Figures) -> Verdict | None:
+            return at_least_count(
+                [at_least(f.get(r, f"OHIO {a}", f"{r} OHIO {a}"), f.get(r, f"E2E {a}", "E2E"))
+                 for r in self.rows for a in ALGOS], 29)
+
+        def best_vs_behaviour(f: Figures) -> Verdict | None:
+            parts = []
+            for r in self.rows:
+                ohio = [g for a in ALGOS if (g := f.get(r, f"OHIO {a}", f"{r} OHIO {a}"))]
+                parts.append(None if not ohio else at_least(
+                    max(ohio, key=lambda g: g.mean), f.get(r, "behaviour")))
+            return at_least_count(parts, 7)
+
+        def sac(f: Figures) -> Verdict | None:
+            return all_of(all_of([
+                collapses(f.get(f"{c} INF", "E2E SAC", f"{c} E2E SAC"),
+                          f.get(f"{c} INF", "behaviour", "INF behaviour")),
+                keeps_level(f.get(f"{c} INF", "OHIO SAC", f"{c} OHIO SAC"),
+                            f.get(f"{c} INF", "behaviour", "INF behaviour"))])
+                for c in CITY_ORDER)
+
+        rules = [
+            ("OHIO >= E2E with the same algorithm in at least 29 of 32 cells (paper: 29 of "
+             "32; Shenzhen INF BC, PROP BC and IQL below)", ohio_vs_e2e),
+            ("the best OHIO agent >= the behaviour policy in at least 7 of 8 rows (paper: "
+             "all but NYC INF, 98.1 vs 98.5; DISP 94.1 vs 45.8)", best_vs_behaviour),
+            ("E2E SAC collapses while OHIO SAC keeps the behaviour policy's level (paper: "
+             "-35.2 vs 98.0 NYC, -7.7 vs 95.5 Shenzhen; INF behaviour 98.5 / 90.9)", sac)]
+        return [check(name, rule, table, self.paper_table, fixed=("behaviour",))
+                for name, rule in rules]
 
 
 DOMAIN = VehicleRoutingDomain()

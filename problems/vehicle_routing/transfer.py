@@ -60,6 +60,7 @@ from ohio_opt.experiments import (
     Preset,
     slug,
 )
+from ohio_opt.experiments.claims import Figures, Verdict, above, all_of, at_least, check
 
 from .collect import SEED_STRIDE, collect, evaluate_policy, relabel_dataset
 from .policies import POLICIES
@@ -258,22 +259,40 @@ class TransferDomain(Domain):
 
     # ------------------------------------------------------------------ claims
     def claims(self, table: Any) -> list[ClaimCheck]:
-        """Whether fine-tuning improves on the zero-shot copy, and whether the fine-tuned
-        policy reaches the Shenzhen behaviour policy of its row."""
-        def m(row: str, column: str) -> float | None:
-            e = table.get(row, column)
-            return None if e is None else float(e.mean)
+        """The paper's claims about its fine-tuning figure, checked on ``table``
+        (three-valued, :mod:`ohio_opt.experiments.claims`; the behaviour column is a fixed
+        policy). The paper shows the curves only, so neither is checked on its numbers.
 
-        out = []
-        for claim, base in (("fine-tuning improves on the zero-shot transfer", "zero-shot"),
-                            ("the fine-tuned policy reaches the behaviour policy",
-                             "behaviour")):
-            have = [(r, t, z) for r in self.rows
-                    if (t := m(r, "fine-tuned")) is not None and (z := m(r, base)) is not None]
-            out.append(ClaimCheck(
-                claim, all(t >= z for _, t, z in have) if have else None,
-                "; ".join(f"{r}: fine-tuned {t:.1f} vs {base} {z:.1f}" for r, t, z in have)))
-        return out
+        1. Fine-tuning improves on the zero-shot copy: per row, the fine-tuned score at
+           least the zero-shot one.
+        2. The policy stays above the row's Shenzhen behaviour policy throughout
+           fine-tuning: every point of the stored learning curve (the fine-tuned cell's
+           ``eval_scores``, from the zero-shot copy to the end) above it.
+        """
+        def improves(f: Figures) -> Verdict | None:
+            return all_of(at_least(f.get(r, "fine-tuned", f"{r} fine-tuned"),
+                                   f.get(r, "zero-shot")) for r in self.rows)
+
+        def throughout(f: Figures) -> Verdict | None:
+            parts = []
+            for r in self.rows:
+                curve = f.curve(r, "fine-tuned", "eval_scores", label=f"{r} curve")
+                behaviour = f.get(r, "behaviour")
+                if curve is None or behaviour is None:
+                    continue
+                low = min(curve, key=lambda g: g.mean)
+                part = all_of(above(point, behaviour) for point in curve)
+                if part is not None:
+                    parts.append(Verdict(part.outcome, part.lean, part.reasons,
+                                         f"{r}: lowest of {len(curve)} points {low.mean:.1f} "
+                                         f"vs behaviour {behaviour.mean:.1f}"))
+            return all_of(parts)
+
+        rules = [("fine-tuning improves on the zero-shot transfer", improves),
+                 ("the policy stays above the behaviour policy throughout fine-tuning "
+                  "(every point of the fine-tuning curve)", throughout)]
+        return [check(name, rule, table, self.paper_table, fixed=("behaviour",))
+                for name, rule in rules]
 
 
 def _budget(cell: Cell, context: CellContext) -> dict[str, int]:

@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ohio_opt.experiments import CellOutcome, ClaimCheck, Domain, Preset
+from ohio_opt.experiments import CellOutcome, Domain, Preset
+from ohio_opt.experiments.claims import above, check
 from ohio_opt.problems.paper import PaperCell
 
 PAPER = {("easy", "OHIO BC"): PaperCell(98.0, 2.0), ("easy", "E2E BC"): PaperCell(90.0, 5.0),
@@ -75,11 +76,9 @@ class ToyDomain(Domain):
                            budget={"updates": done})
 
     def claims(self, table):
-        ohio, e2e = table.get("easy", "OHIO BC"), table.get("easy", "E2E BC")
-        if ohio is None or e2e is None:
-            return [ClaimCheck("OHIO beats E2E on easy", None, "entries missing")]
-        return [ClaimCheck("OHIO beats E2E on easy", ohio.mean > e2e.mean,
-                           f"{ohio.mean:.1f} vs {e2e.mean:.1f}")]
+        return [check("OHIO beats E2E on easy",
+                      lambda f: above(f.get("easy", "OHIO BC"), f.get("easy", "E2E BC")),
+                      table, self.paper_table)]
 
     def views(self):
         def gap(table):  # one line per row: OHIO BC minus E2E BC

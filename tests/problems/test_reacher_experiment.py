@@ -74,8 +74,13 @@ def test_claims_on_the_stored_paper_table():
     table = build_table(DOMAIN, Store(ROOT / "results"), "paper")
     assert table.migrated == 3 * len(TABLE1)
     checks = reacher_claims(table)
-    assert [c.holds for c in checks] == [True, True, False, False]
-    assert "99.8 / 93.4" in checks[2].detail
+    # Three seeds, but no record says its learner converged: every verdict is undetermined,
+    # leaning the way the means go; each holds on the paper's own numbers.
+    assert [c.lean for c in checks] == [True, True, False, False]
+    assert {c.verdict for c in checks} == {"undetermined"}
+    assert all("convergence not recorded" in c.reasons for c in checks)
+    assert [c.paper_verdict for c in checks] == ["holds"] * 4
+    assert "HR Observed State 99.8 vs 10; E2E Observed State 93.4 vs 10" in checks[2].text
     hr = table.get("HR", "numerical")
     assert hr is not None and hr.mean == pytest.approx(105.627, abs=1e-3)
     assert hr.std == pytest.approx(26.133, abs=1e-3) and hr.std_seeds == pytest.approx(1.272,

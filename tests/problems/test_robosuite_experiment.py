@@ -144,15 +144,25 @@ def test_claims_read_the_table(tmp_path):
         if cell.dataset == "modified damping" and cell.column.endswith("IQL"):
             value = 20.0
         if cell.dataset == ex.REDUCED_DATA:
-            value = {"Door OHIO": 45.0, "Door HRL-joint": 40.0}[cell.column]
+            value = {"Door OHIO": 67.0, "Door HRL-joint": 62.0}[cell.column]
         store.save(cell, CellOutcome(scores=[value, value], reference=100.0), 1.0)
-    claims = {c.claim.split(" (")[0]: c.holds
-              for c in ex.robosuite_claims(build_table(ex.DOMAIN, store, "quick"))}
-    assert claims["Lift: OHIO ≈ IQL under the original controller"] is True
-    assert claims["Door: OHIO ≈ IQL under the original controller"] is False
-    assert claims["Lift: under the modified damping OHIO holds where IQL drops"] is True
+    checks = ex.robosuite_claims(build_table(ex.DOMAIN, store, "quick"))
+    # The quick preset's seeds and no convergence record: every verdict is undetermined;
+    # the point estimates lean as below, and every claim holds on the paper's numbers.
+    assert {c.verdict for c in checks} == {"undetermined"}
+    assert {c.paper_verdict for c in checks} == {"holds"}
+    claims = {c.claim.split(" (")[0]: c.lean for c in checks}
+    assert claims["Lift: OHIO ≈ IQL under the original controller"] is True  # 85 vs 80
+    assert claims["Door: OHIO ≈ IQL under the original controller"] is False  # 50 vs 90
+    # Lift: OHIO keeps 85 and stays above IQL's 80; Door: IQL keeps its 90 (no collapse).
+    assert claims["Lift: under the modified stiffness OHIO keeps its level and stays above "
+                  "IQL"] is True
+    assert claims["Door: under the modified stiffness OHIO keeps its level while IQL "
+                  "collapses"] is False
+    assert claims["Lift: under the modified damping OHIO keeps its level while IQL "
+                  "collapses"] is True  # OHIO 85 -> 85, IQL 80 -> 20
     assert claims["Observed State and the reduced-goal HRL fail"] is False
-    assert claims["Lift: OHIO beats the joint-goal HRL"] is True
-    assert claims["Door: OHIO beats the joint-goal HRL"] is False
-    # Door's gap: -10 on the full data, +5 on the reduced data.
-    assert claims["Door: OHIO beats the joint-goal HRL by more on reduced data"] is True
+    assert claims["Lift: OHIO beats a working joint-goal HRL"] is True
+    assert claims["Door: OHIO beats a working joint-goal HRL"] is False
+    # Door's gap: -10 on the full data, +5 on the reduced data (HRL-joint working at 62).
+    assert claims["Door: OHIO beats a working joint-goal HRL by more on reduced data"] is True

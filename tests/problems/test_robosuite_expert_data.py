@@ -103,13 +103,16 @@ def test_claims_read_the_table(tmp_path):
     for cell in xd.DOMAIN.cells("quick"):
         value = scores.get(cell.entry, 50.0)
         store.save(cell, CellOutcome(scores=[value], reference=100.0), 1.0)
-    claims = {c.claim.split(" (")[0]: c.holds
-              for c in xd.expert_data_claims(build_table(xd.DOMAIN, store, "quick"))}
+    checks = xd.expert_data_claims(build_table(xd.DOMAIN, store, "quick"))
+    assert {c.verdict for c in checks} == {"undetermined"}  # one score per seed, no record
+    assert {c.paper_verdict for c in checks} == {"holds"}   # of convergence
+    claims = {c.claim.split(" (")[0]: c.lean for c in checks}
     assert claims["OHIO-IL > HIL on the combined data"] is True
     assert claims["OHIO-IQL ≥ OHIO-IL on the combined data"] is False
     assert claims["HIL ≥ OHIO-IL on the expert data"] is True
-    assert claims["OHIO-IL > HRL on the combined data"] is True
-    assert claims["OHIO-IQL > HRL on the combined data"] is True
+    # HRL at 50 is below a working level (60): beating it is not the paper's claim.
+    assert claims["OHIO-IL > a working HRL on the combined data"] is False
+    assert claims["OHIO-IQL > a working HRL on the combined data"] is False
 
 
 @pytest.mark.slow

@@ -517,17 +517,20 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
         assert len(row) == 10
         # Every cell is a score (SAC included) with the paper's figure in parentheses.
         for column, cell in zip(["behaviour", *TABLE4_COLUMNS], row[1:], strict=True):
-            ours, paper = cell[:-1].split(" (")
+            ours, paper = cell[:-1].rsplit(" (", 1)
             assert paper == str(TABLE4[row[0], column]), (row[0], column)
-            mean, std = (float(x) for x in ours.split(" ± "))
+            # One seed prints as "mean (1 seed)", more as "mean ± std".
+            mean, std = ((float(ours.removesuffix(" (1 seed)")), 0.0) if "(1 seed)" in ours
+                         else (float(x) for x in ours.split(" ± ")))
             assert np.isfinite(mean) and std >= 0, row
     # SAC is trained per city: the same cells in the city's four rows.
     assert len({(r[2], r[6]) for r in rows}) == 1
     assert "Budget `quick`" in out and "bc_updates 20" in out
-    claims = out[out.index("Claims:"):]
-    assert "OHIO >= E2E with the same algorithm in every cell" in claims
-    assert "holds in " in claims and " of 16" in claims
-    assert "nyc_brooklyn: E2E " in claims and ", OHIO " in claims
+    claims = out[out.index("Claims (three-valued"):]
+    assert "OHIO >= E2E with the same algorithm in at least 29 of 32 cells" in claims
+    # NYC only: Shenzhen's 16 cells are missing, which leaves the count undetermined.
+    assert " of 32 by the point estimates" in claims and "16 missing" in claims
+    assert "nyc_brooklyn E2E SAC " in claims and "nyc_brooklyn OHIO SAC " in claims
     # The online SAC agents' training profits, read from the stored records.
     assert "- nyc_brooklyn OHIO SAC (1 seed(s)): " in out
     # Diagnostics (a separate mode, not table cells) at 0 and every fifth of the updates.
@@ -788,7 +791,7 @@ def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():
     assert ok and {f: f.stat().st_mtime_ns for f in folder.glob("*.json")} == before
     rows = _table4(text)
     assert [r[0] for r in rows] == list(example.DOMAIN.rows)
-    assert "Budget `reduced`" in text and "Claims:" in text
+    assert "Budget `reduced`" in text and "Claims (three-valued" in text
     assert "- shenzhen_downtown_west OHIO SAC (1 seed(s)): " in text
 
 

@@ -80,8 +80,10 @@ def test_cells_run_through_the_store_into_table4_with_the_claims(cache, tmp_path
     table = build_table(d, store, "quick")
     assert table.get("nyc_brooklyn INF", "OHIO BC") is not None
     claims = {c.claim.split(" (")[0]: c for c in d.claims(table)}
-    assert claims["OHIO >= E2E with the same algorithm in every cell"].holds is not None
-    assert "nyc_brooklyn: E2E " in claims["E2E SAC fails while OHIO SAC holds"].detail
+    count = claims["OHIO >= E2E with the same algorithm in at least 29 of 32 cells"]
+    assert count.verdict == "undetermined" and count.paper_verdict == "holds"
+    assert "nyc_brooklyn E2E SAC " in claims[
+        "E2E SAC collapses while OHIO SAC keeps the behaviour policy's level"].text
     # A second run finds every cell stored and runs none.
     again = run_cells(cells, store=tmp_path / "results", progress=False,
                       domains={"vehicle_routing": d})
@@ -117,7 +119,7 @@ def test_the_example_runs_its_table_through_the_runner(cache, tmp_path):
     assert "| nyc_brooklyn DISP | " in out and "(45.8 ± 0.7)" in out
     assert "shenzhen_downtown_west" not in out.split("Budget")[0]
     assert len(Store(tmp_path / "res").records("vehicle_routing", "quick")) == 8
-    assert "Claims:" in out and "OHIO >= the behaviour policy" in out
+    assert "Claims (three-valued" in out and "the best OHIO agent >= the behaviour policy" in out
     bad = subprocess.run([*cmd[:4], "--cities", "porto"], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode != 0 and "no scenario for ['porto']" in bad.stderr

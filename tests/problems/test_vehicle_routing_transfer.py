@@ -93,8 +93,13 @@ def test_quick_cells_run_through_the_store_with_the_learning_curve(tmp_path, one
     table = build_table(d, Store(tmp_path / "results"), "quick")
     assert table.get("INF", "fine-tuned") is not None
     tuned = scores["fine-tuned"].mean()
-    assert [c.holds for c in d.claims(table)] == [tuned >= scores["zero-shot"].mean(),
-                                                  tuned >= scores["behaviour"].mean()]
+    # One seed: undetermined, leaning the way the point estimates go (the whole curve
+    # against the behaviour policy); the paper prints a figure, not numbers.
+    checks = d.claims(table)
+    assert [c.verdict for c in checks] == ["undetermined"] * 2
+    assert [c.paper_verdict for c in checks] == ["not checked"] * 2
+    assert [c.lean for c in checks] == [tuned >= scores["zero-shot"].mean(),
+                                        min(m["eval_scores"]) > scores["behaviour"].mean()]
     again = run_cells(cells, store=tmp_path / "results", cache=cache, progress=False,
                       domains={d.name: d})
     assert again.ok and not again.done and len(again.skipped) == len(cells)
