@@ -10,6 +10,19 @@ with a fixed budget, not a trial of a hyper-parameter search; Core tasks give ex
 scheduling needed (per-task ``num_cpus`` / ``num_gpus``, retries when a worker dies)
 without Tune's trial directories, reporters and search state, and results go to our own
 store rather than Tune's. ``ray`` is imported only when ``backend="ray"``.
+
+**Provenance per cell.** Each cell reads, where it starts (on the Ray worker that runs
+it), the commit of the repository holding its domain's code and the uncommitted changes
+of that code (:func:`ohio_opt.experiments.provenance.tree_state`: the domain's package and
+``ohio_opt``'s computing packages; edits to results, READMEs or tests do not count). A
+cell whose code has uncommitted changes is refused unless ``allow_dirty`` is given; then
+its record keeps the diff's SHA-256 and the changed files. Outside a git checkout (an
+installed package, or no ``git``) the commit is None with the reason, and nothing is
+refused. The record's ``provenance`` also holds the code fingerprint that keyed the cell's
+shared artefacts and the artefacts it reused from another cell or process
+(:attr:`CellContext.reused`). A module imported before the cell started keeps the code it
+was imported with: when the commit at the cell's start differs from the one at the run's
+start, ``run_commit`` says so.
 """
 
 from __future__ import annotations
@@ -27,12 +40,30 @@ from ohio_opt.errors import InputError
 
 from .cells import Cell
 from .domain import CellContext, CellOutcome, Domain, domain
+from .provenance import TreeState, code_fingerprint, tree_state
 from .resources import worker_threads
 from .store import Store, run_info
 
-__all__ = ["run_cells", "RunReport", "CellFailure", "execute_cell", "BACKENDS"]
+__all__ = ["run_cells", "RunReport", "CellFailure", "execute_cell", "BACKENDS",
+           "ALLOW_DIRTY_ENV"]
 
 BACKENDS = ("local", "ray")
+ALLOW_DIRTY_ENV = "OHIO_ALLOW_DIRTY"
+"""An environment variable: ``1`` (or ``true``, ``yes``) acts as ``allow_dirty=True``."""
+
+
+def _env_allows_dirty() -> bool:
+    return os.environ.get(ALLOW_DIRTY_ENV, "").strip().lower() in ("1", "true", "yes")
+
+
+def _dirty_message(dom: Domain, state: TreeState, when: str) -> str:
+    files = ", ".join(state.changed[:8]) + (f" and {len(state.changed) - 8} more"
+                                            if len(state.changed) > 8 else "")
+    return (f"the code of domain {dom.name!r} has uncommitted changes {when} ({files}), so "
+            f"a cell run from it could not be reproduced from its commit "
+            f"{(state.commit or '')[:12]}. Commit the changes, or pass allow_dirty=True "
+            "(`ohio run ... --allow-dirty`) to store its cells anyway, with the diff's hash "
+            "and the changed files recorded.")
 
 
 @dataclass(frozen=True)
@@ -74,18 +105,31 @@ def _indent(text: str) -> str:
 
 
 def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: str = "cpu",
-                 threads: int = 1, clear: bool = True) -> dict[str, Any]:
+                 threads: int = 1, clear: bool = True,
+                 allow_dirty: bool = False) -> dict[str, Any]:
     """Run one cell where this is called (the Ray task's body, and the local backend's).
 
-    The cell runs inside :func:`worker_threads` with ``threads`` threads (torch's,
-    CasADi's and ``OMP_NUM_THREADS``, whatever the caller's environment says). Returns
-    ``{"outcome", "wall_seconds", "machine"}``; the outcome's budget is the preset's sizes
-    updated with what the domain reported. With ``clear`` the cell's checkpoints are
-    removed once it has finished; the runner passes ``clear=False`` and removes them only
-    after the result is stored, so a run interrupted in between resumes from them.
+    At the cell's start the commit and the uncommitted changes of its domain's code are read
+    here (:func:`~ohio_opt.experiments.provenance.tree_state`); with uncommitted changes
+    the cell is refused (an InputError) unless ``allow_dirty``. The cell runs inside
+    :func:`worker_threads` with ``threads`` threads (torch's, CasADi's and
+    ``OMP_NUM_THREADS``, whatever the caller's environment says), its shared artefacts
+    keyed with its code's fingerprint. Returns ``{"outcome", "wall_seconds", "machine",
+    "provenance"}``; the outcome's budget is the preset's sizes updated with what the
+    domain reported; ``provenance`` holds ``per_cell`` (True), ``commit`` (None with
+    ``commit_reason`` outside a git checkout), ``dirty`` (with ``diff_sha256`` and
+    ``changed_files``), ``code`` and ``reused`` (:attr:`CellContext.reused`). With
+    ``clear`` the cell's checkpoints are removed once it has finished; the runner passes
+    ``clear=False`` and removes them only after the result is stored, so a run interrupted
+    in between resumes from them.
     """
+    module = type(dom).__module__
+    state = tree_state(module)
+    if state.dirty and not allow_dirty:
+        raise InputError(_dirty_message(dom, state, f"at the start of the cell {cell.id}"))
+    code = code_fingerprint(module)
     context = CellContext(cell, dom.preset(cell.preset), root=cache, device=device,
-                          threads=threads)
+                          threads=threads, code=code, commit=state.commit)
     t0 = time.perf_counter()
     with worker_threads(threads):
         outcome = dom.run_cell(cell, context)
@@ -96,9 +140,12 @@ def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: s
     outcome.budget = {**context.budget, **outcome.budget}
     if clear:
         context.clear_checkpoints()
+    provenance = {"per_cell": True, **state.to_dict(), "code": code,
+                  "reused": list(context.reused)}
     return {"outcome": outcome, "wall_seconds": wall,
             "machine": {"cores": os.cpu_count(), "hostname": platform.node(),
-                        "threads": threads, "device": device}}
+                        "threads": threads, "device": device},
+            "provenance": provenance}
 
 
 def _clear(dom: Domain, cell: Cell, cache: str | None) -> None:
@@ -117,7 +164,8 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
               device: str = "cpu", cpus_per_cell: int = 1,
               store: Store | str | os.PathLike[str] = "results", progress: bool = True,
               command: str | None = None, cache: str | os.PathLike[str] | None = None,
-              max_retries: int = 3, domains: dict[str, Domain] | None = None) -> RunReport:
+              max_retries: int = 3, domains: dict[str, Domain] | None = None,
+              allow_dirty: bool = False) -> RunReport:
     """Run every cell of ``cells`` that ``store`` lacks and store each result as it arrives.
 
     Parameters
@@ -145,6 +193,19 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
     max_retries
         Ray only: how often a cell whose worker died is started again; it resumes from its
         checkpoint. A cell that raises is not retried.
+    allow_dirty
+        Run and store cells whose domain's code has uncommitted changes (their records keep
+        the diff's hash and the changed files). Without it (the default) such a run is
+        refused before any work, with a message saying to commit or pass ``allow_dirty``;
+        a cell whose code became dirty after the run started fails with that message and
+        is not stored. The environment variable ``OHIO_ALLOW_DIRTY=1``
+        (:data:`ALLOW_DIRTY_ENV`) has the same effect, for test suites and scripts run
+        from a development tree. Outside a git checkout nothing is refused (the records
+        say why they have no commit).
+
+    Each cell's record holds the provenance read where and when the cell started (see
+    :func:`execute_cell`); ``run_commit`` is added when the commit at the run's start
+    differs.
 
     Returns a :class:`RunReport`; failed cells are in ``report.failed`` with tracebacks.
     """
@@ -165,14 +226,22 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
     todo: list[Cell] = []
     for cell in dict.fromkeys(cells):
         (report.skipped if st.has(cell) else todo).append(cell)
-    info = run_info(command=command, device=device)
+    allow = bool(allow_dirty) or _env_allows_dirty()
+    run_commits: dict[str, str | None] = {}
+    for name in dict.fromkeys(c.domain for c in todo):  # refuse before any work
+        state = tree_state(type(doms[name]).__module__)
+        if state.dirty and not allow:
+            raise InputError(_dirty_message(doms[name], state, "in this tree"))
+        run_commits[name] = state.commit
+    info = {**run_info(command=command, device=device), "run_commits": run_commits}
     cache_s = None if cache is None else str(Path(cache).resolve())
     bar = _Progress(len(todo), progress)
     try:
         if backend == "local":
-            _run_local(todo, doms, st, info, cache_s, device, cpus_per_cell, report, bar)
+            _run_local(todo, doms, st, info, cache_s, device, cpus_per_cell, allow, report,
+                       bar)
         else:
-            _run_ray(todo, doms, st, info, cache_s, device, cpus_per_cell, address,
+            _run_ray(todo, doms, st, info, cache_s, device, cpus_per_cell, allow, address,
                      max_retries, report, bar)
     finally:
         bar.close()
@@ -182,17 +251,24 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
 
 def _store(st: Store, cell: Cell, result: dict[str, Any], info: dict[str, Any]) -> None:
     machine = {**info["machine"], **result["machine"]}
-    st.save(cell, result["outcome"], result["wall_seconds"], {**info, "machine": machine})
+    provenance = dict(result["provenance"])
+    run_commit = info["run_commits"].get(cell.domain)
+    if run_commit != provenance["commit"]:
+        provenance["run_commit"] = run_commit
+    rest = {k: v for k, v in info.items() if k != "run_commits"}
+    st.save(cell, result["outcome"], result["wall_seconds"],
+            {**rest, "machine": machine, "commit": provenance["commit"],
+             "provenance": provenance})
 
 
 def _run_local(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[str, Any],
-               cache: str | None, device: str, threads: int, report: RunReport,
-               bar: _Progress) -> None:
+               cache: str | None, device: str, threads: int, allow_dirty: bool,
+               report: RunReport, bar: _Progress) -> None:
     for cell in todo:
         bar.update(running=1)
         try:
             result = execute_cell(doms[cell.domain], cell, cache=cache, device=device,
-                                  threads=threads, clear=False)
+                                  threads=threads, clear=False, allow_dirty=allow_dirty)
         except Exception as err:  # one failing cell never stops the others
             report.failed.append(CellFailure(cell, f"{type(err).__name__}: {err}",
                                              traceback.format_exc()))
@@ -205,7 +281,8 @@ def _run_local(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[
 
 
 def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[str, Any],
-             cache: str | None, device: str, cpus: int, address: str | None,
+             cache: str | None, device: str, cpus: int, allow_dirty: bool,
+             address: str | None,
              max_retries: int, report: RunReport, bar: _Progress) -> None:
     try:
         import ray
@@ -232,7 +309,8 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
         clear = ray.remote(num_cpus=0)(_clear)
         cleared: list[Any] = []
         refs = {name: ray.put(doms[name]) for name in {c.domain for c in todo}}
-        pending = {task.remote(refs[c.domain], c, cache, device, cpus): c for c in todo}
+        pending = {task.remote(refs[c.domain], c, cache, device, cpus, allow_dirty): c
+                   for c in todo}
         total_cpus = float(ray.cluster_resources().get("CPU", cpus))
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
@@ -265,11 +343,11 @@ def _run_ray(todo: list[Cell], doms: dict[str, Domain], st: Store, info: dict[st
 
 
 def _ray_task(dom: Domain, cell: Cell, cache: str | None, device: str,
-              threads: int) -> dict[str, Any]:
+              threads: int, allow_dirty: bool) -> dict[str, Any]:
     import ray
 
     result = execute_cell(dom, cell, cache=cache, device=device, threads=threads,
-                          clear=False)
+                          clear=False, allow_dirty=allow_dirty)
     return {**result, "node": ray.get_runtime_context().get_node_id()}
 
 

@@ -3,7 +3,22 @@
 ``Store(root)`` keeps ``<root>/<domain>/<preset>/<cell.id>.json``. A record holds the cell,
 the raw score of every evaluation episode with their mean and std, the normalisation
 reference, constraint violations, extra metrics, the resolved budget, the wall time, the
-machine (cores, device), the commit, the exact command and the package versions.
+machine (cores, device), the commit, the exact command, the package versions and the
+cell's ``provenance``.
+
+**Provenance.** A record written by the runner holds ``provenance`` read at the cell's
+start (``per_cell``: True): ``commit`` (None outside a git checkout, with
+``commit_reason``), ``dirty`` (with ``diff_sha256`` and ``changed_files``), ``code`` (the
+fingerprint keying its shared artefacts), ``reused`` (the shared artefacts another cell or
+process built, each ``{"key", "built_by"}``) and ``run_commit`` when the run had started at
+another commit. Older records have none: their ``commit`` was read once at the run's start.
+:attr:`CellRecord.provenance_issues` lists, without git, what a record's provenance lacks
+(uncommitted changes, no commit, no package versions, training that took longer than the
+cell ran with no reuse recorded, and the findings :func:`mark_provenance` wrote into it);
+:func:`audit` adds what git says about the record's commit (absent from the repository, or
+lacking the domain's code) and :func:`mark_provenance` writes those findings into the
+records once, so that tables read the same verdict on every machine. Neither changes a
+stored number.
 """
 
 from __future__ import annotations
@@ -28,24 +43,11 @@ from ohio_opt.errors import DatasetError, InputError
 from .cells import Cell
 from .domain import CellOutcome
 
-__all__ = ["Store", "CellRecord", "run_info", "FORMAT"]
+__all__ = ["Store", "CellRecord", "run_info", "audit", "mark_provenance", "FORMAT"]
 
 FORMAT = "ohio-opt/cell-result/1"
 _PACKAGES = ("ohio-opt", "numpy", "scipy", "casadi", "cvxpy", "torch", "gymnasium", "mujoco",
              "dm-control", "robosuite", "ray")
-
-
-def _commit(cwd: Path | None = None) -> str:
-    where = cwd or Path(__file__).resolve().parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True,
-                              text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=where, capture_output=True, text=True, timeout=10,
-                               check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return f"{head} (with uncommitted changes)" if dirty else head
 
 
 def _versions() -> dict[str, str]:
@@ -59,11 +61,14 @@ def _versions() -> dict[str, str]:
 
 
 def run_info(command: str | None = None, device: str = "cpu") -> dict[str, Any]:
-    """What every record of one run shares: command, commit, machine, package versions."""
+    """What every record of one run shares: command, machine, package versions.
+
+    The commit is not among them: the runner reads it at each cell's start (the record's
+    ``commit`` and ``provenance``).
+    """
     return {
         "command": command if command is not None else " ".join(
             [Path(sys.argv[0]).name if sys.argv and sys.argv[0] else "python", *sys.argv[1:]]),
-        "commit": _commit(),
         "machine": {"cores": os.cpu_count(), "device": device, "platform": platform.platform(),
                     "hostname": platform.node()},
         "versions": _versions(),
@@ -78,8 +83,59 @@ class CellRecord:
     outcome: CellOutcome
     wall_seconds: float
     info: dict[str, Any] = field(default_factory=dict)
-    """command, commit, machine, versions, finished (time), and ``migrated`` for records
-    converted from an older results file."""
+    """command, commit, provenance, machine, versions, finished (time), and ``migrated`` for
+    records converted from an older results file."""
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        """The record's ``provenance`` (empty for a record older than per-cell provenance)."""
+        value = self.info.get("provenance")
+        return dict(value) if isinstance(value, Mapping) else {}
+
+    @property
+    def provenance_issues(self) -> list[str]:
+        """What this record's provenance lacks, one sentence each; empty when complete.
+
+        Read from the record alone (no git): uncommitted changes when the cell ran; no
+        commit; no package versions; a training that took more than twice the cell's wall
+        time (``metrics["train_seconds"]`` plus ``pretrain_seconds``) while no reused
+        artefact is recorded, so another cell or process trained it unsaid; and what
+        :func:`mark_provenance` found in git and wrote into ``provenance["incomplete"]``.
+        """
+        prov = self.provenance
+        issues: list[str] = []
+        commit = self.info.get("commit")
+        if prov.get("per_cell"):
+            if prov.get("commit") is None:
+                issues.append("no commit: " + str(prov.get("commit_reason") or "not recorded"))
+            if prov.get("dirty"):
+                files = list(prov.get("changed_files") or [])
+                shown = ", ".join(files[:5]) + (f" and {len(files) - 5} more"
+                                                if len(files) > 5 else "")
+                issues.append(f"run from a tree with uncommitted changes ({shown}; diff "
+                              f"sha256 {str(prov.get('diff_sha256'))[:12]})")
+        elif not isinstance(commit, str) or not commit or commit == "unknown":
+            issues.append("no commit recorded")
+        elif "uncommitted" in commit:
+            issues.append(f"run from a tree with uncommitted changes at "
+                          f"{commit.split()[0][:12]} (which changes was not recorded)")
+        if not self.info.get("versions"):
+            issues.append("no package versions recorded")
+        train = _seconds(self.outcome.metrics.get("train_seconds")) + _seconds(
+            self.outcome.metrics.get("pretrain_seconds"))
+        if train > 2.0 * self.wall_seconds and not prov.get("reused"):
+            issues.append(f"its training took {train:.0f} s, more than twice the cell's "
+                          f"{self.wall_seconds:.0f} s: another cell or process trained it, "
+                          "and the record does not say which")
+        for line in prov.get("incomplete") or []:
+            if line not in issues:
+                issues.append(str(line))
+        return issues
+
+    @property
+    def provenance_ok(self) -> bool:
+        """Whether :attr:`provenance_issues` is empty."""
+        return not self.provenance_issues
 
     def to_dict(self) -> dict[str, Any]:
         scores = np.asarray(self.outcome.scores, dtype=float)
@@ -208,3 +264,108 @@ class Store:
         base = self.root / domain
         return sorted(p.name for p in base.glob("*")
                       if p.is_dir() and any(self._is_record(f) for f in p.glob("*.json")))
+
+
+def _seconds(value: Any) -> float:
+    """A metric of seconds as one number: a number, or the sum of a mapping's numbers."""
+    if isinstance(value, bool):
+        return 0.0
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, Mapping):
+        return float(sum(_seconds(v) for v in value.values()))
+    return 0.0
+
+
+def _record_commit(record: CellRecord) -> str | None:
+    prov = record.provenance
+    if prov.get("per_cell"):
+        value = prov.get("commit")
+        return value if isinstance(value, str) else None
+    commit = record.info.get("commit")
+    if not isinstance(commit, str) or not commit.strip() or commit == "unknown":
+        return None
+    return commit.split()[0]
+
+
+def _domain_code(name: str) -> tuple[Path, str]:
+    """The git checkout holding domain ``name``'s module, and that file's path in it."""
+    from .domain import domain
+    from .provenance import _git, _module_file
+
+    module = type(domain(name)).__module__
+    file = _module_file(module)
+    if file is None:
+        raise InputError(f"domain {name!r} is defined in {module!r}, which has no file to "
+                         "check commits against.")
+    try:
+        root = Path(_git(["rev-parse", "--show-toplevel"], file.parent).decode().strip())
+    except (OSError, subprocess.SubprocessError) as err:
+        raise InputError(f"the audit reads git, but {file} is not in a git checkout ({err}); "
+                         "run it in the repository that holds the domain's code.") from None
+    return root, file.relative_to(root).as_posix()
+
+
+def _git_findings(commit: str, root: Path, rel: str, seen: dict[tuple[str, str], list[str]]
+                  ) -> list[str]:
+    from .provenance import _git
+
+    if (commit, rel) in seen:
+        return seen[(commit, rel)]
+    out: list[str] = []
+    try:
+        _git(["rev-parse", "--verify", "--quiet", f"{commit}^{{commit}}"], root)
+    except (OSError, subprocess.SubprocessError):
+        out.append(f"its commit {commit[:12]} is not in this repository")
+    else:
+        try:
+            _git(["cat-file", "-e", f"{commit}:{rel}"], root)
+        except (OSError, subprocess.SubprocessError):
+            out.append(f"its commit {commit[:12]} lacks {rel}, the domain's code (not yet "
+                       "committed when the cell ran)")
+    seen[(commit, rel)] = out
+    return out
+
+
+def audit(store: Store, domain: str, preset: str | None = None
+          ) -> list[tuple[CellRecord, list[str]]]:
+    """Every record of ``domain`` (at ``preset``) with its provenance issues, git's included.
+
+    The issues are :attr:`CellRecord.provenance_issues` and what git says about the
+    record's commit in the checkout holding the domain's code: not in the repository, or
+    lacking the domain's module file. Needs that checkout (an InputError otherwise).
+    """
+    root, rel = _domain_code(domain)
+    seen: dict[tuple[str, str], list[str]] = {}
+    out = []
+    for rec in store.records(domain, preset):
+        issues = rec.provenance_issues
+        commit = _record_commit(rec)
+        if commit is not None:
+            issues += [f for f in _git_findings(commit, root, rel, seen) if f not in issues]
+        out.append((rec, issues))
+    return out
+
+
+def mark_provenance(store: Store, domain: str, preset: str | None = None) -> list[Path]:
+    """Write :func:`audit`'s findings into the records older than per-cell provenance.
+
+    Each such record gets ``provenance = {"per_cell": False, "incomplete": [issues]}`` (an
+    empty list when it has none); nothing else of the file changes. Records written with
+    per-cell provenance are left alone. Returns the paths of the files that changed.
+    """
+    changed = []
+    for rec, issues in audit(store, domain, preset):
+        if rec.provenance.get("per_cell"):
+            continue
+        path = store.path(rec.cell)
+        text = path.read_text()
+        data = json.loads(text)
+        new = {"per_cell": False, "incomplete": issues}
+        if data.get("provenance") == new:
+            continue
+        data["provenance"] = new
+        with atomic_write(path) as fh:
+            fh.write((json.dumps(data, indent=1, sort_keys=False) + "\n").encode())
+        changed.append(path)
+    return changed
