@@ -331,7 +331,8 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
 
 def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, seed: int,
               settings: AgentSettings | None = None,
-              warmup_steps: int = SAC_WARMUP_STEPS, num_envs: int = 1
+              warmup_steps: int = SAC_WARMUP_STEPS, num_envs: int = 1,
+              validate: Any = None, validate_every: int | None = None
               ) -> tuple[SAC, np.ndarray]:
     """Train a ``kind`` SAC agent online from scratch on ``scenario``'s city.
 
@@ -355,6 +356,9 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     num_envs : int
         Episodes run side by side (:func:`make_vector_env`; ``episodes`` a multiple of
         it), one update per transition as with one: 1 (default) runs :func:`make_env`.
+    validate, validate_every
+        ``validate(learner) -> float`` scored every ``validate_every`` episodes
+        (``SAC.train_online``; the curve in ``learner.validation_curve``); None: not scored.
 
     Returns
     -------
@@ -372,7 +376,8 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     sac.normalizer.fit(observations)
     env = (make_env(kind, scenario, sac) if num_envs == 1
            else make_vector_env(kind, scenario, sac, num_envs))
-    returns = sac.train_online(env, episodes, seed=seed * SEED_STRIDE + 1, progress=False)
+    returns = sac.train_online(env, episodes, seed=seed * SEED_STRIDE + 1, progress=False,
+                               validate=validate, validate_every=validate_every)
     return sac, np.asarray(returns, dtype=float)
 
 

@@ -16,12 +16,19 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   code's 500 twenty-step episodes, 10,000 transitions, by default) and relabelled with the
   rebalancing LP's ``dual_lp`` inverse for OHIO.
 - Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width, trained
-  for the preset's updates with checkpoints in the cell's folder (``fit_resumable``: an
+  for the preset's updates with checkpoints in the cell's folder (as ``fit_resumable``: an
   interrupted cell resumes), deployed through the LP (OHIO) or as edge flows (E2E) and
-  evaluated on the evaluation episodes (``agents.agent_returns``).
+  evaluated on the evaluation episodes (``agents.agent_returns``). Before training and
+  every ``updates / VALIDATION_POINTS`` updates the deployed agent's mean profit on
+  ``validation_episodes`` episodes from ``VALIDATION_SEED`` (never the evaluation
+  episodes, nor the datasets') is the record's ``validation_curve`` (raw profit; steps in
+  updates), from which ``converged`` is judged.
 - SAC learns online from scratch, one agent per city, family and seed, shared by the
   city's four rows (``agents.train_sac``; observation statistics fitted on the city's four
-  behaviour datasets pooled); its training profits are kept in the metrics.
+  behaviour datasets pooled); its training profits are kept in the metrics, its
+  validation curve (the same validation episodes, every ``sac_episodes /
+  VALIDATION_POINTS`` episodes; steps in episodes) in the record. The behaviour cells
+  train nothing (``learner`` False, no curve).
 - Settings (``agents.AgentSettings``): IQL discount 0.97, temperature 3, expectile 0.9,
   batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10 sampled
   actions, no Lagrange; BC mean squared error, learning rate 1e-3; SAC discount 0.97,
@@ -50,7 +57,6 @@ from ohio_opt.experiments import (
     ClaimCheck,
     Domain,
     Preset,
-    fit_resumable,
     slug,
 )
 from ohio_opt.experiments.claims import (
@@ -63,6 +69,7 @@ from ohio_opt.experiments.claims import (
     collapses,
     keeps_level,
 )
+from ohio_opt.experiments.convergence import validation_interval
 from ohio_opt.problems.paper import TABLE4
 
 from .collect import collect, evaluate_policy, node_features, relabel_dataset
@@ -75,14 +82,16 @@ CITY_ORDER = ("nyc_brooklyn", "shenzhen_downtown_west")
 ROWS: dict[str, tuple[str, str]] = {f"{c} {p}": (c, p) for c in CITY_ORDER for p in POLICIES}
 ALGOS = ("SAC", "BC", "IQL", "CQL")
 COLUMNS = ("behaviour", *(f"E2E {a}" for a in ALGOS), *(f"OHIO {a}" for a in ALGOS))
-# Request seeds: datasets and evaluation never share episodes (the example's streams).
-EVAL_SEED, DATA_SEED = 100, 200
+# Request seeds: datasets, evaluation and validation never share episodes (the example's
+# streams; validation is ours).
+EVAL_SEED, DATA_SEED, VALIDATION_SEED = 100, 200, 300
 
 
 def _sizes(**over: Any) -> dict[str, Any]:
     base = {"dataset_episodes": 500, "eval_episodes": 5, "width": 64,
             "bc_updates": 1000, "iql_updates": 1000, "cql_updates": 200,
-            "checkpoint_every": 500, "sac_episodes": 20, "sac_warmup": 100}
+            "checkpoint_every": 500, "sac_episodes": 20, "sac_warmup": 100,
+            "validation_episodes": 2}
     base.update(over)
     return base
 
@@ -90,7 +99,8 @@ def _sizes(**over: Any) -> dict[str, Any]:
 PRESETS = {
     "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
                                     bc_updates=20, iql_updates=20, cql_updates=5,
-                                    checkpoint_every=10, sac_episodes=2, sac_warmup=20),
+                                    checkpoint_every=10, sac_episodes=2, sac_warmup=20,
+                                    validation_episodes=1),
                     seeds=(0,), description="CI smoke run: seconds per cell"),
     "reduced": Preset("reduced", _sizes(), seeds=(0,),
                       description="width 64, 1,000 updates (CQL 200), 500-episode datasets, "
@@ -135,6 +145,7 @@ class VehicleRoutingDomain(Domain):
         if cell.column == "behaviour":
             stats = evaluate_policy(sc, policy, episodes, EVAL_SEED)
             return CellOutcome(scores=[s.profit for s in stats], reference=reference,
+                               learner=False,
                                metrics={"served": float(np.mean(
                                    [s.served / max(s.requests, 1) for s in stats]))},
                                budget={"policy": policy, "eval_episodes": episodes})
@@ -142,7 +153,9 @@ class VehicleRoutingDomain(Domain):
             scores, metrics, used = self._sac(cell, context, city)
         else:
             scores, metrics, used = self._offline(cell, context, city, policy)
+        curve = metrics.pop("validation_curve")
         return CellOutcome(scores=scores, reference=reference, metrics=metrics,
+                           validation_curve=curve, learner=True,
                            budget={"eval_episodes": episodes, **used})
 
     # ------------------------------------------------------------------ artefacts
@@ -175,15 +188,25 @@ class VehicleRoutingDomain(Domain):
         data = (ohio_dataset(high, sc.n_regions, learner) if kind == "OHIO"
                 else e2e_dataset(traj, sc, learner))
         steps = settings.steps_for(algo)
+        n_val = int(b["validation_episodes"])
+        every = validation_interval(max(1, steps))
         t0 = time.perf_counter()
-        fit_resumable(learner, data, steps, context, name=slug(f"{kind}-{algo}"),
-                      every=max(1, min(int(b["checkpoint_every"]), steps)))
+        # fit_resumable's checkpointing, with the validation curve (kept in the checkpoint).
+        context.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        learner.fit(data, steps,
+                    checkpoint_path=context.checkpoint_dir / f"{slug(f'{kind}-{algo}')}.pt",
+                    checkpoint_interval=max(1, min(int(b["checkpoint_every"]), steps)),
+                    progress=False, validate_every=every,
+                    validate=lambda a: float(np.mean(agent_returns(kind, a, sc, n_val,
+                                                                   VALIDATION_SEED))))
         seconds = time.perf_counter() - t0
         scores = agent_returns(kind, learner, sc, int(b["eval_episodes"]), EVAL_SEED)
         used = {"family": kind, "width": settings.hidden, "updates": steps,
                 "dataset_episodes": int(traj.metadata["episodes"]),
-                "dataset_transitions": len(traj), "batch_size": settings.batch_size}
-        return [float(v) for v in scores], {"train_seconds": seconds}, used
+                "dataset_transitions": len(traj), "batch_size": settings.batch_size,
+                "validation_every": every, "validation_episodes": n_val}
+        return [float(v) for v in scores], {"train_seconds": seconds,
+                                            "validation_curve": learner.validation_curve}, used
 
     def _sac(self, cell: Cell, context: CellContext, city: str
              ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
@@ -196,8 +219,10 @@ class VehicleRoutingDomain(Domain):
         sc = load_scenario(city)
         settings = self._settings(context, "SAC")
         episodes, warmup = int(b["sac_episodes"]), int(b["sac_warmup"])
+        n_val, every = int(b["validation_episodes"]), validation_interval(episodes)
         key = ("sac", city, kind, cell.seed, settings.hidden, episodes, warmup,
-               int(b["dataset_episodes"]), CITIES[city].step_minutes)
+               int(b["dataset_episodes"]), CITIES[city].step_minutes, "validation", n_val,
+               every, VALIDATION_SEED)
         folder = context.cache_dir / "training" / slug("-".join(str(k) for k in key))[:120]
 
         def build() -> dict[str, Any]:
@@ -205,20 +230,25 @@ class VehicleRoutingDomain(Domain):
                 node_features(self._datasets(context, city, p)[0].observations, sc.n_regions)
                 for p in POLICIES])
             t0 = time.perf_counter()
-            sac, returns = train_sac(kind, sc, features, episodes, cell.seed, settings, warmup)
+            sac, returns = train_sac(
+                kind, sc, features, episodes, cell.seed, settings, warmup, validate_every=every,
+                validate=lambda a: float(np.mean(agent_returns(kind, a, sc, n_val,
+                                                               VALIDATION_SEED))))
             folder.mkdir(parents=True, exist_ok=True)
             sac.save(folder / "last.pt")
             return {"last": str(folder / "last.pt"), "returns": [float(r) for r in returns],
-                    "seconds": time.perf_counter() - t0}
+                    "curve": sac.validation_curve, "seconds": time.perf_counter() - t0}
 
         run = context.shared(key, build)
         edges = None if kind == "OHIO" else sc.edges
         sac = SAC.from_checkpoint(run["last"], graph=Graph(sc.adjacency), action_edges=edges)
         scores = agent_returns(kind, sac, sc, int(b["eval_episodes"]), EVAL_SEED)
         used = {"family": kind, "width": settings.hidden, "sac_episodes": episodes,
-                "sac_warmup": warmup, "env_steps": episodes * sc.settings.episode_steps}
+                "sac_warmup": warmup, "env_steps": episodes * sc.settings.episode_steps,
+                "validation_every_episodes": every, "validation_episodes": n_val}
         return ([float(v) for v in scores],
-                {"train_seconds": run["seconds"], "training_returns": run["returns"]}, used)
+                {"train_seconds": run["seconds"], "training_returns": run["returns"],
+                 "validation_curve": run["curve"]}, used)
 
     # ------------------------------------------------------------------ claims
     def claims(self, table: Any) -> list[ClaimCheck]:

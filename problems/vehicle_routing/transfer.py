@@ -23,6 +23,14 @@ many online episodes, every ``eval_every`` episodes, 0 = zero-shot, and at the e
 ``training_scores`` (each stochastic training episode), ``zero_shot``, ``behaviour`` and
 ``critic_only_episodes``.
 
+Validation (never the evaluation episodes): the ``zero-shot`` cell's curve is the CQL
+pretraining's, its deployed agent's mean profit on ``validation_episodes`` NYC episodes
+from ``VALIDATION_SEED`` before training and every ``cql_updates / VALIDATION_POINTS``
+updates; the ``fine-tuned`` cell's is the fine-tuning's, the same on Shenzhen every
+``online_episodes / VALIDATION_POINTS`` episodes (steps in episodes). Both are the
+record's ``validation_curve`` (raw profit), from which ``converged`` is judged; the
+behaviour cells train nothing (``learner`` False).
+
 The CQL pretraining is shared by a seed's two agent cells (``CellContext.shared``) and
 checkpointed every ``checkpoint_every`` updates in the shared cache, so an interrupted run
 resumes it; the online fine-tuning restarts with its cell.
@@ -61,6 +69,7 @@ from ohio_opt.experiments import (
     slug,
 )
 from ohio_opt.experiments.claims import Figures, Verdict, above, all_of, at_least, check
+from ohio_opt.experiments.convergence import validation_interval
 
 from .collect import SEED_STRIDE, collect, evaluate_policy, relabel_dataset
 from .policies import POLICIES
@@ -70,17 +79,18 @@ __all__ = ["COLUMNS", "DOMAIN", "SOURCE", "TARGET", "TransferDomain"]
 
 SOURCE, TARGET = "nyc_brooklyn", "shenzhen_downtown_west"
 COLUMNS = ("behaviour", "zero-shot", "fine-tuned")
-# The Table 4 domain's request streams: datasets and evaluation never share episodes.
-EVAL_SEED, DATA_SEED = 100, 200
+# The Table 4 domain's request streams: datasets, evaluation and validation never share
+# episodes.
+EVAL_SEED, DATA_SEED, VALIDATION_SEED = 100, 200, 300
 _OVERRIDABLE = ("dataset_episodes", "eval_episodes", "width", "cql_updates",
                 "checkpoint_every", "online_episodes", "critic_episodes", "eval_every",
-                "num_envs")
+                "num_envs", "validation_episodes")
 
 
 def _sizes(**over: Any) -> dict[str, Any]:
     base = {"dataset_episodes": 500, "eval_episodes": 10, "width": 64, "cql_updates": 200,
             "checkpoint_every": 500, "online_episodes": 30, "critic_episodes": 6,
-            "eval_every": 10, "num_envs": 1}
+            "eval_every": 10, "num_envs": 1, "validation_episodes": 3}
     base.update(over)
     return base
 
@@ -88,7 +98,7 @@ def _sizes(**over: Any) -> dict[str, Any]:
 PRESETS = {
     "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
                                     cql_updates=5, checkpoint_every=5, online_episodes=2,
-                                    critic_episodes=1, eval_every=1),
+                                    critic_episodes=1, eval_every=1, validation_episodes=1),
                     seeds=(0,), description="CI smoke run: seconds per cell"),
     "reduced": Preset("reduced", _sizes(), seeds=(0,),
                       description="width 64, CQL 200 updates, 500-episode datasets, 30 "
@@ -146,11 +156,12 @@ class TransferDomain(Domain):
         reference = float(np.mean(self._profits(context, "oracle", episodes)))
         behaviour = self._profits(context, policy, episodes)
         if cell.column == "behaviour":
-            return CellOutcome(scores=behaviour, reference=reference,
+            return CellOutcome(scores=behaviour, reference=reference, learner=False,
                                budget={"policy": policy, "eval_episodes": episodes})
         scores, metrics, used = self._agent(cell, context, b, reference, behaviour)
+        curve = metrics.pop("validation_curve")
         return CellOutcome(scores=scores, reference=reference, metrics=metrics,
-                           budget={**b, **used})
+                           validation_curve=curve, learner=True, budget={**b, **used})
 
     # ------------------------------------------------------------------ artefacts
     def _profits(self, context: CellContext, policy: str, episodes: int) -> list[float]:
@@ -169,10 +180,12 @@ class TransferDomain(Domain):
         """The seed's OHIO CQL agent trained on the NYC dataset (built once, resumable)."""
         from ohio_opt.rl import CQL, Graph
 
-        from .agents import AgentSettings, make_learner, ohio_dataset
+        from .agents import AgentSettings, agent_returns, make_learner, ohio_dataset
 
+        n_val, every = b["validation_episodes"], validation_interval(b["cql_updates"])
         key = ("cql", SOURCE, cell.dataset, cell.seed, b["width"], b["cql_updates"],
-               b["dataset_episodes"], CITIES[SOURCE].step_minutes)
+               b["dataset_episodes"], CITIES[SOURCE].step_minutes, "validation", n_val, every,
+               VALIDATION_SEED)
         folder = context.cache_dir / "training" / slug("-".join(str(k) for k in key))[:120]
         sc = load_scenario(SOURCE)
 
@@ -187,7 +200,9 @@ class TransferDomain(Domain):
             cql.fit(ohio_dataset(high, sc.n_regions, cql), b["cql_updates"],
                     checkpoint_path=folder / "progress.pt",
                     checkpoint_interval=max(1, min(b["checkpoint_every"], b["cql_updates"])),
-                    progress=False)
+                    progress=False, validate_every=every,
+                    validate=lambda a: float(np.mean(agent_returns("OHIO", a, sc, n_val,
+                                                                   VALIDATION_SEED))))
             cql.save(folder / "last.pt")
             return {"last": str(folder / "last.pt"), "seconds": time.perf_counter() - t0}
 
@@ -220,7 +235,9 @@ class TransferDomain(Domain):
         before = agent_returns("OHIO", sac, TARGET, episodes, EVAL_SEED)
         used = {"family": "OHIO", "batch_size": settings.batch_size}
         if cell.column == "zero-shot":
-            return [float(v) for v in before], {"pretrain_seconds": pretrain_seconds}, used
+            return [float(v) for v in before], {"pretrain_seconds": pretrain_seconds,
+                                                "validation_curve": cql.validation_curve}, {
+                **used, "validation_every": validation_interval(b["cql_updates"])}
         # The Shenzhen dataset; the copied per-feature statistics standardise it as the
         # NYC policy saw its training data.
         data = ohio_dataset(self._relabelled(context, TARGET, cell.dataset,
@@ -236,9 +253,12 @@ class TransferDomain(Domain):
         env = (make_env("OHIO", sc, sac) if b["num_envs"] == 1
                else make_vector_env("OHIO", sc, sac, b["num_envs"]))
         t0 = time.perf_counter()
+        n_val, val_every = b["validation_episodes"], validation_interval(online)
         train = np.asarray(sac.train_online(
             env, online, offline_dataset=data, seed=DATA_SEED + 1 + cell.seed * SEED_STRIDE,
-            progress=False, callback=check), dtype=float)
+            progress=False, callback=check, validate_every=val_every,
+            validate=lambda a: float(np.mean(agent_returns("OHIO", a, TARGET, n_val,
+                                                           VALIDATION_SEED)))), dtype=float)
         seconds = time.perf_counter() - t0
         after = agent_returns("OHIO", sac, TARGET, episodes, EVAL_SEED)
         checks[online] = float(after.mean())
@@ -253,9 +273,11 @@ class TransferDomain(Domain):
             "critic_only_episodes": critic,
             "pretrain_seconds": pretrain_seconds,
             "train_seconds": seconds,
+            "validation_curve": sac.validation_curve,
         }
         return [float(v) for v in after], metrics, {
-            **used, "env_steps": online * sc.settings.episode_steps}
+            **used, "env_steps": online * sc.settings.episode_steps,
+            "validation_every_episodes": val_every}
 
     # ------------------------------------------------------------------ claims
     def claims(self, table: Any) -> list[ClaimCheck]:

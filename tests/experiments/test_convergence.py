@@ -117,3 +117,45 @@ def test_a_record_without_a_curve_reads_back_as_unknown(tmp_path):
     back = store.load(cell)
     assert back is not None and back.outcome.converged is None
     assert back.outcome.validation_curve is None and back.outcome.learner is None
+
+
+def test_a_quick_vehicle_routing_cell_validates_on_episodes_disjoint_from_evaluation(
+        monkeypatch):
+    # The cheapest learner cell of the domains: a quick OHIO BC cell of Table 4.
+    import torch
+
+    from ohio_opt.experiments import CellContext
+    from ohio_opt.problems.vehicle_routing import agents as vra
+    from ohio_opt.problems.vehicle_routing import experiment as vrx
+    from ohio_opt.problems.vehicle_routing.collect import SEED_STRIDE
+
+    calls: list[tuple[int, int]] = []
+    real = vra.agent_returns
+
+    def spy(kind, learner, city, episodes, seed):
+        calls.append((episodes, seed))
+        return real(kind, learner, city, episodes, seed)
+
+    monkeypatch.setattr(vra, "agent_returns", spy)
+    torch.set_num_threads(1)
+    d = vrx.DOMAIN
+    cell = d.cells("quick", rows=["nyc_brooklyn INF"], columns=["OHIO BC"])[0]
+    b = d.preset("quick")
+    out = d.run_cell(cell, CellContext(cell, b))
+    steps = [s for s, _ in out.validation_curve]
+    every = validation_interval(b["bc_updates"])
+    assert steps == [*range(0, b["bc_updates"], every), b["bc_updates"]]
+    assert len(steps) >= MIN_POINTS and out.learner is True
+    assert out.converged == assess(out.validation_curve).converged
+    assert out.converged is not None
+    # Every validation ran on the validation stream, the one evaluation on the evaluation
+    # stream; their episodes (seed * SEED_STRIDE + i) never meet.
+    validation = {s for _, s in calls[:-1]}
+    assert validation == {vrx.VALIDATION_SEED} and calls[-1][1] == vrx.EVAL_SEED
+    assert len(calls) == len(steps) + 1
+    val_eps = {vrx.VALIDATION_SEED * SEED_STRIDE + i for i in range(b["validation_episodes"])}
+    eval_eps = {vrx.EVAL_SEED * SEED_STRIDE + i for i in range(b["eval_episodes"])}
+    assert not val_eps & eval_eps
+    behaviour = d.cells("quick", rows=["nyc_brooklyn INF"], columns=["behaviour"])[0]
+    beh = d.run_cell(behaviour, CellContext(behaviour, b))
+    assert beh.learner is False and beh.validation_curve is None and beh.converged is None
