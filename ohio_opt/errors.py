@@ -16,6 +16,7 @@ __all__ = [
     "InputError",
     "DatasetError",
     "IdentifiabilityWarning",
+    "ConvergenceWarning",
 ]
 
 
@@ -49,4 +50,14 @@ class IdentifiabilityWarning(UserWarning):
     Emitted once per ``solve`` when the Jacobian of the target with respect to the goal has
     rank below the goal's width for some transitions (``InverseResult.rank``): the goals
     reproduce the observations, but other goals would reproduce them equally well.
+    """
+
+
+class ConvergenceWarning(IdentifiabilityWarning):
+    """The inverse found no goal that explains some transitions (``InverseResult.converged``).
+
+    Emitted once per ``solve`` (and once per ``relabel``) when transitions did not converge:
+    their goals neither reproduce the observation nor solve the least-squares fit, so they
+    say nothing about what the data determine. A subclass of ``IdentifiabilityWarning``,
+    so a filter on that one covers both.
     """

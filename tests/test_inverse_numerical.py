@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from systems import saturated_pendulum
 
 import ohio_opt as oo
+from ohio_opt.errors import ConvergenceWarning
 
 
 def _data(inv, rng, n=60):
@@ -41,8 +42,11 @@ def test_gauss_newton_round_trip_saturated_pendulum(seed, horizon):
 def test_cem_fallback_rescues_fully_saturated_starts():
     """Started deep in saturation the Jacobian is zero; the CEM fallback finds the goal."""
     pol, dyn = saturated_pendulum(limit=0.5)
-    inv_plain = oo.derive_inverse(pol, dyn, horizon=2, fallback=None, init="zeros")
-    inv = oo.derive_inverse(pol, dyn, horizon=2, init="zeros", lower=-1, upper=1)
+    # The single start alone (no multi-start, which would find these goals too).
+    inv_plain = oo.derive_inverse(pol, dyn, horizon=2, fallback=None, init="zeros",
+                                  multistart="off")
+    inv = oo.derive_inverse(pol, dyn, horizon=2, init="zeros", lower=-1, upper=1,
+                            multistart="off")
     S = np.zeros((6, 2))
     # Goals whose actions saturate at the start, but are distinguishable by the state.
     U = np.array([[0.05, 0.0], [-0.05, 0.1], [0.03, -0.1], [0.0, 0.08], [0.02, 0.02],
@@ -195,6 +199,10 @@ def test_identified_nonlinear_goal_does_not_warn(rng):
         inv = oo.derive_inverse(pol, dyn, method=method)
         with warnings.catch_warnings():
             warnings.simplefilter("error", oo.IdentifiabilityWarning)
+            # CEM may stop short of the tolerance on a few rows: that is said apart (a
+            # ConvergenceWarning), not as an undetermined goal.
+            if method == "cem":
+                warnings.simplefilter("ignore", ConvergenceWarning)
             res = inv.solve(S, inv.forward(S, U))
         assert (res.rank == 1).all(), method
 
@@ -289,7 +297,7 @@ def test_gauss_newton_restarts_leave_the_saturated_plateau():
     truth = S + rng.uniform(-0.4, 0.4, (40, 1))
     A = np.clip(2 * (truth - S), -1, 1)
     pol = _clipped_tracker()
-    kw = dict(method="gauss_newton", lower=-1.5, upper=1.5, fallback=None)
+    kw = dict(method="gauss_newton", lower=-1.5, upper=1.5, fallback=None, multistart="off")
     stalled = oo.derive_inverse(pol, **kw).solve(S, actions=A)
     assert not stalled.converged.any()  # zero gradient at the zero start
     inv = oo.derive_inverse(pol, restarts=8, **kw)

@@ -23,6 +23,7 @@ __all__ = [
     "InverseMethod",
     "Batch",
     "MethodSettings",
+    "NOISE_OUTLIER_RATIO",
     "RANK_RTOL",
     "goal_box",
     "goal_uncertainty",
@@ -32,6 +33,7 @@ __all__ = [
     "lp_tight_rank",
     "prior_converged",
     "prior_terms",
+    "stationary_converged",
     "tight_constraint_rank",
     "whitener",
 ]
@@ -54,8 +56,16 @@ class InverseResult:
         Euclidean norm of the mismatch between what the controller produces under the
         recovered goal and what was observed (the next state, or the stacked actions).
     converged : (N,) bool ndarray
-        True where the residual is within the method's tolerance
-        (``tolerance * (1 + |target|)``), i.e. the goal reproduces the observation. Under
+        True where the goal solves the inverse problem: the residual is within the
+        method's tolerance (``tolerance * (1 + |target|)``), i.e. the goal reproduces the
+        observation, or, where noise keeps the residual from reaching zero (more targets
+        than the rank, no prior), the goal is a stationary point of the fit consistent
+        with the batch's noise: the gradient ``|J^T L^T r|`` is within ``tolerance`` times
+        ``|J|_F |L^T r|`` (the iteration stopped on a short step or on a minimum it could
+        not improve), the Jacobian does not vanish (``rank > 0``), and ``|L^T r|^2 /
+        (n_target - rank)`` is at most ``NOISE_OUTLIER_RATIO`` (25) times its median over
+        the batch's full-rank solutions (a row far above the batch's noise level is a
+        wrong local minimum, not noise). Under
         a prior (``solve(..., prior=)``) a goal that trades some data fit for closeness to
         the prior also counts as converged when it solves the regularised problem: the
         gradient of ``|L^T r|^2 + |W (g - g0)|^2`` is within ``tolerance * (1 + |target|)
@@ -97,9 +107,11 @@ class InverseResult:
     noise_variance : (N,) ndarray or None
         The ``sigma^2`` used for each transition: the one given to ``solve``, else 1 when
         the method's ``covariance`` setting specifies the target noise, else the pooled
-        estimate ``sum |residual|^2 / sum residual_dof`` over the batch (NaN where the
-        data leave no degrees of freedom, for instance as many targets as goal components
-        and no prior: then pass ``noise_variance=``).
+        estimate ``sum |residual|^2 / sum residual_dof`` over the batch's converged
+        transitions (over all finite ones where none converged): a goal that did not
+        converge has a residual that measures the solver's failure, not the noise (NaN
+        where the data leave no degrees of freedom, for instance as many targets as goal
+        components and no prior: then pass ``noise_variance=``).
     residual_dof : (N,) ndarray or None
         Residual degrees of freedom of each transition, ``n_target - tr(J (J^T J +
         W^T W)^{-1} J^T)`` (the effective number of parameters subtracted), which the
@@ -114,7 +126,9 @@ class InverseResult:
     non_unique : (N,) bool ndarray
         True where distinct starting goals reached different goals of equal fit (within
         the tolerance): the inverse has several isolated solutions there and the one
-        returned is one of them (a prior is the way to choose).
+        returned is one of them (a prior is the way to choose). Gauss-Newton (and
+        ``kkt``) examine the transitions their multi-start runs on: those the first start
+        leaves unconverged by default, every transition with ``multistart="all"``.
     """
 
     goals: np.ndarray
@@ -219,6 +233,52 @@ def jacobian_rank(J: np.ndarray) -> np.ndarray:
         top = sv[:, :1]
         out[ok] = np.sum(sv > RANK_RTOL * top, axis=1) * (top[:, 0] > 0)
     return out
+
+
+# A stationary goal whose squared residual per degree of freedom is above this multiple of
+# the batch's median (over full-rank solutions) is a wrong local minimum, not noise: for one
+# degree of freedom a chi-square beyond 25 medians (11.4 sigma^2) has probability 7e-4.
+NOISE_OUTLIER_RATIO = 25.0
+
+
+def stationary_converged(
+    J: np.ndarray,
+    r_w: np.ndarray,
+    fit: np.ndarray,
+    rank: np.ndarray,
+    tolerance: float,
+) -> np.ndarray:
+    """Rows that solve the least-squares fit although noise keeps the residual above zero.
+
+    ``J`` ``(N or 1, ny, nu)`` and ``r_w`` ``(N, ny)`` are the whitened Jacobian and
+    residual at the goals, ``fit`` the rows whose residual is within the tolerance and
+    ``rank`` the Jacobian's rank. A row is stationary when ``|J^T r| <= tolerance * |J|_F
+    |r|`` with ``0 < rank < ny`` (residual degrees of freedom left for noise); it counts
+    when ``|r|^2 / (ny - rank)`` is at most ``NOISE_OUTLIER_RATIO`` times its median over
+    the full-rank rows that fit or are stationary (see ``InverseResult.converged``).
+    """
+    n = int(r_w.shape[0])
+    out = np.zeros(n, dtype=bool)
+    if n == 0:
+        return out
+    J = np.broadcast_to(np.asarray(J, dtype=float), (n, *np.shape(J)[1:]))
+    ny, nu = J.shape[1], J.shape[2]
+    rank = np.asarray(rank)
+    with np.errstate(invalid="ignore", over="ignore"):
+        grad = np.linalg.norm(np.einsum("nji,nj->ni", J, r_w), axis=1)
+        jn = np.linalg.norm(J.reshape(n, -1), axis=1)
+        rn = np.linalg.norm(r_w, axis=1)
+        dof = ny - rank
+        finite = np.isfinite(grad) & np.isfinite(jn) & np.isfinite(rn)
+        stationary = finite & (rank > 0) & (dof > 0) & (grad <= tolerance * jn * rn)
+        ratio = np.where(dof > 0, rn * rn / np.maximum(dof, 1), np.inf)
+    ref = (stationary | (np.asarray(fit, dtype=bool) & finite)) & (rank == nu) & (dof > 0)
+    if not ref.any():
+        ref = stationary
+    if not ref.any():
+        return out
+    level = float(np.median(ratio[ref]))
+    return stationary & (ratio <= NOISE_OUTLIER_RATIO * level)
 
 
 # Largest number of matrix entries one batched SVD of ``tight_constraint_rank`` holds.
@@ -722,6 +782,7 @@ def goal_uncertainty(
     residual: np.ndarray,
     whitened: bool,
     extra: np.ndarray | None = None,
+    pool: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
     """Laplace covariance of the recovered goals: ``sigma^2 (J^T J + W^T W + extra)^{-1}``.
 
@@ -729,7 +790,9 @@ def goal_uncertainty(
     shared by all), ``residual`` the ``(N,)`` data residual, ``whitened`` whether the
     method weights the fit by a given target covariance (then ``sigma^2 = 1``), ``extra``
     an added precision, ``(nu, nu)`` or one per transition ``(N, nu, nu)`` (a ridge, a
-    temporal prior). Returns ``(std (N, nu), covariance or None,
+    temporal prior), ``pool`` the ``(N,)`` rows whose residuals enter the pooled noise
+    estimate (default every finite one; the numerical methods pass the converged ones).
+    Returns ``(std (N, nu), covariance or None,
     noise_variance (N,), residual_dof (N,))`` as documented on ``InverseResult``.
     """
     n = int(residual.shape[0])
@@ -772,6 +835,8 @@ def goal_uncertainty(
         sigma2 = 1.0
     else:
         fin = np.isfinite(residual)
+        if pool is not None and np.any(fin & pool):
+            fin = fin & np.asarray(pool, dtype=bool)
         denom = float(np.sum(dof[fin]))
         sigma2 = (float(np.sum(residual[fin] ** 2)) / denom
                   if denom > 1e-9 * max(1, n) else float("nan"))

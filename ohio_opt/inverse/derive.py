@@ -28,7 +28,13 @@ from typing import Any
 import numpy as np
 
 from .._batch import as_batch, as_real_array
-from ..errors import IdentifiabilityWarning, InputError, InverseError, MethodNotApplicableError
+from ..errors import (
+    ConvergenceWarning,
+    IdentifiabilityWarning,
+    InputError,
+    InverseError,
+    MethodNotApplicableError,
+)
 from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from .analytic import Analytic, RegularisedAnalytic
 from .base import (
@@ -209,8 +215,12 @@ class Inverse:
             The observed low-level actions (observed-action case).
         params : (N, n_params) array or dict of arrays by name, optional
             Values of the declared params per transition; see ``param_names``.
-        init : (N, nu) array, optional
-            Starting goals for iterative methods.
+        init : (N, nu) array or callable, optional
+            Starting goals for the iterative methods: an array, or a function called
+            with the state where each window begins, ``(N, n_state)``, that returns them
+            (for instance ``lambda s: s[:, :2]`` to start a position goal at the robot).
+            Gauss-Newton and ``kkt`` start there first and try their multi-start where
+            that fails (``multistart=``); without it they start at the ``init`` setting.
         prior : (N, nu) or (nu,) array, optional
             Prior goals ``g0`` (one per transition, or one for all).
         prior_weight : scalar, (nu,) or (nu, nu) array, optional
@@ -302,6 +312,28 @@ class Inverse:
             warn_if_unidentifiable(result, self.n_goal)
         return result
 
+    def _init(self, init: Any, z: np.ndarray, n: int) -> np.ndarray:
+        """The validated ``(N, n_goal)`` starting goals: ``init`` itself, or ``init(states)``
+        of the state where each window begins."""
+        fm = self._fmap
+        if callable(init):
+            start = np.array(z[: fm.n_state].T)
+            got = init(start)
+            try:
+                return as_batch(got, "init(states)", fm.n_goal, n)
+            except InputError as err:
+                raise InputError(
+                    f"init was called with the start states, shape ({n}, {fm.n_state}), and "
+                    f"must return the starting goals, shape ({n}, {fm.n_goal}): {err}"
+                ) from err
+        if isinstance(init, str):
+            raise InputError(
+                f"init= of solve takes an array of shape ({n}, {fm.n_goal}) or a function "
+                f"of the start states returning one, got {init!r}; the named starts "
+                f"('auto', 'zeros', 'target') are a setting: derive_inverse(..., init=)."
+            )
+        return as_batch(init, "init", fm.n_goal, n)
+
     def _has_bounds(self) -> bool:
         s = self._impl.settings
         return getattr(s, "lower", None) is not None or getattr(s, "upper", None) is not None
@@ -347,7 +379,7 @@ class Inverse:
                     )
                 a = a.reshape(a.shape[0], -1)
             y = as_batch(a, "actions", fm.n_target, n)
-        u0 = None if init is None else as_batch(init, "init", fm.n_goal, n)
+        u0 = None if init is None else self._init(init, z, n)
         p = fm.layout.to_columns(params, n)
         g0, W = prior_terms(prior, prior_weight, n, fm.n_goal)
         if noise_variance is not None:
@@ -377,32 +409,122 @@ _RANK_OF = {
 }
 
 
-def warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
-    """One ``IdentifiabilityWarning`` when some transitions' goal Jacobian is rank deficient.
+# Methods that stop early by design (the paper's Adam recipes): their goals rarely meet the
+# tolerance, which is no failure to report; their rank counts at every goal.
+_EARLY_STOPPED = frozenset({"adam", "regularised_analytic"})
 
-    Called by ``Inverse.solve`` (and once by ``relabel`` for all its chunks); the warning
-    points at the caller's caller.
+# Methods whose rank is taken at the recovered goal (not a property of the data alone): a
+# rank deficiency at a goal that did not converge says where the solver stopped, not what
+# the data determine.
+_RANK_AT_GOAL = frozenset({"gauss_newton", "adam", "cem", "kkt"})
+
+
+def warn_if_unidentifiable(result: InverseResult, n_goal: int) -> None:
+    """At most one warning per kind of undetermined goal among a result's transitions.
+
+    - did not converge (``ConvergenceWarning``): the goal neither reproduces the
+      observation nor solves the fit (``InverseResult.converged``; not for the
+      early-stopped ``adam`` and ``regularised_analytic``, which stop short of the
+      tolerance by design);
+    - not identifiable at the solution (``IdentifiabilityWarning``): the rank is below
+      ``n_goal`` at a converged goal (for the analytic methods and ``dual_lp``, whose rank
+      is the data's, at any goal);
+    - set-valued (``IdentifiabilityWarning``): a converged goal's ``goal_range`` has a
+      component of positive width;
+    - non-unique (``IdentifiabilityWarning``): starts reached different goals of equal
+      fit (``non_unique``).
+
+    Each says how many transitions and what to do; a prior is the documented way to
+    choose among goals that explain the data equally well. Called by ``Inverse.solve``
+    (and once by ``relabel`` for all its chunks); the warnings point at the caller's
+    caller.
     """
-    rank = np.asarray(result.rank)
-    low = (rank >= 0) & (rank < n_goal)
-    count = int(low.sum())
-    if not count:
+    n = len(result)
+    if n == 0:
         return
-    worst = int(rank[low].min())
-    free = _FREE_DIRECTIONS.get(
-        result.method, "the free directions keep the starting goal (init)"
-    )
-    saturated = " (rank 0: the controller saturates, or ignores the goal, there)"
+    converged = np.asarray(result.converged, dtype=bool)
+    rank = np.asarray(result.rank)
+    failed = ~converged
+    if failed.any() and result.method not in _EARLY_STOPPED:
+        stuck = int(np.sum(failed & (rank == 0)))
+        detail = (f"; the Jacobian vanishes at the returned goal of {stuck} of them (the "
+                  "controller saturates there, so the solver had no direction to move)"
+                  if stuck else "")
+        warnings.warn(
+            f"the inverse did not converge on {int(failed.sum())} of {n} transitions: their "
+            f"goals neither reproduce the observations nor solve the fit (residuals up to "
+            f"{_largest(result.residual, failed)}){detail}. Their goals are not solutions; "
+            "pass starting goals (solve(..., init=array, or a function of the start "
+            "states)), more starts (multistart='all', restarts= with finite lower=/upper= "
+            "goal bounds) or bounds on the goal, or check that the data come from this "
+            "controller; see InverseResult.converged.",
+            ConvergenceWarning,
+            stacklevel=3,
+        )
+    low = (rank >= 0) & (rank < n_goal)
+    if result.method in _RANK_AT_GOAL and result.method not in _EARLY_STOPPED:
+        low &= converged
+    if low.any():
+        worst = int(rank[low].min())
+        free = _FREE_DIRECTIONS.get(
+            result.method, "the free directions keep the starting goal (init)"
+        )
+        saturated = " (rank 0: the controller saturates, or ignores the goal, there)"
+        warnings.warn(
+            f"the data do not determine the goal of {int(low.sum())} of {n} transitions: "
+            f"{_RANK_OF.get(result.method, _RANK_OF['default'])} has rank {worst} < "
+            f"{n_goal} (n_goal) there, so other goals reproduce the observations equally "
+            f"well and {free}{saturated if worst == 0 else ''}. Use fewer goal dimensions "
+            "(a goal of width <= the rank, for instance only the components the controller "
+            "acts on), or put a prior on the goal (solve(..., prior=g0, prior_weight=W), or "
+            "relabel(..., prior=)); see InverseResult.rank.",
+            IdentifiabilityWarning,
+            stacklevel=3,
+        )
+    _warn_set_valued(result, converged, n)
+    non_unique = np.asarray(result.non_unique, dtype=bool)
+    if non_unique.any():
+        warnings.warn(
+            f"the goal of {int(non_unique.sum())} of {n} transitions is not unique: starts "
+            "reached different goals that reproduce the observations equally well (for "
+            "instance goals that differ in sign where the controller sees only their "
+            "square), and the one returned is one of them. Put a prior on the goal to "
+            "choose (solve(..., prior=g0), or relabel(..., prior=)); see "
+            "InverseResult.non_unique.",
+            IdentifiabilityWarning,
+            stacklevel=3,
+        )
+
+
+def _largest(values: Any, rows: np.ndarray) -> str:
+    v = np.asarray(values, dtype=float)[rows]
+    v = v[np.isfinite(v)]
+    return f"{float(v.max()):.3g}" if v.size else "inf"
+
+
+def _warn_set_valued(result: InverseResult, converged: np.ndarray, n: int) -> None:
+    """The set-valued category of ``warn_if_unidentifiable``, with the widest example."""
+    if result.goal_range is None:
+        return
+    rng = np.asarray(result.goal_range, dtype=float)
+    width = np.nan_to_num(rng[..., 1] - rng[..., 0], nan=0.0, posinf=np.inf)
+    scale = 1.0 + np.abs(np.nan_to_num(np.asarray(result.goals, dtype=float)))
+    wide = (width > 1e-6 * scale) & converged[:, None]
+    rows = wide.any(axis=1)
+    if not rows.any():
+        return
+    masked = np.where(wide, width, -1.0)
+    i, k = np.unravel_index(int(np.argmax(masked)), masked.shape)
+    lo, hi = rng[i, k]
     warnings.warn(
-        f"the data do not determine the goal of {count} of {len(result)} transitions: "
-        f"{_RANK_OF.get(result.method, _RANK_OF['default'])} has rank {worst} < {n_goal} "
-        f"(n_goal) there, so other goals reproduce the observations equally well and "
-        f"{free}{saturated if worst == 0 else ''}. Use fewer goal dimensions (a goal of "
-        "width <= the rank, for instance only the components the controller acts on), or "
-        "put a prior on the goal (solve(..., prior=g0, prior_weight=W), or relabel(..., "
-        "prior=)); see InverseResult.rank.",
+        f"the goal of {int(rows.sum())} of {n} transitions is set-valued: a constraint of "
+        f"the controller is active (or the goal acts through a saturation), so a range of "
+        f"goals gives the observed action; for instance, in transition {int(i)}, any goal "
+        f"in [{lo:.4g}, {hi:.4g}] along component {int(k)} gives this action. The goal "
+        "returned is one point of that range; put a prior on the goal to choose (solve("
+        "..., prior=g0), or relabel(..., prior=)); see InverseResult.goal_range.",
         IdentifiabilityWarning,
-        stacklevel=3,
+        stacklevel=4,
     )
 
 

@@ -15,6 +15,7 @@ leave the active set as they finish.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,6 +25,7 @@ from .._batch import as_real_array
 from ..errors import InputError
 from .adam import AdamFields, batched_adam
 from .base import (
+    RANK_RTOL,
     Batch,
     InverseMethod,
     InverseResult,
@@ -35,6 +37,7 @@ from .base import (
     initial_goals,
     jacobian_rank,
     prior_converged,
+    stationary_converged,
     tolerance_of,
     whitener,
 )
@@ -58,6 +61,14 @@ DAMPING_MIN = 1e-12
 POLISH_FACTOR = 1e-6
 # Consecutive rejected steps after which a transition is considered stalled.
 MAX_REJECTED = 6
+# Converged goals from two starts farther apart than this times ``1 + |goal|`` are distinct
+# solutions (a goal recovered twice agrees to the solver's precision, far below this).
+NON_UNIQUE_RTOL = 1e-5
+# Iterations of each start that only looks for another goal of equal fit (near a solution
+# Levenberg-Marquardt converges quadratically: a start in another basin gets there in a few).
+UNIQUENESS_ITERATIONS = 8
+# Keys of the multi-start's draws (distinct from the restarts' and CEM's streams).
+_MULTISTART_STREAM = np.uint64(0x4D554C5449535452)
 
 
 class _Evaluator:
@@ -102,6 +113,16 @@ class _Evaluator:
         """``|W (u - g0)|^2`` per row (0 without a prior)."""
         pr = self.batch.prior_residual(u, rows)
         return 0.0 if pr is None else np.sum(pr * pr, axis=1)
+
+    def fit(self, u: np.ndarray, rows: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
+        """``(raw residual norm, objective)`` per row from one evaluation."""
+        b = self._sub(rows)
+        (y_pred,) = self.fmap.value(b.z, u.T, *b.p)
+        r = (y_pred - b.y).T
+        raw = np.linalg.norm(r, axis=1)
+        rw = r if self.Lt is None else r @ self.Lt.T
+        return raw, np.sum(rw * rw, axis=1) + self.prior_cost(u, rows)
 
     def objective(self, u: np.ndarray) -> np.ndarray:
         """The minimised cost ``|L^T r|^2 + |W (u - g0)|^2`` of every row of the batch."""
@@ -342,8 +363,9 @@ class GaussNewtonSettings(MethodSettings):
     upper: Any = None
     """Upper bounds of the goal."""
     init: Any = "auto"
-    """'auto' (the observed target where it has the goal's width, else zeros), 'zeros',
-    'target', or ``solve(init=array)``."""
+    """The first start: 'auto' (the observed target where it has the goal's width in the
+    state-only case, else zeros), 'zeros', 'target', or ``solve(init=)`` (an array, or a
+    function of the start states); ``multistart`` tries others where it fails."""
     covariance: Any = None
     """Noise covariance of the target, weighting the fit."""
     fallback: str | None = "cem"
@@ -351,6 +373,23 @@ class GaussNewtonSettings(MethodSettings):
     saturated controllers); None disables it."""
     cem: CEMSettings | None = None
     """Settings of the fallback; default ``CEMSettings`` with this method's bounds."""
+    multistart: str = "unconverged"
+    """Where the batched multi-start runs. 'unconverged' (default): transitions the
+    first start (``init``) leaves unconverged are solved again, all in one batched
+    Levenberg-Marquardt run, from the other starting goals that apply: zeros, the
+    observed target where it has the goal's width, the goal box's centre (finite bounds),
+    a linear prediction of the goal from the transition's states and target, fitted to
+    the batch's converged goals, and ``start_draws`` seeded draws (uniform in the box
+    where it is finite, else around the prediction with its error's spread, or around
+    zero with the data's scale); each transition keeps the start of least objective, so
+    a transition never gets worse. 'all': every transition, which also finds other goals
+    of equal fit where the first start converged (``InverseResult.non_unique``), at the
+    cost of a solve per start. 'off': the first start only (then ``restarts`` and the
+    fallback)."""
+    start_draws: int = 4
+    """Seeded starting goals per transition in the multi-start, drawn in antithetic pairs
+    (``c + d`` and ``c - d`` about the centre ``c``), so goals that differ only in sign
+    are both tried."""
     restarts: int = 0
     """Transitions left unconverged from the initial goal are solved again from up to
     this many random goals, drawn uniformly inside the goal box (finite ``lower`` and
@@ -363,6 +402,12 @@ class GaussNewtonSettings(MethodSettings):
 
     def validate(self) -> None:
         _check_common(self)
+        if not (isinstance(self.multistart, str)
+                and self.multistart in ("unconverged", "all", "off")):
+            raise InputError(
+                f"multistart must be 'unconverged', 'all' or 'off', got {self.multistart!r}."
+            )
+        check_positive_int(self.start_draws, "start_draws", minimum=0)
         check_positive_int(self.restarts, "restarts", minimum=0)
         check_positive_int(self.seed, "seed", minimum=0)
         check_real(self.damping, "damping", minimum=0.0)
@@ -455,6 +500,7 @@ def finish(
     iterations: np.ndarray,
     fallback_used: np.ndarray | None = None,
     J: np.ndarray | None = None,
+    non_unique: np.ndarray | None = None,
 ) -> InverseResult:
     """The ``InverseResult`` of a numerical method: rank, convergence and uncertainty from
     the (whitened) Jacobian at ``goals`` (evaluated here unless given)."""
@@ -464,31 +510,243 @@ def finish(
     elif J is None:
         r_w, J = ev.residual_and_jacobian(goals)
     else:
-        r_w = ev.residual(goals) if ev.has_prior else np.zeros((n, ny))
+        r_w = ev.residual(goals)
     rank = jacobian_rank(J)
-    converged = prior_converged(ev.batch, goals, J, r_w, residual, tol, rank)
-    return method.result(goals, residual, converged, iterations=iterations,
-                         fallback_used=fallback_used, rank=rank,
-                         uncertainty=goal_uncertainty(ev.batch, J, residual,
-                                                      ev.Lt is not None))
+    converged = settled(ev, goals, J, r_w, residual, tol, rank, method.settings.tolerance)
+    # The noise is pooled over the converged rows: a failed row's residual is not noise.
+    uncertainty = goal_uncertainty(ev.batch, J, residual, ev.Lt is not None,
+                                   pool=converged if converged.any() else None)
+    res = method.result(goals, residual, converged, iterations=iterations,
+                        fallback_used=fallback_used, rank=rank, uncertainty=uncertainty)
+    return res if non_unique is None else dataclasses.replace(res, non_unique=non_unique)
+
+
+def settled(ev: _Evaluator, u: np.ndarray, J: np.ndarray, r_w: np.ndarray,
+            residual: np.ndarray, tol: np.ndarray, rank: np.ndarray,
+            tolerance: float) -> np.ndarray:
+    """``InverseResult.converged``: the goal fits, solves the problem under a prior, or (no
+    prior) is a stationary point of a fit whose residual noise keeps above zero."""
+    ok = prior_converged(ev.batch, u, J, r_w, residual, tol, rank)
+    if ev.has_prior or u.shape[0] == 0:
+        return ok
+    return ok | (stationary_converged(J, r_w, ok, rank, tolerance)
+                 & np.isfinite(u).all(axis=1))
 
 
 def prior_ok(ev: _Evaluator, u: np.ndarray, J: np.ndarray, residual: np.ndarray,
              tol: np.ndarray) -> np.ndarray:
-    """Rows that need no restart or fallback: converged as ``InverseResult`` defines it."""
+    """Rows that need no restart or fallback: they fit (or, under a prior, solve the
+    regularised problem); a stationary noisy fit still gets them (the old rule)."""
     if not ev.has_prior:
         return residual <= tol
     r_w = ev.residual(u)
     return prior_converged(ev.batch, u, J, r_w, residual, tol, jacobian_rank(J))
 
 
-class GaussNewton(_NumericalMethod):
-    """Batched, box-projected Levenberg-Marquardt with restarts and a CEM fallback.
+def _fixed_starts(batch: Batch, fmap: Any, rows: np.ndarray, nu: int, lo: np.ndarray,
+                  hi: np.ndarray) -> list[np.ndarray]:
+    """The multi-start's deterministic candidates for ``rows``, each ``(m, nu)``, from each
+    transition's own data (so no goal depends on the batch it is solved in): zeros, the
+    target where it has the goal's width, the leading ``nu`` components of the start state
+    and of the target where they are wider (goals are often positions or a sub-state:
+    a start at the controller's own state), and the box's centre (finite bounds)."""
+    m = rows.size
+    cands = [np.zeros((m, nu))]
+    y = batch.y[:, rows].T
+    if fmap.n_target == nu:
+        cands.append(y)
+    if fmap.n_state > nu:
+        cands.append(batch.z[:nu, rows].T)
+        if fmap.case == "state":
+            cands.append(y[:, :nu])
+    centre, _, bounded = _box_frame(lo, hi)
+    if bounded.all():
+        cands.append(np.broadcast_to(centre, (m, nu)))
+    return cands
 
-    Transitions left unconverged (typically stuck where a clipped controller saturates and
-    the Jacobian vanishes) are solved again from ``restarts`` random goals in the box
-    (seeded per transition), then handed to CEM, whose answer Gauss-Newton polishes; the
-    best goal is kept.
+
+def _box_frame(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre and half-width of the box (0 where a bound is infinite), and where it is
+    finite."""
+    bounded = np.isfinite(lo) & np.isfinite(hi)
+    lo0, hi0 = np.where(bounded, lo, 0.0), np.where(bounded, hi, 0.0)
+    return lo0 / 2.0 + hi0 / 2.0, hi0 / 2.0 - lo0 / 2.0, bounded
+
+
+def _drawn_starts(batch: Batch, s: GaussNewtonSettings, rows: np.ndarray, nu: int,
+                  lo: np.ndarray, hi: np.ndarray, pairs: range) -> list[np.ndarray]:
+    """Seeded antithetic draws ``c + d``, ``c - d`` for ``rows`` (pairs ``pairs`` of each
+    row's stream, keyed to its data): uniform in the box where it is finite, elsewhere
+    uniform about zero with the transition's own data scale (``1 +`` the root mean square
+    of its states and target)."""
+    m = rows.size
+    data = np.vstack([batch.z[:, rows], batch.y[:, rows]])
+    scale = 1.0 + np.sqrt(np.mean(data * data, axis=0))
+    box_centre, box_half, bounded = _box_frame(lo, hi)
+    centre = np.broadcast_to(box_centre, (m, nu))
+    half = np.where(bounded, box_half, scale[:, None])
+    keys = _splitmix64(_row_keys(batch.take(rows), s.seed) ^ _MULTISTART_STREAM)
+    cands = []
+    for pair in pairs:
+        d = half * (2.0 * _keyed_uniforms(keys, pair, nu) - 1.0)
+        cands.extend([centre + d, centre - d])
+    return cands
+
+
+def _stack(cands: list[np.ndarray], u_first: np.ndarray, rows: np.ndarray, lo: np.ndarray,
+           hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(m, C, nu)`` starts clipped to the box and the ``(m, C)`` mask of those to run (a
+    start equal to the first one is not run again)."""
+    starts = np.clip(np.stack(cands, axis=1), lo, hi)
+    run = np.isfinite(starts).all(axis=2) & np.any(starts != u_first[rows, None, :], axis=2)
+    return starts, run
+
+
+def _multistart(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray, u_first: np.ndarray,
+                iters: np.ndarray, J: np.ndarray, residual: np.ndarray, done: np.ndarray,
+                lo: np.ndarray, hi: np.ndarray, tol: np.ndarray) -> np.ndarray:
+    """The batched multi-start (``GaussNewtonSettings.multistart``), in place; returns
+    ``non_unique`` ``(N,)``.
+
+    1. Rows not ``done``: Levenberg-Marquardt from the deterministic candidate of least
+       objective (``_fixed_starts``, screened by one evaluation).
+    2. Rows still unconverged: from ``start_draws`` draws, all in one batched run.
+    3. Rows that step 1 solved (with ``multistart="all"`` every converged row): the goal
+       found, reflected through the draws' centre, a few iterations, to find another goal
+       of equal fit (``non_unique``).
+    Each step keeps, per row, the goal of least objective. Every candidate comes from the
+    row's own data and seed, so a row's goal does not depend on the batch.
+    """
+    n, nu = u.shape
+    non_unique = np.zeros(n, dtype=bool)
+    if s.multistart == "off":
+        return non_unique
+    batch = ev.batch
+    fail = np.flatnonzero(~done)
+    known = done
+    if fail.size:
+        starts, run = _stack(_fixed_starts(batch, ev.fmap, fail, nu, lo, hi), u_first, fail,
+                             lo, hi)
+        pos, cand = np.nonzero(run)
+        if pos.size:
+            # Screened by the objective where the Jacobian is finite and nonzero: from a
+            # start without one (a kink, a saturation) Levenberg-Marquardt cannot move.
+            sub = _Evaluator(ev.fmap, batch.take(fail[pos]), ev.Lt)
+            r0, J0 = sub.residual_and_jacobian(starts[pos, cand])
+            obj0 = np.sum(r0 * r0, axis=1) + sub.prior_cost(starts[pos, cand])
+            movable = np.isfinite(J0).all(axis=(1, 2)) & np.any(J0 != 0, axis=(1, 2))
+            screen = np.full(run.shape, np.inf)
+            screen[pos, cand] = np.where(np.isfinite(obj0) & movable, obj0, np.inf)
+            pick = np.argmin(screen, axis=1)
+            ok = np.isfinite(screen[np.arange(fail.size), pick])
+            _run_starts(ev, s, u, iters, J, residual, fail[ok],
+                        starts[np.flatnonzero(ok), pick[ok]][:, None, :],
+                        np.ones((int(ok.sum()), 1), dtype=bool), lo, hi, tol)
+        known = prior_ok(ev, u, J, residual, tol)
+    rest = fail[~known[fail]]
+    if rest.size and s.start_draws:
+        cands = _drawn_starts(batch, s, rest, nu, lo, hi,
+                              range((s.start_draws + 1) // 2))[: s.start_draws]
+        starts, run = _stack(cands, u_first, rest, lo, hi)
+        non_unique[rest] = _run_starts(ev, s, u, iters, J, residual, rest, starts, run,
+                                       lo, hi, tol)
+        known = prior_ok(ev, u, J, residual, tol)
+    check = np.flatnonzero(known) if s.multistart == "all" else fail[known[fail]]
+    check = np.setdiff1d(check, rest)
+    if check.size:
+        # The goal found, reflected through the centre of the draws: a goal the controller
+        # sees only through an even function (a square, a cosine) is found again in sign.
+        centre, _, _ = _box_frame(lo, hi)
+        starts, run = _stack([2.0 * centre - u[check]], u_first, check, lo, hi)
+        quick = dataclasses.replace(s, max_iterations=min(s.max_iterations,
+                                                           UNIQUENESS_ITERATIONS))
+        non_unique[check] |= _run_starts(ev, quick, u, iters, J, residual, check, starts, run,
+                                         lo, hi, tol)
+    return non_unique
+
+
+def _run_starts(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray, iters: np.ndarray,
+                J: np.ndarray, residual: np.ndarray, rows: np.ndarray, starts: np.ndarray,
+                run: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: np.ndarray
+                ) -> np.ndarray:
+    """Levenberg-Marquardt from the ``starts`` ``(m, C, nu)`` of ``rows`` where ``run``,
+    all in one batched run; each row keeps the goal of least objective (in place).
+    Returns, per row, whether two of its goals (the current one among them) fit equally
+    well yet lie apart: farther than ``NON_UNIQUE_RTOL * (1 + |goal|)`` and than ten times
+    the distance the tolerance leaves (``tol / sigma_min(J)``), both at full rank."""
+    nu = u.shape[1]
+    batch = ev.batch
+    pos, cand = np.nonzero(run)
+    if pos.size == 0:
+        return np.zeros(rows.size, dtype=bool)
+    m, n_cand = run.shape
+    sub_ev = _Evaluator(ev.fmap, batch.take(rows[pos]), ev.Lt)
+    u_c, it_c, J_c = levenberg_marquardt(sub_ev, starts[pos, cand], s, lo, hi, tol[rows[pos]])
+    res_c, obj_c = sub_ev.fit(u_c)
+    obj_c = np.where(np.isfinite(obj_c) & np.isfinite(u_c).all(axis=1), obj_c, np.inf)
+    np.add.at(iters, rows[pos], it_c)
+    # Column 0 is the goal the row has; the others are the candidates'.
+    obj = np.full((m, n_cand + 1), np.inf)
+    cur = (residual[rows] ** 2 if ev.Lt is None and not ev.has_prior
+           else ev.fit(u[rows], rows)[1])
+    obj[:, 0] = np.where(np.isfinite(cur), cur, np.inf)
+    obj[pos, cand + 1] = obj_c
+    goals = np.full((m, n_cand + 1, nu), np.nan)
+    goals[:, 0] = u[rows]
+    goals[pos, cand + 1] = u_c
+    fits = np.zeros((m, n_cand + 1), dtype=bool)
+    fits[:, 0] = residual[rows] <= tol[rows]
+    fits[pos, cand + 1] = res_c <= tol[rows[pos]]
+    smallest = np.zeros((m, n_cand + 1))
+    full = np.zeros((m, n_cand + 1), dtype=bool)
+    full[:, 0], smallest[:, 0] = _full_rank(J[rows])
+    full[pos, cand + 1], smallest[pos, cand + 1] = _full_rank(J_c)
+    best = np.argmin(obj, axis=1)
+    at = np.arange(m)
+    take = np.flatnonzero((best > 0) & (obj[at, best] < obj[:, 0]))
+    if take.size:
+        flat = np.full((m, n_cand + 1), -1)
+        flat[pos, cand + 1] = np.arange(pos.size)
+        src = flat[take, best[take]]
+        idx = rows[take]
+        u[idx], J[idx], residual[idx] = u_c[src], J_c[src], res_c[src]
+    # Goals of equal fit: each within the tolerance, or (noisy) of the best objective.
+    b_obj = obj[at, best]
+    equal = (fits | (obj <= b_obj[:, None] * (1 + 1e-6))) & full & np.isfinite(obj)
+    b_goal = goals[at, best]
+    gap = np.linalg.norm(goals - b_goal[:, None, :], axis=2)
+    with np.errstate(divide="ignore"):
+        slack = 10.0 * tol[rows] / smallest[at, best]
+    apart = gap > np.maximum(NON_UNIQUE_RTOL * (1.0 + np.linalg.norm(b_goal, axis=1)),
+                             slack)[:, None]
+    return np.any(equal & apart, axis=1) & equal[at, best]
+
+
+def _full_rank(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each ``(ny, nu)`` Jacobian has rank ``nu`` (``jacobian_rank``'s rule), and
+    its smallest singular value (0 where non-finite)."""
+    n, ny, nu = J.shape
+    full, smallest = np.zeros(n, dtype=bool), np.zeros(n)
+    ok = np.isfinite(J).all(axis=(1, 2))
+    if ok.any() and ny >= nu > 0:
+        sv = np.linalg.svd(J[ok], compute_uv=False)
+        smallest[ok] = sv[:, -1]
+        full[ok] = (sv[:, -1] > RANK_RTOL * sv[:, 0]) & (sv[:, 0] > 0)
+    return full, smallest
+
+
+class GaussNewton(_NumericalMethod):
+    """Batched, box-projected Levenberg-Marquardt with a multi-start, restarts and a CEM
+    fallback.
+
+    The first start is ``init``; transitions it leaves unconverged (typically stuck where
+    a saturating controller's Jacobian vanishes, or wandered off along a flat direction)
+    are solved again from the multi-start's candidate goals in one batched run
+    (``GaussNewtonSettings.multistart``), then from ``restarts`` random goals in the box
+    (seeded per transition), then handed to CEM, whose answer Gauss-Newton polishes.
+    Each stage keeps, per transition, the goal of least objective found so far (the fit,
+    plus the prior's term under a prior), so no stage makes a goal worse. Starts that
+    reach different goals of equal fit mark the transition ``non_unique``.
     """
 
     name = "gauss_newton"
@@ -519,7 +777,7 @@ class GaussNewton(_NumericalMethod):
         hi: np.ndarray,
         tol: np.ndarray,
     ) -> None:
-        """Seeded random restarts of the unconverged rows, in place (best residual kept)."""
+        """Seeded random restarts of the unconverged rows, in place (least objective kept)."""
         s = self.settings
         if not s.restarts:
             return
@@ -534,10 +792,7 @@ class GaussNewton(_NumericalMethod):
             sub_ev = _Evaluator(ev.fmap, batch.take(failed), ev.Lt)
             u_r, it_r, J_r = levenberg_marquardt(sub_ev, u0, s, lo, hi, tol[failed])
             res_r = sub_ev.raw_residual_norm(u_r)
-            if ev.has_prior:  # compare what is minimised: fit and prior together
-                better = sub_ev.objective(u_r) < sub_ev.objective(u[failed])
-            else:
-                better = res_r < residual[failed]
+            better = _better(sub_ev, u_r, u[failed])
             idx = failed[better]
             u[idx], J[idx], residual[idx] = u_r[better], J_r[better], res_r[better]
             iters[failed] += it_r
@@ -555,6 +810,8 @@ class GaussNewton(_NumericalMethod):
         u0 = initial_goals(s.init, batch, fmap, lo, hi)
         u, iters, J = levenberg_marquardt(ev, u0, s, lo, hi, tol)
         residual = ev.raw_residual_norm(u)
+        done = prior_ok(ev, u, J, residual, tol)
+        non_unique = _multistart(ev, s, u, u0, iters, J, residual, done, lo, hi, tol)
         self._restart(batch, ev, u, iters, J, residual, lo, hi, tol)
         fallback_used = np.zeros(batch.n, dtype=bool)
         failed = (np.flatnonzero(~prior_ok(ev, u, J, residual, tol)) if s.fallback == "cem"
@@ -565,10 +822,7 @@ class GaussNewton(_NumericalMethod):
             u_cem, _, it_cem = run_cem(sub_ev, u[failed], cem_s, lo, hi, tol[failed])
             u_pol, it_pol, J_pol = levenberg_marquardt(sub_ev, u_cem, s, lo, hi, tol[failed])
             res_pol = sub_ev.raw_residual_norm(u_pol)
-            if sub_ev.has_prior:
-                better = sub_ev.objective(u_pol) < sub_ev.objective(u[failed])
-            else:
-                better = res_pol < residual[failed]
+            better = _better(sub_ev, u_pol, u[failed])
             idx = failed[better]
             u[idx] = u_pol[better]
             J[idx] = J_pol[better]
@@ -577,7 +831,14 @@ class GaussNewton(_NumericalMethod):
             fallback_used[idx] = True
         # The Jacobian Levenberg-Marquardt last evaluated is the one at the goals.
         return finish(self, ev, u, residual, tol, iterations=iters,
-                      fallback_used=fallback_used, J=J)
+                      fallback_used=fallback_used, J=J, non_unique=non_unique)
+
+
+def _better(ev: _Evaluator, u_new: np.ndarray, u_old: np.ndarray) -> np.ndarray:
+    """Rows where ``u_new`` has a lower objective than ``u_old`` (the fit, plus the prior's
+    term under a prior): what every stage compares, so none makes a goal worse."""
+    new, old = ev.objective(u_new), ev.objective(u_old)
+    return np.isfinite(new) & ~(new >= old)
 
 
 @dataclass(frozen=True)
