@@ -32,8 +32,9 @@ rest (40, it creeps) brings it near 0; ours follows the stated definition.
 The table runs on the experiment runner (``ohio_opt.problems.reacher.experiment.DOMAIN``):
 this script is ``ohio run reacher --preset P`` followed by ``ohio results table reacher
 --preset P``; finished cells are kept in the results store (``--results``, default
-``results``) and skipped when run again, and an interrupted cell resumes from its BC
-checkpoint.
+``results``; for the quick preset ``quick-results`` under the cache root, ``$OHIO_CACHE``
+or ``~/.cache/ohio-opt``, so that smoke runs leave the repository alone) and skipped when
+run again, and an interrupted cell resumes from its BC checkpoint.
 
     python examples/reacher.py            # preset "reduced": scripted experts, 50 episodes
     python examples/reacher.py --quick    # preset "quick": a smoke run for CI
@@ -58,7 +59,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ohio_opt.experiments import Store, build_table, render_markdown, run_cells
+from ohio_opt.experiments import Store, build_table, cache_root, render_markdown, run_cells
 from ohio_opt.problems.reacher.collect import collect, episode_seeds
 from ohio_opt.problems.reacher.experiment import (
     COLUMNS,
@@ -189,6 +190,11 @@ def learning_curves(args, cfg: TableConfig) -> None:
         print(f"written to {args.results}")
 
 
+def default_store(preset: str) -> Path:
+    """``results``, or for the quick preset (a smoke run) a store under the cache root."""
+    return cache_root() / "quick-results" if preset == "quick" else Path("results")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=sorted(PRESETS), default="reduced",
@@ -205,8 +211,9 @@ def main() -> None:
                         help="folder of the SAC experts (default ~/.cache/ohio-opt/reacher, "
                              "else results/reacher/experts)")
     parser.add_argument("--results", type=Path, default=None,
-                        help="the results store (default: results); with --observed-state "
-                             "or --curves, where to write their files")
+                        help="the results store (default: results; for the quick preset "
+                             "CACHE/quick-results); with --observed-state or --curves, where "
+                             "to write their files")
     parser.add_argument("--curves", action="store_true",
                         help="plot the SAC experts' learning curves (needs --results)")
     parser.add_argument("--observed-state", action="store_true",
@@ -237,7 +244,7 @@ def main() -> None:
         parser.error("the table's sizes and experts are its preset's (--preset); "
                      "--experts/--episodes/--eval-episodes/--bc-steps size --observed-state")
     domain = ReacherDomain(expert_dir=args.expert_dir)
-    store = Store(args.results or "results")
+    store = Store(args.results or default_store(preset))
     cells = domain.cells(preset, rows=args.rows, columns=args.columns, seeds=args.seeds)
     command = " ".join([Path(sys.executable).name, *sys.argv])
     report = run_cells(cells, backend=args.backend, address=args.address, device=args.device,

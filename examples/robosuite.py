@@ -31,8 +31,10 @@ cells only).
     python examples/robosuite.py --preset reduced         # about 40 CPU-minutes
     python examples/robosuite.py --preset reduced --columns "Door IQL" "Door OHIO"
 
-Finished cells are stored under ``--results`` (default ``results``) and are not run
-again; datasets, targets and policies are shared artefacts under ``~/.cache/ohio-opt``.
+Finished cells are stored under ``--results`` (default ``results``; for the quick preset
+``quick-results`` under the cache root, so that smoke runs leave the repository alone) and
+are not run again; datasets, targets and policies are shared artefacts under the cache root
+(``--cache``, default ``$OHIO_CACHE`` or ``~/.cache/ohio-opt``).
 """
 
 from __future__ import annotations
@@ -47,7 +49,13 @@ from pathlib import Path
 _HERE = str(Path(__file__).resolve().parent)
 sys.path[:] = [p for p in sys.path if str(Path(p or ".").resolve()) != _HERE]
 
-from ohio_opt.experiments import Store, build_table, render_markdown, run_cells  # noqa: E402
+from ohio_opt.experiments import (  # noqa: E402
+    Store,
+    build_table,
+    cache_root,
+    render_markdown,
+    run_cells,
+)
 from ohio_opt.problems.robosuite.experiment import DOMAIN, PRESETS, table3_markdown  # noqa: E402
 from ohio_opt.problems.robosuite.expert_data import DOMAIN as EXPERT_DATA  # noqa: E402
 
@@ -60,7 +68,9 @@ def main() -> None:
     parser.add_argument("--columns", nargs="+", choices=DOMAIN.columns, default=None)
     parser.add_argument("--seeds", type=int, default=None, help="number of IQL seeds")
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
-    parser.add_argument("--results", type=Path, default=Path("results"))
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the results store (default: results; for the quick preset "
+                             "CACHE/quick-results)")
     parser.add_argument("--cache", type=Path, default=None,
                         help="checkpoints and shared artefacts (default ~/.cache/ohio-opt)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "output")
@@ -72,6 +82,9 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s: %(message)s")
     preset = "quick" if args.quick else args.preset
+    if args.results is None:
+        root = args.cache if args.cache is not None else cache_root()
+        args.results = root / "quick-results" if preset == "quick" else Path("results")
     store = Store(args.results)
     args.out.mkdir(parents=True, exist_ok=True)
     ok = True

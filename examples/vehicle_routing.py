@@ -37,7 +37,9 @@ INF does not reproduce the paper's sensitivity to H, though it matches its best 
 With ``--agents`` it also prints the paper's Table 4, run by ``ohio_opt.experiments.run_cells``
 over the cells of ``ohio_opt.problems.vehicle_routing.experiment.DOMAIN`` at ``--preset``
 (``quick``, ``reduced``, ``paper``; that module's docstring lists every size and what a
-cell does). Cells already in the store (``--results``, default ``results``) are read back,
+cell does). Cells already in the store (``--results``, default ``results``; for the quick
+preset ``quick-results`` under the cache root, ``$OHIO_CACHE`` or ``~/.cache/ohio-opt``, so
+that smoke runs leave the repository alone) are read back,
 not rerun, so this is the same table as ``ohio run vehicle_routing --preset P`` followed by
 ``ohio results table vehicle_routing --preset P``:
 
@@ -373,8 +375,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="run the cells here one after another, or one Ray task each")
     parser.add_argument("--device", default="cpu",
                         help="torch device of the agents (cpu, cuda)")
-    parser.add_argument("--results", type=Path, default=Path("results"),
-                        help="the results store of Table 4 and --transfer")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="the results store of Table 4 and --transfer (default: "
+                             "results; for the quick preset CACHE/quick-results)")
     parser.add_argument("--diagnostics", action="store_true",
                         help="separately from the table: log-probabilities of the dataset "
                              "actions, the Dirichlet concentrations and Gaussian scales of "
@@ -397,6 +400,10 @@ def main(argv: list[str] | None = None) -> int:
                              "(default: the preset's, quick 1, reduced 10, paper 50)")
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "reduced")
+    if args.results is None:
+        from ohio_opt.experiments import cache_root
+
+        args.results = cache_root() / "quick-results" if preset == "quick" else Path("results")
     sizes = DOMAIN.preset(preset).sizes
     episodes = 2 if args.quick else args.episodes
     data_episodes = args.dataset_episodes or (2 if args.quick

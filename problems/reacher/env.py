@@ -9,6 +9,8 @@ never a terminal state; the reward is 1 while the fingertip touches the target, 
 
 from __future__ import annotations
 
+import os
+import sys
 from typing import Any
 
 import gymnasium as gym
@@ -64,7 +66,25 @@ def _flatten(observation: Any) -> np.ndarray:
     ).astype(float)
 
 
+def headless_gl() -> str | None:
+    """Turn MuJoCo's renderers off on a machine without a display, unless a backend is set.
+
+    With neither ``MUJOCO_GL`` nor ``DISPLAY``/``WAYLAND_DISPLAY`` set (a headless
+    server), dm_control would try GLFW first and print "The DISPLAY environment variable is
+    missing"; the reacher never renders, so ``MUJOCO_GL`` is set to ``disable`` instead
+    (which never fails to import, unlike ``egl`` or ``osmesa`` without their libraries).
+    Set ``MUJOCO_GL=egl`` (or ``osmesa``) yourself to render ``env.physics`` headless.
+    Must run before dm_control is first imported. Returns the value it set, else None.
+    """
+    if "MUJOCO_GL" in os.environ or os.environ.get("DISPLAY") or os.environ.get(
+            "WAYLAND_DISPLAY") or sys.platform != "linux":
+        return None
+    os.environ["MUJOCO_GL"] = "disable"
+    return "disable"
+
+
 def _load(seed: int) -> Any:
+    headless_gl()
     from dm_control import suite
 
     return suite.load("reacher", "hard", task_kwargs={"random": int(seed)})
