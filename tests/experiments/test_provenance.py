@@ -231,7 +231,7 @@ def _legacy(cell, **info):
                       info.pop("wall", 10.0), info)
 
 
-def test_older_records_issues_and_the_git_audit(tmp_path, monkeypatch):
+def test_older_records_issues_and_the_git_audit(tmp_path, monkeypatch, capsys):
     repo, mod = _package(tmp_path, monkeypatch, "prov_audit")
     with_code = _git(repo, "rev-parse", "HEAD")
     (repo / "prov_audit" / "experiment.py").rename(repo / "moved.py")
@@ -258,6 +258,10 @@ def test_older_records_issues_and_the_git_audit(tmp_path, monkeypatch):
         f"its commit {without[:12]} lacks prov_audit/experiment.py, the domain's code (not "
         "yet committed when the cell ran)"]
     assert found[2] == ["its commit 0123456789ab is not in this repository"]
+    assert main(["results", "audit", "prov_audit", "--results", str(tmp_path / "results")]) == 0
+    out = capsys.readouterr().out
+    assert f"{store.path(cells[0])}: ok" in out and "lacks prov_audit/experiment.py" in out
+    assert "2 of 3 record(s) of 'prov_audit' have provenance issues." in out
     # Written into the records, the findings need no git to be read back.
     before = {p: json.loads(p.read_text()) for p in (tmp_path / "results").rglob("*.json")}
     assert len(mark_provenance(store, "prov_audit")) == 3
