@@ -47,7 +47,13 @@ The experiment runner (``ohio_opt.experiments``)::
 (``--results``, default ``results``); it exits with 1 when a cell failed, after the others
 finished and the failures were listed. Each result is stored as its cell finishes: after an
 interruption the same command runs the cells still missing, a cell that was running
-resuming from its training checkpoint. ``ohio results table`` prints the table from the
+resuming from its training checkpoint. Each record holds the commit read at its cell's
+start; when the domain's code has uncommitted changes the run is refused (exit 2) unless
+``--allow-dirty`` is given, and the records then keep the diff's hash and the changed
+files. ``ohio results audit`` lists each stored record's provenance issues (uncommitted
+changes, no commit or package versions, training done elsewhere unsaid, a commit lacking
+the domain's code); ``--mark`` writes them into the older records, changing no number.
+``ohio results table`` prints the table from the
 store beside the paper's figures (``--view V``: the domain's other layout ``V`` of it,
 e.g. a paper table arranged differently). ``ohio results readme`` regenerates, in
 ``README.md`` and the store's ``<domain>/README.md`` files (or ``--file``), the blocks
