@@ -4,8 +4,12 @@ Each episode is cut into windows of ``horizon`` low-level steps, ``stride`` apar
 never cross an episode end (a trailing partial window is dropped and counted). For each
 window the inverse recovers the goal from the start and end states (with dynamics) or
 from the observed states and actions (without); the high-level reward is the sum of the
-window's rewards. Goals are scaled to ``[-1, 1]`` with recorded bounds; windows whose
-residual exceeds ``max_residual`` are dropped and counted in the metadata. Extra
+window's rewards. Goals are scaled to ``[-1, 1]`` with recorded bounds (by default the
+range of the converged goals, gross outliers left out and counted); windows whose
+residual exceeds ``max_residual`` are dropped and counted in the metadata. In the state
+case, rows whose ``next_observations`` do not continue into the next row's observation
+inside an episode are counted (``metadata["next_observation_breaks"]``) and named in a
+warning when some goals did not converge or are not determined. Extra
 per-transition fields named in ``carry`` are copied from each kept window's first row.
 Goal priors (``prior=``, ``prior_weight=``) and the trajectory-level inverse
 (``temporal_prior=``) are passed to the inverse; the goals' Laplace standard deviations
@@ -163,7 +167,7 @@ class _Checkpoint:
         for lo, hi in self.chunks:
             path = self._file(lo, hi)
             try:
-                with np.load(path, allow_pickle=False) as z:
+                with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
                     arrays = {k: z[k] for k in z.files}
                 part = InverseResult(method=self.method, **arrays)
             except (OSError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as err:
@@ -573,6 +577,13 @@ def relabel(
     Returns
     -------
     HighLevelDataset
+        Its metadata records, besides the counts above, ``goal_scaling`` (which goals set
+        ``goal_low``/``goal_high`` and how many kept windows were left out of the scaling:
+        unconverged, outlying), ``init`` (the kind of starting goals given, or None) and,
+        in the state case, ``next_observation_breaks``: the rows ``t`` inside an episode
+        whose ``next_observations[t]`` is not ``observations[t+1]``. Where there are such
+        rows and some goals did not converge or are not determined, a ``UserWarning``
+        says that misaligned next observations may explain them.
     """
     if not isinstance(trajectories, Trajectories):
         raise DatasetError(
