@@ -110,3 +110,71 @@ def test_kkt_box_tracking_interior_actions_converge(nu):
     assert np.abs(res.goals[interior] - U[interior]).max() < 1e-6
     assert res.determined[interior].all()
     assert res.converged.all()
+
+
+# ------------------------------------------------------------------------ dual_lp
+
+
+def test_dual_lp_goal_ranges_where_the_tight_rows_change():
+    """``max a`` under ``a <= u_1`` and ``a <= u_2``: the observation binds the smaller
+    bound only, so the other component is free above (with full rank of the tight rows);
+    ``max a`` under one bound is determined."""
+    s, u, a = ca.SX.sym("s"), ca.SX.sym("u", 2), ca.SX.sym("a")
+    pol = oo.ImplicitPolicy(state=s, goal=u, action=a, objective=-a + 0 * s,
+                            constraints=[a <= u[0], a <= u[1], a >= -100])
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "dual_lp"
+    U = np.array([[3.0, 5.0], [-2.0, 1.0]])
+    S = np.zeros((2, 1))
+    A = inv.forward(S, U)
+    res = inv.solve(S, actions=A)
+    assert res.converged.all() and not res.determined.any()
+    gr = res.goal_range
+    assert gr is not None
+    # The tight goal (both bounds at the action), each component free above it.
+    np.testing.assert_allclose(res.goals, A[:, [0, 0]], atol=1e-9)
+    np.testing.assert_allclose(gr[..., 0], res.goals, atol=1e-9)
+    assert np.all(np.isinf(gr[..., 1]))
+    # Every goal in the range makes the observed action optimal.
+    for k in range(2):
+        probe = res.goals.copy()
+        probe[:, k] = np.where(np.isinf(gr[:, k, 1]), res.goals[:, k] + 7.0, gr[:, k, 1])
+        np.testing.assert_allclose(inv.forward(S, probe), A, atol=1e-9)
+    assert np.all(res.rank < 2)
+
+    one = oo.ImplicitPolicy(state=s, goal=u[:1], action=a, objective=-a + 0 * s,
+                            constraints=[a <= u[0], a >= -100])
+    inv1 = oo.derive_inverse(one)
+    r1 = inv1.solve(S, actions=inv1.forward(S, U[:, :1]))
+    assert r1.determined.all() and r1.goal_range is not None
+    np.testing.assert_allclose(r1.goal_range[:, 0, 0], U[:, 0], atol=1e-9)
+    np.testing.assert_allclose(r1.goal_range[:, 0, 1], U[:, 0], atol=1e-9)
+
+
+def test_dual_lp_transport_with_l1_deviation_reports_supply_short_rows():
+    """Deliveries tracking goals with an L1 penalty: where supply runs short, raising a
+    short customer's goal changes nothing, so those rows are not determined."""
+    rng = np.random.default_rng(0)
+    ni, nj = 2, 4
+    supply, goal = cp.Parameter(ni), cp.Parameter(nj)
+    cost = cp.Parameter((ni, nj))
+    f = cp.Variable((ni, nj), nonneg=True)
+    prob = cp.Problem(cp.Minimize(cp.sum(cp.multiply(cost, f))
+                                  + 10.0 * cp.norm1(cp.sum(f, axis=0) - goal)),
+                      [cp.sum(f, axis=1) <= supply])
+    inv = oo.derive_inverse(oo.ImplicitPolicy.from_cvxpy(prob, state=supply, goal=goal,
+                                                         action=f))
+    assert inv.method == "dual_lp"
+    N = 60
+    S, U = rng.uniform(2, 6, (N, ni)), rng.uniform(0.5, 3.0, (N, nj))
+    C = rng.uniform(1, 3, (N, ni * nj))
+    A = inv.forward(S, U, params=C)
+    short = S.sum(axis=1) < U.sum(axis=1) - 1e-9
+    assert 5 < short.sum() < N - 5
+    res = inv.solve(S, actions=A, params=C)
+    assert res.converged.all()
+    assert not res.determined[short].any() and res.determined[~short].all()
+    assert np.abs(res.goals - U)[res.determined].max() < 1e-6
+    gr = res.goal_range
+    assert gr is not None
+    assert np.all((gr[..., 0] - 1e-6 <= U) & (U <= gr[..., 1] + 1e-6))

@@ -1,0 +1,59 @@
+"""``converged`` and ``goal_std`` under target noise.
+
+Noisy targets leave a residual the goal cannot remove: convergence is then judged by
+stationarity, and the noise variance is pooled over the converged rows only, so rows no
+goal explains (outliers) neither count as converged nor inflate ``goal_std``.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from inverse.unicycle_system import HORIZON, unicycle, windows
+
+import ohio_opt as oo
+
+SIGMA = 1e-3
+
+
+def _noisy_repeats(windows_n: int, repeats: int, outliers: float, seed: int):
+    pol, dyn = unicycle()
+    inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
+    S, G = windows(windows_n, seed=seed)
+    Y = inv.forward(S, G)
+    rng = np.random.default_rng(seed + 1)
+    SS, GG = np.repeat(S, repeats, axis=0), np.repeat(G, repeats, axis=0)
+    YY = np.repeat(Y, repeats, axis=0) + SIGMA * rng.standard_normal((len(SS), 3))
+    bad = rng.random(len(SS)) < outliers
+    YY[bad, 2] += 1.0  # a heading no goal reaches in three steps
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
+        res = inv.solve(SS, YY)
+    return res, GG, bad
+
+
+def test_noisy_windows_converge_by_stationarity():
+    res, G, bad = _noisy_repeats(100, 5, outliers=0.03, seed=0)
+    good = ~bad
+    assert res.converged[good].mean() >= 0.99
+    assert not res.converged[bad].any()  # far above the batch's noise level
+    # The converged goals are the least-squares ones: near the truth, at the noise's scale.
+    err = np.abs(res.goals - G)[good & res.converged]
+    assert np.median(err) < 20 * SIGMA
+
+
+def test_goal_std_matches_the_spread_over_noise_draws():
+    """Laplace goal_std against a Monte Carlo over 120 noise draws of 40 windows, with 3 %
+    outlier rows in the batch: within 15 %, and the pooled variance near SIGMA^2."""
+    windows_n, repeats = 40, 120
+    res, _, bad = _noisy_repeats(windows_n, repeats, outliers=0.03, seed=3)
+    assert abs(res.noise_variance[0] / SIGMA**2 - 1) < 0.15
+    keep = (~bad & res.converged).reshape(windows_n, repeats)
+    goals = res.goals.reshape(windows_n, repeats, 2)
+    std = res.goal_std.reshape(windows_n, repeats, 2)
+    empirical = np.array([goals[i][keep[i]].std(axis=0, ddof=1) for i in range(windows_n)])
+    laplace = np.array([std[i][keep[i]].mean(axis=0) for i in range(windows_n)])
+    ratio = laplace / empirical
+    assert abs(np.mean(ratio) - 1) < 0.15
+    assert np.all(np.abs(ratio - 1) < 0.4)  # 120 draws: each spread known to ~7 %
