@@ -184,15 +184,18 @@ def sac_config(cfg: SACExpertConfig) -> Any:
 
 
 def _commit() -> dict[str, Any]:
-    here = Path(__file__).resolve().parent
+    """The checkout's commit, and whether the files this training runs differ from it."""
+    here = Path(__file__).resolve()
+    package = here.parents[1].parent / "ohio_opt"
+    used = [here, here.parent / "env.py", here.parent / "collect.py", package / "rl"]
     try:
-        head = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], check=True,
-                              capture_output=True, text=True).stdout.strip()
-        changed = subprocess.run(["git", "-C", str(here), "diff", "--quiet", "HEAD", "--",
-                                  str(here)], capture_output=True).returncode != 0
+        head = subprocess.run(["git", "-C", str(here.parent), "rev-parse", "HEAD"],
+                              check=True, capture_output=True, text=True).stdout.strip()
+        changed = subprocess.run(["git", "-C", str(here.parent), "diff", "--quiet", "HEAD",
+                                  "--", *map(str, used)], capture_output=True).returncode != 0
     except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "package_modified": None}
-    return {"commit": head, "package_modified": changed}
+        return {"commit": None, "modified": None}
+    return {"commit": head, "modified": changed}
 
 
 def _sha256(path: Path) -> str:

@@ -130,3 +130,21 @@ def test_input_validation(tmp_path):
     other = SACExpertConfig(**{**TINY.__dict__, "hidden": 32})
     with pytest.raises(InputError, match="settings"):
         train_sac_expert(other, tmp_path)
+
+
+def test_the_osc_inverse_recovers_the_sac_commands_from_the_replay(uninterrupted):
+    import warnings
+
+    import ohio_opt as oo
+    from ohio_opt.problems.robosuite import osc_inverse, relabel_osc
+
+    traj = replay_trajectories(uninterrupted)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
+        ds = relabel_osc(traj, osc_inverse(), progress=False)
+    truth = traj.commands[ds.start_index, :6]
+    err = np.abs(ds.goals - truth).max(axis=1)
+    # Exact up to robosuite's float32 rotation, except where the torque clipping hides the
+    # command: the uniform and early SAC commands drive some torque to its ±80 N·m limit at
+    # a substep of every one of these steps, and 72% of them are still recovered exactly.
+    assert np.median(err) < 1e-6 and np.mean(err < 1e-6) >= 0.6, np.mean(err < 1e-6)
