@@ -29,7 +29,12 @@ End-to-End on HR and E2E).
 ``DOMAIN`` is the table on the experiment runner (``ohio run reacher --preset P``,
 ``ohio results table reacher``): one cell per row, column and BC seed, at the budgets of
 ``PRESETS`` (``quick``, ``reduced``, ``paper``), its claims checked by
-:func:`reacher_claims`.
+:func:`reacher_claims`. Every cell trains BC, and records its validation curve: the
+deployed policy's mean return on ``validation_episodes`` episodes of the seed stream
+``VALIDATION_SEED_OFFSET + seed`` (never the evaluation stream nor the datasets'),
+before training and every ``bc_steps / validation_points`` updates (the preset's, default
+``convergence.VALIDATION_POINTS``; raw returns; steps in updates), from which the
+record's ``converged`` is judged.
 """
 
 from __future__ import annotations
@@ -65,6 +70,7 @@ from ohio_opt.experiments.claims import (
     check,
     near,
 )
+from ohio_opt.experiments.convergence import VALIDATION_POINTS, validation_interval
 from ohio_opt.models.reacher_lqr import ReacherLQR
 from ohio_opt.problems.paper import TABLE1
 
@@ -127,6 +133,8 @@ _ROW_SCALING = {"HR": (1.0, 1.0), "E2E": (1.0, 1.0), "E2E-10C": (10.0, 1.0),
                 "E2E-10S": (1.0, 10.0)}
 # Evaluation episodes draw from this seed stream onward, never from the data's.
 EVAL_SEED_OFFSET = 1000
+# Validation episodes (the curves of training) from this one, never the evaluation's.
+VALIDATION_SEED_OFFSET = 2000
 
 
 @dataclass(frozen=True)
@@ -208,12 +216,16 @@ def goal_offsets(dataset: HighLevelDataset) -> np.ndarray:
 def train_bc(observations: Any, actions: Any, steps: int, seed: int,
              batch_size: int = 256,
              features: Callable[[np.ndarray], np.ndarray] = policy_features,
-             checkpoint: str | Path | None = None, checkpoint_interval: int = 1000) -> Any:
+             checkpoint: str | Path | None = None, checkpoint_interval: int = 1000,
+             validate: Callable[[Any], float] | None = None,
+             validate_every: int | None = None) -> Any:
     """BC (mean squared error, tanh head) from observations to ``actions`` in [-1, 1].
 
     The network sees ``features(observations)`` (default :func:`policy_features`). With
     ``checkpoint`` the learner is saved there every ``checkpoint_interval`` updates and an
     interrupted run resumes from it (to the same result as an uninterrupted one).
+    ``validate(bc) -> float`` is scored before training and every ``validate_every``
+    updates (``fit``'s; the curve in ``bc.validation_curve``).
     """
     from ohio_opt.rl import BC, BCConfig
 
@@ -231,7 +243,8 @@ def train_bc(observations: Any, actions: Any, steps: int, seed: int,
     config = BCConfig(seed=seed, batch_size=batch_size, log_interval=max(1, steps))
     bc = BC(config, observation_shape=feats.shape[1:], action_shape=acts.shape[1:])
     bc.fit(data, steps, progress=False, checkpoint_path=checkpoint,
-           checkpoint_interval=min(checkpoint_interval, max(1, steps)))
+           checkpoint_interval=min(checkpoint_interval, max(1, steps)), validate=validate,
+           validate_every=validate_every)
     return bc
 
 
@@ -285,17 +298,20 @@ def _source(row: str) -> str:
 PRESETS = {
     "quick": Preset("quick", {"experts": "scripted", "episodes": 2, "eval_episodes": 2,
                               "bc_steps": 100, "bc_batch_size": 256, "cells": "all",
-                              "model_epochs": 3, "model_transitions": 1000},
+                              "model_epochs": 3, "model_transitions": 1000,
+                              # A 1,000-step rollout costs seconds: two points (too few
+                              # to judge convergence) keep the smoke run short.
+                              "validation_episodes": 1, "validation_points": 2},
                     seeds=(0,), description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"experts": "scripted", "episodes": 50, "eval_episodes": 30,
                                   "bc_steps": 5000, "bc_batch_size": 256, "cells": "all",
                                   "model_epochs": LearnedModelConfig().epochs,
-                                  "model_transitions": 20_000},
+                                  "model_transitions": 20_000, "validation_episodes": 5},
                       seeds=(0, 1, 2), description="scripted experts, every cell"),
     "paper": Preset("paper", {"experts": "sac", "episodes": 250, "eval_episodes": 30,
                               "bc_steps": 5000, "bc_batch_size": 256, "cells": "paper",
                               "model_epochs": LearnedModelConfig().epochs,
-                              "model_transitions": 20_000},
+                              "model_transitions": 20_000, "validation_episodes": 5},
                     seeds=(0, 1, 2), description="SAC experts, the paper's cells"),
 }
 
@@ -363,17 +379,27 @@ class ReacherDomain(Domain):
         metrics: dict[str, Any] = {"experts": dict(traj.metadata), "dataset_steps": len(traj),
                                    "dataset_return_std": float(np.std(episode_returns(traj)))}
         lqr = controller_for_row(row)
+        n_val = int(context.budget.get("validation_episodes", 1))
+        val_seeds = episode_seeds(n_val, VALIDATION_SEED_OFFSET + cell.seed)
+        every = validation_interval(max(1, cfg.bc_steps), int(
+            context.budget.get("validation_points", VALIDATION_POINTS)))
         bc_args: dict[str, Any] = dict(steps=cfg.bc_steps, seed=cell.seed,
                                        batch_size=cfg.bc_batch_size,
-                                       checkpoint=context.checkpoint_dir / "bc.pt")
+                                       checkpoint=context.checkpoint_dir / "bc.pt",
+                                       validate_every=every)
         if column == "End-to-End":
-            def flat_returns() -> np.ndarray:
-                bc = train_bc(traj.observations, traj.actions, **bc_args)
-                return evaluate_controller(FlatController(flat_policy(bc)), eval_seeds)
+            def flat_run() -> dict[str, Any]:
+                bc = train_bc(traj.observations, traj.actions, **bc_args, validate=lambda a: float(
+                    evaluate_controller(FlatController(flat_policy(a)), val_seeds).mean()))
+                return {"returns": evaluate_controller(FlatController(flat_policy(bc)),
+                                                       eval_seeds),
+                        "curve": bc.validation_curve}
 
-            returns = context.shared((*data_key, "end-to-end", cell.seed, cfg.bc_steps,
-                                      cfg.bc_batch_size, cfg.eval_episodes), flat_returns)
-            return CellOutcome(scores=returns, reference=expert_return, metrics=metrics)
+            run = context.shared((*data_key, "end-to-end", cell.seed, cfg.bc_steps,
+                                  cfg.bc_batch_size, cfg.eval_episodes, "validation", n_val,
+                                  every), flat_run)
+            return CellOutcome(scores=run["returns"], reference=expert_return,
+                               metrics=metrics, validation_curve=run["curve"], learner=True)
         model: LinearModel | None = None
         if column == "Observed State":
             ds = observed_state_dataset(traj, lqr.horizon)
@@ -399,12 +425,17 @@ class ReacherDomain(Domain):
             ds, metrics["relabel"] = context.shared(
                 (*data_key, "relabelled", row, column, cfg.learned_model.epochs,
                  cfg.learned_model.max_transitions), relabelled)
-        bc = train_bc(ds.observations, goal_offsets(ds), **bc_args)
+        def validate(agent: Any) -> float:
+            val = HierarchicalController(goal_policy(agent), lqr, model=model)
+            return float(evaluate_controller(val, val_seeds).mean())
+
+        bc = train_bc(ds.observations, goal_offsets(ds), **bc_args, validate=validate)
         ctrl = HierarchicalController(goal_policy(bc), lqr, model=model)
         returns = evaluate_controller(ctrl, eval_seeds)
         context.log.info("%s / %s / seed %d: return %.1f", row, column, cell.seed,
                          returns.mean())
-        return CellOutcome(scores=returns, reference=expert_return, metrics=metrics)
+        return CellOutcome(scores=returns, reference=expert_return, metrics=metrics,
+                           validation_curve=bc.validation_curve, learner=True)
 
     def claims(self, table: ResultTable) -> list[ClaimCheck]:
         return reacher_claims(table)
