@@ -36,7 +36,7 @@ import scipy.sparse as sp
 from .._implicit import LPForward
 from ..errors import InverseError
 from .base import Batch, InverseResult, lp_auxiliary_rank
-from .implicit import DualLPSettings, InverseLPMethod, lp_forward, lp_steps
+from .implicit import DualLPSettings, InverseLPMethod, lp_forward, lp_steps, with_ranges
 from .problem import ImplicitMap, _index_of
 
 __all__ = ["AuxiliaryDualLP"]
@@ -207,8 +207,30 @@ class AuxiliaryDualLP(InverseLPMethod):
             goals, residual, converged = self._l1_prior(
                 batch.prior, batch.prior_weight, best, C, b0_ub, b0_eq, goals, residual,
                 converged, None)
-        return self.result(goals, residual, converged, iterations=rounds,
-                           rank=self._rank(best, goals, b0_ub))
+        rank = self._rank(best, goals, b0_ub)
+        res = self.result(goals, residual, converged, iterations=rounds, rank=rank)
+        if not s.goal_ranges:
+            return res
+        n_aux = self._aux.size
+        c_aux = C[:, self._aux]
+        c_obs = np.einsum("ij,ij->i", C[:, self._obs], A_obs)
+
+        def restricted(rows: np.ndarray, U: np.ndarray) -> np.ndarray:
+            # The observed action's best completion at U: the LP over the auxiliaries
+            # with the goal fixed (its bounds pinned to U).
+            sol = self._zu_lp.solve_many(
+                c=np.hstack([c_aux[rows], np.zeros_like(U)]),
+                b_ub=rhs_ub[rows] if self._A_ub.shape[0] else None,
+                b_eq=rhs_eq[rows] if has_eq else None,
+                lb=np.hstack([np.zeros((rows.size, n_aux)), U]),
+                ub=np.hstack([np.full((rows.size, n_aux), np.inf), U]),
+                basis=False,
+            )
+            ok = np.array([st is Status.OPTIMAL for st in sol.status], dtype=bool)
+            return np.where(ok, c_obs[rows] + np.nan_to_num(sol.objective), np.inf)
+
+        full = converged & (rank >= goals.shape[1])  # elsewhere the rank already tells
+        return with_ranges(res, self.goal_ranges(batch, goals, full, restricted))
 
     def _rank(self, X: np.ndarray, goals: np.ndarray, b0_ub: np.ndarray) -> np.ndarray:
         """Identifiable rank of the goal with the auxiliaries unobserved (-1: no goal).

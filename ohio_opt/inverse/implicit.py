@@ -84,17 +84,26 @@ class DualLPSettings(MethodSettings):
     before any LP; ``False`` solves one HiGHS LP per transition (the reference path)."""
     block_size: int = 256
     """Transitions stacked into one block-diagonal HiGHS model where an LP is needed."""
+    goal_ranges: bool = True
+    """Compute ``InverseResult.goal_range``: per recovered goal component, the interval
+    over which (the other components held) the observed action stays optimal. Computed
+    where the certified goal has full rank, the case the rank cannot tell from a
+    determined goal (NaN rows elsewhere: a rank below ``n_goal`` already says the goal
+    is not determined): without auxiliaries by a ratio test and, where the tight rows
+    change, one LP over the duals (``DualLP._ranges``); with auxiliaries by LP probes
+    along each component (``InverseLPMethod.goal_ranges``). ``False`` skips them
+    (``goal_range`` None), saving those solves."""
 
     def validate(self) -> None:
         check_real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
         check_real(self.gap_tol, "gap_tol", minimum=0.0)
         check_positive_int(self.max_alternations, "max_alternations")
         check_positive_int(self.block_size, "block_size")
-        if not isinstance(self.closed_form_certificate, bool | np.bool_):
-            raise InputError(
-                f"closed_form_certificate must be True or False, got "
-                f"{self.closed_form_certificate!r}."
-            )
+        for name in ("closed_form_certificate", "goal_ranges"):
+            if not isinstance(getattr(self, name), bool | np.bool_):
+                raise InputError(
+                    f"{name} must be True or False, got {getattr(self, name)!r}."
+                )
         for name in ("lower", "upper"):
             value = getattr(self, name)
             if value is not None:
@@ -220,6 +229,103 @@ class InverseLPMethod(InverseMethod):
         self._A_eq: Any = None
         self._B_ub: Any = None
         self._B_eq: Any = None
+
+    def _window_value(self, batch: Batch, U: np.ndarray) -> np.ndarray:
+        """The LPs' optimal value (summed over the window) at goals ``U`` ``(N, nu)``;
+        NaN where a step is infeasible or unbounded."""
+        fm = self.fmap
+        ns = fm.n_state
+        steps = self._steps  # type: ignore[attr-defined]
+        xs = lp_forward(fm, steps, batch.z, U, batch.p, self._forward_lps)  # type: ignore[attr-defined]
+        total = np.zeros(batch.n)
+        for t, (d, x) in enumerate(zip(steps, xs, strict=True)):
+            p_t = [batch.p[_index_of(q, fm.layout.symbols)] for q in fm.policies[t].params]
+            c, _ = d.c_and_e(batch.z[t * ns : (t + 1) * ns], *p_t)
+            total += np.einsum("ij,ij->i", np.asarray(c).T, x)
+        return total
+
+    def goal_ranges(self, batch: Batch, goals: np.ndarray, rows: np.ndarray,
+                    restricted: Any) -> np.ndarray:
+        """``InverseResult.goal_range`` ``(N, nu, 2)`` of the transitions ``rows``.
+
+        Along each goal component ``k`` (the others held at the recovered goal) and each
+        sign, the observed action stays optimal at ``u + t e_k`` exactly when its best
+        completion (``restricted(rows, U)``: the least cost of an LP solution whose
+        action is the observed one, ``inf`` where none is feasible) costs no more than
+        the LP's optimum there (within ``1e-8 (1 + |optimum|)``). The step is tried at
+        ``1e-3 (1 + |u_k|)`` (the resolution: shorter intervals read as zero), grown by
+        32x while the action stays optimal (beyond ``1e6 (1 + |u_k|)`` the end is
+        infinite), then bisected 30 times: an inner bound of the interval through ``u``
+        on which the action is optimal. All probes of a round are one batch of HiGHS
+        solves. Rows outside ``rows`` are NaN.
+        """
+        s = self.settings
+        N, k = goals.shape
+        out = np.full((N, k, 2), np.nan)
+        idx = np.flatnonzero(rows & np.isfinite(goals).all(axis=1))
+        out[idx] = goals[idx][:, :, None]
+        if idx.size == 0 or k == 0:
+            return out
+        lower = np.full(k, -np.inf) if s.lower is None else np.broadcast_to(
+            np.asarray(s.lower, float), (k,))
+        upper = np.full(k, np.inf) if s.upper is None else np.broadcast_to(
+            np.asarray(s.upper, float), (k,))
+        R = np.repeat(idx, 2 * k)
+        K = np.tile(np.repeat(np.arange(k), 2), idx.size)
+        sign = np.tile([-1.0, 1.0], idx.size * k)
+        u_k = goals[R, K]
+        scale = 1.0 + np.abs(u_k)
+        room = np.where(sign > 0, upper[K] - u_k, u_k - lower[K])  # to the goal bounds
+
+        def optimal(sel: np.ndarray, t: np.ndarray) -> np.ndarray:
+            if sel.size == 0:
+                return np.zeros(0, dtype=bool)
+            U = goals[R[sel]].copy()
+            U[np.arange(sel.size), K[sel]] += sign[sel] * t
+            best = restricted(R[sel], U)
+            out = np.zeros(sel.size, dtype=bool)
+            need = np.flatnonzero(np.isfinite(best))  # feasible completions only
+            if need.size:
+                value = self._window_value(batch.take(R[sel[need]]), U[need])
+                with np.errstate(invalid="ignore"):
+                    out[need] = best[need] <= value + 1e-8 * (1.0 + np.abs(value))
+            return out
+
+        t0 = np.minimum(1e-3 * scale, room)
+        good = np.zeros(R.size)
+        bad = np.full(R.size, np.inf)
+        probe = np.flatnonzero(t0 > 0)
+        ok = optimal(probe, t0[probe])
+        good[probe[ok]] = t0[probe[ok]]
+        bad[probe[~ok]] = t0[probe[~ok]]
+        bad[t0 <= 0] = 0.0
+        growing = probe[ok]
+        far = 1e6 * scale
+        while growing.size:
+            t = np.minimum(32.0 * good[growing], room[growing])
+            stop = (t <= good[growing]) | (good[growing] >= far[growing])
+            ends = growing[stop]
+            # At the goal bounds the interval ends there; beyond ``far`` it is unbounded.
+            good[ends] = np.where(good[ends] >= far[ends], np.inf, good[ends])
+            bad[ends] = np.where(np.isinf(good[ends]), np.inf, good[ends])
+            growing, t = growing[~stop], t[~stop]
+            ok = optimal(growing, t)
+            good[growing[ok]] = t[ok]
+            bad[growing[~ok]] = t[~ok]
+            growing = growing[ok]
+        split = np.flatnonzero(np.isfinite(bad) & (bad > good) & (good > 0))
+        for _ in range(30):
+            if split.size == 0:
+                break
+            mid = 0.5 * (good[split] + bad[split])
+            ok = optimal(split, mid)
+            good[split[ok]] = mid[ok]
+            bad[split[~ok]] = mid[~ok]
+        end = goals[R, K] + sign * good
+        lo = np.where(sign < 0, end, np.nan).reshape(idx.size, k, 2)[:, :, 0]
+        hi = np.where(sign > 0, end, np.nan).reshape(idx.size, k, 2)[:, :, 1]
+        out[idx, :, 0], out[idx, :, 1] = lo, hi
+        return out
 
     def _certificate_lp(self) -> Any:
         """The LP over the duals ``(lam >= 0, mu)`` of the L1 prior (built on first use).
@@ -447,23 +553,173 @@ class DualLP(InverseLPMethod):
             b_eq.append(-e[:, eq])
         X = np.hstack(xs)
         b0_ub = np.hstack(b_ub)
-        res = self._inverse.solve(
+        res_lp = self._inverse.solve(
             X,
             c=np.hstack(cs),
             b0_ub=b0_ub,
             b0_eq=np.hstack(b_eq) if self._A_eq.shape[0] else None,
         )
         b0_eq = np.hstack(b_eq) if self._A_eq.shape[0] else np.zeros((batch.n, 0))
-        goals, residual, converged = res.u, res.residual, res.converged
+        goals, residual, converged = res_lp.u, res_lp.residual, res_lp.converged
         if batch.prior is not None and batch.prior_weight is not None:
             goals, residual, converged = self._l1_prior(
                 batch.prior, batch.prior_weight, X, np.hstack(cs), b0_ub, b0_eq, goals,
-                residual, converged, np.hstack([res.duals_ub, res.duals_eq]))
+                residual, converged, np.hstack([res_lp.duals_ub, res_lp.duals_eq]))
         # Negative observed actions declared non-negative break x >= 0 for every goal:
         # InverseLP counts them in the violation, so the residual measures them.
-        return self.result(goals, residual, converged,
-                           rank=lp_tight_rank(self._A_ub, self._B_ub, self._B_eq, X, b0_ub,
-                                              goals, self.settings.feasibility_tol))
+        rank = lp_tight_rank(self._A_ub, self._B_ub, self._B_eq, X, b0_ub, goals,
+                             self.settings.feasibility_tol)
+        res = self.result(goals, residual, converged, rank=rank)
+        if not self.settings.goal_ranges:
+            return res
+        duals = np.hstack([res_lp.duals_ub, res_lp.duals_eq]) if batch.prior is None else None
+        return with_ranges(res, self._ranges(X, np.hstack(cs), b0_ub, b0_eq, goals,
+                                             converged & (rank >= goals.shape[1]), duals))
+
+    def _ranges(self, X: np.ndarray, C: np.ndarray, b0_ub: np.ndarray, b0_eq: np.ndarray,
+                goals: np.ndarray, rows: np.ndarray, duals: np.ndarray | None
+                ) -> np.ndarray:
+        """``InverseResult.goal_range`` of an LP without auxiliaries, exactly.
+
+        The observed ``x`` is the whole solution, so along ``u + t e_k`` (``t`` of one
+        sign) it stays feasible until a slack row with the goal in it closes (a ratio
+        test), and it is infeasible at once where a tight row would be violated (or an
+        equality moves). The rows that ``t`` opens leave the tight set, so ``x`` stays
+        optimal exactly when a dual certificate exists on the rows that stay tight: the
+        certificate of the solve where it puts no weight on the opened rows, else one LP
+        over the duals (``_certificate_lp``), batched over the components and signs that
+        need it; a transition that already has a free component skips those LPs (its
+        undecided ends stay at the goal, an inner bound). Rows outside ``rows`` are NaN.
+        """
+
+        s = self.settings
+        tol = s.feasibility_tol
+        N, k = goals.shape
+        out = np.full((N, k, 2), np.nan)
+        idx = np.flatnonzero(rows & np.isfinite(goals).all(axis=1))
+        if idx.size == 0 or k == 0:
+            return out
+        A_ub, A_eq, B_ub, B_eq = self._A_ub, self._A_eq, self._B_ub, self._B_eq
+        m_ub, m_eq = A_ub.shape[0], A_eq.shape[0]
+        n = idx.size
+        x, c, u = X[idx], C[idx], goals[idx]
+        ax = np.asarray(A_ub @ x.T).T.reshape(n, m_ub)
+        slack = b0_ub[idx] + np.asarray(B_ub @ u.T).T.reshape(n, m_ub) - ax
+        tight = slack <= tol * (1.0 + np.abs(ax))
+        slack = np.maximum(slack, 0.0)
+        Bd = B_ub.toarray() if hasattr(B_ub, "toarray") else np.asarray(B_ub, float)
+        Be = B_eq.toarray() if hasattr(B_eq, "toarray") else np.asarray(B_eq, float)
+        eq_moves = np.any(Be != 0, axis=0) if m_eq else np.zeros(k, dtype=bool)
+        lower = np.full(k, -np.inf) if s.lower is None else np.broadcast_to(
+            np.asarray(s.lower, float), (k,))
+        upper = np.full(k, np.inf) if s.upper is None else np.broadcast_to(
+            np.asarray(s.upper, float), (k,))
+        pos = x > 1e-9 * (1.0 + np.abs(x).max(axis=1, initial=0.0)[:, None])
+        valid = np.zeros(n, dtype=bool)
+        lam_ub = np.zeros((n, m_ub))
+        if duals is not None:
+            lam = np.nan_to_num(duals[idx], nan=0.0)
+            At = sp.hstack([A_ub.T, A_eq.T], format="csr")
+            rc = c + np.asarray(At @ lam.T).T
+            rtol = 1e-7 * (1.0 + np.abs(c).max(axis=1, initial=0.0))[:, None]
+            lam_ub = lam[:, :m_ub]
+            valid = (np.all(rc >= -rtol, axis=1) & np.all(~pos | (np.abs(rc) <= rtol), axis=1)
+                     & np.all(lam_ub >= -rtol, axis=1)
+                     & np.all(tight | (lam_ub <= rtol), axis=1))
+        heavy = lam_ub > 1e-9 * (1.0 + np.abs(lam_ub).max(axis=1, initial=0.0))[:, None]
+        ends = np.zeros((n, k, 2))  # how far each side reaches (>= 0)
+        todo_row, todo_end, todo_cap = [], [], []
+        for j in range(k):
+            if eq_moves[j]:
+                continue
+            for side, sign in ((0, -1.0), (1, 1.0)):
+                sb = sign * Bd[:, j]
+                blocked = np.any(tight & (sb < 0), axis=1)
+                opened = tight & (sb > 0)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    reach = np.where(~tight & (sb < 0), slack / np.abs(sb), np.inf).min(
+                        axis=1, initial=np.inf)
+                room = (upper[j] - u[:, j]) if sign > 0 else (u[:, j] - lower[j])
+                reach = np.minimum(reach, np.maximum(room, 0.0))
+                free = ~blocked & (reach > 0)
+                certified = ~opened.any(axis=1) | (valid & ~np.any(opened & heavy, axis=1))
+                ends[:, j, side] = np.where(free & certified, reach, 0.0)
+                need = np.flatnonzero(free & ~certified)
+                todo_row.append(need)
+                todo_end.append(np.full(need.size, j * 2 + side))
+                todo_cap.append(~tight[need] | opened[need])
+        if todo_row:
+            need, which = np.concatenate(todo_row), np.concatenate(todo_end)
+            zero = np.concatenate(todo_cap)
+            # A transition with a component already free is not determined: its other
+            # ends keep their inner bound (zero reach) rather than cost an LP each.
+            keep = ~np.any(ends > 0, axis=(1, 2))[need]
+            need, which, zero = need[keep], which[keep], zero[keep]
+            if need.size:
+                ok = self._certified(c, pos, tight, need, zero)
+                j, side = which // 2, which % 2
+                signs = np.where(side == 0, -1.0, 1.0)
+                # The reach of the certified ones: the same ratio test.
+                sbs = signs[:, None] * Bd[:, j].T
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    reach = np.where(~tight[need] & (sbs < 0), slack[need] / np.abs(sbs),
+                                     np.inf).min(axis=1, initial=np.inf)
+                room = np.where(signs > 0, upper[j] - u[need, j], u[need, j] - lower[j])
+                reach = np.minimum(reach, np.maximum(room, 0.0))
+                ends[need[ok], j[ok], side[ok]] = reach[ok]
+        out[idx, :, 0] = u - ends[:, :, 0]
+        out[idx, :, 1] = u + ends[:, :, 1]
+        return out
+
+    def _certified(self, c: np.ndarray, pos: np.ndarray, tight: np.ndarray,
+                   need: np.ndarray, zero: np.ndarray) -> np.ndarray:
+        """Whether each probe ``need`` (a transition) has a dual certificate that puts no
+        weight on its rows ``zero`` ``(k, m_ub)``: one LP per transition first (the least
+        weight on every row its probes open; probes it leaves at zero are certified),
+        then one LP per remaining probe, each batch through ``solve_many``."""
+        from ohio_opt.solvers import Status
+
+        m_ub, m_eq = self._A_ub.shape[0], self._A_eq.shape[0]
+        cert_lp = self._certificate_lp()
+        opened = zero & tight[need]
+        trans, where = np.unique(need, return_inverse=True)
+        where = np.asarray(where).reshape(-1)
+        weight = np.zeros((trans.size, m_ub), dtype=bool)
+        np.logical_or.at(weight, where, opened)
+        sparse = cert_lp.solve_many(
+            c=np.hstack([weight.astype(float), np.zeros((trans.size, m_eq))]),
+            b_ub=np.hstack([c[trans], np.where(pos[trans], -c[trans], np.inf)]),
+            ub=np.hstack([np.where(tight[trans], np.inf, 0.0),
+                          np.full((trans.size, m_eq), np.inf)]),
+            basis=False)
+        found = np.array([st is Status.OPTIMAL for st in sparse.status], dtype=bool)
+        lam = np.where(found[:, None], np.nan_to_num(sparse.x[:, :m_ub], nan=0.0), np.inf)
+        heavy = lam > 1e-9 * (1.0 + np.where(found, np.abs(np.nan_to_num(
+            sparse.x[:, :m_ub], nan=0.0)).max(axis=1, initial=0.0), 0.0))[:, None]
+        ok = found[where] & ~np.any(opened & heavy[where], axis=1)
+        rest = np.flatnonzero(~ok)
+        if rest.size:
+            r = need[rest]
+            cert = cert_lp.solve_many(
+                c=np.zeros(m_ub + m_eq),
+                b_ub=np.hstack([c[r], np.where(pos[r], -c[r], np.inf)]),
+                ub=np.hstack([np.where(zero[rest], 0.0, np.inf),
+                              np.full((rest.size, m_eq), np.inf)]),
+                basis=False)
+            ok[rest] = np.array([st is Status.OPTIMAL for st in cert.status], dtype=bool)
+        return ok
+
+
+def with_ranges(res: InverseResult, goal_range: np.ndarray) -> InverseResult:
+    """``res`` with ``goal_range``, and ``rank`` lowered by the components it leaves free
+    (each free coordinate is a direction the data do not see)."""
+    width = goal_range[..., 1] - goal_range[..., 0]
+    scale = 1.0 + np.abs(np.nan_to_num(res.goals))
+    free = np.sum(np.nan_to_num(width, nan=0.0) > 1e-6 * scale, axis=1)
+    nu = res.goals.shape[1]
+    rank = np.asarray(res.rank)
+    rank = np.where((rank >= 0) & (free > 0), np.minimum(rank, nu - free), rank)
+    return dataclasses.replace(res, rank=rank, goal_range=goal_range)
 
 
 
