@@ -136,7 +136,9 @@ def test_covariance_weighting_changes_the_fit(rng):
     trust_first = oo.derive_inverse(pol, covariance=[1e-6, 1.0]).solve(S, actions=y).goals[0, 0]
     assert abs(trust_first - 1.0) < 1e-3
     res = oo.derive_inverse(pol).solve(S, actions=y)
-    assert not res.converged[0] and res.residual[0] > 0.5
+    # No goal reproduces y, but the least-squares goal solves the fit: converged by
+    # stationarity (noise the goal cannot remove), with the residual reported.
+    assert res.converged[0] and res.residual[0] > 0.5
 
 
 def test_ridge_shrinks_towards_zero(rng):

@@ -32,6 +32,7 @@ from .base import (
     initial_goals,
     jacobian_rank,
     prior_converged,
+    stationary_converged,
     tolerance_of,
     whitener,
 )
@@ -51,7 +52,9 @@ class AnalyticSettings(MethodSettings):
     ridge: float = 0.0
     """Tikhonov weight ``lambda >= 0`` on ``|u|^2``; 0 gives the minimum-norm solution."""
     tolerance: float = 1e-6
-    """A goal counts as converged when its residual is below ``tolerance * (1 + |y|)``."""
+    """A goal counts as converged when its residual is below ``tolerance * (1 + |y|)``, or
+    (no prior, no ridge) when noise keeps it above that and the least-squares goal is
+    consistent with the batch's noise level (see ``InverseResult.converged``)."""
 
     def validate(self) -> None:
         check_real(self.ridge, "ridge", minimum=0.0, strict=False)
@@ -180,17 +183,20 @@ class Analytic(InverseMethod):
         residual = np.linalg.norm(pred - y, axis=1)
         ok = np.isfinite(goals).all(axis=1)
         Jw = J if self.Lt is None else np.einsum("ij,njk->nik", self.Lt, J)
-        # The whitened residual only enters the convergence rule under a prior.
-        r_w = (np.zeros((0, y.shape[1])) if g0 is None
-               else (pred - y) if self.Lt is None else (pred - y) @ self.Lt.T)
+        r_w = (pred - y) if self.Lt is None else (pred - y) @ self.Lt.T
         ridge = self.settings.ridge
         extra = ridge * np.eye(self.fmap.n_goal) if ridge > 0 else None
         tol = tolerance_of(batch, self.settings.tolerance)
         converged = prior_converged(batch, goals, Jw, r_w, residual, tol, rank, extra)
+        if g0 is None and extra is None:
+            # Noise the goal cannot remove: the least-squares goal is stationary.
+            converged |= ok & stationary_converged(Jw, r_w, converged, rank,
+                                                   self.settings.tolerance)
         residual = np.where(ok, residual, np.inf)
         return self.result(goals, residual, converged, rank=rank,
                            uncertainty=goal_uncertainty(batch, Jw, residual,
-                                                        self.Lt is not None, extra))
+                                                        self.Lt is not None, extra,
+                                                        pool=converged))
 
 
 @dataclass(frozen=True)

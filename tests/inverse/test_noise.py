@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import warnings
 
+import casadi as ca
 import numpy as np
 from inverse.unicycle_system import HORIZON, unicycle, windows
 
@@ -57,3 +58,20 @@ def test_goal_std_matches_the_spread_over_noise_draws():
     ratio = laplace / empirical
     assert abs(np.mean(ratio) - 1) < 0.15
     assert np.all(np.abs(ratio - 1) < 0.4)  # 120 draws: each spread known to ~7 %
+
+
+def test_analytic_least_squares_goals_converge_under_noise():
+    """Three observed actions of a two-dimensional goal, noisy: the least-squares goal is
+    converged (stationary), an outlier row is not, and sigma^2 is pooled without it."""
+    s, u = ca.SX.sym("s", 1), ca.SX.sym("u", 2)
+    pol = oo.ExplicitPolicy(state=s, goal=u, action=ca.vertcat(u[0] - s[0], u[1], u[0] + u[1]))
+    inv = oo.derive_inverse(pol)
+    assert inv.method == "analytic"
+    rng = np.random.default_rng(0)
+    n = 2000
+    S, U = rng.standard_normal((n, 1)), rng.standard_normal((n, 2))
+    A = inv.forward(S, U) + SIGMA * rng.standard_normal((n, 3))
+    A[:20] += 1.0  # rows far above the noise: no goal explains them
+    res = inv.solve(S, actions=A)
+    assert res.converged[20:].mean() >= 0.99 and not res.converged[:20].any()
+    assert abs(res.noise_variance[0] / SIGMA**2 - 1) < 0.1
