@@ -276,20 +276,29 @@ def test_older_records_issues_and_the_git_audit(tmp_path, monkeypatch, capsys):
 
 
 def test_the_stored_records_carry_their_provenance_issues():
+    # When marked (86d1d41): of 269 records, 125 ran from uncommitted changes, 108 have no
+    # package versions, 22 vehicle-routing records name a commit (1ff9930) without the
+    # domain's experiment file, 21 were trained by another cell or process. Records rerun
+    # since carry per-cell provenance instead; every older one must be marked.
     store = Store("results")
-    counts = {"uncommitted": 0, "versions": 0, "lacks": 0, "trained": 0, "unmarked": 0}
-    total = 0
+    older = 0
     for name in ("reacher", "robosuite", "robosuite_door_expert", "supply_chain",
                  "vehicle_routing", "vehicle_routing_transfer"):
         for rec in store.records(name):
-            total += 1
-            if not rec.provenance.get("per_cell") and "incomplete" not in rec.provenance:
-                counts["unmarked"] += 1
+            if rec.provenance.get("per_cell"):
+                continue
+            older += 1
+            assert "incomplete" in rec.provenance, store.path(rec.cell)
             issues = " | ".join(rec.provenance_issues)
-            counts["uncommitted"] += "uncommitted changes" in issues
-            counts["versions"] += "no package versions" in issues
-            counts["lacks"] += "lacks problems/vehicle_routing/experiment.py" in issues
-            counts["trained"] += "another cell or process trained it" in issues
-    assert total >= 269
-    assert counts == {"uncommitted": 125, "versions": 108, "lacks": 22, "trained": 21,
-                      "unmarked": 0}
+            commit = rec.info.get("commit") or ""
+            assert ("uncommitted changes" in issues) == ("uncommitted" in commit)
+            assert ("no package versions" in issues) == (not rec.info.get("versions"))
+            lacks = "lacks problems/vehicle_routing/experiment.py" in issues
+            assert lacks == (name == "vehicle_routing" and commit.startswith("1ff99306"))
+            train = rec.outcome.metrics.get("train_seconds")
+            train = sum(train.values()) if isinstance(train, dict) else (train or 0.0)
+            train += rec.outcome.metrics.get("pretrain_seconds") or 0.0
+            assert ("another cell or process trained it" in issues) == (
+                train > 2 * rec.wall_seconds)
+            assert rec.provenance_ok == (not issues)
+    assert older > 0
