@@ -278,7 +278,8 @@ def test_older_records_issues_and_the_git_audit(tmp_path, monkeypatch, capsys):
 def test_the_stored_records_carry_their_provenance_issues():
     # When marked (86d1d41): of 269 records, 125 ran from uncommitted changes, 108 have no
     # package versions, 22 vehicle-routing records name a commit (1ff9930) without the
-    # domain's experiment file, 21 were trained by another cell or process. Records rerun
+    # domain's experiment file (and 15 Door-expert records one, 4e73bc3, without
+    # expert_data.py), 21 were trained by another cell or process. Records rerun
     # since carry per-cell provenance instead; every older one must be marked.
     store = Store("results")
     older = 0
