@@ -519,7 +519,9 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
         for column, cell in zip(["behaviour", *TABLE4_COLUMNS], row[1:], strict=True):
             ours, paper = cell[:-1].rsplit(" (", 1)
             assert paper == str(TABLE4[row[0], column]), (row[0], column)
-            # One seed prints as "mean (1 seed)", more as "mean ± std".
+            # One seed prints as "mean (1 seed)", more as "mean ± std"; "†" marks a cell
+            # whose learner did not converge.
+            ours = ours.removesuffix(" †")
             mean, std = ((float(ours.removesuffix(" (1 seed)")), 0.0) if "(1 seed)" in ours
                          else (float(x) for x in ours.split(" ± ")))
             assert np.isfinite(mean) and std >= 0, row
