@@ -31,8 +31,10 @@ A **domain** subclasses :class:`Domain`::
             ...  # train (fit_resumable(learner, data, steps, context)), evaluate
             return CellOutcome(scores=returns, reference=expert_return)
 
-        def claims(self, table):               # optional
-            return [ClaimCheck("OHIO ≈ E2E", holds=..., detail=...)]
+        def claims(self, table):               # optional; see .claims
+            return [check("OHIO ≈ E2E", lambda f: near(f.get("A", "OHIO BC"),
+                                                        f.get("A", "E2E BC")),
+                          table, self.paper_table)]
 
     DOMAIN = MyDomain()
 
@@ -54,6 +56,9 @@ The **store** (:class:`Store`) keeps one JSON per finished cell at
 violations, budget, wall time, machine, commit, command and package versions;
 :func:`build_table` and :func:`render_markdown` / :func:`render_json` turn a domain's
 records into its table beside the paper's figures, with the claims and the budget line.
+A claim (:mod:`.claims`) is stated once as a rule on a table's numbers and checked on
+ours and on the paper's: it holds, does not hold, or is undetermined (fewer than 3 seeds,
+cells not shown converged, a difference within the seeds' spread).
 
 **Running**: :func:`run_cells` runs the cells the store lacks, in-process
 (``backend="local"``) or as Ray Core tasks (``backend="ray"``, ``address=`` to join a
