@@ -23,6 +23,12 @@ larger than ``SPREAD_SE`` (2) standard errors of the difference
   the point estimates lean (``Verdict.lean``). One seed has no spread at all: its
   standard error is infinite, so a one-seed comparison is always undetermined.
 
+"≈" (:func:`near`) is within ``max(NEAR_POINTS, 2 standard errors)``: it holds when the
+gap is at most ``NEAR_POINTS`` and so is the spread, does not hold when the gap exceeds
+both, and is undetermined when the spread is too wide to tell. A difference of two
+differences (:class:`Figure` subtraction) adds their standard errors in quadrature, as if
+the cells were independent.
+
 A cell's convergence is read from its stored records (``outcome.converged``: True,
 False, or None where the record does not say); None counts as not shown converged.
 Columns of fixed policies (a behaviour policy, a scripted expert: nothing trained) are
