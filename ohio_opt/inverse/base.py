@@ -64,8 +64,9 @@ class InverseResult:
         ``|J|_F |L^T r|`` (the iteration stopped on a short step or on a minimum it could
         not improve), the Jacobian does not vanish (``rank > 0``), and ``|L^T r|^2 /
         (n_target - rank)`` is at most ``NOISE_OUTLIER_RATIO`` (25) times its median over
-        the batch's full-rank solutions (a row far above the batch's noise level is a
-        wrong local minimum, not noise). Under
+        the batch's solutions (the rows that fit and the full-rank stationary ones): a row
+        far above the batch's noise level is a wrong local minimum, not noise, and in a
+        batch that mostly fits exactly no residual passes as noise. Under
         a prior (``solve(..., prior=)``) a goal that trades some data fit for closeness to
         the prior also counts as converged when it solves the regularised problem: the
         gradient of ``|L^T r|^2 + |W (g - g0)|^2`` is within ``tolerance * (1 + |target|)
@@ -254,8 +255,9 @@ def stationary_converged(
     residual at the goals, ``fit`` the rows whose residual is within the tolerance and
     ``rank`` the Jacobian's rank. A row is stationary when ``|J^T r| <= tolerance * |J|_F
     |r|`` with ``0 < rank < ny`` (residual degrees of freedom left for noise); it counts
-    when ``|r|^2 / (ny - rank)`` is at most ``NOISE_OUTLIER_RATIO`` times its median over
-    the full-rank rows that fit or are stationary (see ``InverseResult.converged``).
+    when ``|r|^2 / (ny - rank)`` is at most ``NOISE_OUTLIER_RATIO`` times the median of
+    ``|r|^2 / max(ny - rank, 1)`` over the rows that fit and the full-rank stationary ones
+    (over the stationary ones where there are none; see ``InverseResult.converged``).
     """
     n = int(r_w.shape[0])
     out = np.zeros(n, dtype=bool)
@@ -271,8 +273,10 @@ def stationary_converged(
         dof = ny - rank
         finite = np.isfinite(grad) & np.isfinite(jn) & np.isfinite(rn)
         stationary = finite & (rank > 0) & (dof > 0) & (grad <= tolerance * jn * rn)
-        ratio = np.where(dof > 0, rn * rn / np.maximum(dof, 1), np.inf)
-    ref = (stationary | (np.asarray(fit, dtype=bool) & finite)) & (rank == nu) & (dof > 0)
+        ratio = rn * rn / np.maximum(dof, 1)
+    # The noise level comes from the rows that fit (a batch that mostly fits is clean) and
+    # the full-rank stationary ones; a rank-deficient row is judged against them.
+    ref = (np.asarray(fit, dtype=bool) & finite) | (stationary & (rank == nu))
     if not ref.any():
         ref = stationary
     if not ref.any():
