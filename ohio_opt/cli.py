@@ -3,7 +3,7 @@
     ohio info DATA.npz
     ohio relabel LOW.npz --controller my_pkg.my_mod:make_controller --out HIGH.npz \
         [--horizon T] [--method auto] [--max-residual R] [--stride K] [--chunk-size C] \
-        [--threads N] [--carry FIELD ...] [--init zeros|target|start|FILE.npy] [--resume] \
+        [--threads N] [--carry FIELD ...] [--init zeros|start|target|FILE.npy] [--resume] \
         [--checkpoint DIR] [--backend local|ray] [--address A] [--quiet]
 
 ``--controller`` names a function taking no arguments that returns the controller as
@@ -22,9 +22,9 @@ length of a sequence of policies. With one policy and no stated horizon the comm
 refuses to guess. ``--carry`` names extra fields of the trajectories to copy into the
 output, taken at each kept window's first row (``relabel(carry=...)``); an unknown name is
 refused before any window is solved. ``--init`` gives the iterative inverses' starting
-goals (``relabel(init=...)``): ``zeros``, ``target`` (each window's end state) or
-``start`` (its start state), where the goal has the state's width, or a ``.npy`` file of
-one ``(n_goal,)`` goal or one row per low-level row.
+goals (``relabel(init=...)``): ``zeros``, ``start`` (each window's start state) or
+``target`` (the state after its last step), where the goal has the controller state's
+width, or a ``.npy`` file of one ``(n_goal,)`` goal or one row per low-level row.
 
 ``ohio relabel`` (with the local backend) saves every completed chunk in a checkpoint
 directory (``--checkpoint``, default ``OUT.partial/`` next to the output); after an
@@ -191,8 +191,8 @@ def _controller(spec: str) -> dict[str, Any]:
     return stated
 
 
-def _relabel_options(args: argparse.Namespace, stated: Mapping[str, Any],
-                     n_goal: int) -> dict[str, Any]:
+def _relabel_options(args: argparse.Namespace, stated: Mapping[str, Any], inverse: Any,
+                     traj: Trajectories) -> dict[str, Any]:
     """The relabel options: the controller module's and the flags' (never both)."""
     flags = {"stride": args.stride, "max_residual": args.max_residual, "carry": args.carry,
              "init": args.init}
@@ -205,22 +205,31 @@ def _relabel_options(args: argparse.Namespace, stated: Mapping[str, Any],
         )
     merged = {k: v for k, v in stated.items() if k in _RELABEL_KEYS}
     merged.update({k: v for k, v in flags.items() if v is not None})
-    if isinstance(merged.get("init"), str):
-        merged["init"] = _init_from_flag(merged["init"], n_goal)
+    if args.init is not None:
+        merged["init"] = _init_from_flag(args.init, inverse, traj, stated.get("state_fn"))
     return merged
 
 
-def _init_from_flag(text: str, n_goal: int) -> Any:
-    """``--init``: ``zeros``, ``target`` (each window's end state), ``start`` (its start
-    state) or a ``.npy`` file of starting goals (``relabel(init=)``'s array forms)."""
+def _init_from_flag(text: str, inverse: Any, traj: Trajectories, state_fn: Any) -> Any:
+    """``--init``: ``zeros``, ``start`` (each window's start state), ``target`` (the state
+    after its last step) or a ``.npy`` file, in the forms ``relabel(init=)`` takes."""
+    n_goal = int(inverse.n_goal)
     if text == "zeros":
         return np.zeros(n_goal)
-    if text in ("target", "start"):
-        return lambda w: _window_state(w, text, n_goal)
+    if text == "start":
+        return lambda states: _goal_wide(np.asarray(states), text, n_goal)
+    if text == "target":
+        # One row per low-level row: the controller state horizon steps on (a window never
+        # crosses an episode end, so at every window start it is the window's end state).
+        n = len(traj)
+        rows = np.minimum(np.arange(n) + int(inverse.horizon) - 1, max(n - 1, 0))
+        nxt = traj.next_observations[rows]
+        ends = np.asarray(state_fn(nxt)) if state_fn is not None else nxt.reshape(n, -1)
+        return _goal_wide(ends, text, n_goal)
     path = Path(text)
     if path.suffix != ".npy":
         raise InputError(
-            f"--init takes zeros, target, start or a FILE.npy of starting goals, got {text!r}."
+            f"--init takes zeros, start, target or a FILE.npy of starting goals, got {text!r}."
         )
     try:
         return np.load(path, allow_pickle=False)
@@ -228,20 +237,14 @@ def _init_from_flag(text: str, n_goal: int) -> Any:
         raise InputError(f"--init {text}: cannot read the array ({err}).") from err
 
 
-def _window_state(w: Mapping[str, Any], which: str, n_goal: int) -> np.ndarray:
-    key = "targets" if which == "target" else "states"
-    if "targets" not in w:
+def _goal_wide(states: np.ndarray, which: str, n_goal: int) -> np.ndarray:
+    if states.ndim != 2 or states.shape[1] != n_goal:
         raise InputError(
-            f"--init {which} needs the state case (a controller with dynamics); this inverse "
-            f"recovers goals from observed actions: use --init zeros or a FILE.npy."
+            f"--init {which} starts each goal at a controller state, of width "
+            f"{states.shape[-1]}, but the goal has width {n_goal}; use --init zeros or a "
+            f"FILE.npy."
         )
-    x = np.asarray(w[key])
-    if x.shape[1] != n_goal:
-        raise InputError(
-            f"--init {which} needs a goal of the state's width {x.shape[1]}, but the goal has "
-            f"width {n_goal}; use --init zeros or a FILE.npy."
-        )
-    return x
+    return states
 
 
 def _horizon(args: argparse.Namespace, policy: Any, stated: int | None) -> int:
@@ -264,7 +267,7 @@ def _horizon(args: argparse.Namespace, policy: Any, stated: int | None) -> int:
     )
 
 
-def _prepare(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+def _prepare(args: argparse.Namespace, traj: Trajectories) -> tuple[Any, dict[str, Any]]:
     """The inverse of the controller module's controller, and the relabel options."""
     stated = _controller(args.controller)
     policy = stated["policy"]
@@ -277,7 +280,7 @@ def _prepare(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         method = args.method
     inverse = derive_inverse(policy, stated["dynamics"], horizon=horizon, method=method,
                              **dict(stated.get("options") or {}))
-    return inverse, _relabel_options(args, stated, inverse.n_goal)
+    return inverse, _relabel_options(args, stated, inverse, traj)
 
 
 def _check_writable(out: Path) -> None:
@@ -332,7 +335,7 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     ckpt = Path(args.checkpoint) if args.checkpoint else out.with_name(out.name + ".partial")
     _check_writable(ckpt)
     traj = Trajectories.load(args.path)
-    inverse, options = _prepare(args)
+    inverse, options = _prepare(args, traj)
     if (ckpt / "manifest.json").exists() and not args.resume:
         print(f"ohio: starting over; removing the checkpoint in {ckpt} (pass --resume to "
               f"continue it instead)", file=sys.stderr)
@@ -442,7 +445,7 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
 
 def _relabel_ray(args: argparse.Namespace, out: Path) -> int:
     traj = Trajectories.load(args.path)
-    inverse, options = _prepare(args)
+    inverse, options = _prepare(args, traj)
     high = relabel(traj, inverse, progress=not args.quiet, chunk_size=args.chunk_size,
                    threads=args.threads, backend="ray", address=args.address, **options)
     high.metadata["controller"] = args.controller
@@ -515,9 +518,9 @@ def _parser() -> argparse.ArgumentParser:
     p_rel.add_argument("--carry", nargs="+", default=None, metavar="FIELD",
                        help="extra fields of the trajectories to copy into the output (at "
                             "each kept window's first row)")
-    p_rel.add_argument("--init", default=None, metavar="zeros|target|start|FILE.npy",
+    p_rel.add_argument("--init", default=None, metavar="zeros|start|target|FILE.npy",
                        help="starting goals of the iterative inverses: zeros, each window's "
-                            "end state (target) or start state (start), where the goal has "
+                            "start state (start) or end state (target), where the goal has "
                             "the state's width, or a .npy array of (n_goal,) or one row per "
                             "low-level row (default: the inverse's own start)")
     p_rel.add_argument("--checkpoint", default=None,

@@ -547,10 +547,11 @@ def relabel(
         Starting goals of the iterative methods, passed to ``Inverse.solve(init=)`` chunk
         by chunk: a ``(n_goal,)`` array (the same for every window), a
         ``(len(trajectories), n_goal)`` array (taken at each window's first row), or a
-        callable receiving the same dict of the windows' fields as a callable ``prior``
-        and returning ``(n_windows, n_goal)``; for instance ``init=lambda w: w["states"]``
-        starts each goal at the window's start state. Part of the ``checkpoint``'s inputs.
-        Without it the inverse's own start (its ``init`` setting) is used.
+        callable, as ``Inverse.solve`` takes it, of the controller state where each window
+        begins ``(n_windows, n_state)`` returning ``(n_windows, n_goal)`` (called once for
+        all windows); for instance ``init=lambda s: s[:, :2]`` starts a position goal at
+        the robot. Part of the ``checkpoint``'s inputs. Without it the inverse starts at
+        its own ``init`` setting (and its multi-start).
     temporal_prior : float, optional
         ``lambda >= 0``: the windows of each episode are solved jointly with
         ``lambda * sum |g_k - g_{k-1}|^2`` over consecutive windows
@@ -696,9 +697,10 @@ def relabel(
         )
     init_kind = None
     if init is not None:
-        init_kind, solve_kwargs["init"] = _window_prior(
-            init, trajectories, inverse.n_goal, starts, obs[starts], nxt[last], solve_kwargs,
-            what="init")
+        first = solve_kwargs["states"]
+        init_kind, solve_kwargs["init"] = _window_init(
+            init, len(trajectories), inverse.n_goal, starts, first[:, 0] if first.ndim == 3
+            else first)
     breaks = _next_observation_breaks(trajectories) if inverse.case == "state" else None
     # Without a known noise variance the chunks report unit-variance spreads, scaled by
     # the variance pooled over the whole dataset below.
@@ -851,39 +853,63 @@ def relabel(
 
 def _window_prior(prior: Any, trajectories: Trajectories, n_goal: int, starts: np.ndarray,
                   first_obs: np.ndarray, last_next: np.ndarray,
-                  solve_kwargs: Mapping[str, Any], what: str = "prior"
-                  ) -> tuple[str, np.ndarray]:
-    """``relabel``'s prior (or starting) goals of every window ``(m, n_goal)``, and their kind.
-
-    ``what`` names the argument in messages (``prior`` or ``init``).
-    """
+                  solve_kwargs: Mapping[str, Any]) -> tuple[str, np.ndarray]:
+    """``relabel``'s prior goals of every window ``(m, n_goal)``, and their kind."""
     m = starts.size
-    noun = "prior goal" if what == "prior" else "starting goal"
     if callable(prior):
         fields = {"observations": first_obs, "next_observations": last_next,
-                  "start_index": starts,
-                  **{k: v for k, v in solve_kwargs.items() if k not in ("prior", "init")}}
-        out = as_real_array(prior(fields), f"{what}'s output",
+                  "start_index": starts, **solve_kwargs}
+        out = as_real_array(prior(fields), "prior's output",
                             expected=f"({m}, {n_goal}) array")
         if out.shape != (m, n_goal):
             raise InputError(
-                f"{what} must return one {noun} per window, shape ({m}, {n_goal}); it "
+                f"prior must return one prior goal per window, shape ({m}, {n_goal}); it "
                 f"returned shape {out.shape}."
             )
-        kind, arr = "callable", out
+        return "callable", out
+    arr = as_real_array(prior, "prior", expected=f"({n_goal},) or (N, {n_goal}) array")
+    if arr.shape == (n_goal,):
+        return "constant", np.broadcast_to(arr, (m, n_goal)).copy()
+    if arr.shape == (len(trajectories), n_goal):
+        return "per_row", arr[starts]
+    raise InputError(
+        f"prior must be a ({n_goal},) goal, a ({len(trajectories)}, {n_goal}) array (one "
+        f"per low-level row, taken at each window's first row), or a callable of the "
+        f"windows' fields; got shape {arr.shape}."
+    )
+
+
+def _window_init(init: Any, n_rows: int, n_goal: int, starts: np.ndarray,
+                 start_states: np.ndarray) -> tuple[str, np.ndarray]:
+    """``relabel``'s starting goals of every window ``(m, n_goal)``, and their kind.
+
+    A callable is called once, as ``Inverse.solve(init=)`` calls it, with the controller
+    state where each window begins ``(m, n_state)``; the array is then sliced per chunk.
+    """
+    m = starts.size
+    if callable(init):
+        arr = as_real_array(init(start_states), "init's output",
+                            expected=f"({m}, {n_goal}) array")
+        if arr.shape != (m, n_goal):
+            raise InputError(
+                f"init must return one starting goal per window, shape ({m}, {n_goal}), "
+                f"from the windows' start states ({m}, {start_states.shape[1]}); it returned "
+                f"shape {arr.shape}."
+            )
+        kind = "callable"
     else:
-        arr = as_real_array(prior, what, expected=f"({n_goal},) or (N, {n_goal}) array")
+        arr = as_real_array(init, "init", expected=f"({n_goal},) or (N, {n_goal}) array")
         if arr.shape == (n_goal,):
             kind, arr = "constant", np.broadcast_to(arr, (m, n_goal)).copy()
-        elif arr.shape == (len(trajectories), n_goal):
+        elif arr.shape == (n_rows, n_goal):
             kind, arr = "per_row", arr[starts]
         else:
             raise InputError(
-                f"{what} must be a ({n_goal},) goal, a ({len(trajectories)}, {n_goal}) array "
-                f"(one per low-level row, taken at each window's first row), or a callable "
-                f"of the windows' fields; got shape {arr.shape}."
+                f"init must be a ({n_goal},) goal, a ({n_rows}, {n_goal}) array (one per "
+                f"low-level row, taken at each window's first row), or a callable of the "
+                f"windows' start states; got shape {arr.shape}."
             )
-    if what == "init" and not np.all(np.isfinite(arr)):
+    if not np.all(np.isfinite(arr)):
         row = int(np.argwhere(~np.isfinite(arr))[0][0])
         raise InputError(
             f"init holds non-finite starting goals (first for window {row}, starting at row "

@@ -62,7 +62,7 @@ def test_a_mapping_states_state_fn_options_prior_and_init(tmp_path):
                     "state_fn": lambda o: o[:, :2],
                     "options": {"restarts": 2, "lower": -4.0, "upper": 4.0},
                     "prior": np.zeros(2), "prior_weight": 1e-9,
-                    "init": lambda w: w["targets"]}
+                    "init": lambda s: s + 0.0}
     """)
     out = run("relabel", "low.npz", "--controller", "ctl:make", "--out", "high.npz", "--quiet",
               cwd=tmp_path)
@@ -127,7 +127,7 @@ def test_a_raising_controller_is_one_line_and_exit_2(tmp_path):
     assert out.returncode == 2 and "has no function 'absent'" in out.stderr
 
 
-@pytest.mark.parametrize("flag", ["target", "zeros", "file"])
+@pytest.mark.parametrize("flag", ["target", "start", "zeros", "file"])
 def test_init_flag(tmp_path, flag):
     goals = _data(tmp_path)
     _module(tmp_path, "ctl", """
@@ -146,10 +146,10 @@ def test_init_flag(tmp_path, flag):
               "--init", value, "--quiet", cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     high = oo.HighLevelDataset.load(tmp_path / "high.npz")
-    assert high.metadata["init"] == {"target": "callable", "zeros": "constant",
-                                     "file": "per_row"}[flag]
+    assert high.metadata["init"] == {"target": "per_row", "start": "callable",
+                                     "zeros": "constant", "file": "per_row"}[flag]
     conv = high["converged"]
     np.testing.assert_allclose(high["goals"][conv], goals[high.start_index][conv], atol=1e-5)
     out = run("relabel", "low.npz", "--controller", "ctl:make", "--out", "high.npz",
               "--init", "bogus", "--quiet", cwd=tmp_path)
-    assert out.returncode == 2 and "--init takes zeros, target, start or a FILE.npy" in out.stderr
+    assert out.returncode == 2 and "--init takes zeros, start, target or a FILE.npy" in out.stderr

@@ -89,16 +89,16 @@ def test_init_reaches_every_chunk(form, monkeypatch):
 
     monkeypatch.setattr(oo.Inverse, "solve", spy)
     init = {"array": np.array([0.25, -0.25]), "per_row": goals + 0.01,
-            "callable": lambda w: w["targets"]}[form]
+            "callable": lambda s: s + 0.0}[form]
     high = oo.relabel(data, inv, progress=False, chunk_size=32, init=init)
     assert [len(x) for x in seen] == [32, 32, 32, 4]
     got = np.concatenate(seen)
     want = {"array": np.broadcast_to([0.25, -0.25], (100, 2)), "per_row": goals + 0.01,
-            "callable": data.next_observations}[form]
+            "callable": data.observations}[form]
     np.testing.assert_array_equal(got, want)
     assert high.metadata["init"] == {"array": "constant", "per_row": "per_row",
                                      "callable": "callable"}[form]
-    if form != "array":  # started at (or next to) the answer
+    if form == "per_row":  # started next to the answer
         np.testing.assert_allclose(high["goals"], goals, atol=1e-8)
 
 
@@ -108,7 +108,7 @@ def test_init_of_the_wrong_shape_is_refused():
     with pytest.raises(InputError, match=r"init must be a \(2,\) goal, a \(20, 2\) array"):
         oo.relabel(data, inv, progress=False, init=np.zeros(3))
     with pytest.raises(InputError, match="init must return one starting goal per window"):
-        oo.relabel(data, inv, progress=False, init=lambda w: np.zeros((3, 2)))
+        oo.relabel(data, inv, progress=False, init=lambda s: np.zeros((3, 2)))
     with pytest.raises(InputError, match="non-finite starting goals"):
         oo.relabel(data, inv, progress=False, init=np.array([np.nan, 0.0]))
 
