@@ -13,7 +13,9 @@ SAC settings (the paper's where it states them): MLPs 2 × 256, Adam lr 1e-3 for
 critics, γ 0.97, batch 100, fixed entropy temperature 0.3, polyak τ 0.005, one gradient
 update per environment step. Not stated by the paper, ours: :data:`WARMUP_STEPS` uniform
 random commands before the first update; raw observations (no normalisation); the action
-is the 7-D command (6 pose axes and the gripper) in ``[-1, 1]``.
+is the 7-D command (6 pose axes and the gripper) in ``[-1, 1]``. The loop is this module's,
+around ``SAC.act`` and ``SAC.update_sampled`` (``SAC.train_online`` keeps its replay and
+its sampling RNG to itself, so it cannot be checkpointed).
 
 Training episode ``i`` resets robosuite with seed ``TRAIN_SEED_STREAM * SEED_STRIDE + i``;
 the learning curve's deterministic evaluations use the fixed resets
@@ -27,7 +29,7 @@ or when ``max_minutes`` is reached) the run writes, each file atomically:
 * ``checkpoint.pt``: SAC's state (networks, optimiser, update counter, torch RNGs), this
   loop's numpy RNG, robosuite's RNG, counters, the list of replay chunks and the learning
   curve; a chunk on disk that the checkpoint does not list (a kill between the two writes)
-  is ignored and overwritten;
+  is deleted on resume;
 * ``curve.csv`` (one row per episode) and ``replay.json`` (the chunks' sha256).
 
 Running the same command again resumes from ``checkpoint.pt``; with one thread the resumed
