@@ -29,9 +29,7 @@ def test_headless_reacher_prints_no_display_warning():
     assert out.returncode == 0, out.stderr
     assert "MUJOCO_GL=disable" in out.stdout
     assert "DISPLAY" not in out.stderr and "GLFW" not in out.stderr, out.stderr
-
-
-def test_a_chosen_backend_is_left_alone():
+    # A backend the user chose is left alone.
     out = _run(MUJOCO_GL="disabled")
     assert out.returncode == 0, out.stderr
     assert "MUJOCO_GL=disabled" in out.stdout
