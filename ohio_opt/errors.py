@@ -47,9 +47,12 @@ class DatasetError(OhioError, ValueError):
 class IdentifiabilityWarning(UserWarning):
     """The data do not determine every component of the recovered goals.
 
-    Emitted once per ``solve`` when the Jacobian of the target with respect to the goal has
-    rank below the goal's width for some transitions (``InverseResult.rank``): the goals
-    reproduce the observations, but other goals would reproduce them equally well.
+    Emitted by ``solve`` (once per kind and call) when, at converged goals, the Jacobian of
+    the target with respect to the goal has rank below the goal's width
+    (``InverseResult.rank``), a goal is set-valued (``InverseResult.goal_range``), or starts
+    reached different goals of equal fit (``InverseResult.non_unique``): the goals reproduce
+    the observations, but other goals would reproduce them equally well. A prior on the
+    goal chooses among them.
     """
 
 

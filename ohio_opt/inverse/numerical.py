@@ -6,7 +6,9 @@ leave the active set as they finish.
 
 - ``gauss_newton``: Levenberg-Marquardt with per-transition damping on CasADi Jacobians,
   projected onto box bounds. Saturated controllers (clipped actions) have zero Jacobians
-  where they saturate; transitions it cannot solve go to CEM as a fallback by default.
+  where they saturate: transitions the first start leaves unconverged are solved again
+  from a batched multi-start (each transition's own candidate goals, all in one run), and
+  those still unsolved go to CEM as a fallback by default; each stage keeps the best goal.
 - ``adam``: the research code's recipe, Adam with lr 0.01 and early stopping when the loss
   changes by less than 1e-6 at two consecutive 10-step checks, here batched.
 - ``cem``: the cross-entropy method (50 samples, 20 % elite, stop after 4 iterations
