@@ -499,6 +499,84 @@ def _is_abs_bound(lhs: Any) -> bool:
     return isinstance(lhs, cp_abs) or (isinstance(lhs, norm_inf) and lhs.axis is None)
 
 
+def _is_norm2(e: Any) -> bool:
+    """A Euclidean (or Frobenius) norm of decision variables."""
+    from cvxpy.atoms.pnorm import Pnorm
+
+    return isinstance(e, Pnorm) and _exponent(e) == 2 and bool(e.variables())
+
+
+def _norm2_bound(tr: _Translator, c: Any) -> list[Any]:
+    """``norm(e, 2) <= b`` (``b`` free of decisions) as ``sum_squares(e) <= b**2`` and
+    ``b >= 0``: the same set, with derivatives everywhere (the norm has none where
+    ``e = 0``, and CasADi's solvers return NaN there)."""
+    lhs, rhs = c.args
+    if rhs.variables():
+        raise DeclarationError(
+            f"the constraint {str(c)[:80]!r} bounds a Euclidean norm by an expression of "
+            f"the decision variables (a second-order cone), which from_cvxpy does not "
+            f"translate: the norm has no derivative where its argument vanishes, and "
+            f"squaring both sides is not convex in that form. Bound the norm by a constant "
+            f"or a Parameter (norm(e, 2) <= b is translated as sum_squares(e) <= b**2), or "
+            f"penalise sum_squares(e) in the objective."
+        )
+    inner = ca.vec(tr(lhs.args[0], 0))
+    owners = _owners(lhs)
+    k = _size(lhs.shape)
+    sq = ca.vertcat(*[ca.sumsqr(inner[np.flatnonzero(owners == j).tolist()])
+                      for j in range(k)])
+    b = ca.vec(_broadcast(tr(rhs, 0), tuple(rhs.shape), tuple(lhs.shape)))
+    rows = [sq - b * b <= 0]
+    value = getattr(rhs, "value", None) if not rhs.parameters() else None
+    if value is None or np.any(np.asarray(value, dtype=float) < 0):
+        rows.append(b >= 0)  # a negative bound leaves nothing feasible, as for the norm
+    return rows
+
+
+def _refuse_nested_norm2(c: Any) -> None:
+    """Refuse a Euclidean norm of decisions anywhere in a constraint but as the whole
+    left side of ``<=``, naming the rewrite."""
+    import cvxpy as cp
+
+    top = c.args[0] if isinstance(c, cp.constraints.Inequality) else None
+    stack = list(c.args)
+    while stack:
+        e = stack.pop()
+        if _is_norm2(e) and e is not top:
+            raise DeclarationError(
+                f"the constraint {str(c)[:80]!r} uses the Euclidean norm {str(e)[:40]!r} of "
+                f"decision variables inside a larger expression; from_cvxpy translates it "
+                f"only as the whole left side of norm(e, 2) <= b (as sum_squares(e) <= b**2, "
+                f"whose derivatives exist where e = 0). Write the constraint in that form, "
+                f"or with sum_squares."
+            )
+        stack.extend(getattr(e, "args", []))
+
+
+def _check_dcp(problem: Any) -> None:
+    """Refuse a problem that breaks cvxpy's DCP rules, with cvxpy's own explanation.
+
+    A non-DCP problem is not known to be convex: the translated controller's Newton-type
+    solvers would return a stationary point (the maximiser of a maximised convex
+    function, say), not the optimum cvxpy's semantics ask for.
+    """
+    if problem.is_dcp():
+        return
+    try:
+        from cvxpy.utilities.debug_tools import build_non_disciplined_error_msg
+
+        reason = " ".join(str(build_non_disciplined_error_msg(problem, "DCP")).split())
+    except Exception:  # an older cvxpy without the helper: its rule, not its detail
+        reason = "the problem does not follow the DCP rules."
+    raise DeclarationError(
+        "from_cvxpy: the problem is not DCP (problem.is_dcp() is False), so it is not "
+        "known to be convex and a solver would return a stationary point, not the "
+        f"controller's optimum. cvxpy says: {reason} Rewrite it in DCP form: minimise a "
+        "convex objective (or maximise a concave one), constrain convex <= concave, and "
+        "keep equalities affine in the decision variables."
+    )
+
+
 def translate_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> dict[str, Any]:
     """The ``ImplicitPolicy`` keyword arguments of a cvxpy ``Problem``.
 
@@ -567,7 +645,10 @@ def translate_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> dict[st
                       - _broadcast(tr(rhs, -sign), rhs.shape, target))
 
     for c in problem.constraints:
-        if isinstance(c, cp.constraints.Inequality) and _is_abs_bound(c.args[0]):
+        _refuse_nested_norm2(c)
+        if isinstance(c, cp.constraints.Inequality) and _is_norm2(c.args[0]):
+            constraints.extend(_norm2_bound(tr, c))
+        elif isinstance(c, cp.constraints.Inequality) and _is_abs_bound(c.args[0]):
             # |e| <= b (elementwise or as a max-norm) is the pair of rows e <= b, -e <= b:
             # kept linear, so an LP or QP stays one.
             inner = c.args[0].args[0]
@@ -590,6 +671,7 @@ def translate_cvxpy(problem: Any, state: Any, goal: Any, action: Any) -> dict[st
             )
     constraints.extend(tr.rows)
     auxiliaries.extend(tr.auxiliaries)
+    _check_dcp(problem)
     return {
         "state": s_sym,
         "goal": u_sym,

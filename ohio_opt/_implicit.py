@@ -16,7 +16,15 @@ the problem's structure off a declaration and solves it for batches of states an
 
 from __future__ import annotations
 
+import contextlib
+import io
+import os
+import sys
+import tempfile
+import threading
+import warnings
 import weakref
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -31,7 +39,8 @@ if TYPE_CHECKING:  # annotations only: the declarations import this module lazil
     from .symbolic import ImplicitPolicy
 
 __all__ = ["LPData", "LPForward", "QPStep", "lp_data", "lp_structure_reason",
-           "solver_function", "forward_solver", "evaluate_implicit"]
+           "solver_function", "forward_solver", "evaluate_implicit", "solver_output",
+           "captured", "QuietFunction", "warn_failed_rows"]
 
 # Solver settings for the forward solves (quiet, tight). A failed solve (an infeasible
 # QP, an SQP that does not converge) raises inside CasADi, and the batched evaluation
@@ -51,6 +60,103 @@ _SQP_OPTIONS: dict[str, Any] = {
     "tol_du": 1e-12,
     "max_iter": 200,
 }
+class _Output(threading.local):
+    """The solver output captured in the current scope (see ``solver_output``)."""
+
+    depth = 0
+    file: Any = None
+    texts: list[str] = []  # noqa: RUF012 - per thread, reset by each outermost scope
+
+
+_OUTPUT = _Output()
+_OUTPUT_LOCK = threading.Lock()
+
+
+def _flush_c_stdio() -> None:
+    """Flush C's stdio buffers (where CasADi's C++ streams write), so that what a solver
+    printed lands in the file the descriptors point to now."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - no libc symbol table
+        pass
+
+
+@contextlib.contextmanager
+def solver_output(what: str) -> Iterator[None]:
+    """One call's scope for solver output: what ``captured`` collects inside it is
+    summarised once, as one ``RuntimeWarning``, when the outermost scope ends."""
+    state = _OUTPUT
+    state.depth += 1
+    if state.depth == 1:
+        state.file = tempfile.TemporaryFile(buffering=0)
+        state.texts = []
+    try:
+        yield
+    finally:
+        state.depth -= 1
+        if state.depth == 0:
+            f, state.file = state.file, None
+            f.seek(0)
+            text = f.read().decode("utf-8", "replace") + "".join(state.texts)
+            f.close()
+            lines = [ln for ln in text.splitlines() if ln.strip()]
+            if lines:
+                first = next((ln for ln in lines if "WARNING" in ln or "rror" in ln),
+                             lines[0])
+                warnings.warn(
+                    f"{what}: the controller's solver (CasADi) printed {len(lines)} lines, "
+                    f"captured; the first: {first.strip()[:300]!r}. Rows whose solve "
+                    f"failed are NaN.",
+                    RuntimeWarning,
+                    stacklevel=3,
+                )
+
+
+@contextlib.contextmanager
+def captured() -> Iterator[None]:
+    """Send what a solver prints to the file descriptors 1 and 2 into the current
+    ``solver_output`` scope (its own one-call scope where there is none)."""
+    if _OUTPUT.file is None:
+        with solver_output("a solver call"), captured():
+            yield
+        return
+    with _OUTPUT_LOCK:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        _flush_c_stdio()
+        saved = [os.dup(1), os.dup(2)]
+        # CasADi's Python module writes through sys.stdout / sys.stderr (which a host
+        # such as pytest or Jupyter may have replaced), C code to the descriptors.
+        text = io.StringIO()
+        try:
+            os.dup2(_OUTPUT.file.fileno(), 1)
+            os.dup2(_OUTPUT.file.fileno(), 2)
+            with contextlib.redirect_stdout(text), contextlib.redirect_stderr(text):
+                yield
+        finally:
+            _flush_c_stdio()
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            if text.tell():
+                _OUTPUT.texts.append(text.getvalue())
+
+
+class QuietFunction:
+    """A batched CasADi function whose calls print nothing (``captured``)."""
+
+    def __init__(self, fn: Any) -> None:
+        self._fn = fn
+
+    def __call__(self, *args: Any) -> Any:
+        with captured():
+            return self._fn(*args)
+
+
 def _flat_params(policy: ImplicitPolicy) -> tuple[list[Any], list[Any]]:
     """Pure-symbol vectors standing for each param, and the expressions they replace."""
     flats, originals = [], []
@@ -434,7 +540,7 @@ def _build_forward_solver(policy: ImplicitPolicy) -> Any:
             pass  # matrices that move with the state or goal: CasADi per transition
         else:
             return lambda S, U, P: step.solve(np.hstack([S, U]), P, False)[0][:, :na]
-    fn = BatchedFunction(solver_function(policy), 1)  # solver plugins: one thread
+    fn = QuietFunction(BatchedFunction(solver_function(policy), 1))  # plugins: one thread
     return lambda S, U, P: np.asarray(fn(S.T, U.T, *P)[0]).T
 
 
@@ -448,4 +554,22 @@ def evaluate_implicit(policy: ImplicitPolicy, states: Any, goals: Any, params: A
     P = ParamLayout(tuple(policy.params)).to_columns(params, n)
     if n == 0:
         return np.zeros((0, policy.n_action))
-    return np.asarray(solve(S, U, P), dtype=float).reshape(n, policy.n_action)
+    with solver_output("ImplicitPolicy.evaluate"):
+        out = np.asarray(solve(S, U, P), dtype=float).reshape(n, policy.n_action)
+    warn_failed_rows(out, "ImplicitPolicy.evaluate")
+    return out
+
+
+def warn_failed_rows(out: np.ndarray, what: str) -> None:
+    """Say once which rows of ``out`` ``(N, k)`` are NaN: their problem is infeasible or
+    unbounded, or its solve failed."""
+    bad = np.flatnonzero(np.isnan(out).any(axis=1)) if out.ndim == 2 else np.zeros(0, int)
+    if bad.size:
+        shown = ", ".join(str(int(i)) for i in bad[:5]) + (", ..." if bad.size > 5 else "")
+        warnings.warn(
+            f"{what}: the controller has no solution for {bad.size} of {out.shape[0]} rows "
+            f"(rows {shown}): their problem is infeasible or unbounded at those states and "
+            f"goals, or the solve failed; those rows are NaN.",
+            RuntimeWarning,
+            stacklevel=3,
+        )

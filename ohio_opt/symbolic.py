@@ -7,6 +7,7 @@ builds batched numeric functions from them.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -788,8 +789,58 @@ class ImplicitPolicy:
         if bool(ca.is_linear(self.objective, x)):
             return "lp"
         if bool(ca.is_quadratic(self.objective, x)):
+            _check_convex_qp(self)
             return "qp"
         return "nlp"
+
+
+# Policies whose QP Hessian was checked (declarations are immutable: once is enough).
+_CONVEX_CHECKED: weakref.WeakSet[Any] = weakref.WeakSet()
+
+
+def _check_convex_qp(policy: ImplicitPolicy) -> None:
+    """Refuse a QP whose Hessian has negative curvature on the equality constraints'
+    null space, naming the direction; a Hessian that moves with the state, goal or
+    params is not checked here (it is per transition)."""
+    if policy in _CONVEX_CHECKED:
+        return
+    x = policy.decision
+    known = ca.vertcat(policy.state, policy.goal, *[ca.vec(q) for q in policy.params])
+    H = ca.hessian(policy.objective, x)[0]
+    if ca.depends_on(H, known):
+        _CONVEX_CHECKED.add(policy)
+        return
+    Hv = np.asarray(ca.Function("H", [], [ca.densify(H)]).call([])[0].full(), dtype=float)
+    Z = np.eye(Hv.shape[0])
+    g = policy.constraint_expr
+    if g.numel():
+        lo, hi = policy.constraint_bounds
+        eq = np.flatnonzero(lo == hi)
+        Jg = ca.jacobian(g, x)
+        if eq.size and not ca.depends_on(Jg, known):
+            Jv = np.asarray(ca.Function("J", [], [ca.densify(Jg)]).call([])[0].full())[eq]
+            _, sv, vt = np.linalg.svd(Jv)
+            r = int(np.sum(sv > 1e-10 * max(sv.max(initial=0.0), 1.0)))
+            Z = vt[r:].T
+    if Z.shape[1]:
+        Hr = 0.5 * (Z.T @ Hv @ Z + (Z.T @ Hv @ Z).T)
+        w, V = np.linalg.eigh(Hr)
+        scale = max(1.0, float(np.abs(Hv).max(initial=0.0)))
+        if w[0] < -1e-9 * scale:
+            d = Z @ V[:, 0]
+            d = d / np.abs(d).max() * np.sign(d[np.argmax(np.abs(d))])
+            names = [str(e) for e in ca.vertsplit(x)] if isinstance(x, ca.SX) else None
+            where = ("" if names is None else " (" + ", ".join(
+                f"{n}: {v:.3g}" for n, v in zip(names, d, strict=True) if abs(v) > 1e-6)
+                + ")")
+            raise DeclarationError(
+                f"ImplicitPolicy: the objective is quadratic but not convex: it has curvature "
+                f"{w[0]:.3g} < 0 along the decision direction {np.round(d, 6).tolist()}"
+                f"{where}, so its solvers would return a stationary point (a maximiser along "
+                f"that direction), not a minimum. Minimise a convex objective (negate a "
+                f"maximised concave one), or add constraints that fix that direction."
+            )
+    _CONVEX_CHECKED.add(policy)
 
 
 _NONSMOOTH_OPS = {

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .._implicit import LPForward
+from .._implicit import LPForward, warn_failed_rows
 from ..errors import InverseError
 from .base import Batch, InverseResult, lp_auxiliary_rank
 from .implicit import DualLPSettings, InverseLPMethod, lp_forward, lp_steps, with_ranges
@@ -123,7 +123,9 @@ class AuxiliaryDualLP(InverseLPMethod):
         give NaN rows.
         """
         xs = lp_forward(self.fmap, self._steps, z, u, p, self._forward_lps)
-        return np.hstack([x[:, :na] for x, na in zip(xs, self._na, strict=True)])
+        out = np.hstack([x[:, :na] for x, na in zip(xs, self._na, strict=True)])
+        warn_failed_rows(out, "forward")
+        return out
 
     def _split_data(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                    np.ndarray]:

@@ -37,10 +37,13 @@ from .._implicit import (
     LPData,
     LPForward,
     QPStep,
+    QuietFunction,
     _Affine,
     _pure,
     lp_data,
     lp_structure_reason,
+    solver_output,
+    warn_failed_rows,
 )
 from ..errors import InputError, InverseError, MethodNotApplicableError
 from ..symbolic import Dynamics, ImplicitPolicy
@@ -528,9 +531,11 @@ class DualLP(InverseLPMethod):
     def forward(self, z: np.ndarray, u: np.ndarray, p: list[np.ndarray]) -> np.ndarray:
         """The LPs' solutions ``(N, horizon * na)`` under goals ``u`` (HiGHS via solvers).
 
-        Infeasible or unbounded instances give NaN rows.
+        Infeasible or unbounded instances give NaN rows (a warning says which).
         """
-        return np.hstack(lp_forward(self.fmap, self._steps, z, u, p, self._forward_lps))
+        out = np.hstack(lp_forward(self.fmap, self._steps, z, u, p, self._forward_lps))
+        warn_failed_rows(out, "forward")
+        return out
 
     def solve(self, batch: Batch) -> InverseResult:
         fm = self.fmap
@@ -934,6 +939,19 @@ class _BatchedQPMap:
         return [y.T, J.transpose(1, 0, 2).reshape(ny, N * nu)]
 
 
+class _QuietMap:
+    """A CasADi ``ForwardMap`` whose evaluations print nothing (``captured``): every
+    other attribute is the map's own."""
+
+    def __init__(self, fmap: ForwardMap) -> None:
+        self._fmap = fmap
+        self.value = QuietFunction(fmap.value)
+        self.value_and_jacobian = QuietFunction(fmap.value_and_jacobian)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fmap, name)
+
+
 class KKT(GaussNewton):
     """Gauss-Newton through the KKT sensitivities of a QP/NLP controller.
 
@@ -978,8 +996,9 @@ class KKT(GaussNewton):
                 batched = _BatchedQPMap(fmap, self._pols, dyns)
             except MethodNotApplicableError:
                 pass  # matrices that move with the state or goal: CasADi per transition
-        # Gauss-Newton runs on the batched QP map, or on CasADi's solvers inside the map.
-        super().__init__(fmap.casadi if batched is None else batched, settings)
+        # Gauss-Newton runs on the batched QP map, or on CasADi's solvers inside the map
+        # (whose printed output is captured and summarised once per call).
+        super().__init__(_QuietMap(fmap.casadi) if batched is None else batched, settings)
         self._violation: list[Any] = []
         cache: dict[int, Any] = {}
         for p in self._pols:
@@ -1019,7 +1038,19 @@ class KKT(GaussNewton):
             viol = np.maximum(viol, np.nan_to_num(v, nan=np.inf).max(axis=0, initial=0.0))
         return viol
 
+    def forward(self, z: np.ndarray, u: np.ndarray, p: list[np.ndarray]) -> np.ndarray:
+        """What the controller produces under goals ``u``; NaN rows where its problem has
+        no solution (a warning says how many and which)."""
+        with solver_output("forward"):
+            out = super().forward(z, u, p)
+        warn_failed_rows(out, "forward")
+        return out
+
     def solve(self, batch: Batch) -> InverseResult:
+        with solver_output("solve"):
+            return self._solve(batch)
+
+    def _solve(self, batch: Batch) -> InverseResult:
         fm = self.fmap
         relaxed = isinstance(fm, _BatchedQPMap) and fm.case == "action"
         if relaxed and isinstance(fm, _BatchedQPMap):
