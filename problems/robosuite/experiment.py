@@ -46,6 +46,15 @@ The paper's reference is the return of its online RL (SAC) agent; here it is the
 noise-free scripted expert's mean return under the original controller on the same
 evaluation resets (every seed's), the best behaviour policy available here. The expert's
 own score under every controller setting is a column too (``"<task> expert"``).
+
+Every IQL cell records its validation curve: the deployed policy's mean return on
+``validation_episodes`` resets from :func:`validation_seed` (never the evaluation resets,
+nor the data's) before training and every ``iql_steps / VALIDATION_POINTS`` updates (raw
+returns; steps in updates), under the cell's controller for OHIO and the HRL columns and
+under the original one for the IQL and Observed State policies, whose training does not
+depend on the deployed controller (one policy, one curve, shared by the rows). The
+record's ``converged`` is judged from it; the expert cells train nothing (``learner``
+False).
 """
 
 from __future__ import annotations
@@ -88,6 +97,7 @@ from ohio_opt.experiments.claims import (
     near,
     works,
 )
+from ohio_opt.experiments.convergence import validation_interval
 from ohio_opt.models.osc import OSCGains
 from ohio_opt.problems.paper import TABLE2, TABLE3
 
@@ -107,6 +117,7 @@ __all__ = [
     "TABLE_COLUMNS",
     "IQL_SETTINGS",
     "EVAL_SEED",
+    "VALIDATION_SEED",
     "PRESETS",
     "PAPER_TABLE",
     "TableConfig",
@@ -120,6 +131,7 @@ __all__ = [
     "deploy",
     "expert_reference",
     "eval_seed",
+    "validation_seed",
     "RobosuiteDomain",
     "robosuite_claims",
     "table3_markdown",
@@ -144,6 +156,8 @@ IQL_SETTINGS: dict[str, dict[str, Any]] = {"Lift": {"temperature": 3.0, "expecti
 #: Evaluation resets start here (the datasets use seed streams ``data_seed * SEED_STRIDE``
 #: onward with small ``data_seed``, far below).
 EVAL_SEED = 900_000_000
+#: Validation resets (the curves of training) start here, below the evaluation's.
+VALIDATION_SEED = 800_000_000
 
 
 def check_positive_fields(config: Any, names: Sequence[str]) -> None:
@@ -182,11 +196,14 @@ class TableConfig:
     """Episodes per noise level kept in the reduced-data row."""
     hidden: int = 256
     """Hidden units of the learned low level's two layers."""
+    validation_episodes: int = 1
+    """Validation episodes per point of a learner's validation curve."""
 
     def __post_init__(self) -> None:
         check_positive_fields(self, ("episodes_per_level", "horizon", "iql_steps",
                                      "eval_episodes", "threads", "low_level_steps",
-                                     "reduced_episodes_per_level", "hidden"))
+                                     "reduced_episodes_per_level", "hidden",
+                                     "validation_episodes"))
         if not self.seeds or not self.noise_levels:
             raise InputError("seeds and noise_levels must be non-empty.")
         if any(not np.isfinite(n) or n < 0 for n in self.noise_levels):
@@ -283,10 +300,13 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
 
 
 def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
-              overrides: dict[str, Any] | None = None, checkpoint: Path | None = None) -> Any:
+              overrides: dict[str, Any] | None = None, checkpoint: Path | None = None,
+              validate: Callable[[Any], float] | None = None) -> Any:
     """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``, any width).
 
-    With ``checkpoint`` training is checkpointed there and resumes from it.
+    With ``checkpoint`` training is checkpointed there and resumes from it. ``validate(agent)
+    -> float`` is scored before training and every ``steps / VALIDATION_POINTS`` updates
+    (``fit``'s; the curve in ``agent.validation_curve``, kept in its checkpoints).
     """
     from ohio_opt.rl import IQL, IQLConfig
 
@@ -297,7 +317,8 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
     agent = IQL(config, data["observations"].shape[1:], data["actions"].shape[1:])
     agent.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
                                     "terminals", "timeouts")}, steps, progress=False,
-              checkpoint_path=checkpoint)
+              checkpoint_path=checkpoint, validate=validate,
+              validate_every=validation_interval(max(1, steps)) if validate else None)
     return agent
 
 
@@ -354,7 +375,8 @@ def config_of(preset: Preset) -> TableConfig:
         eval_episodes=int(preset["eval_episodes"]),
         iql_overrides={} if hidden == 256 else {"network": {"hidden_dims": (hidden, hidden)}},
         low_level_steps=int(preset["low_level_steps"]),
-        reduced_episodes_per_level=int(preset["reduced_episodes_per_level"]), hidden=hidden)
+        reduced_episodes_per_level=int(preset["reduced_episodes_per_level"]), hidden=hidden,
+        validation_episodes=int(preset.budget().get("validation_episodes", 1)))
 
 
 #: Budgets. ``quick``: a smoke run for CI (30-step episodes, two noise levels, 20 IQL
@@ -367,12 +389,13 @@ PRESETS = {
     "quick": Preset("quick", {"noise_levels": [0.0, 0.3], "episodes_per_level": 1,
                               "horizon": 30, "iql_steps": 20, "eval_episodes": 1,
                               "hidden": 32, "low_level_steps": 50,
-                              "reduced_episodes_per_level": 1},
+                              "reduced_episodes_per_level": 1, "validation_episodes": 1},
                     seeds=(0,), description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"noise_levels": list(NOISE_LEVELS), "episodes_per_level": 5,
                                   "horizon": HORIZON, "iql_steps": 2000, "eval_episodes": 4,
                                   "hidden": 256, "low_level_steps": 5000,
-                                  "reduced_episodes_per_level": 2}, seeds=(0, 1, 2),
+                                  "reduced_episodes_per_level": 2, "validation_episodes": 2},
+                      seeds=(0, 1, 2),
                       description="scripted experts at 4 noise levels, 10k transitions per task"),
 }
 
@@ -460,7 +483,7 @@ class RobosuiteDomain(Domain):
             returns = expert_returns(setting)[seeds.index(seed)] if seed in seeds else (
                 expert_reference(task, setting, cfg.eval_episodes, eval_seed(seed),
                                  cfg.horizon).returns.tolist())
-            return CellOutcome(scores=returns, reference=reference)
+            return CellOutcome(scores=returns, reference=reference, learner=False)
         traj = context.shared(data_key, lambda: collect_dataset(task, cfg))
         if reduced:
             traj = reduced_dataset(traj, cfg.reduced_episodes_per_level)
@@ -481,19 +504,30 @@ class RobosuiteDomain(Domain):
             (*data_key, "targets", learner, made_for), build_targets)
         if "residual" in targets:
             metrics["share_residual_over_1e-3"] = float(np.mean(targets["residual"] > 1e-3))
+        # The setting the curve is scored under (module docstring).
+        where = setting if learner == "OHIO" else "original"
+
+        def validate(agent: Any) -> float:
+            return float(deploy(agent, task, where, cfg.validation_episodes,
+                                validation_seed(seed), cfg.horizon).mean)
+
         if learner == "OHIO":
             policy = train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
-                               checkpoint=context.checkpoint_dir / "iql.pt")
+                               checkpoint=context.checkpoint_dir / "iql.pt", validate=validate)
         else:
             policy = context.shared(
-                (*data_key, "policy", learner, seed, cfg.iql_steps, repr(cfg.iql_overrides)),
-                lambda: train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides),
+                (*data_key, "policy", learner, seed, cfg.iql_steps, repr(cfg.iql_overrides),
+                 "validation", cfg.validation_episodes),
+                lambda: train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
+                                  validate=validate),
                 save=lambda agent, path: agent.save(path), load=_load_iql)
         result = deploy(policy, task, setting, cfg.eval_episodes, eval_seed(seed), cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
         context.log.info("%s / %s / seed %d: return %.1f", setting, cell.column, seed,
                          result.mean)
-        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
+        metrics["validation_setting"] = where
+        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics,
+                           validation_curve=policy.validation_curve, learner=True)
 
     def _run_hrl(self, cell: Cell, context: CellContext, cfg: TableConfig, traj: Trajectories,
                  task: str, kind: str, reference: float,
@@ -510,14 +544,18 @@ class RobosuiteDomain(Domain):
             reset_seed=int(traj.metadata["seed"]) * SEED_STRIDE)
         targets, _ = hrl_targets(traj, kind, low.scale)
         policy = train_iql(targets, task, cell.seed, cfg.iql_steps, cfg.iql_overrides,
-                           checkpoint=context.checkpoint_dir / "iql.pt")
+                           checkpoint=context.checkpoint_dir / "iql.pt",
+                           validate=lambda agent: float(deploy_hrl(
+                               agent, low, task, cfg.validation_episodes,
+                               validation_seed(cell.seed), cfg.horizon).mean))
         result = deploy_hrl(policy, low, task, cfg.eval_episodes, eval_seed(cell.seed),
                             cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
         context.log.info("%s / %s / seed %d: return %.1f (low level held-out RMSE %.2f Nm, "
                          "%.3f of zero's)", cell.dataset, cell.column, cell.seed, result.mean,
                          fit["rmse"], fit["ratio"])
-        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
+        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics,
+                           validation_curve=policy.validation_curve, learner=True)
 
     def claims(self, table: ResultTable) -> list[ClaimCheck]:
         return robosuite_claims(table)
@@ -536,6 +574,13 @@ def _load_iql(path: Path) -> Any:
 def eval_seed(k: int) -> int:
     """First evaluation reset of IQL seed ``k`` (the expert's reference uses the same)."""
     return EVAL_SEED + SEED_STRIDE * k
+
+
+def validation_seed(k: int) -> int:
+    """First validation reset of IQL seed ``k`` (its validation curve's): never an
+    evaluation reset for seeds below 99, as :data:`VALIDATION_SEED` lies 10^8 below
+    :data:`EVAL_SEED` and each seed's resets run ``SEED_STRIDE`` apart."""
+    return VALIDATION_SEED + SEED_STRIDE * k
 
 
 def _is_expert(column: str) -> bool:

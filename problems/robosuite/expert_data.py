@@ -40,7 +40,11 @@ Deployment is :func:`~.experiment.deploy` (one goal per control step through rob
 OSC with the original gains). Scores are ``100 × return / reference``, mean over seeds ±
 std over the seeds' means; the reference is the noise-free scripted expert's mean return
 under the original OSC on the same evaluation resets (:func:`~.experiment.expert_reference`,
-as in Table 2); the paper normalises by its online RL agent.
+as in Table 2); the paper normalises by its online RL agent. Every cell trains a learner
+and records its validation curve: the deployed policy's mean return on
+``validation_episodes`` resets from :func:`~.experiment.validation_seed` (never the
+evaluation resets) before training and every ``steps / VALIDATION_POINTS`` updates (raw
+returns), from which the record's ``converged`` is judged.
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ from ohio_opt.experiments import (
     ResultTable,
 )
 from ohio_opt.experiments.claims import Figures, Verdict, above, all_of, at_least, check, works
+from ohio_opt.experiments.convergence import validation_interval
 from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
 
 from .collect import collect, episode_success
@@ -77,6 +82,7 @@ from .experiment import (
     expert_reference,
     train_iql,
     training_targets,
+    validation_seed,
 )
 from .hrl import deploy_hrl, hrl_targets, train_low_level
 
@@ -145,11 +151,15 @@ class ExpertDataConfig:
     """Seed stream of the datasets (block ``i`` uses stream ``data_seed * 16 + i``)."""
     threads: int = 1
     """Threads of the relabelling's batched evaluation."""
+    validation_episodes: int = 1
+    """Validation episodes (resets from ``validation_seed(seed)``, never the evaluation's)
+    per point of a learner's validation curve."""
 
     def __post_init__(self) -> None:
         check_positive_fields(self, ("expert_episodes", "episodes_per_controller", "horizon",
                                      "bc_steps", "iql_steps", "low_level_steps",
-                                     "eval_episodes", "hidden", "threads"))
+                                     "eval_episodes", "hidden", "threads",
+                                     "validation_episodes"))
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
 
@@ -237,15 +247,21 @@ def learner_targets(traj: Trajectories, column: str, threads: int = 1) -> dict[s
                      f"hrl.hrl_targets); got {column!r}.")
 
 
-def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 256) -> Any:
-    """``ohio_opt.rl.BC`` (mean squared error, tanh head) on ``data``'s actions in ``[-1, 1]``."""
+def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 256,
+             validate: Any = None) -> Any:
+    """``ohio_opt.rl.BC`` (mean squared error, tanh head) on ``data``'s actions in ``[-1, 1]``.
+
+    ``validate(bc) -> float`` is scored before training and every ``steps /
+    VALIDATION_POINTS`` updates (the curve in ``bc.validation_curve``)."""
     from ohio_opt.rl import BC, BCConfig, NetworkConfig
 
     config = BCConfig(seed=seed, batch_size=256, log_interval=max(1, min(1000, steps)),
                       network=NetworkConfig(hidden_dims=(hidden, hidden)))
     bc = BC(config, data["observations"].shape[1:], data["actions"].shape[1:])
     bc.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
-                                 "terminals", "timeouts")}, steps, progress=False)
+                                 "terminals", "timeouts")}, steps, progress=False,
+           validate=validate,
+           validate_every=validation_interval(max(1, steps)) if validate else None)
     return bc
 
 
@@ -258,18 +274,19 @@ def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 2
 PRESETS = {
     "quick": Preset("quick", {"expert_episodes": 1, "episodes_per_controller": 1,
                               "horizon": 20, "bc_steps": 20, "iql_steps": 20,
-                              "low_level_steps": 20, "eval_episodes": 1, "hidden": 32},
+                              "low_level_steps": 20, "eval_episodes": 1, "hidden": 32,
+                              "validation_episodes": 1},
                     seeds=(0,),
                     description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"expert_episodes": 10, "episodes_per_controller": 10,
                                   "horizon": HORIZON, "bc_steps": 2000, "iql_steps": 2000,
                                   "low_level_steps": 5000, "eval_episodes": 4,
-                                  "hidden": 256}, seeds=(0, 1, 2),
+                                  "hidden": 256, "validation_episodes": 2}, seeds=(0, 1, 2),
                       description="10 expert episodes; 10 per controller combined"),
     "paper": Preset("paper", {"expert_episodes": 250, "episodes_per_controller": 200,
                               "horizon": HORIZON, "bc_steps": 100_000,
                               "iql_steps": 100_000, "low_level_steps": 100_000,
-                              "eval_episodes": 10, "hidden": 256},
+                              "eval_episodes": 10, "hidden": 256, "validation_episodes": 3},
                     seeds=(0, 1, 2), description="the paper's dataset sizes"),
 }
 
@@ -355,7 +372,10 @@ class DoorExpertDomain(Domain):
             metrics["low_level_seconds"] = time.perf_counter() - t0
             targets, _ = hrl_targets(traj, HRL_GOAL, low.scale)
             policy = train_iql(targets, TASK, seed, cfg.iql_steps, {"network": cfg.network},
-                               checkpoint=context.checkpoint_dir / "iql.pt")
+                               checkpoint=context.checkpoint_dir / "iql.pt",
+                               validate=lambda agent: float(deploy_hrl(
+                                   agent, low, TASK, cfg.validation_episodes,
+                                   validation_seed(seed), cfg.horizon).mean))
             result = deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
                                     cfg.horizon)
         else:
@@ -366,19 +386,25 @@ class DoorExpertDomain(Domain):
                 metrics["share_goal_equals_command"] = float(np.mean(np.all(
                     np.abs(targets["actions"][:, :6] - np.clip(traj.commands[:, :6], -1, 1))
                     < 1e-4, axis=1)))
+            def validate(agent: Any) -> float:
+                return float(deploy(agent, TASK, DEPLOYED, cfg.validation_episodes,
+                                    validation_seed(seed), cfg.horizon).mean)
+
             if column == "OHIO-IQL":
                 policy = train_iql(targets, TASK, seed, cfg.iql_steps,
                                    {"network": cfg.network},
-                                   checkpoint=context.checkpoint_dir / "iql.pt")
+                                   checkpoint=context.checkpoint_dir / "iql.pt",
+                                   validate=validate)
             else:
-                policy = train_bc(targets, seed, cfg.bc_steps, cfg.hidden)
+                policy = train_bc(targets, seed, cfg.bc_steps, cfg.hidden, validate=validate)
             result = deploy(policy, TASK, DEPLOYED, cfg.eval_episodes, eval_seed(seed),
                             cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
         metrics["reference_returns"] = returns
         context.log.info("%s / %s / seed %d: return %.1f (reference %.1f)", row, column, seed,
                          result.mean, reference)
-        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics)
+        return CellOutcome(scores=result.returns, reference=reference, metrics=metrics,
+                           validation_curve=policy.validation_curve, learner=True)
 
     def claims(self, table: ResultTable) -> list[ClaimCheck]:
         return expert_data_claims(table)
