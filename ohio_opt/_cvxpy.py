@@ -47,7 +47,8 @@ SUPPORTED_ATOMS = (
     "index", "special_index", "Sum (with axis)", "Promote", "broadcast_to", "reshape",
     "transpose", "Hstack", "Vstack", "Concatenate", "diag_vec", "diag_mat", "upper_tri",
     "Trace", "quad_over_lin (sum_squares)", "QuadForm", "abs", "Power (power, square, "
-    "sqrt)", "norm1", "norm_inf", "Pnorm (norm, pnorm; of decisions p = 1, 2, inf)",
+    "sqrt)", "norm1", "norm_inf", "Pnorm (norm, pnorm; of decisions p = 1, 2, inf; "
+    "norm(e, 2) <= b with b free of decisions)",
     "maximum (pos)", "minimum (neg)", "max", "min",
 )
 """The cvxpy atoms (class names) ``from_cvxpy`` translates."""

@@ -583,6 +583,14 @@ class ImplicitPolicy:
     forward map returns the action; the inverse compares the observed action only, and
     the auxiliaries are whatever makes it optimal.
 
+    The problem should be convex. A QP whose Hessian (constant in the decision vector)
+    has negative curvature on the null space of its equality constraints is refused
+    (``problem_class`` raises a ``DeclarationError`` naming the direction); a Hessian
+    that moves with the state, goal or params is not checked. NLP controllers are solved
+    by CasADi's SQP method from a zero start and get a *local* solution: for a
+    non-convex NLP, the action (and so the inverse) is that of the stationary point the
+    solver reaches, which need not be the global optimum.
+
     Parameters
     ----------
     state, goal : casadi symbols
@@ -681,7 +689,12 @@ class ImplicitPolicy:
             ``norm_inf``, ``maximum``/``pos``, ``minimum``/``neg``, ``max``, ``min``)
             become extra auxiliaries with linear rows (the epigraph reformulation, exact
             where the problem is DCP in them; elsewhere they are refused), so an L1
-            objective gives an LP and a QP with an L1 term a QP.
+            objective gives an LP and a QP with an L1 term a QP. A Euclidean-norm bound
+            ``norm(e, 2) <= b`` with ``b`` free of decision variables becomes
+            ``sum_squares(e) <= b**2`` (and ``b >= 0``), whose derivatives exist where
+            ``e = 0``; a norm bounded by decisions (a second-order cone), or nested in a
+            constraint, is refused naming that rewrite. A problem that breaks cvxpy's
+            DCP rules (``problem.is_dcp()`` False) is refused with cvxpy's explanation.
         state, goal : cvxpy.Parameter or list of them
             The parameters holding the state and the goal, stacked in the order given
             (matrix parameters flattened column-major).

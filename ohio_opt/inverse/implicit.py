@@ -20,6 +20,17 @@ Where an active constraint saturates the action the sensitivity vanishes; such
 transitions go to the CEM fallback like a clipped explicit controller, and whatever
 cannot be reproduced is flagged in ``converged``. (IPOPT is not used here: through
 CasADi 3.8 its solution sensitivities come back as zeros.)
+
+Set-valued inverses. Where a constraint holds the observed action, a whole range of
+goals gives it. ``kkt`` (batched QPs, observed-action case) reads the rank off the
+reduced sensitivity on the observation's active set and fills ``goal_range`` with a
+ratio test on the multipliers and slacks (``observed_identifiability``); it also inverts
+the relaxed QPs that drop the constraints the observed action leaves slack (which no
+reproducing goal can activate, see ``_BatchedQPMap.observe``), so an iterate cannot stall
+where such a bound holds its action. ``dual_lp`` fills ``goal_range`` with the goals
+that keep the observed action optimal along each component (``DualLPSettings.
+goal_ranges``) and lowers ``rank`` by the components it leaves free. A prior
+(``solve(..., prior=)``) is the way to pick one goal of such a range.
 """
 
 from __future__ import annotations
@@ -970,7 +981,17 @@ class KKT(GaussNewton):
     is added to the residual and it is not converged. Transitions whose forward solve
     fails (an infeasible QP, an SQP that finds no solution) get NaN forward values, on
     both paths: they end unconverged (``residual = inf`` where the solve fails at the
-    final goal), and the other transitions of the batch are unaffected.
+    final goal), and the other transitions of the batch are unaffected; ``forward``
+    warns once per call how many rows have no solution, and which. What CasADi prints
+    is captured and summarised in one warning per call.
+
+    With batched QPs in the observed-action case the inverse runs on the relaxed QPs
+    (per transition, the constraints free of the goal and of auxiliaries that the
+    observed action leaves slack are dropped; they cannot be active at any goal that
+    reproduces it); the residual reported is the true controller's. There, too,
+    ``rank`` is that of the reduced sensitivity on the observation's active set and
+    ``goal_range`` the interval per component over which the action stays the observed
+    one (``observed_identifiability``); other paths leave ``goal_range`` None.
     """
 
     name = "kkt"
