@@ -2,9 +2,12 @@
 
 Usage (344 s on the shared 2-core machine at load 5-8, with the OHIO targets cached)::
 
-    OMP_NUM_THREADS=1 python results/robosuite/door_episode.py \
+    OMP_NUM_THREADS=1 python examples/analysis/robosuite/door_episode.py \
         [--setting "modified damping"] [--seed 0] \
         [--out results/robosuite/door_modified_damping.png]
+
+``--out`` defaults to ``results/robosuite/door_modified_damping.png`` under the repository
+root, wherever the script is run from.
 
 Reproduces, for one evaluation reset, what the table's Door cells of ``--setting`` measure
 (``ohio run robosuite --preset reduced``): the reduced preset's Door dataset (scripted
@@ -48,7 +51,7 @@ from ohio_opt.problems.robosuite.experiment import (
 )
 from ohio_opt.problems.robosuite.experts import make_expert
 
-HERE = Path(__file__).resolve().parent
+RESULTS = Path(__file__).resolve().parents[3] / "results" / "robosuite"
 #: robosuite's Door success: hinge angle above this (rad).
 OPEN_ANGLE = 0.3
 
@@ -121,7 +124,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=None, help="saved Door Trajectories")
     parser.add_argument("--ohio-targets", type=Path, default=None,
                         help="saved OHIO targets for --setting (npz)")
-    parser.add_argument("--out", type=Path, default=HERE / "door_modified_damping.png")
+    parser.add_argument("--out", type=Path, default=RESULTS / "door_modified_damping.png")
     args = parser.parse_args()
     cfg = config_of(PRESETS["reduced"])
     tag = args.setting.replace(" ", "_")

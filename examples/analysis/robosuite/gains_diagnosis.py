@@ -2,9 +2,10 @@
 
 Usage (about 15 minutes on one core)::
 
-    OMP_NUM_THREADS=1 python results/robosuite/gains_diagnosis.py [--per-level 50]
+    OMP_NUM_THREADS=1 python examples/analysis/robosuite/gains_diagnosis.py [--per-level 50]
 
-Writes ``gains_diagnosis.md`` beside this file. Two measurements:
+Writes ``results/robosuite/gains_diagnosis.md`` (under the repository root, wherever it is
+run from; ``--out`` another file). Two measurements:
 
 1. On the reduced preset's datasets (scripted expert under the original OSC, 100 Hz,
    5 substeps per control step; ``--per-level`` windows drawn at random from each of the
@@ -44,7 +45,8 @@ from ohio_opt.problems.robosuite.env import CONTROLLER_SETTINGS, TASKS, Robosuit
 from ohio_opt.problems.robosuite.experiment import PRESETS, collect_dataset, config_of
 from ohio_opt.problems.robosuite.inverses import osc_inverse
 
-HERE = Path(__file__).resolve().parent
+SCRIPT = "examples/analysis/robosuite/gains_diagnosis.py"
+RESULTS = Path(__file__).resolve().parents[3] / "results" / "robosuite"
 EXACT = 1e-3
 #: The research code's GD stops at sum_substeps mean_joints (torque error)^2 < 1e-4.
 PAPER_STOP = float(np.sqrt(7e-4))
@@ -112,7 +114,7 @@ def _pct(x: float) -> str:
 
 def write_markdown(results: dict[str, Any], path: Path, command: str) -> None:
     lines = ["# Exact goals under the modified OSC gains: measurements", "",
-             f"Made by `{command}` (`results/robosuite/gains_diagnosis.py`; its docstring "
+             f"Made by `{command}` (`{SCRIPT}`; its docstring "
              "says what is measured).", ""]
     for task in TASKS:
         r = results[task]
@@ -144,7 +146,7 @@ def main() -> None:
     parser.add_argument("--cache", type=Path,
                         default=Path(os.environ.get("OHIO_CACHE", "~/.cache/ohio-opt"))
                         .expanduser() / "robosuite")
-    parser.add_argument("--out", type=Path, default=HERE / "gains_diagnosis.md")
+    parser.add_argument("--out", type=Path, default=RESULTS / "gains_diagnosis.md")
     args = parser.parse_args()
     warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
     cfg = config_of(PRESETS["reduced"])
@@ -159,7 +161,7 @@ def main() -> None:
                                                                 cfg.noise_levels)),
                          "dataset": dataset_windows(traj, args.per_level, levels),
                          "prefixes": substep_prefixes(task)}
-    command = "OMP_NUM_THREADS=1 python results/robosuite/gains_diagnosis.py"
+    command = f"OMP_NUM_THREADS=1 python {SCRIPT}"
     if args.per_level != 50:
         command += f" --per-level {args.per_level}"
     write_markdown(results, args.out, command)

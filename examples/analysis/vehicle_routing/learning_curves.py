@@ -4,13 +4,15 @@ At the ``reduced`` preset's width (64) on the runner's shared NYC INF dataset (5
 episodes) and evaluation episodes (5, from ``EVAL_SEED``), normalised by the 6-step
 oracle on the same episodes: IQL evaluated after 250, 500, 1,000, 2,000 and 4,000
 updates; SAC trained online from scratch (100 warm-up steps) and evaluated after 5, 10,
-20 and 40 episodes. Writes ``learning_curves.json`` beside this file::
+20 and 40 episodes. Writes ``results/vehicle_routing/learning_curves.json`` (under the
+repository root, wherever it is run from; ``--out`` another file)::
 
-    OHIO_CACHE=... python results/vehicle_routing/learning_curves.py
+    OHIO_CACHE=... python examples/analysis/vehicle_routing/learning_curves.py
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 from pathlib import Path
@@ -34,9 +36,13 @@ from ohio_opt.problems.vehicle_routing.experiment import DOMAIN, EVAL_SEED
 CITY, ROW = "nyc_brooklyn", "nyc_brooklyn INF"
 UPDATES = (250, 500, 1000, 2000, 4000)
 EPISODES = (5, 10, 20, 40)
+RESULTS = Path(__file__).resolve().parents[3] / "results" / "vehicle_routing"
 
 
 def main() -> dict[str, object]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=RESULTS / "learning_curves.json")
+    args = parser.parse_args()
     preset = DOMAIN.preset("reduced")
     cell = DOMAIN.cells("reduced", rows=[ROW], columns=["OHIO IQL"])[0]
     ctx = CellContext(cell, preset)
@@ -80,7 +86,7 @@ def main() -> dict[str, object]:
     sac.train_online(make_env("OHIO", sc, sac), max(EPISODES), seed=1, progress=False,
                      callback=check)
     out["OHIO SAC"] = curve
-    (Path(__file__).parent / "learning_curves.json").write_text(json.dumps(out, indent=1))
+    args.out.write_text(json.dumps(out, indent=1))
     return out
 
 

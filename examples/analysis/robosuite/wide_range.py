@@ -2,7 +2,7 @@
 
 Usage (about 25 minutes per task on a loaded core, most of it the relabelling)::
 
-    OMP_NUM_THREADS=1 python results/robosuite/wide_range.py TASK "modified damping" 4
+    OMP_NUM_THREADS=1 python examples/analysis/robosuite/wide_range.py TASK "modified damping" 4
 
 Not the paper's setting: robosuite 1.4.1 and 1.5.2 both default to ±0.05 m / ±0.5 rad per
 unit command. Here the deployed OSC has the row's gains *and* ``output_max`` widened
@@ -12,13 +12,17 @@ inverse of that controller (``osc_inverse(gains, output_max=SCALE)``); IQL's are
 commands, deployed through the same wide controller. Each is trained for the reduced
 preset's 2,000 IQL updates with seed 0 and evaluated on the 4 resets of the seed-0 cells
 (``eval_seed(0)``), so the returns compare with the table's seed-0 records. Prints one
-JSON line per stage and appends the final one to ``wide_range.jsonl`` beside this file.
+JSON line per stage and appends the final one to ``results/robosuite/wide_range.jsonl``
+(under the repository root, wherever it is run from; ``--out`` another file). The dataset
+is read from the runner's cache (``--cache``, the ``<task>_data.npz`` written by the
+table's runs) or collected here.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
+import os
 import time
 import warnings
 from pathlib import Path
@@ -27,7 +31,7 @@ import numpy as np
 
 import ohio_opt as oo
 from ohio_opt.agent import HierarchicalAgent
-from ohio_opt.problems.robosuite.env import CONTROLLER_SETTINGS, HORIZON, RobosuiteEnv
+from ohio_opt.problems.robosuite.env import CONTROLLER_SETTINGS, HORIZON, TASKS, RobosuiteEnv
 from ohio_opt.problems.robosuite.experiment import (
     PRESETS,
     EnvOSC,
@@ -39,18 +43,26 @@ from ohio_opt.problems.robosuite.experiment import (
 )
 from ohio_opt.problems.robosuite.inverses import osc_inverse, relabel_osc
 
-HERE = Path(__file__).resolve().parent
-CACHE = Path("~/.cache/ohio-opt/robosuite").expanduser()
+RESULTS = Path(__file__).resolve().parents[3] / "results" / "robosuite"
 SEED = 0
 EPISODES = 4
 
 
 def main() -> None:
-    task, setting, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("task", choices=TASKS)
+    parser.add_argument("setting", choices=sorted(CONTROLLER_SETTINGS))
+    parser.add_argument("scale", type=float, help="output_max's widening (robosuite's is 1)")
+    parser.add_argument("--cache", type=Path,
+                        default=Path(os.environ.get("OHIO_CACHE", "~/.cache/ohio-opt"))
+                        .expanduser() / "robosuite")
+    parser.add_argument("--out", type=Path, default=RESULTS / "wide_range.jsonl")
+    args = parser.parse_args()
+    task, setting, scale = args.task, args.setting, args.scale
     warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
     cfg = config_of(PRESETS["reduced"])
     t0 = time.perf_counter()
-    path = CACHE / task / f"{task}_data.npz"
+    path = args.cache / task / f"{task}_data.npz"
     traj = oo.Trajectories.load(path) if path.exists() else collect_dataset(task, cfg)
     ds = relabel_osc(traj, osc_inverse(CONTROLLER_SETTINGS[setting], output_max=scale),
                      progress=False)
@@ -82,7 +94,7 @@ def main() -> None:
         print(json.dumps({name: out[name]}), flush=True)
     out["seconds"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out), flush=True)
-    with open(HERE / "wide_range.jsonl", "a") as f:
+    with open(args.out, "a") as f:
         f.write(json.dumps(out) + "\n")
 
 

@@ -8,7 +8,7 @@ table's cells do (same evaluation resets, same reference), printing the normalis
 and the doors opened per subset. It reuses the table's shared dataset and targets (built
 on first use, otherwise loaded from the runner's cache).
 
-    OMP_NUM_THREADS=1 python results/robosuite_door_expert/block_diagnosis.py
+    OMP_NUM_THREADS=1 python examples/analysis/robosuite_door_expert/block_diagnosis.py
 """
 
 from __future__ import annotations
