@@ -692,7 +692,33 @@ class DualLP(InverseLPMethod):
         """Whether each probe ``need`` (a transition) has a dual certificate that puts no
         weight on its rows ``zero`` ``(k, m_ub)``: one LP per transition first (the least
         weight on every row its probes open; probes it leaves at zero are certified),
-        then one LP per remaining probe, each batch through ``solve_many``."""
+        then one LP per remaining probe, each batch through ``solve_many``. A sign test
+        first refuses the probes no LP can certify: a positive ``x_j`` with a cost
+        ``c_j != 0`` needs a remaining row whose coefficient on ``x_j`` can cancel it
+        (opposite sign on an inequality, any on an equality)."""
+        m_eq = self._A_eq.shape[0]
+        ok = np.zeros(need.size, dtype=bool)
+        A_ub = sp.csr_matrix(self._A_ub)
+        allowed = (~zero).astype(float)  # the rows a certificate may use
+        # (A_ub^T allowed^T)^T: per probe and column, the usable rows of each sign.
+        can_lower = np.asarray((A_ub < 0).astype(float).T @ allowed.T).T
+        can_raise = np.asarray((A_ub > 0).astype(float).T @ allowed.T).T
+        if m_eq:
+            any_eq = np.asarray(abs(sp.csr_matrix(self._A_eq)).sum(axis=0)).reshape(-1) > 0
+            can_lower = can_lower + any_eq[None, :]
+            can_raise = can_raise + any_eq[None, :]
+        cj, pj = c[need], pos[need]
+        possible = ~np.any(pj & (((cj > 0) & (can_lower == 0)) | ((cj < 0) & (can_raise == 0))),
+                           axis=1)
+        if not possible.any():
+            return ok
+        sub = np.flatnonzero(possible)
+        ok[sub] = self._certified_lp(c, pos, tight, need[sub], zero[sub])
+        return ok
+
+    def _certified_lp(self, c: np.ndarray, pos: np.ndarray, tight: np.ndarray,
+                      need: np.ndarray, zero: np.ndarray) -> np.ndarray:
+        """The LPs of ``_certified`` (same arguments)."""
         from ohio_opt.solvers import Status
 
         m_ub, m_eq = self._A_ub.shape[0], self._A_eq.shape[0]
@@ -1087,12 +1113,12 @@ class KKT(GaussNewton):
         if relaxed and isinstance(fm, _BatchedQPMap) and batch.n:
             # The relaxed QPs reproduce the observation exactly where the true ones do;
             # report the true controller's residual, and trust no goal where they differ.
-            true = _true_residual(fm, batch, res.goals)
+            true, rank, goal_range = observed_identifiability(
+                fm, batch, res.goals, self.settings.feasibility_tol)
             tol = tolerance_of(batch, self.settings.tolerance)
             converged = converged & (np.abs(true - residual) <= tol)
             residual = true
-            rank, goal_range = observed_identifiability(fm, batch, res.goals, converged,
-                                                        self.settings.feasibility_tol)
+            goal_range[~converged] = np.nan
             old_rank = np.full(batch.n, -1) if res.rank is None else res.rank
             changes = {"rank": np.where(converged, rank, old_rank), "goal_range": goal_range}
         if self.fmap.case == "action" and self._pols:
@@ -1103,17 +1129,10 @@ class KKT(GaussNewton):
         return dataclasses.replace(res, residual=residual, converged=converged, **changes)
 
 
-def _true_residual(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray) -> np.ndarray:
-    """``|a(u) - y|`` of the (unrelaxed) controller at ``goals`` (inf where it fails)."""
-    ok = np.isfinite(goals).all(axis=1)
-    (y,) = fm.value(batch.z, np.where(ok[:, None], goals, 0.0).T, *batch.p)
-    r = np.linalg.norm(np.asarray(y) - batch.y, axis=0)
-    return np.where(ok & np.isfinite(r), r, np.inf)
-
-
-def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray,
-                             rows: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rank and per-component goal ranges of QP controllers, seen from the observation.
+def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray, tol: float
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """True residual, rank and per-component goal ranges of QP controllers at ``goals``,
+    seen from the observation (one solve of the unrelaxed QPs serves all three).
 
     At the recovered goal, every constraint the observed action holds tight is kept as
     an equality: the reduced sensitivity of the action to the goal on that active set
@@ -1128,7 +1147,9 @@ def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray,
     branches are taken (all such rows active, all released), the rank is the smaller and
     the interval the union. Other components get ``lo == hi == goal``. The intervals
     are inner bounds: beyond them another active set may still explain the action.
-    Returns ``(N,)`` ranks and ``(N, nu, 2)`` ranges (NaN rows outside ``rows``).
+    Returns the ``(N,)`` residuals ``|a(goal) - y|`` of the controller (inf where its
+    solve fails or the goal is not finite), ``(N,)`` ranks and ``(N, nu, 2)`` ranges
+    (-1 and NaN where the goal is not finite).
     """
     from ohio_opt.solvers.batch_qp import solve_qp_batch
 
@@ -1136,12 +1157,15 @@ def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray,
     N, nu = goals.shape
     rank = np.full(N, -1, dtype=int)
     goal_range = np.full((N, nu, 2), np.nan)
-    idx = np.flatnonzero(rows & np.isfinite(goals).all(axis=1))
+    residual = np.full(N, np.inf)
+    idx = np.flatnonzero(np.isfinite(goals).all(axis=1))
     if idx.size == 0:
-        return rank, goal_range
+        return residual, rank, goal_range
     sub = batch.take(idx)
     U = goals[idx]
+    keys = fm._row_keys(sub.z, tuple(sub.p))
     steps = []
+    sq = np.zeros(idx.size)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         for t, st in enumerate(fm._steps):
             S = sub.z[t * ns : (t + 1) * ns].T
@@ -1149,7 +1173,9 @@ def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray,
             P_t = fm._p(fm._pol_params[t], tuple(sub.p))
             W = np.hstack([S, U])
             q, lo, hi = st.bounds(W, P_t)
-            res = solve_qp_batch(st.P, q, st.C, lo, hi, cache=st.cache)
+            start, _ = fm._warm[t].get(keys)
+            res = solve_qp_batch(st.P, q, st.C, lo, hi, active=start, cache=st.cache)
+            sq += np.sum((res.x[:, :na] - A) ** 2, axis=1)
             x = res.x.copy()
             x[:, :na] = A
             g = x @ st.C.T
@@ -1166,18 +1192,22 @@ def observed_identifiability(fm: _BatchedQPMap, batch: Batch, goals: np.ndarray,
             z = np.where(degenerate, 0.0, res.z)
             Lw, gw = st.derivatives_w(W, P_t, slice(ns, None))
             steps.append((st, x, g, lo, hi, eq, z, (act_on, act_off), Lw, gw))
-        branches = [_branch(steps, b, na, U.shape) for b in (0, 1)]
+        # Without rows tight at a zero multiplier both branches are one.
+        one = all(np.array_equal(on, off) for *_, (on, off), _, _ in steps)
+        branches = [_branch(steps, b, na, U.shape) for b in ((0,) if one else (0, 1))]
     J_on, free_on, lo_on, hi_on = branches[0]
-    J_off, free_off, lo_off, hi_off = branches[1]
+    J_off, free_off, lo_off, hi_off = branches[-1]
     finite = np.isfinite(J_on).all(axis=(1, 2)) & np.isfinite(J_off).all(axis=(1, 2))
-    r = np.minimum(jacobian_rank(np.where(finite[:, None, None], J_on, 0.0)),
-                   jacobian_rank(np.where(finite[:, None, None], J_off, 0.0)))
+    r = jacobian_rank(np.where(finite[:, None, None], J_on, 0.0))
+    if not one:
+        r = np.minimum(r, jacobian_rank(np.where(finite[:, None, None], J_off, 0.0)))
     rank[idx] = np.where(finite, r, -1)
     lo_end = np.minimum(np.where(free_on, U + lo_on, U), np.where(free_off, U + lo_off, U))
     hi_end = np.maximum(np.where(free_on, U + hi_on, U), np.where(free_off, U + hi_off, U))
     goal_range[idx] = np.where(finite[:, None, None], np.stack([lo_end, hi_end], axis=2),
                                np.nan)
-    return rank, goal_range
+    residual[idx] = np.where(np.isfinite(sq), np.sqrt(sq), np.inf)
+    return residual, rank, goal_range
 
 
 def _branch(steps: list[Any], b: int, na: int, shape: tuple[int, int]
