@@ -49,9 +49,10 @@ own score under every controller setting is a column too (``"<task> expert"``).
 
 Every IQL cell records its validation curve: the deployed policy's mean return on
 ``validation_episodes`` resets from :func:`validation_seed` (never the evaluation resets,
-nor the data's) before training and every ``iql_steps / VALIDATION_POINTS`` updates (raw
-returns; steps in updates), under the cell's controller for OHIO and the HRL columns and
-under the original one for the IQL and Observed State policies, whose training does not
+nor the data's) before training and every ``iql_steps / validation_points`` updates (raw
+returns; steps in updates; ``convergence.VALIDATION_POINTS`` points, the quick preset's 2,
+too few to judge), under the cell's controller for OHIO and the HRL columns and under the
+original one for the IQL and Observed State policies, whose training does not
 depend on the deployed controller (one policy, one curve, shared by the rows). The
 record's ``converged`` is judged from it; the expert cells train nothing (``learner``
 False).
@@ -97,7 +98,7 @@ from ohio_opt.experiments.claims import (
     near,
     works,
 )
-from ohio_opt.experiments.convergence import validation_interval
+from ohio_opt.experiments.convergence import VALIDATION_POINTS, validation_interval
 from ohio_opt.models.osc import OSCGains
 from ohio_opt.problems.paper import TABLE2, TABLE3
 
@@ -198,12 +199,14 @@ class TableConfig:
     """Hidden units of the learned low level's two layers."""
     validation_episodes: int = 1
     """Validation episodes per point of a learner's validation curve."""
+    validation_points: int = VALIDATION_POINTS
+    """Validations after the untrained one (``iql_steps / validation_points`` apart)."""
 
     def __post_init__(self) -> None:
         check_positive_fields(self, ("episodes_per_level", "horizon", "iql_steps",
                                      "eval_episodes", "threads", "low_level_steps",
                                      "reduced_episodes_per_level", "hidden",
-                                     "validation_episodes"))
+                                     "validation_episodes", "validation_points"))
         if not self.seeds or not self.noise_levels:
             raise InputError("seeds and noise_levels must be non-empty.")
         if any(not np.isfinite(n) or n < 0 for n in self.noise_levels):
@@ -301,11 +304,12 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
 
 def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
               overrides: dict[str, Any] | None = None, checkpoint: Path | None = None,
-              validate: Callable[[Any], float] | None = None) -> Any:
+              validate: Callable[[Any], float] | None = None,
+              validation_points: int = VALIDATION_POINTS) -> Any:
     """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``, any width).
 
     With ``checkpoint`` training is checkpointed there and resumes from it. ``validate(agent)
-    -> float`` is scored before training and every ``steps / VALIDATION_POINTS`` updates
+    -> float`` is scored before training and every ``steps / validation_points`` updates
     (``fit``'s; the curve in ``agent.validation_curve``, kept in its checkpoints).
     """
     from ohio_opt.rl import IQL, IQLConfig
@@ -318,7 +322,8 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
     agent.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
                                     "terminals", "timeouts")}, steps, progress=False,
               checkpoint_path=checkpoint, validate=validate,
-              validate_every=validation_interval(max(1, steps)) if validate else None)
+              validate_every=(validation_interval(max(1, steps), validation_points)
+                              if validate else None))
     return agent
 
 
@@ -376,7 +381,8 @@ def config_of(preset: Preset) -> TableConfig:
         iql_overrides={} if hidden == 256 else {"network": {"hidden_dims": (hidden, hidden)}},
         low_level_steps=int(preset["low_level_steps"]),
         reduced_episodes_per_level=int(preset["reduced_episodes_per_level"]), hidden=hidden,
-        validation_episodes=int(preset.budget().get("validation_episodes", 1)))
+        validation_episodes=int(preset.budget().get("validation_episodes", 1)),
+        validation_points=int(preset.budget().get("validation_points", VALIDATION_POINTS)))
 
 
 #: Budgets. ``quick``: a smoke run for CI (30-step episodes, two noise levels, 20 IQL
@@ -389,7 +395,8 @@ PRESETS = {
     "quick": Preset("quick", {"noise_levels": [0.0, 0.3], "episodes_per_level": 1,
                               "horizon": 30, "iql_steps": 20, "eval_episodes": 1,
                               "hidden": 32, "low_level_steps": 50,
-                              "reduced_episodes_per_level": 1, "validation_episodes": 1},
+                              "reduced_episodes_per_level": 1, "validation_episodes": 1,
+                              "validation_points": 2},
                     seeds=(0,), description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"noise_levels": list(NOISE_LEVELS), "episodes_per_level": 5,
                                   "horizon": HORIZON, "iql_steps": 2000, "eval_episodes": 4,
@@ -513,13 +520,14 @@ class RobosuiteDomain(Domain):
 
         if learner == "OHIO":
             policy = train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
-                               checkpoint=context.checkpoint_dir / "iql.pt", validate=validate)
+                               checkpoint=context.checkpoint_dir / "iql.pt", validate=validate,
+                               validation_points=cfg.validation_points)
         else:
             policy = context.shared(
                 (*data_key, "policy", learner, seed, cfg.iql_steps, repr(cfg.iql_overrides),
-                 "validation", cfg.validation_episodes),
+                 "validation", cfg.validation_episodes, cfg.validation_points),
                 lambda: train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
-                                  validate=validate),
+                                  validate=validate, validation_points=cfg.validation_points),
                 save=lambda agent, path: agent.save(path), load=_load_iql)
         result = deploy(policy, task, setting, cfg.eval_episodes, eval_seed(seed), cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
@@ -547,7 +555,8 @@ class RobosuiteDomain(Domain):
                            checkpoint=context.checkpoint_dir / "iql.pt",
                            validate=lambda agent: float(deploy_hrl(
                                agent, low, task, cfg.validation_episodes,
-                               validation_seed(cell.seed), cfg.horizon).mean))
+                               validation_seed(cell.seed), cfg.horizon).mean),
+                           validation_points=cfg.validation_points)
         result = deploy_hrl(policy, low, task, cfg.eval_episodes, eval_seed(cell.seed),
                             cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()

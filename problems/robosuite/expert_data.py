@@ -43,8 +43,9 @@ under the original OSC on the same evaluation resets (:func:`~.experiment.expert
 as in Table 2); the paper normalises by its online RL agent. Every cell trains a learner
 and records its validation curve: the deployed policy's mean return on
 ``validation_episodes`` resets from :func:`~.experiment.validation_seed` (never the
-evaluation resets) before training and every ``steps / VALIDATION_POINTS`` updates (raw
-returns), from which the record's ``converged`` is judged.
+evaluation resets) before training and every ``steps / validation_points`` updates (raw
+returns; the quick preset's 2 points are too few to judge), from which the record's
+``converged`` is judged.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ from ohio_opt.experiments import (
     ResultTable,
 )
 from ohio_opt.experiments.claims import Figures, Verdict, above, all_of, at_least, check, works
-from ohio_opt.experiments.convergence import validation_interval
+from ohio_opt.experiments.convergence import VALIDATION_POINTS, validation_interval
 from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
 
 from .collect import collect, episode_success
@@ -154,12 +155,14 @@ class ExpertDataConfig:
     validation_episodes: int = 1
     """Validation episodes (resets from ``validation_seed(seed)``, never the evaluation's)
     per point of a learner's validation curve."""
+    validation_points: int = VALIDATION_POINTS
+    """Validations after the untrained one (``steps / validation_points`` apart)."""
 
     def __post_init__(self) -> None:
         check_positive_fields(self, ("expert_episodes", "episodes_per_controller", "horizon",
                                      "bc_steps", "iql_steps", "low_level_steps",
                                      "eval_episodes", "hidden", "threads",
-                                     "validation_episodes"))
+                                     "validation_episodes", "validation_points"))
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
 
@@ -248,11 +251,11 @@ def learner_targets(traj: Trajectories, column: str, threads: int = 1) -> dict[s
 
 
 def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 256,
-             validate: Any = None) -> Any:
+             validate: Any = None, validation_points: int = VALIDATION_POINTS) -> Any:
     """``ohio_opt.rl.BC`` (mean squared error, tanh head) on ``data``'s actions in ``[-1, 1]``.
 
     ``validate(bc) -> float`` is scored before training and every ``steps /
-    VALIDATION_POINTS`` updates (the curve in ``bc.validation_curve``)."""
+    validation_points`` updates (the curve in ``bc.validation_curve``)."""
     from ohio_opt.rl import BC, BCConfig, NetworkConfig
 
     config = BCConfig(seed=seed, batch_size=256, log_interval=max(1, min(1000, steps)),
@@ -261,7 +264,8 @@ def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 2
     bc.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
                                  "terminals", "timeouts")}, steps, progress=False,
            validate=validate,
-           validate_every=validation_interval(max(1, steps)) if validate else None)
+           validate_every=(validation_interval(max(1, steps), validation_points)
+                           if validate else None))
     return bc
 
 
@@ -275,7 +279,7 @@ PRESETS = {
     "quick": Preset("quick", {"expert_episodes": 1, "episodes_per_controller": 1,
                               "horizon": 20, "bc_steps": 20, "iql_steps": 20,
                               "low_level_steps": 20, "eval_episodes": 1, "hidden": 32,
-                              "validation_episodes": 1},
+                              "validation_episodes": 1, "validation_points": 2},
                     seeds=(0,),
                     description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"expert_episodes": 10, "episodes_per_controller": 10,
@@ -375,7 +379,8 @@ class DoorExpertDomain(Domain):
                                checkpoint=context.checkpoint_dir / "iql.pt",
                                validate=lambda agent: float(deploy_hrl(
                                    agent, low, TASK, cfg.validation_episodes,
-                                   validation_seed(seed), cfg.horizon).mean))
+                                   validation_seed(seed), cfg.horizon).mean),
+                               validation_points=cfg.validation_points)
             result = deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
                                     cfg.horizon)
         else:
@@ -394,9 +399,10 @@ class DoorExpertDomain(Domain):
                 policy = train_iql(targets, TASK, seed, cfg.iql_steps,
                                    {"network": cfg.network},
                                    checkpoint=context.checkpoint_dir / "iql.pt",
-                                   validate=validate)
+                                   validate=validate, validation_points=cfg.validation_points)
             else:
-                policy = train_bc(targets, seed, cfg.bc_steps, cfg.hidden, validate=validate)
+                policy = train_bc(targets, seed, cfg.bc_steps, cfg.hidden, validate=validate,
+                                  validation_points=cfg.validation_points)
             result = deploy(policy, TASK, DEPLOYED, cfg.eval_episodes, eval_seed(seed),
                             cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
