@@ -88,3 +88,23 @@ def test_sac_online_scores_every_k_episodes():
     sac.train_online(env, 5, progress=False, validate=score, validate_every=2)
     assert [step for step, _ in sac.validation_curve] == [0, 2, 4, 5]
     assert len(seen) == 4
+
+
+def test_sac_validates_a_vectorised_run_after_the_rounds_that_cross_an_interval():
+    from gymnasium.vector import SyncVectorEnv
+
+    env = SyncVectorEnv([lambda: PointMassEnv(horizon=6) for _ in range(2)])
+    sac = SAC(SACConfig(seed=0, batch_size=8, warmup_steps=10), (2,), (2,))
+    sac.train_online(env, 8, progress=False, validate=lambda a: float(a.total_updates),
+                     validate_every=3)
+    # Rounds end after 2, 4, 6 and 8 episodes; 4 and 6 cross 3 and 6, 8 is the last.
+    assert [s for s, _ in sac.validation_curve] == [0, 4, 6, 8]
+    updates = [v for _, v in sac.validation_curve]
+    assert updates == sorted(updates) and updates[-1] == sac.total_updates
+
+
+def test_online_training_without_validation_keeps_no_curve():
+    env = PointMassEnv(horizon=5)
+    sac = SAC(SACConfig(seed=0, batch_size=8, warmup_steps=10), (2,), (2,))
+    sac.train_online(env, 2, progress=False)
+    assert sac.validation_curve == []
