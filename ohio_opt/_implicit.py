@@ -69,7 +69,7 @@ class _Output(threading.local):
 
 
 _OUTPUT = _Output()
-_OUTPUT_LOCK = threading.Lock()
+_OUTPUT_LOCK = threading.RLock()
 
 
 def _flush_c_stdio() -> None:
@@ -127,7 +127,15 @@ def captured() -> Iterator[None]:
             with contextlib.suppress(Exception):
                 stream.flush()
         _flush_c_stdio()
-        saved = [os.dup(1), os.dup(2)]
+        saved: list[int] = []
+        try:
+            saved.append(os.dup(1))
+            saved.append(os.dup(2))
+        except OSError:  # no standard descriptors (a daemon): nothing to protect
+            for fd in saved:
+                os.close(fd)
+            yield
+            return
         # CasADi's Python module writes through sys.stdout / sys.stderr (which a host
         # such as pytest or Jupyter may have replaced), C code to the descriptors.
         text = io.StringIO()
