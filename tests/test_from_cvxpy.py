@@ -252,7 +252,12 @@ def test_l1_tracking_lp_mpc_solves_like_cvxpy_and_recovers_goals():
     res = inv.solve(S, actions=ours)
     assert res.converged.all() and np.all(res.residual <= 1e-6)
     np.testing.assert_allclose(inv.forward(S, res.goals), ours, atol=1e-8)
-    assert np.all(res.rank >= 0)
+    # One observed move identifies at most one direction of the 3-dim goal: exactly one
+    # where the move lies inside its bound |u| <= 1 (it moves with the goal), none where it
+    # sits on the bound (the bound, not the goal, fixes it). The draw has both.
+    inside = np.abs(ours[:, 0]) < 1 - 1e-9
+    assert inside.any() and not inside.all()
+    np.testing.assert_array_equal(res.rank, np.where(inside, 1, 0))
 
 
 @pytest.mark.filterwarnings("ignore::ohio_opt.IdentifiabilityWarning")  # sum(a) <= 1.5 tight

@@ -75,7 +75,9 @@ def test_a_failing_cell_is_reported_while_the_others_finish(cluster, tmp_path):
     failed = {f.cell: f for f in report.failed}
     assert set(failed) == {bad, dies}
     assert "told to fail" in failed[bad].error and "run_cell" in failed[bad].traceback
-    assert "died" in failed[dies].error.lower() or "crash" in failed[dies].error.lower()
+    # A worker that exits mid-task is Ray's WorkerCrashedError (not an exception the cell
+    # raised, which would be a RayTaskError naming run_cell as for `bad`).
+    assert failed[dies].error.startswith("WorkerCrashedError: The worker died unexpectedly")
     store = Store(tmp_path / "results")
     assert all(store.has(c) for c in good) and not store.has(bad) and not store.has(dies)
 

@@ -513,6 +513,13 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
                                                  for p in ("INF", "DTV", "PROP", "DISP")}
     rows = _table4(out)
     assert [r[0] for r in rows] == [f"nyc_brooklyn {p}" for p in ("INF", "DTV", "PROP", "DISP")]
+    # Each printed entry, recomputed from its records: 100 × profit / the oracle's, the mean
+    # over the seeds of each seed's mean, and the std of those seed means.
+    seed_means: dict[tuple[str, str], list[float]] = {}
+    for rec in records:
+        low = rec.outcome.random or 0.0
+        score = 100 * (np.asarray(rec.outcome.scores) - low) / (rec.outcome.reference - low)
+        seed_means.setdefault((rec.cell.dataset, rec.cell.column), []).append(score.mean())
     for row in rows:
         assert len(row) == 10
         # Every cell is a score (SAC included) with the paper's figure in parentheses.
@@ -522,9 +529,12 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
             # One seed prints as "mean (1 seed)", more as "mean ± std"; "†" marks a cell
             # whose learner did not converge.
             ours = ours.removesuffix(" †")
-            mean, std = ((float(ours.removesuffix(" (1 seed)")), 0.0) if "(1 seed)" in ours
-                         else (float(x) for x in ours.split(" ± ")))
-            assert np.isfinite(mean) and std >= 0, row
+            means = seed_means[row[0], column]
+            if "(1 seed)" in ours:
+                assert len(means) == 1, (row[0], column)
+                assert ours == f"{means[0]:.1f} (1 seed)", (row[0], column)
+            else:
+                assert ours == f"{np.mean(means):.1f} ± {np.std(means):.1f}", (row[0], column)
     # SAC is trained per city: the same cells in the city's four rows.
     assert len({(r[2], r[6]) for r in rows}) == 1
     assert "Budget `quick`" in out and "bc_updates 20" in out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -208,12 +210,17 @@ def test_evaluate_passes_the_episode_seed_to_agents_that_take_one():
     class Seeded:
         def reset(self, seed=None):
             seen.append(seed)
+            time.sleep(0.02)
 
         def step(self, obs, info):
             return np.zeros(2)
 
+    t0 = time.perf_counter()
     result = evaluate(Seeded(), pm.PointMassEnv, 3, seed=5, name="still")
-    assert seen == [5, 6, 7] and result.name == "still" and result.seconds >= 0
+    outside = time.perf_counter() - t0
+    assert seen == [5, 6, 7] and result.name == "still"
+    # The evaluation's own wall time: at least the three resets' sleeps, at most the call's.
+    assert 3 * 0.02 <= result.seconds <= outside
 
 
 def test_algorithms_install_optimisers_through_the_public_seam():

@@ -367,8 +367,12 @@ def test_complete_graph_recognition() -> None:
     assert net is not None and net.reduction is None
     A_neg = sp.vstack([A2[:6], -A2[6:]]).tocsr()
     assert network_lp._detect_complete_graph(A_neg) is None
-    net_eq = detect_network(A_ub=A2, A_eq=A2[:1])
-    assert net_eq is None or net_eq.reduction is None
+    # Node 0's balance row as an equality: still a network (the same rows, one of them
+    # "="), but not the all-inequality form the complete-graph reduction solves.
+    net_eq = detect_network(A_ub=A2[1:], A_eq=A2[:1])
+    assert net_eq is not None and (net_eq.m_ub, net_eq.m_eq) == (11, 1)
+    assert net_eq.reduction is None
+    assert detect_network(A_ub=A2).reduction is not None  # the same rows, all "<="
     # Column bounds other than 0 <= f leave the reduction aside.
     c = _metric_costs(I2, J2, 6, rng)
     q = rng.integers(1, 10, 6).astype(float)
