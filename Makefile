@@ -27,8 +27,14 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy $(PACKAGES)
 
+# CI's quick run (OHIO_QUICK=1, .ci/run) deselects the tests marked slow (pytest's summary
+# line counts them as deselected); without OHIO_QUICK they run.
+ifeq ($(OHIO_QUICK),1)
+PYTEST_SELECT := -m "not slow"
+endif
+
 unit: $(STAMP)
-	$(PY) -m pytest -rs
+	$(PY) -m pytest -rs $(PYTEST_SELECT)
 
 test: lint typecheck unit
 
