@@ -29,7 +29,7 @@ import os
 import platform
 import subprocess
 import sys
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -43,7 +43,8 @@ from ohio_opt.errors import DatasetError, InputError
 from .cells import Cell
 from .domain import CellOutcome
 
-__all__ = ["Store", "CellRecord", "run_info", "audit", "mark_provenance", "FORMAT"]
+__all__ = ["Store", "CellRecord", "run_info", "audit", "mark_provenance", "origin_notes",
+           "FORMAT"]
 
 FORMAT = "ohio-opt/cell-result/1"
 _PACKAGES = ("ohio-opt", "numpy", "scipy", "casadi", "cvxpy", "torch", "gymnasium", "mujoco",
@@ -190,6 +191,19 @@ class CellRecord:
         return cls(cell, outcome, float(data.get("wall_seconds", 0.0)), info)
 
 
+def origin_notes(records: Sequence[CellRecord]) -> list[str]:
+    """What a table of ``records`` says under its budget line about where they came from.
+
+    One line counting the records converted from an older results file (``migrated`` in
+    their ``info``); none when every record was written by the runner.
+    """
+    migrated = sum(1 for r in records if r.info.get("migrated"))
+    if not migrated:
+        return []
+    return [f"{migrated} of the cells were migrated from earlier result files (their "
+            "records keep the original command and commit)."]
+
+
 class Store:
     """Finished cells as JSON files under ``root`` (default ``results``)."""
 
@@ -213,7 +227,8 @@ class Store:
         return self.write(record)
 
     def write(self, record: CellRecord) -> Path:
-        """Write a complete record (used by :meth:`save` and by migration scripts)."""
+        """Write a complete record (used by :meth:`save`, and by scripts converting older
+        results files into records)."""
         path = self.path(record.cell)
         text = json.dumps(record.to_dict(), indent=1, sort_keys=False) + "\n"
         with atomic_write(path) as fh:

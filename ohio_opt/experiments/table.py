@@ -21,7 +21,7 @@ from ohio_opt.errors import InputError
 
 from .claims import HOLDS, ClaimCheck
 from .domain import Domain
-from .store import CellRecord, Store
+from .store import CellRecord, Store, origin_notes
 
 __all__ = ["Entry", "ResultTable", "build_table", "claim_line", "render_markdown", "render_json"]
 
@@ -86,7 +86,9 @@ class ResultTable:
     spread: str
     wall_seconds: float
     claims: list[ClaimCheck] = field(default_factory=list)
-    migrated: int = 0
+    notes: tuple[str, ...] = ()
+    """Lines printed under the budget line: where the records came from
+    (:func:`~ohio_opt.experiments.store.origin_notes`)."""
     labels: dict[str, str] = field(default_factory=dict)
     """Column headers where they differ from the column labels."""
 
@@ -142,7 +144,7 @@ def build_table(domain: Domain, store: Store, preset: str) -> ResultTable:
     table = ResultTable(domain.name, preset, rows, columns, entries, budget,
                         domain.normalisation, domain.spread,
                         float(sum(r.wall_seconds for r in records)),
-                        migrated=sum(1 for r in records if r.info.get("migrated")),
+                        notes=tuple(origin_notes(records)),
                         labels=dict(domain.column_labels))
     table.claims = list(domain.claims(table))
     return table
@@ -187,9 +189,7 @@ def render_markdown(table: ResultTable, digits: int = 1) -> str:
             cells.append(f"{entry.text(digits)}{paper}")
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
     lines += ["", table.budget_line()]
-    if table.migrated:
-        lines.append(f"{table.migrated} of the cells were migrated from earlier result files "
-                     "(their records keep the original command and commit).")
+    lines += table.notes
     entries = list(table.entries.values())
     unknown = sum(1 for e in entries if e.converged is None)
     if any(e.converged is False for e in entries):

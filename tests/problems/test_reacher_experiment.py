@@ -9,10 +9,13 @@ import numpy as np
 import pytest
 
 from ohio_opt.experiments import Store, build_table, domain, render_markdown, run_cells
+from ohio_opt.experiments.claims import NEAR_POINTS
 from ohio_opt.problems.paper import TABLE1
 from ohio_opt.problems.reacher.experiment import (
     COLUMNS,
     DOMAIN,
+    FAILS_BELOW,
+    MATCHES_AT,
     ROWS,
     ReacherDomain,
     reacher_claims,
@@ -71,17 +74,41 @@ def test_bc_resumed_from_its_checkpoint_equals_an_uninterrupted_run(tmp_path):
 
 
 def test_claims_on_the_stored_paper_table():
-    table = build_table(DOMAIN, Store(ROOT / "results"), "paper")
-    assert table.migrated == 3 * len(TABLE1)
+    store = Store(ROOT / "results")
+    records = store.records("reacher", "paper")
+    table = build_table(DOMAIN, store, "paper")
+    # Every entry recomputed from its records: per episode 100 × return / the row's dataset
+    # return; the mean over the seeds' means, the std over every episode (the domain's
+    # spread) and the std of the seeds' means.
+    per_seed: dict[tuple[str, str], list[np.ndarray]] = {}
+    for rec in records:
+        per_seed.setdefault(rec.cell.entry, []).append(
+            100 * np.asarray(rec.outcome.scores) / rec.outcome.reference)
+    assert set(per_seed) == set(table.entries) == set(TABLE1)
+    mean = {}
+    for key, scores in per_seed.items():
+        entry = table.get(*key)
+        mean[key] = float(np.mean([s.mean() for s in scores]))
+        assert entry is not None and entry.mean == pytest.approx(mean[key], rel=1e-12)
+        assert entry.std == pytest.approx(np.concatenate(scores).std(), rel=1e-12)
+        assert entry.std_seeds == pytest.approx(np.std([s.mean() for s in scores]), rel=1e-12)
+    # The records were converted from the earlier run files: the table says how many.
+    migrated = sum(1 for r in records if r.info.get("migrated"))
+    assert migrated == len(records)
+    assert f"{migrated} of the cells were migrated" in render_markdown(table)
     checks = reacher_claims(table)
-    # Three seeds, but no record says its learner converged: every verdict is undetermined,
-    # leaning the way the means go; each holds on the paper's own numbers.
-    assert [c.lean for c in checks] == [True, True, False, False]
+    # No record says its learner converged: every verdict is undetermined, leaning the way
+    # the recomputed means go; each holds on the paper's own numbers.
+    assert [c.lean for c in checks] == [
+        all(mean["HR", c] >= MATCHES_AT for c in ("numerical", "analytic",
+                                                   "regularised analytic")),
+        abs(mean["E2E", "numerical (learned)"] - mean["E2E", "End-to-End"]) <= NEAR_POINTS,
+        all(mean[r, "Observed State"] < FAILS_BELOW for r in ("HR", "E2E")),
+        all(mean[r, "numerical (learned)"] > mean[r, "analytic (learned)"]
+            for r in ("E2E-10C", "E2E-10S"))]
     assert {c.verdict for c in checks} == {"undetermined"}
     assert all("convergence not recorded" in c.reasons for c in checks)
     assert [c.paper_verdict for c in checks] == ["holds"] * 4
-    assert "HR Observed State 99.8 vs 10; E2E Observed State 93.4 vs 10" in checks[2].text
-    hr = table.get("HR", "numerical")
-    assert hr is not None and hr.mean == pytest.approx(105.627, abs=1e-3)
-    assert hr.std == pytest.approx(26.133, abs=1e-3) and hr.std_seeds == pytest.approx(1.272,
-                                                                                      abs=1e-3)
+    assert (f"HR Observed State {mean['HR', 'Observed State']:.1f} vs {FAILS_BELOW:g}; "
+            f"E2E Observed State {mean['E2E', 'Observed State']:.1f} vs {FAILS_BELOW:g}"
+            in checks[2].text)
