@@ -35,6 +35,7 @@ from .cells import Cell, Options, Preset, slug
 from .claims import ClaimCheck
 
 if TYPE_CHECKING:  # pragma: no cover
+    from .convergence import Convergence
     from .table import ResultTable
 
 __all__ = [
@@ -115,6 +116,22 @@ class CellOutcome:
             value = getattr(self, name)
             if value is not None:
                 setattr(self, name, float(value))
+
+    @property
+    def convergence(self) -> Convergence:
+        """``converged`` with its reason (for verdicts that cite it): the
+        :func:`~ohio_opt.experiments.convergence.assess` of the validation curve, or why
+        there is none."""
+        from .convergence import Convergence, assess
+
+        if self.validation_curve is not None:
+            verdict = assess(self.validation_curve)
+            if verdict.converged == self.converged:
+                return verdict
+            return Convergence(self.converged, "given by the domain", verdict.margin)
+        if self.learner is False:
+            return Convergence(self.converged, "no learner is trained in this cell")
+        return Convergence(self.converged, "no validation curve recorded")
 
 
 class CellContext:

@@ -159,3 +159,13 @@ def test_a_quick_vehicle_routing_cell_validates_on_episodes_disjoint_from_evalua
     behaviour = d.cells("quick", rows=["nyc_brooklyn INF"], columns=["behaviour"])[0]
     beh = d.run_cell(behaviour, CellContext(behaviour, b))
     assert beh.learner is False and beh.validation_curve is None and beh.converged is None
+
+
+def test_the_outcome_gives_its_convergence_with_the_reason():
+    rising = CellOutcome(scores=[1.0], validation_curve=_curve(range(9)), learner=True)
+    assert rising.convergence.converged is False and "rising" in rising.convergence.reason
+    assert "no learner" in CellOutcome(scores=[1.0], learner=False).convergence.reason
+    unknown = CellOutcome(scores=[1.0], learner=True).convergence
+    assert unknown.converged is None and "no validation curve" in unknown.reason
+    short = CellOutcome(scores=[1.0], validation_curve=_curve([1, 2, 3]), learner=True)
+    assert short.converged is None and "at least 6" in short.convergence.reason
