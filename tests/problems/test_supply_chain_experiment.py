@@ -12,12 +12,6 @@ from ohio_opt.experiments import CellContext, Store, build_table, domain, run_ce
 from ohio_opt.problems.supply_chain import experiment as scx
 
 
-@pytest.fixture()
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
-    return tmp_path / "cache"
-
-
 def test_the_domain_is_registered_with_the_papers_grid():
     d = domain("supply_chain")
     assert d is scx.DOMAIN and d.rows == tuple(scx.ROWS) and d.columns == scx.COLUMNS

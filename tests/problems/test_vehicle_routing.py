@@ -572,17 +572,6 @@ def test_example_has_one_table_path():
 # --------------------------------------------------------------------------- agents
 
 
-@pytest.fixture()
-def one_thread():
-    """Torch on one thread (the agents' networks are small; threads only contend)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_edge_shares_round_trip_the_behaviour_flows():
     from ohio_opt.problems.vehicle_routing.agents import edge_shares, shares_to_flows
 

@@ -12,22 +12,6 @@ from ohio_opt.problems.vehicle_routing import evaluate_policy
 from ohio_opt.problems.vehicle_routing import experiment as vrx
 
 
-@pytest.fixture()
-def cache(tmp_path, monkeypatch):
-    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
-    return tmp_path / "cache"
-
-
-@pytest.fixture()
-def one_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_the_domain_is_registered_with_the_papers_grid():
     d = domain("vehicle_routing")
     assert d is vrx.DOMAIN and d.columns == vrx.COLUMNS

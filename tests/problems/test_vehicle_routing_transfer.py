@@ -18,16 +18,6 @@ from ohio_opt.problems.vehicle_routing import transfer as vrt
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.fixture()
-def one_thread():
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_the_domain_is_registered_with_its_grid_and_presets():
     d = domain("vehicle_routing_transfer")
     assert d is vrt.DOMAIN and d.rows == tuple(POLICIES) and d.columns == vrt.COLUMNS
