@@ -68,7 +68,10 @@ MAX_REJECTED = 6
 NON_UNIQUE_RTOL = 1e-5
 # Iterations of each start that only looks for another goal of equal fit (near a solution
 # Levenberg-Marquardt converges quadratically: a start in another basin gets there in a few).
-UNIQUENESS_ITERATIONS = 8
+UNIQUENESS_ITERATIONS = 3
+# Goals of at most this width are also reflected one component at a time in the uniqueness
+# check (one more short run per component); wider goals only as a whole.
+REFLECTED_COMPONENTS = 8
 # Keys of the multi-start's draws (distinct from the restarts' and CEM's streams).
 _MULTISTART_STREAM = np.uint64(0x4D554C5449535452)
 
@@ -551,7 +554,8 @@ def _fixed_starts(batch: Batch, fmap: Any, rows: np.ndarray, nu: int, lo: np.nda
     transition's own data (so no goal depends on the batch it is solved in): zeros, the
     target where it has the goal's width, the leading ``nu`` components of the start state
     and of the target where they are wider (goals are often positions or a sub-state:
-    a start at the controller's own state), and the box's centre (finite bounds)."""
+    a start at the controller's own state), the state padded with zeros where the goal is
+    wider, and the box's centre (finite bounds)."""
     m = rows.size
     cands = [np.zeros((m, nu))]
     y = batch.y[:, rows].T
@@ -561,6 +565,12 @@ def _fixed_starts(batch: Batch, fmap: Any, rows: np.ndarray, nu: int, lo: np.nda
         cands.append(batch.z[:nu, rows].T)
         if fmap.case == "state":
             cands.append(y[:, :nu])
+    elif 0 < fmap.n_state < nu:
+        # A goal wider than the state (an offset, a gain beside a position): the state in
+        # its leading components, zeros after.
+        padded = np.zeros((m, nu))
+        padded[:, : fmap.n_state] = batch.z[: fmap.n_state, rows].T
+        cands.append(padded)
     centre, _, bounded = _box_frame(lo, hi)
     if bounded.all():
         cands.append(np.broadcast_to(centre, (m, nu)))
@@ -611,11 +621,12 @@ def _multistart(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray, u_first: 
     ``non_unique`` ``(N,)``.
 
     1. Rows not ``done``: Levenberg-Marquardt from the deterministic candidate of least
-       objective (``_fixed_starts``, screened by one evaluation).
-    2. Rows still unconverged: from ``start_draws`` draws, all in one batched run.
-    3. Rows that step 1 solved (with ``multistart="all"`` every converged row): the goal
-       found, reflected through the draws' centre, a few iterations, to find another goal
-       of equal fit (``non_unique``).
+       objective (``_fixed_starts``, screened by one evaluation) among those whose
+       Jacobian has full rank (among those where it is nonzero, if none has).
+    2. Rows still unconverged: from ``start_draws`` draws, all in one batched run; draws
+       that reach different goals of equal fit mark the row ``non_unique``.
+    ``GaussNewton.solve`` then checks the rows solved by any later start (after restarts
+    and CEM; with ``multistart="all"`` every solved row) with ``_reflected_check``.
     Each step keeps, per row, the goal of least objective. Every candidate comes from the
     row's own data and seed, so a row's goal does not depend on the batch.
     """
@@ -639,6 +650,13 @@ def _multistart(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray, u_first: 
             movable = np.isfinite(J0).all(axis=(1, 2)) & np.any(J0 != 0, axis=(1, 2))
             screen = np.full(run.shape, np.inf)
             screen[pos, cand] = np.where(np.isfinite(obj0) & movable, obj0, np.inf)
+            # A start whose Jacobian has full rank first: from one where a component's
+            # column vanishes (a square at zero, a saturated channel) that component never
+            # moves, however small the objective there.
+            ranked = np.full(run.shape, np.inf)
+            ranked[pos, cand] = np.where(_full_rank(J0)[0], screen[pos, cand], np.inf)
+            any_ranked = np.isfinite(ranked).any(axis=1)
+            screen = np.where(any_ranked[:, None], ranked, screen)
             pick = np.argmin(screen, axis=1)
             ok = np.isfinite(screen[np.arange(fail.size), pick])
             _run_starts(ev, s, u, iters, J, residual, fail[ok],
@@ -653,18 +671,34 @@ def _multistart(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray, u_first: 
         non_unique[rest] = _run_starts(ev, s, u, iters, J, residual, rest, starts, run,
                                        lo, hi, tol)
         known = prior_ok(ev, u, J, residual, tol)
-    check = np.flatnonzero(known) if s.multistart == "all" else fail[known[fail]]
-    check = np.setdiff1d(check, rest)
-    if check.size:
-        # The goal found, reflected through the centre of the draws: a goal the controller
-        # sees only through an even function (a square, a cosine) is found again in sign.
-        centre, _, _ = _box_frame(lo, hi)
-        starts, run = _stack([2.0 * centre - u[check]], u_first, check, lo, hi)
-        quick = dataclasses.replace(s, max_iterations=min(s.max_iterations,
-                                                           UNIQUENESS_ITERATIONS))
-        non_unique[check] |= _run_starts(ev, quick, u, iters, J, residual, check, starts, run,
-                                         lo, hi, tol)
     return non_unique
+
+
+def _reflected_check(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray,
+                     iters: np.ndarray, J: np.ndarray, residual: np.ndarray,
+                     rows: np.ndarray, lo: np.ndarray, hi: np.ndarray, tol: np.ndarray
+                     ) -> np.ndarray:
+    """Whether each of ``rows`` (converged) has another goal of equal fit: its goal
+    reflected through the draws' centre, whole and (for up to ``REFLECTED_COMPONENTS``
+    components) one component at a time, a few iterations each, in one batched run. A goal
+    the controller sees only through an even function (a square, a cosine) is found again
+    in sign, also where reflecting the other components would start them where the
+    controller saturates. Keeps the goal of least objective (in place)."""
+    if rows.size == 0:
+        return np.zeros(0, dtype=bool)
+    nu = u.shape[1]
+    centre, _, _ = _box_frame(lo, hi)
+    mirrored = 2.0 * centre - u[rows]
+    cands = [mirrored]
+    if 1 < nu <= REFLECTED_COMPONENTS:
+        for k in range(nu):
+            one = u[rows].copy()
+            one[:, k] = mirrored[:, k]
+            cands.append(one)
+    starts, run = _stack(cands, u, rows, lo, hi)
+    quick = dataclasses.replace(s, max_iterations=min(s.max_iterations,
+                                                       UNIQUENESS_ITERATIONS))
+    return _run_starts(ev, quick, u, iters, J, residual, rows, starts, run, lo, hi, tol)
 
 
 def _run_starts(ev: _Evaluator, s: GaussNewtonSettings, u: np.ndarray, iters: np.ndarray,
@@ -831,6 +865,13 @@ class GaussNewton(_NumericalMethod):
             residual[idx] = res_pol[better]
             iters[failed] += it_cem + it_pol
             fallback_used[idx] = True
+        if s.multistart != "off":
+            # Rows solved by any later start (with multistart="all": every solved row) are
+            # checked for another goal of equal fit.
+            solved = prior_ok(ev, u, J, residual, tol)
+            check = np.flatnonzero(solved if s.multistart == "all" else solved & ~done)
+            non_unique[check] |= _reflected_check(ev, s, u, iters, J, residual, check, lo,
+                                                  hi, tol)
         # The Jacobian Levenberg-Marquardt last evaluated is the one at the goals.
         return finish(self, ev, u, residual, tol, iterations=iters,
                       fallback_used=fallback_used, J=J, non_unique=non_unique)

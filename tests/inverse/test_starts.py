@@ -117,6 +117,23 @@ def test_sign_of_a_squared_goal_is_reported_non_unique(kind):
     assert np.all(np.sign(chosen.goals[:, 0]) == np.sign(R[:, 0]))
 
 
+def test_a_squared_goal_beside_a_saturated_one_is_non_unique_whichever_start_solved_it():
+    """The sign of u1 is seen only through u1^2, u0 through a saturating offset from the
+    state: rows are solved by the later starts (the state in u0's place, the draws, CEM),
+    and every solved row must still be found non-unique, none reported determined."""
+    s, u = ca.SX.sym("s", 1), ca.SX.sym("u", 2)
+    action = ca.vertcat(ca.fmin(ca.fmax(2.0 * (u[0] - s[0]), -1), 1), u[1] ** 2 * s[0])
+    inv = oo.derive_inverse(oo.ExplicitPolicy(state=s, goal=u, action=action))
+    rng = np.random.default_rng(0)
+    S = rng.uniform(0.5, 1.5, (200, 1))
+    G = np.column_stack([S[:, 0] + rng.uniform(-0.4, 0.4, 200), rng.uniform(0.5, 1.5, 200)])
+    res, _ = _solve(inv, S, None, actions=inv.forward(S, G))
+    assert res.converged.mean() >= 0.9
+    assert res.non_unique[res.converged].all()
+    assert not res.determined.any()
+    np.testing.assert_allclose(np.abs(res.goals[res.converged]), G[res.converged], atol=1e-6)
+
+
 def test_identified_goals_are_not_flagged_non_unique():
     pol, dyn = unicycle()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
