@@ -27,6 +27,7 @@ from .errors import (
 )
 from .evaluate import EvaluationResult, evaluate, normalised_score
 from .inverse import METHODS, Inverse, InverseResult, derive_inverse
+from .inverse.calibrate import CalibrationResult, calibrate
 from .relabel import relabel
 from .symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
 
@@ -38,6 +39,8 @@ __all__ = [
     "Inverse",
     "InverseResult",
     "METHODS",
+    "calibrate",
+    "CalibrationResult",
     "Trajectories",
     "HighLevelDataset",
     "relabel",
