@@ -564,9 +564,7 @@ def calibrate(
     batch = wrap._batch(fields["states"], fields.get("targets"), fields.get("actions"),
                         fields.get("params"), fields.get("init"), None, None, None, False)
     if inverse.method == "dual_lp":
-        from .calibrate_lp import calibrate_lp
-
-        return calibrate_lp(inverse, theta_spec, batch, theta0, lo, hi, g0, iters, tol)
+        return _lp_result(inverse, theta_spec, batch, theta0, lo, hi, g0, iters, tol)
     fast = inverse
     if inverse.method in ("gauss_newton", "kkt"):
         quick = {"multistart": "off", "fallback": None}
@@ -575,6 +573,35 @@ def calibrate(
                               **quick)
     problem = _Projection(inverse, fast, theta_spec, batch)
     return problem.run(theta0, lo, hi, g0, P, loss, scale, var, iters, tol)
+
+
+def _lp_result(inverse: Inverse, theta: _Theta, batch: Batch, theta0: np.ndarray,
+               lo: np.ndarray, hi: np.ndarray, g0: np.ndarray | None, iters: int,
+               tol: float) -> CalibrationResult:
+    """The LP path (``calibrate_lp``) as a ``CalibrationResult``."""
+    from .calibrate_lp import calibrate_lp
+
+    found = calibrate_lp(inverse, theta.index, theta.split, batch, theta0, lo, hi, g0,
+                         iters, tol)
+    th, ranges, k = found.theta, found.theta_range, theta.size
+    # The scale is normalised away; components the data leave unbounded (within the
+    # bounds given) are the other unidentified directions.
+    free = ~np.isfinite(ranges[:, 1] - ranges[:, 0])
+    unidentified = ("common scale (normalised: the sum of theta is that of initial)",) + tuple(
+        f"{nm} (unbounded by the data)" for j, nm in enumerate(theta.names) if free[j])
+    null = np.hstack([th[:, None] / max(float(np.linalg.norm(th)), 1e-300),
+                      np.eye(k)[:, free]])
+    res = found.goals
+    return CalibrationResult(
+        names=theta.names, theta=th, theta_std=np.full(k, np.nan), covariance=None,
+        rank=int(max(k - 1 - int(free.sum()), 0)), unidentified=unidentified,
+        null_space=null, theta_range=ranges, goals=res,
+        residuals=np.asarray(res.residual, dtype=float)[:, None],
+        weights=np.ones(batch.n), noise_variance=float("nan"), cost=found.gap,
+        converged=found.converged, iterations=found.iterations, message=found.message,
+        method="inverse_lp",
+        inverse=CalibratedInverse(inverse, theta.index, theta.split(th)),
+    )
 
 
 def _prior_matrix(weight: Any, n: int, has_prior: bool) -> np.ndarray | None:

@@ -13,7 +13,9 @@ steps alternate until ``theta`` settles.
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -24,17 +26,29 @@ from .base import Batch, InverseResult
 from .derive import Inverse
 from .problem import _index_of
 
-if TYPE_CHECKING:
-    from .calibrate import CalibrationResult, _Theta
-
-__all__ = ["calibrate_lp"]
+__all__ = ["calibrate_lp", "LPCalibration"]
 
 # The summed duality gap may exceed its minimum by this fraction of the observed
 # actions' total cost (plus 1) in the stages that pick a point and the ranges.
 GAP_SLACK = 1e-7
 
 
-def _check_structure(inverse: Inverse, theta: _Theta) -> None:
+@dataclass(frozen=True)
+class LPCalibration:
+    """What the LP path finds; ``calibrate`` turns it into a ``CalibrationResult``."""
+
+    theta: np.ndarray
+    theta_range: np.ndarray
+    """``(k, 2)``: each component's interval over the near-optimal set of costs."""
+    gap: float
+    """The least summed duality gap at the last goals."""
+    goals: InverseResult
+    converged: bool
+    message: str
+    iterations: int
+
+
+def _check_structure(inverse: Inverse, theta_index: Sequence[int]) -> None:
     from .implicit import DualLP
 
     if not isinstance(inverse._impl, DualLP):
@@ -43,7 +57,7 @@ def _check_structure(inverse: Inverse, theta: _Theta) -> None:
             "certificates would have to absorb the unobserved auxiliaries); declare the "
             "LP over the observed action alone."
         )
-    syms = [inverse._fmap.layout.symbols[i] for i in theta.index]
+    syms = [inverse._fmap.layout.symbols[i] for i in theta_index]
     flat = ca.vertcat(*[ca.vec(s) for s in syms])
     for t, pol in enumerate(inverse._fmap.policies):  # type: ignore[union-attr]
         own = [s for s in syms if any(s is q or (type(s) is type(q) and s.shape == q.shape
@@ -107,13 +121,13 @@ def _linprog(c: np.ndarray, A_ub: Any, b_ub: np.ndarray, A_eq: Any, b_eq: np.nda
     return np.asarray(out.x, dtype=float)
 
 
-def calibrate_lp(inverse: Inverse, theta: _Theta, batch: Batch, theta0: np.ndarray,
-                 lo: np.ndarray, hi: np.ndarray, g0: np.ndarray | None, iters: int,
-                 tol: float) -> CalibrationResult:
-    """The LP path of ``calibrate`` (see its docstring)."""
-    from .calibrate import CalibratedInverse, CalibrationResult
-
-    _check_structure(inverse, theta)
+def calibrate_lp(inverse: Inverse, theta_index: Sequence[int],
+                 split: Callable[[np.ndarray], list[np.ndarray]], batch: Batch,
+                 theta0: np.ndarray, lo: np.ndarray, hi: np.ndarray, g0: np.ndarray | None,
+                 iters: int, tol: float) -> LPCalibration:
+    """The LP path of ``calibrate`` (see its docstring): ``theta_index`` are the layout
+    positions of theta's symbols and ``split`` cuts the flat theta into their values."""
+    _check_structure(inverse, theta_index)
     total = float(np.sum(theta0))
     if total == 0.0:
         raise InverseError(
@@ -121,11 +135,11 @@ def calibrate_lp(inverse: Inverse, theta: _Theta, batch: Batch, theta0: np.ndarr
             "initial; give initial values whose sum is not 0 (for costs, positive ones)."
         )
     impl: Any = inverse._impl
-    k, n = theta.size, batch.n
+    k, n = theta0.size, batch.n
 
     def at(th: np.ndarray) -> Batch:
         p = list(batch.p)
-        for i, v in zip(theta.index, theta.split(th), strict=True):
+        for i, v in zip(theta_index, split(th), strict=True):
             p[i] = np.tile(v, (1, n))
         return Batch(z=batch.z, y=batch.y, p=p, init=None)
 
@@ -161,22 +175,8 @@ def calibrate_lp(inverse: Inverse, theta: _Theta, batch: Batch, theta0: np.ndarr
         if step <= max(tol, 1e-9) * (1.0 + float(np.linalg.norm(th))):
             converged, message, done = True, "theta settled", count
             break
-    # The scale is normalised away; components the data leave unbounded (within the
-    # bounds given) are the other unidentified directions.
-    free = ~np.isfinite(ranges[:, 1] - ranges[:, 0])
-    unidentified = ("common scale (normalised: the sum of theta is that of initial)",) + tuple(
-        f"{nm} (unbounded by the data)" for j, nm in enumerate(theta.names) if free[j])
-    null = np.hstack([th[:, None] / max(float(np.linalg.norm(th)), 1e-300),
-                      np.eye(k)[:, free]])
-    calibrated = CalibratedInverse(inverse, theta.index, theta.split(th))
-    return CalibrationResult(
-        names=theta.names, theta=th, theta_std=np.full(k, np.nan), covariance=None,
-        rank=int(max(k - 1 - int(free.sum()), 0)), unidentified=unidentified,
-        null_space=null, theta_range=ranges, goals=res,
-        residuals=np.asarray(res.residual, dtype=float)[:, None],
-        weights=np.ones(n), noise_variance=float("nan"), cost=gap, converged=converged,
-        iterations=done, message=message, method="inverse_lp", inverse=calibrated,
-    )
+    return LPCalibration(theta=th, theta_range=ranges, gap=gap, goals=res,
+                         converged=converged, message=message, iterations=done)
 
 
 def _theta_step(X: np.ndarray, c_zero: np.ndarray, Cth: np.ndarray, b_ub: np.ndarray,
