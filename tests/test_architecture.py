@@ -195,6 +195,7 @@ def test_every_module_imports():
 PUBLIC = [
     "Dynamics", "ExplicitPolicy", "ImplicitPolicy", "derive_inverse", "Inverse",
     "InverseResult", "METHODS", "Trajectories", "HighLevelDataset", "relabel",
+    "calibrate", "CalibrationResult",
     "ActionSupport", "HierarchicalAgent", "EndToEndAgent", "evaluate", "normalised_score",
     "EvaluationResult", "OhioError", "DeclarationError", "InverseError",
     "MethodNotApplicableError", "InputError", "DatasetError", "IdentifiabilityWarning",
