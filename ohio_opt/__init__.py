@@ -1,10 +1,12 @@
 """ohio-opt: offline hierarchical reinforcement learning via inverse optimization.
 
 Declare a low-level controller and the dynamics in CasADi symbols (or an
-``ImplicitPolicy`` from cvxpy), call :func:`derive_inverse`, relabel a low-level dataset
-into a high-level one with :func:`relabel`, train a high-level policy offline with
-``ohio_opt.rl``, deploy it with :class:`HierarchicalAgent` (or an end-to-end baseline with
-:class:`EndToEndAgent`) and score it with :func:`evaluate`.
+``ImplicitPolicy`` from cvxpy) and gather them, with the horizon, the observation maps and
+the goal bounds, in one :class:`Hierarchy`; relabel a low-level dataset into a high-level
+one with ``relabel(trajectories, hierarchy)`` (its inverse is ``derive_inverse`` of the
+controller), train a high-level policy offline with ``ohio_opt.rl``, deploy it with
+``HierarchicalAgent.from_hierarchy(hierarchy, policy, dataset=high)`` (or an end-to-end
+baseline with :class:`EndToEndAgent`) and score it with :func:`evaluate`.
 
 ``import ohio_opt`` is kept light: torch is imported only by ``ohio_opt.rl`` (and the
 solvers' torch layer, ``ohio_opt.solvers.torch_layers``); the agents call a trained
@@ -26,6 +28,7 @@ from .errors import (
     OhioError,
 )
 from .evaluate import EvaluationResult, evaluate, normalised_score
+from .hierarchy import Hierarchy
 from .inverse import METHODS, Inverse, InverseResult, derive_inverse
 from .inverse.calibrate import CalibrationResult, calibrate
 from .relabel import relabel
@@ -36,6 +39,7 @@ __all__ = [
     "ExplicitPolicy",
     "ImplicitPolicy",
     "derive_inverse",
+    "Hierarchy",
     "Inverse",
     "InverseResult",
     "METHODS",

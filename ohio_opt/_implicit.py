@@ -26,7 +26,7 @@ import warnings
 import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import casadi as ca
 import numpy as np
@@ -35,12 +35,45 @@ import scipy.sparse as sp
 from ._batch import BatchedFunction, ParamLayout, as_batch
 from .errors import MethodNotApplicableError
 
-if TYPE_CHECKING:  # annotations only: the declarations import this module lazily
-    from .symbolic import ImplicitPolicy
-
 __all__ = ["LPData", "LPForward", "QPStep", "lp_data", "lp_structure_reason",
            "solver_function", "forward_solver", "evaluate_implicit", "solver_output",
            "captured", "QuietFunction", "warn_failed_rows"]
+
+
+class ImplicitDeclaration(Protocol):
+    """What the forward solves read of a declared controller (``ImplicitPolicy``).
+
+    Typed by its shape, not by the class: ``symbolic`` imports this module (lazily, for
+    ``ImplicitPolicy.evaluate``), so this module does not import ``symbolic`` back.
+    """
+
+    @property
+    def state(self) -> Any: ...
+    @property
+    def goal(self) -> Any: ...
+    @property
+    def action(self) -> Any: ...
+    @property
+    def objective(self) -> Any: ...
+    @property
+    def params(self) -> tuple[Any, ...]: ...
+    @property
+    def decision(self) -> Any: ...
+    @property
+    def constraint_expr(self) -> Any: ...
+    @property
+    def constraint_bounds(self) -> tuple[np.ndarray, np.ndarray]: ...
+    @property
+    def problem_class(self) -> str: ...
+    @property
+    def n_state(self) -> int: ...
+    @property
+    def n_goal(self) -> int: ...
+    @property
+    def n_action(self) -> int: ...
+    @property
+    def n_decision(self) -> int: ...
+
 
 # Solver settings for the forward solves (quiet, tight). A failed solve (an infeasible
 # QP, an SQP that does not converge) raises inside CasADi, and the batched evaluation
@@ -165,7 +198,7 @@ class QuietFunction:
             return self._fn(*args)
 
 
-def _flat_params(policy: ImplicitPolicy) -> tuple[list[Any], list[Any]]:
+def _flat_params(policy: ImplicitDeclaration) -> tuple[list[Any], list[Any]]:
     """Pure-symbol vectors standing for each param, and the expressions they replace."""
     flats, originals = [], []
     for i, q in enumerate(policy.params):
@@ -177,7 +210,7 @@ def _flat_params(policy: ImplicitPolicy) -> tuple[list[Any], list[Any]]:
     return flats, originals
 
 
-def solver_function(policy: ImplicitPolicy) -> ca.Function:
+def solver_function(policy: ImplicitDeclaration) -> ca.Function:
     """``(s, u, *params) -> a``: the controller's optimisation problem as a CasADi function.
 
     The problem is solved over the full decision vector ``(action, *auxiliaries)`` (an
@@ -242,7 +275,7 @@ def _to_csr(m: Any) -> sp.csr_matrix:
                          shape=dm.shape).tocsr()
 
 
-def lp_data(policy: ImplicitPolicy) -> LPData:
+def lp_data(policy: ImplicitDeclaration) -> LPData:
     """Read the LP's matrices off the declaration; refuse what the inverse LP cannot take.
 
     The columns are the full decision vector ``(action, *auxiliaries)``.
@@ -283,7 +316,7 @@ def lp_data(policy: ImplicitPolicy) -> LPData:
 
 
 
-def lp_structure_reason(policy: ImplicitPolicy) -> str | None:
+def lp_structure_reason(policy: ImplicitDeclaration) -> str | None:
     """Why the inverse LP cannot take this LP's structure, or None.
 
     The goal must enter the constraints' right-hand side only, through matrices that do
@@ -393,7 +426,7 @@ class QPStep:
     vector ``x = (a, aux)``, with the data and sensitivities as batched functions of
     ``w = (s, u)`` (and the step's params)."""
 
-    def __init__(self, policy: ImplicitPolicy) -> None:
+    def __init__(self, policy: ImplicitDeclaration) -> None:
         decision = [policy.action, *getattr(policy, "auxiliaries", ())]
         self.na = policy.n_action
         params = list(policy.params)
@@ -517,7 +550,7 @@ class QPStep:
 _SOLVERS: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
 
 
-def forward_solver(policy: ImplicitPolicy) -> Any:
+def forward_solver(policy: ImplicitDeclaration) -> Any:
     """``(S (N, ns), U (N, nu), P blocks) -> (N, na)``: the controller's batched solve.
 
     LPs through ``LPForward``, QPs with constant matrices through ``QPStep`` (batched
@@ -530,7 +563,7 @@ def forward_solver(policy: ImplicitPolicy) -> Any:
     return solve
 
 
-def _build_forward_solver(policy: ImplicitPolicy) -> Any:
+def _build_forward_solver(policy: ImplicitDeclaration) -> Any:
     cls = policy.problem_class
     na = policy.n_action
     if cls == "lp":
@@ -552,7 +585,7 @@ def _build_forward_solver(policy: ImplicitPolicy) -> Any:
     return lambda S, U, P: np.asarray(fn(S.T, U.T, *P)[0]).T
 
 
-def evaluate_implicit(policy: ImplicitPolicy, states: Any, goals: Any, params: Any
+def evaluate_implicit(policy: ImplicitDeclaration, states: Any, goals: Any, params: Any
                       ) -> np.ndarray:
     """``ImplicitPolicy.evaluate``: validate a batch and solve the controller on it."""
     solve = forward_solver(policy)

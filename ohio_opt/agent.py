@@ -2,24 +2,27 @@
 
 :class:`HierarchicalAgent` asks the high-level policy for a goal every ``horizon`` steps and,
 in between, applies the low-level controller to the current state and that goal, as in
-OHIO. :class:`EndToEndAgent` maps observations straight to environment actions (the
-paper's end-to-end baselines, with the same encoders). Neither imports torch: a trained
-algorithm from :mod:`ohio_opt.rl` is used through its ``act`` method, and the set its
-actions live in through its ``action_support`` (an :class:`ActionSupport`), which maps
-them to and from a goal's or an action's natural bounds.
+OHIO; :meth:`HierarchicalAgent.from_hierarchy` builds it from the
+:class:`~ohio_opt.Hierarchy` the data were relabelled with. :class:`EndToEndAgent` maps
+observations straight to environment actions (the paper's end-to-end baselines, with the
+same encoders). Neither imports torch: a trained algorithm from :mod:`ohio_opt.rl` is used
+through its ``act`` method, and the set its actions live in through its
+``action_support`` (an :class:`ActionSupport`), which maps them to and from a goal's or an
+action's natural bounds.
 """
 
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
-from ohio_opt.datasets import scale, unscale
+from ohio_opt.datasets import HighLevelDataset, scale, unscale
 from ohio_opt.errors import InputError
+from ohio_opt.hierarchy import Hierarchy
 
 __all__ = ["ActionSupport", "HierarchicalAgent", "EndToEndAgent", "LowLevelCall", "unscale",
            "scale", "support_of"]
@@ -147,6 +150,15 @@ def _policy_fn(policy: Any, deterministic: bool) -> Callable[[np.ndarray], np.nd
     )
 
 
+def _rows_of_one(info: Mapping[str, Any]) -> dict[str, Any]:
+    """One step's ``info`` as a batch of one: numeric values get a leading axis."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        arr = np.asarray(value) if not isinstance(value, Mapping) else None
+        out[key] = arr[None] if arr is not None and arr.dtype.kind in "biufc" else value
+    return out
+
+
 class LowLevelCall:
     """Calls a low-level policy on one state or on a batch, whatever form it takes.
 
@@ -212,7 +224,10 @@ class HierarchicalAgent:
         ``[goal_low, goal_high]``, shares (Dirichlet) and capacity-scaled values (Beta)
         are goals as they are.
     params_fn
-        ``(observation, info) -> params`` for controllers with per-step parameters.
+        ``(observation, info) -> params`` for controllers with per-step parameters (for
+        one observation, or the batch with ``batched=True``). :meth:`from_hierarchy`
+        takes the hierarchy's batched ``(observations, info)`` form instead, the one
+        ``relabel`` uses.
     action_low, action_high
         When given, actions are clipped to these bounds.
     deterministic
@@ -238,7 +253,7 @@ class HierarchicalAgent:
         deterministic: bool = True,
         batched: bool = False,
     ) -> None:
-        if not isinstance(horizon, int | np.integer) or horizon < 1:
+        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
             raise InputError(f"horizon must be a positive int; got {horizon!r}")
         self.horizon = int(horizon)
         self._high = _policy_fn(high_level_policy, deterministic)
@@ -253,8 +268,99 @@ class HierarchicalAgent:
         self.goal_support = support_of(high_level_policy)
         self.action_bounds = _bounds(action_low, action_high, "action")
         self.params_fn = params_fn
+        # From a Hierarchy: its batched state_fn/params_fn see one observation as a batch.
+        self._rows_of_one = False
         self.goal: np.ndarray | None = None
         self.steps = 0
+
+    @classmethod
+    def from_hierarchy(
+        cls,
+        hierarchy: Hierarchy,
+        high_level_policy: Any,
+        dataset: HighLevelDataset | None = None,
+        *,
+        low_level_policy: Any = None,
+        action_low: Any = None,
+        action_high: Any = None,
+        deterministic: bool = True,
+        batched: bool = False,
+    ) -> HierarchicalAgent:
+        """The agent of ``high_level_policy`` on the hierarchy's controller.
+
+        Reads the horizon, ``state_fn`` and ``params_fn`` from ``hierarchy`` and the goal
+        bounds from ``dataset`` (the high-level dataset the policy learnt from), else from
+        the hierarchy. The hierarchy's functions are batched: at a step they receive the
+        observation as a batch of one (``(1, *observation_shape)``, and the ``info``
+        with a leading axis of one on each numeric value), or the whole batch with
+        ``batched=True``.
+
+        Parameters
+        ----------
+        hierarchy : Hierarchy
+            The hierarchy the dataset was relabelled with.
+        high_level_policy
+            A trained algorithm (``act``) or a callable ``observation -> goal``.
+        dataset : HighLevelDataset, optional
+            Its ``goal_low``/``goal_high`` decode the policy's outputs; they must equal the
+            hierarchy's where it states bounds, and its horizon the hierarchy's.
+        low_level_policy : optional
+            The controller to deploy, with a batched ``evaluate(states, goals[, params])``;
+            by default the hierarchy's (which must then be one policy, not one per step).
+        action_low, action_high, deterministic, batched
+            As for :class:`HierarchicalAgent`.
+        """
+        if not isinstance(hierarchy, Hierarchy):
+            raise InputError(f"from_hierarchy needs an ohio_opt.Hierarchy, got "
+                             f"{type(hierarchy).__name__}.")
+        if dataset is not None and not isinstance(dataset, HighLevelDataset):
+            raise InputError(f"dataset must be the HighLevelDataset the policy learnt from, "
+                             f"got {type(dataset).__name__}.")
+        stated = None if dataset is None else dataset.metadata.get("horizon")
+        if stated is not None and stated != hierarchy.horizon:
+            raise InputError(
+                f"the dataset was relabelled with horizon {stated} but the hierarchy has "
+                f"horizon {hierarchy.horizon}; deploy with the hierarchy the dataset was "
+                f"relabelled with."
+            )
+        bounds = hierarchy.goal_bounds
+        if dataset is not None:
+            if bounds is not None and not (np.array_equal(bounds[0], dataset.goal_low)
+                                           and np.array_equal(bounds[1], dataset.goal_high)):
+                raise InputError(
+                    f"the dataset's goal bounds ({dataset.goal_low.tolist()}, "
+                    f"{dataset.goal_high.tolist()}) differ from the hierarchy's "
+                    f"({bounds[0].tolist()}, {bounds[1].tolist()}); deploy with the "
+                    f"hierarchy the dataset was relabelled with."
+                )
+            bounds = (dataset.goal_low, dataset.goal_high)
+        support = support_of(high_level_policy)
+        if bounds is None and support is not None and support.scaled:
+            raise InputError(
+                "the high-level policy's outputs lie in [-1, 1] and need the goal bounds "
+                "to become goals; pass dataset= (the HighLevelDataset it learnt from) or "
+                "give the Hierarchy goal_low/goal_high."
+            )
+        low = hierarchy.controller if low_level_policy is None else low_level_policy
+        if isinstance(low, Sequence):
+            raise InputError(
+                f"the hierarchy's controller is {len(low)} policies, one per low-level "
+                f"step; an agent applies one controller at every step: pass "
+                f"low_level_policy= (the controller to deploy)."
+            )
+        if not hasattr(low, "evaluate"):
+            raise InputError(
+                f"from_hierarchy calls the controller's batched evaluate(states, goals[, "
+                f"params]); {type(low).__name__} has none. Build HierarchicalAgent(...) "
+                f"directly for a per-state function."
+            )
+        agent = cls(high_level_policy, low, hierarchy.horizon, state_fn=hierarchy.state_fn,
+                    goal_low=None if bounds is None else bounds[0],
+                    goal_high=None if bounds is None else bounds[1],
+                    params_fn=hierarchy.params_fn, action_low=action_low,
+                    action_high=action_high, deterministic=deterministic, batched=batched)
+        agent._rows_of_one = not batched
+        return agent
 
     def reset(self) -> None:
         """Start a new episode: the next step asks for a new goal."""
@@ -273,12 +379,20 @@ class HierarchicalAgent:
     ) -> np.ndarray:
         """The controller's action for the current state and ``goal``."""
         obs = np.asarray(observation, dtype=np.float64)
-        state = np.asarray(self.state_fn(obs) if self.state_fn else obs, dtype=np.float64)
-        params = self.params_fn(obs, info or {}) if self.params_fn else None
-        if self.batched:
-            action = self._low.many(state, goal, params)
+        if self._rows_of_one:  # the hierarchy's batched functions, on a batch of one
+            rows = obs[None]
+            state = np.asarray(self.state_fn(rows) if self.state_fn else rows.reshape(1, -1),
+                               dtype=np.float64)
+            params = (self.params_fn(rows, _rows_of_one(info or {})) if self.params_fn
+                      else None)
+            action = self._low.many(state, np.asarray(goal)[None], params)[0]
         else:
-            action = self._low.one(state, goal, params)
+            state = np.asarray(self.state_fn(obs) if self.state_fn else obs, dtype=np.float64)
+            params = self.params_fn(obs, info or {}) if self.params_fn else None
+            if self.batched:
+                action = self._low.many(state, goal, params)
+            else:
+                action = self._low.one(state, goal, params)
         if self.action_bounds is not None:
             action = np.clip(action, *self.action_bounds)
         return action

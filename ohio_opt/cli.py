@@ -5,9 +5,19 @@
         [--horizon T] [--method auto] [--max-residual R] [--stride K] [--chunk-size C] \
         [--threads N] [--carry FIELD ...] [--init zeros|start|target|FILE.npy] [--resume] \
         [--checkpoint DIR] [--backend local|ray] [--address A] [--quiet]
+    ohio calibrate LOW.npz --controller my_pkg.my_mod:make_controller --out THETA.json \
+        [--horizon T] [--method auto] [--loss linear|huber|cauchy] [--max-iterations K]
 
-``--controller`` names a function taking no arguments that returns the controller as
-``(policy, dynamics)``, ``(policy, dynamics, horizon)`` or a mapping. The mapping holds
+``ohio calibrate`` estimates the params that the controller's mapping names under
+``parameters`` (with ``initial`` values, optionally ``lower``/``upper``) from windows of
+the trajectories (``ohio_opt.calibrate``), prints them with their standard deviations and
+rank, and writes the result as JSON.
+
+``--controller`` names a function taking no arguments that returns the controller as an
+``ohio_opt.Hierarchy`` (the controller, dynamics, horizon, functions, goal bounds and
+inverse options in one object; the flags may add ``--method`` where it states none, and
+``--stride``, ``--max-residual``, ``--carry``, ``--init``), ``(policy, dynamics)``,
+``(policy, dynamics, horizon)`` or a mapping. The mapping holds
 ``policy`` and optionally ``dynamics``, ``horizon``, ``method``, ``options`` (a dict of
 ``derive_inverse`` options: bounds, restarts, init, ...) and any relabel option a command
 line cannot hold: ``state_fn``, ``action_fn``, ``params_fn``, ``reward_fn``, ``prior``,
@@ -71,6 +81,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib
 import json
 import logging
@@ -87,6 +98,7 @@ import numpy as np
 from ._version import __version__
 from .datasets import HighLevelDataset, Trajectories, npz_path
 from .errors import InputError, OhioError
+from .hierarchy import Hierarchy
 from .inverse import METHODS, derive_inverse
 from .relabel import relabel
 
@@ -117,7 +129,9 @@ _DERIVE_KEYS = ("policy", "dynamics", "horizon", "method", "options")
 _RELABEL_KEYS = ("state_fn", "action_fn", "params_fn", "reward_fn", "prior", "prior_weight",
                  "init", "temporal_prior", "noise_variance", "goal_bounds", "stride",
                  "max_residual", "carry")
-CONTROLLER_KEYS = (*_DERIVE_KEYS, *_RELABEL_KEYS)
+# What ``ohio calibrate`` reads besides: the params to calibrate and their start and box.
+_CALIBRATE_KEYS = ("parameters", "initial", "lower", "upper")
+CONTROLLER_KEYS = (*_DERIVE_KEYS, *_RELABEL_KEYS, *_CALIBRATE_KEYS)
 # Options that also have a flag: stated in one place only.
 _FLAGS = {"method": "--method", "stride": "--stride", "max_residual": "--max-residual",
           "carry": "--carry", "init": "--init"}
@@ -155,6 +169,10 @@ def _controller(spec: str) -> dict[str, Any]:
             f"{func_name}() in Python to see the traceback)."
         ) from err
     horizon = getattr(module, "HORIZON", None)
+    if isinstance(out, Hierarchy):
+        # The hierarchy states its horizon; a module's HORIZON does not override it.
+        return {"policy": out.controller, "dynamics": out.dynamics, "horizon": out.horizon,
+                "hierarchy": out}
     if isinstance(out, Mapping):
         unknown = sorted(str(k) for k in out if k not in CONTROLLER_KEYS)
         if unknown:
@@ -173,7 +191,8 @@ def _controller(spec: str) -> dict[str, Any]:
             horizon = out[2]
     else:
         raise InputError(
-            f"{spec} must return (policy, dynamics), (policy, dynamics, horizon) or a dict "
+            f"{spec} must return an ohio_opt.Hierarchy, (policy, dynamics), (policy, "
+            f"dynamics, horizon) or a dict "
             f"with 'policy' and optionally 'dynamics', 'horizon' and relabel options (known "
             f"keys: {list(CONTROLLER_KEYS)}), got {type(out).__name__}."
         )
@@ -192,10 +211,19 @@ def _controller(spec: str) -> dict[str, Any]:
 
 
 def _relabel_options(args: argparse.Namespace, stated: Mapping[str, Any], inverse: Any,
-                     traj: Trajectories) -> dict[str, Any]:
-    """The relabel options: the controller module's and the flags' (never both)."""
+                     traj: Trajectories, only_flags: bool = False) -> dict[str, Any]:
+    """The relabel options: the controller module's and the flags' (never both).
+
+    With ``only_flags`` (a Hierarchy, which ``relabel`` reads itself) ``stated`` serves
+    ``--init`` alone and the options are the flags'.
+    """
     flags = {"stride": args.stride, "max_residual": args.max_residual, "carry": args.carry,
              "init": args.init}
+    if only_flags:
+        merged = {k: v for k, v in flags.items() if v is not None}
+        if args.init is not None:
+            merged["init"] = _init_from_flag(args.init, inverse, traj, stated.get("state_fn"))
+        return merged
     both = [k for k, v in flags.items() if v is not None and k in stated]
     if both:
         k = both[0]
@@ -268,8 +296,20 @@ def _horizon(args: argparse.Namespace, policy: Any, stated: int | None) -> int:
 
 
 def _prepare(args: argparse.Namespace, traj: Trajectories) -> tuple[Any, dict[str, Any]]:
-    """The inverse of the controller module's controller, and the relabel options."""
+    """The inverse of the controller module's controller (or its Hierarchy, with
+    ``--method`` applied), and the relabel options."""
     stated = _controller(args.controller)
+    hierarchy = stated.get("hierarchy")
+    if hierarchy is not None:
+        _horizon(args, hierarchy.controller, hierarchy.horizon)
+        if args.method != "auto":
+            if hierarchy.method != "auto":
+                raise InputError(
+                    f"--method is given and the controller module's Hierarchy states method "
+                    f"{hierarchy.method!r}; state it in one place.")
+            hierarchy = dataclasses.replace(hierarchy, method=args.method)
+        return hierarchy, _relabel_options(args, {"state_fn": hierarchy.state_fn},
+                                           hierarchy.inverse(), traj, only_flags=True)
     policy = stated["policy"]
     horizon = _horizon(args, policy, stated["horizon"])
     method = stated.get("method", "auto")
@@ -281,6 +321,11 @@ def _prepare(args: argparse.Namespace, traj: Trajectories) -> tuple[Any, dict[st
     inverse = derive_inverse(policy, stated["dynamics"], horizon=horizon, method=method,
                              **dict(stated.get("options") or {}))
     return inverse, _relabel_options(args, stated, inverse, traj)
+
+
+def _method(inverse: Any) -> str:
+    """The inverse method of an Inverse or a Hierarchy's inverse."""
+    return str((inverse.inverse() if isinstance(inverse, Hierarchy) else inverse).method)
 
 
 def _check_writable(out: Path) -> None:
@@ -336,6 +381,7 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     _check_writable(ckpt)
     traj = Trajectories.load(args.path)
     inverse, options = _prepare(args, traj)
+    method = _method(inverse)
     if (ckpt / "manifest.json").exists() and not args.resume:
         print(f"ohio: starting over; removing the checkpoint in {ckpt} (pass --resume to "
               f"continue it instead)", file=sys.stderr)
@@ -351,7 +397,7 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     m = high.metadata
     print(
         f"{m['windows']} windows -> {m['kept']} high-level transitions "
-        f"(method {inverse.method}, dropped: residual {m['dropped_residual']}, "
+        f"(method {method}, dropped: residual {m['dropped_residual']}, "
         f"non-finite {m['dropped_nonfinite']}); converged {m['converged_rate']:.1%}; "
         f"wrote {written}"
     )
@@ -452,7 +498,7 @@ def _relabel_ray(args: argparse.Namespace, out: Path) -> int:
     written = high.save(out)
     m = high.metadata
     print(f"{m['windows']} windows -> {m['kept']} high-level transitions (method "
-          f"{inverse.method}, on Ray); wrote {written}")
+          f"{_method(inverse)}, on Ray); wrote {written}")
     return 0
 
 
@@ -464,6 +510,80 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
     return value
+
+
+def _windows_of(traj: Trajectories, horizon: int, case: str, state_fn: Any
+                ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Start rows and the ``calibrate`` data of back-to-back windows inside episodes."""
+    ends = np.asarray(traj.episode_ends, dtype=bool)
+    n = ends.shape[0]
+    last = np.flatnonzero(ends)[np.searchsorted(np.flatnonzero(ends), np.arange(n))]
+    first = np.concatenate([[0], np.flatnonzero(ends)[:-1] + 1])[
+        np.searchsorted(np.flatnonzero(ends), np.arange(n))]
+    rows = np.arange(n)
+    starts = rows[((rows - first) % horizon == 0) & (rows + horizon - 1 <= last)]
+    if starts.size == 0:
+        raise InputError(f"no episode has {horizon} steps: no window to calibrate on.")
+
+    def states(x: np.ndarray) -> np.ndarray:
+        flat = x.reshape(x.shape[0], -1) if state_fn is None else np.asarray(state_fn(x))
+        return np.asarray(flat, dtype=float)
+
+    obs, nxt = traj["observations"], traj["next_observations"]
+    if case == "state":
+        return starts, {"states": states(obs[starts]),
+                        "targets": states(nxt[starts + horizon - 1])}
+    steps = starts[:, None] + np.arange(horizon)[None, :]
+    s = states(obs[steps.reshape(-1)])
+    a = np.asarray(traj["actions"], dtype=float)[steps.reshape(-1)]
+    k = starts.size
+    return starts, {"states": s.reshape(k, horizon, -1), "actions": a.reshape(k, horizon, -1)}
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from .inverse.calibrate import calibrate
+
+    out = Path(args.out)
+    _check_writable(out)
+    traj = Trajectories.load(args.path)
+    stated = _controller(args.controller)
+    if "parameters" not in stated or "initial" not in stated:
+        raise InputError(
+            f"{args.controller} must return a dict that names the params to calibrate and "
+            f"their starting values: 'parameters' (casadi symbols or names) and 'initial'."
+        )
+    policy = stated["policy"]
+    horizon = _horizon(args, policy, stated["horizon"])
+    case = "state" if stated["dynamics"] is not None else "action"
+    starts, data = _windows_of(traj, horizon, case, stated.get("state_fn"))
+    from ._batch import _symbol_name
+
+    method = args.method if args.method != "auto" else stated.get("method", "auto")
+    options = dict(stated.get("options") or {})
+    declared = derive_inverse(policy, stated["dynamics"], horizon=horizon, method=method,
+                              **options).param_names
+    calibrated = {p if isinstance(p, str) else _symbol_name(p) for p in stated["parameters"]}
+    known = {}
+    for p in declared:
+        if p in calibrated:
+            continue
+        if p not in traj:
+            raise InputError(f"the controller has the param {p!r}, which is not calibrated, "
+                             f"and the trajectories have no field {p!r}; add it per row.")
+        known[p] = traj[p][starts]
+    if known:
+        data["params"] = known
+    result = calibrate(policy, stated["dynamics"], data, parameters=stated["parameters"],
+                       initial=stated["initial"], horizon=horizon, method=method,
+                       lower=stated.get("lower"), upper=stated.get("upper"), loss=args.loss,
+                       max_iterations=args.max_iterations, options=options)
+    summary = result.to_dict()
+    summary["controller"] = args.controller
+    summary["data"] = str(args.path)
+    out.write_text(json.dumps(summary, indent=2) + "\n")
+    print(result.summary())
+    print(f"{len(starts)} windows of {horizon} steps; wrote {out}")
+    return 0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -483,12 +603,12 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         description=(
             "Relabel low-level trajectories into a high-level dataset of recovered goals.\n\n"
-            "The controller function returns (policy, dynamics), (policy, dynamics, horizon)\n"
-            "or a dict with 'policy' and optionally 'dynamics', 'horizon', 'method',\n"
-            "'options' (derive_inverse options) and relabel options (state_fn, action_fn,\n"
-            "params_fn, reward_fn, prior, prior_weight, init, temporal_prior,\n"
-            "noise_variance, goal_bounds, stride, max_residual, carry). The horizon is\n"
-            "--horizon, else\n"
+            "The controller function returns an ohio_opt.Hierarchy, (policy, dynamics),\n"
+            "(policy, dynamics, horizon) or a dict with 'policy' and optionally 'dynamics',\n"
+            "'horizon', 'method', 'options' (derive_inverse options) and relabel options\n"
+            "(state_fn, action_fn, params_fn, reward_fn, prior, prior_weight, init,\n"
+            "temporal_prior, noise_variance, goal_bounds, stride, max_residual, carry).\n"
+            "The horizon is --horizon, else\n"
             "the one the controller states (returned, a module attribute HORIZON, or the\n"
             "number of policies in a sequence); one policy with no stated horizon is\n"
             "refused rather than guessed.\n\n"
@@ -533,6 +653,30 @@ def _parser() -> argparse.ArgumentParser:
                        help="Ray cluster to join (with --backend ray)")
     p_rel.add_argument("--quiet", action="store_true", help="no progress bar")
     p_rel.set_defaults(func=_cmd_relabel)
+
+    p_cal = sub.add_parser(
+        "calibrate", help="estimate the controller's unknown params from trajectories",
+        description=(
+            "Estimate params shared by all transitions (gains, cost weights, unit costs)\n"
+            "together with every window's goal (ohio_opt.calibrate). The controller\n"
+            "function returns a dict as for relabel that also names 'parameters' (the\n"
+            "params symbols, or their names, to calibrate) and 'initial' (their starting\n"
+            "values), optionally 'lower' and 'upper'. Windows of --horizon steps start at\n"
+            "each episode's first row, back to back; other params are read from the\n"
+            "trajectories' fields of the same name. Prints theta ± std and the rank, and\n"
+            "writes the result as JSON."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p_cal.add_argument("path", help="Trajectories file (.npz)")
+    p_cal.add_argument("--controller", required=True,
+                       help="module:function returning the controller and its parameters")
+    p_cal.add_argument("--out", required=True, help="output JSON file")
+    p_cal.add_argument("--horizon", type=_positive_int, default=None)
+    p_cal.add_argument("--method", default="auto", choices=METHODS)
+    p_cal.add_argument("--loss", default="linear", choices=("linear", "huber", "cauchy"))
+    p_cal.add_argument("--max-iterations", type=_positive_int, default=50)
+    p_cal.set_defaults(func=_cmd_calibrate)
 
     p_run = sub.add_parser("run", help="run a domain's results table (skips stored cells)")
     p_run.add_argument("domain", help="a domain name (see `ohio results domains`)")

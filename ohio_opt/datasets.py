@@ -433,9 +433,13 @@ class Trajectories(_Dataset):
 class HighLevelDataset(_Dataset):
     """Relabelled high-level transitions ``(s, u, r_hat, s_T)``.
 
-    ``actions`` are the recovered goals scaled to ``[-1, 1]`` with the bounds in
-    ``metadata["goal_low"]``/``["goal_high"]``; the raw goals are the field ``goals`` and
-    the inverse's residual the field ``residual``.
+    ``actions`` are the recovered goals scaled to ``[-1, 1]`` with the bounds
+    ``goal_low``/``goal_high`` (arrays of the actions' width, ``low <= high``); the raw
+    goals are the field ``goals`` and the inverse's residual the field ``residual``. The
+    bounds are given to the constructor (``relabel`` does) and kept in the file's
+    metadata record as well (``metadata["goal_low"]``/``["goal_high"]``), so a file saved
+    before they were constructor arguments loads as it did; a dataset built from such a
+    metadata record alone takes them from there.
 
     Where the inverse reports the uncertainty of its goals, ``relabel`` adds the field
     ``goal_std`` ``(N, n_goal)`` (the Laplace standard deviation of each raw goal
@@ -448,29 +452,53 @@ class HighLevelDataset(_Dataset):
     KIND = "HighLevelDataset"
     NONFINITE = ("goal_std", "goal_covariance")
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, goal_low: Any = None, goal_high: Any = None,
+                 **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        for key in ("goal_low", "goal_high"):
-            if key not in self.metadata:
+        given = {"goal_low": goal_low, "goal_high": goal_high}
+        if (goal_low is None) != (goal_high is None):
+            raise DatasetError("HighLevelDataset needs both goal_low and goal_high, or "
+                               "neither (then the metadata must record them).")
+        bounds = {}
+        for key, value in given.items():
+            stored = self.metadata.get(key)
+            if value is None and stored is None:
                 raise DatasetError(
-                    f"HighLevelDataset metadata must record {key!r} (the goal scaling); "
-                    f"build it with ohio_opt.relabel."
+                    f"HighLevelDataset needs its goal scaling: pass {key}= (or a metadata "
+                    f"record holding {key!r}); build it with ohio_opt.relabel."
                 )
-        lo, hi = self.goal_low, self.goal_high
+            arr = np.asarray(stored if value is None else value, dtype=float)
+            if value is not None and stored is not None and not np.array_equal(
+                    arr, np.asarray(stored, dtype=float)):
+                raise DatasetError(
+                    f"{key}={arr.tolist()} differs from the metadata's {key} {stored}; give "
+                    f"the bounds in one place (or make them agree)."
+                )
+            bounds[key] = arr
+        lo, hi = bounds["goal_low"], bounds["goal_high"]
         width = self._data["actions"].shape[1:]
         if lo.shape != width or hi.shape != width or np.any(hi < lo):
             raise DatasetError(
                 f"goal bounds must have the actions' shape {width} with low <= high, got "
                 f"{lo.shape} and {hi.shape}."
             )
+        lo.setflags(write=False)
+        hi.setflags(write=False)
+        self._goal_low, self._goal_high = lo, hi
+        # The file format keeps them in the metadata record (files stay as they were).
+        for key, value in given.items():
+            if value is not None:
+                self.metadata[key] = bounds[key].tolist()
 
     @property
     def goal_low(self) -> np.ndarray:
-        return np.asarray(self.metadata["goal_low"], dtype=float)
+        """The goal's lower scaling bound (``actions`` -1 maps to it)."""
+        return self._goal_low
 
     @property
     def goal_high(self) -> np.ndarray:
-        return np.asarray(self.metadata["goal_high"], dtype=float)
+        """The goal's upper scaling bound (``actions`` +1 maps to it)."""
+        return self._goal_high
 
     def unscale_goals(self, actions: Any) -> np.ndarray:
         """Map policy outputs in ``[-1, 1]`` back to goals."""

@@ -294,7 +294,7 @@ def evaluate(
         if not callable(env_factory):
             raise InputError(f"env_factory must be a callable returning an environment; got "
                              f"{type(env_factory).__name__}.")
-        from .experiments.sharding import evaluate_sharded
+        from ._sharding import evaluate_sharded
 
         parts = evaluate_sharded(_run_episodes, _env_width, agent, env_factory, int(episodes),
                                  int(seed), options, address=address)

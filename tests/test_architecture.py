@@ -80,12 +80,16 @@ def test_one_namespace_is_installed():
 # ------------------------------------------------------------------ no import loops
 
 # Packages as the installed distribution maps them (pyproject's package-dir).
-PACKAGES = {"ohio_opt": "ohio_opt", "ohio_opt.solvers": "solvers"}
+PACKAGES = {"ohio_opt": "ohio_opt", "ohio_opt.solvers": "solvers", "ohio_opt.models": "models",
+            "ohio_opt.problems": "problems"}
 
 # Known loops, each still to be removed; the test fails once one is gone, so the entry
-# does not outlive it. ``relabel`` reads ``__version__`` from the package's ``__init__``
-# (lazily) instead of ``ohio_opt._version``.
-KNOWN_LOOPS: set[tuple[str, str]] = set()
+# does not outlive it. The experiment layer's table types: claims and the Domain annotate
+# with ResultTable (under TYPE_CHECKING) while table builds on both.
+KNOWN_LOOPS: set[tuple[str, str]] = {
+    ("ohio_opt.experiments.claims", "ohio_opt.experiments.table"),
+    ("ohio_opt.experiments.domain", "ohio_opt.experiments.table"),
+}
 
 
 def module_files() -> dict[str, Path]:
@@ -99,24 +103,16 @@ def module_files() -> dict[str, Path]:
     return out
 
 
-def _outside_type_checking(tree: ast.AST) -> list[ast.AST]:
-    """Every node except those under ``if TYPE_CHECKING:`` (annotations only)."""
-    skip: set[int] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            skip.update(id(n) for stmt in node.body for n in ast.walk(stmt))
-    return [n for n in ast.walk(tree) if id(n) not in skip]
-
-
 def import_graph() -> dict[str, set[str]]:
-    """Module -> the package modules it imports (at the top or inside functions)."""
+    """Module -> the package modules it imports: at the top, inside functions, and under
+    ``if TYPE_CHECKING:`` (an annotation is a dependency too: the arrows point one way)."""
     files = module_files()
     graph: dict[str, set[str]] = {}
     for name, path in files.items():
         is_pkg = path.name == "__init__.py"
         base = name.split(".") if is_pkg else name.split(".")[:-1]
         edges = set()
-        for node in _outside_type_checking(ast.parse(path.read_text(), filename=str(path))):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom):
@@ -172,6 +168,46 @@ def test_import_graph_finds_a_loop():
     graph = import_graph()
     assert "ohio_opt.inverse.base" in graph["ohio_opt.inverse.derive"]
     assert "ohio_opt.solvers" in graph["ohio_opt.inverse.implicit"]
+    # Function-level imports count, in every package (relabel's Ray path, a domain's).
+    assert "ohio_opt._sharding" in graph["ohio_opt.relabel"]
+    assert "ohio_opt.problems.reacher.train_experts" in graph[
+        "ohio_opt.problems.reacher.experiment"]
+    # So do the imports for annotations only.
+    for src, dst in _type_checking_edges():
+        assert dst in graph[src], (src, dst)
+
+
+def _type_checking_edges() -> list[tuple[str, str]]:
+    """``(module, imported module)`` for the ``if TYPE_CHECKING:`` imports of the tree."""
+    files = module_files()
+    out = []
+    for name, path in files.items():
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if not (isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)):
+                continue
+            for stmt in node.body:
+                if isinstance(stmt, ast.ImportFrom) and stmt.level == 1 and stmt.module:
+                    base = name.split(".") if path.name == "__init__.py" else name.split(
+                        ".")[:-1]
+                    target = ".".join([*base, stmt.module])
+                    if target in files:
+                        out.append((name, target))
+    return out
+
+
+def test_the_core_never_imports_the_experiment_layer():
+    """relabel, evaluate and the rest of the core use helpers below them (Ray sharding in
+    ``ohio_opt._sharding``); only the experiment layer itself and the ``ohio`` command
+    (a front end) import ``ohio_opt.experiments``."""
+    graph = import_graph()
+    front = ("ohio_opt.experiments", "ohio_opt.cli")
+    core = [m for m in graph
+            if m.startswith("ohio_opt") and not m.startswith(
+                (*front, "ohio_opt.models", "ohio_opt.problems", "ohio_opt.solvers"))]
+    assert "ohio_opt.relabel" in core and "ohio_opt.evaluate" in core
+    for m in core:
+        up = sorted(t for t in graph[m] if t.startswith("ohio_opt.experiments"))
+        assert not up, f"{m} imports {up}"
 
 
 def test_no_package_module_imports_one_that_imports_it_back():
@@ -187,13 +223,14 @@ def test_every_module_imports():
     import importlib
 
     for name in module_files():
-        importlib.import_module(name)
+        if not name.startswith(("ohio_opt.models", "ohio_opt.problems")):  # optional deps
+            importlib.import_module(name)
 
 
 # ------------------------------------------------------------------ the public surface
 
 PUBLIC = [
-    "Dynamics", "ExplicitPolicy", "ImplicitPolicy", "derive_inverse", "Inverse",
+    "Dynamics", "ExplicitPolicy", "ImplicitPolicy", "derive_inverse", "Hierarchy", "Inverse",
     "InverseResult", "METHODS", "Trajectories", "HighLevelDataset", "relabel",
     "calibrate", "CalibrationResult",
     "ActionSupport", "HierarchicalAgent", "EndToEndAgent", "evaluate", "normalised_score",

@@ -84,6 +84,7 @@ from .experts import (
     flat_expert,
     hierarchical_expert,
 )
+from .features import policy_features
 from .inverses import (
     GOAL_BOUNDS,
     LinearModel,
@@ -189,17 +190,6 @@ def controller_for_row(row: str) -> ReacherLQR:
     """The LQR a row inverts and deploys."""
     control, state = _ROW_SCALING[row]
     return ReacherLQR().scaled(control=control, state=state)
-
-
-def policy_features(observations: Any) -> np.ndarray:
-    """What the learned policies see: ``(cos q, sin q, to_target, velocity)``, ``(K, 8)``.
-
-    The shoulder angle is unbounded (it winds up over an episode) while the task is
-    periodic in it; raw angles make BC extrapolate and spin the arm.
-    """
-    obs = np.asarray(observations, dtype=float)
-    q = obs[..., 0:2]
-    return np.concatenate([np.cos(q), np.sin(q), obs[..., 2:4], obs[..., 4:6]], axis=-1)
 
 
 def goal_offsets(dataset: HighLevelDataset) -> np.ndarray:

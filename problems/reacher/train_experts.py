@@ -10,7 +10,7 @@
 Settings are the paper's: MLPs 2 × 256, Adam lr 1e-3 for actor and critics, γ 0.97, batch
 100, fixed entropy temperature 0.3, polyak τ 0.005, one gradient update per interaction,
 after :data:`WARMUP_INTERACTIONS` interactions with uniform random actions. The networks
-see :func:`~ohio_opt.problems.reacher.experiment.policy_features` (``cos q``, ``sin q``,
+see :func:`~ohio_opt.problems.reacher.features.policy_features` (``cos q``, ``sin q``,
 ``to_target``, velocities), not the raw unbounded shoulder angle. Training episodes use
 the task seeds ``TRAIN_SEED_STREAM``; the learning curve's deterministic evaluations use
 :data:`CURVE_EVAL_EPISODES` fixed episodes of another stream.
@@ -49,8 +49,8 @@ from ohio_opt.models.reacher_lqr import ReacherLQR
 
 from .collect import episode_seeds, rollout
 from .env import EPISODE_STEPS, ReacherEnv, controller_state
-from .experiment import policy_features
 from .experts import FlatController, HierarchicalController
+from .features import policy_features
 
 __all__ = [
     "KINDS",

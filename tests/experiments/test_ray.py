@@ -142,7 +142,7 @@ def test_relabel_on_ray_is_byte_identical_to_serial(cluster, method):
 @pytest.mark.filterwarnings("ignore::ohio_opt.errors.IdentifiabilityWarning")
 def test_relabel_threads_are_each_shards_cpus_on_ray(cluster, monkeypatch):
     import ohio_opt as oo
-    from ohio_opt.experiments import sharding
+    from ohio_opt import _sharding as sharding  # relabel's helper, below the core
 
     traj, pol, dyn = _pendulum_data(episodes=4, steps=6)
     inv = oo.derive_inverse(pol, dyn, horizon=3)
