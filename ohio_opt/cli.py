@@ -513,7 +513,7 @@ def _positive_int(text: str) -> int:
 
 
 def _windows_of(traj: Trajectories, horizon: int, case: str, state_fn: Any
-                ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                ) -> tuple[np.ndarray, dict[str, Any]]:
     """Start rows and the ``calibrate`` data of back-to-back windows inside episodes."""
     ends = np.asarray(traj.episode_ends, dtype=bool)
     n = ends.shape[0]

@@ -332,3 +332,63 @@ def test_readme_calibration_snippet_runs():
     res = scope["result"]
     assert res.converged and res.rank == len(res.names)
     np.testing.assert_allclose(res.theta, scope["true_gains"], rtol=1e-2)
+
+
+_CONTROLLER = '''
+import casadi as ca
+import ohio_opt as oo
+
+def make():
+    s, u, a = ca.SX.sym("s", 2), ca.SX.sym("u", 1), ca.SX.sym("a", 1)
+    kp, kd = ca.SX.sym("kp"), ca.SX.sym("kd")
+    act = 4.0 * ca.tanh((kp * (u[0] - s[0]) - kd * s[1]) / 4.0)
+    pol = oo.ExplicitPolicy(state=s, goal=u, action=act, params=[kp, kd])
+    w = s[1] + 0.05 * (-9.81 * ca.sin(s[0]) + a[0])
+    dyn = oo.Dynamics(state=s, action=a, next_state=ca.vertcat(s[0] + 0.05 * w, w))
+    return {"policy": pol, "dynamics": dyn, "horizon": 3, "parameters": ["kp", "kd"],
+            "initial": [8.0, 1.0]}
+'''
+
+
+def test_ohio_calibrate_reads_trajectories_and_writes_json(tmp_path, monkeypatch, capsys):
+    import json
+
+    from ohio_opt.cli import main
+
+    pol, dyn, _, _ = pendulum_pd()
+    step = oo.derive_inverse(pol, dyn)
+    rng = np.random.default_rng(9)
+    episodes, length = 40, 9  # three windows of three steps each
+    x = np.column_stack([rng.uniform(-1, 1, episodes), rng.uniform(-1, 1, episodes)])
+    rows = []
+    for t in range(length):
+        if t % HORIZON == 0:
+            goal = x[:, :1] + rng.uniform(-0.5, 0.5, (episodes, 1))
+        p = np.tile(PD_TRUE, (episodes, 1))
+        a = pol.evaluate(x, goal, params=p)
+        nxt = step.forward(x, goal, params=p)
+        rows.append((x, a, nxt))
+        x = nxt
+    obs, act, nxt = (np.stack([r[i] for r in rows], 1).reshape(episodes * length, -1)
+                     for i in range(3))
+    ends = np.zeros((episodes, length), bool)
+    ends[:, -1] = True
+    oo.Trajectories(observations=obs, actions=act, rewards=np.zeros(len(obs)),
+                    terminals=np.zeros(len(obs), bool), timeouts=ends.reshape(-1),
+                    next_observations=nxt).save(tmp_path / "low.npz")
+    (tmp_path / "ctl.py").write_text(_CONTROLLER)
+    monkeypatch.chdir(tmp_path)
+    code = main(["calibrate", "low.npz", "--controller", "ctl:make", "--out", "theta.json"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert re.search(r"kp = 12 ± [0-9.e-]+", printed) and "rank 2 of 2" in printed
+    assert "120 windows of 3 steps" in printed
+    saved = json.loads((tmp_path / "theta.json").read_text())
+    assert saved["names"] == ["kp", "kd"] and saved["rank"] == 2
+    np.testing.assert_allclose(saved["theta"], PD_TRUE, rtol=1e-6)
+    assert saved["inverse"]["calibrated"]["kp"] == [[pytest.approx(12.0, rel=1e-6)]]
+    # A mapping without the parameters is refused in one line (exit 2).
+    (tmp_path / "bare.py").write_text(_CONTROLLER.replace(
+        ', "parameters": ["kp", "kd"],\n            "initial": [8.0, 1.0]', ""))
+    assert main(["calibrate", "low.npz", "--controller", "bare:make", "--out", "x.json"]) == 2
+    assert "'parameters'" in capsys.readouterr().err
