@@ -497,6 +497,7 @@ def _table4(out: str) -> list[list[str]]:
 TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "OHIO") for a in ("SAC", "BC", "IQL", "CQL")]
 
 
+@pytest.mark.slow  # 62-67 s on the shared 2-core machine (OHIO_QUICK=1 and not)
 def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path):
     env = {**os.environ, "OHIO_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
     results = tmp_path / "results"
