@@ -227,13 +227,10 @@ def relabel(
     carried = carry_names(trajectories, carry)
     bounds = None if goal_bounds is None else check_goal_bounds(goal_bounds, inverse.n_goal)
     if reward_fn is None and trajectories.rewards is None:
-        raise DatasetError(
-            "the trajectories have no rewards; pass reward_fn(observations, actions) to "
-            "recompute them."
-        )
-
+        raise DatasetError("the trajectories have no rewards; pass reward_fn(observations, "
+                           "actions) to recompute them.")
     windows = Windows.cut(trajectories, T, int(stride))
-    m, starts, last = windows.m, windows.starts, windows.last
+    m = windows.m
     solve_kwargs = windows.solve_inputs(inverse, state_fn, action_fn, window_params)
     prior_kind = init_kind = None
     if prior is not None:
@@ -262,13 +259,7 @@ def relabel(
     result, uncertainty_meta = uncertainty.pooled(result)
     rewards = windows.rewards(reward_fn)
 
-    finite = np.isfinite(result.goals).all(axis=1) & np.isfinite(result.residual)
-    keep = finite.copy()
-    dropped_residual = 0
-    if max_residual is not None:
-        over = finite & (result.residual > max_residual)
-        dropped_residual = int(over.sum())
-        keep &= ~over
+    keep, counts = _kept(result, max_residual)
     goals = result.goals[keep]
     lo, hi, scaling = goal_scaling(goals, np.asarray(result.converged)[keep], inverse.n_goal,
                                    bounds)
@@ -278,9 +269,7 @@ def relabel(
         "horizon": T,
         "stride": int(stride),
         "windows": int(m),
-        "kept": int(keep.sum()),
-        "dropped_residual": dropped_residual,
-        "dropped_nonfinite": int((~finite).sum()),
+        **counts,
         "uncovered_steps": windows.uncovered,
         "max_residual": max_residual,
         "converged_rate": float(np.mean(result.converged)),
@@ -299,19 +288,44 @@ def relabel(
         "trajectory": trajectory_meta,
         "uncertainty": uncertainty_meta,
     }
-    if dropped_residual or (~finite).any():
+    return _dataset(windows, result, rewards, keep, lo, hi, meta, carried)
+
+
+def _kept(result: InverseResult, max_residual: float | None
+          ) -> tuple[np.ndarray, dict[str, int]]:
+    """The windows kept (finite goals and residual, residual within ``max_residual``) and
+    the counts the metadata records; the dropped ones are logged at INFO."""
+    finite = np.isfinite(result.goals).all(axis=1) & np.isfinite(result.residual)
+    keep = finite.copy()
+    dropped_residual = 0
+    if max_residual is not None:
+        over = finite & (result.residual > max_residual)
+        dropped_residual = int(over.sum())
+        keep &= ~over
+    m, nonfinite = len(result), int((~finite).sum())
+    if dropped_residual or nonfinite:
         log.info(
             "relabel: dropped %d of %d windows (residual > %s: %d, non-finite: %d)",
-            m - int(keep.sum()), m, max_residual, dropped_residual, int((~finite).sum()),
+            m - int(keep.sum()), m, max_residual, dropped_residual, nonfinite,
         )
-    k = keep
+    return keep, {"kept": int(keep.sum()), "dropped_residual": dropped_residual,
+                  "dropped_nonfinite": nonfinite}
+
+
+def _dataset(windows: Windows, result: InverseResult, rewards: np.ndarray, keep: np.ndarray,
+             lo: np.ndarray, hi: np.ndarray, meta: dict[str, Any], carried: list[str]
+             ) -> HighLevelDataset:
+    """The high-level dataset of the kept windows: each window's first observation, its
+    scaled goal, summed reward and last step's flags and next observation."""
+    tr, starts, last, k = windows.trajectories, windows.starts, windows.last, keep
+    goals = result.goals[k]
     return HighLevelDataset(
-        observations=trajectories.observations[starts][k],
+        observations=tr.observations[starts][k],
         actions=scale(goals, lo, hi),
         rewards=rewards[k],
-        terminals=trajectories.terminals[last][k],
-        timeouts=trajectories.timeouts[last][k],
-        next_observations=trajectories.next_observations[last][k],
+        terminals=tr.terminals[last][k],
+        timeouts=tr.timeouts[last][k],
+        next_observations=tr.next_observations[last][k],
         metadata=meta,
         goal_low=lo,
         goal_high=hi,
@@ -320,7 +334,7 @@ def relabel(
         converged=result.converged[k],
         start_index=starts[k],
         **_uncertainty.fields(result, k),
-        **{nm: trajectories[nm][starts[k]] for nm in carried},
+        **{nm: tr[nm][starts[k]] for nm in carried},
     )
 
 
