@@ -7,7 +7,7 @@ the options of its inverse::
 
     hierarchy = oo.Hierarchy(policy, dynamics, horizon=5, state_fn=controller_state)
     high = oo.relabel(trajectories, hierarchy)             # hierarchy.inverse(), derived once
-    learner.fit(high)                                        # any ohio_opt.rl algorithm
+    learner.fit(high, steps=10_000)                          # any ohio_opt.rl algorithm
     agent = oo.HierarchicalAgent.from_hierarchy(hierarchy, learner, dataset=high)
 
 Every function it holds is batched: it receives ``K`` observations at once, both when

@@ -162,6 +162,44 @@ def test_the_agent_from_the_hierarchy_acts_as_the_one_built_by_hand():
     assert np.all(agent.goal >= high.goal_low) and np.all(agent.goal <= high.goal_high)
 
 
+def test_a_trained_learner_deploys_from_the_hierarchy_and_its_dataset():
+    from ohio_opt.rl import BC, BCConfig
+
+    data = trajectories()
+    h = hierarchy()
+    high = oo.relabel(data, h, progress=False)
+    bc = BC(BCConfig(batch_size=8), high.observations.shape[1:], high.actions.shape[1:])
+    bc.fit(high, steps=3)
+    agent = oo.HierarchicalAgent.from_hierarchy(h, bc, dataset=high)
+    policy, _ = controller()
+    hand = oo.HierarchicalAgent(
+        bc, policy, HORIZON, state_fn=state_of, goal_low=high.goal_low,
+        goal_high=high.goal_high, params_fn=lambda obs, info: np.asarray(info["offset"]))
+    result = oo.evaluate(agent, lambda: Tracker(data), 2, seed=0)
+    reference = oo.evaluate(hand, lambda: Tracker(data), 2, seed=0)
+    np.testing.assert_array_equal(result.returns, reference.returns)
+    assert result.lengths.tolist() == [2 * HORIZON + 1] * 2
+
+
+class Tracker:
+    """A gymnasium-style environment of the tracker whose info holds the step's offset."""
+
+    def __init__(self, data: oo.Trajectories) -> None:
+        self.data, self.t = data, 0
+        self.state = np.zeros(2)
+
+    def reset(self, seed=None, options=None):
+        self.t, self.state = 0, np.random.default_rng(seed).normal(size=2)
+        return np.r_[self.state, 0.0, 0.0], {"offset": self.data["offset"][0]}
+
+    def step(self, action):
+        self.t += 1
+        self.state = A @ self.state + B @ np.asarray(action)
+        obs = np.r_[self.state, 0.0, 0.0]
+        return (obs, -float(np.linalg.norm(self.state)), False, self.t >= 2 * HORIZON + 1,
+                {"offset": self.data["offset"][self.t]})
+
+
 def test_bad_hierarchies_are_refused_when_built():
     policy, dyn = controller()
     with pytest.raises(InputError, match="controller must be an ohio_opt.ExplicitPolicy"):
