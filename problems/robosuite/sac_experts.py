@@ -9,11 +9,21 @@ every transition with what the OSC's inverse needs, so :func:`replay_trajectorie
 the same fields as :func:`~ohio_opt.problems.robosuite.collect.collect` and the same
 relabelling path applies.
 
-SAC settings (the paper's where it states them): MLPs 2 × 256, Adam lr 1e-3 for actor and
-critics, γ 0.97, batch 100, fixed entropy temperature 0.3, polyak τ 0.005, one gradient
-update per environment step. Not stated by the paper, ours: :data:`WARMUP_STEPS` uniform
-random commands before the first update; raw observations (no normalisation); the action
-is the 7-D command (6 pose axes and the gripper) in ``[-1, 1]``. The loop is this module's,
+SAC settings: the paper's appendix states MLPs 2 × 256, Adam lr 1e-3, γ 0.97, batch 100,
+entropy temperature 0.3, polyak τ 0.005, one gradient update per environment step; all are
+kept but the temperature, which by default starts at 0.3 and is tuned toward the target
+entropy ``-7`` (``-dim A``, Haarnoja et al. 2018b) with lr 1e-3 (``fixed_temperature=True``
+keeps the fixed 0.3). Why: under a fixed 0.3 the Lift policy stayed uniform. Measured
+after 300 episodes (150k steps, 150k updates) of the fixed setting: the policy's entropy
+4.77 nats (the uniform command's is 7 ln 2 = 4.85), its samples' standard deviation 0.59
+per axis (uniform: 0.58), the deterministic command about 0 (mean |a| 0.02); the critic's
+Q ≈ 48, which is the entropy bonus 0.3 × 4.8 / (1 − 0.97) ≈ 48, while the shaped rewards
+of that data average 0.05 per step (at most 1): the bonus outweighs the reward about
+thirty-fold, and the training return (about 20 per episode, a random policy's) and the
+deterministic evaluation (about 10) did not rise. Not stated by the paper, ours:
+:data:`WARMUP_STEPS` uniform random commands before the first update; raw observations (no
+normalisation); the action is the 7-D command (6 pose axes and the gripper) in
+``[-1, 1]``. The loop is this module's,
 around ``SAC.act`` and ``SAC.update_sampled`` (``SAC.train_online`` keeps its replay and
 its sampling RNG to itself, so it cannot be checkpointed).
 
@@ -95,7 +105,7 @@ WARMUP_STEPS = 5000
 TRAIN_SEED_STREAM = 700
 EVAL_SEED_STREAM = 800
 CURVE_FIELDS = ("episode", "env_steps", "updates", "seconds", "return", "success",
-                "eval_return", "eval_success")
+                "eval_return", "eval_success", "temperature", "entropy", "q_mean")
 #: Per-transition fields of the replay chunks (``collect``'s, with ``actions`` the torques).
 REPLAY_FIELDS = ("observations", "actions", "rewards", "next_observations", "commands",
                  "substep_states", "initial_joints", "success")
@@ -136,6 +146,10 @@ class SACExpertConfig:
     learning_rate: float = 1e-3
     discount: float = 0.97
     temperature: float = 0.3
+    """The entropy temperature (the initial one unless ``fixed_temperature``)."""
+    fixed_temperature: bool = False
+    """Keep ``temperature`` fixed (the paper's statement) instead of tuning it toward the
+    target entropy ``-dim A``."""
     target_update_rate: float = 0.005
     warmup_steps: int = WARMUP_STEPS
     eval_every: int = 20
@@ -180,6 +194,8 @@ def sac_config(cfg: SACExpertConfig) -> Any:
         network=NetworkConfig(hidden_dims=(cfg.hidden, cfg.hidden)),
         actor_learning_rate=cfg.learning_rate, critic_learning_rate=cfg.learning_rate,
         discount=cfg.discount, temperature=cfg.temperature,
+        autotune_temperature=not cfg.fixed_temperature,
+        temperature_learning_rate=cfg.learning_rate,
         target_update_rate=cfg.target_update_rate, warmup_steps=cfg.warmup_steps,
         replay_capacity=cfg.total_episodes * cfg.horizon, log_interval=10**9,
     )
@@ -225,6 +241,7 @@ class _Run:
         self.chunks: list[dict[str, Any]] = []
         self.sessions: list[dict[str, Any]] = []
         self.pending: list[dict[str, np.ndarray]] = []  # episodes since the last chunk
+        self.metrics: dict[str, Any] = {}  # the last update's (not checkpointed)
 
     def state(self, env_rng: dict[str, Any]) -> dict[str, Any]:
         return {"size": self.size, "episode": self.episode, "seconds": self.seconds,
@@ -310,6 +327,14 @@ def _evaluate(env: RobosuiteEnv, sac: Any, cfg: SACExpertConfig) -> tuple[float,
     return float(np.mean(returns)), float(np.mean(successes))
 
 
+def _learner_stats(sac: Any, metrics: dict[str, Any]) -> dict[str, float]:
+    """The temperature, and the policy entropy and mean Q of the last update."""
+    stats = {"temperature": float(sac.temperature().detach())}
+    for key, name in (("entropy", "actor/entropy"), ("q_mean", "critic/q_mean")):
+        stats[key] = float(metrics[name]) if name in metrics else float("nan")
+    return stats
+
+
 def _episode(env: RobosuiteEnv, sac: Any, run: _Run, cfg: SACExpertConfig,
              budget: int | None) -> tuple[float, bool] | None:
     """One training episode with one update per step; ``None`` if ``budget`` ran out."""
@@ -347,7 +372,7 @@ def _episode(env: RobosuiteEnv, sac: Any, run: _Run, cfg: SACExpertConfig,
         obs = nxt
         if run.size >= max(cfg.warmup_steps, cfg.batch_size):
             idx = run.rng.integers(0, run.size, cfg.batch_size)
-            sac.update_sampled({
+            run.metrics = sac.update_sampled({
                 "observations": torch.from_numpy(run.obs[idx]),
                 "actions": torch.from_numpy(run.actions[idx]),
                 "rewards": torch.from_numpy(run.rewards[idx]),
@@ -456,7 +481,7 @@ def train_sac_expert(
         run.curve.append({"episode": run.episode, "env_steps": run.size,
                           "updates": sac.total_updates, "seconds": round(run.seconds, 1),
                           "return": ret, "success": float(success), "eval_return": ev_ret,
-                          "eval_success": ev_succ})
+                          "eval_success": ev_succ, **_learner_stats(sac, run.metrics)})
         log.info("%s episode %d: return %.1f success %d eval %.1f (%.2f) %.0f s", cfg.task,
                  run.episode, ret, success, ev_ret, ev_succ, run.seconds)
         now = time.perf_counter()
@@ -655,6 +680,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-every", type=int, default=20,
                         help="episodes between deterministic evaluations (0: none)")
     parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--fixed-temperature", action="store_true",
+                        help="keep the entropy temperature at 0.3 (the paper's statement; "
+                        "it leaves the Lift policy uniform) instead of tuning it")
     parser.add_argument("--results", type=Path, default=None,
                         help="export curve, checksums and actor here when the run ends")
     parser.add_argument("--export", type=Path, default=None, metavar="DIR",
@@ -671,7 +699,8 @@ def main(argv: list[str] | None = None) -> None:
         print(export_results(folder, args.export))
         return
     cfg = SACExpertConfig(task=args.task, episodes=args.episodes, seed=args.seed,
-                          eval_every=args.eval_every, eval_episodes=args.eval_episodes)
+                          eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                          fixed_temperature=args.fixed_temperature)
     train_sac_expert(cfg, args.dir, checkpoint_minutes=args.checkpoint_minutes,
                      max_minutes=args.max_minutes)
     if args.results is not None:

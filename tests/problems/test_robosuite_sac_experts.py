@@ -44,8 +44,10 @@ def test_paper_settings():
     sac = sac_config(cfg)
     assert (sac.actor_learning_rate, sac.critic_learning_rate, sac.discount) == (1e-3, 1e-3, 0.97)
     assert (sac.batch_size, sac.temperature, sac.target_update_rate) == (100, 0.3, 0.005)
-    assert not sac.autotune_temperature and sac.network.hidden_dims == (256, 256)
-    assert sac.replay_capacity == 1500 * 500
+    assert sac.network.hidden_dims == (256, 256) and sac.replay_capacity == 1500 * 500
+    # tuned from 0.3 toward -dim A by default; the paper's fixed 0.3 on request
+    assert sac.autotune_temperature and sac.target_entropy is None
+    assert not sac_config(SACExpertConfig(fixed_temperature=True)).autotune_temperature
 
 
 def test_replay_is_every_transition_with_the_inverse_fields(uninterrupted):
@@ -70,6 +72,10 @@ def test_replay_is_every_transition_with_the_inverse_fields(uninterrupted):
     assert np.isfinite(curve[1]["eval_return"]) and np.isnan(curve[0]["eval_return"])
     np.testing.assert_allclose([r["return"] for r in curve],
                                traj.rewards.reshape(-1, HORIZON).sum(1))
+    # the temperature is tuned: it moves away from 0.3 once updates run
+    assert curve[0]["temperature"] == pytest.approx(0.3) and np.isnan(curve[0]["entropy"])
+    assert curve[-1]["temperature"] != pytest.approx(0.3, abs=1e-6)
+    assert np.isfinite(curve[-1]["entropy"]) and np.isfinite(curve[-1]["q_mean"])
 
 
 def test_killed_and_resumed_run_equals_uninterrupted(tmp_path, uninterrupted):
@@ -88,7 +94,7 @@ def test_killed_and_resumed_run_equals_uninterrupted(tmp_path, uninterrupted):
         torch.testing.assert_close(pa[k], pb[k], rtol=0, atol=0, msg=k)
     ca, cb = read_curve(uninterrupted), read_curve(tmp_path / "Lift")
     for ra, rb in zip(ca, cb, strict=True):
-        for k in ("return", "updates", "eval_return", "eval_success"):
+        for k in ("return", "updates", "eval_return", "eval_success", "temperature"):
             assert ra[k] == rb[k] or (np.isnan(ra[k]) and np.isnan(rb[k])), k
 
 
