@@ -48,6 +48,10 @@ THETA_RANK_RTOL = 1e-7
 DIRECTION_ATOL = 1e-3
 # Default robust-loss threshold: this multiple of the median residual norm.
 ROBUST_SCALE_FACTOR = 2.0
+# A goal is a stationary point of its fit when ``|J_u^T r| <= this * |J_u|_F |r|`` or it
+# fits, ``|r| <= this * (1 + |y|)``; only such rows enter the outer fit (the reduced
+# Jacobian assumes it).
+INNER_STATIONARY_RTOL = 1e-6
 # Levenberg-Marquardt damping schedule on theta.
 DAMPING_INITIAL = 1e-3
 DAMPING_DECREASE = 0.3
@@ -102,8 +106,12 @@ class CalibrationResult:
         target (``(N, n_target)``, whitened where the inverse weights its fit); for LPs
         ``(N, 1)``, the inverse LP's residual (violation plus relative duality gap).
     weights : (N,) ndarray
-        The robust loss's weights at the solution (1 for ``loss="linear"``; 0 for rows
-        whose residual is not finite).
+        The robust loss's weights at the solution (1 for ``loss="linear"``), 0 for rows
+        left out of the fit: a residual that is not finite, a goal that is not a
+        stationary point of its own fit (``INNER_STATIONARY_RTOL``: the reduced Jacobian
+        does not hold there), or one the inverse does not count as converged
+        (``InverseResult.converged``: for instance a residual far above the batch's noise,
+        a wrong local minimum).
     noise_variance : float
         ``sigma^2``: the one given, else ``sum w |r|^2 / dof`` with ``dof = N n_target -
         sum rank(J_u) - rank`` (NaN where no degree of freedom is left; LP: NaN).
@@ -624,6 +632,7 @@ class _Projection:
     """Variable projection on theta: inner batched inverse, outer Levenberg-Marquardt."""
 
     def __init__(self, inverse: Inverse, fast: Inverse, theta: _Theta, batch: Batch) -> None:
+        self.stationary = np.ones(batch.n, dtype=bool)
         self.inverse = inverse
         self.fast = fast
         self.theta = theta
@@ -671,9 +680,28 @@ class _Projection:
         r = np.where(np.isfinite(goals).all(axis=1)[:, None], r, np.nan)
         return r if self.Lt is None else r @ self.Lt.T
 
-    def linearise(self, b: Batch, goals: np.ndarray
+    def _keep_better(self, res: InverseResult, b: Batch, previous: np.ndarray
+                     ) -> tuple[InverseResult, np.ndarray]:
+        """Per row, the better of the re-solved goal and the previous one under the new
+        theta (both are candidates of the inner minimum, so the outer cost is never
+        judged by an inner solve that stopped short), and the residuals."""
+        r_new = self.residual(b, res.goals)
+        r_old = self.residual(b, previous)
+        c_new = np.sum(np.nan_to_num(r_new, nan=np.inf) ** 2, axis=1)
+        c_old = np.sum(np.nan_to_num(r_old, nan=np.inf) ** 2, axis=1)
+        old = c_old < c_new
+        if not old.any():
+            return res, r_new
+        goals = np.where(old[:, None], previous, res.goals)
+        r = np.where(old[:, None], r_old, r_new)
+        return dataclasses.replace(res, goals=goals, residual=np.where(
+            old, np.linalg.norm(r, axis=1), res.residual)), r
+
+    def linearise(self, b: Batch, res: InverseResult
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Residual ``(N, ny)``, goal Jacobian ``(N, ny, nu)``, reduced Jacobian ``(N, ny, k)``."""
+        """Residual ``(N, ny)``, goal Jacobian ``(N, ny, nu)``, reduced Jacobian ``(N, ny, k)``
+        at the goals of ``res``; sets ``stationary``, the rows that enter the outer fit."""
+        goals = res.goals
         u = np.where(np.isfinite(goals), goals, 0.0)
         if self.implicit:
             from .._implicit import solver_output
@@ -697,16 +725,28 @@ class _Projection:
         Jt[bad] = 0.0
         # Project J_theta off the goal directions: J_r = J_theta - J_u J_u^+ J_theta.
         Jr = Jt - Ju @ (np.linalg.pinv(Ju, rcond=1e-10) @ Jt)
+        # Rows whose goal is not a stationary point of its fit (the inner solve stopped
+        # short) break the implicit-function theorem that J_r rests on, and rows the
+        # inverse does not count as converged (a wrong local minimum, a goal lost on a
+        # saturated plateau: a residual far above the batch's noise) would pull theta
+        # toward explaining them: both stay out of the outer fit.
+        grad = np.linalg.norm(np.einsum("nij,ni->nj", Ju, np.nan_to_num(r)), axis=1)
+        scale = np.linalg.norm(Ju.reshape(n, -1), axis=1) * np.linalg.norm(
+            np.nan_to_num(r), axis=1)
+        rn = np.linalg.norm(np.nan_to_num(r), axis=1)
+        exact = rn <= INNER_STATIONARY_RTOL * (1.0 + np.linalg.norm(b.y, axis=0))
+        self.stationary = (~bad & ((grad <= INNER_STATIONARY_RTOL * scale) | exact)
+                           & np.asarray(res.converged, dtype=bool))
         return r, Ju, Jr
 
     def run(self, theta0: np.ndarray, lo: np.ndarray, hi: np.ndarray, g0: np.ndarray | None,
             P: np.ndarray | None, loss: str, scale: float | None, var: float | None,
             iters: int, tol: float) -> CalibrationResult:
-        # The user's inverse (with its multi-start and fallback) gives the first goals; the
-        # outer iterations warm-start the fast one from them; at the estimate the user's
-        # inverse solves again, and where it finds goals of a lower fit the iteration
-        # resumes from them.
-        res, b = self.goals(theta0, None, robust=True)
+        # The outer iterations run on the fast inverse, warm-started from the previous
+        # goals (rows whose goal is not stationary stay out of the fit meanwhile); at the
+        # estimate the user's inverse (with its multi-start and fallback) solves again,
+        # and where it finds goals of a lower fit the iteration resumes from them.
+        res, b = self.goals(theta0, None)
         state = self._iterate(theta0, res, b, lo, hi, g0, P, loss, scale, iters, tol)
         theta, res, b, it = state[0], state[1], state[2], state[3]
         res_r, b_r = self.goals(theta, res.goals, robust=True)
@@ -715,7 +755,7 @@ class _Projection:
                                   iters - it, tol)
             theta, res, b = state[0], state[1], state[2]
             it += state[3]
-        r, Ju, Jr = self.linearise(b, res.goals)
+        r, Ju, Jr = self.linearise(b, res)
         return self._finish(theta, res, r, Ju, Jr, g0, P, loss, scale, var, state[4],
                             state[5], it)
 
@@ -733,9 +773,9 @@ class _Projection:
 
         def cost_of(r: np.ndarray, w: np.ndarray, th: np.ndarray) -> float:
             return _cost(r, w, th, g0, P)
-        r, Ju, Jr = self.linearise(b, goals)
+        r, Ju, Jr = self.linearise(b, res)
         for it in range(1, iters + 1):
-            w = _robust_weights(np.linalg.norm(r, axis=1), loss, scale)
+            w = _robust_weights(np.linalg.norm(r, axis=1), loss, scale) * self.stationary
             cost = cost_of(r, w, theta)
             if cost <= tol * tol * target_sq:
                 message, converged = "the fit is exact to the tolerance", True
@@ -747,15 +787,18 @@ class _Projection:
                 A = A + P.T @ P
                 grad = grad + P.T @ (P @ (theta - g0))
             accepted = False
+            short = False
             while damping <= DAMPING_MAX:
                 step = _damped_step(A, grad, damping)
                 trial = np.clip(theta + step, lo, hi)
                 step = trial - theta
-                if np.linalg.norm(step) <= tol * (1.0 + np.linalg.norm(theta)):
+                short = bool(np.linalg.norm(step) <= tol * (1.0 + np.linalg.norm(theta)))
+                if short and damping <= DAMPING_INITIAL:
+                    # Even the (nearly) undamped step is negligible: nothing left to move.
                     message, converged = "the step is below the tolerance", True
                     break
                 res_t, b_t = self.goals(trial, goals)
-                r_t = self.residual(b_t, res_t.goals)
+                res_t, r_t = self._keep_better(res_t, b_t, goals)
                 cost_t = cost_of(r_t, w, trial)
                 if np.isfinite(cost_t) and cost_t < cost:
                     accepted = True
@@ -765,6 +808,10 @@ class _Projection:
                 damping *= DAMPING_INCREASE
             if converged:
                 it -= 1
+                break
+            if accepted and short:
+                r, Ju, Jr = self.linearise(b, res)
+                message, converged = "the step is below the tolerance", True
                 break
             if not accepted:
                 # Stationary when the Gauss-Newton step promises no relative gain (the
@@ -776,8 +823,8 @@ class _Projection:
                            "limit) although the gradient does not vanish")
                 it -= 1
                 break
-            r, Ju, Jr = self.linearise(b, goals)
-            w_new = _robust_weights(np.linalg.norm(r, axis=1), loss, scale)
+            r, Ju, Jr = self.linearise(b, res)
+            w_new = _robust_weights(np.linalg.norm(r, axis=1), loss, scale) * self.stationary
             if cost - cost_of(r, w_new, theta) <= COST_RTOL * cost and loss == "linear":
                 message, converged = "the cost settled", True
                 break
@@ -788,7 +835,7 @@ class _Projection:
                 scale: float | None, var: float | None, converged: bool, message: str,
                 iterations: int) -> CalibrationResult:
         th = self.theta
-        w = _robust_weights(np.linalg.norm(r, axis=1), loss, scale)
+        w = _robust_weights(np.linalg.norm(r, axis=1), loss, scale) * self.stationary
         M = (np.sqrt(w)[:, None, None] * Jr).reshape(-1, th.size)
         rank, null, C, free = _identifiability(M, P)
         ny = r.shape[1]

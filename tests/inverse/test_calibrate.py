@@ -95,7 +95,7 @@ def test_saturated_pd_reported_std_matches_a_monte_carlo():
     assert np.all(np.abs(est.mean(axis=0) - PD_TRUE) <= 3 * reported / np.sqrt(draws))
 
 
-def test_robust_loss_ignores_outlier_windows():
+def test_outlier_windows_are_left_out_or_down_weighted():
     pol, dyn, kp, kd = pendulum_pd()
     S, _, ST = pendulum_data(160, 2)
     rng = np.random.default_rng(3)
@@ -108,13 +108,19 @@ def test_robust_loss_ignores_outlier_windows():
     clean = oo.calibrate(pol, dyn, {"states": np.delete(S, bad, 0),
                                     "targets": np.delete(Y, bad, 0)},
                          parameters=[kp, kd], initial=[8.0, 1.0], horizon=HORIZON)
-    err = {k: np.abs(r.theta - PD_TRUE) / clean.theta_std for k, r in fit.items()}
-    assert np.max(err["linear"]) > 5  # least squares is pulled off by the outliers
-    assert np.max(err["cauchy"]) < 4 and np.max(err["huber"]) < 10
+    # Windows whose goal the inverse does not count as converged (a residual far above the
+    # batch's noise) stay out of the fit, with any loss: weight 0.
+    for loss, res in fit.items():
+        assert res.converged, loss
+        assert np.all(np.abs(res.theta - PD_TRUE) <= 4 * clean.theta_std), loss
+        assert np.all(res.weights[~np.isin(np.arange(160), bad)] > 0), loss
+    left_out = fit["linear"].weights[bad] == 0
+    assert left_out.sum() >= 12
+    np.testing.assert_allclose(fit["linear"].theta_std, clean.theta_std, rtol=0.2)
     assert np.median(fit["cauchy"].weights[bad]) < 0.01
     # A window at the median residual has weight 1 / (1 + 1/2^2) = 0.8 by construction.
     assert np.median(np.delete(fit["cauchy"].weights, bad)) >= 0.8 - 1e-6
-    assert np.all(fit["linear"].weights == 1.0)
+    assert np.all(np.isin(fit["linear"].weights, (0.0, 1.0)))
 
 
 def test_bounds_and_prior_on_theta():
