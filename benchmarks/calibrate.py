@@ -20,9 +20,9 @@ every window has its own latent 4-D goal. Targets carry Gaussian noise of ``--no
   its iterations do not get fewer with more windows).
 
 Both start from the same theta (each gain 40 % off); the generic solver starts its goals
-at the observed end positions (calibrate's inverse starts there too). Printed: wall time on one thread, outer iterations, the
-largest relative error of theta, the error in units of calibrate's reported standard
-deviation, and the ratio of times.
+at the observed end positions, calibrate's inverse at its default (zeros). Printed: wall
+time on one thread, outer iterations, the largest relative error of theta, the error in
+units of calibrate's reported standard deviation, and the ratio of times.
 """
 
 from __future__ import annotations
