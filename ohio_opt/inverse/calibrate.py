@@ -113,8 +113,10 @@ class CalibrationResult:
         (``InverseResult.converged``: for instance a residual far above the batch's noise,
         a wrong local minimum).
     noise_variance : float
-        ``sigma^2``: the one given, else ``sum w |r|^2 / dof`` with ``dof = N n_target -
-        sum rank(J_u) - rank`` (NaN where no degree of freedom is left; LP: NaN).
+        ``sigma^2``: the one given, else ``sum w |r|^2 / dof`` with ``dof = K n_target -
+        sum rank(J_u) - rank`` over the ``K`` windows in the fit (``weights > 0``; NaN
+        where no degree of freedom is left; LP: NaN). Under a robust loss the covariance
+        is the weighted least-squares one at the final weights, an approximation.
     cost : float
         The final objective, ``sum w |r|^2 + |P (theta - theta0)|^2`` (LP: the summed
         duality gap).
@@ -486,11 +488,16 @@ def calibrate(
 
     Explicit and ``kkt`` controllers: variable projection. For each ``theta`` the goals
     are the controller's batched inverse (``derive_inverse(..., method=method,
-    **options)``; warm-started from the previous goals, and, after the first solve,
-    without its multi-start and CEM fallback unless ``options`` sets them); the outer
-    Levenberg-Marquardt step on ``theta`` uses the reduced Jacobian ``J_r = (I - J_u
+    **options)``, warm-started from the previous goals; during the outer iterations
+    without its multi-start and CEM fallback unless ``options`` sets them, and with them
+    once more at the estimate, the iteration resuming where they find better goals); the
+    outer Levenberg-Marquardt step on ``theta`` uses the reduced Jacobian ``J_r = (I - J_u
     J_u^+) J_theta`` of each transition (the implicit-function theorem: the goals move
-    with ``theta`` to keep the fit stationary), projected onto ``lower``/``upper``.
+    with ``theta`` to keep the fit stationary), projected onto ``lower``/``upper``. Windows
+    whose goal the inverse does not count as converged (``InverseResult.converged``: a
+    residual far above the batch's noise, a wrong local minimum) or that is not a
+    stationary point of its fit are left out of the fit (``CalibrationResult.weights``
+    0), whatever the ``loss``.
     Directions of ``theta`` the reduced Jacobian does not see (an LQR's common cost
     scale) are reported in ``unidentified`` and keep their starting value; an
     ``IdentifiabilityWarning`` says so. Goal bounds of the inverse are not part of the
