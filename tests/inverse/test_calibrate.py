@@ -356,15 +356,12 @@ def make():
 '''
 
 
-def test_ohio_calibrate_reads_trajectories_and_writes_json(tmp_path, monkeypatch, capsys):
-    import json
-
-    from ohio_opt.cli import main
-
+def _pendulum_trajectories(path):
+    """40 episodes of 9 steps under the PD with the true gains, a new goal every 3 steps."""
     pol, dyn, _, _ = pendulum_pd()
     step = oo.derive_inverse(pol, dyn)
     rng = np.random.default_rng(9)
-    episodes, length = 40, 9  # three windows of three steps each
+    episodes, length = 40, 9
     x = np.column_stack([rng.uniform(-1, 1, episodes), rng.uniform(-1, 1, episodes)])
     rows = []
     for t in range(length):
@@ -373,15 +370,41 @@ def test_ohio_calibrate_reads_trajectories_and_writes_json(tmp_path, monkeypatch
         p = np.tile(PD_TRUE, (episodes, 1))
         a = pol.evaluate(x, goal, params=p)
         nxt = step.forward(x, goal, params=p)
-        rows.append((x, a, nxt))
+        rows.append((x, a, nxt, goal))
         x = nxt
-    obs, act, nxt = (np.stack([r[i] for r in rows], 1).reshape(episodes * length, -1)
-                     for i in range(3))
+    obs, act, nxt, goals = (np.stack([r[i] for r in rows], 1).reshape(episodes * length, -1)
+                            for i in range(4))
     ends = np.zeros((episodes, length), bool)
     ends[:, -1] = True
-    oo.Trajectories(observations=obs, actions=act, rewards=np.zeros(len(obs)),
-                    terminals=np.zeros(len(obs), bool), timeouts=ends.reshape(-1),
-                    next_observations=nxt).save(tmp_path / "low.npz")
+    traj = oo.Trajectories(observations=obs, actions=act, rewards=np.zeros(len(obs)),
+                           terminals=np.zeros(len(obs), bool), timeouts=ends.reshape(-1),
+                           next_observations=nxt)
+    traj.save(path)
+    return traj, goals
+
+
+def test_relabelling_for_the_calibrated_controller_is_one_call(tmp_path):
+    pol, dyn, kp, kd = pendulum_pd()
+    traj, goals = _pendulum_trajectories(tmp_path / "low.npz")
+    starts = np.arange(0, len(goals), HORIZON)
+    data = {"states": traj["observations"][starts],
+            "targets": traj["next_observations"][starts + HORIZON - 1]}
+    res = oo.calibrate(pol, dyn, data, parameters=[kp, kd], initial=[8.0, 1.0],
+                       horizon=HORIZON)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentifiabilityWarning)
+        high = oo.relabel(traj, res.inverse, progress=False)
+    assert len(high) == len(starts)
+    assert high.metadata["converged_rate"] == 1.0
+    assert high.metadata["inverse"]["calibrated"]["kd"] == [[pytest.approx(2.5, rel=1e-6)]]
+
+
+def test_ohio_calibrate_reads_trajectories_and_writes_json(tmp_path, monkeypatch, capsys):
+    import json
+
+    from ohio_opt.cli import main
+
+    _pendulum_trajectories(tmp_path / "low.npz")
     (tmp_path / "ctl.py").write_text(_CONTROLLER)
     monkeypatch.chdir(tmp_path)
     code = main(["calibrate", "low.npz", "--controller", "ctl:make", "--out", "theta.json"])
