@@ -84,12 +84,8 @@ PACKAGES = {"ohio_opt": "ohio_opt", "ohio_opt.solvers": "solvers", "ohio_opt.mod
             "ohio_opt.problems": "problems"}
 
 # Known loops, each still to be removed; the test fails once one is gone, so the entry
-# does not outlive it. The experiment layer's table types: claims and the Domain annotate
-# with ResultTable (under TYPE_CHECKING) while table builds on both.
-KNOWN_LOOPS: set[tuple[str, str]] = {
-    ("ohio_opt.experiments.claims", "ohio_opt.experiments.table"),
-    ("ohio_opt.experiments.domain", "ohio_opt.experiments.table"),
-}
+# does not outlive it.
+KNOWN_LOOPS: set[tuple[str, str]] = set()
 
 
 def module_files() -> dict[str, Path]:

@@ -56,10 +56,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .table import Entry, ResultTable
+from typing import Any, Protocol
 
 __all__ = [
     "HOLDS",
@@ -90,6 +87,37 @@ __all__ = [
 ]
 
 HOLDS, FAILS, UNDETERMINED = "holds", "does not hold", "undetermined"
+
+
+class ClaimEntry(Protocol):
+    """What a claim reads of one entry of our table (a ``table.Entry``).
+
+    Typed by its shape: the table module builds on the claims (its tables hold their
+    checks), so the claims do not import it back.
+    """
+
+    @property
+    def mean(self) -> float: ...
+    @property
+    def std_seeds(self) -> float: ...
+    @property
+    def std_episodes(self) -> float: ...
+    @property
+    def episodes(self) -> int: ...
+    @property
+    def seeds(self) -> tuple[int, ...]: ...
+    @property
+    def converged(self) -> bool | None: ...
+    @property
+    def violations(self) -> float | None: ...
+    @property
+    def records(self) -> Sequence[Any]: ...
+
+
+class ClaimTable(Protocol):
+    """What a claim reads of our table (a ``table.ResultTable``): its entries."""
+
+    def get(self, row: str, column: str) -> ClaimEntry | None: ...
 
 #: Seeds a cell needs before a comparison reading it can be decided.
 MIN_SEEDS = 3
@@ -224,7 +252,7 @@ class Figures:
     (:func:`paper_figures`)."""
 
     def __init__(self, get: Callable[[str, str], Figure | None], *, source: str,
-                 table: ResultTable | None = None) -> None:
+                 table: ClaimTable | None = None) -> None:
         self._get = get
         self.source = source
         self.table = table
@@ -236,7 +264,7 @@ class Figures:
             return fig
         return Figure(label, fig.mean, fig.se, fig.seeds, fig.converged)
 
-    def entry(self, row: str, column: str) -> Entry | None:
+    def entry(self, row: str, column: str) -> ClaimEntry | None:
         """Our table's entry (with its records), None for the paper's numbers."""
         return None if self.table is None else self.table.get(row, column)
 
@@ -265,7 +293,7 @@ def _over_seeds(label: str, means: Sequence[float], converged: bool | None) -> F
     return Figure(label, mean, se, n, converged)
 
 
-def ours(table: ResultTable, fixed: Iterable[str] | Callable[[str], bool] = ()) -> Figures:
+def ours(table: ClaimTable, fixed: Iterable[str] | Callable[[str], bool] = ()) -> Figures:
     """Our table's numbers as figures. ``fixed``: the columns (or a predicate on the
     column) of fixed policies, which count as converged and need no seeds."""
     is_fixed = fixed if callable(fixed) else set(fixed).__contains__
@@ -298,7 +326,7 @@ def paper_figures(paper_table: Mapping[tuple[str, str], Any]) -> Figures:
 Rule = Callable[[Figures], "Verdict | None"]
 
 
-def check(claim: str, rule: Rule, table: ResultTable,
+def check(claim: str, rule: Rule, table: ClaimTable,
           paper_table: Mapping[tuple[str, str], Any],
           fixed: Iterable[str] | Callable[[str], bool] = ()) -> ClaimCheck:
     """``rule`` evaluated on ``table`` (:func:`ours`) and on ``paper_table``."""

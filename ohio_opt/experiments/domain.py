@@ -36,7 +36,6 @@ from .claims import ClaimCheck
 
 if TYPE_CHECKING:  # pragma: no cover
     from .convergence import Convergence
-    from .table import ResultTable
 
 __all__ = [
     "Domain",
@@ -332,11 +331,13 @@ class Domain(ABC):
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
         """Train and evaluate one cell (resuming from ``context.checkpoint_dir`` if there)."""
 
-    def claims(self, table: ResultTable) -> list[ClaimCheck]:
-        """The paper's claims checked on ``table``; none by default."""
+    # The hooks below receive the ``table.ResultTable`` the layer builds from a domain;
+    # they annotate it as Any because that module builds on this one.
+    def claims(self, table: Any) -> list[ClaimCheck]:
+        """The paper's claims checked on ``table`` (a ``ResultTable``); none by default."""
         return []
 
-    def views(self) -> Mapping[str, Callable[[ResultTable], str]]:
+    def views(self) -> Mapping[str, Callable[[Any], str]]:
         """Other markdown layouts of the table by name (e.g. a paper table that arranges
         some of the grid's entries differently); none by default.
 
@@ -345,7 +346,7 @@ class Domain(ABC):
         """
         return {}
 
-    def view(self, name: str) -> Callable[[ResultTable], str]:
+    def view(self, name: str) -> Callable[[Any], str]:
         """The view ``name``, or an error listing the known ones."""
         known = self.views()
         if name not in known:
