@@ -640,6 +640,7 @@ class _Projection:
 
     def __init__(self, inverse: Inverse, fast: Inverse, theta: _Theta, batch: Batch) -> None:
         self.stationary = np.ones(batch.n, dtype=bool)
+        self.sensitivity = np.zeros((batch.n, inverse.n_goal, theta.size))
         self.inverse = inverse
         self.fast = fast
         self.theta = theta
@@ -689,9 +690,9 @@ class _Projection:
 
     def _keep_better(self, res: InverseResult, b: Batch, previous: np.ndarray
                      ) -> tuple[InverseResult, np.ndarray]:
-        """Per row, the better of the re-solved goal and the previous one under the new
-        theta (both are candidates of the inner minimum, so the outer cost is never
-        judged by an inner solve that stopped short), and the residuals."""
+        """Per row, the better of the re-solved goal and its warm start (the previous goal
+        moved along its sensitivity) under the new theta: both are candidates of the inner
+        minimum, so the outer cost is never judged by an inner solve that stopped short."""
         r_new = self.residual(b, res.goals)
         r_old = self.residual(b, previous)
         c_new = np.sum(np.nan_to_num(r_new, nan=np.inf) ** 2, axis=1)
@@ -730,8 +731,11 @@ class _Projection:
         r[bad] = np.nan
         Ju[bad] = 0.0
         Jt[bad] = 0.0
-        # Project J_theta off the goal directions: J_r = J_theta - J_u J_u^+ J_theta.
-        Jr = Jt - Ju @ (np.linalg.pinv(Ju, rcond=1e-10) @ Jt)
+        # Project J_theta off the goal directions: J_r = J_theta - J_u J_u^+ J_theta; the
+        # goals' own sensitivity dg*/dtheta = -J_u^+ J_theta predicts the next warm start.
+        sens = -(np.linalg.pinv(Ju, rcond=1e-10) @ Jt)
+        Jr = Jt + Ju @ sens
+        self.sensitivity = sens
         # Rows whose goal is not a stationary point of its fit (the inner solve stopped
         # short) break the implicit-function theorem that J_r rests on, and rows the
         # inverse does not count as converged (a wrong local minimum, a goal lost on a
@@ -804,8 +808,9 @@ class _Projection:
                     # Even the (nearly) undamped step is negligible: nothing left to move.
                     message, converged = "the step is below the tolerance", True
                     break
-                res_t, b_t = self.goals(trial, goals)
-                res_t, r_t = self._keep_better(res_t, b_t, goals)
+                predicted = goals + np.einsum("nik,k->ni", self.sensitivity, step)
+                res_t, b_t = self.goals(trial, predicted)
+                res_t, r_t = self._keep_better(res_t, b_t, predicted)
                 cost_t = cost_of(r_t, w, trial)
                 if np.isfinite(cost_t) and cost_t < cost:
                     accepted = True
