@@ -579,6 +579,15 @@ def calibrate(
     batch = wrap._batch(fields["states"], fields.get("targets"), fields.get("actions"),
                         fields.get("params"), fields.get("init"), None, None, None, False)
     if inverse.method == "dual_lp":
+        given = [k for k, v in (("loss", loss != "linear"), ("loss_scale", scale is not None),
+                                ("noise_variance", var is not None),
+                                ("prior_weight", prior_weight is not None)) if v]
+        if given:
+            raise InputError(
+                f"{', '.join(given)} do(es) not apply to an LP controller: its costs come "
+                f"from the summed duality gap, not a least-squares fit; drop them (a prior= "
+                f"picks the point of the consistent set nearest it in L1)."
+            )
         return _lp_result(inverse, theta_spec, batch, theta0, lo, hi, g0, iters, tol)
     fast = inverse
     if inverse.method in ("gauss_newton", "kkt"):

@@ -294,6 +294,15 @@ def test_lp_unit_costs_recovered_with_latent_goals():
     assert np.all(flo <= PRICE_TRUE + 1e-6) and np.all(PRICE_TRUE <= fhi + 1e-6)
 
 
+def test_lp_refuses_least_squares_options():
+    pol, price = shipping_lp()
+    data = {"states": np.ones((3, 2)), "actions": np.ones((3, 6)),
+            "params": {"dist": np.ones((3, 6))}}
+    with pytest.raises(InputError, match="loss do.*not apply to an LP"):
+        oo.calibrate(pol, None, data, parameters=[price], initial=[1.0, 1.0, 1.0],
+                     loss="huber")
+
+
 def test_lp_parameters_in_constraints_are_refused():
     s, u, f, cap = (ca.SX.sym(n, k) for n, k in (("s", 1), ("u", 1), ("f", 2), ("c", 1)))
     pol = oo.ImplicitPolicy(state=s, goal=u, action=f, objective=f[0] + 2 * f[1],
