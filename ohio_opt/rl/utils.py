@@ -135,9 +135,13 @@ class ObservationNormalizer(nn.Module):
     varies.
 
     A feature that is constant in the data (standard deviation at most
-    ``MIN_OBSERVATION_STD`` times its magnitude) is divided by ``max(|mean|, 1)`` instead:
-    it still maps to 0 on the data, and a value the data never showed (a store capacity
-    that changes at deployment) stays of order one instead of being blown up by ``1/std``.
+    ``MIN_OBSERVATION_STD`` times its magnitude) is scaled, not centred: its mean is 0 and
+    its scale ``max(|value|, 1)``. Centred, it would be 0 on every training row, its
+    first-layer weights would get no gradient and the network could not respond when it
+    changes at deployment (a store capacity of 15 in the data and 10 at test); scaled, it
+    is ``value / max(|value|, 1)`` on the data (1 for the capacity) and keeps its ratio to
+    the training value after a shift. A checkpoint fitted before keeps its own statistics
+    (they are buffers), so its network sees the inputs it was trained on.
     """
 
     mean: torch.Tensor
@@ -176,7 +180,7 @@ class ObservationNormalizer(nn.Module):
         mean, std = obs.mean(0), obs.std(0)
         magnitude = mean.abs().clamp_min(1.0)
         constant = std <= MIN_OBSERVATION_STD * magnitude
-        self.mean.copy_(mean.float())
+        self.mean.copy_(torch.where(constant, torch.zeros_like(mean), mean).float())
         self.std.copy_(torch.where(constant, magnitude, std).float())
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
