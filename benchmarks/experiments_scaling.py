@@ -110,8 +110,8 @@ def evaluation(episodes: int) -> None:
     import casadi as ca
 
     from ohio_opt.agent import HierarchicalAgent
+    from ohio_opt.declarations import ExplicitPolicy
     from ohio_opt.rl import pointmass as pm
-    from ohio_opt.symbolic import ExplicitPolicy
 
     s, u = ca.SX.sym("s", 2), ca.SX.sym("u", 2)
     v = (u - s) / pm.STEP

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from ohio_opt.declarations import Dynamics
 from ohio_opt.errors import DeclarationError
-from ohio_opt.symbolic import Dynamics
 
 __all__ = ["zero_order_hold", "double_integrator"]
 

@@ -19,8 +19,8 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from ohio_opt.declarations import ExplicitPolicy
 from ohio_opt.errors import DeclarationError
-from ohio_opt.symbolic import ExplicitPolicy
 
 __all__ = ["riccati_gains", "stationary_gain", "goal_conditioned_lqr"]
 

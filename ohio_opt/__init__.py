@@ -18,6 +18,7 @@ exported here.
 from ._version import __version__
 from .agent import ActionSupport, EndToEndAgent, HierarchicalAgent
 from .datasets import HighLevelDataset, Trajectories
+from .declarations import Dynamics, ExplicitPolicy, ImplicitPolicy
 from .errors import (
     DatasetError,
     DeclarationError,
@@ -32,7 +33,6 @@ from .hierarchy import Hierarchy
 from .inverse import METHODS, Inverse, InverseResult, derive_inverse
 from .inverse.calibrate import CalibrationResult, calibrate
 from .relabel import relabel
-from .symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
 
 __all__ = [
     "Dynamics",

@@ -19,6 +19,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ._validation import as_real_array, positive_int
 from .errors import InputError
 
 __all__ = [
@@ -36,64 +37,6 @@ _FAILED = re.compile(r"Evaluation failed|process failed")
 
 # Below this many columns a serial map is faster than spawning threads.
 _THREAD_MIN_COLUMNS = 4096
-
-
-def _what(x: Any, arr: np.ndarray | None) -> str:
-    if arr is None:
-        return type(x).__name__
-    kind = {"U": "strings", "S": "bytes", "O": "Python objects", "c": "complex numbers",
-            "M": "datetimes", "m": "timedeltas", "V": "raw records"}.get(arr.dtype.kind)
-    return f"{type(x).__name__} of dtype {arr.dtype}" + (f" ({kind})" if kind else "")
-
-
-# Arrays that are the controller's states or decisions: never boolean.
-_REAL_ONLY = ("states", "targets", "actions", "goals", "init", "state_fn's output",
-              "action_fn's output")
-
-
-def as_real_array(
-    x: Any, name: str, *, error: type[Exception] = InputError, expected: str = "array"
-) -> np.ndarray:
-    """``x`` as a float ndarray, refusing what is not real numbers.
-
-    Strings, objects and complex values are refused with ``error`` (the imaginary part is
-    never dropped silently); integers are converted, and so are booleans except for the
-    controller's states, targets, actions, goals and starting goals (``name`` one of
-    ``_REAL_ONLY``), where a boolean array is a mask passed by mistake. ``expected`` names
-    what was wanted in the message ("array", "matrix", ...).
-    """
-    try:
-        raw = np.asarray(x)
-    except (TypeError, ValueError) as err:  # ragged nested lists
-        raise error(
-            f"{name} must be a real numeric {expected} (floats), got {type(x).__name__} that "
-            f"is not a regular array ({str(err).rstrip('.')}); give every row the same length."
-        ) from err
-    if raw.dtype.kind == "b" and name in _REAL_ONLY:
-        what = name.split("'")[0]
-        raise error(
-            f"{name} is a boolean array, but the controller's {what} are real numbers; if "
-            f"True/False are meant as 1/0, convert with .astype(float)."
-        )
-    if raw.dtype.kind == "c":
-        raise error(
-            f"{name} must be real, got {_what(x, raw)}; pass the real part explicitly "
-            f"(np.real) if the imaginary part is meant to be zero."
-        )
-    if raw.dtype.kind not in "biuf":
-        if raw.dtype.kind == "O":
-            try:
-                conv = raw.astype(float)
-            except (TypeError, ValueError):
-                conv = None
-            if conv is not None:
-                return conv
-        hint = ("parse text into numbers before passing it" if raw.dtype.kind in "US"
-                else "convert it to numbers first")
-        raise error(
-            f"{name} must be a real numeric {expected} (floats), got {_what(x, raw)}; {hint}."
-        )
-    return raw.astype(float, copy=False)
 
 
 def as_batch(x: Any, name: str, width: int, n: int | None = None) -> np.ndarray:
@@ -260,12 +203,8 @@ def check_threads(threads: Any) -> int | None:
     """``threads`` as a positive int (None passes through), or an InputError."""
     if threads is None:
         return None
-    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
-        raise InputError(
-            f"threads must be a positive integer (or None for OMP_NUM_THREADS / all cores), "
-            f"got {threads!r}."
-        )
-    return int(threads)
+    return positive_int(threads, "threads",
+                        hint=" (or None for OMP_NUM_THREADS / all cores)")
 
 
 @contextlib.contextmanager

@@ -20,6 +20,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from ohio_opt._validation import horizon as check_horizon
 from ohio_opt.datasets import HighLevelDataset, scale, unscale
 from ohio_opt.errors import InputError
 from ohio_opt.hierarchy import Hierarchy
@@ -253,9 +254,7 @@ class HierarchicalAgent:
         deterministic: bool = True,
         batched: bool = False,
     ) -> None:
-        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
-            raise InputError(f"horizon must be a positive int; got {horizon!r}")
-        self.horizon = int(horizon)
+        self.horizon = check_horizon(horizon)
         self._high = _policy_fn(high_level_policy, deterministic)
         self.low_level_policy = low_level_policy
         self._low = LowLevelCall(low_level_policy)

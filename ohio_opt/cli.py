@@ -95,6 +95,7 @@ from typing import Any
 
 import numpy as np
 
+from ._validation import horizon as check_horizon
 from ._version import __version__
 from .datasets import HighLevelDataset, Trajectories, npz_path
 from .errors import InputError, OhioError
@@ -196,11 +197,7 @@ def _controller(spec: str) -> dict[str, Any]:
             f"with 'policy' and optionally 'dynamics', 'horizon' and relabel options (known "
             f"keys: {list(CONTROLLER_KEYS)}), got {type(out).__name__}."
         )
-    if horizon is not None and (
-        isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1
-    ):
-        raise InputError(f"{spec} states horizon {horizon!r}; it must be a positive integer.")
-    stated["horizon"] = None if horizon is None else int(horizon)
+    stated["horizon"] = None if horizon is None else check_horizon(horizon, f"{spec} states a")
     options = stated.get("options")
     if options is not None and not isinstance(options, Mapping):
         raise InputError(

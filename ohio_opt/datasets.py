@@ -24,6 +24,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from ._files import atomic_write
+from ._validation import is_real
 from .errors import DatasetError
 
 __all__ = ["Trajectories", "HighLevelDataset"]
@@ -517,8 +518,7 @@ class HighLevelDataset(_Dataset):
         goal. A goal with an undetermined component (``inf``) gets weight 0. Without a
         ``goal_std`` field, or where every variance is unknown (NaN), the weights are all 1.
         """
-        if not (isinstance(floor, int | float | np.floating) and np.isfinite(floor)
-                and floor > 0):
+        if not (is_real(floor) and np.isfinite(floor) and floor > 0):
             raise DatasetError(f"floor must be a positive finite number, got {floor!r}.")
         n = len(self)
         if "goal_std" not in self._data or n == 0:

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from ohio_opt._validation import positive_int
 from ohio_opt.errors import InputError
 
 __all__ = ["EvaluationResult", "evaluate", "normalised_score", "LearningCurve", "VIOLATIONS_KEY"]
@@ -277,8 +278,7 @@ def evaluate(
     -------
     EvaluationResult
     """
-    if episodes < 1:
-        raise InputError(f"episodes must be at least 1; got {episodes}")
+    positive_int(episodes, "episodes")
     if reference is not None:
         normalised_score(reference, reference)  # refuses a reference the score cannot use
     if backend not in ("local", "ray"):

@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from ._batch import as_real_array
+from ._validation import bounds
+from ._validation import horizon as check_horizon
+from .declarations import Dynamics, ExplicitPolicy, ImplicitPolicy
 from .errors import InputError
 from .inverse import Inverse, derive_inverse
-from .symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
 
 __all__ = ["Hierarchy"]
 
@@ -120,10 +121,7 @@ class Hierarchy:
                 f"Hierarchy dynamics must be an ohio_opt.Dynamics, a sequence of them, or "
                 f"None (observed-action case), got {type(dyn).__name__}."
             )
-        h = self.horizon
-        if isinstance(h, bool) or not isinstance(h, int | np.integer) or h < 1:
-            raise InputError(f"Hierarchy horizon must be a positive integer, got {h!r}.")
-        object.__setattr__(self, "horizon", int(h))
+        object.__setattr__(self, "horizon", check_horizon(self.horizon, "Hierarchy"))
         if isinstance(ctrl, Sequence) and len(ctrl) != self.horizon:
             raise InputError(
                 f"Hierarchy controller has {len(ctrl)} policies but horizon={self.horizon}; "
@@ -164,28 +162,11 @@ class Hierarchy:
             return
         if lo is None or hi is None:
             raise InputError("Hierarchy needs both goal_low and goal_high, or neither.")
-        n = self.n_goal
-        out = []
-        for name, b in (("goal_low", lo), ("goal_high", hi)):
-            arr = as_real_array(b, f"Hierarchy {name}", expected=f"scalar or length-{n} array")
-            if arr.ndim == 0:
-                arr = np.full(n, float(arr))
-            if arr.shape != (n,):
-                raise InputError(
-                    f"Hierarchy {name} has shape {arr.shape} but the goal has {n} "
-                    f"component(s); pass a scalar or an array of length {n}."
-                )
-            arr = arr.astype(np.float64, copy=True)
+        out = bounds(lo, hi, self.n_goal, names=("goal_low", "goal_high"), owner="Hierarchy",
+                     label="Hierarchy goal bounds")
+        for name, arr in zip(("goal_low", "goal_high"), out, strict=True):
             arr.setflags(write=False)
-            out.append(arr)
-        if not (np.all(np.isfinite(out[0])) and np.all(np.isfinite(out[1]))
-                and np.all(out[1] >= out[0])):
-            raise InputError(
-                f"Hierarchy goal bounds need finite goal_low <= goal_high in every "
-                f"component, got {out[0]} and {out[1]}."
-            )
-        object.__setattr__(self, "goal_low", out[0])
-        object.__setattr__(self, "goal_high", out[1])
+            object.__setattr__(self, name, arr)
 
     @property
     def n_goal(self) -> int:

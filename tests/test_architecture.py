@@ -1,4 +1,4 @@
-"""The layers' arrows (README, "Layout"): who may import whom, and a torch-free core."""
+"""The layers' arrows (docs/layout.md): who may import whom, and a torch-free core."""
 
 from __future__ import annotations
 
@@ -9,6 +9,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TORCH_ALLOWED = ("ohio_opt/rl/", "solvers/torch_layers.py")
+# Domain modules that run their own torch loop where ``ohio_opt.rl`` has no entry point:
+# robosuite's online SAC experts checkpoint SAC's state with ``torch.save``/``torch.load``
+# and hand sampled batches to ``SAC.update_sampled`` as tensors. They import torch inside
+# functions only, so importing the domain package stays torch-free.
+TORCH_INSIDE_FUNCTIONS = ("problems/robosuite/sac_experts.py",)
 
 
 def imports(path: Path) -> list[str]:
@@ -50,14 +55,47 @@ def test_models_do_not_import_problems():
             assert not name.startswith("ohio_opt.problems"), f"{f}: {name}"
 
 
+def module_level_imports(path: Path) -> list[str]:
+    """The imports ``path`` runs when it is imported: outside every function body."""
+    out: list[str] = []
+
+    def visit(node: ast.AST) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                continue
+            if isinstance(child, ast.Import):
+                out.extend(a.name for a in child.names)
+            elif isinstance(child, ast.ImportFrom):
+                out.append("." * child.level + (child.module or ""))
+            visit(child)
+
+    visit(ast.parse(path.read_text(), filename=str(path)))
+    return out
+
+
 def test_torch_only_where_allowed():
     for folder in ("ohio_opt", "solvers", "models", "problems"):
         for f in py_files(folder):
             rel = f.relative_to(ROOT).as_posix()
             if rel.startswith(TORCH_ALLOWED):
                 continue
-            for name in imports(f):
+            lazy = rel in TORCH_INSIDE_FUNCTIONS
+            for name in module_level_imports(f) if lazy else imports(f):
                 assert name.split(".")[0] != "torch", f"{rel} imports torch"
+    for rel in TORCH_INSIDE_FUNCTIONS:  # each entry still needs its exception
+        assert "torch" in {n.split(".")[0] for n in imports(ROOT / rel)}, (
+            f"{rel} no longer imports torch: drop it from TORCH_INSIDE_FUNCTIONS")
+
+
+def test_module_level_imports_skip_function_bodies():
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        f = Path(tmp) / "m.py"
+        f.write_text("import os\nif True:\n    import json\n"
+                     "def g():\n    import torch\nclass C:\n    import re\n")
+        assert module_level_imports(f) == ["os", "json", "re"]
+        assert "torch" in imports(f)
 
 
 def test_import_ohio_opt_is_torch_free():
@@ -162,7 +200,7 @@ def test_import_graph_finds_a_loop():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": set()}) is None
     graph = import_graph()
-    assert "ohio_opt.inverse.base" in graph["ohio_opt.inverse.derive"]
+    assert "ohio_opt.inverse.contract" in graph["ohio_opt.inverse.derive"]
     assert "ohio_opt.solvers" in graph["ohio_opt.inverse.implicit"]
     # Function-level imports count, in every package (relabel's Ray path, a domain's).
     assert "ohio_opt._sharding" in graph["ohio_opt.relabel"]
@@ -254,7 +292,9 @@ def test_public_surface_is_exactly_the_listed_names():
 
 def test_import_ohio_opt_leaves_out_gymnasium_and_the_implicit_methods():
     code = ("import sys, ohio_opt; print(sorted(m for m in ('torch', 'gymnasium', "
-            "'scipy.sparse', 'cvxpy', 'ohio_opt.inverse.implicit') if m in sys.modules))")
+            "'scipy.sparse', 'cvxpy', 'ohio_opt.inverse.implicit', "
+            "'ohio_opt.declarations.forward', 'ohio_opt.declarations.from_cvxpy') "
+            "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)
     assert out.stdout.strip() == "[]"
@@ -267,3 +307,88 @@ def test_the_method_table_names_match_METHODS():
     for m in registry():
         assert m.controllers in ("explicit", "implicit")
         assert callable(m.applies_to) and m.Settings is not None
+
+
+# ------------------------------------------------------------------ where things live
+
+
+def test_the_declarations_are_one_subpackage_and_the_old_paths_are_gone():
+    import ohio_opt
+    from ohio_opt import declarations
+
+    for name in ("Dynamics", "ExplicitPolicy", "ImplicitPolicy"):
+        cls = getattr(ohio_opt, name)
+        assert cls.__module__.startswith("ohio_opt.declarations."), (name, cls.__module__)
+        assert getattr(declarations, name) is cls
+    # The boxes of the data flow, one module each.
+    for box in ("dynamics", "explicit", "implicit", "from_cvxpy", "forward"):
+        assert (ROOT / "ohio_opt" / "declarations" / f"{box}.py").is_file(), box
+    # One concept, one file: the former homes hold nothing, not even a re-export.
+    for old in ("symbolic.py", "_cvxpy.py", "_implicit.py", "inverse/base.py"):
+        assert not (ROOT / "ohio_opt" / old).exists(), old
+    old_names = ("ohio_opt.symbolic", "ohio_opt._cvxpy", "ohio_opt._implicit",
+                 "ohio_opt.inverse.base")
+    users = sorted(
+        f"{f.relative_to(ROOT).as_posix()}: {name}"
+        for folder in ("ohio_opt", "solvers", "models", "problems", "examples", "benchmarks",
+                       "tests")
+        for f in py_files(folder) if f.name != "test_architecture.py"
+        for name in imports(f)
+        if name in old_names or name.startswith(tuple(n + "." for n in old_names)))
+    assert users == [], users
+
+
+def test_inverse_shared_pieces_live_in_one_module_each():
+    from ohio_opt.inverse import contract, identifiability, priors, result
+
+    assert result.InverseResult.__module__ == "ohio_opt.inverse.result"
+    assert contract.InverseMethod.__module__ == "ohio_opt.inverse.contract"
+    assert contract.Batch.__module__ == "ohio_opt.inverse.contract"
+    assert identifiability.jacobian_rank.__module__ == "ohio_opt.inverse.identifiability"
+    assert priors.goal_uncertainty.__module__ == "ohio_opt.inverse.priors"
+
+
+def _hand_rolled_int_checks(source: str) -> list[int]:
+    """Lines of ``source`` that refuse a value with their own positive-integer check: an ``if``
+    whose test combines ``isinstance(x, bool)``, ``isinstance(x, int ...)`` and a comparison
+    with a number, and whose body raises (the check ``ohio_opt._validation`` owns)."""
+    lines = []
+    for node in ast.walk(ast.parse(source)):
+        if not (isinstance(node, ast.If) and any(isinstance(s, ast.Raise) for s in node.body)):
+            continue
+        kinds = set()
+        for sub in ast.walk(node.test):
+            if (isinstance(sub, ast.Call) and isinstance(sub.func, ast.Name)
+                    and sub.func.id == "isinstance" and len(sub.args) == 2):
+                text = ast.unparse(sub.args[1])
+                if "bool" in text:
+                    kinds.add("bool")
+                if "int" in text.replace("bool", ""):
+                    kinds.add("int")
+            elif isinstance(sub, ast.Compare) and any(
+                    isinstance(c, ast.Constant) and isinstance(c.value, int)
+                    for c in sub.comparators):
+                kinds.add("compare")
+        if kinds == {"bool", "int", "compare"}:
+            lines.append(node.lineno)
+    return sorted(set(lines))
+
+
+# Files that still check integers by hand, each to move to ohio_opt._validation; the test
+# fails once one is clean, so the entry does not outlive it.
+KNOWN_HAND_ROLLED = {"ohio_opt/rl/base.py", "ohio_opt/rl/utils.py"}
+
+
+def test_positive_integer_checks_live_in_one_module():
+    # The checker itself: it finds the pattern, and not a type test that refuses nothing.
+    bad = "if isinstance(n, bool) or not isinstance(n, int) or n < 1:\n    raise ValueError(n)\n"
+    assert _hand_rolled_int_checks(bad) == [1]
+    assert _hand_rolled_int_checks(bad.replace("raise ValueError(n)", "n = 1")) == []
+    core = [f for f in py_files("ohio_opt") if f.name != "_validation.py"]
+    found = {f.relative_to(ROOT).as_posix(): _hand_rolled_int_checks(f.read_text())
+             for f in core}
+    found = {k: v for k, v in found.items() if v}
+    for known in KNOWN_HAND_ROLLED:
+        assert known in found, f"{known} is clean: drop it from KNOWN_HAND_ROLLED"
+    rest = {k: v for k, v in found.items() if k not in KNOWN_HAND_ROLLED}
+    assert not rest, f"hand-rolled integer checks (use ohio_opt._validation): {rest}"

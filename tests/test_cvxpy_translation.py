@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import ohio_opt as oo
-from ohio_opt._cvxpy import _shape2, _Translator
+from ohio_opt.declarations.from_cvxpy import _shape2, _Translator
 from ohio_opt.errors import DeclarationError
 
 # The leaves every case is built from: variables and parameters of each shape.

@@ -153,7 +153,7 @@ def test_shared_symbols_are_refused_for_both_kinds(kind):
 
 @pytest.mark.parametrize("kind", [ca.SX, ca.MX])
 def test_finite_constant_check_finds_nan_and_misplaced_inf(kind):
-    from ohio_opt.symbolic import check_finite_constants
+    from ohio_opt.declarations import check_finite_constants
 
     s, u = kind.sym("s", 2), kind.sym("u", 2)
     good = ca.DM([[-1.0, -1.2]]) @ (s - u)

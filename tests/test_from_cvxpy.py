@@ -390,7 +390,7 @@ def test_auxiliary_dual_lp_rank_counts_goal_directions_the_auxiliaries_absorb():
 
 
 def test_lp_auxiliary_rank_on_small_matrices():
-    from ohio_opt.inverse.base import lp_auxiliary_rank
+    from ohio_opt.inverse.identifiability import lp_auxiliary_rank
 
     B, A = np.eye(2), np.array([[0.0], [1.0]])
     one = np.ones((1, 2), dtype=bool)

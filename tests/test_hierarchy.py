@@ -268,7 +268,7 @@ def test_the_agent_refuses_a_dataset_of_another_hierarchy():
 
 def test_the_agent_horizon_refuses_a_boolean():
     policy, _ = controller()
-    with pytest.raises(InputError, match="horizon must be a positive int; got True"):
+    with pytest.raises(InputError, match="horizon must be a positive integer, got True"):
         oo.HierarchicalAgent(Policy(), policy, True)
 
 

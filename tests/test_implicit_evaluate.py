@@ -76,7 +76,7 @@ def test_qp_matches_cvxpy_and_kkt_forward(weight_param):
     prob, s, u, w, a = tracking_qp(weight_param)
     pol = oo.ImplicitPolicy.from_cvxpy(prob, state=s, goal=u, action=a)
     assert pol.problem_class == "qp"
-    from ohio_opt._implicit import QPStep, forward_solver
+    from ohio_opt.declarations.forward import QPStep, forward_solver
 
     try:
         QPStep(pol)

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from ohio_opt._validation import positive_int
 from ohio_opt.errors import InputError
 
 __all__ = [
@@ -77,11 +78,8 @@ class Convergence:
 def validation_interval(total: int, points: int = VALIDATION_POINTS) -> int:
     """Updates (or episodes) between two validations so that ``total`` gives ``points``
     of them (the last one at ``total``): ``ceil(total / points)``, at least 1."""
-    if isinstance(total, bool) or not isinstance(total, int) or total < 1:
-        raise InputError(f"total must be a positive number of updates or episodes; got "
-                         f"{total!r}.")
-    if isinstance(points, bool) or not isinstance(points, int) or points < 1:
-        raise InputError(f"points must be a positive integer; got {points!r}.")
+    positive_int(total, "total", hint=" (a number of updates or episodes)")
+    positive_int(points, "points")
     return max(1, math.ceil(total / points))
 
 

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ohio_opt._validation import positive_int
 from ohio_opt.errors import InputError
 
 from .cells import Cell
@@ -213,8 +214,7 @@ def run_cells(cells: Sequence[Cell], *, backend: str = "local", address: str | N
         raise InputError(f"backend must be one of {BACKENDS}; got {backend!r}.")
     if device not in ("cpu", "cuda"):
         raise InputError(f"device must be 'cpu' or 'cuda'; got {device!r}.")
-    if cpus_per_cell < 1:
-        raise InputError(f"cpus_per_cell must be at least 1; got {cpus_per_cell}.")
+    positive_int(cpus_per_cell, "cpus_per_cell")
     if address is not None and backend != "ray":
         raise InputError("address joins a Ray cluster; pass backend='ray' with it.")
     st = store if isinstance(store, Store) else Store(store)

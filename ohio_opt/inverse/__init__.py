@@ -8,12 +8,14 @@
 - ``implicit``, ``auxiliary_lp``: the methods for implicit policies (``dual_lp``, ``kkt``);
 - ``trajectory``: the trajectory-level inverse behind ``Inverse.solve_trajectory`` (the
   windows of one episode solved jointly under a smoothness prior);
-- ``base``: the contract every method shares, ``InverseResult``, and the goal prior and
-  Laplace uncertainty every method reports through it.
+- ``contract``: what every method shares (``InverseMethod``, ``MethodSettings``,
+  ``Batch``); ``result``: ``InverseResult``; ``identifiability``: the rank of the goal the
+  data determine; ``priors``: goal priors, the noise weighting and the Laplace uncertainty
+  every method reports (``base`` re-exports all four, as before the split).
 """
 
-from .base import InverseResult
 from .derive import METHODS, Inverse, derive_inverse, registry, warn_if_unidentifiable
+from .result import InverseResult
 
 __all__ = ["derive_inverse", "Inverse", "InverseResult", "METHODS", "registry",
            "warn_if_unidentifiable"]

@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from .._validation import check_positive_int, check_real
 from ..errors import InputError
-from .base import MethodSettings, check_positive_int, check_real
+from .contract import MethodSettings
 
 __all__ = ["AdamFields", "batched_adam", "ADAM_BETA1", "ADAM_BETA2", "ADAM_EPS"]
 

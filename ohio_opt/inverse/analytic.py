@@ -21,21 +21,12 @@ from typing import Any
 
 import numpy as np
 
+from .._validation import check_real
 from .adam import AdamFields, batched_adam
-from .base import (
-    Batch,
-    InverseMethod,
-    InverseResult,
-    MethodSettings,
-    check_real,
-    goal_uncertainty,
-    initial_goals,
-    jacobian_rank,
-    prior_converged,
-    stationary_converged,
-    tolerance_of,
-    whitener,
-)
+from .contract import Batch, InverseMethod, MethodSettings, initial_goals, tolerance_of
+from .identifiability import jacobian_rank, stationary_converged
+from .priors import goal_uncertainty, prior_converged, whitener
+from .result import InverseResult
 
 __all__ = ["Analytic", "RegularisedAnalytic", "AnalyticSettings", "RegularisedAnalyticSettings"]
 

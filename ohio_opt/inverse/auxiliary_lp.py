@@ -33,11 +33,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .._implicit import LPForward, warn_failed_rows
+from ..declarations.forward import LPForward, warn_failed_rows
 from ..errors import InverseError
-from .base import Batch, InverseResult, lp_auxiliary_rank
+from .contract import Batch
+from .identifiability import lp_auxiliary_rank
 from .implicit import DualLPSettings, InverseLPMethod, lp_forward, lp_steps, with_ranges
 from .problem import ImplicitMap, _index_of
+from .result import InverseResult
 
 __all__ = ["AuxiliaryDualLP"]
 

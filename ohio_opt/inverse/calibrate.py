@@ -30,9 +30,12 @@ import casadi as ca
 import numpy as np
 
 from .._batch import BatchedFunction, ParamLayout, as_real_array
+from .._validation import check_positive_int, check_real
 from ..errors import IdentifiabilityWarning, InputError
-from .base import Batch, InverseResult, check_positive_int, check_real, whitener
+from .contract import Batch
 from .derive import Inverse, derive_inverse
+from .priors import whitener
+from .result import InverseResult
 
 __all__ = ["calibrate", "CalibrationResult", "CalibratedInverse", "LOSSES"]
 
@@ -681,7 +684,7 @@ class _Projection:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", IdentifiabilityWarning)
             if self.implicit:
-                from .._implicit import solver_output
+                from ..declarations.forward import solver_output
 
                 with solver_output("calibrate"):
                     res = inv._impl.solve(b)
@@ -721,7 +724,7 @@ class _Projection:
         goals = res.goals
         u = np.where(np.isfinite(goals), goals, 0.0)
         if self.implicit:
-            from .._implicit import solver_output
+            from ..declarations.forward import solver_output
 
             with solver_output("calibrate"):
                 y, Ju, Jt = self.jac(b.z, u.T, *b.p)
@@ -861,7 +864,7 @@ class _Projection:
         rank, null, C, free = _identifiability(M, P)
         ny = r.shape[1]
         used = w > 0
-        from .base import jacobian_rank
+        from .identifiability import jacobian_rank
 
         goal_rank = jacobian_rank(Ju[used]) if used.any() else np.zeros(0, dtype=int)
         dof = float(used.sum() * ny - np.sum(np.maximum(goal_rank, 0)) - rank)

@@ -22,9 +22,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import IdentifiabilityWarning, InverseError, MethodNotApplicableError
-from .base import Batch, InverseResult
+from .contract import Batch
 from .derive import Inverse
 from .problem import _index_of
+from .result import InverseResult
 
 __all__ = ["calibrate_lp", "LPCalibration"]
 

@@ -28,6 +28,9 @@ from typing import Any
 import numpy as np
 
 from .._batch import as_batch, as_real_array
+from .._validation import check_positive_int, check_real
+from .._validation import horizon as check_horizon
+from ..declarations import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from ..errors import (
     ConvergenceWarning,
     IdentifiabilityWarning,
@@ -35,18 +38,12 @@ from ..errors import (
     InverseError,
     MethodNotApplicableError,
 )
-from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from .analytic import Analytic, RegularisedAnalytic
-from .base import (
-    Batch,
-    InverseMethod,
-    InverseResult,
-    check_positive_int,
-    check_real,
-    prior_terms,
-)
+from .contract import Batch, InverseMethod
 from .numerical import CEM, Adam, GaussNewton
+from .priors import prior_terms
 from .problem import ForwardMap, ImplicitMap, compose, compose_implicit
+from .result import InverseResult
 
 __all__ = ["derive_inverse", "choose_method", "Inverse", "InverseResult", "METHODS",
            "registry", "warn_if_unidentifiable"]
@@ -529,13 +526,7 @@ def _warn_set_valued(result: InverseResult, converged: np.ndarray, n: int) -> No
 
 
 def _check_horizon(horizon: Any) -> int:
-    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer):
-        raise InverseError(f"horizon must be a positive integer, got {horizon!r}.")
-    if horizon < 1:
-        raise InverseError(
-            f"horizon must be at least 1 (low-level steps per high-level step), got {horizon}."
-        )
-    return int(horizon)
+    return check_horizon(horizon, error=InverseError)
 
 
 def _check_constants(policy: Any, dynamics: Any) -> None:

@@ -44,7 +44,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .._batch import BatchedFunction, as_real_array
-from .._implicit import (
+from .._validation import check_positive_int, check_real
+from ..declarations import Dynamics, ImplicitPolicy
+from ..declarations.forward import (
     LPData,
     LPForward,
     QPStep,
@@ -57,20 +59,11 @@ from .._implicit import (
     warn_failed_rows,
 )
 from ..errors import InputError, InverseError, MethodNotApplicableError
-from ..symbolic import Dynamics, ImplicitPolicy
-from .base import (
-    Batch,
-    InverseMethod,
-    InverseResult,
-    MethodSettings,
-    check_positive_int,
-    check_real,
-    jacobian_rank,
-    lp_tight_rank,
-    tolerance_of,
-)
+from .contract import Batch, InverseMethod, MethodSettings, tolerance_of
+from .identifiability import jacobian_rank, lp_tight_rank
 from .numerical import GaussNewton, GaussNewtonSettings
 from .problem import ForwardMap, ImplicitMap, _index_of
+from .result import InverseResult
 
 __all__ = ["DualLP", "DualLPSettings", "KKT", "KKTSettings", "lp_reason"]
 

@@ -24,25 +24,13 @@ from typing import Any
 import numpy as np
 
 from .._batch import as_real_array
+from .._validation import check_positive_int, check_real
 from ..errors import InputError
 from .adam import AdamFields, batched_adam
-from .base import (
-    RANK_RTOL,
-    Batch,
-    InverseMethod,
-    InverseResult,
-    MethodSettings,
-    check_positive_int,
-    check_real,
-    goal_box,
-    goal_uncertainty,
-    initial_goals,
-    jacobian_rank,
-    prior_converged,
-    stationary_converged,
-    tolerance_of,
-    whitener,
-)
+from .contract import Batch, InverseMethod, MethodSettings, goal_box, initial_goals, tolerance_of
+from .identifiability import RANK_RTOL, jacobian_rank, stationary_converged
+from .priors import goal_uncertainty, prior_converged, whitener
+from .result import InverseResult
 
 __all__ = [
     "GaussNewton",

@@ -22,8 +22,8 @@ import casadi as ca
 import numpy as np
 
 from .._batch import BatchedFunction, ParamLayout
+from ..declarations import Dynamics, ExplicitPolicy, ImplicitPolicy
 from ..errors import DeclarationError, InverseError
-from ..symbolic import Dynamics, ExplicitPolicy, ImplicitPolicy
 
 __all__ = ["ForwardMap", "ImplicitMap", "compose", "compose_implicit"]
 
@@ -323,7 +323,7 @@ class ImplicitMap(MapSizes):
     @cached_property
     def casadi(self) -> ForwardMap:
         """The same map with each problem solved by a CasADi solver (differentiable)."""
-        from .._implicit import solver_function
+        from ..declarations.forward import solver_function
 
         return compose(list(self.policies), None if self.dynamics is None
                        else list(self.dynamics), self.horizon, policy_function=solver_function)

@@ -26,17 +26,11 @@ import numpy as np
 from scipy.linalg import solveh_banded
 
 from ..errors import MethodNotApplicableError
-from .base import (
-    Batch,
-    InverseMethod,
-    InverseResult,
-    goal_box,
-    goal_uncertainty,
-    jacobian_rank,
-    tolerance_of,
-    whitener,
-)
+from .contract import Batch, InverseMethod, goal_box, tolerance_of
+from .identifiability import jacobian_rank
 from .numerical import DAMPING_DECREASE, DAMPING_INCREASE, DAMPING_MAX, _Evaluator
+from .priors import goal_uncertainty, whitener
+from .result import InverseResult
 
 __all__ = ["solve_joint", "block_tridiagonal_solve", "marginal_precision"]
 

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from .._batch import check_threads, thread_limit
+from .._validation import is_real, positive_int
 from ..datasets import HighLevelDataset, Trajectories, scale
 from ..errors import DatasetError, IdentifiabilityWarning, InputError
 from ..hierarchy import Hierarchy
@@ -397,18 +398,12 @@ def _check_options(inverse: Inverse, *, stride: Any, max_residual: Any, chunk_si
                    goal_covariance: Any, prior: Any, prior_weight: Any, action_fn: Any
                    ) -> None:
     """Refuse relabel options that cannot be used, saying what to do instead."""
-    if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or stride < 1:
-        raise InputError(f"stride must be a positive integer, got {stride!r}.")
+    positive_int(stride, "stride")
     if max_residual is not None and not (np.isfinite(max_residual) and max_residual >= 0):
         raise InputError(f"max_residual must be a finite number >= 0, got {max_residual!r}.")
-    if chunk_size is not None and (
-        isinstance(chunk_size, bool) or not isinstance(chunk_size, int | np.integer)
-        or chunk_size < 1
-    ):
-        raise InputError(
-            f"chunk_size must be a positive integer (or None to size chunks from the measured "
-            f"rate), got {chunk_size!r}."
-        )
+    if chunk_size is not None:
+        positive_int(chunk_size, "chunk_size",
+                     hint=" (or None to size chunks from the measured rate)")
     if backend not in ("local", "ray"):
         raise InputError(f"backend must be 'local' or 'ray', got {backend!r}.")
     if backend == "ray" and (checkpoint is not None or temporal_prior is not None):
@@ -418,9 +413,7 @@ def _check_options(inverse: Inverse, *, stride: Any, max_residual: Any, chunk_si
     if address is not None and backend != "ray":
         raise InputError("address joins a Ray cluster; pass backend='ray' with it.")
     if temporal_prior is not None and not (
-        isinstance(temporal_prior, int | float | np.integer | np.floating)
-        and not isinstance(temporal_prior, bool) and np.isfinite(temporal_prior)
-        and temporal_prior >= 0
+        is_real(temporal_prior) and np.isfinite(temporal_prior) and temporal_prior >= 0
     ):
         raise InputError(
             f"temporal_prior must be a finite number >= 0 (the weight of |g_k - g_(k-1)|^2), "

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from .._batch import as_real_array
+from .._validation import bounds
 from ..errors import InputError
 
 __all__ = ["SCALE_FENCE_IQR", "check_goal_bounds", "goal_scaling", "scaling_bounds"]
@@ -32,21 +32,8 @@ def check_goal_bounds(goal_bounds: Any, n_goal: int) -> tuple[np.ndarray, np.nda
             + (f" of length {len(goal_bounds)}." if isinstance(goal_bounds, tuple | list)
                else ".")
         )
-    out = []
-    for name, b in zip(("low", "high"), goal_bounds, strict=True):
-        arr = as_real_array(b, f"goal_bounds {name}", expected=f"scalar or length-{n_goal} array")
-        if arr.ndim == 0:
-            arr = np.full(n_goal, float(arr))
-        if arr.shape != (n_goal,):
-            raise InputError(
-                f"goal_bounds {name} has shape {arr.shape} but the goal has {n_goal} "
-                f"component(s); pass a scalar or an array of length {n_goal}."
-            )
-        out.append(arr.copy())
-    lo, hi = out
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi >= lo)):
-        raise InputError(f"goal_bounds need finite low <= high, got {lo} and {hi}.")
-    return lo, hi
+    return bounds(goal_bounds[0], goal_bounds[1], n_goal, owner="goal_bounds",
+                  label="goal_bounds")
 
 
 def scaling_bounds(goals: np.ndarray, converged: np.ndarray, n_goal: int

@@ -67,7 +67,7 @@ def test_goals_are_unscaled_from_minus_one_one():
 
 
 def test_hierarchical_agent_with_an_explicit_policy_reaches_the_optimum():
-    from ohio_opt.symbolic import ExplicitPolicy
+    from ohio_opt.declarations import ExplicitPolicy
 
     s, u = ca.SX.sym("s", 2), ca.SX.sym("u", 2)
     # Head for the goal, at most a unit-length action: with goal 0 this is the optimal

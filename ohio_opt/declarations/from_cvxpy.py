@@ -37,7 +37,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .errors import DeclarationError
+from ..errors import DeclarationError
 
 __all__ = ["translate_cvxpy", "SUPPORTED_ATOMS"]
 

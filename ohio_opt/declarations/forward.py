@@ -32,8 +32,8 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from ._batch import BatchedFunction, ParamLayout, as_batch
-from .errors import MethodNotApplicableError
+from .._batch import BatchedFunction, ParamLayout, as_batch
+from ..errors import MethodNotApplicableError
 
 __all__ = ["LPData", "LPForward", "QPStep", "lp_data", "lp_structure_reason",
            "solver_function", "forward_solver", "evaluate_implicit", "solver_output",
@@ -43,8 +43,8 @@ __all__ = ["LPData", "LPForward", "QPStep", "lp_data", "lp_structure_reason",
 class ImplicitDeclaration(Protocol):
     """What the forward solves read of a declared controller (``ImplicitPolicy``).
 
-    Typed by its shape, not by the class: ``symbolic`` imports this module (lazily, for
-    ``ImplicitPolicy.evaluate``), so this module does not import ``symbolic`` back.
+    Typed by its shape, not by the class: ``implicit`` imports this module (lazily, for
+    ``ImplicitPolicy.evaluate``), so this module does not import ``implicit`` back.
     """
 
     @property
