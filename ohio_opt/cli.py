@@ -454,7 +454,7 @@ def _cmd_results_table(args: argparse.Namespace) -> int:
 
 def _cmd_results_readme(args: argparse.Namespace) -> int:
     from .experiments import Store
-    from .experiments.readme import blocks, stale_blocks, update_blocks
+    from .experiments.readme import SUMMARY, blocks, stale_blocks, update_blocks
 
     store = Store(args.results)
     files = [Path(f) for f in args.file] if args.file else [
@@ -466,21 +466,21 @@ def _cmd_results_readme(args: argparse.Namespace) -> int:
             text = path.read_text()
         except OSError as err:
             raise InputError(f"cannot read {path}: {err}") from err
-        found = blocks(text)
+        found = len(blocks(text)) + (SUMMARY.search(text) is not None)  # the summary too
         if args.check:
             stale = stale_blocks(text, store)
-            lines += [(f"{path}: the results:{dom}:{preset} block differs from the store; "
-                       "run `ohio results readme` to regenerate it", True)
-                      for dom, preset in stale]
+            lines += [(f"{path}: the results:{dom}{':' + preset if preset else ''} block "
+                       "differs from the store; run `ohio results readme` to regenerate it",
+                       True) for dom, preset in stale]
             if not stale:
-                lines.append((f"{path}: {len(found)} result block(s) agree with the store",
+                lines.append((f"{path}: {found} result block(s) agree with the store",
                               False))
             status = max(status, 1 if stale else 0)
             continue
         new = update_blocks(text, store)
         if new != text:
             path.write_text(new)
-        lines.append((f"{path}: {len(found)} result block(s) regenerated", False))
+        lines.append((f"{path}: {found} result block(s) regenerated", False))
     for line, to_stderr in lines:
         print(line, file=sys.stderr if to_stderr else sys.stdout)
     return status

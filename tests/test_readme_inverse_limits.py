@@ -1,4 +1,5 @@
-"""The README's "What an inverse can and cannot tell" block runs and says what it claims."""
+"""docs/inverse_limits.md (what an inverse can and cannot tell): its block runs and says what
+it claims."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import numpy as np
 
 import ohio_opt as oo
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[1] / "docs" / "inverse_limits.md"
 
 
 def _block() -> str:

@@ -145,3 +145,27 @@ def test_an_interrupted_run_says_how_to_continue_and_keeps_what_finished(tmp_pat
     assert main(["run", "toy", "--preset", "quick", "--address", "ray://head:10001",
                  "--results", res]) == 2
     assert "pass --backend ray with it" in capsys.readouterr().err
+
+
+def test_the_summary_block_is_checked_counted_and_regenerated(tmp_path, capsys):
+    res = tmp_path / "results"
+    assert main(["run", "toy", "--preset", "quick", "--results", str(res), "--quiet"]) == 0
+    (res / "toy").mkdir(exist_ok=True)
+    (res / "toy" / "README.md").write_text("<!-- results:toy:quick begin -->\nx\n"
+                                           "<!-- results:toy:quick end -->\n")
+    assert main(["results", "readme", "--file", str(res / "toy" / "README.md"),
+                 "--results", str(res)]) == 0
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- results:summary begin -->\nSTALE\n<!-- results:summary end -->\n")
+    capsys.readouterr()
+    assert main(["results", "readme", "--check", "--file", str(readme),
+                 "--results", str(res)]) == 1
+    assert "results:summary block differs" in capsys.readouterr().err
+    assert main(["results", "readme", "--file", str(readme), "--results", str(res)]) == 0
+    assert "1 result block(s) regenerated" in capsys.readouterr().out
+    text = readme.read_text()
+    assert "STALE" not in text and "| toy | `quick` |" in text
+    assert "(results/toy/README.md)" in text
+    assert main(["results", "readme", "--check", "--file", str(readme),
+                 "--results", str(res)]) == 0
+    assert "1 result block(s) agree" in capsys.readouterr().out

@@ -338,8 +338,8 @@ def test_bad_arguments_say_what_to_do():
     assert res.inverse.param_names == ("kd",)
 
 
-def test_readme_calibration_snippet_runs():
-    text = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+def test_docs_calibration_snippet_runs():
+    text = (Path(__file__).resolve().parents[2] / "docs" / "calibrate.md").read_text()
     blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "oo.calibrate(" in b]
     assert len(blocks) == 1
     scope: dict = {}
