@@ -13,7 +13,8 @@ warning when some goals did not converge or are not determined. Extra
 per-transition fields named in ``carry`` are copied from each kept window's first row.
 Goal priors (``prior=``, ``prior_weight=``) and the trajectory-level inverse
 (``temporal_prior=``) are passed to the inverse; the goals' Laplace standard deviations
-become the field ``goal_std`` (the noise variance pooled over the whole dataset).
+become the field ``goal_std`` (the noise variance pooled over the dataset's converged
+windows).
 
 :func:`relabel` orchestrates; the ideas live beside it: the windows and what the inverse
 is given for each (``_windows``), solving them in chunks with checkpoints (``_chunks``),
@@ -189,8 +190,9 @@ def relabel(
         Recorded in ``metadata["trajectory"]``.
     noise_variance : float, optional
         A known ``sigma^2`` of the target noise for ``goal_std``; by default it is pooled
-        over the whole dataset, ``sum residual^2 / sum residual_dof`` (or 1 where the
-        inverse's ``covariance`` setting gives the target noise).
+        over the whole dataset's converged windows, ``sum residual^2 / sum residual_dof``
+        (over every finite one where none converged; 1 where the inverse's ``covariance``
+        setting gives the target noise).
     goal_covariance : bool
         Also export the full ``(N, n_goal, n_goal)`` goal covariance as the field
         ``goal_covariance`` (``goal_std`` is exported whenever the method reports it).

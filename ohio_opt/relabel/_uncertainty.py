@@ -2,8 +2,10 @@
 
 Without a known noise variance every chunk reports unit-variance spreads (Laplace standard
 deviations and covariances of the goals); they are scaled here by the variance pooled over
-the whole dataset, ``sum residual^2 / sum residual_dof``. Where the inverse whitens the
-targets by their covariance the spreads are already in units of the noise.
+the whole dataset, ``sum residual^2 / sum residual_dof`` over the converged windows (over
+every finite one where none converged), as the inverse pools it within one call. Where
+the inverse whitens the targets by their covariance the spreads are already in units of
+the noise.
 """
 
 from __future__ import annotations
@@ -59,8 +61,13 @@ class Uncertainty:
         if self.pool:
             res, dof = np.asarray(result.residual), np.asarray(result.residual_dof)
             fin = np.isfinite(res)
-            denom = float(np.sum(dof[fin]))
-            sigma2 = (float(np.sum(res[fin] ** 2)) / denom if denom > 1e-9 * max(1, res.size)
+            # As the inverse pools it: over the converged windows (a goal that did not
+            # converge leaves a residual that is not noise), over every finite one where
+            # none converged.
+            conv = fin & np.asarray(result.converged, dtype=bool)
+            rows = conv if conv.any() else fin
+            denom = float(np.sum(dof[rows]))
+            sigma2 = (float(np.sum(res[rows] ** 2)) / denom if denom > 1e-9 * max(1, res.size)
                       else float("nan"))
             source = "estimated"
             std = result.goal_std * np.sqrt(sigma2)

@@ -75,3 +75,55 @@ def test_analytic_least_squares_goals_converge_under_noise():
     res = inv.solve(S, actions=A)
     assert res.converged[20:].mean() >= 0.99 and not res.converged[:20].any()
     assert abs(res.noise_variance[0] / SIGMA**2 - 1) < 0.1
+
+
+def _unicycle_episodes(n: int, seed: int, outliers: float):
+    """One three-step episode per window (the controller's goal held), target noise on the
+    last state and a heading no goal reaches on ``outliers`` of them."""
+    S, G = windows(n, seed=seed)
+    obs = np.empty((n, HORIZON, 3))
+    act = np.empty((n, HORIZON, 2))
+    s = S.copy()
+    for k in range(HORIZON):
+        d = G - s[:, :2]
+        err = np.arctan2(d[:, 1], d[:, 0]) - s[:, 2]
+        err = np.arctan2(np.sin(err), np.cos(err))
+        a = np.column_stack([np.tanh(np.hypot(d[:, 0], d[:, 1])),
+                             np.clip(2.0 * err, -1.5, 1.5)])
+        obs[:, k], act[:, k] = s, a
+        s = s + 0.1 * np.column_stack([a[:, 0] * np.cos(s[:, 2]), a[:, 0] * np.sin(s[:, 2]),
+                                       a[:, 1]])
+    nxt = np.concatenate([obs[:, 1:], s[:, None]], axis=1)
+    rng = np.random.default_rng(seed + 1)
+    nxt[:, -1] += SIGMA * rng.standard_normal((n, 3))
+    bad = rng.random(n) < outliers
+    nxt[bad, -1, 2] += 1.0
+    ends = np.zeros((n, HORIZON), bool)
+    ends[:, -1] = True
+    data = oo.Trajectories(
+        observations=obs.reshape(-1, 3), actions=act.reshape(-1, 2),
+        rewards=np.zeros(n * HORIZON), next_observations=nxt.reshape(-1, 3),
+        terminals=np.zeros(n * HORIZON, bool), timeouts=ends.reshape(-1))
+    return data, S, nxt[:, -1], bad
+
+
+def test_relabel_pools_the_noise_over_the_converged_windows():
+    """relabel pools the noise variance as the inverse does, over the converged windows:
+    the outlier windows' residuals (about 1 rad against a noise of 1e-3) stay out of it
+    (before, every finite residual entered and the variance came out 14,500 times too
+    large)."""
+    pol, dyn = unicycle()
+    inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
+    data, S, Y, bad = _unicycle_episodes(300, seed=5, outliers=0.05)
+    assert bad.sum() >= 5
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
+        direct = inv.solve(S, Y)
+        high = oo.relabel(data, inv, progress=False)
+    meta = high.metadata["uncertainty"]
+    assert meta["noise_variance_source"] == "estimated"
+    assert abs(meta["noise_variance"] / SIGMA**2 - 1) < 0.25
+    # Within a few per cent of one call's estimate: the stationarity rule judges an
+    # outlier against its chunk's median noise, so a row near the cut may fall either way.
+    np.testing.assert_allclose(meta["noise_variance"], direct.noise_variance[0], rtol=0.05)
+    assert not high["converged"][bad].any()
