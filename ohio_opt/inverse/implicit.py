@@ -24,7 +24,10 @@ CasADi 3.8 its solution sensitivities come back as zeros.)
 Set-valued inverses. Where a constraint holds the observed action, a whole range of
 goals gives it. ``kkt`` (batched QPs, observed-action case) reads the rank off the
 reduced sensitivity on the observation's active set and fills ``goal_range`` with a
-ratio test on the multipliers and slacks (``observed_identifiability``); it also inverts
+ratio test on the multipliers and slacks (``observed_identifiability``); in the state
+case it does the same on the window rolled out at the recovered goal (its states and
+actions, ``_BatchedQPMap.rollout``), keeping the smaller of that rank and the state
+Jacobian's. It also inverts
 the relaxed QPs that drop the constraints the observed action leaves slack (which no
 reproducing goal can activate, see ``_BatchedQPMap.observe``), so an iterate cannot stall
 where such a bound holds its action. ``dual_lp`` fills ``goal_range`` with the goals
@@ -963,6 +966,24 @@ class _BatchedQPMap:
             S = nxt
         return S, (dS if jac else None)
 
+    def rollout(self, z: np.ndarray, U: np.ndarray, p: tuple[np.ndarray, ...]
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """State case: each step's states ``(H * ns, N)`` and actions ``(H * na, N)`` of
+        the window at the goals ``U`` ``(N, nu)``, laid out as the observed-action case's
+        ``z`` and ``y``."""
+        if self._dyns is None:
+            raise InverseError("rollout needs the state case (a controller with dynamics)")
+        na = self._fmap.n_action
+        keys = self._row_keys(np.asarray(z, dtype=float), p)
+        S = z.T
+        states, actions = [], []
+        for t, dyn in enumerate(self._dyns):
+            x, _ = self._solve_step(t, keys, np.hstack([S, U]), p, False, slice(None))
+            states.append(S)
+            actions.append(x[:, :na])
+            S, _ = dyn(np.hstack([S, x[:, :na]]), self._p(self._dyn_params[t], p))
+        return np.hstack(states).T, np.hstack(actions).T
+
     def value(self, z: np.ndarray, uT: np.ndarray, *p: np.ndarray) -> list[np.ndarray]:
         y, _ = self._run(z, uT, p, False)
         return [y.T]
@@ -1121,6 +1142,21 @@ class KKT(GaussNewton):
             goal_range[~converged] = np.nan
             old_rank = np.full(batch.n, -1) if res.rank is None else res.rank
             changes = {"rank": np.where(converged, rank, old_rank), "goal_range": goal_range}
+        elif isinstance(fm, _BatchedQPMap) and fm._dyns is not None and batch.n:
+            # State case: a goal that keeps every step's action keeps the window's states,
+            # so the observed-action view of the window rolled out at the recovered goal
+            # (its states and actions) gives ranges and an active-set rank that the state
+            # Jacobian alone misses where Gauss-Newton stopped on the edge of a flat set
+            # (a constraint tight with a zero multiplier).
+            U = np.where(np.isfinite(res.goals), res.goals, 0.0)
+            Z, Y = fm.rollout(batch.z, U, tuple(batch.p))
+            view = dataclasses.replace(batch, z=Z, y=Y)
+            _, rank, goal_range = observed_identifiability(
+                fm, view, res.goals, self.settings.feasibility_tol)
+            goal_range[~converged] = np.nan
+            old_rank = np.full(batch.n, -1) if res.rank is None else res.rank
+            changes = {"rank": np.where(converged, np.minimum(rank, old_rank), old_rank),
+                       "goal_range": goal_range}
         if self.fmap.case == "action" and self._pols:
             viol = self._observed_violation(batch, res.goals)
             infeasible = viol > self.settings.feasibility_tol

@@ -178,3 +178,45 @@ def test_dual_lp_transport_with_l1_deviation_reports_supply_short_rows():
     gr = res.goal_range
     assert gr is not None
     assert np.all((gr[..., 0] - 1e-6 <= U) & (U <= gr[..., 1] + 1e-6))
+
+
+@pytest.mark.parametrize("horizon", [1, 2])
+def test_kkt_state_case_reports_rows_whose_goal_an_active_constraint_hides(horizon):
+    """The same QP driving ``x+ = x + a``, the goal read from the window's end state: a
+    Gauss-Newton that stops on the edge of the flat set (the bound tight, its multiplier
+    zero) sees a full-rank state Jacobian there; the observed-action view of the window
+    rolled out at the recovered goal reports every such row (before: 25 of the 53 rows of
+    horizon 1 came back determined with goals off by up to 0.39)."""
+    x, a = ca.SX.sym("x", 3), ca.SX.sym("a", 3)
+    dyn = oo.Dynamics(state=x, action=a, next_state=x + a)
+    inv = oo.derive_inverse(_linear_cost_qp(), dyn, horizon=horizon, method="kkt")
+    rng = np.random.default_rng(0)
+    N = 300
+    S, U = rng.normal(0, 0.3, (N, 3)), rng.normal(0, 0.4, (N, 3))
+    Y = inv.forward(S, U)
+    # The actions of every step of the window, to know which rows a constraint holds.
+    states, tight = S.copy(), np.zeros(N, bool)
+    single = oo.derive_inverse(_linear_cost_qp(), method="kkt")
+    for _ in range(horizon):
+        A = single.forward(states, U)
+        tight |= (np.abs(A) > 1 - 1e-7).any(axis=1) | (A.sum(axis=1) > 1.5 - 1e-7)
+        states = states + A
+    np.testing.assert_allclose(states, Y, atol=1e-9)
+    assert 20 < tight.sum() < N  # (horizon 2: a row tight at one step only may be determined)
+    with pytest.warns(oo.errors.IdentifiabilityWarning, match="set-valued"):
+        res = inv.solve(S, Y)
+    # Horizon 2: a few rows end where no start reaches the action; they say so.
+    assert res.converged.mean() >= (1.0 if horizon == 1 else 0.97)
+    err = np.abs(res.goals - U).max(axis=1)
+    fit = res.converged & ~tight
+    assert res.determined[fit].all() and err[fit].max() < 1e-6
+    assert not (res.determined & (err > 1e-6)).any()  # every reported-determined goal right
+    gr = res.goal_range
+    assert gr is not None and gr.shape == (N, 3, 2)
+    # Goals inside a reported range give the observed end state.
+    free = (np.isfinite(gr).all(axis=2) & (gr[..., 1] - gr[..., 0] > 1e-3)
+            & res.converged[:, None])
+    rows, k = np.nonzero(free)
+    probe = res.goals[rows].copy()
+    probe[np.arange(rows.size), k] = gr[rows, k].mean(axis=1)
+    np.testing.assert_allclose(inv.forward(S[rows], probe), Y[rows], atol=1e-7)
