@@ -59,7 +59,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ohio_opt.experiments import Store, build_table, cache_root, render_markdown, run_cells
+from ohio_opt.experiments import (
+    Store,
+    build_table,
+    default_store,
+    render_markdown,
+    run_cells,
+)
 from ohio_opt.problems.reacher.collect import collect, episode_seeds
 from ohio_opt.problems.reacher.experiment import (
     COLUMNS,
@@ -188,11 +194,6 @@ def learning_curves(args, cfg: TableConfig) -> None:
         fig.savefig(args.results / "sac_learning_curves.png", dpi=120)
         (args.results / "sac_learning_curves.json").write_text(json.dumps(summary, indent=1))
         print(f"written to {args.results}")
-
-
-def default_store(preset: str) -> Path:
-    """``results``, or for the quick preset (a smoke run) a store under the cache root."""
-    return cache_root() / "quick-results" if preset == "quick" else Path("results")
 
 
 def main() -> None:

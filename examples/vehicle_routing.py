@@ -401,9 +401,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     preset = args.preset or ("quick" if args.quick else "reduced")
     if args.results is None:
-        from ohio_opt.experiments import cache_root
+        from ohio_opt.experiments import default_store
 
-        args.results = cache_root() / "quick-results" if preset == "quick" else Path("results")
+        args.results = default_store(preset)
     sizes = DOMAIN.preset(preset).sizes
     episodes = 2 if args.quick else args.episodes
     data_episodes = args.dataset_episodes or (2 if args.quick

@@ -54,22 +54,24 @@ The experiment runner (``ohio_opt.experiments``)::
     ohio results audit DOMAIN [--preset P] [--mark] [--results DIR]
 
 ``ohio run`` runs the domain's grid at the preset, skipping cells already in the store
-(``--results``, default ``results``); it exits with 1 when a cell failed, after the others
-finished and the failures were listed. Each result is stored as its cell finishes: after an
-interruption the same command runs the cells still missing, a cell that was running
-resuming from its training checkpoint. Each record holds the commit read at its cell's
-start; when the domain's code has uncommitted changes the run is refused (exit 2) unless
-``--allow-dirty`` is given, and the records then keep the diff's hash and the changed
-files. ``ohio results audit`` lists each stored record's provenance issues (uncommitted
-changes, no commit or package versions, training done elsewhere unsaid, a commit lacking
-the domain's code); ``--mark`` writes them into the older records, changing no number.
-``ohio results table`` prints the table from the
-store beside the paper's figures (``--view V``: the domain's other layout ``V`` of it,
-e.g. a paper table arranged differently). ``ohio results readme`` regenerates, in
-``README.md`` and the store's ``<domain>/README.md`` files (or ``--file``), the blocks
-between ``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``
-(``results:DOMAIN:PRESET:V`` for a view); with ``--check`` it changes nothing and exits
-with 1 when a block differs from the store.
+(``--results``, default ``results``; for the ``quick`` preset, a smoke run,
+``quick-results`` under the cache root ``$OHIO_CACHE`` or ``~/.cache/ohio-opt``, where
+``ohio results table`` and ``audit`` at ``--preset quick`` read it); it exits with 1 when
+a cell failed, after the others finished and the failures were listed. Each result is stored
+as its cell finishes: after an interruption the same command runs the cells still missing, a
+cell that was running resuming from its training checkpoint. Each record holds the commit
+read at its cell's start; when the domain's code has uncommitted changes the run is refused
+(exit 2) unless ``--allow-dirty`` is given, and the records then keep the diff's hash and
+the changed files. ``ohio results audit`` lists each stored record's provenance issues
+(uncommitted changes, no commit or package versions, training done elsewhere unsaid, a
+commit lacking the domain's code); ``--mark`` writes them into the older records, changing
+no number. ``ohio results table`` prints the table from the store beside the paper's figures
+(``--view V``: the domain's other layout ``V`` of it, e.g. a paper table arranged
+differently). ``ohio results readme`` regenerates, in ``README.md`` and the store's
+``<domain>/README.md`` files (or ``--file``), the blocks between ``<!--
+results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``
+(``results:DOMAIN:PRESET:V`` for a view); with ``--check`` it changes nothing and exits with
+1 when a block differs from the store.
 
 Exit codes: 0 success; 1 an unexpected error (with a traceback), a failed cell (``ohio
 run``) or a stale result block (``ohio results readme --check``); 2 a bad argument, input
@@ -404,12 +406,20 @@ def _cmd_relabel(args: argparse.Namespace) -> int:
     return 0
 
 
+def _store_dir(results: str | None, preset: str | None) -> Path:
+    """``--results`` if given, else the preset's default store."""
+    from .experiments import default_store
+
+    return Path(results) if results is not None else default_store(preset)
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from .experiments import domain, run_cells
 
     if args.address is not None and args.backend != "ray":
         raise InputError("--address joins a Ray cluster; pass --backend ray with it.")
     dom = domain(args.domain)
+    args.results = _store_dir(args.results, args.preset)
     cells = dom.cells(args.preset, rows=args.rows, columns=args.columns, seeds=args.seeds)
     if not cells:
         raise InputError(f"no cells of {args.domain!r} at preset {args.preset!r} match the "
@@ -434,7 +444,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_results_table(args: argparse.Namespace) -> int:
     from .experiments import Store, build_table, domain, render_json, render_markdown
 
-    store = Store(args.results)
+    store = Store(_store_dir(args.results, args.preset))
     dom = domain(args.domain)
     preset = args.preset
     if preset is None:
@@ -689,7 +699,9 @@ def _parser() -> argparse.ArgumentParser:
     p_run.add_argument("--address", default=None, help="Ray cluster to join (with --backend ray)")
     p_run.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p_run.add_argument("--cpus-per-cell", type=_positive_int, default=1)
-    p_run.add_argument("--results", default="results", help="the results store's folder")
+    p_run.add_argument("--results", default=None,
+                       help="the results store's folder (default results; quick preset: "
+                            "CACHE/quick-results)")
     p_run.add_argument("--quiet", action="store_true", help="no progress bar")
     p_run.add_argument("--verbose", action="store_true", help="log the cells' progress")
     p_run.add_argument("--allow-dirty", action="store_true",
@@ -706,7 +718,9 @@ def _parser() -> argparse.ArgumentParser:
     p_tab.add_argument("--format", choices=("markdown", "json"), default="markdown")
     p_tab.add_argument("--view", default=None,
                        help="another layout of the table that the domain offers (by name)")
-    p_tab.add_argument("--results", default="results", help="the results store's folder")
+    p_tab.add_argument("--results", default=None,
+                       help="the results store's folder (default results; quick preset: "
+                            "CACHE/quick-results)")
     p_tab.set_defaults(func=_cmd_results_table)
     p_rd = res_sub.add_parser("readme", help="regenerate a markdown file's result blocks")
     p_rd.add_argument("--check", action="store_true",
@@ -722,7 +736,9 @@ def _parser() -> argparse.ArgumentParser:
     p_aud.add_argument("--preset", default=None, help="only this preset (default: all)")
     p_aud.add_argument("--mark", action="store_true",
                        help="write the findings into the older records (no number changes)")
-    p_aud.add_argument("--results", default="results", help="the results store's folder")
+    p_aud.add_argument("--results", default=None,
+                       help="the results store's folder (default results; quick preset: "
+                            "CACHE/quick-results)")
     p_aud.set_defaults(func=_cmd_results_audit)
     return parser
 
@@ -730,7 +746,7 @@ def _parser() -> argparse.ArgumentParser:
 def _cmd_results_audit(args: argparse.Namespace) -> int:
     from .experiments.store import Store, audit, mark_provenance
 
-    store = Store(args.results)
+    store = Store(_store_dir(args.results, args.preset))
     rows = audit(store, args.domain, args.preset)
     for rec, issues in rows:
         print(f"{store.path(rec.cell)}: " + ("ok" if not issues else "; ".join(issues)))

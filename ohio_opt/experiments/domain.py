@@ -60,6 +60,13 @@ def cache_root() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "ohio-opt"
 
 
+def default_store(preset: str | None) -> Path:
+    """Where a run at ``preset`` stores its cells unless told: ``results``, or for the
+    ``quick`` preset (a smoke run) ``quick-results`` under :func:`cache_root`, so that a
+    first try leaves the repository's ``results/`` alone."""
+    return cache_root() / "quick-results" if preset == "quick" else Path("results")
+
+
 @dataclass
 class CellOutcome:
     """What :meth:`Domain.run_cell` returns: raw scores and what the table needs to score them.

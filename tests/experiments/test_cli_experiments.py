@@ -145,3 +145,19 @@ def test_an_interrupted_run_says_how_to_continue_and_keeps_what_finished(tmp_pat
     assert main(["run", "toy", "--preset", "quick", "--address", "ray://head:10001",
                  "--results", res]) == 2
     assert "pass --backend ray with it" in capsys.readouterr().err
+
+
+def test_a_quick_run_without_results_stores_under_the_cache_not_in_the_repository(
+        tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "toy", "--preset", "quick", "--rows", "easy", "--seeds", "1",
+                 "--quiet"]) == 0
+    assert not (tmp_path / "results").exists()
+    assert len(Store(tmp_path / "cache" / "quick-results").records("toy", "quick")) == 2
+    capsys.readouterr()
+    # The table at the quick preset reads the same store; another preset reads results/.
+    assert main(["results", "table", "toy", "--preset", "quick"]) == 0
+    assert "| easy |" in capsys.readouterr().out
+    assert main(["results", "audit", "toy", "--preset", "quick"]) == 0
+    assert "of 2 record(s)" in capsys.readouterr().out
