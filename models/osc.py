@@ -264,13 +264,18 @@ def command_range(output_max: Any = None) -> tuple[float, ...]:
     return tuple(float(x) for x in arr)
 
 
-def _law(gains: OSCGains, substeps: int, terms: Any, u: Any, clip_mask: Any = None,
-         output_max: Sequence[float] = OUTPUT_MAX) -> Any:
+def _law(gains: OSCGains | tuple[Any, Any], substeps: int, terms: Any, u: Any,
+         clip_mask: Any = None, output_max: Sequence[float] = OUTPUT_MAX) -> Any:
     """The torques ``(substeps*7,)`` from the terms and the command (symbolic), clipped to
     the actuator range where ``clip_mask`` is 1 (everywhere when it is None); a unit
-    command moves the goal by ``output_max``."""
-    kp = ca.DM(list(gains.kp))
-    kd = ca.DM(gains.kd.tolist())
+    command moves the goal by ``output_max``. ``gains``: numbers, or the symbols
+    ``(kp, damping_ratio)`` (6 each) of a policy whose gains are params."""
+    if isinstance(gains, OSCGains):
+        kp = ca.DM(list(gains.kp))
+        kd = ca.DM(gains.kd.tolist())
+    else:
+        kp, ratio = gains
+        kd = 2 * ca.sqrt(kp) * ratio
     w = TERMS_PER_SUBSTEP
     scaled = ca.DM(list(output_max)) * _clip(u, (1.0,) * 6)
     p_goal = terms[0:3] + scaled[0:3]
@@ -330,6 +335,7 @@ def osc_pose_policy(
     nullspace_kp: float = NULLSPACE_KP,
     terms: bool = False,
     output_max: Any = None,
+    gain_params: bool = False,
 ) -> ExplicitPolicy:
     """``OSC_POSE`` over one control step as an ``ExplicitPolicy`` (torque matching).
 
@@ -361,6 +367,12 @@ def osc_pose_policy(
         is its negative): ``None`` for the default ±0.05 m / ±0.5 rad, a number to scale
         that, or six numbers (:func:`command_range`). The command stays clipped to
         ``[-1, 1]``; a wider range lets it ask for larger pose offsets.
+    gain_params
+        With ``terms=True`` only. True: the stiffness and damping ratio are params ``kp``
+        and ``damping_ratio`` (6 each, after ``osc_terms`` and ``clip_mask``) instead of
+        the numbers ``kp`` and ``damping_ratio`` (which must then be left at their
+        defaults): a controller whose gains ``oo.calibrate(policy, data=...,
+        parameters=["kp", "damping_ratio"], ...)`` estimates from its logs.
 
     Returns
     -------
@@ -376,6 +388,14 @@ def osc_pose_policy(
         gives either from logged states. Derive the inverse without dynamics:
         ``derive_inverse(policy)`` recovers the command from the logged torques.
     """
+    if gain_params and not terms:
+        raise DeclarationError("gain_params=True needs terms=True (the gains enter the "
+                               "law over the OSC's terms).")
+    if gain_params and (not np.array_equal(np.asarray(kp), np.asarray(150.0))
+                        or not np.array_equal(np.asarray(damping_ratio), np.asarray(1.0))):
+        raise DeclarationError("with gain_params=True the gains are params: drop kp= and "
+                               "damping_ratio= (give their values per transition, or as "
+                               "calibrate's initial=).")
     gains = OSCGains.make(kp, damping_ratio)
     _check_substeps(substeps)
     out_max = command_range(output_max)
@@ -384,9 +404,16 @@ def osc_pose_policy(
     if terms:
         t = ca.SX.sym("osc_terms", TERMS_PER_SUBSTEP * substeps)
         mask = ca.SX.sym("clip_mask", ARM_DOF * substeps)
+        if not gain_params:
+            return ExplicitPolicy(
+                state=state, goal=goal, action=_law(gains, substeps, t, goal, mask, out_max),
+                params=[t, mask],
+            )
+        kp_sym, ratio_sym = ca.SX.sym("kp", 6), ca.SX.sym("damping_ratio", 6)
         return ExplicitPolicy(
-            state=state, goal=goal, action=_law(gains, substeps, t, goal, mask, out_max),
-            params=[t, mask],
+            state=state, goal=goal,
+            action=_law((kp_sym, ratio_sym), substeps, t, goal, mask, out_max),
+            params=[t, mask, kp_sym, ratio_sym],
         )
     law = osc_torques(gains, substeps, nullspace_kp=nullspace_kp, output_max=out_max)
     q0 = ca.SX.sym("initial_joints", ARM_DOF)

@@ -27,6 +27,7 @@ from .experts import NOISE_LEVELS, DoorExpert, LiftExpert, make_expert, pose_com
 from .inverses import (
     GOAL_BOUNDS,
     RESTARTS,
+    calibrate_osc,
     observed_state_goals,
     osc_inverse,
     relabel_osc,
@@ -52,6 +53,7 @@ __all__ = [
     "GOAL_BOUNDS",
     "RESTARTS",
     "osc_inverse",
+    "calibrate_osc",
     "window_params",
     "relabel_osc",
     "observed_state_goals",

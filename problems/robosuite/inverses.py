@@ -13,6 +13,11 @@ command reproduces the torques: the inverse restarts those windows from seeded r
 commands in the box (Gauss-Newton's ``restarts`` setting). Deriving it with other gains
 than the data's gives the goals that would reproduce the logged torques under the
 *deployed* controller: the relabelling that lets one dataset serve a modified controller.
+
+Where the data's gains are not known, :func:`calibrate_osc` estimates the per-axis
+stiffness and damping ratio from the logged torques together with every step's command
+(``oo.calibrate`` on ``osc_pose_policy(..., gain_params=True)``); the inverse derived with
+the estimate then relabels as with known gains.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 
 import ohio_opt as oo
 from ohio_opt import HighLevelDataset, Trajectories
+from ohio_opt.errors import InputError
 from ohio_opt.models.osc import OSCGains, osc_pose_policy, policy_params
 
 from .env import SUBSTEPS, controller_state
@@ -31,6 +37,7 @@ __all__ = [
     "GOAL_BOUNDS",
     "RESTARTS",
     "osc_inverse",
+    "calibrate_osc",
     "window_params",
     "relabel_osc",
     "observed_state_goals",
@@ -65,6 +72,49 @@ def osc_inverse(
     options.setdefault("fallback", None)
     options.setdefault("restarts", RESTARTS)
     return oo.derive_inverse(policy, method="gauss_newton", lower=lo, upper=hi, **options)
+
+
+def calibrate_osc(
+    trajectories: Trajectories,
+    initial: OSCGains | None = None,
+    substeps: int = SUBSTEPS,
+    *,
+    output_max: Any = None,
+    **options: Any,
+) -> tuple[OSCGains, oo.CalibrationResult]:
+    """The OSC's stiffness ``kp`` and damping ratio per axis, estimated from the logs.
+
+    ``oo.calibrate`` (variable projection) on every control step of ``trajectories``:
+    the 12 gains shared by all steps, each step's command its own, from the logged
+    torques of every substep (the command boxed to :data:`GOAL_BOUNDS`, :data:`RESTARTS`
+    restarts), starting from ``initial`` (default robosuite's ``kp=150``, ``ζ=1``) and
+    bounded below by ``kp >= 1``, ``ζ >= 0.01``. ``options`` go to ``oo.calibrate``
+    (``max_iterations=``, ``loss=``, ``prior=``, ...).
+
+    Returns the gains (:class:`OSCGains`) and the calibration (standard deviations,
+    rank, the goals under the estimate); ``osc_inverse(gains)`` then inverts the
+    calibrated controller.
+    """
+    if len(trajectories) == 0:
+        raise InputError("calibrate_osc needs logged control steps; the trajectories are "
+                         "empty.")
+    initial = initial or OSCGains.make()
+    states, params = policy_params(trajectories.substep_states,
+                                   trajectories.initial_joints, terms=True,
+                                   torques=trajectories.actions)
+    lo, hi = GOAL_BOUNDS
+    inner = {"lower": lo, "upper": hi, "restarts": RESTARTS, "fallback": None,
+             **options.pop("options", {})}
+    policy = osc_pose_policy(substeps=substeps, terms=True, output_max=output_max,
+                             gain_params=True)
+    result = oo.calibrate(
+        policy, None, {"states": states, "actions": trajectories.actions, "params": params},
+        parameters=["kp", "damping_ratio"],
+        initial={"kp": np.array(initial.kp), "damping_ratio": np.array(initial.damping_ratio)},
+        lower={"kp": np.full(6, 1.0), "damping_ratio": np.full(6, 0.01)},
+        options=inner, **options)
+    gains = OSCGains.make(result.theta[:6], result.theta[6:])
+    return gains, result
 
 
 def window_params(trajectories: Trajectories, starts: np.ndarray) -> dict[str, np.ndarray]:
