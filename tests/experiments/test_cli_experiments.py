@@ -169,3 +169,19 @@ def test_the_summary_block_is_checked_counted_and_regenerated(tmp_path, capsys):
     assert main(["results", "readme", "--check", "--file", str(readme),
                  "--results", str(res)]) == 0
     assert "1 result block(s) agree" in capsys.readouterr().out
+
+
+def test_a_quick_run_without_results_stores_under_the_cache_not_in_the_repository(
+        tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "toy", "--preset", "quick", "--rows", "easy", "--seeds", "1",
+                 "--quiet"]) == 0
+    assert not (tmp_path / "results").exists()
+    assert len(Store(tmp_path / "cache" / "quick-results").records("toy", "quick")) == 2
+    capsys.readouterr()
+    # The table at the quick preset reads the same store; another preset reads results/.
+    assert main(["results", "table", "toy", "--preset", "quick"]) == 0
+    assert "| easy |" in capsys.readouterr().out
+    assert main(["results", "audit", "toy", "--preset", "quick"]) == 0
+    assert "of 2 record(s)" in capsys.readouterr().out
