@@ -26,7 +26,6 @@ __all__ = [
     "ParamLayout",
     "BatchedFunction",
     "as_batch",
-    "as_real_array",
     "evaluate_batched",
     "merge_params",
 ]

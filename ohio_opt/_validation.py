@@ -4,8 +4,7 @@ Every setting the core takes from a user goes through one of these, so a refusal
 the same wherever it is raised and ``True`` never passes for an integer:
 
 - ``is_int``, ``is_real``: the type tests (numpy scalars accepted, bools refused);
-- ``positive_int`` (``check_positive_int``), ``horizon``, ``real`` (``check_real``):
-  scalar settings, returned as ``int``/``float``;
+- ``positive_int``, ``horizon``, ``real``: scalar settings, returned as ``int``/``float``;
 - ``as_real_array``: an array of real numbers (strings, objects and complex refused);
 - ``bounds``: a ``(low, high)`` pair broadcast to a width, ordered.
 
@@ -22,8 +21,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["is_int", "is_real", "positive_int", "check_positive_int", "horizon", "real",
-           "check_real", "as_real_array", "bounds"]
+__all__ = ["is_int", "is_real", "positive_int", "horizon", "real", "as_real_array", "bounds"]
 
 
 def is_int(value: Any) -> bool:
@@ -47,11 +45,6 @@ def positive_int(value: Any, name: str, *, minimum: int = 1, hint: str = "",
         what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
         raise error(f"{name} must be {what}{hint}, got {value!r}.")
     return int(value)
-
-
-def check_positive_int(value: Any, name: str, minimum: int = 1) -> int:
-    """An integer setting of at least ``minimum`` (numpy integers accepted, bools refused)."""
-    return positive_int(value, name, minimum=minimum)
 
 
 def horizon(value: Any, owner: str = "", *, error: type[Exception] = InputError) -> int:
@@ -84,15 +77,6 @@ def real(value: Any, name: str, *, minimum: float | None = None, strict: bool = 
             + "."
         )
     return float(value)
-
-
-def check_real(value: Any, name: str, *, minimum: float | None = None,
-               strict: bool = True) -> float:
-    """A finite real scalar setting (numpy scalars accepted, bools refused).
-
-    With ``minimum``, the value must be above it (``strict``) or at least it.
-    """
-    return real(value, name, minimum=minimum, strict=strict)
 
 
 def _what(x: Any, arr: np.ndarray | None) -> str:

@@ -376,7 +376,7 @@ def _hand_rolled_int_checks(source: str) -> list[int]:
 
 # Files that still check integers by hand, each to move to ohio_opt._validation; the test
 # fails once one is clean, so the entry does not outlive it.
-KNOWN_HAND_ROLLED = {"ohio_opt/rl/base.py", "ohio_opt/rl/utils.py"}
+KNOWN_HAND_ROLLED: set[str] = set()
 
 
 def test_positive_integer_checks_live_in_one_module():

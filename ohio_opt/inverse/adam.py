@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import check_positive_int, check_real
+from .._validation import positive_int, real
 from ..errors import InputError
 from .contract import MethodSettings
 
@@ -48,11 +48,11 @@ class AdamFields(MethodSettings):
     """Residual tolerance for ``converged``, relative to ``1 + |y|``."""
 
     def validate(self) -> None:
-        check_real(self.learning_rate, "learning_rate", minimum=0.0)
+        real(self.learning_rate, "learning_rate", minimum=0.0)
         for name in ("max_iterations", "check_every", "patience"):
-            check_positive_int(getattr(self, name), name)
-        check_real(self.loss_change_tol, "loss_change_tol", minimum=0.0, strict=False)
-        check_real(self.tolerance, "tolerance", minimum=0.0)
+            positive_int(getattr(self, name), name)
+        real(self.loss_change_tol, "loss_change_tol", minimum=0.0, strict=False)
+        real(self.tolerance, "tolerance", minimum=0.0)
         if not isinstance(self.init, str) or self.init not in ("auto", "zeros", "target"):
             raise InputError(
                 f"init must be 'auto', 'zeros' or 'target' (pass arrays to solve(init=...)), "

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import check_real
+from .._validation import real
 from .adam import AdamFields, batched_adam
 from .contract import Batch, InverseMethod, MethodSettings, initial_goals, tolerance_of
 from .identifiability import jacobian_rank, stationary_converged
@@ -48,8 +48,8 @@ class AnalyticSettings(MethodSettings):
     consistent with the batch's noise level (see ``InverseResult.converged``)."""
 
     def validate(self) -> None:
-        check_real(self.ridge, "ridge", minimum=0.0, strict=False)
-        check_real(self.tolerance, "tolerance", minimum=0.0)
+        real(self.ridge, "ridge", minimum=0.0, strict=False)
+        real(self.tolerance, "tolerance", minimum=0.0)
 
 
 def _affine_parts(fmap: Any, batch: Batch) -> tuple[np.ndarray, np.ndarray]:

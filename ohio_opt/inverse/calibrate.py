@@ -29,8 +29,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .._batch import BatchedFunction, ParamLayout, as_real_array
-from .._validation import check_positive_int, check_real
+from .._batch import BatchedFunction, ParamLayout
+from .._validation import as_real_array, positive_int, real
 from ..errors import IdentifiabilityWarning, InputError
 from .contract import Batch
 from .derive import Inverse, derive_inverse
@@ -571,11 +571,11 @@ def calibrate(
         raise InputError("initial must lie within lower and upper.")
     if loss not in LOSSES:
         raise InputError(f"loss must be one of {list(LOSSES)}, got {loss!r}.")
-    scale = None if loss_scale is None else check_real(loss_scale, "loss_scale", minimum=0.0)
-    var = None if noise_variance is None else check_real(noise_variance, "noise_variance",
+    scale = None if loss_scale is None else real(loss_scale, "loss_scale", minimum=0.0)
+    var = None if noise_variance is None else real(noise_variance, "noise_variance",
                                                          minimum=0.0)
-    iters = check_positive_int(max_iterations, "max_iterations")
-    tol = check_real(tolerance, "tolerance", minimum=0.0)
+    iters = positive_int(max_iterations, "max_iterations")
+    tol = real(tolerance, "tolerance", minimum=0.0)
     g0 = None if prior is None else _flat_vector(prior, theta_spec, "prior", names)
     P = _prior_matrix(prior_weight, theta_spec.size, g0 is not None)
     wrap = CalibratedInverse(inverse, theta_spec.index, theta_spec.split(theta0))

@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from .._batch import as_batch, as_real_array
-from .._validation import check_positive_int, check_real
+from .._batch import as_batch
+from .._validation import as_real_array, positive_int, real
 from .._validation import horizon as check_horizon
 from ..declarations import Dynamics, ExplicitPolicy, ImplicitPolicy, check_finite_constants
 from ..errors import (
@@ -285,8 +285,8 @@ class Inverse:
         """
         from .trajectory import solve_joint
 
-        lam = check_real(temporal_prior, "temporal_prior", minimum=0.0, strict=False)
-        iters = check_positive_int(max_iterations, "max_iterations")
+        lam = real(temporal_prior, "temporal_prior", minimum=0.0, strict=False)
+        iters = positive_int(max_iterations, "max_iterations")
         batch = self._batch(states, targets, actions, params, init, prior, prior_weight,
                             noise_variance, return_covariance)
         labels = np.asarray(episodes)
@@ -380,7 +380,7 @@ class Inverse:
         p = fm.layout.to_columns(params, n)
         g0, W = prior_terms(prior, prior_weight, n, fm.n_goal)
         if noise_variance is not None:
-            noise_variance = check_real(noise_variance, "noise_variance", minimum=0.0)
+            noise_variance = real(noise_variance, "noise_variance", minimum=0.0)
         if not isinstance(return_covariance, bool | np.bool_):
             raise InputError(
                 f"return_covariance must be True or False, got {return_covariance!r}."

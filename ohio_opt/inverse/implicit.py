@@ -46,8 +46,8 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
-from .._batch import BatchedFunction, as_real_array
-from .._validation import check_positive_int, check_real
+from .._batch import BatchedFunction
+from .._validation import as_real_array, positive_int, real
 from ..declarations import Dynamics, ImplicitPolicy
 from ..declarations.forward import (
     LPData,
@@ -105,10 +105,10 @@ class DualLPSettings(MethodSettings):
     (``goal_range`` None), saving those solves."""
 
     def validate(self) -> None:
-        check_real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
-        check_real(self.gap_tol, "gap_tol", minimum=0.0)
-        check_positive_int(self.max_alternations, "max_alternations")
-        check_positive_int(self.block_size, "block_size")
+        real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
+        real(self.gap_tol, "gap_tol", minimum=0.0)
+        positive_int(self.max_alternations, "max_alternations")
+        positive_int(self.block_size, "block_size")
         for name in ("closed_form_certificate", "goal_ranges"):
             if not isinstance(getattr(self, name), bool | np.bool_):
                 raise InputError(
@@ -781,7 +781,7 @@ class KKTSettings(GaussNewtonSettings):
         super().validate()
         if not (isinstance(self.qp_solver, str) and self.qp_solver in ("batched", "casadi")):
             raise InputError(f"qp_solver must be 'batched' or 'casadi', got {self.qp_solver!r}.")
-        check_real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
+        real(self.feasibility_tol, "feasibility_tol", minimum=0.0)
 
 
 class _WarmStart:

@@ -23,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from .._batch import as_real_array
-from .._validation import check_positive_int, check_real
+from .._validation import as_real_array, positive_int, real
 from ..errors import InputError
 from .adam import AdamFields, batched_adam
 from .contract import Batch, InverseMethod, MethodSettings, goal_box, initial_goals, tolerance_of
@@ -136,8 +135,8 @@ class _NumericalMethod(InverseMethod):
 
 
 def _check_common(s: Any) -> None:
-    check_positive_int(s.max_iterations, "max_iterations")
-    check_real(s.tolerance, "tolerance", minimum=0.0)
+    positive_int(s.max_iterations, "max_iterations")
+    real(s.tolerance, "tolerance", minimum=0.0)
     if not isinstance(s.init, str) or s.init not in ("auto", "zeros", "target"):
         raise InputError(
             f"init must be 'auto', 'zeros' or 'target' (pass arrays to solve(init=...)), "
@@ -178,18 +177,18 @@ class CEMSettings(MethodSettings):
 
     def validate(self) -> None:
         _check_common(self)
-        check_positive_int(self.samples, "samples", minimum=2)
-        if check_real(self.elite_fraction, "elite_fraction", minimum=0.0) > 1:
+        positive_int(self.samples, "samples", minimum=2)
+        if real(self.elite_fraction, "elite_fraction", minimum=0.0) > 1:
             raise InputError(f"elite_fraction must be in (0, 1], got {self.elite_fraction!r}.")
-        check_positive_int(self.patience, "patience")
-        check_real(self.min_std, "min_std", minimum=0.0)
+        positive_int(self.patience, "patience")
+        real(self.min_std, "min_std", minimum=0.0)
         if self.init_std is not None:
             std = as_real_array(self.init_std, "init_std", expected="scalar or vector")
             if std.ndim > 1 or not np.all(np.isfinite(std)) or np.any(std <= 0):
                 raise InputError(
                     f"init_std must be a positive finite scalar or vector, got {self.init_std!r}."
                 )
-        check_positive_int(self.seed, "seed", minimum=0)
+        positive_int(self.seed, "seed", minimum=0)
 
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -400,11 +399,11 @@ class GaussNewtonSettings(MethodSettings):
             raise InputError(
                 f"multistart must be 'unconverged', 'all' or 'off', got {self.multistart!r}."
             )
-        check_positive_int(self.start_draws, "start_draws", minimum=0)
-        check_positive_int(self.restarts, "restarts", minimum=0)
-        check_positive_int(self.seed, "seed", minimum=0)
-        check_real(self.damping, "damping", minimum=0.0)
-        check_real(self.step_tolerance, "step_tolerance", minimum=0.0, strict=False)
+        positive_int(self.start_draws, "start_draws", minimum=0)
+        positive_int(self.restarts, "restarts", minimum=0)
+        positive_int(self.seed, "seed", minimum=0)
+        real(self.damping, "damping", minimum=0.0)
+        real(self.step_tolerance, "step_tolerance", minimum=0.0, strict=False)
         if not (self.fallback is None or (isinstance(self.fallback, str)
                                           and self.fallback == "cem")):
             raise InputError(f"fallback must be 'cem' or None, got {self.fallback!r}.")

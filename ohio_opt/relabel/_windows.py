@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .._batch import as_real_array
+from .._validation import as_real_array
 from ..datasets import FIELDS, Trajectories
 from ..errors import DatasetError, InputError
 from ..inverse import Inverse, InverseResult

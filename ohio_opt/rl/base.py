@@ -37,6 +37,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from ohio_opt._validation import positive_int
 from ohio_opt.agent import ActionSupport
 from ohio_opt.errors import InputError
 from ohio_opt.rl.networks import Graph, NetworkConfig, make_critic
@@ -166,8 +167,7 @@ def check_validation(validate: Any, every: int | None, unit: str) -> None:
     if every is None:
         raise InputError(f"validate needs validate_every, the {unit} between two "
                          "validations")
-    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-        raise InputError(f"validate_every must be a positive number of {unit}; got {every!r}")
+    positive_int(every, "validate_every", hint=f" (a number of {unit})")
 
 
 def _config_to_dict(config: CommonConfig) -> dict[str, Any]:

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from ohio_opt._files import atomic_write
+from ohio_opt._validation import positive_int
 from ohio_opt.errors import DatasetError, InputError
 
 __all__ = [
@@ -90,10 +91,9 @@ def torch_threads(threads: int) -> Iterator[int]:
     yields the previous count. The experiment runner wraps every cell in it, whatever
     ``OMP_NUM_THREADS`` says.
     """
-    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
-        raise InputError(f"threads must be a positive integer; got {threads!r}.")
+    threads = positive_int(threads, "threads")
     previous = torch.get_num_threads()
-    torch.set_num_threads(int(threads))
+    torch.set_num_threads(threads)
     try:
         yield previous
     finally:
