@@ -392,3 +392,15 @@ def test_positive_integer_checks_live_in_one_module():
         assert known in found, f"{known} is clean: drop it from KNOWN_HAND_ROLLED"
     rest = {k: v for k, v in found.items() if k not in KNOWN_HAND_ROLLED}
     assert not rest, f"hand-rolled integer checks (use ohio_opt._validation): {rest}"
+
+
+def test_tests_mirror_the_packages():
+    # A package of ohio_opt (and models, problems, solvers) has its tests in tests/<name>/,
+    # not flat in tests/ under its name.
+    packages = [p.name for p in sorted((ROOT / "ohio_opt").iterdir())
+                if (p / "__init__.py").is_file()] + list(PACKAGES.values())[1:]
+    assert {"declarations", "inverse", "relabel", "rl", "experiments"} <= set(packages)
+    for name in packages:
+        assert (ROOT / "tests" / name).is_dir(), f"tests/{name}/ is missing"
+        flat = sorted(f.name for f in (ROOT / "tests").glob(f"test_{name}*.py"))
+        assert not flat, f"move {flat} into tests/{name}/"
