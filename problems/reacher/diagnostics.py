@@ -21,6 +21,7 @@ from ohio_opt.models.reacher_lqr import ReacherLQR
 
 from .collect import rollout
 from .env import controller_state, fingertip, target_position
+from .features import raw_observations
 from .inverses import reacher_inverse
 
 __all__ = [
@@ -95,11 +96,6 @@ def fingertip_distance(controller: Any, seed: int) -> tuple[np.ndarray, np.ndarr
     """Fingertip-to-target distance (m) and reward at each of one episode's 1000 steps."""
     data = rollout(controller, [seed])
     return np.linalg.norm(data["next_observations"][0, :, 2:4], axis=1), data["rewards"][0]
-
-
-def raw_observations(observations: Any) -> np.ndarray:
-    """The observation as it is (unbounded shoulder angle included)."""
-    return np.asarray(observations, dtype=float)
 
 
 def absolute_goal_policy(bc: Any) -> Any:

@@ -2,22 +2,38 @@
 
 Rows are datasets and controllers: HR (hierarchical expert's data, the paper's LQR), E2E
 (flat expert's data, the paper's LQR), E2E-10C and E2E-10S (flat data, the LQR's control
-or state cost ×10 both when inverting and when deploying: a controller that is not the
-one behind the data). Columns are how the BC targets are made: OHIO with the numerical,
-analytic or regularised analytic inverse on the true model, the same three on a learned
-model (``... (learned)``: the MLP ``A(x)``, ``B(x)`` of ``learned_model`` fitted on the
-row's dataset with an episode split; those policies are deployed with the LQR's gains from
-the same learned model, so no simulator knowledge enters the column), the Observed-State
-baseline (the observed state after the window is the goal) and End-to-End (BC on the raw
-low-level actions, deployed flat). Scores are raw returns over evaluation episodes, normalised as
-``100 × score / expert return`` with the mean return of the row's dataset (of the
-behaviour policy that produced it: the noisy scripted expert, see
-``experts.HR_GOAL_NOISE``/``E2E_ACTION_NOISE``, or the SAC expert's stochastic policy).
+or state cost ×10 when inverting: a controller that is not the one behind the data).
+Columns are how the BC targets are made: OHIO with the numerical, analytic or regularised
+analytic inverse on the true model, the same three on a learned model (``... (learned)``:
+the MLP ``A(x)``, ``B(x)`` of ``learned_model`` fitted on the row's dataset with an
+episode split), the Observed-State baseline (the observed state after the window is the
+goal) and End-to-End (BC on the raw low-level actions, deployed flat).
 
-The paper trains "IQL" on reacher; its code calls only the BC update, so BC it is here.
-Two choices differ from the research code, both because BC otherwise fails on the
-unbounded shoulder angle: the policies see ``(cos q, sin q, to_target, velocity)``, and
-the high-level policy predicts the goal relative to the window's start state.
+Deployment (``TableConfig.deploy``). ``"true"`` (the default, the research code's test,
+``goal_directed/IQL_lqr.py``): every hierarchical policy is deployed with the paper's LQR
+(the original costs, whatever the row) and its gains from the true model linearised at
+each window's start state (the symbolic Jacobians, equal to ``mujoco.mjd_transitionFD``'s
+centred differences to 1e-8, see ``tests/problems/test_reacher.py``). ``"row"`` (the
+project's first Table 1): deployed with the row's own controller (×10 on the misspecified
+rows) and, in the learned columns, the gains from the learned model (no simulator
+knowledge in the column).
+
+What BC learns (``TableConfig.policy_input``). ``"raw"`` (the default, the research
+code's): the raw 6-d observation (unbounded shoulder angle included) to the absolute goal
+scaled to [-1, 1] by the research code's bounds of its inverse
+(:data:`ABSOLUTE_GOAL_BOUNDS`); End-to-End from the raw observation too. ``"features"``
+(the project's first Table 1): :func:`policy_features` ``(cos q, sin q, to_target,
+velocity)`` to the goal relative to the window's start state scaled by ``GOAL_BOUNDS``
+(:func:`goal_offsets`), which copes with the shoulder's winding. The paper trains "IQL"
+on reacher; its code calls only the BC update, so BC it is here (mean squared error on a
+tanh head; the research code maximises a Gaussian likelihood).
+
+Normalisation (see ``normalisers``). A record's ``reference`` is the online SAC agent's
+deterministic return on the cell's own 30 evaluation resets (``"agent"``, the paper's
+"score / online RL performance"; with the scripted experts, the scripted expert without
+behaviour noise); ``metrics["normalisers"]`` holds it beside the mean return of the
+row's dataset (``"dataset"``, the behaviour's stochastic actions: the project's first
+Table 1), and :func:`renormalised_table` renders a table under either.
 
 Experts: ``TableConfig(experts="sac")`` collects the datasets from the online SAC experts
 of ``train_experts`` (the paper's: flat SAC for E2E, hierarchical SAC for HR; their actions
@@ -49,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from ohio_opt import HighLevelDataset
+from ohio_opt import HighLevelDataset, datasets
 from ohio_opt.errors import InputError
 from ohio_opt.experiments import (
     Cell,
@@ -84,7 +100,7 @@ from .experts import (
     flat_expert,
     hierarchical_expert,
 )
-from .features import policy_features
+from .features import policy_features, raw_observations
 from .inverses import (
     GOAL_BOUNDS,
     LinearModel,
@@ -100,6 +116,15 @@ __all__ = [
     "COLUMNS",
     "LEARNED_COLUMNS",
     "TableConfig",
+    "DEPLOY",
+    "POLICY_INPUTS",
+    "ABSOLUTE_GOAL_BOUNDS",
+    "goal_targets",
+    "source_of_row",
+    "deployed_controller",
+    "renormalised_table",
+    "agent_evaluation",
+    "NORMALISATION_TEXT",
     "controller_for_row",
     "policy_features",
     "goal_offsets",
@@ -136,6 +161,20 @@ _ROW_SCALING = {"HR": (1.0, 1.0), "E2E": (1.0, 1.0), "E2E-10C": (10.0, 1.0),
 EVAL_SEED_OFFSET = 1000
 # Validation episodes (the curves of training) from this one, never the evaluation's.
 VALIDATION_SEED_OFFSET = 2000
+#: How the hierarchical policies are deployed; the first is the default (the module's text).
+DEPLOY = ("true", "row")
+#: What BC learns from and to; the first is the default (the module's text).
+POLICY_INPUTS = ("raw", "features")
+_PI, _V_A, _V_R = 4 * np.pi, 20.0, 15.0
+#: The research code's bounds of the absolute goals per inverse (its ``act_limit``:
+#: ``4π`` for the numerical inverse's goals, ``(4π, 4π, 4π, 20)`` for the analytic's,
+#: ``15`` for the regularised analytic's); Observed State, which it has no code for, and
+#: anything else take ``GOAL_BOUNDS``.
+ABSOLUTE_GOAL_BOUNDS = {
+    "gauss_newton": (-np.full(4, _PI), np.full(4, _PI)),
+    "analytic": (-np.array([_PI, _PI, _PI, _V_A]), np.array([_PI, _PI, _PI, _V_A])),
+    "regularised_analytic": (-np.full(4, _V_R), np.full(4, _V_R)),
+}
 
 
 @dataclass(frozen=True)
@@ -168,6 +207,13 @@ class TableConfig:
     training default ``~/.cache/ohio-opt/reacher``."""
     cells: str = "all"
     """``"all"``: every row × ``columns``; ``"paper"``: only the cells the paper reports."""
+    deploy: str = "true"
+    """``"true"``: the paper's LQR with the true model's gains for every cell (the research
+    code's test); ``"row"``: the row's controller, with the learned model's gains in the
+    learned columns."""
+    policy_input: str = "raw"
+    """``"raw"``: BC from the raw observation to absolute goals (the research code's);
+    ``"features"``: from :func:`policy_features` to goals relative to the window's start."""
 
     def __post_init__(self) -> None:
         for name, given, known in (("rows", self.rows, ROWS), ("columns", self.columns, COLUMNS)):
@@ -178,6 +224,11 @@ class TableConfig:
             raise InputError(f"experts must be 'scripted' or 'sac', got {self.experts!r}.")
         if self.cells not in ("all", "paper"):
             raise InputError(f"cells must be 'all' or 'paper', got {self.cells!r}.")
+        if self.deploy not in DEPLOY:
+            raise InputError(f"deploy must be one of {DEPLOY}, got {self.deploy!r}.")
+        if self.policy_input not in POLICY_INPUTS:
+            raise InputError(f"policy_input must be one of {POLICY_INPUTS}, got "
+                             f"{self.policy_input!r}.")
 
 
 def table_cells(cfg: TableConfig) -> list[tuple[str, str]]:
@@ -190,6 +241,31 @@ def controller_for_row(row: str) -> ReacherLQR:
     """The LQR a row inverts and deploys."""
     control, state = _ROW_SCALING[row]
     return ReacherLQR().scaled(control=control, state=state)
+
+
+def deployed_controller(row: str, deploy: str = "true") -> ReacherLQR:
+    """The LQR a row's hierarchical policies are deployed with: the paper's (``"true"``)
+    or the row's own (``"row"``, as it inverts with)."""
+    if deploy not in DEPLOY:
+        raise InputError(f"deploy must be one of {DEPLOY}, got {deploy!r}.")
+    return ReacherLQR() if deploy == "true" else controller_for_row(row)
+
+
+def _bounds(method: str | None) -> tuple[np.ndarray, np.ndarray]:
+    return ABSOLUTE_GOAL_BOUNDS.get(method or "", GOAL_BOUNDS)
+
+
+def goal_targets(dataset: HighLevelDataset, policy_input: str = "raw",
+                 method: str | None = None) -> np.ndarray:
+    """BC targets in [-1, 1] of a relabelled dataset: the absolute goal scaled by the
+    research code's bounds of ``method`` (``"raw"``; :data:`ABSOLUTE_GOAL_BOUNDS`, clipped
+    there), or :func:`goal_offsets` (``"features"``)."""
+    if policy_input == "features":
+        return goal_offsets(dataset)
+    if policy_input != "raw":
+        raise InputError(f"policy_input must be one of {POLICY_INPUTS}, got {policy_input!r}.")
+    lo, hi = _bounds(method)
+    return np.clip(datasets.scale(dataset.goals, lo, hi), -1.0, 1.0)
 
 
 def goal_offsets(dataset: HighLevelDataset) -> np.ndarray:
@@ -243,8 +319,21 @@ def evaluate_controller(controller: Any, seeds: list[int]) -> np.ndarray:
     return rollout(controller, seeds)["rewards"].sum(axis=1)
 
 
-def goal_policy(bc: Any) -> Callable[[np.ndarray], np.ndarray]:
-    """The high-level policy of a BC trained on :func:`goal_offsets`: observations -> goals."""
+def goal_policy(bc: Any, policy_input: str = "features",
+                method: str | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """The high-level policy (observations -> goals) of a BC trained on
+    :func:`goal_targets` with the same ``policy_input`` and ``method`` (the default: on
+    :func:`goal_offsets`)."""
+    if policy_input not in POLICY_INPUTS:
+        raise InputError(f"policy_input must be one of {POLICY_INPUTS}, got {policy_input!r}.")
+    if policy_input == "raw":
+        lo, hi = _bounds(method)
+
+        def absolute(obs: np.ndarray) -> np.ndarray:
+            out = np.asarray(bc.act(raw_observations(obs), deterministic=True), dtype=float)
+            return datasets.unscale(out, lo, hi)
+
+        return absolute
     lo, hi = GOAL_BOUNDS
     half, mid = (hi - lo) / 2.0, (hi + lo) / 2.0
 
@@ -255,11 +344,19 @@ def goal_policy(bc: Any) -> Callable[[np.ndarray], np.ndarray]:
     return policy
 
 
-def flat_policy(bc: Any) -> Callable[[np.ndarray], np.ndarray]:
-    """The flat policy of a BC trained on raw actions."""
+def _inputs(policy_input: str) -> Callable[[np.ndarray], np.ndarray]:
+    return raw_observations if policy_input == "raw" else policy_features
+
+
+def flat_policy(bc: Any, policy_input: str = "features") -> Callable[[np.ndarray], np.ndarray]:
+    """The flat policy of a BC trained on raw actions from ``policy_input``'s inputs
+    (``"features"``: :func:`policy_features`; ``"raw"``: the observation itself)."""
+    if policy_input not in POLICY_INPUTS:
+        raise InputError(f"policy_input must be one of {POLICY_INPUTS}, got {policy_input!r}.")
+    inputs = _inputs(policy_input)
 
     def policy(obs: np.ndarray) -> np.ndarray:
-        return np.asarray(bc.act(policy_features(obs), deterministic=True), dtype=float)
+        return np.asarray(bc.act(inputs(obs), deterministic=True), dtype=float)
 
     return policy
 
@@ -278,43 +375,86 @@ def _family(column: str) -> str:
     return "E2E" if column == "End-to-End" else column
 
 
-def _source(row: str) -> str:
+def source_of_row(row: str) -> str:
+    """The dataset a row is built on: ``"HR"`` for HR, ``"E2E"`` for the E2E rows."""
+    if row not in ROWS:
+        raise InputError(f"unknown row {row!r}; choose from {ROWS}.")
     return "HR" if row == "HR" else "E2E"
 
 
 #: Budgets of Table 1. ``quick`` is a smoke run (seconds per cell, CI); ``reduced`` the
 #: scripted experts at 50 episodes per dataset, every cell; ``paper`` the paper's setting
 #: with the online SAC experts: 250 episodes per dataset, the cells the paper reports.
+#: Each deploys and learns as the research code (``deploy`` ``"true"``, ``policy_input``
+#: ``"raw"``). ``paper-s0`` is ``paper`` for BC seed 0 alone, and ``paper-s0-features``
+#: the same with the project's first choices (``deploy`` ``"row"``, ``policy_input``
+#: ``"features"``): one row run both ways.
+_PAPER = {"experts": "sac", "episodes": 250, "eval_episodes": 30, "bc_steps": 5000,
+          "bc_batch_size": 256, "cells": "paper", "model_epochs": LearnedModelConfig().epochs,
+          "model_transitions": 20_000, "validation_episodes": 5, "deploy": "true",
+          "policy_input": "raw"}
 PRESETS = {
     "quick": Preset("quick", {"experts": "scripted", "episodes": 2, "eval_episodes": 2,
                               "bc_steps": 100, "bc_batch_size": 256, "cells": "all",
                               "model_epochs": 3, "model_transitions": 1000,
                               # A 1,000-step rollout costs seconds: two points (too few
                               # to judge convergence) keep the smoke run short.
-                              "validation_episodes": 1, "validation_points": 2},
+                              "validation_episodes": 1, "validation_points": 2,
+                              "deploy": "true", "policy_input": "raw"},
                     seeds=(0,), description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"experts": "scripted", "episodes": 50, "eval_episodes": 30,
                                   "bc_steps": 5000, "bc_batch_size": 256, "cells": "all",
                                   "model_epochs": LearnedModelConfig().epochs,
-                                  "model_transitions": 20_000, "validation_episodes": 5},
+                                  "model_transitions": 20_000, "validation_episodes": 5,
+                                  "deploy": "true", "policy_input": "raw"},
                       seeds=(0, 1, 2), description="scripted experts, every cell"),
-    "paper": Preset("paper", {"experts": "sac", "episodes": 250, "eval_episodes": 30,
-                              "bc_steps": 5000, "bc_batch_size": 256, "cells": "paper",
-                              "model_epochs": LearnedModelConfig().epochs,
-                              "model_transitions": 20_000, "validation_episodes": 5},
-                    seeds=(0, 1, 2), description="SAC experts, the paper's cells"),
+    "paper": Preset("paper", dict(_PAPER), seeds=(0, 1, 2),
+                    description="SAC experts, the paper's cells"),
+    "paper-s0": Preset("paper-s0", dict(_PAPER), seeds=(0,),
+                       description="the paper preset, BC seed 0"),
+    "paper-s0-features": Preset(
+        "paper-s0-features", {**_PAPER, "deploy": "row", "policy_input": "features"},
+        seeds=(0,), description="paper-s0 with the row's controller and policy features"),
 }
 
 
 def config_of(preset: Preset, expert_dir: str | None = None) -> TableConfig:
     """The :class:`TableConfig` of a preset (one dataset size, BC budget, experts)."""
+    budget = preset.budget()
     return TableConfig(
         episodes=int(preset["episodes"]), eval_episodes=int(preset["eval_episodes"]),
         seeds=preset.seeds, bc_steps=int(preset["bc_steps"]),
         bc_batch_size=int(preset["bc_batch_size"]), experts=str(preset["experts"]),
         expert_dir=expert_dir, cells=str(preset["cells"]),
         learned_model=LearnedModelConfig(epochs=int(preset["model_epochs"]),
-                                         max_transitions=int(preset["model_transitions"])))
+                                         max_transitions=int(preset["model_transitions"])),
+        deploy=str(budget.get("deploy", DEPLOY[0])),
+        policy_input=str(budget.get("policy_input", POLICY_INPUTS[0])))
+
+
+def agent_evaluation(cfg: TableConfig, source: str, seeds: list[int]) -> dict[str, Any]:
+    """The normaliser's episodes: the agent behind dataset ``source`` on ``seeds``.
+
+    With SAC experts, the trained agent acting deterministically
+    (:func:`~ohio_opt.problems.reacher.normalisers.evaluate_agent`); with the scripted
+    ones, the scripted expert without its behaviour noise. ``{"agent", "returns", "mean"}``.
+    """
+    from .normalisers import KIND_OF_SOURCE, evaluate_agent
+
+    if cfg.experts == "sac":
+        from .train_experts import load_expert
+
+        kind = KIND_OF_SOURCE[source]
+        path, _ = find_expert(cfg.expert_dir, kind)
+        returns = evaluate_agent(load_expert(path), kind, seeds)
+        what = f"SAC {kind} expert, deterministic ({path})"
+    else:
+        ctrl: Any = hierarchical_expert() if source == "HR" else flat_expert()
+        returns = evaluate_controller(ctrl, seeds)
+        what = "scripted " + ("hierarchical" if source == "HR" else "flat") + \
+            " expert without behaviour noise"
+    return {"agent": what, "returns": [float(r) for r in returns],
+            "mean": float(np.mean(returns))}
 
 
 class ReacherDomain(Domain):
@@ -323,10 +463,14 @@ class ReacherDomain(Domain):
     A cell collects (or loads) its row's dataset, relabels it with its column's inverse
     (or builds the Observed-State dataset), trains BC with checkpoints in the cell's folder
     and evaluates ``eval_episodes`` episodes on the seed stream ``EVAL_SEED_OFFSET + seed``.
-    Datasets, learned models, relabelled datasets and the End-to-End returns (the same
-    for every row on one dataset) are artefacts shared between cells. ``expert_dir``: the
-    SAC experts' folder (None: the training default, else the shipped
-    ``results/reacher/experts`` of a checkout).
+    Datasets, learned models, relabelled datasets, the agent's evaluation and the
+    End-to-End returns (the same for every row on one dataset) are artefacts shared
+    between cells. ``expert_dir``: the SAC experts' folder (None: the training default,
+    else the shipped ``results/reacher/experts`` of a checkout). ``normaliser``: what a
+    new record's ``reference`` is, ``"agent"`` (the default) or ``"dataset"`` (see
+    :mod:`~ohio_opt.problems.reacher.normalisers`; a record holds both in
+    ``metrics["normalisers"]``). The views ``agent`` and ``dataset`` render the table under
+    either, whatever its records' references.
     """
 
     name = "reacher"
@@ -334,13 +478,17 @@ class ReacherDomain(Domain):
     rows = ROWS
     columns = COLUMNS
     presets = PRESETS
-    normalisation = ("Reacher (hard), BC; normalised score 100 × return / the row's dataset "
-                     "return (the behaviour episodes' mean).")
     spread = "episodes"
     column_labels = {c: f"OHIO {c}" for c in _METHOD_OF_COLUMN}
 
-    def __init__(self, expert_dir: str | None = None) -> None:
+    def __init__(self, expert_dir: str | None = None, normaliser: str = "agent") -> None:
+        from .normalisers import NORMALISERS
+
+        if normaliser not in NORMALISERS:
+            raise InputError(f"normaliser must be one of {NORMALISERS}, got {normaliser!r}.")
         self.expert_dir = expert_dir
+        self.normaliser = normaliser
+        self.normalisation = NORMALISATION_TEXT[normaliser]
 
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
         cfg = config_of(preset)
@@ -360,47 +508,58 @@ class ReacherDomain(Domain):
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
         expert_dir = self._expert_dir() if context.budget["experts"] == "sac" else None
         cfg = config_of(context.preset, expert_dir)
-        row, column, source = cell.dataset, cell.column, _source(cell.dataset)
+        row, column, source = cell.dataset, cell.column, source_of_row(cell.dataset)
         data_key = ("dataset", source, cfg.experts, cfg.episodes, cfg.data_seed,
                     str(Path(expert_dir).resolve()) if expert_dir else None)
         traj = context.shared(data_key, lambda: collect_dataset(cfg, source))
-        expert_return = float(np.mean(episode_returns(traj)))
         eval_seeds = episode_seeds(cfg.eval_episodes, EVAL_SEED_OFFSET + cell.seed)
+        agent = context.shared((*data_key, "agent-return", EVAL_SEED_OFFSET + cell.seed,
+                                cfg.eval_episodes),
+                               lambda: agent_evaluation(cfg, source, eval_seeds))
+        normalisers = {"agent": float(agent["mean"]),
+                       "dataset": float(np.mean(episode_returns(traj)))}
         metrics: dict[str, Any] = {"experts": dict(traj.metadata), "dataset_steps": len(traj),
-                                   "dataset_return_std": float(np.std(episode_returns(traj)))}
+                                   "dataset_return_std": float(np.std(episode_returns(traj))),
+                                   "normalisers": normalisers, "agent": agent}
+        reference = normalisers[self.normaliser]
         lqr = controller_for_row(row)
         n_val = int(context.budget.get("validation_episodes", 1))
         val_seeds = episode_seeds(n_val, VALIDATION_SEED_OFFSET + cell.seed)
         every = validation_interval(max(1, cfg.bc_steps), int(
             context.budget.get("validation_points", VALIDATION_POINTS)))
+        inputs = _inputs(cfg.policy_input)
         bc_args: dict[str, Any] = dict(steps=cfg.bc_steps, seed=cell.seed,
-                                       batch_size=cfg.bc_batch_size,
+                                       batch_size=cfg.bc_batch_size, features=inputs,
                                        checkpoint=context.checkpoint_dir / "bc.pt",
                                        validate_every=every)
         if column == "End-to-End":
             def flat_run() -> dict[str, Any]:
+                def deployed(agent: Any) -> FlatController:
+                    return FlatController(flat_policy(agent, cfg.policy_input))
+
                 bc = train_bc(traj.observations, traj.actions, **bc_args, validate=lambda a: float(
-                    evaluate_controller(FlatController(flat_policy(a)), val_seeds).mean()))
-                return {"returns": evaluate_controller(FlatController(flat_policy(bc)),
-                                                       eval_seeds),
+                    evaluate_controller(deployed(a), val_seeds).mean()))
+                return {"returns": evaluate_controller(deployed(bc), eval_seeds),
                         "curve": bc.validation_curve}
 
             run = context.shared((*data_key, "end-to-end", cell.seed, cfg.bc_steps,
                                   cfg.bc_batch_size, cfg.eval_episodes, "validation", n_val,
-                                  every), flat_run)
-            return CellOutcome(scores=run["returns"], reference=expert_return,
+                                  every, cfg.policy_input), flat_run)
+            return CellOutcome(scores=run["returns"], reference=reference,
                                metrics=metrics, validation_curve=run["curve"], learner=True)
         model: LinearModel | None = None
+        method = _METHOD_OF_COLUMN.get(column)
         if column == "Observed State":
             ds = observed_state_dataset(traj, lqr.horizon)
         else:
+            assert method is not None
             if column in LEARNED_COLUMNS:
                 fitted = context.shared(
                     (*data_key, "learned-model", cfg.learned_model.epochs,
                      cfg.learned_model.max_transitions),
                     lambda: _fit_model(traj, cfg.learned_model))
                 model, metrics["learned_model"] = fitted
-            inv = reacher_inverse(_METHOD_OF_COLUMN[column], lqr, model=model)
+            inv = reacher_inverse(method, lqr, model=model)
 
             def relabelled() -> tuple[HighLevelDataset, dict[str, float]]:
                 t = time.perf_counter()
@@ -415,17 +574,35 @@ class ReacherDomain(Domain):
             ds, metrics["relabel"] = context.shared(
                 (*data_key, "relabelled", row, column, cfg.learned_model.epochs,
                  cfg.learned_model.max_transitions), relabelled)
-        def validate(agent: Any) -> float:
-            val = HierarchicalController(goal_policy(agent), lqr, model=model)
-            return float(evaluate_controller(val, val_seeds).mean())
+        deploy_lqr = deployed_controller(row, cfg.deploy)
+        deploy_model = model if cfg.deploy == "row" else None
 
-        bc = train_bc(ds.observations, goal_offsets(ds), **bc_args, validate=validate)
-        ctrl = HierarchicalController(goal_policy(bc), lqr, model=model)
-        returns = evaluate_controller(ctrl, eval_seeds)
+        def controller(agent: Any) -> HierarchicalController:
+            return HierarchicalController(goal_policy(agent, cfg.policy_input, method),
+                                          deploy_lqr, model=deploy_model)
+
+        def validate(agent: Any) -> float:
+            return float(evaluate_controller(controller(agent), val_seeds).mean())
+
+        bc = train_bc(ds.observations, goal_targets(ds, cfg.policy_input, method), **bc_args,
+                      validate=validate)
+        returns = evaluate_controller(controller(bc), eval_seeds)
         context.log.info("%s / %s / seed %d: return %.1f", row, column, cell.seed,
                          returns.mean())
-        return CellOutcome(scores=returns, reference=expert_return, metrics=metrics,
+        return CellOutcome(scores=returns, reference=reference, metrics=metrics,
                            validation_curve=bc.validation_curve, learner=True)
+
+    def views(self) -> dict[str, Callable[[ResultTable], str]]:
+        """``agent`` and ``dataset``: the table under that normaliser
+        (:func:`renormalised_table`)."""
+        from ohio_opt.experiments import render_markdown
+
+        from .normalisers import NORMALISERS
+
+        def view(name: str) -> Callable[[ResultTable], str]:
+            return lambda table: render_markdown(renormalised_table(table, name))
+
+        return {name: view(name) for name in NORMALISERS}
 
     def claims(self, table: ResultTable) -> list[ClaimCheck]:
         return reacher_claims(table)
@@ -470,6 +647,47 @@ def reacher_claims(table: ResultTable) -> list[ClaimCheck]:
         ("The analytic inverse is more sensitive to a misspecified controller than the "
          "numerical one (paper E2E-10C 91.8 vs 95.3, E2E-10S 93.5 vs 98.4)", sensitive)]
     return [check(name, rule, table, TABLE1) for name, rule in rules]
+
+
+#: The line above a rendered table, per normaliser.
+NORMALISATION_TEXT = {
+    "agent": ("Reacher (hard), BC; normalised score 100 × return / the online SAC agent's "
+              "deterministic return on the same 30 evaluation resets (the paper's "
+              "normaliser)."),
+    "dataset": ("Reacher (hard), BC; normalised score 100 × return / the row's dataset "
+                "return (the behaviour episodes' mean, stochastic actions)."),
+}
+
+
+def renormalised_table(table: ResultTable, normaliser: str) -> ResultTable:
+    """``table`` rebuilt from its records with each record's ``reference`` replaced by
+    its ``metrics["normalisers"][normaliser]`` (scores, seeds and claims recomputed)."""
+    import dataclasses
+
+    from ohio_opt.experiments import Store, build_table
+
+    from .normalisers import NORMALISERS
+
+    if normaliser not in NORMALISERS:
+        raise InputError(f"normaliser must be one of {NORMALISERS}, got {normaliser!r}.")
+    records = []
+    for entry in table.entries.values():
+        for rec in entry.records:
+            values = rec.outcome.metrics.get("normalisers")
+            if not isinstance(values, dict) or normaliser not in values:
+                raise InputError(
+                    f"the record {rec.cell.id} has no {normaliser!r} normaliser (its metrics "
+                    "lack 'normalisers'); records of the SAC experts get them from `python -m "
+                    "ohio_opt.problems.reacher.normalisers --apply results`.")
+            records.append(dataclasses.replace(rec, outcome=dataclasses.replace(
+                rec.outcome, reference=float(values[normaliser]))))
+
+    class _Held(Store):
+        def records(self, domain: str, preset: str | None = None) -> list[Any]:
+            return [r for r in records if r.cell.domain == domain
+                    and (preset is None or r.cell.preset == preset)]
+
+    return build_table(ReacherDomain(normaliser=normaliser), _Held(), table.preset)
 
 
 #: The entry point of ``ohio run reacher``.

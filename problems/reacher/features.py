@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["policy_features"]
+__all__ = ["policy_features", "raw_observations"]
 
 
 def policy_features(observations: Any) -> np.ndarray:
@@ -18,3 +18,9 @@ def policy_features(observations: Any) -> np.ndarray:
     obs = np.asarray(observations, dtype=float)
     q = obs[..., 0:2]
     return np.concatenate([np.cos(q), np.sin(q), obs[..., 2:4], obs[..., 4:6]], axis=-1)
+
+
+def raw_observations(observations: Any) -> np.ndarray:
+    """The observation as it is, ``(K, 6)`` (unbounded shoulder angle included): what the
+    research code's policies see."""
+    return np.asarray(observations, dtype=float)
