@@ -123,6 +123,9 @@ __all__ = [
     "source_of_row",
     "deployed_controller",
     "renormalised_table",
+    "NORMALISERS",
+    "KIND_OF_SOURCE",
+    "evaluate_agent",
     "agent_evaluation",
     "NORMALISATION_TEXT",
     "controller_for_row",
@@ -432,15 +435,29 @@ def config_of(preset: Preset, expert_dir: str | None = None) -> TableConfig:
         policy_input=str(budget.get("policy_input", POLICY_INPUTS[0])))
 
 
+#: The normalisers of a Table 1 record (its ``metrics["normalisers"]``); the first is the
+#: default: ``"agent"`` (the online SAC agent's deterministic return, the paper's) and
+#: ``"dataset"`` (the mean return of the row's dataset: the project's first Table 1).
+NORMALISERS = ("agent", "dataset")
+#: The SAC expert behind each dataset.
+KIND_OF_SOURCE = {"HR": "hierarchical", "E2E": "flat"}
+
+
+def evaluate_agent(expert: Any, kind: str, seeds: Sequence[int]) -> np.ndarray:
+    """Returns of a SAC expert (``load_expert``'s) acting deterministically, one per seed."""
+    from .train_experts import expert_controller
+
+    return rollout(expert_controller(expert, kind, deterministic=True), list(seeds))[
+        "rewards"].sum(axis=1)
+
+
 def agent_evaluation(cfg: TableConfig, source: str, seeds: list[int]) -> dict[str, Any]:
     """The normaliser's episodes: the agent behind dataset ``source`` on ``seeds``.
 
-    With SAC experts, the trained agent acting deterministically
-    (:func:`~ohio_opt.problems.reacher.normalisers.evaluate_agent`); with the scripted
-    ones, the scripted expert without its behaviour noise. ``{"agent", "returns", "mean"}``.
+    With SAC experts, the trained agent acting deterministically (:func:`evaluate_agent`);
+    with the scripted ones, the scripted expert without its behaviour noise.
+    ``{"agent", "returns", "mean"}``.
     """
-    from .normalisers import KIND_OF_SOURCE, evaluate_agent
-
     if cfg.experts == "sac":
         from .train_experts import load_expert
 
@@ -482,8 +499,6 @@ class ReacherDomain(Domain):
     column_labels = {c: f"OHIO {c}" for c in _METHOD_OF_COLUMN}
 
     def __init__(self, expert_dir: str | None = None, normaliser: str = "agent") -> None:
-        from .normalisers import NORMALISERS
-
         if normaliser not in NORMALISERS:
             raise InputError(f"normaliser must be one of {NORMALISERS}, got {normaliser!r}.")
         self.expert_dir = expert_dir
@@ -597,8 +612,6 @@ class ReacherDomain(Domain):
         (:func:`renormalised_table`)."""
         from ohio_opt.experiments import render_markdown
 
-        from .normalisers import NORMALISERS
-
         def view(name: str) -> Callable[[ResultTable], str]:
             return lambda table: render_markdown(renormalised_table(table, name))
 
@@ -665,8 +678,6 @@ def renormalised_table(table: ResultTable, normaliser: str) -> ResultTable:
     import dataclasses
 
     from ohio_opt.experiments import Store, build_table
-
-    from .normalisers import NORMALISERS
 
     if normaliser not in NORMALISERS:
         raise InputError(f"normaliser must be one of {NORMALISERS}, got {normaliser!r}.")

@@ -9,7 +9,8 @@ evaluation resets of the cell it normalises (the seed stream
 arm starts. The hierarchical agent runs under the original LQR (the one it was trained
 with), whatever the row's controller.
 
-``NORMALISERS`` names the two normalisers a Table 1 record carries in
+``NORMALISERS`` (defined in ``experiment`` with ``KIND_OF_SOURCE`` and ``evaluate_agent``,
+which the cells use) names the two normalisers a Table 1 record carries in
 ``metrics["normalisers"]``: ``"agent"`` (the default, the paper's) and ``"dataset"`` (the
 mean return of the row's dataset, stochastic actions: the normaliser of the project's
 first Table 1). The record's ``reference`` is the agent's.
@@ -38,7 +39,15 @@ import numpy as np
 
 from ohio_opt.errors import DatasetError, InputError
 
-from .collect import episode_seeds, rollout
+from .collect import episode_seeds
+from .experiment import (
+    EVAL_SEED_OFFSET,
+    KIND_OF_SOURCE,
+    NORMALISERS,
+    evaluate_agent,
+    find_expert,
+    source_of_row,
+)
 
 __all__ = [
     "NORMALISERS",
@@ -53,23 +62,11 @@ __all__ = [
     "apply_agent_references",
 ]
 
-#: The normalisers of a Table 1 record; the first is the default.
-NORMALISERS = ("agent", "dataset")
 #: Episodes of the agent's evaluation (the paper's 30).
 AGENT_EPISODES = 30
 #: Where the shipped experts' evaluation returns are kept (relative to a checkout).
 AGENT_RETURNS = Path("results") / "reacher" / "agent_returns.json"
-#: The SAC expert behind each dataset.
-KIND_OF_SOURCE = {"HR": "hierarchical", "E2E": "flat"}
 _FORMAT = "ohio-opt/reacher-agent-returns/1"
-
-
-def evaluate_agent(expert: Any, kind: str, seeds: Sequence[int]) -> np.ndarray:
-    """Returns of a SAC expert (``load_expert``'s) acting deterministically, one per seed."""
-    from .train_experts import expert_controller
-
-    return rollout(expert_controller(expert, kind, deterministic=True), list(seeds))[
-        "rewards"].sum(axis=1)
 
 
 def agent_returns(expert_path: str | Path, kind: str, stream: int,
@@ -96,8 +93,6 @@ def write_agent_returns(expert_dir: str | Path, seeds: Sequence[int] = (0, 1, 2)
     write the returns with their provenance to ``out``; returns what was written."""
     from ohio_opt.experiments.provenance import tree_state
     from ohio_opt.experiments.store import run_info
-
-    from .experiment import EVAL_SEED_OFFSET, find_expert
 
     state = tree_state(__name__)
     t0 = time.perf_counter()
@@ -158,8 +153,6 @@ def apply_agent_references(store_root: str | Path, path: str | Path = AGENT_RETU
     rewritten.
     """
     from ohio_opt.experiments import Store
-
-    from .experiment import source_of_row
 
     data = read_agent_returns(path)
     store = Store(store_root)

@@ -331,6 +331,73 @@ def test_policy_targets_are_invariant_to_the_shoulder_winding(hr_data):
                                atol=1e-9)
 
 
+class _Replay:
+    """A "policy" that returns fixed outputs and keeps what it was shown."""
+
+    def __init__(self, out):
+        self.out, self.seen = out, []
+
+    def act(self, obs, deterministic=True):
+        self.seen.append(obs)
+        return self.out
+
+
+def test_raw_absolute_targets_use_the_research_bounds_and_deploy_back(hr_data):
+    from ohio_opt.problems.reacher.experiment import (
+        ABSOLUTE_GOAL_BOUNDS,
+        goal_policy,
+        goal_targets,
+    )
+
+    ds = relabel_reacher(hr_data, reacher_inverse("analytic"))
+    for method, (lo, hi) in ABSOLUTE_GOAL_BOUNDS.items():
+        targets = goal_targets(ds, "raw", method)
+        assert targets.shape == (len(ds), 4) and np.all(np.abs(targets) <= 1)
+        inside = np.all((ds.goals > lo) & (ds.goals < hi), axis=1)
+        assert inside.mean() > 0.5
+        np.testing.assert_allclose(targets[inside], 2 * (ds.goals[inside] - lo) / (hi - lo) - 1,
+                                   atol=1e-12)
+        replay = _Replay(targets)  # a "policy" that returns the targets
+        goals = goal_policy(replay, "raw", method)(ds.observations)
+        # The raw observation goes in as it is (the shoulder's winding included) ...
+        np.testing.assert_array_equal(replay.seen[0], ds.observations)
+        # ... and the absolute goals come back inside the bounds.
+        np.testing.assert_allclose(goals[inside], ds.goals[inside], atol=1e-9)
+    # The analytic inverse's bounds differ from the numerical one's in the last entry only.
+    assert ABSOLUTE_GOAL_BOUNDS["analytic"][1][3] == 20.0
+    assert ABSOLUTE_GOAL_BOUNDS["gauss_newton"][1][3] == pytest.approx(4 * np.pi)
+    # "features" is the relative parameterisation of the first Table 1.
+    from ohio_opt.problems.reacher.experiment import goal_offsets
+
+    np.testing.assert_array_equal(goal_targets(ds, "features", "analytic"), goal_offsets(ds))
+    with pytest.raises(InputError, match="policy_input must be one of"):
+        goal_targets(ds, "absolute")
+
+
+def test_deployment_controller_and_options_are_checked():
+    from ohio_opt.problems.reacher.experiment import (
+        PRESETS,
+        TableConfig,
+        config_of,
+        controller_for_row,
+        deployed_controller,
+    )
+
+    for row in ("HR", "E2E", "E2E-10C", "E2E-10S"):
+        assert deployed_controller(row) == ReacherLQR()
+        assert deployed_controller(row, "row") == controller_for_row(row)
+    assert deployed_controller("E2E-10C", "row").R == (1.0, 1.0)
+    with pytest.raises(InputError, match="deploy must be one of"):
+        TableConfig(deploy="learned")
+    with pytest.raises(InputError, match="policy_input must be one of"):
+        TableConfig(policy_input="absolute")
+    assert (TableConfig().deploy, TableConfig().policy_input) == ("true", "raw")
+    cfg = config_of(PRESETS["paper-s0-features"])
+    assert (cfg.deploy, cfg.policy_input, cfg.seeds) == ("row", "features", (0,))
+    assert (config_of(PRESETS["paper"]).deploy, config_of(PRESETS["paper"]).policy_input) == (
+        "true", "raw")
+
+
 @pytest.mark.slow
 def test_example_prints_table_one(tmp_path):
     out = subprocess.run(

@@ -48,11 +48,23 @@ def test_two_quick_cells_run_share_their_dataset_and_are_stored(tmp_path):
     for rec in recs.values():
         assert len(rec.outcome.scores) == 2 and rec.outcome.reference > 0
         assert rec.outcome.budget["episodes"] == 2 and rec.outcome.budget["bc_steps"] == 100
-    # Both cells read the same reference: the one HR dataset, collected once.
+    # Both cells read the same reference: the agent's evaluation on the same resets
+    # (the scripted hierarchical expert without noise), beside the one HR dataset's
+    # return, collected once.
     assert recs["analytic"].outcome.reference == recs["End-to-End"].outcome.reference
+    for rec in recs.values():
+        norm = rec.outcome.metrics["normalisers"]
+        assert rec.outcome.reference == norm["agent"] == np.mean(
+            rec.outcome.metrics["agent"]["returns"])
+        assert len(rec.outcome.metrics["agent"]["returns"]) == 2
+        assert "without behaviour noise" in rec.outcome.metrics["agent"]["agent"]
+        assert norm["dataset"] > 0 and norm["dataset"] != norm["agent"]
+        assert rec.outcome.budget["deploy"] == "true"
+        assert rec.outcome.budget["policy_input"] == "raw"
     shared = tmp_path / "cache" / "reacher" / "shared"
     keys = [json.loads(p.read_text()) for p in shared.glob("*.key.json")]
     assert [k for k in keys if len(k) == 6] == [["dataset", "HR", "scripted", 2, 0, None]]
+    assert [k[6:] for k in keys if k[6:7] == ["agent-return"]] == [["agent-return", 1000, 2]]
     assert recs["analytic"].outcome.metrics["relabel"]["windows"] == 2 * 200
     md = render_markdown(build_table(DOMAIN, store, "quick"))
     assert "| HR |" in md and "(98.2 ± 3.2)" in md and "OHIO analytic" in md
@@ -77,9 +89,9 @@ def test_claims_on_the_stored_paper_table():
     store = Store(ROOT / "results")
     records = store.records("reacher", "paper")
     table = build_table(DOMAIN, store, "paper")
-    # Every entry recomputed from its records: per episode 100 × return / the row's dataset
-    # return; the mean over the seeds' means, the std over every episode (the domain's
-    # spread) and the std of the seeds' means.
+    # Every entry recomputed from its records: per episode 100 × return / the record's
+    # reference (the agent's return); the mean over the seeds' means, the std over every
+    # episode (the domain's spread) and the std of the seeds' means.
     per_seed: dict[tuple[str, str], list[np.ndarray]] = {}
     for rec in records:
         per_seed.setdefault(rec.cell.entry, []).append(
@@ -112,3 +124,155 @@ def test_claims_on_the_stored_paper_table():
     assert (f"HR Observed State {mean['HR', 'Observed State']:.1f} vs {FAILS_BELOW:g}; "
             f"E2E Observed State {mean['E2E', 'Observed State']:.1f} vs {FAILS_BELOW:g}"
             in checks[2].text)
+
+
+def _agent_returns():
+    from ohio_opt.problems.reacher.normalisers import read_agent_returns
+
+    return read_agent_returns(ROOT / "results" / "reacher" / "agent_returns.json")
+
+
+def test_stored_paper_records_are_normalised_by_the_stored_agent_returns():
+    from ohio_opt.problems.reacher.normalisers import (
+        AGENT_EPISODES,
+        KIND_OF_SOURCE,
+        agent_reference,
+    )
+
+    data = _agent_returns()
+    # The file names the shipped experts by their bytes, and holds 30 deterministic
+    # episodes per BC seed's evaluation resets.
+    import hashlib
+
+    for kind, e in data["experts"].items():
+        shipped = ROOT / "results" / "reacher" / "experts" / kind / "expert.pt"
+        assert e["sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()
+        for seed, ev in e["evaluations"].items():
+            assert len(ev["returns"]) == AGENT_EPISODES == data["episodes"]
+            assert ev["stream"] == 1000 + int(seed)
+            assert ev["mean"] == pytest.approx(np.mean(ev["returns"]), rel=1e-12)
+    assert data["deterministic"] is True and data["provenance"]["commit"]
+    dataset_returns: dict[str, set[float]] = {}
+    for rec in Store(ROOT / "results").records("reacher", "paper"):
+        source = "HR" if rec.cell.dataset == "HR" else "E2E"
+        norm = rec.outcome.metrics["normalisers"]
+        assert rec.outcome.reference == norm["agent"] == agent_reference(data, source,
+                                                                            rec.cell.seed)
+        assert rec.info["renormalised"]["was"] == "dataset"
+        assert rec.info["renormalised"]["agent_sha256"] == data["experts"][
+            KIND_OF_SOURCE[source]]["sha256"]
+        dataset_returns.setdefault(source, set()).add(norm["dataset"])
+    # The old normaliser is kept: the mean return of the row's one dataset, so every
+    # record on a dataset holds the same one, whatever its seed (the agent's differs by
+    # seed: its evaluation resets are the seed's).
+    assert sorted(dataset_returns) == ["E2E", "HR"]
+    assert all(len(v) == 1 for v in dataset_returns.values())
+
+
+def test_the_dataset_view_is_the_first_table_one():
+    from ohio_opt.problems.reacher.experiment import renormalised_table
+
+    store = Store(ROOT / "results")
+    table = build_table(DOMAIN, store, "paper")
+    old = renormalised_table(table, "dataset")
+    same = renormalised_table(table, "agent")
+    for key, entry in table.entries.items():
+        recs = entry.records
+        dataset = [100 * np.asarray(r.outcome.scores) / r.outcome.metrics["normalisers"][
+            "dataset"] for r in recs]
+        assert old.get(*key).mean == pytest.approx(np.mean([d.mean() for d in dataset]),
+                                                   rel=1e-12)
+        assert old.get(*key).std == pytest.approx(np.concatenate(dataset).std(), rel=1e-12)
+        assert same.get(*key).mean == pytest.approx(entry.mean, rel=1e-12)
+        agent = [100 * np.asarray(r.outcome.scores) / r.outcome.metrics["normalisers"][
+            "agent"] for r in recs]
+        assert entry.mean == pytest.approx(np.mean([a.mean() for a in agent]), rel=1e-12)
+    assert "dataset return" in render_markdown(old)
+    assert "online SAC agent" in render_markdown(table)
+    assert DOMAIN.view("dataset")(table) == render_markdown(old)
+
+
+def test_agent_references_are_applied_once_and_keep_the_old_one(tmp_path):
+    from ohio_opt.problems.reacher.normalisers import apply_agent_references
+
+    src = ROOT / "results" / "reacher" / "paper"
+    dst = tmp_path / "results" / "reacher" / "paper"
+    dst.mkdir(parents=True)
+    rec = next(iter(sorted(src.glob("hr__numerical__*s1*.json"))))
+    data = json.loads(rec.read_text())
+    # As it was before the agent normaliser: the dataset's return as reference.
+    dataset_return = data["metrics"].pop("normalisers")["dataset"]
+    data["reference"] = dataset_return
+    data.pop("renormalised")
+    (dst / rec.name).write_text(json.dumps(data))
+    agent = tmp_path / "agent.json"
+    stored = _agent_returns()
+    stored["experts"]["hierarchical"]["evaluations"]["1"]["mean"] = 900.0
+    agent.write_text(json.dumps(stored))
+    changed = apply_agent_references(tmp_path / "results", agent, command="test")
+    assert [p.name for p in changed] == [rec.name]
+    out = Store(tmp_path / "results").records("reacher", "paper")[0]
+    assert out.outcome.reference == 900.0
+    assert out.outcome.metrics["normalisers"] == {"agent": 900.0, "dataset": dataset_return}
+    assert out.outcome.scores == data["scores"]
+    assert out.info["renormalised"]["command"] == "test"
+    assert out.info["migrated"] == data["migrated"]
+    # Applied already: nothing more changes.
+    assert apply_agent_references(tmp_path / "results", agent) == []
+
+
+def test_the_agent_returns_reproduce(one_thread):
+    from ohio_opt.problems.reacher.normalisers import agent_returns
+
+    data = _agent_returns()
+    for kind, e in data["experts"].items():
+        shipped = ROOT / "results" / "reacher" / "experts" / kind / "expert.pt"
+        got = agent_returns(shipped, kind, 1000, episodes=2)
+        assert got["returns"] == e["evaluations"]["0"]["returns"][:2]
+
+
+def test_deployment_and_bc_inputs_follow_the_options(tmp_path, monkeypatch):
+    from ohio_opt.experiments import Preset
+    from ohio_opt.models.reacher_lqr import ReacherLQR
+    from ohio_opt.problems.reacher import experiment
+    from ohio_opt.problems.reacher.experiment import PRESETS
+
+    quick = PRESETS["quick"]
+
+    class Domain(ReacherDomain):
+        presets = {**PRESETS, "quick-row": Preset(
+            "quick-row", {**quick.sizes, "deploy": "row", "policy_input": "features"},
+            seeds=(0,))}
+
+    made: list[tuple[ReacherLQR, object]] = []
+    inputs: list[str] = []
+
+    class Recording(experiment.HierarchicalController):
+        def __post_init__(self):
+            made.append((self.lqr, self.model))
+            super().__post_init__()
+
+    train = experiment.train_bc
+
+    def recording_bc(*args, features, **kwargs):
+        inputs.append(features.__name__)
+        return train(*args, features=features, **kwargs)
+
+    monkeypatch.setattr(experiment, "HierarchicalController", Recording)
+    monkeypatch.setattr(experiment, "train_bc", recording_bc)
+    dom = Domain()
+    for preset in ("quick", "quick-row"):
+        made.clear()
+        inputs.clear()
+        cells = dom.cells(preset, rows=["E2E-10C"], columns=["analytic (learned)"])
+        report = run_cells(cells, store=tmp_path / "results", progress=False,
+                           cache=tmp_path / "cache", domains={"reacher": dom})
+        assert report.ok, report.summary()
+        assert made and inputs
+        if preset == "quick":  # the research code: the paper's LQR, the true model's gains
+            assert all(lqr == ReacherLQR() and model is None for lqr, model in made)
+            assert set(inputs) == {"raw_observations"}
+        else:  # the row's controller (control cost × 10) with the learned model's gains
+            assert all(lqr == ReacherLQR().scaled(control=10) and model is not None
+                       for lqr, model in made)
+            assert set(inputs) == {"policy_features"}
