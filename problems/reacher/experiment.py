@@ -663,12 +663,16 @@ def reacher_claims(table: ResultTable) -> list[ClaimCheck]:
 
 
 #: The line above a rendered table, per normaliser.
+_OBSERVED_STATE_NOTE = (" Observed State (the goal is the state observed 5 steps later) is "
+                        "ours: the research code has no implementation of it, so the "
+                        "paper's ≈ 0 has no code to trace it to.")
 NORMALISATION_TEXT = {
     "agent": ("Reacher (hard), BC; normalised score 100 × return / the online SAC agent's "
               "deterministic return on the same 30 evaluation resets (the paper's "
-              "normaliser)."),
+              "normaliser)." + _OBSERVED_STATE_NOTE),
     "dataset": ("Reacher (hard), BC; normalised score 100 × return / the row's dataset "
-                "return (the behaviour episodes' mean, stochastic actions)."),
+                "return (the behaviour episodes' mean, stochastic actions)."
+                + _OBSERVED_STATE_NOTE),
 }
 
 

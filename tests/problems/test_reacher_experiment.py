@@ -189,6 +189,8 @@ def test_the_dataset_view_is_the_first_table_one():
         assert entry.mean == pytest.approx(np.mean([a.mean() for a in agent]), rel=1e-12)
     assert "dataset return" in render_markdown(old)
     assert "online SAC agent" in render_markdown(table)
+    for md in (render_markdown(old), render_markdown(table)):
+        assert "the research code has no implementation of it" in md.split("\n\n")[0]
     assert DOMAIN.view("dataset")(table) == render_markdown(old)
 
 
