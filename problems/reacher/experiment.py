@@ -389,9 +389,10 @@ def source_of_row(row: str) -> str:
 #: scripted experts at 50 episodes per dataset, every cell; ``paper`` the paper's setting
 #: with the online SAC experts: 250 episodes per dataset, the cells the paper reports.
 #: Each deploys and learns as the research code (``deploy`` ``"true"``, ``policy_input``
-#: ``"raw"``). ``paper-s0`` is ``paper`` for BC seed 0 alone, and ``paper-s0-features``
-#: the same with the project's first choices (``deploy`` ``"row"``, ``policy_input``
-#: ``"features"``): one row run both ways.
+#: ``"raw"``). ``paper-s0`` is ``paper`` for BC seed 0 alone; ``paper-features`` is
+#: ``paper`` with the project's first choices (``deploy`` ``"row"``, ``policy_input``
+#: ``"features"``), what the stored Table 1 records ran, and ``paper-s0-features`` that
+#: for seed 0: one row run both ways.
 _PAPER = {"experts": "sac", "episodes": 250, "eval_episodes": 30, "bc_steps": 5000,
           "bc_batch_size": 256, "cells": "paper", "model_epochs": LearnedModelConfig().epochs,
           "model_transitions": 20_000, "validation_episodes": 5, "deploy": "true",
@@ -415,6 +416,10 @@ PRESETS = {
                     description="SAC experts, the paper's cells"),
     "paper-s0": Preset("paper-s0", dict(_PAPER), seeds=(0,),
                        description="the paper preset, BC seed 0"),
+    "paper-features": Preset(
+        "paper-features", {**_PAPER, "deploy": "row", "policy_input": "features"},
+        seeds=(0, 1, 2), description="the paper preset with the row's controller and "
+        "policy features (the project's first choices)"),
     "paper-s0-features": Preset(
         "paper-s0-features", {**_PAPER, "deploy": "row", "policy_input": "features"},
         seeds=(0,), description="paper-s0 with the row's controller and policy features"),

@@ -22,7 +22,7 @@ def test_readme_blocks_agree_with_the_store():
         assert stale_blocks(text, store) == [], (
             f"{path.relative_to(ROOT)} differs from the results store; run `ohio results "
             "readme` from the repository root")
-    assert ("reacher", "paper") in seen
+    assert ("reacher", "paper-features") in seen
     # Every domain with stored results has its table on a domain page.
     on_pages = {name for page in PAGES for name, _ in blocks(page.read_text())}
     stored = {name for name in domains() if any((ROOT / "results" / name).glob("*/*.json"))}

@@ -87,8 +87,8 @@ def test_bc_resumed_from_its_checkpoint_equals_an_uninterrupted_run(tmp_path):
 
 def test_claims_on_the_stored_paper_table():
     store = Store(ROOT / "results")
-    records = store.records("reacher", "paper")
-    table = build_table(DOMAIN, store, "paper")
+    records = store.records("reacher", "paper-features")
+    table = build_table(DOMAIN, store, "paper-features")
     # Every entry recomputed from its records: per episode 100 × return / the record's
     # reference (the agent's return); the mean over the seeds' means, the std over every
     # episode (the domain's spread) and the std of the seeds' means.
@@ -153,7 +153,7 @@ def test_stored_paper_records_are_normalised_by_the_stored_agent_returns():
             assert ev["mean"] == pytest.approx(np.mean(ev["returns"]), rel=1e-12)
     assert data["deterministic"] is True and data["provenance"]["commit"]
     dataset_returns: dict[str, set[float]] = {}
-    for rec in Store(ROOT / "results").records("reacher", "paper"):
+    for rec in Store(ROOT / "results").records("reacher", "paper-features"):
         source = "HR" if rec.cell.dataset == "HR" else "E2E"
         norm = rec.outcome.metrics["normalisers"]
         assert rec.outcome.reference == norm["agent"] == agent_reference(data, source,
@@ -173,7 +173,7 @@ def test_the_dataset_view_is_the_first_table_one():
     from ohio_opt.problems.reacher.experiment import renormalised_table
 
     store = Store(ROOT / "results")
-    table = build_table(DOMAIN, store, "paper")
+    table = build_table(DOMAIN, store, "paper-features")
     old = renormalised_table(table, "dataset")
     same = renormalised_table(table, "agent")
     for key, entry in table.entries.items():
@@ -197,8 +197,8 @@ def test_the_dataset_view_is_the_first_table_one():
 def test_agent_references_are_applied_once_and_keep_the_old_one(tmp_path):
     from ohio_opt.problems.reacher.normalisers import apply_agent_references
 
-    src = ROOT / "results" / "reacher" / "paper"
-    dst = tmp_path / "results" / "reacher" / "paper"
+    src = ROOT / "results" / "reacher" / "paper-features"
+    dst = tmp_path / "results" / "reacher" / "paper-features"
     dst.mkdir(parents=True)
     rec = next(iter(sorted(src.glob("hr__numerical__*s1*.json"))))
     data = json.loads(rec.read_text())
@@ -211,9 +211,10 @@ def test_agent_references_are_applied_once_and_keep_the_old_one(tmp_path):
     stored = _agent_returns()
     stored["experts"]["hierarchical"]["evaluations"]["1"]["mean"] = 900.0
     agent.write_text(json.dumps(stored))
-    changed = apply_agent_references(tmp_path / "results", agent, command="test")
+    changed = apply_agent_references(tmp_path / "results", agent, preset="paper-features",
+                                     command="test")
     assert [p.name for p in changed] == [rec.name]
-    out = Store(tmp_path / "results").records("reacher", "paper")[0]
+    out = Store(tmp_path / "results").records("reacher", "paper-features")[0]
     assert out.outcome.reference == 900.0
     assert out.outcome.metrics["normalisers"] == {"agent": 900.0, "dataset": dataset_return}
     assert out.outcome.scores == data["scores"]
