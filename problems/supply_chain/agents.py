@@ -6,17 +6,22 @@ End-to-end agents map the graph observation ``(nodes, features)`` straight to th
 environment's action ``(production, shipment to store 1, ..., store N)``: one entry per
 node (node 0 carries the production, store ``i`` the shipment it receives), so the MPNN's
 per-node head applies, as for the OHIO agents whose goals have the same layout. The action
-bounds are ``[0, action_high(config)]`` with ``action_high = (production capacity,
-config.shipment_high)``: the warehouse cannot produce more than its capacity, and a
-shipment is bounded by the store's capacity plus its peak demand (the default
-``"research_code"`` variant, where store capacity is soft) or by the store's capacity
-(``"paper_text"``). These bounds do
-not make an action feasible: the sum of shipments can exceed the warehouse's stock and a
+bounds are ``[0, action_high(config, bounds)]``: ``bounds="warehouse"`` (the default, the
+research code's, which produced the paper's Table 5) bounds production by its capacity
+and every shipment by the warehouse's capacity (1W10S: 60 and 80; unchanged on
+1W10S-CAP, whose agents are trained on 1W10S); ``bounds="store"`` (ours, a named option)
+bounds a shipment by ``config.shipment_high``, the store's capacity plus its peak demand
+where store capacity is soft (``"research_code"`` variant) or the store's capacity
+(``"paper_text"``) -- the natural bounds of the OHIO agents' goals, which keep them.
+Deployed (:func:`e2e_agent`), a Beta head's mean times the bound is the action, as in the
+research code, and its production is rounded down (the research code's ``int``). These
+bounds do not make an action feasible: the sum of shipments can exceed the warehouse's stock and a
 shipment can leave a store above its capacity, so E2E agents can break constraints; the
 simulator rations, charges (or discards) and counts each event in ``info["violations"]``.
 OHIO agents act through the LP and cannot.
 
-Heads: BC and IQL use Beta heads scaled per node by ``action_high`` (raw units); CQL's
+Heads: BC and IQL use Beta heads scaled per node by ``action_high`` (raw units; E2E BC
+fits them by negative log-likelihood, the research code's, or MSE on the mean); CQL's
 uniform proposal lives on ``[-1, 1]^d``, so ``ohio_opt.rl.CQL`` always uses a tanh-Gaussian
 and its E2E actions are the same bounds scaled to ``[-1, 1]``. Which applies is read from
 the learner's ``action_support``: :func:`e2e_dataset` encodes targets with it and the
@@ -50,6 +55,8 @@ from .env import (
 )
 
 __all__ = [
+    "E2E_BOUNDS",
+    "ENCODERS",
     "action_high",
     "e2e_agent",
     "e2e_dataset",
@@ -64,12 +71,27 @@ __all__ = [
 ]
 
 
-def action_high(config: SupplyChainConfig | str) -> np.ndarray:
-    """Upper bounds of the per-node actions: ``(production capacity, shipment bounds)``,
-    the shipment bounds ``config.shipment_high`` (the store capacities where they are hard,
-    capacity plus peak demand in the default ``"research_code"`` variant)."""
+E2E_BOUNDS = ("warehouse", "store")
+"""The end-to-end action bounds (:func:`action_high`): the research code's (default), ours."""
+
+
+def action_high(config: SupplyChainConfig | str, bounds: str = "warehouse") -> np.ndarray:
+    """Upper bounds of the per-node actions ``(production, shipment to store 1, ...)``.
+
+    ``bounds="warehouse"`` (the default: the research code's end-to-end action space,
+    which produced the paper's numbers): the production capacity, then the warehouse's
+    storage capacity for every shipment. ``bounds="store"`` (a named option; the OHIO
+    goals' bounds, ``LPController.goal_high``): the production capacity, then
+    ``config.shipment_high`` (the store capacities where they are hard, capacity plus peak
+    demand in the default ``"research_code"`` variant)."""
     c = get_config(config)
-    return np.concatenate([[c.production_capacity], c.shipment_high]).astype(float)
+    if bounds == "warehouse":
+        ship = np.full(c.n_stores, c.warehouse_capacity)
+    elif bounds == "store":
+        ship = c.shipment_high
+    else:
+        raise InputError(f"bounds must be one of {E2E_BOUNDS}, got {bounds!r}.")
+    return np.concatenate([[c.production_capacity], ship]).astype(float)
 
 
 def rl_graph(config: SupplyChainConfig | str) -> Any:
@@ -86,13 +108,20 @@ def rl_graph(config: SupplyChainConfig | str) -> Any:
     return Graph(np.maximum(adj, adj.T), ef + ef.transpose(1, 0, 2))
 
 
-def offline_network(width: int, encoder: str = "mpnn") -> Any:
-    """The ``ohio_opt.rl.NetworkConfig`` of the offline learners (BC, IQL, CQL) at ``width``.
+ENCODERS = ("edgeconv", "mpnn")
+"""The graph layers of :func:`offline_network`: the research code's (default), the paper
+text's."""
 
-    ``"mpnn"`` (the default): one message-passing layer of ``width`` (message and update
-    networks), then two per-node layers of ``width``. ``"edgeconv"``: the research code's
-    supply-chain layers, one edge convolution (a two-layer message MLP of ``width``
-    whose sum is appended to each node's features), then one per-node layer of ``width``.
+
+def offline_network(width: int, encoder: str = "edgeconv") -> Any:
+    """The ``ohio_opt.rl.NetworkConfig`` of the learners (BC, IQL, CQL, SAC) at ``width``.
+
+    ``"edgeconv"`` (the default): the research code's supply-chain layer, which produced
+    the paper's numbers: one edge convolution (a two-layer message MLP of ``width`` whose
+    sum is appended to each node's features), then one per-node layer of ``width``.
+    ``"mpnn"`` (a named option, the message-passing layer of the paper's text): one
+    message-passing layer of ``width`` (message and update networks), then two per-node
+    layers of ``width``.
     """
     from ohio_opt.rl import NetworkConfig
 
@@ -100,16 +129,17 @@ def offline_network(width: int, encoder: str = "mpnn") -> Any:
         return NetworkConfig(encoder="mpnn", hidden_dims=(width, width), graph_hidden_dim=width)
     if encoder == "edgeconv":
         return NetworkConfig(encoder="edgeconv", hidden_dims=(width,), graph_hidden_dim=width)
-    raise InputError(f"the supply chain's offline network is 'mpnn' or 'edgeconv'; got "
-                     f"{encoder!r}.")
+    raise InputError(f"the supply chain's network is 'edgeconv' or 'mpnn'; got {encoder!r}.")
 
 
 def e2e_dataset(trajectories: oo.Trajectories, support: Any,
-                high: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                high: np.ndarray | None = None, bounds: str = "warehouse"
+                ) -> dict[str, np.ndarray]:
     """The raw transitions of ``collect()`` as an E2E training set.
 
     Actions are the realised ``(production, shipments)`` clipped to ``[0, high]`` (default
-    ``action_high`` of the dataset's config) and encoded in the learner's action support
+    ``action_high(config, bounds)`` of the dataset's config) and encoded in the learner's
+    action support
     (``support``: the learner or its ``action_support``): raw units for a Beta head,
     scaled to ``[-1, 1]`` for a tanh head (CQL, SAC).
     """
@@ -120,7 +150,7 @@ def e2e_dataset(trajectories: oo.Trajectories, support: Any,
         if "config" not in trajectories.metadata:
             raise InputError("pass high=, or trajectories from collect() (their metadata names "
                              "the config).")
-        high = action_high(trajectories.metadata["config"])
+        high = action_high(trajectories.metadata["config"], bounds)
     high = np.asarray(high, dtype=float)
     acts = np.asarray(trajectories.actions, dtype=float)
     if acts.ndim != 2 or acts.shape[1] != high.shape[0]:
@@ -138,13 +168,31 @@ def e2e_dataset(trajectories: oo.Trajectories, support: Any,
     }
 
 
-def e2e_agent(learner: Any, config: SupplyChainConfig | str) -> EndToEndAgent:
-    """A trained learner deployed end to end (deterministic actions; no projection: the
-    simulator clips, rations and counts). Its outputs are decoded by its
-    ``action_support`` to ``[0, action_high(config)]``, ``config`` being the configuration
-    it was trained on (its bounds stay when it is tested on another)."""
-    high = action_high(config)
-    return EndToEndAgent(learner, action_low=np.zeros_like(high), action_high=high)
+class _FlooredProduction(EndToEndAgent):
+    """An :class:`EndToEndAgent` whose production (entry 0) is rounded down."""
+
+    def step(self, observation: np.ndarray, info: dict | None = None) -> np.ndarray:
+        action = np.array(super().step(observation, info), dtype=float)
+        action[..., 0] = np.floor(action[..., 0])
+        return action
+
+
+def e2e_agent(learner: Any, config: SupplyChainConfig | str, bounds: str = "warehouse",
+              production: str = "floor") -> EndToEndAgent:
+    """A trained learner deployed end to end (deterministic actions, a Beta head's mean
+    times the bound; no projection: the simulator rounds, clips, rations and counts).
+
+    Its outputs are decoded by its ``action_support`` to ``[0, action_high(config,
+    bounds)]``, ``config`` being the configuration it was trained on (its bounds stay when
+    it is tested on another), so every entry is ``max(0, .)``. ``production="floor"``
+    (the default: the research code's deployment casts the production to ``int``) rounds
+    the production down; ``"round"`` leaves it to the environment's rounding (ours)."""
+    high = action_high(config, bounds)
+    if production == "floor":
+        return _FlooredProduction(learner, action_low=np.zeros_like(high), action_high=high)
+    if production == "round":
+        return EndToEndAgent(learner, action_low=np.zeros_like(high), action_high=high)
+    raise InputError(f"production must be 'floor' or 'round', got {production!r}.")
 
 
 def ohio_agent(learner: Any, config: SupplyChainConfig | str, goal_low: Any, goal_high: Any
@@ -160,18 +208,19 @@ def ohio_agent(learner: Any, config: SupplyChainConfig | str, goal_low: Any, goa
                              goal_low=goal_low, goal_high=goal_high, batched=True)
 
 
-def online_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool
-               ) -> gym.Env:
+def online_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool,
+               bounds: str = "warehouse") -> gym.Env:
     """A supply-chain environment for ``SAC.train_online``: observations are the node
     features ``(nodes, features)`` (the edge features are constant and live in the
     graph), actions are the learner's (in its ``action_support``), decoded to
-    ``[0, action_high]``: the environment's action (E2E) or the LP's goal (OHIO, through
+    ``[0, action_high(config, bounds)]``, the environment's action (E2E), or to the LP's
+    goal bounds ``[0, action_high(config, "store")]`` (OHIO, through
     ``ohio_opt.envs.GoalConditionedEnv``)."""
     c = get_config(config)
     base = SupplyChainEnv(c)
     nodes = base.observation_space["nodes"]  # type: ignore[index]
     env: gym.Env = gym.wrappers.TransformObservation(base, lambda obs: obs["nodes"], nodes)
-    high = action_high(c)
+    high = action_high(c, "store" if hierarchical else bounds)
     if hierarchical:
         ctrl = LPController(c)
         env = GoalConditionedEnv(env, ctrl, ctrl.goal_low, ctrl.goal_high,
@@ -180,26 +229,26 @@ def online_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool
 
 
 def online_vector_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool,
-                      num_envs: int) -> gym.vector.SyncVectorEnv:
+                      num_envs: int, bounds: str = "warehouse") -> gym.vector.SyncVectorEnv:
     """``num_envs`` copies of :func:`online_env` stepped side by side (gymnasium's
     ``SyncVectorEnv``) for ``SAC.train_online``: one forward pass acts for all of them."""
     if not (isinstance(num_envs, int) and num_envs >= 1):
         raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
     c = get_config(config)
-    return gym.vector.SyncVectorEnv([lambda: online_env(c, learner, hierarchical)
+    return gym.vector.SyncVectorEnv([lambda: online_env(c, learner, hierarchical, bounds)
                                      for _ in range(num_envs)])
 
 
 def random_observations(config: SupplyChainConfig | str, episodes: int, seed: int,
                         controller: LPController | None = None) -> np.ndarray:
     """Observations ``(episodes x T, nodes, features)`` of uniformly random actions in
-    ``[0, action_high]`` (through ``controller`` as goals when given): statistics for the
-    observation normaliser of an agent trained from scratch online."""
+    ``[0, action_high(config, "store")]`` (through ``controller`` as goals when given):
+    statistics for the observation normaliser of an agent trained from scratch online."""
     c = get_config(config)
     sim = SupplyChainSimulator(c, episodes)
     sim.reset(rngs=episode_rngs(seed, episodes))
     rng = np.random.default_rng(seed)
-    high = action_high(c)
+    high = action_high(c, "store")
     out = []
     while not sim.done:
         out.append(sim.observation())
@@ -215,7 +264,7 @@ def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
              reward_scale: float = 0.1, discount: float = 0.99, temperature: float = 0.3,
              learning_rate: float = 3e-4, grad_clip_norm: float | None = None,
              device: str = "cpu") -> Any:
-    """A tanh-Gaussian SAC with the MPNN over the configuration's graph; ``grad_clip_norm``
+    """A tanh-Gaussian SAC with ``network`` over the configuration's graph; ``grad_clip_norm``
     clips the critics' and the actor's gradient norms (the research code clips its SAC
     critics at 10); ``device`` is torch's."""
     from ohio_opt.rl import SAC, SACConfig
@@ -233,14 +282,14 @@ def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
 
 def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int, seed: int,
               network: Any, *, warmup_steps: int = 300, num_envs: int = 1,
-              validate: Any = None, validate_every: int | None = None, **options: Any
-              ) -> tuple[Any, list[float]]:
+              validate: Any = None, validate_every: int | None = None,
+              bounds: str = "warehouse", **options: Any) -> tuple[Any, list[float]]:
     """Train SAC from scratch online for ``episodes`` episodes.
 
     ``hierarchical``: the action is the LP's goal (OHIO SAC); otherwise the environment
-    action (E2E SAC); see :func:`online_env`. ``num_envs`` > 1 runs that many episodes side
-    by side (:func:`online_vector_env`; ``episodes`` a multiple of it) with the same one
-    update per transition. The observation
+    action (E2E SAC, within ``action_high(config, bounds)``); see :func:`online_env`.
+    ``num_envs`` > 1 runs that many episodes side by side (:func:`online_vector_env`;
+    ``episodes`` a multiple of it) with the same one update per transition. The observation
     normaliser is fitted on random-action rollouts first (no dataset is used).
     ``validate(agent) -> float`` is scored every ``validate_every`` episodes (``SAC.train_online``;
     the curve in ``agent.validation_curve``). Returns the agent and the return of every
@@ -252,8 +301,8 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
     ctrl = LPController(c) if hierarchical else None
     agent = make_sac(c, network, seed, warmup_steps=warmup_steps,
                      replay_capacity=episodes * c.episode_length, **options)
-    env = (online_env(c, agent, hierarchical) if num_envs == 1
-           else online_vector_env(c, agent, hierarchical, num_envs))
+    env = (online_env(c, agent, hierarchical, bounds) if num_envs == 1
+           else online_vector_env(c, agent, hierarchical, num_envs, bounds))
     # train_online never refits the normaliser, so these statistics stay.
     agent.normalizer.fit(random_observations(c, 4, seed + 10_000, ctrl))
     returns = agent.train_online(env, episodes, seed=seed, progress=False, validate=validate,

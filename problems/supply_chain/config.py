@@ -70,8 +70,13 @@ class SupplyChainConfig:
     the paper's table)."""
     capacity_violation_cost: float = 22.5
     """Per unit above a storage capacity (the code's 1.5 x price; paper silent)."""
-    unshippable_penalty: float = 0.0
-    """Per unit ordered beyond the warehouse stock (the code's extra 6; paper: none)."""
+    unshippable_penalty: float = 6.0
+    """Per unit ordered beyond the warehouse stock: the research code's 6 (the default; its
+    environment subtracts it from every step's reward, so the paper's Table 5 includes it),
+    0 in the ``"paper_text"`` variant (the paper names no such cost). The units are the
+    requested shipments' total (non-negative, before rounding to integers) less the
+    warehouse's stock; a policy that respects the stock (the LP, MPC, the heuristics) never
+    pays it, an end-to-end agent can."""
     initial_inventory: tuple[float, ...] = ()
     """Per node at reset (the code's 10 per 1W3S store, 5 per 1W10S store; warehouse 0)."""
     episode_length: int = 30
@@ -117,6 +122,9 @@ class SupplyChainConfig:
         if any(i < 0 or i > c for i, c in zip(self.initial_inventory, self.storage_capacity,
                                               strict=True)):
             raise InputError("initial inventories must lie within [0, storage capacity].")
+        if not (math.isfinite(self.unshippable_penalty) and self.unshippable_penalty >= 0):
+            raise InputError(f"unshippable_penalty must be a finite number >= 0, got "
+                             f"{self.unshippable_penalty!r}.")
         if self.demand_noise < 0 or any(d < 0 for d in self.demand_max):
             raise InputError("demand_max and demand_noise must be non-negative.")
         if self.research_code and self.demand_noise != round(self.demand_noise):
@@ -244,7 +252,8 @@ CONFIGS: dict[str, SupplyChainConfig] = {
 
 
 PAPER_TEXT_CONFIGS: dict[str, SupplyChainConfig] = {
-    k: replace(v, variant="paper_text", backorder_cost=1.5) for k, v in CONFIGS.items()
+    k: replace(v, variant="paper_text", backorder_cost=1.5, unshippable_penalty=0.0)
+    for k, v in CONFIGS.items()
 }
 
 
@@ -253,9 +262,9 @@ def get_config(name: str | SupplyChainConfig, variant: str | None = None
     """A configuration by name (``"1W3S"``, ``"1W10S"``, ``"1W10S-CAP"``) or passed through.
 
     ``variant``: ``"research_code"`` (the default for names: the environment that produced
-    the paper's Table 5) or ``"paper_text"`` (the paper's description, with backorder
-    cost 1.5 for 1W3S too). A configuration object passed with another variant gets
-    only its ``variant`` field changed.
+    the paper's Table 5) or ``"paper_text"`` (the paper's description: no
+    ``unshippable_penalty``, and backorder cost 1.5 for 1W3S too). A configuration object
+    passed with another variant gets only its ``variant`` field changed.
     """
     if variant is not None and variant not in VARIANTS:
         raise InputError(f"variant must be one of {VARIANTS}, got {variant!r}.")

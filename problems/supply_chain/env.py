@@ -24,7 +24,9 @@ One step ``t`` of every episode, in order (``config.variant``, default ``"resear
    is charged on the stock at the end of the step.
 5. Reward: ``price x sold - holding - production_cost x produced - transport_cost x
    shipped - capacity_violation_cost x excess - backorder_cost x backlog
-   (- unshippable_penalty x unshipped)``.
+   - unshippable_penalty x over-ordered)``, where over-ordered is the requested shipments'
+   total (non-negative, before rounding) less the warehouse stock (the research code's 6
+   per unit; 0 in ``"paper_text"``).
 
 Since the demand of the step is known when acting, the stock a store holds after its
 sales, ``y_i = max(0, x_i - d_i - b_i)``, is known too. The low-level LP's state is
@@ -358,7 +360,9 @@ class SupplyChainSimulator:
         arrays: the realised ``production`` and ``shipments``, ``sold``,
         ``capacity_violation`` (units above a capacity: kept and charged in
         ``"research_code"``, discarded in ``"paper_text"``), ``stock_violation`` (units
-        ordered beyond the warehouse stock), ``production_violation`` (1 where production
+        ordered beyond the warehouse stock and not shipped), ``over_ordered`` (the requested
+        total, before rounding, less the stock: what ``unshippable_penalty`` charges),
+        ``production_violation`` (1 where production
         above capacity was cut), ``rounded`` (action entries rounded to integers by more than
         ``ACTION_TOL``), ``violations`` (count of nodes or orders that broke a constraint
         this step) and the reward's terms. Negative actions raise ``InputError``.
@@ -384,6 +388,9 @@ class SupplyChainSimulator:
                 f"{a.min():g}; clip them at 0 before stepping."
             )
         a = np.maximum(a, 0.0)
+        # The research code charges its penalty on the requested total before rounding.
+        over_ordered = np.maximum(0.0, a[:, 1:].sum(axis=1) - self.inventory[:, 0])
+        over_ordered = np.where(over_ordered > VIOLATION_TOL, over_ordered, 0.0)
         if c.integer_actions:
             r = np.round(a)
             rounded = (np.abs(r - a) > ACTION_TOL).sum(axis=1)
@@ -420,7 +427,7 @@ class SupplyChainSimulator:
         transport = c.transport_cost * shipments.sum(axis=1)
         capacity_cost = c.capacity_violation_cost * excess.sum(axis=1)
         backorder = c.backorder_cost * backlog.sum(axis=1)
-        penalty = c.unshippable_penalty * unshipped
+        penalty = c.unshippable_penalty * over_ordered
         reward = (revenue - storage - production_cost - transport - capacity_cost - backorder
                   - penalty)
 
@@ -433,6 +440,7 @@ class SupplyChainSimulator:
             "backlog": backlog.sum(axis=1),
             "capacity_violation": excess.sum(axis=1),
             "stock_violation": unshipped,
+            "over_ordered": over_ordered,
             "production_violation": over_production.astype(int),
             "rounded": rounded,
             "violations": violations.astype(int),
@@ -442,6 +450,7 @@ class SupplyChainSimulator:
             "transport_cost": transport,
             "capacity_cost": capacity_cost,
             "backorder_cost": backorder,
+            "unshippable_cost": penalty,
         }
         self.inventory = new_inv
         self.backlog = backlog

@@ -32,12 +32,24 @@ What a cell does (``SupplyChainDomain.run_cell``):
   same validation demand paths, every ``sac_episodes / VALIDATION_POINTS`` episodes) is
   the record's ``validation_curve``. The behaviour cells train nothing (``learner``
   False, no curve).
-- Networks: one MPNN layer and a two-layer MLP of the preset's width per algorithm; batch
+- Networks (``agents.offline_network``): by default the research code's edge convolution
+  and one per-node layer of the preset's width (budget ``"encoder": "edgeconv"``; the
+  paper text's MPNN and two layers is ``"mpnn"``), for every learner, SAC included; batch
   100, reward scale 0.1, discount 0.99; IQL expectile 0.9, temperature 3, actor 1e-4 /
   critics 3e-4; CQL alpha 1 without Lagrange and SAC temperature 0.3, both with gradient
   norms clipped at ``grad_clip`` (the research code clips its SAC / CQL critics at 10;
   ``ohio_opt.rl`` clips the actor's group too); BC and IQL unclipped (the research code's
   IQL never applies its clip).
+- End-to-end agents as the research code runs them, each with a named alternative in the
+  budget: ``"e2e_bounds": "warehouse"`` (every shipment bounded by the warehouse's
+  capacity, production by its own, unchanged on 1W10S-CAP; ``"store"``:
+  ``agents.action_high(c, "store")``), deployed as the Beta mean times the bound with the
+  production rounded down; ``"e2e_bc_loss": "nll"`` (E2E BC fits its Beta head by negative
+  log-likelihood; ``"mse"``: squared error of its mean). The environment's
+  ``unshippable_penalty`` (the research code's 6 per unit ordered beyond the warehouse
+  stock, in the paper's numbers) may be overridden by ``"unshippable_penalty"`` (e.g. 0)
+  on every configuration of the cell. The defaults are the research code's, which
+  produced the paper's Table 5.
 
 Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of the
 earlier defaults), ``wide`` (width 256 for BC and IQL at the updates that fit a shared
@@ -53,6 +65,7 @@ import json
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -105,7 +118,8 @@ def dataset_episodes(transitions: int, episode_length: int = 30) -> int:
 
 
 def _sizes(**over: Any) -> dict[str, Any]:
-    base = {"transitions": RESEARCH_CODE_TRANSITIONS, "eval_episodes": 20,
+    base = {"encoder": "edgeconv", "e2e_bounds": "warehouse", "e2e_bc_loss": "nll",
+            "transitions": RESEARCH_CODE_TRANSITIONS, "eval_episodes": 20,
             "validation_episodes": 5, "validation_every": 500,
             "bc_width": 32, "iql_width": 32, "cql_width": 32, "sac_width": 32,
             "bc_updates": 3000, "iql_updates": 2000, "cql_updates": 800, "cql_samples": 5,
@@ -161,18 +175,20 @@ class SupplyChainDomain(Domain):
                              f"rows {list(ROWS)}, columns {list(COLUMNS)}.")
         variant = str(dict(cell.options).get("variant", "research_code"))
         train_name, behaviour, test_name = ROWS[cell.dataset]
-        test = get_config(test_name, variant)
         b = context.budget
+        test = _config(test_name, variant, b)
         demand = sample_demands(test, int(b["eval_episodes"]), EVAL_SEED)
         oracle = context.shared(
-            ("oracle", variant, test_name, int(b["eval_episodes"]), EVAL_SEED),
+            ("oracle", variant, test_name, int(b["eval_episodes"]), EVAL_SEED,
+             test.unshippable_penalty),
             lambda: evaluate(test, behaviour_policy(test, "mpc_oracle"), demand=demand).returns)
         reference = float(np.mean(oracle))
         if cell.column == "behaviour":
             res = evaluate(test, behaviour_policy(test, behaviour), demand=demand)
             return CellOutcome(scores=res.returns.tolist(), reference=reference,
                                violations=_violations(res), learner=False,
-                               budget={"variant": variant, "policy": behaviour})
+                               budget={"variant": variant, "policy": behaviour,
+                                       "unshippable_penalty": test.unshippable_penalty})
         family, algo = cell.family, cell.algorithm
         if algo == "SAC":
             policy_of, metrics, used = self._sac(cell, context, variant, train_name)
@@ -192,14 +208,15 @@ class SupplyChainDomain(Domain):
                            violations=_violations(res), learner=True,
                            validation_curve=metrics["validation_curve"],
                            metrics=metrics,
-                           budget={"variant": variant, "family": family, **used})
+                           budget={"variant": variant, "family": family,
+                                   "unshippable_penalty": test.unshippable_penalty, **used})
 
     # ------------------------------------------------------------------ training
     def _datasets(self, context: CellContext, variant: str, name: str, behaviour: str
                   ) -> tuple[Any, Any]:
-        c = get_config(name, variant)
+        c = _config(name, variant, context.budget)
         episodes = dataset_episodes(int(context.budget["transitions"]), c.episode_length)
-        key = (variant, name, behaviour, episodes, DATA_SEED)
+        key = (variant, name, behaviour, episodes, DATA_SEED, c.unshippable_penalty)
         traj = context.shared(("dataset", *key), lambda: collect(
             c, behaviour_policy(c, behaviour), episodes=episodes, seed=DATA_SEED))
         hl = context.shared(("relabelled", *key),
@@ -218,32 +235,35 @@ class SupplyChainDomain(Domain):
         every = max(1, min(int(b["validation_every"]), validation_interval(max(1, steps))))
         samples = int(b["cql_samples"]) if algo == "CQL" else None
         clip = float(b["grad_clip"]) if algo == "CQL" else None
-        # The graph layer of BC / IQL / CQL (agents.offline_network); a budget may name
-        # "edgeconv" (the research code's layer) instead of the default MPNN.
-        encoder = str(b.get("encoder", "mpnn"))
+        # The graph layer (agents.offline_network) and the E2E options (module docstring);
+        # the defaults are the research code's.
+        encoder, bounds, bc_loss = _options(b)
         traj, hl = self._datasets(context, variant, train_name, behaviour)
-        c = get_config(train_name, variant)
+        c = _config(train_name, variant, b)
         e2e = family == "E2E"
+        e2e_used = ({"e2e_bounds": bounds, **({"e2e_bc_loss": bc_loss} if algo == "BC" else {})}
+                    if e2e else {})
         used = {"width": width, "updates": steps, "dataset_transitions": len(traj.rewards),
                 "dataset_episodes": int(traj.metadata["episodes"]),
                 "validation_every": every, "validation_episodes": int(b["validation_episodes"]),
                 "grad_clip": clip, **({"cql_samples": samples} if samples else {}),
-                **({"encoder": encoder} if encoder != "mpnn" else {})}
+                "encoder": encoder, **e2e_used}
         key = ("offline", variant, family, algo, train_name, behaviour, len(traj.rewards),
                cell.seed, width, steps, every, int(b["validation_episodes"]), samples, clip,
-               *((encoder,) if encoder != "mpnn" else ()))
+               encoder, c.unshippable_penalty, *e2e_used.values())
         folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
 
         def make() -> Any:
             return _make_offline(algo, family, train_name, variant, cell.seed, width, samples,
-                                 clip, traj, device=context.device, encoder=encoder)
+                                 clip, traj, device=context.device, encoder=encoder,
+                                 bounds=bounds, bc_loss=bc_loss)
 
         def build() -> dict[str, Any]:
             learner = make()
-            data = sca.e2e_dataset(traj, learner) if e2e else hl
+            data = sca.e2e_dataset(traj, learner, bounds=bounds) if e2e else hl
 
             def deploy(agent: Any) -> Any:
-                return (sca.e2e_agent(agent, c) if e2e
+                return (sca.e2e_agent(agent, c, bounds) if e2e
                         else sca.ohio_agent(agent, c, hl.goal_low, hl.goal_high))
 
             val = sample_demands(c, int(b["validation_episodes"]), VALIDATION_SEED)
@@ -255,10 +275,10 @@ class SupplyChainDomain(Domain):
         def policy_of(which: str, test_name: str) -> Any:
             path = Path(run["last" if which == "last" else "best"])
             agent = cls.from_checkpoint(path, graph=sca.rl_graph(c),
-                                        capacity=sca.action_high(c) if e2e else None)
+                                        capacity=sca.action_high(c, bounds) if e2e else None)
             if e2e:
-                return sca.e2e_agent(agent, c)  # the training bounds
-            return sca.ohio_agent(agent, get_config(test_name, variant), hl.goal_low,
+                return sca.e2e_agent(agent, c, bounds)  # the training bounds
+            return sca.ohio_agent(agent, _config(test_name, variant, b), hl.goal_low,
                                   hl.goal_high)
 
         metrics = {"train_seconds": run["seconds"], "validation_curve": run["curve"],
@@ -268,32 +288,33 @@ class SupplyChainDomain(Domain):
     def _sac(self, cell: Cell, context: CellContext, variant: str, train_name: str
              ) -> tuple[Any, dict[str, Any], dict[str, Any]]:
         from ohio_opt.rl import SAC
-        from ohio_opt.rl.networks import NetworkConfig
 
         from . import agents as sca
 
         b = context.budget
-        c = get_config(train_name, variant)
+        c = _config(train_name, variant, b)
+        encoder, bounds, _ = _options(b)
         width, episodes = int(b["sac_width"]), int(b["sac_episodes"])
         warmup, clip = int(b["sac_warmup"]), float(b["grad_clip"])
         hierarchical = cell.family == "OHIO"
         n_val, every = int(b["validation_episodes"]), validation_interval(episodes)
+        e2e_used = {} if hierarchical else {"e2e_bounds": bounds}
         key = ("sac", variant, cell.family, train_name, cell.seed, width, episodes, warmup, clip,
-               "validation", n_val, every, VALIDATION_SEED)
+               "validation", n_val, every, VALIDATION_SEED, encoder, c.unshippable_penalty,
+               *e2e_used.values())
         folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
-        high = sca.action_high(c)
+        high = sca.action_high(c, "store")  # the LP's goal bounds (OHIO)
 
         def deploy(agent: Any) -> Any:
             return (sca.ohio_agent(agent, c, np.zeros_like(high), high) if hierarchical
-                    else sca.e2e_agent(agent, c))
+                    else sca.e2e_agent(agent, c, bounds))
 
         def build() -> dict[str, Any]:
-            net = NetworkConfig(encoder="mpnn", hidden_dims=(width, width),
-                                graph_hidden_dim=width)
+            net = sca.offline_network(width, encoder)
             val = sample_demands(c, n_val, VALIDATION_SEED)
             t0 = time.perf_counter()
             agent, returns = sca.train_sac(
-                c, hierarchical, episodes, cell.seed, net, warmup_steps=warmup,
+                c, hierarchical, episodes, cell.seed, net, warmup_steps=warmup, bounds=bounds,
                 grad_clip_norm=clip, device=context.device, validate_every=every,
                 validate=lambda a: float(np.mean(evaluate(c, deploy(a), demand=val).returns)))
             folder.mkdir(parents=True, exist_ok=True)
@@ -306,13 +327,14 @@ class SupplyChainDomain(Domain):
         def policy_of(which: str, test_name: str) -> Any:
             agent = SAC.from_checkpoint(Path(run["last"]), graph=sca.rl_graph(c))
             if not hierarchical:
-                return sca.e2e_agent(agent, c)
-            return sca.ohio_agent(agent, get_config(test_name, variant), np.zeros_like(high),
+                return sca.e2e_agent(agent, c, bounds)
+            return sca.ohio_agent(agent, _config(test_name, variant, b), np.zeros_like(high),
                                   high)
 
         used = {"width": width, "sac_episodes": episodes, "sac_warmup": warmup,
                 "env_steps": episodes * c.episode_length, "grad_clip": clip,
-                "validation_every_episodes": every, "validation_episodes": n_val}
+                "validation_every_episodes": every, "validation_episodes": n_val,
+                "encoder": encoder, **e2e_used}
         return policy_of, {"train_seconds": run["seconds"], "training_returns": run["returns"],
                            "validation_curve": run["curve"]}, used
 
@@ -381,6 +403,34 @@ class SupplyChainDomain(Domain):
                 for name, rule in rules]
 
 
+def _options(budget: Any) -> tuple[str, str, str]:
+    """The budget's ``(encoder, e2e_bounds, e2e_bc_loss)``, the research code's by default,
+    checked."""
+    from . import agents as sca
+
+    encoder = str(budget.get("encoder", "edgeconv"))
+    bounds = str(budget.get("e2e_bounds", "warehouse"))
+    loss = str(budget.get("e2e_bc_loss", "nll"))
+    if encoder not in sca.ENCODERS:
+        raise InputError(f"the budget's encoder must be one of {sca.ENCODERS}, got {encoder!r}.")
+    if bounds not in sca.E2E_BOUNDS:
+        raise InputError(f"the budget's e2e_bounds must be one of {sca.E2E_BOUNDS}, got "
+                         f"{bounds!r}.")
+    if loss not in ("nll", "mse"):
+        raise InputError(f"the budget's e2e_bc_loss must be 'nll' or 'mse', got {loss!r}.")
+    return encoder, bounds, loss
+
+
+def _config(name: str, variant: str, budget: Any) -> Any:
+    """The configuration ``name`` in ``variant``, with the budget's
+    ``unshippable_penalty`` where it names one."""
+    c = get_config(name, variant)
+    penalty = budget.get("unshippable_penalty")
+    if penalty is None:
+        return c
+    return replace(c, unshippable_penalty=float(penalty))
+
+
 def _violations(result: Any) -> list[float] | None:
     v = result.violations
     return None if v is None else [float(x) for x in v]
@@ -388,7 +438,8 @@ def _violations(result: Any) -> list[float] | None:
 
 def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, width: int,
                   samples: int | None, clip: float | None, traj: Any, device: str = "cpu",
-                  encoder: str = "mpnn") -> Any:
+                  encoder: str = "edgeconv", bounds: str = "warehouse",
+                  bc_loss: str = "nll") -> Any:
     from ohio_opt.rl import BC, CQL, IQL, BCConfig, CQLConfig, IQLConfig
 
     from . import agents as sca
@@ -401,8 +452,12 @@ def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, wi
     cls: Any
     cfg: Any
     if algo == "BC":
-        # E2E: Beta x bounds, MSE on its mean; OHIO: tanh output on the scaled goals.
-        cls, cfg = BC, BCConfig(network=net, seed=seed, batch_size=100, loss="mse",
+        if bc_loss not in ("nll", "mse"):
+            raise InputError(f"bc_loss must be 'nll' or 'mse', got {bc_loss!r}.")
+        # E2E: Beta x bounds, negative log-likelihood (the research code's) or MSE on its
+        # mean; OHIO: tanh output on the scaled goals, MSE.
+        cls, cfg = BC, BCConfig(network=net, seed=seed, batch_size=100,
+                                loss="nll" if e2e and bc_loss == "nll" else "mse",
                                 head="beta" if e2e else "deterministic", device=device)
     elif algo == "IQL":
         cls, cfg = IQL, IQLConfig(**td, head="beta" if e2e else "gaussian",
@@ -413,7 +468,7 @@ def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, wi
     else:
         raise InputError(f"unknown offline algorithm {algo!r}; choose BC, IQL or CQL.")
     return cls(cfg, traj.observations.shape[1:], (traj.actions.shape[1],),
-               graph=sca.rl_graph(c), capacity=sca.action_high(c) if e2e else None)
+               graph=sca.rl_graph(c), capacity=sca.action_high(c, bounds) if e2e else None)
 
 
 def _train_with_validation(learner: Any, data: Any, steps: int, every: int, folder: Path,

@@ -74,6 +74,9 @@ def test_configs_follow_the_paper_tables():
     assert b.storage_capacity == (80,) + (15,) * 10 and b.storage_cost == (0.005,) + (2,) * 10
     cap = sc.get_config("1W10S-CAP")
     assert cap.storage_capacity == (80,) + (10,) * 10
+    # The research code's 6 per unit ordered beyond the warehouse stock; the paper names none.
+    assert a.unshippable_penalty == b.unshippable_penalty == cap.unshippable_penalty == 6.0
+    assert p.unshippable_penalty == 0.0
     assert cap.demand_max == b.demand_max and cap.episode_length == b.episode_length == 30
 
 
@@ -216,6 +219,49 @@ def test_orders_beyond_the_stock_are_rationed_and_counted(variant, shipped):
     np.testing.assert_allclose(info["shipments"][0], shipped)
     assert info["stock_violation"][0] == pytest.approx(6.0) and info["violations"][0] == 1
     assert sim.inventory[0, 0] == 0.0
+
+
+def test_ordering_beyond_the_stock_costs_the_research_codes_6_per_unit():
+    """Charged on the requested total before rounding, less the warehouse stock (which
+    includes the production finished this step); nothing within the stock; 0 in the paper
+    text's variant."""
+    from dataclasses import replace
+
+    c = sc.get_config("1W3S")
+    rewards = {}
+    for penalty in (6.0, 0.0):
+        sim = sc.SupplyChainSimulator(replace(c, unshippable_penalty=penalty), 1)
+        sim.reset(seed=0)
+        sim.inventory = np.array([[6.0, 0.0, 0.0, 0.0]])
+        _, reward, _, info = sim.step(np.array([[0.0, 6.4, 3.0, 3.0]]))
+        rewards[penalty] = reward[0]
+        assert info["over_ordered"][0] == pytest.approx(12.4 - 6.0)
+        assert info["stock_violation"][0] == pytest.approx(6.0)  # 12 rounded, 6 shipped
+        assert info["unshippable_cost"][0] == pytest.approx(penalty * 6.4)
+    assert rewards[0.0] - rewards[6.0] == pytest.approx(6 * 6.4)
+    # Within the stock: no charge.
+    sim = sc.SupplyChainSimulator(c, 1)
+    sim.reset(seed=0)
+    sim.inventory = np.array([[6.0, 0.0, 0.0, 0.0]])
+    _, _, _, info = sim.step(np.array([[0.0, 2.0, 2.0, 2.0]]))
+    assert info["over_ordered"][0] == 0 and info["unshippable_cost"][0] == 0
+    sim = sc.SupplyChainSimulator(sc.get_config("1W3S", variant="paper_text"), 1)
+    sim.reset(seed=0)
+    sim.inventory = np.array([[6.0, 0.0, 0.0, 0.0]])
+    _, _, _, info = sim.step(np.array([[0.0, 6.0, 3.0, 3.0]]))
+    assert info["over_ordered"][0] == 6 and info["unshippable_cost"][0] == 0
+    with pytest.raises(InputError, match="unshippable_penalty"):
+        replace(c, unshippable_penalty=-1.0)
+
+
+def test_behaviour_policies_never_order_beyond_the_stock():
+    """So the penalty leaves the behaviour column and the datasets' rewards unchanged."""
+    for name in ("1W3S", "1W10S"):
+        c = sc.get_config(name)
+        demand = sc.sample_demands(c, 2, 4)
+        for label in ("heuristic", "mpc"):
+            res = sc.evaluate(c, sc.behaviour_policy(c, label), demand=demand)
+            assert res.info_totals("over_ordered").max() == 0, (name, label)
 
 
 def test_env_rejects_bad_actions():
@@ -587,17 +633,17 @@ def test_e2e_beta_heads_stay_within_the_node_capacities():
     from ohio_opt.problems.supply_chain import agents as sca
     from ohio_opt.rl import IQL, IQLConfig, NetworkConfig
 
-    # Research code: store capacity is soft, a shipment is bounded by capacity + peak demand.
-    assert np.all(sca.action_high("1W10S") == [60] + [22] * 4 + [27] * 3 + [35] * 3)
+    # Ours ("store"): store capacity is soft, a shipment is bounded by capacity + peak demand.
+    assert np.all(sca.action_high("1W10S", "store") == [60] + [22] * 4 + [27] * 3 + [35] * 3)
     name = sc.get_config("1W10S", variant="paper_text")
-    high = sca.action_high(name)
+    high = sca.action_high(name, "store")
     assert high[0] == 60 and np.all(high[1:] == 15)
     traj = _tiny_transitions(name)
     net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
     agent = IQL(IQLConfig(network=net, head="beta", batch_size=16), traj.observations.shape[1:],
                 (11,), graph=sca.rl_graph(name), capacity=high)
     assert agent.action_support.kind == "box"
-    data = sca.e2e_dataset(traj, agent)
+    data = sca.e2e_dataset(traj, agent, bounds="store")
     np.testing.assert_allclose(data["actions"], np.clip(traj.actions, 0, high))
     agent.fit(data, 5, progress=False)
     mode = agent.act(traj.observations)
@@ -613,8 +659,92 @@ def test_e2e_beta_heads_stay_within_the_node_capacities():
     assert draws[..., 0].max() > 15 and draws[..., 1:].max() <= 15
 
 
+def test_e2e_bounds_are_the_research_codes_warehouse_capacity_unchanged_at_cap():
+    from ohio_opt.problems.supply_chain import agents as sca
+
+    for name in ("1W10S", "1W10S-CAP"):
+        assert np.all(sca.action_high(name) == [60] + [80] * 10)
+    assert np.all(sca.action_high("1W3S") == [25, 50, 50, 50])
+    # The "store" option is the LP's goal bounds.
+    np.testing.assert_array_equal(sca.action_high("1W10S", "store"),
+                                  sc.LPController("1W10S").goal_high)
+    with pytest.raises(InputError, match="bounds must be one of"):
+        sca.action_high("1W10S", "stores")
+    with pytest.raises(InputError, match="production must be"):
+        sca.e2e_agent(_ConstantAgent(0.5, 11), "1W10S", production="ceil")
+
+
+def test_e2e_deployment_is_the_beta_mean_times_the_bound_production_rounded_down():
+    """The research code deploys ``mean x bound``, ``max(0, .)``, production cast to int."""
+    from ohio_opt.problems.supply_chain import agents as sca
+    from ohio_opt.rl import BC, BCConfig
+    from ohio_opt.rl.policies import MIN_CONCENTRATION
+
+    traj = _tiny_transitions("1W10S")
+    high = sca.action_high("1W10S")
+    agent = BC(BCConfig(network=sca.offline_network(8), head="beta", loss="nll",
+                        batch_size=16), traj.observations.shape[1:], (11,),
+               graph=sca.rl_graph("1W10S"), capacity=high)
+    agent.fit(sca.e2e_dataset(traj, agent), 3, progress=False)
+    obs = traj.observations[:7]
+    mode = agent.act(obs)
+    deployed = sca.e2e_agent(agent, "1W10S").act(obs)
+    np.testing.assert_allclose(deployed[:, 0], np.floor(mode[:, 0]))
+    np.testing.assert_allclose(deployed[:, 1:], mode[:, 1:], rtol=1e-6)
+    assert np.all(deployed >= 0) and np.all(deployed <= high)
+    assert np.any(mode[:, 0] != np.floor(mode[:, 0]))  # the floor did something
+    np.testing.assert_allclose(sca.e2e_agent(agent, "1W10S", production="round").act(obs),
+                               mode, rtol=1e-6)
+    # A single observation keeps its shape.
+    assert sca.e2e_agent(agent, "1W10S").act(obs[0]).shape == (11,)
+    # The Beta mean: softplus concentrations, alpha / (alpha + beta) x the bound.
+    import torch
+
+    with torch.no_grad():
+        raw = agent.actor.raw(agent.normalizer(torch_tensor(obs)))
+        conc = torch.nn.functional.softplus(raw) + MIN_CONCENTRATION
+    mean = (conc[..., 0] / (conc[..., 0] + conc[..., 1])).numpy() * high
+    np.testing.assert_allclose(mode, mean, rtol=1e-4)
+
+
+def test_e2e_bc_is_the_beta_negative_log_likelihood():
+    from ohio_opt.problems.supply_chain import agents as sca
+    from ohio_opt.problems.supply_chain.experiment import _make_offline
+    from ohio_opt.rl.policies import MIN_CONCENTRATION
+
+    traj = _tiny_transitions("1W10S")
+    bc = _make_offline("BC", "E2E", "1W10S", "research_code", 0, 8, None, None, traj)
+    assert (bc.config.loss, bc.config.head, bc.config.network.encoder) == (
+        "nll", "beta", "edgeconv")
+    np.testing.assert_array_equal(bc.action_support.high, sca.action_high("1W10S"))
+    data = sca.e2e_dataset(traj, bc)
+    bc.fit(data, 1, progress=False)  # fits the normaliser
+    import torch
+
+    batch = {k: torch_tensor(data[k][:32]) for k in ("observations", "actions")}
+    batch["observations"] = bc.normalizer(batch["observations"])
+    loss, _ = bc._losses(batch)
+    with torch.no_grad():
+        raw = bc.actor.raw(batch["observations"])
+        conc = torch.nn.functional.softplus(raw) + MIN_CONCENTRATION
+        cap = torch_tensor(sca.action_high("1W10S"))
+        x = (batch["actions"] / cap).clamp(1e-6, 1 - 1e-6)
+        lp = torch.distributions.Beta(conc[..., 0], conc[..., 1]).log_prob(x) - cap.log()
+    assert float(loss.detach()) == pytest.approx(float(-lp.sum(-1).mean()), rel=1e-3)
+    mse = _make_offline("BC", "E2E", "1W10S", "research_code", 0, 8, None, None, traj,
+                        encoder="mpnn", bc_loss="mse")
+    assert (mse.config.loss, mse.config.network.encoder) == ("mse", "mpnn")
+    ohio = _make_offline("BC", "OHIO", "1W10S", "research_code", 0, 8, None, None, traj)
+    assert (ohio.config.loss, ohio.config.head) == ("mse", "deterministic")
+    with pytest.raises(InputError, match="bc_loss must be"):
+        _make_offline("BC", "E2E", "1W10S", "research_code", 0, 8, None, None, traj,
+                      bc_loss="l1")
+
+
 def test_constant_features_get_a_finite_scale_for_transfer():
-    """A capacity constant in training must not be multiplied by 1e6 on 1W10S-CAP."""
+    """A capacity constant in training is scaled, not centred (1 on the data), and the
+    1W10S-CAP capacity reaches the network as its ratio to the training value (not zero,
+    not multiplied by 1e6)."""
     from ohio_opt.problems.supply_chain import agents as sca
     from ohio_opt.rl import BC, BCConfig, NetworkConfig
 
@@ -625,9 +755,10 @@ def test_constant_features_get_a_finite_scale_for_transfer():
     agent.fit(sca.e2e_dataset(traj, agent), 2, progress=False)
     obs = traj.observations[:1].copy()
     capacity = sc.FEATURES.index("capacity")
-    assert float(agent.normalizer(torch_tensor(obs))[:, 1:, capacity].abs().max()) < 1e-6
+    np.testing.assert_allclose(agent.normalizer(torch_tensor(obs))[:, 1:, capacity], 1.0)
     obs[:, 1:, capacity] = 10.0  # as on 1W10S-CAP
     normalised = agent.normalizer(torch_tensor(obs))
+    np.testing.assert_allclose(normalised[:, 1:, capacity], 10 / 15, rtol=1e-6)
     assert float(normalised.abs().max()) < 100
 
 
@@ -794,7 +925,8 @@ def test_example_prints_table5(tmp_path):
         # agents by 90-170 counts per cell).
         assert sum(int(violations[row][c]) for c in columns if c.startswith("E2E")) > 0
     assert "- OHIO constraint violations: 0" in out.stdout
-    for claim in ("OHIO >= E2E on 1W3S", "E2E CQL collapses on 1W10S", "transfer:",
+    for claim in ("OHIO >= E2E with the same algorithm on 1W3S", "E2E CQL collapses on 1W10S",
+                  "transfer:",
                   "zero constraint violations for OHIO", "OHIO SAC >= E2E SAC"):
         assert f"- {claim}" in out.stdout
     _, selection = _table(out.stdout, "Checkpoint selection")

@@ -117,22 +117,43 @@ def test_cql_and_sac_clip_their_gradients_as_the_research_code_bc_and_iql_do_not
     assert sac.config.grad_clip_norm == 10.0
 
 
-def test_a_budget_can_train_the_research_codes_edge_convolution(cache):
+def test_the_research_codes_edge_convolution_is_the_default_the_mpnn_an_option(cache):
     from ohio_opt.experiments import Preset
     from ohio_opt.problems.supply_chain import agents as sca
 
     d = scx.DOMAIN
     quick = d.preset("quick")
-    preset = Preset("quick-edgeconv", {**quick.budget(), "encoder": "edgeconv"}, seeds=(0,))
-    cell = d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick-edgeconv")
+    assert quick["encoder"] == "edgeconv"
+    preset = Preset("quick-mpnn", {**quick.budget(), "encoder": "mpnn"}, seeds=(0,))
+    cell = d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick-mpnn")
     out = d.run_cell(cell, CellContext(cell, preset))
-    assert out.budget["encoder"] == "edgeconv" and len(out.scores) == quick["eval_episodes"]
-    # The default (MPNN + 2 layers) records no encoder: its stored cells keep their keys.
-    assert "encoder" not in d.run_cell(
-        d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick"),
-        CellContext(d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick"), quick)).budget
-    net = sca.offline_network(16, "edgeconv")
+    assert out.budget["encoder"] == "mpnn" and len(out.scores) == quick["eval_episodes"]
+    default = d.cell("1W3S-Heur", "OHIO IQL", "OHIO", "IQL", 0, "quick")
+    assert d.run_cell(default, CellContext(default, quick)).budget["encoder"] == "edgeconv"
+    net = sca.offline_network(16)
     assert (net.encoder, net.hidden_dims) == ("edgeconv", (16,))
-    assert sca.offline_network(16).hidden_dims == (16, 16)
-    with pytest.raises(InputError, match="mpnn' or 'edgeconv"):
+    assert sca.offline_network(16, "mpnn").hidden_dims == (16, 16)
+    with pytest.raises(InputError, match="'edgeconv' or 'mpnn'"):
         sca.offline_network(16, "gcn")
+
+
+def test_e2e_cells_run_as_the_research_code_with_ours_as_named_options(cache):
+    from ohio_opt.experiments import Preset
+
+    d = scx.DOMAIN
+    quick = d.preset("quick")
+    cell = next(c for c in d.cells("quick", rows=["1W10S-MPC -> CAP"], columns=["E2E BC"]))
+    out = d.run_cell(cell, CellContext(cell, quick))
+    assert (out.budget["e2e_bounds"], out.budget["e2e_bc_loss"], out.budget["encoder"],
+            out.budget["unshippable_penalty"]) == ("warehouse", "nll", "edgeconv", 6.0)
+    ours = Preset("quick-ours", {**quick.budget(), "e2e_bounds": "store", "e2e_bc_loss": "mse",
+                                 "encoder": "mpnn", "unshippable_penalty": 0.0}, seeds=(0,))
+    cell2 = d.cell(cell.dataset, cell.column, cell.family, cell.algorithm, 0, "quick-ours")
+    out2 = d.run_cell(cell2, CellContext(cell2, ours))
+    assert (out2.budget["e2e_bounds"], out2.budget["e2e_bc_loss"], out2.budget["encoder"],
+            out2.budget["unshippable_penalty"]) == ("store", "mse", "mpnn", 0.0)
+    assert out2.metrics["validation_curve"] != out.metrics["validation_curve"]
+    bad = Preset("quick-bad", {**quick.budget(), "e2e_bounds": "node"}, seeds=(0,))
+    cell3 = d.cell(cell.dataset, cell.column, cell.family, cell.algorithm, 0, "quick-bad")
+    with pytest.raises(InputError, match="e2e_bounds must be one of"):
+        d.run_cell(cell3, CellContext(cell3, bad))
