@@ -369,8 +369,11 @@ def test_normalizer_keeps_constant_features_of_order_one():
     # A capacity that drops from 15 to 10 at deployment stays of order one.
     out = norm(torch.tensor([[3.0, 10.0, 1.0]]))
     assert torch.all(out.abs() <= 1.0)
-    assert torch.allclose(norm(torch.as_tensor(obs, dtype=torch.float32))[:, 1:],
-                          torch.zeros(500, 2))
+    # Constant columns are scaled, not centred: 15 reads 1 on every training row (a weight
+    # learns on it) and 10 at deployment reads 2/3; an all-zero column stays 0.
+    torch.testing.assert_close(norm(torch.as_tensor(obs, dtype=torch.float32))[:, 1:],
+                               torch.tensor([[1.0, 0.0]]).expand(500, 2))
+    torch.testing.assert_close(out[0, 1], torch.tensor(10.0 / 15.0))
 
 
 def test_normalizer_pools_node_features_and_checks_shapes():
