@@ -45,7 +45,9 @@ What a cell does (``SupplyChainDomain.run_cell``):
   capacity, production by its own, unchanged on 1W10S-CAP; ``"store"``:
   ``agents.action_high(c, "store")``), deployed as the Beta mean times the bound with the
   production rounded down; ``"e2e_bc_loss": "nll"`` (E2E BC fits its Beta head by negative
-  log-likelihood; ``"mse"``: squared error of its mean). The environment's
+  log-likelihood; ``"mse"``: squared error of its mean); ``"e2e_production": "floor"``
+  (the production rounded down at deployment, the research code's ``int``; ``"round"``
+  leaves it to the environment's rounding, ours). The environment's
   ``unshippable_penalty`` (the research code's 6 per unit ordered beyond the warehouse
   stock, in the paper's numbers) may be overridden by ``"unshippable_penalty"`` (e.g. 0)
   on every configuration of the cell. The defaults are the research code's, which
@@ -55,8 +57,10 @@ Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of t
 earlier defaults), ``wide`` (width 256 for BC and IQL at the updates that fit a shared
 two-core machine: 3,000 BC and 1,000 IQL updates, one seed; CQL and SAC at width 32) and
 ``paper`` (the research code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC
-500,000 environment steps; for a GPU, ``--device cuda``). Every size is in the stored
-record.
+500,000 environment steps; for a GPU, ``--device cuda``). ``wide-ours`` is ``wide`` with
+our first choices (MPNN, store bounds, MSE for E2E BC, the environment's rounding of the
+production, no unshippable penalty): what the stored Table 5 records ran, moved there when
+``wide`` took the research code's. Every size is in the stored record.
 """
 
 from __future__ import annotations
@@ -142,6 +146,12 @@ PRESETS = {
                    seeds=(0,),
                    description="the paper's width 256 for BC and IQL at the updates that fit "
                                "two CPU cores; CQL and SAC at width 32"),
+    "wide-ours": Preset("wide-ours", _sizes(
+        bc_width=256, iql_width=256, bc_updates=3000, iql_updates=1000, validation_every=500,
+        eval_episodes=10, encoder="mpnn", e2e_bounds="store", e2e_bc_loss="mse",
+        e2e_production="round", unshippable_penalty=0.0), seeds=(0,),
+        description="wide with our first choices (MPNN, store bounds, MSE, no penalty): the "
+                    "stored Table 5"),
     "paper": Preset("paper", _sizes(bc_width=256, iql_width=256, cql_width=256, sac_width=256,
                                     bc_updates=500_000, iql_updates=500_000,
                                     cql_updates=500_000, cql_samples=10,
@@ -237,11 +247,12 @@ class SupplyChainDomain(Domain):
         clip = float(b["grad_clip"]) if algo == "CQL" else None
         # The graph layer (agents.offline_network) and the E2E options (module docstring);
         # the defaults are the research code's.
-        encoder, bounds, bc_loss = _options(b)
+        encoder, bounds, bc_loss, production = _options(b)
         traj, hl = self._datasets(context, variant, train_name, behaviour)
         c = _config(train_name, variant, b)
         e2e = family == "E2E"
-        e2e_used = ({"e2e_bounds": bounds, **({"e2e_bc_loss": bc_loss} if algo == "BC" else {})}
+        e2e_used = ({"e2e_bounds": bounds, **({"e2e_bc_loss": bc_loss} if algo == "BC" else {}),
+                     **({"e2e_production": production} if production != "floor" else {})}
                     if e2e else {})
         used = {"width": width, "updates": steps, "dataset_transitions": len(traj.rewards),
                 "dataset_episodes": int(traj.metadata["episodes"]),
@@ -263,7 +274,7 @@ class SupplyChainDomain(Domain):
             data = sca.e2e_dataset(traj, learner, bounds=bounds) if e2e else hl
 
             def deploy(agent: Any) -> Any:
-                return (sca.e2e_agent(agent, c, bounds) if e2e
+                return (sca.e2e_agent(agent, c, bounds, production) if e2e
                         else sca.ohio_agent(agent, c, hl.goal_low, hl.goal_high))
 
             val = sample_demands(c, int(b["validation_episodes"]), VALIDATION_SEED)
@@ -277,7 +288,7 @@ class SupplyChainDomain(Domain):
             agent = cls.from_checkpoint(path, graph=sca.rl_graph(c),
                                         capacity=sca.action_high(c, bounds) if e2e else None)
             if e2e:
-                return sca.e2e_agent(agent, c, bounds)  # the training bounds
+                return sca.e2e_agent(agent, c, bounds, production)  # the training bounds
             return sca.ohio_agent(agent, _config(test_name, variant, b), hl.goal_low,
                                   hl.goal_high)
 
@@ -293,12 +304,14 @@ class SupplyChainDomain(Domain):
 
         b = context.budget
         c = _config(train_name, variant, b)
-        encoder, bounds, _ = _options(b)
+        encoder, bounds, _, production = _options(b)
         width, episodes = int(b["sac_width"]), int(b["sac_episodes"])
         warmup, clip = int(b["sac_warmup"]), float(b["grad_clip"])
         hierarchical = cell.family == "OHIO"
         n_val, every = int(b["validation_episodes"]), validation_interval(episodes)
-        e2e_used = {} if hierarchical else {"e2e_bounds": bounds}
+        e2e_used = {} if hierarchical else {
+            "e2e_bounds": bounds,
+            **({"e2e_production": production} if production != "floor" else {})}
         key = ("sac", variant, cell.family, train_name, cell.seed, width, episodes, warmup, clip,
                "validation", n_val, every, VALIDATION_SEED, encoder, c.unshippable_penalty,
                *e2e_used.values())
@@ -307,7 +320,7 @@ class SupplyChainDomain(Domain):
 
         def deploy(agent: Any) -> Any:
             return (sca.ohio_agent(agent, c, np.zeros_like(high), high) if hierarchical
-                    else sca.e2e_agent(agent, c, bounds))
+                    else sca.e2e_agent(agent, c, bounds, production))
 
         def build() -> dict[str, Any]:
             net = sca.offline_network(width, encoder)
@@ -327,7 +340,7 @@ class SupplyChainDomain(Domain):
         def policy_of(which: str, test_name: str) -> Any:
             agent = SAC.from_checkpoint(Path(run["last"]), graph=sca.rl_graph(c))
             if not hierarchical:
-                return sca.e2e_agent(agent, c, bounds)
+                return sca.e2e_agent(agent, c, bounds, production)
             return sca.ohio_agent(agent, _config(test_name, variant, b), np.zeros_like(high),
                                   high)
 
@@ -403,9 +416,9 @@ class SupplyChainDomain(Domain):
                 for name, rule in rules]
 
 
-def _options(budget: Any) -> tuple[str, str, str]:
-    """The budget's ``(encoder, e2e_bounds, e2e_bc_loss)``, the research code's by default,
-    checked."""
+def _options(budget: Any) -> tuple[str, str, str, str]:
+    """The budget's ``(encoder, e2e_bounds, e2e_bc_loss, e2e_production)``, the research
+    code's by default, checked."""
     from . import agents as sca
 
     encoder = str(budget.get("encoder", "edgeconv"))
@@ -418,7 +431,11 @@ def _options(budget: Any) -> tuple[str, str, str]:
                          f"{bounds!r}.")
     if loss not in ("nll", "mse"):
         raise InputError(f"the budget's e2e_bc_loss must be 'nll' or 'mse', got {loss!r}.")
-    return encoder, bounds, loss
+    production = str(budget.get("e2e_production", "floor"))
+    if production not in ("floor", "round"):
+        raise InputError("the budget's e2e_production must be 'floor' or 'round', got "
+                         f"{production!r}.")
+    return encoder, bounds, loss, production
 
 
 def _config(name: str, variant: str, budget: Any) -> Any:

@@ -168,7 +168,7 @@ def test_robosuite_stiffness_and_hrl_claims_read_levels():
 
 
 def test_supply_chain_sac_needs_the_behaviour_level():
-    table = build_table(domain("supply_chain"), STORE, "wide")
+    table = build_table(domain("supply_chain"), STORE, "wide-ours")
     sac = [c for c in table.claims if c.claim.startswith("OHIO SAC >= E2E SAC")][0]
     # -35.0 vs -101.5 both far below the behaviour policy's 97.7: not the paper's claim.
     assert sac.lean is False and sac.verdict == UNDETERMINED
@@ -212,7 +212,7 @@ def test_transfer_reads_the_whole_fine_tuning_curve():
 
 # ------------------------------------------------------------------------------ rendering
 def test_one_seed_prints_as_one_seed_never_plus_minus_zero():
-    table = build_table(domain("supply_chain"), STORE, "wide")
+    table = build_table(domain("supply_chain"), STORE, "wide-ours")
     md = render_markdown(table)
     assert "± 0.0" not in md
     assert "| 1W3S-Heur | 81.2 (1 seed) (81.7 ± 1.8) |" in md

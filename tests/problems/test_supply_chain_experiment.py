@@ -157,3 +157,21 @@ def test_e2e_cells_run_as_the_research_code_with_ours_as_named_options(cache):
     cell3 = d.cell(cell.dataset, cell.column, cell.family, cell.algorithm, 0, "quick-bad")
     with pytest.raises(InputError, match="e2e_bounds must be one of"):
         d.run_cell(cell3, CellContext(cell3, bad))
+
+
+def test_the_stored_table_sits_under_the_preset_that_states_its_choices():
+    from pathlib import Path
+
+    ours = domain("supply_chain").preset("wide-ours")
+    research = domain("supply_chain").preset("wide")
+    choices = ("encoder", "e2e_bounds", "e2e_bc_loss", "e2e_production", "unshippable_penalty")
+    assert [ours[k] for k in choices] == ["mpnn", "store", "mse", "round", 0.0]
+    assert scx._options(research.sizes) == ("edgeconv", "warehouse", "nll", "floor")
+    assert "unshippable_penalty" not in research.sizes  # the environment's 6
+    root = Path(__file__).resolve().parents[2] / "results"
+    records = Store(root).records("supply_chain", "wide-ours")
+    assert records and not Store(root).records("supply_chain", "wide")
+    for rec in records:
+        assert {k: rec.outcome.budget[k] for k in choices} == {k: ours[k] for k in choices}
+    with pytest.raises(InputError, match="e2e_production must be 'floor' or 'round'"):
+        scx._options({"e2e_production": "ceil"})
