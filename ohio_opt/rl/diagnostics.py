@@ -22,6 +22,7 @@ from ohio_opt.rl.policies import (
     BetaHead,
     DirichletHead,
     GaussianHead,
+    SoftplusGaussianHead,
     TanhGaussianHead,
 )
 
@@ -59,8 +60,8 @@ def head_statistics(learner: Any, observations: Any, actions: Any
         over all entries, ``below_one`` (share of ``alpha_i < 1``, mass on the faces of
         the simplex), ``at_floor`` (share within ``FLOOR_MARGIN`` of the numerical
         floor); Beta: the same of ``alpha`` and ``beta`` pooled; Gaussian:
-        ``std_mean`` / ``std_min`` of the state-independent scale; tanh-Gaussian: the
-        same of the state-dependent scale over the states.
+        ``std_mean`` / ``std_min`` of the state-independent scale; tanh-Gaussian and
+        softplus-Gaussian: the same of the state-dependent scale over the states.
     mode : ndarray (B, *action_shape)
         The head's deterministic actions (in the action support).
     """
@@ -91,5 +92,8 @@ def head_statistics(learner: Any, observations: Any, actions: Any
             out.update(std_mean=float(std.mean()), std_min=float(std.min()))
         elif isinstance(head, TanhGaussianHead):
             std = raw[..., 1].clamp(LOG_STD_MIN, LOG_STD_MAX).exp().float().cpu().numpy()
+            out.update(std_mean=float(std.mean()), std_min=float(std.min()))
+        elif isinstance(head, SoftplusGaussianHead):
+            std = raw[..., 1].clamp(*head.log_std_bounds).exp().float().cpu().numpy()
             out.update(std_mean=float(std.mean()), std_min=float(std.min()))
     return out, mode

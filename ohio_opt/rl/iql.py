@@ -51,7 +51,8 @@ class IQLConfig(TDConfig):
     actor_learning_rate: float = 1e-4
     # Learning rate of Q and V.
     critic_learning_rate: float = 3e-4
-    # Policy head ("gaussian" as in IQL; "tanh_gaussian", "dirichlet", "beta" also work).
+    # Policy head ("gaussian" as in IQL; "tanh_gaussian", "softplus_gaussian", "dirichlet",
+    # "beta" also work).
     head: str = "gaussian"
 
     def __post_init__(self) -> None:

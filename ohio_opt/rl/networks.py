@@ -72,7 +72,10 @@ class NetworkConfig:
     # LayerNorm after each hidden linear layer (stabilises critics; off in the papers).
     layer_norm: bool = False
     # Activation between layers.
-    activation: Literal["relu", "tanh", "elu", "silu"] = "relu"
+    activation: Literal["relu", "leaky_relu", "tanh", "elu", "silu"] = "relu"
+    # Activation of the graph layers when it differs from ``activation`` (None: the same);
+    # e.g. a ReLU graph convolution under leaky-ReLU MLPs.
+    graph_activation: Literal["relu", "leaky_relu", "tanh", "elu", "silu"] | None = None
     # Symmetric normalisation of the GCN adjacency; False gives plain sum aggregation.
     normalize_adjacency: bool = True
     # The actor's hidden widths when they differ from ``hidden_dims``; ``()`` puts the head
@@ -97,6 +100,10 @@ class NetworkConfig:
             object.__setattr__(self, "actor_hidden_dims", dims)
         if self.graph_layers < 1 or self.graph_hidden_dim < 1:
             raise InputError("graph_layers and graph_hidden_dim must be at least 1")
+        for name in ("activation", "graph_activation"):
+            value = getattr(self, name)
+            if value is not None and value not in _ACTIVATIONS:
+                raise InputError(f"{name} must be one of {sorted(_ACTIVATIONS)}; got {value!r}")
 
 
 @dataclass
@@ -138,6 +145,7 @@ _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "tanh": nn.Tanh,
     "elu": nn.ELU,
     "silu": nn.SiLU,
+    "leaky_relu": nn.LeakyReLU,  # slope 0.01
 }
 
 
@@ -477,17 +485,18 @@ class Encoder(nn.Module):
                 f"graph has {graph.n_nodes} nodes, observations have {observation_shape[0]}"
             )
         width, o = observation_shape[1], config.graph_hidden_dim
+        graph_act = config.graph_activation or config.activation
         layers: list[nn.Module] = []
         for _ in range(config.graph_layers):
             if self.kind == "gcn":
                 adj = normalized_adjacency(graph.adjacency, config.normalize_adjacency)
-                layers.append(GCNLayer(ensemble_size, width, o, adj, config.activation))
+                layers.append(GCNLayer(ensemble_size, width, o, adj, graph_act))
                 width = o
             elif self.kind == "mpnn":
-                layers.append(MPNNLayer(ensemble_size, width, o, graph, config.activation))
+                layers.append(MPNNLayer(ensemble_size, width, o, graph, graph_act))
                 width = o
             else:
-                layers.append(EdgeConvLayer(ensemble_size, width, o, graph, config.activation))
+                layers.append(EdgeConvLayer(ensemble_size, width, o, graph, graph_act))
                 width += o
         self.layers = nn.ModuleList(layers)
         self.out_features = width

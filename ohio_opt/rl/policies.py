@@ -6,6 +6,9 @@ A head turns raw network outputs of shape ``(B, *action_shape, n_params)`` into 
   (-1, 1), log-probabilities with the change-of-variables correction.
 - ``gaussian``: a Gaussian with state-independent scale on targets scaled to [-1, 1] (IQL,
   BC by likelihood); the mean is squashed by ``tanh`` so it stays in the target range.
+- ``softplus_gaussian``: a Gaussian with mean ``softplus(μ(s))`` and state-dependent scale,
+  ``log σ(s)`` clamped to ``[-20, 2]``, over unbounded real targets (non-negative
+  quantities such as vehicle counts; support ``"real"``).
 - ``deterministic``: ``tanh`` of the output (BC by mean squared error).
 - ``dirichlet``: a distribution over the last action axis (goals that split a quantity over
   nodes: vehicles, inventory); concentrations by softplus.
@@ -43,6 +46,7 @@ __all__ = [
     "ActionHead",
     "TanhGaussianHead",
     "GaussianHead",
+    "SoftplusGaussianHead",
     "DeterministicHead",
     "DirichletHead",
     "BetaHead",
@@ -50,11 +54,15 @@ __all__ = [
     "Actor",
 ]
 
-HeadKind = Literal["tanh_gaussian", "gaussian", "deterministic", "dirichlet", "beta"]
+HeadKind = Literal["tanh_gaussian", "gaussian", "softplus_gaussian", "deterministic",
+                   "dirichlet", "beta"]
 
 #: Bounds on log standard deviations (cleanrl/CORL use the same order of magnitude).
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
+#: Default log-std bounds of the softplus-Gaussian head (wider below: counts that a
+#: behaviour policy logs exactly may pull the scale far down).
+SOFTPLUS_GAUSSIAN_LOG_STD = (-20.0, 2.0)
 #: Keeps Dirichlet / Beta parameters away from zero.
 MIN_CONCENTRATION = 1e-3
 #: Actions are pulled this far inside open supports before taking log-probabilities.
@@ -164,6 +172,55 @@ class GaussianHead(ActionHead):
         return _sum_event(lp, self.event_dims)
 
 
+class SoftplusGaussianHead(ActionHead):
+    """``a ~ N(softplus(μ(s)), σ(s))`` with ``log σ(s)`` clamped to ``log_std_bounds``.
+
+    A Gaussian over quantities whose mean is non-negative (vehicles sent along an edge,
+    units shipped), on unbounded real targets: the support is ``"real"``, so datasets
+    hold the quantities as they are and agents get the raw mean or sample (rounding and
+    clipping to a feasible action is the deployment's business). Two outputs per entry:
+    the mean's pre-activation and the log-std.
+    """
+
+    n_params = 2
+
+    def __init__(self, action_shape: tuple[int, ...],
+                 log_std_bounds: tuple[float, float] = SOFTPLUS_GAUSSIAN_LOG_STD) -> None:
+        super().__init__(action_shape)
+        low, high = (float(b) for b in log_std_bounds)
+        if not (np.isfinite(low) and np.isfinite(high) and low < high):
+            raise InputError(f"log_std_bounds must be finite with low < high; got "
+                             f"{log_std_bounds}")
+        self.log_std_bounds = (low, high)
+
+    @property
+    def support(self) -> ActionSupport:
+        """Unbounded reals (the quantities themselves)."""
+        return ActionSupport("real")
+
+    def _split(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = raw.unbind(-1)
+        return F.softplus(mean), log_std.clamp(*self.log_std_bounds)
+
+    def mode(self, raw: torch.Tensor) -> torch.Tensor:
+        return F.softplus(raw[..., 0])
+
+    def sample(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self._split(raw)
+        a = mean + log_std.exp() * torch.randn_like(mean)
+        return a, self._log_prob(a, mean, log_std)
+
+    def _log_prob(self, actions: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor
+                  ) -> torch.Tensor:
+        z = (actions - mean) / log_std.exp()
+        lp = -0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)
+        return _sum_event(lp, self.event_dims)
+
+    def log_prob(self, raw: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self._split(raw)
+        return self._log_prob(actions, mean, log_std)
+
+
 class DeterministicHead(ActionHead):
     """``a = tanh(f(s))``: no distribution, trained by mean squared error."""
 
@@ -265,6 +322,8 @@ def make_head(
         return TanhGaussianHead(action_shape)
     if kind == "gaussian":
         return GaussianHead(action_shape)
+    if kind == "softplus_gaussian":
+        return SoftplusGaussianHead(action_shape)
     if kind == "deterministic":
         return DeterministicHead(action_shape)
     if kind == "dirichlet":
@@ -274,8 +333,8 @@ def make_head(
             raise InputError("the 'beta' head needs a capacity (the action's upper bound)")
         return BetaHead(action_shape, capacity)
     raise InputError(
-        f"unknown head {kind!r}; choose 'tanh_gaussian', 'gaussian', 'deterministic', "
-        "'dirichlet' or 'beta'"
+        f"unknown head {kind!r}; choose 'tanh_gaussian', 'gaussian', 'softplus_gaussian', "
+        "'deterministic', 'dirichlet' or 'beta'"
     )
 
 
