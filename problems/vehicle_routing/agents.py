@@ -17,20 +17,41 @@ targets and decodes its goals. Deployed through ``oo.HierarchicalAgent`` (horizo
 :class:`~.controller.GoalController`: shares times the idle fleet, largest-remainder
 rounding to integer counts, rebalancing LP.
 
-**E2E.** The action is one entry per edge ``i -> j``: the share of station ``i``'s idle
-vehicles sent along it, ``p_ij = f_ij / q_i`` (0 where ``q_i = 0``), mapped to
-``2 p - 1``. The learners get ``action_edges`` (``ohio_opt.rl``'s edge-wise actor): each
-edge's output comes from its two endpoint embeddings, ``W_o h_i + W_d h_j + b`` (the first
-layer split by endpoint, so the per-node products are computed once per node), then the
-second MLP layer and the head, with a Gaussian head (tanh mean,
-state-independent scale) for BC / IQL and a tanh-Gaussian for CQL. Deployed through the
-same ``oo.HierarchicalAgent`` with :class:`EdgeFlows` in place of the LP: ``p = (a + 1) /
-2`` clipped to ``[0, 1]``; a station whose shares sum above one has them divided by the
-sum (outflow <= idle vehicles); flows are ``floor(p_ij q_i)``.
+**E2E** (the research code's end-to-end baseline, Table 4's E2E columns). The action is
+one entry per ordered pair of stations, all ``n^2`` pairs self-loops included, in the
+research simulator's edge-list order (:func:`count_edges`): the number of vehicles to send
+along it, absolute counts. BC and IQL use ``ohio_opt.rl``'s ``"softplus_gaussian"`` head on
+the edge-wise actor (``action_edges``): per pair, ``[h_i, h_j]`` of the GCN embeddings
+through two leaky-ReLU layers, then a Gaussian with mean ``softplus(mu)`` and a
+state-dependent log-std clamped to ``[-20, 2]``. BC maximises the Gaussian log-likelihood
+at learning rate 1e-4 on a cosine schedule of half-period 10,000 updates (the research
+code's ``CosineAnnealingLR(T_max=10000)``); IQL keeps its constant rates. The inputs are
+the env's features as they are (the raw 13 features times 0.01: no standardisation).
+Datasets (:func:`e2e_dataset`): the applied counts on the ``n^2`` pairs, the self-loops
+holding the vehicles INF and DTV assigned to their own station; rows whose action is all
+zero are dropped (as the research code does on loading), and each transition's reward is
+the next step's matching profit minus this step's rebalancing cost (the research code's
+``pax(t+1) + reb(t)``). Deployed (:class:`EdgeCounts`) by *sampling* the policy (the
+research test calls it with ``deterministic=False``), ``max(0, int(a))`` per pair, then
+the research simulator's cap: pair by pair in the edge-list order, each move is cut to
+the origin's vehicles still idle, self-loops skipped. The research code's E2E CQL and
+SAC put a softplus on the scale itself (no log-std) and are not built here:
+``make_learner("E2E", "CQL")`` and ``make_sac(kind="E2E")`` refuse.
 
-Observations: the env's features (scaled by 0.01, the research code's input) are
-standardised per feature *column* with the mean and standard deviation pooled over the
-dataset's stations and steps: every learner is built with
+**E2E (shares)** (ours, a named variant with its own columns). The action is one entry per
+edge ``i -> j`` (``i != j``): the share of station ``i``'s idle vehicles sent along it,
+``p_ij = f_ij / q_i`` (0 where ``q_i = 0``), mapped to ``2 p - 1``. The learners get the
+same edge-wise actor with a Gaussian head (tanh mean, state-independent scale) for BC /
+IQL and a tanh-Gaussian for CQL and SAC; BC by squared error at 1e-3; inputs standardised
+as OHIO's; all rows kept, the step's profit as reward. Deployed deterministically through
+:class:`EdgeFlows`: ``p = (a + 1) / 2`` clipped to ``[0, 1]``; a station whose shares sum
+above one has them divided by the sum (outflow <= idle vehicles); flows are
+``floor(p_ij q_i)``. This parameterisation scores far above the research code's E2E on
+the same datasets, which is why it is kept beside it.
+
+Observations (OHIO and E2E (shares)): the env's features (scaled by 0.01, the research
+code's input) are standardised per feature *column* with the mean and standard deviation
+pooled over the dataset's stations and steps: every learner is built with
 ``observation_statistics="feature"``, so the statistics live in its normaliser (and its
 checkpoint) and do not depend on the number of stations (an NYC policy keeps them on
 Shenzhen). Pooled columns keep the inputs of order one where per-entry statistics would divide a
@@ -40,7 +61,7 @@ standard deviation.
 **SAC online.** Both families are also trained online from scratch with ``ohio_opt.rl``'s
 SAC (:func:`make_sac`, :func:`train_sac`) in :func:`make_env`'s environment: the core's
 ``ohio_opt.envs.GoalConditionedEnv`` over the simulator with the agent's low-level map
-(OHIO: the goal shares through the rebalancing LP; E2E: the edge shares through
+(OHIO: the goal shares through the rebalancing LP; E2E (shares): the edge shares through
 :class:`EdgeFlows`), under ``ohio_opt.envs.SupportActionEnv`` (``2 s - 1`` / ``2 p - 1``),
 the path of the deployed agents. Uniform random actions for ``warmup_steps`` env steps, then one
 update per step; no dataset is needed, so SAC is trained per city. :func:`make_vector_env`
@@ -50,11 +71,14 @@ update per transition.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 import ohio_opt as oo
 from ohio_opt.agent import ActionSupport, HierarchicalAgent, support_of
@@ -86,9 +110,19 @@ __all__ = [
     "ALGOS",
     "KINDS",
     "AgentSettings",
+    "ALGOS_OF",
+    "E2E_BC_LEARNING_RATE",
+    "E2E_BC_COSINE_PERIOD",
     "EdgeFlows",
+    "EdgeCounts",
+    "count_edges",
+    "counts_to_flows",
     "ohio_dataset",
     "e2e_dataset",
+    "shares_dataset",
+    "research_rewards",
+    "family_dataset",
+    "REWARDS",
     "edge_shares",
     "shares_to_flows",
     "make_learner",
@@ -107,8 +141,15 @@ ALGOS = ("BC", "IQL", "CQL")
 """Offline algorithms of Table 4 (SAC, online, is built by :func:`make_sac`)."""
 SAC_WARMUP_STEPS = 100
 """Env steps of uniform random actions before SAC trained from scratch starts learning."""
-KINDS = ("E2E", "OHIO")
-"""Agent families of Table 4."""
+KINDS = ("E2E", "E2E (shares)", "OHIO")
+"""Agent families of Table 4: the research code's E2E, our E2E (shares), OHIO."""
+ALGOS_OF: dict[str, tuple[str, ...]] = {"E2E": ("BC", "IQL"), "E2E (shares)": ALGOS,
+                                        "OHIO": ALGOS}
+"""Offline algorithms built for each family (the research code's E2E CQL is not)."""
+E2E_BC_LEARNING_RATE = 1e-4
+"""BC's learning rate for the research code's E2E."""
+E2E_BC_COSINE_PERIOD = 10_000
+"""Half-period (updates) of the cosine schedule of the research code's E2E BC."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +171,8 @@ class AgentSettings:
     # Width of the GCN layer's output; N_FEATURES keeps the residual (the research code's
     # GCNConv(13, 13) + input); None uses ``hidden`` (no residual: the widths differ).
     graph_width: int | None = N_FEATURES
-    # BC's learning rate.
+    # BC's learning rate (OHIO and E2E (shares); the research code's E2E uses
+    # E2E_BC_LEARNING_RATE on its cosine schedule).
     bc_learning_rate: float = 1e-3
     # Transitions per update.
     batch_size: int = 100
@@ -184,13 +226,88 @@ def shares_to_flows(shares: Any, idle: Any, origins: Any) -> np.ndarray:
     return np.floor(p * q[o] + 1e-9)
 
 
-def _transitions(obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, traj: Any
-                 ) -> dict[str, np.ndarray]:
+def count_edges(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and destinations of the ``n^2`` ordered station pairs, self-loops included,
+    in the research simulator's edge-list order.
+
+    That simulator lists, station by station, the self-loop and then the out-edges of the
+    complete digraph in increasing destination, and then keeps the distinct pairs in the
+    iteration order of a Python set of those tuples: not row-major. The order decides which
+    moves its first-come cap cuts. It is reproduced by building the same set (the hash of
+    a tuple of ints does not depend on the interpreter's hash seed; it is the one of Python
+    3.8 and later).
+    """
+    if not (isinstance(n, int | np.integer) and n >= 1):
+        raise InputError(f"n must be a positive integer, got {n!r}.")
+    listed: list[tuple[int, int]] = []
+    for i in range(int(n)):
+        listed.append((i, i))
+        listed.extend((i, j) for j in range(int(n)) if j != i)
+    pairs = np.array(list(set(listed)), dtype=np.int64).reshape(-1, 2)
+    return pairs[:, 0].copy(), pairs[:, 1].copy()
+
+
+def _row_major(origins: np.ndarray, destinations: np.ndarray, n: int) -> np.ndarray:
+    """Index of each off-diagonal pair among the env's ``n(n-1)`` row-major edges."""
+    return origins * (n - 1) + destinations - (destinations > origins)
+
+
+def counts_to_flows(counts: Any, idle: Any, origins: Any, destinations: Any) -> np.ndarray:
+    """The research simulator's reading of per-pair vehicle counts, as env flows.
+
+    ``counts`` ``(n^2,)`` over the pairs ``(origins, destinations)`` (in the order they are
+    listed); ``idle`` ``(n,)``. Each count becomes ``max(0, int(a))`` (truncation toward
+    zero); then, pair by pair in the listed order, self-loops skipped, the move is cut to
+    the vehicles its origin still has idle (first come, first served). Returns the env's
+    ``(n(n-1),)`` row-major flows.
+    """
+    a = np.asarray(counts, dtype=float).reshape(-1)
+    o = np.asarray(origins, dtype=np.int64).reshape(-1)
+    d = np.asarray(destinations, dtype=np.int64).reshape(-1)
+    q = np.asarray(idle, dtype=float).reshape(-1)
+    n = q.size
+    if a.shape != o.shape or o.shape != d.shape or o.size != n * n:
+        raise InputError(f"counts_to_flows needs one count per pair of the {n} stations "
+                         f"({n * n}), got {a.size} counts for {o.size} pairs.")
+    if not np.all(np.isfinite(a)):
+        raise InputError("the counts contain non-finite values.")
+    c = np.maximum(0.0, np.trunc(a))
+    c[o == d] = 0.0
+    # First come per origin: a pair gets what is left after the pairs listed before it.
+    order = np.argsort(o, kind="stable")
+    co, oo_ = c[order], o[order]
+    csum = np.cumsum(co)
+    start = np.searchsorted(oo_, np.arange(n))
+    base = np.concatenate([[0.0], csum])[start][oo_]
+    before = csum - co - base
+    applied = np.empty_like(c)
+    applied[order] = np.clip(q[oo_] - before, 0.0, co)
+    flows = np.zeros(n * (n - 1))
+    off = o != d
+    flows[_row_major(o[off], d[off], n)] = applied[off]
+    return flows
+
+
+def research_rewards(traj: Any) -> np.ndarray:
+    """The research code's transition reward: the next step's matching profit minus this
+    step's rebalancing cost (its ``pax(t+1) + reb(t)``), from the dataset's
+    ``next_matching_reward`` and ``rebalancing_cost`` fields."""
+    for name in ("next_matching_reward", "rebalancing_cost"):
+        if name not in traj:
+            raise InputError(f"the dataset has no {name!r} field: collect it again with "
+                             "collect() to read the research code's reward.")
+    return (np.asarray(traj["next_matching_reward"], dtype=float)
+            - np.asarray(traj["rebalancing_cost"], dtype=float))
+
+
+def _transitions(obs: np.ndarray, next_obs: np.ndarray, actions: np.ndarray, traj: Any,
+                 rewards: np.ndarray | None = None) -> dict[str, np.ndarray]:
     return {
         "observations": obs,
         "next_observations": next_obs,
         "actions": actions,
-        "rewards": np.asarray(traj["rewards"], dtype=float),
+        "rewards": (np.asarray(traj["rewards"], dtype=float) if rewards is None
+                    else np.asarray(rewards, dtype=float)),
         "terminals": np.asarray(traj["terminals"], dtype=bool),
         "timeouts": np.asarray(traj["timeouts"], dtype=bool),
     }
@@ -203,26 +320,76 @@ def _support(support: Any) -> ActionSupport:
     return out
 
 
-def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None
-                 ) -> dict[str, np.ndarray]:
+REWARDS = ("step", "research")
+"""Transition rewards: the env's step profit ``pax(t) - reb(t)``, or the research code's
+``pax(t+1) - reb(t)`` (:func:`research_rewards`)."""
+
+
+def _rewards(traj: Any, reward: str) -> np.ndarray | None:
+    if reward not in REWARDS:
+        raise InputError(f"reward must be one of {REWARDS}, got {reward!r}.")
+    return None if reward == "step" else research_rewards(traj)
+
+
+def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
+                 reward: str = "step") -> dict[str, np.ndarray]:
     """OHIO transitions: the ``(N, n, 13)`` node features and the goal shares.
 
     The goal shares ``s`` are encoded in the learner's ``action_support`` (``support``:
     the learner or its support; default the simplex): as they are for a Dirichlet,
-    ``2 s - 1`` for a tanh head.
+    ``2 s - 1`` for a tanh head. ``reward``: ``"step"`` (default, the env's step profit)
+    or ``"research"`` (the research code's ``pax(t+1) - reb(t)``, which its OHIO datasets
+    also use; ``relabel_dataset`` carries the two fields it needs).
     """
     sup = ActionSupport("simplex") if support is None else _support(support)
     actions = sup.encode(goal_fractions(high), 0.0, 1.0)
     return _transitions(node_features(high["observations"], n),
-                        node_features(high["next_observations"], n), actions, high)
+                        node_features(high["next_observations"], n), actions, high,
+                        _rewards(high, reward))
 
 
-def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None
+def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
+                reward: str = "research", drop_idle_rows: bool = True
                 ) -> dict[str, np.ndarray]:
-    """E2E transitions: the ``(N, n, 13)`` node features and the per-edge shares.
+    """The research code's E2E transitions: node features and per-pair vehicle counts.
+
+    Actions ``(N, n^2)`` over :func:`count_edges`' pairs: the applied flows off the
+    diagonal and, on the self-loops, the vehicles INF and DTV assigned to their own
+    station (the dataset's ``stays``; zeros for PROP and DISP, whose LP only moves).
+    ``support`` is accepted for symmetry with the other builders and must be the
+    ``"real"`` support of a softplus-Gaussian learner (counts are stored as they are).
+    ``reward``: ``"research"`` (default, ``pax(t+1) - reb(t)``) or ``"step"``.
+    ``drop_idle_rows``: drop the transitions whose action is all zero, as the research
+    code does when it loads a dataset.
+    """
+    if support is not None and _support(support).kind != "real":
+        raise InputError("e2e_dataset holds vehicle counts for a learner with the 'real' "
+                         "support (make_learner('E2E', ...)); for a shares learner use "
+                         "shares_dataset.")
+    n = scenario.n_regions
+    o, d = count_edges(n)
+    flows = np.atleast_2d(np.asarray(traj.actions, dtype=float))
+    counts = np.zeros((flows.shape[0], n * n))
+    off = o != d
+    counts[:, off] = flows[:, _row_major(o[off], d[off], n)]
+    if "stays" in traj:
+        counts[:, ~off] = np.asarray(traj["stays"], dtype=float)[:, o[~off]]
+    out = _transitions(node_features(traj.observations, n),
+                       node_features(traj.next_observations, n), counts, traj,
+                       _rewards(traj, reward))
+    if drop_idle_rows:
+        keep = np.any(counts != 0, axis=1)
+        out = {k: v[keep] for k, v in out.items()}
+    return out
+
+
+def shares_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None
+                   ) -> dict[str, np.ndarray]:
+    """E2E (shares) transitions: the ``(N, n, 13)`` node features and the per-edge shares.
 
     Actions are the shares of the origin's idle fleet sent along each edge, encoded in
-    the learner's ``action_support`` (``support``; default ``[-1, 1]``: ``2 p - 1``).
+    the learner's ``action_support`` (``support``; default ``[-1, 1]``: ``2 p - 1``);
+    every row kept, the step's profit as reward.
     """
     n = scenario.n_regions
     origins, _ = scenario.edges
@@ -233,17 +400,36 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None
                         sup.encode(shares, 0.0, 1.0), traj)
 
 
+def family_dataset(kind: str, traj: oo.Trajectories, high: oo.HighLevelDataset | None,
+                   scenario: Scenario, learner: Any) -> dict[str, np.ndarray]:
+    """The transitions ``kind``'s learner trains on (:func:`ohio_dataset` on the
+    relabelled ``high``, :func:`e2e_dataset` or :func:`shares_dataset` on ``traj``)."""
+    if kind == "OHIO":
+        if high is None:
+            raise InputError("OHIO trains on the relabelled dataset: pass high.")
+        return ohio_dataset(high, scenario.n_regions, learner)
+    if kind == "E2E":
+        return e2e_dataset(traj, scenario, learner)
+    if kind == "E2E (shares)":
+        return shares_dataset(traj, scenario, learner)
+    raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
+
+
 # --------------------------------------------------------------------------- learners
 
 
 def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
                  settings: AgentSettings | None = None) -> Any:
-    """An untrained ``ohio_opt.rl`` algorithm for ``kind`` (``"OHIO"`` / ``"E2E"``).
+    """An untrained ``ohio_opt.rl`` algorithm for ``kind``.
 
     Parameters
     ----------
-    kind : {"OHIO", "E2E"}
+    kind : {"OHIO", "E2E", "E2E (shares)"}
+        ``"E2E"`` is the research code's end-to-end baseline (BC and IQL: per-pair counts,
+        softplus-Gaussian head, raw inputs; BC by likelihood at 1e-4 on a cosine
+        schedule); ``"E2E (shares)"`` ours (see the module docstring).
     algo : {"BC", "IQL", "CQL"}
+        ``ALGOS_OF[kind]`` lists those built for the family.
     scenario : Scenario
         Gives the stations, the GCN's graph and the edges.
     seed : int
@@ -258,11 +444,18 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
                          "and train it with train_sac.")
     if algo not in ALGOS:
         raise InputError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}.")
-    network = _network(s)
+    if algo not in ALGOS_OF[kind]:
+        raise InputError(
+            f"{kind} {algo} is not built: the research code's E2E CQL puts a softplus on "
+            f"the Gaussian's scale and samples its own action range, which ohio_opt.rl's "
+            f"CQL does not; {kind} has {', '.join(ALGOS_OF[kind])} (E2E (shares) has CQL).")
     n = scenario.n_regions
     obs_shape = (n, N_FEATURES)
-    act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     graph = Graph(scenario.adjacency)
+    if kind == "E2E":
+        return _research_e2e(algo, scenario, seed, s)
+    network = _network(s)
+    act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
                                   observation_statistics="feature", device=s.device)
     td: dict[str, Any] = dict(discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4,
@@ -280,6 +473,27 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
         cls = CQL
     edges = None if kind == "OHIO" else scenario.edges
     return cls(cfg, obs_shape, act_shape, graph=graph, action_edges=edges)
+
+
+def _research_e2e(algo: str, scenario: Scenario, seed: int, s: AgentSettings) -> Any:
+    """The research code's E2E BC / IQL (see the module docstring)."""
+    n = scenario.n_regions
+    # A ReLU graph convolution (plus its input), then leaky-ReLU layers on [h_i, h_j].
+    network = replace(_network(s), activation="leaky_relu", graph_activation="relu")
+    common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
+                                  normalize_observations=False, device=s.device)
+    if algo == "BC":
+        cfg: Any = BCConfig(head="softplus_gaussian", loss="nll",
+                            learning_rate=E2E_BC_LEARNING_RATE,
+                            cosine_period=E2E_BC_COSINE_PERIOD, **common)
+        cls: type = BC
+    else:
+        cfg = IQLConfig(head="softplus_gaussian", temperature=3.0, expectile=0.9,
+                        discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4,
+                        critic_learning_rate=3e-4, **common)
+        cls = IQL
+    return cls(cfg, (n, N_FEATURES), (n * n,), graph=Graph(scenario.adjacency),
+               action_edges=count_edges(n))
 
 
 def _network(s: AgentSettings) -> NetworkConfig:
@@ -307,15 +521,19 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
         ``FineTuneSchedule()``.
     settings : AgentSettings, optional
         Widths and batch size.
-    kind : {"OHIO", "E2E"}
-        ``"OHIO"``: goal shares ``2 s - 1``, ``(n,)``; ``"E2E"``: edge shares ``2 p - 1``,
-        ``(E,)``, with the edge-wise actor (see :func:`make_env`).
+    kind : {"OHIO", "E2E (shares)"}
+        ``"OHIO"``: goal shares ``2 s - 1``, ``(n,)``; ``"E2E (shares)"``: edge shares
+        ``2 p - 1``, ``(E,)``, with the edge-wise actor (see :func:`make_env`). The research
+        code's ``"E2E"`` has no SAC here (an ``InputError``).
     warmup_steps : int
         Env steps of uniform random actions before learning, when trained from scratch.
     """
     s = settings or AgentSettings()
     if kind not in KINDS:
         raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
+    if kind == "E2E":
+        raise InputError("SAC for the research code's E2E (a softplus scale on per-pair "
+                         "counts) is not built; kind='E2E (shares)' trains ours.")
     if warmup_steps < 1:
         raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
     n = scenario.n_regions
@@ -338,7 +556,7 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
 
     Parameters
     ----------
-    kind : {"OHIO", "E2E"}
+    kind : {"OHIO", "E2E (shares)"}
     scenario : Scenario
     observations : array_like, (N, n, 13)
         Node features (``node_features`` of some episodes of the city) on which the
@@ -392,24 +610,43 @@ class EdgeFlows:
         return shares_to_flows(shares, state, self.origins)
 
 
+class EdgeCounts:
+    """The research code's E2E low-level map: per-pair vehicle counts ``(n^2,)`` (in
+    :func:`count_edges`' order) to env flows by :func:`counts_to_flows`, called as
+    ``(idle, counts)`` like a controller."""
+
+    def __init__(self, n: int) -> None:
+        self.origins, self.destinations = count_edges(n)
+
+    def __call__(self, state: Any, counts: Any) -> np.ndarray:
+        return counts_to_flows(counts, state, self.origins, self.destinations)
+
+
 def _low_level(kind: str, env: VehicleRoutingEnv) -> tuple[Any, int]:
     """The low-level policy of ``kind`` and the width of its goal."""
     if kind == "OHIO":
         return GoalController(env.n, env.edge_reb_steps), env.n
-    if kind == "E2E":
+    if kind == "E2E (shares)":
         return EdgeFlows(env.origins), env.n_edges
+    if kind == "E2E":
+        return EdgeCounts(env.n), env.n * env.n
     raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
 
 
 def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> HierarchicalAgent:
-    """The deployable agent: ``HierarchicalAgent`` (horizon 1) over the LP (OHIO) or over
-    :class:`EdgeFlows` (E2E).
+    """The deployable agent: ``HierarchicalAgent`` (horizon 1) over the LP (OHIO), over
+    :class:`EdgeFlows` (E2E (shares)) or over :class:`EdgeCounts` (E2E).
 
-    The learner's deterministic outputs are decoded by its ``action_support`` to shares
-    in ``[0, 1]`` (goal shares per station, or edge shares), which the low-level map
-    turns into flows from the idle vehicles in the observation.
+    OHIO and E2E (shares): the learner's deterministic outputs are decoded by its
+    ``action_support`` to shares in ``[0, 1]`` (goal shares per station, or edge shares),
+    which the low-level map turns into flows from the idle vehicles in the observation.
+    E2E: the policy is sampled (as the research code's test does) and the counts go to
+    :class:`EdgeCounts` as they are; :func:`agent_returns` seeds the sampling.
     """
     low_level, width = _low_level(kind, env)
+    if kind == "E2E":
+        return HierarchicalAgent(learner, low_level, 1, state_fn=controller_state,
+                                 deterministic=False)
     return HierarchicalAgent(learner, low_level, 1, state_fn=controller_state,
                              goal_low=np.zeros(width), goal_high=np.ones(width))
 
@@ -417,7 +654,11 @@ def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> HierarchicalA
 def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
     """The simulator as ``learner`` acts in it online: its outputs (in its
     ``action_support``) decoded to shares and applied by ``kind``'s low-level map, the
-    path of :func:`make_agent`."""
+    path of :func:`make_agent` (``"OHIO"`` or ``"E2E (shares)"``, the families SAC
+    trains)."""
+    if kind == "E2E":
+        raise InputError("make_env serves the SAC families (OHIO, E2E (shares)); the "
+                         "research code's E2E has no SAC here.")
     env = VehicleRoutingEnv(city)
     low_level, width = _low_level(kind, env)
     goal_env = GoalConditionedEnv(env, low_level, np.zeros(width), np.ones(width),
@@ -443,11 +684,23 @@ def agent_returns(kind: str, learner: Any, city: str | Scenario, episodes: int, 
     """Profits of the deployed agent on the episodes ``seed * SEED_STRIDE + i``.
 
     These are the episodes of ``evaluate_policy(city, ..., episodes, seed)``, so agents
-    and behaviour policies meet the same requests.
+    and behaviour policies meet the same requests; a sampled policy (E2E) draws from
+    torch's generator seeded with ``seed`` (restored afterwards).
     """
     env = VehicleRoutingEnv(city)
-    result = evaluate(make_agent(kind, learner, env), lambda: env, episodes, seed * SEED_STRIDE)
+    with _seeded_torch(seed):
+        result = evaluate(make_agent(kind, learner, env), lambda: env, episodes,
+                          seed * SEED_STRIDE)
     return np.asarray(result.returns, dtype=float)
+
+
+@contextmanager
+def _seeded_torch(seed: int) -> Iterator[None]:
+    """Torch's global generator seeded with ``seed`` inside, restored after: a sampled
+    policy's actions are reproducible and training draws are left as they were."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield
 
 
 # --------------------------------------------------------------------------- diagnostics
@@ -458,13 +711,14 @@ def head_diagnostics(learner: Any, data: dict[str, np.ndarray], max_transitions:
     """How well the learner's action head explains the dataset's actions.
 
     On up to ``max_transitions`` transitions of ``data`` (drawn with ``seed``; the actions
-    encoded in the learner's ``action_support``, as :func:`ohio_dataset` and
-    :func:`e2e_dataset` give them):
+    encoded in the learner's ``action_support``, as :func:`ohio_dataset`,
+    :func:`e2e_dataset` and :func:`shares_dataset` give them):
 
     - ``log_prob``: mean log-probability of the dataset actions per transition, and
       ``log_prob_per_entry`` divided by the action's entries;
     - ``mode_abs_error``: mean absolute error between the deterministic action (the one
-      deployed: the Dirichlet mean, the tanh mean) and the dataset action, in shares;
+      deployed: the Dirichlet mean, the tanh mean) and the dataset action, in shares
+      (in vehicles for the research code's E2E, whose actions are counts);
       with ``goal_shares`` (OHIO goals, which :class:`GoalController` rescales to sum to
       one) both are first divided by their sum over stations;
     - Dirichlet heads: ``concentration_sum`` (mean over states of ``sum_i alpha_i``: the
@@ -472,7 +726,8 @@ def head_diagnostics(learner: Any, data: dict[str, np.ndarray], max_transitions:
       over all entries, ``below_one`` (share of ``alpha_i < 1``: mass piled on the
       simplex's faces) and ``at_floor`` (share within 1e-2 of the numerical floor);
     - Gaussian heads: ``std_mean`` / ``std_min`` of the (state-independent) scale;
-      tanh-Gaussian heads: the same of the state-dependent scale over the states.
+      tanh- and softplus-Gaussian heads: the same of the state-dependent scale over the
+      states.
     """
     n = len(data["actions"])
     idx = np.random.default_rng(seed).permutation(n)[: max(1, int(max_transitions))]

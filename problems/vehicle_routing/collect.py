@@ -10,7 +10,11 @@ Datasets are ``oo.Trajectories`` with one row per decision step:
   ``step_minutes`` included), the scenario file's path and SHA-256 checksum, all
   JSON-safe;
 - extra fields ``idle`` (vehicles after matching: the controller's state ``q``),
-  ``params`` (edge rebalancing times, the inverse's ``reb_time``), ``episode``, ``step``.
+  ``params`` (edge rebalancing times, the inverse's ``reb_time``), ``episode``, ``step``,
+  ``stays`` ``(n,)`` (vehicles an assignment policy, INF or DTV, kept at their own station:
+  its ``last_stays``; zeros for the others), ``rebalancing_cost`` (the step's) and
+  ``next_matching_reward`` (the matching profit at the next step, after the action): the
+  research code's transition reward is ``next_matching_reward - rebalancing_cost``.
 """
 
 from __future__ import annotations
@@ -90,8 +94,9 @@ def run_episode(env: VehicleRoutingEnv, policy: Any, seed: int,
     policy.reset(seed)
     obs, info = env.reset(seed=seed)
     fleet0 = info["fleet"]
-    rec: dict[str, list[Any]] = {k: [] for k in ("observations", "actions", "rewards",
-                                                 "next_observations", "idle")}
+    rec: dict[str, list[Any]] = {k: [] for k in (
+        "observations", "actions", "rewards", "next_observations", "idle", "stays",
+        "rebalancing_cost", "next_matching_reward")}
     profit = reb = 0.0
     served, requests = info["served"], info["requests"]
     truncated = False
@@ -110,6 +115,10 @@ def run_episode(env: VehicleRoutingEnv, policy: Any, seed: int,
             rec["rewards"].append(r)
             rec["next_observations"].append(nxt)
             rec["idle"].append(idle)
+            stays = getattr(policy, "last_stays", None)
+            rec["stays"].append(np.zeros(env.n) if stays is None else np.asarray(stays))
+            rec["rebalancing_cost"].append(info["rebalancing_cost"])
+            rec["next_matching_reward"].append(info["matching_reward"])
         obs = nxt
     stats = EpisodeStats(profit, served, requests, reb, fleet0, info["fleet"])
     return stats, {k: np.asarray(v) for k, v in rec.items()} if record else {}
@@ -216,6 +225,9 @@ def collect(city: City, policy: str | Any, episodes: int, seed: int = 0, **setti
         params=np.tile(env.edge_reb_steps, (n_rows, 1)),
         episode=data["episode"],
         step=data["step"],
+        stays=data["stays"].astype(float),
+        rebalancing_cost=data["rebalancing_cost"].astype(float),
+        next_matching_reward=data["next_matching_reward"].astype(float),
     )
 
 
@@ -259,12 +271,15 @@ def relabel_dataset(traj: oo.Trajectories, inverse: oo.Inverse | None = None, **
     Goals are the desired idle-vehicle distributions, recovered from the idle vehicles
     read from the graph observations (``state_fn``) and the observed flows; they are
     scaled to ``[-1, 1]`` with bounds ``[0, fleet]`` unless ``goal_bounds`` is given. The
-    extra fields ``idle``, ``episode`` and ``step`` (those present) are carried into the
-    high-level dataset unless ``carry`` is given; other ``kwargs`` go to ``oo.relabel``.
+    extra fields ``idle``, ``episode``, ``step``, ``rebalancing_cost`` and
+    ``next_matching_reward`` (those present; the last two give the research code's
+    reward) are carried into the high-level dataset unless ``carry`` is given; other
+    ``kwargs`` go to ``oo.relabel``.
     """
     n = int(traj.metadata["nodes"])
     inv = inverse if inverse is not None else RebalancingLP(n).inverse()
     fleet = float(np.max(traj["idle"].sum(axis=1))) if len(traj) else 1.0
     kwargs.setdefault("goal_bounds", (np.zeros(n), np.full(n, max(fleet, 1.0))))
-    kwargs.setdefault("carry", [nm for nm in ("idle", "episode", "step") if nm in traj])
+    kwargs.setdefault("carry", [nm for nm in ("idle", "episode", "step", "rebalancing_cost",
+                                              "next_matching_reward") if nm in traj])
     return oo.relabel(traj, inv, state_fn=lambda x: idle_from_observations(x, n), **kwargs)

@@ -3,7 +3,12 @@ vehicle_routing``.
 
 Rows: the eight datasets ``"<city> <policy>"`` (NYC Brooklyn and Shenzhen downtown west x
 INF, DTV, PROP, DISP) at the paper's settings (4-minute steps in NYC, 3 in Shenzhen).
-Columns: the behaviour policy, then E2E and OHIO x SAC / BC / IQL / CQL. Each cell is one
+Columns: the behaviour policy; E2E BC / IQL, the research code's end-to-end baseline
+(per-pair vehicle counts from a softplus-Gaussian, sampled at test; see ``agents``); E2E
+(shares) SAC / BC / IQL / CQL, our end-to-end parameterisation (shares of the idle
+vehicles per edge), a named variant with no figure in the paper; OHIO SAC / BC / IQL /
+CQL. The research code's E2E CQL and SAC (a softplus on the Gaussian's scale) are not
+built, so the paper's E2E CQL and SAC columns have no cell of ours. Each cell is one
 seed; its scores are the profits of the evaluation episodes (requests drawn from
 ``EVAL_SEED``, the same for every column of a city), normalised by the table with the
 mean profit of the 6-step receding-horizon oracle ("MPC-Oracle (T = 6)", the paper's
@@ -15,10 +20,13 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   policy rolled out for the preset's ``dataset_episodes`` from ``DATA_SEED`` (the research
   code's 500 twenty-step episodes, 10,000 transitions, by default) and relabelled with the
   rebalancing LP's ``dual_lp`` inverse for OHIO.
-- Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width, trained
-  for the preset's updates with checkpoints in the cell's folder (as ``fit_resumable``: an
-  interrupted cell resumes), deployed through the LP (OHIO) or as edge flows (E2E) and
-  evaluated on the evaluation episodes (``agents.agent_returns``). Before training and
+- Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width on
+  ``agents.family_dataset`` (E2E: per-pair counts, all-zero rows dropped, the research
+  reward ``pax(t+1) - reb(t)``; E2E (shares) and OHIO: every row, the step's profit as
+  reward), trained for the preset's updates with checkpoints in the cell's folder (as
+  ``fit_resumable``: an interrupted cell resumes), deployed through the LP (OHIO), as
+  edge flows (E2E (shares)) or as sampled per-pair counts (E2E) and evaluated on the
+  evaluation episodes (``agents.agent_returns``). Before training and
   every ``updates / VALIDATION_POINTS`` updates the deployed agent's mean profit on
   ``validation_episodes`` episodes from ``VALIDATION_SEED`` (never the evaluation
   episodes, nor the datasets') is the record's ``validation_curve`` (raw profit; steps in
@@ -31,7 +39,8 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   train nothing (``learner`` False, no curve).
 - Settings (``agents.AgentSettings``): IQL discount 0.97, temperature 3, expectile 0.9,
   batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10 sampled
-  actions, no Lagrange; BC mean squared error, learning rate 1e-3; SAC discount 0.97,
+  actions, no Lagrange; BC mean squared error, learning rate 1e-3 (E2E: Gaussian
+  likelihood, 1e-4 on a cosine of half-period 10,000 updates); SAC discount 0.97,
   reward scale 0.01, temperature 0.3.
 
 Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 64, 1,000 updates for BC
@@ -81,7 +90,11 @@ __all__ = ["ALGOS", "COLUMNS", "DOMAIN", "ROWS", "VehicleRoutingDomain"]
 CITY_ORDER = ("nyc_brooklyn", "shenzhen_downtown_west")
 ROWS: dict[str, tuple[str, str]] = {f"{c} {p}": (c, p) for c in CITY_ORDER for p in POLICIES}
 ALGOS = ("SAC", "BC", "IQL", "CQL")
-COLUMNS = ("behaviour", *(f"E2E {a}" for a in ALGOS), *(f"OHIO {a}" for a in ALGOS))
+E2E_ALGOS = ("BC", "IQL")
+"""Algorithms of the research code's E2E built here (its CQL and SAC are not)."""
+SHARES = "E2E (shares)"
+COLUMNS = ("behaviour", *(f"E2E {a}" for a in E2E_ALGOS), *(f"{SHARES} {a}" for a in ALGOS),
+           *(f"OHIO {a}" for a in ALGOS))
 # Request seeds: datasets, evaluation and validation never share episodes (the example's
 # streams; validation is ours).
 EVAL_SEED, DATA_SEED, VALIDATION_SEED = 100, 200, 300
@@ -127,7 +140,18 @@ class VehicleRoutingDomain(Domain):
     spread = "seeds"
 
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
-        return self.family_algorithm_grid(preset, seeds)
+        """Every row x column x seed; a column reads ``"<family> <algorithm>"`` with the
+        algorithm its last word (``"E2E (shares) IQL"``: family ``"E2E (shares)"``); the
+        behaviour column is one cell of seed 0."""
+        out = []
+        for row in self.rows:
+            for column in self.columns:
+                if column == "behaviour":
+                    out.append(self.cell(row, column, column, column, 0, preset))
+                    continue
+                family, algo = column.rsplit(" ", 1)
+                out += [self.cell(row, column, family, algo, s, preset) for s in seeds]
+        return out
 
     # ------------------------------------------------------------------ one cell
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
@@ -177,7 +201,7 @@ class VehicleRoutingDomain(Domain):
 
     def _offline(self, cell: Cell, context: CellContext, city: str, policy: str
                  ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
-        from .agents import agent_returns, e2e_dataset, make_learner, ohio_dataset
+        from .agents import agent_returns, family_dataset, make_learner
 
         b = context.budget
         algo, kind = cell.algorithm, cell.family
@@ -185,8 +209,7 @@ class VehicleRoutingDomain(Domain):
         sc = load_scenario(city)
         settings = self._settings(context, algo)
         learner = make_learner(kind, algo, sc, cell.seed, settings)
-        data = (ohio_dataset(high, sc.n_regions, learner) if kind == "OHIO"
-                else e2e_dataset(traj, sc, learner))
+        data = family_dataset(kind, traj, high, sc, learner)
         steps = settings.steps_for(algo)
         n_val = int(b["validation_episodes"])
         every = validation_interval(max(1, steps))
@@ -203,7 +226,7 @@ class VehicleRoutingDomain(Domain):
         scores = agent_returns(kind, learner, sc, int(b["eval_episodes"]), EVAL_SEED)
         used = {"family": kind, "width": settings.hidden, "updates": steps,
                 "dataset_episodes": int(traj.metadata["episodes"]),
-                "dataset_transitions": len(traj), "batch_size": settings.batch_size,
+                "dataset_transitions": len(data["rewards"]), "batch_size": settings.batch_size,
                 "validation_every": every, "validation_episodes": n_val}
         return [float(v) for v in scores], {"train_seconds": seconds,
                                             "validation_curve": learner.validation_curve}, used

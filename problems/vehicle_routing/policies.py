@@ -2,7 +2,9 @@
 
 Every policy has ``act(env) -> flows`` (the ``(E,)`` rebalancing flows for the env's
 current state, after matching) and ``reset(seed)``; ``last_goal`` holds the desired
-distribution when the policy sets one.
+distribution when the policy sets one, ``last_stays`` ``(n,)`` the vehicles an assignment
+policy (INF, DTV) assigned to their own station at the last step (None for the others:
+their rebalancing LP only moves vehicles).
 
 - :class:`PROP`: goal proportional to the expected requests leaving each station over
   steps ``t+1 .. t+5``, then the rebalancing LP.
@@ -88,10 +90,12 @@ class _Policy:
 
     def __init__(self) -> None:
         self.last_goal: np.ndarray | None = None
+        self.last_stays: np.ndarray | None = None
         self._lps: dict[int, RebalancingLP] = {}
 
     def reset(self, seed: int | None = None) -> None:
         self.last_goal = None
+        self.last_stays = None
 
     def _lp(self, n: int) -> RebalancingLP:
         if n not in self._lps:
@@ -161,6 +165,15 @@ class INF(_Policy):
         self.rho = float(rho)
 
     def act(self, env: VehicleRoutingEnv) -> np.ndarray:
+        """The flows; ``last_stays`` the idle vehicles not moved. The vehicle-to-region
+        assignment this reads gives every idle vehicle a region (its own when that is
+        worth most), so the vehicles it keeps at a station are those the flows leave."""
+        flows = self._flows(env)
+        out = np.bincount(env.origins, weights=flows, minlength=env.n)
+        self.last_stays = np.clip(env.idle - out, 0, None).astype(float)
+        return flows
+
+    def _flows(self, env: VehicleRoutingEnv) -> np.ndarray:
         n = env.n
         k = np.arange(1, self.horizon + 1)
         rates = env.expected_requests(k)
@@ -239,7 +252,10 @@ class DTV(_Policy):
         return np.rint(env.expected_requests(k).sum(axis=(0, 2)))
 
     def act(self, env: VehicleRoutingEnv) -> np.ndarray:
+        """The flows; ``last_stays`` the vehicles assigned to open requests at their own
+        station (the assignment's diagonal; surplus vehicles left idle are not counted)."""
         n = env.n
+        self.last_stays = np.zeros(n)
         need = self.open_requests(env)
         supply = env.idle.astype(float)
         if need.sum() == 0 or supply.sum() == 0:
@@ -255,6 +271,7 @@ class DTV(_Policy):
             log.warning("DTV: assignment %s; not rebalancing", res.status.value)
             return np.zeros(env.n_edges)
         flows = res.flow.reshape(cost.shape)[:n, :n]
+        self.last_stays = np.rint(np.diag(flows)).clip(0, None)
         return _edge_flows(env, flows)
 
 

@@ -615,10 +615,10 @@ def test_learners_standardise_feature_columns_pooled_over_stations(one_thread):
 def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
-        e2e_dataset,
         make_agent,
         make_learner,
         ohio_dataset,
+        shares_dataset,
     )
 
     sc = load_scenario("nyc_brooklyn")
@@ -627,14 +627,14 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     settings = AgentSettings(steps=5, hidden=8)
     env = VehicleRoutingEnv("nyc_brooklyn")
     obs, _ = env.reset(seed=0)
-    e2e = make_learner("E2E", algo, sc, 0, settings)
+    e2e = make_learner("E2E (shares)", algo, sc, 0, settings)
     assert e2e.action_support.kind == "interval"  # Gaussian (tanh mean) or tanh-Gaussian
-    data = e2e_dataset(traj, sc, e2e)
+    data = shares_dataset(traj, sc, e2e)
     assert data["observations"].shape == (20, 14, N_FEATURES)
     assert data["actions"].shape == (20, 182)
     assert data["actions"].min() >= -1 and data["actions"].max() <= 1
     e2e.fit(data, settings.steps_for(algo), progress=False)
-    flows = make_agent("E2E", e2e, env).step(obs)
+    flows = make_agent("E2E (shares)", e2e, env).step(obs)
     out = np.bincount(env.origins, weights=flows, minlength=env.n)
     assert flows.shape == (182,) and np.array_equal(flows, np.floor(flows))
     assert np.all(out <= env.idle) and flows.min() >= 0
@@ -707,6 +707,7 @@ def test_head_diagnostics_follow_the_fit_of_the_dataset_actions(one_thread):
         head_diagnostics,
         make_learner,
         ohio_dataset,
+        shares_dataset,
     )
 
     sc = load_scenario("nyc_brooklyn")
@@ -734,9 +735,13 @@ def test_head_diagnostics_follow_the_fit_of_the_dataset_actions(one_thread):
     full = head_diagnostics(iql, data, max_transitions=len(data["actions"]))
     assert full["mode_abs_error"] == pytest.approx(
         np.mean(np.abs(mean - data["actions"])), rel=1e-4)
-    e2e = make_learner("E2E", "IQL", sc, 0, settings)
-    diag = head_diagnostics(e2e, e2e_dataset(traj, sc, e2e))
+    e2e = make_learner("E2E (shares)", "IQL", sc, 0, settings)
+    diag = head_diagnostics(e2e, shares_dataset(traj, sc, e2e))
     assert diag["std_mean"] == pytest.approx(1.0) and "concentration_sum" not in diag
+    # The research code's E2E: a state-dependent scale, errors in vehicles.
+    counts = make_learner("E2E", "IQL", sc, 0, settings)
+    diag = head_diagnostics(counts, e2e_dataset(traj, sc, counts))
+    assert diag["std_min"] > 0 and diag["mode_abs_error"] > 0
     cql = make_learner("OHIO", "CQL", sc, 0, settings)
     assert "std_mean" in head_diagnostics(cql, ohio_dataset(high, sc.n_regions, cql))
     with pytest.raises(InputError, match="positive"):
@@ -831,8 +836,9 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     sc = load_scenario("nyc_brooklyn")
     traj = collect("nyc_brooklyn", "PROP", 1, seed=5)
     features = node_features(traj.observations, sc.n_regions)
-    # The E2E env applies edge shares as capped flows, as the deployed E2E agent does.
-    env = make_env("E2E", sc, make_sac(sc, 0, settings=AgentSettings(hidden=8), kind="E2E"))
+    # The E2E (shares) env applies edge shares as capped flows, as its deployed agent does.
+    env = make_env("E2E (shares)", sc, make_sac(sc, 0, settings=AgentSettings(hidden=8),
+                                                kind="E2E (shares)"))
     assert env.action_space.shape == (182,)
     assert env.action_space.low.min() == -1 and env.action_space.high.max() == 1
     with pytest.raises(InputError, match="call reset"):
@@ -849,7 +855,7 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     np.testing.assert_array_equal(z, obs)
     assert r == reward
     settings = AgentSettings(hidden=8)
-    for kind, width in (("OHIO", 14), ("E2E", 182)):
+    for kind, width in (("OHIO", 14), ("E2E (shares)", 182)):
         # 2 episodes, 20 warm-up steps: the second episode learns (batch 20).
         sac, returns = train_sac(kind, sc, features, 2, 0, settings, warmup_steps=20)
         assert sac.action_shape == (width,) and sac.config.batch_size == 20
@@ -863,6 +869,11 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
         make_sac(sc, 0, warmup_steps=0)
     with pytest.raises(InputError, match="agent kind"):
         make_sac(sc, 0, kind="FLAT")
+    # The research code's E2E SAC (a softplus scale) is not built: refused, not replaced.
+    with pytest.raises(InputError, match="E2E \\(shares\\)"):
+        make_sac(sc, 0, kind="E2E")
+    with pytest.raises(InputError, match="SAC families"):
+        make_env("E2E", sc, None)
     with pytest.raises(InputError, match="episodes"):
         train_sac("OHIO", sc, features, 0, 0)
     with pytest.raises(InputError, match="warmup_steps"):

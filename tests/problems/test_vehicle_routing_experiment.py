@@ -17,8 +17,13 @@ def test_the_domain_is_registered_with_the_papers_grid():
     assert d is vrx.DOMAIN and d.columns == vrx.COLUMNS
     assert d.rows == tuple(TABLE4_rows())
     cells = d.cells("quick", seeds=2)
-    assert len(cells) == 8 * (1 + 8 * 2)
-    assert all((c.dataset, c.column) in TABLE4 for c in cells)
+    assert len(cells) == 8 * (1 + 10 * 2)
+    # The paper's columns hold the research code's E2E (BC, IQL); E2E (shares) is ours.
+    assert all((c.dataset, c.column) in TABLE4 for c in cells
+               if not c.column.startswith("E2E (shares)"))
+    assert {c.column for c in cells if c.family == "E2E (shares)"} == {
+        f"E2E (shares) {a}" for a in ("SAC", "BC", "IQL", "CQL")}
+    assert {c.column for c in cells if c.family == "E2E"} == {"E2E BC", "E2E IQL"}
     assert set(d.presets) >= {"quick", "reduced", "paper"}
     paper = d.preset("paper")
     assert (paper["width"], paper["iql_updates"], paper["dataset_episodes"]) == (256, 200_000,
@@ -34,7 +39,7 @@ def TABLE4_rows() -> list[str]:
 
 def test_cells_run_through_the_store_into_table4_with_the_claims(cache, tmp_path, one_thread):
     d = vrx.DOMAIN
-    cols = ["behaviour", "E2E BC", "OHIO BC", "E2E SAC", "OHIO SAC"]
+    cols = ["behaviour", "E2E BC", "OHIO BC", "E2E (shares) SAC", "OHIO SAC"]
     cells = d.cells("quick", rows=["nyc_brooklyn INF", "nyc_brooklyn DISP"], columns=cols)
     report = run_cells(cells, store=tmp_path / "results", progress=False,
                        domains={"vehicle_routing": d})
@@ -66,8 +71,11 @@ def test_cells_run_through_the_store_into_table4_with_the_claims(cache, tmp_path
     claims = {c.claim.split(" (")[0]: c for c in d.claims(table)}
     count = claims["OHIO >= E2E with the same algorithm in at least 29 of 32 cells"]
     assert count.verdict == "undetermined" and count.paper_verdict == "holds"
-    assert "nyc_brooklyn E2E SAC " in claims[
-        "E2E SAC collapses while OHIO SAC keeps the behaviour policy's level"].text
+    # The research code's E2E SAC is not built: the claim that reads it stays open.
+    sac_claim = claims["E2E SAC collapses while OHIO SAC keeps the behaviour policy's level"]
+    assert sac_claim.verdict == "undetermined" and "nyc_brooklyn E2E SAC " not in sac_claim.text
+    shares_sac = next(r for r in records if r.cell.column == "E2E (shares) SAC")
+    assert shares_sac.cell.family == "E2E (shares)" and shares_sac.cell.algorithm == "SAC"
     # A second run finds every cell stored and runs none.
     again = run_cells(cells, store=tmp_path / "results", progress=False,
                       domains={"vehicle_routing": d})

@@ -1,0 +1,223 @@
+"""The research code's End-to-End baseline on vehicle routing: per-pair vehicle counts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ohio_opt as oo
+from ohio_opt.errors import InputError
+from ohio_opt.problems.vehicle_routing import (
+    N_FEATURES,
+    VehicleRoutingEnv,
+    collect,
+    controller_state,
+    load_scenario,
+)
+from ohio_opt.problems.vehicle_routing.agents import (
+    AgentSettings,
+    EdgeCounts,
+    agent_returns,
+    count_edges,
+    counts_to_flows,
+    e2e_dataset,
+    make_agent,
+    make_learner,
+    research_rewards,
+)
+
+
+def _first_come(counts, idle, origins, destinations):
+    """The research simulator's rule, one pair at a time (an independent reference)."""
+    n = len(idle)
+    left = np.array(idle, dtype=float)
+    flows = np.zeros((n, n))
+    for a, i, j in zip(counts, origins, destinations, strict=True):
+        if i == j:
+            continue
+        move = min(left[i], max(0, int(a)))
+        flows[i, j] = move
+        left[i] -= move
+    return flows[~np.eye(n, dtype=bool)]  # row-major i != j, the env's edges
+
+
+def test_count_edges_list_all_pairs_in_the_research_simulators_order():
+    o, d = count_edges(3)
+    # The iteration order of the Python set of the listed pairs, not row-major.
+    assert list(zip(o.tolist(), d.tolist(), strict=True)) == [
+        (0, 1), (1, 2), (2, 1), (0, 0), (1, 1), (2, 0), (0, 2), (2, 2), (1, 0)]
+    o, d = count_edges(14)
+    assert o.size == 196 and len(set(zip(o.tolist(), d.tolist(), strict=True))) == 196
+    assert int((o == d).sum()) == 14
+    with pytest.raises(InputError, match="positive integer"):
+        count_edges(0)
+
+
+def test_counts_are_truncated_then_capped_first_come_in_list_order_self_loops_skipped():
+    # Station 0 has 5 idle vehicles; pairs listed (0,2), (0,0), (0,1), then station 1's.
+    o = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2])
+    d = np.array([2, 0, 1, 1, 0, 2, 2, 0, 1])
+    idle = np.array([5, 2, 0])
+    counts = np.array([3.9, 100.0, 4.0, 7.0, 2.999, -0.5, 1.0, 3.0, 3.0])
+    flows = counts_to_flows(counts, idle, o, d)
+    # Row-major i != j: (0,1) (0,2) (1,0) (1,2) (2,0) (2,1). The self-loop's 100 takes
+    # nothing; (0,2) comes first with int(3.9) = 3, (0,1) gets the 2 left of its 4;
+    # int(2.999) = 2 on (1,0); -0.5 -> 0; station 2 has nothing idle.
+    np.testing.assert_array_equal(flows, [2, 3, 2, 0, 0, 0])
+    # The same counts listed the other way round at station 0: (0,1) first gets its 4.
+    o2, d2 = o.copy(), d.copy()
+    d2[[0, 2]] = d2[[2, 0]]
+    c2 = counts.copy()
+    c2[[0, 2]] = c2[[2, 0]]
+    np.testing.assert_array_equal(counts_to_flows(c2, idle, o2, d2), [4, 1, 2, 0, 0, 0])
+    with pytest.raises(InputError, match="one count per pair"):
+        counts_to_flows(counts[:-1], idle, o[:-1], d[:-1])
+
+
+def test_edge_counts_match_the_pair_by_pair_rule_on_a_city():
+    sc = load_scenario("nyc_brooklyn")
+    o, d = count_edges(sc.n_regions)
+    rng = np.random.default_rng(0)
+    low = EdgeCounts(sc.n_regions)
+    for _ in range(20):
+        idle = rng.integers(0, 60, sc.n_regions)
+        counts = rng.normal(4.0, 6.0, sc.n_regions ** 2)
+        flows = low(idle, counts)
+        np.testing.assert_array_equal(flows, _first_come(counts, idle, o, d))
+        env_o, _ = sc.edges
+        assert np.all(np.bincount(env_o, weights=flows, minlength=sc.n_regions) <= idle)
+
+
+def _zero_rows(traj: oo.Trajectories, rows: np.ndarray) -> oo.Trajectories:
+    """The dataset with the actions and stays of ``rows`` set to zero."""
+    actions, stays = traj.actions.copy(), traj["stays"].copy()
+    actions[rows], stays[rows] = 0, 0
+    extra = {k: traj[k] for k in ("idle", "params", "episode", "step", "rebalancing_cost",
+                                  "next_matching_reward")}
+    return oo.Trajectories(observations=traj.observations, actions=actions,
+                           rewards=traj.rewards, terminals=traj["terminals"],
+                           timeouts=traj["timeouts"],
+                           next_observations=traj.next_observations,
+                           metadata=traj.metadata, stays=stays, **extra)
+
+
+@pytest.mark.parametrize("policy", ["INF", "DTV", "PROP"])
+def test_the_e2e_dataset_holds_counts_on_all_pairs_with_the_research_reward(policy):
+    sc = load_scenario("nyc_brooklyn")
+    n = sc.n_regions
+    traj = collect(sc, policy, 2, seed=4)
+    data = e2e_dataset(traj, sc)
+    o, d = count_edges(n)
+    assert data["actions"].shape == (40, n * n)
+    assert data["observations"].shape == (40, n, N_FEATURES)
+    # Off the diagonal: the applied flows; on it: the assignment's stays (none for PROP).
+    matrix = np.zeros((40, n, n))
+    matrix[:, o, d] = data["actions"]
+    off = ~np.eye(n, dtype=bool)
+    np.testing.assert_array_equal(matrix[:, off], traj.actions)
+    stays = matrix[:, np.arange(n), np.arange(n)]
+    np.testing.assert_array_equal(stays, traj["stays"])
+    out = traj.actions.reshape(40, n, n - 1).sum(axis=2)
+    if policy == "INF":  # every idle vehicle is assigned: those not moved stay
+        np.testing.assert_array_equal(stays, traj["idle"] - out)
+    elif policy == "DTV":  # vehicles matched to requests at their own station
+        assert stays.sum() > 0 and np.all(stays + out <= traj["idle"])
+    else:
+        assert stays.sum() == 0
+    # Reward pax(t+1) - reb(t); the step's reward is pax(t) - reb(t), so within an
+    # episode next_matching_reward[t] is reward[t+1] + rebalancing_cost[t+1].
+    np.testing.assert_allclose(data["rewards"], traj["next_matching_reward"]
+                               - traj["rebalancing_cost"])
+    same = traj["episode"][1:] == traj["episode"][:-1]
+    np.testing.assert_allclose(traj["next_matching_reward"][:-1][same],
+                               (traj.rewards + traj["rebalancing_cost"])[1:][same])
+    np.testing.assert_allclose(e2e_dataset(traj, sc, reward="step")["rewards"], traj.rewards)
+
+
+def test_rows_without_any_vehicle_count_are_dropped():
+    sc = load_scenario("nyc_brooklyn")
+    traj = _zero_rows(collect(sc, "PROP", 1, seed=1), np.array([0, 5, 19]))
+    data = e2e_dataset(traj, sc)
+    assert len(data["actions"]) == 17 and np.all(np.any(data["actions"] != 0, axis=1))
+    keep = np.setdiff1d(np.arange(20), [0, 5, 19])
+    np.testing.assert_array_equal(data["observations"], traj.observations[keep])
+    np.testing.assert_allclose(data["rewards"], research_rewards(traj)[keep])
+    assert data["timeouts"].sum() == 0  # the last step was one of the dropped rows
+    assert len(e2e_dataset(traj, sc, drop_idle_rows=False)["actions"]) == 20
+    # A shares learner's support is refused: those targets are shares_dataset's.
+    with pytest.raises(InputError, match="shares_dataset"):
+        e2e_dataset(traj, sc, make_learner("E2E (shares)", "BC", sc, 0,
+                                           AgentSettings(hidden=8)))
+
+
+def test_the_e2e_learners_are_the_research_codes(one_thread):
+    import torch
+    from torch import nn
+
+    from ohio_opt.rl.policies import SoftplusGaussianHead
+
+    sc = load_scenario("nyc_brooklyn")
+    settings = AgentSettings(hidden=16)
+    bc = make_learner("E2E", "BC", sc, 0, settings)
+    cfg = bc.config
+    assert (cfg.loss, cfg.learning_rate, cfg.cosine_period) == ("nll", 1e-4, 10_000)
+    assert cfg.normalize_observations is False  # raw features x 0.01
+    iql = make_learner("E2E", "IQL", sc, 0, settings)
+    for learner in (bc, iql):
+        actor = learner.actor
+        assert isinstance(actor.head, SoftplusGaussianHead)
+        assert learner.action_support.kind == "real" and learner.action_shape == (196,)
+        assert isinstance(actor.edge_act, nn.LeakyReLU)
+        assert isinstance(actor.encoder.layers[0].act, nn.ReLU)  # GCN ReLU + residual
+        obs = torch.rand(3, 14, N_FEATURES)
+        raw = actor.raw(obs)
+        assert raw.shape == (3, 196, 2)
+        assert torch.all(actor(obs) >= 0)
+        o, d = count_edges(14)
+        np.testing.assert_array_equal(actor.origins.numpy(), o)
+        np.testing.assert_array_equal(actor.destinations.numpy(), d)
+    with pytest.raises(InputError, match="not built"):
+        make_learner("E2E", "CQL", sc, 0, settings)
+
+
+def test_the_deployed_e2e_agent_samples_counts_reproducibly(one_thread):
+    sc = load_scenario("nyc_brooklyn")
+    traj = collect(sc, "INF", 2, seed=0)
+    settings = AgentSettings(hidden=16)
+    bc = make_learner("E2E", "BC", sc, 0, settings)
+    bc.fit(e2e_dataset(traj, sc), 30, progress=False)
+    env = VehicleRoutingEnv(sc)
+    obs, _ = env.reset(seed=3)
+    import torch
+
+    torch.manual_seed(0)
+    agent = make_agent("E2E", bc, env)
+    first = agent.step(obs)
+    second = make_agent("E2E", bc, env).step(obs)
+    assert not np.array_equal(first, second)  # sampled, not the mean
+    for flows in (first, second):
+        assert flows.shape == (182,) and np.array_equal(flows, np.floor(flows))
+        out = np.bincount(env.origins, weights=flows, minlength=env.n)
+        assert np.all(out <= controller_state(obs)) and flows.min() >= 0
+    a = agent_returns("E2E", bc, sc, 1, 7)
+    state = torch.get_rng_state()
+    np.testing.assert_array_equal(agent_returns("E2E", bc, sc, 1, 7), a)
+    assert torch.equal(torch.get_rng_state(), state)  # the global stream is left alone
+
+
+def test_one_e2e_cell_runs_through_the_experiment_runner(cache, tmp_path, one_thread):
+    from ohio_opt.experiments import Store, run_cells
+    from ohio_opt.problems.vehicle_routing import experiment as vrx
+
+    d = vrx.DOMAIN
+    cells = d.cells("quick", rows=["nyc_brooklyn INF"], columns=["E2E IQL"])
+    report = run_cells(cells, store=tmp_path / "results", progress=False,
+                       domains={"vehicle_routing": d})
+    assert not report.failed
+    (rec,) = Store(tmp_path / "results").records("vehicle_routing", "quick")
+    b = d.preset("quick")
+    assert rec.cell.family == "E2E" and rec.cell.algorithm == "IQL"
+    assert len(rec.outcome.scores) == b["eval_episodes"]
+    assert np.all(np.isfinite(rec.outcome.scores))
+    assert rec.outcome.budget["updates"] == b["iql_updates"]
+    assert 0 < rec.outcome.budget["dataset_transitions"] <= 20 * b["dataset_episodes"]
