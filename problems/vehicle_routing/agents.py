@@ -17,26 +17,27 @@ targets and decodes its goals. Deployed through ``oo.HierarchicalAgent`` (horizo
 :class:`~.controller.GoalController`: shares times the idle fleet, largest-remainder
 rounding to integer counts, rebalancing LP.
 
-**E2E** (the research code's end-to-end baseline, Table 4's E2E columns). The action is
-one entry per ordered pair of stations, all ``n^2`` pairs self-loops included, in the
-research simulator's edge-list order (:func:`count_edges`): the number of vehicles to send
-along it, absolute counts. BC and IQL use ``ohio_opt.rl``'s ``"softplus_gaussian"`` head on
-the edge-wise actor (``action_edges``): per pair, ``[h_i, h_j]`` of the GCN embeddings
-through two leaky-ReLU layers, then a Gaussian with mean ``softplus(mu)`` and a
-state-dependent log-std clamped to ``[-20, 2]``. BC maximises the Gaussian log-likelihood
-at learning rate 1e-4 on a cosine schedule of half-period 10,000 updates (the research
-code's ``CosineAnnealingLR(T_max=10000)``); IQL keeps its constant rates. The inputs are
-the env's features as they are (the raw 13 features times 0.01: no standardisation).
-Datasets (:func:`e2e_dataset`): the applied counts on the ``n^2`` pairs, the self-loops
-holding the vehicles INF and DTV assigned to their own station; rows whose action is all
-zero are dropped (as the research code does on loading), and each transition's reward is
-the next step's matching profit minus this step's rebalancing cost (the research code's
-``pax(t+1) + reb(t)``). Deployed (:class:`EdgeCounts`) by *sampling* the policy (the
-research test calls it with ``deterministic=False``), ``max(0, int(a))`` per pair, then
-the research simulator's cap: pair by pair in the edge-list order, each move is cut to
-the origin's vehicles still idle, self-loops skipped. The research code's E2E CQL and
-SAC put a softplus on the scale itself (no log-std) and are not built here:
-``make_learner("E2E", "CQL")`` and ``make_sac(kind="E2E")`` refuse.
+**E2E** (the research code's end-to-end baseline, Table 4's E2E columns). The action is one
+entry per ordered pair of stations, all ``n^2`` pairs self-loops included, in the research
+simulator's edge-list order (:func:`count_edges`): the number of vehicles to send along it,
+absolute counts. BC and IQL use ``ohio_opt.rl``'s ``"softplus_gaussian"`` head on the
+edge-wise actor (``action_edges``): per pair, ``[h_i, h_j]`` of the GCN embeddings through
+two leaky-ReLU layers, then a Gaussian with mean ``softplus(mu)`` and a state-dependent
+log-std clamped to ``[-20, 2]``. BC maximises the Gaussian log-likelihood at learning rate
+1e-4 on a cosine schedule of half-period 10,000 updates (the research code's
+``CosineAnnealingLR(T_max=10000)``); IQL keeps its constant rates. The inputs are the env's
+features as they are (the raw 13 features times 0.01: no standardisation). Datasets
+(:func:`e2e_dataset`): the applied counts on the ``n^2`` pairs, the self-loops holding the
+vehicles INF and DTV assigned to their own station; rows whose action is all zero are
+dropped (as the research code does on loading), and so is each episode's last step (the
+research code stores none), and each transition's reward is the next step's matching profit
+minus this step's rebalancing cost (the research code's ``pax(t+1) + reb(t)``, its ``reb``
+being minus the cost: :func:`research_rewards`). Deployed (:class:`EdgeCounts`) by
+*sampling* the policy (the research test calls it with ``deterministic=False``),
+``max(0, int(a))`` per pair, then the research simulator's cap: pair by pair in the
+edge-list order, each move is cut to the origin's vehicles still idle, self-loops skipped.
+The research code's E2E CQL and SAC put a softplus on the scale itself (no log-std) and
+are not built here: ``make_learner("E2E", "CQL")`` and ``make_sac(kind="E2E")`` refuse.
 
 **E2E (shares)** (ours, a named variant with its own columns). The action is one entry per
 edge ``i -> j`` (``i != j``): the share of station ``i``'s idle vehicles sent along it,
@@ -290,8 +291,17 @@ def counts_to_flows(counts: Any, idle: Any, origins: Any, destinations: Any) -> 
 
 def research_rewards(traj: Any) -> np.ndarray:
     """The research code's transition reward: the next step's matching profit minus this
-    step's rebalancing cost (its ``pax(t+1) + reb(t)``), from the dataset's
-    ``next_matching_reward`` and ``rebalancing_cost`` fields."""
+    step's rebalancing cost, from the dataset's ``next_matching_reward`` and
+    ``rebalancing_cost`` fields.
+
+    Its dataset script stores, at step ``t + 1``, the transition of step ``t`` with reward
+    ``paxreward + rebreward``: ``paxreward`` the matching profit of step ``t + 1``
+    (``pax_step``, floored at 0) and ``rebreward`` what ``reb_step`` returned at step
+    ``t``, which is minus the rebalancing cost (the reward starts at 0 and each move
+    subtracts its time times ``beta``). So the "``pax(t+1) + reb(t)``" of that code is
+    ``pax(t+1) - cost(t)`` with the cost positive, the same quantity as here; the env's
+    own step reward is ``pax(t) - cost(t)``.
+    """
     for name in ("next_matching_reward", "rebalancing_cost"):
         if name not in traj:
             raise InputError(f"the dataset has no {name!r} field: collect it again with "
@@ -349,8 +359,8 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
 
 
 def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
-                reward: str = "research", drop_idle_rows: bool = True
-                ) -> dict[str, np.ndarray]:
+                reward: str = "research", drop_idle_rows: bool = True,
+                drop_last_steps: bool = True) -> dict[str, np.ndarray]:
     """The research code's E2E transitions: node features and per-pair vehicle counts.
 
     Actions ``(N, n^2)`` over :func:`count_edges`' pairs: the applied flows off the
@@ -358,7 +368,11 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
     station (the dataset's ``stays``; zeros for PROP and DISP, whose LP only moves).
     ``support`` is accepted for symmetry with the other builders and must be the
     ``"real"`` support of a softplus-Gaussian learner (counts are stored as they are).
-    ``reward``: ``"research"`` (default, ``pax(t+1) - reb(t)``) or ``"step"``.
+    ``reward``: ``"research"`` (default, :func:`research_rewards`: ``pax(t+1) - reb(t)``)
+    or ``"step"`` (``pax(t) - reb(t)``). ``drop_last_steps``: drop each episode's last
+    step (its ``timeouts`` row), as the research code's collection stores a transition
+    only once the next step's matching has run inside the episode (19 per 20-step
+    episode); its ``pax(t+1)`` would be a matching past the episode's end.
     ``drop_idle_rows``: drop the transitions whose action is all zero, as the research
     code does when it loads a dataset.
     """
@@ -377,10 +391,12 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
     out = _transitions(node_features(traj.observations, n),
                        node_features(traj.next_observations, n), counts, traj,
                        _rewards(traj, reward))
+    keep = np.ones(len(counts), dtype=bool)
+    if drop_last_steps:
+        keep &= ~np.asarray(traj["timeouts"], dtype=bool)
     if drop_idle_rows:
-        keep = np.any(counts != 0, axis=1)
-        out = {k: v[keep] for k, v in out.items()}
-    return out
+        keep &= np.any(counts != 0, axis=1)
+    return {k: v[keep] for k, v in out.items()}
 
 
 def shares_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None

@@ -21,16 +21,16 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   code's 500 twenty-step episodes, 10,000 transitions, by default) and relabelled with the
   rebalancing LP's ``dual_lp`` inverse for OHIO.
 - Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width on
-  ``agents.family_dataset`` (E2E: per-pair counts, all-zero rows dropped, the research
-  reward ``pax(t+1) - reb(t)``; E2E (shares) and OHIO: every row, the step's profit as
-  reward), trained for the preset's updates with checkpoints in the cell's folder (as
-  ``fit_resumable``: an interrupted cell resumes), deployed through the LP (OHIO), as
-  edge flows (E2E (shares)) or as sampled per-pair counts (E2E) and evaluated on the
-  evaluation episodes (``agents.agent_returns``). Before training and
+  ``agents.family_dataset`` (E2E: per-pair counts, all-zero rows and each episode's last
+  step dropped, the research reward ``pax(t+1) - reb(t)``; E2E (shares) and OHIO: every
+  row, the step's profit as reward), trained for the preset's updates with checkpoints in
+  the cell's folder (as ``fit_resumable``: an interrupted cell resumes), deployed through
+  the LP (OHIO), as edge flows (E2E (shares)) or as sampled per-pair counts (E2E) and
+  evaluated on the evaluation episodes (``agents.agent_returns``). Before training and
   every ``updates / VALIDATION_POINTS`` updates the deployed agent's mean profit on
-  ``validation_episodes`` episodes from ``VALIDATION_SEED`` (never the evaluation
-  episodes, nor the datasets') is the record's ``validation_curve`` (raw profit; steps in
-  updates), from which ``converged`` is judged.
+  ``validation_episodes`` episodes from ``VALIDATION_SEED`` (never the evaluation episodes,
+  nor the datasets') is the record's ``validation_curve`` (raw profit; steps in updates),
+  from which ``converged`` is judged.
 - SAC learns online from scratch, one agent per city, family and seed, shared by the
   city's four rows (``agents.train_sac``; observation statistics fitted on the city's four
   behaviour datasets pooled); its training profits are kept in the metrics, its
@@ -183,11 +183,16 @@ class VehicleRoutingDomain(Domain):
                            budget={"eval_episodes": episodes, **used})
 
     # ------------------------------------------------------------------ artefacts
-    def _datasets(self, context: CellContext, city: str, policy: str) -> tuple[Any, Any]:
+    def _datasets(self, context: CellContext, city: str, policy: str, relabel: bool = True
+                  ) -> tuple[Any, Any]:
+        """The row's dataset and, when ``relabel`` (only OHIO reads it), its relabelled
+        high-level dataset (else None: the inverse is not run for the E2E families)."""
         episodes = int(context.budget["dataset_episodes"])
         key = (city, policy, episodes, DATA_SEED, CITIES[city].step_minutes)
         traj = context.shared(("dataset", *key),
                               lambda: collect(city, policy, episodes, DATA_SEED))
+        if not relabel:
+            return traj, None
         high = context.shared(("relabelled", *key),
                               lambda: relabel_dataset(traj, progress=False))
         return traj, high
@@ -205,7 +210,7 @@ class VehicleRoutingDomain(Domain):
 
         b = context.budget
         algo, kind = cell.algorithm, cell.family
-        traj, high = self._datasets(context, city, policy)
+        traj, high = self._datasets(context, city, policy, relabel=kind == "OHIO")
         sc = load_scenario(city)
         settings = self._settings(context, algo)
         learner = make_learner(kind, algo, sc, cell.seed, settings)
@@ -250,7 +255,8 @@ class VehicleRoutingDomain(Domain):
 
         def build() -> dict[str, Any]:
             features = np.concatenate([
-                node_features(self._datasets(context, city, p)[0].observations, sc.n_regions)
+                node_features(self._datasets(context, city, p, relabel=False)[0].observations,
+                              sc.n_regions)
                 for p in POLICIES])
             t0 = time.perf_counter()
             sac, returns = train_sac(

@@ -106,7 +106,7 @@ def test_the_e2e_dataset_holds_counts_on_all_pairs_with_the_research_reward(poli
     sc = load_scenario("nyc_brooklyn")
     n = sc.n_regions
     traj = collect(sc, policy, 2, seed=4)
-    data = e2e_dataset(traj, sc)
+    data = e2e_dataset(traj, sc, drop_last_steps=False)
     o, d = count_edges(n)
     assert data["actions"].shape == (40, n * n)
     assert data["observations"].shape == (40, n, N_FEATURES)
@@ -131,19 +131,32 @@ def test_the_e2e_dataset_holds_counts_on_all_pairs_with_the_research_reward(poli
     same = traj["episode"][1:] == traj["episode"][:-1]
     np.testing.assert_allclose(traj["next_matching_reward"][:-1][same],
                                (traj.rewards + traj["rebalancing_cost"])[1:][same])
-    np.testing.assert_allclose(e2e_dataset(traj, sc, reward="step")["rewards"], traj.rewards)
+    np.testing.assert_allclose(e2e_dataset(traj, sc, reward="step",
+                                           drop_last_steps=False)["rewards"], traj.rewards)
+    # By default each episode's last step (reading a matching past its end) is dropped.
+    last = e2e_dataset(traj, sc)
+    assert len(last["actions"]) == 38 and not last["timeouts"].any()
+    keep = ~traj["timeouts"]
+    np.testing.assert_array_equal(last["actions"], data["actions"][keep])
+    np.testing.assert_allclose(last["rewards"], data["rewards"][keep])
 
 
 def test_rows_without_any_vehicle_count_are_dropped():
     sc = load_scenario("nyc_brooklyn")
-    traj = _zero_rows(collect(sc, "PROP", 1, seed=1), np.array([0, 5, 19]))
-    data = e2e_dataset(traj, sc)
+    traj = _zero_rows(collect(sc, "PROP", 1, seed=1), np.array([0, 5, 18]))
+    assert np.all(np.any(traj.actions[[1, 19]] != 0, axis=1))
+    data = e2e_dataset(traj, sc, drop_last_steps=False)
     assert len(data["actions"]) == 17 and np.all(np.any(data["actions"] != 0, axis=1))
-    keep = np.setdiff1d(np.arange(20), [0, 5, 19])
+    keep = np.setdiff1d(np.arange(20), [0, 5, 18])
     np.testing.assert_array_equal(data["observations"], traj.observations[keep])
     np.testing.assert_allclose(data["rewards"], research_rewards(traj)[keep])
-    assert data["timeouts"].sum() == 0  # the last step was one of the dropped rows
-    assert len(e2e_dataset(traj, sc, drop_idle_rows=False)["actions"]) == 20
+    assert data["timeouts"].sum() == 1  # the last step moved vehicles: kept here
+    assert len(e2e_dataset(traj, sc, drop_idle_rows=False,
+                           drop_last_steps=False)["actions"]) == 20
+    # Both rules at once (the default): 16 rows, none at the episode's end.
+    both = e2e_dataset(traj, sc)
+    np.testing.assert_array_equal(both["observations"], traj.observations[keep[:-1]])
+    assert both["timeouts"].sum() == 0
     # A shares learner's support is refused: those targets are shares_dataset's.
     with pytest.raises(InputError, match="shares_dataset"):
         e2e_dataset(traj, sc, make_learner("E2E (shares)", "BC", sc, 0,
@@ -205,10 +218,16 @@ def test_the_deployed_e2e_agent_samples_counts_reproducibly(one_thread):
     assert torch.equal(torch.get_rng_state(), state)  # the global stream is left alone
 
 
-def test_one_e2e_cell_runs_through_the_experiment_runner(cache, tmp_path, one_thread):
+def test_one_e2e_cell_runs_through_the_experiment_runner(cache, tmp_path, one_thread,
+                                                         monkeypatch):
     from ohio_opt.experiments import Store, run_cells
     from ohio_opt.problems.vehicle_routing import experiment as vrx
 
+    def no_relabel(*args, **kwargs):
+        raise AssertionError("an E2E cell reads the raw dataset: nothing to relabel")
+
+    # Only OHIO reads the relabelled dataset: an E2E cell does not run the inverse.
+    monkeypatch.setattr(vrx, "relabel_dataset", no_relabel)
     d = vrx.DOMAIN
     cells = d.cells("quick", rows=["nyc_brooklyn INF"], columns=["E2E IQL"])
     report = run_cells(cells, store=tmp_path / "results", progress=False,
