@@ -44,7 +44,8 @@ not rerun, so this is the same table as ``ohio run vehicle_routing --preset P`` 
 ``ohio results table vehicle_routing --preset P``:
 
 3. eight dataset rows (city x behaviour policy; ``--cities`` / ``--rows`` select them),
-   columns the behaviour policy, E2E SAC / BC / IQL / CQL and OHIO SAC / BC / IQL / CQL
+   columns the behaviour policy, E2E BC / IQL (the research code's end-to-end baseline),
+   E2E (shares) SAC / BC / IQL / CQL (ours, no paper figure) and OHIO SAC / BC / IQL / CQL
    (``--columns``), each cell the normalised score ``100 * profit / oracle`` (the 6-step
    oracle) as mean +- std over the seeds (``--seeds N``: seeds 0..N-1; default the
    preset's), the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``); then
@@ -56,8 +57,8 @@ not rerun, so this is the same table as ``ohio run vehicle_routing --preset P`` 
 
 Two separate modes train agents outside the table (their numbers are not Table 4 cells):
 
-- ``--diagnostics`` trains the first seed of every offline learner (E2E and OHIO x BC, IQL,
-  CQL) on each relabelled dataset at the preset's width and updates through
+- ``--diagnostics`` trains the first seed of every offline learner (E2E x BC, IQL; E2E
+  (shares) and OHIO x BC, IQL, CQL) on each dataset at the preset's width and updates through
   ``fit_with_diagnostics`` and prints, every ``--diagnostics-every`` updates (default a
   fifth), the mean log-probability of the dataset actions per entry, the mean distance
   between the deployed action and the dataset's, the Dirichlet concentrations (sum,
@@ -148,8 +149,7 @@ PAPER_INF_GRID: dict[str, dict[int, tuple[float, ...]]] = {
         6: (48.61, 43.13, 43.44, 43.44, 43.44, 44.19),
     },
 }
-OFFLINE_ALGOS = ("BC", "IQL", "CQL")
-FAMILIES = ("E2E", "OHIO")
+FAMILIES = ("E2E", "E2E (shares)", "OHIO")
 
 
 def agent_settings(preset: str, device: str, algo: str = "CQL") -> Any:
@@ -222,21 +222,20 @@ def diagnostics(preset: str, device: str, city: str, highs: dict[str, oo.HighLev
     """The first seed of every offline learner on ``city``'s datasets through
     ``fit_with_diagnostics`` at the preset's sizes: one line per diagnostics checkpoint."""
     from ohio_opt.problems.vehicle_routing.agents import (
-        e2e_dataset,
+        ALGOS_OF,
+        family_dataset,
         fit_with_diagnostics,
         make_learner,
-        ohio_dataset,
     )
 
     sc = load_scenario(city)
     diag: dict[str, list[dict[str, float]]] = {}
     for name in POLICIES:
         for kind in FAMILIES:
-            for algo in OFFLINE_ALGOS:
+            for algo in ALGOS_OF[kind]:
                 settings = agent_settings(preset, device, algo)
                 learner = make_learner(kind, algo, sc, 0, settings)
-                data = (ohio_dataset(highs[name], sc.n_regions, learner) if kind == "OHIO"
-                        else e2e_dataset(trajs[name], sc, learner))
+                data = family_dataset(kind, trajs[name], highs[name], sc, learner)
                 updates = settings.steps_for(algo)
                 diag[f"{city} {name} {kind} {algo}"] = fit_with_diagnostics(
                     learner, data, updates, every or max(1, updates // 5),

@@ -487,14 +487,16 @@ def test_oracle_bounds_every_policy_episode_by_episode(city):
 
 def _table4(out: str) -> list[list[str]]:
     """The cells of every row of the example's Table 4."""
-    header = ("| dataset | behaviour | E2E SAC | E2E BC | E2E IQL | E2E CQL | OHIO SAC | "
-              "OHIO BC | OHIO IQL | OHIO CQL |")
+    header = "| dataset | " + " | ".join(["behaviour", *TABLE4_COLUMNS]) + " |"
     table = out[out.index(header):].split("\n\n")[0].splitlines()
-    assert table[1] == "|---|" + "---|" * 9
+    assert table[1] == "|---|" + "---|" * (1 + len(TABLE4_COLUMNS))
     return [row.strip("| ").split(" | ") for row in table[2:]]
 
 
-TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "OHIO") for a in ("SAC", "BC", "IQL", "CQL")]
+# The research code's E2E (BC, IQL), our E2E (shares), OHIO.
+TABLE4_COLUMNS = ["E2E BC", "E2E IQL",
+                  *(f"{k} {a}" for k in ("E2E (shares)", "OHIO")
+                    for a in ("SAC", "BC", "IQL", "CQL"))]
 
 
 @pytest.mark.slow  # 62-67 s on the shared 2-core machine (OHIO_QUICK=1 and not)
@@ -509,7 +511,7 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
     from ohio_opt.experiments import Store
 
     records = Store(results).records("vehicle_routing", "quick")
-    assert len(records) == 4 * 9
+    assert len(records) == 4 * (1 + len(TABLE4_COLUMNS))
     assert {r.cell.dataset for r in records} == {f"nyc_brooklyn {p}"
                                                  for p in ("INF", "DTV", "PROP", "DISP")}
     rows = _table4(out)
@@ -522,11 +524,16 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
         score = 100 * (np.asarray(rec.outcome.scores) - low) / (rec.outcome.reference - low)
         seed_means.setdefault((rec.cell.dataset, rec.cell.column), []).append(score.mean())
     for row in rows:
-        assert len(row) == 10
-        # Every cell is a score (SAC included) with the paper's figure in parentheses.
+        assert len(row) == 2 + len(TABLE4_COLUMNS)
+        # Every cell is a score (SAC included) with the paper's figure in parentheses; the
+        # E2E (shares) columns have none.
         for column, cell in zip(["behaviour", *TABLE4_COLUMNS], row[1:], strict=True):
-            ours, paper = cell[:-1].rsplit(" (", 1)
-            assert paper == str(TABLE4[row[0], column]), (row[0], column)
+            if (row[0], column) in TABLE4:
+                ours, paper = cell[:-1].rsplit(" (", 1)
+                assert paper == str(TABLE4[row[0], column]), (row[0], column)
+            else:
+                assert column.startswith("E2E (shares)"), column
+                ours = cell
             # One seed prints as "mean (1 seed)", more as "mean ± std"; "†" marks a cell
             # whose learner did not converge.
             ours = ours.removesuffix(" †")
@@ -537,13 +544,15 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
             else:
                 assert ours == f"{np.mean(means):.1f} ± {np.std(means):.1f}", (row[0], column)
     # SAC is trained per city: the same cells in the city's four rows.
-    assert len({(r[2], r[6]) for r in rows}) == 1
+    sac = [1 + TABLE4_COLUMNS.index(c) for c in ("E2E (shares) SAC", "OHIO SAC")]
+    assert len({tuple(r[i] for i in sac) for r in rows}) == 1
     assert "Budget `quick`" in out and "bc_updates 20" in out
     claims = out[out.index("Claims (three-valued"):]
     assert "OHIO >= E2E with the same algorithm in at least 29 of 32 cells" in claims
     # NYC only: Shenzhen's 16 cells are missing, which leaves the count undetermined.
     assert " of 32 by the point estimates" in claims and "16 missing" in claims
-    assert "nyc_brooklyn E2E SAC " in claims and "nyc_brooklyn OHIO SAC " in claims
+    # The research code's E2E SAC is not built: the SAC claim reads only OHIO's.
+    assert "nyc_brooklyn E2E SAC " not in claims and "nyc_brooklyn OHIO SAC " in claims
     # The online SAC agents' training profits, read from the stored records.
     assert "- nyc_brooklyn OHIO SAC (1 seed(s)): " in out
     # Diagnostics (a separate mode, not table cells) at 0 and every fifth of the updates.
@@ -793,11 +802,14 @@ def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():
     folder = store / "vehicle_routing" / "reduced"
     before = {f: f.stat().st_mtime_ns for f in folder.glob("*.json")}
     assert len(before) >= 72
-    text, ok = example.table4("reduced", list(example.DOMAIN.rows), None, None, store,
+    # The behaviour and OHIO columns: the stored reduced E2E records predate the research
+    # code's E2E and E2E (shares) has none yet (rerunning them is hours of CPU).
+    columns = ["behaviour", *(f"OHIO {a}" for a in ("SAC", "BC", "IQL", "CQL"))]
+    text, ok = example.table4("reduced", list(example.DOMAIN.rows), columns, None, store,
                               "local", "cpu", progress=False)
     assert ok and {f: f.stat().st_mtime_ns for f in folder.glob("*.json")} == before
-    rows = _table4(text)
-    assert [r[0] for r in rows] == list(example.DOMAIN.rows)
+    table = text[text.index("| dataset | behaviour |"):].split("\n\n")[0].splitlines()
+    assert [r.strip("| ").split(" | ")[0] for r in table[2:]] == list(example.DOMAIN.rows)
     assert "Budget `reduced`" in text and "Claims (three-valued" in text
     assert "- shenzhen_downtown_west OHIO SAC (1 seed(s)): " in text
 
