@@ -543,14 +543,16 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
                 assert ours == f"{means[0]:.1f} (1 seed)", (row[0], column)
             else:
                 assert ours == f"{np.mean(means):.1f} ± {np.std(means):.1f}", (row[0], column)
-    # SAC is trained per city: the same cells in the city's four rows.
-    sac = [1 + TABLE4_COLUMNS.index(c) for c in ("E2E (shares) SAC", "OHIO SAC")]
+    # SAC is trained per city: the same cells in the city's four rows (row: dataset, behaviour,
+    # then the columns).
+    sac = [2 + TABLE4_COLUMNS.index(c) for c in ("E2E (shares) SAC", "OHIO SAC")]
     assert len({tuple(r[i] for i in sac) for r in rows}) == 1
     assert "Budget `quick`" in out and "bc_updates 20" in out
     claims = out[out.index("Claims (three-valued"):]
     assert "OHIO >= E2E with the same algorithm in at least 29 of 32 cells" in claims
-    # NYC only: Shenzhen's 16 cells are missing, which leaves the count undetermined.
-    assert " of 32 by the point estimates" in claims and "16 missing" in claims
+    # NYC only: Shenzhen's 16 cells are missing, and NYC's E2E CQL and SAC (not built for
+    # the research code's E2E) 8 more, which leaves the count undetermined.
+    assert " of 32 by the point estimates" in claims and "24 missing" in claims
     # The research code's E2E SAC is not built: the SAC claim reads only OHIO's.
     assert "nyc_brooklyn E2E SAC " not in claims and "nyc_brooklyn OHIO SAC " in claims
     # The online SAC agents' training profits, read from the stored records.
