@@ -487,14 +487,16 @@ def test_oracle_bounds_every_policy_episode_by_episode(city):
 
 def _table4(out: str) -> list[list[str]]:
     """The cells of every row of the example's Table 4."""
-    header = ("| dataset | behaviour | E2E SAC | E2E BC | E2E IQL | E2E CQL | OHIO SAC | "
-              "OHIO BC | OHIO IQL | OHIO CQL |")
+    header = "| dataset | " + " | ".join(["behaviour", *TABLE4_COLUMNS]) + " |"
     table = out[out.index(header):].split("\n\n")[0].splitlines()
-    assert table[1] == "|---|" + "---|" * 9
+    assert table[1] == "|---|" + "---|" * (1 + len(TABLE4_COLUMNS))
     return [row.strip("| ").split(" | ") for row in table[2:]]
 
 
-TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "OHIO") for a in ("SAC", "BC", "IQL", "CQL")]
+# The research code's E2E (BC, IQL), our E2E (shares), OHIO.
+TABLE4_COLUMNS = ["E2E BC", "E2E IQL",
+                  *(f"{k} {a}" for k in ("E2E (shares)", "OHIO")
+                    for a in ("SAC", "BC", "IQL", "CQL"))]
 
 
 @pytest.mark.slow  # 62-67 s on the shared 2-core machine (OHIO_QUICK=1 and not)
@@ -509,7 +511,7 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
     from ohio_opt.experiments import Store
 
     records = Store(results).records("vehicle_routing", "quick")
-    assert len(records) == 4 * 9
+    assert len(records) == 4 * (1 + len(TABLE4_COLUMNS))
     assert {r.cell.dataset for r in records} == {f"nyc_brooklyn {p}"
                                                  for p in ("INF", "DTV", "PROP", "DISP")}
     rows = _table4(out)
@@ -522,11 +524,16 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
         score = 100 * (np.asarray(rec.outcome.scores) - low) / (rec.outcome.reference - low)
         seed_means.setdefault((rec.cell.dataset, rec.cell.column), []).append(score.mean())
     for row in rows:
-        assert len(row) == 10
-        # Every cell is a score (SAC included) with the paper's figure in parentheses.
+        assert len(row) == 2 + len(TABLE4_COLUMNS)
+        # Every cell is a score (SAC included) with the paper's figure in parentheses; the
+        # E2E (shares) columns have none.
         for column, cell in zip(["behaviour", *TABLE4_COLUMNS], row[1:], strict=True):
-            ours, paper = cell[:-1].rsplit(" (", 1)
-            assert paper == str(TABLE4[row[0], column]), (row[0], column)
+            if (row[0], column) in TABLE4:
+                ours, paper = cell[:-1].rsplit(" (", 1)
+                assert paper == str(TABLE4[row[0], column]), (row[0], column)
+            else:
+                assert column.startswith("E2E (shares)"), column
+                ours = cell
             # One seed prints as "mean (1 seed)", more as "mean ± std"; "†" marks a cell
             # whose learner did not converge.
             ours = ours.removesuffix(" †")
@@ -536,14 +543,18 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
                 assert ours == f"{means[0]:.1f} (1 seed)", (row[0], column)
             else:
                 assert ours == f"{np.mean(means):.1f} ± {np.std(means):.1f}", (row[0], column)
-    # SAC is trained per city: the same cells in the city's four rows.
-    assert len({(r[2], r[6]) for r in rows}) == 1
+    # SAC is trained per city: the same cells in the city's four rows (row: dataset, behaviour,
+    # then the columns).
+    sac = [2 + TABLE4_COLUMNS.index(c) for c in ("E2E (shares) SAC", "OHIO SAC")]
+    assert len({tuple(r[i] for i in sac) for r in rows}) == 1
     assert "Budget `quick`" in out and "bc_updates 20" in out
     claims = out[out.index("Claims (three-valued"):]
     assert "OHIO >= E2E with the same algorithm in at least 29 of 32 cells" in claims
-    # NYC only: Shenzhen's 16 cells are missing, which leaves the count undetermined.
-    assert " of 32 by the point estimates" in claims and "16 missing" in claims
-    assert "nyc_brooklyn E2E SAC " in claims and "nyc_brooklyn OHIO SAC " in claims
+    # NYC only: Shenzhen's 16 cells are missing, and NYC's E2E CQL and SAC (not built for
+    # the research code's E2E) 8 more, which leaves the count undetermined.
+    assert " of 32 by the point estimates" in claims and "24 missing" in claims
+    # The research code's E2E SAC is not built: the SAC claim reads only OHIO's.
+    assert "nyc_brooklyn E2E SAC " not in claims and "nyc_brooklyn OHIO SAC " in claims
     # The online SAC agents' training profits, read from the stored records.
     assert "- nyc_brooklyn OHIO SAC (1 seed(s)): " in out
     # Diagnostics (a separate mode, not table cells) at 0 and every fifth of the updates.
@@ -615,10 +626,10 @@ def test_learners_standardise_feature_columns_pooled_over_stations(one_thread):
 def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     from ohio_opt.problems.vehicle_routing.agents import (
         AgentSettings,
-        e2e_dataset,
         make_agent,
         make_learner,
         ohio_dataset,
+        shares_dataset,
     )
 
     sc = load_scenario("nyc_brooklyn")
@@ -627,14 +638,14 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     settings = AgentSettings(steps=5, hidden=8)
     env = VehicleRoutingEnv("nyc_brooklyn")
     obs, _ = env.reset(seed=0)
-    e2e = make_learner("E2E", algo, sc, 0, settings)
+    e2e = make_learner("E2E (shares)", algo, sc, 0, settings)
     assert e2e.action_support.kind == "interval"  # Gaussian (tanh mean) or tanh-Gaussian
-    data = e2e_dataset(traj, sc, e2e)
+    data = shares_dataset(traj, sc, e2e)
     assert data["observations"].shape == (20, 14, N_FEATURES)
     assert data["actions"].shape == (20, 182)
     assert data["actions"].min() >= -1 and data["actions"].max() <= 1
     e2e.fit(data, settings.steps_for(algo), progress=False)
-    flows = make_agent("E2E", e2e, env).step(obs)
+    flows = make_agent("E2E (shares)", e2e, env).step(obs)
     out = np.bincount(env.origins, weights=flows, minlength=env.n)
     assert flows.shape == (182,) and np.array_equal(flows, np.floor(flows))
     assert np.all(out <= env.idle) and flows.min() >= 0
@@ -707,6 +718,7 @@ def test_head_diagnostics_follow_the_fit_of_the_dataset_actions(one_thread):
         head_diagnostics,
         make_learner,
         ohio_dataset,
+        shares_dataset,
     )
 
     sc = load_scenario("nyc_brooklyn")
@@ -734,9 +746,13 @@ def test_head_diagnostics_follow_the_fit_of_the_dataset_actions(one_thread):
     full = head_diagnostics(iql, data, max_transitions=len(data["actions"]))
     assert full["mode_abs_error"] == pytest.approx(
         np.mean(np.abs(mean - data["actions"])), rel=1e-4)
-    e2e = make_learner("E2E", "IQL", sc, 0, settings)
-    diag = head_diagnostics(e2e, e2e_dataset(traj, sc, e2e))
+    e2e = make_learner("E2E (shares)", "IQL", sc, 0, settings)
+    diag = head_diagnostics(e2e, shares_dataset(traj, sc, e2e))
     assert diag["std_mean"] == pytest.approx(1.0) and "concentration_sum" not in diag
+    # The research code's E2E: a state-dependent scale, errors in vehicles.
+    counts = make_learner("E2E", "IQL", sc, 0, settings)
+    diag = head_diagnostics(counts, e2e_dataset(traj, sc, counts))
+    assert diag["std_min"] > 0 and diag["mode_abs_error"] > 0
     cql = make_learner("OHIO", "CQL", sc, 0, settings)
     assert "std_mean" in head_diagnostics(cql, ohio_dataset(high, sc.n_regions, cql))
     with pytest.raises(InputError, match="positive"):
@@ -788,11 +804,14 @@ def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():
     folder = store / "vehicle_routing" / "reduced"
     before = {f: f.stat().st_mtime_ns for f in folder.glob("*.json")}
     assert len(before) >= 72
-    text, ok = example.table4("reduced", list(example.DOMAIN.rows), None, None, store,
+    # The behaviour and OHIO columns: the stored reduced E2E records predate the research
+    # code's E2E and E2E (shares) has none yet (rerunning them is hours of CPU).
+    columns = ["behaviour", *(f"OHIO {a}" for a in ("SAC", "BC", "IQL", "CQL"))]
+    text, ok = example.table4("reduced", list(example.DOMAIN.rows), columns, None, store,
                               "local", "cpu", progress=False)
     assert ok and {f: f.stat().st_mtime_ns for f in folder.glob("*.json")} == before
-    rows = _table4(text)
-    assert [r[0] for r in rows] == list(example.DOMAIN.rows)
+    table = text[text.index("| dataset | behaviour |"):].split("\n\n")[0].splitlines()
+    assert [r.strip("| ").split(" | ")[0] for r in table[2:]] == list(example.DOMAIN.rows)
     assert "Budget `reduced`" in text and "Claims (three-valued" in text
     assert "- shenzhen_downtown_west OHIO SAC (1 seed(s)): " in text
 
@@ -831,8 +850,9 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     sc = load_scenario("nyc_brooklyn")
     traj = collect("nyc_brooklyn", "PROP", 1, seed=5)
     features = node_features(traj.observations, sc.n_regions)
-    # The E2E env applies edge shares as capped flows, as the deployed E2E agent does.
-    env = make_env("E2E", sc, make_sac(sc, 0, settings=AgentSettings(hidden=8), kind="E2E"))
+    # The E2E (shares) env applies edge shares as capped flows, as its deployed agent does.
+    env = make_env("E2E (shares)", sc, make_sac(sc, 0, settings=AgentSettings(hidden=8),
+                                                kind="E2E (shares)"))
     assert env.action_space.shape == (182,)
     assert env.action_space.low.min() == -1 and env.action_space.high.max() == 1
     with pytest.raises(InputError, match="call reset"):
@@ -849,7 +869,7 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
     np.testing.assert_array_equal(z, obs)
     assert r == reward
     settings = AgentSettings(hidden=8)
-    for kind, width in (("OHIO", 14), ("E2E", 182)):
+    for kind, width in (("OHIO", 14), ("E2E (shares)", 182)):
         # 2 episodes, 20 warm-up steps: the second episode learns (batch 20).
         sac, returns = train_sac(kind, sc, features, 2, 0, settings, warmup_steps=20)
         assert sac.action_shape == (width,) and sac.config.batch_size == 20
@@ -863,6 +883,11 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
         make_sac(sc, 0, warmup_steps=0)
     with pytest.raises(InputError, match="agent kind"):
         make_sac(sc, 0, kind="FLAT")
+    # The research code's E2E SAC (a softplus scale) is not built: refused, not replaced.
+    with pytest.raises(InputError, match="E2E \\(shares\\)"):
+        make_sac(sc, 0, kind="E2E")
+    with pytest.raises(InputError, match="SAC families"):
+        make_env("E2E", sc, None)
     with pytest.raises(InputError, match="episodes"):
         train_sac("OHIO", sc, features, 0, 0)
     with pytest.raises(InputError, match="warmup_steps"):
