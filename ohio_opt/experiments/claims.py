@@ -450,14 +450,23 @@ def _join(parts: Sequence[Verdict], text: str) -> tuple[tuple[str, ...], str]:
 
 def all_of(verdicts: Iterable[Verdict | None], text: str = "") -> Verdict | None:
     """Every part: does not hold if one does not, holds if all do, else undetermined.
-    Missing parts (None) are left out; None when every part is missing."""
-    parts = _parts(verdicts)
+
+    A missing part (None) cannot hold: with one missing the conjunction does not hold if
+    another part does not, else it is undetermined ("k of the n parts missing") and its
+    point estimates do not bear it out (``lean`` False). None when every part is
+    missing."""
+    given = list(verdicts)
+    parts = _parts(given)
     if not parts:
         return None
+    missing = len(given) - len(parts)
     reasons, joined = _join(parts, text)
-    lean = all(v.lean for v in parts)
+    lean = all(v.lean for v in parts) and not missing
     if any(v.outcome == FAILS for v in parts):
         return Verdict(FAILS, lean, (), joined)
+    if missing:
+        return Verdict(UNDETERMINED, lean,
+                       (*reasons, f"{missing} of the {len(given)} parts missing"), joined)
     if all(v.outcome == HOLDS for v in parts):
         return Verdict(HOLDS, lean, (), joined)
     return Verdict(UNDETERMINED, lean, reasons, joined)

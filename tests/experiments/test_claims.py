@@ -178,9 +178,23 @@ def test_supply_chain_sac_needs_the_behaviour_level():
 def test_vehicle_routing_e2e_sac_must_collapse():
     table = with_convergence(build_table(domain("vehicle_routing"), STORE, "reduced"))
     sac = [c for c in table.claims if c.claim.startswith("E2E SAC collapses")][0]
-    # Shenzhen's E2E SAC (62.5 against a behaviour of 91.9) has not collapsed.
-    assert sac.lean is False
-    assert "shenzhen_downtown_west E2E SAC 62.5 against INF behaviour 91.9" in sac.text
+    # The research code's E2E SAC is not built: OHIO SAC keeping its level cannot carry
+    # the claim alone.
+    assert sac.verdict == UNDETERMINED and sac.lean is False
+    assert "1 of the 2 parts missing" in sac.reasons
+    assert "E2E SAC" not in sac.text and "OHIO SAC" in sac.text
+
+
+def test_a_conjunction_with_a_missing_part_does_not_hold():
+    holds = at_least(Figure("a", 10.0), Figure("b", 1.0))
+    fails = at_least(Figure("b", 1.0), Figure("a", 10.0))
+    assert holds.outcome == HOLDS and fails.outcome == FAILS
+    assert all_of([holds, holds]).outcome == HOLDS
+    missing = all_of([holds, None])
+    assert missing.outcome == UNDETERMINED and missing.lean is False
+    assert missing.reasons == ("1 of the 2 parts missing",)
+    assert all_of([fails, None]).outcome == FAILS
+    assert all_of([None, None]) is None
 
 
 def test_transfer_reads_the_whole_fine_tuning_curve():

@@ -472,10 +472,10 @@ def test_goal_controller_drives_a_hierarchical_agent_and_replays_relabelled_goal
     np.testing.assert_array_equal(closed_form_goals(traj["idle"], again, env.n), high["goals"])
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("city", list(CITIES))
-def test_oracle_bounds_every_policy_episode_by_episode(city):
-    episodes = 1 if os.environ.get("OHIO_QUICK") else 5
+# The quick form (CI): one NYC episode; the full one (slow): five episodes of each city.
+@pytest.mark.parametrize("city, episodes", [
+    ("nyc_brooklyn", 1), *(pytest.param(c, 5, marks=pytest.mark.slow) for c in CITIES)])
+def test_oracle_bounds_every_policy_episode_by_episode(city, episodes):
     profits = {p: np.array([s.profit for s in evaluate_policy(city, p, episodes, seed=21)])
                for p in ("INF", "DTV", "PROP", "DISP")}
     profits["oracle"] = np.array([s.profit for s in evaluate_policy(
