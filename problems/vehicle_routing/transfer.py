@@ -296,11 +296,12 @@ class TransferDomain(Domain):
                                    f.get(r, "zero-shot")) for r in self.rows)
 
         def throughout(f: Figures) -> Verdict | None:
-            parts = []
+            parts: list[Verdict | None] = []
             for r in self.rows:
                 curve = f.curve(r, "fine-tuned", "eval_scores", label=f"{r} curve")
                 behaviour = f.get(r, "behaviour")
                 if curve is None or behaviour is None:
+                    parts.append(None)  # a row not run: the claim cannot hold
                     continue
                 low = min(curve, key=lambda g: g.mean)
                 part = all_of(above(point, behaviour) for point in curve)

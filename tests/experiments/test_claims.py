@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from pathlib import Path
@@ -211,13 +212,16 @@ def test_transfer_reads_the_whole_fine_tuning_curve():
     dipped = CellRecord(rec.cell, dataclasses.replace(
         rec.outcome, metrics={**rec.outcome.metrics, "eval_scores": curve}), rec.wall_seconds,
         rec.info)
+    # The domain restricted to the one row (a claim over rows cannot hold with one missing).
+    one_row = copy.copy(domain(table.domain))
+    one_row.rows = (row,)
     only = dataclasses.replace(table, rows=(row,), entries={
         k: (dataclasses.replace(e, records=(dipped,)) if k == (row, "fine-tuned") else e)
         for k, e in table.entries.items() if k[0] == row})
-    before = {c.claim.split(" (")[0]: c for c in domain(table.domain).claims(
+    before = {c.claim.split(" (")[0]: c for c in one_row.claims(
         dataclasses.replace(only, entries={k: e for k, e in table.entries.items()
                                            if k[0] == row}))}
-    after = {c.claim.split(" (")[0]: c for c in domain(table.domain).claims(only)}
+    after = {c.claim.split(" (")[0]: c for c in one_row.claims(only)}
     name = "the policy stays above the behaviour policy throughout fine-tuning"
     assert before[name].lean is True
     assert after[name].lean is False                       # the final score still above it

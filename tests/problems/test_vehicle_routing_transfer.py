@@ -83,13 +83,17 @@ def test_quick_cells_run_through_the_store_with_the_learning_curve(tmp_path, one
     table = build_table(d, Store(tmp_path / "results"), "quick")
     assert table.get("INF", "fine-tuned") is not None
     tuned = scores["fine-tuned"].mean()
-    # One seed: undetermined, leaning the way the point estimates go (the whole curve
-    # against the behaviour policy); the paper prints a figure, not numbers.
+    # One seed, one of the rows: undetermined, and not borne out by the point estimates
+    # while rows are missing; the paper prints a figure, not numbers.
     checks = d.claims(table)
+    missing = f"{len(d.rows) - 1} of the {len(d.rows)} parts missing"
     assert [c.verdict for c in checks] == ["undetermined"] * 2
     assert [c.paper_verdict for c in checks] == ["not checked"] * 2
-    assert [c.lean for c in checks] == [tuned >= scores["zero-shot"].mean(),
-                                        min(m["eval_scores"]) > scores["behaviour"].mean()]
+    assert [c.lean for c in checks] == [False, False]
+    assert all(missing in c.reasons for c in checks)
+    # On the row that ran, the texts compare the whole curve and the zero-shot score.
+    assert f"INF: lowest of 3 points {min(m['eval_scores']):.1f}" in checks[1].text
+    assert np.isfinite(tuned)
     again = run_cells(cells, store=tmp_path / "results", cache=cache, progress=False,
                       domains={d.name: d})
     assert again.ok and not again.done and len(again.skipped) == len(cells)
