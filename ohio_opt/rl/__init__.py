@@ -4,18 +4,22 @@ Every algorithm takes ``(config, observation_shape, action_shape)``, trains with
 ``fit(dataset, steps)`` on a ``HighLevelDataset`` (or any object or mapping with the
 transition fields), steps with ``update(batch) -> dict[str, float]``, acts with
 ``act(observations, deterministic=True)`` and checkpoints with ``save`` / ``load``.
+``make_learner(name, observation_shape, action_shape, **config_overrides)`` builds one
+by name (``ALGORITHMS``), refusing an unknown name or config field.
 Importing this package imports torch; ``import ohio_opt`` does not.
 """
 
 from ohio_opt.rl.base import CommonConfig, OfflineAlgorithm, TDConfig
 from ohio_opt.rl.bc import BC, BCConfig
 from ohio_opt.rl.cql import CQL, CQLConfig
+from ohio_opt.rl.factory import ALGORITHMS, algorithm_class, make_config, make_learner
 from ohio_opt.rl.iql import IQL, IQLConfig
 from ohio_opt.rl.networks import Graph, NetworkConfig, make_critic, make_value_function
 from ohio_opt.rl.policies import Actor, make_head
 from ohio_opt.rl.sac import SAC, FineTuneSchedule, SACConfig
 
 __all__ = [
+    "ALGORITHMS",
     "Actor",
     "BC",
     "BCConfig",
@@ -31,7 +35,10 @@ __all__ = [
     "SAC",
     "SACConfig",
     "TDConfig",
+    "algorithm_class",
+    "make_config",
     "make_critic",
     "make_head",
+    "make_learner",
     "make_value_function",
 ]

@@ -198,6 +198,9 @@ class OfflineAlgorithm(abc.ABC):
     #: The buffer fields ``_losses`` reads; ``fit`` samples (and normalises) only these.
     #: None: every field.
     batch_fields: ClassVar[tuple[str, ...] | None] = None
+    #: True for an algorithm that learns by acting in an environment (SAC's
+    #: ``train_online``), False for one trained on a dataset with ``fit``.
+    trains_online: ClassVar[bool] = False
     actor: Actor
     _optimizer: torch.optim.Optimizer
 

@@ -245,6 +245,7 @@ class SAC(OfflineAlgorithm):
 
     config_class = SACConfig
     config: SACConfig
+    trains_online = True
     module_names = ("actor", "critic", "critic_target", "temperature")
 
     def _build(self) -> None:
