@@ -228,8 +228,8 @@ def table5(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     lines.append(f"- OHIO constraint violations: {ohio} (E2E: {e2e})")
     curves: dict[str, list[list[float]]] = {}
     for r in records:
-        if r.cell.algorithm == "SAC" and r.cell.dataset.endswith("MPC"):
-            name = f"{r.cell.family} SAC {r.cell.dataset.split('-')[0]}"
+        if "training_returns" in r.outcome.metrics and r.cell.dataset.endswith("MPC"):
+            name = f"{r.cell.family} {r.cell.algorithm} {r.cell.dataset.split('-')[0]}"
             curves.setdefault(name, []).append(r.outcome.metrics["training_returns"])
     result = {"table": table, "records": by, "rows": rows, "columns": cols, "curves": curves}
     return lines, result

@@ -203,11 +203,12 @@ def table4(preset: str, rows: list[str], columns: list[str] | None, seeds: int |
     wanted = {c.id for c in cells}
     curves: dict[str, list[np.ndarray]] = {}
     for r in store.records(DOMAIN.name, preset):
-        if r.cell.id in wanted and r.cell.algorithm == "SAC" and r.cell.dataset.endswith(
-                " INF"):
+        # The online learners' (SAC's) records keep their training returns.
+        if (r.cell.id in wanted and "training_returns" in r.outcome.metrics
+                and r.cell.dataset.endswith(" INF")):
             city = r.cell.dataset.rsplit(" ", 1)[0]
             returns = np.asarray(r.outcome.metrics["training_returns"], dtype=float)
-            curves.setdefault(f"{city} {r.cell.family} SAC", []).append(
+            curves.setdefault(f"{city} {r.cell.family} {r.cell.algorithm}", []).append(
                 100 * returns / r.outcome.reference)
     if curves:
         lines += ["", "Online SAC training episodes (stochastic policy), normalised, mean "

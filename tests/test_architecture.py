@@ -404,3 +404,40 @@ def test_tests_mirror_the_packages():
         assert (ROOT / "tests" / name).is_dir(), f"tests/{name}/ is missing"
         flat = sorted(f.name for f in (ROOT / "tests").glob(f"test_{name}*.py"))
         assert not flat, f"move {flat} into tests/{name}/"
+
+
+def _algorithm_comparisons(source: str) -> list[int]:
+    """Lines of ``source`` that compare an ``algo`` / ``algorithm`` (a name or an attribute
+    such as ``cell.algorithm``) with ``==`` or ``!=``."""
+
+    def is_algorithm(node: ast.AST) -> bool:
+        name = (node.id if isinstance(node, ast.Name)
+                else node.attr if isinstance(node, ast.Attribute) else None)
+        return name in ("algo", "algorithm")
+
+    lines = []
+    for node in ast.walk(ast.parse(source)):
+        if (isinstance(node, ast.Compare)
+                and any(isinstance(op, (ast.Eq, ast.NotEq)) for op in node.ops)
+                and any(is_algorithm(n) for n in (node.left, *node.comparators))):
+            lines.append(node.lineno)
+    return sorted(set(lines))
+
+
+def test_domains_do_not_dispatch_on_the_algorithm_name():
+    # A learner is built by ohio_opt.rl.make_learner from per-algorithm data (a dict of
+    # config overrides by name); whether it trains online is its class's trains_online.
+    # The checker itself: it finds each form, and not membership or a lookup by name.
+    bad = ('if algo == "BC":\n    x = 1\ny = 2 if cell.algorithm != "SAC" else 3\n'
+           'z = "CQL" == algorithm\n')
+    assert _algorithm_comparisons(bad) == [1, 3, 4]
+    assert _algorithm_comparisons('x = b[f"{algo.lower()}_updates"]\ny = algo in table\n') == []
+    found = {}
+    for folder in ("problems", "examples"):
+        for f in py_files(folder):
+            lines = _algorithm_comparisons(f.read_text())
+            if lines:
+                found[f.relative_to(ROOT).as_posix()] = lines
+    assert not found, (
+        f"comparisons with the algorithm's name (build learners with ohio_opt.rl.make_learner "
+        f"and per-algorithm data; ALGORITHMS[name].trains_online tells SAC apart): {found}")

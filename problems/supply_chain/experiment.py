@@ -199,14 +199,16 @@ class SupplyChainDomain(Domain):
                                violations=_violations(res), learner=False,
                                budget={"variant": variant, "policy": behaviour,
                                        "unshippable_penalty": test.unshippable_penalty})
-        family, algo = cell.family, cell.algorithm
-        if algo == "SAC":
+        from ohio_opt.rl import algorithm_class
+
+        family, online = cell.family, algorithm_class(cell.algorithm).trains_online
+        if online:
             policy_of, metrics, used = self._sac(cell, context, variant, train_name)
         else:
             policy_of, metrics, used = self._offline(cell, context, variant, train_name,
                                                      behaviour)
         res = evaluate(test, policy_of("last", test_name), demand=demand)
-        if algo != "SAC":
+        if not online:
             sel = evaluate(test, policy_of("selected", test_name), demand=demand)
             metrics["selected"] = {
                 "update": metrics.get("selected_update"),
@@ -243,15 +245,17 @@ class SupplyChainDomain(Domain):
         steps = int(b[f"{algo.lower()}_updates"])
         # At most validation_every apart, and at least VALIDATION_POINTS points.
         every = max(1, min(int(b["validation_every"]), validation_interval(max(1, steps))))
-        samples = int(b["cql_samples"]) if algo == "CQL" else None
-        clip = float(b["grad_clip"]) if algo == "CQL" else None
+        reads = _READS.get(algo, ())
+        samples = int(b["cql_samples"]) if "cql_samples" in reads else None
+        clip = float(b["grad_clip"]) if "grad_clip" in reads else None
         # The graph layer (agents.offline_network) and the E2E options (module docstring);
         # the defaults are the research code's.
         encoder, bounds, bc_loss, production = _options(b)
         traj, hl = self._datasets(context, variant, train_name, behaviour)
         c = _config(train_name, variant, b)
         e2e = family == "E2E"
-        e2e_used = ({"e2e_bounds": bounds, **({"e2e_bc_loss": bc_loss} if algo == "BC" else {}),
+        e2e_used = ({"e2e_bounds": bounds,
+                     **({"e2e_bc_loss": bc_loss} if "e2e_bc_loss" in reads else {}),
                      **({"e2e_production": production} if production != "floor" else {})}
                     if e2e else {})
         used = {"width": width, "updates": steps, "dataset_transitions": len(traj.rewards),
@@ -453,39 +457,48 @@ def _violations(result: Any) -> list[float] | None:
     return None if v is None else [float(x) for x in v]
 
 
+#: The budget entries (and E2E options) that only some offline algorithms read.
+_READS: dict[str, tuple[str, ...]] = {"BC": ("e2e_bc_loss",), "IQL": (),
+                                      "CQL": ("cql_samples", "grad_clip")}
+
+
+def _offline_overrides(family: str, samples: int | None, clip: float | None,
+                       bc_loss: str) -> dict[str, dict[str, Any]]:
+    """Each offline algorithm's config settings beyond the shared ones (network, seed,
+    batch size 100, device). E2E BC: Beta x bounds, negative log-likelihood (the research
+    code's) or MSE on its mean; OHIO BC: tanh output on the scaled goals, MSE."""
+    e2e = family == "E2E"
+    td: dict[str, Any] = dict(reward_scale=0.1, discount=0.99)
+    return {
+        "BC": dict(loss="nll" if e2e and bc_loss == "nll" else "mse",
+                   head="beta" if e2e else "deterministic"),
+        "IQL": dict(**td, head="beta" if e2e else "gaussian", actor_learning_rate=1e-4,
+                    critic_learning_rate=3e-4),
+        "CQL": dict(**td, num_sampled_actions=int(samples or 10), grad_clip_norm=clip),
+    }
+
+
 def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, width: int,
                   samples: int | None, clip: float | None, traj: Any, device: str = "cpu",
                   encoder: str = "edgeconv", bounds: str = "warehouse",
                   bc_loss: str = "nll") -> Any:
-    from ohio_opt.rl import BC, CQL, IQL, BCConfig, CQLConfig, IQLConfig
+    from ohio_opt.rl import make_learner
 
     from . import agents as sca
 
+    if bc_loss not in ("nll", "mse"):
+        raise InputError(f"bc_loss must be 'nll' or 'mse', got {bc_loss!r}.")
+    overrides = _offline_overrides(family, samples, clip, bc_loss)
+    if algo not in overrides:
+        raise InputError(f"unknown offline algorithm {algo!r}; choose "
+                         f"{', '.join(overrides)}.")
     c = get_config(name, variant)
-    net = sca.offline_network(width, encoder)
-    td: dict[str, Any] = dict(network=net, seed=seed, batch_size=100, reward_scale=0.1,
-                              discount=0.99, device=device)
     e2e = family == "E2E"
-    cls: Any
-    cfg: Any
-    if algo == "BC":
-        if bc_loss not in ("nll", "mse"):
-            raise InputError(f"bc_loss must be 'nll' or 'mse', got {bc_loss!r}.")
-        # E2E: Beta x bounds, negative log-likelihood (the research code's) or MSE on its
-        # mean; OHIO: tanh output on the scaled goals, MSE.
-        cls, cfg = BC, BCConfig(network=net, seed=seed, batch_size=100,
-                                loss="nll" if e2e and bc_loss == "nll" else "mse",
-                                head="beta" if e2e else "deterministic", device=device)
-    elif algo == "IQL":
-        cls, cfg = IQL, IQLConfig(**td, head="beta" if e2e else "gaussian",
-                                  actor_learning_rate=1e-4, critic_learning_rate=3e-4)
-    elif algo == "CQL":
-        cls, cfg = CQL, CQLConfig(**td, num_sampled_actions=int(samples or 10),
-                                  grad_clip_norm=clip)
-    else:
-        raise InputError(f"unknown offline algorithm {algo!r}; choose BC, IQL or CQL.")
-    return cls(cfg, traj.observations.shape[1:], (traj.actions.shape[1],),
-               graph=sca.rl_graph(c), capacity=sca.action_high(c, bounds) if e2e else None)
+    return make_learner(algo, traj.observations.shape[1:], (traj.actions.shape[1],),
+                        graph=sca.rl_graph(c),
+                        capacity=sca.action_high(c, bounds) if e2e else None,
+                        network=sca.offline_network(width, encoder), seed=seed,
+                        batch_size=100, device=device, **overrides[algo])
 
 
 def _train_with_validation(learner: Any, data: Any, steps: int, every: int, folder: Path,

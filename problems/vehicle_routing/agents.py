@@ -87,18 +87,14 @@ from ohio_opt.envs import GoalConditionedEnv, SupportActionEnv
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import evaluate
 from ohio_opt.rl import (
-    BC,
-    CQL,
-    IQL,
+    ALGORITHMS,
     SAC,
-    BCConfig,
-    CQLConfig,
     FineTuneSchedule,
     Graph,
-    IQLConfig,
     NetworkConfig,
     SACConfig,
 )
+from ohio_opt.rl import make_learner as build_learner
 from ohio_opt.rl.base import check_device
 from ohio_opt.rl.diagnostics import head_statistics
 
@@ -455,9 +451,9 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     s = settings or AgentSettings()
     if kind not in KINDS:
         raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
-    if algo == "SAC":
-        raise InputError("SAC is trained online, not on a dataset; build it with make_sac "
-                         "and train it with train_sac.")
+    if algo in ALGORITHMS and ALGORITHMS[algo].trains_online:
+        raise InputError(f"{algo} is trained online, not on a dataset; build it with "
+                         "make_sac and train it with train_sac.")
     if algo not in ALGOS:
         raise InputError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}.")
     if algo not in ALGOS_OF[kind]:
@@ -470,25 +466,20 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     graph = Graph(scenario.adjacency)
     if kind == "E2E":
         return _research_e2e(algo, scenario, seed, s)
-    network = _network(s)
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
-    common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
+    common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=_network(s),
                                   observation_statistics="feature", device=s.device)
     td: dict[str, Any] = dict(discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4,
-                              critic_learning_rate=3e-4, **common)
-    if algo == "BC":
-        cfg: Any = BCConfig(head="dirichlet" if kind == "OHIO" else "gaussian", loss="mse",
-                            learning_rate=s.bc_learning_rate, **common)
-        cls: type = BC
-    elif algo == "IQL":
-        cfg = IQLConfig(head="dirichlet" if kind == "OHIO" else "gaussian", temperature=3.0,
-                        expectile=0.9, **td)
-        cls = IQL
-    else:
-        cfg = CQLConfig(conservative_weight=0.3, num_sampled_actions=10, lagrange=False, **td)
-        cls = CQL
+                              critic_learning_rate=3e-4)
+    head = "dirichlet" if kind == "OHIO" else "gaussian"
+    overrides: dict[str, dict[str, Any]] = {
+        "BC": dict(head=head, loss="mse", learning_rate=s.bc_learning_rate),
+        "IQL": dict(**td, head=head, temperature=3.0, expectile=0.9),
+        "CQL": dict(**td, conservative_weight=0.3, num_sampled_actions=10, lagrange=False),
+    }
     edges = None if kind == "OHIO" else scenario.edges
-    return cls(cfg, obs_shape, act_shape, graph=graph, action_edges=edges)
+    return build_learner(algo, obs_shape, act_shape, graph=graph, action_edges=edges,
+                         **common, **overrides[algo])
 
 
 def _research_e2e(algo: str, scenario: Scenario, seed: int, s: AgentSettings) -> Any:
@@ -498,18 +489,14 @@ def _research_e2e(algo: str, scenario: Scenario, seed: int, s: AgentSettings) ->
     network = replace(_network(s), activation="leaky_relu", graph_activation="relu")
     common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
                                   normalize_observations=False, device=s.device)
-    if algo == "BC":
-        cfg: Any = BCConfig(head="softplus_gaussian", loss="nll",
-                            learning_rate=E2E_BC_LEARNING_RATE,
-                            cosine_period=E2E_BC_COSINE_PERIOD, **common)
-        cls: type = BC
-    else:
-        cfg = IQLConfig(head="softplus_gaussian", temperature=3.0, expectile=0.9,
-                        discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4,
-                        critic_learning_rate=3e-4, **common)
-        cls = IQL
-    return cls(cfg, (n, N_FEATURES), (n * n,), graph=Graph(scenario.adjacency),
-               action_edges=count_edges(n))
+    overrides: dict[str, dict[str, Any]] = {
+        "BC": dict(head="softplus_gaussian", loss="nll", learning_rate=E2E_BC_LEARNING_RATE,
+                   cosine_period=E2E_BC_COSINE_PERIOD),
+        "IQL": dict(head="softplus_gaussian", temperature=3.0, expectile=0.9, discount=0.97,
+                    reward_scale=0.01, actor_learning_rate=1e-4, critic_learning_rate=3e-4),
+    }
+    return build_learner(algo, (n, N_FEATURES), (n * n,), graph=Graph(scenario.adjacency),
+                         action_edges=count_edges(n), **common, **overrides[algo])
 
 
 def _network(s: AgentSettings) -> NetworkConfig:

@@ -173,7 +173,9 @@ class VehicleRoutingDomain(Domain):
                                metrics={"served": float(np.mean(
                                    [s.served / max(s.requests, 1) for s in stats]))},
                                budget={"policy": policy, "eval_episodes": episodes})
-        if cell.algorithm == "SAC":
+        from ohio_opt.rl import algorithm_class
+
+        if algorithm_class(cell.algorithm).trains_online:
             scores, metrics, used = self._sac(cell, context, city)
         else:
             scores, metrics, used = self._offline(cell, context, city, policy)
@@ -198,10 +200,13 @@ class VehicleRoutingDomain(Domain):
         return traj, high
 
     def _settings(self, context: CellContext, algo: str) -> Any:
+        from ohio_opt.rl import algorithm_class
+
         from .agents import AgentSettings
 
         b = context.budget
-        steps = int(b[f"{algo.lower()}_updates"]) if algo != "SAC" else 1
+        # An online learner counts episodes (its own budget entry), not updates.
+        steps = 1 if algorithm_class(algo).trains_online else int(b[f"{algo.lower()}_updates"])
         return AgentSettings(steps=steps, hidden=int(b["width"]), device=context.device)
 
     def _offline(self, cell: Cell, context: CellContext, city: str, policy: str
