@@ -27,6 +27,7 @@ from ohio_opt.errors import DatasetError, InputError
 __all__ = [
     "TRANSITION_FIELDS",
     "seed_everything",
+    "seeded_torch",
     "torch_threads",
     "polyak_update",
     "clip_grad_norm",
@@ -81,6 +82,16 @@ def seed_everything(seed: int) -> torch.Generator:
     generator = torch.Generator()
     generator.manual_seed(seed)
     return generator
+
+
+@contextlib.contextmanager
+def seeded_torch(seed: int) -> Iterator[None]:
+    """Within the block torch's global generator is seeded with ``seed``; it is restored
+    after, so a sampled policy's actions are reproducible and training draws outside are
+    left as they were (``torch.random.fork_rng`` on the CPU generator)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield
 
 
 @contextlib.contextmanager

@@ -72,14 +72,11 @@ update per transition.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 
 import ohio_opt as oo
 from ohio_opt.agent import ActionSupport, HierarchicalAgent, support_of
@@ -97,6 +94,7 @@ from ohio_opt.rl import (
 from ohio_opt.rl import make_learner as build_learner
 from ohio_opt.rl.base import check_device
 from ohio_opt.rl.diagnostics import head_statistics
+from ohio_opt.rl.utils import seeded_torch
 
 from .collect import SEED_STRIDE, controller_state, goal_fractions, node_features
 from .controller import GoalController
@@ -691,19 +689,10 @@ def agent_returns(kind: str, learner: Any, city: str | Scenario, episodes: int, 
     torch's generator seeded with ``seed`` (restored afterwards).
     """
     env = VehicleRoutingEnv(city)
-    with _seeded_torch(seed):
+    with seeded_torch(seed):
         result = evaluate(make_agent(kind, learner, env), lambda: env, episodes,
                           seed * SEED_STRIDE)
     return np.asarray(result.returns, dtype=float)
-
-
-@contextmanager
-def _seeded_torch(seed: int) -> Iterator[None]:
-    """Torch's global generator seeded with ``seed`` inside, restored after: a sampled
-    policy's actions are reproducible and training draws are left as they were."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed))
-        yield
 
 
 # --------------------------------------------------------------------------- diagnostics

@@ -204,6 +204,7 @@ def test_config_validation_messages():
 # simply flipping a bool or doubling a number.
 ALTERNATIVES = {
     "network": NetworkConfig(hidden_dims=(8, 8)),
+    "cosine_period": 2,  # the rate falls to 0 at the second of the probe's 4 updates
     "grad_clip_norm": 1e-3,
     "batch_size": 8,
     "log_interval": 2,
