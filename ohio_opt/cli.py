@@ -68,8 +68,8 @@ commit lacking the domain's code); ``--mark`` writes them into the older records
 no number. ``ohio results table`` prints the table from the store beside the paper's figures
 (``--view V``: the domain's other layout ``V`` of it, e.g. a paper table arranged
 differently). ``ohio results readme`` regenerates, in ``README.md`` and the store's
-``<domain>/README.md`` files (or ``--file``), the blocks between ``<!--
-results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``
+``<domain>/README.md`` files (or ``--file``), the blocks between
+``<!-- results:DOMAIN:PRESET begin -->`` and ``<!-- results:DOMAIN:PRESET end -->``
 (``results:DOMAIN:PRESET:V`` for a view); with ``--check`` it changes nothing and exits with
 1 when a block differs from the store.
 
