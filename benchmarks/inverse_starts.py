@@ -18,6 +18,10 @@ Printed per configuration: the share of windows whose goal is within 1e-6 (max-a
 true goal (target >= 99.5 %), windows/s on one thread (CPU time of the solve, the fastest
 of ``--repeats``; wall time beside it), and the ratio after / before. Run with
 ``OMP_NUM_THREADS=1``.
+
+Measured (2-core machine, other jobs paused, ``--repeats 3``, 2026-12-25): before 55.66 %
+within 1e-6, 412 windows/s, 6,150 rows to CEM, goals up to 2.0e6; after 100.00 %, 11,151
+windows/s, no CEM; 27.1x.
 """
 
 from __future__ import annotations
