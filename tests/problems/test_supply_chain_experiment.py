@@ -170,8 +170,12 @@ def test_the_stored_table_sits_under_the_preset_that_states_its_choices():
     assert "unshippable_penalty" not in research.sizes  # the environment's 6
     root = Path(__file__).resolve().parents[2] / "results"
     records = Store(root).records("supply_chain", "wide-ours")
-    assert records and not Store(root).records("supply_chain", "wide")
+    assert records
     for rec in records:
         assert {k: rec.outcome.budget[k] for k in choices} == {k: ours[k] for k in choices}
+    # Cells run under `wide` record the research code's choices (penalty: the env's 6).
+    for rec in Store(root).records("supply_chain", "wide"):
+        assert [rec.outcome.budget[k] for k in choices[:3]] == ["edgeconv", "warehouse", "nll"]
+        assert rec.outcome.budget.get("e2e_production", "floor") == "floor"
     with pytest.raises(InputError, match="e2e_production must be 'floor' or 'round'"):
         scx._options({"e2e_production": "ceil"})
