@@ -24,7 +24,6 @@ import scipy.sparse as sp
 from ..errors import IdentifiabilityWarning, InverseError, MethodNotApplicableError
 from .contract import Batch
 from .derive import Inverse
-from .problem import _index_of
 from .result import InverseResult
 
 __all__ = ["calibrate_lp", "LPCalibration"]
@@ -81,26 +80,9 @@ def _check_structure(inverse: Inverse, theta_index: Sequence[int]) -> None:
 def _vectors(inverse: Inverse, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                       np.ndarray]:
     """``(X, C, b0_ub, b0_eq)`` per transition in the split (non-negative) variables, as
-    ``DualLP.solve`` forms them."""
+    ``DualLP.solve`` forms them (``DualLP.standard_form``)."""
     impl: Any = inverse._impl
-    fm: Any = inverse._fmap
-    ns, na = fm.n_state, fm.n_action
-    xs, cs, b_ub, b_eq = [], [], [], []
-    for t, d in enumerate(impl._steps):
-        z_t = batch.z[t * ns:(t + 1) * ns]
-        p_t = [batch.p[_index_of(q, fm.layout.symbols)] for q in impl._params[t]]
-        c, e = d.c_and_e(z_t, *p_t)
-        c, e = c.T, e.T
-        a = batch.y[t * na:(t + 1) * na].T
-        free = ~d.nonneg
-        xs.append(np.hstack([np.where(d.nonneg, a, np.maximum(a, 0)),
-                             np.maximum(-a[:, free], 0)]))
-        cs.append(np.hstack([c, -c[:, free]]))
-        e = e[:, d.keep_rows]
-        eq = d.is_eq[d.keep_rows]
-        b_ub.append(-e[:, ~eq])
-        b_eq.append(-e[:, eq])
-    return np.hstack(xs), np.hstack(cs), np.hstack(b_ub), np.hstack(b_eq)
+    return impl.standard_form(batch)  # type: ignore[no-any-return]
 
 
 def _linprog(c: np.ndarray, A_ub: Any, b_ub: np.ndarray, A_eq: Any, b_eq: np.ndarray,

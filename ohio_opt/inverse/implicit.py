@@ -544,7 +544,11 @@ class DualLP(InverseLPMethod):
         warn_failed_rows(out, "forward")
         return out
 
-    def solve(self, batch: Batch) -> InverseResult:
+    def standard_form(self, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                   np.ndarray]:
+        """``(X, C, b0_ub, b0_eq)`` per transition in the split (non-negative) variables:
+        the observed actions, the costs and the constraints' offsets of every step,
+        stacked over the window (what the inverse LP and ``calibrate``'s LP read)."""
         fm = self.fmap
         ns, na = fm.n_state, fm.n_action
         xs, cs, b_ub, b_eq = [], [], [], []
@@ -563,19 +567,21 @@ class DualLP(InverseLPMethod):
             eq = d.is_eq[d.keep_rows]
             b_ub.append(-e[:, ~eq])
             b_eq.append(-e[:, eq])
-        X = np.hstack(xs)
-        b0_ub = np.hstack(b_ub)
+        return np.hstack(xs), np.hstack(cs), np.hstack(b_ub), np.hstack(b_eq)
+
+    def solve(self, batch: Batch) -> InverseResult:
+        X, C, b0_ub, b0_eq_all = self.standard_form(batch)
         res_lp = self._inverse.solve(
             X,
-            c=np.hstack(cs),
+            c=C,
             b0_ub=b0_ub,
-            b0_eq=np.hstack(b_eq) if self._A_eq.shape[0] else None,
+            b0_eq=b0_eq_all if self._A_eq.shape[0] else None,
         )
-        b0_eq = np.hstack(b_eq) if self._A_eq.shape[0] else np.zeros((batch.n, 0))
+        b0_eq = b0_eq_all if self._A_eq.shape[0] else np.zeros((batch.n, 0))
         goals, residual, converged = res_lp.u, res_lp.residual, res_lp.converged
         if batch.prior is not None and batch.prior_weight is not None:
             goals, residual, converged = self._l1_prior(
-                batch.prior, batch.prior_weight, X, np.hstack(cs), b0_ub, b0_eq, goals,
+                batch.prior, batch.prior_weight, X, C, b0_ub, b0_eq, goals,
                 residual, converged, np.hstack([res_lp.duals_ub, res_lp.duals_eq]))
         # Negative observed actions declared non-negative break x >= 0 for every goal:
         # InverseLP counts them in the violation, so the residual measures them.
@@ -585,7 +591,7 @@ class DualLP(InverseLPMethod):
         if not self.settings.goal_ranges:
             return res
         duals = np.hstack([res_lp.duals_ub, res_lp.duals_eq]) if batch.prior is None else None
-        return with_ranges(res, self._ranges(X, np.hstack(cs), b0_ub, b0_eq, goals,
+        return with_ranges(res, self._ranges(X, C, b0_ub, b0_eq, goals,
                                              converged & (rank >= goals.shape[1]), duals))
 
     def _ranges(self, X: np.ndarray, C: np.ndarray, b0_ub: np.ndarray, b0_eq: np.ndarray,
