@@ -572,7 +572,9 @@ class ReacherDomain(Domain):
         if column == "Observed State":
             ds = observed_state_dataset(traj, lqr.horizon)
         else:
-            assert method is not None
+            if method is None:
+                raise InputError(f"column {column!r} has no inverse method; the columns "
+                                 f"with one are {sorted(_METHOD_OF_COLUMN)}.")
             if column in LEARNED_COLUMNS:
                 fitted = context.shared(
                     (*data_key, "learned-model", cfg.learned_model.epochs,
