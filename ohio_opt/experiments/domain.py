@@ -330,6 +330,11 @@ class Domain(ABC):
     spread: str = "seeds"
     column_labels: Mapping[str, str] = {}
 
+    def normalisation_of(self, preset: str) -> str:
+        """What 100 means in the table of ``preset`` (default :attr:`normalisation`; a
+        domain whose presets normalise differently says so here)."""
+        return self.normalisation
+
     @abstractmethod
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
         """Every cell of the table at ``preset`` for ``seeds``, in the table's order."""

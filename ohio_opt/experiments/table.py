@@ -142,7 +142,7 @@ def build_table(domain: Domain, store: Store, preset: str) -> ResultTable:
     seeds = sorted({rec.cell.seed for rec in records})
     budget["seeds"] = [seeds]
     table = ResultTable(domain.name, preset, rows, columns, entries, budget,
-                        domain.normalisation, domain.spread,
+                        domain.normalisation_of(preset), domain.spread,
                         float(sum(r.wall_seconds for r in records)),
                         notes=tuple(origin_notes(records)),
                         labels=dict(domain.column_labels))

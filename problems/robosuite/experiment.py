@@ -7,12 +7,15 @@
 under the three controllers, Table 3 the original controller's row of OHIO, Observed State,
 HRL-joint and HRL-reduced, and the reduced-data row. Per task:
 
-1. **Data**: the task's scripted expert (:mod:`.experts`) under the original OSC, the same
-   number of episodes at every exploration-noise level of ``TableConfig.noise_levels``
-   (expert … poor), concatenated into one ``Trajectories`` (torques as actions, the sent
-   commands, substep states and initial joints as fields). The paper's data are the replay
-   buffers of online SAC runs (1,500 / 2,000 episodes); these stand in for them because
-   SAC to convergence costs about 1M environment steps per task, hours per core here.
+1. **Data** (``TableConfig.data``). ``"sac"`` (the paper's): every transition of the
+   replay buffer of the task's online SAC expert trained under the original OSC
+   (:mod:`.sac_experts`: Lift 2,000 episodes, Door 1,500, horizon 500), read from its
+   finished training folder (``TableConfig.sac_directory``, default
+   :func:`.sac_experts.default_directory`). ``"scripted"`` (a named option, the
+   ``reduced`` and ``quick`` presets'): the task's scripted expert (:mod:`.experts`) under
+   the original OSC, the same number of episodes at every exploration-noise level of
+   ``TableConfig.noise_levels`` (expert … poor), concatenated into one ``Trajectories``
+   (torques as actions, the sent commands, substep states and initial joints as fields).
 2. **Targets** per column: ``"IQL"`` the raw commands the behaviour policy sent (the
    paper's IQL on raw actions, the same for every deployed controller); ``"OHIO"`` the
    commands recovered by :func:`~.inverses.relabel_osc` with the inverse of the
@@ -23,12 +26,20 @@ HRL-joint and HRL-reduced, and the reduced-data row. Per task:
    ``"HRL-reduced"`` the hindsight goals of :mod:`.hrl` (the arm joints, or the
    end-effector pose only, one control step ahead), deployed through a low level learned
    from the logged torques instead of the OSC, under the original controller only. The
-   gripper command is logged and appended unchanged (the OSC does not drive it).
-3. **IQL** (``ohio_opt.rl.IQL``) on each target set with the paper's settings: learning
-   rate 1e-3 (actor and critics), γ 0.97, batch 256, temperature 3 / 1 and expectile
-   0.7 / 0.9 (Lift / Door); one policy per (task, column, controller the targets are made
-   for, seed). ``IQL`` and ``Observed State`` targets do not depend on the deployed
-   controller, so one policy per seed serves every row.
+   gripper command is logged and appended unchanged (the OSC does not drive it). OHIO's
+   inverse (``TableConfig.relabel_starts``): ``"multi"`` our Gauss-Newton with its
+   multi-start and random restarts where the first start leaves a window unfitted;
+   ``"single"`` one start per window (zero command), as the research code's gradient
+   descent, about eight times cheaper on windows no goal fits (under the modified gains
+   none of the five substeps' torques are reproduced exactly).
+3. **IQL** (``ohio_opt.rl.IQL``, ``TableConfig.iql``, :data:`IQL_CHOICES`) on each target
+   set: ``"paper"`` the appendix's settings (learning rate 1e-3 for actor and critics,
+   γ 0.97, temperature 3 / 1 and expectile 0.7 / 0.9 for Lift / Door); ``"research"`` the
+   research code's (actor 1e-4, critics 3e-4, γ 0.99, temperature 3 / 0.1, expectile
+   0.7 / 0.9, advantage weights clipped at 100); batch 256 and τ 0.005 in both. One
+   policy per (task, column, controller the targets are made for, seed). ``IQL`` and
+   ``Observed State`` targets do not depend on the deployed controller, so one policy per
+   seed serves every row.
 4. **Deployment** through ``ohio_opt.evaluate`` with a
    :class:`~ohio_opt.agent.HierarchicalAgent`: one goal (the 6-D pose command and the
    gripper) per control step, decoded from the policy's ``[-1, 1]`` outputs; the low
@@ -36,16 +47,19 @@ HRL-joint and HRL-reduced, and the reduced-data row. Per task:
    each of the step's 5 substeps inside ``env.step`` (:class:`EnvOSC` hands the goal to it);
    for the HRL columns the low level is the learned one, its torques applied through
    robosuite's ``JOINT_TORQUE`` controller (:func:`.hrl.deploy_hrl`).
-5. **Reduced data** (row ``"Door reduced data"``, OHIO and HRL-joint): the Door dataset
-   cut to its first ``TableConfig.reduced_episodes_per_level`` episodes at every noise
-   level (every level kept; the reduced preset keeps 2 of 5, 40 % of the transitions),
-   deployed under the original controller.
+5. **Reduced data** (row ``"Door reduced data"``, OHIO and HRL-joint): the first
+   ``TableConfig.reduced_episodes_per_level`` of every ``episodes_per_level``
+   consecutive episodes of the Door dataset (scripted data: of every noise level; SAC
+   data: of every block of training, so every stage of training is kept; 2 of 5, 40 % of
+   the transitions, in both presets), deployed under the original controller. The paper
+   does not say how it reduced its data.
 
-Scores are ``100 × return / reference``, mean over seeds ± std over the seeds' means.
-The paper's reference is the return of its online RL (SAC) agent; here it is the
-noise-free scripted expert's mean return under the original controller on the same
-evaluation resets (every seed's), the best behaviour policy available here. The expert's
-own score under every controller setting is a column too (``"<task> expert"``).
+Scores are ``100 × return / reference``, mean over seeds ± std over the seeds' means. The
+reference is the behaviour expert's mean return under the original controller on the same
+evaluation resets (every seed's): with SAC data the online SAC agent's deterministic policy
+(the paper's "online RL performance"), with scripted data the noise-free scripted expert.
+That expert's own score under every controller setting is a column too
+(``"<task> expert"``).
 
 Every IQL cell records its validation curve: the deployed policy's mean return on
 ``validation_episodes`` resets from :func:`validation_seed` (never the evaluation resets,
@@ -85,6 +99,7 @@ from ohio_opt.experiments import (
     Preset,
     ResultTable,
 )
+from ohio_opt.experiments.cells import slug
 from ohio_opt.experiments.claims import (
     Figure,
     Figures,
@@ -125,6 +140,12 @@ __all__ = [
     "config_of",
     "EnvOSC",
     "collect_dataset",
+    "sac_dataset",
+    "behaviour_dataset",
+    "sac_reference",
+    "IQL_CHOICES",
+    "DATA_SOURCES",
+    "RELABEL_STARTS",
     "concatenate",
     "reduced_dataset",
     "training_targets",
@@ -154,6 +175,20 @@ HRL_GOALS = {"HRL-joint": "joint", "HRL-reduced": "reduced"}
 #: The paper's IQL settings per task (temperature, expectile); the rest in :func:`train_iql`.
 IQL_SETTINGS: dict[str, dict[str, Any]] = {"Lift": {"temperature": 3.0, "expectile": 0.7},
                 "Door": {"temperature": 1.0, "expectile": 0.9}}
+#: ``TableConfig.iql``: the ``IQLConfig`` fields per choice and task (batch 256, τ 0.005
+#: in both). "paper": the appendix's; "research": the research code's.
+IQL_CHOICES: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {task: {"discount": 0.97, "actor_learning_rate": 1e-3,
+                     "critic_learning_rate": 1e-3, **IQL_SETTINGS[task]} for task in TASKS},
+    "research": {task: {"discount": 0.99, "actor_learning_rate": 1e-4,
+                        "critic_learning_rate": 3e-4, "max_weight": 100.0,
+                        "temperature": {"Lift": 3.0, "Door": 0.1}[task],
+                        "expectile": IQL_SETTINGS[task]["expectile"]} for task in TASKS},
+}
+#: ``TableConfig.data``: the online SAC experts' replay buffers, or the scripted experts.
+DATA_SOURCES = ("sac", "scripted")
+#: ``TableConfig.relabel_starts``: our multi-start inverse, or one start per window.
+RELABEL_STARTS = ("multi", "single")
 #: Evaluation resets start here (the datasets use seed streams ``data_seed * SEED_STRIDE``
 #: onward with small ``data_seed``, far below).
 EVAL_SEED = 900_000_000
@@ -201,6 +236,15 @@ class TableConfig:
     """Validation episodes per point of a learner's validation curve."""
     validation_points: int = VALIDATION_POINTS
     """Validations after the untrained one (``iql_steps / validation_points`` apart)."""
+    data: str = "scripted"
+    """Behaviour data, one of :data:`DATA_SOURCES` (module docstring, step 1)."""
+    sac_directory: str | None = None
+    """With ``data="sac"``: the parent of the SAC experts' training folders (``<task>/``);
+    None for :func:`.sac_experts.default_directory`."""
+    iql: str = "paper"
+    """IQL settings, a key of :data:`IQL_CHOICES`."""
+    relabel_starts: str = "multi"
+    """OHIO's inverse, one of :data:`RELABEL_STARTS` (module docstring, step 2)."""
 
     def __post_init__(self) -> None:
         check_positive_fields(self, ("episodes_per_level", "horizon", "iql_steps",
@@ -213,6 +257,11 @@ class TableConfig:
             raise InputError(f"noise_levels must be non-negative, got {self.noise_levels}.")
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
+        for name, value, allowed in (("data", self.data, DATA_SOURCES),
+                                     ("iql", self.iql, tuple(IQL_CHOICES)),
+                                     ("relabel_starts", self.relabel_starts, RELABEL_STARTS)):
+            if value not in allowed:
+                raise InputError(f"{name} must be one of {', '.join(allowed)}; got {value!r}.")
         if self.reduced_episodes_per_level > self.episodes_per_level:
             raise InputError(
                 f"reduced_episodes_per_level ({self.reduced_episodes_per_level}) must not "
@@ -246,18 +295,28 @@ def concatenate(parts: list[Trajectories], metadata: dict[str, Any]) -> Trajecto
     return Trajectories(**arrays, metadata=metadata)
 
 
-def reduced_dataset(traj: Trajectories, keep: int) -> Trajectories:
-    """The first ``keep`` episodes of every noise level of a :func:`collect_dataset` set."""
-    per_level = int(traj.metadata["episodes_per_level"])
-    if isinstance(keep, bool) or not isinstance(keep, int) or not 1 <= keep <= per_level:
-        raise InputError(f"keep must be an integer in [1, {per_level}], got {keep!r}.")
-    mask = traj.episode % per_level < keep
+def reduced_dataset(traj: Trajectories, keep: int, block: int | None = None) -> Trajectories:
+    """The first ``keep`` of every ``block`` consecutive episodes of ``traj``.
+
+    ``block`` defaults to a :func:`collect_dataset` set's episodes per noise level (the
+    first ``keep`` episodes of every level); for SAC data pass it (every stage of
+    training kept).
+    """
+    scripted = block is None
+    per = int(traj.metadata["episodes_per_level"]) if block is None else block
+    if isinstance(keep, bool) or not isinstance(keep, int) or not 1 <= keep <= per:
+        raise InputError(f"keep must be an integer in [1, {per}], got {keep!r}.")
+    mask = traj.episode % per < keep
     arrays = {k: traj[k][mask] for k in traj.fields}
     _, arrays["episode"] = np.unique(arrays["episode"], return_inverse=True)
-    success = episode_success(traj).reshape(-1, per_level)[:, :keep].mean(axis=1)
-    return Trajectories(**arrays, metadata={**traj.metadata, "episodes_per_level": keep,
-                                            "reduced_from": per_level,
-                                            "success_per_level": success.tolist()})
+    if scripted:
+        success = episode_success(traj).reshape(-1, per)[:, :keep].mean(axis=1)
+        extra: dict[str, Any] = {"episodes_per_level": keep,
+                                 "success_per_level": success.tolist()}
+    else:
+        kept = episode_success(traj)[np.arange(int(traj.episode.max()) + 1) % per < keep]
+        extra = {"kept_per_block": keep, "block": per, "success": float(kept.mean())}
+    return Trajectories(**arrays, metadata={**traj.metadata, **extra, "reduced_from": per})
 
 
 def collect_dataset(task: str, cfg: TableConfig) -> Trajectories:
@@ -274,11 +333,43 @@ def collect_dataset(task: str, cfg: TableConfig) -> Trajectories:
     return traj
 
 
+def sac_dataset(task: str, cfg: TableConfig) -> Trajectories:
+    """Every transition of ``task``'s finished online SAC run (``cfg.sac_directory``).
+
+    The metadata add ``replay_sha256`` (of the run's ``replay.json``, which lists every
+    replay chunk's sha256).
+    """
+    from .sac_experts import default_directory, replay_trajectories
+
+    folder = Path(cfg.sac_directory or default_directory()) / task
+    if not (folder / "expert.pt").exists():
+        raise InputError(
+            f"{folder} holds no finished SAC expert (expert.pt); train it first with "
+            f"`python -m ohio_opt.problems.robosuite.sac_experts --task {task}` (hours on one "
+            "core; the same command resumes it), or choose the scripted data (data='scripted').")
+    traj = replay_trajectories(folder)
+    if int(traj.metadata["steps"]) != cfg.horizon:
+        raise InputError(f"{folder}'s episodes have {traj.metadata['steps']} steps; the table "
+                         f"needs horizon {cfg.horizon}.")
+    traj.metadata["replay_sha256"] = _replay_digest(task, cfg)
+    log.info("%s SAC data: %d transitions (%d episodes)", task, len(traj),
+             traj.metadata["episodes"])
+    return traj
+
+
+def behaviour_dataset(task: str, cfg: TableConfig) -> Trajectories:
+    """The behaviour data ``cfg.data`` names: :func:`sac_dataset` or :func:`collect_dataset`."""
+    return sac_dataset(task, cfg) if cfg.data == "sac" else collect_dataset(task, cfg)
+
+
 def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = None, *,
-                     threads: int = 1) -> dict[str, np.ndarray]:
+                     threads: int = 1, starts: str = "multi",
+                     checkpoint: Path | None = None) -> dict[str, np.ndarray]:
     """The offline-RL transitions of ``column``: actions in ``[-1, 1]`` (7: pose, gripper).
 
-    ``gains`` (OHIO only) is the controller the goals are recovered for.
+    ``gains`` (OHIO only) is the controller the goals are recovered for, ``starts`` the
+    inverse's (:data:`RELABEL_STARTS`) and ``checkpoint`` a folder where its relabelling
+    keeps completed chunks (an interrupted relabelling resumes there).
     """
     if column not in ("IQL", "OHIO", "Observed State"):
         raise InputError(f"column must be one of IQL, OHIO, Observed State, got {column!r} "
@@ -290,10 +381,15 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
         return {**base, "actions": np.clip(traj.commands, -1.0, 1.0)}
     if column == "Observed State":
         return {**base, "actions": np.hstack([observed_state_goals(traj), gripper])}
+    if starts not in RELABEL_STARTS:
+        raise InputError(f"starts must be one of {', '.join(RELABEL_STARTS)}; got {starts!r}.")
     gains = gains or CONTROLLER_SETTINGS["original"]
+    options: dict[str, Any] = {} if starts == "multi" else {"multistart": "off",
+                                                            "restarts": 0}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", oo.IdentifiabilityWarning)
-        ds = relabel_osc(traj, osc_inverse(gains), progress=False, threads=threads)
+        ds = relabel_osc(traj, osc_inverse(gains, **options), progress=False,
+                         threads=threads, checkpoint=checkpoint)
     rows = ds.start_index
     return {"observations": ds.observations, "rewards": ds.rewards,
             "next_observations": ds.next_observations, "terminals": ds.terminals,
@@ -305,8 +401,8 @@ def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = N
 def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
               overrides: dict[str, Any] | None = None, checkpoint: Path | None = None,
               validate: Callable[[Any], float] | None = None,
-              validation_points: int = VALIDATION_POINTS) -> Any:
-    """IQL with the paper's robosuite settings on ``data`` (actions in ``[-1, 1]``, any width).
+              validation_points: int = VALIDATION_POINTS, settings: str = "paper") -> Any:
+    """IQL with ``settings`` (:data:`IQL_CHOICES`) on ``data`` (actions in ``[-1, 1]``).
 
     With ``checkpoint`` training is checkpointed there and resumes from it. ``validate(agent)
     -> float`` is scored before training and every ``steps / validation_points`` updates
@@ -314,9 +410,10 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
     """
     from ohio_opt.rl import IQL, IQLConfig
 
-    config = IQLConfig(discount=0.97, actor_learning_rate=1e-3, critic_learning_rate=1e-3,
-                       batch_size=256, target_update_rate=0.005, seed=seed,
-                       log_interval=max(1, min(1000, steps)), **IQL_SETTINGS[task],
+    if settings not in IQL_CHOICES:
+        raise InputError(f"settings must be one of {', '.join(IQL_CHOICES)}; got {settings!r}.")
+    config = IQLConfig(batch_size=256, target_update_rate=0.005, seed=seed,
+                       log_interval=max(1, min(1000, steps)), **IQL_CHOICES[settings][task],
                        **(overrides or {}))
     agent = IQL(config, data["observations"].shape[1:], data["actions"].shape[1:])
     agent.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
@@ -370,11 +467,21 @@ def expert_reference(task: str, setting: str, episodes: int, seed: int,
                     max_steps=horizon, name="expert")
 
 
+def sac_reference(task: str, setting: str, episodes: int, seed: int,
+                  horizon: int = HORIZON, directory: str | None = None) -> Any:
+    """``oo.evaluate`` of ``task``'s online SAC expert's deterministic policy under
+    ``setting`` (the policy's commands go to the OSC as the IQL policies' goals do)."""
+    from .sac_experts import default_directory, load_expert
+
+    path = Path(directory or default_directory()) / task / "expert.pt"
+    return deploy(load_expert(path), task, setting, episodes, seed, horizon)
+
+
 def config_of(preset: Preset) -> TableConfig:
     """The :class:`TableConfig` of a preset (data, IQL and evaluation sizes)."""
     hidden = int(preset["hidden"])
     return TableConfig(
-        noise_levels=tuple(float(n) for n in preset["noise_levels"]),
+        noise_levels=tuple(float(n) for n in preset.budget().get("noise_levels", NOISE_LEVELS)),
         episodes_per_level=int(preset["episodes_per_level"]), horizon=int(preset["horizon"]),
         seeds=preset.seeds, iql_steps=int(preset["iql_steps"]),
         eval_episodes=int(preset["eval_episodes"]),
@@ -382,15 +489,22 @@ def config_of(preset: Preset) -> TableConfig:
         low_level_steps=int(preset["low_level_steps"]),
         reduced_episodes_per_level=int(preset["reduced_episodes_per_level"]), hidden=hidden,
         validation_episodes=int(preset.budget().get("validation_episodes", 1)),
-        validation_points=int(preset.budget().get("validation_points", VALIDATION_POINTS)))
+        validation_points=int(preset.budget().get("validation_points", VALIDATION_POINTS)),
+        data=str(preset.budget().get("data", "scripted")),
+        iql=str(preset.budget().get("iql", "paper")),
+        relabel_starts=str(preset.budget().get("relabel_starts", "multi")))
 
 
 #: Budgets. ``quick``: a smoke run for CI (30-step episodes, two noise levels, 20 IQL
 #: updates; seconds per cell). ``reduced``: what this 2-core machine affords, 5 episodes of
 #: 500 steps per noise level (10,000 transitions per task), 2,000 IQL updates, 4 evaluation
 #: episodes per seed and setting, 3 seeds; the HRL low level 5,000 updates; the reduced
-#: Door data 2 of the 5 episodes per level. The paper's budget (SAC replay buffers of
-#: 750k-1M transitions) is not offered: its behaviour data cannot be made here.
+#: Door data 2 of the 5 episodes per level. ``sac``: the paper's data, every transition of
+#: the online SAC experts' replay buffers (Lift 1M, Door 750k; trained by
+#: :mod:`.sac_experts`), the research code's IQL settings and one inverse start per window,
+#: normalised by the SAC agent; IQL 100,000 updates with 10 validation points (to be
+#: confirmed by the learning curves), 10 evaluation episodes per seed and setting, 3 seeds;
+#: the reduced Door data 2 of every 5 consecutive episodes.
 PRESETS = {
     "quick": Preset("quick", {"noise_levels": [0.0, 0.3], "episodes_per_level": 1,
                               "horizon": 30, "iql_steps": 20, "eval_episodes": 1,
@@ -404,6 +518,13 @@ PRESETS = {
                                   "reduced_episodes_per_level": 2, "validation_episodes": 2},
                       seeds=(0, 1, 2),
                       description="scripted experts at 4 noise levels, 10k transitions per task"),
+    "sac": Preset("sac", {"data": "sac", "iql": "research", "relabel_starts": "single",
+                          "episodes_per_level": 5, "horizon": HORIZON, "iql_steps": 100_000,
+                          "eval_episodes": 10, "hidden": 256, "low_level_steps": 5000,
+                          "reduced_episodes_per_level": 2, "validation_episodes": 2,
+                          "validation_points": 10},
+                  seeds=(0, 1, 2),
+                  description="the paper's data: the online SAC experts' replay buffers"),
 }
 
 #: The table's columns: ``"<task> <learner>"``; the experts' own rows come last.
@@ -454,6 +575,15 @@ class RobosuiteDomain(Domain):
                      "the same evaluation resets (the paper: its online SAC agent's).")
     spread = "seeds"
 
+    def normalisation_of(self, preset: str) -> str:
+        """The ``sac`` data are normalised by the SAC agent, as the paper does."""
+        if self.presets.get(preset) is not None and config_of(self.presets[preset]).data == "sac":
+            return ("robosuite Lift / Door, IQL on the online SAC experts' replay buffers; "
+                    "normalised score 100 × return / the online SAC agent's deterministic "
+                    "mean return under the original OSC on the same evaluation resets (as "
+                    "the paper).")
+        return self.normalisation
+
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
         out = []
         for row in ROWS:
@@ -476,24 +606,39 @@ class RobosuiteDomain(Domain):
         reduced = cell.dataset == REDUCED_DATA
         setting, seed = ("original" if reduced else cell.dataset), cell.seed
         seeds = tuple(context.preset.seeds)
-        data_key: tuple[Any, ...] = ("dataset", task, cfg.noise_levels, cfg.episodes_per_level,
-                                     cfg.horizon, cfg.data_seed)
+        sac = cfg.data == "sac"
+        data_key: tuple[Any, ...] = (
+            ("dataset", task, "sac", cfg.horizon, _replay_digest(task, cfg)) if sac else
+            ("dataset", task, cfg.noise_levels, cfg.episodes_per_level, cfg.horizon,
+             cfg.data_seed))
+
+        def expert_run(where: str, k: int) -> list[float]:
+            if sac:
+                return sac_reference(task, where, cfg.eval_episodes, eval_seed(k), cfg.horizon,
+                                     cfg.sac_directory).returns.tolist()
+            return expert_reference(task, where, cfg.eval_episodes, eval_seed(k),
+                                    cfg.horizon).returns.tolist()
 
         def expert_returns(where: str) -> list[list[float]]:
-            return context.shared(
-                ("expert", task, where, seeds, cfg.eval_episodes, cfg.horizon),
-                lambda: [expert_reference(task, where, cfg.eval_episodes, eval_seed(k),
-                                          cfg.horizon).returns.tolist() for k in seeds])
+            key = ("expert", task, where, seeds, cfg.eval_episodes, cfg.horizon)
+            return context.shared((*key, *data_key) if sac else key,
+                                  lambda: [expert_run(where, k) for k in seeds])
 
         reference = float(np.mean(expert_returns("original")))
         if learner == "expert":
-            returns = expert_returns(setting)[seeds.index(seed)] if seed in seeds else (
-                expert_reference(task, setting, cfg.eval_episodes, eval_seed(seed),
-                                 cfg.horizon).returns.tolist())
+            returns = (expert_returns(setting)[seeds.index(seed)] if seed in seeds
+                       else expert_run(setting, seed))
             return CellOutcome(scores=returns, reference=reference, learner=False)
-        traj = context.shared(data_key, lambda: collect_dataset(task, cfg))
+        if sac:
+            # The replay chunks are the data on disk: the cache keeps a marker, not a copy.
+            traj = context.shared(data_key, lambda: sac_dataset(task, cfg),
+                                  save=lambda t, path: _write_marker(path, len(t)),
+                                  load=lambda path: sac_dataset(task, cfg))
+        else:
+            traj = context.shared(data_key, lambda: collect_dataset(task, cfg))
         if reduced:
-            traj = reduced_dataset(traj, cfg.reduced_episodes_per_level)
+            traj = reduced_dataset(traj, cfg.reduced_episodes_per_level,
+                                   cfg.episodes_per_level if sac else None)
             data_key = (*data_key, "reduced", cfg.reduced_episodes_per_level)
         metrics: dict[str, Any] = {"dataset": dict(traj.metadata), "transitions": len(traj)}
         if learner in HRL_GOALS:
@@ -501,14 +646,20 @@ class RobosuiteDomain(Domain):
                                  reference, metrics)
         made_for = setting if learner == "OHIO" else None
 
+        target_key = (*data_key, "targets", learner, made_for,
+                      *(() if cfg.relabel_starts == "multi" else (cfg.relabel_starts,)))
+
         def build_targets() -> tuple[dict[str, np.ndarray], float]:
             t0 = time.perf_counter()
+            # Relabelling a replay buffer takes hours: it keeps its completed chunks.
+            folder = (context.cache_dir / "relabel" / _folder_name(target_key)
+                      if sac and learner == "OHIO" else None)
             out = training_targets(traj, learner, CONTROLLER_SETTINGS[made_for]
-                                   if made_for else None, threads=cfg.threads)
+                                   if made_for else None, threads=cfg.threads,
+                                   starts=cfg.relabel_starts, checkpoint=folder)
             return out, time.perf_counter() - t0
 
-        targets, metrics["targets_seconds"] = context.shared(
-            (*data_key, "targets", learner, made_for), build_targets)
+        targets, metrics["targets_seconds"] = context.shared(target_key, build_targets)
         if "residual" in targets:
             metrics["share_residual_over_1e-3"] = float(np.mean(targets["residual"] > 1e-3))
         # The setting the curve is scored under (module docstring).
@@ -521,13 +672,14 @@ class RobosuiteDomain(Domain):
         if learner == "OHIO":
             policy = train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
                                checkpoint=context.checkpoint_dir / "iql.pt", validate=validate,
-                               validation_points=cfg.validation_points)
+                               validation_points=cfg.validation_points, settings=cfg.iql)
         else:
             policy = context.shared(
                 (*data_key, "policy", learner, seed, cfg.iql_steps, repr(cfg.iql_overrides),
-                 "validation", cfg.validation_episodes, cfg.validation_points),
+                 "validation", cfg.validation_episodes, cfg.validation_points, cfg.iql),
                 lambda: train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
-                                  validate=validate, validation_points=cfg.validation_points),
+                                  validate=validate, validation_points=cfg.validation_points,
+                                  settings=cfg.iql),
                 save=lambda agent, path: agent.save(path), load=_load_iql)
         result = deploy(policy, task, setting, cfg.eval_episodes, eval_seed(seed), cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
@@ -546,17 +698,22 @@ class RobosuiteDomain(Domain):
                                    hidden=cfg.hidden)
         metrics["low_level_seconds"] = time.perf_counter() - t0
         metrics["low_level_holdout"] = fit
-        # The low level alone retracing the first (noise-free) episode of the data.
-        metrics["low_level_retrace"] = track_episode(
-            low, traj, 0, env_seed=cfg.data_seed,
-            reset_seed=int(traj.metadata["seed"]) * SEED_STRIDE)
+        # The low level alone retracing the data's first episode (scripted: noise-free).
+        if cfg.data == "sac":
+            from .sac_experts import TRAIN_SEED_STREAM
+
+            env_seed, reset_seed = int(traj.metadata["seed"]), TRAIN_SEED_STREAM * SEED_STRIDE
+        else:
+            env_seed, reset_seed = cfg.data_seed, int(traj.metadata["seed"]) * SEED_STRIDE
+        metrics["low_level_retrace"] = track_episode(low, traj, 0, env_seed=env_seed,
+                                                     reset_seed=reset_seed)
         targets, _ = hrl_targets(traj, kind, low.scale)
         policy = train_iql(targets, task, cell.seed, cfg.iql_steps, cfg.iql_overrides,
                            checkpoint=context.checkpoint_dir / "iql.pt",
                            validate=lambda agent: float(deploy_hrl(
                                agent, low, task, cfg.validation_episodes,
                                validation_seed(cell.seed), cfg.horizon).mean),
-                           validation_points=cfg.validation_points)
+                           validation_points=cfg.validation_points, settings=cfg.iql)
         result = deploy_hrl(policy, low, task, cfg.eval_episodes, eval_seed(cell.seed),
                             cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
@@ -572,6 +729,31 @@ class RobosuiteDomain(Domain):
     def views(self) -> dict[str, Callable[[ResultTable], str]]:
         """``"table3"``: :func:`table3_markdown`, the paper's Table 3 layout."""
         return {"table3": table3_markdown}
+
+
+def _replay_digest(task: str, cfg: TableConfig) -> str:
+    """sha256 of ``task``'s SAC run's ``replay.json`` (it lists every chunk's sha256)."""
+    import hashlib
+
+    from .sac_experts import default_directory
+
+    path = Path(cfg.sac_directory or default_directory()) / task / "replay.json"
+    if not path.exists():
+        raise InputError(f"{path.parent} holds no SAC run; train it first with `python -m "
+                         f"ohio_opt.problems.robosuite.sac_experts --task {task}`, or choose "
+                         "the scripted data (data='scripted').")
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _write_marker(path: Path, transitions: int) -> None:
+    path.write_text(f"{transitions} transitions, read from the SAC run's replay chunks\n")
+
+
+def _folder_name(key: Sequence[Any]) -> str:
+    import hashlib
+
+    text = "-".join(str(k) for k in key)
+    return slug(text)[:60] + "-" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 def _load_iql(path: Path) -> Any:

@@ -166,3 +166,85 @@ def test_claims_read_the_table(tmp_path):
     assert claims["Door: OHIO beats a working joint-goal HRL"] is False
     # Door's gap: -10 on the full data, +5 on the reduced data (HRL-joint working at 62).
     assert claims["Door: OHIO beats a working joint-goal HRL by more on reduced data"] is True
+
+
+def _sac_preset(**sizes):
+    from ohio_opt.experiments import Preset
+
+    base = {"data": "sac", "iql": "research", "relabel_starts": "single",
+            "episodes_per_level": 2, "horizon": 12, "iql_steps": 4, "eval_episodes": 1,
+            "hidden": 16, "low_level_steps": 5, "reduced_episodes_per_level": 1,
+            "validation_episodes": 1, "validation_points": 2}
+    return Preset("sactiny", {**base, **sizes}, seeds=(0,))
+
+
+def test_sac_data_cells_read_the_replay_and_normalise_by_the_sac_agent(tmp_path, monkeypatch):
+    from ohio_opt.problems.robosuite.sac_experts import (
+        SACExpertConfig,
+        default_directory,
+        load_expert,
+        replay_trajectories,
+        train_sac_expert,
+    )
+
+    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setitem(ex.DOMAIN.presets, "sactiny", _sac_preset())
+    cells = ex.DOMAIN.cells("sactiny", rows=["original", "modified stiffness"],
+                            columns=["Lift OHIO", "Lift expert"])
+    store = Store(tmp_path / "results")
+    # Before the SAC expert exists the cells fail with the command that trains it.
+    report = run_cells(cells[:1], store=store, cache=tmp_path / "runs", progress=False,
+                       domains={"robosuite": ex.DOMAIN})
+    assert not report.ok and "sac_experts --task Lift" in report.summary()
+    cfg = SACExpertConfig(task="Lift", episodes=3, horizon=12, hidden=16, batch_size=8,
+                          warmup_steps=20, eval_every=0)
+    folder = train_sac_expert(cfg, default_directory(), checkpoint_minutes=0)
+    report = run_cells(cells, store=store, cache=tmp_path / "runs", progress=False,
+                       domains={"robosuite": ex.DOMAIN})
+    assert report.ok, report.summary()
+    table = build_table(ex.DOMAIN, store, "sactiny")
+    assert "online SAC agent's deterministic" in table.normalisation
+    # The reference is the SAC agent's own deterministic return under the original OSC.
+    sac_return = ex.deploy(load_expert(folder / "expert.pt"), "Lift", "original", 1,
+                           ex.eval_seed(0), 12).returns
+    rec = next(r for r in store.records("robosuite", "sactiny")
+               if r.cell.column == "Lift expert" and r.cell.dataset == "original")
+    assert rec.outcome.reference == pytest.approx(float(sac_return.mean()))
+    assert table.get("original", "Lift expert").mean == pytest.approx(100.0)
+    ohio = next(r for r in store.records("robosuite", "sactiny")
+                if r.cell.column == "Lift OHIO" and r.cell.dataset == "original")
+    assert ohio.outcome.metrics["transitions"] == len(replay_trajectories(folder)) == 36
+    assert len(ohio.outcome.metrics["dataset"]["replay_sha256"]) == 64
+    # The relabellings of the replay kept their chunks (a long one resumes there).
+    assert len(list((tmp_path / "runs").rglob("relabel/*/manifest.json"))) == 2
+
+
+def test_sac_data_choices_are_validated():
+    with pytest.raises(InputError, match="data must be one of sac, scripted"):
+        ex.TableConfig(data="replay")
+    with pytest.raises(InputError, match="iql must be one of"):
+        ex.TableConfig(iql="tuned")
+    with pytest.raises(InputError, match="relabel_starts"):
+        ex.TableConfig(relabel_starts="many")
+    cfg = ex.config_of(ex.PRESETS["sac"])
+    assert (cfg.data, cfg.iql, cfg.relabel_starts) == ("sac", "research", "single")
+    assert ex.IQL_CHOICES["research"]["Door"]["temperature"] == 0.1
+    assert ex.IQL_CHOICES["paper"]["Door"]["temperature"] == 1.0
+    agent = ex.train_iql({"observations": np.zeros((8, 3)), "actions": np.zeros((8, 7)),
+                          "rewards": np.zeros(8), "next_observations": np.zeros((8, 3)),
+                          "terminals": np.zeros(8), "timeouts": np.zeros(8)},
+                         "Door", 0, 1, {"network": {"hidden_dims": (8, 8)}},
+                         settings="research")
+    assert (agent.config.discount, agent.config.temperature) == (0.99, 0.1)
+    with pytest.raises(InputError, match="settings"):
+        ex.train_iql({}, "Door", 0, 1, settings="mine")
+
+
+def test_reduced_sac_data_keeps_every_stage_of_training(lift_data):
+    sac_like = ex.Trajectories(**{k: np.concatenate([lift_data[k]] * 3) for k in
+                                  lift_data.fields if k != "episode"},
+                               episode=np.repeat(np.arange(6), 20), metadata={})
+    cut = ex.reduced_dataset(sac_like, 1, block=3)
+    assert cut.episode.tolist() == [0] * 20 + [1] * 20
+    assert np.array_equal(cut.observations[20:], sac_like.observations[60:80])
+    assert cut.metadata["block"] == 3 and cut.metadata["kept_per_block"] == 1
