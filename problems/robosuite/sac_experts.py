@@ -45,7 +45,9 @@ or when ``max_minutes`` is reached) the run writes, each file atomically:
 Running the same command again resumes from ``checkpoint.pt``; with one thread the resumed
 run is bitwise the uninterrupted one (same replay, same parameters). ``episodes`` may grow
 between calls, no other setting may change. When every episode is done the agent goes to
-``expert.pt`` (``SAC.save``). The folder is ``cache_root() / "robosuite_sac" / task``.
+``expert.pt`` (``SAC.save``). The folder is ``cache_root() / "robosuite_sac" / <task>``, or
+``<task>-<controller>`` for an expert trained under a modified OSC (``--controller``; the
+paper's Door expert appendix has one per setting).
 
     python -m ohio_opt.problems.robosuite.sac_experts --task Lift
     python -m ohio_opt.problems.robosuite.sac_experts --task Lift --measure 2000
@@ -83,6 +85,7 @@ __all__ = [
     "CURVE_FIELDS",
     "REPLAY_FIELDS",
     "SACExpertConfig",
+    "run_name",
     "sac_config",
     "default_directory",
     "evaluation_seeds",
@@ -156,10 +159,17 @@ class SACExpertConfig:
     """Episodes between deterministic evaluations on the learning curve (0: none)."""
     eval_episodes: int = 5
     """Fixed evaluation resets per evaluation."""
+    controller: str = "original"
+    """The OSC setting it trains under (a key of ``CONTROLLER_SETTINGS``): the paper's
+    datasets come from the original one; its Door expert appendix has an expert per
+    setting."""
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise InputError(f"task must be one of {TASKS}, got {self.task!r}.")
+        if self.controller not in CONTROLLER_SETTINGS:
+            raise InputError(f"controller must be one of {', '.join(CONTROLLER_SETTINGS)}, "
+                             f"got {self.controller!r}.")
         if self.episodes is None:
             object.__setattr__(self, "episodes", TASK_EPISODES[self.task])
         _positive_int("episodes", self.episodes)
@@ -180,9 +190,22 @@ class SACExpertConfig:
         """``episodes`` as an int (after the task's default is filled in)."""
         return int(self.episodes or 0)
 
+    @property
+    def name(self) -> str:
+        """The training folder's name: the task, then the controller unless original
+        (``"Door"``, ``"Door-modified-stiffness"``)."""
+        return run_name(self.task, self.controller)
+
     def resumable_settings(self) -> dict[str, Any]:
-        """Every setting except ``episodes`` (a resumed run must match these)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "episodes"}
+        """Every setting except ``episodes`` (a resumed run must match these); the
+        controller only when it is not the original (runs from before it existed)."""
+        return {k: v for k, v in dataclasses.asdict(self).items()
+                if k != "episodes" and not (k == "controller" and v == "original")}
+
+
+def run_name(task: str, controller: str = "original") -> str:
+    """The folder name of ``task``'s expert under ``controller``."""
+    return task if controller == "original" else f"{task}-{controller.replace(' ', '-')}"
 
 
 def sac_config(cfg: SACExpertConfig) -> Any:
@@ -389,7 +412,7 @@ def _open(cfg: SACExpertConfig, folder: Path) -> tuple[Any, _Run, RobosuiteEnv]:
 
     from ohio_opt.rl import SAC
 
-    env = RobosuiteEnv(cfg.task, CONTROLLER_SETTINGS["original"], horizon=cfg.horizon,
+    env = RobosuiteEnv(cfg.task, CONTROLLER_SETTINGS[cfg.controller], horizon=cfg.horizon,
                        seed=cfg.seed)
     obs_dim, act_dim = (int(np.prod(space.shape or ()))
                         for space in (env.observation_space, env.action_space))
@@ -431,13 +454,13 @@ def train_sac_expert(
     max_minutes: float | None = None,
     stop_after_steps: int | None = None,
 ) -> Path:
-    """Train (or resume) one expert; returns its folder ``<directory>/<task>``.
+    """Train (or resume) one expert; returns its folder ``<directory>/<cfg.name>``.
 
     Parameters
     ----------
     cfg : SACExpertConfig
     directory : path, optional
-        Parent of the task's folder (default :func:`default_directory`).
+        Parent of the run's folder (default :func:`default_directory`).
     checkpoint_minutes : float
         Wall time between checkpoints (at the first episode boundary past it; 0: after
         every episode).
@@ -455,7 +478,7 @@ def train_sac_expert(
         raise InputError(f"checkpoint_minutes must be >= 0, got {checkpoint_minutes!r}.")
     if stop_after_steps is not None:
         _positive_int("stop_after_steps", stop_after_steps, 0)
-    folder = Path(directory or default_directory()) / cfg.task
+    folder = Path(directory or default_directory()) / cfg.name
     folder.mkdir(parents=True, exist_ok=True)
     sac, run, env = _open(cfg, folder)
     run.sessions.append({**_commit(), "from_episode": run.episode,
@@ -525,7 +548,8 @@ def replay_trajectories(folder: str | Path) -> Trajectories:
     h, n = int(settings["horizon"]), len(arrays["rewards"])
     timeouts = np.zeros(n, dtype=bool)
     timeouts[h - 1 :: h] = True
-    gains = CONTROLLER_SETTINGS["original"]
+    controller = settings.get("controller", "original")
+    gains = CONTROLLER_SETTINGS[controller]
     return Trajectories(
         **arrays,
         terminals=np.zeros(n, dtype=bool),
@@ -536,6 +560,7 @@ def replay_trajectories(folder: str | Path) -> Trajectories:
             "controller": {"type": "OSC_POSE", **gains.as_config(),
                            "substeps": int(arrays["substep_states"].shape[1])},
             "source": "online SAC replay buffer",
+            "controller_setting": controller,
             "seed": int(settings["seed"]),
             "episodes": n // h,
             "steps": h,
@@ -591,7 +616,7 @@ def export_results(folder: str | Path, out: str | Path) -> Path:
 
     folder = Path(folder)
     settings = json.loads((folder / "settings.json").read_text())
-    target = Path(out) / settings["task"]
+    target = Path(out) / run_name(settings["task"], settings.get("controller", "original"))
     target.mkdir(parents=True, exist_ok=True)
     state = torch.load(folder / _CHECKPOINT, map_location="cpu", weights_only=True)
     loop = json.loads(state["loop"])
@@ -673,6 +698,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="training episodes (default: Lift 2000, Door 1500)")
     parser.add_argument("--dir", type=Path, default=None,
                         help="parent folder (default cache_root()/robosuite_sac)")
+    parser.add_argument("--controller", choices=tuple(CONTROLLER_SETTINGS), default="original",
+                        help="the OSC setting to train under (default: original)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--checkpoint-minutes", type=float, default=5.0)
     parser.add_argument("--max-minutes", type=float, default=None,
@@ -686,7 +713,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--results", type=Path, default=None,
                         help="export curve, checksums and actor here when the run ends")
     parser.add_argument("--export", type=Path, default=None, metavar="DIR",
-                        help="only export the run's current state to DIR/<task> and exit")
+                        help="only export the run's current state to DIR/<run> and exit")
     parser.add_argument("--measure", type=int, default=None, metavar="STEPS",
                         help="only measure training steps/s over STEPS steps and exit")
     args = parser.parse_args(argv)
@@ -694,13 +721,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.measure is not None:
         print(json.dumps(measure_throughput(args.task, args.measure, seed=args.seed)))
         return
-    folder = Path(args.dir or default_directory()) / args.task
+    folder = Path(args.dir or default_directory()) / run_name(args.task, args.controller)
     if args.export is not None:
         print(export_results(folder, args.export))
         return
     cfg = SACExpertConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                          fixed_temperature=args.fixed_temperature)
+                          fixed_temperature=args.fixed_temperature, controller=args.controller)
     train_sac_expert(cfg, args.dir, checkpoint_minutes=args.checkpoint_minutes,
                      max_minutes=args.max_minutes)
     if args.results is not None:

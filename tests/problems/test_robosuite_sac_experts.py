@@ -154,3 +154,23 @@ def test_the_osc_inverse_recovers_the_sac_commands_from_the_replay(uninterrupted
     # command: the uniform and early SAC commands drive some torque to its ±80 N·m limit at
     # a substep of every one of these steps, and 72% of them are still recovered exactly.
     assert np.median(err) < 1e-6 and np.mean(err < 1e-6) >= 0.6, np.mean(err < 1e-6)
+
+
+def test_an_expert_under_a_modified_controller_has_its_own_folder(tmp_path):
+    from ohio_opt.problems.robosuite import CONTROLLER_SETTINGS
+
+    cfg = SACExpertConfig(task="Lift", episodes=1, horizon=HORIZON, hidden=16, batch_size=8,
+                          warmup_steps=20, eval_every=0, controller="modified damping")
+    folder = train_sac_expert(cfg, tmp_path, checkpoint_minutes=0)
+    assert folder.name == "Lift-modified-damping"
+    assert json.loads((folder / "settings.json").read_text())["controller"] == "modified damping"
+    traj = replay_trajectories(folder)
+    damping = CONTROLLER_SETTINGS["modified damping"].as_config()["damping_ratio"]
+    assert traj.metadata["controller"]["damping_ratio"] == damping
+    assert traj.metadata["controller_setting"] == "modified damping"
+    assert export_results(folder, tmp_path / "out").name == "Lift-modified-damping"
+    # A run under the original OSC keeps the settings of runs from before the option.
+    original = SACExpertConfig(task="Lift", episodes=1, horizon=HORIZON)
+    assert original.name == "Lift" and "controller" not in original.resumable_settings()
+    with pytest.raises(InputError, match="controller must be one of"):
+        SACExpertConfig(controller="stiff")
