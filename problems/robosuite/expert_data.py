@@ -3,8 +3,12 @@
 ``DOMAIN`` is the table on the experiment runner (``ohio run robosuite_door_expert --preset
 P``): rows are the dataset, columns the learner, one cell per seed (:class:`DoorExpertDomain`).
 
-Datasets (the noise-free scripted Door expert of :mod:`.experts`, logged by
-:func:`~.collect.collect` with the torques and substep states the inverse needs):
+Datasets (``ExpertDataConfig.data``): ``"sac"`` (the paper's) the deterministic policies of
+online SAC experts (:mod:`.sac_experts`), one trained under each controller setting
+(``python -m ohio_opt.problems.robosuite.sac_experts --task Door --controller SETTING``);
+``"scripted"`` (a named option, the ``reduced`` and ``quick`` presets') the noise-free
+scripted Door expert of :mod:`.experts`. Either is logged by :func:`~.collect.collect` with
+the torques and substep states the inverse needs:
 
 - ``"expert"``: ``expert_episodes`` episodes under the original OSC;
 - ``"combined"``: ``episodes_per_controller`` episodes under each of the original, the
@@ -18,8 +22,7 @@ Datasets (the noise-free scripted Door expert of :mod:`.experts`, logged by
 The original block of ``"combined"`` is the ``"expert"`` dataset's own block when both have
 the same number of episodes (the same seed stream; the ``reduced`` preset), a separate
 collection otherwise. The paper's experts are three online RL agents, each trained under
-its controller; this scripted expert stands in for them (online RL costs hours per task
-here).
+its controller (the ``sac`` data).
 
 Reading of the table (the paper's appendix): every policy is **deployed under the original
 OSC**. HIL ("hierarchical imitation learning") clones the logged high-level commands
@@ -38,9 +41,12 @@ controller (:func:`~.hrl.train_low_level`, :func:`~.hrl.deploy_hrl`).
 
 Deployment is :func:`~.experiment.deploy` (one goal per control step through robosuite's
 OSC with the original gains). Scores are ``100 × return / reference``, mean over seeds ±
-std over the seeds' means; the reference is the noise-free scripted expert's mean return
-under the original OSC on the same evaluation resets (:func:`~.experiment.expert_reference`,
-as in Table 2); the paper normalises by its online RL agent. Every cell trains a learner
+std over the seeds' means; the reference is the original-controller expert's mean return
+under the original OSC on the same evaluation resets (SAC data: the online SAC agent's
+deterministic policy, :func:`~.experiment.sac_reference`, as the paper normalises; scripted
+data: the noise-free scripted expert, :func:`~.experiment.expert_reference`). OHIO's
+inverse and the IQL settings follow ``relabel_starts`` and ``iql`` as in Table 2
+(:class:`~.experiment.TableConfig`). Every cell trains a learner
 and records its validation curve: the deployed policy's mean return on
 ``validation_episodes`` resets from :func:`~.experiment.validation_seed` (never the
 evaluation resets) before training and every ``steps / validation_points`` updates (raw
@@ -76,11 +82,13 @@ from ohio_opt.problems.paper import TABLE_DOOR_EXPERT
 from .collect import collect, episode_success
 from .env import CONTROLLER_SETTINGS, HORIZON, RobosuiteEnv
 from .experiment import (
+    TableConfig,
     check_positive_fields,
     concatenate,
     deploy,
     eval_seed,
     expert_reference,
+    sac_reference,
     train_iql,
     training_targets,
     validation_seed,
@@ -98,6 +106,7 @@ __all__ = [
     "ExpertDataConfig",
     "config_of",
     "collect_block",
+    "sac_expert_path",
     "expert_dataset",
     "combined_dataset",
     "learner_targets",
@@ -157,12 +166,23 @@ class ExpertDataConfig:
     per point of a learner's validation curve."""
     validation_points: int = VALIDATION_POINTS
     """Validations after the untrained one (``steps / validation_points`` apart)."""
+    data: str = "scripted"
+    """The experts, one of ``experiment.DATA_SOURCES`` (module docstring)."""
+    sac_directory: str | None = None
+    """With ``data="sac"``: the parent of the SAC experts' training folders; None for
+    :func:`.sac_experts.default_directory`."""
+    iql: str = "paper"
+    """IQL settings, a key of ``experiment.IQL_CHOICES``."""
+    relabel_starts: str = "multi"
+    """OHIO's inverse, one of ``experiment.RELABEL_STARTS``."""
 
     def __post_init__(self) -> None:
         check_positive_fields(self, ("expert_episodes", "episodes_per_controller", "horizon",
                                      "bc_steps", "iql_steps", "low_level_steps",
                                      "eval_episodes", "hidden", "threads",
                                      "validation_episodes", "validation_points"))
+        # The same choices as Table 2's.
+        TableConfig(data=self.data, iql=self.iql, relabel_starts=self.relabel_starts)
         if self.horizon > HORIZON:
             raise InputError(f"horizon must be at most {HORIZON}, got {self.horizon}.")
 
@@ -171,19 +191,62 @@ class ExpertDataConfig:
         return {"hidden_dims": (self.hidden, self.hidden)}
 
 
+_CHOICES = ("data", "iql", "relabel_starts")
+
+
 def config_of(preset: Preset, threads: int = 1) -> ExpertDataConfig:
     """The :class:`ExpertDataConfig` of ``preset``."""
-    return ExpertDataConfig(**{k: int(v) for k, v in preset.sizes.items()}, threads=threads)
+    sizes: dict[str, Any] = {k: (str(v) if k in _CHOICES else int(v))
+                             for k, v in preset.sizes.items()}
+    return ExpertDataConfig(**sizes, threads=threads)
 
 
-def collect_block(setting: str, episodes: int, stream: int, horizon: int) -> Trajectories:
-    """``episodes`` noise-free Door expert episodes under ``setting``'s OSC, seed ``stream``."""
+class _SACExpert:
+    """An online SAC expert's deterministic policy in :func:`~.collect.collect`'s protocol."""
+
+    def __init__(self, sac: Any) -> None:
+        self.sac = sac
+
+    def reset(self, observation: np.ndarray) -> None:
+        """Nothing to reset."""
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        return np.asarray(self.sac.act(np.asarray(observation, dtype=np.float32),
+                                       deterministic=True), dtype=np.float64)
+
+
+def sac_expert_path(setting: str, directory: str | None = None) -> Any:
+    """The finished Door SAC expert trained under ``setting`` (its ``expert.pt``)."""
+    from pathlib import Path
+
+    from .sac_experts import default_directory, run_name
+
+    path = Path(directory or default_directory()) / run_name(TASK, setting) / "expert.pt"
+    if not path.exists():
+        raise InputError(
+            f"{path} does not exist: train the Door expert under the {setting} OSC first "
+            f"(`python -m ohio_opt.problems.robosuite.sac_experts --task Door --controller "
+            f"'{setting}'`, hours on one core; the same command resumes it), or choose the "
+            "scripted experts (data='scripted').")
+    return path
+
+
+def collect_block(setting: str, episodes: int, stream: int, horizon: int,
+                  sac_directory: str | None = None, *, sac: bool = False) -> Trajectories:
+    """``episodes`` Door expert episodes under ``setting``'s OSC, seed ``stream``: the
+    noise-free scripted expert, or with ``sac`` the deterministic SAC expert trained under
+    ``setting`` (in ``sac_directory``)."""
     if setting not in CONTROLLER_SETTINGS:
         raise InputError(f"setting must be one of {tuple(CONTROLLER_SETTINGS)}, got "
                          f"{setting!r}.")
+    policy = None
+    if sac:
+        from .sac_experts import load_expert
+
+        policy = _SACExpert(load_expert(sac_expert_path(setting, sac_directory)))
     env = RobosuiteEnv(TASK, CONTROLLER_SETTINGS[setting], seed=stream, horizon=horizon)
     try:
-        traj = collect(env, episodes, noise=0.0, seed=stream)
+        traj = collect(env, episodes, noise=0.0, seed=stream, policy=policy)
     finally:
         env.close()
     log.info("Door expert under %s: %d episodes, success %.2f", setting, episodes,
@@ -236,16 +299,19 @@ def _label(traj: Trajectories, controllers: list[int], episodes: list[int],
     return Trajectories(**{k: traj[k] for k in names}, controller=per_row, metadata=meta)
 
 
-def learner_targets(traj: Trajectories, column: str, threads: int = 1) -> dict[str, np.ndarray]:
+def learner_targets(traj: Trajectories, column: str, threads: int = 1,
+                    starts: str = "multi") -> dict[str, np.ndarray]:
     """The training transitions of ``column``, actions in ``[-1, 1]`` (pose, gripper).
 
     HIL: the logged commands; OHIO-IL / OHIO-IQL: the commands recovered for the deployed
-    (original) OSC. HRL's targets are :func:`~.hrl.hrl_targets` (joint goals), not these.
+    (original) OSC (``starts``: the inverse's, ``experiment.RELABEL_STARTS``). HRL's
+    targets are :func:`~.hrl.hrl_targets` (joint goals), not these.
     """
     if column == "HIL":
         return training_targets(traj, "IQL")
     if column in ("OHIO-IL", "OHIO-IQL"):
-        return training_targets(traj, "OHIO", CONTROLLER_SETTINGS[DEPLOYED], threads=threads)
+        return training_targets(traj, "OHIO", CONTROLLER_SETTINGS[DEPLOYED], threads=threads,
+                                starts=starts)
     raise InputError(f"column must be one of {COLUMNS[:2] + COLUMNS[3:]} (HRL's targets are "
                      f"hrl.hrl_targets); got {column!r}.")
 
@@ -273,8 +339,9 @@ def train_bc(data: dict[str, np.ndarray], seed: int, steps: int, hidden: int = 2
 #: ``reduced``: what this shared 2-core machine affords (an episode costs 10-20 s):
 #: 10 expert episodes, 10 per controller (15,000 transitions combined), 2,000 BC / IQL
 #: updates (5,000 for HRL's low level), 4 evaluation episodes per seed, 3 seeds.
-#: ``paper``: the paper's 250 / 200 episodes per dataset (hours of collection per core
-#: here; not run).
+#: ``paper``: the paper's experts and sizes: the online SAC experts (one per controller
+#: setting), 250 / 200 episodes per dataset, the research code's IQL settings and one
+#: inverse start per window (as Table 2's ``sac`` preset), 100,000 updates.
 PRESETS = {
     "quick": Preset("quick", {"expert_episodes": 1, "episodes_per_controller": 1,
                               "horizon": 20, "bc_steps": 20, "iql_steps": 20,
@@ -287,12 +354,27 @@ PRESETS = {
                                   "low_level_steps": 5000, "eval_episodes": 4,
                                   "hidden": 256, "validation_episodes": 2}, seeds=(0, 1, 2),
                       description="10 expert episodes; 10 per controller combined"),
-    "paper": Preset("paper", {"expert_episodes": 250, "episodes_per_controller": 200,
+    "paper": Preset("paper", {"data": "sac", "iql": "research", "relabel_starts": "single",
+                              "expert_episodes": 250, "episodes_per_controller": 200,
                               "horizon": HORIZON, "bc_steps": 100_000,
                               "iql_steps": 100_000, "low_level_steps": 100_000,
                               "eval_episodes": 10, "hidden": 256, "validation_episodes": 3},
-                    seeds=(0, 1, 2), description="the paper's dataset sizes"),
+                    seeds=(0, 1, 2),
+                    description="the paper's experts (online SAC) and dataset sizes"),
 }
+
+
+def _experts_key(cfg: ExpertDataConfig, settings: Sequence[str] = COMBINED_SETTINGS
+                 ) -> tuple[Any, ...]:
+    """What identifies the experts behind a shared artefact: nothing more for the scripted
+    one; for SAC experts the sha256 of each one's weights (a retrained expert is other
+    data)."""
+    if cfg.data != "sac":
+        return ()
+    import hashlib
+
+    return ("sac", *(hashlib.sha256(sac_expert_path(s, cfg.sac_directory).read_bytes())
+                     .hexdigest()[:16] for s in settings))
 
 
 class DoorExpertDomain(Domain):
@@ -321,10 +403,19 @@ class DoorExpertDomain(Domain):
                 out += [self.cell(row, column, family, algorithm, s, preset) for s in seeds]
         return out
 
+    def normalisation_of(self, preset: str) -> str:
+        """SAC experts' data are normalised by the original-controller SAC agent."""
+        if self.presets.get(preset) is not None and config_of(self.presets[preset]).data == "sac":
+            return ("robosuite Door on the online SAC experts' data, deployed under the "
+                    "original OSC; normalised score 100 × return / the original-controller "
+                    "SAC agent's deterministic mean return under the original OSC on the same "
+                    "evaluation resets (as the paper).")
+        return self.normalisation
+
     @staticmethod
     def _data_key(row: str, cfg: ExpertDataConfig) -> tuple[Any, ...]:
         return ("dataset", row, cfg.expert_episodes, cfg.episodes_per_controller,
-                cfg.horizon, cfg.data_seed)
+                cfg.horizon, cfg.data_seed, *_experts_key(cfg))
 
     def dataset(self, row: str, context: CellContext) -> Trajectories:
         """The dataset of ``row`` at ``context``'s preset, a shared artefact of the cells."""
@@ -333,8 +424,11 @@ class DoorExpertDomain(Domain):
         cfg = config_of(context.preset, threads=context.threads)
 
         def block(setting: str, episodes: int, stream: int, horizon: int) -> Trajectories:
-            return context.shared(("block", TASK, setting, episodes, stream, horizon),
-                                  lambda: collect_block(setting, episodes, stream, horizon))
+            return context.shared(
+                ("block", TASK, setting, episodes, stream, horizon,
+                 *_experts_key(cfg, (setting,))),
+                lambda: collect_block(setting, episodes, stream, horizon, cfg.sac_directory,
+                                      sac=cfg.data == "sac"))
 
         make = expert_dataset if row == "expert" else combined_dataset
         return context.shared(self._data_key(row, cfg), lambda: make(cfg, block))
@@ -350,21 +444,30 @@ class DoorExpertDomain(Domain):
 
         def build() -> tuple[dict[str, np.ndarray], float]:
             t0 = time.perf_counter()
-            out = learner_targets(traj, column, threads=cfg.threads)
+            out = learner_targets(traj, column, threads=cfg.threads,
+                                  starts=cfg.relabel_starts)
             return out, time.perf_counter() - t0
 
         return context.shared(  # type: ignore[no-any-return]
-            (*self._data_key(row, cfg), "targets", target_kind, DEPLOYED), build)
+            (*self._data_key(row, cfg), "targets", target_kind, DEPLOYED,
+             *(() if cfg.relabel_starts == "multi" else (cfg.relabel_starts,))), build)
 
     def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
         cfg = config_of(context.preset, threads=context.threads)
         seeds = tuple(context.preset.seeds)
         row, column, seed = cell.dataset, cell.column, cell.seed
         traj = self.dataset(row, context)
+        def reference_run(k: int) -> list[float]:
+            if cfg.data == "sac":
+                return sac_reference(TASK, DEPLOYED, cfg.eval_episodes, eval_seed(k),
+                                     cfg.horizon, cfg.sac_directory).returns.tolist()
+            return expert_reference(TASK, DEPLOYED, cfg.eval_episodes, eval_seed(k),
+                                    cfg.horizon).returns.tolist()
+
         returns = context.shared(
-            ("expert reference", TASK, DEPLOYED, seeds, cfg.eval_episodes, cfg.horizon),
-            lambda: [expert_reference(TASK, DEPLOYED, cfg.eval_episodes, eval_seed(k),
-                                      cfg.horizon).returns.tolist() for k in seeds])
+            ("expert reference", TASK, DEPLOYED, seeds, cfg.eval_episodes, cfg.horizon,
+             *_experts_key(cfg, (DEPLOYED,))),
+            lambda: [reference_run(k) for k in seeds])
         reference = float(np.mean(returns))
         metrics: dict[str, Any] = {"dataset": dict(traj.metadata), "transitions": len(traj)}
         if column == "HRL":
@@ -380,7 +483,7 @@ class DoorExpertDomain(Domain):
                                validate=lambda agent: float(deploy_hrl(
                                    agent, low, TASK, cfg.validation_episodes,
                                    validation_seed(seed), cfg.horizon).mean),
-                               validation_points=cfg.validation_points)
+                               validation_points=cfg.validation_points, settings=cfg.iql)
             result = deploy_hrl(policy, low, TASK, cfg.eval_episodes, eval_seed(seed),
                                     cfg.horizon)
         else:
@@ -399,7 +502,8 @@ class DoorExpertDomain(Domain):
                 policy = train_iql(targets, TASK, seed, cfg.iql_steps,
                                    {"network": cfg.network},
                                    checkpoint=context.checkpoint_dir / "iql.pt",
-                                   validate=validate, validation_points=cfg.validation_points)
+                                   validate=validate, validation_points=cfg.validation_points,
+                                   settings=cfg.iql)
             else:
                 policy = train_bc(targets, seed, cfg.bc_steps, cfg.hidden, validate=validate,
                                   validation_points=cfg.validation_points)

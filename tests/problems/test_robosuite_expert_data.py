@@ -128,3 +128,52 @@ def test_example_prints_the_expert_data_table(tmp_path):
     assert str(TABLE_DOOR_EXPERT[("expert", "HIL")]) in out.stdout
     assert (tmp_path / f"{xd.DOMAIN.name}_quick.md").exists()
     assert not (tmp_path / "results" / "robosuite").exists()
+
+
+def test_sac_experts_give_the_datasets_and_the_reference(tmp_path, monkeypatch):
+    from ohio_opt.experiments import Preset
+    from ohio_opt.problems.robosuite.experiment import deploy, eval_seed
+    from ohio_opt.problems.robosuite.sac_experts import (
+        SACExpertConfig,
+        default_directory,
+        load_expert,
+        train_sac_expert,
+    )
+
+    monkeypatch.setenv("OHIO_CACHE", str(tmp_path / "cache"))
+    sizes = {"data": "sac", "iql": "research", "relabel_starts": "single",
+             "expert_episodes": 1, "episodes_per_controller": 1, "horizon": 10,
+             "bc_steps": 4, "iql_steps": 4, "low_level_steps": 4, "eval_episodes": 1,
+             "hidden": 16, "validation_episodes": 1, "validation_points": 2}
+    monkeypatch.setitem(xd.DOMAIN.presets, "sactiny", Preset("sactiny", sizes, seeds=(0,)))
+    cells = [c for c in xd.DOMAIN.cells("sactiny") if c.column in ("HIL", "OHIO-IL")]
+    store = Store(tmp_path / "results")
+    report = run_cells(cells[:1], store=store, cache=tmp_path / "runs", progress=False,
+                       domains={xd.DOMAIN.name: xd.DOMAIN})
+    assert not report.ok and "--controller 'original'" in report.summary()
+    for setting in xd.COMBINED_SETTINGS:
+        train_sac_expert(SACExpertConfig(task="Door", episodes=1, horizon=10, hidden=16,
+                                         batch_size=8, warmup_steps=5, eval_every=0,
+                                         controller=setting),
+                         default_directory(), checkpoint_minutes=0)
+    report = run_cells(cells, store=store, cache=tmp_path / "runs", progress=False,
+                       domains={xd.DOMAIN.name: xd.DOMAIN})
+    assert report.ok, report.summary()
+    table = build_table(xd.DOMAIN, store, "sactiny")
+    assert "SAC agent's deterministic" in table.normalisation
+    original = load_expert(default_directory() / "Door" / "expert.pt")
+    reference = deploy(original, "Door", "original", 1, eval_seed(0), 10).returns.mean()
+    rec = next(r for r in store.records(xd.DOMAIN.name, "sactiny")
+               if r.cell.entry == ("combined", "HIL"))
+    assert rec.outcome.reference == pytest.approx(float(reference))
+    assert rec.outcome.metrics["transitions"] == 30
+    # HIL clones the SAC experts' own deterministic commands, block by block.
+    combined = xd.DOMAIN.dataset("combined", _context(tmp_path, "sactiny", cells[0]))
+    first = original.act(combined.observations[:1].astype(np.float32), deterministic=True)
+    np.testing.assert_allclose(combined.commands[0], np.asarray(first).ravel(), atol=1e-6)
+
+
+def _context(tmp_path, preset, cell):
+    from ohio_opt.experiments import CellContext
+
+    return CellContext(cell, xd.DOMAIN.preset(preset), root=tmp_path / "runs")
