@@ -452,17 +452,6 @@ def levenberg_marquardt(
             pr = ev.batch.prior_residual(u[active], active)
             H = H + WtW
             g = g + pr @ Wp
-        # Components at a bound whose descent direction leaves the box are held there: the
-        # step solves for the free ones only. Clipping a step computed for every component
-        # instead moves the free ones along a direction bent by the held ones, and on fits
-        # that end on a face of the box (a controller asked for more than its command range
-        # gives) Levenberg-Marquardt then crawls for its whole iteration budget.
-        ua = u[active]
-        held = ((ua <= lo) & (g > 0)) | ((ua >= hi) & (g < 0))
-        if held.any():
-            free = (~held).astype(float)
-            H = H * free[:, :, None] * free[:, None, :] + (1.0 - free)[:, :, None] * eye
-            g = g * free
         diag = np.einsum("nii->ni", H)
         scale = np.maximum(diag, 1e-9 * np.maximum(diag.max(axis=1, keepdims=True), 1.0))
         Hd = H + lam[active, None, None] * scale[:, :, None] * eye

@@ -322,26 +322,3 @@ def test_gauss_newton_restarts_refused(kwargs, match):
     kw = {"method": "gauss_newton", "lower": -1.0, "upper": 1.0, **kwargs}
     with pytest.raises(oo.InputError, match=match):
         oo.derive_inverse(_clipped_tracker(), **kw)
-
-
-def test_a_fit_that_ends_on_a_face_of_the_box_converges_in_a_few_iterations(rng):
-    """Targets that need more command than the box gives: the components at a bound are
-    held there and the free ones solve the rest of the fit (the box-constrained least
-    squares), in a few iterations instead of the whole budget."""
-    s, u = ca.SX.sym("s", 1), ca.SX.sym("u", 3)
-    A = np.array([[1.0, 0.4, 0.0], [0.3, 1.0, 0.2], [0.0, 0.5, 1.0], [0.2, 0.0, 0.7]])
-    pol = oo.ExplicitPolicy(state=s, goal=u, action=ca.DM(A) @ u + s)
-    inv = oo.derive_inverse(pol, method="gauss_newton", lower=-1, upper=1, multistart="off",
-                            fallback=None, max_iterations=100)
-    n = 20
-    S = rng.uniform(-0.5, 0.5, (n, 1))
-    U = np.column_stack([rng.uniform(2.0, 3.0, n), rng.uniform(-0.5, 0.5, (n, 2))])
-    res = inv.solve(S, actions=pol.evaluate(S, U))
-    from scipy.optimize import lsq_linear
-
-    for i in range(n):
-        best = lsq_linear(A, pol.evaluate(S[i:i + 1], U[i:i + 1])[0] - S[i], bounds=(-1, 1),
-                          tol=1e-14)
-        np.testing.assert_allclose(res.goals[i], best.x, atol=1e-8)
-    assert np.all(res.goals[:, 0] == 1.0)
-    assert res.iterations.max() <= 20
