@@ -141,7 +141,6 @@ __all__ = [
     "EnvOSC",
     "collect_dataset",
     "sac_dataset",
-    "behaviour_dataset",
     "sac_reference",
     "IQL_CHOICES",
     "DATA_SOURCES",
@@ -355,11 +354,6 @@ def sac_dataset(task: str, cfg: TableConfig) -> Trajectories:
     log.info("%s SAC data: %d transitions (%d episodes)", task, len(traj),
              traj.metadata["episodes"])
     return traj
-
-
-def behaviour_dataset(task: str, cfg: TableConfig) -> Trajectories:
-    """The behaviour data ``cfg.data`` names: :func:`sac_dataset` or :func:`collect_dataset`."""
-    return sac_dataset(task, cfg) if cfg.data == "sac" else collect_dataset(task, cfg)
 
 
 def training_targets(traj: Trajectories, column: str, gains: OSCGains | None = None, *,
