@@ -171,13 +171,12 @@ def reacher_part(args: argparse.Namespace) -> None:
 
     from ohio_opt.problems.reacher import GOAL_BOUNDS, controller_state, reacher_inverse
     from ohio_opt.problems.reacher.collect import collect as collect_reacher
-    from ohio_opt.problems.reacher.collect import episode_returns, episode_seeds
+    from ohio_opt.problems.reacher.collect import deploy, episode_returns, episode_seeds
     from ohio_opt.problems.reacher.experiment import (
         EVAL_SEED_OFFSET,
         TableConfig,
         collect_dataset,
         controller_for_row,
-        evaluate_controller,
         flat_policy,
         goal_offsets,
         goal_policy,
@@ -185,9 +184,9 @@ def reacher_part(args: argparse.Namespace) -> None:
     )
     from ohio_opt.problems.reacher.experts import (
         E2E_ACTION_NOISE,
-        FlatController,
-        HierarchicalController,
+        flat_agent,
         flat_expert,
+        lqr_agent,
     )
     from ohio_opt.rl import BC, BCConfig
 
@@ -231,10 +230,7 @@ def reacher_part(args: argparse.Namespace) -> None:
 
     def train(obs: np.ndarray, acts: np.ndarray, seed: int, weights: Any = None) -> Any:
         feats = policy_features(obs)
-        n = feats.shape[0]
-        data = {"observations": feats, "actions": np.clip(acts, -1, 1),
-                "rewards": np.zeros(n), "next_observations": feats,
-                "terminals": np.zeros(n, bool), "timeouts": np.zeros(n, bool)}
+        data = {"observations": feats, "actions": np.clip(acts, -1, 1)}  # all BC reads
         bc = BC(BCConfig(seed=seed, batch_size=256, log_interval=args.bc_steps),
                 observation_shape=feats.shape[1:], action_shape=acts.shape[1:])
         bc.fit(data, args.bc_steps, progress=False, sample_weights=weights)
@@ -272,11 +268,10 @@ def reacher_part(args: argparse.Namespace) -> None:
             for name, ds in variants.items():
                 weights = ds.confidence_weights() if name.startswith("(d)") else None
                 bc = train(ds.observations, goal_offsets(ds), seed, weights)
-                ret = evaluate_controller(HierarchicalController(goal_policy(bc), lqr),
-                                          eval_seeds)
+                ret = deploy(lqr_agent(goal_policy(bc), lqr), eval_seeds).returns
                 scores[name].append(100.0 * ret / reference)
             bc = train(traj.observations, traj.actions, seed)
-            ret = evaluate_controller(FlatController(flat_policy(bc)), eval_seeds)
+            ret = deploy(flat_agent(flat_policy(bc)), eval_seeds).returns
             scores["End-to-End BC"].append(100.0 * ret / reference)
             print(f"  (seed {seed} done, {time.perf_counter() - t_start:.0f} s)")
         print(f"| {row} | score (mean over seeds ± std over episodes) | per seed | "

@@ -137,14 +137,17 @@ def _bounds(low: Any, high: Any, what: str) -> tuple[np.ndarray, np.ndarray] | N
 
 
 def _policy_fn(policy: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
+    """``observation -> output`` of a trained algorithm (``act``, given float32
+    observations, torch's precision) or of a function (given them as they are)."""
     act = getattr(policy, "act", None)
     if act is not None:
         params = inspect.signature(act).parameters
         if "deterministic" in params:
-            return lambda obs: np.asarray(act(obs, deterministic=deterministic))
-        return lambda obs: np.asarray(act(obs))
+            return lambda obs: np.asarray(act(np.asarray(obs, dtype=np.float32),
+                                              deterministic=deterministic))
+        return lambda obs: np.asarray(act(np.asarray(obs, dtype=np.float32)))
     if callable(policy):
-        return lambda obs: np.asarray(policy(obs))
+        return lambda obs: np.asarray(policy(np.asarray(obs)))
     raise InputError(
         f"policy {type(policy).__name__} has no act() and is not callable; pass a trained "
         "ohio_opt.rl algorithm or a function observation -> goal"
@@ -203,6 +206,9 @@ class LowLevelCall:
 class HierarchicalAgent:
     """High-level goals every ``horizon`` steps, low-level control in between.
 
+    A window is the ``horizon`` steps one goal is in force; the goal is chosen at its
+    first step, from that step's observation.
+
     Parameters
     ----------
     high_level_policy
@@ -213,7 +219,10 @@ class HierarchicalAgent:
         (:class:`~ohio_opt.ExplicitPolicy`; :class:`~ohio_opt.ImplicitPolicy`, whose
         ``evaluate`` solves its optimisation problem for the batch and applies the
         action part of the solution; or a domain's own controller), or a callable
-        ``(state, goal) -> action`` (``(state, goal, params)`` with ``params_fn``).
+        ``(state, goal) -> action`` (``(state, goal, params)`` with ``params_fn``); or a
+        sequence of ``horizon`` of them, one per step of a window (step ``t`` of every
+        window applies the ``t``-th, as a :class:`~ohio_opt.Hierarchy` controller of
+        one policy per step).
     horizon
         Low-level steps per goal (``T``).
     state_fn
@@ -228,7 +237,12 @@ class HierarchicalAgent:
         ``(observation, info) -> params`` for controllers with per-step parameters (for
         one observation, or the batch with ``batched=True``). :meth:`from_hierarchy`
         takes the hierarchy's batched ``(observations, info)`` form instead, the one
-        ``relabel`` uses.
+        ``relabel`` uses. Called at every step unless ``hold_params``.
+    hold_params
+        Call ``params_fn`` only at a window's first step, with the observation the goal
+        is chosen from, and give its params to every step of the window (as ``relabel``
+        reads a window's params at its first row): for controllers whose params depend
+        on the window's start state, such as gains linearised there.
     action_low, action_high
         When given, actions are clipped to these bounds.
     deterministic
@@ -253,12 +267,22 @@ class HierarchicalAgent:
         action_high: Any = None,
         deterministic: bool = True,
         batched: bool = False,
+        hold_params: bool = False,
     ) -> None:
         self.horizon = check_horizon(horizon)
         self._high = _policy_fn(high_level_policy, deterministic)
         self.low_level_policy = low_level_policy
-        self._low = LowLevelCall(low_level_policy)
-        if batched and not self._low.batched:
+        if isinstance(low_level_policy, Sequence) and not isinstance(low_level_policy, str):
+            if len(low_level_policy) != self.horizon:
+                raise InputError(
+                    f"low_level_policy is a sequence of {len(low_level_policy)} policies but "
+                    f"horizon={self.horizon}; give one policy per step of a window, or one "
+                    f"policy for every step."
+                )
+            self._lows = [LowLevelCall(p) for p in low_level_policy]
+        else:
+            self._lows = [LowLevelCall(low_level_policy)]
+        if batched and not all(low.batched for low in self._lows):
             raise InputError("batched=True needs a low_level_policy with a batched "
                              "evaluate(states, goals)")
         self.batched = bool(batched)
@@ -266,10 +290,18 @@ class HierarchicalAgent:
         self.goal_bounds = _bounds(goal_low, goal_high, "goal")
         self.goal_support = support_of(high_level_policy)
         self.action_bounds = _bounds(action_low, action_high, "action")
+        if params_fn is not None and not callable(params_fn):
+            raise InputError(f"params_fn must be a function (observation, info) -> params or "
+                             f"None, got {type(params_fn).__name__}.")
+        if hold_params and params_fn is None:
+            raise InputError("hold_params=True holds params_fn's params for a window; pass "
+                             "params_fn too (or drop hold_params).")
         self.params_fn = params_fn
+        self.hold_params = bool(hold_params)
         # From a Hierarchy: its batched state_fn/params_fn see one observation as a batch.
         self._rows_of_one = False
         self.goal: np.ndarray | None = None
+        self._held: Any = None
         self.steps = 0
 
     @classmethod
@@ -344,8 +376,9 @@ class HierarchicalAgent:
         if isinstance(low, Sequence):
             raise InputError(
                 f"the hierarchy's controller is {len(low)} policies, one per low-level "
-                f"step; an agent applies one controller at every step: pass "
-                f"low_level_policy= (the controller to deploy)."
+                f"step; from_hierarchy deploys one controller at every step: pass "
+                f"low_level_policy= (the controller to deploy), or build "
+                f"HierarchicalAgent(...) with the policies and their params_fn."
             )
         if not hasattr(low, "evaluate"):
             raise InputError(
@@ -364,44 +397,63 @@ class HierarchicalAgent:
     def reset(self) -> None:
         """Start a new episode: the next step asks for a new goal."""
         self.goal = None
+        self._held = None
         self.steps = 0
 
     def high_level_goal(self, observation: np.ndarray) -> np.ndarray:
         """The controller goal for ``observation`` (decoded to the goal's bounds when set)."""
-        goal = self._high(np.asarray(observation, dtype=np.float32))
+        goal = self._high(observation)
         if self.goal_bounds is not None and self.goal_support is not None:
             goal = self.goal_support.decode(goal, *self.goal_bounds)
         return np.asarray(goal, dtype=np.float64)
 
-    def low_level_action(
-        self, observation: np.ndarray, goal: np.ndarray, info: dict | None = None
-    ) -> np.ndarray:
-        """The controller's action for the current state and ``goal``."""
+    def _params(self, observation: np.ndarray, info: dict | None) -> Any:
+        """``params_fn`` at ``observation`` (None without one)."""
+        if self.params_fn is None:
+            return None
         obs = np.asarray(observation, dtype=np.float64)
         if self._rows_of_one:  # the hierarchy's batched functions, on a batch of one
+            return self.params_fn(obs[None], _rows_of_one(info or {}))
+        return self.params_fn(obs, info or {})
+
+    def _apply(self, observation: np.ndarray, goal: np.ndarray, params: Any,
+               step: int) -> np.ndarray:
+        obs = np.asarray(observation, dtype=np.float64)
+        low = self._lows[step % len(self._lows)]
+        if self._rows_of_one:
             rows = obs[None]
             state = np.asarray(self.state_fn(rows) if self.state_fn else rows.reshape(1, -1),
                                dtype=np.float64)
-            params = (self.params_fn(rows, _rows_of_one(info or {})) if self.params_fn
-                      else None)
-            action = self._low.many(state, np.asarray(goal)[None], params)[0]
+            action = low.many(state, np.asarray(goal)[None], params)[0]
         else:
             state = np.asarray(self.state_fn(obs) if self.state_fn else obs, dtype=np.float64)
-            params = self.params_fn(obs, info or {}) if self.params_fn else None
             if self.batched:
-                action = self._low.many(state, goal, params)
+                action = low.many(state, goal, params)
             else:
-                action = self._low.one(state, goal, params)
+                action = low.one(state, goal, params)
         if self.action_bounds is not None:
             action = np.clip(action, *self.action_bounds)
         return action
 
+    def low_level_action(
+        self, observation: np.ndarray, goal: np.ndarray, info: dict | None = None,
+        step: int = 0,
+    ) -> np.ndarray:
+        """The controller's action for the current state and ``goal``, with the params of
+        ``params_fn`` at this observation; ``step`` (the step within the window) picks the
+        policy where there is one per step."""
+        return self._apply(observation, goal, self._params(observation, info), int(step))
+
     def step(self, observation: np.ndarray, info: dict | None = None) -> np.ndarray:
         """The action for this environment step (new goal every ``horizon`` steps)."""
-        if self.goal is None or self.steps % self.horizon == 0:
+        t = self.steps % self.horizon
+        if self.goal is None or t == 0:
             self.goal = self.high_level_goal(observation)
+            if self.hold_params:
+                self._held = self._params(observation, info)
         self.steps += 1
-        return self.low_level_action(observation, self.goal, info)
+        params = self._held if self.hold_params else self._params(observation, info)
+        return self._apply(observation, self.goal, params, t)
 
     def act(self, observation: np.ndarray) -> np.ndarray:
         """Same as :meth:`step` without ``info``."""
@@ -443,7 +495,7 @@ class EndToEndAgent:
 
     def step(self, observation: np.ndarray, info: dict | None = None) -> np.ndarray:
         """The action for ``observation`` (or a batch of them)."""
-        action = self._policy(np.asarray(observation, dtype=np.float32))
+        action = self._policy(observation)
         if self.action_bounds is not None and self.policy_support is not None:
             action = self.policy_support.decode(action, *self.action_bounds)
         return np.asarray(action)

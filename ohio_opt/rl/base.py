@@ -44,6 +44,7 @@ from ohio_opt.rl.networks import Graph, NetworkConfig, make_critic
 from ohio_opt.rl.policies import Actor
 from ohio_opt.rl.utils import (
     OBSERVATION_STATISTICS,
+    TRANSITION_FIELDS,
     MetricsWriter,
     ObservationNormalizer,
     TransitionBuffer,
@@ -399,7 +400,8 @@ class OfflineAlgorithm(abc.ABC):
     def make_buffer(self, dataset: Any) -> TransitionBuffer:
         """Hold ``dataset`` as tensors on the device (validating fields and shapes)."""
         buffer = TransitionBuffer(
-            dataset, self.observation_shape, self.action_shape, self.device
+            dataset, self.observation_shape, self.action_shape, self.device,
+            fields=TRANSITION_FIELDS if self.batch_fields is None else self.batch_fields,
         )
         extras = self._buffer_extras(dataset, buffer.numpy)
         for name, arr in extras.items():

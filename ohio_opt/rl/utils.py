@@ -244,11 +244,16 @@ class TransitionBuffer:
     ----------
     dataset
         An object with the attributes ``observations, actions, rewards, next_observations,
-        terminals, timeouts`` (a ``HighLevelDataset``), or a mapping with those keys.
+        terminals, timeouts`` (a ``HighLevelDataset``), or a mapping with those keys; only
+        ``fields`` are read.
     observation_shape, action_shape
         The shapes one transition must have; checked here so errors name the field.
     extra
         Additional per-transition arrays to keep (for example ``mc_returns``).
+    fields
+        The transition fields to read and hold (default all of ``TRANSITION_FIELDS``;
+        ``observations`` and ``actions`` always): an algorithm that samples fewer
+        (``batch_fields``, BC's observations and actions) needs no others in its dataset.
     """
 
     def __init__(
@@ -258,8 +263,15 @@ class TransitionBuffer:
         action_shape: tuple[int, ...],
         device: torch.device | str = "cpu",
         extra: Mapping[str, np.ndarray] | None = None,
+        fields: Sequence[str] = TRANSITION_FIELDS,
     ) -> None:
-        arrays = {name: _field(dataset, name) for name in TRANSITION_FIELDS}
+        unknown = [name for name in fields if name not in TRANSITION_FIELDS]
+        if unknown:
+            raise InputError(f"unknown transition field(s) {unknown}; the fields are "
+                             f"{TRANSITION_FIELDS}")
+        wanted = [name for name in TRANSITION_FIELDS
+                  if name in fields or name in ("observations", "actions")]
+        arrays = {name: _field(dataset, name) for name in wanted}
         n = len(arrays["observations"])
         if n == 0:
             raise DatasetError("dataset is empty; fit needs at least one transition")
@@ -274,6 +286,8 @@ class TransitionBuffer:
             "actions": action_shape,
         }
         for name, shape in expected.items():
+            if name not in arrays:
+                continue
             got = tuple(arrays[name].shape[1:])
             if got != shape:
                 raise DatasetError(
@@ -283,21 +297,18 @@ class TransitionBuffer:
             if not np.all(np.isfinite(arrays[name])):
                 raise DatasetError(f"dataset field '{name}' contains NaN or inf")
         for name in ("rewards", "terminals", "timeouts"):
-            arrays[name] = arrays[name].reshape(n)
-        if not np.all(np.isfinite(arrays["rewards"])):
+            if name in arrays:
+                arrays[name] = arrays[name].reshape(n)
+        if "rewards" in arrays and not np.all(np.isfinite(arrays["rewards"])):
             raise DatasetError("dataset field 'rewards' contains NaN or inf")
         self.numpy = arrays
         self.size = n
         self._weights: torch.Tensor | None = None
         self.device = torch.device(device)
+        # Only true terminal states stop bootstrapping; timeouts are not held.
         self.tensors: dict[str, torch.Tensor] = {
-            "observations": self._float(arrays["observations"]),
-            "actions": self._float(arrays["actions"]),
-            "rewards": self._float(arrays["rewards"]),
-            "next_observations": self._float(arrays["next_observations"]),
-            # Only true terminal states stop bootstrapping; timeouts do not.
-            "terminals": self._float(arrays["terminals"].astype(bool)),
-        }
+            name: self._float(arr.astype(bool) if name == "terminals" else arr)
+            for name, arr in arrays.items() if name != "timeouts"}
         for name, arr in (extra or {}).items():
             self.add_field(name, arr)
 

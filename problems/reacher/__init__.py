@@ -2,8 +2,11 @@
 
 - ``env``: the gymnasium wrapper over dm_control, lock-step batches of episodes, the
   observation layout (the LQR state is observation indices 0, 1, 4, 5) and kinematics.
-- ``experts``: scripted hierarchical (IK goals + LQR) and flat (PD) experts.
-- ``collect``: rollouts into ``ohio_opt.Trajectories``.
+- ``experts``: scripted hierarchical (IK goals + LQR) and flat (PD) experts, and the
+  agents every policy acts through: ``lqr_agent`` (``ohio_opt.HierarchicalAgent``, goals
+  tracked by the LQR) and ``flat_agent`` (``ohio_opt.EndToEndAgent``).
+- ``collect``: rollouts into ``ohio_opt.Trajectories``; ``deploy``, ``ohio_opt.evaluate``
+  of an agent on a batch of episodes side by side.
 - ``inverses``: the analytic, regularised analytic and numerical inverses of the LQR
   through ``derive_inverse``, with the true or a learned model; relabelling; the
   Observed-State baseline.
@@ -18,24 +21,25 @@
   does with it, deployment).
 """
 
-from .collect import collect, episode_returns, episode_seeds, rollout
+from .collect import collect, deploy, episode_returns, episode_seeds, rollout
 from .env import (
     EPISODE_STEPS,
     STATE_INDICES,
     ReacherBatch,
     ReacherEnv,
+    ReacherVectorEnv,
     controller_state,
     fingertip,
     target_position,
 )
 from .experts import (
-    FlatController,
-    HierarchicalController,
     expert_goals,
+    flat_agent,
     flat_expert,
     hierarchical_expert,
     ik_goals,
     inverse_kinematics,
+    lqr_agent,
 )
 from .inverses import (
     GOAL_BOUNDS,
@@ -53,17 +57,19 @@ __all__ = [
     "STATE_INDICES",
     "ReacherEnv",
     "ReacherBatch",
+    "ReacherVectorEnv",
     "controller_state",
     "fingertip",
     "target_position",
-    "FlatController",
-    "HierarchicalController",
     "expert_goals",
+    "flat_agent",
     "flat_expert",
     "hierarchical_expert",
     "ik_goals",
     "inverse_kinematics",
+    "lqr_agent",
     "collect",
+    "deploy",
     "episode_returns",
     "episode_seeds",
     "rollout",

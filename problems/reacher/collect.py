@@ -1,18 +1,21 @@
-"""Rolling controllers out on batches of episodes, into ``Trajectories``."""
+"""Rolling agents out on batches of episodes, into ``Trajectories``, and deploying them
+through ``ohio_opt.evaluate``."""
 
 from __future__ import annotations
 
 import logging
-from typing import Any, Protocol
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 from ohio_opt import Trajectories
 from ohio_opt.errors import InputError
+from ohio_opt.evaluate import EvaluationResult, evaluate
 
-from .env import EPISODE_STEPS, ReacherBatch
+from .env import EPISODE_STEPS, ReacherBatch, ReacherVectorEnv
 
-__all__ = ["Controller", "episode_seeds", "rollout", "collect", "episode_returns"]
+__all__ = ["episode_seeds", "rollout", "deploy", "collect", "episode_returns"]
 
 log = logging.getLogger(__name__)
 
@@ -22,12 +25,6 @@ SEED_STRIDE = 1_000_003
 BATCH_EPISODES = 50
 
 
-class Controller(Protocol):
-    def act(self, observations: np.ndarray, t: int) -> np.ndarray: ...
-
-    def extras(self) -> dict[str, np.ndarray]: ...
-
-
 def episode_seeds(episodes: int, seed: int) -> list[int]:
     """dm_control task seeds of ``episodes`` episodes of the stream ``seed``."""
     if episodes < 1:
@@ -35,46 +32,69 @@ def episode_seeds(episodes: int, seed: int) -> list[int]:
     return [seed * SEED_STRIDE + i for i in range(episodes)]
 
 
-def rollout(
-    controller: Controller, seeds: Any, steps: int = EPISODE_STEPS
-) -> dict[str, np.ndarray]:
-    """Run one episode per seed in lock-step; arrays are ``(K, steps, ...)``."""
+def rollout(agent: Any, seeds: Any, steps: int = EPISODE_STEPS) -> dict[str, np.ndarray]:
+    """Run one episode per seed side by side; arrays are ``(K, steps, ...)``.
+
+    ``agent`` is a batched agent (``reset()``, ``step(observations) -> (K, 2)`` actions):
+    :func:`~.experts.lqr_agent`'s ``HierarchicalAgent`` or :func:`~.experts.flat_agent`'s
+    ``EndToEndAgent``. The goal a hierarchical agent holds at each step (its ``goal``) is
+    recorded as ``true_goals``.
+    """
     batch = ReacherBatch(seeds)
     obs = batch.reset()
     k = len(batch)
+    agent.reset()
     out: dict[str, list[np.ndarray]] = {"observations": [], "actions": [], "rewards": [],
                                          "next_observations": []}
-    extras: dict[str, list[np.ndarray]] = {}
-    for t in range(steps):
-        a = controller.act(obs, t)
+    goals: list[np.ndarray] = []
+    for _ in range(steps):
+        a = np.asarray(agent.step(obs))
         if a.shape != (k, 2):
-            raise InputError(f"the controller returned actions of shape {a.shape}, not ({k}, 2).")
+            raise InputError(f"the agent returned actions of shape {a.shape}, not ({k}, 2).")
         nxt, r, _ = batch.step(a)
         out["observations"].append(obs)
         out["actions"].append(a)
         out["rewards"].append(r)
         out["next_observations"].append(nxt)
-        for name, v in controller.extras().items():
-            extras.setdefault(name, []).append(v)
+        if getattr(agent, "goal", None) is not None:
+            goals.append(np.array(agent.goal, dtype=float))
         obs = nxt
-    return {name: np.stack(v, axis=1) for name, v in {**out, **extras}.items()}
+    if goals:
+        out["true_goals"] = goals
+    return {name: np.stack(v, axis=1) for name, v in out.items()}
+
+
+def deploy(agent: Any, seeds: Sequence[int]) -> EvaluationResult:
+    """``ohio_opt.evaluate`` of a batched agent on one episode per seed, side by side.
+
+    ``seeds`` are consecutive task seeds (:func:`episode_seeds`' list); the result's
+    ``returns`` are the episodes' in that order.
+    """
+    first = [int(s) for s in seeds]
+    if not first or first != list(range(first[0], first[0] + len(first))):
+        raise InputError(f"deploy runs consecutive task seeds, such as episode_seeds(n, "
+                         f"stream); got {first[:5]}{'...' if len(first) > 5 else ''}.")
+    n = len(first)
+    return evaluate(agent, lambda: ReacherVectorEnv(n), n, first[0],
+                    name=type(agent).__name__)
 
 
 def collect(
-    controller: Controller,
+    agent: Any,
     episodes: int,
     seed: int = 0,
     steps: int = EPISODE_STEPS,
     metadata: dict[str, Any] | None = None,
 ) -> Trajectories:
-    """``episodes`` episodes of ``controller`` as ``Trajectories`` in episode order.
+    """``episodes`` episodes of ``agent`` (see :func:`rollout`) as ``Trajectories`` in
+    episode order.
 
-    Extra arrays the controller reports (the hierarchical expert's ``true_goals``) become
-    fields; the field ``episode`` holds each row's episode index.
+    A hierarchical agent's goals (the hierarchical expert's ``true_goals``) become a
+    field; the field ``episode`` holds each row's episode index.
     """
     seeds = episode_seeds(episodes, seed)
     parts = [
-        rollout(controller, seeds[i : i + BATCH_EPISODES], steps)
+        rollout(agent, seeds[i : i + BATCH_EPISODES], steps)
         for i in range(0, episodes, BATCH_EPISODES)
     ]
     arrays = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}

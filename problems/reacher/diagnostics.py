@@ -92,9 +92,10 @@ def window_study(
     return out
 
 
-def fingertip_distance(controller: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Fingertip-to-target distance (m) and reward at each of one episode's 1000 steps."""
-    data = rollout(controller, [seed])
+def fingertip_distance(agent: Any, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fingertip-to-target distance (m) and reward at each of one episode's 1000 steps of
+    a batched agent (:func:`~.experts.lqr_agent`'s or :func:`~.experts.flat_agent`'s)."""
+    data = rollout(agent, [seed])
     return np.linalg.norm(data["next_observations"][0, :, 2:4], axis=1), data["rewards"][0]
 
 
@@ -133,7 +134,7 @@ def observed_state_study(
     from ohio_opt import datasets
 
     from .experiment import goal_offsets, goal_policy, train_bc
-    from .experts import HierarchicalController
+    from .experts import lqr_agent
     from .inverses import GOAL_BOUNDS, observed_state_dataset, relabel_reacher
 
     lqr = lqr or ReacherLQR()
@@ -168,7 +169,7 @@ def observed_state_study(
             policy = goal_policy(bc) if kind is None else absolute_goal_policy(bc)
             goals = policy(ds.observations)
             seeds = list(eval_seeds) if trace in eval_seeds else [*eval_seeds, trace]
-            data = rollout(HierarchicalController(policy, lqr), seeds)
+            data = rollout(lqr_agent(policy, lqr), seeds)
             i = seeds.index(trace)
             dist = np.linalg.norm(data["next_observations"][i, :, 2:4], axis=1)
             rew = data["rewards"][i]

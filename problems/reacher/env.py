@@ -24,6 +24,7 @@ __all__ = [
     "LINK_LENGTH",
     "ReacherEnv",
     "ReacherBatch",
+    "ReacherVectorEnv",
     "controller_state",
     "fingertip",
     "target_position",
@@ -156,3 +157,36 @@ class ReacherBatch:
         obs = np.stack([o[0] for o in out])
         rew = np.array([o[1] for o in out])
         return obs, rew, bool(out[0][3])
+
+
+class ReacherVectorEnv:
+    """``num_envs`` reacher episodes side by side behind the batched API ``ohio_opt.evaluate``
+    runs (``num_envs``, observations ``(num_envs, 6)``, rewards and flags ``(num_envs,)``).
+
+    ``reset(seed=s)`` starts the episodes of the task seeds ``s .. s + num_envs - 1`` (a
+    :class:`ReacherBatch`); they all end together, in a timeout after
+    :data:`EPISODE_STEPS` steps.
+    """
+
+    def __init__(self, num_envs: int) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or \
+                num_envs < 1:
+            raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
+        self.num_envs = int(num_envs)
+        self._batch: ReacherBatch | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is None:
+            raise InputError("ReacherVectorEnv.reset needs the first episode's task seed "
+                             "(seed=); ohio_opt.evaluate passes it.")
+        self._batch = ReacherBatch(range(int(seed), int(seed) + self.num_envs))
+        return self._batch.reset(), {}
+
+    def step(self, actions: Any
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._batch is None:
+            raise InputError("call reset(seed=...) before step().")
+        obs, rewards, done = self._batch.step(actions)
+        k = self.num_envs
+        return obs, rewards, np.zeros(k, dtype=bool), np.full(k, done), {}

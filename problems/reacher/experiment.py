@@ -90,15 +90,15 @@ from ohio_opt.experiments.convergence import VALIDATION_POINTS, validation_inter
 from ohio_opt.models.reacher_lqr import ReacherLQR
 from ohio_opt.problems.paper import TABLE1
 
-from .collect import collect, episode_returns, episode_seeds, rollout
+from .collect import collect, deploy, episode_returns, episode_seeds
 from .env import controller_state
 from .experts import (
     E2E_ACTION_NOISE,
     HR_GOAL_NOISE,
-    FlatController,
-    HierarchicalController,
+    flat_agent,
     flat_expert,
     hierarchical_expert,
+    lqr_agent,
 )
 from .features import policy_features, raw_observations
 from .inverses import (
@@ -134,7 +134,6 @@ __all__ = [
     "goal_policy",
     "flat_policy",
     "train_bc",
-    "evaluate_controller",
     "collect_dataset",
     "collect_datasets",
     "config_of",
@@ -300,26 +299,13 @@ def train_bc(observations: Any, actions: Any, steps: int, seed: int,
 
     feats = np.asarray(features(np.asarray(observations, dtype=float)), dtype=float)
     acts = np.clip(np.asarray(actions, dtype=float), -1.0, 1.0)
-    n = feats.shape[0]
-    data = {
-        "observations": feats,
-        "actions": acts,
-        "rewards": np.zeros(n),
-        "next_observations": feats,
-        "terminals": np.zeros(n, dtype=bool),
-        "timeouts": np.zeros(n, dtype=bool),
-    }
+    data = {"observations": feats, "actions": acts}  # all BC reads
     config = BCConfig(seed=seed, batch_size=batch_size, log_interval=max(1, steps))
     bc = BC(config, observation_shape=feats.shape[1:], action_shape=acts.shape[1:])
     bc.fit(data, steps, progress=False, checkpoint_path=checkpoint,
            checkpoint_interval=min(checkpoint_interval, max(1, steps)), validate=validate,
            validate_every=validate_every)
     return bc
-
-
-def evaluate_controller(controller: Any, seeds: list[int]) -> np.ndarray:
-    """Returns of ``controller`` on one episode per seed."""
-    return rollout(controller, seeds)["rewards"].sum(axis=1)
 
 
 def goal_policy(bc: Any, policy_input: str = "features",
@@ -450,10 +436,9 @@ KIND_OF_SOURCE = {"HR": "hierarchical", "E2E": "flat"}
 
 def evaluate_agent(expert: Any, kind: str, seeds: Sequence[int]) -> np.ndarray:
     """Returns of a SAC expert (``load_expert``'s) acting deterministically, one per seed."""
-    from .train_experts import expert_controller
+    from .train_experts import expert_agent
 
-    return rollout(expert_controller(expert, kind, deterministic=True), list(seeds))[
-        "rewards"].sum(axis=1)
+    return deploy(expert_agent(expert, kind, deterministic=True), seeds).returns
 
 
 def agent_evaluation(cfg: TableConfig, source: str, seeds: list[int]) -> dict[str, Any]:
@@ -472,7 +457,7 @@ def agent_evaluation(cfg: TableConfig, source: str, seeds: list[int]) -> dict[st
         what = f"SAC {kind} expert, deterministic ({path})"
     else:
         ctrl: Any = hierarchical_expert() if source == "HR" else flat_expert()
-        returns = evaluate_controller(ctrl, seeds)
+        returns = deploy(ctrl, seeds).returns
         what = "scripted " + ("hierarchical" if source == "HR" else "flat") + \
             " expert without behaviour noise"
     return {"agent": what, "returns": [float(r) for r in returns],
@@ -554,12 +539,12 @@ class ReacherDomain(Domain):
                                        validate_every=every)
         if column == "End-to-End":
             def flat_run() -> dict[str, Any]:
-                def deployed(agent: Any) -> FlatController:
-                    return FlatController(flat_policy(agent, cfg.policy_input))
+                def deployed(agent: Any) -> Any:
+                    return flat_agent(flat_policy(agent, cfg.policy_input))
 
                 bc = train_bc(traj.observations, traj.actions, **bc_args, validate=lambda a: float(
-                    evaluate_controller(deployed(a), val_seeds).mean()))
-                return {"returns": evaluate_controller(deployed(bc), eval_seeds),
+                    deploy(deployed(a), val_seeds).mean))
+                return {"returns": deploy(deployed(bc), eval_seeds).returns,
                         "curve": bc.validation_curve}
 
             run = context.shared((*data_key, "end-to-end", cell.seed, cfg.bc_steps,
@@ -599,16 +584,16 @@ class ReacherDomain(Domain):
         deploy_lqr = deployed_controller(row, cfg.deploy)
         deploy_model = model if cfg.deploy == "row" else None
 
-        def controller(agent: Any) -> HierarchicalController:
-            return HierarchicalController(goal_policy(agent, cfg.policy_input, method),
-                                          deploy_lqr, model=deploy_model)
+        def deployed(agent: Any) -> Any:
+            return lqr_agent(goal_policy(agent, cfg.policy_input, method), deploy_lqr,
+                             model=deploy_model)
 
         def validate(agent: Any) -> float:
-            return float(evaluate_controller(controller(agent), val_seeds).mean())
+            return float(deploy(deployed(agent), val_seeds).mean)
 
         bc = train_bc(ds.observations, goal_targets(ds, cfg.policy_input, method), **bc_args,
                       validate=validate)
-        returns = evaluate_controller(controller(bc), eval_seeds)
+        returns = deploy(deployed(bc), eval_seeds).returns
         context.log.info("%s / %s / seed %d: return %.1f", row, column, cell.seed,
                          returns.mean())
         return CellOutcome(scores=returns, reference=reference, metrics=metrics,
@@ -755,12 +740,12 @@ def collect_dataset(cfg: TableConfig, name: str) -> Any:
             info = {"behaviour": "scripted flat PD expert", "action_noise": E2E_ACTION_NOISE}
             ctrl = flat_expert(action_noise=E2E_ACTION_NOISE, seed=cfg.data_seed + 1)
     else:
-        from .train_experts import expert_controller, load_expert
+        from .train_experts import expert_agent, load_expert
 
         kind = "hierarchical" if name == "HR" else "flat"
         path, meta = find_expert(cfg.expert_dir, kind)
         info = {"behaviour": f"SAC {kind} expert (stochastic actions)", **meta}
-        ctrl = expert_controller(load_expert(path), kind, deterministic=False)
+        ctrl = expert_agent(load_expert(path), kind, deterministic=False)
     return collect(ctrl, cfg.episodes, seed=cfg.data_seed + (0 if name == "HR" else 1),
                    metadata=info)
 

@@ -1,4 +1,8 @@
-"""Scripted experts and the controllers that drive a batch of reacher episodes.
+"""Scripted experts and the agents that drive a batch of reacher episodes.
+
+:func:`lqr_agent` (a high-level goal tracked by the LQR) and :func:`flat_agent` (a flat
+policy) are ``ohio_opt``'s ``HierarchicalAgent`` and ``EndToEndAgent`` over a batch of
+episodes side by side; every rollout and evaluation of the package acts through them.
 
 The paper's experts are online SAC policies (``train_experts`` trains them); these
 scripted ones are the alternative that needs no training:
@@ -17,11 +21,11 @@ scripted ones are the alternative that needs no training:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from ohio_opt.agent import EndToEndAgent, HierarchicalAgent
 from ohio_opt.errors import InputError
 from ohio_opt.models.reacher_lqr import ReacherLQR
 
@@ -34,8 +38,9 @@ __all__ = [
     "inverse_kinematics",
     "ik_goals",
     "expert_goals",
-    "HierarchicalController",
-    "FlatController",
+    "LQRStep",
+    "lqr_agent",
+    "flat_agent",
     "pd_expert_actions",
     "hierarchical_expert",
     "flat_expert",
@@ -110,94 +115,104 @@ def pd_expert_actions(observations: Any, kp: float = PD_KP, kd: float = PD_KD) -
     return np.clip(kp * (q_star - obs[..., 0:2]) - kd * obs[..., 4:6], -1.0, 1.0)
 
 
-@dataclass
-class HierarchicalController:
-    """A high-level goal every ``lqr.horizon`` steps, tracked by the LQR in between.
+class LQRStep:
+    """Step ``t`` of a window of the LQR: ``clip(K_t (x - z), -1, 1)`` with the gains
+    ``(K, T, 2, 4)`` of the window as params (one of :func:`lqr_agent`'s low-level
+    policies)."""
+
+    def __init__(self, step: int) -> None:
+        self.step = int(step)
+
+    def evaluate(self, states: np.ndarray, goals: np.ndarray, gains: np.ndarray) -> np.ndarray:
+        return ReacherLQR.act(states, goals, np.asarray(gains)[:, self.step])
+
+
+def _checked(high_level: HighLevel, goal_noise: Any, seed: int) -> HighLevel:
+    """``high_level`` with its goals' shape checked and, with ``goal_noise``, Gaussian noise
+    of that standard deviation added (from a generator seeded with ``seed``)."""
+    rng = np.random.default_rng(seed)
+
+    def goals_of(observations: np.ndarray) -> np.ndarray:
+        shape = controller_state(observations).shape
+        goals = np.asarray(high_level(observations), dtype=float)
+        if goals.shape != shape:
+            raise InputError(
+                f"the high-level policy must return goals of shape {shape}, got "
+                f"{goals.shape}."
+            )
+        if goal_noise is not None:
+            goals = goals + rng.standard_normal(goals.shape) * np.asarray(goal_noise,
+                                                                          dtype=float)
+        return goals
+
+    return goals_of
+
+
+def lqr_agent(
+    high_level: HighLevel, lqr: ReacherLQR | None = None, *, goal_noise: Any = None,
+    seed: int = 0, model: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+) -> HierarchicalAgent:
+    """A high-level goal every ``lqr.horizon`` steps, tracked by the LQR in between, for a
+    batch of episodes side by side: an ``ohio_opt.HierarchicalAgent`` (``batched``).
 
     Parameters
     ----------
     high_level : callable ``(K, 6) observations -> (K, 4) goals``
     lqr : ReacherLQR
-        The low-level controller; its gains come from the linearisation at the window's
-        start state (re-linearised at every high-level step, as in deployment).
+        The low-level controller (default the paper's); its gains come from the
+        linearisation at the window's start state (re-linearised at every high-level step:
+        ``params_fn`` held for the window), step ``t`` of the window applying ``K_t``.
+    goal_noise : array (4,) or scalar, optional
+        Standard deviation of Gaussian noise added to each goal (None: none); the agent's
+        ``goal`` is the noisy goal the LQR tracks.
+    seed : int
+        Seed of the goal noise.
+    model : callable ``(N, 4) -> (A, B)``, optional
+        A (learned) linear model the gains are computed from; None: the true
+        linearisation of the reacher.
     """
+    lqr = lqr or ReacherLQR()
 
-    high_level: HighLevel
-    lqr: ReacherLQR = field(default_factory=ReacherLQR)
-    goal_noise: Any = None
-    """Standard deviation of Gaussian noise added to each goal ``(4,)`` or scalar; None: none."""
-    seed: int = 0
-    """Seed of the goal noise."""
-    model: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
-    """A (learned) linear model ``(N, 4) -> (A, B)`` the gains are computed from; None: the
-    true linearisation of the reacher."""
-    _rng: np.random.Generator = field(init=False, repr=False)
-    _goals: np.ndarray | None = field(default=None, init=False, repr=False)
-    _gains: np.ndarray | None = field(default=None, init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self._rng = np.random.default_rng(self.seed)
-
-    def act(self, observations: np.ndarray, t: int) -> np.ndarray:
+    def gains(observations: np.ndarray, info: Any) -> np.ndarray:
         x = controller_state(observations)
-        step = t % self.lqr.horizon
-        if step == 0 or self._goals is None or self._gains is None:
-            goals = np.asarray(self.high_level(observations), dtype=float)
-            if goals.shape != x.shape:
-                raise InputError(
-                    f"the high-level policy must return goals of shape {x.shape}, got "
-                    f"{goals.shape}."
-                )
-            if self.goal_noise is not None:
-                goals = goals + self._rng.standard_normal(goals.shape) * np.asarray(
-                    self.goal_noise, dtype=float)
-            self._goals = goals
-            self._gains = (self.lqr.gains_at(x) if self.model is None
-                           else self.lqr.gains(*self.model(x)))
-        return self.lqr.act(x, self._goals, self._gains[:, step])
+        return lqr.gains_at(x) if model is None else lqr.gains(*model(x))
 
-    def extras(self) -> dict[str, np.ndarray]:
-        """The goal in force at the last step (recorded as ``true_goals`` in the data)."""
-        return {} if self._goals is None else {"true_goals": self._goals.copy()}
+    return HierarchicalAgent(_checked(high_level, goal_noise, seed),
+                             [LQRStep(t) for t in range(lqr.horizon)], lqr.horizon,
+                             state_fn=controller_state, params_fn=gains, hold_params=True,
+                             batched=True)
 
 
-@dataclass
-class FlatController:
-    """A flat policy ``(K, 6) observations -> (K, 2) actions``."""
+def flat_agent(policy: Callable[[np.ndarray], np.ndarray], action_noise: float = 0.0,
+               seed: int = 0) -> EndToEndAgent:
+    """A flat policy ``(K, 6) observations -> (K, 2) actions`` for a batch of episodes, as
+    an ``ohio_opt.EndToEndAgent``: ``action_noise`` (standard deviation of Gaussian noise
+    from a generator seeded with ``seed``) is added before the actions are clipped to
+    ``[-1, 1]``."""
+    rng = np.random.default_rng(seed)
 
-    policy: Callable[[np.ndarray], np.ndarray]
-    action_noise: float = 0.0
-    """Standard deviation of Gaussian noise added to the action before the clip."""
-    seed: int = 0
-    """Seed of the action noise."""
-    _rng: np.random.Generator = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self._rng = np.random.default_rng(self.seed)
-
-    def act(self, observations: np.ndarray, t: int) -> np.ndarray:
-        a = np.asarray(self.policy(observations), dtype=float)
-        if self.action_noise > 0:
-            a = a + self.action_noise * self._rng.standard_normal(a.shape)
+    def act(observations: np.ndarray) -> np.ndarray:
+        a = np.asarray(policy(observations), dtype=float)
+        if action_noise > 0:
+            a = a + action_noise * rng.standard_normal(a.shape)
         return np.clip(a, -1.0, 1.0)
 
-    def extras(self) -> dict[str, np.ndarray]:
-        return {}
+    return EndToEndAgent(act)
 
 
 def hierarchical_expert(
     lqr: ReacherLQR | None = None, goal_noise: Any = None, seed: int = 0
-) -> HierarchicalController:
+) -> HierarchicalAgent:
     """The scripted hierarchical expert (leading IK goals, LQR low level).
 
     ``goal_noise`` (std of Gaussian noise on each goal) widens the states the data covers;
     the recorded ``true_goals`` are the noisy goals the LQR tracked.
     """
-    return HierarchicalController(expert_goals, lqr or ReacherLQR(), goal_noise, seed)
+    return lqr_agent(expert_goals, lqr, goal_noise=goal_noise, seed=seed)
 
 
 def flat_expert(
     kp: float = PD_KP, kd: float = PD_KD, action_noise: float = 0.0, seed: int = 0
-) -> FlatController:
+) -> EndToEndAgent:
     """The scripted flat expert (joint-space PD toward the IK solution), optionally noisy."""
-    return FlatController(lambda obs: pd_expert_actions(obs, kp, kd), action_noise, seed)
+    return flat_agent(lambda obs: pd_expert_actions(obs, kp, kd), action_noise, seed)

@@ -47,9 +47,9 @@ import numpy as np
 from ohio_opt.errors import InputError
 from ohio_opt.models.reacher_lqr import ReacherLQR
 
-from .collect import episode_seeds, rollout
+from .collect import deploy, episode_seeds
 from .env import EPISODE_STEPS, ReacherEnv, controller_state
-from .experts import FlatController, HierarchicalController
+from .experts import flat_agent, lqr_agent
 from .features import policy_features
 
 __all__ = [
@@ -60,7 +60,7 @@ __all__ = [
     "sac_config",
     "train_expert",
     "load_expert",
-    "expert_controller",
+    "expert_agent",
     "read_curve",
     "default_directory",
 ]
@@ -178,9 +178,10 @@ class _Run:
         self.curve = list(state["curve"])
 
 
-def expert_controller(sac: Any, kind: str, deterministic: bool = True,
-                      lqr: ReacherLQR | None = None) -> Any:
-    """A batch controller (``act(observations, t)``) of a trained SAC expert."""
+def expert_agent(sac: Any, kind: str, deterministic: bool = True,
+                 lqr: ReacherLQR | None = None) -> Any:
+    """The batched agent of a trained SAC expert: :func:`~.experts.flat_agent` (``flat``)
+    or :func:`~.experts.lqr_agent` (``hierarchical``, its goals tracked by ``lqr``)."""
     if kind not in KINDS:
         raise InputError(f"kind must be one of {KINDS}, got {kind!r}.")
 
@@ -189,13 +190,13 @@ def expert_controller(sac: Any, kind: str, deterministic: bool = True,
                                   deterministic=deterministic), dtype=float)
 
     if kind == "flat":
-        return FlatController(act)
-    return HierarchicalController(lambda obs: _goal(obs, act(obs)), lqr or ReacherLQR())
+        return flat_agent(act)
+    return lqr_agent(lambda obs: _goal(obs, act(obs)), lqr)
 
 
 def _evaluate(sac: Any, kind: str) -> float:
     seeds = episode_seeds(CURVE_EVAL_EPISODES, CURVE_EVAL_STREAM)
-    return float(rollout(expert_controller(sac, kind), seeds)["rewards"].sum(axis=1).mean())
+    return float(deploy(expert_agent(sac, kind), seeds).mean)
 
 
 def _write_curve(path: Path, curve: list[dict[str, float]]) -> None:

@@ -20,15 +20,21 @@ from ohio_opt.models.reacher_lqr import (
     linear_dynamics,
     lqr_policies,
 )
-from ohio_opt.problems.reacher.collect import collect, episode_returns, rollout
+from ohio_opt.problems.reacher.collect import (
+    collect,
+    deploy,
+    episode_returns,
+    episode_seeds,
+    rollout,
+)
 from ohio_opt.problems.reacher.env import ReacherEnv, controller_state, fingertip, target_position
 from ohio_opt.problems.reacher.experts import (
     WRIST_LIMIT,
-    HierarchicalController,
     expert_goals,
     flat_expert,
     hierarchical_expert,
     inverse_kinematics,
+    lqr_agent,
 )
 from ohio_opt.problems.reacher.inverses import (
     MAX_RESIDUAL,
@@ -152,7 +158,7 @@ def test_experts_solve_the_task(hr_data, e2e_data):
     # A goal at rest is tracked too slowly by the 5-step LQR: the lead matters.
     from ohio_opt.problems.reacher.experts import ik_goals
 
-    plain = rollout(HierarchicalController(ik_goals), [0, 1])["rewards"].sum(axis=1)
+    plain = rollout(lqr_agent(ik_goals), [0, 1])["rewards"].sum(axis=1)
     assert plain.mean() < episode_returns(hr_data).mean()
 
 
@@ -273,19 +279,45 @@ def test_learned_model_inverses_reproduce_held_out_true_transitions():
         assert np.median(err) < 0.1 * naive, (method, np.median(err), naive)
 
 
-def test_hierarchical_controller_takes_gains_from_a_model():
+def test_deploy_is_ohio_evaluate_of_the_episodes_a_rollout_records():
+    seeds = episode_seeds(2, 7)
+    for make in (hierarchical_expert, flat_expert):
+        result = deploy(make(), seeds)
+        recorded = rollout(make(), seeds)
+        np.testing.assert_array_equal(result.returns, recorded["rewards"].sum(axis=1))
+        np.testing.assert_array_equal(result.lengths, [1000, 1000])
+    assert result.returns.min() > 900  # the experts solve the task
+    with pytest.raises(InputError, match="consecutive task seeds"):
+        deploy(flat_expert(), [0, 2])
+
+
+def test_the_lqr_agent_holds_its_goal_and_gains_for_a_window():
+    seeds = [3, 4]
+    data = rollout(hierarchical_expert(goal_noise=0.5, seed=1), seeds, steps=12)
+    goals = data["true_goals"]
+    # The goal is chosen at steps 0, 5, 10 and held in between (the noise makes each new).
+    assert all(np.array_equal(goals[:, t], goals[:, t - t % 5]) for t in range(12))
+    assert not np.array_equal(goals[:, 0], goals[:, 5])
+    x = controller_state(data["observations"])
+    lqr = ReacherLQR()
+    gains = lqr.gains_at(x[:, 5])
+    for t in range(5, 10):  # the gains of the window's start state, K_{t - 5} at step t
+        np.testing.assert_array_equal(data["actions"][:, t],
+                                      lqr.act(x[:, t], goals[:, t], gains[:, t - 5]))
+
+
+def test_the_lqr_agent_takes_gains_from_a_model():
     lqr = ReacherLQR()
     seeds = [3]
     base = rollout(hierarchical_expert(lqr), seeds, steps=40)
-    same = rollout(HierarchicalController(expert_goals, lqr, model=lqr.linearise), seeds,
-                   steps=40)
+    same = rollout(lqr_agent(expert_goals, lqr, model=lqr.linearise), seeds, steps=40)
     np.testing.assert_allclose(same["actions"], base["actions"], atol=1e-12)
 
     def sluggish(x):  # a model whose actuators are half as strong: other gains
         A, B = lqr.linearise(x)
         return A, 0.5 * B
 
-    other = rollout(HierarchicalController(expert_goals, lqr, model=sluggish), seeds, steps=40)
+    other = rollout(lqr_agent(expert_goals, lqr, model=sluggish), seeds, steps=40)
     assert np.abs(other["actions"] - base["actions"]).max() > 1e-3
 
 

@@ -250,10 +250,11 @@ def test_deployment_and_bc_inputs_follow_the_options(tmp_path, monkeypatch):
     made: list[tuple[ReacherLQR, object]] = []
     inputs: list[str] = []
 
-    class Recording(experiment.HierarchicalController):
-        def __post_init__(self):
-            made.append((self.lqr, self.model))
-            super().__post_init__()
+    agent_of = experiment.lqr_agent
+
+    def recording_agent(high_level, lqr=None, **kwargs):
+        made.append((lqr, kwargs.get("model")))
+        return agent_of(high_level, lqr, **kwargs)
 
     train = experiment.train_bc
 
@@ -261,7 +262,7 @@ def test_deployment_and_bc_inputs_follow_the_options(tmp_path, monkeypatch):
         inputs.append(features.__name__)
         return train(*args, features=features, **kwargs)
 
-    monkeypatch.setattr(experiment, "HierarchicalController", Recording)
+    monkeypatch.setattr(experiment, "lqr_agent", recording_agent)
     monkeypatch.setattr(experiment, "train_bc", recording_bc)
     dom = Domain()
     for preset in ("quick", "quick-row"):

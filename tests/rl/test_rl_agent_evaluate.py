@@ -53,6 +53,57 @@ def test_high_level_is_queried_every_horizon_steps():
     assert high.calls == 5
 
 
+class StepPolicy:
+    """Low-level policy of one step of a window: its action is ``(step, params)``."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def evaluate(self, states, goals, params=None):
+        return np.stack([np.full(len(states), float(self.step)), np.asarray(params)], axis=1)
+
+
+def test_one_low_level_policy_per_step_of_a_window_with_params_held_for_it():
+    calls: list[float] = []
+
+    def params_fn(observations, info):
+        calls.append(float(observations[0, 0]))
+        return np.asarray(observations)[:, 0] * 10.0
+
+    agent = HierarchicalAgent(CountingPolicy([0.0, 0.0]), [StepPolicy(t) for t in range(3)],
+                              3, params_fn=params_fn, hold_params=True, batched=True)
+    agent.reset()
+    actions = [agent.step(np.array([[float(i), 0.0]])) for i in range(7)]
+    assert [a[0, 0] for a in actions] == [0, 1, 2, 0, 1, 2, 0]
+    # The params of a window's first observation (0, 3, 6), held for its steps.
+    assert [a[0, 1] for a in actions] == [0, 0, 0, 30, 30, 30, 60]
+    assert calls == [0.0, 3.0, 6.0]
+    # Without hold_params, params_fn runs at every step.
+    every = HierarchicalAgent(CountingPolicy([0.0, 0.0]), [StepPolicy(t) for t in range(3)],
+                              3, params_fn=params_fn, batched=True)
+    every.reset()
+    assert [every.step(np.array([[float(i), 0.0]]))[0, 1] for i in range(4)] == [0, 10, 20, 30]
+    with pytest.raises(InputError, match="2 policies but horizon=3"):
+        HierarchicalAgent(CountingPolicy([0, 0]), [StepPolicy(0), StepPolicy(1)], 3)
+    with pytest.raises(InputError, match="pass params_fn too"):
+        HierarchicalAgent(CountingPolicy([0, 0]), go_to_goal, 3, hold_params=True)
+
+
+def test_a_function_sees_observations_as_given_a_trained_policy_in_float32():
+    seen: list[np.dtype] = []
+
+    def goal(obs):
+        seen.append(np.asarray(obs).dtype)
+        return np.zeros(2)
+
+    high = CountingPolicy([0.0, 0.0])
+    high.act = lambda obs, deterministic=True: seen.append(np.asarray(obs).dtype) or high.goal
+    HierarchicalAgent(goal, go_to_goal, 1).step(np.array([0.1, 0.2]))
+    HierarchicalAgent(high, go_to_goal, 1).step(np.array([0.1, 0.2]))
+    EndToEndAgent(goal).step(np.array([0.1, 0.2]))
+    assert seen == [np.float64, np.float32, np.float64]
+
+
 def test_goals_are_unscaled_from_minus_one_one():
     low, high = np.array([-2.0, 0.0]), np.array([2.0, 10.0])
     agent = HierarchicalAgent(CountingPolicy([1.0, -1.0]), go_to_goal, 5,

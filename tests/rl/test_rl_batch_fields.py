@@ -6,7 +6,7 @@ import pytest
 import torch
 from rl_helpers import make_dataset
 
-from ohio_opt.errors import InputError
+from ohio_opt.errors import DatasetError, InputError
 from ohio_opt.rl import BC, BCConfig
 from ohio_opt.rl.utils import TransitionBuffer
 
@@ -36,3 +36,19 @@ def test_bc_samples_observations_and_actions_only_and_learns_the_same():
     assert history[0] == history[1]
     for got, want in zip(lean.actor.parameters(), full.actor.parameters(), strict=True):
         torch.testing.assert_close(got, want, rtol=0, atol=0)
+
+
+def test_bc_fits_a_dataset_of_observations_and_actions_alone():
+    data = make_dataset(200, (3,), (2,))
+    lean = {k: getattr(data, k) for k in ("observations", "actions")}
+    config = BCConfig(batch_size=32, log_interval=5)
+    bare, full = BC(config, (3,), (2,)), BC(config, (3,), (2,))
+    assert bare.fit(lean, 25, progress=False) == full.fit(data, 25, progress=False)
+    for got, want in zip(bare.actor.parameters(), full.actor.parameters(), strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    buffer = TransitionBuffer(lean, (3,), (2,), fields=("observations", "actions"))
+    assert set(buffer.tensors) == {"observations", "actions"}
+    with pytest.raises(DatasetError, match="no 'rewards'"):
+        TransitionBuffer(lean, (3,), (2,))  # every field by default
+    with pytest.raises(InputError, match="unknown transition field"):
+        TransitionBuffer(data, (3,), (2,), fields=("observations", "returns"))
