@@ -430,6 +430,74 @@ class Trajectories(_Dataset):
     KIND = "Trajectories"
     OPTIONAL = ("rewards",)
 
+    @classmethod
+    def from_rollout(
+        cls,
+        observations: Any,
+        actions: Any,
+        rewards: Any,
+        next_observations: Any,
+        *,
+        terminals: Any = None,
+        metadata: Mapping[str, Any] | None = None,
+        **fields: Any,
+    ) -> Trajectories:
+        """The transitions of ``E`` episodes of ``T`` steps each, rolled out side by side.
+
+        Every array has the episode and the step as its first two axes, ``(E, T, ...)``
+        (``rewards`` ``(E, T)``, or None); the rows are episode by episode, in step order.
+        ``terminals`` ``(E, T)`` marks terminal states (default: none, every episode ends
+        in a time limit); an episode's last step is a timeout unless it is terminal.
+        Extra ``fields`` (``(E, T, ...)`` arrays) are kept, and the fields ``episode`` and
+        ``step`` hold each row's episode and step index.
+        """
+        obs = np.asarray(observations)
+        if obs.ndim < 2:
+            raise DatasetError(
+                f"from_rollout takes arrays of shape (episodes, steps, ...); observations "
+                f"have shape {obs.shape}."
+            )
+        e, t = obs.shape[:2]
+        if e < 1 or t < 1:
+            raise DatasetError(f"from_rollout needs at least one episode of one step; got "
+                               f"observations of shape {obs.shape}.")
+        named = {"observations": obs, "actions": actions, "rewards": rewards,
+                 "next_observations": next_observations, **fields}
+        if "episode" in fields or "step" in fields:
+            raise DatasetError("from_rollout sets the fields 'episode' and 'step' itself; "
+                               "leave them out.")
+        flat: dict[str, Any] = {}
+        for name, value in named.items():
+            if value is None:
+                flat[name] = None
+                continue
+            arr = np.asarray(value)
+            if arr.shape[:2] != (e, t):
+                raise DatasetError(
+                    f"{name} has shape {arr.shape}; from_rollout needs ({e}, {t}, ...) as "
+                    f"observations have: one row per episode, one column per step."
+                )
+            flat[name] = arr.reshape(e * t, *arr.shape[2:])
+        ends = np.zeros((e, t), dtype=bool)
+        if terminals is None:
+            terminal = np.zeros((e, t), dtype=bool)
+        else:
+            terminal = np.asarray(terminals, dtype=bool)
+            if terminal.shape != (e, t):
+                raise DatasetError(f"terminals must have shape ({e}, {t}), got "
+                                   f"{terminal.shape}.")
+        ends[:, -1] = ~terminal[:, -1]
+        core = ("observations", "actions", "rewards", "next_observations")
+        return cls(
+            **{name: flat[name] for name in core},
+            terminals=terminal.reshape(-1),
+            timeouts=ends.reshape(-1),
+            metadata=metadata,
+            **{name: v for name, v in flat.items() if name not in core},
+            episode=np.repeat(np.arange(e), t),
+            step=np.tile(np.arange(t), e),
+        )
+
 
 class HighLevelDataset(_Dataset):
     """Relabelled high-level transitions ``(s, u, r_hat, s_T)``.

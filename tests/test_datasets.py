@@ -200,3 +200,29 @@ def test_equal_datasets_give_identical_bytes(tmp_path):
     assert a.read_bytes() == b.read_bytes()
     with np.load(a) as z:  # still an ordinary .npz
         assert "field__observations" in z.files
+
+
+def test_trajectories_from_a_rollout_of_episodes_side_by_side():
+    e, t = 2, 3
+    obs = np.arange(e * t * 2, dtype=float).reshape(e, t, 2)
+    traj = oo.Trajectories.from_rollout(obs, obs[..., :1] * 10, obs[..., 0], obs + 1,
+                                        metadata={"policy": "p"}, goals=obs * 2)
+    assert len(traj) == 6
+    np.testing.assert_array_equal(traj.observations, obs.reshape(6, 2))
+    np.testing.assert_array_equal(traj.actions[:, 0], obs[..., 0].reshape(6) * 10)
+    np.testing.assert_array_equal(traj.goals, (obs * 2).reshape(6, 2))
+    np.testing.assert_array_equal(traj.episode, [0, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(traj.step, [0, 1, 2, 0, 1, 2])
+    np.testing.assert_array_equal(traj.timeouts, [0, 0, 1, 0, 0, 1])
+    assert not traj.terminals.any() and traj.metadata == {"policy": "p"}
+    assert [sl.stop for sl in traj.episodes()] == [3, 6]
+    ended = oo.Trajectories.from_rollout(obs, obs, obs[..., 0], obs,
+                                         terminals=[[0, 0, 1], [0, 0, 0]])
+    np.testing.assert_array_equal(ended.terminals, [0, 0, 1, 0, 0, 0])
+    np.testing.assert_array_equal(ended.timeouts, [0, 0, 0, 0, 0, 1])
+    with pytest.raises(DatasetError, match=r"needs \(2, 3, \.\.\.\)"):
+        oo.Trajectories.from_rollout(obs, obs.reshape(6, 2), obs[..., 0], obs)
+    with pytest.raises(DatasetError, match="sets the fields 'episode' and 'step'"):
+        oo.Trajectories.from_rollout(obs, obs, obs[..., 0], obs, step=obs[..., 0])
+    with pytest.raises(DatasetError, match="shape \\(episodes, steps"):
+        oo.Trajectories.from_rollout(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))

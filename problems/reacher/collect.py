@@ -87,10 +87,10 @@ def collect(
     metadata: dict[str, Any] | None = None,
 ) -> Trajectories:
     """``episodes`` episodes of ``agent`` (see :func:`rollout`) as ``Trajectories`` in
-    episode order.
+    episode order (``Trajectories.from_rollout``).
 
     A hierarchical agent's goals (the hierarchical expert's ``true_goals``) become a
-    field; the field ``episode`` holds each row's episode index.
+    field; the fields ``episode`` and ``step`` hold each row's episode and step index.
     """
     seeds = episode_seeds(episodes, seed)
     parts = [
@@ -98,19 +98,10 @@ def collect(
         for i in range(0, episodes, BATCH_EPISODES)
     ]
     arrays = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
-    n = episodes * steps
-    flat = {name: v.reshape(n, *v.shape[2:]) for name, v in arrays.items()}
-    timeouts = np.zeros(n, dtype=bool)
-    timeouts[steps - 1 :: steps] = True
     returns = arrays["rewards"].sum(axis=1)
     log.info("collected %d episodes: return %.1f ± %.1f", episodes, returns.mean(), returns.std())
-    core = ("observations", "actions", "rewards", "next_observations")
-    return Trajectories(
-        **{name: flat[name] for name in core},
-        terminals=np.zeros(n, dtype=bool),
-        timeouts=timeouts,
-        episode=np.repeat(np.arange(episodes), steps),
-        **{name: v for name, v in flat.items() if name not in core},
+    return Trajectories.from_rollout(
+        **arrays,
         metadata={"domain": "reacher/hard", "seed": seed, "episodes": episodes,
                   "steps": steps, **(metadata or {})},
     )

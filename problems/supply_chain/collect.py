@@ -111,7 +111,7 @@ class SimulatorPolicyAgent:
 
 def _rollout(c: SupplyChainConfig, policy: Policy, demand: np.ndarray, record: bool
              ) -> dict[str, Any]:
-    E, T = demand.shape[0], c.episode_length
+    E = demand.shape[0]
     sim = SupplyChainSimulator(c, E)
     obs = sim.reset(demand=demand)
     keys = ("obs", "act", "rew", "next", "state", "viol")
@@ -135,11 +135,9 @@ def _rollout(c: SupplyChainConfig, policy: Policy, demand: np.ndarray, record: b
         excess += info["capacity_violation"]
         obs = nxt
     out: dict[str, Any] = {"returns": ret, "violations": viol, "excess": excess}
-    if record:
-        # (T, E, ...) -> episode-major rows.
+    if record:  # steps of (E, ...) -> (E, T, ...)
         for k in keys:
-            a = np.stack(buf[k], axis=1)
-            out[k] = a.reshape(E * T, *a.shape[2:])
+            out[k] = np.stack(buf[k], axis=1)
     return out
 
 
@@ -173,10 +171,6 @@ def collect(config: SupplyChainConfig | str, policy: Policy, episodes: int = 100
     demand = sample_demands(c, episodes, seed)
     t0 = time.perf_counter()
     out = _rollout(c, policy, demand, record=True)
-    T = c.episode_length
-    n = episodes * T
-    timeouts = np.zeros(n, dtype=bool)
-    timeouts[T - 1 :: T] = True
     adjacency, edge_features = graph_arrays(c)
     describe = getattr(policy, "describe", None)
     meta = {
@@ -194,18 +188,9 @@ def collect(config: SupplyChainConfig | str, policy: Policy, episodes: int = 100
     }
     log.info("collected %d episodes of %s on %s: mean return %.1f", episodes,
              meta["behaviour"].get("policy"), c.name, meta["mean_return"])
-    return oo.Trajectories(
-        observations=out["obs"],
-        actions=out["act"],
-        rewards=out["rew"],
-        terminals=np.zeros(n, dtype=bool),
-        timeouts=timeouts,
-        next_observations=out["next"],
-        metadata=meta,
-        controller_states=out["state"],
-        episode=np.repeat(np.arange(episodes), T),
-        step=np.tile(np.arange(T), episodes),
-        violations=out["viol"],
+    return oo.Trajectories.from_rollout(
+        out["obs"], out["act"], out["rew"], out["next"], metadata=meta,
+        controller_states=out["state"], violations=out["viol"],
     )
 
 

@@ -187,13 +187,10 @@ def collect(city: City, policy: str | Any, episodes: int, seed: int = 0, **setti
     stats: list[EpisodeStats] = []
     for i in range(episodes):
         s, rec = run_episode(env, pol, seed * SEED_STRIDE + i, record=True)
-        rec["episode"] = np.full(len(rec["rewards"]), i)
-        rec["step"] = np.arange(len(rec["rewards"]))
         parts.append(rec)
         stats.append(s)
-    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    steps = len(parts[0]["rewards"])
-    timeouts = np.tile(np.arange(steps) == steps - 1, episodes)
+    # Every episode lasts the scenario's steps: (episodes, steps, ...) arrays.
+    data = {k: np.stack([p[k] for p in parts]) for k in parts[0]}
     profits = [s.profit for s in stats]
     sc = env.scenario
     meta = {
@@ -212,19 +209,12 @@ def collect(city: City, policy: str | Any, episodes: int, seed: int = 0, **setti
         "profit_mean": float(np.mean(profits)),
         "profit_std": float(np.std(profits)),
     }
-    n_rows = data["rewards"].shape[0]
-    return oo.Trajectories(
-        observations=data["observations"],
-        actions=data["actions"],
-        rewards=data["rewards"],
-        terminals=np.zeros(n_rows, dtype=bool),
-        timeouts=timeouts,
-        next_observations=data["next_observations"],
+    e, steps = data["rewards"].shape
+    return oo.Trajectories.from_rollout(
+        data["observations"], data["actions"], data["rewards"], data["next_observations"],
         metadata=meta,
         idle=data["idle"].astype(float),
-        params=np.tile(env.edge_reb_steps, (n_rows, 1)),
-        episode=data["episode"],
-        step=data["step"],
+        params=np.tile(env.edge_reb_steps, (e, steps, 1)),
         stays=data["stays"].astype(float),
         rebalancing_cost=data["rebalancing_cost"].astype(float),
         next_matching_reward=data["next_matching_reward"].astype(float),
