@@ -26,10 +26,11 @@ uniform proposal lives on ``[-1, 1]^d``, so ``ohio_opt.rl.CQL`` always uses a ta
 and its E2E actions are the same bounds scaled to ``[-1, 1]``. Which applies is read from
 the learner's ``action_support``: :func:`e2e_dataset` encodes targets with it and the
 deployed agents (:func:`e2e_agent`, :func:`ohio_agent`: ``ohio_opt``'s ``EndToEndAgent``
-and ``HierarchicalAgent`` over the LP) decode with it. SAC trains online through
-``ohio_opt.envs`` (``SupportActionEnv`` over the environment, or over
-``GoalConditionedEnv`` with the LP for OHIO, whose goals' natural bounds are the same
-numbers).
+and ``HierarchicalAgent`` over the LP) decode with it. SAC (:func:`make_sac`:
+``ohio_opt.rl.make_learner("SAC", ...)``) trains online from scratch (:func:`train_sac`:
+``ohio_opt.rl.train_from_scratch``) through ``ohio_opt.envs`` (``SupportActionEnv``
+over the environment, or over ``GoalConditionedEnv`` with the LP for OHIO, whose goals'
+natural bounds are the same numbers).
 """
 
 from __future__ import annotations
@@ -230,13 +231,13 @@ def online_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool
 
 def online_vector_env(config: SupplyChainConfig | str, learner: Any, hierarchical: bool,
                       num_envs: int, bounds: str = "warehouse") -> gym.vector.SyncVectorEnv:
-    """``num_envs`` copies of :func:`online_env` stepped side by side (gymnasium's
-    ``SyncVectorEnv``) for ``SAC.train_online``: one forward pass acts for all of them."""
-    if not (isinstance(num_envs, int) and num_envs >= 1):
-        raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
+    """``num_envs`` copies of :func:`online_env` stepped side by side
+    (``ohio_opt.rl.vector_env``) for ``SAC.train_online``: one forward pass acts for all of
+    them."""
+    from ohio_opt.rl import vector_env
+
     c = get_config(config)
-    return gym.vector.SyncVectorEnv([lambda: online_env(c, learner, hierarchical, bounds)
-                                     for _ in range(num_envs)])
+    return vector_env(lambda: online_env(c, learner, hierarchical, bounds), num_envs)
 
 
 def random_observations(config: SupplyChainConfig | str, episodes: int, seed: int,
@@ -264,20 +265,20 @@ def make_sac(config: SupplyChainConfig | str, network: Any, seed: int, *,
              reward_scale: float = 0.1, discount: float = 0.99, temperature: float = 0.3,
              learning_rate: float = 3e-4, grad_clip_norm: float | None = None,
              device: str = "cpu") -> Any:
-    """A tanh-Gaussian SAC with ``network`` over the configuration's graph; ``grad_clip_norm``
-    clips the critics' and the actor's gradient norms (the research code clips its SAC
-    critics at 10); ``device`` is torch's."""
-    from ohio_opt.rl import SAC, SACConfig
+    """A tanh-Gaussian SAC (``ohio_opt.rl.make_learner("SAC", ...)``) with ``network`` over
+    the configuration's graph; ``grad_clip_norm`` clips the critics' and the actor's
+    gradient norms (the research code clips its SAC critics at 10); ``device`` is
+    torch's."""
+    from ohio_opt.rl import make_learner
 
     c = get_config(config)
-    cfg = SACConfig(network=network, seed=seed, batch_size=batch_size,
-                    reward_scale=reward_scale, discount=discount, temperature=temperature,
-                    head="tanh_gaussian", warmup_steps=warmup_steps,
-                    replay_capacity=replay_capacity, actor_learning_rate=learning_rate,
-                    critic_learning_rate=learning_rate, grad_clip_norm=grad_clip_norm,
-                    device=device)
     n_feat = SupplyChainEnv(c).observation_space["nodes"].shape[1]  # type: ignore[index]
-    return SAC(cfg, (c.n_nodes, n_feat), (c.n_nodes,), graph=rl_graph(c))
+    return make_learner(
+        "SAC", (c.n_nodes, n_feat), (c.n_nodes,), graph=rl_graph(c), network=network,
+        seed=seed, batch_size=batch_size, reward_scale=reward_scale, discount=discount,
+        temperature=temperature, head="tanh_gaussian", warmup_steps=warmup_steps,
+        replay_capacity=replay_capacity, actor_learning_rate=learning_rate,
+        critic_learning_rate=learning_rate, grad_clip_norm=grad_clip_norm, device=device)
 
 
 def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int, seed: int,
@@ -292,19 +293,19 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
     ``episodes`` a multiple of it) with the same one update per transition. The observation
     normaliser is fitted on random-action rollouts first (no dataset is used).
     ``validate(agent) -> float`` is scored every ``validate_every`` episodes (``SAC.train_online``;
-    the curve in ``agent.validation_curve``). Returns the agent and the return of every
-    training episode.
+    the curve in ``agent.validation_curve``). The loop is ``ohio_opt.rl.train_from_scratch``'s.
+    Returns the agent and the return of every training episode.
     """
+    from ohio_opt.rl import train_from_scratch
+
     if not (isinstance(episodes, int) and episodes >= 1):
         raise InputError(f"episodes must be a positive integer, got {episodes!r}.")
     c = get_config(config)
     ctrl = LPController(c) if hierarchical else None
     agent = make_sac(c, network, seed, warmup_steps=warmup_steps,
                      replay_capacity=episodes * c.episode_length, **options)
-    env = (online_env(c, agent, hierarchical, bounds) if num_envs == 1
-           else online_vector_env(c, agent, hierarchical, num_envs, bounds))
-    # train_online never refits the normaliser, so these statistics stay.
-    agent.normalizer.fit(random_observations(c, 4, seed + 10_000, ctrl))
-    returns = agent.train_online(env, episodes, seed=seed, progress=False, validate=validate,
-                                 validate_every=validate_every)
+    returns = train_from_scratch(
+        agent, lambda: online_env(c, agent, hierarchical, bounds), episodes, seed=seed,
+        observations=random_observations(c, 4, seed + 10_000, ctrl), num_envs=num_envs,
+        validate=validate, validate_every=validate_every)
     return agent, returns

@@ -60,7 +60,9 @@ feature that is constant at one station (e.g. idle vehicles under INF) by a floo
 standard deviation.
 
 **SAC online.** Both families are also trained online from scratch with ``ohio_opt.rl``'s
-SAC (:func:`make_sac`, :func:`train_sac`) in :func:`make_env`'s environment: the core's
+SAC (:func:`make_sac`: ``ohio_opt.rl.make_learner("SAC", ...)`` with this domain's
+settings; :func:`train_sac`: ``ohio_opt.rl.train_from_scratch``) in :func:`make_env`'s
+environment: the core's
 ``ohio_opt.envs.GoalConditionedEnv`` over the simulator with the agent's low-level map
 (OHIO: the goal shares through the rebalancing LP; E2E (shares): the edge shares through
 :class:`EdgeFlows`), under ``ohio_opt.envs.SupportActionEnv`` (``2 s - 1`` / ``2 p - 1``),
@@ -89,7 +91,8 @@ from ohio_opt.rl import (
     FineTuneSchedule,
     Graph,
     NetworkConfig,
-    SACConfig,
+    train_from_scratch,
+    vector_env,
 )
 from ohio_opt.rl import make_learner as build_learner
 from ohio_opt.rl.base import check_device
@@ -539,13 +542,13 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
         raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
     n = scenario.n_regions
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
-    cfg = SACConfig(discount=0.97, reward_scale=0.01, batch_size=s.batch_size, seed=seed,
-                    temperature=s.sac_temperature, network=_network(s),
-                    observation_statistics="feature", device=s.device,
-                    schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps)
     edges = None if kind == "OHIO" else scenario.edges
-    return SAC(cfg, (n, N_FEATURES), act_shape, graph=Graph(scenario.adjacency),
-               action_edges=edges)
+    return build_learner(  # type: ignore[return-value]
+        "SAC", (n, N_FEATURES), act_shape, graph=Graph(scenario.adjacency),
+        action_edges=edges, discount=0.97, reward_scale=0.01, batch_size=s.batch_size,
+        seed=seed, temperature=s.sac_temperature, network=_network(s),
+        observation_statistics="feature", device=s.device,
+        schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps)
 
 
 def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, seed: int,
@@ -592,11 +595,10 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     s = settings or AgentSettings()
     s = replace(s, batch_size=min(s.batch_size, warmup_steps))
     sac = make_sac(scenario, seed, settings=s, kind=kind, warmup_steps=warmup_steps)
-    sac.normalizer.fit(observations)
-    env = (make_env(kind, scenario, sac) if num_envs == 1
-           else make_vector_env(kind, scenario, sac, num_envs))
-    returns = sac.train_online(env, episodes, seed=seed * SEED_STRIDE + 1, progress=False,
-                               validate=validate, validate_every=validate_every)
+    returns = train_from_scratch(
+        sac, lambda: make_env(kind, scenario, sac), episodes, seed=seed * SEED_STRIDE + 1,
+        observations=observations, num_envs=num_envs, validate=validate,
+        validate_every=validate_every)
     return sac, np.asarray(returns, dtype=float)
 
 
@@ -670,14 +672,11 @@ def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
 def make_vector_env(kind: str, city: str | Scenario, learner: Any, num_envs: int
                     ) -> gym.vector.SyncVectorEnv:
     """``num_envs`` copies of :func:`make_env`'s environment stepped side by side
-    (gymnasium's ``SyncVectorEnv``) for ``SAC.train_online``: one forward pass acts for
-    all of them. Synchronous: on 2 cores the updates, not the simulator, take the time,
-    so worker processes would only compete with them."""
-    if not (isinstance(num_envs, int) and num_envs >= 1):
-        raise InputError(f"num_envs must be a positive integer, got {num_envs!r}.")
+    (``ohio_opt.rl.vector_env``, gymnasium's ``SyncVectorEnv``) for ``SAC.train_online``:
+    one forward pass acts for all of them. Synchronous: on 2 cores the updates, not the
+    simulator, take the time, so worker processes would only compete with them."""
     scenario = city if isinstance(city, Scenario) else VehicleRoutingEnv(city).scenario
-    return gym.vector.SyncVectorEnv([lambda: make_env(kind, scenario, learner)
-                                     for _ in range(num_envs)])
+    return vector_env(lambda: make_env(kind, scenario, learner), num_envs)
 
 
 def agent_returns(kind: str, learner: Any, city: str | Scenario, episodes: int, seed: int

@@ -71,3 +71,37 @@ def test_each_algorithm_is_built_with_its_overrides(name, overrides, config_clas
 def test_the_config_checks_still_apply():
     with pytest.raises(InputError, match="num_sampled_actions must be at least 1"):
         make_config("CQL", num_sampled_actions=0)
+
+
+def _small_sac(seed: int = 0):
+    return make_learner("SAC", (2,), (2,), network=SMALL, batch_size=8, warmup_steps=8,
+                        replay_capacity=200, seed=seed)
+
+
+def test_train_from_scratch_fits_the_normaliser_then_trains_online_as_by_hand():
+    import numpy as np
+    import torch
+
+    from ohio_opt.rl import pointmass as pm
+    from ohio_opt.rl import train_from_scratch, vector_env
+
+    stats = np.random.default_rng(0).normal(size=(50, 2))
+    helped = _small_sac()
+    returns = train_from_scratch(helped, pm.PointMassEnv, 2, seed=3, observations=stats)
+    by_hand = _small_sac()
+    by_hand.normalizer.fit(stats)
+    assert returns == by_hand.train_online(pm.PointMassEnv(), 2, seed=3, progress=False)
+    for got, want in zip(helped.actor.parameters(), by_hand.actor.parameters(), strict=True):
+        torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # Copies side by side: one vectorised env of num_envs sub-environments.
+    side = _small_sac()
+    assert len(train_from_scratch(side, pm.PointMassEnv, 4, seed=3, observations=stats,
+                                  num_envs=2)) == 4
+    assert vector_env(pm.PointMassEnv, 3).num_envs == 3
+    with pytest.raises(InputError, match="num_envs must be a positive integer"):
+        vector_env(pm.PointMassEnv, 0)
+    with pytest.raises(InputError, match="learns from a dataset"):
+        train_from_scratch(make_learner("BC", (2,), (2,)), pm.PointMassEnv, 1, seed=0,
+                           observations=stats)
+    with pytest.raises(InputError, match="updates already"):
+        train_from_scratch(helped, pm.PointMassEnv, 1, seed=0, observations=stats)
