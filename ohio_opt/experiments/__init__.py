@@ -41,7 +41,10 @@ A **domain** subclasses :class:`Domain`::
 and is named in the ``ohio_opt.domains`` entry-point group of its distribution
 (``my_domain = "my_pkg.experiment:DOMAIN"``); :func:`domain` and :func:`domains` look
 domains up, so this package never imports one. :meth:`Domain.cells` gives the grid at a
-preset, restricted to rows, columns and seeds.
+preset, restricted to rows, columns and seeds. A table of learners by family and
+algorithm (columns ``"OHIO IQL"``, ``"E2E SAC"``, a behaviour column) subclasses
+:class:`FamilyAlgorithmDomain`: its grid is read from the columns and ``run_cell`` hands a
+cell to ``run_behaviour``, ``run_online`` (SAC) or ``run_offline``.
 
 :meth:`Domain.run_cell` gets a :class:`CellContext`: ``checkpoint_dir`` (the cell's own
 folder under ``~/.cache/ohio-opt/experiments/<domain>/<preset>/<cell.id>/``, or under
@@ -88,6 +91,7 @@ from .domain import (
     CellOutcome,
     ClaimCheck,
     Domain,
+    FamilyAlgorithmDomain,
     cache_root,
     default_store,
     domain,
@@ -105,6 +109,7 @@ __all__ = [
     "Preset",
     "slug",
     "Domain",
+    "FamilyAlgorithmDomain",
     "CellContext",
     "CellOutcome",
     "ClaimCheck",

@@ -39,6 +39,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 __all__ = [
     "Domain",
+    "FamilyAlgorithmDomain",
     "CellContext",
     "CellOutcome",
     "ClaimCheck",
@@ -420,22 +421,65 @@ class Domain(ABC):
     def family_algorithm_grid(self, preset: Preset, seeds: Sequence[int],
                               single: Sequence[str] = ("behaviour",)) -> list[Cell]:
         """The grid of a table whose columns read ``"<family> <algorithm>"``
-        (``"OHIO IQL"``): every row × column × seed, in the table's order; a column named
-        in ``single`` (a behaviour policy's own score) is one cell of seed 0 whose family
-        and algorithm are the column's name."""
+        (``"OHIO IQL"``; the algorithm is the last word, so a family may have spaces:
+        ``"E2E (shares) IQL"``): every row × column × seed, in the table's order; a column
+        named in ``single`` (a behaviour policy's own score) is one cell of seed 0 whose
+        family and algorithm are the column's name."""
         out = []
         for row in self.rows:
             for column in self.columns:
                 if column in single:
                     out.append(self.cell(row, column, column, column, 0, preset))
                     continue
-                parts = column.split()
-                if len(parts) != 2:
+                parts = column.rsplit(" ", 1)
+                if len(parts) != 2 or not all(p.strip() for p in parts):
                     raise InputError(
                         f"{self.name}: column {column!r} is not '<family> <algorithm>'; "
                         f"name it so, list it in single=, or write the domain's own grid().")
                 out += [self.cell(row, column, parts[0], parts[1], s, preset) for s in seeds]
         return out
+
+
+class FamilyAlgorithmDomain(Domain):
+    """A table of learners by family and algorithm, as the network domains' tables are.
+
+    Columns read ``"<family> <algorithm>"`` (the family, such as ``E2E`` or ``OHIO``, then
+    a key of ``ohio_opt.rl.ALGORITHMS``; see :meth:`Domain.family_algorithm_grid`), and
+    the columns in :attr:`single` are a behaviour policy's own score, one cell each.
+    :meth:`run_cell` refuses a cell outside :attr:`~Domain.rows` × :attr:`~Domain.columns`
+    and hands the others to :meth:`run_behaviour` (a :attr:`single` column),
+    :meth:`run_online` (an algorithm that ``trains_online``: SAC) or :meth:`run_offline`
+    (one trained on a dataset), which a subclass implements.
+    """
+
+    single: tuple[str, ...] = ("behaviour",)
+
+    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
+        return self.family_algorithm_grid(preset, seeds, self.single)
+
+    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
+        if cell.dataset not in self.rows or cell.column not in self.columns:
+            raise InputError(f"{self.name} has no cell ({cell.dataset!r}, {cell.column!r}); "
+                             f"rows {list(self.rows)}, columns {list(self.columns)}.")
+        if cell.column in self.single:
+            return self.run_behaviour(cell, context)
+        from ohio_opt.rl import algorithm_class
+
+        if algorithm_class(cell.algorithm).trains_online:
+            return self.run_online(cell, context)
+        return self.run_offline(cell, context)
+
+    @abstractmethod
+    def run_behaviour(self, cell: Cell, context: CellContext) -> CellOutcome:
+        """Score the behaviour policy of a :attr:`single` column."""
+
+    @abstractmethod
+    def run_online(self, cell: Cell, context: CellContext) -> CellOutcome:
+        """Train (online, from scratch) and evaluate the learner of an online algorithm."""
+
+    @abstractmethod
+    def run_offline(self, cell: Cell, context: CellContext) -> CellOutcome:
+        """Train (on the row's dataset) and evaluate the learner of an offline algorithm."""
 
 
 _REGISTERED: dict[str, Domain] = {}

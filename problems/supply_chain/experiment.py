@@ -68,7 +68,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -77,7 +76,15 @@ import numpy as np
 
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import normalised_score
-from ohio_opt.experiments import Cell, CellContext, CellOutcome, ClaimCheck, Domain, Preset, slug
+from ohio_opt.experiments import (
+    Cell,
+    CellContext,
+    CellOutcome,
+    ClaimCheck,
+    FamilyAlgorithmDomain,
+    Preset,
+    slug,
+)
 from ohio_opt.experiments.claims import (
     FAILS,
     HOLDS,
@@ -163,8 +170,9 @@ PRESETS = {
 }
 
 
-class SupplyChainDomain(Domain):
-    """Table 5 of the paper as a grid of cells (see the module docstring)."""
+class SupplyChainDomain(FamilyAlgorithmDomain):
+    """Table 5 of the paper as a grid of cells (see the module docstring); the cells of a
+    column run as ``FamilyAlgorithmDomain`` dispatches them."""
 
     name = "supply_chain"
     paper_table = TABLE5
@@ -175,16 +183,12 @@ class SupplyChainDomain(Domain):
                      "evaluation demand paths (the research code's environment).")
     spread = "seeds"
 
-    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
-        return self.family_algorithm_grid(preset, seeds)
-
     # ------------------------------------------------------------------ one cell
-    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
-        if cell.dataset not in ROWS or cell.column not in COLUMNS:
-            raise InputError(f"supply_chain has no cell ({cell.dataset!r}, {cell.column!r}); "
-                             f"rows {list(ROWS)}, columns {list(COLUMNS)}.")
+    def _evaluation(self, cell: Cell, context: CellContext) -> tuple[str, Any, Any, Any]:
+        """The cell's variant, test configuration, evaluation demand paths and the
+        MPC-Oracle's returns on them (shared by the row's cells)."""
         variant = str(dict(cell.options).get("variant", "research_code"))
-        train_name, behaviour, test_name = ROWS[cell.dataset]
+        test_name = ROWS[cell.dataset][2]
         b = context.budget
         test = _config(test_name, variant, b)
         demand = sample_demands(test, int(b["eval_episodes"]), EVAL_SEED)
@@ -192,16 +196,28 @@ class SupplyChainDomain(Domain):
             ("oracle", variant, test_name, int(b["eval_episodes"]), EVAL_SEED,
              test.unshippable_penalty),
             lambda: evaluate(test, behaviour_policy(test, "mpc_oracle"), demand=demand).returns)
-        reference = float(np.mean(oracle))
-        if cell.column == "behaviour":
-            res = evaluate(test, behaviour_policy(test, behaviour), demand=demand)
-            return CellOutcome(scores=res.returns.tolist(), reference=reference,
-                               violations=_violations(res), learner=False,
-                               budget={"variant": variant, "policy": behaviour,
-                                       "unshippable_penalty": test.unshippable_penalty})
-        from ohio_opt.rl import algorithm_class
+        return variant, test, demand, oracle
 
-        family, online = cell.family, algorithm_class(cell.algorithm).trains_online
+    def run_behaviour(self, cell: Cell, context: CellContext) -> CellOutcome:
+        variant, test, demand, oracle = self._evaluation(cell, context)
+        behaviour = ROWS[cell.dataset][1]
+        res = evaluate(test, behaviour_policy(test, behaviour), demand=demand)
+        return CellOutcome(scores=res.returns.tolist(), reference=float(np.mean(oracle)),
+                           violations=_violations(res), learner=False,
+                           budget={"variant": variant, "policy": behaviour,
+                                   "unshippable_penalty": test.unshippable_penalty})
+
+    def run_online(self, cell: Cell, context: CellContext) -> CellOutcome:
+        return self._learner_cell(cell, context, online=True)
+
+    def run_offline(self, cell: Cell, context: CellContext) -> CellOutcome:
+        return self._learner_cell(cell, context, online=False)
+
+    def _learner_cell(self, cell: Cell, context: CellContext, online: bool) -> CellOutcome:
+        variant, test, demand, oracle = self._evaluation(cell, context)
+        reference = float(np.mean(oracle))
+        train_name, behaviour, test_name = ROWS[cell.dataset]
+        family = cell.family
         if online:
             policy_of, metrics, used = self._sac(cell, context, variant, train_name)
         else:

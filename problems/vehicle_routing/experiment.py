@@ -53,18 +53,16 @@ for a GPU, ``--device cuda``). Every size is in the stored record.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from ohio_opt.errors import InputError
 from ohio_opt.experiments import (
     Cell,
     CellContext,
     CellOutcome,
     ClaimCheck,
-    Domain,
+    FamilyAlgorithmDomain,
     Preset,
     slug,
 )
@@ -127,8 +125,11 @@ PRESETS = {
 }
 
 
-class VehicleRoutingDomain(Domain):
-    """Table 4 of the paper as a grid of cells (see the module docstring)."""
+class VehicleRoutingDomain(FamilyAlgorithmDomain):
+    """Table 4 of the paper as a grid of cells (see the module docstring); a column reads
+    ``"<family> <algorithm>"`` with the algorithm its last word (``"E2E (shares) IQL"``:
+    family ``"E2E (shares)"``), the behaviour column is one cell of seed 0, and the cells
+    run as ``FamilyAlgorithmDomain`` dispatches them."""
 
     name = "vehicle_routing"
     paper_table = TABLE4
@@ -139,46 +140,40 @@ class VehicleRoutingDomain(Domain):
                      "mean profit on the same evaluation episodes (MPC-Oracle T = 6).")
     spread = "seeds"
 
-    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
-        """Every row x column x seed; a column reads ``"<family> <algorithm>"`` with the
-        algorithm its last word (``"E2E (shares) IQL"``: family ``"E2E (shares)"``); the
-        behaviour column is one cell of seed 0."""
-        out = []
-        for row in self.rows:
-            for column in self.columns:
-                if column == "behaviour":
-                    out.append(self.cell(row, column, column, column, 0, preset))
-                    continue
-                family, algo = column.rsplit(" ", 1)
-                out += [self.cell(row, column, family, algo, s, preset) for s in seeds]
-        return out
-
     # ------------------------------------------------------------------ one cell
-    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
-        if cell.dataset not in ROWS or cell.column not in COLUMNS:
-            raise InputError(f"vehicle_routing has no cell ({cell.dataset!r}, "
-                             f"{cell.column!r}); rows {list(ROWS)}, columns {list(COLUMNS)}.")
+    def _reference(self, cell: Cell, context: CellContext
+                   ) -> tuple[str, str, Any, int, float]:
+        """The row's city, behaviour policy and scenario, the evaluation episodes and the
+        oracle's mean profit on them (shared by the row's cells)."""
         city, policy = ROWS[cell.dataset]
-        b = context.budget
-        episodes = int(b["eval_episodes"])
+        episodes = int(context.budget["eval_episodes"])
         sc = load_scenario(city)
         oracle = context.shared(
             ("oracle", city, episodes, EVAL_SEED, CITIES[city].step_minutes),
             lambda: [s.profit for s in evaluate_policy(sc, "oracle", episodes, EVAL_SEED)])
-        reference = float(np.mean(oracle))
-        if cell.column == "behaviour":
-            stats = evaluate_policy(sc, policy, episodes, EVAL_SEED)
-            return CellOutcome(scores=[s.profit for s in stats], reference=reference,
-                               learner=False,
-                               metrics={"served": float(np.mean(
-                                   [s.served / max(s.requests, 1) for s in stats]))},
-                               budget={"policy": policy, "eval_episodes": episodes})
-        from ohio_opt.rl import algorithm_class
+        return city, policy, sc, episodes, float(np.mean(oracle))
 
-        if algorithm_class(cell.algorithm).trains_online:
-            scores, metrics, used = self._sac(cell, context, city)
-        else:
-            scores, metrics, used = self._offline(cell, context, city, policy)
+    def run_behaviour(self, cell: Cell, context: CellContext) -> CellOutcome:
+        _, policy, sc, episodes, reference = self._reference(cell, context)
+        stats = evaluate_policy(sc, policy, episodes, EVAL_SEED)
+        return CellOutcome(scores=[s.profit for s in stats], reference=reference,
+                           learner=False,
+                           metrics={"served": float(np.mean(
+                               [s.served / max(s.requests, 1) for s in stats]))},
+                           budget={"policy": policy, "eval_episodes": episodes})
+
+    def run_online(self, cell: Cell, context: CellContext) -> CellOutcome:
+        city, _, _, episodes, reference = self._reference(cell, context)
+        return self._outcome(*self._sac(cell, context, city), reference, episodes)
+
+    def run_offline(self, cell: Cell, context: CellContext) -> CellOutcome:
+        city, policy, _, episodes, reference = self._reference(cell, context)
+        return self._outcome(*self._offline(cell, context, city, policy), reference,
+                             episodes)
+
+    @staticmethod
+    def _outcome(scores: list[float], metrics: dict[str, Any], used: dict[str, Any],
+                 reference: float, episodes: int) -> CellOutcome:
         curve = metrics.pop("validation_curve")
         return CellOutcome(scores=scores, reference=reference, metrics=metrics,
                            validation_curve=curve, learner=True,

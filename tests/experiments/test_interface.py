@@ -261,3 +261,43 @@ def test_family_algorithm_grid_reads_the_columns():
 
     with pytest.raises(InputError, match="not '<family> <algorithm>'"):
         Unnamed().family_algorithm_grid(Unnamed.presets["quick"], (0,))
+
+
+def test_a_family_algorithm_domain_dispatches_cells_by_column_and_algorithm():
+    from ohio_opt.errors import InputError
+    from ohio_opt.experiments import Cell, CellOutcome, FamilyAlgorithmDomain, Options, Preset
+
+    class Table(FamilyAlgorithmDomain):
+        name = "family_demo"
+        rows = ("A",)
+        columns = ("behaviour", "OHIO IQL", "E2E (shares) SAC")
+        presets = {"quick": Preset("quick", {}, seeds=(0, 1))}
+
+        def run_behaviour(self, cell, context):
+            return CellOutcome(scores=[1.0])
+
+        def run_online(self, cell, context):
+            return CellOutcome(scores=[2.0])
+
+        def run_offline(self, cell, context):
+            return CellOutcome(scores=[3.0])
+
+    dom = Table()
+    cells = dom.cells("quick")
+    assert [(c.column, c.family, c.algorithm, c.seed) for c in cells] == [
+        ("behaviour", "behaviour", "behaviour", 0), ("OHIO IQL", "OHIO", "IQL", 0),
+        ("OHIO IQL", "OHIO", "IQL", 1), ("E2E (shares) SAC", "E2E (shares)", "SAC", 0),
+        ("E2E (shares) SAC", "E2E (shares)", "SAC", 1)]
+    assert [dom.run_cell(c, None).scores for c in cells[:4]] == [[1.0], [3.0], [3.0], [2.0]]
+    stray = Cell("family_demo", "B", "OHIO IQL", "OHIO", "IQL", 0, "quick", Options({}))
+    with pytest.raises(InputError, match=r"family_demo has no cell \('B', 'OHIO IQL'\)"):
+        dom.run_cell(stray, None)
+
+    class Incomplete(FamilyAlgorithmDomain):
+        name = "family_incomplete"
+
+        def run_behaviour(self, cell, context):
+            return CellOutcome(scores=[1.0])
+
+    with pytest.raises(TypeError, match="run_offline"):
+        Incomplete()
