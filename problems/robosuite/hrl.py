@@ -202,10 +202,7 @@ def train_low_level(trajectories: Trajectories, kind: str, seed: int, steps: int
     y = np.clip(torques / _LIMITS, -1.0, 1.0)
     train = ~test
     net = BC(config, x.shape[1:], y.shape[1:])
-    m = int(train.sum())
-    net.fit({"observations": x[train], "actions": y[train], "rewards": np.zeros(m),
-             "next_observations": x[train], "terminals": np.zeros(m, dtype=bool),
-             "timeouts": np.zeros(m, dtype=bool)}, steps, progress=False)
+    net.fit({"observations": x[train], "actions": y[train]}, steps, progress=False)
     low.net = net
     rows = test if test.any() else train
     return low, low_level_fit(low, trajectories.observations[rows], goals[rows], torques[rows])
