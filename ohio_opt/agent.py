@@ -321,10 +321,11 @@ class HierarchicalAgent:
 
         Reads the horizon, ``state_fn`` and ``params_fn`` from ``hierarchy`` and the goal
         bounds from ``dataset`` (the high-level dataset the policy learnt from), else from
-        the hierarchy. The hierarchy's functions are batched: at a step they receive the
-        observation as a batch of one (``(1, *observation_shape)``, and the ``info``
-        with a leading axis of one on each numeric value), or the whole batch with
-        ``batched=True``.
+        the hierarchy. The params are read at each window's first step and held for the
+        window (``hold_params``), as ``relabel`` reads them at the window's start. The
+        hierarchy's functions are batched: at a step they receive the observation as a
+        batch of one (``(1, *observation_shape)``, and the ``info`` with a leading axis of
+        one on each numeric value), or the whole batch with ``batched=True``.
 
         Parameters
         ----------
@@ -390,7 +391,8 @@ class HierarchicalAgent:
                     goal_low=None if bounds is None else bounds[0],
                     goal_high=None if bounds is None else bounds[1],
                     params_fn=hierarchy.params_fn, action_low=action_low,
-                    action_high=action_high, deterministic=deterministic, batched=batched)
+                    action_high=action_high, deterministic=deterministic, batched=batched,
+                    hold_params=hierarchy.params_fn is not None)
         agent._rows_of_one = not batched
         return agent
 

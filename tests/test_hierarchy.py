@@ -162,6 +162,22 @@ def test_the_agent_from_the_hierarchy_acts_as_the_one_built_by_hand():
     assert np.all(agent.goal >= high.goal_low) and np.all(agent.goal <= high.goal_high)
 
 
+def test_the_agent_holds_the_windows_params_as_relabel_reads_them():
+    """relabel reads the params at a window's first row; the agent deploys the controller
+    with those params for the whole window, whatever params_fn says at later steps."""
+    data = trajectories()
+    h = hierarchy()
+    high = oo.relabel(data, h, progress=False)
+    agent = oo.HierarchicalAgent.from_hierarchy(h, Policy(), dataset=high)
+    rng = np.random.default_rng(1)
+    offsets = rng.normal(size=(2 * HORIZON, 2))  # a new offset at every step
+    for i in range(2 * HORIZON):
+        obs = data.observations[i]
+        action = agent.step(obs, {"offset": offsets[i]})
+        held = offsets[i - i % HORIZON]
+        np.testing.assert_allclose(action, K @ (obs[:2] - agent.goal) + held, atol=1e-12)
+
+
 def test_a_trained_learner_deploys_from_the_hierarchy_and_its_dataset():
     from ohio_opt.rl import BC, BCConfig
 
