@@ -41,7 +41,10 @@ __all__ = [
     "REACHER_R",
     "ReacherLQR",
     "batched_riccati_gains",
+    "symbolic_riccati_gains",
     "lqr_policies",
+    "lqr_window_policy",
+    "clip_mask",
     "linear_dynamics",
     "gain_params",
 ]
@@ -129,6 +132,120 @@ def batched_riccati_gains(
         P = (P + np.swapaxes(P, 1, 2)) / 2
         gains[:, t] = K
     return gains
+
+
+def symbolic_riccati_gains(
+    A: Any, B: Any, Q: Any, R: Any, horizon: int, terminal: Any = None
+) -> list[Any]:
+    """The gains of :func:`batched_riccati_gains` as CasADi expressions of ``A``, ``B``,
+    ``Q``, ``R``: differentiable in the cost weights (what calibrating them needs).
+
+    Parameters
+    ----------
+    A : (ns, ns) casadi matrix
+    B : (ns, na) casadi matrix
+    Q : (ns,) diagonal or (ns, ns) casadi matrix
+    R : (na,) diagonal or (na, na) casadi matrix
+    horizon : int
+    terminal : optional
+        Terminal cost, default ``Q``.
+
+    Returns
+    -------
+    list of ``horizon`` (na, ns) expressions
+        ``K_t`` of ``a_t = K_t (x_t - z)``; scaling ``Q``, ``R`` (and ``terminal``) by one
+        factor leaves them unchanged.
+    """
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise DeclarationError(f"horizon must be a positive integer, got {horizon!r}.")
+
+    def square(m: Any, n: int, name: str) -> Any:
+        if m.shape == (n, n):
+            return m
+        if m.shape in ((n, 1), (1, n)):
+            return ca.diag(m)
+        raise DeclarationError(f"{name} must be a ({n},) diagonal or ({n}, {n}) matrix, got "
+                               f"shape {m.shape}.")
+
+    ns, na = A.shape[0], B.shape[1]
+    if A.shape != (ns, ns) or B.shape[0] != ns:
+        raise DeclarationError(f"A must be square and B have its rows, got {A.shape} and "
+                               f"{B.shape}.")
+    Q_ = square(Q, ns, "Q")
+    R_ = square(R, na, "R")
+    P = Q_ if terminal is None else square(terminal, ns, "terminal")
+    gains: list[Any] = [None] * horizon
+    for t in range(horizon - 1, -1, -1):
+        BtP = ca.mtimes(B.T, P)
+        K = -ca.solve(R_ + ca.mtimes(BtP, B), ca.mtimes(BtP, A))
+        P = Q_ + ca.mtimes(ca.mtimes(A.T, P), A + ca.mtimes(B, K))
+        P = (P + P.T) / 2
+        gains[t] = K
+    return gains
+
+
+def lqr_window_policy(
+    horizon: int = REACHER_HORIZON,
+    *,
+    n_state: int = 4,
+    n_action: int = 2,
+    action_limit: float = ACTION_LIMIT,
+    log_costs: bool = False,
+) -> ExplicitPolicy:
+    """The LQR over a whole window, its gains symbolic in the cost weights ``Q`` and ``R``.
+
+    The declaration that calibrating the costs needs: the window's observed states and
+    actions at every step, not only its end state (from the start and end state alone the
+    goal fits the end state exactly under any cost, so no cost is identifiable).
+
+    - state: the window's states ``x_0 … x_{T-1}`` stacked, ``(T*ns,)``;
+    - goal: ``z`` ``(ns,)``;
+    - action: ``a_0 … a_{T-1}`` stacked, ``(T*na,)``, with ``a_t = K_t(A, B, Q, R)(x_t - z)``
+      clipped to ``±action_limit`` where the param ``clip_mask`` is 1
+      (:func:`clip_mask`: where the logged action sits at its limit; elsewhere the law is
+      linear, which has the same exact solutions without the clip's flat regions);
+    - params, in order: ``A`` ``(ns, ns)`` and ``B`` ``(ns, na)`` (the linearisation at
+      ``x_0``, per window, as the controller computes its gains), ``clip_mask``
+      ``(T*na,)``, and the cost diagonals ``Q`` ``(ns,)`` (also the terminal cost) and
+      ``R`` ``(na,)``, which ``oo.calibrate(..., parameters=["Q", "R"])`` estimates.
+
+    :meth:`ReacherLQR.window_params` gives the states and the per-window params from
+    logged windows. The common scale of ``Q`` and ``R`` leaves the gains unchanged, so it
+    is never identifiable.
+
+    ``log_costs=True`` declares the natural logarithms of the weights instead, params
+    ``log_Q`` and ``log_R``: every weight stays positive, a factor is a step of the same
+    size whatever the weight, and the common scale is the fixed direction of equal
+    log-weights.
+    """
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        raise DeclarationError(f"horizon must be a positive integer, got {horizon!r}.")
+    xs = ca.SX.sym("window_states", horizon * n_state)
+    z = ca.SX.sym("z", n_state)
+    A = ca.SX.sym("A", n_state, n_state)
+    B = ca.SX.sym("B", n_state, n_action)
+    mask = ca.SX.sym("clip_mask", horizon * n_action)
+    if log_costs:
+        Q_param, R_param = ca.SX.sym("log_Q", n_state), ca.SX.sym("log_R", n_action)
+        Q, R = ca.exp(Q_param), ca.exp(R_param)
+    else:
+        Q_param = Q = ca.SX.sym("Q", n_state)
+        R_param = R = ca.SX.sym("R", n_action)
+    gains = symbolic_riccati_gains(A, B, Q, R, horizon)
+    actions = []
+    for t, K in enumerate(gains):
+        u = ca.mtimes(K, xs[t * n_state:(t + 1) * n_state] - z)
+        m = mask[t * n_action:(t + 1) * n_action]
+        clipped = ca.fmin(ca.fmax(u, -action_limit), action_limit)
+        actions.append(m * clipped + (1 - m) * u)
+    return ExplicitPolicy(state=xs, goal=z, action=ca.vertcat(*actions),
+                          params=[A, B, mask, Q_param, R_param])
+
+
+def clip_mask(actions: Any, action_limit: float = ACTION_LIMIT) -> np.ndarray:
+    """1.0 where a logged action sits at ``±action_limit`` (the clip was active), else 0."""
+    a = np.asarray(actions, dtype=float)
+    return (np.abs(a) >= action_limit * (1.0 - 1e-12)).astype(float)
 
 
 def lqr_policies(
@@ -264,6 +381,42 @@ class ReacherLQR:
     def gains_at(self, states: Any) -> np.ndarray:
         """Gains of windows starting at ``(N, 4)`` states, from the true linearisation."""
         return self.gains(*self.linearise(states))
+
+    def window_params(self, states: Any, actions: Any
+                      ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Logged windows as :func:`lqr_window_policy` reads them.
+
+        Parameters
+        ----------
+        states : (N, T, 4)
+            The controller states at every step of each window (``T = horizon``).
+        actions : (N, T, 2)
+            The logged actions.
+
+        Returns
+        -------
+        (window states (N, T*4), params {"A", "B", "clip_mask"})
+            ``A``, ``B`` the linearisation at each window's first state; the costs ``Q``,
+            ``R`` are not included (they are calibrated, or see :meth:`cost_params`).
+        """
+        x = np.asarray(states, dtype=float)
+        a = np.asarray(actions, dtype=float)
+        ns, na = self.dynamics.n_state, self.dynamics.n_action
+        if x.ndim != 3 or x.shape[1:] != (self.horizon, ns):
+            raise InputError(f"states must have shape (N, {self.horizon}, {ns}), got "
+                             f"{x.shape}.")
+        if a.shape != (x.shape[0], self.horizon, na):
+            raise InputError(f"actions must have shape ({x.shape[0]}, {self.horizon}, {na}), "
+                             f"got {a.shape}.")
+        A, B = self.linearise(x[:, 0])
+        n = x.shape[0]
+        return x.reshape(n, -1), {"A": A, "B": B,
+                                  "clip_mask": clip_mask(a.reshape(n, -1))}
+
+    def cost_params(self, n: int) -> dict[str, np.ndarray]:
+        """``{"Q": (n, 4), "R": (n, 2)}``: this controller's costs for ``n`` windows."""
+        return {"Q": np.tile(np.asarray(self.Q, dtype=float), (n, 1)),
+                "R": np.tile(np.asarray(self.R, dtype=float), (n, 1))}
 
     @staticmethod
     def act(states: Any, goals: Any, gains_t: Any) -> np.ndarray:

@@ -7,6 +7,8 @@
 - ``inverses``: the analytic, regularised analytic and numerical inverses of the LQR
   through ``derive_inverse``, with the true or a learned model; relabelling; the
   Observed-State baseline.
+- ``calibration``: the LQR's cost weights estimated from logged windows with every
+  window's goal (``oo.calibrate`` on the window's actions; the common scale unidentified).
 - ``learned_model``: ``ohio_opt.rl.dynamics``'s MLP ``x -> (A(x), B(x))`` fitted on
   reacher data (imports torch through ``ohio_opt.rl``; imported on demand).
 - ``experiment``: the paper's Table 1 (BC per column, evaluation, normalised scores), from
@@ -18,6 +20,7 @@
   does with it, deployment).
 """
 
+from .calibration import calibrate_lqr, lqr_windows
 from .collect import collect, episode_returns, episode_seeds, rollout
 from .env import (
     EPISODE_STEPS,
@@ -75,4 +78,6 @@ __all__ = [
     "observed_state_dataset",
     "reacher_inverse",
     "relabel_reacher",
+    "calibrate_lqr",
+    "lqr_windows",
 ]
