@@ -99,8 +99,8 @@ def calibrate_lqr(
         its values.
     parameters
         The blocks calibrated, of :data:`COST_BLOCKS`. Both (the default): their common
-        scale is unidentified (reported in ``result.unidentified``, with an
-        ``IdentifiabilityWarning``) and stays near ``initial``'s.
+        scale is unidentified (reported in ``result.unidentified``) and held at
+        ``initial``'s (see Returns).
     max_windows
         Calibrate on this many windows, evenly spaced (default all).
     max_factor

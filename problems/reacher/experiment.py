@@ -28,6 +28,14 @@ velocity)`` to the goal relative to the window's start state scaled by ``GOAL_BO
 on reacher; its code calls only the BC update, so BC it is here (mean squared error on a
 tanh head; the research code maximises a Gaussian likelihood).
 
+Controller (``TableConfig.controller``). ``"given"`` (the default, the paper's): each
+row inverts its stated controller, ×10 on E2E-10C and E2E-10S. ``"calibrated"``: the
+row's costs, from its stated ones, are calibrated on the LQR's own logs (the HR dataset:
+every action of :data:`CALIBRATION_WINDOWS` windows, :func:`calibrated_controller`), and
+the row inverts (and under ``deploy="row"`` deploys) the calibrated controller; the
+calibration is in the record's ``metrics["calibration"]``. Only the costs' ratios are
+identifiable, which are all the gains depend on.
+
 Normalisation (see ``normalisers``). A record's ``reference`` is the online SAC agent's
 deterministic return on the cell's own 30 evaluation resets (``"agent"``, the paper's
 "score / online RL performance"; with the scripted experts, the scripted expert without
@@ -90,6 +98,7 @@ from ohio_opt.experiments.convergence import VALIDATION_POINTS, validation_inter
 from ohio_opt.models.reacher_lqr import ReacherLQR
 from ohio_opt.problems.paper import TABLE1
 
+from .calibration import calibrate_lqr
 from .collect import collect, episode_returns, episode_seeds, rollout
 from .env import controller_state
 from .experts import (
@@ -118,6 +127,9 @@ __all__ = [
     "TableConfig",
     "DEPLOY",
     "POLICY_INPUTS",
+    "CONTROLLERS",
+    "CALIBRATION_WINDOWS",
+    "calibrated_controller",
     "ABSOLUTE_GOAL_BOUNDS",
     "goal_targets",
     "source_of_row",
@@ -168,6 +180,13 @@ VALIDATION_SEED_OFFSET = 2000
 DEPLOY = ("true", "row")
 #: What BC learns from and to; the first is the default (the module's text).
 POLICY_INPUTS = ("raw", "features")
+#: The controller a row inverts: ``"given"`` (the default, the paper's: ×10 on the
+#: misspecified rows) or ``"calibrated"`` (the row's costs calibrated on the LQR's logs,
+#: :func:`calibrated_controller`).
+CONTROLLERS = ("given", "calibrated")
+#: Windows of the hierarchical dataset the ``"calibrated"`` controller is fitted on at most
+#: (evenly spaced; all when fewer).
+CALIBRATION_WINDOWS = 1000
 _PI, _V_A, _V_R = 4 * np.pi, 20.0, 15.0
 #: The research code's bounds of the absolute goals per inverse (its ``act_limit``:
 #: ``4π`` for the numerical inverse's goals, ``(4π, 4π, 4π, 20)`` for the analytic's,
@@ -218,6 +237,14 @@ class TableConfig:
     """``"raw"``: BC from the raw observation to absolute goals (the research code's);
     ``"features"``: from :func:`policy_features` to goals relative to the window's start."""
 
+    controller: str = "given"
+    """``"given"``: each row inverts its stated controller (the paper's LQR, ×10 on
+    E2E-10C / E2E-10S); ``"calibrated"``: the row's costs calibrated on the LQR's own logs
+    (:func:`calibrated_controller`), which it then inverts (and deploys under
+    ``deploy="row"``)."""
+    calibration_windows: int = CALIBRATION_WINDOWS
+    """Windows of the HR dataset the ``"calibrated"`` controller is fitted on, at most."""
+
     def __post_init__(self) -> None:
         for name, given, known in (("rows", self.rows, ROWS), ("columns", self.columns, COLUMNS)):
             unknown = [v for v in given if v not in known]
@@ -232,6 +259,14 @@ class TableConfig:
         if self.policy_input not in POLICY_INPUTS:
             raise InputError(f"policy_input must be one of {POLICY_INPUTS}, got "
                              f"{self.policy_input!r}.")
+        if self.controller not in CONTROLLERS:
+            raise InputError(f"controller must be one of {CONTROLLERS}, got "
+                             f"{self.controller!r}.")
+        if (isinstance(self.calibration_windows, bool)
+                or not isinstance(self.calibration_windows, int)
+                or self.calibration_windows < 1):
+            raise InputError(f"calibration_windows must be a positive integer, got "
+                             f"{self.calibration_windows!r}.")
 
 
 def table_cells(cfg: TableConfig) -> list[tuple[str, str]]:
@@ -252,6 +287,31 @@ def deployed_controller(row: str, deploy: str = "true") -> ReacherLQR:
     if deploy not in DEPLOY:
         raise InputError(f"deploy must be one of {DEPLOY}, got {deploy!r}.")
     return ReacherLQR() if deploy == "true" else controller_for_row(row)
+
+
+def calibrated_controller(row: str, hr_data: Any,
+                          windows: int = CALIBRATION_WINDOWS) -> tuple[ReacherLQR, dict[str, Any]]:
+    """The row's controller with its costs calibrated on the LQR's own logs.
+
+    ``calibrate_lqr`` on (at most ``windows`` evenly spaced) windows of ``hr_data``, the
+    hierarchical dataset: the expert's goals tracked by the paper's LQR, every action
+    logged (the E2E rows' dataset is the flat expert's, not an LQR's), starting from
+    :func:`controller_for_row` (×10 on E2E-10C / E2E-10S). The gains come from the true
+    linearisation at each window's start, as the logging controller's did. Only the
+    ratios of the costs are identifiable; their common scale stays that of the row's
+    costs (it does not change the gains). Returns the controller and a summary (costs,
+    relative standard deviations, rank, the unidentified direction, windows, seconds).
+    """
+    start = controller_for_row(row)
+    t = time.perf_counter()
+    lqr, result = calibrate_lqr(hr_data, start, max_windows=windows)
+    return lqr, {"start": {"Q": list(start.Q), "R": list(start.R)},
+                 "Q": list(lqr.Q), "R": list(lqr.R),
+                 "relative_std": dict(zip(result.names, map(float, result.theta_std),
+                                          strict=True)),
+                 "rank": result.rank, "unidentified": list(result.unidentified),
+                 "windows": len(result.goals), "converged": result.converged,
+                 "cost": float(result.cost), "seconds": time.perf_counter() - t}
 
 
 def _bounds(method: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -392,20 +452,22 @@ def source_of_row(row: str) -> str:
 #: ``"raw"``). ``paper-s0`` is ``paper`` for BC seed 0 alone; ``paper-features`` is
 #: ``paper`` with the project's first choices (``deploy`` ``"row"``, ``policy_input``
 #: ``"features"``), what the stored Table 1 records ran, and ``paper-s0-features`` that
-#: for seed 0: one row run both ways.
+#: for seed 0: one row run both ways. ``quick-calibrated`` and ``paper-calibrated`` are
+#: ``quick`` and ``paper`` with ``controller`` ``"calibrated"`` (each row inverts its costs
+#: calibrated on the HR dataset's windows; run them with ``--rows E2E-10C E2E-10S`` to
+#: set the misspecified rows with calibrated costs beside the paper's).
 _PAPER = {"experts": "sac", "episodes": 250, "eval_episodes": 30, "bc_steps": 5000,
           "bc_batch_size": 256, "cells": "paper", "model_epochs": LearnedModelConfig().epochs,
           "model_transitions": 20_000, "validation_episodes": 5, "deploy": "true",
           "policy_input": "raw"}
+_QUICK = {"experts": "scripted", "episodes": 2, "eval_episodes": 2, "bc_steps": 100,
+          "bc_batch_size": 256, "cells": "all", "model_epochs": 3, "model_transitions": 1000,
+          # A 1,000-step rollout costs seconds: two points (too few to judge convergence)
+          # keep the smoke run short.
+          "validation_episodes": 1, "validation_points": 2, "deploy": "true",
+          "policy_input": "raw"}
 PRESETS = {
-    "quick": Preset("quick", {"experts": "scripted", "episodes": 2, "eval_episodes": 2,
-                              "bc_steps": 100, "bc_batch_size": 256, "cells": "all",
-                              "model_epochs": 3, "model_transitions": 1000,
-                              # A 1,000-step rollout costs seconds: two points (too few
-                              # to judge convergence) keep the smoke run short.
-                              "validation_episodes": 1, "validation_points": 2,
-                              "deploy": "true", "policy_input": "raw"},
-                    seeds=(0,), description="smoke run: seconds per cell"),
+    "quick": Preset("quick", dict(_QUICK), seeds=(0,), description="smoke run: seconds per cell"),
     "reduced": Preset("reduced", {"experts": "scripted", "episodes": 50, "eval_episodes": 30,
                                   "bc_steps": 5000, "bc_batch_size": 256, "cells": "all",
                                   "model_epochs": LearnedModelConfig().epochs,
@@ -420,6 +482,14 @@ PRESETS = {
         "paper-features", {**_PAPER, "deploy": "row", "policy_input": "features"},
         seeds=(0, 1, 2), description="the paper preset with the row's controller and "
         "policy features (the project's first choices)"),
+    "quick-calibrated": Preset(
+        "quick-calibrated", {**_QUICK, "controller": "calibrated"}, seeds=(0,),
+        description="quick with each row's costs calibrated on the LQR's logs"),
+    "paper-calibrated": Preset(
+        "paper-calibrated", {**_PAPER, "controller": "calibrated",
+                             "calibration_windows": CALIBRATION_WINDOWS},
+        seeds=(0, 1, 2), description="the paper preset with each row's costs calibrated "
+        "on the LQR's logs (the HR dataset) instead of the given ones"),
     "paper-s0-features": Preset(
         "paper-s0-features", {**_PAPER, "deploy": "row", "policy_input": "features"},
         seeds=(0,), description="paper-s0 with the row's controller and policy features"),
@@ -437,7 +507,9 @@ def config_of(preset: Preset, expert_dir: str | None = None) -> TableConfig:
         learned_model=LearnedModelConfig(epochs=int(preset["model_epochs"]),
                                          max_transitions=int(preset["model_transitions"])),
         deploy=str(budget.get("deploy", DEPLOY[0])),
-        policy_input=str(budget.get("policy_input", POLICY_INPUTS[0])))
+        policy_input=str(budget.get("policy_input", POLICY_INPUTS[0])),
+        controller=str(budget.get("controller", CONTROLLERS[0])),
+        calibration_windows=int(budget.get("calibration_windows", CALIBRATION_WINDOWS)))
 
 
 #: The normalisers of a Table 1 record (its ``metrics["normalisers"]``); the first is the
@@ -529,8 +601,11 @@ class ReacherDomain(Domain):
         expert_dir = self._expert_dir() if context.budget["experts"] == "sac" else None
         cfg = config_of(context.preset, expert_dir)
         row, column, source = cell.dataset, cell.column, source_of_row(cell.dataset)
-        data_key = ("dataset", source, cfg.experts, cfg.episodes, cfg.data_seed,
+        def key_of(name: str) -> tuple[Any, ...]:
+            return ("dataset", name, cfg.experts, cfg.episodes, cfg.data_seed,
                     str(Path(expert_dir).resolve()) if expert_dir else None)
+
+        data_key = key_of(source)
         traj = context.shared(data_key, lambda: collect_dataset(cfg, source))
         eval_seeds = episode_seeds(cfg.eval_episodes, EVAL_SEED_OFFSET + cell.seed)
         agent = context.shared((*data_key, "agent-return", EVAL_SEED_OFFSET + cell.seed,
@@ -543,6 +618,14 @@ class ReacherDomain(Domain):
                                    "normalisers": normalisers, "agent": agent}
         reference = normalisers[self.normaliser]
         lqr = controller_for_row(row)
+        if cfg.controller == "calibrated":
+            # The LQR's own logs are the hierarchical dataset's (the E2E rows' data are the
+            # flat expert's): the row's costs are calibrated there, from the row's own.
+            hr_key = key_of("HR")
+            hr = context.shared(hr_key, lambda: collect_dataset(cfg, "HR"))
+            lqr, metrics["calibration"] = context.shared(
+                (*hr_key, "calibrated-controller", row, cfg.calibration_windows),
+                lambda: calibrated_controller(row, hr, cfg.calibration_windows))
         n_val = int(context.budget.get("validation_episodes", 1))
         val_seeds = episode_seeds(n_val, VALIDATION_SEED_OFFSET + cell.seed)
         every = validation_interval(max(1, cfg.bc_steps), int(
@@ -594,9 +677,10 @@ class ReacherDomain(Domain):
                         out, traj, lqr, model=model))) if len(out) else float("nan")}
 
             ds, metrics["relabel"] = context.shared(
-                (*data_key, "relabelled", row, column, cfg.learned_model.epochs,
+                (*data_key, "relabelled", row, column, cfg.controller, cfg.learned_model.epochs,
                  cfg.learned_model.max_transitions), relabelled)
-        deploy_lqr = deployed_controller(row, cfg.deploy)
+        # Under deploy="row" the row's controller is deployed: the calibrated one if so.
+        deploy_lqr = deployed_controller(row) if cfg.deploy == "true" else lqr
         deploy_model = model if cfg.deploy == "row" else None
 
         def controller(agent: Any) -> HierarchicalController:

@@ -137,3 +137,49 @@ def test_bad_calls_are_refused(paper_logs):
     with pytest.raises(DeclarationError, match="horizon"):
         lqr_window_policy(0)
     assert lqr_windows(paper_logs, max_windows=7)[0].shape == (7, 20)
+
+
+def test_quick_calibrated_rows_invert_the_calibrated_paper_lqr(tmp_path):
+    from ohio_opt.experiments import Store, run_cells
+    from ohio_opt.problems.reacher.experiment import (
+        CONTROLLERS,
+        DOMAIN,
+        PRESETS,
+        ReacherDomain,
+        TableConfig,
+    )
+
+    assert CONTROLLERS[0] == "given" and TableConfig().controller == "given"
+    assert all(p.sizes.get("controller", "given") == "given" for name, p in PRESETS.items()
+               if "calibrated" not in name)
+    with pytest.raises(InputError, match="controller must be one of"):
+        TableConfig(controller="known")
+    with pytest.raises(InputError, match="calibration_windows"):
+        TableConfig(calibration_windows=0)
+    store = Store(tmp_path / "results")
+    dom = ReacherDomain()
+    cells = [*DOMAIN.cells("quick", rows=["E2E", "E2E-10C"], columns=["analytic"]),
+             *DOMAIN.cells("quick-calibrated", rows=["E2E-10C", "E2E-10S"],
+                           columns=["analytic"])]
+    report = run_cells(cells, store=store, progress=False, cache=tmp_path / "cache",
+                       domains={"reacher": dom})
+    assert report.ok, report.summary()
+    given = {r.cell.dataset: r.outcome.metrics for r in store.records("reacher", "quick")}
+    calibrated = {r.cell.dataset: r.outcome.metrics
+                  for r in store.records("reacher", "quick-calibrated")}
+    paper = _weights(ReacherLQR())
+    for row in ("E2E-10C", "E2E-10S"):
+        cal = calibrated[row]["calibration"]
+        assert cal["windows"] == 400 and cal["rank"] == 5 and cal["converged"]
+        assert cal["start"] == {"Q": list(controller_for_row(row).Q),
+                                "R": list(controller_for_row(row).R)}
+        w = np.array(cal["Q"] + cal["R"])
+        np.testing.assert_allclose(w / w[0], paper / paper[0], rtol=1e-2)
+        # The E2E data relabelled for the calibrated controller are those of the E2E row
+        # (the paper's LQR), not those of the misspecified one.
+        res = calibrated[row]["relabel"]["closed_loop_residual_mean"]
+        assert res == pytest.approx(given["E2E"]["relabel"]["closed_loop_residual_mean"],
+                                    rel=1e-3)
+    assert "calibration" not in given["E2E-10C"]
+    assert given["E2E-10C"]["relabel"]["closed_loop_residual_mean"] != pytest.approx(
+        given["E2E"]["relabel"]["closed_loop_residual_mean"], rel=1e-2)
