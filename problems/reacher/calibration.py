@@ -41,10 +41,19 @@ from ohio_opt.relabel import window_starts
 
 from .env import controller_state
 
-__all__ = ["COST_BLOCKS", "MAX_FACTOR", "lqr_windows", "calibrate_lqr"]
+__all__ = ["COST_BLOCKS", "GOAL_OFFSET_BOX", "MAX_FACTOR", "RESTARTS", "lqr_windows",
+           "calibrate_lqr"]
 
 #: The cost blocks that can be calibrated: state (``Q``, also terminal) and control (``R``).
 COST_BLOCKS = ("Q", "R")
+#: The box of the goals' offsets from the window's first state in the inner inverse
+#: (angles in rad, velocities in rad/s; the SAC expert's goals are within (π, π, 10, 10)
+#: of it, the scripted expert's within about (3π, 3π, 30, 30)).
+GOAL_OFFSET_BOX = np.array([4 * np.pi, 4 * np.pi, 40.0, 40.0])
+#: Restarts of the inner Gauss-Newton from goals drawn in the box where it stalls: a
+#: window whose actions partly saturate has flat regions (on 1,000 windows of the SAC
+#: expert, 4 % stall from the first start at the true costs; 0.3 % after the restarts).
+RESTARTS = 8
 #: Calibrated weights stay within this factor of their starting values by default (the
 #: rows' misspecification is a factor of 10).
 MAX_FACTOR = 100.0
@@ -109,7 +118,8 @@ def calibrate_lqr(
         overshooting step would stall.
     options
         Go to ``oo.calibrate`` (``max_iterations=``, ``loss=``, ``prior=`` with one block,
-        ``options=`` for the inner Gauss-Newton inverse, ...).
+        ...); ``options=`` to the inner Gauss-Newton inverse, over its defaults (the goal
+        offsets boxed to :data:`GOAL_OFFSET_BOX`, :data:`RESTARTS` restarts, no CEM).
 
     Returns
     -------
@@ -124,8 +134,9 @@ def calibrate_lqr(
         the geometric mean of ``initial``'s weights by a penalty on the mean log-weight
         (``prior`` and ``prior_weight`` are taken; the gains do not depend on the
         scale), so ``theta_std`` is that of the weights normalised so.
-        ``result.inverse`` inverts the calibrated controller on windows read as
-        :func:`lqr_windows` gives them.
+        The windows are read relative to their first state: ``result.goals`` holds each
+        window's ``z - x_0``, and ``result.inverse`` inverts the calibrated controller on
+        :func:`lqr_windows`'s states less the first state's (tiled).
     """
     initial = initial or ReacherLQR()
     blocks = tuple(parameters)
@@ -140,6 +151,10 @@ def calibrate_lqr(
         raise InputError(f"the initial costs must be positive and finite (the fit runs on "
                          f"their logarithms), got Q={initial.Q}, R={initial.R}.")
     states, actions, params, _ = lqr_windows(trajectories, initial, max_windows)
+    # The law sees x_t - z only (A, B are read at the absolute x_0 above): relative to x_0
+    # the goals lie in one box whatever the shoulder's winding, where restarts can draw.
+    ns = len(initial.Q)
+    states = states - np.tile(states[:, :ns], (1, initial.horizon))
     known = initial.cost_params(states.shape[0])
     for b in COST_BLOCKS:
         if b not in blocks:
@@ -147,6 +162,8 @@ def calibrate_lqr(
     start = {"Q": np.log(np.asarray(initial.Q, dtype=float)),
              "R": np.log(np.asarray(initial.R, dtype=float))}
     policy = lqr_window_policy(initial.horizon, log_costs=True)
+    inner = {"lower": -GOAL_OFFSET_BOX, "upper": GOAL_OFFSET_BOX, "restarts": RESTARTS,
+             "fallback": None, **options.pop("options", {})}
     theta0 = np.concatenate([start[b] for b in blocks])
     if len(blocks) == len(COST_BLOCKS):
         if "prior" in options or "prior_weight" in options:
@@ -164,7 +181,7 @@ def calibrate_lqr(
         initial={f"log_{b}": start[b] for b in blocks},
         lower={f"log_{b}": start[b] - np.log(max_factor) for b in blocks},
         upper={f"log_{b}": start[b] + np.log(max_factor) for b in blocks},
-        method="gauss_newton", **options)
+        method="gauss_newton", options=inner, **options)
     values = dict(start)
     offset = 0
     for b in blocks:

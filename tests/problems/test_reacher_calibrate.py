@@ -18,7 +18,7 @@ from ohio_opt.models.reacher_lqr import (
     lqr_window_policy,
     symbolic_riccati_gains,
 )
-from ohio_opt.problems.reacher import calibrate_lqr, collect, lqr_windows
+from ohio_opt.problems.reacher import calibrate_lqr, collect, controller_state, lqr_windows
 from ohio_opt.problems.reacher.experiment import controller_for_row
 from ohio_opt.problems.reacher.experts import HR_GOAL_NOISE, hierarchical_expert
 
@@ -87,14 +87,16 @@ def test_the_misspecified_rows_controller_is_calibrated_back_to_the_paper_lqr(ro
     factor = np.exp(np.mean(np.log(began)) - np.mean(np.log(truth)))
     np.testing.assert_allclose(_weights(lqr), factor * truth, rtol=1e-6)
     assert np.all(np.isfinite(result.theta_std))
-    # Every logged action is reproduced; the goals of the windows where no action
-    # saturates (elsewhere a goal is not unique) are the ones the expert tracked.
+    # Every logged action is reproduced; the goals (offsets from the window's first
+    # state) of the windows where no action saturates (elsewhere a goal is not unique)
+    # are the ones the expert tracked.
     assert np.abs(result.residuals).max() < 1e-8
     _, _, params, starts = lqr_windows(paper_logs)
     free = params["clip_mask"].sum(axis=1) == 0
     assert free.sum() >= 20
-    np.testing.assert_allclose(result.goals.goals[free], paper_logs.true_goals[starts][free],
-                               atol=1e-6)
+    x0 = controller_state(paper_logs.observations[starts])
+    np.testing.assert_allclose(result.goals.goals[free] + x0[free],
+                               paper_logs.true_goals[starts][free], atol=1e-6)
 
 
 @pytest.mark.parametrize("row", ["E2E", "E2E-10C", "E2E-10S"])
