@@ -23,8 +23,9 @@ windows (two episodes) reach the data's weights from either row's costs.
 
 Which logs. The windows must come from the controller being calibrated: the
 hierarchical data (HR: goals tracked by the paper's LQR) are its logs. The E2E rows'
-dataset is the flat expert's (not an LQR): calibrating on it gives the LQR that best
-explains the flat expert's actions, not the controller deployed.
+dataset is the flat expert's, not an LQR's: no costs reproduce its actions (on one
+episode of the scripted one, noise estimate 0.40 on actions of order 1 and weights at
+their bounds), so a fit there says nothing of the controller deployed.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ __all__ = ["COST_BLOCKS", "GOAL_OFFSET_BOX", "MAX_FACTOR", "RESTARTS", "lqr_wind
 COST_BLOCKS = ("Q", "R")
 #: The box of the goals' offsets from the window's first state in the inner inverse
 #: (angles in rad, velocities in rad/s; the SAC expert's goals are within (π, π, 10, 10)
-#: of it, the scripted expert's within about (3π, 3π, 30, 30)).
+#: of it by construction, the scripted expert's up to (8.4, 5.1, 8.6, 4.9) on 5 episodes).
 GOAL_OFFSET_BOX = np.array([4 * np.pi, 4 * np.pi, 40.0, 40.0])
 #: Restarts of the inner Gauss-Newton from goals drawn in the box where it stalls: a
 #: window whose actions partly saturate has flat regions (on 1,000 windows of the SAC
