@@ -344,15 +344,21 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
 
     The goal shares ``s`` are encoded in the learner's ``action_support`` (``support``:
     the learner or its support; default the simplex): as they are for a Dirichlet,
-    ``2 s - 1`` for a tanh head. ``reward``: ``"step"`` (default, the env's step profit)
-    or ``"research"`` (the research code's ``pax(t+1) - reb(t)``, which its OHIO datasets
-    also use; ``relabel_dataset`` carries the two fields it needs).
+    ``2 s - 1`` for a tanh head. ``reward``: ``"step"`` (default, the env's step profit,
+    every row) or ``"research"`` (the research code's ``pax(t+1) - reb(t)``, which its OHIO
+    datasets also use; ``relabel_dataset`` carries the two fields it needs), with each
+    episode's last step dropped as :func:`e2e_dataset` does (its ``pax(t+1)`` would be a
+    matching past the episode's end).
     """
     sup = ActionSupport("simplex") if support is None else _support(support)
     actions = sup.encode(goal_fractions(high), 0.0, 1.0)
-    return _transitions(node_features(high["observations"], n),
-                        node_features(high["next_observations"], n), actions, high,
-                        _rewards(high, reward))
+    out = _transitions(node_features(high["observations"], n),
+                       node_features(high["next_observations"], n), actions, high,
+                       _rewards(high, reward))
+    if reward == "research":
+        keep = ~np.asarray(high["timeouts"], dtype=bool)
+        out = {k: v[keep] for k, v in out.items()}
+    return out
 
 
 def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
@@ -414,13 +420,15 @@ def shares_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = Non
 
 
 def family_dataset(kind: str, traj: oo.Trajectories, high: oo.HighLevelDataset | None,
-                   scenario: Scenario, learner: Any) -> dict[str, np.ndarray]:
+                   scenario: Scenario, learner: Any, ohio_reward: str = "step"
+                   ) -> dict[str, np.ndarray]:
     """The transitions ``kind``'s learner trains on (:func:`ohio_dataset` on the
-    relabelled ``high``, :func:`e2e_dataset` or :func:`shares_dataset` on ``traj``)."""
+    relabelled ``high`` with ``ohio_reward``, :func:`e2e_dataset` or
+    :func:`shares_dataset` on ``traj``)."""
     if kind == "OHIO":
         if high is None:
             raise InputError("OHIO trains on the relabelled dataset: pass high.")
-        return ohio_dataset(high, scenario.n_regions, learner)
+        return ohio_dataset(high, scenario.n_regions, learner, reward=ohio_reward)
     if kind == "E2E":
         return e2e_dataset(traj, scenario, learner)
     if kind == "E2E (shares)":

@@ -22,8 +22,11 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   rebalancing LP's ``dual_lp`` inverse for OHIO.
 - Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width on
   ``agents.family_dataset`` (E2E: per-pair counts, all-zero rows and each episode's last
-  step dropped, the research reward ``pax(t+1) - reb(t)``; E2E (shares) and OHIO: every
-  row, the step's profit as reward), trained for the preset's updates with checkpoints in
+  step dropped, the research reward ``pax(t+1) - reb(t)``; E2E (shares): every row, the
+  step's profit as reward; OHIO: the preset's ``ohio_reward``, ``"step"`` as E2E (shares)
+  (the ``quick`` and ``reduced`` presets', whose records were made so) or ``"research"``
+  as E2E (the research code's OHIO datasets; the ``paper`` preset's)), trained for the
+  preset's updates with checkpoints in
   the cell's folder (as ``fit_resumable``: an interrupted cell resumes), deployed through
   the LP (OHIO), as edge flows (E2E (shares)) or as sampled per-pair counts (E2E) and
   evaluated on the evaluation episodes (``agents.agent_returns``). Before training and
@@ -118,7 +121,8 @@ PRESETS = {
                                   "SAC 20 episodes: two shared CPU cores"),
     "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
                                     cql_updates=200_000, checkpoint_every=10_000,
-                                    eval_episodes=10, sac_episodes=3_000),
+                                    eval_episodes=10, sac_episodes=3_000,
+                                    ohio_reward="research"),
                     seeds=(0, 1, 2),
                     description="the paper's sizes (width 256, 200k updates, SAC 3,000 "
                                 "episodes); for a GPU"),
@@ -214,7 +218,8 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         sc = load_scenario(city)
         settings = self._settings(context, algo)
         learner = make_learner(kind, algo, sc, cell.seed, settings)
-        data = family_dataset(kind, traj, high, sc, learner)
+        ohio_reward = str(b.get("ohio_reward", "step"))
+        data = family_dataset(kind, traj, high, sc, learner, ohio_reward=ohio_reward)
         steps = settings.steps_for(algo)
         n_val = int(b["validation_episodes"])
         every = validation_interval(max(1, steps))

@@ -240,3 +240,23 @@ def test_one_e2e_cell_runs_through_the_experiment_runner(cache, tmp_path, one_th
     assert np.all(np.isfinite(rec.outcome.scores))
     assert rec.outcome.budget["updates"] == b["iql_updates"]
     assert 0 < rec.outcome.budget["dataset_transitions"] <= 20 * b["dataset_episodes"]
+
+
+def test_ohio_datasets_take_the_research_reward_as_the_e2e_ones():
+    from ohio_opt.problems.vehicle_routing.agents import family_dataset, ohio_dataset
+    from ohio_opt.problems.vehicle_routing.collect import relabel_dataset
+
+    sc = load_scenario("nyc_brooklyn")
+    traj = collect(sc, "PROP", 2, seed=4)
+    high = relabel_dataset(traj, progress=False)
+    step = ohio_dataset(high, sc.n_regions)
+    np.testing.assert_allclose(step["rewards"], high["rewards"])
+    research = ohio_dataset(high, sc.n_regions, reward="research")
+    keep = ~np.asarray(high["timeouts"], dtype=bool)
+    assert len(research["rewards"]) == int(keep.sum()) == 38
+    np.testing.assert_allclose(research["rewards"], research_rewards(high)[keep])
+    np.testing.assert_array_equal(research["actions"], step["actions"][keep])
+    via = family_dataset("OHIO", traj, high, sc, None, ohio_reward="research")
+    np.testing.assert_allclose(via["rewards"], research["rewards"])
+    with pytest.raises(InputError, match="reward must be one of"):
+        ohio_dataset(high, sc.n_regions, reward="pax")
