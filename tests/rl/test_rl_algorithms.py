@@ -170,11 +170,17 @@ def test_dataset_validation(name):
     with pytest.raises(DatasetError, match="per-transition shape"):
         algo.fit(bad, 1, progress=False)
     data = make_dataset()
+    # The last field the algorithm reads is required (BC reads observations and actions
+    # alone; the TD learners every transition field).
+    from ohio_opt.rl.utils import TRANSITION_FIELDS
+
+    needed = type(algo).batch_fields or TRANSITION_FIELDS
     as_dict = dataclasses.asdict(data)
-    del as_dict["timeouts"]
-    with pytest.raises(DatasetError, match="timeouts"):
+    del as_dict[needed[-1]]
+    with pytest.raises(DatasetError, match=needed[-1]):
         algo.fit(as_dict, 1, progress=False)
-    data.rewards[3] = np.nan
+    field = "rewards" if "rewards" in needed else "actions"
+    getattr(data, field)[3] = np.nan
     with pytest.raises(OhioError, match="NaN"):
         algo.fit(data, 1, progress=False)
 
