@@ -30,6 +30,7 @@ import argparse
 import datetime as _dt
 import hashlib
 import json
+import logging
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -48,6 +49,8 @@ from .experiment import (
     find_expert,
     source_of_row,
 )
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "NORMALISERS",
@@ -186,16 +189,17 @@ def main(argv: list[str] | None = None) -> None:
                         help="instead of evaluating: set the agent references in the store "
                         "STORE (e.g. results) from --out")
     args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
     command = "python -m ohio_opt.problems.reacher.normalisers " + " ".join(
         sys.argv[1:] if argv is None else argv)
     if args.apply:
         for p in apply_agent_references(args.apply, args.out, command=command.strip()):
-            print(p)
+            log.info("%s", p)
         return
     data = write_agent_returns(args.expert_dir, args.seeds, args.out, command=command.strip())
     for kind, e in data["experts"].items():
         means = ", ".join(f"seed {s}: {v['mean']:.1f}" for s, v in e["evaluations"].items())
-        print(f"{kind}: {means}")
+        log.info("%s: %s", kind, means)
 
 
 if __name__ == "__main__":

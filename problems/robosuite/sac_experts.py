@@ -719,11 +719,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.measure is not None:
-        print(json.dumps(measure_throughput(args.task, args.measure, seed=args.seed)))
+        log.info("%s", json.dumps(measure_throughput(args.task, args.measure, seed=args.seed)))
         return
     folder = Path(args.dir or default_directory()) / run_name(args.task, args.controller)
     if args.export is not None:
-        print(export_results(folder, args.export))
+        log.info("exported to %s", export_results(folder, args.export))
         return
     cfg = SACExpertConfig(task=args.task, episodes=args.episodes, seed=args.seed,
                           eval_every=args.eval_every, eval_episodes=args.eval_episodes,
