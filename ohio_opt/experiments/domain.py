@@ -214,11 +214,8 @@ class CellContext:
         or by another process, an entry ``{"key", "built_by"}`` is appended to
         :attr:`reused` (``built_by`` None when the builder was not written down).
         """
-        parts = [key] if isinstance(key, str) else list(key)
-        text = json.dumps(parts, sort_keys=True, default=str)
-        digest = hashlib.sha256(json.dumps({"key": parts, "code": self.code}, sort_keys=True,
-                                           default=str).encode()).hexdigest()
-        name = slug("-".join(str(p) for p in parts))[:80] + "-" + digest[:10]
+        text = json.dumps(_key_parts(key), sort_keys=True, default=str)
+        name = self._artefact_name(key)
         path = self.cache_dir / name
         if path in self._memo:
             self._note_reuse(json.loads(text), _BUILT_BY.get(path))
@@ -251,6 +248,23 @@ class CellContext:
         _BUILT_BY[path] = built_by
         return obj
 
+    def progress_dir(self, key: str | Sequence[Any]) -> Path:
+        """The folder where building the shared artefact ``key`` keeps its progress.
+
+        For a ``build()`` that takes hours (relabelling a replay buffer, an online training):
+        it checkpoints there and resumes from there when a killed run starts again. The
+        folder is named as :meth:`shared` names the artefact, so it is keyed by the same
+        settings and by :attr:`code` (a build never resumes another key's or other code's
+        progress); it is not created here and stays after the artefact is stored.
+        """
+        return self.cache_dir / "progress" / self._artefact_name(key)
+
+    def _artefact_name(self, key: str | Sequence[Any]) -> str:
+        parts = _key_parts(key)
+        digest = hashlib.sha256(json.dumps({"key": parts, "code": self.code}, sort_keys=True,
+                                           default=str).encode()).hexdigest()
+        return slug("-".join(str(p) for p in parts))[:80] + "-" + digest[:10]
+
     def _note_reuse(self, key: Any, built_by: dict[str, Any] | None) -> None:
         own = (built_by is not None and built_by.get("cell") == self.cell.id
                and built_by.get("pid") == os.getpid())
@@ -263,6 +277,10 @@ class CellContext:
         import shutil
 
         shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
+
+
+def _key_parts(key: str | Sequence[Any]) -> list[Any]:
+    return [key] if isinstance(key, str) else list(key)
 
 
 _PROCESS_MEMO: dict[Path, Any] = {}

@@ -99,7 +99,6 @@ from ohio_opt.experiments import (
     Preset,
     ResultTable,
 )
-from ohio_opt.experiments.cells import slug
 from ohio_opt.experiments.claims import (
     Figure,
     Figures,
@@ -646,8 +645,7 @@ class RobosuiteDomain(Domain):
         def build_targets() -> tuple[dict[str, np.ndarray], float]:
             t0 = time.perf_counter()
             # Relabelling a replay buffer takes hours: it keeps its completed chunks.
-            folder = (context.cache_dir / "relabel" / _folder_name(target_key)
-                      if sac and learner == "OHIO" else None)
+            folder = context.progress_dir(target_key) if sac and learner == "OHIO" else None
             out = training_targets(traj, learner, CONTROLLER_SETTINGS[made_for]
                                    if made_for else None, threads=cfg.threads,
                                    starts=cfg.relabel_starts, checkpoint=folder)
@@ -741,13 +739,6 @@ def _replay_digest(task: str, cfg: TableConfig) -> str:
 
 def _write_marker(path: Path, transitions: int) -> None:
     path.write_text(f"{transitions} transitions, read from the SAC run's replay chunks\n")
-
-
-def _folder_name(key: Sequence[Any]) -> str:
-    import hashlib
-
-    text = "-".join(str(k) for k in key)
-    return slug(text)[:60] + "-" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 def _load_iql(path: Path) -> Any:

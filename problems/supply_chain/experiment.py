@@ -83,7 +83,6 @@ from ohio_opt.experiments import (
     ClaimCheck,
     FamilyAlgorithmDomain,
     Preset,
-    slug,
 )
 from ohio_opt.experiments.claims import (
     FAILS,
@@ -282,7 +281,7 @@ class SupplyChainDomain(FamilyAlgorithmDomain):
         key = ("offline", variant, family, algo, train_name, behaviour, len(traj.rewards),
                cell.seed, width, steps, every, int(b["validation_episodes"]), samples, clip,
                encoder, c.unshippable_penalty, *e2e_used.values())
-        folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
+        folder = context.progress_dir(key)
 
         def make() -> Any:
             return _make_offline(algo, family, train_name, variant, cell.seed, width, samples,
@@ -335,7 +334,7 @@ class SupplyChainDomain(FamilyAlgorithmDomain):
         key = ("sac", variant, cell.family, train_name, cell.seed, width, episodes, warmup, clip,
                "validation", n_val, every, VALIDATION_SEED, encoder, c.unshippable_penalty,
                *e2e_used.values())
-        folder = context.cache_dir / "training" / (slug("-".join(str(k) for k in key))[:120])
+        folder = context.progress_dir(key)
         high = sca.action_high(c, "store")  # the LP's goal bounds (OHIO)
 
         def deploy(agent: Any) -> Any:

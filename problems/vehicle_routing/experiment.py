@@ -256,7 +256,7 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         key = ("sac", city, kind, cell.seed, settings.hidden, episodes, warmup,
                int(b["dataset_episodes"]), CITIES[city].step_minutes, "validation", n_val,
                every, VALIDATION_SEED)
-        folder = context.cache_dir / "training" / slug("-".join(str(k) for k in key))[:120]
+        folder = context.progress_dir(key)
 
         def build() -> dict[str, Any]:
             features = np.concatenate([

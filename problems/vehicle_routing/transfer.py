@@ -66,7 +66,6 @@ from ohio_opt.experiments import (
     Domain,
     Options,
     Preset,
-    slug,
 )
 from ohio_opt.experiments.claims import Figures, Verdict, above, all_of, at_least, check
 from ohio_opt.experiments.convergence import validation_interval
@@ -186,7 +185,7 @@ class TransferDomain(Domain):
         key = ("cql", SOURCE, cell.dataset, cell.seed, b["width"], b["cql_updates"],
                b["dataset_episodes"], CITIES[SOURCE].step_minutes, "validation", n_val, every,
                VALIDATION_SEED)
-        folder = context.cache_dir / "training" / slug("-".join(str(k) for k in key))[:120]
+        folder = context.progress_dir(key)
         sc = load_scenario(SOURCE)
 
         def build() -> dict[str, Any]:

@@ -113,6 +113,22 @@ def test_shared_builds_once_even_when_two_processes_race(tmp_path):
     assert (shared / "count.txt").read_text() == "built\nbuilt\n"
 
 
+def test_progress_dirs_are_keyed_like_shared_artefacts(tmp_path):
+    cell = DOMAIN.cells("quick")[0]
+    ctx = _ctx(tmp_path, cell)
+    # Keys that agree on their first 80 characters still get their own folders, and the
+    # same key under other code is another folder (a build never resumes foreign progress).
+    long = "x" * 200
+    a, b = ctx.progress_dir((long, 1)), ctx.progress_dir((long, 2))
+    assert a != b and a.parent == b.parent == ctx.cache_dir / "progress"
+    assert ctx.progress_dir((long, 1)) == a and not a.exists()
+    other = CellContext(cell, DOMAIN.preset("quick"), root=tmp_path / "cache", code="other")
+    assert other.progress_dir((long, 1)) != a
+    # It is named as the artefact itself.
+    ctx.shared(("data", long, 1), lambda: 5)
+    assert (ctx.cache_dir / ctx.progress_dir(("data", long, 1)).name).exists()
+
+
 def _run_and_store(store, cells, tmp_path):
     report = run_cells(cells, store=store, progress=False, command="pytest toy",
                        cache=tmp_path / "cache", domains={"toy": DOMAIN})

@@ -57,7 +57,7 @@ def test_an_interrupted_training_resumes_from_its_checkpoint(cache):
     d = scx.DOMAIN
     cell = next(c for c in d.cells("quick", rows=["1W3S-Heur"], columns=["OHIO IQL"]))
     ctx = CellContext(cell, d.preset("quick"))
-    folder = ctx.cache_dir / "training"
+    folder = ctx.cache_dir / "progress"
     d.run_cell(cell, ctx)
     (log,) = folder.glob("*/selection.json")
     state = json.loads(log.read_text())
