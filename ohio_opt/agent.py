@@ -337,8 +337,9 @@ class HierarchicalAgent:
             Its ``goal_low``/``goal_high`` decode the policy's outputs; they must equal the
             hierarchy's where it states bounds, and its horizon the hierarchy's.
         low_level_policy : optional
-            The controller to deploy, with a batched ``evaluate(states, goals[, params])``;
-            by default the hierarchy's (which must then be one policy, not one per step).
+            The controller to deploy, with a batched ``evaluate(states, goals[, params])``,
+            or a sequence of ``horizon`` of them, one per step of a window; by default the
+            hierarchy's (one policy, or one per step as the hierarchy states it).
         action_low, action_high, deterministic, batched
             As for :class:`HierarchicalAgent`.
         """
@@ -374,19 +375,14 @@ class HierarchicalAgent:
                 "give the Hierarchy goal_low/goal_high."
             )
         low = hierarchy.controller if low_level_policy is None else low_level_policy
-        if isinstance(low, Sequence):
-            raise InputError(
-                f"the hierarchy's controller is {len(low)} policies, one per low-level "
-                f"step; from_hierarchy deploys one controller at every step: pass "
-                f"low_level_policy= (the controller to deploy), or build "
-                f"HierarchicalAgent(...) with the policies and their params_fn."
-            )
-        if not hasattr(low, "evaluate"):
-            raise InputError(
-                f"from_hierarchy calls the controller's batched evaluate(states, goals[, "
-                f"params]); {type(low).__name__} has none. Build HierarchicalAgent(...) "
-                f"directly for a per-state function."
-            )
+        per_step = isinstance(low, Sequence) and not isinstance(low, str)
+        for policy in (low if per_step else [low]):
+            if not hasattr(policy, "evaluate"):
+                raise InputError(
+                    f"from_hierarchy calls the controller's batched evaluate(states, goals[, "
+                    f"params]); {type(policy).__name__} has none. Build "
+                    f"HierarchicalAgent(...) directly for a per-state function."
+                )
         agent = cls(high_level_policy, low, hierarchy.horizon, state_fn=hierarchy.state_fn,
                     goal_low=None if bounds is None else bounds[0],
                     goal_high=None if bounds is None else bounds[1],

@@ -270,9 +270,9 @@ def test_the_agent_refuses_a_dataset_of_another_hierarchy():
                                             dataset=high)
     with pytest.raises(InputError, match="need the goal bounds.*pass dataset="):
         oo.HierarchicalAgent.from_hierarchy(h, Policy())
-    per_step = oo.Hierarchy([policy] * 3, dyn, horizon=3)
-    with pytest.raises(InputError, match="3 policies, one per low-level step.*low_level_policy"):
-        oo.HierarchicalAgent.from_hierarchy(per_step, Policy(), dataset=high)
+    with pytest.raises(InputError, match="evaluate.*list has none"):
+        oo.HierarchicalAgent.from_hierarchy(h, Policy(), dataset=high,
+                                            low_level_policy=[policy, [], policy])
     with pytest.raises(InputError, match="needs an ohio_opt.Hierarchy"):
         oo.HierarchicalAgent.from_hierarchy(policy, Policy(), dataset=high)
     # With the hierarchy's own bounds no dataset is needed.
@@ -280,6 +280,30 @@ def test_the_agent_refuses_a_dataset_of_another_hierarchy():
     agent = oo.HierarchicalAgent.from_hierarchy(bounded, Policy())
     agent.step(data.observations[0], {"offset": data["offset"][0]})
     np.testing.assert_allclose(agent.goal, 2.0 * Policy().act(data.observations[0]))
+
+
+def test_a_hierarchy_of_one_controller_per_step_deploys_each_at_its_step():
+    data = trajectories(episodes=2)
+    high = oo.relabel(data, hierarchy(), progress=False)
+    s, u, p = ca.SX.sym("s", 2), ca.SX.sym("u", 2), ca.SX.sym("p", 2)
+    # Step t of a window applies gain (t + 1) K: the actions tell the steps apart.
+    steps = [oo.ExplicitPolicy(state=s, goal=u, action=(t + 1) * K @ (s - u) + p, params=p)
+             for t in range(HORIZON)]
+    _, dyn = controller()
+    h = oo.Hierarchy(steps, dyn, horizon=HORIZON, state_fn=state_of,
+                     params_fn=lambda obs, info: info["offset"])
+    agent = oo.HierarchicalAgent.from_hierarchy(h, Policy(), dataset=high)
+    assert agent.hold_params
+    obs, off = data.observations[:HORIZON + 1], data["offset"][:HORIZON + 1]
+    acts = [agent.step(o, {"offset": f}) for o, f in zip(obs, off, strict=True)]
+    goal = high.goal_low + (Policy().act(obs[0]) + 1) / 2 * (high.goal_high - high.goal_low)
+    for t in range(HORIZON):  # the first window: one goal, params held from its start
+        np.testing.assert_allclose(acts[t], (t + 1) * K @ (state_of(obs[t]) - goal) + off[0],
+                                   atol=1e-6)
+    goal = high.goal_low + (Policy().act(obs[HORIZON]) + 1) / 2 * (high.goal_high
+                                                                    - high.goal_low)
+    np.testing.assert_allclose(acts[HORIZON], K @ (state_of(obs[HORIZON]) - goal)
+                               + off[HORIZON], atol=1e-6)
 
 
 def test_the_agent_horizon_refuses_a_boolean():
