@@ -2,13 +2,13 @@
 
     OMP_NUM_THREADS=1 python benchmarks/inverse_starts.py [--windows N] [--repeats R]
 
-A unicycle (state ``(x, y, heading)``) tracks a target position ``(gx, gy)``: speed
-``vmax tanh(k_v |g - p|)``, turn rate ``clip(k_w * heading error, -wmax, wmax)``
-(``fmin``/``fmax``), Euler steps of 0.1 s, horizon 3, goals recovered from start and end
-states. N = 10,000 clean windows: start poses anywhere in a 10 m x 10 m field, goals
-0.2-2.5 m ahead within 0.7 rad of the heading (the turn rate is not saturated at the true
-goal there, so the data determine it). Far from the origin, the goal zero saturates both
-speed and turn rate.
+The unicycle of ``ohio_opt.models.unicycle`` (state ``(x, y, heading)``) tracks a target
+position ``(gx, gy)``: speed ``vmax tanh(k_v |g - p|)``, turn rate ``clip(k_w * heading
+error, -wmax, wmax)`` (``fmin``/``fmax``), Euler steps of 0.1 s, horizon 3, goals
+recovered from start and end states. N = 10,000 clean windows: start poses anywhere in a
+10 m x 10 m field, goals 0.2-2.5 m ahead within 0.7 rad of the heading (the turn rate is
+not saturated at the true goal there, so the data determine it). Far from the origin, the
+goal zero saturates both speed and turn rate.
 
 - before: the single start of the earlier default (the goal zero, ``multistart="off"``),
   then CEM on the transitions it leaves unconverged, as before;
@@ -30,35 +30,13 @@ import argparse
 import time
 import warnings
 
-import casadi as ca
 import numpy as np
 
 import ohio_opt as oo
+from ohio_opt.models import identifiable_windows, unicycle_tracker
 
-DT, VMAX, K_V, K_W, WMAX = 0.1, 1.0, 1.0, 2.0, 1.5
 HORIZON = 3
 GOAL_ATOL = 1e-6
-
-
-def unicycle() -> tuple[oo.ExplicitPolicy, oo.Dynamics]:
-    s, g, a = ca.SX.sym("s", 3), ca.SX.sym("g", 2), ca.SX.sym("a", 2)
-    dx, dy = g[0] - s[0], g[1] - s[1]
-    dist = ca.sqrt(dx * dx + dy * dy)
-    heading = ca.atan2(dy, dx) - s[2]
-    err = ca.atan2(ca.sin(heading), ca.cos(heading))
-    act = ca.vertcat(VMAX * ca.tanh(K_V * dist), ca.fmin(ca.fmax(K_W * err, -WMAX), WMAX))
-    pol = oo.ExplicitPolicy(state=s, goal=g, action=act)
-    nxt = s + DT * ca.vertcat(a[0] * ca.cos(s[2]), a[0] * ca.sin(s[2]), a[1])
-    return pol, oo.Dynamics(state=s, action=a, next_state=nxt)
-
-
-def windows(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    S = np.column_stack([rng.uniform(-5, 5, n), rng.uniform(-5, 5, n),
-                         rng.uniform(-np.pi, np.pi, n)])
-    d = rng.uniform(0.2, 2.5, n)
-    phi = S[:, 2] + rng.uniform(-0.7, 0.7, n)
-    return S, S[:, :2] + d[:, None] * np.column_stack([np.cos(phi), np.sin(phi)])
 
 
 def run(label: str, inv: oo.Inverse, S: np.ndarray, Y: np.ndarray, G: np.ndarray,
@@ -84,8 +62,8 @@ def main() -> None:
     parser.add_argument("--windows", type=int, default=10_000)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    pol, dyn = unicycle()
-    S, G = windows(args.windows)
+    pol, dyn = unicycle_tracker()
+    S, G = identifiable_windows(args.windows)
     after = oo.derive_inverse(pol, dyn, horizon=HORIZON)
     before = oo.derive_inverse(pol, dyn, horizon=HORIZON, multistart="off")
     Y = after.forward(S, G)

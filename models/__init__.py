@@ -5,6 +5,8 @@
 - ``rigid_body``: pinocchio models turned into CasADi kinematics, Jacobians, mass matrix,
   inverse and forward dynamics (pinocchio's PyPI wheel has no ``pinocchio.casadi``).
 - ``reacher``: dm_control's reacher arm as a discrete-time ``Dynamics`` matching MuJoCo.
+- ``unicycle``: a saturated unicycle tracking controller, where the goal is not always
+  identifiable from the data.
 """
 
 from .linear import double_integrator, zero_order_hold
@@ -18,6 +20,7 @@ from .reacher import (
     simulator_settings,
 )
 from .rigid_body import JACOBIAN_REFERENCES, SUPPORTED_JOINT_TYPES, RigidBodyModel
+from .unicycle import identifiable_windows, unicycle_tracker
 
 __all__ = [
     "double_integrator",
@@ -34,4 +37,6 @@ __all__ = [
     "reacher_rigid_body",
     "reacher_xml_path",
     "simulator_settings",
+    "unicycle_tracker",
+    "identifiable_windows",
 ]

@@ -11,17 +11,18 @@ import warnings
 
 import casadi as ca
 import numpy as np
-from inverse.unicycle_system import HORIZON, unicycle, windows
 
 import ohio_opt as oo
+from ohio_opt.models import identifiable_windows, unicycle_tracker
 
 SIGMA = 1e-3
+HORIZON = 3  # the windows' length (steps per goal)
 
 
 def _noisy_repeats(windows_n: int, repeats: int, outliers: float, seed: int):
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
-    S, G = windows(windows_n, seed=seed)
+    S, G = identifiable_windows(windows_n, seed=seed)
     Y = inv.forward(S, G)
     rng = np.random.default_rng(seed + 1)
     SS, GG = np.repeat(S, repeats, axis=0), np.repeat(G, repeats, axis=0)
@@ -80,7 +81,7 @@ def test_analytic_least_squares_goals_converge_under_noise():
 def _unicycle_episodes(n: int, seed: int, outliers: float):
     """One three-step episode per window (the controller's goal held), target noise on the
     last state and a heading no goal reaches on ``outliers`` of them."""
-    S, G = windows(n, seed=seed)
+    S, G = identifiable_windows(n, seed=seed)
     obs = np.empty((n, HORIZON, 3))
     act = np.empty((n, HORIZON, 2))
     s = S.copy()
@@ -112,7 +113,7 @@ def test_relabel_pools_the_noise_over_the_converged_windows():
     the outlier windows' residuals (about 1 rad against a noise of 1e-3) stay out of it
     (before, every finite residual entered and the variance came out 14,500 times too
     large)."""
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
     data, S, Y, bad = _unicycle_episodes(300, seed=5, outliers=0.05)
     assert bad.sum() >= 5

@@ -13,11 +13,13 @@ import warnings
 import casadi as ca
 import numpy as np
 import pytest
-from inverse.unicycle_system import HORIZON, unicycle, windows
 
 import ohio_opt as oo
 from ohio_opt.errors import ConvergenceWarning, IdentifiabilityWarning, InputError
 from ohio_opt.inverse import InverseResult, warn_if_unidentifiable
+from ohio_opt.models import identifiable_windows, unicycle_tracker
+
+HORIZON = 3  # the windows' length (steps per goal)
 
 
 def _solve(inv, S, Y, **kw):
@@ -29,9 +31,9 @@ def _solve(inv, S, Y, **kw):
 
 def test_unicycle_default_start_recovers_the_true_goals():
     """Clean windows, default settings: >= 99.5 % of goals within 1e-6 of the truth."""
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
-    S, G = windows(1000)
+    S, G = identifiable_windows(1000)
     Y = inv.forward(S, G)
     res, record = _solve(inv, S, Y)
     right = np.abs(res.goals - G).max(axis=1) <= 1e-6
@@ -53,9 +55,9 @@ def test_unicycle_default_start_recovers_the_true_goals():
 
 
 def test_init_accepts_a_function_of_the_start_states():
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
-    S, G = windows(200, seed=1)
+    S, G = identifiable_windows(200, seed=1)
     Y = inv.forward(S, G)
     seen = []
 
@@ -74,9 +76,9 @@ def test_init_accepts_a_function_of_the_start_states():
 
 def test_restarts_never_make_a_converged_goal_worse():
     """More effort (restarts=5) keeps every goal the default already solved."""
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     kw = dict(horizon=HORIZON, lower=-10, upper=10)
-    S, G = windows(1000, seed=1)
+    S, G = identifiable_windows(1000, seed=1)
     inv0 = oo.derive_inverse(pol, dyn, **kw)
     Y = inv0.forward(S, G)
     r0, _ = _solve(inv0, S, Y)
@@ -135,9 +137,9 @@ def test_a_squared_goal_beside_a_saturated_one_is_non_unique_whichever_start_sol
 
 
 def test_identified_goals_are_not_flagged_non_unique():
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON)
-    S, G = windows(200, seed=5)
+    S, G = identifiable_windows(200, seed=5)
     res, record = _solve(inv, S, inv.forward(S, G))
     assert not res.non_unique.any() and res.determined.mean() >= 0.995
     assert not record
@@ -146,9 +148,9 @@ def test_identified_goals_are_not_flagged_non_unique():
 def test_a_goal_that_did_not_converge_is_not_called_unidentifiable():
     """Stopped far in saturation the goal is no solution: "did not converge", said with
     what to do; a rank deficiency at converged goals is said apart."""
-    pol, dyn = unicycle()
+    pol, dyn = unicycle_tracker()
     inv = oo.derive_inverse(pol, dyn, horizon=HORIZON, fallback=None, max_iterations=2)
-    S, G = windows(100, seed=6)
+    S, G = identifiable_windows(100, seed=6)
     res, record = _solve(inv, S, inv.forward(S, G), init=np.full((100, 2), 40.0))
     failed = int((~res.converged).sum())
     assert failed > 10
