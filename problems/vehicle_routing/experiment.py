@@ -19,7 +19,11 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
 - Datasets (shared between cells through ``CellContext.shared``): the row's behaviour
   policy rolled out for the preset's ``dataset_episodes`` from ``DATA_SEED`` (the research
   code's 500 twenty-step episodes, 10,000 transitions, by default) and relabelled with the
-  rebalancing LP's ``dual_lp`` inverse for OHIO.
+  rebalancing LP's ``dual_lp`` inverse for OHIO. The preset's ``train_step``
+  (:data:`.scenario.TRAIN_STEPS`) sets their minutes per step and those of the city SAC trains in:
+  ``"evaluation"`` the city's own (the ``quick``, ``reduced`` presets'), ``"research"`` 3
+  in every city as the research code trains, NYC then tested at 4 (the ``paper`` and
+  ``reduced-research`` presets'). Every cell is evaluated at the city's own step.
 - Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width on
   ``agents.family_dataset`` (E2E: per-pair counts, all-zero rows and each episode's last
   step dropped, the research reward ``pax(t+1) - reb(t)``; E2E (shares): every row, the
@@ -48,7 +52,9 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
 
 Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 64, 1,000 updates for BC
 and IQL, 200 for CQL, 500-episode datasets, 5 evaluation episodes, SAC 20 episodes, one
-seed: what two shared CPU cores afford for the whole table in about an hour) and
+seed: what two shared CPU cores afford for the whole table in about an hour),
+``reduced-research`` (the same on the research code's data: ``train_step`` and
+``ohio_reward`` ``"research"``) and
 ``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episodes, SAC 3,000 episodes;
 for a GPU, ``--device cuda``). Every size is in the stored record.
 """
@@ -84,7 +90,7 @@ from ohio_opt.problems.paper import TABLE4
 
 from .collect import collect, evaluate_policy, node_features, relabel_dataset
 from .policies import POLICIES
-from .scenario import CITIES, load_scenario
+from .scenario import CITIES, load_scenario, train_step_minutes
 
 __all__ = ["ALGOS", "COLUMNS", "DOMAIN", "ROWS", "VehicleRoutingDomain"]
 
@@ -119,10 +125,14 @@ PRESETS = {
     "reduced": Preset("reduced", _sizes(), seeds=(0,),
                       description="width 64, 1,000 updates (CQL 200), 500-episode datasets, "
                                   "SAC 20 episodes: two shared CPU cores"),
+    "reduced-research": Preset(
+        "reduced-research", _sizes(ohio_reward="research", train_step="research"), seeds=(0,),
+        description="the reduced budget on the research code's data: 3-minute steps in "
+                    "every city, OHIO reward pax(t+1) - reb(t)"),
     "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
                                     cql_updates=200_000, checkpoint_every=10_000,
                                     eval_episodes=10, sac_episodes=3_000,
-                                    ohio_reward="research"),
+                                    ohio_reward="research", train_step="research"),
                     seeds=(0, 1, 2),
                     description="the paper's sizes (width 256, 200k updates, SAC 3,000 "
                                 "episodes); for a GPU"),
@@ -189,9 +199,11 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         """The row's dataset and, when ``relabel`` (only OHIO reads it), its relabelled
         high-level dataset (else None: the inverse is not run for the E2E families)."""
         episodes = int(context.budget["dataset_episodes"])
-        key = (city, policy, episodes, DATA_SEED, CITIES[city].step_minutes)
+        minutes = train_step_minutes(city, context.budget)
+        key = (city, policy, episodes, DATA_SEED, minutes)
         traj = context.shared(("dataset", *key),
-                              lambda: collect(city, policy, episodes, DATA_SEED))
+                              lambda: collect(city, policy, episodes, DATA_SEED,
+                                              step_minutes=minutes))
         if not relabel:
             return traj, None
         high = context.shared(("relabelled", *key),
@@ -236,6 +248,7 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         scores = agent_returns(kind, learner, sc, int(b["eval_episodes"]), EVAL_SEED)
         used = {"family": kind, "width": settings.hidden, "updates": steps,
                 "dataset_episodes": int(traj.metadata["episodes"]),
+                "train_step_minutes": int(traj.metadata["step_minutes"]),
                 "dataset_transitions": len(data["rewards"]), "batch_size": settings.batch_size,
                 "validation_every": every, "validation_episodes": n_val}
         return [float(v) for v in scores], {"train_seconds": seconds,
@@ -250,11 +263,14 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         b = context.budget
         kind = cell.family
         sc = load_scenario(city)
+        minutes = train_step_minutes(city, b)
+        trains_in = sc if minutes == sc.settings.step_minutes else load_scenario(
+            city, step_minutes=minutes)
         settings = self._settings(context, "SAC")
         episodes, warmup = int(b["sac_episodes"]), int(b["sac_warmup"])
         n_val, every = int(b["validation_episodes"]), validation_interval(episodes)
         key = ("sac", city, kind, cell.seed, settings.hidden, episodes, warmup,
-               int(b["dataset_episodes"]), CITIES[city].step_minutes, "validation", n_val,
+               int(b["dataset_episodes"]), minutes, "validation", n_val,
                every, VALIDATION_SEED)
         folder = context.progress_dir(key)
 
@@ -264,8 +280,10 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
                               sc.n_regions)
                 for p in POLICIES])
             t0 = time.perf_counter()
+            # Validated where it is deployed: the city at its evaluation step.
             sac, returns = train_sac(
-                kind, sc, features, episodes, cell.seed, settings, warmup, validate_every=every,
+                kind, trains_in, features, episodes, cell.seed, settings, warmup,
+                validate_every=every,
                 validate=lambda a: float(np.mean(agent_returns(kind, a, sc, n_val,
                                                                VALIDATION_SEED))))
             folder.mkdir(parents=True, exist_ok=True)
@@ -279,6 +297,7 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         scores = agent_returns(kind, sac, sc, int(b["eval_episodes"]), EVAL_SEED)
         used = {"family": kind, "width": settings.hidden, "sac_episodes": episodes,
                 "sac_warmup": warmup, "env_steps": episodes * sc.settings.episode_steps,
+                "train_step_minutes": minutes,
                 "validation_every_episodes": every, "validation_episodes": n_val}
         return ([float(v) for v in scores],
                 {"train_seconds": run["seconds"], "training_returns": run["returns"],

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -372,3 +373,24 @@ def _aggregate(data: dict[str, Any], settings: CitySettings, source: str) -> Sce
         meta={"source": Path(source).name, "records": int(keep.sum())},
         reb_minutes=np.where(off, reb, 0.0),
     )
+
+
+#: ``train_step`` choices: the minutes per decision step of the datasets the offline
+#: learners train on and of the city SAC trains in. ``"evaluation"`` the city's own (4 in
+#: NYC, 3 in Shenzhen: the step every cell is evaluated at); ``"research"`` 3 in every city,
+#: as the research code trains (its dataset script fixes 3-minute steps whatever the city,
+#: its SAC trains at its 3-minute default; its tests run NYC at 4).
+TRAIN_STEPS = ("evaluation", "research")
+RESEARCH_TRAIN_STEP_MINUTES = 3
+
+
+def train_step_minutes(city: str, budget: Mapping[str, Any]) -> int:
+    """Minutes per step of ``city``'s (a key of :data:`CITIES`) datasets and online
+    training under an experiment budget's ``train_step`` (:data:`TRAIN_STEPS`;
+    ``"evaluation"`` where the budget does not say)."""
+    choice = str(budget.get("train_step", "evaluation"))
+    if choice not in TRAIN_STEPS:
+        raise InputError(f"train_step must be one of {', '.join(TRAIN_STEPS)}; got "
+                         f"{choice!r}.")
+    return (RESEARCH_TRAIN_STEP_MINUTES if choice == "research"
+            else int(CITIES[city].step_minutes))

@@ -43,7 +43,10 @@ they are stored apart from the preset's own.
 Presets: ``quick`` (CI, seconds), ``reduced`` (width 64, CQL 200 updates, 500-episode
 datasets, 10 evaluation episodes, 30 online episodes of which 6 critic-only, evaluated
 every 10) and ``paper`` (width 256, 200k CQL updates, 3,000 online episodes of which 200
-critic-only, evaluated every 50, 3 seeds; for a GPU). ``num_envs`` (default 1, the
+critic-only, evaluated every 50, 3 seeds; for a GPU); ``paper`` and ``reduced-research``
+pretrain on the NYC dataset at 3-minute steps as the research code collects it
+(``train_step`` ``"research"``, :data:`.scenario.TRAIN_STEPS`), the others at NYC's own
+4. ``num_envs`` (default 1, the
 paper's one-environment loop) runs that many episodes side by side
 (``agents.make_vector_env``).
 """
@@ -72,7 +75,7 @@ from ohio_opt.experiments.convergence import validation_interval
 
 from .collect import SEED_STRIDE, collect, evaluate_policy, relabel_dataset
 from .policies import POLICIES
-from .scenario import CITIES, load_scenario
+from .scenario import CITIES, load_scenario, train_step_minutes
 
 __all__ = ["COLUMNS", "DOMAIN", "SOURCE", "TARGET", "TransferDomain"]
 
@@ -102,9 +105,12 @@ PRESETS = {
     "reduced": Preset("reduced", _sizes(), seeds=(0,),
                       description="width 64, CQL 200 updates, 500-episode datasets, 30 "
                                   "online episodes (6 critic-only): two shared CPU cores"),
+    "reduced-research": Preset("reduced-research", _sizes(train_step="research"), seeds=(0,),
+                               description="the reduced schedule, pretrained on the research "
+                                           "code's data (3-minute steps)"),
     "paper": Preset("paper", _sizes(width=256, cql_updates=200_000, checkpoint_every=10_000,
                                     online_episodes=3_000, critic_episodes=200,
-                                    eval_every=50),
+                                    eval_every=50, train_step="research"),
                     seeds=(0, 1, 2),
                     description="the paper's schedule (3,000 online episodes, 200 "
                                 "critic-only; width 256, 200k CQL updates); for a GPU"),
@@ -171,9 +177,10 @@ class TransferDomain(Domain):
 
     def _relabelled(self, context: CellContext, city: str, policy: str, episodes: int
                     ) -> Any:
-        key = ("relabelled", city, policy, episodes, DATA_SEED, CITIES[city].step_minutes)
+        minutes = train_step_minutes(city, context.budget)
+        key = ("relabelled", city, policy, episodes, DATA_SEED, minutes)
         return context.shared(key, lambda: relabel_dataset(
-            collect(city, policy, episodes, DATA_SEED), progress=False))
+            collect(city, policy, episodes, DATA_SEED, step_minutes=minutes), progress=False))
 
     def _pretrained(self, cell: Cell, context: CellContext, b: dict[str, int]) -> Any:
         """The seed's OHIO CQL agent trained on the NYC dataset (built once, resumable)."""
@@ -183,8 +190,8 @@ class TransferDomain(Domain):
 
         n_val, every = b["validation_episodes"], validation_interval(b["cql_updates"])
         key = ("cql", SOURCE, cell.dataset, cell.seed, b["width"], b["cql_updates"],
-               b["dataset_episodes"], CITIES[SOURCE].step_minutes, "validation", n_val, every,
-               VALIDATION_SEED)
+               b["dataset_episodes"], train_step_minutes(SOURCE, context.budget), "validation",
+               n_val, every, VALIDATION_SEED)
         folder = context.progress_dir(key)
         sc = load_scenario(SOURCE)
 

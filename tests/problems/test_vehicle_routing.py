@@ -790,7 +790,7 @@ def test_example_sizes_come_from_the_runners_presets():
     assert (quick.hidden, quick.steps) == (16, 5)
     online = {p: example.TRANSFER.preset(p)["online_episodes"]
               for p in example.TRANSFER.presets}
-    assert online == {"quick": 2, "reduced": 30, "paper": 3_000}
+    assert online == {"quick": 2, "reduced": 30, "reduced-research": 30, "paper": 3_000}
     assert set(example.TRANSFER.presets) == set(example.DOMAIN.presets)
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ohio_opt.errors import InputError
-from ohio_opt.experiments import CellContext, Store, build_table, domain, run_cells
+from ohio_opt.experiments import CellContext, Preset, Store, build_table, domain, run_cells
 from ohio_opt.problems.paper import TABLE4
 from ohio_opt.problems.vehicle_routing import evaluate_policy
 from ohio_opt.problems.vehicle_routing import experiment as vrx
@@ -115,3 +115,26 @@ def test_the_example_runs_its_table_through_the_runner(cache, tmp_path):
     bad = subprocess.run([*cmd[:4], "--cities", "porto"], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode != 0 and "no scenario for ['porto']" in bad.stderr
+
+
+def test_train_step_research_collects_nyc_at_three_minutes_and_evaluates_at_four(cache,
+                                                                                 one_thread):
+    from ohio_opt.problems.vehicle_routing.scenario import train_step_minutes
+
+    assert train_step_minutes("nyc_brooklyn", {}) == 4
+    assert train_step_minutes("nyc_brooklyn", {"train_step": "research"}) == 3
+    assert train_step_minutes("shenzhen_downtown_west", {"train_step": "research"}) == 3
+    with pytest.raises(InputError, match="train_step must be one of evaluation, research"):
+        train_step_minutes("nyc_brooklyn", {"train_step": "3"})
+    d = vrx.DOMAIN
+    assert d.preset("paper")["train_step"] == "research"
+    assert "train_step" not in d.preset("reduced").sizes  # as its records were made
+    preset = Preset("tiny", {**d.preset("quick").sizes, "train_step": "research"}, seeds=(0,))
+    cell = next(c for c in d.grid(preset, (0,))
+                if c.dataset == "nyc_brooklyn INF" and c.column == "OHIO BC")
+    out = d.run_cell(cell, CellContext(cell, preset))
+    assert out.budget["train_step_minutes"] == 3
+    # Evaluated at NYC's 4 minutes: the oracle reference is the same as the default's.
+    quick = d.preset("quick")
+    ref = d.run_cell(cell, CellContext(cell, quick))
+    assert ref.budget["train_step_minutes"] == 4 and ref.reference == out.reference
