@@ -666,13 +666,20 @@ class RobosuiteDomain(Domain):
                                checkpoint=context.checkpoint_dir / "iql.pt", validate=validate,
                                validation_points=cfg.validation_points, settings=cfg.iql)
         else:
-            policy = context.shared(
-                (*data_key, "policy", learner, seed, cfg.iql_steps, repr(cfg.iql_overrides),
-                 "validation", cfg.validation_episodes, cfg.validation_points, cfg.iql),
-                lambda: train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
-                                  validate=validate, validation_points=cfg.validation_points,
-                                  settings=cfg.iql),
-                save=lambda agent, path: agent.save(path), load=_load_iql)
+            policy_key = (*data_key, "policy", learner, seed, cfg.iql_steps,
+                          repr(cfg.iql_overrides), "validation", cfg.validation_episodes,
+                          cfg.validation_points, cfg.iql)
+            # Shared by the rows; checkpointed where a killed run resumes it.
+            progress = context.progress_dir(policy_key)
+
+            def build_policy() -> Any:
+                progress.mkdir(parents=True, exist_ok=True)
+                return train_iql(targets, task, seed, cfg.iql_steps, cfg.iql_overrides,
+                                 checkpoint=progress / "iql.pt", validate=validate,
+                                 validation_points=cfg.validation_points, settings=cfg.iql)
+
+            policy = context.shared(policy_key, build_policy,
+                                    save=lambda agent, path: agent.save(path), load=_load_iql)
         result = deploy(policy, task, setting, cfg.eval_episodes, eval_seed(seed), cfg.horizon)
         metrics["success"] = (result.info_totals("success") > 0).astype(int).tolist()
         context.log.info("%s / %s / seed %d: return %.1f", setting, cell.column, seed,

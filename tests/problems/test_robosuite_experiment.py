@@ -216,7 +216,7 @@ def test_sac_data_cells_read_the_replay_and_normalise_by_the_sac_agent(tmp_path,
     assert ohio.outcome.metrics["transitions"] == len(replay_trajectories(folder)) == 36
     assert len(ohio.outcome.metrics["dataset"]["replay_sha256"]) == 64
     # The relabellings of the replay kept their chunks (a long one resumes there).
-    assert len(list((tmp_path / "runs").rglob("relabel/*/manifest.json"))) == 2
+    assert len(list((tmp_path / "runs").rglob("progress/*/manifest.json"))) == 2
 
 
 def test_sac_data_choices_are_validated():
