@@ -54,7 +54,8 @@ Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 64, 1,000 updates 
 and IQL, 200 for CQL, 500-episode datasets, 5 evaluation episodes, SAC 20 episodes, one
 seed: what two shared CPU cores afford for the whole table in about an hour),
 ``reduced-research`` (the same on the research code's data: ``train_step`` and
-``ohio_reward`` ``"research"``) and
+``ohio_reward`` ``"research"``), ``curves`` (on that data, BC and IQL for 20,000 updates
+and CQL for 4,000 at width 64: the validation curves that pick a budget) and
 ``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episodes, SAC 3,000 episodes;
 for a GPU, ``--device cuda``). Every size is in the stored record.
 """
@@ -129,6 +130,12 @@ PRESETS = {
         "reduced-research", _sizes(ohio_reward="research", train_step="research"), seeds=(0,),
         description="the reduced budget on the research code's data: 3-minute steps in "
                     "every city, OHIO reward pax(t+1) - reb(t)"),
+    "curves": Preset(
+        "curves", _sizes(bc_updates=20_000, iql_updates=20_000, cql_updates=4_000,
+                         checkpoint_every=1_000, ohio_reward="research",
+                         train_step="research"), seeds=(0,),
+        description="learning curves on the research code's data: width 64, BC / IQL 20k "
+                    "updates, CQL 4k, one seed (the budget is where the curve flattens)"),
     "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
                                     cql_updates=200_000, checkpoint_every=10_000,
                                     eval_episodes=10, sac_episodes=3_000,

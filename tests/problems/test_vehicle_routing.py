@@ -791,7 +791,8 @@ def test_example_sizes_come_from_the_runners_presets():
     online = {p: example.TRANSFER.preset(p)["online_episodes"]
               for p in example.TRANSFER.presets}
     assert online == {"quick": 2, "reduced": 30, "reduced-research": 30, "paper": 3_000}
-    assert set(example.TRANSFER.presets) == set(example.DOMAIN.presets)
+    # The transfer runs at Table 4's presets, except the learning-curve one.
+    assert set(example.TRANSFER.presets) == set(example.DOMAIN.presets) - {"curves"}
 
 
 def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():
