@@ -129,6 +129,9 @@ class TDConfig(CommonConfig):
     actor_learning_rate: float = 3e-4
     # Learning rate of the critics (and of IQL's value function).
     critic_learning_rate: float = 3e-4
+    # Gradient-norm clip of the actor's group alone (math.inf: unclipped); None uses
+    # grad_clip_norm, which then also clips the critics' group.
+    actor_grad_clip_norm: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -142,6 +145,9 @@ class TDConfig(CommonConfig):
             )
         if self.n_critics < 1:
             raise InputError(f"n_critics must be at least 1; got {self.n_critics}")
+        if self.actor_grad_clip_norm is not None and not self.actor_grad_clip_norm > 0:
+            raise InputError("actor_grad_clip_norm must be positive (math.inf: unclipped) or "
+                             f"None; got {self.actor_grad_clip_norm}")
 
 
 def check_device(device: str) -> torch.device:
@@ -242,7 +248,7 @@ class OfflineAlgorithm(abc.ABC):
         self.validation_curve: list[list[float]] = []
         self._reward_scale = (float(config.reward_scale) if isinstance(config, TDConfig)
                               else 1.0)
-        self._clip_groups: list[list[nn.Parameter]] = []
+        self._clip_groups: list[tuple[list[nn.Parameter], float | None]] = []
         self._target_params: list[nn.Parameter] = []
         self._source_params: list[nn.Parameter] = []
         self._target_rate = (float(config.target_update_rate)
@@ -270,8 +276,8 @@ class OfflineAlgorithm(abc.ABC):
             loss, metrics = self._loss_fn(batch)
         self._optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        for group in self._clip_groups:
-            clip_grad_norm(group, self.config.grad_clip_norm)
+        for group, max_norm in self._clip_groups:
+            clip_grad_norm(group, max_norm)
         self._optimizer.step()
         if self._target_params:
             polyak_update(self._target_params, self._source_params, self._target_rate)
@@ -303,15 +309,23 @@ class OfflineAlgorithm(abc.ABC):
         optimizer: torch.optim.Optimizer,
         clip_groups: Sequence[Sequence[nn.Parameter]] = (),
         polyak: tuple[Sequence[nn.Parameter], Sequence[nn.Parameter]] | None = None,
+        clip_norms: Sequence[float | None] | None = None,
     ) -> None:
         """Install the one optimiser of :meth:`update`.
 
-        ``clip_groups`` are clipped separately to ``config.grad_clip_norm`` before each
-        step; ``polyak = (targets, sources)`` are moved toward their sources by
-        ``target_update_rate`` after it.
+        ``clip_groups`` are clipped separately before each step, group ``i`` to
+        ``clip_norms[i]`` (default ``config.grad_clip_norm`` for all; None or ``inf``
+        leaves a group unclipped); ``polyak = (targets, sources)`` are moved toward their
+        sources by ``target_update_rate`` after it.
         """
         self._optimizer = optimizer
-        self._clip_groups = [list(group) for group in clip_groups]
+        norms = ([self.config.grad_clip_norm] * len(clip_groups) if clip_norms is None
+                 else list(clip_norms))
+        if len(norms) != len(clip_groups):
+            raise InputError(f"clip_norms needs one norm per clip group ({len(clip_groups)}), "
+                             f"got {len(norms)}")
+        self._clip_groups = [(list(group), norm)
+                             for group, norm in zip(clip_groups, norms, strict=True)]
         if polyak is None:
             self._target_params, self._source_params = [], []
         else:
@@ -344,7 +358,15 @@ class OfflineAlgorithm(abc.ABC):
                 scalar.requires_grad_(False)
         self.configure_optimizer(torch.optim.Adam(groups, fused=True),
                                  [critic_params, actor_params],
-                                 (list(critic_target.parameters()), critic_params))
+                                 (list(critic_target.parameters()), critic_params),
+                                 clip_norms=self.critic_actor_clip_norms())
+
+    def critic_actor_clip_norms(self) -> list[float | None]:
+        """Gradient-norm clips of the ``[critics, actor]`` clip groups: ``grad_clip_norm``
+        for both, the actor's replaced by ``actor_grad_clip_norm`` where given."""
+        cfg = self._td_config()
+        actor = cfg.grad_clip_norm if cfg.actor_grad_clip_norm is None else cfg.actor_grad_clip_norm
+        return [cfg.grad_clip_norm, actor]
 
     @property
     def action_support(self) -> ActionSupport:

@@ -2,12 +2,18 @@
 
 SAC's critic loss plus ``α · (log ∫ exp Q(s, a) da - Q(s, a_data))``. The integral is
 estimated by importance sampling from three proposals, ``num_sampled_actions`` actions
-each: uniform on [-1, 1]^d, the policy at ``s`` and the policy at ``s'``. Each sample's
+each: uniform on [-1, 1]^d (the tanh-Gaussian policy's support; ``random_action_low`` /
+``random_action_high`` set another box, which a policy on an unbounded support, such as
+the ``"softplus_gaussian"`` heads over counts, must give), the policy at ``s`` and the
+policy at ``s'``. Each sample's
 Q-value is divided by its proposal density, and the logsumexp is corrected by
 ``log(3 · num_sampled_actions)``, so the estimate is the log of an unbiased estimate of the
 integral (CORL and d3rlpy omit the constant; it does not change gradients but matters for
 the Lagrange threshold). With ``lagrange=True`` the weight is tuned so the penalty gap
 stays near ``target_action_gap`` (CQL's α' dual variable).
+
+``random_log_density`` replaces that density by a given constant (a setting of some
+research code, whose uniform samples are not weighted by their box's density).
 
 Cal-QL (Nakamoto et al. 2023): with ``cal_ql=True`` the Q-values of the policy's actions
 inside the logsumexp are lower-bounded by the Monte-Carlo return of the dataset's
@@ -68,6 +74,16 @@ class CQLConfig(TDConfig):
     autotune_temperature: bool = True
     # Subtract the entropy term in the TD target (CORL's backup_entropy; off by default).
     backup_entropy: bool = False
+    # Policy head: "tanh_gaussian" (actions in [-1, 1], the uniform proposal's default
+    # box) or another stochastic head of ohio_opt.rl.policies (e.g. "softplus_gaussian"
+    # on unbounded counts, which needs random_action_low / _high).
+    head: str = "tanh_gaussian"
+    # Box [low, high]^d of the uniform proposal; None: [-1, 1] (a tanh head's support).
+    random_action_low: float | None = None
+    random_action_high: float | None = None
+    # Log-density given to the uniform samples in the logsumexp; None: the box's own,
+    # -d log(high - low).
+    random_log_density: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -79,11 +95,34 @@ class CQLConfig(TDConfig):
             raise InputError(
                 f"conservative_weight must be >= 0; got {self.conservative_weight}"
             )
+        if self.head == "deterministic":
+            raise InputError("CQL needs a stochastic head; 'deterministic' has no "
+                             "log-probabilities")
+        low, high = self.random_action_low, self.random_action_high
+        if (low is None) != (high is None):
+            raise InputError("give both random_action_low and random_action_high, or "
+                             "neither ([-1, 1])")
+        if low is not None and high is not None and not (
+                math.isfinite(low) and math.isfinite(high) and low < high):
+            raise InputError("random_action_low and random_action_high must be finite "
+                             f"with low < high; got {(low, high)}")
+        if self.random_log_density is not None and not math.isfinite(
+                self.random_log_density):
+            raise InputError(f"random_log_density must be finite or None; got "
+                             f"{self.random_log_density}")
+
+    @property
+    def random_action_box(self) -> tuple[float, float]:
+        """``(low, high)`` of the uniform proposal."""
+        if self.random_action_low is None or self.random_action_high is None:
+            return -1.0, 1.0
+        return float(self.random_action_low), float(self.random_action_high)
 
 
-def uniform_log_density(action_dim: int) -> float:
-    """Log-density of the uniform distribution on [-1, 1]^d: ``-d log 2``."""
-    return -action_dim * math.log(2.0)
+def uniform_log_density(action_dim: int, low: float = -1.0, high: float = 1.0) -> float:
+    """Log-density of the uniform distribution on ``[low, high]^d``: ``-d log(high - low)``
+    (``-d log 2`` on [-1, 1]^d)."""
+    return -action_dim * math.log(high - low)
 
 
 def cql_logsumexp(q_samples: torch.Tensor, log_densities: torch.Tensor) -> torch.Tensor:
@@ -113,12 +152,22 @@ class CQL(OfflineAlgorithm):
 
     def _build(self) -> None:
         cfg = self.config
-        # The uniform proposal covers [-1, 1]^d, so the policy is a tanh-Gaussian.
-        self.build_actor_critic("tanh_gaussian")
+        self.build_actor_critic(cfg.head)
+        if self.action_support.kind != "interval" and cfg.random_action_low is None:
+            raise InputError(
+                f"CQL's uniform proposal defaults to [-1, 1]^d, the tanh head's support; the "
+                f"{cfg.head!r} head's support is {self.action_support.kind!r}: give "
+                "random_action_low and random_action_high (the box the random actions are "
+                "drawn from)")
         self.temperature = Temperature(cfg.initial_temperature)
         self.lagrange_multiplier = Temperature(1.0)
         self.action_dim = int(np.prod(self.action_shape))
         self.target_entropy = -float(self.action_dim)
+        low, high = cfg.random_action_box
+        self._random_low, self._random_width = low, high - low
+        self._random_log_density = (uniform_log_density(self.action_dim, low, high)
+                                    if cfg.random_log_density is None
+                                    else float(cfg.random_log_density))
         self.actor_critic_optimizer(self.actor, self.critic, self.critic_target, [
             (self.temperature, cfg.autotune_temperature, cfg.temperature_learning_rate),
             (self.lagrange_multiplier, cfg.lagrange, cfg.lagrange_learning_rate),
@@ -156,8 +205,9 @@ class CQL(OfflineAlgorithm):
                 batch["rewards"], batch["terminals"], next_q,
                 pi_logp[1, :, 0] if cfg.backup_entropy else None, alpha, cfg.discount,
             )
-            uniform = torch.rand(b, n, *self.action_shape, device=obs.device) * 2.0 - 1.0
-            log_unif = torch.full((b, n), uniform_log_density(self.action_dim), device=obs.device)
+            uniform = (torch.rand(b, n, *self.action_shape, device=obs.device)
+                       * self._random_width + self._random_low)
+            log_unif = torch.full((b, n), self._random_log_density, device=obs.device)
             log_dens = torch.cat([log_unif, pi_logp[0], pi_logp[1]], dim=1)  # (B, 3N)
 
         # Data action and the 3N sampled actions for every critic in one pass.

@@ -112,6 +112,7 @@ class IQL(OfflineAlgorithm):
         self.configure_optimizer(
             optimizer, [critic_params, actor_params],
             (list(self.critic_target.parameters()), list(self.critic.parameters())),
+            clip_norms=self.critic_actor_clip_norms(),
         )
 
     def _losses(

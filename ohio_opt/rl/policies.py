@@ -9,6 +9,8 @@ A head turns raw network outputs of shape ``(B, *action_shape, n_params)`` into 
 - ``softplus_gaussian``: a Gaussian with mean ``softplus(μ(s))`` and state-dependent scale,
   ``log σ(s)`` clamped to ``[-20, 2]``, over unbounded real targets (non-negative
   quantities such as vehicle counts; support ``"real"``).
+- ``softplus_scale_gaussian``: the same mean, with the scale itself ``softplus(σ(s))``
+  (floored at ``MIN_SOFTPLUS_SCALE``) in place of a clamped log-std.
 - ``deterministic``: ``tanh`` of the output (BC by mean squared error).
 - ``dirichlet``: a distribution over the last action axis (goals that split a quantity over
   nodes: vehicles, inventory); concentrations by softplus.
@@ -47,6 +49,7 @@ __all__ = [
     "TanhGaussianHead",
     "GaussianHead",
     "SoftplusGaussianHead",
+    "SoftplusScaleGaussianHead",
     "DeterministicHead",
     "DirichletHead",
     "BetaHead",
@@ -54,8 +57,8 @@ __all__ = [
     "Actor",
 ]
 
-HeadKind = Literal["tanh_gaussian", "gaussian", "softplus_gaussian", "deterministic",
-                   "dirichlet", "beta"]
+HeadKind = Literal["tanh_gaussian", "gaussian", "softplus_gaussian",
+                   "softplus_scale_gaussian", "deterministic", "dirichlet", "beta"]
 
 #: Bounds on log standard deviations (cleanrl/CORL use the same order of magnitude).
 LOG_STD_MIN = -5.0
@@ -63,6 +66,8 @@ LOG_STD_MAX = 2.0
 #: Default log-std bounds of the softplus-Gaussian head (wider below: counts that a
 #: behaviour policy logs exactly may pull the scale far down).
 SOFTPLUS_GAUSSIAN_LOG_STD = (-20.0, 2.0)
+#: Floor of the softplus-scale Gaussian's scale (keeps log-probabilities finite).
+MIN_SOFTPLUS_SCALE = 1e-6
 #: Keeps Dirichlet / Beta parameters away from zero.
 MIN_CONCENTRATION = 1e-3
 #: Actions are pulled this far inside open supports before taking log-probabilities.
@@ -221,6 +226,19 @@ class SoftplusGaussianHead(ActionHead):
         return self._log_prob(actions, mean, log_std)
 
 
+class SoftplusScaleGaussianHead(SoftplusGaussianHead):
+    """``a ~ N(softplus(μ(s)), softplus(σ(s)))``: the softplus-Gaussian with the scale
+    itself a softplus of the second output (floored at :data:`MIN_SOFTPLUS_SCALE`)
+    instead of the exponential of a clamped log-std. Same support (``"real"``) and mode."""
+
+    def __init__(self, action_shape: tuple[int, ...]) -> None:
+        super().__init__(action_shape)
+
+    def _split(self, raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, scale = raw.unbind(-1)
+        return F.softplus(mean), torch.log(F.softplus(scale) + MIN_SOFTPLUS_SCALE)
+
+
 class DeterministicHead(ActionHead):
     """``a = tanh(f(s))``: no distribution, trained by mean squared error."""
 
@@ -324,6 +342,8 @@ def make_head(
         return GaussianHead(action_shape)
     if kind == "softplus_gaussian":
         return SoftplusGaussianHead(action_shape)
+    if kind == "softplus_scale_gaussian":
+        return SoftplusScaleGaussianHead(action_shape)
     if kind == "deterministic":
         return DeterministicHead(action_shape)
     if kind == "dirichlet":
@@ -334,7 +354,7 @@ def make_head(
         return BetaHead(action_shape, capacity)
     raise InputError(
         f"unknown head {kind!r}; choose 'tanh_gaussian', 'gaussian', 'softplus_gaussian', "
-        "'deterministic', 'dirichlet' or 'beta'"
+        "'softplus_scale_gaussian', 'deterministic', 'dirichlet' or 'beta'"
     )
 
 

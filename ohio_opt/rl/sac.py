@@ -125,6 +125,10 @@ class SACConfig(TDConfig):
     online_batch_size: int | None = None
     # Online: environment steps with uniform random actions before learning (from scratch).
     warmup_steps: int = 1000
+    # Online: the warm-up's actions: "uniform" over the env's action bounds, or "policy"
+    # (the untrained policy sampled, as some research code does; the only choice for an
+    # action space without finite bounds, e.g. a softplus-Gaussian over counts).
+    warmup_actions: str = "uniform"
     # Online: replay buffer capacity (transitions).
     replay_capacity: int = 1_000_000
     # Fine-tuning schedule used when train_online gets an offline dataset.
@@ -142,6 +146,9 @@ class SACConfig(TDConfig):
             raise InputError(
                 f"updates_per_step must be a positive number; got {self.updates_per_step!r}"
             )
+        if self.warmup_actions not in ("uniform", "policy"):
+            raise InputError(f"warmup_actions must be 'uniform' or 'policy'; got "
+                             f"{self.warmup_actions!r}")
         if self.online_batch_size is not None and self.online_batch_size < 1:
             raise InputError(
                 "online_batch_size must be a positive integer or None (batch_size); got "
@@ -417,6 +424,12 @@ class SAC(OfflineAlgorithm):
         space = getattr(env, "single_action_space" if vector else "action_space", None)
         low = getattr(space, "low", -np.ones(self.action_shape))
         high = getattr(space, "high", np.ones(self.action_shape))
+        uniform_warmup = offline_dataset is None and cfg.warmup_actions == "uniform"
+        if uniform_warmup and cfg.warmup_steps > 0 and not (
+                np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+            raise InputError(
+                "the env's action space has no finite bounds to draw uniform warm-up "
+                "actions from; build SAC with warmup_actions='policy'")
         replay = _Replay(cfg.replay_capacity, self.observation_shape, self.action_shape)
         offline: TransitionBuffer | None = None
         if offline_dataset is not None:
@@ -440,7 +453,7 @@ class SAC(OfflineAlgorithm):
             active = np.ones(n_envs, dtype=bool)
             totals = np.zeros(n_envs)
             while active.any():
-                if offline is None and env_steps < cfg.warmup_steps:
+                if uniform_warmup and env_steps < cfg.warmup_steps:
                     action = self._rng.uniform(
                         low, high, (n_envs, *self.action_shape)).astype(np.float32)
                 else:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import logging
+import math
 import os
 import random
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -123,8 +124,9 @@ def polyak_update(
 
 
 def clip_grad_norm(parameters: Iterable[torch.Tensor], max_norm: float | None) -> None:
-    """Clip the global gradient norm of ``parameters`` (no-op when ``max_norm`` is None)."""
-    if max_norm is None:
+    """Clip the global gradient norm of ``parameters`` (no-op when ``max_norm`` is None
+    or infinite)."""
+    if max_norm is None or math.isinf(max_norm):
         return
     params = [p for p in parameters if p.grad is not None]
     if params:

@@ -212,6 +212,9 @@ ALTERNATIVES = {
     "network": NetworkConfig(hidden_dims=(8, 8)),
     "cosine_period": 2,  # the rate falls to 0 at the second of the probe's 4 updates
     "grad_clip_norm": 1e-3,
+    "actor_grad_clip_norm": 1e-3,
+    "random_log_density": 5.0,
+    "warmup_actions": "policy",
     "batch_size": 8,
     "log_interval": 2,
     "max_weight": 0.5,
@@ -228,7 +231,8 @@ ALTERNATIVES = {
     "warmup_steps": 0,
     "replay_capacity": 5,
     "online_batch_size": 8,
-    "head": {"BC": "gaussian", "IQL": "tanh_gaussian", "SAC": "tanh_gaussian"},
+    "head": {"BC": "gaussian", "IQL": "tanh_gaussian", "SAC": "tanh_gaussian",
+             "CQL": "softplus_gaussian"},
     "loss": "nll",
     "precision": "bfloat16",
 }
@@ -241,10 +245,16 @@ BASES = {
     ("SAC", "target_entropy"): {"autotune_temperature": True},
     ("SAC", "replay_capacity"): {"warmup_steps": 0},
     ("SAC", "head"): {"head": "gaussian"},
+    ("SAC", "warmup_actions"): {"warmup_steps": 16},  # learns after the warm-up's actions
+    # An unbounded head needs the uniform proposal's box; the box's ends act on their own.
+    ("CQL", "head"): {"random_action_low": -1.0, "random_action_high": 1.0},
+    ("CQL", "random_action_low"): {"random_action_low": -1.0, "random_action_high": 1.0},
+    ("CQL", "random_action_high"): {"random_action_low": -1.0, "random_action_high": 1.0},
 }
 #: SAC fields that act only in train_online: from scratch, or fine-tuning from a dataset.
 ONLINE_FIELDS = {"updates_per_step": "finetune", "warmup_steps": "scratch",
                  "replay_capacity": "scratch", "schedule": "finetune",
+                 "warmup_actions": "scratch",
                  "online_batch_size": "finetune"}
 #: Fields left out here: ``device`` has no second value on a CPU-only test machine;
 #: ``compile`` changes speed, not values (test_compiled_losses_match_eager covers it);
