@@ -44,8 +44,9 @@ not rerun, so this is the same table as ``ohio run vehicle_routing --preset P`` 
 ``ohio results table vehicle_routing --preset P``:
 
 3. eight dataset rows (city x behaviour policy; ``--cities`` / ``--rows`` select them),
-   columns the behaviour policy, E2E BC / IQL (the research code's end-to-end baseline),
-   E2E (shares) SAC / BC / IQL / CQL (ours, no paper figure) and OHIO SAC / BC / IQL / CQL
+   columns the behaviour policy, E2E SAC / BC / IQL / CQL (the research code's end-to-end
+   baseline), E2E (shares) SAC / BC / IQL / CQL (ours, no paper figure) and OHIO SAC / BC /
+   IQL / CQL
    (``--columns``), each cell the normalised score ``100 * profit / oracle`` (the 6-step
    oracle) as mean +- std over the seeds (``--seeds N``: seeds 0..N-1; default the
    preset's), the paper's value in parentheses (``ohio_opt.problems.paper.TABLE4``); then
@@ -57,8 +58,8 @@ not rerun, so this is the same table as ``ohio run vehicle_routing --preset P`` 
 
 Two separate modes train agents outside the table (their numbers are not Table 4 cells):
 
-- ``--diagnostics`` trains the first seed of every offline learner (E2E x BC, IQL; E2E
-  (shares) and OHIO x BC, IQL, CQL) on each dataset at the preset's width and updates through
+- ``--diagnostics`` trains the first seed of every offline learner (E2E, E2E (shares)
+  and OHIO x BC, IQL, CQL) on each dataset at the preset's width and updates through
   ``fit_with_diagnostics`` and prints, every ``--diagnostics-every`` updates (default a
   fifth), the mean log-probability of the dataset actions per entry, the mean distance
   between the deployed action and the dataset's, the Dirichlet concentrations (sum,

@@ -36,8 +36,31 @@ being minus the cost: :func:`research_rewards`). Deployed (:class:`EdgeCounts`) 
 *sampling* the policy (the research test calls it with ``deterministic=False``),
 ``max(0, int(a))`` per pair, then the research simulator's cap: pair by pair in the
 edge-list order, each move is cut to the origin's vehicles still idle, self-loops skipped.
-The research code's E2E CQL and SAC put a softplus on the scale itself (no log-std) and
-are not built here: ``make_learner("E2E", "CQL")`` and ``make_sac(kind="E2E")`` refuse.
+
+The research code's E2E CQL and SAC (its ``CQL_e2e.py`` / ``main_CQL_e2e.py`` and
+``sac_e2e.py`` / ``main_SAC_e2e.py``) use the same actor with the scale itself a
+softplus (no log-std, no clamp): ``ohio_opt.rl``'s ``"softplus_scale_gaussian"`` head.
+*CQL* (``make_learner("E2E", "CQL")``, :data:`E2E_CQL_OVERRIDES`): discount 0.97, rewards
+times 0.1, learning rates 1e-4 / 3e-4, min-Q weight 5 without Lagrange, 10 sampled
+actions per proposal, fixed entropy temperature 0.3 with no entropy term in the backup,
+polyak 0.995, the critics' gradient norm clipped at 200 (the actor's not), batch 100. It
+trains on the counts divided by 10 and deploys ten times its (sampled) actions
+(:data:`E2E_ACTION_UNIT`, :class:`EdgeCounts`' ``unit``), keeps the all-zero rows (its
+loader does not drop them, unlike IQL's), and draws its uniform proposal on ``[0, V]``
+per pair, ``V`` the fleet over 10, weighted by that code's constant log-density
+``V log(1/2)`` (:func:`e2e_random_actions`; CQL's ``random_action_low`` / ``_high`` /
+``random_log_density``). *SAC* (``make_sac(kind="E2E")``, :data:`E2E_SAC_OVERRIDES`,
+trained online by :func:`train_sac` in :func:`make_env`'s env with per-pair counts on
+``[0, inf)`` through :class:`EdgeCounts`): discount 0.99, rewards times 0.1, learning
+rates 1e-4 / 4e-3, fixed temperature 0.3, polyak 0.995, gradient norms clipped at 500
+(critics) and 10 (actor), batch 100, the policy sampled from the first step (SAC's
+``warmup_actions="policy"``) and learning from :data:`E2E_SAC_WARMUP_STEPS` on (the
+seventh episode), sampled at test. What stays ours: the critics are ``ohio_opt.rl``'s
+graph critics (the flattened GCN embedding with all ``n^2`` counts) where the research
+critics score each pair from ``[h_i, h_j, a_ij]`` and sum over pairs; SAC's replay holds
+the sampled counts where the research code stores them decoded (``max(0, int(a))``), and
+its reward is the env's step profit ``pax(t) - reb(t)`` where that code's online loop
+uses ``pax(t+1) - reb(t)``.
 
 **E2E (shares)** (ours, a named variant with its own columns). The action is one entry per
 edge ``i -> j`` (``i != j``): the share of station ``i``'s idle vehicles sent along it,
@@ -59,21 +82,23 @@ Shenzhen). Pooled columns keep the inputs of order one where per-entry statistic
 feature that is constant at one station (e.g. idle vehicles under INF) by a floored
 standard deviation.
 
-**SAC online.** Both families are also trained online from scratch with ``ohio_opt.rl``'s
+**SAC online.** All three families are also trained online from scratch with ``ohio_opt.rl``'s
 SAC (:func:`make_sac`: ``ohio_opt.rl.make_learner("SAC", ...)`` with this domain's
 settings; :func:`train_sac`: ``ohio_opt.rl.train_from_scratch``) in :func:`make_env`'s
 environment: the core's
 ``ohio_opt.envs.GoalConditionedEnv`` over the simulator with the agent's low-level map
 (OHIO: the goal shares through the rebalancing LP; E2E (shares): the edge shares through
-:class:`EdgeFlows`), under ``ohio_opt.envs.SupportActionEnv`` (``2 s - 1`` / ``2 p - 1``),
-the path of the deployed agents. Uniform random actions for ``warmup_steps`` env steps, then one
-update per step; no dataset is needed, so SAC is trained per city. :func:`make_vector_env`
-runs several episodes side by side (``train_sac(..., num_envs=N)``), with the same one
-update per transition.
+:class:`EdgeFlows`; E2E: the counts through :class:`EdgeCounts`), under
+``ohio_opt.envs.SupportActionEnv`` (``2 s - 1`` / ``2 p - 1``; E2E's counts as they are),
+the path of the deployed agents. Uniform random actions (E2E: the policy's) for
+``warmup_steps`` env steps, then one update per step; no dataset is needed, so SAC is
+trained per city. :func:`make_vector_env` runs several episodes side by side
+(``train_sac(..., num_envs=N)``), with the same one update per transition.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -111,6 +136,12 @@ __all__ = [
     "ALGOS_OF",
     "E2E_BC_LEARNING_RATE",
     "E2E_BC_COSINE_PERIOD",
+    "E2E_CQL_OVERRIDES",
+    "E2E_SAC_OVERRIDES",
+    "E2E_SAC_WARMUP_STEPS",
+    "E2E_ACTION_UNIT",
+    "e2e_action_unit",
+    "e2e_random_actions",
     "EdgeFlows",
     "EdgeCounts",
     "count_edges",
@@ -141,13 +172,40 @@ SAC_WARMUP_STEPS = 100
 """Env steps of uniform random actions before SAC trained from scratch starts learning."""
 KINDS = ("E2E", "E2E (shares)", "OHIO")
 """Agent families of Table 4: the research code's E2E, our E2E (shares), OHIO."""
-ALGOS_OF: dict[str, tuple[str, ...]] = {"E2E": ("BC", "IQL"), "E2E (shares)": ALGOS,
-                                        "OHIO": ALGOS}
-"""Offline algorithms built for each family (the research code's E2E CQL is not)."""
+ALGOS_OF: dict[str, tuple[str, ...]] = {"E2E": ALGOS, "E2E (shares)": ALGOS, "OHIO": ALGOS}
+"""Offline algorithms built for each family."""
 E2E_BC_LEARNING_RATE = 1e-4
 """BC's learning rate for the research code's E2E."""
 E2E_BC_COSINE_PERIOD = 10_000
 """Half-period (updates) of the cosine schedule of the research code's E2E BC."""
+E2E_CQL_OVERRIDES: dict[str, Any] = dict(
+    head="softplus_scale_gaussian", discount=0.97, reward_scale=0.1,
+    actor_learning_rate=1e-4, critic_learning_rate=3e-4, conservative_weight=5.0,
+    num_sampled_actions=10, lagrange=False, initial_temperature=0.3,
+    autotune_temperature=False, backup_entropy=False, target_update_rate=0.005,
+    grad_clip_norm=200.0, actor_grad_clip_norm=math.inf)
+"""``ohio_opt.rl`` CQL settings of the research code's E2E CQL (its
+``CQL_e2e.py`` / ``main_CQL_e2e.py``): softplus mean and softplus scale, discount 0.97,
+reward scale 0.1, learning rates 1e-4 (actor) / 3e-4 (critics), min-Q weight 5, 10
+sampled actions, no Lagrange, fixed entropy temperature 0.3, no entropy in the backup,
+polyak 0.995, critics' gradient norm clipped at 200 and the actor's not; the uniform
+proposal is :func:`e2e_random_actions`' (per city)."""
+E2E_SAC_OVERRIDES: dict[str, Any] = dict(
+    head="softplus_scale_gaussian", discount=0.99, reward_scale=0.1,
+    actor_learning_rate=1e-4, critic_learning_rate=4e-3, temperature=0.3,
+    autotune_temperature=False, target_update_rate=0.005, grad_clip_norm=500.0,
+    actor_grad_clip_norm=10.0, warmup_actions="policy")
+"""``ohio_opt.rl`` SAC settings of the research code's online E2E SAC (its
+``sac_e2e.py`` / ``main_SAC_e2e.py``): softplus mean and softplus scale, discount 0.99,
+reward scale 0.1, learning rates 1e-4 (actor) / 4e-3 (critics), fixed temperature 0.3,
+polyak 0.995, gradient norms clipped at 500 (critics) and 10 (actor), and the policy
+itself (sampled) acting from the first step: no uniform warm-up."""
+E2E_SAC_WARMUP_STEPS = 120
+"""Env steps before the research code's E2E SAC starts learning: its first update comes
+in the seventh 20-step episode."""
+E2E_ACTION_UNIT: dict[str, float] = {"CQL": 10.0}
+"""Vehicles per unit of the research E2E learner's action where it is not one: its CQL
+trains on the counts times 0.1 and deploys ten times its actions."""
 
 
 @dataclass(frozen=True)
@@ -363,7 +421,8 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
 
 def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
                 reward: str = "research", drop_idle_rows: bool = True,
-                drop_last_steps: bool = True) -> dict[str, np.ndarray]:
+                drop_last_steps: bool = True, action_unit: float = 1.0
+                ) -> dict[str, np.ndarray]:
     """The research code's E2E transitions: node features and per-pair vehicle counts.
 
     Actions ``(N, n^2)`` over :func:`count_edges`' pairs: the applied flows off the
@@ -377,8 +436,12 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
     only once the next step's matching has run inside the episode (19 per 20-step
     episode); its ``pax(t+1)`` would be a matching past the episode's end.
     ``drop_idle_rows``: drop the transitions whose action is all zero, as the research
-    code does when it loads a dataset.
+    code's E2E BC / IQL do when they load a dataset (its CQL keeps them).
+    ``action_unit``: vehicles per unit of the stored action (the counts are divided by it;
+    10 for the research code's CQL, :data:`E2E_ACTION_UNIT`).
     """
+    if not (math.isfinite(action_unit) and action_unit > 0):
+        raise InputError(f"action_unit must be a positive number, got {action_unit!r}.")
     if support is not None and _support(support).kind != "real":
         raise InputError("e2e_dataset holds vehicle counts for a learner with the 'real' "
                          "support (make_learner('E2E', ...)); for a shares learner use "
@@ -392,7 +455,7 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
     if "stays" in traj:
         counts[:, ~off] = np.asarray(traj["stays"], dtype=float)[:, o[~off]]
     out = _transitions(node_features(traj.observations, n),
-                       node_features(traj.next_observations, n), counts, traj,
+                       node_features(traj.next_observations, n), counts / action_unit, traj,
                        _rewards(traj, reward))
     keep = np.ones(len(counts), dtype=bool)
     if drop_last_steps:
@@ -430,13 +493,37 @@ def family_dataset(kind: str, traj: oo.Trajectories, high: oo.HighLevelDataset |
             raise InputError("OHIO trains on the relabelled dataset: pass high.")
         return ohio_dataset(high, scenario.n_regions, learner, reward=ohio_reward)
     if kind == "E2E":
-        return e2e_dataset(traj, scenario, learner)
+        algo = _algorithm_of(learner)
+        return e2e_dataset(traj, scenario, learner, drop_idle_rows=algo != "CQL",
+                           action_unit=E2E_ACTION_UNIT.get(algo, 1.0))
     if kind == "E2E (shares)":
         return shares_dataset(traj, scenario, learner)
     raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
 
 
 # --------------------------------------------------------------------------- learners
+
+
+def _algorithm_of(learner: Any) -> str:
+    """The :data:`ohio_opt.rl.ALGORITHMS` name of ``learner``'s class ("" if none)."""
+    return next((name for name, cls in ALGORITHMS.items() if type(learner) is cls), "")
+
+
+def e2e_action_unit(learner: Any) -> float:
+    """Vehicles per unit of a research E2E ``learner``'s action (:data:`E2E_ACTION_UNIT`:
+    10 for CQL, else 1)."""
+    return E2E_ACTION_UNIT.get(_algorithm_of(learner), 1.0)
+
+
+def e2e_random_actions(scenario: Scenario) -> dict[str, float]:
+    """The research E2E CQL's uniform proposal for ``scenario``: each pair's count drawn
+    on ``[0, V]`` with ``V`` the city's fleet divided by 10 (in the learner's units of 10
+    vehicles: 0 to the whole fleet), and given the log-density ``V log(1/2)`` (that
+    code's constant, not the box's ``-n^2 log V``)."""
+    units = float(np.sum(scenario.fleet)) / 10.0
+    return dict(random_action_low=0.0, random_action_high=units,
+                random_log_density=units * math.log(0.5))
+
 
 
 def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
@@ -446,9 +533,10 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     Parameters
     ----------
     kind : {"OHIO", "E2E", "E2E (shares)"}
-        ``"E2E"`` is the research code's end-to-end baseline (BC and IQL: per-pair counts,
-        softplus-Gaussian head, raw inputs; BC by likelihood at 1e-4 on a cosine
-        schedule); ``"E2E (shares)"`` ours (see the module docstring).
+        ``"E2E"`` is the research code's end-to-end baseline (per-pair counts, raw
+        inputs; BC and IQL a softplus-Gaussian head, BC by likelihood at 1e-4 on a
+        cosine schedule; CQL a softplus mean and scale with :data:`E2E_CQL_OVERRIDES`);
+        ``"E2E (shares)"`` ours (see the module docstring).
     algo : {"BC", "IQL", "CQL"}
         ``ALGOS_OF[kind]`` lists those built for the family.
     scenario : Scenario
@@ -466,10 +554,8 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     if algo not in ALGOS:
         raise InputError(f"unknown algorithm {algo!r}; choose from {', '.join(ALGOS)}.")
     if algo not in ALGOS_OF[kind]:
-        raise InputError(
-            f"{kind} {algo} is not built: the research code's E2E CQL puts a softplus on "
-            f"the Gaussian's scale and samples its own action range, which ohio_opt.rl's "
-            f"CQL does not; {kind} has {', '.join(ALGOS_OF[kind])} (E2E (shares) has CQL).")
+        raise InputError(f"{kind} {algo} is not built; {kind} has "
+                         f"{', '.join(ALGOS_OF[kind])}.")
     n = scenario.n_regions
     obs_shape = (n, N_FEATURES)
     graph = Graph(scenario.adjacency)
@@ -491,18 +577,23 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
                          **common, **overrides[algo])
 
 
-def _research_e2e(algo: str, scenario: Scenario, seed: int, s: AgentSettings) -> Any:
-    """The research code's E2E BC / IQL (see the module docstring)."""
-    n = scenario.n_regions
+def _research_network(s: AgentSettings) -> NetworkConfig:
     # A ReLU graph convolution (plus its input), then leaky-ReLU layers on [h_i, h_j].
-    network = replace(_network(s), activation="leaky_relu", graph_activation="relu")
-    common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed, network=network,
+    return replace(_network(s), activation="leaky_relu", graph_activation="relu")
+
+
+def _research_e2e(algo: str, scenario: Scenario, seed: int, s: AgentSettings) -> Any:
+    """The research code's E2E BC / IQL / CQL (see the module docstring)."""
+    n = scenario.n_regions
+    common: dict[str, Any] = dict(batch_size=s.batch_size, seed=seed,
+                                  network=_research_network(s),
                                   normalize_observations=False, device=s.device)
     overrides: dict[str, dict[str, Any]] = {
         "BC": dict(head="softplus_gaussian", loss="nll", learning_rate=E2E_BC_LEARNING_RATE,
                    cosine_period=E2E_BC_COSINE_PERIOD),
         "IQL": dict(head="softplus_gaussian", temperature=3.0, expectile=0.9, discount=0.97,
                     reward_scale=0.01, actor_learning_rate=1e-4, critic_learning_rate=3e-4),
+        "CQL": dict(**E2E_CQL_OVERRIDES, **e2e_random_actions(scenario)),
     }
     return build_learner(algo, (n, N_FEATURES), (n * n,), graph=Graph(scenario.adjacency),
                          action_edges=count_edges(n), **common, **overrides[algo])
@@ -533,22 +624,30 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
         ``FineTuneSchedule()``.
     settings : AgentSettings, optional
         Widths and batch size.
-    kind : {"OHIO", "E2E (shares)"}
+    kind : {"OHIO", "E2E (shares)", "E2E"}
         ``"OHIO"``: goal shares ``2 s - 1``, ``(n,)``; ``"E2E (shares)"``: edge shares
-        ``2 p - 1``, ``(E,)``, with the edge-wise actor (see :func:`make_env`). The research
-        code's ``"E2E"`` has no SAC here (an ``InputError``).
+        ``2 p - 1``, ``(E,)``, with the edge-wise actor (see :func:`make_env`); ``"E2E"``:
+        the research code's E2E SAC, per-pair counts ``(n^2,)`` from a softplus mean and
+        scale on the research E2E actor, raw inputs, :data:`E2E_SAC_OVERRIDES` (its
+        discount, reward scale, learning rates and clips replace the ones above; the
+        policy acts from the first step).
     warmup_steps : int
-        Env steps of uniform random actions before learning, when trained from scratch.
+        Env steps before learning, when trained from scratch (of uniform random actions,
+        but for ``"E2E"``, whose policy acts).
     """
     s = settings or AgentSettings()
     if kind not in KINDS:
         raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
-    if kind == "E2E":
-        raise InputError("SAC for the research code's E2E (a softplus scale on per-pair "
-                         "counts) is not built; kind='E2E (shares)' trains ours.")
     if warmup_steps < 1:
         raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
     n = scenario.n_regions
+    if kind == "E2E":
+        return build_learner(  # type: ignore[return-value]
+            "SAC", (n, N_FEATURES), (n * n,), graph=Graph(scenario.adjacency),
+            action_edges=count_edges(n), batch_size=s.batch_size, seed=seed,
+            network=_research_network(s), normalize_observations=False, device=s.device,
+            schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps,
+            **E2E_SAC_OVERRIDES)
     act_shape = (n,) if kind == "OHIO" else (int(scenario.edges[0].size),)
     edges = None if kind == "OHIO" else scenario.edges
     return build_learner(  # type: ignore[return-value]
@@ -568,7 +667,7 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
 
     Parameters
     ----------
-    kind : {"OHIO", "E2E (shares)"}
+    kind : {"OHIO", "E2E (shares)", "E2E"}
     scenario : Scenario
     observations : array_like, (N, n, 13)
         Node features (``node_features`` of some episodes of the city) on which the
@@ -624,23 +723,29 @@ class EdgeFlows:
 class EdgeCounts:
     """The research code's E2E low-level map: per-pair vehicle counts ``(n^2,)`` (in
     :func:`count_edges`' order) to env flows by :func:`counts_to_flows`, called as
-    ``(idle, counts)`` like a controller."""
+    ``(idle, counts)`` like a controller. ``unit``: vehicles per unit of the counts given
+    (multiplied before :func:`counts_to_flows`' truncation; 10 for the research E2E CQL)."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, unit: float = 1.0) -> None:
+        if not (math.isfinite(unit) and unit > 0):
+            raise InputError(f"unit must be a positive number, got {unit!r}.")
         self.origins, self.destinations = count_edges(n)
+        self.unit = float(unit)
 
     def __call__(self, state: Any, counts: Any) -> np.ndarray:
-        return counts_to_flows(counts, state, self.origins, self.destinations)
+        a = np.asarray(counts, dtype=float)
+        return counts_to_flows(a * self.unit if self.unit != 1.0 else a, state,
+                               self.origins, self.destinations)
 
 
-def _low_level(kind: str, env: VehicleRoutingEnv) -> tuple[Any, int]:
+def _low_level(kind: str, env: VehicleRoutingEnv, unit: float = 1.0) -> tuple[Any, int]:
     """The low-level policy of ``kind`` and the width of its goal."""
     if kind == "OHIO":
         return GoalController(env.n, env.edge_reb_steps), env.n
     if kind == "E2E (shares)":
         return EdgeFlows(env.origins), env.n_edges
     if kind == "E2E":
-        return EdgeCounts(env.n), env.n * env.n
+        return EdgeCounts(env.n, unit), env.n * env.n
     raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
 
 
@@ -652,9 +757,11 @@ def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> HierarchicalA
     ``action_support`` to shares in ``[0, 1]`` (goal shares per station, or edge shares),
     which the low-level map turns into flows from the idle vehicles in the observation.
     E2E: the policy is sampled (as the research code's test does) and the counts go to
-    :class:`EdgeCounts` as they are; :func:`agent_returns` seeds the sampling.
+    :class:`EdgeCounts` in the learner's unit (:func:`e2e_action_unit`: ten vehicles for
+    CQL); :func:`agent_returns` seeds the sampling.
     """
-    low_level, width = _low_level(kind, env)
+    low_level, width = _low_level(kind, env,
+                                  e2e_action_unit(learner) if kind == "E2E" else 1.0)
     if kind == "E2E":
         return HierarchicalAgent(learner, low_level, 1, state_fn=controller_state,
                                  deterministic=False)
@@ -665,14 +772,12 @@ def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> HierarchicalA
 def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
     """The simulator as ``learner`` acts in it online: its outputs (in its
     ``action_support``) decoded to shares and applied by ``kind``'s low-level map, the
-    path of :func:`make_agent` (``"OHIO"`` or ``"E2E (shares)"``, the families SAC
-    trains)."""
-    if kind == "E2E":
-        raise InputError("make_env serves the SAC families (OHIO, E2E (shares)); the "
-                         "research code's E2E has no SAC here.")
+    path of :func:`make_agent`. ``"E2E"``: the sampled per-pair counts as they are
+    (``[0, inf)``: a negative count is none) through :class:`EdgeCounts`."""
     env = VehicleRoutingEnv(city)
     low_level, width = _low_level(kind, env)
-    goal_env = GoalConditionedEnv(env, low_level, np.zeros(width), np.ones(width),
+    high = np.full(width, np.inf) if kind == "E2E" else np.ones(width)
+    goal_env = GoalConditionedEnv(env, low_level, np.zeros(width), high,
                                   state_fn=controller_state)
     return SupportActionEnv(goal_env, learner)
 
@@ -717,7 +822,8 @@ def head_diagnostics(learner: Any, data: dict[str, np.ndarray], max_transitions:
       ``log_prob_per_entry`` divided by the action's entries;
     - ``mode_abs_error``: mean absolute error between the deterministic action (the one
       deployed: the Dirichlet mean, the tanh mean) and the dataset action, in shares
-      (in vehicles for the research code's E2E, whose actions are counts);
+      (in vehicles for the research code's E2E, whose actions are counts: times
+      :func:`e2e_action_unit`);
       with ``goal_shares`` (OHIO goals, which :class:`GoalController` rescales to sum to
       one) both are first divided by their sum over stations;
     - Dirichlet heads: ``concentration_sum`` (mean over states of ``sum_i alpha_i``: the
@@ -734,6 +840,9 @@ def head_diagnostics(learner: Any, data: dict[str, np.ndarray], max_transitions:
     out, mode = head_statistics(learner, np.asarray(data["observations"])[idx], target)
     support = learner.action_support
     mode, target = support.decode(mode, 0.0, 1.0), support.decode(target, 0.0, 1.0)
+    if support.kind == "real":  # per-pair counts, in vehicles (CQL's are in tens)
+        unit = e2e_action_unit(learner)
+        mode, target = mode * unit, target * unit
     if goal_shares:
         mode, target = (np.clip(x, 0.0, None) for x in (mode, target))
         mode, target = (x / np.maximum(x.sum(-1, keepdims=True), 1e-12)

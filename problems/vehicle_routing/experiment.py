@@ -3,12 +3,12 @@ vehicle_routing``.
 
 Rows: the eight datasets ``"<city> <policy>"`` (NYC Brooklyn and Shenzhen downtown west x
 INF, DTV, PROP, DISP) at the paper's settings (4-minute steps in NYC, 3 in Shenzhen).
-Columns: the behaviour policy; E2E BC / IQL, the research code's end-to-end baseline
-(per-pair vehicle counts from a softplus-Gaussian, sampled at test; see ``agents``); E2E
-(shares) SAC / BC / IQL / CQL, our end-to-end parameterisation (shares of the idle
-vehicles per edge), a named variant with no figure in the paper; OHIO SAC / BC / IQL /
-CQL. The research code's E2E CQL and SAC (a softplus on the Gaussian's scale) are not
-built, so the paper's E2E CQL and SAC columns have no cell of ours. Each cell is one
+Columns: the behaviour policy; E2E SAC / BC / IQL / CQL, the research code's end-to-end
+baseline (per-pair vehicle counts from a softplus-Gaussian, sampled at test; CQL and SAC
+with its softplus scale and their own settings, ``agents.E2E_CQL_OVERRIDES`` /
+``agents.E2E_SAC_OVERRIDES``; see ``agents``); E2E (shares) SAC / BC / IQL / CQL, our
+end-to-end parameterisation (shares of the idle vehicles per edge), a named variant with
+no figure in the paper; OHIO SAC / BC / IQL / CQL. Each cell is one
 seed; its scores are the profits of the evaluation episodes (requests drawn from
 ``EVAL_SEED``, the same for every column of a city), normalised by the table with the
 mean profit of the 6-step receding-horizon oracle ("MPC-Oracle (T = 6)", the paper's
@@ -21,8 +21,9 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   code's 500 twenty-step episodes, 10,000 transitions, by default) and relabelled with the
   rebalancing LP's ``dual_lp`` inverse for OHIO.
 - Offline agents (BC, IQL, CQL): ``agents.make_learner`` at the preset's width on
-  ``agents.family_dataset`` (E2E: per-pair counts, all-zero rows and each episode's last
-  step dropped, the research reward ``pax(t+1) - reb(t)``; E2E (shares): every row, the
+  ``agents.family_dataset`` (E2E: per-pair counts, each episode's last step dropped and,
+  but for CQL, the all-zero rows, the research reward ``pax(t+1) - reb(t)``; CQL's counts
+  in tens; E2E (shares): every row, the
   step's profit as reward; OHIO: the preset's ``ohio_reward``, ``"step"`` as E2E (shares)
   (the ``quick`` and ``reduced`` presets', whose records were made so) or ``"research"``
   as E2E (the research code's OHIO datasets; the ``paper`` preset's)), trained for the
@@ -36,7 +37,9 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   from which ``converged`` is judged.
 - SAC learns online from scratch, one agent per city, family and seed, shared by the
   city's four rows (``agents.train_sac``; observation statistics fitted on the city's four
-  behaviour datasets pooled); its training profits are kept in the metrics, its
+  behaviour datasets pooled; E2E SAC's policy acts from the first step and learns from
+  the preset's ``e2e_sac_warmup`` steps on, the research code's 120 by default); its
+  training profits are kept in the metrics, its
   validation curve (the same validation episodes, every ``sac_episodes /
   VALIDATION_POINTS`` episodes; steps in episodes) in the record. The behaviour cells
   train nothing (``learner`` False, no curve).
@@ -44,7 +47,9 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10 sampled
   actions, no Lagrange; BC mean squared error, learning rate 1e-3 (E2E: Gaussian
   likelihood, 1e-4 on a cosine of half-period 10,000 updates); SAC discount 0.97,
-  reward scale 0.01, temperature 0.3.
+  reward scale 0.01, temperature 0.3. The research code's E2E CQL and SAC have their own
+  (``agents.E2E_CQL_OVERRIDES``: min-Q weight 5, reward scale 0.1, counts in tens, ...;
+  ``agents.E2E_SAC_OVERRIDES``: discount 0.99, critic learning rate 4e-3, ...).
 
 Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 64, 1,000 updates for BC
 and IQL, 200 for CQL, 500-episode datasets, 5 evaluation episodes, SAC 20 episodes, one
@@ -91,8 +96,8 @@ __all__ = ["ALGOS", "COLUMNS", "DOMAIN", "ROWS", "VehicleRoutingDomain"]
 CITY_ORDER = ("nyc_brooklyn", "shenzhen_downtown_west")
 ROWS: dict[str, tuple[str, str]] = {f"{c} {p}": (c, p) for c in CITY_ORDER for p in POLICIES}
 ALGOS = ("SAC", "BC", "IQL", "CQL")
-E2E_ALGOS = ("BC", "IQL")
-"""Algorithms of the research code's E2E built here (its CQL and SAC are not)."""
+E2E_ALGOS = ALGOS
+"""Algorithms of the research code's E2E (all four are built)."""
 SHARES = "E2E (shares)"
 COLUMNS = ("behaviour", *(f"E2E {a}" for a in E2E_ALGOS), *(f"{SHARES} {a}" for a in ALGOS),
            *(f"OHIO {a}" for a in ALGOS))
@@ -105,7 +110,7 @@ def _sizes(**over: Any) -> dict[str, Any]:
     base = {"dataset_episodes": 500, "eval_episodes": 5, "width": 64,
             "bc_updates": 1000, "iql_updates": 1000, "cql_updates": 200,
             "checkpoint_every": 500, "sac_episodes": 20, "sac_warmup": 100,
-            "validation_episodes": 2}
+            "e2e_sac_warmup": 120, "validation_episodes": 2}
     base.update(over)
     return base
 
@@ -114,7 +119,7 @@ PRESETS = {
     "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
                                     bc_updates=20, iql_updates=20, cql_updates=5,
                                     checkpoint_every=10, sac_episodes=2, sac_warmup=20,
-                                    validation_episodes=1),
+                                    e2e_sac_warmup=20, validation_episodes=1),
                     seeds=(0,), description="CI smoke run: seconds per cell"),
     "reduced": Preset("reduced", _sizes(), seeds=(0,),
                       description="width 64, 1,000 updates (CQL 200), 500-episode datasets, "
@@ -245,13 +250,14 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
              ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
         from ohio_opt.rl import SAC, Graph
 
-        from .agents import agent_returns, train_sac
+        from .agents import agent_returns, count_edges, train_sac
 
         b = context.budget
         kind = cell.family
         sc = load_scenario(city)
         settings = self._settings(context, "SAC")
-        episodes, warmup = int(b["sac_episodes"]), int(b["sac_warmup"])
+        episodes = int(b["sac_episodes"])
+        warmup = int(b["e2e_sac_warmup"] if kind == "E2E" else b["sac_warmup"])
         n_val, every = int(b["validation_episodes"]), validation_interval(episodes)
         key = ("sac", city, kind, cell.seed, settings.hidden, episodes, warmup,
                int(b["dataset_episodes"]), CITIES[city].step_minutes, "validation", n_val,
@@ -274,7 +280,7 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
                     "curve": sac.validation_curve, "seconds": time.perf_counter() - t0}
 
         run = context.shared(key, build)
-        edges = None if kind == "OHIO" else sc.edges
+        edges = {"OHIO": None, "E2E": count_edges(sc.n_regions)}.get(kind, sc.edges)
         sac = SAC.from_checkpoint(run["last"], graph=Graph(sc.adjacency), action_edges=edges)
         scores = agent_returns(kind, sac, sc, int(b["eval_episodes"]), EVAL_SEED)
         used = {"family": kind, "width": settings.hidden, "sac_episodes": episodes,

@@ -179,8 +179,8 @@ def test_supply_chain_sac_needs_the_behaviour_level():
 def test_vehicle_routing_e2e_sac_must_collapse():
     table = with_convergence(build_table(domain("vehicle_routing"), STORE, "reduced"))
     sac = [c for c in table.claims if c.claim.startswith("E2E SAC collapses")][0]
-    # The research code's E2E SAC is not built: OHIO SAC keeping its level cannot carry
-    # the claim alone.
+    # The reduced store holds no research E2E SAC record: OHIO SAC keeping its level
+    # cannot carry the claim alone.
     assert sac.verdict == UNDETERMINED and sac.lean is False
     assert "1 of the 2 parts missing" in sac.reasons
     assert "E2E SAC" not in sac.text and "OHIO SAC" in sac.text

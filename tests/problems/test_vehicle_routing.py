@@ -493,13 +493,12 @@ def _table4(out: str) -> list[list[str]]:
     return [row.strip("| ").split(" | ") for row in table[2:]]
 
 
-# The research code's E2E (BC, IQL), our E2E (shares), OHIO.
-TABLE4_COLUMNS = ["E2E BC", "E2E IQL",
-                  *(f"{k} {a}" for k in ("E2E (shares)", "OHIO")
-                    for a in ("SAC", "BC", "IQL", "CQL"))]
+# The research code's E2E, our E2E (shares), OHIO.
+TABLE4_COLUMNS = [f"{k} {a}" for k in ("E2E", "E2E (shares)", "OHIO")
+                  for a in ("SAC", "BC", "IQL", "CQL")]
 
 
-@pytest.mark.slow  # 62-67 s on the shared 2-core machine (OHIO_QUICK=1 and not)
+@pytest.mark.slow  # 90-105 s on the shared 2-core machine (OHIO_QUICK=1 and not)
 def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path):
     env = {**os.environ, "OHIO_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
     results = tmp_path / "results"
@@ -545,16 +544,15 @@ def test_example_agents_quick_form_prints_table4_from_the_runners_store(tmp_path
                 assert ours == f"{np.mean(means):.1f} ± {np.std(means):.1f}", (row[0], column)
     # SAC is trained per city: the same cells in the city's four rows (row: dataset, behaviour,
     # then the columns).
-    sac = [2 + TABLE4_COLUMNS.index(c) for c in ("E2E (shares) SAC", "OHIO SAC")]
+    sac = [2 + TABLE4_COLUMNS.index(c) for c in ("E2E SAC", "E2E (shares) SAC", "OHIO SAC")]
     assert len({tuple(r[i] for i in sac) for r in rows}) == 1
     assert "Budget `quick`" in out and "bc_updates 20" in out
     claims = out[out.index("Claims (three-valued"):]
     assert "OHIO >= E2E with the same algorithm in at least 29 of 32 cells" in claims
-    # NYC only: Shenzhen's 16 cells are missing, and NYC's E2E CQL and SAC (not built for
-    # the research code's E2E) 8 more, which leaves the count undetermined.
-    assert " of 32 by the point estimates" in claims and "24 missing" in claims
-    # The research code's E2E SAC is not built: the SAC claim reads only OHIO's.
-    assert "nyc_brooklyn E2E SAC " not in claims and "nyc_brooklyn OHIO SAC " in claims
+    # NYC only: Shenzhen's 16 cells are missing, which leaves the count undetermined.
+    assert " of 32 by the point estimates" in claims and "16 missing" in claims
+    # The research code's E2E SAC is built: the SAC claim reads it beside OHIO's.
+    assert "nyc_brooklyn E2E SAC " in claims and "nyc_brooklyn OHIO SAC " in claims
     # The online SAC agents' training profits, read from the stored records.
     assert "- nyc_brooklyn OHIO SAC (1 seed(s)): " in out
     # Diagnostics (a separate mode, not table cells) at 0 and every fifth of the updates.
@@ -883,11 +881,11 @@ def test_sac_trains_online_from_scratch_for_both_kinds(one_thread):
         make_sac(sc, 0, warmup_steps=0)
     with pytest.raises(InputError, match="agent kind"):
         make_sac(sc, 0, kind="FLAT")
-    # The research code's E2E SAC (a softplus scale) is not built: refused, not replaced.
-    with pytest.raises(InputError, match="E2E \\(shares\\)"):
-        make_sac(sc, 0, kind="E2E")
-    with pytest.raises(InputError, match="SAC families"):
-        make_env("E2E", sc, None)
+    # The research code's E2E SAC is built (tests/problems/test_vehicle_routing_e2e.py):
+    # its env takes unbounded per-pair counts.
+    e2e = make_sac(sc, 0, settings=settings, kind="E2E")
+    assert e2e.action_shape == (196,) and e2e.config.warmup_actions == "policy"
+    assert make_env("E2E", sc, e2e).action_space.shape == (196,)
     with pytest.raises(InputError, match="episodes"):
         train_sac("OHIO", sc, features, 0, 0)
     with pytest.raises(InputError, match="warmup_steps"):

@@ -20,9 +20,11 @@ from ohio_opt.problems.vehicle_routing.agents import (
     agent_returns,
     count_edges,
     counts_to_flows,
+    e2e_action_unit,
     e2e_dataset,
     make_agent,
     make_learner,
+    make_sac,
     research_rewards,
 )
 
@@ -189,8 +191,117 @@ def test_the_e2e_learners_are_the_research_codes(one_thread):
         o, d = count_edges(14)
         np.testing.assert_array_equal(actor.origins.numpy(), o)
         np.testing.assert_array_equal(actor.destinations.numpy(), d)
-    with pytest.raises(InputError, match="not built"):
-        make_learner("E2E", "CQL", sc, 0, settings)
+
+
+def test_the_e2e_cql_and_sac_carry_the_research_codes_settings(one_thread):
+    import math
+
+    import torch
+    from torch import nn
+
+    from ohio_opt.rl import CQL, SAC
+    from ohio_opt.rl.policies import SoftplusScaleGaussianHead
+
+    sc = load_scenario("nyc_brooklyn")
+    settings = AgentSettings(hidden=16)
+    cql = make_learner("E2E", "CQL", sc, 0, settings)
+    sac = make_sac(sc, 0, settings=settings, kind="E2E")
+    assert isinstance(cql, CQL) and isinstance(sac, SAC)
+    c = cql.config
+    # CQL_e2e.py / main_CQL_e2e.py: discount 0.97, rewards x 0.1, lr 1e-4 / 3e-4, min-Q
+    # weight 5, 10 random actions, no Lagrange, alpha 0.3 fixed, deterministic backup,
+    # polyak 0.995, critics clipped at 200, batch 100.
+    assert (c.discount, c.reward_scale, c.actor_learning_rate, c.critic_learning_rate) == (
+        0.97, 0.1, 1e-4, 3e-4)
+    assert (c.conservative_weight, c.num_sampled_actions, c.lagrange) == (5.0, 10, False)
+    assert (c.initial_temperature, c.autotune_temperature, c.backup_entropy) == (
+        0.3, False, False)
+    assert (c.target_update_rate, c.grad_clip_norm, c.actor_grad_clip_norm) == (
+        0.005, 200.0, math.inf)
+    assert c.batch_size == 100 and c.normalize_observations is False
+    # Random counts on [0, fleet / 10] (units of ten vehicles), weighted by the research
+    # code's constant fleet / 10 * log(1/2), not the box's density.
+    fleet = float(sc.fleet.sum())
+    assert (c.random_action_low, c.random_action_high) == (0.0, fleet / 10)
+    assert c.random_log_density == pytest.approx(fleet / 10 * math.log(0.5))
+    s = sac.config
+    # sac_e2e.py / main_SAC_e2e.py: discount 0.99, rewards x 0.1, lr 1e-4 / 4e-3, alpha
+    # 0.3 fixed, polyak 0.995, clips 500 (critics) / 10 (actor), batch 100, the policy
+    # acting from the first step.
+    assert (s.discount, s.reward_scale, s.actor_learning_rate, s.critic_learning_rate) == (
+        0.99, 0.1, 1e-4, 4e-3)
+    assert (s.temperature, s.autotune_temperature, s.target_update_rate) == (0.3, False, 0.005)
+    assert (s.grad_clip_norm, s.actor_grad_clip_norm, s.warmup_actions) == (500.0, 10.0,
+                                                                              "policy")
+    assert s.batch_size == 100 and s.normalize_observations is False
+    for learner in (cql, sac):
+        actor = learner.actor
+        assert isinstance(actor.head, SoftplusScaleGaussianHead)
+        assert learner.action_support.kind == "real" and learner.action_shape == (196,)
+        assert isinstance(actor.edge_act, nn.LeakyReLU)
+        assert isinstance(actor.encoder.layers[0].act, nn.ReLU)
+        np.testing.assert_array_equal(actor.origins.numpy(), count_edges(14)[0])
+        assert torch.all(actor(torch.rand(3, 14, N_FEATURES)) >= 0)
+    assert e2e_action_unit(cql) == 10.0 and e2e_action_unit(sac) == 1.0
+    assert e2e_action_unit(make_learner("E2E", "IQL", sc, 0, settings)) == 1.0
+
+
+def test_the_e2e_cql_trains_on_counts_in_tens_and_deploys_ten_times_its_actions(one_thread):
+    from ohio_opt.problems.vehicle_routing.agents import family_dataset
+
+    sc = load_scenario("nyc_brooklyn")
+    traj = _zero_rows(collect(sc, "PROP", 1, seed=1), np.array([0, 5]))
+    settings = AgentSettings(hidden=16)
+    cql = make_learner("E2E", "CQL", sc, 0, settings)
+    data = family_dataset("E2E", traj, None, sc, cql)
+    counts = e2e_dataset(traj, sc, drop_idle_rows=False)
+    # The research CQL keeps the all-zero rows (its IQL drops them) and divides by 10.
+    assert len(data["actions"]) == 19 == len(counts["actions"])
+    np.testing.assert_allclose(data["actions"], counts["actions"] / 10)
+    iql = family_dataset("E2E", traj, None, sc, make_learner("E2E", "IQL", sc, 0, settings))
+    assert len(iql["actions"]) == 17
+    cql.fit(data, 3, progress=False)
+    # The head diagnostics' error is in vehicles: ten times the learner's units.
+    import torch
+
+    from ohio_opt.problems.vehicle_routing.agents import head_diagnostics
+
+    with torch.no_grad():
+        mode = cql.actor(torch.as_tensor(data["observations"], dtype=torch.float32)).numpy()
+    diag = head_diagnostics(cql, data, max_transitions=len(data["actions"]))
+    assert diag["mode_abs_error"] == pytest.approx(
+        10 * np.mean(np.abs(mode - data["actions"])), rel=1e-4)
+    env = VehicleRoutingEnv(sc)
+    obs, _ = env.reset(seed=3)
+    agent = make_agent("E2E", cql, env)
+    assert agent.low_level_policy.unit == 10.0
+    idle = controller_state(obs)
+    counts = np.linspace(0.0, 3.0, 196)
+    np.testing.assert_array_equal(EdgeCounts(14, 10.0)(idle, counts),
+                                  EdgeCounts(14)(idle, counts * 10))
+    profits = agent_returns("E2E", cql, sc, 1, 7)
+    assert profits.shape == (1,) and np.isfinite(profits[0])
+    with pytest.raises(InputError, match="unit"):
+        EdgeCounts(14, 0.0)
+    with pytest.raises(InputError, match="action_unit"):
+        e2e_dataset(traj, sc, action_unit=-1.0)
+
+
+def test_the_e2e_sac_trains_online_on_counts(one_thread):
+    from ohio_opt.problems.vehicle_routing import node_features
+    from ohio_opt.problems.vehicle_routing.agents import make_env, train_sac
+
+    sc = load_scenario("nyc_brooklyn")
+    traj = collect(sc, "INF", 1, seed=0)
+    features = node_features(traj.observations, sc.n_regions)
+    env = make_env("E2E", sc, make_sac(sc, 0, settings=AgentSettings(hidden=8), kind="E2E"))
+    assert env.action_space.shape == (196,) and np.all(np.isinf(env.action_space.high))
+    sac, returns = train_sac("E2E", sc, features, 2, 0, AgentSettings(hidden=8),
+                             warmup_steps=20)
+    assert returns.shape == (2,) and np.all(np.isfinite(returns))
+    assert sac.total_updates == 21 and sac.config.batch_size == 20
+    profits = agent_returns("E2E", sac, sc, 1, 0)
+    assert profits.shape == (1,) and np.isfinite(profits[0])
 
 
 def test_the_deployed_e2e_agent_samples_counts_reproducibly(one_thread):
@@ -229,17 +340,28 @@ def test_one_e2e_cell_runs_through_the_experiment_runner(cache, tmp_path, one_th
     # Only OHIO reads the relabelled dataset: an E2E cell does not run the inverse.
     monkeypatch.setattr(vrx, "relabel_dataset", no_relabel)
     d = vrx.DOMAIN
-    cells = d.cells("quick", rows=["nyc_brooklyn INF"], columns=["E2E IQL"])
+    cells = d.cells("quick", rows=["nyc_brooklyn INF"],
+                    columns=["E2E IQL", "E2E CQL", "E2E SAC"])
     report = run_cells(cells, store=tmp_path / "results", progress=False,
                        domains={"vehicle_routing": d})
     assert not report.failed
-    (rec,) = Store(tmp_path / "results").records("vehicle_routing", "quick")
+    records = {r.cell.column: r
+               for r in Store(tmp_path / "results").records("vehicle_routing", "quick")}
+    assert set(records) == {"E2E IQL", "E2E CQL", "E2E SAC"}
     b = d.preset("quick")
-    assert rec.cell.family == "E2E" and rec.cell.algorithm == "IQL"
-    assert len(rec.outcome.scores) == b["eval_episodes"]
-    assert np.all(np.isfinite(rec.outcome.scores))
-    assert rec.outcome.budget["updates"] == b["iql_updates"]
-    assert 0 < rec.outcome.budget["dataset_transitions"] <= 20 * b["dataset_episodes"]
+    for algo, rec in ((c.rsplit(" ", 1)[1], r) for c, r in records.items()):
+        assert rec.cell.family == "E2E" and rec.cell.algorithm == algo
+        assert len(rec.outcome.scores) == b["eval_episodes"]
+        assert np.all(np.isfinite(rec.outcome.scores))
+    iql, cql, sac = records["E2E IQL"], records["E2E CQL"], records["E2E SAC"]
+    assert iql.outcome.budget["updates"] == b["iql_updates"]
+    assert cql.outcome.budget["updates"] == b["cql_updates"]
+    assert 0 < iql.outcome.budget["dataset_transitions"] <= 20 * b["dataset_episodes"]
+    # CQL keeps the all-zero rows that IQL drops (INF moves vehicles at every step here).
+    assert iql.outcome.budget["dataset_transitions"] <= cql.outcome.budget[
+        "dataset_transitions"] == 19 * b["dataset_episodes"]
+    assert sac.outcome.budget["sac_warmup"] == b["e2e_sac_warmup"]
+    assert len(sac.outcome.metrics["training_returns"]) == b["sac_episodes"]
 
 
 def test_ohio_datasets_take_the_research_reward_as_the_e2e_ones():

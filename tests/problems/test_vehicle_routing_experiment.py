@@ -17,13 +17,15 @@ def test_the_domain_is_registered_with_the_papers_grid():
     assert d is vrx.DOMAIN and d.columns == vrx.COLUMNS
     assert d.rows == tuple(TABLE4_rows())
     cells = d.cells("quick", seeds=2)
-    assert len(cells) == 8 * (1 + 10 * 2)
-    # The paper's columns hold the research code's E2E (BC, IQL); E2E (shares) is ours.
+    assert len(cells) == 8 * (1 + 12 * 2)
+    # The paper's columns hold the research code's E2E (all four); E2E (shares) is ours.
     assert all((c.dataset, c.column) in TABLE4 for c in cells
                if not c.column.startswith("E2E (shares)"))
     assert {c.column for c in cells if c.family == "E2E (shares)"} == {
         f"E2E (shares) {a}" for a in ("SAC", "BC", "IQL", "CQL")}
-    assert {c.column for c in cells if c.family == "E2E"} == {"E2E BC", "E2E IQL"}
+    assert {c.column for c in cells if c.family == "E2E"} == {
+        f"E2E {a}" for a in ("SAC", "BC", "IQL", "CQL")}
+    assert d.preset("paper")["e2e_sac_warmup"] == 120  # the research E2E SAC's 6 episodes
     assert set(d.presets) >= {"quick", "reduced", "paper"}
     paper = d.preset("paper")
     assert (paper["width"], paper["iql_updates"], paper["dataset_episodes"]) == (256, 200_000,
@@ -71,7 +73,7 @@ def test_cells_run_through_the_store_into_table4_with_the_claims(cache, tmp_path
     claims = {c.claim.split(" (")[0]: c for c in d.claims(table)}
     count = claims["OHIO >= E2E with the same algorithm in at least 29 of 32 cells"]
     assert count.verdict == "undetermined" and count.paper_verdict == "holds"
-    # The research code's E2E SAC is not built: the claim that reads it stays open.
+    # E2E SAC is not among these columns: the claim that reads it stays open.
     sac_claim = claims["E2E SAC collapses while OHIO SAC keeps the behaviour policy's level"]
     assert sac_claim.verdict == "undetermined" and "nyc_brooklyn E2E SAC " not in sac_claim.text
     shares_sac = next(r for r in records if r.cell.column == "E2E (shares) SAC")
