@@ -129,6 +129,10 @@ class SACConfig(TDConfig):
     # (the untrained policy sampled, as some research code does; the only choice for an
     # action space without finite bounds, e.g. a softplus-Gaussian over counts).
     warmup_actions: str = "uniform"
+    # Online: the action each transition keeps in the replay: "policy" (the one the policy
+    # gave the env) or "env" (the env's info["replay_action"], e.g. the action as the env
+    # applied it after rounding, as some research code stores it).
+    replay_actions: str = "policy"
     # Online: replay buffer capacity (transitions).
     replay_capacity: int = 1_000_000
     # Fine-tuning schedule used when train_online gets an offline dataset.
@@ -149,6 +153,9 @@ class SACConfig(TDConfig):
         if self.warmup_actions not in ("uniform", "policy"):
             raise InputError(f"warmup_actions must be 'uniform' or 'policy'; got "
                              f"{self.warmup_actions!r}")
+        if self.replay_actions not in ("policy", "env"):
+            raise InputError(f"replay_actions must be 'policy' or 'env'; got "
+                             f"{self.replay_actions!r}")
         if self.online_batch_size is not None and self.online_batch_size < 1:
             raise InputError(
                 "online_batch_size must be a positive integer or None (batch_size); got "
@@ -474,10 +481,13 @@ class SAC(OfflineAlgorithm):
                     for j in np.flatnonzero(done & active):
                         final[j] = info["final_obs"][j]
                 new = int(np.count_nonzero(active))
+                kept = action
+                if cfg.replay_actions == "env":
+                    kept = self._reported_actions(info, active, vector, action)
                 if new == n_envs:
-                    replay.add_batch(obs, action, reward, final, terminated)
+                    replay.add_batch(obs, kept, reward, final, terminated)
                 else:
-                    replay.add_batch(obs[active], action[active], reward[active],
+                    replay.add_batch(obs[active], kept[active], reward[active],
                                      final[active], terminated[active])
                 totals[active] += reward[active]
                 env_steps += new
@@ -510,6 +520,30 @@ class SAC(OfflineAlgorithm):
             bar.set_postfix(ret=f"{float(totals.mean()):.3g}")
         self._update_actor = True
         return returns
+
+    def _reported_actions(self, info: Any, active: np.ndarray, vector: bool,
+                          action: np.ndarray) -> np.ndarray:
+        """The env's ``info["replay_action"]`` for each active sub-environment, as
+        ``(n_envs, *action_shape)`` (``replay_actions="env"``); the policy's action where a
+        sub-environment is inactive (its transition is not kept)."""
+        reported = info.get("replay_action") if isinstance(info, dict) else None
+        if reported is None:
+            raise InputError("replay_actions='env' keeps the env's info['replay_action'], "
+                             "which this env does not report; report it in step()'s info "
+                             "or build SAC with replay_actions='policy'")
+        if vector:
+            mask = np.asarray(info.get("_replay_action", np.ones(len(active), bool)))
+            if not np.all(mask[active]):
+                raise InputError("a sub-environment's step did not report "
+                                 "info['replay_action'] (replay_actions='env')")
+            out = np.asarray(reported, dtype=np.float32).copy()
+            out[~active] = action[~active]
+        else:
+            out = np.asarray(reported, dtype=np.float32)[None]
+        if out.shape != action.shape:
+            raise InputError(f"info['replay_action'] must have the action's shape "
+                             f"{self.action_shape}, got {out.shape[1:]}")
+        return out
 
     def _online_update(
         self, replay: _Replay, offline: TransitionBuffer | None, ratio: float,

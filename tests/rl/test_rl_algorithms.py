@@ -260,7 +260,9 @@ ONLINE_FIELDS = {"updates_per_step": "finetune", "warmup_steps": "scratch",
 #: ``compile`` changes speed, not values (test_compiled_losses_match_eager covers it);
 #: ``observation_statistics`` acts only on observations with a node axis (the probe here is
 #: flat; test_learner_with_feature_statistics_sees_pooled_inputs covers it).
-UNTESTABLE = {"device", "compile", "observation_statistics"}
+#: ``replay_actions="env"`` needs an env that reports ``info["replay_action"]`` (the point
+#: mass does not; test_rl_unbounded_actions covers it).
+UNTESTABLE = {"device", "compile", "observation_statistics", "replay_actions"}
 
 
 def _alternative(name: str, field: dataclasses.Field, base_value):

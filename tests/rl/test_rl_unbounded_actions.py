@@ -1,6 +1,6 @@
 """Learners on an unbounded action support: the softplus-scale Gaussian head, CQL's
-uniform proposal on a given box (and a given log-density), SAC's policy warm-up, and a
-separate gradient clip for the actor."""
+uniform proposal on a given box (and a given log-density), SAC's policy warm-up and
+replay of the env's reported actions, and a separate gradient clip for the actor."""
 
 from __future__ import annotations
 
@@ -167,3 +167,51 @@ def test_sac_warms_up_with_its_policy_where_the_actions_have_no_bounds():
     # uniform draw on the action space [0, inf) could not be.
     first = np.stack(acted[:8])
     assert (first < 0).any()
+
+
+class _Rounding(gym.Wrapper):
+    """Reports the action rounded to one decimal as info["replay_action"]."""
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, reward, terminated, truncated, {
+            **info, "replay_action": np.round(np.asarray(action, dtype=float), 1)}
+
+
+def _kept_actions(monkeypatch) -> list[np.ndarray]:
+    from ohio_opt.rl import sac as sac_module
+
+    kept: list[np.ndarray] = []
+    add = sac_module._Replay.add_batch
+
+    def spy(self, obs, actions, *rest):
+        kept.append(np.asarray(actions).copy())
+        return add(self, obs, actions, *rest)
+
+    monkeypatch.setattr(sac_module._Replay, "add_batch", spy)
+    return kept
+
+
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_sac_keeps_the_actions_the_env_reports(monkeypatch, num_envs):
+    from ohio_opt.rl import vector_env
+
+    cfg = dict(network=SMALL, batch_size=8, warmup_steps=4)
+    with pytest.raises(InputError, match="replay_actions"):
+        SACConfig(replay_actions="decoded")
+    plain = SAC(SACConfig(**cfg, replay_actions="env"), (2,), (2,))
+    with pytest.raises(InputError, match="does not report"):
+        plain.train_online(PointMassEnv(horizon=4), 1, seed=0, progress=False)
+    kept = _kept_actions(monkeypatch)
+    sac = SAC(SACConfig(**cfg, replay_actions="env"), (2,), (2,))
+    make = lambda: _Rounding(PointMassEnv(horizon=4))  # noqa: E731
+    env = make() if num_envs == 1 else vector_env(make, num_envs)
+    sac.train_online(env, 2, seed=0, progress=False)
+    actions = np.concatenate(kept)
+    assert len(actions) == 2 * 4
+    np.testing.assert_allclose(actions, np.round(actions, 1), atol=1e-6)
+    assert len(np.unique(actions)) > 2  # the actions themselves, not a constant
+    # The default keeps the policy's own actions (not rounded).
+    kept.clear()
+    SAC(SACConfig(**cfg), (2,), (2,)).train_online(make(), 1, seed=0, progress=False)
+    assert not np.allclose(np.concatenate(kept), np.round(np.concatenate(kept), 1))
