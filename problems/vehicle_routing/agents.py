@@ -57,10 +57,12 @@ rates 1e-4 / 4e-3, fixed temperature 0.3, polyak 0.995, gradient norms clipped a
 ``warmup_actions="policy"``) and learning from :data:`E2E_SAC_WARMUP_STEPS` on (the
 seventh episode), sampled at test. What stays ours: the critics are ``ohio_opt.rl``'s
 graph critics (the flattened GCN embedding with all ``n^2`` counts) where the research
-critics score each pair from ``[h_i, h_j, a_ij]`` and sum over pairs; SAC's replay holds
-the sampled counts where the research code stores them decoded (``max(0, int(a))``), and
-its reward is the env's step profit ``pax(t) - reb(t)`` where that code's online loop
-uses ``pax(t+1) - reb(t)``.
+critics score each pair from ``[h_i, h_j, a_ij]`` and sum over pairs; SAC's reward is the
+env's step profit ``pax(t) - reb(t)`` where that code's online loop uses
+``pax(t+1) - reb(t)``, and SAC trains at the city's own step length (that script trains at
+3-minute steps in both cities and tests at the city's). As there, SAC's replay keeps the
+counts decoded, ``max(0, int(a))`` (:class:`ReportedCounts`, SAC's
+``replay_actions="env"``).
 
 **E2E (shares)** (ours, a named variant with its own columns). The action is one entry per
 edge ``i -> j`` (``i != j``): the share of station ``i``'s idle vehicles sent along it,
@@ -144,6 +146,7 @@ __all__ = [
     "e2e_random_actions",
     "EdgeFlows",
     "EdgeCounts",
+    "ReportedCounts",
     "count_edges",
     "counts_to_flows",
     "ohio_dataset",
@@ -194,12 +197,13 @@ E2E_SAC_OVERRIDES: dict[str, Any] = dict(
     head="softplus_scale_gaussian", discount=0.99, reward_scale=0.1,
     actor_learning_rate=1e-4, critic_learning_rate=4e-3, temperature=0.3,
     autotune_temperature=False, target_update_rate=0.005, grad_clip_norm=500.0,
-    actor_grad_clip_norm=10.0, warmup_actions="policy")
+    actor_grad_clip_norm=10.0, warmup_actions="policy", replay_actions="env")
 """``ohio_opt.rl`` SAC settings of the research code's online E2E SAC (its
 ``sac_e2e.py`` / ``main_SAC_e2e.py``): softplus mean and softplus scale, discount 0.99,
 reward scale 0.1, learning rates 1e-4 (actor) / 4e-3 (critics), fixed temperature 0.3,
-polyak 0.995, gradient norms clipped at 500 (critics) and 10 (actor), and the policy
-itself (sampled) acting from the first step: no uniform warm-up."""
+polyak 0.995, gradient norms clipped at 500 (critics) and 10 (actor), the policy
+itself (sampled) acting from the first step (no uniform warm-up), and the replay keeping
+the counts as decoded, ``max(0, int(a))`` per pair (:class:`ReportedCounts`)."""
 E2E_SAC_WARMUP_STEPS = 120
 """Env steps before the research code's E2E SAC starts learning: its first update comes
 in the seventh 20-step episode."""
@@ -738,6 +742,18 @@ class EdgeCounts:
                                self.origins, self.destinations)
 
 
+class ReportedCounts(gym.Wrapper):
+    """Reports each step's per-pair counts as the research code decodes (and stores) them,
+    ``max(0, int(a))`` before the first-come cap, in ``info["replay_action"]`` (SAC's
+    ``replay_actions="env"`` keeps them in its replay)."""
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        info["replay_action"] = np.maximum(0.0, np.trunc(np.asarray(action, dtype=float)))
+        return obs, reward, terminated, truncated, info
+
+
 def _low_level(kind: str, env: VehicleRoutingEnv, unit: float = 1.0) -> tuple[Any, int]:
     """The low-level policy of ``kind`` and the width of its goal."""
     if kind == "OHIO":
@@ -769,17 +785,19 @@ def make_agent(kind: str, learner: Any, env: VehicleRoutingEnv) -> HierarchicalA
                              goal_low=np.zeros(width), goal_high=np.ones(width))
 
 
-def make_env(kind: str, city: str | Scenario, learner: Any) -> SupportActionEnv:
+def make_env(kind: str, city: str | Scenario, learner: Any) -> gym.Env:
     """The simulator as ``learner`` acts in it online: its outputs (in its
     ``action_support``) decoded to shares and applied by ``kind``'s low-level map, the
     path of :func:`make_agent`. ``"E2E"``: the sampled per-pair counts as they are
-    (``[0, inf)``: a negative count is none) through :class:`EdgeCounts`."""
+    (``[0, inf)``: a negative count is none) through :class:`EdgeCounts`, under
+    :class:`ReportedCounts`."""
     env = VehicleRoutingEnv(city)
     low_level, width = _low_level(kind, env)
     high = np.full(width, np.inf) if kind == "E2E" else np.ones(width)
     goal_env = GoalConditionedEnv(env, low_level, np.zeros(width), high,
                                   state_fn=controller_state)
-    return SupportActionEnv(goal_env, learner)
+    out = SupportActionEnv(goal_env, learner)
+    return ReportedCounts(out) if kind == "E2E" else out
 
 
 def make_vector_env(kind: str, city: str | Scenario, learner: Any, num_envs: int

@@ -233,6 +233,7 @@ def test_the_e2e_cql_and_sac_carry_the_research_codes_settings(one_thread):
     assert (s.temperature, s.autotune_temperature, s.target_update_rate) == (0.3, False, 0.005)
     assert (s.grad_clip_norm, s.actor_grad_clip_norm, s.warmup_actions) == (500.0, 10.0,
                                                                               "policy")
+    assert s.replay_actions == "env"  # the decoded counts, as main_SAC_e2e.py stores them
     assert s.batch_size == 100 and s.normalize_observations is False
     for learner in (cql, sac):
         actor = learner.actor
@@ -287,9 +288,19 @@ def test_the_e2e_cql_trains_on_counts_in_tens_and_deploys_ten_times_its_actions(
         e2e_dataset(traj, sc, action_unit=-1.0)
 
 
-def test_the_e2e_sac_trains_online_on_counts(one_thread):
+def test_the_e2e_sac_trains_online_on_counts(one_thread, monkeypatch):
     from ohio_opt.problems.vehicle_routing import node_features
     from ohio_opt.problems.vehicle_routing.agents import make_env, train_sac
+    from ohio_opt.rl import sac as sac_module
+
+    kept: list[np.ndarray] = []
+    add = sac_module._Replay.add_batch
+
+    def spy(self, obs, actions, *rest):
+        kept.append(np.asarray(actions).copy())
+        return add(self, obs, actions, *rest)
+
+    monkeypatch.setattr(sac_module._Replay, "add_batch", spy)
 
     sc = load_scenario("nyc_brooklyn")
     traj = collect(sc, "INF", 1, seed=0)
@@ -300,6 +311,11 @@ def test_the_e2e_sac_trains_online_on_counts(one_thread):
                              warmup_steps=20)
     assert returns.shape == (2,) and np.all(np.isfinite(returns))
     assert sac.total_updates == 21 and sac.config.batch_size == 20
+    # The replay keeps the counts decoded, max(0, int(a)): whole, non-negative vehicles.
+    counts = np.concatenate(kept)
+    assert counts.shape == (40, 196) and counts.min() >= 0
+    np.testing.assert_array_equal(counts, np.floor(counts))
+    assert counts.max() > 0
     profits = agent_returns("E2E", sac, sc, 1, 0)
     assert profits.shape == (1,) and np.isfinite(profits[0])
 
