@@ -537,12 +537,13 @@ class SAC(OfflineAlgorithm):
                 raise InputError("a sub-environment's step did not report "
                                  "info['replay_action'] (replay_actions='env')")
             out = np.asarray(reported, dtype=np.float32).copy()
-            out[~active] = action[~active]
         else:
             out = np.asarray(reported, dtype=np.float32)[None]
         if out.shape != action.shape:
             raise InputError(f"info['replay_action'] must have the action's shape "
                              f"{self.action_shape}, got {out.shape[1:]}")
+        if vector:
+            out[~active] = action[~active]
         return out
 
     def _online_update(

@@ -633,8 +633,9 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
         ``2 p - 1``, ``(E,)``, with the edge-wise actor (see :func:`make_env`); ``"E2E"``:
         the research code's E2E SAC, per-pair counts ``(n^2,)`` from a softplus mean and
         scale on the research E2E actor, raw inputs, :data:`E2E_SAC_OVERRIDES` (its
-        discount, reward scale, learning rates and clips replace the ones above; the
-        policy acts from the first step).
+        discount, reward scale, learning rates, temperature 0.3 and clips replace the
+        ones above and ``settings.sac_temperature``; the policy acts from the first
+        step).
     warmup_steps : int
         Env steps before learning, when trained from scratch (of uniform random actions,
         but for ``"E2E"``, whose policy acts).
