@@ -31,6 +31,8 @@ import casadi as ca
 import numpy as np
 
 from ohio_opt import Dynamics, ExplicitPolicy
+from ohio_opt._validation import horizon as check_horizon
+from ohio_opt._validation import is_real
 from ohio_opt.errors import DeclarationError, InputError
 
 from .reacher import reacher_dynamics
@@ -116,8 +118,7 @@ def batched_riccati_gains(
     Q_ = _cost(Q, ns, "Q")
     R_ = _cost(R, na, "R")
     P_T = Q_ if terminal is None else _cost(terminal, ns, "terminal")
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise DeclarationError(f"horizon must be a positive integer, got {horizon!r}.")
+    check_horizon(horizon, error=DeclarationError)
     P = np.broadcast_to(P_T, (n, ns, ns)).copy()
     Bt = np.swapaxes(B_, 1, 2)
     gains = np.empty((n, horizon, na, ns))
@@ -156,8 +157,7 @@ def symbolic_riccati_gains(
         ``K_t`` of ``a_t = K_t (x_t - z)``; scaling ``Q``, ``R`` (and ``terminal``) by one
         factor leaves them unchanged.
     """
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise DeclarationError(f"horizon must be a positive integer, got {horizon!r}.")
+    check_horizon(horizon, error=DeclarationError)
 
     def square(m: Any, n: int, name: str) -> Any:
         if m.shape == (n, n):
@@ -218,8 +218,7 @@ def lqr_window_policy(
     size whatever the weight, and the common scale is the fixed direction of equal
     log-weights.
     """
-    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
-        raise DeclarationError(f"horizon must be a positive integer, got {horizon!r}.")
+    check_horizon(horizon, error=DeclarationError)
     xs = ca.SX.sym("window_states", horizon * n_state)
     z = ca.SX.sym("z", n_state)
     A = ca.SX.sym("A", n_state, n_state)
@@ -270,6 +269,7 @@ def lqr_policies(
     state, goal : casadi symbols, optional
         Reuse existing symbols (for instance the dynamics' state).
     """
+    check_horizon(horizon, error=DeclarationError)
     x = ca.SX.sym("x", n_state) if state is None else state
     z = ca.SX.sym("z", n_state) if goal is None else goal
     policies = []
@@ -342,8 +342,24 @@ class ReacherLQR:
     R: tuple[float, ...] = REACHER_R
     horizon: int = REACHER_HORIZON
 
+    def __post_init__(self) -> None:
+        # Refused here rather than as a singular or indefinite Riccati step inside gains().
+        for name, value, size, low in (("Q", self.Q, len(REACHER_Q), "non-negative"),
+                                       ("R", self.R, len(REACHER_R), "positive")):
+            arr = np.asarray(value, dtype=float) if np.ndim(value) == 1 else None
+            if arr is None or arr.size != size or not np.all(np.isfinite(arr)) or not (
+                np.all(arr > 0) if low == "positive" else np.all(arr >= 0)
+            ):
+                raise InputError(f"{name} must be {size} finite {low} weights (the diagonal "
+                                 f"of the cost), got {value!r}.")
+            object.__setattr__(self, name, tuple(float(v) for v in arr))
+        object.__setattr__(self, "horizon", check_horizon(self.horizon, "ReacherLQR"))
+
     def scaled(self, *, control: float = 1.0, state: float = 1.0) -> ReacherLQR:
         """The same controller with ``R`` times ``control`` and ``Q`` times ``state``."""
+        for name, factor in (("control", control), ("state", state)):
+            if not (is_real(factor) and np.isfinite(factor) and factor > 0):
+                raise InputError(f"{name} must be a positive finite factor, got {factor!r}.")
         return ReacherLQR(
             Q=tuple(state * q for q in self.Q), R=tuple(control * r for r in self.R),
             horizon=self.horizon,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import ohio_opt as oo
-from ohio_opt.errors import InputError
+from ohio_opt.errors import DeclarationError, InputError
 from ohio_opt.models import reacher_xml_path, riccati_gains
 from ohio_opt.models.reacher_lqr import (
     ReacherLQR,
@@ -112,6 +112,29 @@ def test_bad_shapes_are_refused():
         ReacherLQR().linearise(np.zeros((3, 6)))
     with pytest.raises(InputError, match="method must be one of"):
         reacher_inverse("adam")
+
+
+def test_bad_costs_and_horizons_are_refused_when_the_controller_is_built():
+    # Before, these surfaced (if at all) inside gains(): a singular Riccati step for R = 0,
+    # a (4, 4) shape error for three weights, silently wrong gains for negative ones.
+    for bad in ({"R": (0.0, 0.1)}, {"R": (0.1, -1.0)}, {"R": (0.1,)}, {"R": 0.1}):
+        with pytest.raises(InputError, match="R must be 2 finite positive weights"):
+            ReacherLQR(**bad)
+    for bad in ({"Q": (1.0, 1.0, 1.0)}, {"Q": (1.0, 1.0, np.nan, 1.0)},
+                {"Q": (-1.0, 1.0, 1.0, 1.0)}):
+        with pytest.raises(InputError, match="Q must be 4 finite non-negative weights"):
+            ReacherLQR(**bad)
+    with pytest.raises(InputError, match="ReacherLQR horizon must be a positive integer"):
+        ReacherLQR(horizon=0)
+    with pytest.raises(InputError, match="control must be a positive finite factor"):
+        ReacherLQR().scaled(control=-10)
+    with pytest.raises(InputError, match="state must be a positive finite factor"):
+        ReacherLQR().scaled(state=0)
+    with pytest.raises(DeclarationError, match="horizon must be a positive integer"):
+        lqr_policies(0)
+    # A zero state weight is a valid LQR; weights given as a list are stored as a tuple.
+    lqr = ReacherLQR(Q=[0.0, 10, 1, 1], R=[0.1, 0.1])
+    assert lqr.Q == (0.0, 10.0, 1.0, 1.0) and lqr.R == (0.1, 0.1) and hash(lqr)
 
 
 # ------------------------------------------------------------------------ env and experts

@@ -127,8 +127,9 @@ def test_bad_calls_are_refused(paper_logs):
         calibrate_lqr(paper_logs, parameters=("Q", "K"))
     with pytest.raises(InputError, match="distinct blocks"):
         calibrate_lqr(paper_logs, parameters=())
-    with pytest.raises(InputError, match="positive"):
-        calibrate_lqr(paper_logs, ReacherLQR(R=(0.0, 0.1)))
+    zero_state_weight = ReacherLQR(Q=(0.0, 10.0, 1.0, 1.0))  # a valid LQR, no logarithm
+    with pytest.raises(InputError, match="initial costs must be positive"):
+        calibrate_lqr(paper_logs, zero_state_weight)
     with pytest.raises(InputError, match="one block"):
         calibrate_lqr(paper_logs, prior=np.zeros(6))
     with pytest.raises(InputError, match="max_windows"):
