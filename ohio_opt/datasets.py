@@ -447,7 +447,8 @@ class Trajectories(_Dataset):
         Every array has the episode and the step as its first two axes, ``(E, T, ...)``
         (``rewards`` ``(E, T)``, or None); the rows are episode by episode, in step order.
         ``terminals`` ``(E, T)`` marks terminal states (default: none, every episode ends
-        in a time limit); an episode's last step is a timeout unless it is terminal.
+        in a time limit); only an episode's last step can be terminal, and it is a timeout
+        unless it is.
         Extra ``fields`` (``(E, T, ...)`` arrays) are kept, and the fields ``episode`` and
         ``step`` hold each row's episode and step index.
         """
@@ -486,6 +487,15 @@ class Trajectories(_Dataset):
             if terminal.shape != (e, t):
                 raise DatasetError(f"terminals must have shape ({e}, {t}), got "
                                    f"{terminal.shape}.")
+            early = np.argwhere(terminal[:, :-1])
+            if early.size:
+                i, j = (int(v) for v in early[0])
+                raise DatasetError(
+                    f"{len(early)} terminal(s) before an episode's last step (first: episode "
+                    f"{i}, step {j} of {t}); a row of from_rollout is one episode, so a "
+                    f"terminal can only be its last step. Cut each episode at its terminal "
+                    f"and build Trajectories(...) from the concatenated rows instead."
+                )
         ends[:, -1] = ~terminal[:, -1]
         core = ("observations", "actions", "rewards", "next_observations")
         return cls(

@@ -222,6 +222,11 @@ def test_trajectories_from_a_rollout_of_episodes_side_by_side():
     np.testing.assert_array_equal(ended.timeouts, [0, 0, 0, 0, 0, 1])
     with pytest.raises(DatasetError, match=r"needs \(2, 3, \.\.\.\)"):
         oo.Trajectories.from_rollout(obs, obs.reshape(6, 2), obs[..., 0], obs)
+    # A terminal inside a row would end an episode that its later steps still claim.
+    with pytest.raises(DatasetError, match=r"1 terminal\(s\) before an episode's last step "
+                                           r"\(first: episode 1, step 0 of 3\)"):
+        oo.Trajectories.from_rollout(obs, obs, obs[..., 0], obs,
+                                     terminals=[[0, 0, 1], [1, 0, 0]])
     with pytest.raises(DatasetError, match="sets the fields 'episode' and 'step'"):
         oo.Trajectories.from_rollout(obs, obs, obs[..., 0], obs, step=obs[..., 0])
     with pytest.raises(DatasetError, match="shape \\(episodes, steps"):
