@@ -18,9 +18,11 @@ A scenario JSON (``nlat``, ``nlon``, ``demand``, ``totalAcc``, ``rebTime``,
 City settings follow the paper's main table: demand ratio 9 at hour 19 and 4-minute
 steps for NYC Brooklyn (14 stations), 2.5 at hour 8 and 3-minute steps for Shenzhen
 downtown west (17 stations), ``beta = 0.5`` per vehicle-minute of travel (``0.5 *
-step_minutes`` per step), 20 steps per episode. One step length serves both collection
-and evaluation (the published research code collects NYC data with 3-minute steps:
-``step_minutes=3``); the step is recorded in every dataset's metadata.
+step_minutes`` per step), 20 steps per episode. By default one step length serves both
+collection and evaluation; an experiment budget's ``train_step "research"``
+(:func:`train_step_minutes`) collects the datasets and trains SAC at 3-minute steps in
+every city, as the published research code does, while evaluation keeps the city's own
+step. The step is recorded in every dataset's metadata.
 
 Any other city in the same file format loads by path with its own settings::
 
@@ -384,13 +386,17 @@ TRAIN_STEPS = ("evaluation", "research")
 RESEARCH_TRAIN_STEP_MINUTES = 3
 
 
-def train_step_minutes(city: str, budget: Mapping[str, Any]) -> int:
-    """Minutes per step of ``city``'s (a key of :data:`CITIES`) datasets and online
-    training under an experiment budget's ``train_step`` (:data:`TRAIN_STEPS`;
-    ``"evaluation"`` where the budget does not say)."""
+def train_step_minutes(city: str | CitySettings, budget: Mapping[str, Any]) -> int:
+    """Minutes per step of ``city``'s (a name of :data:`CITIES` or a :class:`CitySettings`)
+    datasets and online training under an experiment budget's ``train_step``
+    (:data:`TRAIN_STEPS`; ``"evaluation"`` where the budget does not say)."""
+    if not isinstance(budget, Mapping):
+        raise InputError(f"budget must be a mapping of budget keys (an experiment's "
+                         f"context.budget), got {type(budget).__name__}.")
+    settings = city if isinstance(city, CitySettings) else _city(city)
     choice = str(budget.get("train_step", "evaluation"))
     if choice not in TRAIN_STEPS:
         raise InputError(f"train_step must be one of {', '.join(TRAIN_STEPS)}; got "
                          f"{choice!r}.")
     return (RESEARCH_TRAIN_STEP_MINUTES if choice == "research"
-            else int(CITIES[city].step_minutes))
+            else int(settings.step_minutes))

@@ -125,6 +125,21 @@ def test_unknown_city_and_settings_are_refused():
         load_scenario("nyc_brooklyn", beta_per_minute=-1.0)
 
 
+def test_train_step_minutes_resolves_the_city_as_the_scenario_functions_do():
+    from ohio_opt.problems.vehicle_routing.scenario import train_step_minutes
+
+    # Before: an unknown city under "research" gave 3 silently, under "evaluation" a
+    # KeyError; CitySettings (accepted in place of a name elsewhere) a KeyError too.
+    for choice in ("evaluation", "research"):
+        with pytest.raises(InputError, match="unknown city 'paris'"):
+            train_step_minutes("paris", {"train_step": choice})
+    porto = CitySettings("porto", "scenario_porto.json", 1.0, 8, step_minutes=5)
+    assert train_step_minutes(porto, {}) == 5
+    assert train_step_minutes(porto, {"train_step": "research"}) == 3
+    with pytest.raises(InputError, match="budget must be a mapping"):
+        train_step_minutes("nyc_brooklyn", "research")
+
+
 def test_defaults_are_the_papers_step_and_oracle(scenarios):
     """NYC runs 4-minute steps and Shenzhen 3 (the paper's Table 4 setting); the oracle
     that normalises is the 6-step receding-horizon one; the full-horizon one stays."""
