@@ -87,6 +87,7 @@ import numpy as np
 
 import ohio_opt as oo
 from ohio_opt import Trajectories
+from ohio_opt._validation import positive_int
 from ohio_opt.agent import HierarchicalAgent
 from ohio_opt.errors import InputError
 from ohio_opt.evaluate import evaluate
@@ -301,8 +302,15 @@ def reduced_dataset(traj: Trajectories, keep: int, block: int | None = None) -> 
     training kept).
     """
     scripted = block is None
-    per = int(traj.metadata["episodes_per_level"]) if block is None else block
-    if isinstance(keep, bool) or not isinstance(keep, int) or not 1 <= keep <= per:
+    if block is None:
+        if "episodes_per_level" not in traj.metadata:
+            raise InputError("the trajectories' metadata name no episodes_per_level (they are "
+                             "not a collect_dataset set): pass block=, the episodes per block.")
+        per = int(traj.metadata["episodes_per_level"])
+    else:
+        per = positive_int(block, "block", hint=" (episodes per block)")
+    positive_int(keep, "keep")
+    if keep > per:
         raise InputError(f"keep must be an integer in [1, {per}], got {keep!r}.")
     mask = traj.episode % per < keep
     arrays = {k: traj[k][mask] for k in traj.fields}

@@ -248,3 +248,22 @@ def test_reduced_sac_data_keeps_every_stage_of_training(lift_data):
     assert cut.episode.tolist() == [0] * 20 + [1] * 20
     assert np.array_equal(cut.observations[20:], sac_like.observations[60:80])
     assert cut.metadata["block"] == 3 and cut.metadata["kept_per_block"] == 1
+
+
+def test_reduced_dataset_refuses_a_bad_block_before_cutting():
+    # Before: block=0 read "keep must be an integer in [1, 0]", a float block cut by a
+    # fractional modulus, and data without episodes_per_level raised a KeyError.
+    zeros = np.zeros((6, 1))
+    traj = ex.Trajectories(observations=zeros, actions=zeros, rewards=np.zeros(6),
+                           next_observations=zeros, terminals=np.zeros(6, bool),
+                           timeouts=np.tile([False, True], 3),
+                           episode=np.repeat(np.arange(3), 2), metadata={})
+    for block in (0, 2.5, True):
+        with pytest.raises(InputError, match=r"block must be a positive integer \(episodes"):
+            ex.reduced_dataset(traj, 1, block=block)
+    with pytest.raises(InputError, match="pass block="):
+        ex.reduced_dataset(traj, 1)
+    with pytest.raises(InputError, match=r"keep must be a positive integer, got 0"):
+        ex.reduced_dataset(traj, 0, block=3)
+    with pytest.raises(InputError, match=r"keep must be an integer in \[1, 3\], got 4"):
+        ex.reduced_dataset(traj, 4, block=3)
