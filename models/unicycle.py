@@ -16,6 +16,7 @@ import casadi as ca
 import numpy as np
 
 from ohio_opt import Dynamics, ExplicitPolicy
+from ohio_opt._validation import is_real, positive_int
 from ohio_opt.errors import InputError
 
 
@@ -24,7 +25,7 @@ def unicycle_tracker(dt: float = 0.1, vmax: float = 1.0, k_v: float = 1.0, k_w: 
     """The saturated tracking controller and the unicycle's Euler dynamics (module docstring)."""
     for name, value in (("dt", dt), ("vmax", vmax), ("k_v", k_v), ("k_w", k_w),
                         ("wmax", wmax)):
-        if not (np.isfinite(value) and value > 0):
+        if not (is_real(value) and np.isfinite(value) and value > 0):
             raise InputError(f"{name} must be a positive number, got {value!r}.")
     s, g, a = ca.SX.sym("s", 3), ca.SX.sym("g", 2), ca.SX.sym("a", 2)
     dx, dy = g[0] - s[0], g[1] - s[1]
@@ -41,8 +42,7 @@ def identifiable_windows(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]
     """``n`` start poses anywhere in a 10 x 10 field and goals 0.2-2.5 ahead within 0.7 rad
     of the heading, where the turn rate is not saturated at the true goal (the data
     determine it): ``(states (n, 3), goals (n, 2))``."""
-    if int(n) != n or n < 1:
-        raise InputError(f"n must be a positive integer, got {n!r}.")
+    positive_int(n, "n")
     rng = np.random.default_rng(seed)
     S = np.column_stack([rng.uniform(-5, 5, n), rng.uniform(-5, 5, n),
                          rng.uniform(-np.pi, np.pi, n)])

@@ -28,7 +28,11 @@ def test_identifiable_windows_keep_the_turn_rate_unsaturated():
     err = np.arctan2(np.sin(heading), np.cos(heading))
     assert np.abs(err).max() <= 0.7 + 1e-12
     assert np.abs(policy.evaluate(S, G)[:, 1]).max() < 1.5  # below wmax
-    with pytest.raises(InputError, match="n must be a positive integer"):
-        identifiable_windows(0)
-    with pytest.raises(InputError, match="dt must be a positive number"):
-        unicycle_tracker(dt=-0.1)
+    # Before: 2.0 passed the check and failed inside numpy, True gave one window, and a
+    # string dt a TypeError from np.isfinite.
+    for n in (0, 2.0, True, "3"):
+        with pytest.raises(InputError, match="n must be a positive integer"):
+            identifiable_windows(n)
+    for dt in (-0.1, "0.1", np.inf, None):
+        with pytest.raises(InputError, match="dt must be a positive number"):
+            unicycle_tracker(dt=dt)
