@@ -5,6 +5,12 @@
 - ``rigid_body``: pinocchio models turned into CasADi kinematics, Jacobians, mass matrix,
   inverse and forward dynamics (pinocchio's PyPI wheel has no ``pinocchio.casadi``).
 - ``reacher``: dm_control's reacher arm as a discrete-time ``Dynamics`` matching MuJoCo.
+- ``reacher_lqr``: the paper's goal-conditioned finite-horizon LQR on the reacher, its
+  gains linearised at each window's start, batched over windows (``ReacherLQR``;
+  imported from ``ohio_opt.models.reacher_lqr``).
+- ``osc``: robosuite's operational-space pose controller (``OSC_POSE``) on the Franka
+  Panda as an ``ExplicitPolicy`` (imported from ``ohio_opt.models.osc``; building the
+  Panda's model needs robosuite).
 - ``unicycle``: a saturated unicycle tracking controller, where the goal is not always
   identifiable from the data.
 """
