@@ -42,12 +42,12 @@ they are stored apart from the preset's own.
 
 Presets: ``quick`` (CI, seconds), ``reduced`` (width 64, CQL 200 updates, 500-episode
 datasets, 10 evaluation episodes, 30 online episodes of which 6 critic-only, evaluated
-every 10) and ``paper`` (width 256, 200k CQL updates, 3,000 online episodes of which 200
-critic-only, evaluated every 50, 3 seeds; for a GPU); ``paper`` and ``reduced-research``
-pretrain on the NYC dataset at 3-minute steps as the research code collects it
-(``train_step`` ``"research"``, :data:`.scenario.TRAIN_STEPS`), the others at NYC's own
-4. ``num_envs`` (default 1, the
-paper's one-environment loop) runs that many episodes side by side
+every 10), ``reduced-research`` (``reduced`` pretrained on the research code's data) and
+``paper`` (width 256, 200k CQL updates, 3,000 online episodes of which 200 critic-only,
+evaluated every 50, 3 seeds; for a GPU); ``paper`` and ``reduced-research`` pretrain on
+the NYC dataset at 3-minute steps as the research code collects it (``train_step``
+``"research"``, :data:`.scenario.TRAIN_STEPS`), the others at NYC's own 4. ``num_envs``
+(default 1, the paper's one-environment loop) runs that many episodes side by side
 (``agents.make_vector_env``).
 """
 
