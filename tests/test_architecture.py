@@ -441,3 +441,21 @@ def test_domains_do_not_dispatch_on_the_algorithm_name():
     assert not found, (
         f"comparisons with the algorithm's name (build learners with ohio_opt.rl.make_learner "
         f"and per-algorithm data; ALGORITHMS[name].trains_online tells SAC apart): {found}")
+
+
+def _skips_on_import(source: str) -> list[int]:
+    """Lines of ``source`` that call ``pytest.importorskip`` (any receiver)."""
+    return sorted(node.lineno for node in ast.walk(ast.parse(source))
+                  if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
+                  and node.func.attr == "importorskip")
+
+
+def test_no_test_skips_when_a_dependency_is_missing():
+    # Every dependency the tests import is installed by `make` (pyproject's dependencies
+    # and extras): a missing one must fail the run, not shrink it to a skip.
+    assert _skips_on_import("import pytest\ncp = pytest.importorskip('cvxpy')\n") == [2]
+    assert _skips_on_import("import cvxpy as cp\n") == []
+    found = {f.relative_to(ROOT).as_posix(): _skips_on_import(f.read_text())
+             for f in sorted((ROOT / "tests").rglob("*.py"))}
+    found = {k: v for k, v in found.items() if v}
+    assert not found, f"importorskip hides a missing dependency: {found}"

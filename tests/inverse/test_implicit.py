@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import casadi as ca
+import cvxpy as cp
 import numpy as np
 import pytest
 
@@ -280,7 +281,6 @@ def test_dual_lp_closed_form_certificates_match_the_per_lp_path():
 
 
 def mpc_cvxpy(horizon=4, dt=0.2):
-    cp = pytest.importorskip("cvxpy")
     A = np.array([[1.0, dt], [0.0, 1.0]])
     B = np.array([[0.5 * dt * dt], [dt]])
     x0, g = cp.Parameter(2, name="x0"), cp.Parameter(2, name="goal")
