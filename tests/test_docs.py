@@ -46,3 +46,18 @@ def test_supply_chain_page_names_the_variants_and_behaviour_policies():
         assert f'`"{variant}"`' in text
     for policy in ("heuristic", "heuristic_tuned"):
         assert policy in sc.BEHAVIOUR_POLICIES and f'`"{policy}"`' in text
+
+
+# docs/experiments.md's table of example scripts: `examples/<domain>.py ... [--preset a\|b]`.
+PRESET_ROW = re.compile(r"`examples/(\w+)\.py [^`]*\[--preset ([\w\\|.-]+)\]")
+
+
+def test_the_presets_the_examples_table_lists_are_the_domains():
+    rows = dict(PRESET_ROW.findall((ROOT / "docs" / "experiments.md").read_text()))
+    assert {"reacher", "robosuite", "vehicle_routing"} <= set(rows)
+    for name, listed in rows.items():
+        named = [p for p in listed.split("\\|") if p != "..."]
+        presets = importlib.import_module(f"ohio_opt.problems.{name}.experiment").PRESETS
+        assert set(named) <= set(presets), f"{name}: {set(named) - set(presets)} no preset"
+        if "..." not in listed:  # a complete list names every preset
+            assert set(named) == set(presets), f"{name}: {set(presets) - set(named)} unlisted"
