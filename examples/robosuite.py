@@ -1,9 +1,12 @@
 """Tables 2 and 3 of the paper on robosuite Lift and Door: IQL, OHIO, Observed State, HRL.
 
 A front end over the experiment runner (``ohio_opt.problems.robosuite.experiment``'s
-``DOMAIN``): each task's behaviour data (the scripted expert at several exploration-noise
-levels under the original OSC) is relabelled with the OSC's inverse for every controller
-setting; IQL (the paper's settings) is trained on the raw commands ("IQL"), on the
+``DOMAIN``): each task's behaviour data (at ``quick`` and ``reduced`` the scripted expert
+at several exploration-noise levels under the original OSC; at ``sac`` the paper's, the
+replay buffer of the online SAC expert that ``python -m
+ohio_opt.problems.robosuite.sac_experts --task TASK`` trains) is relabelled with the OSC's
+inverse for every controller setting; IQL (the paper's settings; the research code's at
+``sac``) is trained on the raw commands ("IQL"), on the
 recovered goals ("OHIO", one policy per deployed controller) and on the observed next
 pose ("Observed State"); every policy is deployed through robosuite's OSC under the
 original, modified-stiffness and modified-damping gains with ``ohio_opt.evaluate``.
@@ -13,8 +16,8 @@ MLP fitted to the logged torques, deployed on robosuite's JOINT_TORQUE controlle
 the original gains; its "Door reduced data" row repeats Door OHIO and HRL-joint on 2 of
 the 5 episodes per noise level. The
 table prints ours beside the paper's, normalised as ``100 × return / the noise-free
-scripted expert's return under the original OSC`` (the paper's reference is its online SAC
-agent, which costs hours per task here), mean over seeds ± std over the seeds' means, with
+scripted expert's return under the original OSC`` (at ``sac``, as the paper, the online
+SAC agent's deterministic return), mean over seeds ± std over the seeds' means, with
 the scripted expert's own columns and the paper's claims checked, then the same figures in
 Table 3's layout.
 
