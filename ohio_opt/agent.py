@@ -136,6 +136,13 @@ def _bounds(low: Any, high: Any, what: str) -> tuple[np.ndarray, np.ndarray] | N
     return lo, hi
 
 
+def _flag(value: Any, name: str) -> bool:
+    """``value`` as a bool, refused unless it is one (a string "False" would be true)."""
+    if not isinstance(value, bool | np.bool_):
+        raise InputError(f"{name} must be True or False, got {value!r}.")
+    return bool(value)
+
+
 def _policy_fn(policy: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
     """``observation -> output`` of a trained algorithm (``act``, given float32
     observations, torch's precision) or of a function (given them as they are)."""
@@ -270,6 +277,8 @@ class HierarchicalAgent:
         hold_params: bool = False,
     ) -> None:
         self.horizon = check_horizon(horizon)
+        deterministic, batched = _flag(deterministic, "deterministic"), _flag(batched, "batched")
+        hold_params = _flag(hold_params, "hold_params")
         self._high = _policy_fn(high_level_policy, deterministic)
         self.low_level_policy = low_level_policy
         if isinstance(low_level_policy, Sequence) and not isinstance(low_level_policy, str):
@@ -484,7 +493,7 @@ class EndToEndAgent:
         action_high: Any = None,
         deterministic: bool = True,
     ) -> None:
-        self._policy = _policy_fn(policy, deterministic)
+        self._policy = _policy_fn(policy, _flag(deterministic, "deterministic"))
         self.action_bounds = _bounds(action_low, action_high, "action")
         self.policy_support = support_of(policy)
 

@@ -312,6 +312,17 @@ def test_the_agent_horizon_refuses_a_boolean():
         oo.HierarchicalAgent(Policy(), policy, True)
 
 
+def test_the_agents_flags_refuse_what_is_not_a_bool():
+    # Before, any truthy value was taken: batched="False" batched the agent.
+    policy, _ = controller()
+    for name in ("deterministic", "batched", "hold_params"):
+        with pytest.raises(InputError, match=f"{name} must be True or False, got 'False'"):
+            oo.HierarchicalAgent(Policy(), policy, HORIZON, **{name: "False"})
+    with pytest.raises(InputError, match="deterministic must be True or False, got 0"):
+        oo.EndToEndAgent(Policy(), deterministic=0)
+    assert oo.HierarchicalAgent(Policy(), policy, HORIZON, batched=np.bool_(True)).batched
+
+
 def test_goal_bounds_are_fields_of_the_dataset(tmp_path):
     data = trajectories(episodes=2)
     high = oo.relabel(data, hierarchy(), progress=False)
