@@ -427,9 +427,15 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
 
 def _env_factory(task: str, setting: str, horizon: int, seed: int) -> Callable[[], RobosuiteEnv]:
     # The seed fixes what robosuite draws when it builds the task (Lift's cube size), so
-    # every policy and the expert meet the same scenes.
-    return lambda: RobosuiteEnv(task, CONTROLLER_SETTINGS[setting], horizon=horizon,
-                                seed=seed)
+    # every policy and the expert meet the same scenes. Checked here, not as a KeyError
+    # when evaluate first builds an environment.
+    if task not in TASKS:
+        raise InputError(f"task must be one of {', '.join(TASKS)}; got {task!r}.")
+    if setting not in CONTROLLER_SETTINGS:
+        raise InputError(f"setting must be one of {', '.join(map(repr, CONTROLLER_SETTINGS))}; "
+                         f"got {setting!r}.")
+    gains = CONTROLLER_SETTINGS[setting]
+    return lambda: RobosuiteEnv(task, gains, horizon=horizon, seed=seed)
 
 
 def deploy(policy: Any, task: str, setting: str, episodes: int, seed: int,

@@ -267,3 +267,16 @@ def test_reduced_dataset_refuses_a_bad_block_before_cutting():
         ex.reduced_dataset(traj, 0, block=3)
     with pytest.raises(InputError, match=r"keep must be an integer in \[1, 3\], got 4"):
         ex.reduced_dataset(traj, 4, block=3)
+
+
+def test_deploy_refuses_an_unknown_setting_or_task_before_building_an_environment():
+    # Before: a KeyError('stiff') from inside evaluate's environment factory.
+    def still(observation):
+        return np.zeros(7)
+
+    with pytest.raises(InputError, match="setting must be one of 'original'.*got 'stiff'"):
+        ex.deploy(still, "Lift", "stiff", 1, 0)
+    with pytest.raises(InputError, match="setting must be one of"):
+        ex.expert_reference("Lift", "stiff", 1, 0)
+    with pytest.raises(InputError, match="task must be one of Lift, Door; got 'Can'"):
+        ex.deploy(still, "Can", "original", 1, 0)
