@@ -15,6 +15,18 @@ stays near ``target_action_gap`` (CQL's α' dual variable).
 ``random_log_density`` replaces that density by a given constant (a setting of some
 research code, whose uniform samples are not weighted by their box's density).
 
+On a head whose support is the simplex (``"dirichlet"``) the uniform proposal is the
+uniform distribution on the simplex, a Dirichlet with all concentrations one, drawn as
+normalised standard exponentials; its log-density is ``log Γ(k)`` per simplex of ``k``
+entries (:func:`uniform_simplex_log_density`). The box settings do not apply there.
+
+``sample_layout="tiled"`` reads the samples as some research code's batching does (the
+OHIO vehicle-routing CQL): the batch repeated ``N`` times, each proposal's ``B N`` values
+in that tiled order viewed as ``B`` rows of ``N``, so that one logsumexp pools (``N``
+dividing ``B``) the ``j``-th sample of the three proposals at ``N`` different states of
+the batch (:func:`tiled_rows`) rather than the ``3 N`` samples of one state (``"per_state"``, the
+default and CQL's own).
+
 Cal-QL (Nakamoto et al. 2023): with ``cal_ql=True`` the Q-values of the policy's actions
 inside the logsumexp are lower-bounded by the Monte-Carlo return of the dataset's
 behaviour policy (computed from the dataset's episodes at ``fit``), so values are not
@@ -40,10 +52,21 @@ from ohio_opt.rl.base import OfflineAlgorithm, TDConfig
 from ohio_opt.rl.sac import Temperature, sac_actor_loss, soft_td_targets, temperature_loss
 from ohio_opt.rl.utils import discounted_returns_to_go
 
-__all__ = ["CQLConfig", "CQL", "cql_logsumexp", "uniform_log_density", "MAX_LAGRANGE"]
+__all__ = [
+    "CQLConfig",
+    "CQL",
+    "cql_logsumexp",
+    "uniform_log_density",
+    "uniform_simplex_log_density",
+    "tiled_rows",
+    "SAMPLE_LAYOUTS",
+    "MAX_LAGRANGE",
+]
 
 #: Upper clip of the Lagrange multiplier (CORL's value).
 MAX_LAGRANGE = 1e6
+#: How the sampled actions are grouped into logsumexp rows (see the module docstring).
+SAMPLE_LAYOUTS = ("per_state", "tiled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,11 +102,15 @@ class CQLConfig(TDConfig):
     # on unbounded counts, which needs random_action_low / _high).
     head: str = "tanh_gaussian"
     # Box [low, high]^d of the uniform proposal; None: [-1, 1] (a tanh head's support).
+    # A simplex head ("dirichlet") draws its uniform proposal on the simplex instead.
     random_action_low: float | None = None
     random_action_high: float | None = None
-    # Log-density given to the uniform samples in the logsumexp; None: the box's own,
-    # -d log(high - low).
+    # Log-density given to the uniform samples in the logsumexp; None: the proposal's own
+    # (-d log(high - low) on a box, log Γ(k) per k-entry simplex).
     random_log_density: float | None = None
+    # Logsumexp rows: "per_state" (the 3 N samples of one state) or "tiled" (the
+    # research vehicle-routing code's: sample j of each proposal at N states; tiled_rows).
+    sample_layout: str = "per_state"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -110,6 +137,9 @@ class CQLConfig(TDConfig):
                 self.random_log_density):
             raise InputError(f"random_log_density must be finite or None; got "
                              f"{self.random_log_density}")
+        if self.sample_layout not in SAMPLE_LAYOUTS:
+            raise InputError(f"sample_layout must be one of {', '.join(SAMPLE_LAYOUTS)}; "
+                             f"got {self.sample_layout!r}")
 
     @property
     def random_action_box(self) -> tuple[float, float]:
@@ -123,6 +153,30 @@ def uniform_log_density(action_dim: int, low: float = -1.0, high: float = 1.0) -
     """Log-density of the uniform distribution on ``[low, high]^d``: ``-d log(high - low)``
     (``-d log 2`` on [-1, 1]^d)."""
     return -action_dim * math.log(high - low)
+
+
+def uniform_simplex_log_density(action_shape: tuple[int, ...]) -> float:
+    """Log-density of the uniform distribution on the simplex over the last axis of
+    ``action_shape`` (a Dirichlet with all concentrations one, one per leading entry):
+    ``log Γ(k)`` per simplex of ``k`` entries."""
+    k = int(action_shape[-1])
+    simplices = int(np.prod(action_shape[:-1], dtype=np.int64))
+    return simplices * math.lgamma(k)
+
+
+def tiled_rows(values: torch.Tensor) -> torch.Tensor:
+    """``(..., B, N)`` per-state samples re-read as a tiled batch's ``B`` rows of ``N``.
+
+    Some research code evaluates its ``N`` samples per state on the batch repeated ``N``
+    times (``[s_0 .. s_{B-1}, s_0 .. s_{B-1}, ...]``) and views the ``B N`` results as
+    ``(B, N)``: flat index ``f = r N + c`` of row ``r``, column ``c`` is sample
+    ``f // B`` of state ``f % B``. Returns those rows, ``out[..., r, c] =
+    values[..., f % B, f // B]``; applied alike to each proposal's Q-values and
+    log-densities, it keeps every value beside its own density.
+    """
+    b, n = values.shape[-2], values.shape[-1]
+    flat = torch.arange(b * n, device=values.device)
+    return values[..., flat % b, flat // b].reshape(*values.shape[:-2], b, n)
 
 
 def cql_logsumexp(q_samples: torch.Tensor, log_densities: torch.Tensor) -> torch.Tensor:
@@ -153,7 +207,14 @@ class CQL(OfflineAlgorithm):
     def _build(self) -> None:
         cfg = self.config
         self.build_actor_critic(cfg.head)
-        if self.action_support.kind != "interval" and cfg.random_action_low is None:
+        self._simplex = self.action_support.kind == "simplex"
+        if self._simplex and cfg.random_action_low is not None:
+            raise InputError(
+                f"the {cfg.head!r} head's actions lie on the simplex, where CQL's uniform "
+                "proposal is the uniform Dirichlet: leave random_action_low and "
+                "random_action_high unset")
+        if (not self._simplex and self.action_support.kind != "interval"
+                and cfg.random_action_low is None):
             raise InputError(
                 f"CQL's uniform proposal defaults to [-1, 1]^d, the tanh head's support; the "
                 f"{cfg.head!r} head's support is {self.action_support.kind!r}: give "
@@ -165,13 +226,23 @@ class CQL(OfflineAlgorithm):
         self.target_entropy = -float(self.action_dim)
         low, high = cfg.random_action_box
         self._random_low, self._random_width = low, high - low
-        self._random_log_density = (uniform_log_density(self.action_dim, low, high)
-                                    if cfg.random_log_density is None
+        own = (uniform_simplex_log_density(self.action_shape) if self._simplex
+               else uniform_log_density(self.action_dim, low, high))
+        self._random_log_density = (own if cfg.random_log_density is None
                                     else float(cfg.random_log_density))
         self.actor_critic_optimizer(self.actor, self.critic, self.critic_target, [
             (self.temperature, cfg.autotune_temperature, cfg.temperature_learning_rate),
             (self.lagrange_multiplier, cfg.lagrange, cfg.lagrange_learning_rate),
         ])
+
+    def _random_actions(self, b: int, n: int, device: torch.device) -> torch.Tensor:
+        """``(B, N, *action_shape)`` draws of the uniform proposal: on the box, or on the
+        simplex (normalised standard exponentials: a Dirichlet with concentrations one)."""
+        shape = (b, n, *self.action_shape)
+        if self._simplex:
+            e = torch.empty(shape, device=device).exponential_()
+            return e / e.sum(-1, keepdim=True)
+        return torch.rand(shape, device=device) * self._random_width + self._random_low
 
     def _buffer_extras(self, dataset: Any, arrays: dict[str, np.ndarray]):
         if not self.config.cal_ql:
@@ -205,10 +276,12 @@ class CQL(OfflineAlgorithm):
                 batch["rewards"], batch["terminals"], next_q,
                 pi_logp[1, :, 0] if cfg.backup_entropy else None, alpha, cfg.discount,
             )
-            uniform = (torch.rand(b, n, *self.action_shape, device=obs.device)
-                       * self._random_width + self._random_low)
+            uniform = self._random_actions(b, n, obs.device)
             log_unif = torch.full((b, n), self._random_log_density, device=obs.device)
-            log_dens = torch.cat([log_unif, pi_logp[0], pi_logp[1]], dim=1)  # (B, 3N)
+            proposals = [log_unif, pi_logp[0], pi_logp[1]]
+            if cfg.sample_layout == "tiled":
+                proposals = [tiled_rows(p) for p in proposals]
+            log_dens = torch.cat(proposals, dim=1)  # (B, 3N)
 
         # Data action and the 3N sampled actions for every critic in one pass.
         all_actions = torch.cat([actions.unsqueeze(1), uniform, pi_a[0], pi_a[1]], dim=1)
@@ -219,6 +292,8 @@ class CQL(OfflineAlgorithm):
             q_samples = torch.cat(
                 [q_samples[..., :n], torch.maximum(q_samples[..., n:], bound)], dim=-1
             )
+        if cfg.sample_layout == "tiled":
+            q_samples = torch.cat([tiled_rows(q) for q in q_samples.split(n, dim=-1)], -1)
         td_loss = (q_data - targets).pow(2).mean(1).sum()
         gap = (cql_logsumexp(q_samples, log_dens) - q_data).mean(1)  # (E,)
         if cfg.lagrange:

@@ -214,6 +214,7 @@ ALTERNATIVES = {
     "grad_clip_norm": 1e-3,
     "actor_grad_clip_norm": 1e-3,
     "random_log_density": 5.0,
+    "sample_layout": "tiled",
     "warmup_actions": "policy",
     "batch_size": 8,
     "log_interval": 2,
