@@ -154,12 +154,13 @@ FAMILIES = ("E2E", "E2E (shares)", "OHIO")
 
 
 def agent_settings(preset: str, device: str, algo: str = "CQL") -> Any:
-    """``AgentSettings`` at the runner preset's width and ``algo``'s updates."""
+    """``AgentSettings`` at the runner preset's width, ``algo``'s updates and OHIO CQL."""
     from ohio_opt.problems.vehicle_routing.agents import AgentSettings
 
     sizes = DOMAIN.preset(preset).sizes
     return AgentSettings(steps=int(sizes[f"{algo.lower()}_updates"]),
-                         hidden=int(sizes["width"]), device=device)
+                         hidden=int(sizes["width"]), device=device,
+                         ohio_cql=str(sizes.get("ohio_cql", "research")))
 
 
 def _row(name: str, profits: np.ndarray, oracle_mean: float, oracle_end_mean: float,

@@ -10,12 +10,32 @@ so that a station's own features reach the per-node MLP unmixed with its neighbo
 **OHIO.** The high-level action is the relabelled goal as shares of the idle fleet
 (:func:`~.collect.goal_fractions`, one per station). BC and IQL use a Dirichlet head over
 stations (BC regresses the Dirichlet mean by squared error, IQL weights its
-log-likelihood); CQL's policy is a tanh-Gaussian on ``[-1, 1]`` (its uniform proposal
-lives there), so for CQL the shares are mapped to ``2 s - 1``: each learner's
-``action_support`` (simplex for the Dirichlet, ``[-1, 1]`` for tanh heads) encodes the
-targets and decodes its goals. Deployed through ``oo.HierarchicalAgent`` (horizon 1) over
-:class:`~.controller.GoalController`: shares times the idle fleet, largest-remainder
-rounding to integer counts, rebalancing LP.
+log-likelihood). Each learner's ``action_support`` (simplex for the Dirichlet, ``[-1, 1]``
+for tanh heads) encodes the targets and decodes its goals. Deployed through
+``oo.HierarchicalAgent`` (horizon 1) over :class:`~.controller.GoalController`: shares
+times the idle fleet, largest-remainder rounding to integer counts, rebalancing LP.
+
+*OHIO CQL* is by default (``AgentSettings.ohio_cql="research"``,
+:data:`OHIO_CQL_OVERRIDES`) the research code's (its ``CQL.py`` run as ``main_CQL.py``
+with its defaults): a Dirichlet over stations (the shares as they are; deterministic
+action the Dirichlet mean), min-Q weight 1 without Lagrange, a fixed entropy temperature
+0.3 in the actor loss and no entropy term in the target, rewards times 0.1, discount
+0.97, learning rates 1e-4 / 3e-4, polyak 0.995, the critics' gradient norm clipped at 200
+(the actor's not), batch 100; 10 actions per proposal, the random ones drawn uniformly on
+the simplex (a Dirichlet with concentrations one) and weighted by that density,
+``log Γ(n)``, the policy's at ``s`` and ``s'`` by their Dirichlet log-densities, the
+data action's Q subtracted; and the logsumexp rows of that code's tiled batch (CQL's
+``sample_layout="tiled"``: a row pools one sample of each proposal at 10 states of the
+batch, not the 30 samples of one state). What stays ours: the concentration floor
+(softplus plus 1e-3, there 1e-20), one clip over both critics' gradients (there one per
+critic) in one joint step of critics and actor (there the critics step first and the
+actor loss reads the updated critics), the inputs standardised per feature column (there
+the raw features times 0.01), and the logsumexp's constant ``log(3 N)`` (no effect on the
+gradients). *Ours* (``ohio_cql="ours"``, :data:`OURS_OHIO_CQL_OVERRIDES`, which the
+``quick`` and ``reduced`` records used): a tanh-Gaussian on ``[-1, 1]`` (the shares mapped
+to ``2 s - 1``, the uniform proposal on that box), min-Q weight 0.3, rewards times 0.01,
+per-state logsumexp rows, and ``ohio_opt.rl`` CQL's defaults otherwise (the entropy
+temperature tuned from 1, no entropy in the backup either, no gradient clipping).
 
 **E2E** (the research code's end-to-end baseline, Table 4's E2E columns). The action is one
 entry per ordered pair of stations, all ``n^2`` pairs self-loops included, in the research
@@ -139,6 +159,9 @@ __all__ = [
     "E2E_BC_LEARNING_RATE",
     "E2E_BC_COSINE_PERIOD",
     "E2E_CQL_OVERRIDES",
+    "OHIO_CQL_OVERRIDES",
+    "OURS_OHIO_CQL_OVERRIDES",
+    "OHIO_CQLS",
     "E2E_SAC_OVERRIDES",
     "E2E_SAC_WARMUP_STEPS",
     "E2E_ACTION_UNIT",
@@ -193,6 +216,29 @@ reward scale 0.1, learning rates 1e-4 (actor) / 3e-4 (critics), min-Q weight 5, 
 sampled actions, no Lagrange, fixed entropy temperature 0.3, no entropy in the backup,
 polyak 0.995, critics' gradient norm clipped at 200 and the actor's not; the uniform
 proposal is :func:`e2e_random_actions`' (per city)."""
+OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
+    head="dirichlet", discount=0.97, reward_scale=0.1, actor_learning_rate=1e-4,
+    critic_learning_rate=3e-4, conservative_weight=1.0, num_sampled_actions=10,
+    lagrange=False, initial_temperature=0.3, autotune_temperature=False,
+    backup_entropy=False, target_update_rate=0.005, grad_clip_norm=200.0,
+    actor_grad_clip_norm=math.inf, sample_layout="tiled")
+"""``ohio_opt.rl`` CQL settings of the research code's OHIO CQL (its ``CQL.py`` run by
+``main_CQL.py`` with its defaults): a Dirichlet over stations, discount 0.97, reward scale
+0.1, learning rates 1e-4 (actor) / 3e-4 (critics), min-Q weight 1, 10 sampled actions,
+no Lagrange, fixed entropy temperature 0.3 with no entropy in the backup, polyak 0.995,
+critics' gradient norm clipped at 200 and the actor's not, and the logsumexp rows of its
+tiled batch (``sample_layout="tiled"``); the uniform proposal is CQL's on the simplex (the
+research code's uniform Dirichlet, log-density ``log Γ(n)``)."""
+OURS_OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
+    discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4, critic_learning_rate=3e-4,
+    conservative_weight=0.3, num_sampled_actions=10, lagrange=False)
+"""Our OHIO CQL (``ohio_cql="ours"``, the one the ``quick`` and ``reduced`` records were
+made with; E2E (shares) CQL's too): a tanh-Gaussian on ``[-1, 1]`` (shares as ``2 s - 1``),
+min-Q weight 0.3, reward scale 0.01, and ``CQLConfig``'s entropy temperature (tuned from
+1), backup (no entropy term) and (no) gradient clipping."""
+OHIO_CQLS = ("research", "ours")
+"""Choices of the OHIO CQL (``AgentSettings.ohio_cql``): :data:`OHIO_CQL_OVERRIDES`, the
+default, or :data:`OURS_OHIO_CQL_OVERRIDES`."""
 E2E_SAC_OVERRIDES: dict[str, Any] = dict(
     head="softplus_scale_gaussian", discount=0.99, reward_scale=0.1,
     actor_learning_rate=1e-4, critic_learning_rate=4e-3, temperature=0.3,
@@ -217,9 +263,11 @@ class AgentSettings:
     """Training settings shared by the agents of one table.
 
     Defaults follow the research code (IQL: discount 0.97, temperature 3, expectile
-    0.9, batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL: alpha 0.3, 10
-    sampled actions, no Lagrange) except the update count (the paper: 200k). ``device``
-    is every learner's torch device (an ``InputError`` for ``"cuda"`` without a GPU).
+    0.9, batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; OHIO CQL:
+    :data:`OHIO_CQL_OVERRIDES`) except the update count (the paper: 200k). ``ohio_cql``
+    picks the OHIO CQL (:data:`OHIO_CQLS`: ``"research"``, or ``"ours"``,
+    :data:`OURS_OHIO_CQL_OVERRIDES`). ``device`` is every learner's torch device (an
+    ``InputError`` for ``"cuda"`` without a GPU).
     """
 
     # Gradient updates per agent; IQL and CQL use their own counts where given.
@@ -240,6 +288,8 @@ class AgentSettings:
     sac_temperature: float = 0.3
     # Torch device of every learner ("cuda" for a GPU).
     device: str = "cpu"
+    # The OHIO CQL: "research" (OHIO_CQL_OVERRIDES) or "ours" (OURS_OHIO_CQL_OVERRIDES).
+    ohio_cql: str = "research"
 
     def __post_init__(self) -> None:
         counts = (self.steps, self.iql_steps, self.cql_steps, self.hidden, self.batch_size,
@@ -250,6 +300,9 @@ class AgentSettings:
                 "positive integers."
             )
         check_device(self.device)
+        if self.ohio_cql not in OHIO_CQLS:
+            raise InputError(f"ohio_cql must be one of {', '.join(OHIO_CQLS)}; got "
+                             f"{self.ohio_cql!r}.")
         if self.bc_learning_rate <= 0 or self.sac_temperature <= 0:
             raise InputError("bc_learning_rate and sac_temperature must be positive, got "
                              f"{self.bc_learning_rate} and {self.sac_temperature}.")
@@ -540,7 +593,9 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
         ``"E2E"`` is the research code's end-to-end baseline (per-pair counts, raw
         inputs; BC and IQL a softplus-Gaussian head, BC by likelihood at 1e-4 on a
         cosine schedule; CQL a softplus mean and scale with :data:`E2E_CQL_OVERRIDES`);
-        ``"E2E (shares)"`` ours (see the module docstring).
+        ``"E2E (shares)"`` ours (see the module docstring). OHIO's CQL is
+        ``settings.ohio_cql``'s: the research code's (:data:`OHIO_CQL_OVERRIDES`, a
+        Dirichlet over stations) by default, or ours (:data:`OURS_OHIO_CQL_OVERRIDES`).
     algo : {"BC", "IQL", "CQL"}
         ``ALGOS_OF[kind]`` lists those built for the family.
     scenario : Scenario
@@ -574,7 +629,8 @@ def make_learner(kind: str, algo: str, scenario: Scenario, seed: int,
     overrides: dict[str, dict[str, Any]] = {
         "BC": dict(head=head, loss="mse", learning_rate=s.bc_learning_rate),
         "IQL": dict(**td, head=head, temperature=3.0, expectile=0.9),
-        "CQL": dict(**td, conservative_weight=0.3, num_sampled_actions=10, lagrange=False),
+        "CQL": (dict(OHIO_CQL_OVERRIDES) if kind == "OHIO" and s.ohio_cql == "research"
+                else dict(OURS_OHIO_CQL_OVERRIDES)),
     }
     edges = None if kind == "OHIO" else scenario.edges
     return build_learner(algo, obs_shape, act_shape, graph=graph, action_edges=edges,
@@ -610,8 +666,9 @@ def _network(s: AgentSettings) -> NetworkConfig:
 
 def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = None,
              settings: AgentSettings | None = None, kind: str = "OHIO",
-             warmup_steps: int = SAC_WARMUP_STEPS) -> SAC:
-    """A SAC learner (tanh-Gaussian on ``[-1, 1]``) for ``kind``'s actions.
+             warmup_steps: int = SAC_WARMUP_STEPS, head: str = "tanh_gaussian") -> SAC:
+    """A SAC learner (tanh-Gaussian on ``[-1, 1]`` unless ``head`` says otherwise) for
+    ``kind``'s actions.
 
     Discount 0.97, reward scale 0.01, fixed temperature ``settings.sac_temperature``
     (default 0.3, the paper's), one update per env step; the learning rates are
@@ -639,10 +696,17 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     warmup_steps : int
         Env steps before learning, when trained from scratch (of uniform random actions,
         but for ``"E2E"``, whose policy acts).
+    head : str
+        The policy head of ``"OHIO"`` and ``"E2E (shares)"`` (``ohio_opt.rl``'s; default
+        ``"tanh_gaussian"``): ``"dirichlet"`` for an OHIO SAC fine-tuned from the research
+        OHIO CQL (``SAC.initialize_from`` needs the same head). ``"E2E"`` keeps its own.
     """
     s = settings or AgentSettings()
     if kind not in KINDS:
         raise InputError(f"unknown agent kind {kind!r}; choose from {', '.join(KINDS)}.")
+    if kind == "E2E" and head != "tanh_gaussian":
+        raise InputError("the research E2E SAC keeps its softplus-scale head; head applies "
+                         "to 'OHIO' and 'E2E (shares)'.")
     if warmup_steps < 1:
         raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
     n = scenario.n_regions
@@ -658,7 +722,7 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     return build_learner(  # type: ignore[return-value]
         "SAC", (n, N_FEATURES), act_shape, graph=Graph(scenario.adjacency),
         action_edges=edges, discount=0.97, reward_scale=0.01, batch_size=s.batch_size,
-        seed=seed, temperature=s.sac_temperature, network=_network(s),
+        seed=seed, temperature=s.sac_temperature, network=_network(s), head=head,
         observation_statistics="feature", device=s.device,
         schedule=schedule or FineTuneSchedule(), warmup_steps=warmup_steps)
 

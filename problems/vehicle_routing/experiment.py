@@ -48,19 +48,27 @@ What a cell does (``VehicleRoutingDomain.run_cell``):
   VALIDATION_POINTS`` episodes; steps in episodes) in the record. The behaviour cells
   train nothing (``learner`` False, no curve).
 - Settings (``agents.AgentSettings``): IQL discount 0.97, temperature 3, expectile 0.9,
-  batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; CQL alpha 0.3, 10 sampled
-  actions, no Lagrange; BC mean squared error, learning rate 1e-3 (E2E: Gaussian
-  likelihood, 1e-4 on a cosine of half-period 10,000 updates); SAC discount 0.97,
-  reward scale 0.01, temperature 0.3. The research code's E2E CQL and SAC have their own
+  batch 100, reward scale 0.01, learning rates 1e-4 / 3e-4; BC mean squared error,
+  learning rate 1e-3 (E2E: Gaussian likelihood, 1e-4 on a cosine of half-period 10,000
+  updates); SAC discount 0.97, reward scale 0.01, temperature 0.3. OHIO CQL is the
+  preset's ``ohio_cql`` (``agents.OHIO_CQLS``): ``"research"`` (the default; the
+  ``paper``, ``reduced-research`` and ``curves`` presets'), the research code's OHIO CQL
+  (``agents.OHIO_CQL_OVERRIDES``: a Dirichlet over stations, min-Q weight 1, fixed
+  temperature 0.3, reward scale 0.1, critic clip 200, random actions uniform on the
+  simplex, the logsumexp rows of its tiled batch), or ``"ours"`` (the ``quick`` and
+  ``reduced`` presets', whose records were made with it: ``agents.OURS_OHIO_CQL_OVERRIDES``,
+  a tanh-Gaussian on ``2 s - 1``, min-Q weight 0.3, reward scale 0.01, the temperature
+  tuned); an OHIO CQL record's budget names it (``ohio_cql``). E2E (shares) CQL keeps
+  ours. The research code's E2E CQL and SAC have their own
   (``agents.E2E_CQL_OVERRIDES``: min-Q weight 5, reward scale 0.1, counts in tens, ...;
   ``agents.E2E_SAC_OVERRIDES``: discount 0.99, critic learning rate 4e-3, ...).
 
 Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 64, 1,000 updates for BC
 and IQL, 200 for CQL, 500-episode datasets, 5 evaluation episodes, SAC 20 episodes, one
 seed: what two shared CPU cores afford for the whole table in about an hour),
-``reduced-research`` (the same on the research code's data: ``train_step`` and
-``ohio_reward`` ``"research"``), ``curves`` (on that data, BC and IQL for 20,000 updates
-and CQL for 4,000 at width 64: the validation curves that pick a budget) and
+``reduced-research`` (the same on the research code's data and OHIO CQL: ``train_step``,
+``ohio_reward`` and ``ohio_cql`` ``"research"``), ``curves`` (on that data, BC and IQL for
+20,000 updates and CQL for 4,000 at width 64: the validation curves that pick a budget) and
 ``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episodes, SAC 3,000 episodes;
 for a GPU, ``--device cuda``). Every size is in the stored record.
 """
@@ -126,25 +134,28 @@ PRESETS = {
     "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
                                     bc_updates=20, iql_updates=20, cql_updates=5,
                                     checkpoint_every=10, sac_episodes=2, sac_warmup=20,
-                                    e2e_sac_warmup=20, validation_episodes=1),
+                                    e2e_sac_warmup=20, validation_episodes=1,
+                                    ohio_cql="ours"),
                     seeds=(0,), description="CI smoke run: seconds per cell"),
-    "reduced": Preset("reduced", _sizes(), seeds=(0,),
+    "reduced": Preset("reduced", _sizes(ohio_cql="ours"), seeds=(0,),
                       description="width 64, 1,000 updates (CQL 200), 500-episode datasets, "
                                   "SAC 20 episodes: two shared CPU cores"),
     "reduced-research": Preset(
-        "reduced-research", _sizes(ohio_reward="research", train_step="research"), seeds=(0,),
+        "reduced-research", _sizes(ohio_reward="research", train_step="research",
+                                   ohio_cql="research"), seeds=(0,),
         description="the reduced budget on the research code's data: 3-minute steps in "
                     "every city, OHIO reward pax(t+1) - reb(t)"),
     "curves": Preset(
         "curves", _sizes(bc_updates=20_000, iql_updates=20_000, cql_updates=4_000,
                          checkpoint_every=1_000, ohio_reward="research",
-                         train_step="research"), seeds=(0,),
+                         train_step="research", ohio_cql="research"), seeds=(0,),
         description="learning curves on the research code's data: width 64, BC / IQL 20k "
                     "updates, CQL 4k, one seed (the budget is where the curve flattens)"),
     "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
                                     cql_updates=200_000, checkpoint_every=10_000,
                                     eval_episodes=10, sac_episodes=3_000,
-                                    ohio_reward="research", train_step="research"),
+                                    ohio_reward="research", train_step="research",
+                                    ohio_cql="research"),
                     seeds=(0, 1, 2),
                     description="the paper's sizes (width 256, 200k updates, SAC 3,000 "
                                 "episodes); for a GPU"),
@@ -230,7 +241,8 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         b = context.budget
         # An online learner counts episodes (its own budget entry), not updates.
         steps = 1 if algorithm_class(algo).trains_online else int(b[f"{algo.lower()}_updates"])
-        return AgentSettings(steps=steps, hidden=int(b["width"]), device=context.device)
+        return AgentSettings(steps=steps, hidden=int(b["width"]), device=context.device,
+                             ohio_cql=str(b.get("ohio_cql", "research")))
 
     def _offline(self, cell: Cell, context: CellContext, city: str, policy: str
                  ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
@@ -263,6 +275,8 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
                 "train_step_minutes": int(traj.metadata["step_minutes"]),
                 "dataset_transitions": len(data["rewards"]), "batch_size": settings.batch_size,
                 "validation_every": every, "validation_episodes": n_val}
+        if kind == "OHIO" and algo == "CQL":
+            used["ohio_cql"] = settings.ohio_cql
         return [float(v) for v in scores], {"train_seconds": seconds,
                                             "validation_curve": learner.validation_curve}, used
 

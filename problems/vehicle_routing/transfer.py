@@ -40,6 +40,13 @@ A cell's options override the preset's sizes of the same name (``online_episodes
 builds such cells (the repository's vehicle-routing example uses it for ``--transfer``), and
 they are stored apart from the preset's own.
 
+The OHIO CQL pretrained is the preset's ``ohio_cql`` (``agents.OHIO_CQLS``):
+``"research"`` (the default, the ``paper`` and ``reduced-research`` presets'), the research
+code's OHIO CQL (``agents.OHIO_CQL_OVERRIDES``, a Dirichlet over stations), or ``"ours"``
+(the ``quick`` and ``reduced`` presets', whose records were made with it: a tanh-Gaussian);
+the SAC that is fine-tuned has the pretrained CQL's head, and the agent cells' budget
+names the choice.
+
 Presets: ``quick`` (CI, seconds), ``reduced`` (width 64, CQL 200 updates, 500-episode
 datasets, 10 evaluation episodes, 30 online episodes of which 6 critic-only, evaluated
 every 10) and ``paper`` (width 256, 200k CQL updates, 3,000 online episodes of which 200
@@ -100,17 +107,20 @@ def _sizes(**over: Any) -> dict[str, Any]:
 PRESETS = {
     "quick": Preset("quick", _sizes(dataset_episodes=2, eval_episodes=2, width=16,
                                     cql_updates=5, checkpoint_every=5, online_episodes=2,
-                                    critic_episodes=1, eval_every=1, validation_episodes=1),
+                                    critic_episodes=1, eval_every=1, validation_episodes=1,
+                                    ohio_cql="ours"),
                     seeds=(0,), description="CI smoke run: seconds per cell"),
-    "reduced": Preset("reduced", _sizes(), seeds=(0,),
+    "reduced": Preset("reduced", _sizes(ohio_cql="ours"), seeds=(0,),
                       description="width 64, CQL 200 updates, 500-episode datasets, 30 "
                                   "online episodes (6 critic-only): two shared CPU cores"),
-    "reduced-research": Preset("reduced-research", _sizes(train_step="research"), seeds=(0,),
+    "reduced-research": Preset("reduced-research",
+                               _sizes(train_step="research", ohio_cql="research"), seeds=(0,),
                                description="the reduced schedule, pretrained on the research "
                                            "code's data (3-minute steps)"),
     "paper": Preset("paper", _sizes(width=256, cql_updates=200_000, checkpoint_every=10_000,
                                     online_episodes=3_000, critic_episodes=200,
-                                    eval_every=50, train_step="research"),
+                                    eval_every=50, train_step="research",
+                                    ohio_cql="research"),
                     seeds=(0, 1, 2),
                     description="the paper's schedule (3,000 online episodes, 200 "
                                 "critic-only; width 256, 200k CQL updates); for a GPU"),
@@ -189,16 +199,17 @@ class TransferDomain(Domain):
         from .agents import AgentSettings, agent_returns, make_learner, ohio_dataset
 
         n_val, every = b["validation_episodes"], validation_interval(b["cql_updates"])
+        choice = _ohio_cql(context)
         key = ("cql", SOURCE, cell.dataset, cell.seed, b["width"], b["cql_updates"],
                b["dataset_episodes"], train_step_minutes(SOURCE, context.budget), "validation",
-               n_val, every, VALIDATION_SEED)
+               n_val, every, VALIDATION_SEED, *(() if choice == "ours" else (choice,)))
         folder = context.progress_dir(key)
         sc = load_scenario(SOURCE)
 
         def build() -> dict[str, Any]:
             high = self._relabelled(context, SOURCE, cell.dataset, b["dataset_episodes"])
             settings = AgentSettings(steps=b["cql_updates"], hidden=b["width"],
-                                     device=context.device)
+                                     device=context.device, ohio_cql=choice)
             cql = make_learner("OHIO", "CQL", sc, cell.seed, settings)
             folder.mkdir(parents=True, exist_ok=True)
             t0 = time.perf_counter()
@@ -235,11 +246,13 @@ class TransferDomain(Domain):
         schedule = FineTuneSchedule(critic_only_episodes=critic, offline_ratio_start=0.5,
                                     offline_ratio_end=0.0, offline_decay_episodes=online)
         settings = AgentSettings(hidden=b["width"], device=context.device)
-        sac = make_sac(sc, cell.seed, schedule, settings)
+        # The pretrained CQL's head (the research OHIO CQL's Dirichlet, or our tanh-Gaussian).
+        sac = make_sac(sc, cell.seed, schedule, settings, head=cql.config.head)
         sac.initialize_from(cql)  # weights and feature statistics; Shenzhen's graph stays
         episodes = b["eval_episodes"]
         before = agent_returns("OHIO", sac, TARGET, episodes, EVAL_SEED)
-        used = {"family": "OHIO", "batch_size": settings.batch_size}
+        used = {"family": "OHIO", "batch_size": settings.batch_size,
+                "ohio_cql": _ohio_cql(context)}
         if cell.column == "zero-shot":
             return [float(v) for v in before], {"pretrain_seconds": pretrain_seconds,
                                                 "validation_curve": cql.validation_curve}, {
@@ -322,6 +335,16 @@ class TransferDomain(Domain):
                   "(every point of the fine-tuning curve)", throughout)]
         return [check(name, rule, table, self.paper_table, fixed=("behaviour",))
                 for name, rule in rules]
+
+
+def _ohio_cql(context: CellContext) -> str:
+    """The preset's OHIO CQL (``agents.OHIO_CQLS``; absent: ``"research"``, the default)."""
+    from .agents import OHIO_CQLS
+
+    choice = str(context.budget.get("ohio_cql", "research"))
+    if choice not in OHIO_CQLS:
+        raise InputError(f"ohio_cql must be one of {', '.join(OHIO_CQLS)}; got {choice!r}.")
+    return choice
 
 
 def _budget(cell: Cell, context: CellContext) -> dict[str, int]:

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -647,19 +648,82 @@ def test_e2e_and_ohio_learners_act_feasibly(algo, one_thread):
     out = np.bincount(env.origins, weights=flows, minlength=env.n)
     assert flows.shape == (182,) and np.array_equal(flows, np.floor(flows))
     assert np.all(out <= env.idle) and flows.min() >= 0
-    ohio = make_learner("OHIO", algo, sc, 0, settings)
-    # The support decides the targets: shares for a Dirichlet, 2 s - 1 for CQL's tanh.
-    assert ohio.action_support.kind == ("interval" if algo == "CQL" else "simplex")
-    data = ohio_dataset(high, sc.n_regions, ohio)
-    shares = goal_fractions(high)
-    np.testing.assert_array_equal(
-        data["actions"], 2.0 * shares - 1.0 if algo == "CQL" else shares)
-    ohio.fit(data, settings.steps_for(algo), progress=False)
-    shares = make_agent("OHIO", ohio, env).high_level_goal(obs)
-    assert shares.shape == (14,) and shares.min() >= 0 and shares.sum() > 0
-    if algo == "CQL":  # tanh-Gaussian goals 2 s - 1 come back as shares
+    # The support decides the targets: shares for a Dirichlet (BC, IQL and the research
+    # OHIO CQL), 2 s - 1 for our CQL's tanh-Gaussian.
+    choices = [("research", "simplex"), ("ours", "interval")] if algo == "CQL" else [
+        ("research", "simplex")]
+    for choice, kind in choices:
+        ohio = make_learner("OHIO", algo, sc, 0, replace(settings, ohio_cql=choice))
+        assert ohio.action_support.kind == kind
+        data = ohio_dataset(high, sc.n_regions, ohio)
+        shares = goal_fractions(high)
+        np.testing.assert_array_equal(
+            data["actions"], 2.0 * shares - 1.0 if kind == "interval" else shares)
+        ohio.fit(data, settings.steps_for(algo), progress=False)
+        shares = make_agent("OHIO", ohio, env).high_level_goal(obs)
+        assert shares.shape == (14,) and shares.min() >= 0 and shares.sum() > 0
         raw = ohio.act(obs, deterministic=True)
-        np.testing.assert_allclose(shares, (raw + 1.0) / 2.0, rtol=1e-6)
+        if kind == "interval":  # tanh-Gaussian goals 2 s - 1 come back as shares
+            np.testing.assert_allclose(shares, (raw + 1.0) / 2.0, rtol=1e-6)
+        else:  # the Dirichlet mean, as it is
+            np.testing.assert_allclose(shares, raw, rtol=1e-6)
+
+
+def test_the_ohio_cql_is_the_research_codes_by_default_and_ours_by_name(one_thread):
+    import math
+
+    from ohio_opt.problems.vehicle_routing.agents import (
+        OHIO_CQL_OVERRIDES,
+        AgentSettings,
+        make_learner,
+        make_sac,
+    )
+    from ohio_opt.rl import CQL
+    from ohio_opt.rl.policies import DirichletHead, TanhGaussianHead
+
+    sc = load_scenario("nyc_brooklyn")
+    assert AgentSettings().ohio_cql == "research"
+    cql = make_learner("OHIO", "CQL", sc, 0, AgentSettings(hidden=8))
+    assert isinstance(cql, CQL) and isinstance(cql.actor.head, DirichletHead)
+    c = cql.config
+    # CQL.py run by main_CQL.py's defaults: Dirichlet over stations, discount 0.97,
+    # rewards x 0.1, lr 1e-4 / 3e-4, min-Q weight 1, 10 random actions, no Lagrange,
+    # alpha 0.3 fixed, deterministic backup, polyak 0.995, critics clipped at 200 (the
+    # actor not), batch 100, width 256, the tiled batch's logsumexp rows.
+    assert c.head == "dirichlet" and cql.action_support.kind == "simplex"
+    assert (c.discount, c.reward_scale, c.actor_learning_rate, c.critic_learning_rate) == (
+        0.97, 0.1, 1e-4, 3e-4)
+    assert (c.conservative_weight, c.num_sampled_actions, c.lagrange) == (1.0, 10, False)
+    assert (c.initial_temperature, c.autotune_temperature, c.backup_entropy) == (
+        0.3, False, False)
+    assert (c.target_update_rate, c.grad_clip_norm, c.actor_grad_clip_norm) == (
+        0.005, 200.0, math.inf)
+    assert c.sample_layout == "tiled" and c.batch_size == 100
+    assert AgentSettings().hidden == 256 and AgentSettings().batch_size == 100
+    # Random actions uniform on the 14-station simplex (the research code's Dirichlet of
+    # ones), weighted by their density log Γ(14).
+    assert (c.random_action_low, c.random_action_high, c.random_log_density) == (
+        None, None, None)
+    assert cql._random_log_density == pytest.approx(math.lgamma(14))
+    assert OHIO_CQL_OVERRIDES["head"] == "dirichlet"
+    # Ours, by name: tanh-Gaussian, min-Q weight 0.3, rewards x 0.01, the temperature tuned.
+    ours = make_learner("OHIO", "CQL", sc, 0, AgentSettings(hidden=8, ohio_cql="ours"))
+    o = ours.config
+    assert isinstance(ours.actor.head, TanhGaussianHead) and o.head == "tanh_gaussian"
+    assert (o.conservative_weight, o.reward_scale, o.autotune_temperature) == (0.3, 0.01, True)
+    assert (o.initial_temperature, o.grad_clip_norm, o.sample_layout) == (1.0, None,
+                                                                          "per_state")
+    # E2E (shares) CQL keeps ours whatever the choice.
+    shares = make_learner("E2E (shares)", "CQL", sc, 0, AgentSettings(hidden=8))
+    assert shares.config.conservative_weight == 0.3 and shares.config.head == "tanh_gaussian"
+    with pytest.raises(InputError, match="ohio_cql must be one of research, ours"):
+        AgentSettings(ohio_cql="paper")
+    # A SAC fine-tuned from the research OHIO CQL takes its Dirichlet head.
+    sac = make_sac(sc, 0, settings=AgentSettings(hidden=8), head="dirichlet")
+    assert isinstance(sac.actor.head, DirichletHead)
+    sac.initialize_from(cql)
+    with pytest.raises(InputError, match="softplus-scale head"):
+        make_sac(sc, 0, settings=AgentSettings(hidden=8), kind="E2E", head="dirichlet")
 
 
 def test_a_saved_agent_redeploys_with_its_feature_statistics(tmp_path, one_thread):
@@ -751,8 +815,10 @@ def test_head_diagnostics_follow_the_fit_of_the_dataset_actions(one_thread):
     counts = make_learner("E2E", "IQL", sc, 0, settings)
     diag = head_diagnostics(counts, e2e_dataset(traj, sc, counts))
     assert diag["std_min"] > 0 and diag["mode_abs_error"] > 0
-    cql = make_learner("OHIO", "CQL", sc, 0, settings)
-    assert "std_mean" in head_diagnostics(cql, ohio_dataset(high, sc.n_regions, cql))
+    ours = make_learner("OHIO", "CQL", sc, 0, replace(settings, ohio_cql="ours"))
+    assert "std_mean" in head_diagnostics(ours, ohio_dataset(high, sc.n_regions, ours))
+    cql = make_learner("OHIO", "CQL", sc, 0, settings)  # the research code's: a Dirichlet
+    assert "concentration_sum" in head_diagnostics(cql, ohio_dataset(high, sc.n_regions, cql))
     with pytest.raises(InputError, match="positive"):
         fit_with_diagnostics(iql, data, 10, 0)
 
@@ -785,7 +851,8 @@ def test_example_sizes_come_from_the_runners_presets():
     paper = example.agent_settings("paper", "cpu", "BC")
     assert (paper.hidden, paper.steps) == (256, 200_000)
     quick = example.agent_settings("quick", "cpu", "CQL")
-    assert (quick.hidden, quick.steps) == (16, 5)
+    assert (quick.hidden, quick.steps, quick.ohio_cql) == (16, 5, "ours")
+    assert paper.ohio_cql == "research"
     online = {p: example.TRANSFER.preset(p)["online_episodes"]
               for p in example.TRANSFER.presets}
     assert online == {"quick": 2, "reduced": 30, "reduced-research": 30, "paper": 3_000}

@@ -140,3 +140,35 @@ def test_train_step_research_collects_nyc_at_three_minutes_and_evaluates_at_four
     quick = d.preset("quick")
     ref = d.run_cell(cell, CellContext(cell, quick))
     assert ref.budget["train_step_minutes"] == 4 and ref.reference == out.reference
+
+
+def test_the_ohio_cql_cell_runs_either_choice_and_its_record_names_it(cache, one_thread):
+    from ohio_opt.problems.vehicle_routing import load_scenario
+    from ohio_opt.problems.vehicle_routing.agents import make_learner
+    from ohio_opt.rl.policies import DirichletHead, TanhGaussianHead
+
+    d = vrx.DOMAIN
+    # The stored quick and reduced records were made with ours; the research presets take
+    # the research code's OHIO CQL.
+    assert {p: d.preset(p)["ohio_cql"] for p in d.presets} == {
+        "quick": "ours", "reduced": "ours", "reduced-research": "research",
+        "curves": "research", "paper": "research"}
+    quick = d.preset("quick")
+    heads = {"ours": TanhGaussianHead, "research": DirichletHead}
+    for choice, head in heads.items():
+        preset = Preset(f"tiny-{choice}", {**quick.sizes, "ohio_cql": choice}, seeds=(0,))
+        cell = next(c for c in d.grid(preset, (0,))
+                    if c.dataset == "nyc_brooklyn INF" and c.column == "OHIO CQL")
+        ctx = CellContext(cell, preset)
+        settings = d._settings(ctx, "CQL")
+        assert settings.ohio_cql == choice
+        out = d.run_cell(cell, ctx)
+        assert out.budget["ohio_cql"] == choice and out.budget["updates"] == quick[
+            "cql_updates"]
+        assert len(out.scores) == quick["eval_episodes"] and np.all(np.isfinite(out.scores))
+        built = make_learner("OHIO", "CQL", load_scenario("nyc_brooklyn"), 0, settings)
+        assert isinstance(built.actor.head, head)
+    bad = Preset("bad", {**quick.sizes, "ohio_cql": "paper"}, seeds=(0,))
+    cell = next(c for c in d.grid(bad, (0,)) if c.column == "OHIO CQL")
+    with pytest.raises(InputError, match="ohio_cql must be one of research, ours"):
+        d.run_cell(cell, CellContext(cell, bad))

@@ -142,3 +142,27 @@ def test_example_prints_the_stored_reduced_transfer_without_rerunning_a_cell(tmp
     assert ok and {f: f.stat().st_mtime_ns for f in folder.glob("*.json")} == before
     assert "30 episodes (actor frozen for 6" in text and "0: " in text and "30: " in text
     assert (tmp_path / "dvr_transfer.png").is_file()
+
+
+def test_the_pretrained_ohio_cql_is_the_presets_choice(tmp_path, one_thread):
+    from ohio_opt.experiments import Preset
+
+    d = vrt.DOMAIN
+    assert {p: d.preset(p)["ohio_cql"] for p in d.presets} == {
+        "quick": "ours", "reduced": "ours", "reduced-research": "research",
+        "paper": "research"}
+    quick = d.preset("quick")
+    heads = {}
+    for choice in ("research", "ours"):
+        preset = Preset(f"tiny-{choice}", {**quick.sizes, "ohio_cql": choice}, seeds=(0,))
+        cells = [c for c in d.grid(preset, (0,)) if c.dataset == "INF"]
+        ctx = {c.column: CellContext(c, preset, root=tmp_path / choice) for c in cells}
+        cell = next(c for c in cells if c.column == "fine-tuned")
+        out = d.run_cell(cell, ctx["fine-tuned"])
+        assert out.budget["ohio_cql"] == choice
+        assert np.all(np.isfinite(out.scores)) and len(out.metrics["eval_scores"]) == 3
+        cql, _ = d._pretrained(cell, ctx["fine-tuned"], vrt._budget(cell, ctx["fine-tuned"]))
+        heads[choice] = cql.config.head
+    # The research code's OHIO CQL is a Dirichlet over stations (fine-tuned by a SAC with
+    # the same head); ours a tanh-Gaussian.
+    assert heads == {"research": "dirichlet", "ours": "tanh_gaussian"}
