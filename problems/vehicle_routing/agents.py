@@ -165,6 +165,7 @@ __all__ = [
     "E2E_SAC_OVERRIDES",
     "E2E_SAC_WARMUP_STEPS",
     "E2E_ACTION_UNIT",
+    "E2E_KEEPS_IDLE_ROWS",
     "e2e_action_unit",
     "e2e_random_actions",
     "EdgeFlows",
@@ -256,6 +257,9 @@ in the seventh 20-step episode."""
 E2E_ACTION_UNIT: dict[str, float] = {"CQL": 10.0}
 """Vehicles per unit of the research E2E learner's action where it is not one: its CQL
 trains on the counts times 0.1 and deploys ten times its actions."""
+E2E_KEEPS_IDLE_ROWS = frozenset({"CQL"})
+"""The research E2E learners that keep the dataset's all-zero rows (its CQL loads every
+transition; its BC and IQL drop the rows whose action is all zero)."""
 
 
 @dataclass(frozen=True)
@@ -551,7 +555,7 @@ def family_dataset(kind: str, traj: oo.Trajectories, high: oo.HighLevelDataset |
         return ohio_dataset(high, scenario.n_regions, learner, reward=ohio_reward)
     if kind == "E2E":
         algo = _algorithm_of(learner)
-        return e2e_dataset(traj, scenario, learner, drop_idle_rows=algo != "CQL",
+        return e2e_dataset(traj, scenario, learner, drop_idle_rows=algo not in E2E_KEEPS_IDLE_ROWS,
                            action_unit=E2E_ACTION_UNIT.get(algo, 1.0))
     if kind == "E2E (shares)":
         return shares_dataset(traj, scenario, learner)

@@ -121,6 +121,10 @@ COLUMNS = ("behaviour", *(f"E2E {a}" for a in E2E_ALGOS), *(f"{SHARES} {a}" for 
 EVAL_SEED, DATA_SEED, VALIDATION_SEED = 100, 200, 300
 
 
+#: The ``AgentSettings`` choices a (family, algorithm)'s records state in their budget.
+_CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("OHIO", "CQL"): ("ohio_cql",)}
+
+
 def _sizes(**over: Any) -> dict[str, Any]:
     base = {"dataset_episodes": 500, "eval_episodes": 5, "width": 64,
             "bc_updates": 1000, "iql_updates": 1000, "cql_updates": 200,
@@ -275,8 +279,8 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
                 "train_step_minutes": int(traj.metadata["step_minutes"]),
                 "dataset_transitions": len(data["rewards"]), "batch_size": settings.batch_size,
                 "validation_every": every, "validation_episodes": n_val}
-        if kind == "OHIO" and algo == "CQL":
-            used["ohio_cql"] = settings.ohio_cql
+        # The preset's learner choices that apply to this learner (AgentSettings fields).
+        used.update({name: getattr(settings, name) for name in _CHOICES.get((kind, algo), ())})
         return [float(v) for v in scores], {"train_seconds": seconds,
                                             "validation_curve": learner.validation_curve}, used
 
