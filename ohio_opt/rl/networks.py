@@ -10,6 +10,10 @@ Graph encoders are written in dense torch. The GCN multiplies by the normalised 
 the MPNN (Gilmer et al. 2017) gathers messages on the edge list and sums them with
 ``index_add_``; the edge convolution (the OHIO research code's supply-chain layer) sums a
 two-layer message MLP over each node's edges and appends the sum to the node's features.
+Its message MLP's second layer is linear, as is the layer of a critic, value function or
+actor that reads the features per node or summed over nodes: the two are applied as one
+product (``EdgeConvLayer.linear``), which cuts a third of the FLOPs of a supply-chain IQL
+update at width 256.
 torch-geometric is not a dependency: for the 14-100-node graphs here the whole batch is
 one dense matmul (GCN) or one gather/scatter (MPNN, edge convolution), which is what
 torch-geometric's kernels would do, without its per-batch graph collation.
@@ -28,7 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, cast
 
 import numpy as np
 import torch
@@ -289,6 +293,19 @@ class EnsembleMLP(nn.Module):
                 x = self.act(norm(layer(x, detach_params)))
         return x
 
+    def hidden_from_first(self, pre: torch.Tensor, detach_params: bool = False
+                          ) -> torch.Tensor:
+        """:meth:`hidden` from the first layer's output ``pre`` (before its norm and
+        activation), e.g. computed by :meth:`EdgeConvLayer.linear`."""
+        x = self.act(self.norms[0](pre))
+        relu = isinstance(self.act, nn.ReLU)
+        for layer, norm in zip(self.layers[1:], self.norms[1:], strict=True):
+            if relu and isinstance(norm, nn.Identity):
+                x = layer(x, detach_params, relu=True)
+            else:
+                x = self.act(norm(layer(x, detach_params)))
+        return x
+
     def forward(self, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         x = self.hidden(x, detach_params)
         if self.out is not None:
@@ -438,6 +455,61 @@ class EdgeConvLayer(nn.Module):
         e, batch, _, width = hidden.shape  # (E, B, edges, H)
         return hidden.new_zeros(e, batch, self.n_nodes, width).index_add_(2, self.dst, hidden)
 
+    def linear(
+        self,
+        h: torch.Tensor,
+        weight: torch.Tensor,
+        bias: torch.Tensor,
+        detach_params: bool = False,
+        pool: bool = False,
+        extra: torch.Tensor | None = None,
+        relu: bool = False,
+    ) -> torch.Tensor:
+        """This layer's output through the linear layer that reads it: ``[x, extra] W + b``.
+
+        ``x = [h, msg]`` is :meth:`forward`'s output per node (``h (E, B, n, F)`` this
+        layer's input), or with ``pool`` its node sum; ``extra`` (``(E, B, n, X)``, or
+        ``(E, B, X)`` pooled) is appended to it, e.g. a critic's actions; ``weight`` is
+        ``(E, F + H + X, O)`` and ``bias`` ``(E, 1, O)``. Returns ``(E, B, n, O)`` (``(E, B,
+        O)`` pooled), ReLU'd in place with ``relu``.
+
+        The message MLP's second layer ``W_2`` and the reading layer are both linear, so
+        where that costs fewer FLOPs (``O`` below the ``B n`` rows ``W_2`` runs on) they
+        are applied as one product: ``[h, a, extra] [W_h; W_2 W_m; W_x] + (d b_2 W_m + b)``
+        with ``a`` the summed hidden messages and ``d`` the in-degree, the same numbers up
+        to float rounding (sums over the nodes first when pooled). Otherwise layer by
+        layer.
+        """
+        e, batch, n, f = h.shape
+        out_features = weight.shape[-1]
+        if out_features >= batch * n:
+            x = self(h, detach_params)
+            x = x.sum(2) if pool else x
+            x = x if extra is None else torch.cat([x, extra], -1)
+            out = _ensemble_affine(bias, x.reshape(e, -1, x.shape[-1]), weight)
+        else:
+            agg = self.aggregate(h, detach_params)
+            w_2, b_2 = self.msg_out._params(detach_params)
+            width = w_2.shape[-1]
+            w_m = weight[:, f:f + width]
+            folded = torch.cat([weight[:, :f], torch.bmm(w_2, w_m), weight[:, f + width:]], 1)
+            message_bias = torch.bmm(b_2, w_m)  # (E, 1, O)
+            parts = [h, agg] if extra is None else [h, agg, extra]
+            if pool:
+                # Σ_n d_n (b_2 W_m) + b, once per state.
+                total = bias + self.in_degree.sum() * message_bias
+                x = torch.cat([p.sum(2) for p in parts[:2]] + parts[2:], -1)
+                out = _ensemble_affine(total.expand(e, batch, -1), x, folded)
+            else:
+                node_bias = self.in_degree * message_bias + bias  # (E, n, O)
+                rows = batch * n
+                full = node_bias.unsqueeze(1).expand(e, batch, n, -1).reshape(e, rows, -1)
+                x = torch.cat(parts, -1).reshape(e, rows, -1)
+                out = _ensemble_affine(full, x, folded)
+        if relu:
+            out = out.relu_()
+        return out.view(e, batch, out_features) if pool else out.view(e, batch, n, out_features)
+
     def forward(self, h: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         agg = self.aggregate(h, detach_params)
         e, batch, _, width = agg.shape
@@ -501,6 +573,19 @@ class Encoder(nn.Module):
         self.layers = nn.ModuleList(layers)
         self.out_features = width
         self.node_wise = True
+
+    @property
+    def folds_messages(self) -> bool:
+        """True when the last layer is an edge convolution, whose message MLP's second
+        layer a linear layer reading the features can absorb (:meth:`EdgeConvLayer.linear`)."""
+        return bool(self.node_wise and isinstance(self.layers[-1], EdgeConvLayer))
+
+    def last_input(self, obs: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """The input ``(E, B, n, F)`` of the last graph layer (the observations for one)."""
+        h = obs.unsqueeze(0).expand(self.ensemble_size, *obs.shape)
+        for layer in self.layers[:-1]:
+            h = layer(h, detach_params)
+        return h
 
     def forward(self, obs: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         """``obs (B, *observation_shape)`` -> features.
@@ -677,6 +762,9 @@ class Critic(nn.Module):
         )
         # Sampled actions on a per-node critic go through the fused trunk (ReLU, no norms).
         self.fused = self.per_node and config.activation == "relu" and not config.layer_norm
+        # The first layer absorbs an edge convolution's second message layer where it reads
+        # per-node or node-summed features (EdgeConvLayer.linear); False: layer by layer.
+        self.fold_messages = self.encoder.folds_messages and (self.per_node or self.pool_nodes)
 
     @property
     def _plain_relu(self) -> bool:
@@ -715,11 +803,13 @@ class Critic(nn.Module):
         detach_params: bool = False,
     ) -> torch.Tensor:
         """Values ``(E, B)``, or ``(E, B, S)`` when ``actions`` is ``(B, S, *action_shape)``."""
-        feats = self.encoder(observations, detach_params)
         batch, e = observations.shape[0], self.ensemble_size
         if self.action_features and actions is None:
             raise InputError("this critic needs actions")
         sampled = actions is not None and actions.dim() == len(self.action_shape) + 2
+        if self.fold_messages:
+            return self._folded(observations, actions, detach_params, sampled)
+        feats = self.encoder(observations, detach_params)
         if self.per_node:
             # feats (E, B, n, H); actions per node (B, [S,] n, k)
             n, k = self.observation_shape[0], self.action_features
@@ -737,15 +827,7 @@ class Critic(nn.Module):
             # copy the weights per state).
             state = torch.baddbmm(b, feats.reshape(e, -1, feats.shape[-1]), ws)
             state = state.view(e, batch, n, -1)  # (E, B, n, H)
-            if self.fused and not actions.requires_grad and not torch.is_autocast_enabled():
-                params: list[torch.Tensor] = []
-                for layer in [*self.trunk.layers, self.trunk.out]:
-                    params.extend(layer._params(detach_params))
-                act = actions.reshape(batch, -1, n, k)
-                return _SampledNodeTrunk.apply(state, act, wa, *params)
-            act = actions.reshape(1, batch, -1, n, k)
-            h = state.unsqueeze(2) + torch.matmul(act, wa[:, None, None])  # (E, B, S, n, H)
-            return self._node_sum(h, detach_params)
+            return self._sampled_nodes(state, actions, wa, detach_params)
         if self.pool_nodes:
             flat = feats.sum(2)  # (E, B, H): the node sum
         else:
@@ -768,6 +850,56 @@ class Critic(nn.Module):
         act = actions.reshape(1, -1, self.action_features)  # (1, B*S, A)
         h = state.unsqueeze(2) + torch.matmul(act, wa).reshape(e, batch, -1, wa.shape[-1])
         return self.trunk(self._first_activation(h), detach_params).squeeze(-1)  # (E, B, S)
+
+
+    def _folded(self, observations: torch.Tensor, actions: torch.Tensor | None,
+                detach_params: bool, sampled: bool) -> torch.Tensor:
+        """:meth:`forward` with the first layer applied by the edge convolution
+        (:meth:`EdgeConvLayer.linear`), per node or on the node sum."""
+        batch, e = observations.shape[0], self.ensemble_size
+        last = cast(EdgeConvLayer, self.encoder.layers[-1])  # fold_messages checked it
+        h = self.encoder.last_input(observations, detach_params)
+        if sampled:
+            if actions is None:
+                raise InputError("sampled actions need an action input")
+            ws, wa, b = self._blocks(detach_params)
+            state = last.linear(h, ws, b, detach_params, pool=self.pool_nodes)
+            if self.per_node:
+                return self._sampled_nodes(state, actions, wa, detach_params)
+            act = actions.reshape(1, -1, self.action_features)  # (1, B*S, A)
+            pre = state.unsqueeze(2) + torch.matmul(act, wa).reshape(e, batch, -1, wa.shape[-1])
+            return self.trunk(self._first_activation(pre), detach_params).squeeze(-1)
+        w, b = self.input_layer._params(detach_params)
+        extra = None
+        if self.per_node:
+            if actions is None:
+                raise InputError("a per-node critic needs actions")
+            n, k = self.observation_shape[0], self.action_features
+            extra = actions.reshape(1, batch, n, k).expand(e, -1, -1, -1)
+        elif actions is not None:
+            extra = actions.reshape(1, batch, -1).expand(e, -1, -1)
+        if self.per_node:
+            relu = self._plain_relu
+            pre = last.linear(h, w, b, detach_params, extra=extra, relu=relu)
+            return self._node_sum(pre, detach_params, activated=relu)
+        pre = last.linear(h, w, b, detach_params, pool=True, extra=extra)
+        return self.trunk(self._first_activation(pre), detach_params).squeeze(-1)
+
+    def _sampled_nodes(self, state: torch.Tensor, actions: torch.Tensor, wa: torch.Tensor,
+                       detach_params: bool) -> torch.Tensor:
+        """A per-node critic's values ``(E, B, S)`` of sampled actions ``(B, S, n, k)``
+        from the first layer's state part ``state (E, B, n, H)`` (bias included)."""
+        batch = state.shape[1]
+        n, k = self.observation_shape[0], self.action_features
+        if self.fused and not actions.requires_grad and not torch.is_autocast_enabled():
+            params: list[torch.Tensor] = []
+            for layer in [*self.trunk.layers, self.trunk.out]:
+                params.extend(layer._params(detach_params))
+            act = actions.reshape(batch, -1, n, k)
+            return _SampledNodeTrunk.apply(state, act, wa, *params)
+        act = actions.reshape(1, batch, -1, n, k)
+        h = state.unsqueeze(2) + torch.matmul(act, wa[:, None, None])  # (E, B, S, n, H)
+        return self._node_sum(h, detach_params)
 
 
 class ValueFunction(Critic):

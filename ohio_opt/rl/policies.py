@@ -373,12 +373,13 @@ class Actor(nn.Module):
     the head, shared over edges (end-to-end flows on a network). The edges need not be
     the encoder's graph.
 
-    With the head straight on an edge convolution (``actor_hidden_dims=()``, per-node
-    actions), the message MLP's second layer and the head's layer are both linear, so
-    they are applied as one product: the summed hidden messages times ``W_2 W_head``
-    (``H x n_params`` per node instead of ``H x H`` and then ``H x n_params``). The same
-    numbers up to float rounding, about a tenth of the FLOPs of the actor's update
-    (``fold_messages``; set it False for the layer-by-layer evaluation).
+    With per-node actions on an edge convolution, the message MLP's second layer and the
+    layer reading the features (the trunk's first, or the head's with
+    ``actor_hidden_dims=()``) are both linear, so they are applied as one product: the
+    summed hidden messages times ``W_2 W`` (``H x O`` per node instead of ``H x H`` and
+    then ``H x O``; :meth:`~ohio_opt.rl.networks.EdgeConvLayer.linear`). The same numbers
+    up to float rounding (``fold_messages``; set it False for the layer-by-layer
+    evaluation).
     """
 
     def __init__(
@@ -432,8 +433,7 @@ class Actor(nn.Module):
         self.head = make_head(head, action_shape, capacity)
         self.out = EnsembleLinear(1, self.trunk.out_features, per_entry * self.head.n_params)
         last = self.encoder.layers[-1] if self.encoder.node_wise else None
-        self.fold_messages = bool(self.per_node and not hidden
-                                  and isinstance(last, EdgeConvLayer))
+        self.fold_messages = bool(self.per_node and isinstance(last, EdgeConvLayer))
 
     def raw(self, observations: torch.Tensor) -> torch.Tensor:
         """Raw head inputs ``(B, *action_shape, n_params)``."""
@@ -460,26 +460,20 @@ class Actor(nn.Module):
         return out.reshape(batch, *self.action_shape, self.head.n_params)
 
     def _folded_raw(self, observations: torch.Tensor) -> torch.Tensor:
-        """:meth:`raw` of a head straight on an edge convolution, with the message MLP's
-        second layer folded into the head: ``[h, W_2 a + d b_2] W + b`` computed as
-        ``h W_h + a (W_2 W_m) + (d b_2 W_m + b)`` (``a`` the summed hidden messages,
-        ``d`` the in-degree, ``W = [W_h; W_m]``)."""
+        """:meth:`raw` of a per-node actor on an edge convolution, with the message MLP's
+        second layer folded into the layer that reads it (the trunk's first, or the
+        head's without a trunk): :meth:`~ohio_opt.rl.networks.EdgeConvLayer.linear`."""
         batch = observations.shape[0]
-        layers = self.encoder.layers
-        h = observations.unsqueeze(0)
-        for layer in layers[:-1]:
-            h = layer(h)
-        last = cast(EdgeConvLayer, layers[-1])  # fold_messages checked its type
-        agg = last.aggregate(h)  # (1, B, n, H)
-        rows, width = batch * last.n_nodes, agg.shape[-1]
-        with torch.autocast(agg.device.type, enabled=False):  # float32 head parameters
-            w, b = self.out.weight, self.out.bias  # (1, F + H, P), (1, 1, P)
-            w_h, w_m = w[:, :h.shape[-1]], w[:, h.shape[-1]:]
-            folded_w = torch.bmm(last.msg_out.weight, w_m)  # (1, H, P)
-            node_bias = last.in_degree * torch.bmm(last.msg_out.bias, w_m) + b  # (1, n, P)
-            bias = node_bias.unsqueeze(1).expand(1, batch, -1, -1).reshape(1, rows, -1)
-            out = torch.baddbmm(bias, h.float().reshape(1, rows, -1), w_h)
-            out = out.baddbmm_(agg.float().reshape(1, rows, width), folded_w)
+        last = cast(EdgeConvLayer, self.encoder.layers[-1])  # fold_messages checked its type
+        h = self.encoder.last_input(observations)
+        if not self.trunk.layers:
+            with torch.autocast(h.device.type, enabled=False):  # float32 head parameters
+                out = last.linear(h.float(), self.out.weight, self.out.bias)
+            return out.reshape(batch, *self.action_shape, self.head.n_params)
+        first = cast(EnsembleLinear, self.trunk.layers[0])
+        hidden = self.trunk.hidden_from_first(last.linear(h, first.weight, first.bias))
+        with torch.autocast(hidden.device.type, enabled=False):  # float32 head parameters
+            out = self.out(hidden.float()).squeeze(0)
         return out.reshape(batch, *self.action_shape, self.head.n_params)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:

@@ -45,10 +45,14 @@ def test_folded_head_equals_the_layer_by_layer_actor(head):
         torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6)
 
 
-def test_actor_with_a_trunk_does_not_fold():
-    actor = Actor((N_NODES, FEATURES), (N_NODES,), research_network((8,)), "deterministic",
-                  star_graph())
+def test_actor_without_an_edge_convolution_does_not_fold():
+    network = NetworkConfig(encoder="mpnn", hidden_dims=(8,), graph_hidden_dim=6,
+                            actor_hidden_dims=())
+    actor = Actor((N_NODES, FEATURES), (N_NODES,), network, "deterministic", star_graph())
     assert not actor.fold_messages
+    # With a trunk it folds into the trunk's first layer (test_rl_folded_messages.py).
+    assert Actor((N_NODES, FEATURES), (N_NODES,), research_network((8,)), "deterministic",
+                 star_graph()).fold_messages
 
 
 @pytest.mark.parametrize(("loss", "head"), [("mse", "deterministic"), ("nll", "dirichlet")])
