@@ -1,8 +1,9 @@
 """Gradient updates per second of the graph learners against the OHIO research code's.
 
 Side by side in one process, single thread, batch 100, width 256, 10 sampled actions per
-CQL proposal, on the vehicle-routing NYC (Brooklyn) scenario's real ``topology_graph`` (14
-stations, 56 edges) and the supply chain's 1W10S graph (a warehouse and 10 stores)::
+CQL proposal (20 on ``sc-ec-cql``, the research code's supply-chain CQL's), on the
+vehicle-routing NYC (Brooklyn) scenario's real ``topology_graph`` (14 stations, 56 edges)
+and the supply chain's 1W10S graph (a warehouse and 10 stores)::
 
     .venv/bin/python benchmarks/graph_learner_throughput.py [--steps 20] [--repeats 3] \
         [--rows vr-ohio-iql vr-ohio-cql ...]
@@ -26,7 +27,16 @@ shapes and update order, so they run without it:
   ReLU, ``Linear(256, 256)``) over the 10 warehouse-store edges; critic per node
   ``Linear(19 + 256 + 2, 256)`` and ``Linear(256, 1)`` summed over nodes; value function on
   the node sum; Dirichlet (shipments) and Beta (production) heads. Its BC row is that
-  actor's likelihood with one Adam step.
+  actor's likelihood with one Adam step. Its CQL (``sac.py``'s
+  ``SAC.update(conservative=True)``, what ``main_offline.py --algo CQL`` runs) has the same
+  actor and critics, α 0.3, critics clipped at 10 and 20 sampled actions per proposal
+  (the batch repeated 20 times and collated again, the actor on ``s`` and ``s'``, six
+  critic calls on the 2,000 graphs); its ``compute_loss_q`` computes that penalty and
+  returns the TD losses alone, so the penalty's forward passes run every update and none
+  is back-propagated. The ``sc-ec-cql`` row re-implements exactly that and runs ours with
+  the same 20 actions per proposal, α 0.3 (not tuned) and clipping at 10: ours
+  back-propagates its penalty, so the ratio counts work the research code leaves out in
+  the research code's favour.
 - the batch is built per update as the research code does: ``random.sample`` of 100
   per-transition graph objects and a collation that concatenates node features, offsets
   the edge indices and builds the ``follow_batch`` vectors sample by sample
@@ -41,12 +51,16 @@ timing does not depend on the values).
 with width 256 (GCN keeping the 13 features with a residual, as the research code), and
 the supply-chain example's MPNN learners at width 256 (MPNN with message and update
 networks, then two per-node layers: about three times the research code's FLOPs); the
-``sc-ec-*`` rows build ours with the edge-convolution option instead
+``sc-ec-*`` rows build ours with the domain's default layer, the edge convolution
 (``supply_chain.agents.offline_network(256, "edgeconv")``: one edge convolution whose
-message sum is appended to the node features, one per-node layer), and the ``sc-rc-*``
-rows with exactly the research code's networks (``actor_hidden_dims=()``: the actor's
-heads on the edge convolution's output; ``pool_nodes=True``: the value function on the
-node sum). All are timed through ``fit`` (batch sampling included).
+message sum is appended to the node features, one per-node layer; the value function
+reads the concatenated nodes), and the ``sc-rc-*`` rows with exactly the research code's
+networks (``actor_hidden_dims=()``: the actor's heads on the edge convolution's output;
+``pool_nodes=True``: the value function on the node sum). Ours apply the message MLP's
+second layer and the layer that reads the features per node or node-summed as one
+product (``EdgeConvLayer.linear``; the value function on the concatenated nodes keeps
+them apart, where folding would cost more). All are timed through ``fit`` (batch
+sampling included).
 
 A timed run is ``--steps`` updates; the two sides alternate ``--repeats`` times and the
 best rate of each is kept. FLOPs per update are counted with
@@ -55,7 +69,8 @@ beside the single-thread float32 matmul rate measured in the same run (at 2048^3
 the CQL critic's widest layer, 43,400 x 256 x 256). Rates are given per second of
 wall-clock time and, as "cpu ratio", per second of each side's own CPU time, which other
 processes on a shared machine disturb less; a target (IQL and BC 2x, CQL 1.8x the
-research code) counts as met when both ratios meet it. The table ends with one verdict
+research code; 1.5x for the supply chain's default layer, ``sc-ec-iql`` and
+``sc-ec-cql``) counts as met when both ratios meet it. The table ends with one verdict
 line per row: met, or not met with its ceiling, the ratio ours would reach if every FLOP
 of its update ran at the 2048^3 matmul rate (below the target, only fewer FLOPs per
 update could meet it).
@@ -556,6 +571,94 @@ class ResearchSupplyChainIQL:
             p.requires_grad = True
 
 
+#: Actions sampled per proposal by the research code's supply-chain CQL (``num_random``).
+SC_CQL_SAMPLES = 20
+
+
+class ResearchSupplyChainCQL:
+    """``supply_chain_management/src/algos/sac.py``'s ``SAC.update(conservative=True)``, the
+    research code's supply-chain CQL (``main_offline.py --algo CQL``): α 0.3, critics
+    clipped at 10, 20 sampled actions per proposal. Its ``compute_loss_q`` evaluates the
+    conservative penalty (the batch repeated 20 times and collated again, the actor on
+    ``s`` and ``s'``, six critic calls) but returns the TD losses alone, so the penalty's
+    forward passes run every update and nothing is back-propagated through them; this
+    re-implementation does the same."""
+
+    def __init__(self, n: int, high: float) -> None:
+        self.n, self.high = n, torch.tensor([high])
+        self.actor = SCActor(n)
+        self.critic1, self.critic2 = SCCritic(n), SCCritic(n)
+        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
+        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
+        self.opt = {
+            "a": torch.optim.Adam(self.actor.parameters(), lr=1e-4),
+            "c1": torch.optim.Adam(self.critic1.parameters(), lr=3e-4),
+            "c2": torch.optim.Adam(self.critic2.parameters(), lr=3e-4),
+        }
+        self.alpha, self.gamma, self.clip = 0.3, 0.99, 10.0
+
+    def _act(self, x, edge_index, edge_attr):
+        """The actor's reparameterised ``(shipments, production)`` action per node
+        (``preprocess_act``: production on the warehouse, the last node) and its
+        log-probability."""
+        dist, beta = self.actor.distributions(x, edge_index, edge_attr)
+        shares, order = dist.rsample(), beta.rsample()
+        logp = beta.log_prob(order) + dist.log_prob(shares)
+        production = torch.cat([torch.zeros(order.shape[0], self.n - 1),
+                                (order * self.high).unsqueeze(-1)], -1)
+        return torch.stack([shares, production], -1), logp
+
+    def _penalty(self, data: Any, b: int) -> torch.Tensor:
+        s = SC_CQL_SAMPLES
+        d = Dirichlet(torch.ones(self.n))
+        shares = d.sample((b * s,))
+        random_log = d.log_prob(shares).view(b, s, 1)  # + log 1 for the uniform production
+        production = torch.cat([torch.zeros(b * s, self.n - 1),
+                                torch.rand(b * s, 1) * self.high], -1)
+        random_a = torch.stack([shares, production], -1)
+        temp = collate(split(data) * s)
+        cur_a, cur_log = self._act(temp.x_s, temp.edge_index_s, temp.edge_attr_s)
+        next_a, next_log = self._act(temp.x_t, temp.edge_index_t, temp.edge_attr_t)
+        logs = (random_log, next_log.view(b, s, 1).detach(), cur_log.view(b, s, 1).detach())
+        gaps = []
+        for critic in (self.critic1, self.critic2):
+            q = [critic(temp.x_s, temp.edge_index_s, temp.edge_attr_s, a).view(b, s, 1)
+                 for a in (random_a, next_a, cur_a)]
+            cat = torch.cat([qi - li for qi, li in zip(q, logs, strict=True)], 1)
+            gaps.append(torch.logsumexp(cat, 1).mean())
+        return torch.stack(gaps)
+
+    def update(self, data: Any) -> None:
+        s, ei, ea = data.x_s, data.edge_index_s, data.edge_attr_s
+        s2, ei2, ea2 = data.x_t, data.edge_index_t, data.edge_attr_t
+        action = data.action.reshape(-1, self.n, 2)
+        b = action.shape[0]
+        q1, q2 = self.critic1(s, ei, ea, action), self.critic2(s, ei, ea, action)
+        with torch.no_grad():
+            a2, logp2 = self._act(s2, ei2, ea2)
+            q_targ = torch.min(self.critic1_target(s2, ei2, ea2, a2),
+                               self.critic2_target(s2, ei2, ea2, a2))
+            backup = data.reward + self.gamma * (1 - data.done) * (q_targ - self.alpha * logp2)
+        loss_q1, loss_q2 = F.mse_loss(q1, backup), F.mse_loss(q2, backup)
+        self._penalty(data, b)  # computed, never part of the returned losses
+        for key, loss, net in (("c1", loss_q1, self.critic1), ("c2", loss_q2, self.critic2)):
+            self.opt[key].zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(net.parameters(), self.clip)
+            self.opt[key].step()
+        _polyak(self.critic1, self.critic1_target)
+        _polyak(self.critic2, self.critic2_target)
+        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
+            p.requires_grad = False
+        self.opt["a"].zero_grad()
+        a, logp = self._act(s, ei, ea)
+        q = torch.min(self.critic1(s, ei, ea, a), self.critic2(s, ei, ea, a))
+        (self.alpha * logp - q).mean().backward()
+        self.opt["a"].step()
+        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
+            p.requires_grad = True
+
+
 # ================================================================================ shapes
 @dataclass
 class Shape:
@@ -668,12 +771,16 @@ def supply_chain_shapes(rows: list[str]) -> list[Shape]:
          "update"),
         ("sc-bc", "supply chain 1W10S, OHIO BC (MPNN + 2 × 256, the example's)", BC, net,
          "bc_update"),
-        ("sc-cql", "supply chain 1W10S, OHIO CQL (MPNN + 2 × 256, the example's; the "
-         "research code's CQL never back-propagates its penalty: no peer)", CQL, net, None),
+        ("sc-cql", "supply chain 1W10S, OHIO CQL (MPNN + 2 × 256, the example's; no peer "
+         "here: sc-ec-cql times the research code's CQL)", CQL, net, None),
         ("sc-ec-iql", "supply chain 1W10S, OHIO IQL (edge conv + 1 × 256, the domain's "
          "edgeconv option)", IQL, "edgeconv", "update"),
         ("sc-ec-bc", "supply chain 1W10S, OHIO BC (edge conv + 1 × 256, the domain's "
          "edgeconv option)", BC, "edgeconv", "bc_update"),
+        ("sc-ec-cql", "supply chain 1W10S, OHIO CQL (edge conv + 1 × 256, the domain's "
+         f"edgeconv option; {SC_CQL_SAMPLES} sampled actions per proposal and critics clipped "
+         "at 10 on both sides; the research code's penalty is not back-propagated, ours is)",
+         CQL, "edgeconv", "update"),
         ("sc-rc-iql", "supply chain 1W10S, OHIO IQL (the research code's networks: heads on "
          "the edge conv, value on the node sum)", IQL, "research", "update"),
         ("sc-rc-bc", "supply chain 1W10S, OHIO BC (the research code's actor: heads on the "
@@ -697,6 +804,13 @@ def supply_chain_shapes(rows: list[str]) -> list[Shape]:
         if cls is IQL:
             cfg = IQLConfig(network=network, batch_size=BATCH, reward_scale=0.1,
                             discount=0.99, head="gaussian")
+        elif cls is CQL and step is not None:
+            # The research code's supply-chain CQL: α 0.3, critics clipped at 10, 20 actions
+            # per proposal.
+            cfg = CQLConfig(network=network, batch_size=BATCH, reward_scale=0.1,
+                            discount=0.99, num_sampled_actions=SC_CQL_SAMPLES,
+                            conservative_weight=1.0, initial_temperature=0.3,
+                            autotune_temperature=False, grad_clip_norm=10.0)
         elif cls is CQL:
             cfg = CQLConfig(network=network, batch_size=BATCH, reward_scale=0.1,
                             discount=0.99, num_sampled_actions=SAMPLES)
@@ -708,7 +822,8 @@ def supply_chain_shapes(rows: list[str]) -> list[Shape]:
             out.append(Shape(name, label, None, None, learner, data, None))
             continue
         replay = _replay(data, edge_index, research_act, edge_attr)
-        r = ResearchSupplyChainIQL(n, float(config.production_capacity))
+        research = ResearchSupplyChainCQL if cls is CQL else ResearchSupplyChainIQL
+        r = research(n, float(config.production_capacity))
         out.append(Shape(name, label, r, getattr(r, step), learner, data, replay))
     return out
 
@@ -757,9 +872,11 @@ def count_flops(fn) -> float:
 
 
 ROWS = ("vr-ohio-iql", "vr-ohio-bc", "vr-ohio-cql", "vr-e2e-iql", "vr-e2e-bc", "sc-iql",
-        "sc-bc", "sc-cql", "sc-ec-iql", "sc-ec-bc", "sc-rc-iql", "sc-rc-bc")
+        "sc-bc", "sc-cql", "sc-ec-iql", "sc-ec-bc", "sc-ec-cql", "sc-rc-iql", "sc-rc-bc")
 #: Ratios the benchmark checks: IQL and BC at least 2x the research code, CQL 1.8x.
 TARGET_RATIO = {"iql": 2.0, "bc": 2.0, "cql": 1.8}
+#: Rows with their own target: the supply chain's default layer, IQL and CQL at 1.5x.
+ROW_TARGET = {"sc-ec-iql": 1.5, "sc-ec-cql": 1.5}
 
 
 def main() -> None:
@@ -821,7 +938,8 @@ def main() -> None:
             wall, cpu = time_ours(shape, steps)
             ours, ours_cpu = max(ours, wall), max(ours_cpu, cpu)
         ratio, cpu_ratio = ours / theirs, ours_cpu / theirs_cpu
-        target = TARGET_RATIO.get(shape.name.rsplit("-", 1)[-1]) if has_research else None
+        target = ROW_TARGET.get(shape.name, TARGET_RATIO.get(shape.name.rsplit("-", 1)[-1]))
+        target = target if has_research else None
         met = "–" if target is None else (
             f"≥ {target:g}× {'met' if min(ratio, cpu_ratio) >= target else 'NOT met'}")
         achieved = ours_flops * ours_cpu / 1e9

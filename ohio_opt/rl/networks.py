@@ -12,8 +12,8 @@ the MPNN (Gilmer et al. 2017) gathers messages on the edge list and sums them wi
 two-layer message MLP over each node's edges and appends the sum to the node's features.
 Its message MLP's second layer is linear, as is the layer of a critic, value function or
 actor that reads the features per node or summed over nodes: the two are applied as one
-product (``EdgeConvLayer.linear``), which cuts a third of the FLOPs of a supply-chain IQL
-update at width 256.
+product (``EdgeConvLayer.linear``), which cuts the FLOPs of a supply-chain IQL update at
+width 256 by a quarter (the domain's default network) to two fifths (the research code's).
 torch-geometric is not a dependency: for the 14-100-node graphs here the whole batch is
 one dense matmul (GCN) or one gather/scatter (MPNN, edge convolution), which is what
 torch-geometric's kernels would do, without its per-batch graph collation.
