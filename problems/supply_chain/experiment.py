@@ -53,14 +53,16 @@ What a cell does (``SupplyChainDomain.run_cell``):
   on every configuration of the cell. The defaults are the research code's, which
   produced the paper's Table 5.
 
-Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of the
-earlier defaults), ``wide`` (width 256 for BC and IQL at the updates that fit a shared
-two-core machine: 3,000 BC and 1,000 IQL updates, one seed; CQL and SAC at width 32) and
-``paper`` (the research code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC
-500,000 environment steps; for a GPU, ``--device cuda``). ``wide-ours`` is ``wide`` with
-our first choices (MPNN, store bounds, MSE for E2E BC, the environment's rounding of the
-production, no unshippable penalty): what the stored Table 5 records ran, moved there when
-``wide`` took the research code's. Every size is in the stored record.
+Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of the earlier
+defaults), ``wide`` (width 256 for BC and IQL at the updates that fit a shared two-core
+machine: 3,000 BC and 1,000 IQL updates, one seed; CQL and SAC at width 32), ``curves``
+(the learning curves that pick a budget: width 256, BC and IQL 20,000 updates, CQL 5,000
+with 10 sampled actions, validated every 2,500, one seed) and ``paper`` (the research
+code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC 500,000 environment
+steps; for a GPU, ``--device cuda``). ``wide-ours`` is ``wide`` with our first choices
+(MPNN, store bounds, MSE for E2E BC, the environment's rounding of the production, no
+unshippable penalty): what the stored Table 5 records ran, moved there when ``wide`` took
+the research code's. Every size is in the stored record.
 """
 
 from __future__ import annotations
@@ -158,6 +160,14 @@ PRESETS = {
         e2e_production="round", unshippable_penalty=0.0), seeds=(0,),
         description="wide with our first choices (MPNN, store bounds, MSE, no penalty): the "
                     "stored Table 5"),
+    "curves": Preset("curves", _sizes(bc_width=256, iql_width=256, cql_width=256,
+                                      bc_updates=20_000, iql_updates=20_000,
+                                      cql_updates=5_000, cql_samples=10,
+                                      validation_every=2_500, eval_episodes=10),
+                     seeds=(0,),
+                     description="learning curves at the research code's width 256: BC / IQL "
+                                 "20k updates, CQL 5k, one seed (the budget is where the "
+                                 "validation curve flattens)"),
     "paper": Preset("paper", _sizes(bc_width=256, iql_width=256, cql_width=256, sac_width=256,
                                     bc_updates=500_000, iql_updates=500_000,
                                     cql_updates=500_000, cql_samples=10,
