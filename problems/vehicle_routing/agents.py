@@ -79,8 +79,9 @@ seventh episode), sampled at test. What stays ours: the critics are ``ohio_opt.r
 graph critics (the flattened GCN embedding with all ``n^2`` counts) where the research
 critics score each pair from ``[h_i, h_j, a_ij]`` and sum over pairs; SAC's reward is the
 env's step profit ``pax(t) - reb(t)`` where that code's online loop uses
-``pax(t+1) - reb(t)``, and SAC trains at the city's own step length (that script trains at
-3-minute steps in both cities and tests at the city's). As there, SAC's replay keeps the
+``pax(t+1) - reb(t)``; SAC trains at the step length of the preset's ``train_step``
+(``experiment``: the research ``"research"`` trains at 3-minute steps in both cities and
+tests at the city's, as that script does). As there, SAC's replay keeps the
 counts decoded, ``max(0, int(a))`` (:class:`ReportedCounts`, SAC's
 ``replay_actions="env"``).
 
