@@ -169,6 +169,30 @@ def test_the_ohio_cql_cell_runs_either_choice_and_its_record_names_it(cache, one
         built = make_learner("OHIO", "CQL", load_scenario("nyc_brooklyn"), 0, settings)
         assert isinstance(built.actor.head, head)
     bad = Preset("bad", {**quick.sizes, "ohio_cql": "paper"}, seeds=(0,))
-    cell = next(c for c in d.grid(bad, (0,)) if c.column == "OHIO CQL")
+    cell = next(c for c in d.grid(quick, (0,)) if c.column == "OHIO CQL")
     with pytest.raises(InputError, match="ohio_cql must be one of research, ours"):
         d.run_cell(cell, CellContext(cell, bad))
+
+
+@pytest.mark.parametrize(("key", "valid"), [
+    ("ohio_reward", "step, research"), ("train_step", "evaluation, research"),
+    ("ohio_cql", "research, ours")])
+def test_a_bad_choice_is_refused_in_every_cell_before_any_work(key, valid, monkeypatch):
+    d = vrx.DOMAIN
+    bad = Preset("bad", {**d.preset("quick").sizes, key: "paper"}, seeds=(0,))
+    message = f"{key} must be one of {valid}; got 'paper'"
+    with pytest.raises(InputError, match=message):
+        d.grid(bad, (0,))
+    # Nothing is collected, relabelled or evaluated first, whichever the cell's family.
+    def no_work(*args, **kwargs):
+        raise AssertionError("work done before the budget was checked")
+
+    for name in ("collect", "relabel_dataset", "evaluate_policy", "load_scenario"):
+        monkeypatch.setattr(vrx, name, no_work)
+    columns = ["behaviour", "E2E BC", "E2E CQL", "E2E SAC", "E2E (shares) IQL", "OHIO BC",
+               "OHIO CQL", "OHIO SAC"]
+    cells = d.cells("quick", rows=["nyc_brooklyn INF"], columns=columns)
+    assert len(cells) == len(columns)
+    for cell in cells:
+        with pytest.raises(InputError, match=message):
+            d.run_cell(cell, CellContext(cell, bad))
