@@ -475,9 +475,20 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
                        node_features(high["next_observations"], n), actions, high,
                        _rewards(high, reward))
     if reward == "research":
-        keep = ~np.asarray(high["timeouts"], dtype=bool)
+        keep = ~_episode_ends(high)
         out = {k: v[keep] for k, v in out.items()}
     return out
+
+
+def _episode_ends(data: Any) -> np.ndarray:
+    """The last row of each episode of ``data``, whether it ends by a timeout or a
+    terminal (the dataset's ``episode_ends``; the final row closes one)."""
+    if hasattr(data, "episode_ends"):
+        return np.asarray(data.episode_ends, dtype=bool)
+    ends = np.asarray(data["terminals"], dtype=bool) | np.asarray(data["timeouts"], dtype=bool)
+    if ends.size:
+        ends[-1] = True
+    return ends
 
 
 def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
@@ -493,9 +504,9 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
     ``"real"`` support of a softplus-Gaussian learner (counts are stored as they are).
     ``reward``: ``"research"`` (default, :func:`research_rewards`: ``pax(t+1) - reb(t)``)
     or ``"step"`` (``pax(t) - reb(t)``). ``drop_last_steps``: drop each episode's last
-    step (its ``timeouts`` row), as the research code's collection stores a transition
-    only once the next step's matching has run inside the episode (19 per 20-step
-    episode); its ``pax(t+1)`` would be a matching past the episode's end.
+    step (whether it ends by a timeout or a terminal), as the research code's collection
+    stores a transition only once the next step's matching has run inside the episode (19
+    per 20-step episode); its ``pax(t+1)`` would be a matching past the episode's end.
     ``drop_idle_rows``: drop the transitions whose action is all zero, as the research
     code's E2E BC / IQL do when they load a dataset (its CQL keeps them).
     ``action_unit``: vehicles per unit of the stored action (the counts are divided by it;
@@ -520,7 +531,7 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
                        _rewards(traj, reward))
     keep = np.ones(len(counts), dtype=bool)
     if drop_last_steps:
-        keep &= ~np.asarray(traj["timeouts"], dtype=bool)
+        keep &= ~_episode_ends(traj)
     if drop_idle_rows:
         keep &= np.any(counts != 0, axis=1)
     return {k: v[keep] for k, v in out.items()}

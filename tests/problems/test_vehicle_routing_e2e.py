@@ -398,3 +398,34 @@ def test_ohio_datasets_take_the_research_reward_as_the_e2e_ones():
     np.testing.assert_allclose(via["rewards"], research["rewards"])
     with pytest.raises(InputError, match="reward must be one of"):
         ohio_dataset(high, sc.n_regions, reward="pax")
+
+
+def _ended_by_terminal(data, row):
+    """``data`` with the episode ending at ``row`` ended by a terminal, not a timeout."""
+    fields = data.as_dict()
+    terminals, timeouts = fields["terminals"].copy(), fields["timeouts"].copy()
+    assert timeouts[row] and not terminals[row]
+    terminals[row], timeouts[row] = True, False
+    return type(data)(**{**fields, "terminals": terminals, "timeouts": timeouts},
+                      metadata=data.metadata)
+
+
+def test_each_episodes_last_step_is_dropped_whether_it_ends_by_timeout_or_terminal():
+    from ohio_opt.problems.vehicle_routing.agents import ohio_dataset
+    from ohio_opt.problems.vehicle_routing.collect import relabel_dataset
+
+    sc = load_scenario("nyc_brooklyn")
+    traj = collect(sc, "PROP", 2, seed=4)
+    high = _ended_by_terminal(relabel_dataset(traj, progress=False), 19)
+    research = ohio_dataset(high, sc.n_regions, reward="research")
+    keep = np.setdiff1d(np.arange(40), [19, 39])
+    assert len(research["rewards"]) == 38 and not research["terminals"].any()
+    np.testing.assert_allclose(research["rewards"], research_rewards(high)[keep])
+    # The step reward keeps every row; so do the E2E counts without drop_last_steps.
+    assert len(ohio_dataset(high, sc.n_regions)["rewards"]) == 40
+    ended = _ended_by_terminal(traj, 19)
+    e2e = e2e_dataset(ended, sc, drop_idle_rows=False)
+    assert len(e2e["rewards"]) == 38 and not e2e["terminals"].any()
+    np.testing.assert_allclose(e2e["rewards"], research_rewards(ended)[keep])
+    assert len(e2e_dataset(ended, sc, drop_idle_rows=False, drop_last_steps=False)[
+        "rewards"]) == 40
