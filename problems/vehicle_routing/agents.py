@@ -128,6 +128,7 @@ import gymnasium as gym
 import numpy as np
 
 import ohio_opt as oo
+from ohio_opt._validation import positive_int, real
 from ohio_opt.agent import ActionSupport, HierarchicalAgent, support_of
 from ohio_opt.envs import GoalConditionedEnv, SupportActionEnv
 from ohio_opt.errors import InputError
@@ -262,6 +263,9 @@ E2E_KEEPS_IDLE_ROWS = frozenset({"CQL"})
 transition; its BC and IQL drop the rows whose action is all zero)."""
 
 
+_OPTIONAL_COUNTS = ("iql_steps", "cql_steps", "graph_width")
+
+
 @dataclass(frozen=True)
 class AgentSettings:
     """Training settings shared by the agents of one table.
@@ -296,20 +300,17 @@ class AgentSettings:
     ohio_cql: str = "research"
 
     def __post_init__(self) -> None:
-        counts = (self.steps, self.iql_steps, self.cql_steps, self.hidden, self.batch_size,
-                  self.graph_width)
-        if min(c for c in counts if c is not None) < 1:
-            raise InputError(
-                "steps, iql_steps, cql_steps, hidden, graph_width and batch_size must be "
-                "positive integers."
-            )
+        for name in ("steps", "hidden", "batch_size"):
+            positive_int(getattr(self, name), name)
+        for name in _OPTIONAL_COUNTS:
+            if getattr(self, name) is not None:
+                positive_int(getattr(self, name), name, hint=" (or None)")
         check_device(self.device)
         if self.ohio_cql not in OHIO_CQLS:
             raise InputError(f"ohio_cql must be one of {', '.join(OHIO_CQLS)}; got "
                              f"{self.ohio_cql!r}.")
-        if self.bc_learning_rate <= 0 or self.sac_temperature <= 0:
-            raise InputError("bc_learning_rate and sac_temperature must be positive, got "
-                             f"{self.bc_learning_rate} and {self.sac_temperature}.")
+        for name in ("bc_learning_rate", "sac_temperature"):
+            real(getattr(self, name), name, minimum=0.0, what="a finite number")
 
     def steps_for(self, algo: str) -> int:
         """Updates for ``algo`` (``"BC"``, ``"IQL"``, ``"CQL"``)."""
@@ -354,8 +355,7 @@ def count_edges(n: int) -> tuple[np.ndarray, np.ndarray]:
     a tuple of ints does not depend on the interpreter's hash seed; it is the one of Python
     3.8 and later).
     """
-    if not (isinstance(n, int | np.integer) and n >= 1):
-        raise InputError(f"n must be a positive integer, got {n!r}.")
+    positive_int(n, "n")
     listed: list[tuple[int, int]] = []
     for i in range(int(n)):
         listed.append((i, i))
@@ -722,8 +722,7 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     if kind == "E2E" and head != "tanh_gaussian":
         raise InputError("the research E2E SAC keeps its softplus-scale head; head applies "
                          "to 'OHIO' and 'E2E (shares)'.")
-    if warmup_steps < 1:
-        raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
+    positive_int(warmup_steps, "warmup_steps")
     n = scenario.n_regions
     if kind == "E2E":
         return build_learner(  # type: ignore[return-value]
@@ -779,10 +778,8 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     returns : ndarray
         The profit of each training episode (stochastic policy, warm-up included).
     """
-    if episodes < 1:
-        raise InputError(f"episodes must be a positive integer, got {episodes}.")
-    if warmup_steps < 1:
-        raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
+    positive_int(episodes, "episodes")
+    positive_int(warmup_steps, "warmup_steps")
     s = settings or AgentSettings()
     s = replace(s, batch_size=min(s.batch_size, warmup_steps))
     sac = make_sac(scenario, seed, settings=s, kind=kind, warmup_steps=warmup_steps)

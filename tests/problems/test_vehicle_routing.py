@@ -898,14 +898,37 @@ def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():
 
 
 def test_agent_settings_and_learners_refuse_bad_input():
-    from ohio_opt.problems.vehicle_routing.agents import AgentSettings, make_learner, make_sac
+    from ohio_opt.problems.vehicle_routing.agents import (
+        AgentSettings,
+        count_edges,
+        make_learner,
+        make_sac,
+        train_sac,
+    )
 
     s = AgentSettings(steps=10, cql_steps=3)
     assert (s.steps_for("BC"), s.steps_for("IQL"), s.steps_for("CQL")) == (10, 10, 3)
     with pytest.raises(InputError, match="positive"):
         AgentSettings(steps=0)
-    with pytest.raises(InputError, match="sac_temperature must be positive"):
+    with pytest.raises(InputError, match="sac_temperature must be a finite number > 0"):
         AgentSettings(sac_temperature=0.0)
+    with pytest.raises(InputError, match="bc_learning_rate must be a finite number"):
+        AgentSettings(bc_learning_rate="1e-3")
+    # Counts are integers: a fraction, a string or a bool is refused with the name.
+    for bad in (2.5, "3", True):
+        with pytest.raises(InputError, match="hidden must be a positive integer"):
+            AgentSettings(hidden=bad)
+        with pytest.raises(InputError, match="cql_steps must be a positive integer"):
+            AgentSettings(cql_steps=bad)
+        with pytest.raises(InputError, match="warmup_steps must be a positive integer"):
+            make_sac(load_scenario("nyc_brooklyn"), 0, warmup_steps=bad)
+        with pytest.raises(InputError, match="episodes must be a positive integer"):
+            train_sac("OHIO", load_scenario("nyc_brooklyn"), None, bad, 0)
+        with pytest.raises(InputError, match="warmup_steps must be a positive integer"):
+            train_sac("OHIO", load_scenario("nyc_brooklyn"), None, 1, 0, warmup_steps=bad)
+        with pytest.raises(InputError, match="n must be a positive integer"):
+            count_edges(bad)
+    assert AgentSettings(graph_width=None).graph_width is None
     cool = make_sac(load_scenario("nyc_brooklyn"), 0,
                     settings=AgentSettings(hidden=8, sac_temperature=0.05))
     assert cool.config.temperature == 0.05
