@@ -41,6 +41,7 @@ import gymnasium as gym
 import numpy as np
 
 import ohio_opt as oo
+from ohio_opt._validation import positive_int
 from ohio_opt.agent import ActionSupport, EndToEndAgent, HierarchicalAgent, support_of
 from ohio_opt.envs import GoalConditionedEnv, SupportActionEnv
 from ohio_opt.errors import InputError
@@ -298,8 +299,8 @@ def train_sac(config: SupplyChainConfig | str, hierarchical: bool, episodes: int
     """
     from ohio_opt.rl import train_from_scratch
 
-    if not (isinstance(episodes, int) and episodes >= 1):
-        raise InputError(f"episodes must be a positive integer, got {episodes!r}.")
+    # Checked here as well as by train_from_scratch: the replay is sized from it first.
+    positive_int(episodes, "episodes")
     c = get_config(config)
     ctrl = LPController(c) if hierarchical else None
     agent = make_sac(c, network, seed, warmup_steps=warmup_steps,

@@ -858,6 +858,21 @@ def test_online_sac_trains_for_both_families():
         sca.train_sac("1W3S", False, 0, 0, net)
 
 
+def test_online_sac_refuses_episodes_that_are_not_a_positive_integer(monkeypatch):
+    from ohio_opt.problems.supply_chain import agents as sca
+    from ohio_opt.rl import NetworkConfig
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("a learner was built before episodes was checked")
+
+    # Refused before the agent (whose replay is sized from episodes) is built.
+    monkeypatch.setattr(sca, "make_sac", no_work)
+    net = NetworkConfig(encoder="mpnn", hidden_dims=(8, 8), graph_hidden_dim=8)
+    for bad in (True, 2.5, "2", 0):
+        with pytest.raises(InputError, match="episodes must be a positive integer"):
+            sca.train_sac("1W3S", False, bad, 0, net, warmup_steps=40, batch_size=16)
+
+
 def test_online_sac_trains_in_vectorised_envs():
     from ohio_opt.problems.supply_chain import agents as sca
     from ohio_opt.rl import NetworkConfig
