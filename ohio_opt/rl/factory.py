@@ -39,7 +39,7 @@ ALGORITHMS: dict[str, type[OfflineAlgorithm]] = {"BC": BC, "IQL": IQL, "CQL": CQ
 
 def algorithm_class(algorithm: str) -> type[OfflineAlgorithm]:
     """The class of ``algorithm`` (a key of :data:`ALGORITHMS`)."""
-    cls = ALGORITHMS.get(algorithm)
+    cls = ALGORITHMS.get(algorithm) if isinstance(algorithm, str) else None
     if cls is None:
         raise InputError(f"unknown algorithm {algorithm!r}; choose from "
                          f"{', '.join(ALGORITHMS)}.")

@@ -34,6 +34,10 @@ def test_an_unknown_algorithm_is_refused_with_the_known_names():
         make_learner("TD3", (3,), (2,))
     with pytest.raises(InputError, match="unknown algorithm 'bc'"):
         algorithm_class("bc")  # names are case-sensitive
+    # Not a name at all (unhashable or not a string): the same refusal, not a TypeError.
+    for bad in (["CQL"], {"name": "CQL"}, None, 3):
+        with pytest.raises(InputError, match="unknown algorithm .*; choose from BC, IQL, CQL"):
+            algorithm_class(bad)
 
 
 def test_an_unknown_setting_is_refused_with_the_known_ones():
