@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ohio_opt._files import atomic_write
-from ohio_opt._validation import positive_int
+from ohio_opt._validation import is_int, positive_int
 from ohio_opt.errors import DatasetError, InputError
 
 __all__ = [
@@ -89,7 +89,11 @@ def seed_everything(seed: int) -> torch.Generator:
 def seeded_torch(seed: int) -> Iterator[None]:
     """Within the block torch's global generator is seeded with ``seed``; it is restored
     after, so a sampled policy's actions are reproducible and training draws outside are
-    left as they were (``torch.random.fork_rng`` on the CPU generator)."""
+    left as they were (``torch.random.fork_rng`` on the CPU generator). ``seed`` is an
+    integer (Python or numpy); a float or a bool is refused, not truncated."""
+    if not is_int(seed):
+        raise InputError(f"seed must be an integer, got {seed!r} of type "
+                         f"{type(seed).__name__}.")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
