@@ -223,6 +223,25 @@ def _field(dataset: Any, name: str) -> np.ndarray:
     return np.asarray(value)
 
 
+def _flags(values: np.ndarray, name: str) -> np.ndarray:
+    """A dataset's ``terminals`` / ``timeouts`` ``(N,)`` as booleans: True/False or 0/1,
+    anything else (NaN, inf, 0.5, 2, text) refused naming the rows that hold it."""
+    if values.dtype == bool:
+        return values
+    if values.dtype.kind not in "iuf":
+        raise DatasetError(f"dataset field '{name}' must be True/False or 0/1 flags, got "
+                           f"dtype {values.dtype}; convert it with .astype(bool).")
+    bad = np.flatnonzero((values != 0) & (values != 1))
+    if bad.size:
+        shown = ", ".join(f"{i} ({v!r})" for i, v in zip(bad[:5].tolist(),
+                                                          values[bad[:5]].tolist(), strict=True))
+        more = f" and {bad.size - 5} more" if bad.size > 5 else ""
+        raise DatasetError(
+            f"dataset field '{name}' must be True/False or 0/1 flags; rows {shown}{more} "
+            f"are not (NaN would read as True): fix or drop those transitions.")
+    return values.astype(bool)
+
+
 def discounted_returns_to_go(
     rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray, discount: float
 ) -> np.ndarray:
@@ -307,14 +326,16 @@ class TransitionBuffer:
                 arrays[name] = arrays[name].reshape(n)
         if "rewards" in arrays and not np.all(np.isfinite(arrays["rewards"])):
             raise DatasetError("dataset field 'rewards' contains NaN or inf")
+        for name in ("terminals", "timeouts"):
+            if name in arrays:
+                arrays[name] = _flags(arrays[name], name)
         self.numpy = arrays
         self.size = n
         self._weights: torch.Tensor | None = None
         self.device = torch.device(device)
         # Only true terminal states stop bootstrapping; timeouts are not held.
         self.tensors: dict[str, torch.Tensor] = {
-            name: self._float(arr.astype(bool) if name == "terminals" else arr)
-            for name, arr in arrays.items() if name != "timeouts"}
+            name: self._float(arr) for name, arr in arrays.items() if name != "timeouts"}
         for name, arr in (extra or {}).items():
             self.add_field(name, arr)
 
