@@ -69,7 +69,9 @@ trains on the counts divided by 10 and deploys ten times its (sampled) actions
 loader does not drop them, unlike IQL's), and draws its uniform proposal on ``[0, V]``
 per pair, ``V`` the fleet over 10, weighted by that code's constant log-density
 ``V log(1/2)`` (:func:`e2e_random_actions`; CQL's ``random_action_low`` / ``_high`` /
-``random_log_density``). *SAC* (``make_sac(kind="E2E")``, :data:`E2E_SAC_OVERRIDES`,
+``random_log_density``); its logsumexp rows are those of its tiled batch, as the OHIO
+CQL's (``sample_layout="tiled"``: the batch repeated 10 times, each output viewed as
+``(batch, 10)``). *SAC* (``make_sac(kind="E2E")``, :data:`E2E_SAC_OVERRIDES`,
 trained online by :func:`train_sac` in :func:`make_env`'s env with per-pair counts on
 ``[0, inf)`` through :class:`EdgeCounts`): discount 0.99, rewards times 0.1, learning
 rates 1e-4 / 4e-3, fixed temperature 0.3, polyak 0.995, gradient norms clipped at 500
@@ -211,13 +213,14 @@ E2E_CQL_OVERRIDES: dict[str, Any] = dict(
     actor_learning_rate=1e-4, critic_learning_rate=3e-4, conservative_weight=5.0,
     num_sampled_actions=10, lagrange=False, initial_temperature=0.3,
     autotune_temperature=False, backup_entropy=False, target_update_rate=0.005,
-    grad_clip_norm=200.0, actor_grad_clip_norm=math.inf)
+    grad_clip_norm=200.0, actor_grad_clip_norm=math.inf, sample_layout="tiled")
 """``ohio_opt.rl`` CQL settings of the research code's E2E CQL (its
 ``CQL_e2e.py`` / ``main_CQL_e2e.py``): softplus mean and softplus scale, discount 0.97,
 reward scale 0.1, learning rates 1e-4 (actor) / 3e-4 (critics), min-Q weight 5, 10
 sampled actions, no Lagrange, fixed entropy temperature 0.3, no entropy in the backup,
-polyak 0.995, critics' gradient norm clipped at 200 and the actor's not; the uniform
-proposal is :func:`e2e_random_actions`' (per city)."""
+polyak 0.995, critics' gradient norm clipped at 200 and the actor's not, and the
+logsumexp rows of its tiled batch (``sample_layout="tiled"``, as the OHIO CQL's); the
+uniform proposal is :func:`e2e_random_actions`' (per city)."""
 OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
     head="dirichlet", discount=0.97, reward_scale=0.1, actor_learning_rate=1e-4,
     critic_learning_rate=3e-4, conservative_weight=1.0, num_sampled_actions=10,

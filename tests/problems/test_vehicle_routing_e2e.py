@@ -210,9 +210,11 @@ def test_the_e2e_cql_and_sac_carry_the_research_codes_settings(one_thread):
     c = cql.config
     # CQL_e2e.py / main_CQL_e2e.py: discount 0.97, rewards x 0.1, lr 1e-4 / 3e-4, min-Q
     # weight 5, 10 random actions, no Lagrange, alpha 0.3 fixed, deterministic backup,
-    # polyak 0.995, critics clipped at 200, batch 100.
+    # polyak 0.995, critics clipped at 200, batch 100, the logsumexp rows of its tiled
+    # batch (_get_action_and_values: data_list * num_actions, outputs viewed (batch, 10)).
     assert (c.discount, c.reward_scale, c.actor_learning_rate, c.critic_learning_rate) == (
         0.97, 0.1, 1e-4, 3e-4)
+    assert c.sample_layout == "tiled"
     assert (c.conservative_weight, c.num_sampled_actions, c.lagrange) == (5.0, 10, False)
     assert (c.initial_temperature, c.autotune_temperature, c.backup_entropy) == (
         0.3, False, False)
