@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from ohio_opt._files import atomic_write
-from ohio_opt._validation import positive_int
+from ohio_opt._validation import is_int, positive_int
 from ohio_opt.errors import DatasetError, InputError
 
 __all__ = [
@@ -89,7 +89,11 @@ def seed_everything(seed: int) -> torch.Generator:
 def seeded_torch(seed: int) -> Iterator[None]:
     """Within the block torch's global generator is seeded with ``seed``; it is restored
     after, so a sampled policy's actions are reproducible and training draws outside are
-    left as they were (``torch.random.fork_rng`` on the CPU generator)."""
+    left as they were (``torch.random.fork_rng`` on the CPU generator). ``seed`` is an
+    integer (Python or numpy); a float or a bool is refused, not truncated."""
+    if not is_int(seed):
+        raise InputError(f"seed must be an integer, got {seed!r} of type "
+                         f"{type(seed).__name__}.")
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
@@ -219,6 +223,25 @@ def _field(dataset: Any, name: str) -> np.ndarray:
     return np.asarray(value)
 
 
+def _flags(values: np.ndarray, name: str) -> np.ndarray:
+    """A dataset's ``terminals`` / ``timeouts`` ``(N,)`` as booleans: True/False or 0/1,
+    anything else (NaN, inf, 0.5, 2, text) refused naming the rows that hold it."""
+    if values.dtype == bool:
+        return values
+    if values.dtype.kind not in "iuf":
+        raise DatasetError(f"dataset field '{name}' must be True/False or 0/1 flags, got "
+                           f"dtype {values.dtype}; convert it with .astype(bool).")
+    bad = np.flatnonzero((values != 0) & (values != 1))
+    if bad.size:
+        shown = ", ".join(f"{i} ({v!r})" for i, v in zip(bad[:5].tolist(),
+                                                          values[bad[:5]].tolist(), strict=True))
+        more = f" and {bad.size - 5} more" if bad.size > 5 else ""
+        raise DatasetError(
+            f"dataset field '{name}' must be True/False or 0/1 flags; rows {shown}{more} "
+            f"are not (NaN would read as True): fix or drop those transitions.")
+    return values.astype(bool)
+
+
 def discounted_returns_to_go(
     rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray, discount: float
 ) -> np.ndarray:
@@ -303,14 +326,16 @@ class TransitionBuffer:
                 arrays[name] = arrays[name].reshape(n)
         if "rewards" in arrays and not np.all(np.isfinite(arrays["rewards"])):
             raise DatasetError("dataset field 'rewards' contains NaN or inf")
+        for name in ("terminals", "timeouts"):
+            if name in arrays:
+                arrays[name] = _flags(arrays[name], name)
         self.numpy = arrays
         self.size = n
         self._weights: torch.Tensor | None = None
         self.device = torch.device(device)
         # Only true terminal states stop bootstrapping; timeouts are not held.
         self.tensors: dict[str, torch.Tensor] = {
-            name: self._float(arr.astype(bool) if name == "terminals" else arr)
-            for name, arr in arrays.items() if name != "timeouts"}
+            name: self._float(arr) for name, arr in arrays.items() if name != "timeouts"}
         for name, arr in (extra or {}).items():
             self.add_field(name, arr)
 

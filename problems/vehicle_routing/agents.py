@@ -69,7 +69,9 @@ trains on the counts divided by 10 and deploys ten times its (sampled) actions
 loader does not drop them, unlike IQL's), and draws its uniform proposal on ``[0, V]``
 per pair, ``V`` the fleet over 10, weighted by that code's constant log-density
 ``V log(1/2)`` (:func:`e2e_random_actions`; CQL's ``random_action_low`` / ``_high`` /
-``random_log_density``). *SAC* (``make_sac(kind="E2E")``, :data:`E2E_SAC_OVERRIDES`,
+``random_log_density``); its logsumexp rows are those of its tiled batch, as the OHIO
+CQL's (``sample_layout="tiled"``: the batch repeated 10 times, each output viewed as
+``(batch, 10)``). *SAC* (``make_sac(kind="E2E")``, :data:`E2E_SAC_OVERRIDES`,
 trained online by :func:`train_sac` in :func:`make_env`'s env with per-pair counts on
 ``[0, inf)`` through :class:`EdgeCounts`): discount 0.99, rewards times 0.1, learning
 rates 1e-4 / 4e-3, fixed temperature 0.3, polyak 0.995, gradient norms clipped at 500
@@ -129,6 +131,7 @@ import gymnasium as gym
 import numpy as np
 
 import ohio_opt as oo
+from ohio_opt._validation import positive_int, real
 from ohio_opt.agent import ActionSupport, HierarchicalAgent, support_of
 from ohio_opt.envs import GoalConditionedEnv, SupportActionEnv
 from ohio_opt.errors import InputError
@@ -211,13 +214,14 @@ E2E_CQL_OVERRIDES: dict[str, Any] = dict(
     actor_learning_rate=1e-4, critic_learning_rate=3e-4, conservative_weight=5.0,
     num_sampled_actions=10, lagrange=False, initial_temperature=0.3,
     autotune_temperature=False, backup_entropy=False, target_update_rate=0.005,
-    grad_clip_norm=200.0, actor_grad_clip_norm=math.inf)
+    grad_clip_norm=200.0, actor_grad_clip_norm=math.inf, sample_layout="tiled")
 """``ohio_opt.rl`` CQL settings of the research code's E2E CQL (its
 ``CQL_e2e.py`` / ``main_CQL_e2e.py``): softplus mean and softplus scale, discount 0.97,
 reward scale 0.1, learning rates 1e-4 (actor) / 3e-4 (critics), min-Q weight 5, 10
 sampled actions, no Lagrange, fixed entropy temperature 0.3, no entropy in the backup,
-polyak 0.995, critics' gradient norm clipped at 200 and the actor's not; the uniform
-proposal is :func:`e2e_random_actions`' (per city)."""
+polyak 0.995, critics' gradient norm clipped at 200 and the actor's not, and the
+logsumexp rows of its tiled batch (``sample_layout="tiled"``, as the OHIO CQL's); the
+uniform proposal is :func:`e2e_random_actions`' (per city)."""
 OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
     head="dirichlet", discount=0.97, reward_scale=0.1, actor_learning_rate=1e-4,
     critic_learning_rate=3e-4, conservative_weight=1.0, num_sampled_actions=10,
@@ -263,6 +267,9 @@ E2E_KEEPS_IDLE_ROWS = frozenset({"CQL"})
 transition; its BC and IQL drop the rows whose action is all zero)."""
 
 
+_OPTIONAL_COUNTS = ("iql_steps", "cql_steps", "graph_width")
+
+
 @dataclass(frozen=True)
 class AgentSettings:
     """Training settings shared by the agents of one table.
@@ -297,20 +304,17 @@ class AgentSettings:
     ohio_cql: str = "research"
 
     def __post_init__(self) -> None:
-        counts = (self.steps, self.iql_steps, self.cql_steps, self.hidden, self.batch_size,
-                  self.graph_width)
-        if min(c for c in counts if c is not None) < 1:
-            raise InputError(
-                "steps, iql_steps, cql_steps, hidden, graph_width and batch_size must be "
-                "positive integers."
-            )
+        for name in ("steps", "hidden", "batch_size"):
+            positive_int(getattr(self, name), name)
+        for name in _OPTIONAL_COUNTS:
+            if getattr(self, name) is not None:
+                positive_int(getattr(self, name), name, hint=" (or None)")
         check_device(self.device)
         if self.ohio_cql not in OHIO_CQLS:
             raise InputError(f"ohio_cql must be one of {', '.join(OHIO_CQLS)}; got "
                              f"{self.ohio_cql!r}.")
-        if self.bc_learning_rate <= 0 or self.sac_temperature <= 0:
-            raise InputError("bc_learning_rate and sac_temperature must be positive, got "
-                             f"{self.bc_learning_rate} and {self.sac_temperature}.")
+        for name in ("bc_learning_rate", "sac_temperature"):
+            real(getattr(self, name), name, minimum=0.0, what="a finite number")
 
     def steps_for(self, algo: str) -> int:
         """Updates for ``algo`` (``"BC"``, ``"IQL"``, ``"CQL"``)."""
@@ -355,8 +359,7 @@ def count_edges(n: int) -> tuple[np.ndarray, np.ndarray]:
     a tuple of ints does not depend on the interpreter's hash seed; it is the one of Python
     3.8 and later).
     """
-    if not (isinstance(n, int | np.integer) and n >= 1):
-        raise InputError(f"n must be a positive integer, got {n!r}.")
+    positive_int(n, "n")
     listed: list[tuple[int, int]] = []
     for i in range(int(n)):
         listed.append((i, i))
@@ -476,9 +479,20 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
                        node_features(high["next_observations"], n), actions, high,
                        _rewards(high, reward))
     if reward == "research":
-        keep = ~np.asarray(high["timeouts"], dtype=bool)
+        keep = ~_episode_ends(high)
         out = {k: v[keep] for k, v in out.items()}
     return out
+
+
+def _episode_ends(data: Any) -> np.ndarray:
+    """The last row of each episode of ``data``, whether it ends by a timeout or a
+    terminal (the dataset's ``episode_ends``; the final row closes one)."""
+    if hasattr(data, "episode_ends"):
+        return np.asarray(data.episode_ends, dtype=bool)
+    ends = np.asarray(data["terminals"], dtype=bool) | np.asarray(data["timeouts"], dtype=bool)
+    if ends.size:
+        ends[-1] = True
+    return ends
 
 
 def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
@@ -494,9 +508,9 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
     ``"real"`` support of a softplus-Gaussian learner (counts are stored as they are).
     ``reward``: ``"research"`` (default, :func:`research_rewards`: ``pax(t+1) - reb(t)``)
     or ``"step"`` (``pax(t) - reb(t)``). ``drop_last_steps``: drop each episode's last
-    step (its ``timeouts`` row), as the research code's collection stores a transition
-    only once the next step's matching has run inside the episode (19 per 20-step
-    episode); its ``pax(t+1)`` would be a matching past the episode's end.
+    step (whether it ends by a timeout or a terminal), as the research code's collection
+    stores a transition only once the next step's matching has run inside the episode (19
+    per 20-step episode); its ``pax(t+1)`` would be a matching past the episode's end.
     ``drop_idle_rows``: drop the transitions whose action is all zero, as the research
     code's E2E BC / IQL do when they load a dataset (its CQL keeps them).
     ``action_unit``: vehicles per unit of the stored action (the counts are divided by it;
@@ -521,7 +535,7 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
                        _rewards(traj, reward))
     keep = np.ones(len(counts), dtype=bool)
     if drop_last_steps:
-        keep &= ~np.asarray(traj["timeouts"], dtype=bool)
+        keep &= ~_episode_ends(traj)
     if drop_idle_rows:
         keep &= np.any(counts != 0, axis=1)
     return {k: v[keep] for k, v in out.items()}
@@ -712,8 +726,7 @@ def make_sac(scenario: Scenario, seed: int, schedule: FineTuneSchedule | None = 
     if kind == "E2E" and head != "tanh_gaussian":
         raise InputError("the research E2E SAC keeps its softplus-scale head; head applies "
                          "to 'OHIO' and 'E2E (shares)'.")
-    if warmup_steps < 1:
-        raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
+    positive_int(warmup_steps, "warmup_steps")
     n = scenario.n_regions
     if kind == "E2E":
         return build_learner(  # type: ignore[return-value]
@@ -769,10 +782,8 @@ def train_sac(kind: str, scenario: Scenario, observations: Any, episodes: int, s
     returns : ndarray
         The profit of each training episode (stochastic policy, warm-up included).
     """
-    if episodes < 1:
-        raise InputError(f"episodes must be a positive integer, got {episodes}.")
-    if warmup_steps < 1:
-        raise InputError(f"warmup_steps must be a positive integer, got {warmup_steps}.")
+    positive_int(episodes, "episodes")
+    positive_int(warmup_steps, "warmup_steps")
     s = settings or AgentSettings()
     s = replace(s, batch_size=min(s.batch_size, warmup_steps))
     sac = make_sac(scenario, seed, settings=s, kind=kind, warmup_steps=warmup_steps)
