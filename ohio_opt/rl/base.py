@@ -274,7 +274,11 @@ class OfflineAlgorithm(abc.ABC):
         """One gradient update: backward, clipping per group, Adam step, polyak targets."""
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self._mixed):
             loss, metrics = self._loss_fn(batch)
-        self._optimizer.zero_grad(set_to_none=True)
+        # zero_grad(set_to_none=True) without its profiling and dynamo wrappers (about
+        # 0.15 ms per call, a tenth of a small update's non-matmul time).
+        for group in self._optimizer.param_groups:
+            for p in group["params"]:
+                p.grad = None
         loss.backward()
         for group, max_norm in self._clip_groups:
             clip_grad_norm(group, max_norm)
@@ -560,13 +564,13 @@ class OfflineAlgorithm(abc.ABC):
                 f"observations have shape {tuple(obs.shape)}; expected {self.observation_shape} "
                 f"or (batch, *{self.observation_shape})"
             )
-        with torch.no_grad():
+        with torch.inference_mode():
             obs = self.normalizer(obs)
             if deterministic:
                 actions = self.actor(obs)
             else:
-                actions, _ = self.actor.sample(obs)
-        out = actions.cpu().numpy()
+                actions = self.actor.sample_action(obs)  # no log-probability
+            out = actions.cpu().numpy()
         return out[0] if single else out
 
     # -- checkpoints --------------------------------------------------------------------

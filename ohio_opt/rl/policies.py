@@ -104,6 +104,11 @@ class ActionHead(nn.Module):
         """A reparameterised sample and its log-probability ``(B,)``."""
         raise InputError(f"{type(self).__name__} cannot sample")
 
+    def sample_action(self, raw: torch.Tensor) -> torch.Tensor:
+        """The action of :meth:`sample` alone (the same random draws and values), for
+        acting; a head whose log-probability costs extra work skips it here."""
+        return self.sample(raw)[0]
+
     def log_prob(self, raw: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Log-probability ``(B,)`` of given actions."""
         raise InputError(
@@ -134,6 +139,10 @@ class TanhGaussianHead(ActionHead):
         mean, log_std = self._split(raw)
         u = mean + log_std.exp() * torch.randn_like(mean)
         return torch.tanh(u), self._log_prob_u(u, mean, log_std)
+
+    def sample_action(self, raw: torch.Tensor) -> torch.Tensor:
+        mean, log_std = self._split(raw)
+        return torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
 
     def log_prob(self, raw: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         mean, log_std = self._split(raw)
@@ -497,6 +506,10 @@ class Actor(nn.Module):
         actions, logp = self.head.sample(raw.repeat_interleave(samples, 0))
         return (actions.reshape(batch, samples, *self.action_shape),
                 logp.reshape(batch, samples))
+
+    def sample_action(self, observations: torch.Tensor) -> torch.Tensor:
+        """The action of :meth:`sample` without its log-probability (acting)."""
+        return self.head.sample_action(self.raw(observations))
 
     def log_prob(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Log-probability of ``actions``."""
