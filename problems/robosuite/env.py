@@ -67,6 +67,8 @@ STATE_SLICE = slice(0, 2 * ROBOT_DOF)
 EEF_POS_SLICE = slice(18, 21)
 EEF_QUAT_SLICE = slice(21, 25)
 OBJECT_START = 25
+#: robosuite's robot observables the observation reads (besides the object's).
+_READ_OBSERVABLES = ("robot0_eef_pos", "robot0_eef_quat")
 
 
 def controller_state(observations: Any) -> np.ndarray:
@@ -174,7 +176,17 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         if not np.allclose(self._arm.origin_ori if self._arm.origin_ori is not None
                            else np.eye(3), np.eye(3)):
             raise InputError("the OSC's base frame is rotated; the symbolic OSC assumes not.")
-        self._records: list[tuple[np.ndarray, np.ndarray]] = []
+        # robosuite computes every enabled observable at each control step; the ones the
+        # observation does not read (joint positions and their cos / sin, velocities,
+        # accelerations, the site quaternion, gripper joints: the state comes from the
+        # simulator instead) are switched off, which leaves the others' values as they are.
+        for name, observable in self._env._observables.items():
+            if observable.modality != "object" and name not in _READ_OBSERVABLES:
+                self._env.modify_observable(name, "enabled", False)
+        # The controller's state and torques at each substep of the current step.
+        self._step_states = np.zeros((self.substeps, 2 * ROBOT_DOF))
+        self._step_torques = np.zeros((self.substeps, ARM_DOF))
+        self._recorded = 0
         self._t = 0
         obs, _ = self.reset()
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, obs.shape, np.float64)
@@ -202,15 +214,19 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         if a.shape != (n,):
             raise InputError(f"action must have shape ({n},) (the arm controller's input, then "
                              f"the gripper), got {a.shape}.")
-        self._records.clear()
+        # Fresh arrays each step (the info's arrays are the caller's to keep).
+        self._step_states = np.empty((self.substeps, 2 * ROBOT_DOF))
+        self._step_torques = np.empty((self.substeps, ARM_DOF))
+        self._recorded = 0
         raw, reward, _, _ = self._env.step(a)
         self._t += 1
-        states = np.stack([r[0] for r in self._records])
-        torques = np.stack([r[1] for r in self._records])
+        if self._recorded != self.substeps:
+            raise RuntimeError(f"robosuite ran the controller {self._recorded} times in a "
+                               f"step, not the {self.substeps} substeps")
         info = {
             "success": bool(self._env._check_success()),
-            "substep_states": states,
-            "torques": torques,
+            "substep_states": self._step_states,
+            "torques": self._step_torques,
         }
         return self._observe(raw), float(reward), False, self._t >= self.horizon, info
 
@@ -239,10 +255,14 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
         sim = self._env.sim
 
         def control(action: Any, policy_step: bool = False) -> None:
-            data = sim.data
-            state = np.concatenate([data.qpos[:ROBOT_DOF], data.qvel[:ROBOT_DOF]])
+            data, k = sim.data, self._recorded
+            if k < len(self._step_states):  # outside step() (robosuite's reset) not recorded
+                row = self._step_states[k]
+                row[:ROBOT_DOF], row[ROBOT_DOF:] = data.qpos[:ROBOT_DOF], data.qvel[:ROBOT_DOF]
             original(action, policy_step)
-            self._records.append((state, np.array(data.ctrl[:ARM_DOF])))
+            if k < len(self._step_torques):
+                self._step_torques[k] = data.ctrl[:ARM_DOF]
+            self._recorded = k + 1
 
         control._ohio_recorder = True  # type: ignore[attr-defined]
         self._robot.control = control
@@ -256,5 +276,6 @@ class RobosuiteEnv(gym.Env):  # type: ignore[misc]
                 raw["robot0_eef_pos"],
                 raw["robot0_eef_quat"],
                 raw["object-state"],
-            ]
-        ).astype(np.float64)
+            ],
+            dtype=np.float64,
+        )

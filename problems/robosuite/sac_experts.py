@@ -59,6 +59,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import gc
 import hashlib
 import io
 import json
@@ -252,10 +253,16 @@ class _Run:
 
     def __init__(self, cfg: SACExpertConfig, obs_dim: int, act_dim: int) -> None:
         n = cfg.total_episodes * cfg.horizon
-        self.obs = np.zeros((n, obs_dim), np.float32)
-        self.next_obs = np.zeros((n, obs_dim), np.float32)
-        self.actions = np.zeros((n, act_dim), np.float32)
-        self.rewards = np.zeros(n, np.float32)
+        # One row per transition, [obs | next obs | action | reward], so that a batch is
+        # one gather of whole rows (random rows of a large replay miss the cache: one
+        # contiguous row costs fewer misses than four scattered pieces); the fields are
+        # views of its column blocks.
+        self._rows = np.zeros((n, 2 * obs_dim + act_dim + 1), np.float32)
+        self._columns = np.cumsum([0, obs_dim, obs_dim, act_dim, 1])
+        self.obs, self.next_obs, self.actions, rewards = (
+            self._rows[:, a:b] for a, b in zip(self._columns[:-1], self._columns[1:],
+                                               strict=True))
+        self.rewards = rewards[:, 0]
         self.size = 0
         self.episode = 0
         self.seconds = 0.0
@@ -265,6 +272,30 @@ class _Run:
         self.sessions: list[dict[str, Any]] = []
         self.pending: list[dict[str, np.ndarray]] = []  # episodes since the last chunk
         self.metrics: dict[str, Any] = {}  # the last update's (not checkpointed)
+
+    def add(self, obs: np.ndarray, next_obs: np.ndarray, action: np.ndarray,
+            reward: float) -> None:
+        """Append one transition to the learner's replay (cast to float32 in place)."""
+        i = self.size
+        self.obs[i], self.next_obs[i], self.actions[i], self.rewards[i] = (
+            obs, next_obs, action, reward)
+        self.size = i + 1
+
+    def sample(self, batch_size: int, terminals: Any) -> dict[str, Any]:
+        """``batch_size`` transitions drawn uniformly (this loop's RNG) as tensors; the
+        replay holds no terminals (time limits are not terminals): ``terminals`` is the
+        zero vector each batch gets a copy of."""
+        import torch
+
+        idx = self.rng.integers(0, self.size, batch_size)
+        rows = self._rows[idx]  # one gather; the fields are then copied out of the cache
+        c = self._columns
+        return {"observations": torch.from_numpy(np.ascontiguousarray(rows[:, c[0]:c[1]])),
+                "actions": torch.from_numpy(np.ascontiguousarray(rows[:, c[2]:c[3]])),
+                "rewards": torch.from_numpy(np.ascontiguousarray(rows[:, c[3]])),
+                "next_observations": torch.from_numpy(
+                    np.ascontiguousarray(rows[:, c[1]:c[2]])),
+                "terminals": terminals.clone()}
 
     def state(self, env_rng: dict[str, Any]) -> dict[str, Any]:
         return {"size": self.size, "episode": self.episode, "seconds": self.seconds,
@@ -374,34 +405,30 @@ def _episode(env: RobosuiteEnv, sac: Any, run: _Run, cfg: SACExpertConfig,
            "success": np.zeros(h, np.int8)}
     terminals = torch.zeros(cfg.batch_size)
     start = run.size
+    act_dim, first_update = run.actions.shape[1], max(cfg.warmup_steps, cfg.batch_size)
+    observations, next_observations = rec["observations"], rec["next_observations"]
+    commands, rewards, success = rec["commands"], rec["rewards"], rec["success"]
+    states = rec["substep_states"]
+    torques = rec["actions"].reshape(h, env.substeps, 7)  # a view: (substep, joint) rows
     for t in range(h):
         if budget is not None and t >= budget:
             run.size = start  # abandoned: as if the process had been killed here
             return None
         o32 = obs.astype(np.float32)
         if run.size < cfg.warmup_steps:
-            a32 = run.rng.uniform(-1.0, 1.0, run.actions.shape[1]).astype(np.float32)
+            a32 = run.rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
         else:
-            a32 = np.asarray(sac.act(o32, deterministic=False), dtype=np.float32)
+            a32 = sac.act(o32, deterministic=False)  # float32 (act_dim,)
         command = a32.astype(np.float64)
         nxt, reward, _, _, step = env.step(command)
-        rec["observations"][t], rec["next_observations"][t] = obs, nxt
-        rec["commands"][t], rec["rewards"][t] = command, reward
-        rec["actions"][t] = step["torques"].reshape(-1)
-        rec["substep_states"][t], rec["success"][t] = step["substep_states"], step["success"]
-        i = run.size
-        run.obs[i], run.next_obs[i], run.actions[i], run.rewards[i] = o32, nxt, a32, reward
-        run.size += 1
+        observations[t], next_observations[t] = obs, nxt
+        commands[t], rewards[t] = command, reward
+        torques[t], states[t] = step["torques"], step["substep_states"]
+        success[t] = step["success"]
+        run.add(o32, nxt, a32, reward)
         obs = nxt
-        if run.size >= max(cfg.warmup_steps, cfg.batch_size):
-            idx = run.rng.integers(0, run.size, cfg.batch_size)
-            run.metrics = sac.update_sampled({
-                "observations": torch.from_numpy(run.obs[idx]),
-                "actions": torch.from_numpy(run.actions[idx]),
-                "rewards": torch.from_numpy(run.rewards[idx]),
-                "next_observations": torch.from_numpy(run.next_obs[idx]),
-                "terminals": terminals.clone(),
-            })
+        if run.size >= first_update:
+            run.metrics = sac.update_sampled(run.sample(cfg.batch_size, terminals))
     run.pending.append(rec)
     return float(rec["rewards"].sum()), bool(rec["success"].any())
 
@@ -484,6 +511,20 @@ def train_sac_expert(
     run.sessions.append({**_commit(), "from_episode": run.episode,
                          "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                          "torch_threads": torch.get_num_threads()})
+    # The env, the networks and the replay live as long as the run: frozen, the garbage
+    # collector's periodic full passes no longer walk them (about 0.2 ms per step before).
+    gc.freeze()
+    try:
+        return _train(env, sac, run, cfg, folder, checkpoint_minutes, max_minutes,
+                      stop_after_steps)
+    finally:
+        gc.unfreeze()
+
+
+def _train(env: RobosuiteEnv, sac: Any, run: _Run, cfg: SACExpertConfig, folder: Path,
+           checkpoint_minutes: float, max_minutes: float | None,
+           stop_after_steps: int | None) -> Path:
+    """:func:`train_sac_expert`'s episodes, evaluations and checkpoints."""
     t0 = last = time.perf_counter()
     base, steps = run.seconds, 0
     finished = run.episode >= cfg.total_episodes

@@ -153,3 +153,27 @@ def test_wider_command_range_recovers_larger_pose_offsets():
     err = np.abs(wide.goals - truth).max(axis=1)
     assert np.mean(err < 1e-6) >= 0.9
     assert np.mean(np.asarray(narrow.residual) > 1e-3) >= 0.5
+
+
+@pytest.mark.parametrize("task", ["Lift", "Door"])
+def test_observables_left_out_do_not_change_the_steps(task):
+    # The env switches off robosuite's observables it does not read; with all of them on
+    # again the observations, rewards and per-substep records are the same, bit for bit.
+    lean, full = RobosuiteEnv(task, horizon=8, seed=2), RobosuiteEnv(task, horizon=8, seed=2)
+    raw = full.robosuite_env
+    off = [name for name, o in raw._observables.items() if not o.is_enabled()]
+    assert "robot0_joint_pos_cos" in off and "robot0_eef_pos" not in off
+    for name in off:
+        raw.modify_observable(name, "enabled", True)
+    rng = np.random.default_rng(0)
+    for env in (lean, full):
+        env.reset(seed=5)
+    for _ in range(8):
+        a = rng.uniform(-1, 1, lean.action_space.shape)
+        (o1, r1, *_, i1), (o2, r2, *_, i2) = lean.step(a), full.step(a)
+        assert np.array_equal(o1, o2) and r1 == r2 and i1["success"] == i2["success"]
+        for key in ("substep_states", "torques"):
+            assert i1[key].shape == (SUBSTEPS, 18 if key == "substep_states" else 7)
+            assert np.array_equal(i1[key], i2[key])
+    for env in (lean, full):
+        env.close()

@@ -13,6 +13,7 @@ from ohio_opt.problems.robosuite import SUBSTEPS, controller_state
 from ohio_opt.problems.robosuite.sac_experts import (
     REPLAY_FIELDS,
     SACExpertConfig,
+    _Run,
     export_results,
     load_expert,
     read_curve,
@@ -174,3 +175,23 @@ def test_an_expert_under_a_modified_controller_has_its_own_folder(tmp_path):
     assert original.name == "Lift" and "controller" not in original.resumable_settings()
     with pytest.raises(InputError, match="controller must be one of"):
         SACExpertConfig(controller="stiff")
+
+
+def test_replay_batches_are_the_rows_of_each_field():
+    # One gather of packed rows gives each field's rows, as indexing each field would.
+    run, other = _Run(TINY, 6, 3), _Run(TINY, 6, 3)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        o, n, a = rng.normal(size=6), rng.normal(size=6), rng.uniform(-1, 1, 3)
+        run.add(o.astype(np.float32), n, a.astype(np.float32), float(rng.normal()))
+    assert run.size == 20 and run.obs.dtype == np.float32
+    state = run.rng.bit_generator.state
+    batch = run.sample(8, torch.zeros(8))
+    other.rng.bit_generator.state = state
+    idx = other.rng.integers(0, 20, 8)
+    expected = {"observations": run.obs[idx], "actions": run.actions[idx],
+                "rewards": run.rewards[idx], "next_observations": run.next_obs[idx]}
+    for key, value in expected.items():
+        assert batch[key].is_contiguous() and batch[key].dtype == torch.float32
+        assert np.array_equal(batch[key].numpy(), value), key
+    assert batch["terminals"].shape == (8,) and not batch["terminals"].any()
