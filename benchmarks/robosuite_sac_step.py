@@ -294,13 +294,18 @@ def main() -> None:
     if args.quick:
         args.episodes, args.horizon, args.warmup, args.eval_every = 2, 100, 50, 2
     out = measure(args)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
     base = None
     if args.baseline:
         with open(args.baseline) as f:
             base = json.load(f)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        keys = ("task", "steps", "updates", "horizon", "episodes", "eval_steps")
+        if any(base[k] != out[k] for k in keys):
+            raise SystemExit(f"{args.baseline} measured another run "
+                             f"({ {k: base[k] for k in keys} }); rerun it with this run's "
+                             f"settings ({ {k: out[k] for k in keys} }) to compare.")
     report(out, base)
 
 
