@@ -276,8 +276,8 @@ class OfflineAlgorithm(abc.ABC):
             loss, metrics = self._loss_fn(batch)
         # zero_grad(set_to_none=True) without its profiling and dynamo wrappers (about
         # 0.15 ms per call, a tenth of a small update's non-matmul time).
-        for group in self._optimizer.param_groups:
-            for p in group["params"]:
+        for param_group in self._optimizer.param_groups:
+            for p in param_group["params"]:
                 p.grad = None
         loss.backward()
         for group, max_norm in self._clip_groups:

@@ -416,7 +416,7 @@ def _episode(env: RobosuiteEnv, sac: Any, run: _Run, cfg: SACExpertConfig,
             return None
         o32 = obs.astype(np.float32)
         if run.size < cfg.warmup_steps:
-            a32 = run.rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+            a32 = np.asarray(run.rng.uniform(-1.0, 1.0, act_dim), dtype=np.float32)
         else:
             a32 = sac.act(o32, deterministic=False)  # float32 (act_dim,)
         command = a32.astype(np.float64)
