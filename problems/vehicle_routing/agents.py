@@ -234,7 +234,10 @@ OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
 no Lagrange, fixed entropy temperature 0.3 with no entropy in the backup, polyak 0.995,
 critics' gradient norm clipped at 200 and the actor's not, and the logsumexp rows of its
 tiled batch (``sample_layout="tiled"``); the uniform proposal is CQL's on the simplex (the
-research code's uniform Dirichlet, log-density ``log Γ(n)``)."""
+research code's uniform Dirichlet, log-density ``log Γ(n)``). Not yet shown to reproduce
+the paper: at width 64 on NYC INF its deployed score falls from 83 to 14 within 4,000
+updates, where the paper reports 93.0 (``results/vehicle_routing/README.md``, preset
+``curves``)."""
 OURS_OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
     discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4, critic_learning_rate=3e-4,
     conservative_weight=0.3, num_sampled_actions=10, lagrange=False)
