@@ -291,18 +291,12 @@ def test_the_e2e_cql_trains_on_counts_in_tens_and_deploys_ten_times_its_actions(
 
 
 def test_the_e2e_sac_trains_online_on_counts(one_thread, monkeypatch):
+    from rl.rl_helpers import kept_replay_actions
+
     from ohio_opt.problems.vehicle_routing import node_features
     from ohio_opt.problems.vehicle_routing.agents import make_env, train_sac
-    from ohio_opt.rl import sac as sac_module
 
-    kept: list[np.ndarray] = []
-    add = sac_module._Replay.add_batch
-
-    def spy(self, obs, actions, *rest):
-        kept.append(np.asarray(actions).copy())
-        return add(self, obs, actions, *rest)
-
-    monkeypatch.setattr(sac_module._Replay, "add_batch", spy)
+    kept = kept_replay_actions(monkeypatch)
 
     sc = load_scenario("nyc_brooklyn")
     traj = collect(sc, "INF", 1, seed=0)

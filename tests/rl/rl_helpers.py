@@ -48,3 +48,29 @@ def make_dataset(
         terminals=terminals,
         timeouts=timeouts,
     )
+
+
+def star_graph(n_nodes: int = 5):
+    """Node 0 receives from every other node, nodes 1-3 from node 0, node 4 from none."""
+    from ohio_opt.rl import Graph
+
+    adj = np.zeros((n_nodes, n_nodes))
+    adj[0, 1:] = 1.0
+    adj[1:4, 0] = 1.0
+    ef = np.random.default_rng(0).uniform(size=(n_nodes, n_nodes, 2))
+    return Graph(adj, ef)
+
+
+def kept_replay_actions(monkeypatch) -> list:
+    """The actions SAC's replay receives from now on (``_Replay.add_batch`` spied on)."""
+    from ohio_opt.rl import sac as sac_module
+
+    kept: list[np.ndarray] = []
+    add = sac_module._Replay.add_batch
+
+    def spy(self, obs, actions, *rest):
+        kept.append(np.asarray(actions).copy())
+        return add(self, obs, actions, *rest)
+
+    monkeypatch.setattr(sac_module._Replay, "add_batch", spy)
+    return kept

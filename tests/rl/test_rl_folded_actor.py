@@ -6,20 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from rl_helpers import star_graph
 
-from ohio_opt.rl import BC, BCConfig, Graph, NetworkConfig
+from ohio_opt.rl import BC, BCConfig, NetworkConfig
 from ohio_opt.rl.policies import Actor
 
 N_NODES, FEATURES = 5, 3
 
 
-def star_graph() -> Graph:
-    """Node 0 receives from every other node, nodes 1-3 from node 0, node 4 from none."""
-    adj = np.zeros((N_NODES, N_NODES))
-    adj[0, 1:] = 1.0
-    adj[1:4, 0] = 1.0
-    ef = np.random.default_rng(0).uniform(size=(N_NODES, N_NODES, 2))
-    return Graph(adj, ef)
 
 
 def research_network(actor_hidden_dims: tuple[int, ...] = ()) -> NetworkConfig:

@@ -7,21 +7,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from rl_helpers import star_graph
 
-from ohio_opt.rl import CQL, IQL, CQLConfig, Graph, IQLConfig, NetworkConfig
+from ohio_opt.rl import CQL, IQL, CQLConfig, IQLConfig, NetworkConfig
 from ohio_opt.rl.networks import EdgeConvLayer, make_critic, make_value_function
 from ohio_opt.rl.policies import Actor
 
 N_NODES, FEATURES, BATCH = 5, 3, 7
 
 
-def star_graph() -> Graph:
-    """Node 0 receives from every other node, nodes 1-3 from node 0, node 4 from none."""
-    adj = np.zeros((N_NODES, N_NODES))
-    adj[0, 1:] = 1.0
-    adj[1:4, 0] = 1.0
-    ef = np.random.default_rng(0).uniform(size=(N_NODES, N_NODES, 2))
-    return Graph(adj, ef)
 
 
 def network(pool_nodes: bool = False, hidden: tuple[int, ...] = (8,)) -> NetworkConfig:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from rl_helpers import make_dataset
+from rl_helpers import kept_replay_actions, make_dataset
 
 from ohio_opt.errors import InputError
 from ohio_opt.rl import CQL, SAC, CQLConfig, IQLConfig, NetworkConfig, SACConfig, make_head
@@ -178,20 +178,6 @@ class _Rounding(gym.Wrapper):
             **info, "replay_action": np.round(np.asarray(action, dtype=float), 1)}
 
 
-def _kept_actions(monkeypatch) -> list[np.ndarray]:
-    from ohio_opt.rl import sac as sac_module
-
-    kept: list[np.ndarray] = []
-    add = sac_module._Replay.add_batch
-
-    def spy(self, obs, actions, *rest):
-        kept.append(np.asarray(actions).copy())
-        return add(self, obs, actions, *rest)
-
-    monkeypatch.setattr(sac_module._Replay, "add_batch", spy)
-    return kept
-
-
 @pytest.mark.parametrize("num_envs", [1, 2])
 def test_sac_keeps_the_actions_the_env_reports(monkeypatch, num_envs):
     from ohio_opt.rl import vector_env
@@ -202,7 +188,7 @@ def test_sac_keeps_the_actions_the_env_reports(monkeypatch, num_envs):
     plain = SAC(SACConfig(**cfg, replay_actions="env"), (2,), (2,))
     with pytest.raises(InputError, match="does not report"):
         plain.train_online(PointMassEnv(horizon=4), 1, seed=0, progress=False)
-    kept = _kept_actions(monkeypatch)
+    kept = kept_replay_actions(monkeypatch)
     sac = SAC(SACConfig(**cfg, replay_actions="env"), (2,), (2,))
     make = lambda: _Rounding(PointMassEnv(horizon=4))  # noqa: E731
     env = make() if num_envs == 1 else vector_env(make, num_envs)
