@@ -26,11 +26,11 @@ the simplex (a Dirichlet with concentrations one) and weighted by that density,
 ``log Γ(n)``, the policy's at ``s`` and ``s'`` by their Dirichlet log-densities, the
 data action's Q subtracted; and the logsumexp rows of that code's tiled batch (CQL's
 ``sample_layout="tiled"``: a row pools one sample of each proposal at 10 states of the
-batch, not the 30 samples of one state). What stays ours: the concentration floor
-(softplus plus 1e-3, there 1e-20), one clip over both critics' gradients (there one per
-critic) in one joint step of critics and actor (there the critics step first and the
-actor loss reads the updated critics), the inputs standardised per feature column (there
-the raw features times 0.01), and the logsumexp's constant ``log(3 N)`` (no effect on the
+batch, not the 30 samples of one state); and the raw inputs (the env's 13 features
+times 0.01, not standardised). What stays ours: the concentration floor (softplus plus
+1e-3, there 1e-20), one clip over both critics' gradients (there one per critic) in one
+joint step of critics and actor (there the critics step first and the actor loss reads
+the updated critics), and the logsumexp's constant ``log(3 N)`` (no effect on the
 gradients). *Ours* (``ohio_cql="ours"``, :data:`OURS_OHIO_CQL_OVERRIDES`, which the
 ``quick`` and ``reduced`` records used): a tanh-Gaussian on ``[-1, 1]`` (the shares mapped
 to ``2 s - 1``, the uniform proposal on that box), min-Q weight 0.3, rewards times 0.01,
@@ -227,17 +227,19 @@ OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
     critic_learning_rate=3e-4, conservative_weight=1.0, num_sampled_actions=10,
     lagrange=False, initial_temperature=0.3, autotune_temperature=False,
     backup_entropy=False, target_update_rate=0.005, grad_clip_norm=200.0,
-    actor_grad_clip_norm=math.inf, sample_layout="tiled")
+    actor_grad_clip_norm=math.inf, sample_layout="tiled", normalize_observations=False)
 """``ohio_opt.rl`` CQL settings of the research code's OHIO CQL (its ``CQL.py`` run by
 ``main_CQL.py`` with its defaults): a Dirichlet over stations, discount 0.97, reward scale
 0.1, learning rates 1e-4 (actor) / 3e-4 (critics), min-Q weight 1, 10 sampled actions,
 no Lagrange, fixed entropy temperature 0.3 with no entropy in the backup, polyak 0.995,
 critics' gradient norm clipped at 200 and the actor's not, and the logsumexp rows of its
 tiled batch (``sample_layout="tiled"``); the uniform proposal is CQL's on the simplex (the
-research code's uniform Dirichlet, log-density ``log Γ(n)``). Not yet shown to reproduce
-the paper: at width 64 on NYC INF its deployed score falls from 83 to 14 within 4,000
-updates, where the paper reports 93.0 (``results/vehicle_routing/README.md``, preset
-``curves``)."""
+research code's uniform Dirichlet, log-density ``log Γ(n)``); the inputs the env's features
+as they are (the raw 13 features times 0.01, ``normalize_observations=False``). Not yet
+shown to reproduce the paper: with standardised inputs at width 64 on NYC INF its deployed
+score fell from 83 to 14 within 4,000 updates while the critic's values were still a
+third of the data's discounted return, where the paper reports 93.0
+(``results/vehicle_routing/README.md``, presets ``curves`` and ``curves-cql``)."""
 OURS_OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
     discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4, critic_learning_rate=3e-4,
     conservative_weight=0.3, num_sampled_actions=10, lagrange=False)

@@ -70,9 +70,11 @@ and IQL, 200 for CQL, 500-episode datasets, 5 evaluation episodes, SAC 20 episod
 seed: what two shared CPU cores afford for the whole table in about an hour),
 ``reduced-research`` (the same on the research code's data and OHIO CQL: ``train_step``,
 ``ohio_reward`` and ``ohio_cql`` ``"research"``), ``curves`` (on that data, BC and IQL for
-20,000 updates and CQL for 4,000 at width 64: the validation curves that pick a budget) and
-``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episodes, SAC 3,000 episodes;
-for a GPU, ``--device cuda``). Every size is in the stored record.
+20,000 updates and CQL for 4,000 at width 64: the validation curves that pick a budget),
+``curves-cql`` (the same data, CQL for 20,000 updates: its critics' values take about
+10,000 to reach the data's discounted return) and ``paper`` (width 256, 200k updates,
+3 seeds, 10 evaluation episodes, SAC 3,000 episodes; for a GPU, ``--device cuda``). Every
+size is in the stored record.
 """
 
 from __future__ import annotations
@@ -177,6 +179,13 @@ PRESETS = {
                          train_step="research", ohio_cql="research"), seeds=(0,),
         description="learning curves on the research code's data: width 64, BC / IQL 20k "
                     "updates, CQL 4k, one seed (the budget is where the curve flattens)"),
+    "curves-cql": Preset(
+        "curves-cql", _sizes(cql_updates=20_000, checkpoint_every=1_000,
+                             ohio_reward="research", train_step="research",
+                             ohio_cql="research"), seeds=(0,),
+        description="CQL learning curves on the research code's data: width 64, 20k "
+                    "updates (the critics' values need about 10k to reach the data's "
+                    "discounted return), one seed"),
     "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
                                     cql_updates=200_000, checkpoint_every=10_000,
                                     eval_episodes=10, sac_episodes=3_000,

@@ -714,6 +714,8 @@ def test_the_ohio_cql_is_the_research_codes_by_default_and_ours_by_name(one_thre
     assert (c.target_update_rate, c.grad_clip_norm, c.actor_grad_clip_norm) == (
         0.005, 200.0, math.inf)
     assert c.sample_layout == "tiled" and c.batch_size == 100
+    # Its inputs are the env's features as they are (the raw features x 0.01).
+    assert c.normalize_observations is False and not cql.normalizer.enabled
     assert AgentSettings().hidden == 256 and AgentSettings().batch_size == 100
     # Random actions uniform on the 14-station simplex (the research code's Dirichlet of
     # ones), weighted by their density log Γ(14).
@@ -737,6 +739,9 @@ def test_the_ohio_cql_is_the_research_codes_by_default_and_ours_by_name(one_thre
     sac = make_sac(sc, 0, settings=AgentSettings(hidden=8), head="dirichlet")
     assert isinstance(sac.actor.head, DirichletHead)
     sac.initialize_from(cql)
+    # ... and sees the raw inputs the CQL saw: the same deterministic goals.
+    obs = np.random.default_rng(0).uniform(0, 3, (4, sc.n_regions, 13))
+    np.testing.assert_allclose(sac.act(obs), cql.act(obs), rtol=1e-6, atol=1e-7)
     with pytest.raises(InputError, match="softplus-scale head"):
         make_sac(sc, 0, settings=AgentSettings(hidden=8), kind="E2E", head="dirichlet")
 
@@ -871,8 +876,8 @@ def test_example_sizes_come_from_the_runners_presets():
     online = {p: example.TRANSFER.preset(p)["online_episodes"]
               for p in example.TRANSFER.presets}
     assert online == {"quick": 2, "reduced": 30, "reduced-research": 30, "paper": 3_000}
-    # The transfer runs at Table 4's presets, except the learning-curve one.
-    assert set(example.TRANSFER.presets) == set(example.DOMAIN.presets) - {"curves"}
+    # The transfer runs at Table 4's presets, except the learning-curve ones.
+    assert set(example.TRANSFER.presets) == set(example.DOMAIN.presets) - {"curves", "curves-cql"}
 
 
 def test_example_prints_the_stored_reduced_table_without_rerunning_a_cell():

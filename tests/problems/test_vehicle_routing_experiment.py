@@ -152,7 +152,7 @@ def test_the_ohio_cql_cell_runs_either_choice_and_its_record_names_it(cache, one
     # the research code's OHIO CQL.
     assert {p: d.preset(p)["ohio_cql"] for p in d.presets} == {
         "quick": "ours", "reduced": "ours", "reduced-research": "research",
-        "curves": "research", "paper": "research"}
+        "curves": "research", "curves-cql": "research", "paper": "research"}
     quick = d.preset("quick")
     heads = {"ours": TanhGaussianHead, "research": DirichletHead}
     for choice, head in heads.items():
