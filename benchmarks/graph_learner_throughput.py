@@ -83,6 +83,7 @@ import copy
 import os
 import random
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -264,6 +265,51 @@ def _polyak(net: nn.Module, target: nn.Module, polyak: float = 0.995) -> None:
             p_targ.data.add_((1 - polyak) * p.data)
 
 
+class _TwinCritics:
+    """What the research code's learners share: an actor, twin critics with frozen copies
+    as targets, Adam at 1e-4 for the actor and 3e-4 for the critics (and the value
+    function, when given)."""
+
+    def __init__(self, actor: nn.Module, critic: Callable[[], nn.Module],
+                 value: nn.Module | None = None) -> None:
+        self.actor = actor
+        self.critic1, self.critic2 = critic(), critic()
+        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
+        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
+        self.opt = {
+            "a": torch.optim.Adam(self.actor.parameters(), lr=1e-4),
+            "c1": torch.optim.Adam(self.critic1.parameters(), lr=3e-4),
+            "c2": torch.optim.Adam(self.critic2.parameters(), lr=3e-4),
+        }
+        if value is not None:
+            self.vf = value
+            self.opt["v"] = torch.optim.Adam(self.vf.parameters(), lr=3e-4)
+
+    def _critic_steps(self, loss_q1: torch.Tensor, loss_q2: torch.Tensor, clip: float,
+                      retain_graph: bool = False) -> None:
+        """One Adam step per critic, its gradient norm clipped at ``clip``."""
+        for key, loss, net in (("c1", loss_q1, self.critic1), ("c2", loss_q2, self.critic2)):
+            self.opt[key].zero_grad()
+            loss.backward(retain_graph=retain_graph)
+            nn.utils.clip_grad_norm_(net.parameters(), clip)
+            self.opt[key].step()
+
+    def _actor_step(self, loss: Callable[[], torch.Tensor]) -> None:
+        """One actor step on ``loss()`` with the critics' parameters frozen."""
+        critics = (*self.critic1.parameters(), *self.critic2.parameters())
+        for p in critics:
+            p.requires_grad = False
+        self.opt["a"].zero_grad()
+        loss().backward()
+        self.opt["a"].step()
+        for p in critics:
+            p.requires_grad = True
+
+    def _update_targets(self) -> None:
+        _polyak(self.critic1, self.critic1_target)
+        _polyak(self.critic2, self.critic2_target)
+
+
 # -- vehicle routing, OHIO (Dirichlet over stations) -------------------------------------
 class VRActor(nn.Module):
     def __init__(self, n: int, c: int = VR_FEATURES, h: int = HIDDEN) -> None:
@@ -307,21 +353,12 @@ class VRValue(nn.Module):
         return self.lin3(F.relu(self.lin2(F.relu(self.lin1(x))))).squeeze(-1)
 
 
-class ResearchIQL:
+class ResearchIQL(_TwinCritics):
     """``IQL.py`` / ``IQL_e2e.py``: four Adam optimisers, four backward passes."""
 
     def __init__(self, actor, critic_factory, value, act_dim: int, e2e: bool = False) -> None:
-        self.actor, self.vf = actor, value
-        self.critic1, self.critic2 = critic_factory(), critic_factory()
-        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
-        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
+        super().__init__(actor, critic_factory, value)
         self.act_dim, self.e2e = act_dim, e2e
-        self.opt = {
-            "a": torch.optim.Adam(self.actor.parameters(), lr=1e-4),
-            "c1": torch.optim.Adam(self.critic1.parameters(), lr=3e-4),
-            "c2": torch.optim.Adam(self.critic2.parameters(), lr=3e-4),
-            "v": torch.optim.Adam(self.vf.parameters(), lr=3e-4),
-        }
         self.gamma, self.quantile, self.temperature, self.clip_score = 0.97, 0.9, 3.0, 100.0
 
     def _log_prob(self, state, edge_index, action):
@@ -356,8 +393,7 @@ class ResearchIQL:
             self.opt[key].zero_grad()
             loss.backward()
             self.opt[key].step()
-        _polyak(self.critic1, self.critic1_target)
-        _polyak(self.critic2, self.critic2_target)
+        self._update_targets()
 
 
 class VRCQLActor(VRActor):
@@ -367,20 +403,12 @@ class VRCQLActor(VRActor):
         return a, m.log_prob(a)
 
 
-class ResearchCQL:
+class ResearchCQL(_TwinCritics):
     """``CQL.py`` (its ``SAC`` class, ``update(conservative=True)``, importance-sampled)."""
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.actor = VRCQLActor(n)
-        self.critic1, self.critic2 = VRCritic(n), VRCritic(n)
-        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
-        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
-        self.opt = {
-            "a": torch.optim.Adam(self.actor.parameters(), lr=1e-4),
-            "c1": torch.optim.Adam(self.critic1.parameters(), lr=3e-4),
-            "c2": torch.optim.Adam(self.critic2.parameters(), lr=3e-4),
-        }
+        super().__init__(VRCQLActor(n), lambda: VRCritic(n))
         self.alpha, self.gamma, self.min_q_weight, self.clip = 0.3, 0.97, 0.3, 200.0
 
     def _sampled(self, data: Collated, b: int):
@@ -411,22 +439,15 @@ class ResearchCQL:
         cat2 = torch.cat([q2r - r_log.detach(), q2n - n_log.detach(), q2c - c_log.detach()], 1)
         loss_q1 = loss_q1 + (torch.logsumexp(cat1, 1).mean() - q1.mean()) * self.min_q_weight
         loss_q2 = loss_q2 + (torch.logsumexp(cat2, 1).mean() - q2.mean()) * self.min_q_weight
-        for key, loss, net in (("c1", loss_q1, self.critic1), ("c2", loss_q2, self.critic2)):
-            self.opt[key].zero_grad()
-            loss.backward(retain_graph=True)
-            nn.utils.clip_grad_norm_(net.parameters(), self.clip)
-            self.opt[key].step()
-        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
-            p.requires_grad = False
-        self.opt["a"].zero_grad()
-        a, logp = self.actor.sample(s, ei)
-        q = torch.min(self.critic1(s, ei, a), self.critic2(s, ei, a))
-        (self.alpha * logp - q).mean().backward()
-        self.opt["a"].step()
-        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
-            p.requires_grad = True
-        _polyak(self.critic1, self.critic1_target)
-        _polyak(self.critic2, self.critic2_target)
+        self._critic_steps(loss_q1, loss_q2, self.clip, retain_graph=True)
+
+        def actor_loss() -> torch.Tensor:
+            a, logp = self.actor.sample(s, ei)
+            q = torch.min(self.critic1(s, ei, a), self.critic2(s, ei, a))
+            return (self.alpha * logp - q).mean()
+
+        self._actor_step(actor_loss)
+        self._update_targets()
 
 
 # -- vehicle routing, E2E (a Gaussian per station pair) ----------------------------------
@@ -511,21 +532,12 @@ class SCValue(nn.Module):
         return self.g_to_v(F.relu(self.lin1(v))).squeeze(-1)
 
 
-class ResearchSupplyChainIQL:
+class ResearchSupplyChainIQL(_TwinCritics):
     """``supply_chain_management/src/algos/IQL.py``'s update (and its actor's likelihood)."""
 
     def __init__(self, n: int, high: float) -> None:
         self.n, self.high = n, torch.tensor([high])
-        self.actor, self.vf = SCActor(n), SCValue(n)
-        self.critic1, self.critic2 = SCCritic(n), SCCritic(n)
-        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
-        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
-        self.opt = {
-            "a": torch.optim.Adam(self.actor.parameters(), lr=1e-4),
-            "c1": torch.optim.Adam(self.critic1.parameters(), lr=3e-4),
-            "c2": torch.optim.Adam(self.critic2.parameters(), lr=3e-4),
-            "v": torch.optim.Adam(self.vf.parameters(), lr=3e-4),
-        }
+        super().__init__(SCActor(n), lambda: SCCritic(n), SCValue(n))
         self.gamma, self.quantile, self.temperature, self.clip_score = 0.99, 0.9, 3.0, 100.0
 
     def _log_prob(self, s, ei, ea, action):
@@ -560,22 +572,15 @@ class ResearchSupplyChainIQL:
             self.opt[key].zero_grad()
             loss.backward()
             self.opt[key].step()
-        _polyak(self.critic1, self.critic1_target)
-        _polyak(self.critic2, self.critic2_target)
-        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
-            p.requires_grad = False
-        self.opt["a"].zero_grad()
-        loss_pi.backward()
-        self.opt["a"].step()
-        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
-            p.requires_grad = True
+        self._update_targets()
+        self._actor_step(lambda: loss_pi)
 
 
 #: Actions sampled per proposal by the research code's supply-chain CQL (``num_random``).
 SC_CQL_SAMPLES = 20
 
 
-class ResearchSupplyChainCQL:
+class ResearchSupplyChainCQL(_TwinCritics):
     """``supply_chain_management/src/algos/sac.py``'s ``SAC.update(conservative=True)``, the
     research code's supply-chain CQL (``main_offline.py --algo CQL``): α 0.3, critics
     clipped at 10, 20 sampled actions per proposal. Its ``compute_loss_q`` evaluates the
@@ -586,15 +591,7 @@ class ResearchSupplyChainCQL:
 
     def __init__(self, n: int, high: float) -> None:
         self.n, self.high = n, torch.tensor([high])
-        self.actor = SCActor(n)
-        self.critic1, self.critic2 = SCCritic(n), SCCritic(n)
-        self.critic1_target = copy.deepcopy(self.critic1).requires_grad_(False)
-        self.critic2_target = copy.deepcopy(self.critic2).requires_grad_(False)
-        self.opt = {
-            "a": torch.optim.Adam(self.actor.parameters(), lr=1e-4),
-            "c1": torch.optim.Adam(self.critic1.parameters(), lr=3e-4),
-            "c2": torch.optim.Adam(self.critic2.parameters(), lr=3e-4),
-        }
+        super().__init__(SCActor(n), lambda: SCCritic(n))
         self.alpha, self.gamma, self.clip = 0.3, 0.99, 10.0
 
     def _act(self, x, edge_index, edge_attr):
@@ -641,22 +638,15 @@ class ResearchSupplyChainCQL:
             backup = data.reward + self.gamma * (1 - data.done) * (q_targ - self.alpha * logp2)
         loss_q1, loss_q2 = F.mse_loss(q1, backup), F.mse_loss(q2, backup)
         self._penalty(data, b)  # computed, never part of the returned losses
-        for key, loss, net in (("c1", loss_q1, self.critic1), ("c2", loss_q2, self.critic2)):
-            self.opt[key].zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(net.parameters(), self.clip)
-            self.opt[key].step()
-        _polyak(self.critic1, self.critic1_target)
-        _polyak(self.critic2, self.critic2_target)
-        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
-            p.requires_grad = False
-        self.opt["a"].zero_grad()
-        a, logp = self._act(s, ei, ea)
-        q = torch.min(self.critic1(s, ei, ea, a), self.critic2(s, ei, ea, a))
-        (self.alpha * logp - q).mean().backward()
-        self.opt["a"].step()
-        for p in (*self.critic1.parameters(), *self.critic2.parameters()):
-            p.requires_grad = True
+        self._critic_steps(loss_q1, loss_q2, self.clip)
+        self._update_targets()
+
+        def actor_loss() -> torch.Tensor:
+            a, logp = self._act(s, ei, ea)
+            q = torch.min(self.critic1(s, ei, ea, a), self.critic2(s, ei, ea, a))
+            return (self.alpha * logp - q).mean()
+
+        self._actor_step(actor_loss)
 
 
 # ================================================================================ shapes
