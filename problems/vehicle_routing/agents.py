@@ -236,9 +236,10 @@ critics' gradient norm clipped at 200 and the actor's not, and the logsumexp row
 tiled batch (``sample_layout="tiled"``); the uniform proposal is CQL's on the simplex (the
 research code's uniform Dirichlet, log-density ``log Γ(n)``); the inputs the env's features
 as they are (the raw 13 features times 0.01, ``normalize_observations=False``). Not yet
-shown to reproduce the paper: with standardised inputs at width 64 on NYC INF its deployed
-score fell from 83 to 14 within 4,000 updates while the critic's values were still a
-third of the data's discounted return, where the paper reports 93.0
+shown to reproduce the paper: at width 64 on NYC INF its deployed score falls from 85 to
+17 within 20,000 updates (from 83 to 14 within 4,000 with standardised inputs) while its
+critics' values are still rising, where the paper reports 93.0; a line-by-line replica of
+the research code's update falls the same way on these data
 (``results/vehicle_routing/README.md``, presets ``curves`` and ``curves-cql``)."""
 OURS_OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
     discount=0.97, reward_scale=0.01, actor_learning_rate=1e-4, critic_learning_rate=3e-4,

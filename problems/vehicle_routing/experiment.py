@@ -71,10 +71,9 @@ seed: what two shared CPU cores afford for the whole table in about an hour),
 ``reduced-research`` (the same on the research code's data and OHIO CQL: ``train_step``,
 ``ohio_reward`` and ``ohio_cql`` ``"research"``), ``curves`` (on that data, BC and IQL for
 20,000 updates and CQL for 4,000 at width 64: the validation curves that pick a budget),
-``curves-cql`` (the same data, CQL for 20,000 updates: its critics' values take about
-10,000 to reach the data's discounted return) and ``paper`` (width 256, 200k updates,
-3 seeds, 10 evaluation episodes, SAC 3,000 episodes; for a GPU, ``--device cuda``). Every
-size is in the stored record.
+``curves-cql`` (the same data, CQL for 20,000 updates: its critics' values still rise
+at 10,000) and ``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episodes, SAC
+3,000 episodes; for a GPU, ``--device cuda``). Every size is in the stored record.
 """
 
 from __future__ import annotations
@@ -184,8 +183,7 @@ PRESETS = {
                              ohio_reward="research", train_step="research",
                              ohio_cql="research"), seeds=(0,),
         description="CQL learning curves on the research code's data: width 64, 20k "
-                    "updates (the critics' values need about 10k to reach the data's "
-                    "discounted return), one seed"),
+                    "updates (the critics' values still rise at 10k), one seed"),
     "paper": Preset("paper", _sizes(width=256, bc_updates=200_000, iql_updates=200_000,
                                     cql_updates=200_000, checkpoint_every=10_000,
                                     eval_episodes=10, sac_episodes=3_000,

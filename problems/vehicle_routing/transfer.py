@@ -8,7 +8,8 @@ Rows: the behaviour policy of both cities' datasets (``"INF"``, ``"DTV"``, ``"PR
 - ``"zero-shot"``: the OHIO CQL agent trained offline on the NYC dataset of the row's
   policy, copied into an OHIO SAC agent on Shenzhen (``SAC.initialize_from``: the GCN and
   per-node MLPs share weights over stations and the observation statistics are per
-  feature, so only the graph changes), deployed there as it is;
+  feature, or none for the research OHIO CQL's raw inputs, so only the graph changes),
+  deployed there as it is;
 - ``"fine-tuned"``: that SAC agent after ``online_episodes`` online episodes on Shenzhen
   (``SAC.train_online(..., offline_dataset=...)`` with the Shenzhen dataset of the same
   policy: the critics learn alone for the first ``critic_episodes`` episodes and the
@@ -257,8 +258,8 @@ class TransferDomain(Domain):
             return [float(v) for v in before], {"pretrain_seconds": pretrain_seconds,
                                                 "validation_curve": cql.validation_curve}, {
                 **used, "validation_every": validation_interval(b["cql_updates"])}
-        # The Shenzhen dataset; the copied per-feature statistics standardise it as the
-        # NYC policy saw its training data.
+        # The Shenzhen dataset; the copied per-feature statistics (the identity for the
+        # research OHIO CQL's raw inputs) standardise it as the NYC policy saw its data.
         data = ohio_dataset(self._relabelled(context, TARGET, cell.dataset,
                                              b["dataset_episodes"]), sc.n_regions, cql)
         checks: dict[int, float] = {0: float(before.mean())}
