@@ -404,12 +404,14 @@ class VRCQLActor(VRActor):
 
 
 class ResearchCQL(_TwinCritics):
-    """``CQL.py`` (its ``SAC`` class, ``update(conservative=True)``, importance-sampled)."""
+    """``CQL.py`` (its ``SAC`` class, ``update(conservative=True)``, importance-sampled) at
+    ``width``; ``min_q_weight`` 0.3 as the paper's text (``main_CQL.py``'s default is 1;
+    the timing does not depend on it)."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, width: int = HIDDEN, min_q_weight: float = 0.3) -> None:
         self.n = n
-        super().__init__(VRCQLActor(n), lambda: VRCritic(n))
-        self.alpha, self.gamma, self.min_q_weight, self.clip = 0.3, 0.97, 0.3, 200.0
+        super().__init__(VRCQLActor(n, h=width), lambda: VRCritic(n, h=width))
+        self.alpha, self.gamma, self.min_q_weight, self.clip = 0.3, 0.97, min_q_weight, 200.0
 
     def _sampled(self, data: Collated, b: int):
         d = Dirichlet(torch.ones(self.n))

@@ -24,6 +24,7 @@ import random
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -44,18 +45,15 @@ ROOT = Path(__file__).resolve().parents[3]
 RESULTS = ROOT / "results" / "vehicle_routing"
 
 
-def _replica(width: int, n: int) -> object:
-    """The benchmark's ``ResearchCQL`` at ``width``, min-Q weight 1 (``main_CQL.py``)."""
+def _replica(width: int, n: int) -> tuple[Any, Any]:
+    """The benchmark module and its ``ResearchCQL`` at ``width``, min-Q weight 1
+    (``main_CQL.py``'s default)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
         import graph_learner_throughput as gl
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
-    for net in (gl.VRActor, gl.VRCritic):
-        net.__init__.__defaults__ = (gl.VR_FEATURES, width)
-    model = gl.ResearchCQL(n)
-    model.min_q_weight = 1.0
-    return gl, model
+    return gl, gl.ResearchCQL(n, width=width, min_q_weight=1.0)
 
 
 def main() -> dict[str, object]:
@@ -111,7 +109,9 @@ def main() -> dict[str, object]:
                               "command": " ".join(["cql_replica.py", *sys.argv[1:]])}
     random.seed(0)
     torch.manual_seed(0)
-    curve, t0 = [(0, score(ReplicaPolicy()), None)], time.perf_counter()
+    # (updates, normalised score, mean Q of the data's actions on a batch)
+    curve: list[tuple[int, float, float | None]] = [(0, score(ReplicaPolicy()), None)]
+    t0 = time.perf_counter()
     for step in range(1, args.updates + 1):
         batch = replay.sample_batch(ours.config.batch_size)
         replica.update(batch)
@@ -123,11 +123,13 @@ def main() -> dict[str, object]:
             print("replica", curve[-1], f"{time.perf_counter() - t0:.0f} s", flush=True)
     out["replica"] = {"curve": curve, "seconds": time.perf_counter() - t0}
     curve, t0, done = [(0, score(ours), None)], time.perf_counter(), 0
+    logged: float | None
     for target in range(args.every, args.updates + 1, args.every):
         history = ours.fit(data, target - done, progress=False)
         done = target
-        q = history[-1].get("critic/q_data_mean") if history else None
-        curve.append((target, score(ours), None if q is None else round(float(q), 1)))
+        logged = history[-1].get("critic/q_data_mean") if history else None
+        curve.append((target, score(ours),
+                      None if logged is None else round(float(logged), 1)))
         print("ours", curve[-1], f"{time.perf_counter() - t0:.0f} s", flush=True)
     out["ours"] = {"curve": curve, "seconds": time.perf_counter() - t0}
     args.out.parent.mkdir(parents=True, exist_ok=True)
