@@ -102,6 +102,21 @@ class Clock:
 
         return timed
 
+    def wrap_phase(self, fn: Callable[..., Any], phase: str, name: str) -> Callable[..., Any]:
+        """``fn`` timed as ``name`` with everything it runs counted in ``phase`` (the
+        training phase again once it returns)."""
+        timed = self.wrap(fn, name)
+
+        @functools.wraps(fn)
+        def in_phase(*args: Any, **kwargs: Any) -> Any:
+            self.phase = phase
+            try:
+                return timed(*args, **kwargs)
+            finally:
+                self.phase = "train"
+
+        return in_phase
+
 
 def patch(owner: Any, attr: str, clock: Clock, name: str) -> None:
     setattr(owner, attr, clock.wrap(getattr(owner, attr), name))
@@ -151,26 +166,8 @@ def instrument(clock: Clock) -> None:
     for attr, name in (("add", "replay_add"), ("sample", "replay_sample")):
         if hasattr(run_cls, attr):  # older checkouts keep these inline in _episode
             patch(run_cls, attr, clock, name)
-    original_evaluate = sac_experts._evaluate
-
-    def evaluate(*args: Any, **kwargs: Any) -> Any:
-        clock.phase = "eval"
-        try:
-            return clock.wrap(original_evaluate, "loop")(*args, **kwargs)
-        finally:
-            clock.phase = "train"
-
-    sac_experts._evaluate = evaluate
-    original_open = sac_experts._open
-
-    def open_(*args: Any, **kwargs: Any) -> Any:
-        clock.phase = "setup"
-        try:
-            return clock.wrap(original_open, "setup")(*args, **kwargs)
-        finally:
-            clock.phase = "train"
-
-    sac_experts._open = open_
+    sac_experts._evaluate = clock.wrap_phase(sac_experts._evaluate, "eval", "loop")
+    sac_experts._open = clock.wrap_phase(sac_experts._open, "setup", "setup")
 
 
 def measure(args: argparse.Namespace) -> dict[str, Any]:
