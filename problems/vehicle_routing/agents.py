@@ -485,20 +485,9 @@ def ohio_dataset(high: oo.HighLevelDataset, n: int, support: Any = None,
                        node_features(high["next_observations"], n), actions, high,
                        _rewards(high, reward))
     if reward == "research":
-        keep = ~_episode_ends(high)
+        keep = ~high.episode_ends
         out = {k: v[keep] for k, v in out.items()}
     return out
-
-
-def _episode_ends(data: Any) -> np.ndarray:
-    """The last row of each episode of ``data``, whether it ends by a timeout or a
-    terminal (the dataset's ``episode_ends``; the final row closes one)."""
-    if hasattr(data, "episode_ends"):
-        return np.asarray(data.episode_ends, dtype=bool)
-    ends = np.asarray(data["terminals"], dtype=bool) | np.asarray(data["timeouts"], dtype=bool)
-    if ends.size:
-        ends[-1] = True
-    return ends
 
 
 def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
@@ -541,7 +530,7 @@ def e2e_dataset(traj: oo.Trajectories, scenario: Scenario, support: Any = None,
                        _rewards(traj, reward))
     keep = np.ones(len(counts), dtype=bool)
     if drop_last_steps:
-        keep &= ~_episode_ends(traj)
+        keep &= ~traj.episode_ends
     if drop_idle_rows:
         keep &= np.any(counts != 0, axis=1)
     return {k: v[keep] for k, v in out.items()}
