@@ -23,12 +23,21 @@ shared artefacts and the artefacts it reused from another cell or process
 (:attr:`CellContext.reused`). A module imported before the cell started keeps the code it
 was imported with: when the commit at the cell's start differs from the one at the run's
 start, ``run_commit`` says so.
+
+**Wall time over attempts.** A cell interrupted (a session ending, a killed worker) and
+resumed from its checkpoints took the time of every attempt, not only the last one's: each
+attempt's seconds are kept in ``attempts.json`` in the cell's checkpoint folder, rewritten
+every :data:`HEARTBEAT_SECONDS` while it runs, and the record's ``wall_seconds`` is their
+sum over the attempts with the cell's code fingerprint (those whose progress the last
+attempt could resume), listed in ``provenance["attempts"]``.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+import threading
 import time
 import traceback
 from collections.abc import Sequence
@@ -36,6 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ohio_opt._files import atomic_write
 from ohio_opt._validation import positive_int
 from ohio_opt.errors import InputError
 
@@ -105,6 +115,83 @@ def _indent(text: str) -> str:
     return "\n".join("    " + line for line in text.splitlines())
 
 
+#: Seconds between two writes of a running cell's elapsed time: what an interruption can
+#: leave uncounted in the record's ``wall_seconds``.
+HEARTBEAT_SECONDS = 30.0
+
+
+class _AttemptClock:
+    """The wall time of a cell over its attempts (module docstring), as a context manager
+    around one attempt: ``total`` the seconds of this attempt and the earlier ones with the
+    same code, ``attempts`` their entries (``code``, ``commit``, ``started``, ``seconds``)."""
+
+    def __init__(self, folder: Path, code: str, commit: str | None,
+                 heartbeat: float | None = None) -> None:
+        self.path = folder / "attempts.json"
+        self.code, self.commit = code, commit
+        self.heartbeat = float(HEARTBEAT_SECONDS if heartbeat is None else heartbeat)
+        self.earlier = self._read()
+        self.t0 = 0.0
+        self.started = ""
+        self._elapsed: float | None = None  # frozen when the attempt ends
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _read(self) -> list[dict[str, Any]]:
+        try:
+            data = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return []  # none yet, or unreadable: count this attempt alone
+        return [a for a in data if isinstance(a, dict)] if isinstance(data, list) else []
+
+    @property
+    def seconds(self) -> float:
+        """This attempt's seconds so far (its whole time once it has ended)."""
+        if self._elapsed is not None:
+            return self._elapsed
+        return time.perf_counter() - self.t0
+
+    @property
+    def attempts(self) -> list[dict[str, Any]]:
+        now = {"code": self.code, "commit": self.commit, "started": self.started,
+               "seconds": round(self.seconds, 3)}
+        return [*self.earlier, now]
+
+    @property
+    def total(self) -> float:
+        return sum(float(a.get("seconds", 0.0)) for a in self.attempts
+                   if a.get("code") == self.code)
+
+    def _write(self) -> None:
+        with atomic_write(self.path) as fh:
+            fh.write(json.dumps(self.attempts).encode())
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.heartbeat):
+            try:
+                self._write()
+            except OSError:  # a full or vanished disk must not kill the cell
+                pass
+
+    def __enter__(self) -> _AttemptClock:
+        import datetime as _dt
+
+        self.t0 = time.perf_counter()
+        self.started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        self._write()
+        self._thread = threading.Thread(target=self._beat, name="ohio-attempt-clock",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self._elapsed = time.perf_counter() - self.t0
+        self._write()  # a failed attempt's time counts when the cell runs again
+
+
 def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: str = "cpu",
                  threads: int = 1, clear: bool = True,
                  allow_dirty: bool = False) -> dict[str, Any]:
@@ -116,12 +203,13 @@ def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: s
     :func:`worker_threads` with ``threads`` threads (torch's, CasADi's and
     ``OMP_NUM_THREADS``, whatever the caller's environment says), its shared artefacts
     keyed with its code's fingerprint. Returns ``{"outcome", "wall_seconds", "machine",
-    "provenance"}``; the outcome's budget is the preset's sizes updated with what the
-    domain reported; ``provenance`` holds ``per_cell`` (True), ``commit`` (None with
-    ``commit_reason`` outside a git checkout), ``dirty`` (with ``diff_sha256`` and
-    ``changed_files``), ``code`` and ``reused`` (:attr:`CellContext.reused`). With
-    ``clear`` the cell's checkpoints are removed once it has finished; the runner passes
-    ``clear=False`` and removes them only after the result is stored, so a run interrupted
+    "provenance"}``, ``wall_seconds`` summed over the cell's attempts (module docstring);
+    the outcome's budget is the preset's sizes updated with what the domain reported;
+    ``provenance`` holds ``per_cell`` (True), ``commit`` (None with ``commit_reason``
+    outside a git checkout), ``dirty`` (with ``diff_sha256`` and ``changed_files``),
+    ``code``, ``reused`` (:attr:`CellContext.reused`) and ``attempts``. With ``clear`` the
+    cell's checkpoints are removed once it has finished; the runner passes ``clear=False``
+    and removes them only after the result is stored, so a run interrupted
     in between resumes from them.
     """
     module = type(dom).__module__
@@ -131,10 +219,10 @@ def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: s
     code = code_fingerprint(module)
     context = CellContext(cell, dom.preset(cell.preset), root=cache, device=device,
                           threads=threads, code=code, commit=state.commit)
-    t0 = time.perf_counter()
-    with worker_threads(threads):
+    with _AttemptClock(context.checkpoint_dir, code, state.commit) as clock, \
+            worker_threads(threads):
         outcome = dom.run_cell(cell, context)
-    wall = time.perf_counter() - t0
+    wall = clock.total
     if not isinstance(outcome, CellOutcome):
         raise InputError(f"{dom.name}.run_cell returned a {type(outcome).__name__}; it must "
                          "return a CellOutcome.")
@@ -142,7 +230,7 @@ def execute_cell(dom: Domain, cell: Cell, *, cache: str | None = None, device: s
     if clear:
         context.clear_checkpoints()
     provenance = {"per_cell": True, **state.to_dict(), "code": code,
-                  "reused": list(context.reused)}
+                  "reused": list(context.reused), "attempts": clock.attempts}
     return {"outcome": outcome, "wall_seconds": wall,
             "machine": {"cores": os.cpu_count(), "hostname": platform.node(),
                         "threads": threads, "device": device},

@@ -534,9 +534,9 @@ PRESETS = {
                   description="the paper's data: the online SAC experts' replay buffers"),
 }
 
-#: The table's columns: ``"<task> <learner>"``; the experts' own rows come last.
-TABLE_COLUMNS = tuple(f"{t} {c}" for c in ("IQL", "OHIO", "Observed State", "HRL-joint",
-                                           "HRL-reduced") for t in TASKS) + tuple(
+#: The table's columns: ``"<task> <learner>"``, grouped by task as the paper's Table 2;
+#: the experts' own columns come last.
+TABLE_COLUMNS = tuple(f"{t} {c}" for t in TASKS for c in COLUMNS) + tuple(
     f"{t} expert" for t in TASKS)
 #: The paper's Table 3 column of each of our learners.
 _TABLE3_COLUMN = {"OHIO": "OHIO", "Observed State": "Observed State",

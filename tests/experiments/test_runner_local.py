@@ -46,11 +46,13 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path):
 
 def test_an_interrupted_cell_resumes_from_its_checkpoint(tmp_path):
     cell = Cell("toy", "easy", "OHIO BC", "OHIO", "BC", 0, "quick",
-                {"die_at": 2, "marker": str(tmp_path / "die-once")})
+                {"die_at": 2, "marker": str(tmp_path / "die-once"), "sleep": 0.3})
     (tmp_path / "die-once").write_text("")
-    # The first run's process ends mid-cell (as a killed job would) ...
+    # The first run's process ends mid-cell (as a killed job would), after two steps of
+    # 0.3 s whose time its clock has written down every 0.05 s ...
     code = (f"import sys; sys.path.insert(0, {str(tmp_path.parent)!r}); "
             f"sys.path.insert(0, {__file__.rsplit('/', 1)[0]!r}); "
+            "import ohio_opt.experiments.runner as r; r.HEARTBEAT_SECONDS = 0.05; "
             "from toy_domain import DOMAIN; from ohio_opt.experiments import *; "
             f"run_cells([Cell.from_dict({cell.to_dict()!r})], store={str(tmp_path / 'results')!r},"
             f" cache={str(tmp_path / 'cache')!r}, progress=False, domains={{'toy': DOMAIN}})")
@@ -65,6 +67,29 @@ def test_an_interrupted_cell_resumes_from_its_checkpoint(tmp_path):
     rec = Store(tmp_path / "results").load(cell)
     assert rec is not None and rec.outcome.metrics["resumed_from"] == 2
     assert rec.outcome.budget["updates"] == 3
+    # ... and the record's wall time is both attempts', each listed.
+    first, last = rec.provenance["attempts"]
+    assert first["code"] == last["code"] == rec.provenance["code"]
+    assert first["seconds"] >= 0.3 and last["seconds"] >= 0.3
+    assert rec.wall_seconds == pytest.approx(first["seconds"] + last["seconds"], abs=1e-6)
+
+
+def test_the_wall_time_counts_only_the_attempts_with_the_cells_code(tmp_path):
+    from ohio_opt.experiments.runner import _AttemptClock
+
+    (tmp_path / "attempts.json").write_text(json.dumps([
+        {"code": "old", "commit": "a", "started": "x", "seconds": 100.0},
+        {"code": "new", "commit": "b", "started": "y", "seconds": 2.0}]))
+    with _AttemptClock(tmp_path, "new", "c", heartbeat=0.05) as clock:
+        pass
+    assert len(clock.attempts) == 3
+    assert 2.0 <= clock.total < 3.0  # the old code's attempt trained something else
+    assert len(json.loads((tmp_path / "attempts.json").read_text())) == 3
+    # An unreadable file is not an error: the attempt counts alone.
+    (tmp_path / "attempts.json").write_text("{not json")
+    with _AttemptClock(tmp_path, "new", "c") as clock:
+        pass
+    assert len(clock.attempts) == 1
 
 
 def test_bad_arguments_are_refused_before_any_work(tmp_path):
