@@ -337,7 +337,13 @@ class Domain(ABC):
     name; ``normalisation`` one line saying what 100 means; ``spread`` which standard
     deviation the table prints: ``"seeds"`` (over the seeds' mean scores) or
     ``"episodes"`` (over every evaluation episode of every seed); ``column_labels`` the
-    header a rendered table shows for a column where it differs from the label.
+    header a rendered table shows for a column where it differs from the label;
+    ``choices`` the presets' choices among named alternatives: a size's name and its valid
+    values, the first the default where a preset omits it (read with :meth:`choice`).
+    :meth:`preset` refuses a preset whose choice is not valid, so no cell listed or run
+    from it starts any work; a domain's ``run_cell`` that may be handed another preset's
+    context checks ``context.budget`` with :meth:`check_choices` (as
+    :class:`FamilyAlgorithmDomain` does).
     """
 
     name: str = ""
@@ -348,6 +354,24 @@ class Domain(ABC):
     normalisation: str = ""
     spread: str = "seeds"
     column_labels: Mapping[str, str] = {}
+    choices: Mapping[str, tuple[Any, ...]] = {}
+
+    def check_choices(self, sizes: Mapping[str, Any]) -> None:
+        """Refuse ``sizes`` (a preset's, or ``context.budget``) in which a size named in
+        :attr:`choices` is not one of its valid values, naming them."""
+        for key, valid in self.choices.items():
+            if key in sizes and sizes[key] not in valid:
+                raise InputError(f"{key} must be one of {', '.join(map(str, valid))}; got "
+                                 f"{sizes[key]!r} (the preset's {key!r}).")
+
+    def choice(self, sizes: Mapping[str, Any], key: str) -> Any:
+        """The choice ``key`` of ``sizes`` (a preset's, or ``context.budget``): its value,
+        checked, or the first valid one where ``sizes`` omits it."""
+        if key not in self.choices:
+            raise InputError(f"{self.name} declares no choice {key!r}; its choices are "
+                             f"{sorted(self.choices)}.")
+        self.check_choices({key: sizes[key]} if key in sizes else {})
+        return sizes.get(key, self.choices[key][0])
 
     def normalisation_of(self, preset: str) -> str:
         """What 100 means in the table of ``preset`` (default :attr:`normalisation`; a
@@ -402,12 +426,15 @@ class Domain(ABC):
 
     # ------------------------------------------------------------------ concrete helpers
     def preset(self, name: str) -> Preset:
-        """The preset ``name``, or an error listing the known ones."""
+        """The preset ``name``, its choices checked (:meth:`check_choices`), or an error
+        listing the known ones."""
         try:
-            return self.presets[name]
+            preset = self.presets[name]
         except KeyError:
             raise InputError(f"domain {self.name!r} has no preset {name!r}; choose from "
                              f"{sorted(self.presets)}.") from None
+        self.check_choices(preset.sizes)
+        return preset
 
     def cells(self, preset: str, rows: Sequence[str] | None = None,
               columns: Sequence[str] | None = None,
@@ -470,7 +497,8 @@ class FamilyAlgorithmDomain(Domain):
     a key of ``ohio_opt.rl.ALGORITHMS``; see :meth:`Domain.family_algorithm_grid`), and
     the columns in :attr:`single` are a behaviour policy's own score, one cell each.
     :meth:`run_cell` refuses a cell outside :attr:`~Domain.rows` × :attr:`~Domain.columns`
-    and hands the others to :meth:`run_behaviour` (a :attr:`single` column),
+    or a budget whose choices are not valid (:meth:`~Domain.check_choices`), before any
+    work, and hands the others to :meth:`run_behaviour` (a :attr:`single` column),
     :meth:`run_online` (an algorithm that ``trains_online``: SAC) or :meth:`run_offline`
     (one trained on a dataset), which a subclass implements.
     """
@@ -484,6 +512,7 @@ class FamilyAlgorithmDomain(Domain):
         if cell.dataset not in self.rows or cell.column not in self.columns:
             raise InputError(f"{self.name} has no cell ({cell.dataset!r}, {cell.column!r}); "
                              f"rows {list(self.rows)}, columns {list(self.columns)}.")
+        self.check_choices(context.budget)
         if cell.column in self.single:
             return self.run_behaviour(cell, context)
         from ohio_opt.rl import algorithm_class

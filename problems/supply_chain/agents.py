@@ -58,6 +58,7 @@ from .env import (
 
 __all__ = [
     "E2E_BOUNDS",
+    "E2E_PRODUCTIONS",
     "ENCODERS",
     "action_high",
     "e2e_agent",
@@ -179,6 +180,11 @@ class _FlooredProduction(EndToEndAgent):
         return action
 
 
+E2E_PRODUCTIONS = ("floor", "round")
+"""How an end-to-end agent's production is made whole (:func:`e2e_agent`): rounded down as
+the research code's deployment (default), or left to the environment's rounding (ours)."""
+
+
 def e2e_agent(learner: Any, config: SupplyChainConfig | str, bounds: str = "warehouse",
               production: str = "floor") -> EndToEndAgent:
     """A trained learner deployed end to end (deterministic actions, a Beta head's mean
@@ -194,7 +200,7 @@ def e2e_agent(learner: Any, config: SupplyChainConfig | str, bounds: str = "ware
         return _FlooredProduction(learner, action_low=np.zeros_like(high), action_high=high)
     if production == "round":
         return EndToEndAgent(learner, action_low=np.zeros_like(high), action_high=high)
-    raise InputError(f"production must be 'floor' or 'round', got {production!r}.")
+    raise InputError(f"production must be one of {E2E_PRODUCTIONS}, got {production!r}.")
 
 
 def ohio_agent(learner: Any, config: SupplyChainConfig | str, goal_low: Any, goal_high: Any

@@ -102,6 +102,7 @@ from ohio_opt.experiments.claims import (
 from ohio_opt.experiments.convergence import validation_interval
 from ohio_opt.problems.paper import TABLE5
 
+from .agents import E2E_BOUNDS, E2E_PRODUCTIONS, ENCODERS
 from .collect import behaviour_policy, collect, evaluate, relabel_dataset
 from .config import get_config
 from .controller import LPController
@@ -179,6 +180,11 @@ PRESETS = {
 }
 
 
+#: E2E BC's losses: the Beta head's negative log-likelihood (the research code's), or the
+#: squared error of its mean.
+E2E_BC_LOSSES = ("nll", "mse")
+
+
 class SupplyChainDomain(FamilyAlgorithmDomain):
     """Table 5 of the paper as a grid of cells (see the module docstring); the cells of a
     column run as ``FamilyAlgorithmDomain`` dispatches them."""
@@ -191,6 +197,11 @@ class SupplyChainDomain(FamilyAlgorithmDomain):
     normalisation = ("Normalised score 100 × return / MPC-Oracle's mean return on the same "
                      "evaluation demand paths (the research code's environment).")
     spread = "seeds"
+    #: The end-to-end baseline's options and the graph layer (module docstring), the
+    #: research code's first: ``agents.ENCODERS``, ``agents.E2E_BOUNDS``,
+    #: :data:`E2E_BC_LOSSES`, ``agents.E2E_PRODUCTIONS``.
+    choices = {"encoder": ENCODERS, "e2e_bounds": E2E_BOUNDS, "e2e_bc_loss": E2E_BC_LOSSES,
+               "e2e_production": E2E_PRODUCTIONS}
 
     # ------------------------------------------------------------------ one cell
     def _evaluation(self, cell: Cell, context: CellContext) -> tuple[str, Any, Any, Any]:
@@ -446,24 +457,11 @@ class SupplyChainDomain(FamilyAlgorithmDomain):
 
 
 def _options(budget: Any) -> tuple[str, str, str, str]:
-    """The budget's ``(encoder, e2e_bounds, e2e_bc_loss, e2e_production)``, the research
-    code's by default, checked."""
-    from . import agents as sca
-
-    encoder = str(budget.get("encoder", "edgeconv"))
-    bounds = str(budget.get("e2e_bounds", "warehouse"))
-    loss = str(budget.get("e2e_bc_loss", "nll"))
-    if encoder not in sca.ENCODERS:
-        raise InputError(f"the budget's encoder must be one of {sca.ENCODERS}, got {encoder!r}.")
-    if bounds not in sca.E2E_BOUNDS:
-        raise InputError(f"the budget's e2e_bounds must be one of {sca.E2E_BOUNDS}, got "
-                         f"{bounds!r}.")
-    if loss not in ("nll", "mse"):
-        raise InputError(f"the budget's e2e_bc_loss must be 'nll' or 'mse', got {loss!r}.")
-    production = str(budget.get("e2e_production", "floor"))
-    if production not in ("floor", "round"):
-        raise InputError("the budget's e2e_production must be 'floor' or 'round', got "
-                         f"{production!r}.")
+    """The budget's ``(encoder, e2e_bounds, e2e_bc_loss, e2e_production)``, checked
+    (:attr:`SupplyChainDomain.choices`; the research code's where the budget omits one)."""
+    encoder, bounds, loss, production = (
+        str(DOMAIN.choice(budget, k))
+        for k in ("encoder", "e2e_bounds", "e2e_bc_loss", "e2e_production"))
     return encoder, bounds, loss, production
 
 
@@ -511,8 +509,8 @@ def _make_offline(algo: str, family: str, name: str, variant: str, seed: int, wi
 
     from . import agents as sca
 
-    if bc_loss not in ("nll", "mse"):
-        raise InputError(f"bc_loss must be 'nll' or 'mse', got {bc_loss!r}.")
+    if bc_loss not in E2E_BC_LOSSES:
+        raise InputError(f"bc_loss must be one of {E2E_BC_LOSSES}, got {bc_loss!r}.")
     overrides = _offline_overrides(family, samples, clip, bc_loss)
     if algo not in overrides:
         raise InputError(f"unknown offline algorithm {algo!r}; choose "

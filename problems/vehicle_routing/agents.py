@@ -153,7 +153,7 @@ from ohio_opt.rl.utils import seeded_torch
 from .collect import SEED_STRIDE, controller_state, goal_fractions, node_features
 from .controller import GoalController
 from .env import N_FEATURES, VehicleRoutingEnv
-from .scenario import Scenario
+from .scenario import OHIO_CQLS, REWARDS, Scenario
 
 __all__ = [
     "ALGOS",
@@ -248,9 +248,6 @@ OURS_OHIO_CQL_OVERRIDES: dict[str, Any] = dict(
 made with; E2E (shares) CQL's too): a tanh-Gaussian on ``[-1, 1]`` (shares as ``2 s - 1``),
 min-Q weight 0.3, reward scale 0.01, and ``CQLConfig``'s entropy temperature (tuned from
 1), backup (no entropy term) and (no) gradient clipping."""
-OHIO_CQLS = ("research", "ours")
-"""Choices of the OHIO CQL (``AgentSettings.ohio_cql``): :data:`OHIO_CQL_OVERRIDES`, the
-default, or :data:`OURS_OHIO_CQL_OVERRIDES`."""
 E2E_SAC_OVERRIDES: dict[str, Any] = dict(
     head="softplus_scale_gaussian", discount=0.99, reward_scale=0.1,
     actor_learning_rate=1e-4, critic_learning_rate=4e-3, temperature=0.3,
@@ -454,11 +451,6 @@ def _support(support: Any) -> ActionSupport:
     if out is None:
         raise InputError("pass the learner (or its action_support) the dataset is built for.")
     return out
-
-
-REWARDS = ("step", "research")
-"""Transition rewards: the env's step profit ``pax(t) - reb(t)``, or the research code's
-``pax(t+1) - reb(t)`` (:func:`research_rewards`)."""
 
 
 def _rewards(traj: Any, reward: str) -> np.ndarray | None:

@@ -14,9 +14,9 @@ seed; its scores are the profits of the evaluation episodes (requests drawn from
 mean profit of the 6-step receding-horizon oracle ("MPC-Oracle (T = 6)", the paper's
 normaliser) on the same episodes.
 
-What a cell does (``VehicleRoutingDomain.run_cell``), once the budget's string choices
-(``train_step``, ``ohio_reward``, ``ohio_cql``: :func:`preset_choices`) are checked, in
-every cell before any work (and by ``grid`` when the cells are listed):
+What a cell does (``VehicleRoutingDomain.run_cell``), once the budget's choices
+(``train_step``, ``ohio_reward``, ``ohio_cql``: ``VehicleRoutingDomain.choices``) are
+checked, in every cell before any work (and when the preset is looked up):
 
 - Datasets (shared between cells through ``CellContext.shared``): the row's behaviour
   policy rolled out for the preset's ``dataset_episodes`` from ``DATA_SEED`` (the research
@@ -79,12 +79,10 @@ at 10,000) and ``paper`` (width 256, 200k updates, 3 seeds, 10 evaluation episod
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from ohio_opt.errors import InputError
 from ohio_opt.experiments import (
     Cell,
     CellContext,
@@ -109,7 +107,14 @@ from ohio_opt.problems.paper import TABLE4
 
 from .collect import collect, evaluate_policy, node_features, relabel_dataset
 from .policies import POLICIES
-from .scenario import CITIES, TRAIN_STEPS, load_scenario, train_step_minutes
+from .scenario import (
+    CITIES,
+    OHIO_CQLS,
+    REWARDS,
+    TRAIN_STEPS,
+    load_scenario,
+    train_step_minutes,
+)
 
 __all__ = ["ALGOS", "COLUMNS", "DOMAIN", "ROWS", "VehicleRoutingDomain"]
 
@@ -128,24 +133,6 @@ EVAL_SEED, DATA_SEED, VALIDATION_SEED = 100, 200, 300
 
 #: The ``AgentSettings`` choices a (family, algorithm)'s records state in their budget.
 _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {("OHIO", "CQL"): ("ohio_cql",)}
-
-
-def preset_choices() -> dict[str, tuple[str, ...]]:
-    """The budget's string choices and their valid values, the first the default where a
-    preset does not say: ``train_step`` (:data:`.scenario.TRAIN_STEPS`), ``ohio_reward``
-    (``agents.REWARDS``) and ``ohio_cql`` (``agents.OHIO_CQLS``)."""
-    from .agents import OHIO_CQLS, REWARDS
-
-    return {"train_step": TRAIN_STEPS, "ohio_reward": REWARDS, "ohio_cql": OHIO_CQLS}
-
-
-def check_choices(budget: Mapping[str, Any]) -> None:
-    """Refuse a budget (a preset's sizes, ``context.budget``) whose string choice
-    (:func:`preset_choices`) is not one of its valid values, naming them."""
-    for key, valid in preset_choices().items():
-        if key in budget and budget[key] not in valid:
-            raise InputError(f"{key} must be one of {', '.join(valid)}; got "
-                             f"{budget[key]!r} (the preset's {key!r}).")
 
 
 def _sizes(**over: Any) -> dict[str, Any]:
@@ -209,17 +196,11 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
     normalisation = ("Normalised score 100 × profit / the 6-step receding-horizon oracle's "
                      "mean profit on the same evaluation episodes (MPC-Oracle T = 6).")
     spread = "seeds"
+    #: :data:`.scenario.TRAIN_STEPS`, :data:`.scenario.REWARDS` (the OHIO datasets'),
+    #: :data:`.scenario.OHIO_CQLS`; the first of each is the default.
+    choices = {"train_step": TRAIN_STEPS, "ohio_reward": REWARDS, "ohio_cql": OHIO_CQLS}
 
     # ------------------------------------------------------------------ one cell
-    def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
-        check_choices(preset.sizes)
-        return super().grid(preset, seeds)
-
-    def run_cell(self, cell: Cell, context: CellContext) -> CellOutcome:
-        # Before any work (datasets, relabelling), whatever the cell's family.
-        check_choices(context.budget)
-        return super().run_cell(cell, context)
-
     def _reference(self, cell: Cell, context: CellContext
                    ) -> tuple[str, str, Any, int, float]:
         """The row's city, behaviour policy and scenario, the evaluation episodes and the
@@ -284,7 +265,7 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         # An online learner counts episodes (its own budget entry), not updates.
         steps = 1 if algorithm_class(algo).trains_online else int(b[f"{algo.lower()}_updates"])
         return AgentSettings(steps=steps, hidden=int(b["width"]), device=context.device,
-                             ohio_cql=str(b.get("ohio_cql", "research")))
+                             ohio_cql=self.choice(b, "ohio_cql"))
 
     def _offline(self, cell: Cell, context: CellContext, city: str, policy: str
                  ) -> tuple[list[float], dict[str, Any], dict[str, Any]]:
@@ -296,7 +277,7 @@ class VehicleRoutingDomain(FamilyAlgorithmDomain):
         sc = load_scenario(city)
         settings = self._settings(context, algo)
         learner = make_learner(kind, algo, sc, cell.seed, settings)
-        ohio_reward = str(b.get("ohio_reward", "step"))
+        ohio_reward = self.choice(b, "ohio_reward")
         data = family_dataset(kind, traj, high, sc, learner, ohio_reward=ohio_reward)
         steps = settings.steps_for(algo)
         n_val = int(b["validation_episodes"])

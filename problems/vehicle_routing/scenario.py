@@ -384,6 +384,14 @@ def _aggregate(data: dict[str, Any], settings: CitySettings, source: str) -> Sce
 #: its SAC trains at its 3-minute default; its tests run NYC at 4).
 TRAIN_STEPS = ("evaluation", "research")
 RESEARCH_TRAIN_STEP_MINUTES = 3
+#: OHIO datasets' transition rewards (``agents.ohio_dataset``'s ``reward``, the presets'
+#: ``ohio_reward``): the env's step profit ``pax(t) - reb(t)``, or the research code's
+#: ``pax(t+1) - reb(t)`` (``agents.research_rewards``).
+REWARDS = ("step", "research")
+#: Choices of the OHIO CQL (``agents.AgentSettings.ohio_cql``, the presets' ``ohio_cql``):
+#: the research code's (``agents.OHIO_CQL_OVERRIDES``), the default, or ours
+#: (``agents.OURS_OHIO_CQL_OVERRIDES``).
+OHIO_CQLS = ("research", "ours")
 
 
 def train_step_minutes(city: str | CitySettings, budget: Mapping[str, Any]) -> int:

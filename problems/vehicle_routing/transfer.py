@@ -41,7 +41,7 @@ A cell's options override the preset's sizes of the same name (``online_episodes
 builds such cells (the repository's vehicle-routing example uses it for ``--transfer``), and
 they are stored apart from the preset's own.
 
-The OHIO CQL pretrained is the preset's ``ohio_cql`` (``agents.OHIO_CQLS``):
+The OHIO CQL pretrained is the preset's ``ohio_cql`` (``scenario.OHIO_CQLS``):
 ``"research"`` (the default, the ``paper`` and ``reduced-research`` presets'), the research
 code's OHIO CQL (``agents.OHIO_CQL_OVERRIDES``, a Dirichlet over stations), or ``"ours"``
 (the ``quick`` and ``reduced`` presets', whose records were made with it: a tanh-Gaussian);
@@ -83,7 +83,7 @@ from ohio_opt.experiments.convergence import validation_interval
 
 from .collect import SEED_STRIDE, collect, evaluate_policy, relabel_dataset
 from .policies import POLICIES
-from .scenario import CITIES, load_scenario, train_step_minutes
+from .scenario import CITIES, OHIO_CQLS, load_scenario, train_step_minutes
 
 __all__ = ["COLUMNS", "DOMAIN", "SOURCE", "TARGET", "TransferDomain"]
 
@@ -139,6 +139,8 @@ class TransferDomain(Domain):
                      "receding-horizon oracle's mean profit on the same evaluation episodes; "
                      f"agents pretrained offline (OHIO CQL) on {SOURCE}.")
     spread = "seeds"
+    #: The OHIO CQL pretrained (:data:`.scenario.OHIO_CQLS`, the research code's first).
+    choices = {"ohio_cql": OHIO_CQLS}
 
     def grid(self, preset: Preset, seeds: Sequence[int]) -> list[Cell]:
         out = []
@@ -200,7 +202,7 @@ class TransferDomain(Domain):
         from .agents import AgentSettings, agent_returns, make_learner, ohio_dataset
 
         n_val, every = b["validation_episodes"], validation_interval(b["cql_updates"])
-        choice = _ohio_cql(context)
+        choice = self.choice(context.budget, "ohio_cql")
         key = ("cql", SOURCE, cell.dataset, cell.seed, b["width"], b["cql_updates"],
                b["dataset_episodes"], train_step_minutes(SOURCE, context.budget), "validation",
                n_val, every, VALIDATION_SEED, *(() if choice == "ours" else (choice,)))
@@ -253,7 +255,7 @@ class TransferDomain(Domain):
         episodes = b["eval_episodes"]
         before = agent_returns("OHIO", sac, TARGET, episodes, EVAL_SEED)
         used = {"family": "OHIO", "batch_size": settings.batch_size,
-                "ohio_cql": _ohio_cql(context)}
+                "ohio_cql": self.choice(context.budget, "ohio_cql")}
         if cell.column == "zero-shot":
             return [float(v) for v in before], {"pretrain_seconds": pretrain_seconds,
                                                 "validation_curve": cql.validation_curve}, {
@@ -336,16 +338,6 @@ class TransferDomain(Domain):
                   "(every point of the fine-tuning curve)", throughout)]
         return [check(name, rule, table, self.paper_table, fixed=("behaviour",))
                 for name, rule in rules]
-
-
-def _ohio_cql(context: CellContext) -> str:
-    """The preset's OHIO CQL (``agents.OHIO_CQLS``; absent: ``"research"``, the default)."""
-    from .agents import OHIO_CQLS
-
-    choice = str(context.budget.get("ohio_cql", "research"))
-    if choice not in OHIO_CQLS:
-        raise InputError(f"ohio_cql must be one of {', '.join(OHIO_CQLS)}; got {choice!r}.")
-    return choice
 
 
 def _budget(cell: Cell, context: CellContext) -> dict[str, int]:

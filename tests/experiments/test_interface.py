@@ -279,9 +279,16 @@ def test_family_algorithm_grid_reads_the_columns():
         Unnamed().family_algorithm_grid(Unnamed.presets["quick"], (0,))
 
 
-def test_a_family_algorithm_domain_dispatches_cells_by_column_and_algorithm():
+def test_a_family_algorithm_domain_dispatches_cells_by_column_and_algorithm(tmp_path):
     from ohio_opt.errors import InputError
-    from ohio_opt.experiments import Cell, CellOutcome, FamilyAlgorithmDomain, Options, Preset
+    from ohio_opt.experiments import (
+        Cell,
+        CellContext,
+        CellOutcome,
+        FamilyAlgorithmDomain,
+        Options,
+        Preset,
+    )
 
     class Table(FamilyAlgorithmDomain):
         name = "family_demo"
@@ -304,10 +311,12 @@ def test_a_family_algorithm_domain_dispatches_cells_by_column_and_algorithm():
         ("behaviour", "behaviour", "behaviour", 0), ("OHIO IQL", "OHIO", "IQL", 0),
         ("OHIO IQL", "OHIO", "IQL", 1), ("E2E (shares) SAC", "E2E (shares)", "SAC", 0),
         ("E2E (shares) SAC", "E2E (shares)", "SAC", 1)]
-    assert [dom.run_cell(c, None).scores for c in cells[:4]] == [[1.0], [3.0], [3.0], [2.0]]
+    quick = dom.preset("quick")
+    assert [dom.run_cell(c, CellContext(c, quick, root=tmp_path)).scores
+            for c in cells[:4]] == [[1.0], [3.0], [3.0], [2.0]]
     stray = Cell("family_demo", "B", "OHIO IQL", "OHIO", "IQL", 0, "quick", Options({}))
     with pytest.raises(InputError, match=r"family_demo has no cell \('B', 'OHIO IQL'\)"):
-        dom.run_cell(stray, None)
+        dom.run_cell(stray, CellContext(stray, quick, root=tmp_path))
 
     class Incomplete(FamilyAlgorithmDomain):
         name = "family_incomplete"
@@ -317,3 +326,49 @@ def test_a_family_algorithm_domain_dispatches_cells_by_column_and_algorithm():
 
     with pytest.raises(TypeError, match="run_offline"):
         Incomplete()
+
+
+def test_a_domains_declared_choices_are_checked_before_any_work(tmp_path):
+    from ohio_opt.errors import InputError
+    from ohio_opt.experiments import CellContext, CellOutcome, FamilyAlgorithmDomain, Preset
+
+    ran = []
+
+    class Table(FamilyAlgorithmDomain):
+        name = "choices_demo"
+        rows = ("A",)
+        columns = ("OHIO BC",)
+        choices = {"loss": ("nll", "mse"), "layer": ("edge", "node")}
+        presets = {"quick": Preset("quick", {"loss": "mse"}, seeds=(0,)),
+                   "bad": Preset("bad", {"loss": "l1"}, seeds=(0,))}
+
+        def run_behaviour(self, cell, context):
+            raise AssertionError("no behaviour column")
+
+        def run_online(self, cell, context):
+            raise AssertionError("no online column")
+
+        def run_offline(self, cell, context):
+            ran.append(cell)
+            return CellOutcome(scores=[self.choice(context.budget, "loss") == "mse",
+                                       self.choice(context.budget, "layer") == "edge"])
+
+    dom = Table()
+    # The first valid value is the default where the preset omits the choice.
+    assert dom.choice({}, "layer") == "edge" and dom.choice({"layer": "node"}, "layer") == "node"
+    with pytest.raises(InputError, match="declares no choice 'width'"):
+        dom.choice({}, "width")
+    message = r"loss must be one of nll, mse; got 'l1' \(the preset's 'loss'\)"
+    # Looking the preset up refuses it: no cell is listed from it, nor run by the runner.
+    with pytest.raises(InputError, match=message):
+        dom.preset("bad")
+    with pytest.raises(InputError, match=message):
+        dom.cells("bad")
+    cell = dom.cells("quick")[0]
+    out = dom.run_cell(cell, CellContext(cell, dom.preset("quick"), root=tmp_path))
+    assert list(out.scores) == [1.0, 1.0]
+    # A context of a preset the domain does not list is checked by run_cell itself.
+    stray = Preset("stray", {"layer": "graph"}, seeds=(0,))
+    with pytest.raises(InputError, match="layer must be one of edge, node; got 'graph'"):
+        dom.run_cell(cell, CellContext(cell, stray, root=tmp_path))
+    assert len(ran) == 1

@@ -177,5 +177,5 @@ def test_the_stored_table_sits_under_the_preset_that_states_its_choices():
     for rec in Store(root).records("supply_chain", "wide"):
         assert [rec.outcome.budget[k] for k in choices[:3]] == ["edgeconv", "warehouse", "nll"]
         assert rec.outcome.budget.get("e2e_production", "floor") == "floor"
-    with pytest.raises(InputError, match="e2e_production must be 'floor' or 'round'"):
+    with pytest.raises(InputError, match="e2e_production must be one of floor, round; got 'ceil'"):
         scx._options({"e2e_production": "ceil"})

@@ -181,8 +181,9 @@ def test_a_bad_choice_is_refused_in_every_cell_before_any_work(key, valid, monke
     d = vrx.DOMAIN
     bad = Preset("bad", {**d.preset("quick").sizes, key: "paper"}, seeds=(0,))
     message = f"{key} must be one of {valid}; got 'paper'"
+    monkeypatch.setitem(d.presets, "bad", bad)
     with pytest.raises(InputError, match=message):
-        d.grid(bad, (0,))
+        d.cells("bad")
     # Nothing is collected, relabelled or evaluated first, whichever the cell's family.
     def no_work(*args, **kwargs):
         raise AssertionError("work done before the budget was checked")
