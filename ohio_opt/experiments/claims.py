@@ -19,7 +19,7 @@ larger than ``SPREAD_SE`` (2) standard errors of the difference
 - **does not hold** when the point estimates go against the claim beyond the spread,
   with the same conditions on the cells;
 - **undetermined** otherwise, with the reasons (fewer than 3 seeds, cells not converged
-  or with no convergence record, the difference within the seeds' spread) and the way
+  or whose convergence is unknown, the difference within the seeds' spread) and the way
   the point estimates lean (``Verdict.lean``). One seed has no spread at all: its
   standard error is infinite, so a one-seed comparison is always undetermined.
 
@@ -351,7 +351,7 @@ def _soundness(figs: Sequence[Figure]) -> list[str]:
     if any(f.converged is False for f in figs):
         reasons.append("cells not converged")
     elif any(f.converged is None for f in figs):
-        reasons.append("convergence not recorded")
+        reasons.append("convergence unknown")
     return reasons
 
 

@@ -16,7 +16,13 @@ learners and episodes for online SAC. :func:`assess` reads it:
 - converged when the tail's mean lies within the margin of the best score, does not
   exceed the best score before the tail by more than the margin (still rising), and the
   tail has no significant upward trend (least-squares slope, one-sided p below
-  :data:`TREND_P`, rising by more than half the margin over the tail).
+  :data:`TREND_P`, rising by more than half the margin over the tail);
+- but where the margin reaches the curve's whole range, the tail could never lie outside
+  it, so that test cannot fail: such a curve is converged only when it is **flat** on
+  the score's scale (``scale``, the normaliser's reference minus its random score: its
+  range at most :data:`FLAT_FRACTION` of it, whatever its noise), and otherwise unknown
+  (``None``, too noisy to judge: a collapse or a climb would hide in the noise) unless
+  the trend test already found it rising. Without a scale only a constant curve is flat.
 
 The validation episodes of one curve are the same at every point (fixed seeds), so the
 point-to-point noise is the policy's own fluctuation during training, not episode
@@ -36,6 +42,7 @@ from ohio_opt.errors import InputError
 
 __all__ = [
     "Convergence",
+    "FLAT_FRACTION",
     "MARGIN_FRACTION",
     "MIN_POINTS",
     "NOISE_MULTIPLE",
@@ -60,6 +67,9 @@ MARGIN_FRACTION = 0.10
 NOISE_MULTIPLE = 4.0
 #: One-sided significance of an upward least-squares slope over the tail.
 TREND_P = 0.05
+#: A curve whose range is at most this fraction of the score's scale (5 points of a
+#: normalised score) is flat, hence converged, however noisy.
+FLAT_FRACTION = 0.05
 #: Validation points per curve the domains aim for (plus the untrained point):
 #: :func:`validation_interval` turns a budget into the interval between two.
 VALIDATION_POINTS = 8
@@ -125,12 +135,17 @@ def _slope_p(steps: np.ndarray, scores: np.ndarray) -> tuple[float, float]:
     return slope, float(stats.t.sf(t, dof))
 
 
-def assess(curve: Any) -> Convergence:
+def assess(curve: Any, scale: float | None = None) -> Convergence:
     """Whether the learner behind ``curve`` (``[step, score]`` pairs) had converged.
 
-    See the module docstring for the rule. ``None`` or an empty curve gives
-    ``converged=None`` (unknown), as does one of fewer than :data:`MIN_POINTS` points.
+    See the module docstring for the rule; ``scale`` is the size of the score's unit of
+    100 (the normaliser's reference minus its random score, raw units; None when the
+    scores are not normalised). ``None`` or an empty curve gives ``converged=None``
+    (unknown), as does one of fewer than :data:`MIN_POINTS` points.
     """
+    if scale is not None and not (math.isfinite(scale) and scale != 0):
+        raise InputError(f"scale must be a finite non-zero number (reference minus random); "
+                         f"got {scale!r}.")
     if curve is None:
         return Convergence(None, "no validation curve")
     arr = _as_curve(curve)
@@ -159,6 +174,14 @@ def assess(curve: Any) -> Convergence:
         if slope > 0 and p < TREND_P and rise > margin / 2:
             return Convergence(False, f"still rising: {span} trend up by {rise:.4g} "
                                       f"(one-sided p = {p:.3g}); margin {margin:.4g}", margin)
+    if margin >= spread:  # the level tests below cannot fail on this curve
+        if spread == 0.0 or (scale is not None and spread <= FLAT_FRACTION * abs(scale)):
+            return Convergence(True, f"flat: the whole curve spans {spread:.4g}, at most "
+                                     f"{FLAT_FRACTION:.0%} of the score's scale", margin)
+        return Convergence(None, f"too noisy to judge: {NOISE_MULTIPLE:g} times the "
+                                 f"point-to-point noise ({noise:.4g}) spans the curve's "
+                                 f"whole range ({spread:.4g}), so no fall or plateau could "
+                                 "show; more validation episodes would tell", margin)
     if tail_mean < best - margin:
         if best_i >= n - k:  # the best is in the tail itself: it has not settled
             return Convergence(False, f"unsettled: {span} average {tail_mean:.4g}, "

@@ -14,6 +14,7 @@ import datetime as _dt
 import hashlib
 import json
 import logging
+import math
 import os
 import pickle
 import platform
@@ -86,8 +87,11 @@ class CellOutcome:
     the evaluation ones) before and during training, in the same raw units as ``scores``;
     steps are gradient updates for offline learners and episodes for online SAC (see
     :mod:`ohio_opt.experiments.convergence`). ``converged`` is
-    :func:`~ohio_opt.experiments.convergence.assess` of that curve unless given: None
-    when the curve is missing or too short (unknown) and for cells that train nothing.
+    :func:`~ohio_opt.experiments.convergence.assess` of that curve on the score's scale
+    (:attr:`score_scale`) unless given: None when the curve is missing, too short or too
+    noisy to judge (unknown) and for cells that train nothing. A stored record's verdict
+    is assessed again when it is read (with the rule of the code that reads it), unless
+    the domain gave it.
     """
 
     scores: npt.ArrayLike
@@ -108,7 +112,8 @@ class CellOutcome:
         if self.validation_curve is not None:
             from .convergence import assess
 
-            verdict = assess(self.validation_curve)  # refuses what is not [step, score]s
+            # Refuses what is not [step, score]s.
+            verdict = assess(self.validation_curve, self.score_scale)
             pairs = np.asarray(self.validation_curve, dtype=float).reshape(-1, 2)
             self.validation_curve = [[int(s), float(v)] for s, v in pairs]
             if self.converged is None:
@@ -125,6 +130,15 @@ class CellOutcome:
                 setattr(self, name, float(value))
 
     @property
+    def score_scale(self) -> float | None:
+        """Raw score units per 100 normalised points (``reference - random``; random 0
+        when not given), or None without a reference or where it equals the random."""
+        if self.reference is None:
+            return None
+        scale = float(self.reference) - (0.0 if self.random is None else float(self.random))
+        return scale if math.isfinite(scale) and scale != 0 else None
+
+    @property
     def convergence(self) -> Convergence:
         """``converged`` with its reason (for verdicts that cite it): the
         :func:`~ohio_opt.experiments.convergence.assess` of the validation curve, or why
@@ -132,7 +146,7 @@ class CellOutcome:
         from .convergence import Convergence, assess
 
         if self.validation_curve is not None:
-            verdict = assess(self.validation_curve)
+            verdict = assess(self.validation_curve, self.score_scale)
             if verdict.converged == self.converged:
                 return verdict
             return Convergence(self.converged, "given by the domain", verdict.margin)

@@ -159,6 +159,8 @@ class CellRecord:
             "learner": self.outcome.learner,
             "validation_curve": self.outcome.validation_curve,
             "converged": self.outcome.converged,
+            **({"converged_given": True}
+               if self.outcome.convergence.reason == "given by the domain" else {}),
             "wall_seconds": float(self.wall_seconds),
             **self.info,
         }
@@ -171,7 +173,7 @@ class CellRecord:
                                f"{fmt!r}.")
         known = {"format", "id", "cell", "scores", "mean", "std", "episodes", "reference",
                  "random", "violations", "violations_mean", "metrics", "budget", "wall_seconds",
-                 "learner", "validation_curve", "converged"}
+                 "learner", "validation_curve", "converged", "converged_given"}
         missing = [k for k in ("cell", "scores") if k not in data]
         if missing:
             raise DatasetError(f"{source} lacks {missing}; it is not a complete cell result. "
@@ -182,7 +184,11 @@ class CellRecord:
                                   metrics=dict(data.get("metrics") or {}),
                                   budget=dict(data.get("budget") or {}),
                                   validation_curve=data.get("validation_curve"),
-                                  converged=data.get("converged"), learner=data.get("learner"))
+                                  # Assessed again from the curve unless the domain gave it.
+                                  converged=(data.get("converged")
+                                             if data.get("converged_given")
+                                             or not data.get("validation_curve") else None),
+                                  learner=data.get("learner"))
             cell = Cell.from_dict(data["cell"])
         except (InputError, TypeError, ValueError) as err:
             raise DatasetError(f"{source} is not a valid cell result ({err}); delete the file "

@@ -4,8 +4,9 @@ An entry of one seed prints as ``81.2 (1 seed)`` (a domain whose spread is over 
 seeds' means has none to show; one whose spread is over episodes prints
 ``81.2 ± 3.0 (1 seed)``), never ``± 0.0``. An entry one of whose records says its learner
 did not converge (``outcome.converged`` False) is marked ``†``; the line under the table
-counts the entries with no convergence record. The claims print their three-valued
-verdict (:mod:`.claims`) on ours and on the paper's numbers.
+counts the entries whose convergence is unknown (no validation curve, or one too short or
+too noisy to judge). The claims print their three-valued verdict (:mod:`.claims`) on ours
+and on the paper's numbers.
 """
 
 from __future__ import annotations
@@ -191,11 +192,14 @@ def render_markdown(table: ResultTable, digits: int = 1) -> str:
     lines += ["", table.budget_line()]
     lines += table.notes
     entries = list(table.entries.values())
-    unknown = sum(1 for e in entries if e.converged is None)
+    # Entries of fixed policies (every record says no learner is trained) need no verdict.
+    unknown = sum(1 for e in entries if e.converged is None
+                  and not all(r.outcome.learner is False for r in e.records))
     if any(e.converged is False for e in entries):
         lines.append("† a seed's learner did not converge (its record's validation curve).")
     if unknown:
-        lines.append(f"{unknown} of the {len(entries)} entries have no convergence record.")
+        lines.append(f"{unknown} of the {len(entries)} entries have no convergence verdict (no "
+                     "validation curve, or one too short or too noisy to judge).")
     if table.claims:
         lines += ["", "Claims (three-valued: a claim holds only on converged cells of at least "
                   "3 seeds with the difference beyond their spread; ours, then the paper's "

@@ -59,7 +59,7 @@ def test_a_comparison_holds_only_on_converged_cells_of_three_seeds_beyond_the_sp
     assert one.reasons == ("1 seed, fewer than 3",)
     assert above(fig(90, seeds=2), fig(10)).reasons == ("2 seeds, fewer than 3",)
     unknown = above(fig(90, converged=None), fig(10))
-    assert unknown.outcome == UNDETERMINED and unknown.reasons == ("convergence not recorded",)
+    assert unknown.outcome == UNDETERMINED and unknown.reasons == ("convergence unknown",)
     assert above(fig(10, converged=False), fig(90)).reasons == ("cells not converged",)
     # The paper's numbers: exact and converged, decided by the point estimates.
     assert above(Figure("a", 80.0), Figure("b", 79.9)).outcome == HOLDS
@@ -135,7 +135,7 @@ def test_robosuite_door_damping_as_stored_is_not_a_hold():
                              "IQL collapses"]
     # OHIO fell from 107.8 to 51.0: it did not keep its level.
     assert damping.verdict == UNDETERMINED and damping.lean is False
-    assert damping.reasons == ("convergence not recorded",)
+    assert damping.reasons == ("convergence unknown",)
     assert damping.paper_verdict == HOLDS
     # Were the cells converged, the drop is beyond the seeds' spread: it does not hold.
     assert by_name(with_convergence(table))[damping.claim.split(" (")[0]].verdict == FAILS
@@ -263,7 +263,7 @@ def test_unconverged_cells_are_marked(tmp_path):
     md = render_markdown(table)
     assert "| easy | 100.0 ± 0.0 (98.0 ± 2.0) | 100.0 ± 0.0 † (90.0 ± 5.0) |" in md
     assert "† a seed's learner did not converge" in md
-    assert "no convergence record" not in md
+    assert "no convergence verdict" not in md
     assert "cells not converged" in md
 
 

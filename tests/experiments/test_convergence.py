@@ -29,10 +29,28 @@ def test_a_plateau_is_converged():
     assert got.converged is True and "within" in got.reason
 
 
-def test_a_flat_noisy_curve_is_converged():
-    # Converged before the first validation: the curve is noise around one level.
-    got = assess(_curve([50.2, 49.1, 50.8, 49.7, 50.5, 49.4, 50.1, 50.9, 49.6]))
-    assert got.converged is True
+def test_a_flat_noisy_curve_is_converged_on_the_scores_scale():
+    # Converged before the first validation: the curve is noise around one level, 1.8
+    # points wide on a normalised scale of 100.
+    flat = _curve([50.2, 49.1, 50.8, 49.7, 50.5, 49.4, 50.1, 50.9, 49.6])
+    got = assess(flat, scale=100.0)
+    assert got.converged is True and "flat" in got.reason
+    # Without a scale its noise spans its range: nothing could show in it.
+    assert assess(flat).converged is None and "too noisy" in assess(flat).reason
+    with pytest.raises(InputError, match="scale"):
+        assess(flat, scale=0.0)
+
+
+def test_a_collapse_inside_the_noise_is_not_called_converged():
+    # A supply-chain OHIO BC curve (raw returns; 100 points are 13,282): level to 5,000
+    # updates, then swings of thousands. Its noise estimate spans the whole range, so the
+    # plateau test could not fail on it: unknown, not converged.
+    curve = _curve([79, 57, 235, -340, -6179, -3381, -7910, -431], every=2500)
+    got = assess(curve, scale=13282.0)
+    assert got.converged is None and "too noisy to judge" in got.reason
+    assert got.margin is not None and got.margin >= 235 + 7910
+    out = CellOutcome(scores=[-2567.6], reference=13282.0, validation_curve=curve)
+    assert out.score_scale == 13282.0 and out.converged is None
 
 
 def test_a_rising_curve_is_not_converged():
@@ -74,8 +92,9 @@ def test_the_plateau_test_rarely_calls_noise_unconverged():
     # A policy that converged before the first point: its curve is noise. The margin's
     # noise term keeps false alarms rare.
     rng = np.random.default_rng(1)
-    verdicts = [assess(_curve(rng.normal(0, 1, 9))).converged for _ in range(400)]
-    assert np.mean(verdicts) > 0.85
+    verdicts = [assess(_curve(rng.normal(0, 1, 9)), scale=100.0).converged
+                for _ in range(400)]
+    assert np.mean([v is True for v in verdicts]) > 0.85
 
 
 def test_validation_interval_gives_the_points_asked_for():
@@ -104,6 +123,28 @@ def test_the_outcome_fills_converged_from_its_curve_and_the_store_keeps_both(tmp
     assert back.outcome.validation_curve == curve and back.outcome.converged is True
     assert back.outcome.learner is True
     assert "validation_curve" not in back.info
+
+
+def test_a_stored_verdict_is_assessed_again_unless_the_domain_gave_it(tmp_path):
+    cell = Cell("toy", "A", "OHIO BC", "OHIO", "BC", 0, "quick", Options({}))
+    noisy = _curve([79, 57, 235, -340, -6179, -3381, -7910, -431])
+    store = Store(tmp_path)
+    # A record written under an older rule that called the noisy curve converged ...
+    path = store.save(cell, CellOutcome(scores=[1.0], reference=13282.0,
+                                        validation_curve=noisy), 1.0)
+    data = json.loads(path.read_text())
+    assert data["converged"] is None and "converged_given" not in data
+    data["converged"] = True
+    path.write_text(json.dumps(data))
+    # ... reads back with today's verdict,
+    assert store.load(cell).outcome.converged is None
+    # while a verdict the domain gave is kept, and said to be given.
+    given = CellOutcome(scores=[1.0], reference=13282.0, validation_curve=noisy,
+                        converged=False)
+    data = json.loads(store.save(cell, given, 1.0).read_text())
+    assert data["converged"] is False and data["converged_given"] is True
+    back = store.load(cell).outcome
+    assert back.converged is False and back.convergence.reason == "given by the domain"
 
 
 def test_a_record_without_a_curve_reads_back_as_unknown(tmp_path):
@@ -146,7 +187,7 @@ def test_a_quick_vehicle_routing_cell_validates_on_episodes_disjoint_from_evalua
     every = validation_interval(b["bc_updates"])
     assert steps == [*range(0, b["bc_updates"], every), b["bc_updates"]]
     assert len(steps) >= MIN_POINTS and out.learner is True
-    assert out.converged == assess(out.validation_curve).converged
+    assert out.converged == assess(out.validation_curve, out.score_scale).converged
     assert out.converged is not None
     # Every validation ran on the validation stream, the one evaluation on the evaluation
     # stream; their episodes (seed * SEED_STRIDE + i) never meet.

@@ -202,10 +202,10 @@ def test_table_from_store_beside_the_paper(tmp_path):
     assert "| dataset | OHIO BC | E2E BC |" in md
     assert f"| easy | {entry.text()} (98.0 ± 2.0) |" in md
     assert "Budget `quick`: updates 3, episodes 4, width 8, seeds 0, 1." in md
-    # Two seeds and no convergence record: undetermined, leaning the way the means go;
+    # Two seeds and no convergence verdict: undetermined, leaning the way the means go;
     # the paper's own numbers (98.0 vs 90.0) bear it out.
     assert ("- OHIO beats E2E on easy: **undetermined** (2 seeds, fewer than 3; convergence "
-            "not recorded; the point estimates lean to holds) — OHIO BC ") in md
+            "unknown; the point estimates lean to holds) — OHIO BC ") in md
     assert md.rstrip().endswith("; paper: holds")
     js = json.loads(render_json(table))
     assert {(e["row"], e["column"]) for e in js["entries"]} == {

@@ -119,7 +119,7 @@ def test_claims_on_the_stored_paper_table():
         all(mean[r, "numerical (learned)"] > mean[r, "analytic (learned)"]
             for r in ("E2E-10C", "E2E-10S"))]
     assert {c.verdict for c in checks} == {"undetermined"}
-    assert all("convergence not recorded" in c.reasons for c in checks)
+    assert all("convergence unknown" in c.reasons for c in checks)
     assert [c.paper_verdict for c in checks] == ["holds"] * 4
     assert (f"HR Observed State {mean['HR', 'Observed State']:.1f} vs {FAILS_BELOW:g}; "
             f"E2E Observed State {mean['E2E', 'Observed State']:.1f} vs {FAILS_BELOW:g}"

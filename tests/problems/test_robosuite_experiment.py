@@ -147,7 +147,7 @@ def test_claims_read_the_table(tmp_path):
             value = {"Door OHIO": 67.0, "Door HRL-joint": 62.0}[cell.column]
         store.save(cell, CellOutcome(scores=[value, value], reference=100.0), 1.0)
     checks = ex.robosuite_claims(build_table(ex.DOMAIN, store, "quick"))
-    # The quick preset's seeds and no convergence record: every verdict is undetermined;
+    # The quick preset's seeds and no convergence verdict: every verdict is undetermined;
     # the point estimates lean as below, and every claim holds on the paper's numbers.
     assert {c.verdict for c in checks} == {"undetermined"}
     assert {c.paper_verdict for c in checks} == {"holds"}
