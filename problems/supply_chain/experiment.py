@@ -57,7 +57,9 @@ Presets: ``quick`` (CI: seconds per cell), ``reduced`` (width 32, the sizes of t
 defaults), ``wide`` (width 256 for BC and IQL at the updates that fit a shared two-core
 machine: 3,000 BC and 1,000 IQL updates, one seed; CQL and SAC at width 32), ``curves``
 (the learning curves that pick a budget: width 256, BC and IQL 20,000 updates, CQL 5,000
-with 10 sampled actions, validated every 2,500, one seed) and ``paper`` (the research
+with 10 sampled actions, validated every 2,500, one seed), ``budget`` (3 seeds at the
+budgets where those curves flatten on 1W3S-MPC: BC 5,000 updates, IQL 12,500, width 256;
+CQL and SAC at the reduced sizes) and ``paper`` (the research
 code's sizes: width 256, 20,000 transitions, 500,000 updates, SAC 500,000 environment
 steps; for a GPU, ``--device cuda``). ``wide-ours`` is ``wide`` with our first choices
 (MPNN, store bounds, MSE for E2E BC, the environment's rounding of the production, no
@@ -169,6 +171,13 @@ PRESETS = {
                      description="learning curves at the research code's width 256: BC / IQL "
                                  "20k updates, CQL 5k, one seed (the budget is where the "
                                  "validation curve flattens)"),
+    "budget": Preset("budget", _sizes(bc_width=256, iql_width=256, bc_updates=5_000,
+                                      iql_updates=12_500, validation_every=2_500,
+                                      eval_episodes=10),
+                     seeds=(0, 1, 2),
+                     description="3 seeds at the budgets where the width-256 curves flatten "
+                                 "on 1W3S-MPC: BC 5,000 updates (flat from 2,500), IQL "
+                                 "12,500; CQL and SAC at the reduced sizes (no curve yet)"),
     "paper": Preset("paper", _sizes(bc_width=256, iql_width=256, cql_width=256, sac_width=256,
                                     bc_updates=500_000, iql_updates=500_000,
                                     cql_updates=500_000, cql_samples=10,
