@@ -36,6 +36,11 @@ _FAILED = re.compile(r"Evaluation failed|process failed")
 
 # Below this many columns a serial map is faster than spawning threads.
 _THREAD_MIN_COLUMNS = 4096
+#: Columns one map evaluates at a time: a map holds sparsity patterns and buffers in
+#: proportion to its columns (one over the 1M windows of a robosuite replay, 335 outputs
+#: each, peaked near 20 GB), so :class:`BatchedFunction` evaluates longer batches in
+#: blocks of this many, into one output array (the same values: columns are independent).
+MAX_BLOCK_COLUMNS = 8_192
 
 
 def as_batch(x: Any, name: str, width: int, n: int | None = None) -> np.ndarray:
@@ -256,6 +261,8 @@ class BatchedFunction:
         n = _batch_size(self.f, columns)
         if n == 0:
             return [np.zeros((self.f.size1_out(i), 0)) for i in range(self.f.n_out())]
+        if n > MAX_BLOCK_COLUMNS:
+            return self._blocks(n, columns)
         try:
             return self._evaluate(n, columns)
         except RuntimeError as err:
@@ -269,6 +276,18 @@ class BatchedFunction:
                  [c[:, h * self.f.size2_in(i) :] for i, c in enumerate(columns)]]
         first, second = (self(*part) for part in parts)
         return [np.concatenate([a, b], axis=1) for a, b in zip(first, second, strict=True)]
+
+    def _blocks(self, n: int, columns: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """``self(*columns)`` block by block (:data:`MAX_BLOCK_COLUMNS` columns each)."""
+        f = self.f
+        outs = [np.empty((f.size1_out(i), n * f.size2_out(i))) for i in range(f.n_out())]
+        for lo in range(0, n, MAX_BLOCK_COLUMNS):
+            hi = min(n, lo + MAX_BLOCK_COLUMNS)
+            part = self(*(c[:, lo * f.size2_in(i): hi * f.size2_in(i)]
+                          for i, c in enumerate(columns)))
+            for i, (out, p) in enumerate(zip(outs, part, strict=True)):
+                out[:, lo * f.size2_out(i): hi * f.size2_out(i)] = p
+        return outs
 
     def _evaluate(self, n: int, columns: Sequence[np.ndarray]) -> list[np.ndarray]:
         # Iterative methods shrink their active set every iteration; rounding the batch up

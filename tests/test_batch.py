@@ -49,3 +49,29 @@ def test_a_failing_column_gets_nan_and_the_others_their_values() -> None:
     got = BatchedFunction(f)(np.array([[0.0, 0.5, 3.0, 0.2]]))[0][0]
     np.testing.assert_allclose(got[[0, 1, 3]], 1.0, atol=1e-6)
     assert np.isnan(got[2])
+
+
+def test_a_long_batch_is_evaluated_in_blocks_with_the_same_values(monkeypatch) -> None:
+    import ohio_opt._batch as batch
+
+    x, p = ca.SX.sym("x", 3), ca.SX.sym("p", 4, 2)
+    f = ca.Function("f", [x, p], [ca.sin(x) * ca.sum1(ca.vec(p)), ca.vertcat(x[0] * p[1, 0])])
+    rng = np.random.default_rng(2)
+    n = 1000
+    X, P = rng.normal(size=(3, n)), rng.normal(size=(4, 2 * n))
+    whole = BatchedFunction(f)(X, P)
+    built: list[int] = []
+    real_map = batch.BatchedFunction._map
+
+    def spy(self, m):
+        built.append(m)
+        return real_map(self, m)
+
+    monkeypatch.setattr(batch, "MAX_BLOCK_COLUMNS", 128)
+    monkeypatch.setattr(batch.BatchedFunction, "_map", spy)
+    blocked = BatchedFunction(f)(X, P)
+    assert max(built) <= 128  # no map over more columns than a block
+    for a, b in zip(blocked, whole, strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(blocked[0], _reference(f, n, [X, P])[0])

@@ -84,6 +84,12 @@ def test_osc_reproduces_robosuite_torques(envs, setting, monkeypatch):
     _, masked = policy_params(states, q0, terms=True, torques=torques)
     assert 0 < masked["clip_mask"].sum() < masked["clip_mask"].size
     assert np.abs(light.evaluate(x_t, commands, params=masked) - torques).max() < TOLERANCE
+    # Evaluated in blocks of a few rows (as a replay of a million rows is), the same terms.
+    import ohio_opt.models.osc as osc
+
+    monkeypatch.setattr(osc, "MAX_BLOCK_COLUMNS", 7)
+    _, blocked = policy_params(states, q0, terms=True, torques=torques)
+    np.testing.assert_array_equal(blocked["osc_terms"], masked["osc_terms"])
 
 
 def test_osc_other_gains_do_not_reproduce(envs, monkeypatch):
