@@ -27,6 +27,7 @@ __all__ = [
     "IQLConfig",
     "IQL",
     "MAX_ADVANTAGE_WEIGHT",
+    "VALUE_TARGETS",
     "expectile_loss",
     "advantage_weights",
     "awr_loss",
@@ -35,6 +36,10 @@ __all__ = [
 
 #: Advantage weights are clipped here (IQL paper, CORL, the OHIO research code).
 MAX_ADVANTAGE_WEIGHT = 100.0
+
+
+#: :attr:`IQLConfig.value_target` choices.
+VALUE_TARGETS = ("state", "next_state")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,11 +59,18 @@ class IQLConfig(TDConfig):
     # Policy head ("gaussian" as in IQL; "tanh_gaussian", "softplus_gaussian", "dirichlet",
     # "beta" also work).
     head: str = "gaussian"
+    # Where the target critics are read for V's expectile regression and the advantages:
+    # "state", min Q̄(s, a) as IQL; "next_state", min Q̄(s', a) with the logged action, as
+    # the OHIO research code's robosuite IQL does (robotic_manipulation/IQL.py).
+    value_target: str = "state"
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not 0.0 < self.expectile < 1.0:
             raise InputError(f"expectile must lie in (0, 1); got {self.expectile}")
+        if self.value_target not in VALUE_TARGETS:
+            raise InputError(f"value_target must be one of {VALUE_TARGETS}; got "
+                             f"{self.value_target!r}")
         if self.head == "deterministic":
             raise InputError("IQL's policy extraction needs a stochastic head, e.g. 'gaussian'")
 
@@ -121,7 +133,8 @@ class IQL(OfflineAlgorithm):
         cfg = self.config
         obs, actions = batch["observations"], batch["actions"]
         with torch.no_grad():
-            target_q = self.critic_target(obs, actions).min(0).values
+            at = obs if cfg.value_target == "state" else batch["next_observations"]
+            target_q = self.critic_target(at, actions).min(0).values
             next_v = self.value(batch["next_observations"])[0]
         v = self.value(obs)[0]
 

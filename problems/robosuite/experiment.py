@@ -36,7 +36,9 @@ HRL-joint and HRL-reduced, and the reduced-data row. Per task:
    set: ``"paper"`` the appendix's settings (learning rate 1e-3 for actor and critics,
    γ 0.97, temperature 3 / 1 and expectile 0.7 / 0.9 for Lift / Door); ``"research"`` the
    research code's (actor 1e-4, critics 3e-4, γ 0.99, temperature 3 / 0.1, expectile
-   0.7 / 0.9, advantage weights clipped at 100); batch 256 and τ 0.005 in both. One
+   0.7 / 0.9, advantage weights clipped at 100); ``"research-loop"`` the research code's
+   with two choices of its training loop (batches of 100, the value target and
+   advantages read at the next state); batch 256 and τ 0.005 otherwise. One
    policy per (task, column, controller the targets are made for, seed). ``IQL`` and
    ``Observed State`` targets do not depend on the deployed controller, so one policy per
    seed serves every row.
@@ -184,6 +186,12 @@ IQL_CHOICES: dict[str, dict[str, dict[str, Any]]] = {
                         "temperature": {"Lift": 3.0, "Door": 0.1}[task],
                         "expectile": IQL_SETTINGS[task]["expectile"]} for task in TASKS},
 }
+#: ``"research-loop"``: ``"research"`` with two choices of the research code's training
+#: loop (``main_IQL.py``): batches of 100 and the value target and advantages read at the
+#: next state (``IQLConfig.value_target="next_state"``). Its per-critic gradient clip at
+#: 1 and 1M updates are not (the budget's ``iql_steps`` sets the updates).
+IQL_CHOICES["research-loop"] = {task: {**IQL_CHOICES["research"][task], "batch_size": 100,
+                                       "value_target": "next_state"} for task in TASKS}
 #: ``TableConfig.data``: the online SAC experts' replay buffers, or the scripted experts.
 DATA_SOURCES = ("sac", "scripted")
 #: ``TableConfig.relabel_starts``: our multi-start inverse, or one start per window.
@@ -413,9 +421,9 @@ def train_iql(data: dict[str, np.ndarray], task: str, seed: int, steps: int,
 
     if settings not in IQL_CHOICES:
         raise InputError(f"settings must be one of {', '.join(IQL_CHOICES)}; got {settings!r}.")
-    config = IQLConfig(batch_size=256, target_update_rate=0.005, seed=seed,
-                       log_interval=max(1, min(1000, steps)), **IQL_CHOICES[settings][task],
-                       **(overrides or {}))
+    config = IQLConfig(**{"batch_size": 256, "target_update_rate": 0.005, "seed": seed,
+                          "log_interval": max(1, min(1000, steps)),
+                          **IQL_CHOICES[settings][task], **(overrides or {})})
     agent = IQL(config, data["observations"].shape[1:], data["actions"].shape[1:])
     agent.fit({k: data[k] for k in ("observations", "actions", "rewards", "next_observations",
                                     "terminals", "timeouts")}, steps, progress=False,
@@ -533,6 +541,10 @@ PRESETS = {
                   seeds=(0, 1, 2),
                   description="the paper's data: the online SAC experts' replay buffers"),
 }
+PRESETS["sac-loop"] = Preset(
+    "sac-loop", {**PRESETS["sac"].sizes, "iql": "research-loop"}, seeds=(0, 1, 2),
+    description="sac with the research code's IQL loop: batches of 100, value target at "
+                "the next state")
 
 #: The table's columns: ``"<task> <learner>"``, grouped by task as the paper's Table 2;
 #: the experts' own columns come last.

@@ -236,6 +236,16 @@ def test_sac_data_choices_are_validated():
                          "Door", 0, 1, {"network": {"hidden_dims": (8, 8)}},
                          settings="research")
     assert (agent.config.discount, agent.config.temperature) == (0.99, 0.1)
+    assert (agent.config.batch_size, agent.config.value_target) == (256, "state")
+    # The research code's loop: batches of 100, V and advantages from Q̄(s', a).
+    loop = ex.train_iql({"observations": np.zeros((8, 3)), "actions": np.zeros((8, 7)),
+                         "rewards": np.zeros(8), "next_observations": np.zeros((8, 3)),
+                         "terminals": np.zeros(8), "timeouts": np.zeros(8)},
+                        "Door", 0, 1, {"network": {"hidden_dims": (8, 8)}},
+                        settings="research-loop")
+    assert (loop.config.batch_size, loop.config.value_target) == (100, "next_state")
+    assert loop.config.temperature == 0.1
+    assert ex.config_of(ex.PRESETS["sac-loop"]).iql == "research-loop"
     with pytest.raises(InputError, match="settings"):
         ex.train_iql({}, "Door", 0, 1, settings="mine")
 

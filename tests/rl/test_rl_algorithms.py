@@ -191,6 +191,28 @@ def test_accepts_plain_dict(name, dataset):
     assert algo.total_updates == 2
 
 
+def test_iql_reads_its_value_target_where_the_config_says():
+    # "next_state" (the research code's robosuite IQL): V and the advantages from
+    # min Q̄(s', a) with the logged action; "state" (IQL): min Q̄(s, a).
+    from ohio_opt.rl.iql import expectile_loss
+
+    data = dataclasses.asdict(make_dataset(n=64))
+    batch = {k: torch.as_tensor(np.asarray(v, dtype=np.float32)) for k, v in data.items()
+             if k in ("observations", "actions", "rewards", "next_observations",
+                      "terminals")}
+    for target in ("state", "next_state"):
+        algo = IQL(IQLConfig(network=SMALL, seed=0, value_target=target), OBS, ACT)
+        _, logs = algo._losses(batch)
+        at = batch["observations" if target == "state" else "next_observations"]
+        with torch.no_grad():
+            q = algo.critic_target(at, batch["actions"]).min(0).values
+            v = algo.value(batch["observations"])[0]
+        expected = expectile_loss(q - v, algo.config.expectile)
+        torch.testing.assert_close(logs["critic/value_loss"], expected)
+    with pytest.raises(InputError, match="value_target must be one of"):
+        IQLConfig(value_target="next")
+
+
 def test_config_validation_messages():
     with pytest.raises(InputError, match="expectile"):
         IQLConfig(expectile=1.5)
@@ -235,6 +257,7 @@ ALTERNATIVES = {
     "head": {"BC": "gaussian", "IQL": "tanh_gaussian", "SAC": "tanh_gaussian",
              "CQL": "softplus_gaussian"},
     "loss": "nll",
+    "value_target": "next_state",
     "precision": "bfloat16",
 }
 BASES = {
