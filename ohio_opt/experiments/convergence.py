@@ -138,8 +138,8 @@ def _slope_p(steps: np.ndarray, scores: np.ndarray) -> tuple[float, float]:
 def assess(curve: Any, scale: float | None = None) -> Convergence:
     """Whether the learner behind ``curve`` (``[step, score]`` pairs) had converged.
 
-    See the module docstring for the rule; ``scale`` is the size of the score's unit of
-    100 (the normaliser's reference minus its random score, raw units; None when the
+    See the module docstring for the rule; ``scale`` is what 100 normalised points are in
+    the curve's raw units (the normaliser's reference minus its random score; None when the
     scores are not normalised). ``None`` or an empty curve gives ``converged=None``
     (unknown), as does one of fewer than :data:`MIN_POINTS` points.
     """
