@@ -17,12 +17,15 @@ learners and episodes for online SAC. :func:`assess` reads it:
   exceed the best score before the tail by more than the margin (still rising), and the
   tail has no significant upward trend (least-squares slope, one-sided p below
   :data:`TREND_P`, rising by more than half the margin over the tail);
-- but where the margin reaches the curve's whole range, the tail could never lie outside
-  it, so that test cannot fail: such a curve is converged only when it is **flat** on
-  the score's scale (``scale``, the normaliser's reference minus its random score: its
-  range at most :data:`FLAT_FRACTION` of it, whatever its noise), and otherwise unknown
+- a curve **flat** on the score's scale (``scale``, the normaliser's reference minus its
+  random score) is converged whatever the tests above say: its whole range is at most
+  :data:`FLAT_FRACTION` of the scale, so training moved it by no more than that (a policy
+  that stays at zero, or one level from its first point); without a scale only a
+  constant curve is flat;
+- where the margin reaches the curve's whole range of a curve that is not flat, the tail
+  could never lie outside it, so the level test cannot fail: such a curve is unknown
   (``None``, too noisy to judge: a collapse or a climb would hide in the noise) unless
-  the trend test already found it rising. Without a scale only a constant curve is flat.
+  the trend test found it rising.
 
 The validation episodes of one curve are the same at every point (fixed seeds), so the
 point-to-point noise is the policy's own fluctuation during training, not episode
@@ -163,6 +166,9 @@ def assess(curve: Any, scale: float | None = None) -> Convergence:
     margin = max(MARGIN_FRACTION * spread, NOISE_MULTIPLE * noise)
     tail_mean = float(tail.mean())
     span = f"the last {k} points (steps {steps[-k]:g}-{steps[-1]:g})"
+    if spread == 0.0 or (scale is not None and spread <= FLAT_FRACTION * abs(scale)):
+        return Convergence(True, f"flat: the whole curve spans {spread:.4g}, at most "
+                                 f"{FLAT_FRACTION:.0%} of the score's scale", margin)
     head_best = float(head.max())
     if tail_mean > head_best + margin:
         return Convergence(False, f"still rising: {span} average {tail_mean:.4g}, "
@@ -175,9 +181,6 @@ def assess(curve: Any, scale: float | None = None) -> Convergence:
             return Convergence(False, f"still rising: {span} trend up by {rise:.4g} "
                                       f"(one-sided p = {p:.3g}); margin {margin:.4g}", margin)
     if margin >= spread:  # the level tests below cannot fail on this curve
-        if spread == 0.0 or (scale is not None and spread <= FLAT_FRACTION * abs(scale)):
-            return Convergence(True, f"flat: the whole curve spans {spread:.4g}, at most "
-                                     f"{FLAT_FRACTION:.0%} of the score's scale", margin)
         return Convergence(None, f"too noisy to judge: {NOISE_MULTIPLE:g} times the "
                                  f"point-to-point noise ({noise:.4g}) spans the curve's "
                                  f"whole range ({spread:.4g}), so no fall or plateau could "

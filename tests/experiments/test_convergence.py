@@ -41,6 +41,15 @@ def test_a_flat_noisy_curve_is_converged_on_the_scores_scale():
         assess(flat, scale=0.0)
 
 
+def test_a_policy_that_stays_at_zero_is_flat_hence_converged():
+    # robosuite Door, Observed State (raw returns; 100 points are 403): never learns, and
+    # its curve wanders by 0.2 normalised points, which is no reason to train on.
+    curve = _curve([1.2, 2.1, 1.8, 1.6, 1.6, 1.6, 1.5, 1.6, 1.6, 1.7, 1.6], every=10_000)
+    assert assess(curve).converged is False  # without the scale: 0.5 below its best
+    got = assess(curve, scale=403.0)
+    assert got.converged is True and "flat" in got.reason
+
+
 def test_a_collapse_inside_the_noise_is_not_called_converged():
     # A supply-chain OHIO BC curve (raw returns; 100 points are 13,282): level to 5,000
     # updates, then swings of thousands. Its noise estimate spans the whole range, so the
