@@ -24,6 +24,7 @@ import numpy as np
 from ohio_opt.experiments import CellContext
 from ohio_opt.problems.vehicle_routing import load_scenario
 from ohio_opt.problems.vehicle_routing.collect import SEED_STRIDE, goal_fractions
+from ohio_opt.problems.vehicle_routing.controller import incidence
 from ohio_opt.problems.vehicle_routing.experiment import DOMAIN
 
 CITY = "nyc_brooklyn"
@@ -31,12 +32,11 @@ PRESET = "curves-cql"
 RESULTS = Path(__file__).resolve().parents[3] / "results" / "vehicle_routing"
 
 
-def flow_to_dist(idle: np.ndarray, flows: np.ndarray, origins: np.ndarray,
-                 destinations: np.ndarray) -> np.ndarray:
-    """The research code's ``flow_to_dist``, batched: ``(idle - out + in) / sum(idle)``."""
-    after = idle.copy()
-    np.subtract.at(after.T, origins, flows.T)
-    np.add.at(after.T, destinations, flows.T)
+def flow_to_dist(idle: np.ndarray, flows: np.ndarray) -> np.ndarray:
+    """The research code's ``flow_to_dist``, batched: ``(idle - out + in) / sum(idle)``,
+    the flows' out- and in-degrees from the rebalancing LP's ``incidence``."""
+    _, _, out, in_ = incidence(idle.shape[1])
+    after = idle - (out @ flows.T).T + (in_ @ flows.T).T
     total = idle.sum(axis=1, keepdims=True)
     return after / np.where(total > 0, total, 1.0)
 
@@ -46,11 +46,10 @@ def disp_draws(traj, n: int) -> np.ndarray:
     episode = np.asarray(traj["episode"]).astype(int)
     step = np.asarray(traj["step"]).astype(int)
     seed, steps = int(traj.metadata["seed"]), int(step.max()) + 1
-    draws = {}
-    for e in np.unique(episode):
-        rng = np.random.default_rng(seed * SEED_STRIDE + int(e))
-        draws[int(e)] = np.stack([rng.dirichlet(np.ones(n)) for _ in range(steps)])
-    return np.stack([draws[int(e)][s] for e, s in zip(episode, step, strict=True)])
+    # One generator per episode, as the policy draws them: (episodes, steps, n).
+    draws = np.stack([np.random.default_rng(seed * SEED_STRIDE + e).dirichlet(np.ones(n), steps)
+                      for e in range(int(episode.max()) + 1)])
+    return draws[episode, step]
 
 
 def compare(policy: str) -> dict[str, float]:
@@ -58,11 +57,9 @@ def compare(policy: str) -> dict[str, float]:
     ctx = CellContext(cell, DOMAIN.preset(PRESET))
     traj, high = DOMAIN._datasets(ctx, CITY, policy)
     sc = load_scenario(CITY)
-    origins, destinations = sc.edges
     ours = goal_fractions(high)
     idle = np.asarray(traj["idle"], dtype=float)
-    research = flow_to_dist(idle, np.asarray(traj.actions, dtype=float), origins,
-                            destinations)
+    research = flow_to_dist(idle, np.asarray(traj.actions, dtype=float))
     fleet = idle.sum(axis=1)
     out = {"rows": len(ours), "stations": sc.n_regions, "median_fleet": float(np.median(fleet)),
            "max_abs_vs_flow_to_dist": float(np.abs(ours - research).max()),
