@@ -55,7 +55,7 @@ import casadi as ca
 import numpy as np
 
 from ohio_opt import ExplicitPolicy
-from ohio_opt._batch import MAX_BLOCK_COLUMNS, BatchedFunction
+from ohio_opt._batch import BatchedFunction
 from ohio_opt.errors import DeclarationError, InputError
 
 from .rigid_body import RigidBodyModel
@@ -486,13 +486,7 @@ def policy_params(
             return x[:, 0, :], {"osc_terms": np.zeros((0, TERMS_PER_SUBSTEP * steps)),
                                 "clip_mask": mask}
         f = BatchedFunction(osc_terms(steps, float(nullspace_kp)))
-        flat = x.reshape(n, -1)
-        terms_out = np.empty((n, TERMS_PER_SUBSTEP * steps))
-        # Block by block, so that no full-size column-major copy is ever held beside it.
-        for lo in range(0, n, MAX_BLOCK_COLUMNS):
-            hi = min(n, lo + MAX_BLOCK_COLUMNS)
-            (block,) = f(flat[lo:hi].T, q0[lo:hi].T)
-            terms_out[lo:hi] = block.T
+        (terms_out,) = f.rows(x.reshape(n, -1), q0)
         return x[:, 0, :], {"osc_terms": terms_out, "clip_mask": mask}
     params = {"initial_joints": q0}
     if x.shape[1] > 1:

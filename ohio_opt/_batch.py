@@ -277,6 +277,28 @@ class BatchedFunction:
         first, second = (self(*part) for part in parts)
         return [np.concatenate([a, b], axis=1) for a, b in zip(first, second, strict=True)]
 
+    def rows(self, *arrays: np.ndarray) -> list[np.ndarray]:
+        """Evaluate a function of column vectors on row-major batches: ``arrays[i]`` is
+        ``(N, size1_in(i))``, outputs ``(N, size1_out(j))``, block by block
+        (:data:`MAX_BLOCK_COLUMNS` rows each), so that no full-size transposed copy is held
+        beside the outputs."""
+        f = self.f
+        if any(f.size2_in(i) != 1 for i in range(f.n_in())) or any(
+                f.size2_out(j) != 1 for j in range(f.n_out())):
+            raise InputError("BatchedFunction.rows takes functions of column vectors; call "
+                             "the BatchedFunction with (rows, N * cols) columns instead.")
+        sizes = {int(np.shape(a)[0]) for a in arrays}
+        if len(sizes) != 1:
+            raise InputError(f"inputs disagree on the batch size: {sorted(sizes)}.")
+        n = sizes.pop()
+        outs = [np.empty((n, f.size1_out(j))) for j in range(f.n_out())]
+        for lo in range(0, n, MAX_BLOCK_COLUMNS):
+            hi = min(n, lo + MAX_BLOCK_COLUMNS)
+            part = self(*(np.asarray(a, dtype=float)[lo:hi].T for a in arrays))
+            for out, p in zip(outs, part, strict=True):
+                out[lo:hi] = p.T
+        return outs
+
     def _blocks(self, n: int, columns: Sequence[np.ndarray]) -> list[np.ndarray]:
         """``self(*columns)`` block by block (:data:`MAX_BLOCK_COLUMNS` columns each)."""
         f = self.f

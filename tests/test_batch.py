@@ -75,3 +75,25 @@ def test_a_long_batch_is_evaluated_in_blocks_with_the_same_values(monkeypatch) -
         assert a.shape == b.shape
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(blocked[0], _reference(f, n, [X, P])[0])
+
+
+def test_rows_evaluates_row_major_batches_block_by_block(monkeypatch) -> None:
+    import ohio_opt._batch as batch
+    from ohio_opt.errors import InputError
+
+    x, q = ca.SX.sym("x", 3), ca.SX.sym("q", 2)
+    f = ca.Function("f", [x, q], [ca.vertcat(ca.sin(x) * q[0], q[1]), ca.sum1(x)])
+    rng = np.random.default_rng(3)
+    X, Q = rng.normal(size=(300, 3)), rng.normal(size=(300, 2))
+    whole = [o.T for o in BatchedFunction(f)(X.T, Q.T)]
+    monkeypatch.setattr(batch, "MAX_BLOCK_COLUMNS", 64)
+    got = BatchedFunction(f).rows(X, Q)
+    for g, w in zip(got, whole, strict=True):
+        assert g.shape == w.shape and g.flags.c_contiguous
+        np.testing.assert_array_equal(g, w)
+    assert [o.shape for o in BatchedFunction(f).rows(X[:0], Q[:0])] == [(0, 4), (0, 1)]
+    with pytest.raises(InputError, match="disagree"):
+        BatchedFunction(f).rows(X, Q[:10])
+    m = ca.SX.sym("m", 2, 2)
+    with pytest.raises(InputError, match="column vectors"):
+        BatchedFunction(ca.Function("g", [m], [ca.trace(m)])).rows(np.zeros((5, 4)))

@@ -85,9 +85,9 @@ def test_osc_reproduces_robosuite_torques(envs, setting, monkeypatch):
     assert 0 < masked["clip_mask"].sum() < masked["clip_mask"].size
     assert np.abs(light.evaluate(x_t, commands, params=masked) - torques).max() < TOLERANCE
     # Evaluated in blocks of a few rows (as a replay of a million rows is), the same terms.
-    import ohio_opt.models.osc as osc
+    import ohio_opt._batch as batch
 
-    monkeypatch.setattr(osc, "MAX_BLOCK_COLUMNS", 7)
+    monkeypatch.setattr(batch, "MAX_BLOCK_COLUMNS", 7)
     _, blocked = policy_params(states, q0, terms=True, torques=torques)
     np.testing.assert_array_equal(blocked["osc_terms"], masked["osc_terms"])
 
